@@ -1,0 +1,171 @@
+"""Building blocks shared by every model: logically partitioned dense layers, norms, attention.
+
+Every parameter carries logical axis names (see `evojax.models.sharding_rules`); models never name
+devices. Dense kernels are stored `(in..., out...)`, PyTorch Linear `(out, in)` transposed.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Dtype = Any
+InitScheme = Literal["normal", "torch", "zeros"]
+
+
+def _torch_uniform(fan_in: int):
+    """PyTorch's default nn.Linear init: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for kernel and bias."""
+    bound = 1.0 / math.sqrt(fan_in) if fan_in > 0 else 0.0
+
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+    return init
+
+
+def _kernel_init(scheme: InitScheme, fan_in: int, std: float):
+    if scheme == "normal":
+        return nn.initializers.normal(std)
+    if scheme == "torch":
+        return _torch_uniform(fan_in)
+    if scheme == "zeros":
+        return nn.initializers.zeros_init()
+    raise ValueError(f"unknown init scheme {scheme!r}; expected 'normal', 'torch' or 'zeros'")
+
+
+def _bias_init(scheme: InitScheme, fan_in: int):
+    return _torch_uniform(fan_in) if scheme == "torch" else nn.initializers.zeros_init()
+
+
+class Dense(nn.Module):
+    """Linear map contracting the last `in_dims` axes of x into `features`.
+
+    Kernel shape `x.shape[-in_dims:] + features` with logical names `kernel_axes`; the bias has
+    the names of the output part. `init`: 'normal' (std `init_std`, zero bias, for pretrained
+    towers), 'torch' (PyTorch's nn.Linear default) or 'zeros'.
+    """
+
+    features: int | Sequence[int]
+    kernel_axes: Sequence[str | None]
+    in_dims: int = 1
+    use_bias: bool = True
+    dtype: Dtype = jnp.float32
+    param_dtype: Dtype = jnp.float32
+    init: InitScheme = "normal"
+    init_std: float = 0.02
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        features = (self.features,) if isinstance(self.features, int) else tuple(self.features)
+        in_shape = tuple(x.shape[-self.in_dims:])
+        shape = in_shape + features
+        if len(self.kernel_axes) != len(shape):
+            raise ValueError(
+                f"{self.name}: kernel_axes {tuple(self.kernel_axes)} do not match kernel shape {shape}"
+            )
+        fan_in, fan_out = math.prod(in_shape), math.prod(features)
+        flat_init = _kernel_init(self.init, fan_in, self.init_std)
+
+        def kernel_init(key, shape_, dtype):
+            return flat_init(key, (fan_in, fan_out), dtype).reshape(shape_)
+
+        kernel = self.param(
+            "kernel", nn.with_logical_partitioning(kernel_init, tuple(self.kernel_axes)),
+            shape, self.param_dtype,
+        )
+        x, kernel = x.astype(self.dtype), jnp.asarray(kernel, self.dtype)
+        in_idx = "abcdefgh"[: self.in_dims]
+        out_idx = "opqrstuv"[: len(features)]
+        y = jnp.einsum(f"...{in_idx},{in_idx}{out_idx}->...{out_idx}", x, kernel)
+        if self.use_bias:
+            bias = self.param(
+                "bias",
+                nn.with_logical_partitioning(_bias_init(self.init, fan_in),
+                                             tuple(self.kernel_axes[self.in_dims:])),
+                features, self.param_dtype,
+            )
+            y = y + jnp.asarray(bias, self.dtype)
+        return y
+
+
+class LayerNorm(nn.Module):
+    """LayerNorm over the last axis; statistics in fp32, output in `dtype`. Params `scale`, `bias`."""
+
+    epsilon: float = 1e-5
+    axis_name: str | None = "norm"
+    dtype: Dtype = jnp.float32
+    param_dtype: Dtype = jnp.float32
+    use_bias: bool = True
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        d = x.shape[-1]
+        scale = self.param("scale", nn.with_logical_partitioning(nn.initializers.ones_init(), (self.axis_name,)),
+                           (d,), self.param_dtype)
+        xf = x.astype(jnp.float32)
+        mean = jnp.mean(xf, axis=-1, keepdims=True)
+        var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
+        y = (xf - mean) * jax.lax.rsqrt(var + self.epsilon)
+        y = y * jnp.asarray(scale, jnp.float32)
+        if self.use_bias:
+            bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros_init(), (self.axis_name,)),
+                              (d,), self.param_dtype)
+            y = y + jnp.asarray(bias, jnp.float32)
+        return y.astype(self.dtype)
+
+
+class RMSNorm(nn.Module):
+    """Qwen2 RMSNorm: x / sqrt(mean(x^2) + eps) in fp32, cast back to `dtype`, then times `scale`."""
+
+    epsilon: float = 1e-6
+    axis_name: str | None = "norm"
+    dtype: Dtype = jnp.float32
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        d = x.shape[-1]
+        scale = self.param("scale", nn.with_logical_partitioning(nn.initializers.ones_init(), (self.axis_name,)),
+                           (d,), self.param_dtype)
+        xf = x.astype(jnp.float32)
+        y = xf * jax.lax.rsqrt(jnp.mean(jnp.square(xf), axis=-1, keepdims=True) + self.epsilon)
+        return jnp.asarray(scale, self.dtype) * y.astype(self.dtype)
+
+
+def gelu_exact(x: jax.Array) -> jax.Array:
+    """The erf GELU of torch.nn.GELU() (not the tanh approximation)."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+def attention(
+    q: jax.Array,
+    k: jax.Array,
+    v: jax.Array,
+    *,
+    scale: float,
+    mask: jax.Array | None = None,
+    is_causal: bool = False,
+    implementation: str | None = None,
+) -> jax.Array:
+    """Scaled dot-product attention, q (B,T,N,H), k/v (B,S,K,H) with N % K == 0 -> (B,T,N,H).
+
+    `mask` is boolean, broadcastable to (B,N,T,S), True = attend. Goes through
+    `jax.nn.dot_product_attention` so GPUs may take the cuDNN fused kernel (`implementation`).
+    """
+    return jax.nn.dot_product_attention(
+        q, k, v, scale=scale, mask=mask, is_causal=is_causal, implementation=implementation
+    )
+
+
+def drop_path(x: jax.Array, rate: jax.Array | float, rng: jax.Array | None, deterministic: bool) -> jax.Array:
+    """Stochastic depth: zero whole samples (axis 0) with probability `rate`, rescale the rest."""
+    if deterministic or rng is None:
+        return x
+    keep = 1.0 - jnp.asarray(rate, jnp.float32)
+    shape = (x.shape[0],) + (1,) * (x.ndim - 1)
+    mask = jax.random.bernoulli(rng, keep, shape)
+    return jnp.where(mask, x / keep.astype(x.dtype), jnp.zeros_like(x))
