@@ -1,0 +1,1 @@
+"""Checkpoint conversion between PyTorch state dicts and evojax param trees."""

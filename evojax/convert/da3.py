@@ -1,0 +1,135 @@
+"""Depth-Anything-3 DinoV2 backbone PyTorch state dict -> evojax `IDEM` params.
+
+Keys under a prefix such as `model.backbone.pretrained.` (DA3 hub weights) or the Evo-Depth
+checkpoint's DA3 prefix. The checkpoint's `pos_embed` (1, 1 + M², D) is interpolated once, here, to
+the grid in use, exactly as DA3's `interpolate_pos_encoding` does at every forward.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Mapping
+
+import numpy as np
+
+from evojax.convert.torch_layout import (StateDict, bias_heads, conv_patch, linear, linear_from_heads,
+                                         linear_heads, split_rows)
+from evojax.models.idem import IDEMConfig
+
+_CUBIC_A = -0.75  # PyTorch's bicubic coefficient
+
+
+def _cubic_weights(t: np.ndarray) -> np.ndarray:
+    """Keys cubic convolution weights (..., 4) for taps floor-1..floor+2 at fractional offset t."""
+    a = np.float32(_CUBIC_A)
+
+    def near(x):  # |x| <= 1
+        return ((a + 2) * x - (a + 3)) * x * x + 1
+
+    def far(x):  # 1 < |x| < 2
+        return ((a * x - 5 * a) * x + 8 * a) * x - 4 * a
+
+    one = np.float32(1)
+    return np.stack([far(t + one), near(t), near(one - t), far(2 * one - t)], axis=-1)
+
+
+def bicubic_matrix(n_in: int, n_out: int, scale_factor: float | None) -> np.ndarray:
+    """(n_out, n_in) matrix of torch `interpolate(mode='bicubic', align_corners=False)` along one axis.
+
+    With `scale_factor`, sources are src = (dst + 0.5) / scale_factor − 0.5 (PyTorch uses the given
+    factor, not n_out/n_in); with None, the size ratio n_in/n_out. Taps are clamped to the border.
+    Index math in fp32 as PyTorch's CPU kernel does.
+    """
+    ratio = np.float32(1.0 / scale_factor) if scale_factor else np.float32(n_in / n_out)
+    dst = np.arange(n_out, dtype=np.float32)
+    src = ratio * (dst + np.float32(0.5)) - np.float32(0.5)
+    base = np.floor(src)
+    w = _cubic_weights((src - base).astype(np.float32)).astype(np.float64)
+    idx = np.clip(base.astype(np.int64)[:, None] + np.arange(-1, 3)[None, :], 0, n_in - 1)
+    m = np.zeros((n_out, n_in), np.float64)
+    np.add.at(m, (np.repeat(np.arange(n_out), 4), idx.ravel()), w.ravel())
+    return m
+
+
+def interpolate_pos_embed(pos_embed: np.ndarray, grid_out: int, offset: float = 0.1) -> np.ndarray:
+    """DA3 `interpolate_pos_encoding` for a square grid: (1, 1 + M², D) -> (1, 1 + grid_out², D) fp32.
+
+    Token 0 is kept; the M×M patch table is resized bicubically with scale_factor
+    (grid_out + offset) / M on both axes (offset 0: plain size mode). Unchanged when M == grid_out.
+    Computed in float64 from the fp32-cast table, returned as float32.
+    """
+    pe = np.asarray(pos_embed, dtype=np.float32)
+    if pe.ndim != 3 or pe.shape[0] != 1:
+        raise ValueError(f"pos_embed: expected (1, 1 + M², D), got {pe.shape}")
+    n = pe.shape[1] - 1
+    m = math.isqrt(n)
+    if m * m != n:
+        raise ValueError(f"pos_embed: expected (1, 1 + M², D) with a square grid, got {pe.shape}")
+    if not isinstance(grid_out, (int, np.integer)) or grid_out < 1:
+        raise ValueError(f"grid_out: expected a positive int, got {grid_out!r}")
+    if m == grid_out:
+        return pe.copy()
+    scale = float(grid_out + offset) / m if offset else None
+    if scale is not None and math.floor(m * scale) != grid_out:
+        raise ValueError(f"grid_out: scale factor {scale} maps {m} to {math.floor(m * scale)}, not {grid_out}")
+    w = bicubic_matrix(m, grid_out, scale)
+    patch = pe[0, 1:].astype(np.float64).reshape(m, m, -1)
+    out = np.einsum("yi,xj,ijd->yxd", w, w, patch).reshape(grid_out * grid_out, -1)
+    return np.concatenate([pe[0, :1], out.astype(np.float32)], axis=0)[None]
+
+
+def _ln(sd: StateDict, name: str, dim: int) -> dict:
+    return {"scale": sd(f"{name}.weight", (dim,)), "bias": sd(f"{name}.bias", (dim,))}
+
+
+def idem_params_from_torch(state_dict: Mapping[str, np.ndarray], prefix: str, cfg: IDEMConfig,
+                           dtype=np.float32) -> dict:
+    """DA3 DinoV2 state dict (numpy arrays) -> `IDEM` params (plain nested dict, arrays cast to `dtype`).
+
+    `prefix` e.g. 'model.backbone.pretrained.' (a missing trailing dot is added). qkv rows split in
+    thirds then head-major; Linear (out, in) -> (in, out); conv (O, I, kh, kw) -> (kh, kw, I, O);
+    `ls{1,2}.gamma` -> `ls{1,2}`; pos_embed interpolated from `cfg.pos_grid` to `cfg.grid`.
+    Raises on missing keys, wrong shapes and unused keys under the prefix.
+    """
+    if prefix and not prefix.endswith("."):
+        prefix += "."
+    sd = StateDict(state_dict, prefix, source="DA3 state_dict")
+    d, h, hd, p, g0 = cfg.dim, cfg.num_heads, cfg.head_dim, cfg.patch_size, cfg.pos_grid
+    out: dict = {
+        "patch_embed": {"kernel": conv_patch(sd("patch_embed.proj.weight", (d, 3, p, p))),
+                        "bias": sd("patch_embed.proj.bias", (d,))},
+        "cls_token": sd("cls_token", (1, 1, d)),
+        "pos_embed": interpolate_pos_embed(sd("pos_embed", (1, 1 + g0 * g0, d)), cfg.grid),
+        "norm": _ln(sd, "norm", d),
+    }
+    if cfg.alt_start != -1:
+        out["camera_token"] = sd("camera_token", (1, 2, d))
+    for i in range(cfg.depth):
+        b = f"blocks.{i}."
+        ws = split_rows(sd(b + "attn.qkv.weight", (3 * d, d)))
+        bs = split_rows(sd(b + "attn.qkv.bias", (3 * d,)))
+        attn = {n: {"kernel": linear_heads(w, h), "bias": bias_heads(bb, h)} for n, w, bb in zip("qkv", ws, bs)}
+        attn["proj"] = {"kernel": linear_from_heads(sd(b + "attn.proj.weight", (d, d)), h),
+                        "bias": sd(b + "attn.proj.bias", (d,))}
+        if cfg.has_qk_norm(i):
+            attn["q_norm"] = _ln(sd, b + "attn.q_norm", hd)
+            attn["k_norm"] = _ln(sd, b + "attn.k_norm", hd)
+        out[f"blocks_{i}"] = {
+            "norm1": _ln(sd, b + "norm1", d), "norm2": _ln(sd, b + "norm2", d), "attn": attn,
+            "ls1": sd(b + "ls1.gamma", (d,)), "ls2": sd(b + "ls2.gamma", (d,)),
+            "mlp": {"fc1": {"kernel": linear(sd(b + "mlp.fc1.weight", (cfg.mlp_dim, d))),
+                            "bias": sd(b + "mlp.fc1.bias", (cfg.mlp_dim,))},
+                    "fc2": {"kernel": linear(sd(b + "mlp.fc2.weight", (d, cfg.mlp_dim))),
+                            "bias": sd(b + "mlp.fc2.bias", (d,))}},
+        }
+    unused = sd.unused()
+    if unused:
+        raise ValueError(f"state_dict: keys under {prefix!r} not used by IDEM(depth={cfg.depth}): {unused[:8]}"
+                         + (" ..." if len(unused) > 8 else ""))
+    return _cast(out, dtype)
+
+
+def _cast(tree, dtype):
+    if isinstance(tree, dict):
+        return {k: _cast(v, dtype) for k, v in tree.items()}
+    return np.ascontiguousarray(np.asarray(tree, dtype=dtype))
