@@ -11,7 +11,7 @@ Velocity v(x, t | context, state), B samples, E embed, H horizon, D per-action d
 Variables: 'params' (trainable) and 'buffers' (the two sinusoid tables, `time_pos_enc/pe` (1000, E)
 and `action_encoder/pos_encoding/pe` (H, E); never trained, not counted as params). They are
 initialised with the reference formula; a converted checkpoint brings its own (bf16-rounded) tables,
-which are loaded instead so that results match the checkpoint bit for bit. Apply with
+which are loaded instead, so that the checkpoint's exact values are used. Apply with
 `{'params': ..., 'buffers': ...}`; `sinusoid_buffers(config)` builds the buffer tree without `init`.
 
 Cross-attention K/V of the context do not depend on x or t: `encode_context` computes them once
@@ -23,8 +23,11 @@ With `num_categories` C > 1 the encoders and the head use category-specific line
 and bias (C, out) picked by each sample's category id (the reference `CategorySpecificLinear`, whose
 weight is *not* transposed like nn.Linear). With C = 1 they are plain Dense layers named `linear`.
 
-Logical axes: embed, heads, head_dim, mlp (block FF), hidden (head/state MLPs), action (D), state,
-action_seq (H·E of seq_pool_proj), category.
+Precision: Dense layers compute in `dtype`; LayerNorms output fp32 and the time embedding is added in
+fp32 (the reference's bf16 autocast semantics); the velocity is returned in `dtype`.
+
+Logical axes: embed, embed_out, heads, head_dim, mlp (block FF), hidden (head/state MLPs), action (D),
+action_out (H·D), state, action_seq (H·E of seq_pool_proj), category.
 """
 
 from __future__ import annotations
@@ -80,7 +83,7 @@ class ActionExpertConfig:
 
     @classmethod
     def tiny(cls, **kw) -> "ActionExpertConfig":
-        base = dict(embed_dim=32, num_heads=4, ff_dim=64, num_layers=2, hidden_dim=40, state_hidden_dim=24,
+        base = dict(embed_dim=32, num_heads=4, ff_dim=128, num_layers=2, hidden_dim=40, state_hidden_dim=24,
                     horizon=5, per_action_dim=3, state_dim=6)
         return cls(**{**base, **kw})
 
