@@ -1,0 +1,157 @@
+"""Inference benchmark: latency per action chunk and peak device memory of the full Evo-Depth sampler.
+
+Random weights, random uint8 images at 448², a 1024-token prompt laid out as the reference's
+(text ids stand in for a real instruction), N Euler steps.
+Each (batch, views) case runs in its own process so its peak memory is its own. Times are medians of
+`--iters` device-synchronized calls after warm-up; a breakdown times the prefix (backbone + IDEM + SEM)
+and the sampler (context K/V + N steps) alone.
+
+  python benchmarks/inference.py --preset full --dtype bfloat16            # on the GPU
+  python benchmarks/inference.py --preset tiny --dtype float32 --iters 5   # anywhere
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+
+def _build(args):
+    import jax
+    import jax.numpy as jnp
+    from flax.core import meta
+
+    from evojax.models import evo_depth as ed
+
+    dtype = jnp.dtype(args.dtype)
+    preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny
+    cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.steps)
+    impl = None if args.attention == "xla" else args.attention
+    bb = cfg.backbone
+    cfg = dataclasses.replace(
+        cfg,
+        backbone=dataclasses.replace(bb, vision=dataclasses.replace(bb.vision, attention_impl=impl),
+                                     lm=dataclasses.replace(bb.lm, attention_impl=impl)),
+        idem=dataclasses.replace(cfg.idem, attention_impl=impl),
+        expert=dataclasses.replace(cfg.expert, attention_impl=impl))
+    model = ed.EvoDepth(cfg)
+    b, v = args.batch, args.views
+    seq = 1024 if args.preset == "full" else None
+    variables = jax.jit(lambda k: meta.unbox(ed.init_variables(cfg, k, 1, v, seq_len=seq)))(jax.random.key(0))
+    n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))
+
+    rng = np.random.default_rng(0)
+    size = bb.vision.image_size
+    images = rng.integers(0, 256, (b, v, size, size, 3), dtype=np.uint8)
+    tpi = bb.vision.tokens_per_image
+    length = seq or (v * (tpi + 8) + 24)
+    ids = np.full((b, length), 151643, np.int32)
+    attn = np.zeros((b, length), bool)
+    for i in range(b):  # "Image-k: <img> ctx×tpi </img>\n" per view, then an instruction
+        row = []
+        for _ in range(v):
+            row += [1906, 12, 16, 25, 220] + [151665] + [bb.img_context_id] * tpi + [151666, 198]
+        row += list(rng.integers(100, 5000, 12))
+        ids[i, :len(row)] = row
+        attn[i, :len(row)] = True
+    e = cfg.expert
+    obs = dict(images=jnp.asarray(images), image_mask=jnp.asarray(np.ones((b, v), bool)),
+               input_ids=jnp.asarray(ids), attention_mask=jnp.asarray(attn),
+               state=jnp.asarray(rng.uniform(-1, 1, (b, e.state_dim)).astype(np.float32)),
+               action_mask=jnp.asarray(np.ones((b, e.per_action_dim), bool)))
+    return cfg, model, variables, obs, n_params
+
+
+def _time(fn, iters, warmup=3):
+    import jax
+    for _ in range(warmup):
+        jax.block_until_ready(fn())
+    ts = []
+    for _ in range(iters):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), float(np.percentile(ts, 90))
+
+
+def run_case(args) -> dict:
+    import jax
+
+    from evojax.models import evo_depth as ed
+    from evojax.models import flow_matching
+    from evojax.models.action_expert import ActionExpert
+
+    cfg, model, variables, obs, n_params = _build(args)
+    key = jax.random.key(1)
+    t0 = time.perf_counter()
+    sample = jax.jit(lambda v, o, k: ed.sample_chunk(model, v, o, k))
+    jax.block_until_ready(sample(variables, obs, key))
+    compile_s = time.perf_counter() - t0
+    med, p90 = _time(lambda: sample(variables, obs, key), args.iters)
+
+    prefix = jax.jit(lambda v, o: model.apply(v, o["images"], o["image_mask"], o["input_ids"],
+                                              o["attention_mask"], method=ed.EvoDepth.prefix))
+    ctx, _ = prefix(variables, obs)
+    pre_med, _ = _time(lambda: prefix(variables, obs), args.iters)
+    expert = ActionExpert(cfg.expert)
+    ev = ed.expert_variables(variables)
+    head = jax.jit(lambda v, c, s, m, k: flow_matching.sample_actions(expert, v, c, s, m, k,
+                                                                     num_steps=cfg.num_inference_steps))
+    head_med, _ = _time(lambda: head(ev, ctx, obs["state"], obs["action_mask"], key), args.iters)
+    stats = jax.devices()[0].memory_stats() or {}
+    return dict(preset=args.preset, dtype=args.dtype, attention=args.attention, batch=args.batch, views=args.views,
+                steps=cfg.num_inference_steps, params=n_params, median_ms=med * 1e3, p90_ms=p90 * 1e3,
+                chunks_per_s=args.batch / med, prefix_ms=pre_med * 1e3, sampler_ms=head_med * 1e3,
+                compile_s=compile_s, peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9,
+                device=jax.devices()[0].device_kind, backend=jax.default_backend(), jax=jax.__version__)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=["full", "tiny"], default="full")
+    p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
+    p.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--iters", type=int, default=50)
+    p.add_argument("--cases", default="1x2,1x3,16x3", help="comma-separated BATCHxVIEWS")
+    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--views", type=int, default=3)
+    p.add_argument("--single", action="store_true", help="run one case in this process (internal)")
+    p.add_argument("--out", default=None, help="append JSON lines here")
+    args = p.parse_args()
+    if args.single:
+        print("RESULT " + json.dumps(run_case(args)), flush=True)
+        return
+    rows = []
+    for case in args.cases.split(","):
+        b, v = (int(x) for x in case.split("x"))
+        cmd = [sys.executable, __file__, "--single", "--preset", args.preset, "--dtype", args.dtype,
+               "--attention", args.attention, "--steps", str(args.steps), "--iters", str(args.iters),
+               "--batch", str(b), "--views", str(v)]
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+        lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+        if proc.returncode or not lines:
+            print(proc.stdout[-3000:], proc.stderr[-6000:], file=sys.stderr)
+            raise SystemExit(f"case {case} failed (exit {proc.returncode})")
+        rows.append(json.loads(lines[0][7:]))
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps(rows[-1]) + "\n")
+    print(f"\n{rows[0]['device']} ({rows[0]['backend']}, jax {rows[0]['jax']}), preset {args.preset}, "
+          f"{args.dtype}, attention {args.attention}, {args.steps} steps")
+    print("| batch×views | median ms | p90 ms | chunks/s | prefix ms | sampler ms | peak GB | compile s |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['batch']}×{r['views']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['chunks_per_s']:.1f} | "
+              f"{r['prefix_ms']:.2f} | {r['sampler_ms']:.2f} | {r['peak_gb']:.2f} | {r['compile_s']:.1f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,185 @@
+"""The composed Evo-Depth policy (and Evo-1 with `use_depth=False`).
+
+Prefix (once per sample batch): uint8 images (B, V, H, W, 3) -> on-device resize/normalize ->
+InternVL3 backbone h (B, L, E); with depth: DA3 backbone (IDEM) -> SEM -> (γ, β) -> FiLM(h).
+The flow-matching action expert cross-attends to [fused tokens; state token].
+
+Params: `vlm` (VLBackbone), `idem`, `sem`, `action_head`; the sinusoid tables of the head live in
+the 'buffers' collection. `policy_loss` and `sample_chunk` are the two pure entry points.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from evojax.models import flow_matching
+from evojax.models.action_expert import ActionExpert, ActionExpertConfig
+from evojax.models.backbone import BackboneConfig, VLBackbone, view_attention_mask
+from evojax.models.idem import IDEM, IDEMConfig
+from evojax.models.preprocess import preprocess_da3, preprocess_internvl
+from evojax.models.sem import SEM, SEMConfig
+
+Variables = Any
+
+
+@dataclasses.dataclass(frozen=True)
+class EvoDepthConfig:
+    backbone: BackboneConfig = BackboneConfig()
+    idem: IDEMConfig = IDEMConfig()
+    sem: SEMConfig = SEMConfig()
+    expert: ActionExpertConfig = ActionExpertConfig()
+    use_depth: bool = True
+    num_inference_steps: int = 50
+    # dtype t is rounded to before use in training (bfloat16 replicates the reference's DeepSpeed run)
+    t_dtype: Any = jnp.float32
+
+    def __post_init__(self):
+        e = self.backbone.lm.hidden
+        if self.expert.embed_dim != e:
+            raise ValueError(f"expert.embed_dim {self.expert.embed_dim} != backbone hidden {e}")
+        if self.use_depth and (self.sem.embed_dim != e or self.sem.in_dim != 2 * self.idem.dim):
+            raise ValueError(f"SEM dims ({self.sem.in_dim}->{self.sem.embed_dim}) must be "
+                             f"({2 * self.idem.dim}->{e}) for IDEM dim {self.idem.dim} and hidden {e}")
+
+    @classmethod
+    def full(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> "EvoDepthConfig":
+        """The paper's model; `dtype`/`param_dtype` apply to every tower."""
+        from evojax.models.intern_vit import VisionConfig
+        from evojax.models.qwen2 import LMConfig
+        d = dict(dtype=dtype, param_dtype=param_dtype)
+        return cls(backbone=BackboneConfig(vision=VisionConfig.full(**d), lm=LMConfig.full(**d)),
+                   idem=IDEMConfig.full(**d), sem=SEMConfig.full(**d), expert=ActionExpertConfig.full(**d), **kw)
+
+    @classmethod
+    def tiny(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> "EvoDepthConfig":
+        from evojax.models.intern_vit import VisionConfig
+        from evojax.models.qwen2 import LMConfig
+        d = dict(dtype=dtype, param_dtype=param_dtype)
+        idem = IDEMConfig.tiny(**d)
+        return cls(backbone=BackboneConfig(vision=VisionConfig.tiny(**d), lm=LMConfig.tiny(**d)), idem=idem,
+                   sem=SEMConfig.tiny(in_dim=2 * idem.dim, embed_dim=32, **d),
+                   expert=ActionExpertConfig.tiny(embed_dim=32, **d), **kw)
+
+
+def _check_images(images, image_mask, max_views):
+    if images.ndim != 5 or images.shape[-1] != 3:
+        raise ValueError(f"images: expected uint8 (B, V, H, W, 3), got shape {images.shape}")
+    if images.dtype != jnp.uint8:
+        raise ValueError(f"images: expected dtype uint8, got {images.dtype}")
+    b, v = images.shape[:2]
+    if v > max_views:
+        raise ValueError(f"images: {v} views, more than max_views={max_views}")
+    if image_mask.shape != (b, v):
+        raise ValueError(f"image_mask: expected shape {(b, v)}, got {image_mask.shape}")
+
+
+class EvoDepth(nn.Module):
+    cfg: EvoDepthConfig
+
+    def setup(self):
+        cfg = self.cfg
+        self.vlm = VLBackbone(cfg.backbone)
+        if cfg.use_depth:
+            self.idem = IDEM(cfg.idem)
+            self.sem = SEM(cfg.sem)
+        self.action_head = ActionExpert(cfg.expert)
+
+    def prefix(self, images, image_mask, input_ids, attention_mask, deterministic: bool = True):
+        """-> (context (B, L, E) fused tokens, context_mask (B, L) bool: valid text/visible-image tokens)."""
+        cfg = self.cfg
+        _check_images(images, image_mask, cfg.backbone.max_views)
+        image_mask = image_mask.astype(bool)
+        vis = cfg.backbone.vision
+        pixels = preprocess_internvl(images, size=vis.image_size, dtype=vis.dtype)
+        h = self.vlm(pixels, input_ids, attention_mask, image_mask, deterministic)
+        if cfg.use_depth:
+            depth_px = preprocess_da3(images, process_res=cfg.idem.image_size, patch_size=cfg.idem.patch_size,
+                                      dtype=cfg.idem.dtype)
+            z = self.idem(depth_px)
+            gamma, beta = self.sem(z, image_mask)
+            h = self.sem.film(h, gamma, beta)
+        h = h.astype(cfg.expert.dtype)
+        mask = view_attention_mask(attention_mask, input_ids, image_mask, cfg.backbone.img_context_id,
+                                   vis.tokens_per_image)
+        return h, mask
+
+    def head(self, context, state, noisy_actions, t=None, **kw):
+        """The expert's velocity: context (B, S, E), state (B, Ds), noisy_actions (B, H, D), t (B,) -> (B, H·D)."""
+        return self.action_head(context, state, noisy_actions, t, **kw)
+
+    def __call__(self, images, image_mask, input_ids, attention_mask, state, noisy_actions, t):
+        """Full forward (used by `init`): -> velocity (B, H·D)."""
+        ctx, mask = self.prefix(images, image_mask, input_ids, attention_mask)
+        return self.head(ctx, state, noisy_actions, t, context_mask=mask)
+
+
+def init_variables(cfg: EvoDepthConfig, rng: jax.Array, batch: int = 1, num_views: int | None = None,
+                   image_size: int | None = None, seq_len: int | None = None) -> Variables:
+    """Random-initialized {'params', 'buffers'} (boxed with logical axis names)."""
+    args = example_inputs(cfg, batch, num_views, image_size, seq_len)
+    return EvoDepth(cfg).init(rng, *args)
+
+
+def example_inputs(cfg: EvoDepthConfig, batch: int = 1, num_views: int | None = None,
+                   image_size: int | None = None, seq_len: int | None = None):
+    """Zero inputs of the right shapes for init / eval_shape."""
+    v = num_views or cfg.backbone.max_views
+    s = image_size or cfg.backbone.vision.image_size
+    tpi = cfg.backbone.vision.tokens_per_image
+    length = seq_len or max(v * (tpi + 8) + 8, 16)
+    e = cfg.expert
+    ids = jnp.zeros((batch, length), jnp.int32).at[:, 1:1 + v * tpi].set(cfg.backbone.img_context_id)
+    return (jnp.zeros((batch, v, s, s, 3), jnp.uint8), jnp.ones((batch, v), bool), ids,
+            jnp.ones((batch, length), bool), jnp.zeros((batch, e.state_dim)),
+            jnp.zeros((batch, e.horizon, e.per_action_dim)), jnp.full((batch,), 0.5))
+
+
+def _context_mask(cfg, mask):
+    return mask if cfg.expert.use_context_mask else None
+
+
+def policy_loss(model: EvoDepth, variables: Variables, batch: dict, rng: jax.Array, *,
+                deterministic: bool = False, t=None, noise=None) -> tuple[jax.Array, dict]:
+    """Flow-matching training loss of a batch -> (scalar fp32, aux).
+
+    batch: images uint8 (B,V,H,W,3), image_mask (B,V), input_ids (B,L), attention_mask (B,L),
+    state (B,Ds), actions (B,H,D), action_mask (B,H,D); optional embodiment_id (B,) (category).
+    """
+    cfg = model.cfg
+    k_prefix, k_loss = jax.random.split(rng)
+    rngs = None if deterministic else {"dropout": k_prefix}
+    ctx, mask = model.apply(variables, batch["images"], batch["image_mask"], batch["input_ids"],
+                            batch["attention_mask"], deterministic, method=EvoDepth.prefix, rngs=rngs)
+
+    def expert_apply(v, context, state, x_t, t_, **kw):
+        return model.apply(v, context, state, x_t, t_, method=EvoDepth.head, **kw)
+
+    return flow_matching.flow_matching_loss(
+        expert_apply, variables, ctx, batch["state"], batch["actions"], batch["action_mask"], k_loss,
+        t=t, noise=noise, category_id=batch.get("embodiment_id"), context_mask=_context_mask(cfg, mask),
+        deterministic=deterministic, t_dtype=cfg.t_dtype)
+
+
+def expert_variables(variables: Variables) -> Variables:
+    """The action head's own {'params', 'buffers'} out of the policy's variables."""
+    return {k: v["action_head"] for k, v in variables.items() if "action_head" in v}
+
+
+def sample_chunk(model: EvoDepth, variables: Variables, obs: dict, rng: jax.Array | None = None, *,
+                 x0: jax.Array | None = None, num_steps: int | None = None, mask_output: bool = False) -> jax.Array:
+    """An action chunk (B, H, D) for observations (images, image_mask, input_ids, attention_mask, state,
+    action_mask (B, D) or (B, H, D)): the prefix runs once, the expert's context K/V once, then Euler steps."""
+    cfg = model.cfg
+    ctx, mask = model.apply(variables, obs["images"], obs["image_mask"], obs["input_ids"], obs["attention_mask"],
+                            method=EvoDepth.prefix)
+    expert = ActionExpert(cfg.expert)
+    x = flow_matching.sample_actions(
+        expert, expert_variables(variables), ctx, obs["state"], obs["action_mask"], rng, x0=x0,
+        num_steps=num_steps or cfg.num_inference_steps, category_id=obs.get("embodiment_id"),
+        context_mask=_context_mask(cfg, mask), mask_output=mask_output)
+    return x.reshape(x.shape[0], cfg.expert.horizon, cfg.expert.per_action_dim)

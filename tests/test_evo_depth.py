@@ -1,0 +1,138 @@
+"""The composed policy: full-size shapes/counts, Evo-1 variant, loss and sampler behaviour, bad input."""
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax.core import meta
+
+from evojax.models import evo_depth as ed
+
+
+def count(tree) -> int:
+    return sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(meta.unbox(tree)))
+
+
+def test_full_preset_param_count_and_output_shapes():
+    cfg = ed.EvoDepthConfig.full()
+    shapes = jax.eval_shape(lambda: ed.init_variables(cfg, jax.random.key(0), 2, 3, seq_len=1024))
+    # spec §10: 864,768,304 used in the forward pass, with DA3's pos_embed at 37² + 1 = 1370 tokens;
+    # evojax stores it interpolated to the 36² + 1 = 1297 tokens of 504 px (precomputed at conversion).
+    assert count(shapes["params"]) == 864_768_304 - (1370 - 1297) * 768
+    assert set(shapes["params"]) == {"vlm", "idem", "sem", "action_head"}
+    assert count(shapes["buffers"]) == 1000 * 896 + 50 * 896
+    model = ed.EvoDepth(cfg)
+    args = ed.example_inputs(cfg, 2, 3, seq_len=1024)
+    ctx, mask = jax.eval_shape(lambda v: model.apply(v, *args[:4], method=ed.EvoDepth.prefix), shapes)
+    assert ctx.shape == (2, 1024, 896) and mask.shape == (2, 1024)
+    obs = dict(images=args[0], image_mask=args[1], input_ids=args[2], attention_mask=args[3], state=args[4],
+               action_mask=jnp.ones((2, 24), bool))
+    chunk = jax.eval_shape(lambda v: ed.sample_chunk(model, v, obs, jax.random.key(0)), meta.unbox(shapes))
+    assert chunk.shape == (2, 50, 24) and chunk.dtype == jnp.float32
+
+
+def test_evo1_variant_has_no_depth_modules():
+    cfg = ed.EvoDepthConfig.full(use_depth=False)
+    shapes = jax.eval_shape(lambda: ed.init_variables(cfg, jax.random.key(0), 1, 3, seq_len=1024))
+    assert set(shapes["params"]) == {"vlm", "action_head"}
+    assert count(shapes["params"]) == 653_169_280 + 122_029_360
+
+
+def _tiny_batch(cfg, b=2, seed=0):
+    rng = np.random.default_rng(seed)
+    images, image_mask, ids, attn, state, actions, _ = ed.example_inputs(cfg, b, 3)
+    images = rng.integers(0, 256, images.shape, dtype=np.uint8)
+    image_mask = np.array([[1, 1, 0], [1, 0, 0]][:b], bool)
+    attn = np.asarray(attn).copy()
+    attn[:, -4:] = False
+    e = cfg.expert
+    action_mask = np.ones(actions.shape, bool)
+    action_mask[1, :, -1] = False
+    return dict(images=jnp.asarray(images), image_mask=jnp.asarray(image_mask), input_ids=ids,
+                attention_mask=jnp.asarray(attn),
+                state=jnp.asarray(rng.uniform(-1, 1, (b, e.state_dim)), jnp.float32),
+                actions=jnp.asarray(rng.uniform(-1, 1, actions.shape) * action_mask, jnp.float32),
+                action_mask=jnp.asarray(action_mask))
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = ed.EvoDepthConfig.tiny()
+    variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 2, 3))
+    return cfg, ed.EvoDepth(cfg), variables
+
+
+def test_loss_is_finite_differentiable_and_depends_on_depth(tiny):
+    cfg, model, variables = tiny
+    batch = _tiny_batch(cfg)
+    loss_fn = jax.jit(lambda v, k: ed.policy_loss(model, v, batch, k)[0])
+    loss, grads = jax.value_and_grad(loss_fn)(variables, jax.random.key(1))
+    assert np.isfinite(loss) and loss > 0
+    g = grads["params"]
+    for name in ("vlm", "idem", "sem", "action_head"):
+        assert count(g[name]) == count(variables["params"][name])
+        assert max(float(jnp.abs(x).max()) for x in jax.tree_util.tree_leaves(g[name])) > 0, name
+    # deterministic loss with fixed t and noise is reproducible and rng-independent
+    t = jnp.array([0.3, 0.7])
+    noise = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, batch["actions"].shape), jnp.float32)
+    l1, _ = ed.policy_loss(model, variables, batch, jax.random.key(2), deterministic=True, t=t, noise=noise)
+    l2, _ = ed.policy_loss(model, variables, batch, jax.random.key(3), deterministic=True, t=t, noise=noise)
+    assert float(l1) == float(l2)
+
+
+def test_sampler_matches_prefix_plus_expert(tiny):
+    cfg, model, variables = tiny
+    batch = _tiny_batch(cfg)
+    obs = {k: batch[k] for k in ("images", "image_mask", "input_ids", "attention_mask", "state")}
+    obs["action_mask"] = batch["action_mask"][:, 0]
+    x0 = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (2, cfg.expert.action_dim)), jnp.float32)
+    chunk = ed.sample_chunk(model, variables, obs, x0=x0, num_steps=4)
+    assert chunk.shape == (2, cfg.expert.horizon, cfg.expert.per_action_dim)
+    # manual Euler loop over the uncached full forward
+    ctx, _ = model.apply(variables, obs["images"], obs["image_mask"], obs["input_ids"], obs["attention_mask"],
+                         method=ed.EvoDepth.prefix)
+    m = jnp.broadcast_to(obs["action_mask"][:, None, :], (2, cfg.expert.horizon, cfg.expert.per_action_dim))
+    x = x0
+    for k in range(4):
+        v = model.apply(variables, ctx, obs["state"], x.reshape(m.shape) * m, None, method=ed.EvoDepth.head,
+                        time_index=jnp.full((2,), int(1000 * k / 4)))
+        x = x + v / 4
+    np.testing.assert_allclose(np.asarray(chunk).reshape(2, -1), np.asarray(x), rtol=1e-5, atol=1e-5)
+
+
+def test_film_modulates_and_evo1_skips_it(tiny):
+    cfg, model, variables = tiny
+    batch = _tiny_batch(cfg)
+    args = (batch["images"], batch["image_mask"], batch["input_ids"], batch["attention_mask"])
+    ctx, _ = model.apply(variables, *args, method=ed.EvoDepth.prefix)
+    evo1 = ed.EvoDepth(dataclasses.replace(cfg, use_depth=False))
+    v1 = {"params": {k: variables["params"][k] for k in ("vlm", "action_head")}, "buffers": variables["buffers"]}
+    ctx1, _ = evo1.apply(v1, *args, method=ed.EvoDepth.prefix)
+    assert ctx.shape == ctx1.shape and not np.allclose(ctx, ctx1)
+
+    def parts(m, images, image_mask, ids, attn):
+        from evojax.models.preprocess import preprocess_da3, preprocess_internvl
+        h = m.vlm(preprocess_internvl(images, size=56), ids, attn, image_mask)
+        return h, m.sem(m.idem(preprocess_da3(images, process_res=56)), image_mask)
+
+    h, (gamma, beta) = model.apply(variables, *args, method=parts)
+    np.testing.assert_allclose(ctx, h * gamma[:, None] + beta[:, None], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(ctx1, h, rtol=1e-6, atol=1e-6)
+
+
+def test_bad_inputs_raise(tiny):
+    cfg, model, variables = tiny
+    batch = _tiny_batch(cfg)
+    args = (batch["images"], batch["image_mask"], batch["input_ids"], batch["attention_mask"])
+    with pytest.raises(ValueError, match="uint8"):
+        model.apply(variables, args[0].astype(jnp.float32), *args[1:], method=ed.EvoDepth.prefix)
+    with pytest.raises(ValueError, match="image_mask"):
+        model.apply(variables, args[0], args[1][:, :2], *args[2:], method=ed.EvoDepth.prefix)
+    with pytest.raises(ValueError, match="max_views"):
+        four = jnp.concatenate([args[0], args[0][:, :1]], 1)
+        model.apply(variables, four, jnp.ones((2, 4), bool), *args[2:], method=ed.EvoDepth.prefix)
+    with pytest.raises(ValueError, match="SEM dims"):
+        dataclasses.replace(cfg, sem=dataclasses.replace(cfg.sem, in_dim=7))
