@@ -49,3 +49,18 @@ def test_sharded_backbone_matches_single_device():
     out = jax.jit(lambda p, *a: model.apply({"params": p}, *a), out_shardings=data_sh)(sharded, *sharded_args)
     assert len(out.sharding.device_set) == 8
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=2e-5, atol=2e-5)
+
+
+def test_every_logical_axis_of_the_policy_has_a_rule():
+    from evojax.models import evo_depth as ed
+    from evojax.models.sharding import LOGICAL_AXIS_RULES
+
+    cfg = ed.EvoDepthConfig.full()
+    boxed = jax.eval_shape(lambda: ed.init_variables(cfg, jax.random.key(0), 1, 3, seq_len=1024))["params"]
+    leaves = jax.tree_util.tree_leaves(boxed, is_leaf=lambda l: isinstance(l, meta.Partitioned))
+    assert all(isinstance(l, meta.Partitioned) for l in leaves)
+    names = {n for l in leaves for n in l.names if n is not None}
+    assert names <= {k for k, _ in LOGICAL_AXIS_RULES}, names - {k for k, _ in LOGICAL_AXIS_RULES}
+    shardings = param_shardings(boxed, make_mesh((1, 8, 1)))
+    big = shardings["action_head"]["seq_pool_proj"]["kernel"]
+    assert big.spec == PartitionSpec("fsdp", None)

@@ -22,8 +22,12 @@ MESH_AXES = ("data", "fsdp", "tensor")
 LOGICAL_AXIS_RULES: tuple[tuple[str, str | None], ...] = (
     ("batch", ("data", "fsdp")),
     ("embed", "fsdp"),
+    ("action_seq", "fsdp"),
+    ("da3_embed", "fsdp"),
     ("vocab", "tensor"),
     ("mlp", "tensor"),
+    ("hidden", "tensor"),
+    ("film", "tensor"),
     ("heads", "tensor"),
     ("kv_heads", "tensor"),
     ("head_dim", None),
@@ -33,6 +37,10 @@ LOGICAL_AXIS_RULES: tuple[tuple[str, str | None], ...] = (
     ("tokens", None),
     ("patch", None),
     ("channels", None),
+    ("state", None),
+    ("action", None),
+    ("action_out", None),
+    ("category", None),
 )
 
 
