@@ -1,0 +1,1 @@
+"""Host-side data preparation: the InternVL3 tokenizer and the Evo-Depth prompt."""
