@@ -1,0 +1,1 @@
+"""Python config files, each with a `get_config()`."""

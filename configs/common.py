@@ -1,0 +1,39 @@
+"""The reference recipe shared by the three stages (spec §7); stage files override what differs."""
+
+import ml_collections
+
+from evojax.training.model_config import model_section
+
+
+def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.stage = stage                  # freeze table: evojax.training.freeze.STAGE_TABLES[stage]
+    c.model = model_section("full")
+    c.workdir = f"runs/{stage}"
+    c.init_from = ""                 # previous stage's workdir (weights only) or an evojax params dir
+    c.resume = False                 # continue an interrupted run of this stage from workdir
+    c.seed = 0
+    c.batch_size = 16                # global batch
+    c.num_steps = num_steps
+    c.lr = 1e-5
+    c.warmup_steps = 1000
+    c.weight_decay = 1e-3
+    c.clip_norm = 1.0
+    c.b1, c.b2, c.eps = 0.9, 0.999, 1e-8
+    c.frozen_dtype = "bfloat16"      # frozen params are stored in this dtype ('' keeps param_dtype)
+    c.mesh_shape = (-1, 1, 1)        # (data, fsdp, tensor); -1 = the remaining devices
+    c.log_every = 50
+    c.ckpt_every = 2500
+    c.keep_checkpoints = 2
+    c.async_checkpoints = True
+    c.max_bad_steps = 20             # this many non-finite steps in a row stop the run
+    c.peak_tflops_per_device = 989.0  # H100 bf16 dense, for the MFU estimate
+    c.progress = True
+    c.data = ml_collections.ConfigDict()
+    c.data.source = "synthetic"      # 'synthetic' | 'lerobot'
+    c.data.config_path = ""          # the reference's dataset YAML (source 'lerobot')
+    c.data.num_views = 3
+    c.data.seq_len = 1024
+    c.data.action_dims = 7           # synthetic: native action dims (rest padded and masked)
+    c.data.num_workers = 4
+    return c

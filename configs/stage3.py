@@ -1,0 +1,9 @@
+"""Stage 3 of Progressive Alignment Training: trains everything, 80000 steps."""
+
+from configs.common import base_config
+
+
+def get_config():
+    c = base_config("stage3", num_steps=80000)
+    c.init_from = "runs/stage2"
+    return c

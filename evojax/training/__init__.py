@@ -1,0 +1,1 @@
+"""Progressive-alignment training: freezing tables, optimizer, sharded train step, checkpoints, loop."""

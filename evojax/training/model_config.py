@@ -1,0 +1,56 @@
+"""The `model` section of a training config (ml_collections) -> `EvoDepthConfig`."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+import ml_collections
+
+from evojax.models.evo_depth import EvoDepthConfig
+
+PRESETS = ("full", "tiny")
+
+
+def model_section(preset: str = "full") -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.preset = preset            # 'full' (the paper's model) or 'tiny' (tests, smoke runs)
+    c.use_depth = True           # False: Evo-1 (no IDEM / SEM)
+    c.dtype = "bfloat16"         # compute dtype
+    c.param_dtype = "float32"    # master params
+    c.scan_layers = False        # nn.scan over InternViT / Qwen2 layers
+    c.remat = "none"             # 'none' | 'full' | 'dots'
+    c.mask_mode = "flash"        # LLM masked-query semantics: 'flash' (reference) | 'eager'
+    c.film_mode = "reference"    # 'reference' (h·γ+β) | 'one_plus' (h·(1+γ)+β, zero-init)
+    c.use_context_mask = False   # key-padding mask in the action head's cross-attention
+    c.dropout = 0.2              # attention dropout of the action head
+    c.drop_path_rate = 0.1       # InternViT stochastic depth (training only)
+    c.horizon = 50
+    c.per_action_dim = 24
+    c.state_dim = 24
+    c.num_categories = 1
+    c.num_inference_steps = 50
+    c.t_dtype = "float32"        # 'bfloat16' rounds t as the reference's DeepSpeed run
+    c.attention_impl = ""        # '' (XLA picks) | 'cudnn' | 'xla'
+    return c
+
+
+def build_model_config(c: ml_collections.ConfigDict) -> EvoDepthConfig:
+    if c.preset not in PRESETS:
+        raise ValueError(f"model.preset must be one of {PRESETS}, got {c.preset!r}")
+    dt, pdt = jnp.dtype(c.dtype), jnp.dtype(c.param_dtype)
+    base = (EvoDepthConfig.full if c.preset == "full" else EvoDepthConfig.tiny)(dtype=dt, param_dtype=pdt)
+    impl = c.attention_impl or None
+    bb = base.backbone
+    vision = dataclasses.replace(bb.vision, scan_layers=c.scan_layers, remat=c.remat, attention_impl=impl,
+                                 drop_path_rate=c.drop_path_rate)
+    lm = dataclasses.replace(bb.lm, scan_layers=c.scan_layers, remat=c.remat, attention_impl=impl,
+                             mask_mode=c.mask_mode)
+    expert = dataclasses.replace(base.expert, dropout=c.dropout, horizon=c.horizon, per_action_dim=c.per_action_dim,
+                                 state_dim=c.state_dim, num_categories=c.num_categories,
+                                 use_context_mask=c.use_context_mask, remat=c.remat, attention_impl=impl)
+    return dataclasses.replace(
+        base, backbone=dataclasses.replace(bb, vision=vision, lm=lm),
+        idem=dataclasses.replace(base.idem, remat=c.remat, attention_impl=impl),
+        sem=dataclasses.replace(base.sem, film_mode=c.film_mode), expert=expert, use_depth=c.use_depth,
+        num_inference_steps=c.num_inference_steps, t_dtype=jnp.dtype(c.t_dtype))

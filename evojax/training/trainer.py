@@ -1,0 +1,235 @@
+"""The training loop: mesh, sharded init, freezing, optimizer, jitted step, checkpoints, logging."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+from flax.core import meta
+from jax.sharding import NamedSharding, PartitionSpec
+
+from evojax.models import evo_depth as ed
+from evojax.models.sharding import make_mesh, param_shardings
+from evojax.training import freeze
+from evojax.training.checkpoints import RunCheckpoints
+from evojax.training.model_config import build_model_config
+from evojax.training.optimizer import make_optimizer
+from evojax.training.params_io import load_variables, save_variables
+from evojax.training.synthetic import SyntheticSource
+from evojax.training.train_step import TrainState, init_train_state, make_train_step
+
+log = logging.getLogger("evojax.train")
+
+
+class NonFiniteError(RuntimeError):
+    pass
+
+
+def make_source(config, model_cfg):
+    d = config.data
+    if d.source == "synthetic":
+        vis = model_cfg.backbone.vision
+        e = model_cfg.expert
+        return SyntheticSource(batch_size=config.batch_size, num_views=d.num_views, image_size=vis.image_size,
+                               seq_len=d.seq_len, tokens_per_image=vis.tokens_per_image,
+                               context_id=model_cfg.backbone.img_context_id, horizon=e.horizon,
+                               action_dim=e.per_action_dim, state_dim=e.state_dim,
+                               action_dims=min(d.action_dims, e.per_action_dim), seed=config.seed)
+    if d.source == "lerobot":
+        from evojax.data.loader import make_training_loader  # the data issue's loader
+        return make_training_loader(config, model_cfg)
+    raise ValueError(f"data.source must be 'synthetic' or 'lerobot', got {d.source!r}")
+
+
+def param_table(state: TrainState) -> str:
+    def count(t):
+        return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(t))
+
+    mods = sorted(set(state.trainable) | set(state.frozen))
+    rows = [f"{'module':<14}{'trainable':>16}{'frozen':>16}"]
+    for m in mods:
+        rows.append(f"{m:<14}{count(state.trainable.get(m, {})):>16,}{count(state.frozen.get(m, {})):>16,}")
+    rows.append(f"{'total':<14}{count(state.trainable):>16,}{count(state.frozen):>16,}")
+    return "\n".join(rows)
+
+
+def _state_shardings(abstract_state: TrainState, param_sh: dict, labels, mesh) -> TrainState:
+    """Shardings of the train state: params by the rules table; an optimizer-state leaf takes the
+    sharding of the param whose path its dict keys spell (mu/nu of Adam), else it is replicated."""
+    repl = NamedSharding(mesh, PartitionSpec())
+    t_sh, f_sh = freeze.split(param_sh, labels)
+    by_path = {freeze.path_str(p): s for p, s in jax.tree_util.tree_flatten_with_path(param_sh)[0]}
+
+    def opt_leaf(path, leaf):
+        keys = "/".join(str(k.key) for k in path if isinstance(k, jax.tree_util.DictKey))
+        for cand, sh in by_path.items():
+            if keys.endswith(cand) and len(sh.spec) <= leaf.ndim:
+                return sh
+        return repl
+
+    opt_sh = jax.tree_util.tree_map_with_path(opt_leaf, abstract_state.opt_state)
+    rep = lambda t: jax.tree_util.tree_map(lambda _: repl, t)
+    return TrainState(step=repl, trainable=t_sh, frozen=f_sh, buffers=rep(abstract_state.buffers),
+                      opt_state=opt_sh, skipped=repl, bad_streak=repl)
+
+
+class Trainer:
+    """Builds everything from a config; `run()` trains and returns a summary dict."""
+
+    def __init__(self, config: ml_collections.ConfigDict):
+        self.config = config
+        c = config
+        if c.stage not in freeze.STAGE_TABLES:
+            raise ValueError(f"stage must be one of {sorted(freeze.STAGE_TABLES)}, got {c.stage!r}")
+        self.mesh = make_mesh(tuple(c.mesh_shape))
+        batch_shards = self.mesh.shape["data"] * self.mesh.shape["fsdp"]
+        if c.batch_size % batch_shards:
+            raise ValueError(f"batch_size {c.batch_size} is not divisible by data×fsdp = {batch_shards}")
+        self.model_cfg = build_model_config(c.model)
+        self.model = ed.EvoDepth(self.model_cfg)
+        self.source = make_source(c, self.model_cfg)
+        key = jax.random.key(c.seed)
+        init_key, self.seed_key = jax.random.split(key)
+        first = self.source.batch(0) if hasattr(self.source, "batch") else None
+        v, s = c.data.num_views, self.model_cfg.backbone.vision.image_size
+        init_fn = lambda k: ed.init_variables(self.model_cfg, k, 1, v, image_size=s, seq_len=c.data.seq_len)
+        boxed = jax.eval_shape(init_fn, init_key)
+        repl = NamedSharding(self.mesh, PartitionSpec())
+        self.param_sh = param_shardings(boxed["params"], self.mesh)
+        var_sh = {"params": self.param_sh, "buffers": jax.tree_util.tree_map(lambda _: repl, meta.unbox(boxed["buffers"]))}
+        variables = jax.jit(lambda k: meta.unbox(init_fn(k)), out_shardings=var_sh)(init_key)
+        if c.init_from:
+            variables = load_variables(c.init_from, variables)
+            log.info("initialized weights from %s", c.init_from)
+        self.labels = freeze.label_params(variables["params"], freeze.STAGE_TABLES[c.stage])
+        self.tx = make_optimizer(self.labels, lr=c.lr, warmup_steps=c.warmup_steps, max_steps=c.num_steps,
+                                 weight_decay=c.weight_decay, b1=c.b1, b2=c.b2, eps=c.eps,
+                                 clip_norm=c.clip_norm or None)
+        frozen_dtype = jnp.dtype(c.frozen_dtype) if c.frozen_dtype else None
+        make_state = lambda vv: init_train_state(vv, self.labels, self.tx, frozen_dtype)
+        abstract = jax.eval_shape(make_state, variables)
+        self.state_sh = _state_shardings(abstract, self.param_sh, self.labels, self.mesh)
+        self.state = jax.jit(make_state, out_shardings=self.state_sh)(variables)
+        del variables
+        self.batch_sh = NamedSharding(self.mesh, PartitionSpec(("data", "fsdp")))
+        model = self.model
+
+        def loss_fn(vars_, batch, rng):
+            return ed.policy_loss(model, vars_, batch, rng)
+
+        step = make_train_step(loss_fn, self.tx, self.seed_key)
+        self.step_fn = jax.jit(step, in_shardings=(self.state_sh, self.batch_sh),
+                               out_shardings=(self.state_sh, repl), donate_argnums=(0,))
+        self.ckpts = RunCheckpoints(c.workdir, keep=c.keep_checkpoints, save_every=c.ckpt_every,
+                                    async_save=c.async_checkpoints)
+        self.start_step = 0
+        if c.resume:
+            if self.ckpts.latest_step() is None:
+                raise FileNotFoundError(f"resume: no checkpoint under {self.ckpts.directory}")
+            self.state, meta_, self.start_step = self.ckpts.restore(self._abstract_state())
+            self.source.set_state(meta_["data"])
+            log.info("resumed from step %d", self.start_step)
+        self._first_batch = first
+
+    def _abstract_state(self):
+        return jax.tree_util.tree_map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+                                      self.state, self.state_sh)
+
+    def _device_batch(self, batch: dict) -> dict:
+        return {k: jax.make_array_from_process_local_data(self.batch_sh, np.asarray(v)) for k, v in batch.items()}
+
+    def flops_per_step(self) -> float:
+        batch = self._device_batch(self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source)))
+        cost = self.step_fn.lower(self.state, batch).compile().cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        return float(cost.get("flops", float("nan")))
+
+    def _meta(self, step: int) -> dict:
+        return {"step": step, "data": self.source.get_state(), "config": self.config.to_dict(),
+                "skipped": int(self.state.skipped)}
+
+    def run(self) -> dict:
+        c = self.config
+        print(f"stage {c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}")
+        print(param_table(self.state))
+        writer = _tensorboard(c.workdir)
+        losses = []
+        t_last, n_last = time.perf_counter(), 0
+        progress = _progress(self.start_step, c.num_steps, c.progress)
+        step = self.start_step
+        try:
+            while step < c.num_steps:
+                batch = self._device_batch(next(self.source))
+                self.state, metrics = self.step_fn(self.state, batch)
+                step += 1
+                if int(self.state.bad_streak) >= c.max_bad_steps:
+                    raise NonFiniteError(f"{c.max_bad_steps} non-finite steps in a row at step {step}; "
+                                         f"last good checkpoint: {self.ckpts.latest_step()}")
+                loss = float(metrics["loss"])
+                losses.append(loss)
+                progress.update(1)
+                if step % c.log_every == 0 or step == c.num_steps:
+                    dt = time.perf_counter() - t_last
+                    sps = (step - n_last) * c.batch_size / max(dt, 1e-9)
+                    lr = float(self.tx_lr(step - 1))
+                    scalars = {"loss": loss, "grad_norm": float(metrics["grad_norm"]), "lr": lr,
+                               "samples_per_s": sps, "skipped": int(self.state.skipped)}
+                    progress.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{sps:.1f}")
+                    for k, val in scalars.items():
+                        if writer is not None:
+                            writer.add_scalar(f"train/{k}", val, step)
+                    t_last, n_last = time.perf_counter(), step
+                if step % c.ckpt_every == 0 and step < c.num_steps:
+                    self.ckpts.save(step, self.state, self._meta(step))
+        except KeyboardInterrupt:
+            print(f"\ninterrupted at step {step}: saving a checkpoint")
+            self.ckpts.save(step, self.state, self._meta(step), force=True)
+            self.ckpts.close()
+            raise SystemExit(130)
+        finally:
+            progress.close()
+            if writer is not None:
+                writer.close()
+        self.ckpts.save(step, self.state, self._meta(step), force=True)
+        self.ckpts.close()
+        save_variables(os.path.join(c.workdir, "final"), jax.device_get(self.state.variables()),
+                       {"step": step, "stage": c.stage, "config": c.to_dict()})
+        summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
+                   "skipped": int(self.state.skipped)}
+        with open(os.path.join(c.workdir, "summary.json"), "w") as f:
+            json.dump({k: v for k, v in summary.items() if k != "losses"}, f, indent=2)
+        return summary
+
+    def tx_lr(self, step: int) -> float:
+        from evojax.training.optimizer import lr_schedule
+        c = self.config
+        return lr_schedule(c.lr, c.warmup_steps, c.num_steps)(step)
+
+
+def _tensorboard(workdir: str):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(os.path.join(workdir, "tb"))
+
+
+class _NoProgress:
+    def update(self, n): pass
+    def set_postfix(self, **kw): pass
+    def close(self): pass
+
+
+def _progress(start: int, total: int, enabled: bool):
+    if not enabled:
+        return _NoProgress()
+    from tqdm import tqdm
+    return tqdm(total=total, initial=start, desc="train", dynamic_ncols=True)

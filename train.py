@@ -1,0 +1,46 @@
+"""Train Evo-Depth: `python train.py --config=stage3 [--config.batch_size=64 --config.workdir=DIR ...]`.
+
+`--config` names a file in configs/ (stage1, stage2, stage3, ...) or a path; `--config.KEY=VALUE`
+overrides any field (unknown keys and wrong types are errors).
+"""
+
+import os
+import sys
+
+from absl import app, flags
+from ml_collections import config_flags
+
+_HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _resolve_config_arg(argv):
+    out = []
+    for a in argv:
+        if a.startswith("--config=") and not a[len("--config="):].endswith(".py"):
+            name = a[len("--config="):]
+            path = os.path.join(_HERE, "configs", f"{name}.py")
+            if not os.path.exists(path):
+                choices = sorted(f[:-3] for f in os.listdir(os.path.join(_HERE, "configs"))
+                                 if f.endswith(".py") and not f.startswith("_") and f != "common.py")
+                sys.exit(f"--config={name}: no configs/{name}.py (choices: {', '.join(choices)})")
+            a = f"--config={path}"
+        out.append(a)
+    return out
+
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "training config file", lock_config=True)
+
+
+def main(_):
+    from absl import logging as absl_logging
+
+    absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every file operation at INFO
+    from evojax.training.trainer import Trainer
+    summary = Trainer(_CONFIG.value).run()
+    print(f"done: {summary['steps']} steps, final loss {summary['final_loss']}, skipped {summary['skipped']}")
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, _HERE)
+    flags.mark_flag_as_required("config")
+    app.run(main, argv=_resolve_config_arg(sys.argv))
