@@ -1,10 +1,13 @@
-"""Test setup: CPU-only JAX with 8 simulated devices, fp32 matmuls at full precision."""
+"""Test setup: CPU-only JAX with 8 simulated devices, fp32 matmuls at full precision, a compile cache."""
 
 import os
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=8")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+# Identical programs (e.g. a resumed run's train step) compile once per machine; subprocesses share it.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "evojax-jax-tests"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "2")
 
 import jax  # noqa: E402
 

@@ -16,6 +16,9 @@ from evojax.models.sharding import make_mesh, param_shardings
 def test_mesh_shapes():
     assert dict(make_mesh((-1, 1, 1)).shape) == {"data": 8, "fsdp": 1, "tensor": 1}
     assert dict(make_mesh((2, -1, 2)).shape) == {"data": 2, "fsdp": 2, "tensor": 2}
+    assert dict(make_mesh((1, 1, 1)).shape) == {"data": 1, "fsdp": 1, "tensor": 1}
+    with pytest.raises(ValueError, match="needs 16 devices"):
+        make_mesh((4, 4, 1))
     with pytest.raises(ValueError, match="does not divide"):
         make_mesh((3, -1, 1))
     with pytest.raises(ValueError, match="entries"):

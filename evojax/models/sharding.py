@@ -45,7 +45,8 @@ LOGICAL_AXIS_RULES: tuple[tuple[str, str | None], ...] = (
 
 
 def make_mesh(shape: Sequence[int] = (-1, 1, 1), devices=None) -> Mesh:
-    """Mesh over `devices` (default: all) with axes MESH_AXES; one entry of `shape` may be -1 (the rest)."""
+    """Mesh over `devices` (default: all) with axes MESH_AXES; one entry of `shape` may be -1 (the rest).
+    A shape without -1 that needs fewer devices than given takes the first ones."""
     devices = list(jax.devices() if devices is None else devices)
     shape = list(shape)
     if len(shape) != len(MESH_AXES):
@@ -57,6 +58,8 @@ def make_mesh(shape: Sequence[int] = (-1, 1, 1), devices=None) -> Mesh:
         if len(devices) % known:
             raise ValueError(f"mesh shape {shape} does not divide {len(devices)} devices")
         shape[shape.index(-1)] = len(devices) // known
+    if -1 not in shape and int(np.prod(shape)) < len(devices):
+        devices = devices[: int(np.prod(shape))]  # a fully specified smaller mesh uses the first devices
     if int(np.prod(shape)) != len(devices):
         raise ValueError(f"mesh shape {shape} needs {int(np.prod(shape))} devices, have {len(devices)}")
     return Mesh(np.asarray(devices).reshape(shape), MESH_AXES)

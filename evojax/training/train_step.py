@@ -53,7 +53,7 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, seed_ke
             return loss
 
         loss, grads = jax.value_and_grad(objective)(state.trainable)
-        gnorm = optax.global_norm(grads)
+        gnorm = optax.tree.norm(grads)
         ok = jnp.isfinite(loss) & jnp.isfinite(gnorm)
         full_grads = freeze.merge(grads, _zeros_like_tree(state.frozen))
         full_params = freeze.merge(state.trainable, state.frozen)

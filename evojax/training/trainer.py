@@ -156,8 +156,10 @@ class Trainer:
         return {"step": step, "data": self.source.get_state(), "config": self.config.to_dict(),
                 "skipped": int(self.state.skipped)}
 
-    def run(self) -> dict:
+    def run(self, until: int | None = None) -> dict:
+        """Trains to `num_steps` (or stops after step `until`, checkpointing as an interruption would)."""
         c = self.config
+        stop = c.num_steps if until is None else min(until, c.num_steps)
         print(f"stage {c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}")
         print(param_table(self.state))
         writer = _tensorboard(c.workdir)
@@ -166,7 +168,7 @@ class Trainer:
         progress = _progress(self.start_step, c.num_steps, c.progress)
         step = self.start_step
         try:
-            while step < c.num_steps:
+            while step < stop:
                 batch = self._device_batch(next(self.source))
                 self.state, metrics = self.step_fn(self.state, batch)
                 step += 1
@@ -187,7 +189,7 @@ class Trainer:
                         if writer is not None:
                             writer.add_scalar(f"train/{k}", val, step)
                     t_last, n_last = time.perf_counter(), step
-                if step % c.ckpt_every == 0 and step < c.num_steps:
+                if step % c.ckpt_every == 0 and step < stop:
                     self.ckpts.save(step, self.state, self._meta(step))
         except KeyboardInterrupt:
             print(f"\ninterrupted at step {step}: saving a checkpoint")
@@ -200,6 +202,9 @@ class Trainer:
                 writer.close()
         self.ckpts.save(step, self.state, self._meta(step), force=True)
         self.ckpts.close()
+        if step < c.num_steps:
+            return {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
+                    "skipped": int(self.state.skipped)}
         save_variables(os.path.join(c.workdir, "final"), jax.device_get(self.state.variables()),
                        {"step": step, "stage": c.stage, "config": c.to_dict()})
         summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,

@@ -1,0 +1,113 @@
+"""Train-step benchmark: samples/s, MFU and peak device memory of stage 1 / 2 / 3 steps.
+
+Runs the real `Trainer` (sharded jitted step, synthetic data, no checkpoints) for each stage at the
+given preset and batch; FLOPs per step come from XLA's cost analysis of the compiled step, MFU is
+FLOPs / step time / (peak TFLOP/s × devices).
+
+  python benchmarks/train_step.py --preset full --batch 16 --stages stage1,stage3     # on the GPU
+  python benchmarks/train_step.py --preset tiny --batch 4 --steps 3                   # anywhere
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def run_stage(args) -> dict:
+    sys.path.insert(0, ROOT)
+    import jax
+    import numpy as np
+    from configs.common import base_config
+
+    from evojax.training.trainer import Trainer
+
+    c = base_config(args.stage, num_steps=args.steps + args.warmup)
+    c.model.preset = args.preset
+    c.model.dtype = args.dtype
+    c.model.remat = args.remat
+    c.model.scan_layers = args.scan
+    c.model.attention_impl = "" if args.attention == "xla" else args.attention
+    c.batch_size = args.batch
+    c.data.seq_len = 1024 if args.preset == "full" else 64
+    c.progress = False
+    c.workdir = tempfile.mkdtemp()
+    c.ckpt_every = 10 ** 9
+    tr = Trainer(c)
+    flops = tr.flops_per_step()
+    batches = [tr._device_batch(tr.source.batch(i)) for i in range(2)]
+    t0 = time.perf_counter()
+    state, m = tr.step_fn(tr.state, batches[0])
+    jax.block_until_ready(m)
+    compile_s = time.perf_counter() - t0
+    for i in range(args.warmup):
+        state, m = tr.step_fn(state, batches[i % 2])
+    jax.block_until_ready(m)
+    times = []
+    for i in range(args.steps):
+        t0 = time.perf_counter()
+        state, m = tr.step_fn(state, batches[i % 2])
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t0)
+    dt = float(np.median(times))
+    n_dev = jax.device_count()
+    stats = jax.devices()[0].memory_stats() or {}
+    count = lambda t: sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(t))
+    return dict(stage=args.stage, preset=args.preset, dtype=args.dtype, batch=args.batch, remat=args.remat,
+                scan=args.scan, attention=args.attention, devices=n_dev, step_ms=dt * 1e3,
+                samples_per_s=args.batch / dt, tflops_per_step=flops / 1e12,
+                mfu=flops / dt / (args.peak_tflops * 1e12 * n_dev), trainable=count(state.trainable),
+                frozen=count(state.frozen), loss=float(m["loss"]), compile_s=compile_s,
+                peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9,
+                device=jax.devices()[0].device_kind, jax=jax.__version__)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=["full", "tiny"], default="full")
+    p.add_argument("--dtype", default="bfloat16")
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--stages", default="stage1,stage3")
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--remat", default="none", choices=["none", "full", "dots"])
+    p.add_argument("--scan", action="store_true")
+    p.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
+    p.add_argument("--peak-tflops", type=float, default=989.0)
+    p.add_argument("--stage", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    if args.stage:
+        print("RESULT " + json.dumps(run_stage(args)), flush=True)
+        return
+    rows = []
+    for stage in args.stages.split(","):
+        cmd = [sys.executable, __file__, "--stage", stage] + [a for a in sys.argv[1:] if not a.startswith("--stages")]
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+        if proc.returncode or not lines:
+            print(proc.stdout[-2000:], proc.stderr[-6000:], file=sys.stderr)
+            raise SystemExit(f"{stage} failed ({proc.returncode})")
+        rows.append(json.loads(lines[0][7:]))
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps(rows[-1]) + "\n")
+    r0 = rows[0]
+    print(f"\n{r0['device']} ×{r0['devices']} (jax {r0['jax']}), preset {args.preset}, {args.dtype}, batch {args.batch}, "
+          f"remat {args.remat}, scan {args.scan}, attention {args.attention}")
+    print("| stage | trainable | frozen | step ms | samples/s | TFLOP/step | MFU | peak GB | compile s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['stage']} | {r['trainable']:,} | {r['frozen']:,} | {r['step_ms']:.1f} | {r['samples_per_s']:.1f} | "
+              f"{r['tflops_per_step']:.2f} | {100 * r['mfu']:.1f}% | {r['peak_gb']:.1f} | {r['compile_s']:.0f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,176 @@
+"""Training on the tiny preset: sharded == single device, frozen params untouched, resume exactness,
+stage hand-off, the optimizer recipe, FLOPs of stage 1 < stage 3, and the train.py CLI."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from evojax.training import freeze
+from evojax.training.optimizer import decays, lr_schedule
+from evojax.training.trainer import Trainer
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def tiny_config(workdir, stage="stage1", **kw):
+    sys.path.insert(0, ROOT)
+    from configs.common import base_config
+    c = base_config(stage, num_steps=4)
+    c.model.preset = "tiny"
+    c.model.dtype = "float32"
+    c.model.dropout = 0.0
+    c.batch_size = 8
+    c.lr, c.warmup_steps = 1e-4, 1
+    c.log_every, c.ckpt_every = 1, 2
+    c.workdir = str(workdir)
+    c.data.seq_len = 64
+    c.progress = False
+    c.async_checkpoints = False
+    c.frozen_dtype = "bfloat16"
+    c.mesh_shape = (1, 1, 1)
+    for k, v in kw.items():
+        node = c
+        *parents, leaf = k.split(".")
+        for p in parents:
+            node = node[p]
+        node[leaf] = v
+    return c
+
+
+def leaves(t):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(t)]
+
+
+@pytest.fixture(scope="module")
+def stage1_run(tmp_path_factory):
+    wd = tmp_path_factory.mktemp("s1")
+    tr = Trainer(tiny_config(wd))
+    frozen0 = jax.device_get(tr.state.frozen)
+    trainable0 = jax.device_get(tr.state.trainable)
+    summary = tr.run()
+    return dict(trainer=tr, workdir=wd, summary=summary, frozen0=frozen0, trainable0=trainable0)
+
+
+def test_stage1_trains_only_sem_and_head_and_frozen_is_bitwise_constant(stage1_run):
+    tr = stage1_run["trainer"]
+    assert set(tr.state.trainable) == {"sem", "action_head"}
+    assert set(tr.state.frozen) == {"vlm", "idem"}
+    for a, b in zip(leaves(stage1_run["frozen0"]), leaves(tr.state.frozen)):
+        assert a.dtype == np.dtype(jnp.bfloat16)
+        np.testing.assert_array_equal(a, b)
+    changed = [not np.array_equal(a, b) for a, b in zip(leaves(stage1_run["trainable0"]), leaves(tr.state.trainable))]
+    assert np.mean(changed) > 0.9
+    # the optimizer holds moments for trainable leaves only
+    n_train = sum(x.size for x in leaves(tr.state.trainable))
+    n_opt = sum(x.size for x in leaves(tr.state.opt_state))
+    assert 2 * n_train <= n_opt <= 2 * n_train + 16
+    losses = stage1_run["summary"]["losses"]
+    assert len(losses) == 4 and all(np.isfinite(losses))
+
+
+def test_sharded_step_equals_single_device(stage1_run, tmp_path):
+    tr8 = Trainer(tiny_config(tmp_path, mesh_shape=(2, 2, 2)))
+    assert len(jax.tree_util.tree_leaves(tr8.state.trainable)[0].sharding.device_set) == 8
+    s8 = tr8.run()
+    np.testing.assert_allclose(s8["losses"], stage1_run["summary"]["losses"], rtol=1e-6)
+    a = np.concatenate([x.ravel() for x in leaves(tr8.state.trainable)])
+    b = np.concatenate([x.ravel() for x in leaves(stage1_run["trainer"].state.trainable)])
+    assert np.linalg.norm(a - b) / np.linalg.norm(b) < 1e-6  # relative error over all updated params
+
+
+def test_resume_is_bitwise_exact(stage1_run, tmp_path):
+    first = Trainer(tiny_config(tmp_path)).run(until=2)
+    assert first["steps"] == 2
+    resumed = Trainer(tiny_config(tmp_path, resume=True))
+    assert resumed.start_step == 2 and int(resumed.state.step) == 2
+    rest = resumed.run()
+    full = stage1_run["summary"]["losses"]
+    assert first["losses"] + rest["losses"] == full  # bitwise on CPU
+    for a, b in zip(leaves(resumed.state.trainable), leaves(stage1_run["trainer"].state.trainable)):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_stage2_hand_off_loads_weights_only(stage1_run, tmp_path):
+    tr2 = Trainer(tiny_config(tmp_path, stage="stage2", init_from=str(stage1_run["workdir"])))
+    assert int(tr2.state.step) == 0
+    assert set(tr2.state.trainable) == {"sem", "action_head", "idem"}
+    s1 = stage1_run["trainer"].state
+    for a, b in zip(leaves(s1.trainable["action_head"]), leaves(tr2.state.trainable["action_head"])):
+        np.testing.assert_array_equal(a, b)
+    mu = [x for x in leaves(tr2.state.opt_state) if x.ndim > 0]
+    assert all(not x.any() for x in mu)  # fresh optimizer
+    with pytest.raises(FileNotFoundError, match="final/params"):
+        Trainer(tiny_config(tmp_path / "x", init_from=str(tmp_path / "nowhere")))
+
+
+def test_stage1_step_costs_less_than_stage3(stage1_run, tmp_path):
+    f1 = stage1_run["trainer"].flops_per_step()
+    f3 = Trainer(tiny_config(tmp_path, stage="stage3")).flops_per_step()
+    assert f1 < 0.8 * f3, (f1, f3)
+
+
+def test_optimizer_recipe():
+    lr = lr_schedule(1e-5, 1000, 5000)
+    assert float(lr(0)) == 0.0 and abs(float(lr(500)) - 5e-6) < 1e-12 and abs(float(lr(1000)) - 1e-5) < 1e-12
+    assert abs(float(lr(3000)) - 0.5e-5) < 1e-11 and float(lr(5000)) == 0.0
+    p = {"a": {"kernel": jnp.zeros((3, 4)), "bias": jnp.zeros(4)}, "input_layernorm": {"scale": jnp.zeros((4, 4))},
+         "ls1": jnp.zeros(4), "layers": {"ls1": jnp.zeros((2, 4)), "fc": {"kernel": jnp.zeros((2, 3, 4))}},
+         "pos_embed": jnp.zeros((1, 5, 4))}
+    d = jax.tree_util.tree_map_with_path(decays, p)
+    assert d == {"a": {"kernel": True, "bias": False}, "input_layernorm": {"scale": False}, "ls1": False,
+                 "layers": {"ls1": False, "fc": {"kernel": True}}, "pos_embed": True}
+    labels = freeze.label_params({"vlm": {"x": 0}, "sem": {"y": 0}, "idem": {"z": 0}},
+                                 freeze.STAGE_TABLES["stage2"])
+    assert labels == {"vlm": {"x": "frozen"}, "sem": {"y": "trainable"}, "idem": {"z": "trainable"}}
+
+
+def test_non_finite_updates_are_skipped_and_counted():
+    import optax
+    from evojax.training.train_step import init_train_state, make_train_step
+
+    params = {"w": jnp.array([1.0, -2.0]), "frozen_part": {"b": jnp.array([3.0])}}
+    labels = freeze.label_params(params, ((r"^w", "trainable"), (r".*", "frozen")))
+    tx = optax.multi_transform({"trainable": optax.sgd(0.1), "frozen": optax.set_to_zero()}, labels)
+
+    def loss_fn(v, batch, rng):
+        p = v["params"]
+        return jnp.sum((p["w"] * batch["x"]) ** 2) + p["frozen_part"]["b"][0], {}
+
+    step = jax.jit(make_train_step(loss_fn, tx, jax.random.key(0)))
+    state = init_train_state({"params": params}, labels, tx)
+    state, m = step(state, {"x": jnp.array([1.0, 1.0])})
+    assert bool(m["finite"]) and int(state.skipped) == 0
+    np.testing.assert_allclose(state.trainable["w"], [0.8, -1.6])  # w - 0.1 * 2w
+    good = state
+    for i in range(2):
+        state, m = step(state, {"x": jnp.array([np.nan, 1.0])})
+        assert not bool(m["finite"]) and int(state.bad_streak) == i + 1
+    assert int(state.skipped) == 2 and int(state.step) == 3
+    np.testing.assert_array_equal(state.trainable["w"], good.trainable["w"])
+    state, m = step(state, {"x": jnp.array([1.0, 1.0])})
+    assert int(state.bad_streak) == 0 and int(state.skipped) == 2
+    assert state.frozen["frozen_part"]["b"][0] == 3.0
+
+
+def test_cli_stage1_then_stage2(tmp_path):
+    common = ["--config.model.preset=tiny", "--config.model.dtype=float32", "--config.batch_size=2",
+              "--config.num_steps=2", "--config.data.seq_len=64", "--config.progress=False",
+              "--config.log_every=1", "--config.mesh_shape=(1,1,1)"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    r1 = subprocess.run([sys.executable, "train.py", "--config=stage1", f"--config.workdir={tmp_path}/s1", *common],
+                        cwd=ROOT, capture_output=True, text=True, env=env)
+    assert r1.returncode == 0, r1.stderr[-3000:]
+    assert "done: 2 steps" in r1.stdout and "action_head" in r1.stdout
+    r2 = subprocess.run([sys.executable, "train.py", "--config=stage2", f"--config.workdir={tmp_path}/s2",
+                         f"--config.init_from={tmp_path}/s1", *common], cwd=ROOT, capture_output=True, text=True,
+                        env=env)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert os.path.isdir(f"{tmp_path}/s2/final/params") and os.path.isdir(f"{tmp_path}/s2/tb")
+    bad = subprocess.run([sys.executable, "train.py", "--config=stage1", "--config.no_such_key=1"], cwd=ROOT,
+                         capture_output=True, text=True, env=env)
+    assert bad.returncode != 0 and "no_such_key" in bad.stderr
