@@ -1,0 +1,134 @@
+"""Loader throughput: samples/s for 3-view 448x448 samples decoded from mp4 (LeRobot v3.0), N workers.
+
+    python benchmarks/data_loader.py [--workers 0 1 2] [--threads 1] [--batches 12] [--gop 2]
+    python benchmarks/data_loader.py --decode-only [--procs 1 4 8 16]   # PyAV + numpy only
+
+Writes (once, cached under --data) a v3.0 dataset of --episodes episodes x --frames frames with three
+448x448 cameras (textured moving content, libx264 yuv420p, keyframe every --gop frames; LeRobot's
+default is g=2), then times the full pipeline (parquet windows, seek + decode of 3 frames, stacking,
+batching; no tokenization) for each worker count, after one warm-up batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from evojax.data.video import FrameDecoder, encode_video
+
+CAMS = ("observation.images.front", "observation.images.wrist", "observation.images.side")
+
+
+def make_frames(n: int, size: int, seed: int) -> np.ndarray:
+    """Textured, moving uint8 frames (n, size, size, 3): gradients plus fixed noise, shifted each frame."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[:size, :size].astype(np.float32)
+    noise = rng.normal(0, 12, (size, size, 3)).astype(np.float32)
+    out = np.empty((n, size, size, 3), np.uint8)
+    for t in range(n):
+        base = np.stack([128 + 100 * np.sin((xx + 3 * t) / 37.0), 128 + 100 * np.cos((yy - 2 * t) / 23.0),
+                         128 + 80 * np.sin((xx + yy + 5 * t) / 51.0)], -1)
+        out[t] = np.clip(base + np.roll(noise, t, axis=1), 0, 255).astype(np.uint8)
+    return out
+
+
+def ensure_dataset(root: Path, episodes: int, frames: int, size: int, gop: int) -> Path:
+    from evojax.data.write_lerobot import write_lerobot_v30
+
+    tag = root / f"v30_e{episodes}_f{frames}_s{size}_g{gop}"
+    if (tag / "meta" / "info.json").exists():
+        return tag
+    eps = []
+    for e in range(episodes):
+        eps.append({"task": f"benchmark task {e % 3}",
+                    "observation.state": np.random.default_rng(e).normal(size=(frames, 8)).astype(np.float32),
+                    "action": np.random.default_rng(100 + e).normal(size=(frames, 7)).astype(np.float32),
+                    **{c: make_frames(frames, size, 10 * e + k) for k, c in enumerate(CAMS)}})
+    t = time.perf_counter()
+    write_lerobot_v30(tag, eps, fps=10, episodes_per_file=2, gop=gop, crf=23)
+    print(f"wrote {tag} in {time.perf_counter() - t:.1f}s")
+    return tag
+
+
+def _decode_worker(job):
+    files, fps, frames, n, seed = job
+    dec, rng = FrameDecoder(), np.random.default_rng(seed)
+    t = time.perf_counter()
+    for _ in range(n):
+        k = int(rng.integers(0, frames))
+        views = [dec.decode(f, k / fps) for f in files]  # 3 views at one timestamp
+        np.stack(views)
+    return time.perf_counter() - t
+
+
+def decode_only(args) -> None:
+    """Seek + decode + stack of 3-view samples in P processes (the loader's per-sample cost)."""
+    import multiprocessing as mp
+
+    root = Path(args.data) / f"decode_f{args.frames}_s{args.size}_g{args.gop}"
+    files = [root / f"cam{k}.mp4" for k in range(3)]
+    if not all(f.exists() for f in files):
+        for k, f in enumerate(files):
+            encode_video(f, make_frames(args.frames, args.size, k), 10, gop=args.gop, crf=23)
+    per = 40
+    ctx = mp.get_context("spawn")
+    print(f"cpus: {os.cpu_count()}; {args.frames}-frame 3-camera {args.size}^2 mp4s, gop {args.gop}")
+    for p in args.procs:
+        with ctx.Pool(p) as pool:
+            pool.map(_decode_worker, [(files, 10, args.frames, 2, s) for s in range(p)])  # warm-up
+            t = time.perf_counter()
+            pool.map(_decode_worker, [(files, 10, args.frames, per, 100 + s) for s in range(p)])
+            dt = time.perf_counter() - t
+        print(f"processes={p}: {p * per / dt:7.1f} samples/s (3 views decoded per sample)")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--data", default="/tmp/evojax_bench_data")
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--frames", type=int, default=60)
+    p.add_argument("--size", type=int, default=448)
+    p.add_argument("--gop", type=int, default=2)
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--batches", type=int, default=12)
+    p.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--decode-only", action="store_true", help="PyAV + numpy only: seek/decode of 3-view samples")
+    p.add_argument("--procs", type=int, nargs="+", default=[1, 2])
+    args = p.parse_args(argv)
+    if args.decode_only:
+        return decode_only(args)
+    from evojax.data.dataset_config import parse_config
+    from evojax.data.loader import Loader
+    from evojax.data.samples import SampleSource
+    from evojax.data.stats import compute_norm_stats
+
+    root = ensure_dataset(Path(args.data), args.episodes, args.frames, args.size, args.gop)
+    cfg = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "data_groups": {
+        "bench": {"d": {"path": str(root), "view_map": {f"image_{k + 1}": c for k, c in enumerate(CAMS)}}}}})
+    src = SampleSource(cfg, compute_norm_stats(cfg, progress=False), horizon=50, image_size=args.size)
+    t = time.perf_counter()
+    for k in range(0, len(src), max(1, len(src) // 20)):
+        src[k]
+    per = (time.perf_counter() - t) / len(range(0, len(src), max(1, len(src) // 20)))
+    print(f"{len(src)} samples; one sample in the main process: {1e3 * per:.1f} ms "
+          f"(3 x {args.size}^2 frames, gop {args.gop}); cpus: {os.cpu_count()}")
+    for n in args.workers:
+        loader = Loader(src, args.batch, seed=0, num_workers=n, num_threads=args.threads, prefetch=2)
+        with iter(loader) as it:
+            next(it)  # warm-up (starts workers)
+            t = time.perf_counter()
+            for _ in range(args.batches):
+                b = next(it)
+            dt = time.perf_counter() - t
+        mb = b["images"].nbytes / 2**20
+        print(f"workers={n} threads={args.threads}: {args.batches * args.batch / dt:7.1f} samples/s "
+              f"({dt / args.batches * 1e3:.0f} ms per batch of {args.batch}, images {mb:.0f} MiB)")
+
+
+if __name__ == "__main__":
+    main()

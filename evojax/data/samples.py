@@ -1,0 +1,216 @@
+"""Training samples exactly as the reference builds them (spec §8), as a random-access source.
+
+Episode of N rows -> N + 1 windows i = 0..N (the reference appends H copies of the last row):
+  state   = row min(i, N-1);  actions = rows min(i..i+H-1, N-1) (the end repeats the last action,
+  which stays unmasked);  prompt = task of row min(i, N-1)'s task_index;  frame time = its timestamp.
+Views: the dataset's view_map cameras in order; a camera the dataset lacks is skipped and later views
+shift forward; real views first, then black views; image_mask = [True]*n_real + [False]*rest.
+State/action are normalized with the embodiment's stats, THEN zero-padded to max dims with masks.
+
+`SampleSource(cfg, norm_stats, horizon)[k]` -> dict:
+  images uint8 (V, S, S, 3) (S = image_size; frames of another size are PIL-bicubic resized, as the
+  reference's Resize), image_mask bool (V,), prompt str, state float32 (Ds_max,), state_mask bool,
+  actions float32 (H, Da_max), action_mask bool (H, Da_max), embodiment_id int32 (), index int32 ()
+  (the global sample index, for bookkeeping).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+from PIL import Image
+
+from evojax.data.dataset_config import DataConfig, DatasetSpec
+from evojax.data.lerobot import DataError, Episode, FrameDecoder, LeRobotDataset, probe_video
+from evojax.data.normalize import ACTION, STATE, normalize, pad_last
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _Ep:
+    """An indexed episode: its arrays (held in memory) and where its frames live."""
+
+    ds: int  # index into SampleSource.datasets
+    ep: Episode
+    state: np.ndarray  # (N, Ds) float32, normalized and padded: (N, Ds_max)
+    state_mask: np.ndarray  # (Ds_max,)
+    action: np.ndarray  # (N, Da_max) normalized, padded
+    action_mask: np.ndarray  # (Da_max,)
+    timestamp: np.ndarray  # (N,) float64
+    prompts: list[str]  # per row
+    embodiment_id: int
+
+
+class SampleSource:
+    """Random-access windows over every dataset of a config (grain-compatible: __len__, __getitem__).
+
+    Bad episodes (unreadable or missing parquet columns or files, dims above the maximum, fewer rows
+    than the metadata says, non-finite values, unknown task, missing or unreadable video) raise
+    DataError at construction; with `skip_bad_episodes` they are logged, listed in `bad_episodes`
+    and left out. At sample time a failing frame raises, or with skip_bad_episodes returns None
+    (dropped by the loader) and is counted in `runtime_skipped` (per process).
+    """
+
+    def __init__(self, cfg: DataConfig, norm_stats: Mapping, horizon: int = 50, *, image_size: int | None = 448,
+                 skip_bad_episodes: bool = False, decoder_cache: int = 16, tolerance_s: float = 1e-4,
+                 probe_videos: bool = True):
+        if horizon <= 0:
+            raise ValueError(f"horizon: expected a positive int, got {horizon}")
+        self.cfg, self.horizon, self.image_size = cfg, int(horizon), image_size
+        self.skip_bad_episodes = skip_bad_episodes
+        self._decoder_args = (int(decoder_cache), float(tolerance_s))
+        self._local = threading.local()
+        self.bad_episodes: list[tuple[str, int, str]] = []
+        self.runtime_skipped = 0
+        self.datasets: list[tuple[DatasetSpec, LeRobotDataset]] = []
+        self.episodes: list[_Ep] = []
+        for spec in cfg.datasets:
+            if spec.embodiment not in norm_stats:
+                raise KeyError(f"norm stats have no embodiment {spec.embodiment!r} (have {sorted(norm_stats)})")
+            ds = LeRobotDataset(spec.path)
+            self.datasets.append((spec, ds))
+            durations: dict[str, float] = {}
+            for ep in ds.episodes:
+                try:
+                    self.episodes.append(self._index_episode(len(self.datasets) - 1, spec, ds, ep, norm_stats,
+                                                             durations if probe_videos else None))
+                except DataError as err:
+                    if not skip_bad_episodes:
+                        raise
+                    log.warning("skipping bad episode: %s", err)
+                    self.bad_episodes.append((str(spec.path), ep.index, str(err)))
+        if not self.episodes:
+            raise ValueError("no usable episodes in the config's datasets")
+        counts = np.asarray([len(e.timestamp) + 1 for e in self.episodes], np.int64)
+        self._starts = np.concatenate([[0], np.cumsum(counts)])
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d.pop("_local")
+        return d
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._local = threading.local()
+
+    @property
+    def decoder(self) -> FrameDecoder:
+        """This thread's FrameDecoder (PyAV containers are not thread-safe)."""
+        dec = getattr(self._local, "decoder", None)
+        if dec is None:
+            dec = self._local.decoder = FrameDecoder(*self._decoder_args)
+        return dec
+
+    def _index_episode(self, di, spec, ds: LeRobotDataset, ep: Episode, norm_stats, durations) -> _Ep:
+        keys = [spec.state_key, spec.action_key, "timestamp", "task_index"]
+        cols = ds.read_episode_columns(ep, keys)
+        n = ep.length
+        if n < 1:
+            raise DataError(ep.data_file, ep.index, "length", "empty episode")
+        arrays = {}
+        for feat, key, limit in ((STATE, spec.state_key, self.cfg.max_state_dim),
+                                 (ACTION, spec.action_key, self.cfg.max_action_dim)):
+            x = cols[key].astype(np.float32).reshape(n, -1)
+            if x.shape[1] > limit:
+                raise DataError(ep.data_file, ep.index, key, f"{x.shape[1]} dims > maximum {limit}")
+            if not np.all(np.isfinite(x)):
+                raise DataError(ep.data_file, ep.index, key, "non-finite values")
+            st = norm_stats[spec.embodiment][feat]
+            if len(st["min"]) < x.shape[1]:
+                raise DataError(ep.data_file, ep.index, key, f"{x.shape[1]} dims, norm stats of "
+                                f"{spec.embodiment} have {len(st['min'])}")
+            x = normalize(x, st, self.cfg.normalization_type, f"{spec.embodiment}.{feat}")
+            arrays[feat] = pad_last(x, limit, key)
+        ts = cols["timestamp"].astype(np.float64).reshape(n)
+        if not np.all(np.isfinite(ts)):
+            raise DataError(ep.data_file, ep.index, "timestamp", "non-finite values")
+        prompts = []
+        for r, ti in enumerate(cols["task_index"].reshape(n)):
+            task = ds.tasks.get(int(ti))
+            if task is None or not task.strip():
+                raise DataError(ep.data_file, ep.index, "task_index", f"row {r}: task_index {int(ti)} has no task")
+            prompts.append(task)
+        for key in spec.views:
+            if key in ep.videos:
+                path, offset = ep.videos[key]
+                if durations is not None:
+                    if str(path) not in durations:
+                        durations[str(path)] = probe_video(path, ep.index, key)
+                    end = offset + ts[-1]
+                    if durations[str(path)] + 1e-3 < end:
+                        raise DataError(path, ep.index, key, f"video lasts {durations[str(path)]:.3f}s, "
+                                        f"episode needs a frame at {end:.3f}s (truncated?)")
+                elif not path.exists():
+                    raise DataError(path, ep.index, key, "video file not found")
+        (s, sm), (a, am) = arrays[STATE], arrays[ACTION]
+        return _Ep(di, ep, s, sm[0], a, am[0], ts, prompts, self.cfg.embodiment_id(spec.embodiment))
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def locate(self, k: int) -> tuple[int, int]:
+        """Global sample index -> (indexed episode position, window start i in 0..N)."""
+        if not 0 <= k < len(self):
+            raise IndexError(f"sample {k} out of range [0, {len(self)})")
+        j = int(np.searchsorted(self._starts, k, side="right") - 1)
+        return j, int(k - self._starts[j])
+
+    def lowdim(self, k: int) -> dict:
+        """The sample without images: state, masks, actions, prompt, embodiment_id, row."""
+        j, i = self.locate(k)
+        e = self.episodes[j]
+        n = len(e.timestamp)
+        row = min(i, n - 1)
+        rows = np.minimum(np.arange(i, i + self.horizon), n - 1)
+        return {"state": e.state[row], "state_mask": e.state_mask.copy(), "actions": e.action[rows],
+                "action_mask": np.broadcast_to(e.action_mask, (self.horizon, e.action_mask.shape[0])).copy(),
+                "prompt": e.prompts[row], "embodiment_id": np.int32(e.embodiment_id), "index": np.int32(k),
+                "_row": row, "_ep": j}
+
+    def _resize(self, img: np.ndarray) -> np.ndarray:
+        s = self.image_size
+        if s is None or img.shape[:2] == (s, s):
+            return img
+        return np.asarray(Image.fromarray(img).resize((s, s), Image.BICUBIC))
+
+    def images(self, j: int, row: int) -> tuple[np.ndarray, np.ndarray]:
+        """uint8 (V, S, S, 3) views and bool (V,) mask of indexed episode j at `row`."""
+        e = self.episodes[j]
+        spec, ds = self.datasets[e.ds]
+        frames = [self._resize(ds.frame(e.ep, key, row, e.timestamp[row], self.decoder))
+                  for key in spec.views if ds.camera_available(key)]
+        v = self.cfg.max_views
+        if frames:
+            shape = frames[0].shape
+            for f, key in zip(frames, [k for k in spec.views if ds.camera_available(k)]):
+                if f.shape != shape:
+                    raise DataError(ds.root, e.ep.index, key, f"frame shape {f.shape} differs from {shape} "
+                                    "(set image_size to resize)")
+        else:
+            s = self.image_size or 448
+            shape = (s, s, 3)
+        out = np.zeros((v, *shape), np.uint8)
+        for q, f in enumerate(frames):
+            out[q] = f
+        mask = np.zeros(v, bool)
+        mask[:len(frames)] = True
+        return out, mask
+
+    def __getitem__(self, k: int) -> dict | None:
+        k = int(k)
+        sample = self.lowdim(k)
+        j, row = sample.pop("_ep"), sample.pop("_row")
+        try:
+            sample["images"], sample["image_mask"] = self.images(j, row)
+        except DataError as err:
+            if not self.skip_bad_episodes:
+                raise
+            self.runtime_skipped += 1
+            log.warning("skipping sample %d: %s", k, err)
+            return None
+        return sample
