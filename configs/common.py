@@ -29,6 +29,7 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.max_bad_steps = 20             # this many non-finite steps in a row stop the run
     c.peak_tflops_per_device = 989.0  # H100 bf16 dense, for the MFU estimate
     c.progress = True
+    c.use_augmentation = True        # the reference's image augmentation (p = 0.5 per view), on device
     c.data = ml_collections.ConfigDict()
     c.data.source = "synthetic"      # 'synthetic' | 'lerobot'
     c.data.config_path = ""          # the reference's dataset YAML (source 'lerobot')
@@ -36,4 +37,7 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.data.seq_len = 1024
     c.data.action_dims = 7           # synthetic: native action dims (rest padded and masked)
     c.data.num_workers = 4
+    c.data.num_threads = 8
+    c.data.norm_stats_path = ""      # '' computes them from parquet (written to WORKDIR/norm_stats.json)
+    c.data.skip_bad_episodes = False
     return c

@@ -32,6 +32,7 @@ def tiny_config(workdir, stage="stage1", **kw):
     c.progress = False
     c.async_checkpoints = False
     c.frozen_dtype = "bfloat16"
+    c.use_augmentation = False
     c.mesh_shape = (1, 1, 1)
     for k, v in kw.items():
         node = c

@@ -16,6 +16,7 @@ import numpy as np
 from flax.core import meta
 from jax.sharding import NamedSharding, PartitionSpec
 
+from evojax.data.augment import AugmentConfig, augment_images
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
 from evojax.training import freeze
@@ -121,8 +122,12 @@ class Trainer:
         del variables
         self.batch_sh = NamedSharding(self.mesh, PartitionSpec(("data", "fsdp")))
         model = self.model
+        augment = AugmentConfig(enabled=bool(c.use_augmentation), size=self.model_cfg.backbone.vision.image_size)
 
         def loss_fn(vars_, batch, rng):
+            if augment.enabled:
+                rng, k_aug = jax.random.split(rng)
+                batch = dict(batch, images=augment_images(batch["images"], k_aug, augment))
             return ed.policy_loss(model, vars_, batch, rng)
 
         step = make_train_step(loss_fn, self.tx, self.seed_key)
@@ -154,7 +159,7 @@ class Trainer:
 
     def _meta(self, step: int) -> dict:
         return {"step": step, "data": self.source.get_state(), "config": self.config.to_dict(),
-                "skipped": int(self.state.skipped)}
+                "skipped": int(self.state.skipped), "norm_stats": getattr(self.source, "norm_stats", None)}
 
     def run(self, until: int | None = None) -> dict:
         """Trains to `num_steps` (or stops after step `until`, checkpointing as an interruption would)."""
@@ -206,7 +211,8 @@ class Trainer:
             return {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
                     "skipped": int(self.state.skipped)}
         save_variables(os.path.join(c.workdir, "final"), jax.device_get(self.state.variables()),
-                       {"step": step, "stage": c.stage, "config": c.to_dict()})
+                       {"step": step, "stage": c.stage, "config": c.to_dict(),
+                        "norm_stats": getattr(self.source, "norm_stats", None)})
         summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
                    "skipped": int(self.state.skipped)}
         with open(os.path.join(c.workdir, "summary.json"), "w") as f:
