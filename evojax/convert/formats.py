@@ -1,0 +1,871 @@
+"""Source formats and their declarative name maps: one rule table per format drives both directions.
+
+A `Rule` ties torch key(s) to evojax leaf path(s) ('params/vlm/...', 'buffers/action_head/...') through a
+`Transform` with `fwd` (torch arrays -> evojax arrays) and `inv` (evojax -> torch). Expected torch
+shapes are derived from the evojax shapes by running `inv` on zero-stride placeholders, so the table is
+the only place a layout is written down. Layouts (spec §7.1):
+  Linear (out, in) <-> kernel (in, out); heads: (h·hd, in) <-> (in, h, hd), (out, h·hd) <-> (h, hd, out);
+  fused qkv / in_proj rows [q; k; v] <-> three head-major kernels; Conv (O, I, kh, kw) <-> (kh, kw, I, O);
+  buffers (1, L, E) <-> (L, E); DA3 pos_embed (1, 1 + M², D) -> interpolated (1, 1 + G², D) (lossy: the
+  source tensor is kept aside and restored on export; a changed table is exported as the original plus
+  the minimum-norm correction that reproduces it exactly under the same interpolation).
+
+Layouts ("namings"): 'internvl' (InternVL3 remote code), 'internvl_hf' (transformers-native), 'da3'
+(DA3 hub `model.backbone.pretrained.*`), 'reference' (the Evo-Depth / Evo-1 DeepSpeed `module` dict,
+also as safetensors), 'lerobot' (lerobot's Evo-1 `model.safetensors`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+import functools
+import json
+import os
+import re
+from typing import Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from evojax.convert.da3 import bicubic_matrix, interpolate_pos_embed
+
+NAMINGS = ("internvl", "internvl_hf", "da3", "reference", "lerobot")
+
+# ------------------------------------------------------------------------------------ transforms
+
+
+@dataclasses.dataclass(frozen=True)
+class Transform:
+    """fwd: list of torch arrays -> list of evojax arrays; inv: the inverse (views where possible)."""
+    name: str
+    fwd: Callable[[list], list]
+    inv: Callable[[list], list]
+    lossy: bool = False  # fwd not invertible: the source tensors are kept aside for exact export
+
+
+def _c(x):
+    return np.ascontiguousarray(x)
+
+
+IDENT = Transform("ident", lambda a: [a[0]], lambda a: [a[0]])
+LINEAR = Transform("linear", lambda a: [_c(a[0].T)], lambda a: [a[0].T])
+SQUEEZE0 = Transform("squeeze0", lambda a: [a[0][0]], lambda a: [a[0][None]])
+CONV = Transform("conv", lambda a: [_c(a[0].transpose(2, 3, 1, 0))], lambda a: [a[0].transpose(3, 2, 0, 1)])
+
+
+def heads_in(h: int) -> Transform:
+    """(h·hd, in) <-> (in, h, hd)."""
+    return Transform(f"heads_in{h}", lambda a: [_c(a[0].T.reshape(a[0].shape[1], h, -1))],
+                     lambda a: [a[0].reshape(a[0].shape[0], -1).T])
+
+
+def heads_bias(h: int) -> Transform:
+    return Transform(f"heads_bias{h}", lambda a: [a[0].reshape(h, -1)], lambda a: [a[0].reshape(-1)])
+
+
+def heads_out(h: int) -> Transform:
+    """(out, h·hd) <-> (h, hd, out)."""
+    return Transform(f"heads_out{h}", lambda a: [_c(a[0].T.reshape(h, -1, a[0].shape[0]))],
+                     lambda a: [a[0].reshape(-1, a[0].shape[-1]).T])
+
+
+def _split3(x):
+    if x.shape[0] % 3:
+        raise ValueError(f"cannot split {x.shape[0]} rows into q, k, v")
+    return np.split(x, 3, axis=0)
+
+
+def fused_qkv(h: int) -> Transform:
+    """[Wq; Wk; Wv] (3·h·hd, in) <-> three (in, h, hd)."""
+    t = heads_in(h)
+    return Transform(f"fused_qkv{h}", lambda a: [t.fwd([w])[0] for w in _split3(a[0])],
+                     lambda a: [np.concatenate([t.inv([k])[0] for k in a], axis=0)])
+
+
+def fused_qkv_bias(h: int) -> Transform:
+    return Transform(f"fused_qkv_bias{h}", lambda a: [b.reshape(h, -1) for b in _split3(a[0])],
+                     lambda a: [np.concatenate([b.reshape(-1) for b in a])])
+
+
+class PosEmbed:
+    """DA3 pos_embed: (1, 1 + M², D) --bicubic (scale (G + 0.1) / M)--> (1, 1 + G², D) in fp32."""
+
+    def __init__(self, grid: int):
+        self.grid = grid
+
+    def transform(self, original: np.ndarray | None = None, src_grid: int | None = None) -> Transform:
+        g = self.grid
+
+        def fwd(a):  # fp32 whatever the source dtype: a derived table (the server runs DA3 in fp32)
+            return [interpolate_pos_embed(a[0], g)]
+
+        def inv(a):
+            cur = a[0]
+            if original is None:
+                m = src_grid or g
+                base = np.zeros((1, 1 + m * m, cur.shape[-1]), np.float32)
+            else:
+                base = original
+            m = int(round((base.shape[1] - 1) ** 0.5))
+            if m == g:
+                return [cur]
+            approx = interpolate_pos_embed(base, g).astype(cur.dtype)
+            if original is not None and np.array_equal(approx.view(np.uint8), np.asarray(cur).view(np.uint8)):
+                return [original]
+            # minimum-norm correction: W (g, m) has full row rank, so W·W⁺ = I and the result
+            # interpolates to `cur` (up to rounding).
+            w = bicubic_matrix(m, g, (g + 0.1) / m)
+            wp = np.linalg.pinv(w)
+            delta = np.asarray(cur, np.float64)[0, 1:] - np.asarray(approx, np.float64)[0, 1:]
+            delta = delta.reshape(g, g, -1)
+            corr = np.einsum("xj,yjd->yxd", wp, np.einsum("yi,ijd->yjd", wp, delta)).reshape(m * m, -1)
+            out = np.asarray(base, np.float64).copy()
+            out[0, 1:] += corr
+            out[0, 0] = np.asarray(cur, np.float64)[0, 0]
+            return [out.astype(cur.dtype)]
+
+        return Transform("pos_embed", fwd, inv, lossy=True)
+
+
+@dataclasses.dataclass(frozen=True)
+class Rule:
+    torch: tuple[str, ...]
+    jax: tuple[str, ...]
+    t: Transform
+
+
+# ------------------------------------------------------------------------------------ per-module tables
+
+def _ln(tp: str, jp: str, scale_only: bool = False) -> list[Rule]:
+    out = [Rule((f"{tp}.weight",), (f"{jp}/scale",), IDENT)]
+    if not scale_only:
+        out.append(Rule((f"{tp}.bias",), (f"{jp}/bias",), IDENT))
+    return out
+
+
+def _dense(tp: str, jp: str, bias: bool = True) -> list[Rule]:
+    out = [Rule((f"{tp}.weight",), (f"{jp}/kernel",), LINEAR)]
+    if bias:
+        out.append(Rule((f"{tp}.bias",), (f"{jp}/bias",), IDENT))
+    return out
+
+
+def vlm_rules(cfg, naming: str, tprefix: str, jprefix: str = "params/vlm") -> list[Rule]:
+    """InternVL3 (ViT + mlp1 + first `cfg.lm.num_layers` Qwen2 layers); naming 'original' or 'hf'."""
+    vc, lc = cfg.vision, cfg.lm
+    t, j = tprefix, jprefix
+    if naming == "original":
+        ve, vl, lm = t + "vision_model.embeddings.", t + "vision_model.encoder.layers.", t + "language_model.model."
+        cls, patch, pos = ve + "class_embedding", ve + "patch_embedding", ve + "position_embedding"
+        p_ln, p_fc1, p_fc2 = t + "mlp1.0", t + "mlp1.1", t + "mlp1.3"
+    elif naming == "hf":
+        ve, vl, lm = t + "vision_tower.embeddings.", t + "vision_tower.encoder.layer.", t + "language_model."
+        cls, patch, pos = ve + "cls_token", ve + "patch_embeddings.projection", ve + "position_embeddings"
+        p_ln, p_fc1, p_fc2 = (t + "multi_modal_projector." + n for n in ("layer_norm", "linear_1", "linear_2"))
+    else:
+        raise ValueError(f"naming must be 'original' or 'hf', got {naming!r}")
+    jv = f"{j}/vision/vision_model"
+    rules = [Rule((cls,), (f"{jv}/class_embedding",), IDENT), Rule((pos,), (f"{jv}/position_embedding",), IDENT),
+             Rule((patch + ".weight",), (f"{jv}/patch_embedding/kernel",), CONV),
+             Rule((patch + ".bias",), (f"{jv}/patch_embedding/bias",), IDENT)]
+    h = vc.num_heads
+    for i in range(vc.depth):
+        p, q = f"{vl}{i}.", f"{jv}/layers_{i}"
+        qkv = tuple(f"{q}/attn/{n}/kernel" for n in "qkv")
+        qkv_b = tuple(f"{q}/attn/{n}/bias" for n in "qkv")
+        if naming == "original":
+            rules += [Rule((p + "attn.qkv.weight",), qkv, fused_qkv(h)),
+                      Rule((p + "attn.qkv.bias",), qkv_b, fused_qkv_bias(h))]
+            proj, n1, n2, ls1, ls2 = p + "attn.proj", p + "norm1", p + "norm2", p + "ls1", p + "ls2"
+        else:
+            for n in "qkv":
+                rules += [Rule((f"{p}attention.{n}_proj.weight",), (f"{q}/attn/{n}/kernel",), heads_in(h)),
+                          Rule((f"{p}attention.{n}_proj.bias",), (f"{q}/attn/{n}/bias",), heads_bias(h))]
+            proj, n1, n2 = p + "attention.projection_layer", p + "layernorm_before", p + "layernorm_after"
+            ls1, ls2 = p + "lambda_1", p + "lambda_2"
+        rules += [Rule((proj + ".weight",), (f"{q}/attn/proj/kernel",), heads_out(h)),
+                  Rule((proj + ".bias",), (f"{q}/attn/proj/bias",), IDENT),
+                  Rule((ls1,), (f"{q}/ls1",), IDENT), Rule((ls2,), (f"{q}/ls2",), IDENT)]
+        rules += _ln(n1, f"{q}/norm1") + _ln(n2, f"{q}/norm2")
+        rules += _dense(p + "mlp.fc1", f"{q}/mlp/fc1") + _dense(p + "mlp.fc2", f"{q}/mlp/fc2")
+    jm = f"{j}/vision/mlp1"
+    rules += _ln(p_ln, f"{jm}/norm") + _dense(p_fc1, f"{jm}/fc1") + _dense(p_fc2, f"{jm}/fc2")
+    rules.append(Rule((lm + "embed_tokens.weight",), (f"{j}/embed_tokens/embedding",), IDENT))
+    for i in range(lc.num_layers):
+        p, q = f"{lm}layers.{i}.", f"{j}/language_model/layers_{i}"
+        for n, nh in (("q", lc.num_heads), ("k", lc.num_kv_heads), ("v", lc.num_kv_heads)):
+            rules += [Rule((f"{p}self_attn.{n}_proj.weight",), (f"{q}/self_attn/{n}_proj/kernel",), heads_in(nh)),
+                      Rule((f"{p}self_attn.{n}_proj.bias",), (f"{q}/self_attn/{n}_proj/bias",), heads_bias(nh))]
+        rules.append(Rule((f"{p}self_attn.o_proj.weight",), (f"{q}/self_attn/o_proj/kernel",), heads_out(lc.num_heads)))
+        for n in ("gate_proj", "up_proj", "down_proj"):
+            rules += _dense(f"{p}mlp.{n}", f"{q}/mlp/{n}", bias=False)
+        rules += _ln(p + "input_layernorm", f"{q}/input_layernorm", scale_only=True)
+        rules += _ln(p + "post_attention_layernorm", f"{q}/post_attention_layernorm", scale_only=True)
+    rules += _ln(lm + "norm", f"{j}/language_model/norm", scale_only=True)
+    return rules
+
+
+def idem_rules(cfg, tprefix: str, jprefix: str = "params/idem", pos_transform: Transform | None = None) -> list[Rule]:
+    """DA3 DinoV2 backbone under e.g. 'model.backbone.pretrained.'."""
+    t, j, h = tprefix, jprefix, cfg.num_heads
+    rules = [Rule((t + "patch_embed.proj.weight",), (f"{j}/patch_embed/kernel",), CONV),
+             Rule((t + "patch_embed.proj.bias",), (f"{j}/patch_embed/bias",), IDENT),
+             Rule((t + "cls_token",), (f"{j}/cls_token",), IDENT),
+             Rule((t + "pos_embed",), (f"{j}/pos_embed",), pos_transform or PosEmbed(cfg.grid).transform(src_grid=cfg.pos_grid))]
+    rules += _ln(t + "norm", f"{j}/norm")
+    if cfg.alt_start != -1:
+        rules.append(Rule((t + "camera_token",), (f"{j}/camera_token",), IDENT))
+    for i in range(cfg.depth):
+        p, q = f"{t}blocks.{i}.", f"{j}/blocks_{i}"
+        rules += [Rule((p + "attn.qkv.weight",), tuple(f"{q}/attn/{n}/kernel" for n in "qkv"), fused_qkv(h)),
+                  Rule((p + "attn.qkv.bias",), tuple(f"{q}/attn/{n}/bias" for n in "qkv"), fused_qkv_bias(h)),
+                  Rule((p + "attn.proj.weight",), (f"{q}/attn/proj/kernel",), heads_out(h)),
+                  Rule((p + "attn.proj.bias",), (f"{q}/attn/proj/bias",), IDENT),
+                  Rule((p + "ls1.gamma",), (f"{q}/ls1",), IDENT), Rule((p + "ls2.gamma",), (f"{q}/ls2",), IDENT)]
+        if cfg.has_qk_norm(i):
+            rules += _ln(p + "attn.q_norm", f"{q}/attn/q_norm") + _ln(p + "attn.k_norm", f"{q}/attn/k_norm")
+        rules += _ln(p + "norm1", f"{q}/norm1") + _ln(p + "norm2", f"{q}/norm2")
+        rules += _dense(p + "mlp.fc1", f"{q}/mlp/fc1") + _dense(p + "mlp.fc2", f"{q}/mlp/fc2")
+    return rules
+
+
+def sem_rules(tprefix: str, jprefix: str = "params/sem") -> list[Rule]:
+    t, j = tprefix, jprefix
+    return _dense(t + "proj", f"{j}/proj") + _ln(t + "norm", f"{j}/norm") + _dense(t + "proj_c.0", f"{j}/proj_c")
+
+
+def head_rules(cfg, tprefix: str, jprefix: str = "action_head") -> list[Rule]:
+    """Flow-matching head (params and the two `pe` buffers)."""
+    t, pj, bj = tprefix, f"params/{jprefix}", f"buffers/{jprefix}"
+
+    def cat(tp, jp):
+        if cfg.num_categories == 1:
+            return _dense(tp + ".linear", jp + "/linear")
+        return [Rule((tp + ".weight",), (jp + "/weight",), IDENT), Rule((tp + ".bias",), (jp + "/bias",), IDENT)]
+
+    rules = [Rule((t + "time_pos_enc.pe",), (f"{bj}/time_pos_enc/pe",), SQUEEZE0),
+             Rule((t + "action_encoder.pos_encoding.pe",), (f"{bj}/action_encoder/pos_encoding/pe",), SQUEEZE0)]
+    for i in range(cfg.num_layers):
+        p, q = f"{t}transformer_blocks.{i}.", f"{pj}/transformer_blocks_{i}"
+        rules += [Rule((p + "attn.in_proj_weight",), tuple(f"{q}/{n}/kernel" for n in "qkv"), fused_qkv(cfg.num_heads)),
+                  Rule((p + "attn.in_proj_bias",), tuple(f"{q}/{n}/bias" for n in "qkv"), fused_qkv_bias(cfg.num_heads)),
+                  Rule((p + "attn.out_proj.weight",), (f"{q}/out_proj/kernel",), heads_out(cfg.num_heads)),
+                  Rule((p + "attn.out_proj.bias",), (f"{q}/out_proj/bias",), IDENT)]
+        rules += _ln(p + "norm1", f"{q}/norm1") + _ln(p + "norm2", f"{q}/norm2")
+        rules += _dense(p + "ff.0", f"{q}/ff_0") + _dense(p + "ff.2", f"{q}/ff_2")
+    rules += _ln(t + "norm_out", f"{pj}/norm_out") + _dense(t + "seq_pool_proj", f"{pj}/seq_pool_proj")
+    for m in ("mlp_head", "state_encoder"):
+        for fc in ("fc1", "fc2"):
+            rules += cat(f"{t}{m}.{fc}", f"{pj}/{m}/{fc}")
+    for w in ("W1", "W2", "W3"):
+        rules += cat(f"{t}action_encoder.{w}", f"{pj}/action_encoder/{w}")
+    return rules
+
+
+# ------------------------------------------------------------------------------------ formats
+
+REF_DA3 = "embedder.dpt_embedder.model.model."
+REF_DA3_BACKBONE = REF_DA3 + "backbone.pretrained."
+
+
+@dataclasses.dataclass(frozen=True)
+class NameMap:
+    """A naming's rules plus the source keys it deliberately does not use (`ignored` fnmatch patterns)."""
+    naming: str
+    rules: tuple[Rule, ...]
+    ignored: tuple[str, ...]
+    modules: tuple[str, ...]  # evojax top-level modules this naming provides
+
+
+def _lm_extra_layers(prefix: str, num_layers: int) -> str:
+    return f"re:^{re.escape(prefix)}layers\\.(\\d+)\\.>={num_layers}"
+
+
+def name_map(naming: str, cfg, *, hf_prefix: str = "model.", pos_transform: Transform | None = None) -> NameMap:
+    """The rule table of `naming` for an `EvoDepthConfig` (only the modules that naming holds)."""
+    b, n = cfg.backbone, cfg.backbone.lm.num_layers
+    if naming == "internvl":
+        rules = vlm_rules(b, "original", "")
+        ign = ("language_model.lm_head.*", _lm_extra_layers("language_model.model.", n))
+        return NameMap(naming, tuple(rules), ign, ("vlm",))
+    if naming == "internvl_hf":
+        rules = vlm_rules(b, "hf", hf_prefix)
+        ign = ("lm_head.*", "model.lm_head.*", _lm_extra_layers(hf_prefix + "language_model.", n))
+        return NameMap(naming, tuple(rules), ign, ("vlm",))
+    if naming == "da3":
+        rules = idem_rules(cfg.idem, "model.backbone.pretrained.", pos_transform=pos_transform)
+        return NameMap(naming, tuple(rules), ("model.head.*", "model.cam_enc.*", "model.cam_dec.*"), ("idem",))
+    if naming == "reference":
+        rules = vlm_rules(b, "original", "embedder.model.")
+        mods = ["vlm"]
+        ign: tuple[str, ...] = ()
+        if cfg.use_depth:
+            rules += idem_rules(cfg.idem, REF_DA3_BACKBONE, pos_transform=pos_transform)
+            rules += sem_rules("embedder.dpt_linear_film.")
+            ign = tuple(f"{REF_DA3}{m}.*" for m in ("head", "cam_enc", "cam_dec"))
+            mods += ["idem", "sem"]
+        rules += head_rules(cfg.expert, "action_head.")
+        return NameMap(naming, tuple(rules), ign, tuple(mods) + ("action_head",))
+    if naming == "lerobot":
+        if cfg.use_depth:
+            raise ValueError("lerobot's Evo-1 layout has no depth modules: use a config with use_depth=False")
+        rules = vlm_rules(b, "hf", "model.embedder.model.") + head_rules(cfg.expert, "model.action_head.")
+        return NameMap(naming, tuple(rules), (_lm_extra_layers("model.embedder.model.language_model.", n),),
+                       ("vlm", "action_head"))
+    raise ValueError(f"unknown naming {naming!r}; expected one of {NAMINGS}")
+
+
+def matches(key: str, patterns: Iterable[str]) -> bool:
+    """fnmatch patterns, plus 're:<regex>>=N' meaning: regex group 1 (an int) is >= N."""
+    for p in patterns:
+        if p.startswith("re:"):
+            rx, _, lo = p[3:].rpartition(">=")
+            m = re.match(rx, key)
+            if m and int(m.group(1)) >= int(lo):
+                return True
+        elif fnmatch.fnmatchcase(key, p):
+            return True
+    return False
+
+
+# ------------------------------------------------------------------------------------ tensor sources
+
+
+class TensorSource:
+    """Lazy {name: array} reader: `keys()`, `shape(k)`, `dtype(k)` without reading, `get(k)` reads one."""
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def keys(self) -> list[str]:
+        raise NotImplementedError
+
+    def shape(self, k: str) -> tuple[int, ...]:
+        raise NotImplementedError
+
+    def get(self, k: str) -> np.ndarray:
+        raise NotImplementedError
+
+    def __contains__(self, k):
+        return k in self._keyset
+
+    @property
+    def _keyset(self):
+        if not hasattr(self, "_ks"):
+            self._ks = set(self.keys())
+        return self._ks
+
+
+class SafetensorsSource(TensorSource):
+    """One `.safetensors` file or a sharded set (`*.safetensors.index.json`), read with `safe_open`."""
+
+    def __init__(self, path: str):
+        super().__init__(path)
+        from safetensors import safe_open
+        if path.endswith(".index.json"):
+            with open(path) as f:
+                wmap = json.load(f)["weight_map"]
+            base = os.path.dirname(path)
+            files = sorted(set(wmap.values()))
+            self._handles = {fn: safe_open(os.path.join(base, fn), "numpy") for fn in files}
+            self._where = {k: self._handles[fn] for k, fn in wmap.items()}
+            self._order = list(wmap)
+        else:
+            h = safe_open(path, "numpy")
+            self._handles = {path: h}
+            self._order = list(h.keys())
+            self._where = {k: h for k in self._order}
+            self.metadata = h.metadata() or {}
+
+    def keys(self):
+        return list(self._order)
+
+    def shape(self, k):
+        return tuple(self._where[k].get_slice(k).get_shape())
+
+    def get(self, k):
+        return self._where[k].get_tensor(k)
+
+
+def _torch():
+    try:
+        import torch
+    except ImportError as e:  # pragma: no cover - torch is installed in the dev venv
+        raise ImportError("reading or writing .pt checkpoints needs PyTorch: pip install torch (CPU is enough)") from e
+    return torch
+
+
+def torch_to_numpy(t) -> np.ndarray:
+    """torch tensor -> numpy without changing dtype (bf16 -> ml_dtypes.bfloat16, via a bit view)."""
+    torch = _torch()
+    t = t.detach().cpu()
+    if t.dtype == torch.bfloat16:
+        import ml_dtypes
+        return t.contiguous().view(torch.int16).numpy().view(ml_dtypes.bfloat16)
+    return t.numpy()
+
+
+def numpy_to_torch(a: np.ndarray):
+    """numpy -> torch sharing memory (read-only arrays too: the result is only serialized)."""
+    import warnings
+    torch = _torch()
+    a = np.ascontiguousarray(a)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+        if a.dtype.name == "bfloat16":
+            return torch.from_numpy(a.view(np.int16)).view(torch.bfloat16)
+        return torch.from_numpy(a)
+
+
+class DeepSpeedSource(TensorSource):
+    """`mp_rank_00_model_states.pt` (state dict under 'module'), loaded with `torch.load(mmap=True)`.
+
+    `weights_only=True` by default (the DeepSpeed file's metadata are plain containers); pass
+    `trust_pickle=True` for files that need arbitrary unpickling (only for files you trust).
+    """
+
+    def __init__(self, path: str, trust_pickle: bool = False):
+        super().__init__(path)
+        torch = _torch()
+        try:
+            top = torch.load(path, map_location="cpu", mmap=True, weights_only=not trust_pickle)
+        except Exception as e:
+            raise ValueError(f"{path}: torch.load failed ({type(e).__name__}: {str(e)[:300]}); if the file is "
+                             "trusted, retry with --trust-pickle") from e
+        if isinstance(top, dict) and "module" in top:
+            self.module, self.top = top["module"], {k: v for k, v in top.items() if k != "module"}
+        elif isinstance(top, dict) and all(hasattr(v, "shape") for v in top.values()):
+            self.module, self.top = top, None
+        else:
+            raise ValueError(f"{path}: expected a DeepSpeed checkpoint dict with key 'module' or a flat state "
+                             f"dict, got {type(top).__name__} with keys {list(top)[:10] if isinstance(top, dict) else ''}")
+
+    def keys(self):
+        return list(self.module)
+
+    def shape(self, k):
+        return tuple(self.module[k].shape)
+
+    def get(self, k):
+        return torch_to_numpy(self.module[k])
+
+
+class DictSource(TensorSource):
+    """In-memory {name: array} (tests, API use)."""
+
+    def __init__(self, tensors: Mapping[str, np.ndarray], path: str = "<dict>"):
+        super().__init__(path)
+        self._t = tensors
+
+    def keys(self):
+        return list(self._t)
+
+    def shape(self, k):
+        return tuple(np.shape(self._t[k]))
+
+    def get(self, k):
+        return np.asarray(self._t[k])
+
+
+# ------------------------------------------------------------------------------------ detection
+
+
+@dataclasses.dataclass
+class Detected:
+    naming: str
+    weights: str           # file holding the tensors
+    directory: str         # directory with config.json / norm_stats.json / tokenizer files
+    container: str         # 'safetensors' | 'deepspeed'
+
+
+def _weights_file(path: str) -> tuple[str, str]:
+    if os.path.isfile(path):
+        return path, ("deepspeed" if path.endswith((".pt", ".bin", ".pth")) else "safetensors")
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"{path}: no such file or directory")
+    for name, kind in (("mp_rank_00_model_states.pt", "deepspeed"), ("model.safetensors", "safetensors"),
+                       ("model.safetensors.index.json", "safetensors")):
+        if os.path.exists(os.path.join(path, name)):
+            return os.path.join(path, name), kind
+    raise FileNotFoundError(f"{path}: no mp_rank_00_model_states.pt, model.safetensors or "
+                            f"model.safetensors.index.json (found: {sorted(os.listdir(path))[:20]})")
+
+
+def open_source(weights: str, container: str, trust_pickle: bool = False) -> TensorSource:
+    return DeepSpeedSource(weights, trust_pickle) if container == "deepspeed" else SafetensorsSource(weights)
+
+
+def detect_naming(keys: Sequence[str], where: str = "source") -> tuple[str, str]:
+    """-> (naming, hf_prefix) from the key names."""
+    ks = set(keys)
+    has = lambda p: any(k.startswith(p) for k in ks)
+    if has("model.embedder.") and has("model.action_head."):
+        return "lerobot", ""
+    if has("embedder.model.") or has("action_head."):
+        return "reference", ""
+    if has("model.backbone.pretrained."):
+        return "da3", ""
+    if has("vision_model.") and has("language_model.model."):
+        return "internvl", ""
+    if has("model.vision_tower."):
+        return "internvl_hf", "model."
+    if has("vision_tower."):
+        return "internvl_hf", ""
+    raise ValueError(f"{where}: cannot tell the checkpoint format from its keys (first keys: {sorted(ks)[:6]}); "
+                     f"pass --format one of {NAMINGS}")
+
+
+def detect(path: str, naming: str | None = None) -> Detected:
+    weights, container = _weights_file(path)
+    directory = path if os.path.isdir(path) else os.path.dirname(os.path.abspath(path))
+    if naming is None:
+        if container == "deepspeed":
+            naming = "reference"
+        else:
+            naming = detect_naming(SafetensorsSource(weights).keys(), weights)[0]
+    if naming not in NAMINGS:
+        raise ValueError(f"unknown format {naming!r}; expected one of {NAMINGS}")
+    return Detected(naming, weights, directory, container)
+
+
+# ------------------------------------------------------------------------------------ the table driver
+
+def _placeholder(shape, dtype=np.uint8):
+    return np.broadcast_to(np.zeros((), dtype), tuple(shape))
+
+
+def expected_torch_shapes(rule: Rule, jax_shapes: Mapping[str, tuple]) -> list[tuple[int, ...]]:
+    outs = rule.t.inv([_placeholder(jax_shapes[p]) for p in rule.jax])
+    return [tuple(o.shape) for o in outs]
+
+
+def evojax_shapes(cfg) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
+    """Flat {'params/...': (shape, dtype)} of `cfg` in the unrolled layer layout (no compute)."""
+    return dict(_evojax_shapes(unrolled(cfg)))
+
+
+@functools.lru_cache(maxsize=16)
+def _evojax_shapes(cfg) -> tuple:
+    import jax
+    from flax import traverse_util
+    from flax.core import meta
+
+    from evojax.models.evo_depth import init_variables
+    tree = meta.unbox(jax.eval_shape(lambda: init_variables(cfg, jax.random.key(0), 1)))
+    flat = traverse_util.flatten_dict(tree, sep="/")
+    return tuple((k, (tuple(v.shape), np.dtype(v.dtype))) for k, v in flat.items())
+
+
+def unrolled(cfg):
+    """`cfg` with unrolled (per-layer) param layout everywhere."""
+    b = cfg.backbone
+    return dataclasses.replace(cfg, backbone=dataclasses.replace(
+        b, vision=dataclasses.replace(b.vision, scan_layers=False), lm=dataclasses.replace(b.lm, scan_layers=False)))
+
+
+_STACKED = (("params/vlm/vision/vision_model", "vision"), ("params/vlm/language_model", "lm"))
+
+
+def nest(flat: Mapping[str, np.ndarray], cfg) -> dict:
+    """Flat unrolled leaves -> nested variables in `cfg`'s layout (layers stacked where it scans)."""
+    from flax import traverse_util
+
+    from evojax.models.stack import stack_layer_params
+    tree = traverse_util.unflatten_dict({tuple(k.split("/")): v for k, v in flat.items()})
+    for path, which in _STACKED:
+        sub = getattr(cfg.backbone, which)
+        node = tree
+        keys = path.split("/")
+        for k in keys[:-1]:
+            node = node.get(k, {})
+        if sub.scan_layers and keys[-1] in node:
+            node[keys[-1]] = stack_layer_params(node[keys[-1]])
+    return tree
+
+
+def flatten(variables, cfg) -> dict[str, np.ndarray]:
+    """Nested variables (either layout) -> flat unrolled {'params/...': numpy array}."""
+    from flax import traverse_util
+    from flax.core import meta
+
+    from evojax.models.stack import unstack_layer_params
+    tree = meta.unbox(variables)
+    tree = jax_tree_to_dict(tree)
+    for path, which in _STACKED:
+        node = tree
+        keys = path.split("/")
+        for k in keys[:-1]:
+            node = node.get(k, {})
+        if keys[-1] in node and "layers" in node[keys[-1]]:
+            node[keys[-1]] = unstack_layer_params(node[keys[-1]])
+    flat = traverse_util.flatten_dict(tree, sep="/")
+    return {k: np.asarray(v) for k, v in flat.items()}
+
+
+def jax_tree_to_dict(tree):
+    if isinstance(tree, Mapping):
+        return {k: jax_tree_to_dict(v) for k, v in tree.items()}
+    return tree
+
+
+class ConversionError(ValueError):
+    """All missing / unexpected / mis-shaped tensors of a conversion, in one message."""
+
+
+@dataclasses.dataclass
+class ImportResult:
+    variables: dict                     # {'params', 'buffers'} in cfg's layout, (CPU) jax arrays
+    aside: dict[str, np.ndarray]        # source tensors kept for export (unused modules, lossy originals)
+    torch_dtypes: dict[str, str]        # torch key -> dtype name as read
+    key_order: dict[str, list[str]]     # naming -> source key order
+    report: dict
+
+
+def _fmt_shape(s):
+    return "(" + ", ".join(map(str, s)) + (",)" if len(s) == 1 else ")")
+
+
+def _allowed(patterns: Sequence[str], *names: str) -> bool:
+    cands = []
+    for n in names:
+        cands += [n, n.split("/", 1)[1] if n.startswith(("params/", "buffers/")) else n]
+    return any(fnmatch.fnmatchcase(c, p) for p in patterns for c in cands)
+
+
+def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_missing: Sequence[str] = (),
+               dtype=None, keep_unused: bool = True, seed: int = 0) -> ImportResult:
+    """Reads every source through its name map into evojax variables (strict; one error lists all problems).
+
+    Leaves that no source provides and that match an `allow_missing` pattern (fnmatch on the evojax path
+    with or without 'params/', or the torch name) get a fresh init from `seed`. Tensors are read one at a
+    time; arrays keep the source dtype unless `dtype` is given.
+    """
+    import jax
+    shapes = evojax_shapes(cfg)
+    jshapes = {k: v[0] for k, v in shapes.items()}
+    flat: dict[str, np.ndarray] = {}
+    provided_by: dict[str, str] = {}
+    aside: dict[str, np.ndarray] = {}
+    torch_dtypes: dict[str, str] = {}
+    key_order: dict[str, list[str]] = {}
+    problems: list[str] = []
+    ignored_report: dict[str, list[str]] = {}
+    fresh: list[str] = []
+    reported: set[str] = set()  # evojax leaves whose torch tensors already have a listed problem
+    want = np.dtype(dtype) if dtype is not None else None
+
+    for nm, src in sources:
+        keys = src.keys()
+        key_order[nm.naming] = list(keys)
+        used: set[str] = set()
+        where = src.path
+        for rule in nm.rules:
+            missing_jax = [p for p in rule.jax if p not in shapes]
+            if missing_jax:
+                raise ConversionError(f"internal: name map {nm.naming} names evojax leaves {missing_jax} that "
+                                      f"the config does not have")
+            exp = expected_torch_shapes(rule, jshapes)
+            absent = [k for k in rule.torch if k not in src]
+            if absent:
+                if all(_allowed(allow_missing, p) for p in rule.jax) or all(_allowed(allow_missing, k) for k in absent):
+                    continue  # filled by a fresh init below
+                for k, s in zip(rule.torch, exp):
+                    if k in absent:
+                        problems.append(f"missing     {k}: expected {_fmt_shape(s)}  (-> {', '.join(rule.jax)})")
+                reported.update(rule.jax)
+                continue
+            bad = False
+            for k, s in zip(rule.torch, exp):
+                got = src.shape(k)
+                if tuple(got) != tuple(s):
+                    problems.append(f"shape       {k}: checkpoint {_fmt_shape(got)} vs expected {_fmt_shape(s)}")
+                    bad = True
+                used.add(k)
+            if bad:
+                reported.update(rule.jax)
+                continue
+            arrs = [src.get(k) for k in rule.torch]
+            for k, a in zip(rule.torch, arrs):
+                torch_dtypes[k] = a.dtype.name
+            if rule.t.lossy and keep_unused:
+                for k, a in zip(rule.torch, arrs):
+                    aside[k] = np.array(a)
+            outs = rule.t.fwd(arrs)
+            for p, o in zip(rule.jax, outs):
+                if p in provided_by:
+                    problems.append(f"duplicate   {p}: provided by {provided_by[p]} and {where}")
+                o = np.ascontiguousarray(o if want is None else o.astype(want))
+                # a jax array owning its memory (not a view into an mmap'd source, which can then be
+                # closed before saving; orbax also copies less from jax arrays than from numpy)
+                flat[p], provided_by[p] = jax.device_put(o.copy() if o.base is not None else o), where
+            del arrs, outs
+        rest = [k for k in keys if k not in used]
+        ign = [k for k in rest if matches(k, nm.ignored)]
+        for k in rest:
+            if k in ign:
+                if keep_unused:
+                    aside[k] = np.array(src.get(k))
+                    torch_dtypes[k] = aside[k].dtype.name
+            else:
+                problems.append(f"unexpected  {k}: checkpoint {_fmt_shape(src.shape(k))} (not used by the "
+                                f"{nm.naming} name map)")
+        if ign:
+            ignored_report[where] = ign
+
+    not_provided = [p for p in shapes if p not in flat and p not in reported]
+    absent: dict[str, list[str]] = {}
+    for p in not_provided:
+        if _allowed(allow_missing, p):
+            fresh.append(p)
+        else:
+            absent.setdefault("/".join(p.split("/")[:2]), []).append(p)
+    for mod, paths in absent.items():
+        if len(paths) == sum(1 for q in shapes if q.startswith(mod + "/")) and len(paths) > 1:
+            problems.append(f"missing     {mod}/* ({len(paths)} tensors; no source provides this module; "
+                            f"--allow-missing '{mod.split('/')[1]}/*' to initialise it fresh)")
+        else:
+            problems += [f"missing     {p}: expected {_fmt_shape(shapes[p][0])} (no source provides it; "
+                         "--allow-missing PATTERN to initialise it fresh)" for p in paths]
+    if problems:
+        srcs = ", ".join(f"{s.path} [{nm.naming}]" for nm, s in sources)
+        raise ConversionError(f"{len(problems)} problem(s) converting {srcs}:\n  " + "\n  ".join(problems))
+    if fresh:
+        flat.update(_fresh_init(cfg, fresh, seed, want))
+    variables = nest(flat, cfg)
+    report = {"sources": [{"path": s.path, "format": nm.naming} for nm, s in sources],
+              "tensors_read": len(torch_dtypes), "fresh": fresh, "ignored": ignored_report,
+              "kept_aside": sorted(aside)}
+    return ImportResult(variables, aside, torch_dtypes, key_order, report)
+
+
+def _fresh_init(cfg, paths: Sequence[str], seed: int, dtype) -> dict[str, np.ndarray]:
+    """Random init of `paths`: each top-level module holding them is initialised alone (jitted)."""
+    import jax
+    out: dict[str, np.ndarray] = {}
+    for mod in sorted({p.split("/")[1] for p in paths}):
+        want = tuple(p for p in paths if p.split("/")[1] == mod)
+        ucfg = unrolled(cfg)
+        sub = {"vlm": ucfg.backbone, "idem": ucfg.idem, "sem": ucfg.sem, "action_head": ucfg.expert}.get(mod)
+        fn, args = _module_init(ucfg if sub is None else _Key(ucfg, sub), mod, want)
+        res = fn(jax.random.key(seed), *args)
+        out.update({p: np.asarray(v if dtype is None else v.astype(dtype)) for p, v in res.items()})
+    return out
+
+
+class _Key:
+    """Cache key: a config compared only by one sub-config (the module being initialised)."""
+
+    def __init__(self, cfg, sub):
+        self.cfg, self.sub = cfg, sub
+
+    def __hash__(self):
+        return hash(self.sub)
+
+    def __eq__(self, other):
+        return isinstance(other, _Key) and self.sub == other.sub
+
+
+@functools.lru_cache(maxsize=16)
+def _module_init(key, mod: str, want: tuple[str, ...]):
+    """(jitted init of one EvoDepth submodule returning the `want` leaves, its dummy inputs)."""
+    import jax
+    ucfg = key.cfg if isinstance(key, _Key) else key
+    from flax import traverse_util
+    from flax.core import meta
+
+    from evojax.models.evo_depth import EvoDepth
+    b, e, ic = ucfg.backbone, ucfg.expert, ucfg.idem
+    s, tpi = b.vision.image_size, b.vision.tokens_per_image
+    ids = np.zeros((1, tpi + 4), np.int32)
+    ids[0, 1:1 + tpi] = b.img_context_id
+    calls = {
+        "vlm": (lambda m, *a: m.vlm(*a), (np.zeros((1, 1, s, s, 3), np.float32), ids, np.ones(ids.shape, bool),
+                                         np.ones((1, 1), bool))),
+        "idem": (lambda m, x: m.idem(x), (np.zeros((1, 1, ic.image_size, ic.image_size, 3), np.float32),)),
+        "sem": (lambda m, z, mask: m.sem(z, mask), (np.zeros((1, 1, 4, ucfg.sem.in_dim), np.float32),
+                                                   np.ones((1, 1), bool))),
+        "action_head": (lambda m, *a: m.action_head(*a),
+                        (np.zeros((1, 2, e.embed_dim), np.float32), np.zeros((1, e.state_dim), np.float32),
+                         np.zeros((1, e.horizon, e.per_action_dim), np.float32), np.full((1,), 0.5, np.float32))),
+    }
+    if mod not in calls:
+        raise ValueError(f"cannot initialise {mod!r}: expected one of {sorted(calls)}")
+    fn, args = calls[mod]
+    model = EvoDepth(ucfg)
+
+    def init(key, *a):
+        flat = traverse_util.flatten_dict(meta.unbox(model.init(key, *a, method=fn)), sep="/")
+        return {p: flat[p] for p in want}
+
+    return jax.jit(init), args
+
+
+# aside keys of one naming as seen by another (the DA3 hub tensors inside the reference module dict)
+_ASIDE_PREFIXES = {("da3", "reference"): ("model.", REF_DA3), ("reference", "da3"): (REF_DA3, "model.")}
+
+
+def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | None = None,
+             aside_naming: Mapping[str, str] | None = None, torch_dtypes: Mapping[str, str] | None = None,
+             key_order: Sequence[str] | None = None, dtype=None, hf_prefix: str = "model.") -> tuple[dict, list[str]]:
+    """evojax variables -> ({torch key: numpy array}, warnings) in `naming`'s layout.
+
+    dtype per tensor: `dtype` if given, else the dtype it was read with (`torch_dtypes`), else the
+    array's. Kept-aside tensors matching the target's unused-module patterns are emitted too (with
+    `aside_naming` telling each aside key's own naming, translated where the prefixes differ).
+    """
+    import ml_dtypes  # noqa: F401  (bfloat16 dtype names)
+    aside = dict(aside or {})
+    aside_naming = dict(aside_naming or {})
+    torch_dtypes = dict(torch_dtypes or {})
+    # translate aside keys into the target naming
+    translated: dict[str, np.ndarray] = {}
+    for k, v in aside.items():
+        own = aside_naming.get(k, naming)
+        if own != naming and (own, naming) in _ASIDE_PREFIXES:
+            a, b = _ASIDE_PREFIXES[(own, naming)]
+            if k.startswith(a):
+                nk = b + k[len(a):]
+                translated[nk] = v
+                if k in torch_dtypes:
+                    torch_dtypes.setdefault(nk, torch_dtypes[k])
+                continue
+        if own == naming:
+            translated[k] = v
+    aside = translated
+
+    idem_pos = None
+    if cfg.use_depth and naming in ("reference", "da3"):
+        pk = (REF_DA3_BACKBONE if naming == "reference" else "model.backbone.pretrained.") + "pos_embed"
+        idem_pos = PosEmbed(cfg.idem.grid).transform(original=aside.get(pk), src_grid=cfg.idem.pos_grid)
+    nm = name_map(naming, cfg, hf_prefix=hf_prefix, pos_transform=idem_pos)
+    flat = flatten(variables, cfg)
+    out: dict[str, np.ndarray] = {}
+    warnings: list[str] = []
+    missing = sorted({p for r in nm.rules for p in r.jax if p not in flat})
+    if missing:
+        raise ConversionError(f"variables lack {len(missing)} leaves needed for the {naming} layout: {missing[:12]}"
+                              + (" ..." if len(missing) > 12 else ""))
+    for rule in nm.rules:
+        outs = rule.t.inv([flat[p] for p in rule.jax])
+        for k, o in zip(rule.torch, outs):
+            out[k] = _cast(o, dtype or torch_dtypes.get(k))
+    for k, v in aside.items():
+        if k not in out and matches(k, nm.ignored):
+            out[k] = _cast(v, dtype or torch_dtypes.get(k))
+    if naming == "reference" and cfg.use_depth and not any(matches(k, nm.ignored) for k in out):
+        warnings.append("DA3 head / cam_enc / cam_dec tensors are not available (convert from a source that has "
+                        "them, keeping unused tensors); the reference's strict load_state_dict needs them")
+    if key_order:
+        pos = {k: i for i, k in enumerate(key_order)}
+        out = dict(sorted(out.items(), key=lambda kv: pos.get(kv[0], len(pos))))
+    return out, warnings
+
+
+def _cast(a, dtype) -> np.ndarray:
+    a = np.asarray(a)
+    if dtype is not None:
+        import ml_dtypes
+        dt = np.dtype(ml_dtypes.bfloat16) if str(dtype) in ("bfloat16", "bf16") else np.dtype(dtype)
+        if a.dtype != dt:
+            a = a.astype(dt)
+    return np.ascontiguousarray(a)
