@@ -35,6 +35,9 @@ def main(_):
     from absl import logging as absl_logging
 
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every file operation at INFO
+    if os.environ.get("JAX_COORDINATOR_ADDRESS") or os.environ.get("SLURM_NTASKS", "1") != "1":
+        import jax
+        jax.distributed.initialize()  # multi-host: one process per host; reads the launcher's env
     from evojax.training.trainer import Trainer
     summary = Trainer(_CONFIG.value).run()
     print(f"done: {summary['steps']} steps, final loss {summary['final_loss']}, skipped {summary['skipped']}")

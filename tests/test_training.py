@@ -103,6 +103,10 @@ def test_stage2_hand_off_loads_weights_only(stage1_run, tmp_path):
     s1 = stage1_run["trainer"].state
     for a, b in zip(leaves(s1.trainable["action_head"]), leaves(tr2.state.trainable["action_head"])):
         np.testing.assert_array_equal(a, b)
+    from evojax.convert.checkpoint import load_checkpoint
+    cfg1, v1, _ = load_checkpoint(os.path.join(stage1_run["workdir"], "final"))
+    assert cfg1 == stage1_run["trainer"].model_cfg
+    np.testing.assert_array_equal(v1["params"]["sem"]["proj"]["kernel"], s1.trainable["sem"]["proj"]["kernel"])
     mu = [x for x in leaves(tr2.state.opt_state) if x.ndim > 0]
     assert all(not x.any() for x in mu)  # fresh optimizer
     with pytest.raises(FileNotFoundError, match="final/params"):

@@ -1,12 +1,12 @@
-"""Weights-only hand-off between stages: `DIR/params` (orbax) holds {'params', 'buffers'}.
+"""Weights-only hand-off between stages and from converted checkpoints.
 
-`save_variables` writes it at the end of a run (`WORKDIR/final`); `load_variables` restores it
-into the layout (shapes, dtypes, shardings) of the new run's model, checking every path first.
+An evojax checkpoint directory (`evojax.convert.checkpoint`: `DIR/params` holds {'params', 'buffers'})
+is written at the end of every run as `WORKDIR/final`; `load_variables` restores one into the layout
+(shapes, dtypes, shardings) of the new run's model, checking every path first.
 """
 
 from __future__ import annotations
 
-import json
 import os
 from typing import Any
 
@@ -15,17 +15,6 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from evojax.training.freeze import path_str
-
-
-def save_variables(directory: str, variables: dict, info: dict | None = None) -> None:
-    directory = os.path.abspath(directory)
-    with ocp.StandardCheckpointer() as ckpt:
-        ckpt.save(os.path.join(directory, "params"), variables, force=True)
-    if info is not None:
-        tmp = os.path.join(directory, "info.json.tmp")
-        with open(tmp, "w") as f:
-            json.dump(info, f, indent=2, default=str)
-        os.replace(tmp, os.path.join(directory, "info.json"))
 
 
 def _shapes(tree) -> dict[str, tuple]:

@@ -58,6 +58,13 @@ class SyntheticSource:
         return self
 
     def __next__(self) -> dict:
+        """The next global batch, or this host's rows of it when several jax processes run."""
+        import jax
+
         out = self.batch(self.index)
         self.index += 1
+        n, i = jax.process_count(), jax.process_index()
+        if n > 1:
+            rows = self.b // n
+            out = {k: v[i * rows:(i + 1) * rows] for k, v in out.items()}
         return out

@@ -23,7 +23,8 @@ from evojax.training import freeze
 from evojax.training.checkpoints import RunCheckpoints
 from evojax.training.model_config import build_model_config
 from evojax.training.optimizer import make_optimizer
-from evojax.training.params_io import load_variables, save_variables
+from evojax.convert.checkpoint import save_checkpoint
+from evojax.training.params_io import load_variables
 from evojax.training.synthetic import SyntheticSource
 from evojax.training.train_step import TrainState, init_train_state, make_train_step
 
@@ -149,13 +150,20 @@ class Trainer:
                                       self.state, self.state_sh)
 
     def _device_batch(self, batch: dict) -> dict:
-        return {k: jax.make_array_from_process_local_data(self.batch_sh, np.asarray(v)) for k, v in batch.items()}
+        """Host-local rows (all rows on one host) -> global arrays sharded over (data, fsdp)."""
+        n = jax.process_count()
+        return {k: jax.make_array_from_process_local_data(
+                    self.batch_sh, np.asarray(v), (np.shape(v)[0] * n,) + np.shape(v)[1:])
+                for k, v in batch.items()}
 
-    def flops_per_step(self) -> float:
+    def flops_per_step(self, compiled: bool = True) -> float:
+        """XLA's FLOP count of one train step: of the compiled executable, or (cheaper, no compile)
+        of the lowered HLO."""
         batch = self._device_batch(self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source)))
-        cost = self.step_fn.lower(self.state, batch).compile().cost_analysis()
+        lowered = self.step_fn.lower(self.state, batch)
+        cost = lowered.compile().cost_analysis() if compiled else lowered.cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        return float(cost.get("flops", float("nan")))
+        return float((cost or {}).get("flops", float("nan")))
 
     def _meta(self, step: int) -> dict:
         return {"step": step, "data": self.source.get_state(), "config": self.config.to_dict(),
@@ -168,6 +176,12 @@ class Trainer:
         print(f"stage {c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}")
         print(param_table(self.state))
         writer = _tensorboard(c.workdir)
+        try:
+            step_flops = self.flops_per_step(compiled=False)
+        except Exception as e:  # cost analysis is best-effort on some backends
+            log.warning("no FLOP estimate for MFU: %s", e)
+            step_flops = float("nan")
+        peak = c.peak_tflops_per_device * 1e12 * jax.device_count()
         losses = []
         t_last, n_last = time.perf_counter(), 0
         progress = _progress(self.start_step, c.num_steps, c.progress)
@@ -187,9 +201,10 @@ class Trainer:
                     dt = time.perf_counter() - t_last
                     sps = (step - n_last) * c.batch_size / max(dt, 1e-9)
                     lr = float(self.tx_lr(step - 1))
+                    mfu = step_flops * sps / c.batch_size / peak
                     scalars = {"loss": loss, "grad_norm": float(metrics["grad_norm"]), "lr": lr,
-                               "samples_per_s": sps, "skipped": int(self.state.skipped)}
-                    progress.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{sps:.1f}")
+                               "samples_per_s": sps, "mfu": mfu, "skipped": int(self.state.skipped)}
+                    progress.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{sps:.1f}", mfu=f"{mfu:.1%}")
                     for k, val in scalars.items():
                         if writer is not None:
                             writer.add_scalar(f"train/{k}", val, step)
@@ -210,9 +225,11 @@ class Trainer:
         if step < c.num_steps:
             return {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
                     "skipped": int(self.state.skipped)}
-        save_variables(os.path.join(c.workdir, "final"), jax.device_get(self.state.variables()),
-                       {"step": step, "stage": c.stage, "config": c.to_dict(),
-                        "norm_stats": getattr(self.source, "norm_stats", None)})
+        final = os.path.join(c.workdir, "final")
+        save_checkpoint(final, self.model_cfg, jax.device_get(self.state.variables()),
+                        norm_stats=getattr(self.source, "norm_stats", None), overwrite=True)
+        with open(os.path.join(final, "training.json"), "w") as f:
+            json.dump({"step": step, "stage": c.stage, "config": c.to_dict()}, f, indent=2, default=str)
         summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
                    "skipped": int(self.state.skipped)}
         with open(os.path.join(c.workdir, "summary.json"), "w") as f:
