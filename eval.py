@@ -1,0 +1,162 @@
+"""Batched rollout evaluation: `python eval.py --checkpoint DIR --suite=mjx [--tasks ...] [--variants ...]`.
+
+Environments run batched on device; every `--execute-steps` steps the policy samples an action chunk for
+all envs at once; physics, rendering, preprocessing, policy and action post-processing run inside one
+jitted scan per (task, variant). Prints per-task/variant success with a 95% Wilson interval, mean episode
+length and episodes/s; writes results.json, a success plot and a few GIFs to --out.
+`--policy expert|random` evaluates the scripted experts / uniform actions through the same machinery.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+
+def parse(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--suite", default="mjx", choices=["mjx", "metaworld", "libero"])
+    p.add_argument("--checkpoint", default=None, help="an evojax checkpoint dir (train.py's WORKDIR/final, or converted)")
+    p.add_argument("--policy", default="model", choices=["model", "expert", "random"])
+    p.add_argument("--tasks", nargs="*", default=None, help="task names (default: all)")
+    p.add_argument("--variants", nargs="*", default=["default"])
+    p.add_argument("--episodes-per-task", type=int, default=16)
+    p.add_argument("--num-envs", type=int, default=16)
+    p.add_argument("--execute-steps", type=int, default=8)
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--image-size", type=int, default=64, help="rendered size (resized to the model's input)")
+    p.add_argument("--num-inference-steps", type=int, default=None)
+    p.add_argument("--videos", type=int, default=2, help="GIFs per task/variant")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="eval_out")
+    p.add_argument("--server", default=None, help="metaworld/libero: ws:// address of a policy server")
+    return p.parse_args(argv)
+
+
+def _model_policy(args, env):
+    from evojax.convert.checkpoint import load_checkpoint
+    from evojax.data.prompt import PromptBuilder
+    from evojax.data.tokenizer import load_tokenizer
+    from evojax.evaluation.mjx_rollout import evojax_policy
+    from evojax.models.evo_depth import EvoDepth
+
+    cfg, variables, stats = load_checkpoint(args.checkpoint)
+    vis = cfg.backbone.vision
+    builder = PromptBuilder(load_tokenizer(), num_views=cfg.backbone.max_views, tokens_per_image=vis.tokens_per_image,
+                            max_length=args.seq_len or 1024)
+    return evojax_policy(EvoDepth(cfg), variables, env, prompt_builder=builder, norm_stats=stats,
+                         num_views=cfg.backbone.max_views, num_steps=args.num_inference_steps)
+
+
+def _plot(rows, path):
+    from PIL import Image, ImageDraw
+
+    w, bar_h = 640, 22
+    img = Image.new("RGB", (w, 30 + bar_h * len(rows)), "white")
+    d = ImageDraw.Draw(img)
+    d.text((8, 8), "success rate (95% CI)", fill="black")
+    for i, r in enumerate(rows):
+        y = 30 + i * bar_h
+        d.text((8, y + 5), r["name"][:34], fill="black")
+        x0, span = 260, w - 280
+        d.rectangle([x0, y + 3, x0 + int(span * r["success_rate"]), y + bar_h - 3], fill=(70, 130, 180))
+        lo, hi = r["ci95"]
+        d.line([x0 + int(span * lo), y + bar_h // 2, x0 + int(span * hi), y + bar_h // 2], fill="black", width=2)
+        d.text((x0 + span + 4, y + 5), f"{r['success_rate']:.0%}", fill="black")
+    img.save(path)
+
+
+def _gifs(frames, instruction, path_prefix, n):
+    """frames (chunks, n_video, V, H, W, 3): one GIF per env with the views side by side."""
+    import numpy as np
+    from PIL import Image, ImageDraw
+
+    out = []
+    for j in range(min(n, frames.shape[1])):
+        pics = []
+        for f in frames[:, j]:
+            im = Image.fromarray(np.concatenate(list(f), axis=1)).resize((f.shape[0] * 192, 192))
+            ImageDraw.Draw(im).text((4, 4), instruction, fill="white")
+            pics.append(im)
+        p = f"{path_prefix}_{j}.gif"
+        pics[0].save(p, save_all=True, append_images=pics[1:], duration=160, loop=0)
+        out.append(p)
+    return out
+
+
+def run_mjx(args) -> dict:
+    import jax
+    import numpy as np
+
+    from evojax import envs
+    from evojax.evaluation.mjx_rollout import expert_policy, make_rollout, random_policy, wilson_interval
+
+    tasks = args.tasks or sorted(envs.TASKS)
+    os.makedirs(args.out, exist_ok=True)
+    rows, t_all = [], time.perf_counter()
+    for task in tasks:
+        for variant in args.variants:
+            env = envs.make(task, variant, image_size=args.image_size)
+            if args.policy == "expert":
+                policy, init = expert_policy(env)
+                k = 1
+            elif args.policy == "random":
+                policy, init = random_policy(args.execute_steps)
+                k = args.execute_steps
+            else:
+                policy, init = _model_policy(args, env)
+                k = args.execute_steps
+            b = min(args.num_envs, args.episodes_per_task)
+            fn = make_rollout(env, policy, init, num_envs=b, execute_steps=k, max_steps=args.max_steps,
+                              video_envs=min(args.videos, b))
+            succ, lens, n_eps, t0, frames = [], [], 0, time.perf_counter(), None
+            rng = jax.random.key(args.seed)
+            while n_eps < args.episodes_per_task:
+                rng, k_run = jax.random.split(rng)
+                ok, length, fr = jax.device_get(fn(k_run))
+                take = min(b, args.episodes_per_task - n_eps)
+                succ += list(ok[:take]); lens += list(length[:take]); n_eps += take
+                frames = fr if frames is None else frames
+            dt = time.perf_counter() - t0
+            s = int(np.sum(succ))
+            row = dict(name=f"{task}/{variant}", task=task, variant=variant, episodes=n_eps, successes=s,
+                       success_rate=s / n_eps, ci95=wilson_interval(s, n_eps), mean_length=float(np.mean(lens)),
+                       episodes_per_s=n_eps / dt, seconds=dt)
+            if frames is not None and args.videos:
+                row["videos"] = _gifs(np.asarray(frames), env.instructions[0],
+                                      os.path.join(args.out, f"{task}_{variant}"), args.videos)
+            rows.append(row)
+            print(f"{row['name']:<40} {s:>4}/{n_eps:<4} {row['success_rate']:6.1%}  "
+                  f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  len {row['mean_length']:.0f}  "
+                  f"{row['episodes_per_s']:.2f} ep/s", flush=True)
+    total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
+    result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, rows=rows,
+                  mean_success=float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0,
+                  successes=total[0], episodes=total[1], seconds=time.perf_counter() - t_all)
+    with open(os.path.join(args.out, "results.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    if rows:
+        _plot(rows, os.path.join(args.out, "success.png"))
+    print(f"mean success {result['mean_success']:.1%} over {len(rows)} task/variants; results in {args.out}/")
+    return result
+
+
+def main(argv=None):
+    args = parse(argv)
+    args.seq_len = None
+    if args.suite == "mjx":
+        if args.policy == "model" and not args.checkpoint:
+            sys.exit("--checkpoint is required with --policy model")
+        return run_mjx(args)
+    from evojax.evaluation import libero_client, metaworld_client  # the serving issue's clients
+    mod = metaworld_client if args.suite == "metaworld" else libero_client
+    if not hasattr(mod, "main"):
+        sys.exit(f"--suite={args.suite}: its client has no command-line entry point")
+    return mod.main(sys.argv[1:] if argv is None else argv)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,153 @@
+"""Batched rollout evaluation on the MJX task suite, everything on device in one jitted `lax.scan`.
+
+Every `execute_steps` env steps the policy sees the rendered views and state of all B envs and returns
+an action chunk; the first K actions run through the physics. Envs whose episode has ended (success or
+time limit) are frozen by masking (not reset), so each env plays exactly one episode per call.
+
+A policy is `policy(obs, env_states, carry, rng) -> (actions (B, K, 4), carry)` with
+obs = {'images': (B, V, H, W, 3) uint8, 'state': (B, 4), 'instruction': (B,) int32}.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+Policy = Callable[[dict, Any, Any, jax.Array], tuple[jax.Array, Any]]
+
+
+@dataclasses.dataclass
+class RolloutResult:
+    success: np.ndarray        # (B,) bool: success at any step of the episode
+    length: np.ndarray         # (B,) int: env steps until done (max_steps if never done)
+    frames: np.ndarray | None  # (chunks, n_video, V, H, W, 3) uint8 of the first envs, if recorded
+    seconds: float
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_envs: int, execute_steps: int,
+                 max_steps: int | None = None, video_envs: int = 0, render_chunk: int = 64):
+    """-> jitted fn(rng) -> (success (B,), length (B,), frames or None). One episode per env."""
+    max_steps = max_steps or env.max_steps
+    k_exec = int(execute_steps)
+    if k_exec < 1:
+        raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
+    n_chunks = -(-max_steps // k_exec)
+    b = num_envs
+
+    def observe(states):
+        return jax.lax.map(env.observe, states, batch_size=min(render_chunk, b))
+
+    @jax.jit
+    def run(rng):
+        k_reset, k_loop = jax.random.split(rng)
+        states = jax.vmap(env.reset)(jax.random.split(k_reset, b))
+        carry = init_carry(b)
+        done = jnp.zeros((b,), bool)
+        ok = jnp.zeros((b,), bool)
+        length = jnp.full((b,), max_steps, jnp.int32)
+
+        def chunk(c, key):
+            states, carry, done, ok, length = c
+            obs = observe(states)
+            actions, carry = policy(obs, states, carry, key)
+            if actions.ndim != 3 or actions.shape[0] != b or actions.shape[1] < k_exec:
+                raise ValueError(f"policy returned actions {actions.shape}; need (B={b}, >= {k_exec}, 4)")
+
+            def one(c2, a):
+                states, done, ok, length = c2
+                new = jax.vmap(env.step)(states, a[:, :4])
+                live = ~done
+                states = jax.tree.map(lambda n, o: jnp.where(live.reshape(live.shape + (1,) * (n.ndim - 1)), n, o),
+                                      new, states)
+                ok = ok | (live & new.info["success"])
+                fin = live & (new.done | (new.t >= max_steps))
+                length = jnp.where(fin, new.t, length)
+                return (states, done | fin, ok, length), None
+
+            (states, done, ok, length), _ = jax.lax.scan(one, (states, done, ok, length),
+                                                         jnp.swapaxes(actions[:, :k_exec], 0, 1))
+            frames = obs["images"][:video_envs] if video_envs else None
+            return (states, carry, done, ok, length), frames
+
+        (_, _, _, ok, length), frames = jax.lax.scan(chunk, (states, carry, done, ok, length),
+                                                     jax.random.split(k_loop, n_chunks))
+        return ok, length, frames
+
+    return run
+
+
+def expert_policy(env) -> tuple[Policy, Callable[[int], Any]]:
+    """The task's scripted expert as a 1-step-chunk policy (it is closed-loop on the true state)."""
+
+    def policy(obs, states, carry, rng):
+        a, carry = jax.vmap(env.expert)(states, carry)
+        return a[:, None, :], carry
+
+    return policy, lambda b: jax.vmap(lambda _: env.expert_init())(jnp.arange(b))
+
+
+def random_policy(horizon: int = 1) -> tuple[Policy, Callable[[int], Any]]:
+    def policy(obs, states, carry, rng):
+        b = obs["state"].shape[0]
+        return jax.random.uniform(rng, (b, horizon, 4), minval=-1.0, maxval=1.0), carry
+
+    return policy, lambda b: ()
+
+
+def evojax_policy(model, variables, env, *, prompt_builder, norm_stats: dict | None, num_views: int,
+                  num_steps: int | None = None) -> tuple[Policy, Callable[[int], Any]]:
+    """The Evo-Depth policy on env observations: views padded to `num_views` (black, masked), the
+    instruction's prompt (tokenized once per paraphrase), state/action (un)normalized with the
+    checkpoint's stats (min/max of one embodiment) and zero-padded to the model's dims."""
+    from evojax.models import evo_depth as ed
+
+    cfg = model.cfg
+    e = cfg.expert
+    ds, da = 4, 4
+    if e.state_dim < ds or e.per_action_dim < da:
+        raise ValueError(f"the MJX suite needs state_dim >= {ds} and per_action_dim >= {da}; the model has "
+                         f"{e.state_dim} and {e.per_action_dim}")
+    enc = prompt_builder.encode(list(env.instructions))
+    ids_table, attn_table = jnp.asarray(enc["input_ids"]), jnp.asarray(enc["attention_mask"])
+    if norm_stats:
+        arm = next(iter(norm_stats.values()))
+        s_lo, s_hi = (jnp.asarray(arm["observation.state"][k], jnp.float32)[:ds] for k in ("min", "max"))
+        a_lo, a_hi = (jnp.asarray(arm["action"][k], jnp.float32)[:da] for k in ("min", "max"))
+    else:
+        s_lo = a_lo = -jnp.ones((4,))
+        s_hi = a_hi = jnp.ones((4,))
+
+    def policy(obs, states, carry, rng):
+        imgs = obs["images"]
+        b, v = imgs.shape[:2]
+        if v > num_views:
+            raise ValueError(f"env renders {v} views, the model takes {num_views}")
+        pad = jnp.zeros((b, num_views - v) + imgs.shape[2:], jnp.uint8)
+        image_mask = jnp.concatenate([jnp.ones((b, v), bool), jnp.zeros((b, num_views - v), bool)], 1)
+        st = jnp.clip(2 * (obs["state"] - s_lo) / (s_hi - s_lo + 1e-8) - 1, -1, 1)
+        state = jnp.zeros((b, e.state_dim)).at[:, :ds].set(st)
+        action_mask = jnp.zeros((b, e.per_action_dim), bool).at[:, :da].set(True)
+        o = dict(images=jnp.concatenate([imgs, pad], 1), image_mask=image_mask,
+                 input_ids=ids_table[obs["instruction"]], attention_mask=attn_table[obs["instruction"]],
+                 state=state, action_mask=action_mask)
+        chunk = ed.sample_chunk(model, variables, o, rng, num_steps=num_steps)  # (B, H, D)
+        a = (chunk[..., :da] + 1) / 2 * (a_hi - a_lo + 1e-8) + a_lo
+        return jnp.clip(a, -1.0, 1.0), carry
+
+    return policy, lambda b: ()

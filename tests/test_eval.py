@@ -1,0 +1,88 @@
+"""eval.py's machinery: chunked execution and episode masking against a Python loop, the expert's
+success through the evaluator, and a tiny Evo-Depth policy in the loop end to end."""
+
+import os
+
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from evojax import envs
+from evojax.evaluation.mjx_rollout import (evojax_policy, expert_policy, make_rollout, random_policy,
+                                           wilson_interval)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return envs.make("place_orange_in_box", image_size=16)
+
+
+def test_chunked_execution_and_masking_match_a_python_loop(env):
+    b, k, max_steps = 2, 4, 10  # 3 chunks of 4; episodes end at step 10, mid-chunk
+
+    def policy(obs, states, carry, rng):  # deterministic, depends on the observed state
+        base = jnp.tanh(obs["state"][:, :4])
+        steps = jnp.arange(k, dtype=jnp.float32)[None, :, None] * 0.1
+        return jnp.clip(base[:, None, :] * 0.5 + steps, -1, 1), carry + 1
+
+    fn = make_rollout(env, policy, lambda n: jnp.zeros(()), num_envs=b, execute_steps=k, max_steps=max_steps)
+    ok, length, _ = fn(jax.random.key(3))
+
+    # reference: the same resets, one env at a time, a plain Python loop
+    k_reset, _ = jax.random.split(jax.random.key(3))
+    step = jax.jit(env.step)
+    state_vec = jax.jit(env.state_vector)
+    for i, key in enumerate(jax.random.split(k_reset, b)):
+        s = env.reset(key)
+        succ_any, t = False, 0
+        while t < max_steps:
+            base = np.tanh(np.asarray(state_vec(s.data))[:4])
+            chunk = np.clip(base[None] * 0.5 + np.arange(k)[:, None] * 0.1, -1, 1)
+            for a in chunk:
+                if t >= max_steps or bool(s.done):
+                    break
+                s = step(s, jnp.asarray(a, jnp.float32))
+                t += 1
+                succ_any |= bool(s.info["success"])
+        assert int(length[i]) == t == max_steps
+        assert bool(ok[i]) == succ_any
+
+
+def test_expert_through_the_evaluator_succeeds_and_random_fails(env):
+    pol, init = expert_policy(env)
+    ok, length, frames = make_rollout(env, pol, init, num_envs=4, execute_steps=1, video_envs=1)(jax.random.key(0))
+    assert bool(np.all(ok)) and np.all(np.asarray(length) < env.max_steps)
+    assert frames.shape[1:] == (1, 2, 16, 16, 3) and frames.dtype == np.uint8
+    pol, init = random_policy(8)
+    ok, _, _ = make_rollout(env, pol, init, num_envs=4, execute_steps=8)(jax.random.key(1))
+    assert not bool(np.any(ok))
+
+
+def test_tiny_evojax_policy_in_the_loop(env):
+    from flax.core import meta
+
+    from evojax.data.prompt import PromptBuilder
+    from evojax.data.tokenizer import load_tokenizer
+    from evojax.models import evo_depth as ed
+
+    import dataclasses
+    cfg = ed.EvoDepthConfig.tiny()
+    with pytest.raises(ValueError, match="per_action_dim >= 4"):
+        evojax_policy(ed.EvoDepth(cfg), {}, env, prompt_builder=None, norm_stats=None, num_views=3)
+    cfg = dataclasses.replace(cfg, expert=dataclasses.replace(cfg.expert, per_action_dim=4, state_dim=6))
+    variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 1, 3))
+    builder = PromptBuilder(load_tokenizer(), num_views=3, tokens_per_image=cfg.backbone.vision.tokens_per_image,
+                            max_length=64)
+    pol, init = evojax_policy(ed.EvoDepth(cfg), variables, env, prompt_builder=builder, norm_stats=None,
+                              num_views=3, num_steps=2)
+    ok, length, _ = make_rollout(env, pol, init, num_envs=2, execute_steps=5, max_steps=10)(jax.random.key(2))
+    assert ok.shape == (2,) and np.all(np.asarray(length) == 10)
+
+
+def test_wilson_interval():
+    lo, hi = wilson_interval(8, 10)
+    assert 0.49 < lo < 0.5 and 0.94 < hi < 0.95
+    assert wilson_interval(0, 0) == (0.0, 1.0)
