@@ -166,8 +166,8 @@ class Trainer:
         return float((cost or {}).get("flops", float("nan")))
 
     def _meta(self, step: int) -> dict:
-        return {"step": step, "data": self.source.get_state(), "config": self.config.to_dict(),
-                "skipped": int(self.state.skipped), "norm_stats": getattr(self.source, "norm_stats", None)}
+        return _jsonable({"step": step, "data": self.source.get_state(), "config": self.config.to_dict(),
+                          "skipped": int(self.state.skipped), "norm_stats": getattr(self.source, "norm_stats", None)})
 
     def run(self, until: int | None = None) -> dict:
         """Trains to `num_steps` (or stops after step `until`, checkpointing as an interruption would)."""
@@ -227,7 +227,7 @@ class Trainer:
                     "skipped": int(self.state.skipped)}
         final = os.path.join(c.workdir, "final")
         save_checkpoint(final, self.model_cfg, jax.device_get(self.state.variables()),
-                        norm_stats=getattr(self.source, "norm_stats", None), overwrite=True)
+                        norm_stats=_jsonable(getattr(self.source, "norm_stats", None)), overwrite=True)
         with open(os.path.join(final, "training.json"), "w") as f:
             json.dump({"step": step, "stage": c.stage, "config": c.to_dict()}, f, indent=2, default=str)
         summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
@@ -240,6 +240,19 @@ class Trainer:
         from evojax.training.optimizer import lr_schedule
         c = self.config
         return lr_schedule(c.lr, c.warmup_steps, c.num_steps)(step)
+
+
+def _jsonable(x):
+    """numpy arrays/scalars and tuples inside -> lists and Python numbers (for orbax's JSON items)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
 
 
 def _tensorboard(workdir: str):
