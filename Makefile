@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.evojax-installed
 PYTEST_ARGS ?=
 
-.PHONY: test setup clean-venv
+.PHONY: test demo setup clean-venv
 
 setup: $(STAMP)
 
@@ -19,6 +19,9 @@ $(STAMP): requirements/runtime.txt requirements/test.txt requirements/test-nodep
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests $(PYTEST_ARGS)
+
+demo: $(STAMP)
+	PY=$(PY) bash scripts/demo.sh
 
 clean-venv:
 	rm -rf $(VENV)
