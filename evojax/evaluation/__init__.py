@@ -1,0 +1,1 @@
+"""Benchmark evaluation clients (Meta-World MT50, LIBERO) speaking the reference serving protocol."""

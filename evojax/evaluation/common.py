@@ -1,0 +1,54 @@
+"""Shared pieces of the evaluation clients: policy connection, videos, progress, result tables."""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Callable
+
+import numpy as np
+
+RequestPolicy = Callable[[dict], np.ndarray]  # reference request dict -> (H, D) actions
+
+
+def connect_policy(server: str | None = None, checkpoint: str | None = None, **options) -> RequestPolicy:
+    """A reference-protocol policy: websocket client of `server`, or `checkpoint` served in-process."""
+    if (server is None) == (checkpoint is None):
+        raise ValueError("give exactly one of server (ws://...) or checkpoint (in-process)")
+    if server is not None:
+        from evojax.serving.client import ReferenceClient
+        return ReferenceClient(server)
+    from evojax.serving.client import InProcessReference
+    from evojax.serving.policy import Policy, ServingOptions
+    return InProcessReference(Policy.from_checkpoint(checkpoint, ServingOptions.from_env(**options)))
+
+
+def progress(iterable, desc: str, enabled: bool = True, **kw):
+    if not enabled:
+        return iterable
+    try:
+        from tqdm import tqdm
+    except ImportError:
+        return iterable
+    return tqdm(iterable, desc=desc, **kw)
+
+
+def save_video(frames, path: str, fps: int = 30) -> str | None:
+    """RGB uint8 frames -> mp4 (cv2); None when there are no frames."""
+    if not frames:
+        return None
+    import cv2
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    h, w = frames[0].shape[:2]
+    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    for f in frames:
+        vw.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
+    vw.release()
+    return path
+
+
+def write_json(path: str | None, obj) -> None:
+    if path:
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        with open(path, "w") as f:
+            json.dump(obj, f, indent=1)

@@ -1,0 +1,250 @@
+"""Meta-World MT50 evaluation with the reference's client settings, over the reference protocol.
+
+Per step of the policy (spec §9): render camera `corner2` at 448², rotate 180°, center-crop to 2/3,
+resize back to 448 (cv2 INTER_LINEAR), send as BGR with image_mask [1, 0, 0] (two black 448² dummies),
+state = obs[:8], action_mask = 4 ones; execute the first 17 actions of the chunk, a[:4] clipped to the
+action space; an episode ends on success (info["success"]) or after 400 env steps.
+Results: success rate per task, per difficulty split (easy / medium / hard / very hard, the grouping of
+Seo et al. 2022 that the Evo papers report) and overall.
+
+  python -m evojax.evaluation.metaworld_client --server ws://127.0.0.1:9000 --episodes 10
+  python -m evojax.evaluation.metaworld_client --checkpoint CKPT_DIR --tasks reach,push   # in-process
+Needs the `metaworld` package (3.x, gymnasium API; 2.x also handled) and a MuJoCo GL backend
+(MUJOCO_GL=egl by default).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import cv2
+import numpy as np
+
+from evojax.evaluation.common import connect_policy, progress, save_video, write_json
+
+IMAGE_SIZE = 448
+CAMERA = "corner2"
+CROP_FRACTION = 2.0 / 3.0
+STATE_DIMS = 8
+ACTION_DIMS = 4
+ACTIONS_PER_CHUNK = 17
+MAX_STEPS = 400
+NUM_VIEWS, ACTION_MASK_DIMS = 3, 24
+
+DIFFICULTY = {
+    "easy": ["button-press", "button-press-topdown", "button-press-topdown-wall", "button-press-wall",
+             "coffee-button", "dial-turn", "door-close", "door-lock", "door-open", "door-unlock", "drawer-close",
+             "drawer-open", "faucet-close", "faucet-open", "handle-press", "handle-press-side", "handle-pull",
+             "handle-pull-side", "lever-pull", "plate-slide", "plate-slide-back", "plate-slide-back-side",
+             "plate-slide-side", "reach", "reach-wall", "window-close", "window-open", "peg-unplug-side"],
+    "medium": ["basketball", "bin-picking", "box-close", "coffee-pull", "coffee-push", "hammer", "peg-insert-side",
+               "push-wall", "soccer", "sweep", "sweep-into"],
+    "hard": ["assembly", "hand-insert", "pick-out-of-hole", "pick-place", "push", "push-back"],
+    "very_hard": ["shelf-place", "disassemble", "stick-pull", "stick-push", "pick-place-wall"],
+}
+MT50 = tuple(sorted(t for ts in DIFFICULTY.values() for t in ts))
+TASK_DIFFICULTY = {t: d for d, ts in DIFFICULTY.items() for t in ts}
+
+
+def base_name(task: str) -> str:
+    """'push-v3' -> 'push'."""
+    for suf in ("-v3", "-v2"):
+        if task.endswith(suf):
+            return task[:-len(suf)]
+    return task
+
+
+def task_prompt(task: str) -> str:
+    """The instruction sent for a task: its name in words ('button-press-topdown' -> 'button press topdown')."""
+    return base_name(task).replace("-", " ")
+
+
+def preprocess_frame(rgb: np.ndarray, size: int = IMAGE_SIZE, crop: float = CROP_FRACTION) -> np.ndarray:
+    """Rendered RGB (H, W, 3) -> BGR (size, size, 3): rotate 180°, center-crop `crop`, cv2 INTER_LINEAR resize."""
+    img = np.ascontiguousarray(rgb[::-1, ::-1])
+    h, w = img.shape[:2]
+    ch, cw = int(round(h * crop)), int(round(w * crop))
+    y0, x0 = (h - ch) // 2, (w - cw) // 2
+    img = np.ascontiguousarray(img[y0:y0 + ch, x0:x0 + cw])
+    img = cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR)
+    return cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+
+
+def build_request(frame_rgb: np.ndarray, obs: np.ndarray, prompt: str, as_lists: bool = True) -> dict:
+    """The reference request for one Meta-World step (nested lists, as its client sends them)."""
+    img = preprocess_frame(frame_rgb)
+    black = np.zeros((IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
+    images = [img, black, black]
+    state = np.asarray(obs, np.float64)[:STATE_DIMS]
+    return {"image": [i.tolist() for i in images] if as_lists else images,
+            "state": state.tolist(), "prompt": prompt, "image_mask": [1, 0, 0],
+            "action_mask": [1] * ACTION_DIMS + [0] * (ACTION_MASK_DIMS - ACTION_DIMS)}
+
+
+# ------------------------------------------------------------------------------------------ env API
+
+def _reset(env):
+    out = env.reset()
+    return out[0] if isinstance(out, tuple) else out
+
+
+def _step(env, action):
+    out = env.step(action)
+    if len(out) == 5:
+        obs, reward, terminated, truncated, info = out
+        return obs, reward, bool(terminated or truncated), info
+    obs, reward, done, info = out
+    return obs, reward, bool(done), info
+
+
+def _render(env):
+    img = env.render()
+    if img is None:
+        raise RuntimeError("env.render() returned None (create the env with render_mode='rgb_array')")
+    return np.asarray(img)
+
+
+def full_task_name(task: str) -> str:
+    """'push' -> the installed metaworld's name ('push-v3' on 3.x, 'push-v2' on 2.x)."""
+    import metaworld  # noqa: F401
+    try:
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS as envs
+        suffix = "-v3"
+    except ImportError:
+        from metaworld.envs.mujoco.env_dict import ALL_V2_ENVIRONMENTS as envs
+        suffix = "-v2"
+    name = base_name(task) + suffix
+    if name not in envs:
+        raise ValueError(f"unknown Meta-World task {task!r} (have {sorted(envs)[:5]}...)")
+    return name
+
+
+class MetaWorldTaskEnvs:
+    """One rendering env per task (`metaworld.MT1`, cached); episode `ep` gets train task variation ep."""
+
+    def __init__(self, seed: int = 0, size: int = IMAGE_SIZE, camera: str = CAMERA):
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        self.seed, self.size, self.camera = seed, size, camera
+        self._envs: dict = {}
+
+    def __call__(self, task: str, episode: int):
+        import metaworld
+        name = full_task_name(task)
+        if name not in self._envs:
+            ml = metaworld.MT1(name, seed=self.seed)
+            cls = ml.train_classes[name]
+            try:
+                env = cls(render_mode="rgb_array", camera_name=self.camera, width=self.size, height=self.size)
+            except TypeError:  # metaworld 2.x
+                env = cls()
+                env.render_mode = "rgb_array"
+            self._envs[name] = (ml.train_tasks, env)
+        tasks, env = self._envs[name]
+        env.set_task(tasks[episode % len(tasks)])
+        return env
+
+    def close(self):
+        for _, env in self._envs.values():
+            env.close()
+        self._envs.clear()
+
+
+def run_episode(env, policy, prompt: str, max_steps: int = MAX_STEPS, actions_per_chunk: int = ACTIONS_PER_CHUNK,
+                record: bool = False, as_lists: bool = True) -> dict:
+    """One episode -> {success, steps, requests, frames?}."""
+    obs = _reset(env)
+    low, high = env.action_space.low, env.action_space.high
+    steps, requests, success, done, frames = 0, 0, False, False, []
+    while steps < max_steps and not success and not done:
+        frame = _render(env)
+        if record:
+            frames.append(np.ascontiguousarray(frame[::-1, ::-1]))
+        chunk = np.asarray(policy(build_request(frame, obs, prompt, as_lists)))
+        requests += 1
+        if chunk.ndim != 2 or chunk.shape[0] < actions_per_chunk or chunk.shape[1] < ACTION_DIMS:
+            raise RuntimeError(f"policy returned shape {chunk.shape}, need >= ({actions_per_chunk}, {ACTION_DIMS})")
+        for a in chunk[:actions_per_chunk]:
+            action = np.clip(a[:ACTION_DIMS], low, high).astype(np.float32)
+            obs, _, done, info = _step(env, action)
+            steps += 1
+            success = float(info.get("success", 0.0)) > 0.0
+            if success or done or steps >= max_steps:
+                break
+    out = {"success": success, "steps": steps, "requests": requests}
+    if record:
+        out["frames"] = frames
+    return out
+
+
+def summarize(per_task: dict) -> dict:
+    """{task: [bool, ...]} -> success rates per task, per difficulty split and overall."""
+    tasks = {t: float(np.mean(v)) for t, v in per_task.items() if v}
+    splits = {}
+    for d, names in DIFFICULTY.items():
+        vals = [tasks[t] for t in tasks if TASK_DIFFICULTY.get(base_name(t)) == d]
+        if vals:
+            splits[d] = float(np.mean(vals))
+    overall = float(np.mean(list(tasks.values()))) if tasks else float("nan")
+    return {"per_task": tasks, "per_difficulty": splits, "overall": overall,
+            "episodes": int(sum(len(v) for v in per_task.values()))}
+
+
+def evaluate(policy, tasks=MT50, episodes: int = 10, env_factory=None, max_steps: int = MAX_STEPS,
+             actions_per_chunk: int = ACTIONS_PER_CHUNK, video_dir: str | None = None, show_progress: bool = True,
+             as_lists: bool = True, log=print) -> dict:
+    """Runs `episodes` per task -> `summarize` plus per-episode records."""
+    env_factory = env_factory or MetaWorldTaskEnvs()
+    per_task, records = {}, []
+    for task in progress(list(tasks), "Meta-World tasks", show_progress):
+        per_task[task] = []
+        for ep in range(episodes):
+            env = env_factory(task, ep)
+            t0 = time.perf_counter()
+            r = run_episode(env, policy, task_prompt(task), max_steps, actions_per_chunk, record=video_dir is not None,
+                            as_lists=as_lists)
+            frames = r.pop("frames", None)
+            if video_dir is not None:
+                save_video(frames, os.path.join(video_dir, f"{base_name(task)}_ep{ep}.mp4"))
+            r.update(task=task, episode=ep, seconds=time.perf_counter() - t0)
+            records.append(r)
+            per_task[task].append(r["success"])
+        log(f"{task}: {sum(per_task[task])}/{episodes} success")
+    if hasattr(env_factory, "close"):
+        env_factory.close()
+    out = summarize(per_task)
+    out["records"] = records
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--server", help="ws://host:port of a reference-protocol server")
+    g.add_argument("--checkpoint", help="evojax checkpoint served in-process")
+    p.add_argument("--tasks", default="all", help="comma list (base names or -v3 names), 'all' = MT50, or a split")
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-steps", type=int, default=MAX_STEPS)
+    p.add_argument("--actions-per-chunk", type=int, default=ACTIONS_PER_CHUNK)
+    p.add_argument("--video-dir", default=None)
+    p.add_argument("--out", default=None, help="write results JSON here")
+    p.add_argument("--no-progress", action="store_true")
+    a = p.parse_args(argv)
+    if a.tasks == "all":
+        tasks = list(MT50)
+    elif a.tasks in DIFFICULTY:
+        tasks = DIFFICULTY[a.tasks]
+    else:
+        tasks = [t.strip() for t in a.tasks.split(",") if t.strip()]
+    policy = connect_policy(a.server, a.checkpoint)
+    res = evaluate(policy, tasks, a.episodes, MetaWorldTaskEnvs(a.seed), a.max_steps, a.actions_per_chunk,
+                   a.video_dir, not a.no_progress, as_lists=a.server is not None)
+    print(f"overall success {res['overall']:.3f} over {res['episodes']} episodes; per split {res['per_difficulty']}")
+    write_json(a.out, res)
+    return res
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,415 @@
+"""Serving: reference-protocol and msgpack round trips, robustness, concurrency, eval clients end to end.
+
+One tiny random-weight checkpoint (H=50, D=24, state 24, as served) and one compiled Policy (buckets
+1 and 2) are shared by the module; servers of both protocols run in background threads.
+"""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+
+import numpy as np
+import pytest
+
+from evojax.evaluation import libero_client, metaworld_client
+from evojax.serving import codec
+from evojax.serving.client import InProcessReference, PolicyClient, ReferenceClient, ServerError
+from evojax.serving.policy import Policy, ServingOptions
+from evojax.serving.server import PolicyServer
+from evojax.serving.testing import example_norm_stats, write_random_checkpoint
+
+SEQ = 64
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    return write_random_checkpoint(str(tmp_path_factory.mktemp("serving") / "ckpt"), seed=0,
+                                   norm_stats=example_norm_stats(8, 4, seed=1))
+
+
+@pytest.fixture(scope="module")
+def policy(ckpt):
+    return Policy.from_checkpoint(ckpt, ServingOptions(seq_len=SEQ, batch_sizes=(1, 2), seed=7))
+
+
+@pytest.fixture(scope="module")
+def ref_server(policy):
+    s = PolicyServer(policy, "reference", "127.0.0.1", 0, batch_wait_ms=20.0).start()
+    yield s
+    s.stop()
+
+
+@pytest.fixture(scope="module")
+def mp_server(ckpt, policy):
+    # same compiled program, RGB images (no swap) for the msgpack protocol
+    s = PolicyServer(policy.with_options(swap_rb=False), "msgpack", "127.0.0.1", 0, batch_wait_ms=20.0).start()
+    yield s
+    s.stop()
+
+
+def _mw_request(seed=0, size=480, as_lists=True):
+    """A Meta-World step's request, built by the Meta-World client from a random frame and obs."""
+    rng = np.random.default_rng(seed)
+    frame = rng.integers(0, 256, (size, size, 3), dtype=np.uint8)
+    obs = rng.uniform(-1, 1, 39)
+    return metaworld_client.build_request(frame, obs, "reach", as_lists), frame, obs
+
+
+def _small_request(seed=0, size=16):
+    """A reference-format request with small images (the server resizes any size to 448)."""
+    rng = np.random.default_rng(seed)
+    return {"image": [rng.integers(0, 256, (size, size, 3)).tolist() for _ in range(3)],
+            "state": rng.uniform(-1, 1, 8).tolist(), "prompt": "reach the goal", "image_mask": [1, 0, 0],
+            "action_mask": [1] * 4 + [0] * 20}
+
+
+def _in_process(policy, request, seed, pad_quirk=True):
+    """Independent path: prepare as the spec says, then jitted `sample_chunk` with rng=key(seed)."""
+    import cv2
+    import jax
+
+    from evojax.models import evo_depth as ed
+    imgs = np.stack([cv2.cvtColor(cv2.resize(np.array(i, np.uint8), (448, 448)), cv2.COLOR_BGR2RGB)
+                     for i in request["image"]])
+    st = policy.norm_stats["metaworld"]
+    lo, hi = (np.pad(np.asarray(st["observation.state"][k], np.float32), (0, 16)) for k in ("min", "max"))
+    state = np.pad(np.asarray(request["state"], np.float32), (0, 16))
+    state = np.clip(2 * (state - lo) / (hi - lo + 1e-8) - 1, -1, 1)  # padded, then normalized (quirk)
+    if not pad_quirk:
+        state[8:] = 0.0
+    mask = np.asarray(request["image_mask"], bool)
+    enc = policy.prompts.encode([request["prompt"]], mask[None])
+    obs = dict(images=imgs[None], image_mask=mask[None], input_ids=enc["input_ids"],
+               attention_mask=enc["attention_mask"], state=state[None],
+               action_mask=np.asarray(request["action_mask"], bool)[None])
+    model = ed.EvoDepth(policy.cfg)
+    sample = jax.jit(lambda v, o, k: ed.sample_chunk(model, v, o, k))
+    raw = np.asarray(sample(policy.variables, obs, jax.random.key(seed)))[0]
+    alo, ahi = (np.pad(np.asarray(st["action"][k], np.float32), (0, 20)) for k in ("min", "max"))
+    return raw, (raw + 1) / 2 * (ahi - alo + 1e-8) + alo
+
+
+def test_reference_round_trip_matches_in_process(policy, ref_server):
+    req, _, _ = _mw_request(0)
+    assert json.loads(json.dumps(req)) == req  # plain JSON types, as the reference client sends
+    seed = ref_server.policy.options.seed + ref_server.policy._counter  # the server's next seed
+    with ReferenceClient(ref_server.url) as c:
+        reply = json.loads(c.send_raw(json.dumps(req)))
+    assert isinstance(reply, list) and len(reply) == 50 and all(len(r) == 24 for r in reply)
+    raw, expect = _in_process(policy, req, seed)
+    np.testing.assert_allclose(np.asarray(reply), expect, rtol=0, atol=5e-7)  # bit-equal on x86 CPU
+    # the comparison is sharp enough to see the state-padding quirk (random weights make it small)
+    assert np.abs(_in_process(policy, req, seed, pad_quirk=False)[1] - expect).max() > 1e-6
+    assert policy.normalize_state(np.zeros(8, np.float32))[8:].tolist() == [-1.0] * 16
+
+
+def test_quirk_switches(policy):
+    p = policy.with_options(pad_state_before_norm=False, denormalize=False)
+    s = np.linspace(-0.5, 0.5, 8).astype(np.float32)
+    a, b = policy.normalize_state(s), p.normalize_state(s)
+    np.testing.assert_allclose(a[:8], b[:8], atol=1e-6)
+    assert b[8:].tolist() == [0.0] * 16 and a[8:].tolist() == [-1.0] * 16
+    x = np.full((1, 50, 24), 0.25, np.float32)
+    assert np.array_equal(p.denormalize_actions(x), x) and not np.allclose(policy.denormalize_actions(x), x)
+    req, _, _ = _mw_request(1, as_lists=False)
+    from evojax.serving import protocols as P
+    p = policy.with_options(swap_rb=False)
+    a1 = P.reference_observation(req, policy).images
+    a2 = P.reference_observation(req, p).images
+    assert np.array_equal(a1, a2[..., ::-1])
+    with pytest.raises(ValueError, match="new Policy"):
+        policy.with_options(image_size=224)
+
+
+def test_seeded_request_batched_equals_single(policy):
+    """A seed gives the same chunk alone or inside a batch (noise drawn per observation)."""
+    from evojax.serving import protocols as P
+    reqs = [dict(_mw_request(i, as_lists=False)[0], seed=100 + i) for i in range(2)]
+    obs = [P.reference_observation(r, policy) for r in reqs]
+    both, timing = policy.infer(obs)
+    one, _ = policy.infer(obs[1:])
+    assert timing["buckets"] == [2]
+    np.testing.assert_allclose(both[1], one[0], rtol=1e-5, atol=1e-5)
+    assert not np.allclose(both[0], both[1])
+
+
+def test_msgpack_round_trip(policy, mp_server):
+    rng = np.random.default_rng(3)
+    imgs = rng.integers(0, 256, (2, 96, 128, 3), dtype=np.uint8)  # 2 views of another size
+    obs = {"images": imgs, "prompt": "push the block", "state": rng.normal(size=8).astype(np.float32),
+           "action_mask": np.array([1] * 4 + [0] * 20, bool), "seed": 5}
+    noise = rng.uniform(-1, 1, 50 * 24).astype(np.float32)
+    with PolicyClient(mp_server.url) as c:
+        meta = c.metadata
+        assert (meta["horizon"], meta["action_dim"], meta["num_views"]) == (50, 24, 3)
+        assert meta["norm_stats_id"] and meta["quirks"]["swap_rb"] is False
+        assert meta["model_config"]["expert"]["horizon"] == 50
+        one = c.infer(obs)
+        assert one.shape == (50, 24) and one.dtype == np.float32
+        assert {"decode_ms", "queue_ms", "device_ms", "total_ms"} <= set(c.last_timing)
+        batch = c.infer([obs, dict(obs, noise=noise, seed=None)])
+        assert batch.shape == (2, 50, 24)
+    np.testing.assert_allclose(batch[0], one, rtol=1e-5, atol=1e-5)
+    # the same observation in-process (host resize, no swap, mask [1, 1, 0])
+    from evojax.serving import protocols as P
+    o = P.msgpack_observation(obs, mp_server.policy)
+    assert o.image_mask.tolist() == [True, True, False]
+    np.testing.assert_allclose(mp_server.policy.infer([o])[0][0], one, rtol=1e-5, atol=1e-5)
+    o.noise, o.seed = noise, None
+    np.testing.assert_allclose(mp_server.policy.infer([o])[0][0], batch[1], rtol=1e-5, atol=1e-5)
+
+
+def test_codec_rejects_unsafe_payloads():
+    a = {"x": np.arange(6, dtype=np.int16).reshape(2, 3), "y": [np.float32(1.5), "s"]}
+    b = codec.unpackb(codec.packb(a))
+    assert b["x"].dtype == np.int16 and b["x"].tolist() == [[0, 1, 2], [3, 4, 5]] and b["y"] == [1.5, "s"]
+    import msgpack
+    with pytest.raises(codec.CodecError, match="not allowed"):
+        codec.unpackb(msgpack.packb(msgpack.ExtType(42, msgpack.packb(["object", [1], b"x" * 8]))))
+    with pytest.raises(codec.CodecError, match="bytes"):
+        codec.unpackb(msgpack.packb(msgpack.ExtType(42, msgpack.packb(["float32", [3], b"x" * 8]))))
+    with pytest.raises(codec.CodecError, match="not allowed"):
+        codec.packb({"x": np.array([object()])})
+
+
+def test_malformed_requests_get_errors_and_connection_survives(ref_server, mp_server):
+    good = _small_request(2)
+    bad = {
+        "not json": "{image:",
+        "missing field": json.dumps({k: v for k, v in good.items() if k != "state"}),
+        "2 images": json.dumps(dict(good, image=good["image"][:2])),
+        "bad shape": json.dumps(dict(good, image=[[[1, 2]]] * 3)),
+        "out of range": json.dumps(dict(good, image=[[[[300, 0, 0]]]] * 3)),
+        "nan state": json.dumps(good).replace(str(good["state"][0]), "NaN", 1),
+        "long state": json.dumps(dict(good, state=[0.0] * 30)),
+        "mask length": json.dumps(dict(good, action_mask=[1] * 7)),
+        "list": "[1, 2]",
+    }
+    want = {"not json": "JSON", "missing field": "state", "2 images": "exactly 3", "bad shape": "image[0]",
+            "out of range": "image[0]", "nan state": "non-finite", "long state": "state", "mask length": "action_mask",
+            "list": "object"}
+    with ReferenceClient(ref_server.url) as c:
+        for name, text in bad.items():
+            reply = json.loads(c.send_raw(text))
+            assert isinstance(reply, dict) and want[name] in reply["error"], (name, reply)
+        assert np.asarray(c(good)).shape == (50, 24)  # still usable
+    with PolicyClient(mp_server.url) as c:
+        c.ws.send(b"\xc1garbage")
+        assert "msgpack" in codec.unpackb(c.ws.recv(30))["error"]
+        c.ws.send("text frame")
+        assert "binary" in codec.unpackb(c.ws.recv(30))["error"]
+        cases = [({"images": np.zeros((4, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0]}, "views"),
+                 ({"images": np.zeros((1, 8, 8, 3), np.float32), "prompt": "x", "state": [0.0]}, "uint8"),
+                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "", "state": [0.0]}, "prompt"),
+                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [np.inf]}, "non-finite"),
+                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x"}, "state"),
+                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0], "colour": 1}, "unknown"),
+                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "a <img> b", "state": [0.0]}, "reserved")]
+        for obs, msg in cases:
+            with pytest.raises(ServerError, match=msg):
+                c.infer(obs)
+        assert c.infer({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0]}).shape == (50, 24)
+
+
+def test_concurrent_clients_batched_and_isolated(ref_server, mp_server):
+    """Simultaneous clients are served (batched), a stalled and a dying client do not block the rest."""
+    # a client that opens TCP and never finishes the handshake, and one that sends and vanishes
+    stall = socket.create_connection(("127.0.0.1", mp_server.port))
+    stall.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n")
+    dying = PolicyClient(mp_server.url)
+    dying.ws.send(codec.packb({"id": 1, "observations": [{"images": np.zeros((1, 8, 8, 3), np.uint8),
+                                                          "prompt": "go", "state": [0.0]}]}))
+    dying.ws.socket.close()
+    results, sizes, errors = {}, [], []
+    barrier = threading.Barrier(4)
+
+    def work(i):
+        try:
+            with PolicyClient(mp_server.url) as c:
+                obs = {"images": np.full((1, 16, 16, 3), 10 * i, np.uint8), "prompt": f"task {i}",
+                       "state": [0.1 * i], "seed": i}
+                barrier.wait(30)
+                results[i] = []
+                for _ in range(2):
+                    results[i].append(c.infer(obs))
+                    sizes.append(c.last_timing["batch_size"])
+        except Exception as e:  # noqa: BLE001
+            errors.append(repr(e))
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    t0 = time.time()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors and len(results) == 4, errors
+    assert time.time() - t0 < 120
+    for i in range(4):
+        np.testing.assert_allclose(results[i][0], results[i][1], rtol=1e-5, atol=1e-5)  # same seed
+    assert not np.allclose(results[0][0], results[1][0])
+    assert max(sizes) == 2 and len(sizes) == 8  # requests that arrived together ran as one batch
+    health = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{mp_server.port}/healthz", timeout=30).read())
+    assert health["status"] == "ok" and health["protocol"] == "msgpack" and health["requests"] >= 8
+    stall.close()
+
+
+class FakeMetaWorldEnv:
+    """Meta-World's gymnasium API: 39-d obs, 4-d Box actions, rgb_array render, info['success']."""
+
+    class Box:
+        low, high = -np.ones(4, np.float32), np.ones(4, np.float32)
+
+    def __init__(self, succeed_at=None):
+        self.action_space, self.succeed_at, self.actions = self.Box(), succeed_at, []
+
+    def reset(self, seed=None):
+        self.t, self.actions = 0, []
+        return np.linspace(0, 1, 39), {}
+
+    def render(self):
+        img = np.zeros((448, 448, 3), np.uint8)
+        img[:224] = (255, 0, 0)  # red top half
+        return img
+
+    def step(self, a):
+        self.actions.append(np.asarray(a))
+        self.t += 1
+        assert self.t <= 500, "stepped past max_path_length"
+        ok = self.succeed_at is not None and self.t >= self.succeed_at
+        return np.full(39, 0.01 * self.t), 0.0, False, self.t >= 500, {"success": float(ok)}
+
+
+def test_metaworld_request_layout():
+    img = FakeMetaWorldEnv().render()
+    req = metaworld_client.build_request(img, np.arange(39.0), "reach")
+    sent = np.array(req["image"][0], np.uint8)
+    assert sent.shape == (448, 448, 3) and req["image_mask"] == [1, 0, 0] and req["state"] == list(range(8))
+    assert req["action_mask"] == [1] * 4 + [0] * 20 and not np.any(np.array(req["image"][1]))
+    # rotated 180°: red moves to the bottom; sent BGR: red in channel 2; 2/3 crop: 1/4 of 448 border gone
+    assert sent[-1, 0].tolist() == [0, 0, 255] and sent[0, 0].tolist() == [0, 0, 0]
+
+
+def test_metaworld_episode_end_to_end(policy, ref_server):
+    """A full 400-step episode (fake env, in-process policy), then episodes through the reference server."""
+    env = FakeMetaWorldEnv()
+    r = metaworld_client.run_episode(env, InProcessReference(policy), "reach", max_steps=400, as_lists=False)
+    assert (r["steps"], r["requests"], r["success"]) == (400, 24, False)  # ceil(400 / 17) chunks
+    assert all(np.all(np.abs(a) <= 1) for a in env.actions) and len(env.actions) == 400  # clipped
+    res = metaworld_client.evaluate(InProcessReference(policy), ["reach", "push"], 1,
+                                    lambda t, e: FakeMetaWorldEnv(succeed_at=20), show_progress=False,
+                                    as_lists=False, log=lambda *_: None)
+    assert res["per_task"] == {"reach": 1.0, "push": 1.0} and res["records"][0]["steps"] == 20
+    assert res["records"][0]["requests"] == 2
+    with ReferenceClient(ref_server.url) as client:  # through the server: JSON lists as the reference sends
+        r = metaworld_client.run_episode(FakeMetaWorldEnv(succeed_at=5), client, "reach")
+    assert (r["steps"], r["requests"], r["success"]) == (5, 1, True)
+    assert res["per_difficulty"] == {"easy": 1.0, "hard": 1.0} and res["overall"] == 1.0
+    assert len(metaworld_client.MT50) == 50 and len(set(metaworld_client.MT50)) == 50
+
+
+def _metaworld_site():
+    site = os.environ.get("EVOJAX_METAWORLD_PATH", "/tmp/mw_site")
+    return site if os.path.isdir(os.path.join(site, "metaworld")) else None
+
+
+@pytest.mark.skipif(_metaworld_site() is None, reason="metaworld not installed (set EVOJAX_METAWORLD_PATH)")
+def test_real_metaworld_episode(ref_server, tmp_path):
+    """The real MT50 `reach` env (MuJoCo, EGL) for 2 chunks through the server, in a subprocess."""
+    env = dict(os.environ, PYTHONPATH=_metaworld_site() + os.pathsep + os.getcwd(), MUJOCO_GL="egl",
+               PYOPENGL_PLATFORM="egl")
+    out = tmp_path / "mw.json"
+    cmd = [sys.executable, "-m", "evojax.evaluation.metaworld_client", "--server", ref_server.url, "--tasks", "reach",
+           "--episodes", "1", "--max-steps", "34", "--no-progress", "--out", str(out)]
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["episodes"] == 1 and res["records"][0]["requests"] == 2 and res["records"][0]["steps"] == 34
+
+
+class FakeLibero:
+    """LIBERO's benchmark/env API (task suite, init states, OffScreenRenderEnv)."""
+
+    class Task:
+        language, problem_folder, bddl_file = "put the bowl on the plate", "p", "b.bddl"
+
+    class Suite:
+        n_tasks = 2
+
+        def get_task(self, i):
+            return FakeLibero.Task()
+
+        def get_task_init_states(self, i):
+            return [np.full(3, k) for k in range(5)]
+
+    class Env:
+        def __init__(self, done_at):
+            self.done_at, self.actions = done_at, []
+
+        def seed(self, s):
+            self.s = s
+
+        def reset(self):
+            self.t = 0
+
+        def _obs(self):
+            img = np.zeros((448, 448, 3), np.uint8)
+            img[0, 0] = (1, 2, 3)
+            return {"agentview_image": img, "robot0_eye_in_hand_image": img, "robot0_eef_pos": np.ones(3),
+                    "robot0_eef_quat": np.array([0.0, 0.0, 0.0, 1.0]), "robot0_gripper_qpos": np.array([0.02, -0.02])}
+
+        def set_init_state(self, s):
+            return self._obs()
+
+        def step(self, a):
+            assert len(a) == 7
+            self.actions.append(list(a))
+            self.t += 1
+            return self._obs(), 0.0, self.done_at is not None and self.t >= self.done_at, {}
+
+    def __init__(self, done_at=None):
+        self.envs, self.done_at = [], done_at
+
+    def api(self):
+        def make(task, res, seed):
+            self.envs.append(FakeLibero.Env(self.done_at))
+            return self.envs[-1]
+        return {"libero_spatial": FakeLibero.Suite, "libero_10": FakeLibero.Suite}, make
+
+
+def test_libero_client_with_fake_env(ref_server):
+    req = libero_client.build_request(FakeLibero.Env(None)._obs(), "x")
+    assert req["image_mask"] == [1, 1, 0] and req["action_mask"] == [1] * 7 + [0] * 17
+    assert np.array(req["image"][0], np.uint8)[-1, -1].tolist() == [1, 2, 3]  # rotated 180°, RGB kept
+    assert req["state"] == [1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.02, -0.02]
+    assert libero_client.suite_settings("libero_10") == (20, 520, 26)
+    assert libero_client.suite_settings("libero_goal", plus=True) == (15, 900, 60)
+    assert libero_client.gripper_remap([0] * 6 + [0.7]) == [0.0] * 6 + [-1.0]
+    fake = FakeLibero()
+    res = libero_client.evaluate(InProcessReference(ref_server.policy), ["libero_spatial"], episodes=1,
+                                 task_indices=[0], api=fake.api(), show_progress=False, as_lists=False,
+                                 log=lambda *_: None)
+    r = res["libero_spatial"]
+    assert r["episodes"] == 1 and r["records"][0]["requests"] == 27 and r["records"][0]["steps"] == 216
+    acts = fake.envs[0].actions
+    assert len(acts) == 10 + 216 and acts[:10] == [[0.0] * 7] * 10 and {a[6] for a in acts[10:]} <= {-1.0, 1.0}
+    fake2 = FakeLibero(done_at=13)
+    with ReferenceClient(ref_server.url) as client:
+        res2 = libero_client.evaluate(client, ["libero_10"], episodes=1, task_indices=[1], api=fake2.api(),
+                                      show_progress=False, log=lambda *_: None)
+    assert res2["libero_10"]["success_rate"] == 1.0 and res2["libero_10"]["records"][0]["requests"] == 1
+    assert len(fake2.envs[0].actions) == 13
+
+
+
+
+def test_cli_parses_and_sets_quirks():
+    from evojax.serving.__main__ import build_parser, options_from_args
+    o = options_from_args(build_parser().parse_args(["ck", "--protocol", "msgpack", "--batch-sizes", "1,4"]))
+    assert (o.swap_rb, o.pad_state_before_norm, o.denormalize, o.batch_sizes) == (False, True, True, (1, 4))
+    o = options_from_args(build_parser().parse_args(["ck", "--no-pad-state-before-norm", "--return-normalized"]))
+    assert (o.swap_rb, o.pad_state_before_norm, o.denormalize) == (True, False, False)
