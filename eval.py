@@ -5,6 +5,8 @@ all envs at once; physics, rendering, preprocessing, policy and action post-proc
 jitted scan per (task, variant). Prints per-task/variant success with a 95% Wilson interval, mean episode
 length and episodes/s; writes results.json, a success plot and a few GIFs to --out.
 `--policy expert|random` evaluates the scripted experts / uniform actions through the same machinery.
+`--suite=metaworld|libero` hands the remaining flags to those clients (`--server ws://...` or
+`--checkpoint DIR`; see docs/serving.md).
 """
 
 from __future__ import annotations
@@ -32,7 +34,6 @@ def parse(argv=None):
     p.add_argument("--videos", type=int, default=2, help="GIFs per task/variant")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="eval_out")
-    p.add_argument("--server", default=None, help="metaworld/libero: ws:// address of a policy server")
     return p.parse_args(argv)
 
 
@@ -145,17 +146,18 @@ def run_mjx(args) -> dict:
 
 
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--suite", default="mjx", choices=["mjx", "metaworld", "libero"])
+    known, rest = pre.parse_known_args(argv)
+    if known.suite != "mjx":  # the real benchmarks run through the serving issue's clients
+        from evojax.evaluation import libero_client, metaworld_client
+        return (metaworld_client if known.suite == "metaworld" else libero_client).main(rest)
     args = parse(argv)
     args.seq_len = None
-    if args.suite == "mjx":
-        if args.policy == "model" and not args.checkpoint:
-            sys.exit("--checkpoint is required with --policy model")
-        return run_mjx(args)
-    from evojax.evaluation import libero_client, metaworld_client  # the serving issue's clients
-    mod = metaworld_client if args.suite == "metaworld" else libero_client
-    if not hasattr(mod, "main"):
-        sys.exit(f"--suite={args.suite}: its client has no command-line entry point")
-    return mod.main(sys.argv[1:] if argv is None else argv)
+    if args.policy == "model" and not args.checkpoint:
+        sys.exit("--checkpoint is required with --policy model")
+    return run_mjx(args)
 
 
 if __name__ == "__main__":
