@@ -1,0 +1,102 @@
+"""MJX task-suite benchmark: physics env-steps/s, rendered frames/s, expert success sweep.
+
+    XLA_FLAGS=--xla_cpu_use_fusion_emitters=false python benchmarks/envs.py --batch-sizes 1 8 64
+    python benchmarks/envs.py --batch-sizes 1 64 512 4096 --image-size 224 --sweep 256   # on a GPU
+
+physics: jitted `vmap(step)` scanned over `--steps` env steps (4 MJX steps each) with random actions.
+render: jitted `lax.map(render, batch_size=--render-chunk)` of both cameras at `--image-size`; frames/s
+counts camera images.
+sweep: expert success over `--sweep` seeds for every task and variant in `--tasks` (0 disables).
+Prints one markdown table row per measurement and the device.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
+
+import jax  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from evojax import envs  # noqa: E402
+
+
+def _time(fn, *args, reps=3):
+    out = fn(*args)
+    jax.block_until_ready(out)  # compile + warm-up
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        out = fn(*args)
+    jax.block_until_ready(out)
+    return (time.perf_counter() - t0) / reps
+
+
+def physics(env, b, steps):
+    reset = jax.jit(jax.vmap(env.reset))
+
+    @jax.jit
+    def run(s, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (b, 4), minval=-1, maxval=1)
+            return jax.vmap(env.step)(s, a), None
+
+        return jax.lax.scan(body, s, jax.random.split(key, steps))[0].data.qpos
+
+    s = reset(jax.random.split(jax.random.PRNGKey(0), b))
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(s, jax.random.PRNGKey(1)))
+    compile_s = time.perf_counter() - t0
+    dt = _time(run, s, jax.random.PRNGKey(2), reps=2)
+    return b * steps / dt, compile_s
+
+
+def render(env, b, chunk):
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b))
+    fn = jax.jit(lambda d: jax.lax.map(env.render, d, batch_size=min(b, chunk)))
+    dt = _time(fn, s.data)
+    return b * len(env.cameras) / dt
+
+
+def sweep(names, n, seed=123):
+    rows = []
+    for name in names:
+        env = envs.make(name, image_size=8)
+        t0 = time.perf_counter()
+        _, ok, first, _ = envs.rollout_expert(env, jax.random.PRNGKey(seed), n)
+        ok, first = np.asarray(ok), np.asarray(first)
+        rows.append((name, ok.mean(), float(first[ok].mean()) if ok.any() else float("nan"), time.perf_counter() - t0))
+        print(f"| {name} | {n} | {ok.mean():.3f} | {rows[-1][2]:.0f} | {rows[-1][3]:.0f} s |", flush=True)
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8, 64])
+    p.add_argument("--task", default="place_orange_in_box", help="scene for physics/render timing")
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--no-render", action="store_true")
+    p.add_argument("--render-chunk", type=int, default=64, help="envs ray-cast at once (memory bound)")
+    p.add_argument("--sweep", type=int, default=0, help="seeds per task/variant for the expert sweep")
+    p.add_argument("--tasks", nargs="*", default=None, help="sweep names (default: every registry entry)")
+    a = p.parse_args(argv)
+    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
+    env = envs.make(a.task, image_size=a.image_size)
+    print(f"\n| scene | B | env-steps/s | compile s | frames/s ({a.image_size}², {len(env.cameras)} cams) |")
+    print("|---|---|---|---|---|")
+    for b in a.batch_sizes:
+        sps, comp = physics(env, b, a.steps)
+        fps = float("nan") if a.no_render else render(env, b, a.render_chunk)
+        print(f"| {a.task} | {b} | {sps:,.0f} | {comp:.1f} | {fps:,.1f} |", flush=True)
+    if a.sweep:
+        print("\n| task/variant | seeds | expert success | mean steps | wall |\n|---|---|---|---|---|")
+        sweep(a.tasks or envs.registry(), a.sweep)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,279 @@
+"""Pure-functional tabletop env on MJX: `reset(rng) -> State`, `step(state, action) -> State`, `observe(state)`.
+
+Control follows Meta-World: action (4,) in [-1, 1]; `mocap_pos += a[:3] * ACTION_SCALE` (clipped to the
+workspace), the hand follows through a weld; a[3] = +1 closes, -1 opens the two position-actuated fingers.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from evojax.envs import scene as sc
+
+ACTION_SCALE = 0.01  # m per env step at |a| = 1
+N_SUBSTEPS = 4  # physics steps per env step (dt 5 ms -> 20 ms per env step, 50 Hz control)
+CONTROL_HZ = 50
+
+
+@struct.dataclass
+class State:
+    """One environment. data: mjx.Data; params: per-episode task parameters (dict of arrays)."""
+
+    data: Any
+    params: dict
+    t: jax.Array  # () int32, env steps since reset
+    rng: jax.Array
+    reward: jax.Array  # () float32, 1 when the success predicate holds
+    done: jax.Array  # () bool, success or time limit
+    info: dict  # 'success' () bool, 'latch' (N_LATCH,) bool events seen this episode
+
+
+class TabletopEnv:
+    """A task in a scene. `task` (evojax.envs.tasks.Task) provides layout, success and expert."""
+
+    def __init__(self, task, variant: str = "default", image_size: int = 64, cameras=("external_cam", "wrist_cam"),
+                 shadows: bool = True):
+        self.task = task
+        self.variant = variant
+        spec = task.scene(variant)
+        self.objects, self.fixtures = spec["objects"], spec["fixtures"]
+        self.xml = sc.build_xml(self.objects, self.fixtures, table_rgba=spec.get("table_rgba", (0.55, 0.42, 0.30, 1)))
+        self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
+        self.model = mjx.put_model(self.mj_model)
+        m = self.mj_model
+        self.max_steps = task.max_steps
+        self.instructions = list(task.instructions)
+        self.hand_body = m.body("hand").id
+        self.hand_qadr = m.joint("hand_jnt").qposadr[0]
+        self.finger_qadr = np.array([m.joint("finger_l_jnt").qposadr[0], m.joint("finger_r_jnt").qposadr[0]])
+        self.obj_qadr = {o.name: int(m.joint(o.name + "_jnt").qposadr[0]) for o in self.objects}
+        self.obj_vadr = {o.name: int(m.joint(o.name + "_jnt").dofadr[0]) for o in self.objects}
+        self.obj = {o.name: o for o in self.objects}
+        self.fix = {f.name: f for f in self.fixtures}
+        self.fix_mocap = {f.name: int(m.body_mocapid[m.body(f.name + "_mocap").id]) for f in self.fixtures}
+        self.button_qadr = {f.name: int(m.joint(f.name + "_jnt").qposadr[0]) for f in self.fixtures if f.kind == "button"}
+        self.button_xy_qadr = {f.name: np.array([m.joint(f.name + "_x").qposadr[0], m.joint(f.name + "_y").qposadr[0]])
+                               for f in self.fixtures if f.kind == "button"}
+        assert m.body_mocapid[m.body("hand_mocap").id] == 0
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        self._data0 = mjx.put_data(m, d)
+        self.cameras = tuple(cameras)
+        self.cam_ids = np.array([m.camera(c).id for c in self.cameras])
+        self.image_size = image_size
+        from evojax.envs import render as rd
+
+        self.renderer = rd.Renderer(m, height=image_size, width=image_size, shadows=shadows)
+
+    # ----------------------------------------------------------------- accessors (work on one env's mjx.Data)
+    def obj_pos(self, data, name) -> jax.Array:
+        """(3,) object centre."""
+        a = self.obj_qadr[name]
+        return data.qpos[a:a + 3]
+
+    def obj_quat(self, data, name) -> jax.Array:
+        a = self.obj_qadr[name]
+        return data.qpos[a + 3:a + 7]
+
+    def obj_upright(self, data, name) -> jax.Array:
+        """() cosine between the object's z axis and world z."""
+        w, x, y, z = self.obj_quat(data, name)
+        return 1 - 2 * (x * x + y * y)
+
+    def fix_pos(self, data, name) -> jax.Array:
+        return data.mocap_pos[self.fix_mocap[name]]
+
+    def hand_pos(self, data) -> jax.Array:
+        return data.xpos[self.hand_body]
+
+    def gripper_opening(self, data) -> jax.Array:
+        """() in [0, 1]; 1 fully open."""
+        return (data.qpos[self.finger_qadr[0]] + data.qpos[self.finger_qadr[1]]) / (2 * sc.FINGER_MAX)
+
+    # ----------------------------------------------------------------- API
+    def initial_pose(self, rng: jax.Array):
+        """Layout of a new episode: (qpos (nq,), mocap_pos (nmocap, 3), layout dict) from task.sample."""
+        lay = self.task.sample(self, rng)
+        d = self._data0
+        qpos = d.qpos
+        hand = lay["hand"]
+        qpos = qpos.at[self.hand_qadr:self.hand_qadr + 7].set(jnp.concatenate([hand, jnp.array([1.0, 0, 0, 0])]))
+        qpos = qpos.at[self.finger_qadr].set(sc.FINGER_MAX)
+        for name, p in lay["obj_pos"].items():
+            a = self.obj_qadr[name]
+            qpos = qpos.at[a:a + 7].set(jnp.concatenate([p, jnp.array([1.0, 0, 0, 0])]))
+        mocap = d.mocap_pos.at[0].set(hand)
+        for name, p in lay["fix_pos"].items():
+            mocap = mocap.at[self.fix_mocap[name]].set(p)
+            if name in self.button_qadr:  # the cap rides on x/y slides: put it over its base
+                qpos = qpos.at[self.button_xy_qadr[name]].set(p[:2])
+        return qpos, mocap, lay
+
+    def reset_mj(self, rng: jax.Array) -> mujoco.MjData:
+        """The layout `reset(rng)` makes, as C MuJoCo data after mj_forward (for reference renders, tests)."""
+        qpos, mocap, _ = self.initial_pose(jax.random.split(rng)[1])
+        d = mujoco.MjData(self.mj_model)
+        d.qpos[:], d.mocap_pos[:] = np.asarray(qpos), np.asarray(mocap)
+        d.ctrl[:] = sc.FINGER_MAX
+        mujoco.mj_forward(self.mj_model, d)
+        return d
+
+    def reset(self, rng: jax.Array) -> State:
+        """One env. rng: key. Layout from task.sample(env, rng) -> dict(obj_pos {name: (3,)}, fix_pos, hand, ...)."""
+        rng, k = jax.random.split(rng)
+        qpos, mocap, lay = self.initial_pose(k)
+        d = self._data0
+        d = d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel), mocap_pos=mocap,
+                      ctrl=jnp.full_like(d.ctrl, sc.FINGER_MAX), act=jnp.zeros_like(d.act))
+        # positions only (geoms, cameras) for observe/success; mjx.step recomputes the rest. Much cheaper to
+        # compile than mjx.forward, which matters because BatchEnv.step contains a reset.
+        d = mjx.camlight(self.model, mjx.com_pos(self.model, mjx.kinematics(self.model, d)))
+        params = dict(lay.get("params", {}))
+        params["instruction"] = jnp.asarray(lay["instruction"], jnp.int32)
+        from evojax.envs.tasks import N_LATCH
+
+        succ, latch = self.task.success(self, d, params, jnp.zeros((N_LATCH,), bool))
+        return State(data=d, params=params, t=jnp.zeros((), jnp.int32), rng=rng, reward=succ.astype(jnp.float32),
+                     done=jnp.zeros((), bool), info={"success": succ, "latch": latch})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        """One env, action (4,)."""
+        a = jnp.clip(action, -1.0, 1.0)
+        d = state.data
+        target = jnp.clip(d.mocap_pos[0] + a[:3] * ACTION_SCALE, sc.WORKSPACE_LO, sc.WORKSPACE_HI)
+        grip = sc.FINGER_MAX * (1.0 - a[3]) / 2.0
+        d = d.replace(mocap_pos=d.mocap_pos.at[0].set(target), ctrl=jnp.full_like(d.ctrl, grip))
+        d = jax.lax.fori_loop(0, N_SUBSTEPS, lambda _, x: mjx.step(self.model, x), d)
+        succ, latch = self.task.success(self, d, state.params, state.info["latch"])
+        t = state.t + 1
+        return state.replace(data=d, t=t, reward=succ.astype(jnp.float32), done=succ | (t >= self.max_steps),
+                             info={"success": succ, "latch": latch})
+
+    def state_vector(self, data) -> jax.Array:
+        """(4,) hand xyz + gripper opening."""
+        return jnp.concatenate([self.hand_pos(data), self.gripper_opening(data)[None]])
+
+    def render(self, data, segmentation: bool = False):
+        """(V, H, W, 3) uint8 for one env (and (V, H, W) int32 geom ids if segmentation)."""
+        return self.renderer.render_cameras(data, self.cam_ids, segmentation=segmentation)
+
+    def observe(self, state: State) -> dict:
+        """{'images': (V, H, W, 3) uint8, 'state': (4,), 'instruction': () int32 index into self.instructions}."""
+        return {"images": self.render(state.data), "state": self.state_vector(state.data),
+                "instruction": state.params["instruction"]}
+
+    def instruction_text(self, idx) -> str:
+        return self.instructions[int(idx)]
+
+    def expert(self, state: State, carry: dict) -> tuple[jax.Array, dict]:
+        """Scripted expert for one env: (action (4,), carry)."""
+        return self.task.expert(self, state, carry)
+
+    def expert_init(self) -> dict:
+        return {"phase": jnp.zeros((), jnp.int32), "count": jnp.zeros((), jnp.int32)}
+
+
+@struct.dataclass
+class BatchState:
+    """B envs plus running episode statistics (all leaves lead with B)."""
+
+    env: State
+    ep_return: jax.Array  # (B,)
+    ep_length: jax.Array  # (B,) int32
+    last_success: jax.Array  # (B,) bool, success of the most recent finished episode
+    last_return: jax.Array
+    last_length: jax.Array
+    episodes: jax.Array  # (B,) int32 finished episodes
+
+
+class BatchEnv:
+    """vmapped env with auto-reset on done and episode statistics. All methods are jitted."""
+
+    def __init__(self, env: TabletopEnv, render_chunk: int = 64):
+        """render_chunk: envs rendered at once by `observe` (lax.map over chunks bounds ray-cast memory)."""
+        self.env = env
+        self.reset = jax.jit(self._reset, static_argnums=1)
+        self.step = jax.jit(self._step)
+        self.observe = jax.jit(lambda s: jax.lax.map(env.observe, s, batch_size=render_chunk))
+        self.expert = jax.jit(jax.vmap(env.expert))
+
+    def _reset(self, rng, batch_size: int) -> BatchState:
+        s = jax.vmap(self.env.reset)(jax.random.split(rng, batch_size))
+        z = jnp.zeros((batch_size,))
+        zi = jnp.zeros((batch_size,), jnp.int32)
+        return BatchState(env=s, ep_return=z, ep_length=zi, last_success=jnp.zeros((batch_size,), bool),
+                          last_return=z, last_length=zi, episodes=zi)
+
+    def _step(self, bs: BatchState, action: jax.Array) -> BatchState:
+        """action (B, 4). Envs that finish are reset (new layout from their own rng) in the same call."""
+        s = jax.vmap(self.env.step)(bs.env, action)
+        ret = bs.ep_return + s.reward
+        length = bs.ep_length + 1
+        keys = jax.vmap(lambda k: jax.random.split(k)[0])(s.rng)
+        fresh = jax.vmap(self.env.reset)(keys)
+        done = s.done
+
+        def sel(a, b):
+            return jnp.where(done.reshape(done.shape + (1,) * (a.ndim - 1)), a, b)
+
+        new = jax.tree.map(sel, fresh, s)
+        new = new.replace(done=done, info={**new.info, "success": s.info["success"]})
+        return BatchState(env=new, ep_return=jnp.where(done, 0.0, ret), ep_length=jnp.where(done, 0, length),
+                          last_success=jnp.where(done, s.info["success"], bs.last_success),
+                          last_return=jnp.where(done, ret, bs.last_return),
+                          last_length=jnp.where(done, length, bs.last_length),
+                          episodes=bs.episodes + done.astype(jnp.int32))
+
+
+def rollout_expert(env: TabletopEnv, rng: jax.Array, batch_size: int, steps: int | None = None,
+                   policy: Callable | None = None, record: bool = False, random_mask=None):
+    """Run B episodes (no auto-reset) of the expert (or `policy(state, carry, key) -> (a, carry)`).
+
+    random_mask (B,) bool: those envs take uniform random actions in [-1, 1]^4 instead (same compiled fn).
+    Returns (final State batch, success_any (B,) bool, first success step (B,), trajectory or None), where the
+    trajectory holds 'state' (T, B, 4), 'action' (T, B, 4) and 'data' leaves needed for rendering.
+    """
+    steps = steps or env.max_steps
+    fn = _rollout_fn(env, batch_size, steps, policy, record)
+    mask = jnp.zeros((batch_size,), bool) if random_mask is None else jnp.asarray(random_mask, bool)
+    return fn(rng, mask)
+
+
+@functools.lru_cache(maxsize=32)
+def _rollout_fn(env, batch_size, steps, policy, record):
+    pol = policy or (lambda s, c, k: env.expert(s, c))
+
+    @jax.jit
+    def run(rng, random_mask):
+        k0, k1 = jax.random.split(rng)
+        s = jax.vmap(env.reset)(jax.random.split(k0, batch_size))
+        c = jax.vmap(lambda _: env.expert_init())(jnp.arange(batch_size))
+
+        def body(carry, k):
+            s, c, ok, first = carry
+            ka, kr = jax.random.split(k)
+            a, c = jax.vmap(pol)(s, c, jax.random.split(ka, batch_size))
+            a = jnp.where(random_mask[:, None], jax.random.uniform(kr, a.shape, minval=-1.0, maxval=1.0), a)
+            out = None
+            if record:
+                out = {"state": jax.vmap(env.state_vector)(s.data), "action": a,
+                       "geom_xpos": s.data.geom_xpos, "geom_xmat": s.data.geom_xmat,
+                       "cam_xpos": s.data.cam_xpos, "cam_xmat": s.data.cam_xmat, "success": s.info["success"]}
+            s = jax.vmap(env.step)(s, a)
+            newly = s.info["success"] & ~ok
+            first = jnp.where(newly, s.t, first)
+            return (s, c, ok | s.info["success"], first), out
+
+        init = (s, c, jnp.zeros((batch_size,), bool), jnp.full((batch_size,), -1, jnp.int32))
+        (s, c, ok, first), traj = jax.lax.scan(body, init, jax.random.split(k1, steps))
+        return s, ok, first, traj
+
+    return run

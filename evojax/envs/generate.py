@@ -1,0 +1,119 @@
+"""Scripted-expert demonstrations -> LeRobot v3.0 dataset (+ the reference's dataset YAML).
+
+    python -m evojax.envs.generate --tasks place_orange_in_box stack_cups --episodes 100 --out /data/evo_sim
+
+Per task, experts run batched in MJX (`--batch` envs at a time, seeds derived from `--seed`), successful
+episodes are kept (truncated at the first success step), frames rendered by the pure-JAX renderer. Writes
+`OUT/<task>/` (one LeRobot v3.0 dataset per task; features observation.state (4,), action (4,),
+observation.images.{external,wrist} mp4) and `OUT/dataset.yaml`. Deterministic given the seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import yaml
+
+from evojax import envs
+from evojax.envs.core import CONTROL_HZ, rollout_expert
+
+VIEW_KEYS = {"external_cam": "observation.images.external", "wrist_cam": "observation.images.wrist"}
+EMBODIMENT = "evojax_sim_gripper"
+
+
+def _progress(it, total, desc):
+    try:
+        from tqdm import tqdm
+
+        return tqdm(it, total=total, desc=desc, file=sys.stderr)
+    except ImportError:  # pragma: no cover
+        return it
+
+
+def collect(env, n_episodes: int, seed: int = 0, batch: int = 32, render_batch: int = 64, progress: bool = True):
+    """n_episodes successful expert episodes as numpy dicts for `write_lerobot_v30`, and (successes, attempts)
+    over all simulated episodes (whole batches)."""
+    render = jax.jit(jax.vmap(lambda gp, gm, cp, cm: env.renderer.render(gp, gm, cp, cm, env.cam_ids)))
+    episodes, attempts, successes, rnd = [], 0, 0, 0
+    key = jax.random.PRNGKey(seed)
+    bar = _progress(range(n_episodes), n_episodes, env.task.name) if progress else None
+    while len(episodes) < n_episodes:
+        final, ok, first, traj = rollout_expert(env, jax.random.fold_in(key, rnd), batch, record=True)
+        rnd += 1
+        attempts += batch
+        ok, first = np.asarray(ok), np.asarray(first)
+        successes += int(ok.sum())
+        instr_ids = np.asarray(final.params["instruction"])
+        traj_np = {k: np.asarray(v) for k, v in traj.items() if k in ("state", "action")}
+        for b in np.nonzero(ok)[0]:
+            if len(episodes) >= n_episodes:
+                break
+            n = int(first[b])  # frames 0..n-1: the observation before each action; success after action n-1
+            frames = []
+            for s in range(0, n, render_batch):
+                sl = slice(s, min(n, s + render_batch))
+                frames.append(np.asarray(render(traj["geom_xpos"][sl, b], traj["geom_xmat"][sl, b],
+                                                traj["cam_xpos"][sl, b], traj["cam_xmat"][sl, b])))
+            frames = np.concatenate(frames)  # (n, V, H, W, 3)
+            instr = env.instructions[int(instr_ids[b])]
+            ep = {"task": instr, "observation.state": traj_np["state"][:n, b].astype(np.float32),
+                  "action": traj_np["action"][:n, b].astype(np.float32)}
+            for v, cam in enumerate(env.cameras):
+                ep[VIEW_KEYS[cam]] = frames[:, v]
+            episodes.append(ep)
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    return episodes, (successes, attempts)
+
+
+def dataset_yaml(out: Path, task_dirs: dict[str, Path]) -> dict:
+    views = {f"image_{i + 1}": k for i, k in enumerate(VIEW_KEYS.values())}
+    return {"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "normalization_type": "bounds",
+            "data_groups": {EMBODIMENT: {name: {"path": str(p.resolve()), "view_map": dict(views)}
+                                         for name, p in task_dirs.items()}}}
+
+
+def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_size: int = 224,
+             variant: str = "default", progress: bool = True) -> dict:
+    """Writes the datasets and the YAML; returns {task: (episodes kept, expert successes, attempts)}."""
+    from evojax.data.write_lerobot import write_lerobot_v30
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stats, dirs = {}, {}
+    for i, name in enumerate(tasks):
+        env = envs.make(name, variant=variant, image_size=image_size)
+        eps, (succ, attempts) = collect(env, episodes, seed=seed + 1000 * i, batch=batch, progress=progress)
+        d = out / name.replace("/", "__")
+        write_lerobot_v30(d, eps, fps=CONTROL_HZ, episodes_per_file=max(1, min(len(eps), 50)),
+                          robot_type=EMBODIMENT)
+        dirs[name] = d
+        stats[name] = (len(eps), succ, attempts)
+    with open(out / "dataset.yaml", "w") as f:
+        yaml.safe_dump(dataset_yaml(out, dirs), f, sort_keys=False)
+    return stats
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="+", default=list(envs.TASKS), help=f"names from {envs.registry()}")
+    p.add_argument("--episodes", type=int, default=10, help="successful episodes per task")
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch", type=int, default=32, help="envs simulated together")
+    p.add_argument("--image-size", type=int, default=224)
+    a = p.parse_args(argv)
+    stats = generate(a.tasks, a.episodes, a.out, seed=a.seed, batch=a.batch, image_size=a.image_size)
+    for k, (n, succ, att) in stats.items():
+        print(f"{k}: kept {n} episodes; expert succeeded in {succ} of {att} simulated")
+    print(f"wrote {a.out}/dataset.yaml")
+
+
+if __name__ == "__main__":
+    main()

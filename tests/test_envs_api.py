@@ -1,0 +1,87 @@
+"""Env API: reset/step/observe, BatchEnv auto-reset and episode statistics, dataset generation round trip."""
+
+import os
+
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import yaml  # noqa: E402
+
+from evojax import envs  # noqa: E402
+
+B = 4
+
+
+@pytest.fixture(scope="module")
+def benv():
+    return envs.BatchEnv(envs.make("press_button", image_size=16))
+
+
+def test_observe_shapes(benv):
+    bs = benv.reset(jax.random.PRNGKey(0), B)
+    obs = benv.observe(bs.env)
+    assert obs["images"].shape == (B, 2, 16, 16, 3) and obs["images"].dtype == jnp.uint8
+    assert obs["state"].shape == (B, 4)
+    np.testing.assert_allclose(np.asarray(obs["state"][:, :3]), np.asarray(bs.env.data.mocap_pos[:, 0]), atol=0.01)
+    assert obs["instruction"].shape == (B,)
+    assert all(isinstance(benv.env.instruction_text(i), str) for i in np.asarray(obs["instruction"]))
+
+
+def test_batch_auto_reset_and_stats(benv):
+    env = benv.env
+    bs = benv.reset(jax.random.PRNGKey(1), B)
+    c = jax.vmap(lambda _: env.expert_init())(jnp.arange(B))
+    first_layout = np.asarray(bs.env.data.mocap_pos[:, 1])
+    reset_c = jax.jit(lambda c, done: jax.tree.map(
+        lambda x, y: jnp.where(done, x, y), jax.vmap(lambda _: env.expert_init())(jnp.arange(B)), c))
+    dones = 0
+    for _ in range(60):
+        a, c = benv.expert(bs.env, c)
+        bs = benv.step(bs, a)
+        c = reset_c(c, bs.env.done)
+        dones += int(bs.env.done.sum())
+        assert np.all(np.asarray(bs.env.t)[np.asarray(bs.env.done)] == 0)  # finished envs restarted at t=0
+    assert np.all(np.asarray(bs.episodes) >= 1) and dones == int(bs.episodes.sum())
+    assert np.all(np.asarray(bs.last_success)) and np.all(np.asarray(bs.last_return) >= 1)
+    assert np.all((np.asarray(bs.last_length) > 5) & (np.asarray(bs.last_length) < 60))
+    assert not np.allclose(first_layout, np.asarray(bs.env.data.mocap_pos[:, 1]))  # a new layout after reset
+
+
+def test_time_limit_done(benv):
+    bs = benv.reset(jax.random.PRNGKey(5), B)
+    t = jnp.array([benv.env.max_steps - 1, 0, 0, 3], jnp.int32)
+    bs = bs.replace(env=bs.env.replace(t=t))
+    bs = benv.step(bs, jnp.zeros((B, 4)))
+    np.testing.assert_array_equal(np.asarray(bs.env.done), [True, False, False, False])
+    np.testing.assert_array_equal(np.asarray(bs.env.t), [0, 1, 1, 4])  # the timed-out env was reset
+    assert not bool(bs.last_success[0]) and int(bs.episodes[0]) == 1 and int(bs.last_length[0]) == 1
+
+
+def test_generate_roundtrip(tmp_path):
+    from evojax.data.dataset_config import load_config
+    from evojax.data.lerobot import LeRobotDataset
+    from evojax.envs import generate
+
+    stats = generate.generate(["press_button"], 2, tmp_path, seed=3, batch=2, image_size=16, progress=False)
+    assert stats["press_button"][0] == 2
+    cfg = load_config(tmp_path / "dataset.yaml")
+    raw = yaml.safe_load((tmp_path / "dataset.yaml").read_text())
+    assert (raw["max_action_dim"], raw["max_state_dim"], raw["max_views"]) == (24, 24, 3)
+    spec = cfg.datasets[0]
+    ds = LeRobotDataset(spec.path)
+    assert ds.version == "v3.0" and len(ds.episodes) == 2
+    assert set(spec.views) == set(ds.video_keys) == {"observation.images.external", "observation.images.wrist"}
+    assert all(t in envs.TASKS["press_button"].instructions for t in ds.tasks.values())
+    assert ds.fps == envs.core.CONTROL_HZ
+    from evojax.data.lerobot import FrameDecoder
+
+    ep = ds.episodes[0]
+    cols = ds.read_episode_columns(ep, ["observation.state", "action"])
+    assert cols["observation.state"].shape[1] == 4 and cols["action"].shape == (len(cols["observation.state"]), 4)
+    assert np.abs(cols["action"]).max() <= 1.0
+    img = ds.frame(ep, "observation.images.external", 0, 0.0, FrameDecoder())
+    assert img.shape == (16, 16, 3) and img.std() > 5
