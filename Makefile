@@ -18,7 +18,7 @@ $(STAMP): requirements/runtime.txt requirements/test.txt requirements/test-nodep
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q tests $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n 2 --dist loadfile tests $(PYTEST_ARGS)
 
 demo: $(STAMP)
 	PY=$(PY) bash scripts/demo.sh
