@@ -120,7 +120,7 @@ def test_backbone_matches_transformers(hf_model, mask_mode):
     pixels, ids, attn, image_mask = make_inputs(cfg)
     feats, h_ref, mask = hf_forward(hf_model, pixels, ids, attn, image_mask, cfg, mask_mode)
     params, unused = backbone_params_from_torch(state_dict_np(hf_model), cfg, naming="hf")
-    assert all(k.startswith("language_model.layers.3.") for k in unused), unused
+    assert unused and all(k.startswith("language_model.layers.3.") for k in unused), unused
     model = VLBackbone(cfg)
     vis = VisionTower(cfg.vision).apply({"params": params["vision"]}, pixels.reshape((B * V,) + pixels.shape[2:]))
     assert rel_err(vis, feats) < 1e-5
@@ -158,7 +158,7 @@ def test_original_naming_and_scan_agree(hf_model):
     p_hf, _ = backbone_params_from_torch(hf_sd, cfg, naming="hf")
     p_orig, unused = backbone_params_from_torch(orig, cfg, naming="original", prefix="embedder.model.")
     jax.tree_util.tree_map(np.testing.assert_array_equal, p_hf, p_orig)
-    assert all(".layers.3." in k for k in unused)
+    assert unused and all(".layers.3." in k for k in unused)
 
     scfg = tiny_cfg(scan=True)
     p_scan, _ = backbone_params_from_torch(hf_sd, scfg, naming="hf")

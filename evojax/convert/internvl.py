@@ -73,7 +73,8 @@ def _lm_layer(sd: StateDict, p: str, cfg) -> dict:
 def backbone_params_from_torch(tensors: Mapping[str, np.ndarray], cfg: BackboneConfig, *,
                                naming: Naming = "original", prefix: str = "",
                                source: str = "state dict") -> tuple[dict, list[str]]:
-    """Returns (params for `VLBackbone(cfg)`, unused keys under `prefix`). Raises on missing keys or shapes."""
+    """Returns (params for `VLBackbone(cfg)`, unused keys under `prefix`: e.g. the LM layers beyond
+    `cfg.lm.num_layers` and `lm_head`). Raises on missing keys or wrong shapes."""
     sd = StateDict(tensors, prefix, source)
     vc, lc = cfg.vision, cfg.lm
     if naming == "original":
@@ -103,6 +104,4 @@ def backbone_params_from_torch(tensors: Mapping[str, np.ndarray], cfg: BackboneC
     if lc.scan_layers:
         language_model = stack_layer_params(language_model)
     params = {"vision": vision, "embed_tokens": embed, "language_model": language_model}
-    unused = [k for k in sd.unused()
-              if not (k.startswith(sd._prefix + lm + "layers.") and int(k[len(sd._prefix + lm + "layers."):].split(".")[0]) >= lc.num_layers)]
-    return params, unused
+    return params, sd.unused()
