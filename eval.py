@@ -48,8 +48,9 @@ def _model_policy(args, env):
     vis = cfg.backbone.vision
     builder = PromptBuilder(load_tokenizer(), num_views=cfg.backbone.max_views, tokens_per_image=vis.tokens_per_image,
                             max_length=args.seq_len or 1024)
-    return evojax_policy(EvoDepth(cfg), variables, env, prompt_builder=builder, norm_stats=stats,
-                         num_views=cfg.backbone.max_views, num_steps=args.num_inference_steps)
+    policy, init = evojax_policy(EvoDepth(cfg), env, prompt_builder=builder, norm_stats=stats,
+                                 num_views=cfg.backbone.max_views, num_steps=args.num_inference_steps)
+    return policy, init, variables
 
 
 def _plot(rows, path):
@@ -101,6 +102,7 @@ def run_mjx(args) -> dict:
     for task in tasks:
         for variant in args.variants:
             env = envs.make(task, variant, image_size=args.image_size)
+            params = None
             if args.policy == "expert":
                 policy, init = expert_policy(env)
                 k = 1
@@ -108,7 +110,7 @@ def run_mjx(args) -> dict:
                 policy, init = random_policy(args.execute_steps)
                 k = args.execute_steps
             else:
-                policy, init = _model_policy(args, env)
+                policy, init, params = _model_policy(args, env)
                 k = args.execute_steps
             b = min(args.num_envs, args.episodes_per_task)
             fn = make_rollout(env, policy, init, num_envs=b, execute_steps=k, max_steps=args.max_steps,
@@ -117,7 +119,7 @@ def run_mjx(args) -> dict:
             rng = jax.random.key(args.seed)
             while n_eps < args.episodes_per_task:
                 rng, k_run = jax.random.split(rng)
-                ok, length, fr = jax.device_get(fn(k_run))
+                ok, length, fr = jax.device_get(fn(k_run, params))
                 take = min(b, args.episodes_per_task - n_eps)
                 succ += list(ok[:take]); lens += list(length[:take]); n_eps += take
                 frames = fr if frames is None else frames

@@ -30,6 +30,12 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.peak_tflops_per_device = 989.0  # H100 bf16 dense, for the MFU estimate
     c.progress = True
     c.use_augmentation = True        # the reference's image augmentation (p = 0.5 per view), on device
+    c.eval_every = 0                 # > 0: batched MJX rollouts every N steps, success to TensorBoard
+    c.eval_tasks = "place_orange_in_box"  # space-separated MJX task names
+    c.eval_episodes = 16             # per task (one batch of envs)
+    c.eval_execute_steps = 8
+    c.eval_max_steps = 0             # 0: the task's own limit
+    c.eval_image_size = 64
     c.data = ml_collections.ConfigDict()
     c.data.source = "synthetic"      # 'synthetic' | 'lerobot'
     c.data.config_path = ""          # the reference's dataset YAML (source 'lerobot')

@@ -23,7 +23,7 @@ def env():
 def test_chunked_execution_and_masking_match_a_python_loop(env):
     b, k, max_steps = 2, 4, 10  # 3 chunks of 4; episodes end at step 10, mid-chunk
 
-    def policy(obs, states, carry, rng):  # deterministic, depends on the observed state
+    def policy(params, obs, states, carry, rng):  # deterministic, depends on the observed state
         base = jnp.tanh(obs["state"][:, :4])
         steps = jnp.arange(k, dtype=jnp.float32)[None, :, None] * 0.1
         return jnp.clip(base[:, None, :] * 0.5 + steps, -1, 1), carry + 1
@@ -71,14 +71,15 @@ def test_tiny_evojax_policy_in_the_loop(env):
     import dataclasses
     cfg = ed.EvoDepthConfig.tiny()
     with pytest.raises(ValueError, match="per_action_dim >= 4"):
-        evojax_policy(ed.EvoDepth(cfg), {}, env, prompt_builder=None, norm_stats=None, num_views=3)
+        evojax_policy(ed.EvoDepth(cfg), env, prompt_builder=None, norm_stats=None, num_views=3)
     cfg = dataclasses.replace(cfg, expert=dataclasses.replace(cfg.expert, per_action_dim=4, state_dim=6))
     variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 1, 3))
     builder = PromptBuilder(load_tokenizer(), num_views=3, tokens_per_image=cfg.backbone.vision.tokens_per_image,
                             max_length=64)
-    pol, init = evojax_policy(ed.EvoDepth(cfg), variables, env, prompt_builder=builder, norm_stats=None,
+    pol, init = evojax_policy(ed.EvoDepth(cfg), env, prompt_builder=builder, norm_stats=None,
                               num_views=3, num_steps=2)
-    ok, length, _ = make_rollout(env, pol, init, num_envs=2, execute_steps=5, max_steps=10)(jax.random.key(2))
+    run = make_rollout(env, pol, init, num_envs=2, execute_steps=5, max_steps=10)
+    ok, length, _ = run(jax.random.key(2), variables)
     assert ok.shape == (2,) and np.all(np.asarray(length) == 10)
 
 

@@ -162,6 +162,15 @@ def test_non_finite_updates_are_skipped_and_counted():
     assert state.frozen["frozen_part"]["b"][0] == 3.0
 
 
+def test_eval_every_runs_mjx_rollouts_during_training(tmp_path):
+    tr = Trainer(tiny_config(tmp_path, num_steps=2, eval_every=2, eval_episodes=2, eval_max_steps=6,
+                             eval_execute_steps=3, eval_image_size=16))
+    tr.run()
+    assert [s for s, _ in tr.eval_history] == [2]
+    (rates,) = [r for _, r in tr.eval_history]
+    assert set(rates) == {"place_orange_in_box"} and 0.0 <= rates["place_orange_in_box"] <= 1.0
+
+
 def test_cli_stage1_then_stage2(tmp_path):
     common = ["--config.model.preset=tiny", "--config.model.dtype=float32", "--config.batch_size=2",
               "--config.num_steps=2", "--config.data.seq_len=64", "--config.progress=False",

@@ -4,8 +4,9 @@ Every `execute_steps` env steps the policy sees the rendered views and state of 
 an action chunk; the first K actions run through the physics. Envs whose episode has ended (success or
 time limit) are frozen by masking (not reset), so each env plays exactly one episode per call.
 
-A policy is `policy(obs, env_states, carry, rng) -> (actions (B, K, 4), carry)` with
-obs = {'images': (B, V, H, W, 3) uint8, 'state': (B, 4), 'instruction': (B,) int32}.
+A policy is `policy(params, obs, env_states, carry, rng) -> (actions (B, K, 4), carry)` with
+obs = {'images': (B, V, H, W, 3) uint8, 'state': (B, 4), 'instruction': (B,) int32}; `params` is an
+argument of the compiled rollout (not a constant in it), so new weights reuse the same executable.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-Policy = Callable[[dict, Any, Any, jax.Array], tuple[jax.Array, Any]]
+Policy = Callable[[Any, dict, Any, Any, jax.Array], tuple[jax.Array, Any]]
 
 
 @dataclasses.dataclass
@@ -42,7 +43,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_envs: int, execute_steps: int,
                  max_steps: int | None = None, video_envs: int = 0, render_chunk: int = 64):
-    """-> jitted fn(rng) -> (success (B,), length (B,), frames or None). One episode per env."""
+    """-> jitted fn(rng, params=None) -> (success (B,), length (B,), frames or None). One episode per env."""
     max_steps = max_steps or env.max_steps
     k_exec = int(execute_steps)
     if k_exec < 1:
@@ -54,7 +55,7 @@ def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_e
         return jax.lax.map(env.observe, states, batch_size=min(render_chunk, b))
 
     @jax.jit
-    def run(rng):
+    def run(rng, params=None):
         k_reset, k_loop = jax.random.split(rng)
         states = jax.vmap(env.reset)(jax.random.split(k_reset, b))
         carry = init_carry(b)
@@ -65,7 +66,7 @@ def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_e
         def chunk(c, key):
             states, carry, done, ok, length = c
             obs = observe(states)
-            actions, carry = policy(obs, states, carry, key)
+            actions, carry = policy(params, obs, states, carry, key)
             if actions.ndim != 3 or actions.shape[0] != b or actions.shape[1] < k_exec:
                 raise ValueError(f"policy returned actions {actions.shape}; need (B={b}, >= {k_exec}, 4)")
 
@@ -95,7 +96,7 @@ def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_e
 def expert_policy(env) -> tuple[Policy, Callable[[int], Any]]:
     """The task's scripted expert as a 1-step-chunk policy (it is closed-loop on the true state)."""
 
-    def policy(obs, states, carry, rng):
+    def policy(params, obs, states, carry, rng):
         a, carry = jax.vmap(env.expert)(states, carry)
         return a[:, None, :], carry
 
@@ -103,16 +104,17 @@ def expert_policy(env) -> tuple[Policy, Callable[[int], Any]]:
 
 
 def random_policy(horizon: int = 1) -> tuple[Policy, Callable[[int], Any]]:
-    def policy(obs, states, carry, rng):
+    def policy(params, obs, states, carry, rng):
         b = obs["state"].shape[0]
         return jax.random.uniform(rng, (b, horizon, 4), minval=-1.0, maxval=1.0), carry
 
     return policy, lambda b: ()
 
 
-def evojax_policy(model, variables, env, *, prompt_builder, norm_stats: dict | None, num_views: int,
+def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_views: int,
                   num_steps: int | None = None) -> tuple[Policy, Callable[[int], Any]]:
-    """The Evo-Depth policy on env observations: views padded to `num_views` (black, masked), the
+    """The Evo-Depth policy (its variables come as the rollout's `params`) on env observations:
+    views padded to `num_views` (black, masked), the
     instruction's prompt (tokenized once per paraphrase), state/action (un)normalized with the
     checkpoint's stats (min/max of one embodiment) and zero-padded to the model's dims."""
     from evojax.models import evo_depth as ed
@@ -133,7 +135,7 @@ def evojax_policy(model, variables, env, *, prompt_builder, norm_stats: dict | N
         s_lo = a_lo = -jnp.ones((4,))
         s_hi = a_hi = jnp.ones((4,))
 
-    def policy(obs, states, carry, rng):
+    def policy(variables, obs, states, carry, rng):
         imgs = obs["images"]
         b, v = imgs.shape[:2]
         if v > num_views:

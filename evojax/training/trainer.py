@@ -144,6 +144,7 @@ class Trainer:
             self.source.set_state(meta_["data"])
             log.info("resumed from step %d", self.start_step)
         self._first_batch = first
+        self._evaluators = None
 
     def _abstract_state(self):
         return jax.tree_util.tree_map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
@@ -165,6 +166,32 @@ class Trainer:
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
         return float((cost or {}).get("flops", float("nan")))
 
+    def evaluate(self) -> dict[str, float]:
+        """Success rate per MJX task of the current weights (rollouts compiled once, weights passed in)."""
+        c = self.config
+        if self._evaluators is None:
+            from evojax import envs
+            from evojax.data.prompt import PromptBuilder
+            from evojax.data.tokenizer import load_tokenizer
+            from evojax.evaluation.mjx_rollout import evojax_policy, make_rollout
+
+            vis = self.model_cfg.backbone.vision
+            builder = PromptBuilder(load_tokenizer(), num_views=c.data.num_views, tokens_per_image=vis.tokens_per_image,
+                                    max_length=c.data.seq_len)
+            self._evaluators = {}
+            for task in c.eval_tasks.split():
+                env = envs.make(task, image_size=c.eval_image_size)
+                policy, init = evojax_policy(self.model, env, prompt_builder=builder,
+                                             norm_stats=_jsonable(getattr(self.source, "norm_stats", None)),
+                                             num_views=c.data.num_views)
+                self._evaluators[task] = make_rollout(env, policy, init, num_envs=c.eval_episodes,
+                                                      execute_steps=c.eval_execute_steps,
+                                                      max_steps=c.eval_max_steps or None)
+        variables = self.state.variables()
+        key = jax.random.fold_in(self.seed_key, 10 ** 6)
+        return {task: float(np.mean(jax.device_get(run(key, variables)[0])))
+                for task, run in self._evaluators.items()}
+
     def _meta(self, step: int) -> dict:
         return _jsonable({"step": step, "data": self.source.get_state(), "config": self.config.to_dict(),
                           "skipped": int(self.state.skipped), "norm_stats": getattr(self.source, "norm_stats", None)})
@@ -185,6 +212,7 @@ class Trainer:
         losses = []
         t_last, n_last = time.perf_counter(), 0
         progress = _progress(self.start_step, c.num_steps, c.progress)
+        self.eval_history = []
         step = self.start_step
         try:
             while step < stop:
@@ -209,6 +237,13 @@ class Trainer:
                         if writer is not None:
                             writer.add_scalar(f"train/{k}", val, step)
                     t_last, n_last = time.perf_counter(), step
+                if c.eval_every and step % c.eval_every == 0:
+                    rates = self.evaluate()
+                    self.eval_history.append((step, rates))
+                    print(f"step {step}: eval success " + ", ".join(f"{k} {v:.0%}" for k, v in rates.items()))
+                    if writer is not None:
+                        for k, val in rates.items():
+                            writer.add_scalar(f"eval/{k}/success", val, step)
                 if step % c.ckpt_every == 0 and step < stop:
                     self.ckpts.save(step, self.state, self._meta(step))
         except KeyboardInterrupt:
