@@ -22,7 +22,7 @@ from evojax.models.sharding import make_mesh, param_shardings
 from evojax.training import freeze
 from evojax.training.checkpoints import RunCheckpoints
 from evojax.training.model_config import build_model_config
-from evojax.training.optimizer import make_optimizer
+from evojax.training.optimizer import lr_schedule, make_optimizer
 from evojax.convert.checkpoint import save_checkpoint
 from evojax.training.params_io import load_variables
 from evojax.training.synthetic import SyntheticSource
@@ -100,7 +100,6 @@ class Trainer:
         self.source = make_source(c, self.model_cfg)
         key = jax.random.key(c.seed)
         init_key, self.seed_key = jax.random.split(key)
-        first = self.source.batch(0) if hasattr(self.source, "batch") else None
         v, s = c.data.num_views, self.model_cfg.backbone.vision.image_size
         init_fn = lambda k: ed.init_variables(self.model_cfg, k, 1, v, image_size=s, seq_len=c.data.seq_len)
         boxed = jax.eval_shape(init_fn, init_key)
@@ -115,6 +114,7 @@ class Trainer:
         self.tx = make_optimizer(self.labels, lr=c.lr, warmup_steps=c.warmup_steps, max_steps=c.num_steps,
                                  weight_decay=c.weight_decay, b1=c.b1, b2=c.b2, eps=c.eps,
                                  clip_norm=c.clip_norm or None)
+        self.lr_fn = lr_schedule(c.lr, c.warmup_steps, c.num_steps)  # the lr of update k is lr_fn(k)
         frozen_dtype = jnp.dtype(c.frozen_dtype) if c.frozen_dtype else None
         make_state = lambda vv: init_train_state(vv, self.labels, self.tx, frozen_dtype)
         abstract = jax.eval_shape(make_state, variables)
@@ -143,7 +143,6 @@ class Trainer:
             self.state, meta_, self.start_step = self.ckpts.restore(self._abstract_state())
             self.source.set_state(meta_["data"])
             log.info("resumed from step %d", self.start_step)
-        self._first_batch = first
         self._evaluators = None
 
     def _abstract_state(self):
@@ -228,7 +227,7 @@ class Trainer:
                 if step % c.log_every == 0 or step == c.num_steps:
                     dt = time.perf_counter() - t_last
                     sps = (step - n_last) * c.batch_size / max(dt, 1e-9)
-                    lr = float(self.tx_lr(step - 1))
+                    lr = float(self.lr_fn(step - 1))
                     mfu = step_flops * sps / c.batch_size / peak
                     scalars = {"loss": loss, "grad_norm": float(metrics["grad_norm"]), "lr": lr,
                                "samples_per_s": sps, "mfu": mfu, "skipped": int(self.state.skipped)}
@@ -271,10 +270,6 @@ class Trainer:
             json.dump({k: v for k, v in summary.items() if k != "losses"}, f, indent=2)
         return summary
 
-    def tx_lr(self, step: int) -> float:
-        from evojax.training.optimizer import lr_schedule
-        c = self.config
-        return lr_schedule(c.lr, c.warmup_steps, c.num_steps)(step)
 
 
 def _jsonable(x):
