@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.preprocess import resize_images
+from evojax.models.preprocess import pil_taps, resize_images
 
 
 @dataclass(frozen=True)
@@ -77,36 +77,13 @@ def crop_params(key, h: int, w: int, scale, ratio, attempts: int = 10):
 
 # ---- crop + Pillow bicubic resize
 
-def _pil_cubic_np(x: np.ndarray) -> np.ndarray:
-    a = -0.5
-    x = np.abs(x)
-    near = ((a + 2.0) * x - (a + 3.0)) * x * x + 1.0
-    far = (((x - 5.0) * x + 8.0) * x - 4.0) * a
-    return np.where(x < 1.0, near, np.where(x < 2.0, far, 0.0))
-
-
 def _pil_taps(in_size: int, out_size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pillow's precompute_coeffs + normalize_coeffs_8bpc in float64: first tap (out,) and int weights (out, K)."""
-    scale = in_size / out_size
-    filterscale = max(scale, 1.0)
-    support = 2.0 * filterscale
-    first, rows = [], []
-    for o in range(out_size):
-        center = (o + 0.5) * scale
-        lo = max(int(center - support + 0.5), 0)
-        hi = min(int(center + support + 0.5), in_size)
-        w = _pil_cubic_np((np.arange(lo, hi) - center + 0.5) / filterscale)
-        total = 0.0
-        for v in w:  # sequential, as Pillow sums
-            total += v
-        w = w / total if total != 0.0 else w
-        first.append(lo)
-        rows.append(np.where(w < 0, np.trunc(-0.5 + w * (1 << 22)), np.trunc(0.5 + w * (1 << 22))))
-    k = max(len(r) for r in rows)
-    weights = np.zeros((out_size, k), np.float64)
-    for o, r in enumerate(rows):
-        weights[o, :len(r)] = r
-    return np.asarray(first, np.int32), weights
+    """Pillow's resize taps (`evojax.models.preprocess.pil_taps`) packed: first tap (out,), int weights (out, K)."""
+    taps = pil_taps(in_size, out_size)
+    weights = np.zeros((out_size, max(len(w) for _, w in taps)), np.float64)
+    for o, (_, w) in enumerate(taps):
+        weights[o, :len(w)] = w
+    return np.asarray([lo for lo, _ in taps], np.int32), weights
 
 
 @functools.lru_cache(maxsize=16)

@@ -44,13 +44,15 @@ def _pil_bicubic_filter(x: np.ndarray) -> np.ndarray:
     return np.where(x < 1.0, near, np.where(x < 2.0, far, 0.0))
 
 
-def _pil_int_weights(in_size: int, out_size: int) -> np.ndarray:
-    """Pillow's precompute_coeffs + normalize_coeffs_8bpc: integer weights in units of 2^-22."""
+def pil_taps(in_size: int, out_size: int) -> list[tuple[int, np.ndarray]]:
+    """Pillow's precompute_coeffs + normalize_coeffs_8bpc per output pixel: (first input index,
+    integer weights in units of 2^-22) as float64."""
     scale = in_size / out_size
     filterscale = max(scale, 1.0)
     support = 2.0 * filterscale
     ss = 1.0 / filterscale
-    m = np.zeros((out_size, in_size), np.float64)
+    one = float(1 << _PIL_PRECISION_BITS)
+    taps = []
     for o in range(out_size):
         center = (o + 0.5) * scale
         lo = max(int(center - support + 0.5), 0)  # C casts truncate toward zero
@@ -59,9 +61,17 @@ def _pil_int_weights(in_size: int, out_size: int) -> np.ndarray:
         total = 0.0
         for v in w:  # sequential, as Pillow sums
             total += v
-        m[o, lo:hi] = w / total if total != 0.0 else w
-    one = float(1 << _PIL_PRECISION_BITS)
-    return np.where(m < 0, np.trunc(-0.5 + m * one), np.trunc(0.5 + m * one))  # Pillow's int weights
+        w = w / total if total != 0.0 else w
+        taps.append((lo, np.where(w < 0, np.trunc(-0.5 + w * one), np.trunc(0.5 + w * one))))
+    return taps
+
+
+def _pil_int_weights(in_size: int, out_size: int) -> np.ndarray:
+    """Pillow's integer resize weights as a dense (out, in) matrix in units of 2^-22."""
+    m = np.zeros((out_size, in_size), np.float64)
+    for o, (lo, w) in enumerate(pil_taps(in_size, out_size)):
+        m[o, lo:lo + len(w)] = w
+    return m
 
 
 def _cv2_cubic_matrix(in_size: int, out_size: int) -> np.ndarray:
