@@ -59,9 +59,10 @@ def _randomize(model: torch.nn.Module, seed: int) -> None:
                 p.copy_(p.to(torch.bfloat16).to(p.dtype))
 
 
-def hf_internvl(cfg: EvoDepthConfig, seed: int = 0) -> InternVLForConditionalGeneration:
-    """Tiny InternVL3 (`-hf` naming) with one LM layer more than the config keeps, and an lm_head."""
-    vc, lc = cfg.backbone.vision, cfg.backbone.lm
+def hf_internvl_config(bb) -> InternVLConfig:
+    """transformers' InternVLConfig matching a (tiny) evojax `BackboneConfig`, with one LM layer more
+    than it keeps, eager attention everywhere."""
+    vc, lc = bb.vision, bb.lm
     hf_cfg = InternVLConfig(
         vision_config=dict(hidden_size=vc.width, intermediate_size=vc.mlp_dim, num_hidden_layers=vc.depth,
                            num_attention_heads=vc.num_heads, image_size=[vc.image_size] * 2,
@@ -76,6 +77,12 @@ def hf_internvl(cfg: EvoDepthConfig, seed: int = 0) -> InternVLForConditionalGen
         vision_feature_layer=-1, vision_feature_select_strategy="default")
     for c in (hf_cfg, hf_cfg.text_config, hf_cfg.vision_config):
         c._attn_implementation = "eager"
+    return hf_cfg
+
+
+def hf_internvl(cfg: EvoDepthConfig, seed: int = 0) -> InternVLForConditionalGeneration:
+    """Tiny InternVL3 (`-hf` naming) with one LM layer more than the config keeps, and an lm_head."""
+    hf_cfg = hf_internvl_config(cfg.backbone)
     torch.manual_seed(seed)
     model = InternVLForConditionalGeneration(hf_cfg).eval()
     _randomize(model, seed)

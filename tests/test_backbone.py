@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 import transformers.models.qwen2.modeling_qwen2 as hf_qwen2
-from transformers import InternVLConfig, InternVLModel
+from convert_fixtures import hf_internvl_config
+from transformers import InternVLModel
 
 from evojax.convert.internvl import backbone_params_from_torch
 from evojax.models.backbone import IMG_CONTEXT_ID, BackboneConfig, VLBackbone, fuse_image_tokens
@@ -33,24 +34,7 @@ def tiny_cfg(mask_mode="flash", scan=False, **kw) -> BackboneConfig:
 
 @pytest.fixture(scope="module")
 def hf_model():
-    cfg = tiny_cfg()
-    vc, lc = cfg.vision, cfg.lm
-    hf_cfg = InternVLConfig(
-        vision_config=dict(hidden_size=vc.width, intermediate_size=vc.mlp_dim, num_hidden_layers=vc.depth,
-                           num_attention_heads=vc.num_heads, image_size=[vc.image_size] * 2,
-                           patch_size=[vc.patch_size] * 2, attention_bias=True, layer_norm_eps=vc.ln_eps,
-                           use_mean_pooling=True, hidden_act="gelu"),
-        text_config=dict(model_type="qwen2", hidden_size=lc.hidden, intermediate_size=lc.mlp_dim,
-                         num_hidden_layers=lc.num_layers + 1, num_attention_heads=lc.num_heads,
-                         num_key_value_heads=lc.num_kv_heads, vocab_size=lc.vocab_size,
-                         rms_norm_eps=lc.rms_eps, rope_parameters={"rope_theta": lc.rope_theta, "rope_type": "default"},
-                         tie_word_embeddings=False),
-        image_token_id=IMG_CONTEXT_ID, downsample_ratio=vc.downsample_ratio, projector_hidden_act="gelu",
-        vision_feature_layer=-1, vision_feature_select_strategy="default",
-    )
-    hf_cfg._attn_implementation = "eager"
-    hf_cfg.text_config._attn_implementation = "eager"
-    hf_cfg.vision_config._attn_implementation = "eager"
+    hf_cfg = hf_internvl_config(tiny_cfg())
     torch.manual_seed(0)
     model = InternVLModel(hf_cfg).eval()
     with torch.no_grad():  # make every parameter (norms, biases, layer scales) non-trivial
