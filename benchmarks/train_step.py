@@ -69,6 +69,19 @@ def run_stage(args) -> dict:
                 device=jax.devices()[0].device_kind, jax=jax.__version__)
 
 
+def _without_stages(argv: list[str]) -> list[str]:
+    """argv minus `--stages X` / `--stages=X`."""
+    out, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a == "--stages":
+            skip = True
+        elif not a.startswith("--stages="):
+            out.append(a)
+    return out
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
@@ -89,7 +102,7 @@ def main():
         return
     rows = []
     for stage in args.stages.split(","):
-        cmd = [sys.executable, __file__, "--stage", stage] + [a for a in sys.argv[1:] if not a.startswith("--stages")]
+        cmd = [sys.executable, __file__, "--stage", stage] + _without_stages(sys.argv[1:])
         proc = subprocess.run(cmd, capture_output=True, text=True)
         lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
         if proc.returncode or not lines:

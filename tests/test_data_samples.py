@@ -1,6 +1,7 @@
 """Reference config, per-embodiment norm stats, normalization and sample windows against hand-computed values."""
 
 import json
+import pickle
 
 import numpy as np
 import pytest
@@ -165,6 +166,23 @@ def test_windows_padding_masks_prompts_views(setup):
     np.testing.assert_allclose(a["state"][:2], [2 * (1 - 0) / 2 - 1, 2 * (1 + 2) / 3 - 1], atol=1e-6)
     np.testing.assert_array_equal(a["state_mask"], np.arange(24) < 2)
     np.testing.assert_array_equal(a["action_mask"][0], np.arange(24) < 4)
+
+
+def test_cached_frames_equal_decoded_frames_and_decode_once(setup):
+    _, cfg, stats = setup
+    plain = SampleSource(cfg, stats, horizon=3, image_size=32)
+    cached = SampleSource(cfg, stats, horizon=3, image_size=32, cache_frames=True)
+    order = np.random.default_rng(0).permutation(len(plain))
+    for k in order:
+        a, b = plain[int(k)], cached[int(k)]
+        np.testing.assert_array_equal(a["images"], b["images"])
+        np.testing.assert_array_equal(a["image_mask"], b["image_mask"])
+    decoded = cached.decoder.frames_decoded
+    assert decoded > 0 and cached._frames  # videos were decoded into the cache
+    for k in order:  # a second epoch decodes nothing
+        cached[int(k)]
+    assert cached.decoder.frames_decoded == decoded
+    assert pickle.loads(pickle.dumps(cached))._frames == {}  # worker processes start with an empty cache
 
 
 def test_bad_episodes_error_or_skip(setup, tmp_path):

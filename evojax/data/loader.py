@@ -212,7 +212,8 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
     """Build the LeRobot loader from the training config (configs/common.py) and the model config.
 
     Reads config.data.{config_path, num_views, seq_len, num_workers} and optionally
-    config.data.{norm_stats_path, num_threads, prefetch, skip_bad_episodes, image_size, shuffle};
+    config.data.{norm_stats_path, num_threads, prefetch, skip_bad_episodes, image_size, shuffle,
+    cache_frames};
     config.batch_size is global (split over jax processes), config.seed seeds the shuffle. Without
     norm_stats_path the stats are computed from parquet and written to <workdir>/norm_stats.json.
     """
@@ -241,7 +242,8 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
             save_norm_stats(os.path.join(workdir, "norm_stats.json"), stats)
     vis = model_cfg.backbone.vision
     source = SampleSource(cfg, stats, horizon=model_cfg.expert.horizon, image_size=get("image_size", vis.image_size),
-                          skip_bad_episodes=bool(get("skip_bad_episodes", False)))
+                          skip_bad_episodes=bool(get("skip_bad_episodes", False)),
+                          cache_frames=bool(get("cache_frames", False)))
     if source.bad_episodes:
         log.warning("skip_bad_episodes: left out %d bad episodes: %s", len(source.bad_episodes),
                     "; ".join(err for _, _, err in source.bad_episodes[:5]))

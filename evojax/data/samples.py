@@ -58,11 +58,13 @@ class SampleSource:
 
     def __init__(self, cfg: DataConfig, norm_stats: Mapping, horizon: int = 50, *, image_size: int | None = 448,
                  skip_bad_episodes: bool = False, decoder_cache: int = 16, tolerance_s: float = 1e-4,
-                 probe_videos: bool = True):
+                 probe_videos: bool = True, cache_frames: bool = False):
         if horizon <= 0:
             raise ValueError(f"horizon: expected a positive int, got {horizon}")
         self.cfg, self.horizon, self.image_size = cfg, int(horizon), image_size
         self.skip_bad_episodes = skip_bad_episodes
+        self.cache_frames = bool(cache_frames)
+        self._frames: dict[tuple[int, str], np.ndarray] = {}
         self._decoder_args = (int(decoder_cache), float(tolerance_s))
         self._local = threading.local()
         self.bad_episodes: list[tuple[str, int, str]] = []
@@ -92,6 +94,7 @@ class SampleSource:
     def __getstate__(self):
         d = dict(self.__dict__)
         d.pop("_local")
+        d["_frames"] = {}  # each worker process fills its own cache
         return d
 
     def __setstate__(self, state):
@@ -178,12 +181,26 @@ class SampleSource:
             return img
         return np.asarray(Image.fromarray(img).resize((s, s), Image.BICUBIC))
 
+    def _frame(self, j: int, key: str, row: int) -> np.ndarray:
+        e = self.episodes[j]
+        ds = self.datasets[e.ds][1]
+        if not self.cache_frames:
+            return self._resize(ds.frame(e.ep, key, row, e.timestamp[row], self.decoder))
+        cached = self._frames.get((j, key))
+        if cached is None:  # decode the whole episode once (a race only decodes it twice)
+            cached = np.stack([self._resize(ds.frame(e.ep, key, r, e.timestamp[r], self.decoder))
+                               for r in range(len(e.timestamp))])
+            self._frames[(j, key)] = cached
+        return cached[row]
+
     def images(self, j: int, row: int) -> tuple[np.ndarray, np.ndarray]:
-        """uint8 (V, S, S, 3) views and bool (V,) mask of indexed episode j at `row`."""
+        """uint8 (V, S, S, 3) views and bool (V,) mask of indexed episode j at `row`.
+
+        With `cache_frames` every episode's frames are decoded once and kept in memory (small datasets:
+        N x V x S x S x 3 bytes), so later epochs do no video decoding."""
         e = self.episodes[j]
         spec, ds = self.datasets[e.ds]
-        frames = [self._resize(ds.frame(e.ep, key, row, e.timestamp[row], self.decoder))
-                  for key in spec.views if ds.camera_available(key)]
+        frames = [self._frame(j, key, row) for key in spec.views if ds.camera_available(key)]
         v = self.cfg.max_views
         if frames:
             shape = frames[0].shape

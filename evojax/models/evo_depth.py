@@ -56,6 +56,21 @@ class EvoDepthConfig:
                    idem=IDEMConfig.full(**d), sem=SEMConfig.full(**d), expert=ActionExpertConfig.full(**d), **kw)
 
     @classmethod
+    def small(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> "EvoDepthConfig":
+        """A ~50M-parameter model at 112 px (16 LLM tokens per view) for from-scratch runs on the
+        MJX suite; most of its parameters are the 151k-row token embedding."""
+        from evojax.models.intern_vit import VisionConfig
+        from evojax.models.qwen2 import LMConfig
+        d = dict(dtype=dtype, param_dtype=param_dtype)
+        idem = IDEMConfig.tiny(dim=128, depth=6, num_heads=4, mlp_dim=512, image_size=112, pos_grid=8, **d)
+        vision = VisionConfig.tiny(image_size=112, width=192, depth=4, num_heads=3, mlp_dim=768, out_dim=256, **d)
+        lm = LMConfig.tiny(hidden=256, num_layers=4, num_heads=4, num_kv_heads=2, mlp_dim=768, **d)
+        return cls(backbone=BackboneConfig(vision=vision, lm=lm), idem=idem,
+                   sem=SEMConfig.tiny(in_dim=2 * idem.dim, embed_dim=256, **d),
+                   expert=ActionExpertConfig.tiny(embed_dim=256, num_heads=4, ff_dim=1024, num_layers=4,
+                                                  hidden_dim=512, state_hidden_dim=256, **d), **kw)
+
+    @classmethod
     def tiny(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> "EvoDepthConfig":
         from evojax.models.intern_vit import VisionConfig
         from evojax.models.qwen2 import LMConfig

@@ -156,6 +156,10 @@ def attention(
     `mask` is boolean, broadcastable to (B,N,T,S), True = attend. Goes through
     `jax.nn.dot_product_attention` so GPUs may take the cuDNN fused kernel (`implementation`).
     """
+    if implementation == "cudnn" and mask is not None:
+        # cuDNN takes a mask only as a bias with full query and key lengths.
+        b, t, s = q.shape[0], q.shape[1], k.shape[1]
+        mask = jnp.broadcast_to(mask, (b, mask.shape[1], t, s))
     return jax.nn.dot_product_attention(
         q, k, v, scale=scale, mask=mask, is_causal=is_causal, implementation=implementation
     )

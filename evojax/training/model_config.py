@@ -9,12 +9,12 @@ import ml_collections
 
 from evojax.models.evo_depth import EvoDepthConfig
 
-PRESETS = ("full", "tiny")
+PRESETS = ("full", "small", "tiny")
 
 
 def model_section(preset: str = "full") -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
-    c.preset = preset            # 'full' (the paper's model) or 'tiny' (tests, smoke runs)
+    c.preset = preset            # 'full' (the paper's model), 'small' (from-scratch sim runs), 'tiny' (tests)
     c.use_depth = True           # False: Evo-1 (no IDEM / SEM)
     c.dtype = "bfloat16"         # compute dtype
     c.param_dtype = "float32"    # master params
@@ -39,7 +39,7 @@ def build_model_config(c: ml_collections.ConfigDict) -> EvoDepthConfig:
     if c.preset not in PRESETS:
         raise ValueError(f"model.preset must be one of {PRESETS}, got {c.preset!r}")
     dt, pdt = jnp.dtype(c.dtype), jnp.dtype(c.param_dtype)
-    base = (EvoDepthConfig.full if c.preset == "full" else EvoDepthConfig.tiny)(dtype=dt, param_dtype=pdt)
+    base = getattr(EvoDepthConfig, c.preset)(dtype=dt, param_dtype=pdt)
     impl = c.attention_impl or None
     bb = base.backbone
     vision = dataclasses.replace(bb.vision, scan_layers=c.scan_layers, remat=c.remat, attention_impl=impl,
