@@ -29,6 +29,10 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.max_bad_steps = 20             # this many non-finite steps in a row stop the run
     c.peak_tflops_per_device = 989.0  # H100 bf16 dense, for the MFU estimate
     c.progress = True
+    c.wandb_project = ""             # set: also log to Weights & Biases (process 0; needs `pip install wandb`)
+    c.wandb_entity = ""              # '' = wandb's default entity
+    c.wandb_run_name = ""            # '' = wandb picks one
+    c.wandb_mode = ""                # '' (wandb's default / WANDB_MODE) | 'online' | 'offline' | 'disabled'
     c.use_augmentation = True        # the reference's image augmentation (p = 0.5 per view), on device
     c.eval_every = 0                 # > 0: batched MJX rollouts every N steps, success to TensorBoard
     c.eval_tasks = "place_orange_in_box"  # space-separated MJX task names
@@ -46,4 +50,5 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.data.num_threads = 8
     c.data.norm_stats_path = ""      # '' computes them from parquet (written to WORKDIR/norm_stats.json)
     c.data.skip_bad_episodes = False
+    c.data.cache_frames = False      # decode each episode's video once and keep the frames in memory
     return c

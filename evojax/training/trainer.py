@@ -19,7 +19,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from evojax.data.augment import AugmentConfig, augment_images
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
-from evojax.training import freeze
+from evojax.training import freeze, metrics_log
 from evojax.training.checkpoints import RunCheckpoints
 from evojax.training.model_config import build_model_config
 from evojax.training.optimizer import lr_schedule, make_optimizer
@@ -91,6 +91,7 @@ class Trainer:
         c = config
         if c.stage not in freeze.STAGE_TABLES:
             raise ValueError(f"stage must be one of {sorted(freeze.STAGE_TABLES)}, got {c.stage!r}")
+        metrics_log.check_config(c)  # W&B asked for but not installed: fail before building anything
         self.mesh = make_mesh(tuple(c.mesh_shape))
         batch_shards = self.mesh.shape["data"] * self.mesh.shape["fsdp"]
         if c.batch_size % batch_shards:
@@ -201,13 +202,14 @@ class Trainer:
         stop = c.num_steps if until is None else min(until, c.num_steps)
         print(f"stage {c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}")
         print(param_table(self.state))
-        writer = _tensorboard(c.workdir)
         try:
             step_flops = self.flops_per_step(compiled=False)
         except Exception as e:  # cost analysis is best-effort on some backends
             log.warning("no FLOP estimate for MFU: %s", e)
             step_flops = float("nan")
         peak = c.peak_tflops_per_device * 1e12 * jax.device_count()
+        writer = metrics_log.open_writer(c, _jsonable(c.to_dict()))  # TensorBoard, and W&B if asked for
+        exit_code = 1  # what the W&B run is finished with unless the loop ends normally
         losses = []
         t_last, n_last = time.perf_counter(), 0
         progress = _progress(self.start_step, c.num_steps, c.progress)
@@ -232,28 +234,25 @@ class Trainer:
                     scalars = {"loss": loss, "grad_norm": float(metrics["grad_norm"]), "lr": lr,
                                "samples_per_s": sps, "mfu": mfu, "skipped": int(self.state.skipped)}
                     progress.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{sps:.1f}", mfu=f"{mfu:.1%}")
-                    for k, val in scalars.items():
-                        if writer is not None:
-                            writer.add_scalar(f"train/{k}", val, step)
+                    writer.scalars("train", scalars, step)
                     t_last, n_last = time.perf_counter(), step
                 if c.eval_every and step % c.eval_every == 0:
                     rates = self.evaluate()
                     self.eval_history.append((step, rates))
                     print(f"step {step}: eval success " + ", ".join(f"{k} {v:.0%}" for k, v in rates.items()))
-                    if writer is not None:
-                        for k, val in rates.items():
-                            writer.add_scalar(f"eval/{k}/success", val, step)
+                    writer.scalars("eval", {f"{k}/success": val for k, val in rates.items()}, step)
                 if step % c.ckpt_every == 0 and step < stop:
                     self.ckpts.save(step, self.state, self._meta(step))
+            exit_code = 0
         except KeyboardInterrupt:
+            exit_code = 130
             print(f"\ninterrupted at step {step}: saving a checkpoint")
             self.ckpts.save(step, self.state, self._meta(step), force=True)
             self.ckpts.close()
             raise SystemExit(130)
         finally:
             progress.close()
-            if writer is not None:
-                writer.close()
+            writer.close(exit_code)
         self.ckpts.save(step, self.state, self._meta(step), force=True)
         self.ckpts.close()
         if step < c.num_steps:
@@ -283,14 +282,6 @@ def _jsonable(x):
     if isinstance(x, np.generic):
         return x.item()
     return x
-
-
-def _tensorboard(workdir: str):
-    try:
-        from tensorboardX import SummaryWriter
-    except ImportError:
-        return None
-    return SummaryWriter(os.path.join(workdir, "tb"))
 
 
 class _NoProgress:
