@@ -41,6 +41,38 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def batched_observe(env, num_envs: int, render_chunk: int = 64) -> Callable[[Any], dict]:
+    """-> fn(states (B,)) -> obs of B envs, rendered `render_chunk` envs at a time (bounds ray-cast memory).
+
+    What the rollout calls once per chunk; not jitted (jit it to time rendering alone)."""
+    bs = max(1, min(render_chunk, num_envs))
+    return lambda states: jax.lax.map(env.observe, states, batch_size=bs)
+
+
+def execute_chunk(env, max_steps: int) -> Callable:
+    """-> fn(states, done, ok, length, actions (B, K, >=4)) -> (states, done, ok, length): K env steps of B envs.
+
+    Envs already done are frozen (their state is kept); `ok` accumulates success, `length` records the
+    step at which an episode ends (success, `env.done` or `max_steps`). What the rollout runs after each
+    policy call; not jitted (jit it to time physics alone)."""
+
+    def one(c, a):
+        states, done, ok, length = c
+        new = jax.vmap(env.step)(states, a[:, :4])
+        live = ~done
+        states = jax.tree.map(lambda n, o: jnp.where(live.reshape(live.shape + (1,) * (n.ndim - 1)), n, o),
+                              new, states)
+        ok = ok | (live & new.info["success"])
+        fin = live & (new.done | (new.t >= max_steps))
+        length = jnp.where(fin, new.t, length)
+        return (states, done | fin, ok, length), None
+
+    def run(states, done, ok, length, actions):
+        return jax.lax.scan(one, (states, done, ok, length), jnp.swapaxes(actions, 0, 1))[0]
+
+    return run
+
+
 def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_envs: int, execute_steps: int,
                  max_steps: int | None = None, video_envs: int = 0, render_chunk: int = 64):
     """-> jitted fn(rng, params=None) -> (success (B,), length (B,), frames or None). One episode per env."""
@@ -50,9 +82,8 @@ def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_e
         raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
     n_chunks = -(-max_steps // k_exec)
     b = num_envs
-
-    def observe(states):
-        return jax.lax.map(env.observe, states, batch_size=min(render_chunk, b))
+    observe = batched_observe(env, b, render_chunk)
+    execute = execute_chunk(env, max_steps)
 
     @jax.jit
     def run(rng, params=None):
@@ -69,20 +100,7 @@ def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_e
             actions, carry = policy(params, obs, states, carry, key)
             if actions.ndim != 3 or actions.shape[0] != b or actions.shape[1] < k_exec:
                 raise ValueError(f"policy returned actions {actions.shape}; need (B={b}, >= {k_exec}, 4)")
-
-            def one(c2, a):
-                states, done, ok, length = c2
-                new = jax.vmap(env.step)(states, a[:, :4])
-                live = ~done
-                states = jax.tree.map(lambda n, o: jnp.where(live.reshape(live.shape + (1,) * (n.ndim - 1)), n, o),
-                                      new, states)
-                ok = ok | (live & new.info["success"])
-                fin = live & (new.done | (new.t >= max_steps))
-                length = jnp.where(fin, new.t, length)
-                return (states, done | fin, ok, length), None
-
-            (states, done, ok, length), _ = jax.lax.scan(one, (states, done, ok, length),
-                                                         jnp.swapaxes(actions[:, :k_exec], 0, 1))
+            states, done, ok, length = execute(states, done, ok, length, actions[:, :k_exec])
             frames = obs["images"][:video_envs] if video_envs else None
             return (states, carry, done, ok, length), frames
 
