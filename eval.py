@@ -17,6 +17,10 @@ import os
 import sys
 import time
 
+from evojax.xla_flags import use_cpu_mjx_flags
+
+use_cpu_mjx_flags()  # before jax is imported
+
 
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

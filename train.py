@@ -7,6 +7,10 @@ overrides any field (unknown keys and wrong types are errors).
 import os
 import sys
 
+from evojax.xla_flags import use_cpu_mjx_flags
+
+use_cpu_mjx_flags()  # before jax is imported
+
 from absl import app, flags
 from ml_collections import config_flags
 

@@ -44,7 +44,17 @@ def _build(args):
     model = ed.EvoDepth(cfg)
     b, v = args.batch, args.views
     seq = 1024 if args.preset == "full" else None
-    variables = jax.jit(lambda k: meta.unbox(ed.init_variables(cfg, k, 1, v, seq_len=seq)))(jax.random.key(0))
+    # Shapes from the model, values drawn directly: no compile of the init's forward pass.
+    shapes = jax.eval_shape(lambda k: meta.unbox(ed.init_variables(cfg, k, 1, v, seq_len=seq)), jax.random.key(0))
+    leaves, treedef = jax.tree_util.tree_flatten(shapes)
+
+    @jax.jit
+    def fill(k):
+        ks = jax.random.split(k, len(leaves))
+        return treedef.unflatten([(0.02 * jax.random.normal(kk, x.shape, jnp.float32)).astype(x.dtype)
+                                  for kk, x in zip(ks, leaves)])
+
+    variables = fill(jax.random.key(0))
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))
 
     rng = np.random.default_rng(0)
@@ -88,18 +98,25 @@ def run_case(args) -> dict:
     from evojax.models import flow_matching
     from evojax.models.action_expert import ActionExpert
 
+    t_start = time.perf_counter()
+    log = lambda msg: print(f"[{args.batch}x{args.views} {time.perf_counter() - t_start:6.1f}s] {msg}",
+                            file=sys.stderr, flush=True)
     cfg, model, variables, obs, n_params = _build(args)
+    log(f"built {n_params:,} params")
     key = jax.random.key(1)
     t0 = time.perf_counter()
     sample = jax.jit(lambda v, o, k: ed.sample_chunk(model, v, o, k))
     jax.block_until_ready(sample(variables, obs, key))
     compile_s = time.perf_counter() - t0
+    log(f"sampler compiled in {compile_s:.1f}s")
     med, p90 = _time(lambda: sample(variables, obs, key), args.iters)
 
     prefix = jax.jit(lambda v, o: model.apply(v, o["images"], o["image_mask"], o["input_ids"],
                                               o["attention_mask"], method=ed.EvoDepth.prefix))
+    log(f"end to end {med * 1e3:.2f} ms")
     ctx, _ = prefix(variables, obs)
     pre_med, _ = _time(lambda: prefix(variables, obs), args.iters)
+    log(f"prefix {pre_med * 1e3:.2f} ms")
     expert = ActionExpert(cfg.expert)
     ev = ed.expert_variables(variables)
     head = jax.jit(lambda v, c, s, m, k: flow_matching.sample_actions(expert, v, c, s, m, k,
@@ -135,10 +152,10 @@ def main():
         cmd = [sys.executable, __file__, "--single", "--preset", args.preset, "--dtype", args.dtype,
                "--attention", args.attention, "--steps", str(args.steps), "--iters", str(args.iters),
                "--batch", str(b), "--views", str(v)]
-        proc = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())
+        proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=os.environ.copy())  # stderr streams
         lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
         if proc.returncode or not lines:
-            print(proc.stdout[-3000:], proc.stderr[-6000:], file=sys.stderr)
+            print(proc.stdout[-3000:], file=sys.stderr)
             raise SystemExit(f"case {case} failed (exit {proc.returncode})")
         rows.append(json.loads(lines[0][7:]))
         if args.out:

@@ -40,20 +40,27 @@ def run_stage(args) -> dict:
     c.progress = False
     c.workdir = tempfile.mkdtemp()
     c.ckpt_every = 10 ** 9
+    t_start = time.perf_counter()
+    log = lambda msg: print(f"[{args.stage} {time.perf_counter() - t_start:6.1f}s] {msg}", file=sys.stderr, flush=True)
     tr = Trainer(c)
-    flops = tr.flops_per_step()
+    log("state initialised")
     batches = [tr._device_batch(tr.source.batch(i)) for i in range(2)]
     t0 = time.perf_counter()
-    state, m = tr.step_fn(tr.state, batches[0])
-    jax.block_until_ready(m)
+    step = tr.step_fn.lower(tr.state, batches[0]).compile()  # compiled once; its cost analysis gives the FLOPs
     compile_s = time.perf_counter() - t0
+    cost = step.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float((cost or {}).get("flops", float("nan")))
+    log(f"step compiled in {compile_s:.1f}s, {flops / 1e12:.2f} TFLOP")
+    state, m = step(tr.state, batches[0])
+    jax.block_until_ready(m)
     for i in range(args.warmup):
-        state, m = tr.step_fn(state, batches[i % 2])
+        state, m = step(state, batches[i % 2])
     jax.block_until_ready(m)
     times = []
     for i in range(args.steps):
         t0 = time.perf_counter()
-        state, m = tr.step_fn(state, batches[i % 2])
+        state, m = step(state, batches[i % 2])
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
     dt = float(np.median(times))
@@ -103,10 +110,10 @@ def main():
     rows = []
     for stage in args.stages.split(","):
         cmd = [sys.executable, __file__, "--stage", stage] + _without_stages(sys.argv[1:])
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)  # stderr streams
         lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
         if proc.returncode or not lines:
-            print(proc.stdout[-2000:], proc.stderr[-6000:], file=sys.stderr)
+            print(proc.stdout[-2000:], file=sys.stderr)
             raise SystemExit(f"{stage} failed ({proc.returncode})")
         rows.append(json.loads(lines[0][7:]))
         if args.out:

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from evojax.models import evo_depth as ed
 from evojax.training import freeze
 from evojax.training.optimizer import decays, lr_schedule
 from evojax.training.trainer import Trainer
@@ -132,6 +133,17 @@ def test_optimizer_recipe():
     labels = freeze.label_params({"vlm": {"x": 0}, "sem": {"y": 0}, "idem": {"z": 0}},
                                  freeze.STAGE_TABLES["stage2"])
     assert labels == {"vlm": {"x": "frozen"}, "sem": {"y": "trainable"}, "idem": {"z": "trainable"}}
+
+
+def test_scratch_table_freezes_only_the_token_embedding():
+    from flax.core import meta
+
+    cfg = ed.EvoDepthConfig.small()
+    shapes = jax.eval_shape(lambda k: meta.unbox(ed.init_variables(cfg, k, 1, 3, seq_len=96)), jax.random.key(0))
+    labels = freeze.label_params(shapes["params"], freeze.STAGE_TABLES["scratch"])
+    flat = {freeze.path_str(p): lab for p, lab in jax.tree_util.tree_flatten_with_path(labels)[0]}
+    assert [p for p, lab in flat.items() if lab == "frozen"] == ["vlm/embed_tokens/embedding"]
+    assert len(flat) > 100 and all(lab == "trainable" for p, lab in flat.items() if not p.startswith("vlm/embed"))
 
 
 def test_non_finite_updates_are_skipped_and_counted():

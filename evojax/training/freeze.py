@@ -20,6 +20,9 @@ STAGE_TABLES: dict[str, tuple[tuple[str, str], ...]] = {
     "stage1": ((r"^sem/", TRAINABLE), (r"^action_head/", TRAINABLE), (r".*", FROZEN)),
     "stage2": ((r"^sem/", TRAINABLE), (r"^action_head/", TRAINABLE), (r"^idem/", TRAINABLE), (r".*", FROZEN)),
     "stage3": ((r".*", TRAINABLE),),
+    # From-scratch runs (configs/sim_scratch.py): everything but the token embedding, which stays at its
+    # random init (distinct tokens suffice for a handful of instructions; 151k rows of Adam state saved).
+    "scratch": ((r"^vlm/embed_tokens/", FROZEN), (r".*", TRAINABLE)),
 }
 
 

@@ -1,0 +1,34 @@
+"""From-scratch training of the `small` preset on MJX scripted-expert demonstrations (the learning proof).
+
+    python -m evojax.envs.generate --tasks press_button place_orange_in_box ball_in_bucket \\
+        --episodes 200 --image-size 112 --out runs/sim_data
+    python train.py --config=sim_scratch --config.data.config_path=runs/sim_data/dataset.yaml
+
+Everything is trained except the random token embedding (freeze table 'scratch'); a larger learning
+rate than the fine-tuning recipe, no image augmentation (evaluation renders the same scenes), frames
+decoded once and cached (the dataset is small). scripts/learning_proof.sh runs the whole proof.
+"""
+
+from configs.common import base_config
+
+
+def get_config():
+    c = base_config("scratch", num_steps=6000)
+    c.model.preset = "small"
+    c.workdir = "runs/sim_scratch"
+    c.batch_size = 64
+    c.lr = 3e-4
+    c.warmup_steps = 300
+    c.weight_decay = 1e-3
+    c.frozen_dtype = ""
+    c.log_every = 100
+    c.ckpt_every = 2000
+    c.use_augmentation = False
+    c.model.drop_path_rate = 0.0
+    c.model.num_inference_steps = 10
+    c.data.source = "lerobot"
+    c.data.seq_len = 96
+    c.data.num_workers = 0
+    c.data.num_threads = 8
+    c.data.cache_frames = True
+    return c

@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# The learning proof (issue 8): scripted-expert demos -> train.py (configs/sim_scratch.py, the `small`
+# preset from scratch) with and without IDEM -> eval.py on the seen tasks. Both trainings share one
+# accelerator (run side by side). Everything is a knob so the same script runs on a GPU or, scaled
+# down, on CPU:
+#   LP_DIR LP_TASKS LP_EPISODES LP_STEPS LP_BATCH LP_EVAL_EPISODES LP_DTYPE LP_GEN_BATCH LP_ABLATION
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-python}
+DIR=${LP_DIR:-runs/learning_proof}
+TASKS=${LP_TASKS:-"press_button place_orange_in_box ball_in_bucket"}
+EPISODES=${LP_EPISODES:-200}
+STEPS=${LP_STEPS:-6000}
+BATCH=${LP_BATCH:-64}
+EVAL_EPISODES=${LP_EVAL_EPISODES:-100}
+DTYPE=${LP_DTYPE:-bfloat16}
+ABLATION=${LP_ABLATION:-1}
+t0=$(date +%s)
+mkdir -p "$DIR"
+
+if [ ! -f "$DIR/data/dataset.yaml" ]; then
+  echo "== demonstrations: $EPISODES per task ($TASKS)"
+  $PY -m evojax.envs.generate --tasks $TASKS --episodes "$EPISODES" --batch "${LP_GEN_BATCH:-64}" \
+    --image-size 112 --out "$DIR/data"
+fi
+echo "demos done at $(( $(date +%s) - t0 )) s"
+
+train() {  # name use_depth
+  $PY train.py --config=sim_scratch --config.workdir="$DIR/$1" --config.num_steps="$STEPS" \
+    --config.batch_size="$BATCH" --config.model.dtype="$DTYPE" --config.model.use_depth="$2" \
+    --config.data.config_path="$DIR/data/dataset.yaml" --config.progress=False > "$DIR/$1.train.log" 2>&1
+}
+evaluate() {  # name
+  $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --episodes-per-task "$EVAL_EPISODES" \
+    --num-envs "$EVAL_EPISODES" --execute-steps 8 --image-size 112 --videos 1 --out "$DIR/$1.eval" \
+    > "$DIR/$1.eval.log" 2>&1
+}
+
+if [ "$ABLATION" = 1 ]; then
+  export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.45}
+  train depth True & p1=$!
+  train no_depth False & p2=$!
+  wait $p1; wait $p2
+else
+  train depth True
+fi
+echo "training done at $(( $(date +%s) - t0 )) s"
+evaluate depth
+[ "$ABLATION" = 1 ] && evaluate no_depth
+echo "eval done at $(( $(date +%s) - t0 )) s"
+for run in depth no_depth; do
+  [ -f "$DIR/$run.eval/results.json" ] || continue
+  echo "== $run"; grep -E "loss" "$DIR/$run.train.log" | tail -2 || true
+  tail -n 12 "$DIR/$run.eval.log"
+done
+echo "learning proof finished in $(( $(date +%s) - t0 )) s"
