@@ -29,6 +29,7 @@ def _build(args):
     from flax.core import meta
 
     from evojax.models import evo_depth as ed
+    from evojax.serving.testing import random_variables
 
     dtype = jnp.dtype(args.dtype)
     preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny
@@ -44,17 +45,7 @@ def _build(args):
     model = ed.EvoDepth(cfg)
     b, v = args.batch, args.views
     seq = 1024 if args.preset == "full" else None
-    # Shapes from the model, values drawn directly: no compile of the init's forward pass.
-    shapes = jax.eval_shape(lambda k: meta.unbox(ed.init_variables(cfg, k, 1, v, seq_len=seq)), jax.random.key(0))
-    leaves, treedef = jax.tree_util.tree_flatten(shapes)
-
-    @jax.jit
-    def fill(k):
-        ks = jax.random.split(k, len(leaves))
-        return treedef.unflatten([(0.02 * jax.random.normal(kk, x.shape, jnp.float32)).astype(x.dtype)
-                                  for kk, x in zip(ks, leaves)])
-
-    variables = fill(jax.random.key(0))
+    variables = random_variables(cfg, seed=0, views=v, seq_len=seq, on_device=True)  # no compile of the init's forward
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))
 
     rng = np.random.default_rng(0)

@@ -138,7 +138,7 @@ def run_case(args) -> dict:
     policy, init = evojax_policy(model, env, prompt_builder=builder, norm_stats=None, num_views=views,
                                  num_steps=args.num_inference_steps)
     t0 = time.perf_counter()
-    variables = jax.device_put(random_variables(cfg, seed=args.seed))  # N(0, 0.02), norm scales 1 + N
+    variables = random_variables(cfg, seed=args.seed, on_device=True)  # N(0, 0.02), norm scales 1 + N
     jax.block_until_ready(variables)
     init_s = time.perf_counter() - t0
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))

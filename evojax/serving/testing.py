@@ -15,23 +15,35 @@ def serving_tiny_config(horizon: int = 50, action_dim: int = 24, state_dim: int 
                                                                state_dim=state_dim))
 
 
-def random_variables(cfg, seed: int = 0, std: float = 0.02) -> dict:
-    """{'params', 'buffers'} of `cfg`'s shapes filled from numpy (N(0, std); norm scales 1 + N)."""
+def random_variables(cfg, seed: int = 0, std: float = 0.02, views: int = 1, seq_len: int | None = None,
+                     on_device: bool = False) -> dict:
+    """{'params', 'buffers'} of `cfg`'s shapes, N(0, std) with norm scales 1 + N; no compile of the init.
+
+    Drawn by numpy (the same values on every machine: test checkpoints), or with `on_device` by one small
+    jitted program on the default device (seconds for the full 0.9B preset; benchmarks)."""
     import jax
+    import jax.numpy as jnp
     from flax.core import meta
 
     from evojax.models import evo_depth as ed
-    abstract = jax.eval_shape(lambda k: meta.unbox(ed.init_variables(cfg, k, 1)), jax.random.key(0))
-    rng = np.random.default_rng(seed)
+    abstract = jax.eval_shape(lambda k: meta.unbox(ed.init_variables(cfg, k, 1, views, seq_len=seq_len)),
+                              jax.random.key(0))
+    paths_leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+    offsets = [1.0 if str(getattr(p[-1], "key", p[-1])) == "scale" else 0.0 for p, _ in paths_leaves]
+    leaves = [leaf for _, leaf in paths_leaves]
+    if not on_device:
+        rng = np.random.default_rng(seed)
+        return jax.tree_util.tree_unflatten(treedef, [
+            (rng.standard_normal(x.shape).astype(np.float32) * std + off).astype(x.dtype)
+            for x, off in zip(leaves, offsets)])
 
-    def fill(path, leaf):
-        name = str(getattr(path[-1], "key", path[-1]))
-        x = rng.standard_normal(leaf.shape).astype(np.float32) * std
-        if name == "scale":
-            x += 1.0
-        return x.astype(leaf.dtype)
+    @jax.jit
+    def fill(key):
+        keys = jax.random.split(key, len(leaves))
+        return [(std * jax.random.normal(k, x.shape, jnp.float32) + off).astype(x.dtype)
+                for k, x, off in zip(keys, leaves, offsets)]
 
-    return jax.tree_util.tree_map_with_path(fill, abstract)
+    return jax.tree_util.tree_unflatten(treedef, fill(jax.random.key(seed)))
 
 
 def example_norm_stats(state_dim: int = 8, action_dim: int = 4, seed: int = 0, key: str = "metaworld") -> dict:
