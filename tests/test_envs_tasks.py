@@ -67,3 +67,72 @@ def test_success_predicate_is_state_based():
     assert not bool(succ(data.replace(qpos=data.qpos.at[a:a + 3].set(b + jnp.array([0.0, 0.0, 0.15])))))  # above
     closed = data.qpos.at[a:a + 3].set(b + jnp.array([0.0, 0.0, 0.036])).at[env.finger_qadr].set(0.0)
     assert not bool(succ(data.replace(qpos=closed)))  # still held: not placed
+
+
+# ------------------------------------------------------------------ CPU LAPACK deadlock (regression)
+# jaxlib's CPU Cholesky / triangular solve split a batch over XLA's intra-op pool once batch * cost >=
+# 2e5 FLOP and block a pool thread until the pieces finish; MJX's step has several independent Choleskys,
+# so on a 2-core box vmap(step) over 20+ envs of an nv = 32 scene deadlocked (block_on_plate/distractors
+# at B = 32 hung with every thread idle). vmap(env.step) now runs the physics in chunks below that size.
+def _eqns(jaxpr):
+    for e in jaxpr.eqns:
+        yield e
+        for v in e.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                if hasattr(sub, "eqns"):
+                    yield from _eqns(sub)
+                elif hasattr(getattr(sub, "jaxpr", None), "eqns"):
+                    yield from _eqns(sub.jaxpr)
+
+
+def test_vmapped_step_lapack_calls_stay_single_threaded():
+    from evojax.envs import core
+
+    env = envs.make("block_on_plate/distractors", image_size=8)
+    assert env.mj_model.nv == 32 and env.physics_chunk < 32
+    b = 32
+    s = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), b))
+    jaxpr = jax.make_jaxpr(jax.vmap(env.step))(s, jnp.zeros((b, 4))).jaxpr
+    costs = []
+    for e in _eqns(jaxpr):
+        if e.primitive.name == "cholesky":
+            shape = e.invars[0].aval.shape
+            costs.append((shape, int(np.prod(shape[:-2])) * (shape[-1] ** 3 // 3)))
+        elif e.primitive.name == "triangular_solve":
+            shape, rhs = e.invars[0].aval.shape, e.invars[1].aval.shape
+            costs.append((shape, int(np.prod(shape[:-2])) * rhs[-2] * rhs[-1] * shape[-1]))
+    assert len(costs) >= 4  # mass matrix, Newton solver, implicitfast: the calls are still there ...
+    assert all(c < core.LAPACK_MIN_PARALLEL_WORK for _, c in costs), costs  # ... each below jaxlib's split
+
+
+_HANG_SCRIPT = """
+import jax, numpy as np
+from evojax import envs
+env = envs.make("block_on_plate/distractors", image_size=8)
+b = 21  # two chunks of 11 envs (0-10, 11-20 + one padding env)
+s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), b))
+a = jax.random.uniform(jax.random.PRNGKey(4), (2, b, 4), minval=-1, maxval=1)
+src = np.array([20, 11]), np.array([0, 1])  # copies across chunks: env 20 <- env 0, env 11 <- env 1
+s = jax.tree.map(lambda x: x.at[src[0]].set(x[src[1]]), s)
+a = a.at[:, src[0]].set(a[:, src[1]])
+step = jax.jit(jax.vmap(env.step))
+for t in range(2):
+    s = step(s, a[t])
+q = np.asarray(s.data.qpos)
+np.testing.assert_array_equal(q[src[0]], q[src[1]])  # chunking keeps each env's physics and its slot
+assert np.isfinite(q).all() and np.abs(q[0] - q[2]).max() > 0
+print("ok")
+"""
+
+
+def test_batched_step_does_not_deadlock():
+    """B = 21 > 18 envs of the nv = 32 scene: hung forever before the fix (B >= 20); now two chunks."""
+    import subprocess
+    import sys
+
+    try:
+        r = subprocess.run([sys.executable, "-c", _HANG_SCRIPT], capture_output=True, text=True, timeout=400,
+                           env=dict(os.environ))
+    except subprocess.TimeoutExpired:
+        pytest.fail("vmap(env.step) over 21 envs of block_on_plate/distractors hung (CPU LAPACK deadlock)")
+    assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]

@@ -21,6 +21,51 @@ from evojax.envs import scene as sc
 ACTION_SCALE = 0.01  # m per env step at |a| = 1
 N_SUBSTEPS = 4  # physics steps per env step (dt 5 ms -> 20 ms per env step, 50 Hz control)
 CONTROL_HZ = 50
+# jaxlib's CPU LAPACK kernels (0.10.x) split a batched call over XLA's intra-op thread pool once
+# batch * cost_per_matrix >= 2e5 FLOP (Cholesky: n^3 / 3) and then block a pool thread until the pieces
+# finish. MJX's step has several independent Choleskys (mass matrix, Newton solver, implicitfast); when
+# as many of them as the pool has threads run at once, every pool thread waits on work queued behind
+# it: a deadlock (all threads idle in futex waits). vmap(step) therefore runs the physics in chunks
+# small enough that no LAPACK call takes the parallel path (see `lapack_safe_chunk`).
+LAPACK_MIN_PARALLEL_WORK = 200_000
+
+
+def lapack_safe_chunk(nv: int) -> int:
+    """Most envs one vmapped MJX call may batch on CPU without jaxlib splitting a LAPACK call over threads.
+
+    The largest per-env LAPACK calls of mjx.step are the (nv, nv) Cholesky factorisations (n^3 / 3 FLOP in
+    jaxlib's estimate) and the (nv, 1) triangular solves (n^2)."""
+    cost = max(nv ** 3 // 3, nv ** 2, 1)
+    return max(1, (LAPACK_MIN_PARALLEL_WORK - 1) // cost)
+
+
+def _chunked_vmap(fn: Callable, chunk: int) -> Callable:
+    """fn on one env, with a vmap rule that runs at most `chunk` envs per vmapped call on the CPU backend.
+
+    B > chunk envs run as ceil(B / chunk) equal chunks (the last env repeated as padding) in a lax.map;
+    on other backends, or when B <= chunk, vmap(fn) is plain vmap (same program as without the wrapper)."""
+    f = jax.custom_batching.custom_vmap(fn)
+
+    @f.def_vmap
+    def rule(axis_size, in_batched, x):
+        x = jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)), x, in_batched[0])
+        n = -(-axis_size // chunk)
+        if n <= 1 or jax.default_backend() != "cpu":
+            out = jax.vmap(fn)(x)
+        else:
+            size = -(-axis_size // n)
+            pad = n * size - axis_size
+
+            def split(a):
+                if pad:
+                    a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
+                return a.reshape((n, size) + a.shape[1:])
+
+            out = jax.lax.map(jax.vmap(fn), jax.tree.map(split, x))
+            out = jax.tree.map(lambda a: a.reshape((n * size,) + a.shape[2:])[:axis_size], out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return f
 
 
 @struct.dataclass
@@ -66,6 +111,9 @@ class TabletopEnv:
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
         self._data0 = mjx.put_data(m, d)
+        self.physics_chunk = lapack_safe_chunk(m.nv)
+        self._physics = _chunked_vmap(
+            lambda x: jax.lax.fori_loop(0, N_SUBSTEPS, lambda _, y: mjx.step(self.model, y), x), self.physics_chunk)
         self.cameras = tuple(cameras)
         self.cam_ids = np.array([m.camera(c).id for c in self.cameras])
         self.image_size = image_size
@@ -151,7 +199,7 @@ class TabletopEnv:
         target = jnp.clip(d.mocap_pos[0] + a[:3] * ACTION_SCALE, sc.WORKSPACE_LO, sc.WORKSPACE_HI)
         grip = sc.FINGER_MAX * (1.0 - a[3]) / 2.0
         d = d.replace(mocap_pos=d.mocap_pos.at[0].set(target), ctrl=jnp.full_like(d.ctrl, grip))
-        d = jax.lax.fori_loop(0, N_SUBSTEPS, lambda _, x: mjx.step(self.model, x), d)
+        d = self._physics(d)  # N_SUBSTEPS mjx.step; vmapped in LAPACK-safe chunks on CPU (lapack_safe_chunk)
         succ, latch = self.task.success(self, d, state.params, state.info["latch"])
         t = state.t + 1
         return state.replace(data=d, t=t, reward=succ.astype(jnp.float32), done=succ | (t >= self.max_steps),

@@ -32,6 +32,7 @@ def model_section(preset: str = "full") -> ml_collections.ConfigDict:
     c.num_inference_steps = 50
     c.t_dtype = "float32"        # 'bfloat16' rounds t as the reference's DeepSpeed run
     c.attention_impl = ""        # '' (XLA picks) | 'cudnn' | 'xla'
+    c.image_size = 0             # > 0: InternViT and IDEM input size (a multiple of 28); 0 = the preset's
     return c
 
 
@@ -42,8 +43,12 @@ def build_model_config(c: ml_collections.ConfigDict) -> EvoDepthConfig:
     base = getattr(EvoDepthConfig, c.preset)(dtype=dt, param_dtype=pdt)
     impl = c.attention_impl or None
     bb = base.backbone
+    size = int(c.get("image_size", 0) or 0)
+    if size and size % 28:
+        raise ValueError(f"model.image_size must be a multiple of 28 (patch 14, pixel shuffle 2), got {size}")
     vision = dataclasses.replace(bb.vision, scan_layers=c.scan_layers, remat=c.remat, attention_impl=impl,
-                                 drop_path_rate=c.drop_path_rate)
+                                 drop_path_rate=c.drop_path_rate, image_size=size or bb.vision.image_size)
+    idem = dataclasses.replace(base.idem, remat=c.remat, attention_impl=impl, image_size=size or base.idem.image_size)
     lm = dataclasses.replace(bb.lm, scan_layers=c.scan_layers, remat=c.remat, attention_impl=impl,
                              mask_mode=c.mask_mode)
     expert = dataclasses.replace(base.expert, dropout=c.dropout, horizon=c.horizon, per_action_dim=c.per_action_dim,
@@ -51,6 +56,6 @@ def build_model_config(c: ml_collections.ConfigDict) -> EvoDepthConfig:
                                  use_context_mask=c.use_context_mask, remat=c.remat, attention_impl=impl)
     return dataclasses.replace(
         base, backbone=dataclasses.replace(bb, vision=vision, lm=lm),
-        idem=dataclasses.replace(base.idem, remat=c.remat, attention_impl=impl),
+        idem=idem,
         sem=dataclasses.replace(base.sem, film_mode=c.film_mode), expert=expert, use_depth=c.use_depth,
         num_inference_steps=c.num_inference_steps, t_dtype=jnp.dtype(c.t_dtype))
