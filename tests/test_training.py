@@ -200,3 +200,16 @@ def test_cli_stage1_then_stage2(tmp_path):
     bad = subprocess.run([sys.executable, "train.py", "--config=stage1", "--config.no_such_key=1"], cwd=ROOT,
                          capture_output=True, text=True, env=env)
     assert bad.returncode != 0 and "no_such_key" in bad.stderr
+
+
+def test_model_image_size_override():
+    from evojax.training.model_config import build_model_config, model_section
+
+    c = model_section("small")
+    c.image_size = 56
+    m = build_model_config(c)
+    assert (m.backbone.vision.image_size, m.idem.image_size, m.backbone.vision.tokens_per_image) == (56, 56, 4)
+    assert build_model_config(model_section("small")).backbone.vision.image_size == 112
+    c.image_size = 50
+    with pytest.raises(ValueError, match="multiple of 28"):
+        build_model_config(c)
