@@ -33,7 +33,7 @@ def _build(args):
 
     dtype = jnp.dtype(args.dtype)
     preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny
-    cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.steps)
+    cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.steps, sampler_unroll=args.unroll)
     impl = None if args.attention == "xla" else args.attention
     bb = cfg.backbone
     cfg = dataclasses.replace(
@@ -111,10 +111,12 @@ def run_case(args) -> dict:
     expert = ActionExpert(cfg.expert)
     ev = ed.expert_variables(variables)
     head = jax.jit(lambda v, c, s, m, k: flow_matching.sample_actions(expert, v, c, s, m, k,
-                                                                     num_steps=cfg.num_inference_steps))
+                                                                     num_steps=cfg.num_inference_steps,
+                                                                     unroll=cfg.sampler_unroll))
     head_med, _ = _time(lambda: head(ev, ctx, obs["state"], obs["action_mask"], key), args.iters)
     stats = jax.devices()[0].memory_stats() or {}
-    return dict(preset=args.preset, dtype=args.dtype, attention=args.attention, batch=args.batch, views=args.views,
+    return dict(preset=args.preset, dtype=args.dtype, attention=args.attention, unroll=args.unroll, batch=args.batch,
+                views=args.views,
                 steps=cfg.num_inference_steps, params=n_params, median_ms=med * 1e3, p90_ms=p90 * 1e3,
                 chunks_per_s=args.batch / med, prefix_ms=pre_med * 1e3, sampler_ms=head_med * 1e3,
                 compile_s=compile_s, peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9,
@@ -127,8 +129,10 @@ def main():
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
     p.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
     p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--unroll", type=int, default=1, help="Euler loop unroll factor (steps = fully)")
     p.add_argument("--iters", type=int, default=50)
-    p.add_argument("--cases", default="1x2,1x3,16x3", help="comma-separated BATCHxVIEWS")
+    p.add_argument("--cases", default="1x2,1x3,16x3",
+                   help="comma-separated BATCHxVIEWS, optionally uUNROLL (e.g. 1x3u50: Euler loop fully unrolled)")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--views", type=int, default=3)
     p.add_argument("--single", action="store_true", help="run one case in this process (internal)")
@@ -139,10 +143,11 @@ def main():
         return
     rows = []
     for case in args.cases.split(","):
-        b, v = (int(x) for x in case.split("x"))
+        shape, _, unroll = case.partition("u")
+        b, v = (int(x) for x in shape.split("x"))
         cmd = [sys.executable, __file__, "--single", "--preset", args.preset, "--dtype", args.dtype,
-               "--attention", args.attention, "--steps", str(args.steps), "--iters", str(args.iters),
-               "--batch", str(b), "--views", str(v)]
+               "--attention", args.attention, "--steps", str(args.steps), "--unroll", unroll or str(args.unroll),
+               "--iters", str(args.iters), "--batch", str(b), "--views", str(v)]
         proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=os.environ.copy())  # stderr streams
         lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
         if proc.returncode or not lines:
@@ -154,10 +159,10 @@ def main():
                 f.write(json.dumps(rows[-1]) + "\n")
     print(f"\n{rows[0]['device']} ({rows[0]['backend']}, jax {rows[0]['jax']}), preset {args.preset}, "
           f"{args.dtype}, attention {args.attention}, {args.steps} steps")
-    print("| batch×views | median ms | p90 ms | chunks/s | prefix ms | sampler ms | peak GB | compile s |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| batch×views | unroll | median ms | p90 ms | chunks/s | prefix ms | sampler ms | peak GB | compile s |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['batch']}×{r['views']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['chunks_per_s']:.1f} | "
+        print(f"| {r['batch']}×{r['views']} | {r['unroll']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['chunks_per_s']:.1f} | "
               f"{r['prefix_ms']:.2f} | {r['sampler_ms']:.2f} | {r['peak_gb']:.2f} | {r['compile_s']:.1f} |")
 
 

@@ -4,6 +4,7 @@
 # accelerator (run side by side). Everything is a knob so the same script runs on a GPU or, scaled
 # down, on CPU:
 #   LP_DIR LP_TASKS LP_EPISODES LP_STEPS LP_BATCH LP_EVAL_EPISODES LP_DTYPE LP_GEN_BATCH LP_ABLATION
+#   LP_TRAIN_FLAGS (extra train.py flags, e.g. "--config.model.preset=tiny --config.lr=1e-3")
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-python}
@@ -28,7 +29,8 @@ echo "demos done at $(( $(date +%s) - t0 )) s"
 train() {  # name use_depth
   $PY train.py --config=sim_scratch --config.workdir="$DIR/$1" --config.num_steps="$STEPS" \
     --config.batch_size="$BATCH" --config.model.dtype="$DTYPE" --config.model.use_depth="$2" \
-    --config.data.config_path="$DIR/data/dataset.yaml" --config.progress=False > "$DIR/$1.train.log" 2>&1
+    --config.data.config_path="$DIR/data/dataset.yaml" --config.progress=False ${LP_TRAIN_FLAGS:-} \
+    > "$DIR/$1.train.log" 2>&1
 }
 evaluate() {  # name
   $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --episodes-per-task "$EVAL_EPISODES" \

@@ -229,6 +229,17 @@ def test_bf16_compute_and_remat():
     assert chunk.dtype == jnp.float32 and np.all(np.isfinite(chunk))
 
 
+def test_unrolled_euler_loop_equals_rolled():
+    _, variables, expert, _, _ = setup(TINY)
+    d = inputs(TINY)
+    go = lambda u: np.asarray(sample_actions(expert, variables, d["context"], d["state"], d["dim_mask"], x0=d["x0"],
+                                             num_steps=6, unroll=u))
+    rolled = go(1)
+    np.testing.assert_allclose(go(True), rolled, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(go(4), rolled, rtol=1e-6, atol=1e-7)  # 6 steps, unroll 4: a remainder step
+    assert np.abs(rolled - np.asarray(d["x0"])).max() > 1e-3  # the steps did move x
+
+
 def test_time_indices_match_reference_arithmetic():
     np.testing.assert_array_equal(reference_time_indices(50), 20 * np.arange(50))
     np.testing.assert_array_equal(reference_time_indices(3), [0, 333, 666])

@@ -35,6 +35,7 @@ class EvoDepthConfig:
     expert: ActionExpertConfig = ActionExpertConfig()
     use_depth: bool = True
     num_inference_steps: int = 50
+    sampler_unroll: int = 1  # Euler loop unroll factor (>= num_inference_steps: fully unrolled)
     # dtype t is rounded to before use in training (bfloat16 replicates the reference's DeepSpeed run)
     t_dtype: Any = jnp.float32
 
@@ -196,5 +197,5 @@ def sample_chunk(model: EvoDepth, variables: Variables, obs: dict, rng: jax.Arra
     x = flow_matching.sample_actions(
         expert, expert_variables(variables), ctx, obs["state"], obs["action_mask"], rng, x0=x0,
         num_steps=num_steps or cfg.num_inference_steps, category_id=obs.get("embodiment_id"),
-        context_mask=_context_mask(cfg, mask), mask_output=mask_output)
+        context_mask=_context_mask(cfg, mask), mask_output=mask_output, unroll=cfg.sampler_unroll)
     return x.reshape(x.shape[0], cfg.expert.horizon, cfg.expert.per_action_dim)

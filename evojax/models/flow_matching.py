@@ -133,10 +133,11 @@ def _full_mask(action_mask: jax.Array, b: int, h: int, d: int) -> jax.Array:
 
 
 def euler_integrate(velocity_fn: Callable[[jax.Array, jax.Array], jax.Array], x0: jax.Array, mask: jax.Array,
-                    num_steps: int, num_positions: int = 1000) -> jax.Array:
+                    num_steps: int, num_positions: int = 1000, unroll: int | bool = 1) -> jax.Array:
     """x0 (B, H·D) fp32, mask (B, H, D); velocity_fn(x ⊙ mask (B,H,D), time_index (B,) int32) -> (B, H·D).
 
-    N Euler steps x ← x + (1/N)·v at time indices `reference_time_indices(N)`, in a `lax.fori_loop`.
+    N Euler steps x ← x + (1/N)·v at time indices `reference_time_indices(N)`, in a `lax.fori_loop`
+    unrolled `unroll` times (True: fully; on GPUs this removes the per-iteration loop condition sync).
     """
     b, h, d = mask.shape
     if x0.shape != (b, h * d):
@@ -149,10 +150,10 @@ def euler_integrate(velocity_fn: Callable[[jax.Array, jax.Array], jax.Array], x0
         v = velocity_fn(x.reshape(b, h, d) * mask, idx)
         return x + dt * v  # dt·v in v's dtype (as the reference under autocast), accumulated in fp32
 
-    return jax.lax.fori_loop(0, num_steps, body, x0.astype(jnp.float32))
+    return jax.lax.fori_loop(0, num_steps, body, x0.astype(jnp.float32), unroll=unroll)
 
 
-@functools.partial(jax.jit, static_argnames=("expert", "num_steps", "mask_output"))
+@functools.partial(jax.jit, static_argnames=("expert", "num_steps", "mask_output", "unroll"))
 def sample_actions(
     expert: ActionExpert,
     variables: Variables,
@@ -166,6 +167,7 @@ def sample_actions(
     category_id: jax.Array | int | None = None,
     context_mask: jax.Array | None = None,
     mask_output: bool = False,
+    unroll: int | bool = 1,
 ) -> jax.Array:
     """Euler sampling of an action chunk -> (B, H·D) fp32, laid out h·D + d.
 
@@ -190,5 +192,5 @@ def sample_actions(
     def velocity_fn(x, idx):
         return expert.apply(variables, kv, x, time_index=idx, category_id=category_id, method="velocity")
 
-    x = euler_integrate(velocity_fn, x0, mask, num_steps, cfg.num_time_positions)
+    x = euler_integrate(velocity_fn, x0, mask, num_steps, cfg.num_time_positions, unroll=unroll)
     return x * mask.reshape(b, h * d) if mask_output else x

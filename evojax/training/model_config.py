@@ -30,6 +30,7 @@ def model_section(preset: str = "full") -> ml_collections.ConfigDict:
     c.state_dim = 24
     c.num_categories = 1
     c.num_inference_steps = 50
+    c.sampler_unroll = 1         # Euler loop unroll (50 = fully: no per-step loop sync on GPUs)
     c.t_dtype = "float32"        # 'bfloat16' rounds t as the reference's DeepSpeed run
     c.attention_impl = ""        # '' (XLA picks) | 'cudnn' | 'xla'
     c.image_size = 0             # > 0: InternViT and IDEM input size (a multiple of 28); 0 = the preset's
@@ -58,4 +59,4 @@ def build_model_config(c: ml_collections.ConfigDict) -> EvoDepthConfig:
         base, backbone=dataclasses.replace(bb, vision=vision, lm=lm),
         idem=idem,
         sem=dataclasses.replace(base.sem, film_mode=c.film_mode), expert=expert, use_depth=c.use_depth,
-        num_inference_steps=c.num_inference_steps, t_dtype=jnp.dtype(c.t_dtype))
+        num_inference_steps=c.num_inference_steps, sampler_unroll=int(c.get("sampler_unroll", 1)), t_dtype=jnp.dtype(c.t_dtype))
