@@ -22,7 +22,7 @@ mkdir -p "$DIR"
 if [ ! -f "$DIR/data/dataset.yaml" ]; then
   echo "== demonstrations: $EPISODES per task ($TASKS)"
   $PY -m evojax.envs.generate --tasks $TASKS --episodes "$EPISODES" --batch "${LP_GEN_BATCH:-64}" \
-    --image-size 112 --out "$DIR/data"
+    --image-size 112 --image-storage parquet --out "$DIR/data"
 fi
 echo "demos done at $(( $(date +%s) - t0 )) s"
 

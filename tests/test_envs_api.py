@@ -85,3 +85,39 @@ def test_generate_roundtrip(tmp_path):
     assert np.abs(cols["action"]).max() <= 1.0
     img = ds.frame(ep, "observation.images.external", 0, 0.0, FrameDecoder())
     assert img.shape == (16, 16, 3) and img.std() > 5
+
+
+def test_generate_parquet_images_match_the_videos(tmp_path):
+    from evojax.data.lerobot import FrameDecoder, LeRobotDataset
+    from evojax.envs import generate
+
+    kw = dict(seed=3, batch=2, image_size=16, progress=False)
+    generate.generate(["press_button"], 1, tmp_path / "mp4", **kw)
+    generate.generate(["press_button"], 1, tmp_path / "png", image_storage="parquet", **kw)
+    mp4, png = (LeRobotDataset(tmp_path / d / "press_button") for d in ("mp4", "png"))
+    assert png.video_keys == [] and set(png.image_keys) == set(mp4.video_keys)
+    key = "observation.images.external"
+    a = png.frame(png.episodes[0], key, 3, 0.0, FrameDecoder())  # parquet images: by row
+    ts = mp4.read_episode_columns(mp4.episodes[0], ["timestamp"])["timestamp"]
+    b = mp4.frame(mp4.episodes[0], key, 3, float(ts[3]), FrameDecoder())
+    assert a.shape == b.shape == (16, 16, 3) and a.std() > 5
+    assert np.abs(a.astype(float) - b).mean() < 8  # the same render; mp4 is lossy, PNG is not
+    with pytest.raises(ValueError, match="image_storage"):
+        generate.generate(["press_button"], 1, tmp_path / "x", image_storage="jpeg", **kw)
+
+
+def test_parquet_image_datasets_need_no_pyav(tmp_path):
+    """With PyAV absent (as on the GPU image) the readers import; mp4 access names the missing package."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['av'] = None\n"
+            "from evojax.data import lerobot, write_lerobot\n"
+            "from evojax.data.video import encode_video\n"
+            "import numpy as np, pathlib\n"
+            "try:\n    encode_video(pathlib.Path(sys.argv[1]), np.zeros((2, 16, 16, 3), np.uint8), 10)\n"
+            "except ImportError as e:\n    print('ERR', e)\n")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "v.mp4")], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "ERR PyAV is needed for mp4 video features: pip install av" in out.stdout

@@ -13,8 +13,18 @@ from collections import OrderedDict
 from fractions import Fraction
 from pathlib import Path
 
-import av
 import numpy as np
+
+try:
+    import av
+except ImportError:  # mp4 features need PyAV; datasets with parquet images do not
+    av = None
+
+
+def _require_av():
+    if av is None:
+        raise ImportError("PyAV is needed for mp4 video features: pip install av")
+    return av
 
 
 class DataError(ValueError):
@@ -53,6 +63,7 @@ class FrameDecoder:
         if c is not None:
             self._open.move_to_end(path)
             return c
+        _require_av()
         try:
             c = av.open(path)
         except FileNotFoundError:
@@ -111,6 +122,7 @@ class FrameDecoder:
 
 def probe_video(path: Path, episode, name) -> float:
     """Duration in seconds of an mp4's first video stream; unreadable -> DataError."""
+    _require_av()
     try:
         with av.open(str(path)) as c:
             if not c.streams.video:
@@ -131,6 +143,7 @@ def encode_video(path: Path, frames: np.ndarray, fps: int, *, codec: str = "libx
 
     gop = keyframe interval (LeRobot encodes with g=2); bframes applies to libx264.
     """
+    _require_av()
     path.parent.mkdir(parents=True, exist_ok=True)
     with av.open(str(path), "w") as out:
         stream = out.add_stream(codec, rate=fps)

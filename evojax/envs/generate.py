@@ -5,7 +5,7 @@
 Per task, experts run batched in MJX (`--batch` envs at a time, seeds derived from `--seed`), successful
 episodes are kept (truncated at the first success step), frames rendered by the pure-JAX renderer. Writes
 `OUT/<task>/` (one LeRobot v3.0 dataset per task; features observation.state (4,), action (4,),
-observation.images.{external,wrist} mp4) and `OUT/dataset.yaml`. Deterministic given the seed.
+observation.images.{external,wrist} mp4, or PNG cells in the parquet with `--image-storage parquet`) and `OUT/dataset.yaml`. Deterministic given the seed.
 """
 
 from __future__ import annotations
@@ -80,8 +80,13 @@ def dataset_yaml(out: Path, task_dirs: dict[str, Path]) -> dict:
 
 
 def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_size: int = 224,
-             variant: str = "default", progress: bool = True) -> dict:
-    """Writes the datasets and the YAML; returns {task: (episodes kept, expert successes, attempts)}."""
+             variant: str = "default", progress: bool = True, image_storage: str = "video") -> dict:
+    """Writes the datasets and the YAML; returns {task: (episodes kept, expert successes, attempts)}.
+
+    image_storage 'video' (mp4 per camera, as LeRobot records) or 'parquet' (PNG cells in the data
+    parquet: no PyAV needed to write or read)."""
+    if image_storage not in ("video", "parquet"):
+        raise ValueError(f"image_storage must be 'video' or 'parquet', got {image_storage!r}")
     from evojax.data.write_lerobot import write_lerobot_v30
 
     out = Path(out)
@@ -92,7 +97,7 @@ def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_si
         eps, (succ, attempts) = collect(env, episodes, seed=seed + 1000 * i, batch=batch, progress=progress)
         d = out / name.replace("/", "__")
         write_lerobot_v30(d, eps, fps=CONTROL_HZ, episodes_per_file=max(1, min(len(eps), 50)),
-                          robot_type=EMBODIMENT)
+                          robot_type=EMBODIMENT, video_keys=None if image_storage == "video" else [])
         dirs[name] = d
         stats[name] = (len(eps), succ, attempts)
     with open(out / "dataset.yaml", "w") as f:
@@ -108,8 +113,11 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=32, help="envs simulated together")
     p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--image-storage", choices=["video", "parquet"], default="video",
+                   help="mp4 per camera, or PNG images in the data parquet (no PyAV needed)")
     a = p.parse_args(argv)
-    stats = generate(a.tasks, a.episodes, a.out, seed=a.seed, batch=a.batch, image_size=a.image_size)
+    stats = generate(a.tasks, a.episodes, a.out, seed=a.seed, batch=a.batch, image_size=a.image_size,
+                     image_storage=a.image_storage)
     for k, (n, succ, att) in stats.items():
         print(f"{k}: kept {n} episodes; expert succeeded in {succ} of {att} simulated")
     print(f"wrote {a.out}/dataset.yaml")
