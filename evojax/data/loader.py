@@ -130,7 +130,10 @@ class Loader:
         self.indices = EpochShardIndices(len(source), seed=seed, shuffle=shuffle, shard_index=shard_index,
                                          shard_count=shard_count, num_epochs=num_epochs)
         ds = self.indices.map(_Sample(source))
-        ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(1, num_threads), prefetch_buffer_size=max(1, prefetch)))
+        # `prefetch` counts batches: the read buffer holds that many batches of samples (at least one per
+        # thread), so all `num_threads` threads keep reading.
+        read_buffer = max(int(num_threads), max(1, prefetch) * self.batch_size)
+        ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(1, num_threads), prefetch_buffer_size=read_buffer))
         ds = ds.batch(self.batch_size, drop_remainder=True, batch_fn=collate)
         if prompt_builder is not None:
             ds = ds.map(functools.partial(tokenize_batch, prompt_builder=prompt_builder))
