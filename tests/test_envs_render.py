@@ -108,3 +108,53 @@ def test_batched_render_equals_single():
     one = jax.jit(fn)(*[a[1] for a in arrs])
     np.testing.assert_array_equal(np.asarray(batched[1]), np.asarray(one))
     assert not np.array_equal(np.asarray(batched[0]), np.asarray(batched[1]))  # different layouts
+
+
+def _checker_class_from_mj_ray(m, d, cam, h, w, square):
+    """Fallback reference without GL: mj_ray hit points on the table, checker parity of the MJCF texture
+    (texuniform: squares of `square` m from the box centre; rgb1 where the parities differ)."""
+    c = m.camera(cam).id
+    pos, mat = d.cam_xpos[c], d.cam_xmat[c].reshape(3, 3)
+    th = np.tan(np.deg2rad(m.cam_fovy[c]) / 2)
+    centre = d.geom_xpos[m.geom("table").id]
+    out = np.zeros((h, w), bool)
+    gid = np.zeros(1, np.int32)
+    for i in range(h):
+        for j in range(w):
+            v = mat @ np.array([((j + 0.5) / w * 2 - 1) * th * w / h, (1 - (i + 0.5) / h * 2) * th, -1.0])
+            v /= np.linalg.norm(v)
+            dist = mujoco.mj_ray(m, d, pos, v, np.array([1, 1, 1, 0, 0, 0], np.uint8), 1, -1, gid)
+            x, y = (pos + dist * v - centre)[:2]
+            out[i, j] = (int(np.floor(x / square)) + int(np.floor(y / square))) % 2 == 1
+    return out
+
+
+def test_textured_table_matches_mujoco(gl_renderer_ok):
+    """table_texture: the ray-caster samples the model's checker texture where MuJoCo draws it."""
+    env = envs.make("press_button/table_texture", image_size=H)
+    d = env.reset_mj(jax.random.PRNGKey(7))
+    m = env.mj_model
+    assert m.geom_matid[m.geom("table").id] >= 0 and len(env.renderer.textures) == 1
+    img, seg = jax.jit(lambda *a: env.renderer.render(*a, env.cam_ids, segmentation=True))(
+        d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3), d.cam_xpos, d.cam_xmat.reshape(-1, 3, 3))
+    warm = lambda im: im[..., 0].astype(int) > im[..., 2]  # noqa: E731  rgb1 warm, rgb2 cool: light-invariant
+    r = mujoco.Renderer(m, H, H) if gl_renderer_ok is True else None
+    for v, cam in enumerate(env.cameras):
+        table = np.asarray(seg[v]) == m.geom("table").id
+        ours = warm(np.asarray(img[v]))
+        assert table.mean() > 0.3 and 0.25 < ours[table].mean() < 0.75  # both colours cover the table
+        if r is not None:
+            r.update_scene(d, camera=cam)
+            ref = warm(r.render())
+        else:
+            ref = _checker_class_from_mj_ray(m, d, cam, H, H, 0.05)
+        agree = (ours == ref)[table].mean()
+        assert agree >= 0.97, (cam, agree)
+    if r is not None:
+        r.close()
+    with pytest.raises(ValueError, match="2-D uniform textures only"):
+        from evojax.envs.render import Renderer
+        xml = ('<mujoco><asset><texture name="t" type="2d" builtin="checker" width="8" height="8"/>'
+               '<material name="m" texture="t"/></asset><worldbody><geom type="box" size="1 1 1" material="m"/>'
+               '<camera name="c" pos="0 0 5"/></worldbody></mujoco>')
+        Renderer(mujoco.MjModel.from_xml_string(xml))

@@ -90,7 +90,8 @@ class TabletopEnv:
         self.variant = variant
         spec = task.scene(variant)
         self.objects, self.fixtures = spec["objects"], spec["fixtures"]
-        self.xml = sc.build_xml(self.objects, self.fixtures, table_rgba=spec.get("table_rgba", (0.55, 0.42, 0.30, 1)))
+        self.xml = sc.build_xml(self.objects, self.fixtures, table_rgba=spec.get("table_rgba", (0.55, 0.42, 0.30, 1)),
+                                table_checker=spec.get("table_checker"))
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
         self.model = mjx.put_model(self.mj_model)
         m = self.mj_model

@@ -156,6 +156,7 @@ class Renderer:
                 self.groups.append((typ, ids, jnp.asarray(m.geom_size[ids], jnp.float32)))
         rgba = np.asarray(m.geom_rgba if geom_rgba is None else geom_rgba, np.float32)
         self.rgb = jnp.asarray(rgba[:, :3])
+        self.textures = self._textures(m, vis)
         self.cam_fovy = np.asarray(m.cam_fovy, np.float32)
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
@@ -166,6 +167,42 @@ class Renderer:
         self.light_shadow = np.asarray(m.light_castshadow[on], bool)
         self.ambient = jnp.asarray(m.vis.headlight.ambient + m.light_ambient[on].sum(0), jnp.float32)
         self.head_diffuse = jnp.asarray(m.vis.headlight.diffuse, jnp.float32)
+
+    @staticmethod
+    def _textures(m, vis):
+        """[(geom id, texture (H, W, 3) float in [0, 1] times the material colour, texrepeat (2,))]
+        for visible box geoms whose material carries a 2-D RGB texture with uniform mapping."""
+        out = []
+        for g in vis:
+            mat = int(m.geom_matid[g])
+            if mat < 0:
+                continue
+            tid = int(np.asarray(m.mat_texid[mat]).reshape(-1)[int(mujoco.mjtTextureRole.mjTEXROLE_RGB)])
+            if tid < 0:
+                continue
+            name = m.geom(g).name
+            if (int(m.tex_type[tid]) != int(mujoco.mjtTexture.mjTEXTURE_2D) or not bool(m.mat_texuniform[mat])
+                    or int(m.geom_type[g]) != int(mujoco.mjtGeom.mjGEOM_BOX)):
+                raise ValueError(f"geom {name!r}: the ray-caster textures boxes with 2-D uniform textures only")
+            h, w, c = int(m.tex_height[tid]), int(m.tex_width[tid]), int(m.tex_nchannel[tid])
+            adr = int(m.tex_adr[tid])
+            img = np.asarray(m.tex_data[adr:adr + h * w * c], np.float32).reshape(h, w, c)[..., :3] / 255.0
+            out.append((g, jnp.asarray(img * m.mat_rgba[mat, :3]), np.asarray(m.mat_texrepeat[mat], np.float32)))
+        return out
+
+    def _texture_colour(self, base, gid, p, gpos, gmat):
+        """Textured boxes' colour at world points p (P, 3): MuJoCo's uniform 2-D mapping of the faces seen
+        along the box's z axis, one texture tile per 2 / texrepeat metres of box-local x, y, from the
+        box centre (checked against mujoco.Renderer: tests/test_envs_render.py)."""
+        for g, img, rep in self.textures:
+            h, w = img.shape[:2]
+            local = (p - gpos[g]) @ gmat[g]
+            u = jnp.mod(local[:, 0] * rep[0] / 2, 1.0)
+            v = jnp.mod(local[:, 1] * rep[1] / 2, 1.0)
+            row = jnp.clip(((1.0 - v) * h).astype(jnp.int32), 0, h - 1)  # texture rows run against +v
+            col = img[row, jnp.clip((u * w).astype(jnp.int32), 0, w - 1)]
+            base = jnp.where((gid == g)[:, None], col, base)
+        return base
 
     # rays: o (P, 3), d (P, 3) unit, world frame
     def _cast(self, o, d, gpos, gmat, normals: bool = True):
@@ -211,7 +248,7 @@ class Renderer:
         n = jnp.where((_dot(n, d) > 0)[:, None], -n, n)
         n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-9)
         p = o + jnp.where(hit, t, 0.0)[:, None] * d
-        base = self.rgb[jnp.maximum(gid, 0)]
+        base = self._texture_colour(self.rgb[jnp.maximum(gid, 0)], gid, p, gpos, gmat)
         light = jnp.broadcast_to(self.ambient, base.shape) + self.head_diffuse * jnp.abs(_dot(n, d))[:, None]
         for li in range(self.light_dir.shape[0]):
             ldir = self.light_dir[li]

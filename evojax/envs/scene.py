@@ -149,8 +149,20 @@ EXTERNAL_CAM = dict(pos=(0.5, 0.0, 0.42), target=(-0.06, 0.0, 0.0), fovy=55)
 
 
 def build_xml(objects: list[Obj], fixtures: list[Fixture], table_rgba=(0.55, 0.42, 0.30, 1.0),
-              timestep: float = 0.005) -> str:
-    """MJCF text of a tabletop scene: hand mocap first, then fixture mocaps in the given order."""
+              timestep: float = 0.005, table_checker=None) -> str:
+    """MJCF text of a tabletop scene: hand mocap first, then fixture mocaps in the given order.
+
+    table_checker: None, or (rgb1, rgb2, square metres): the table gets a checker texture (a 2-D
+    MuJoCo texture, uniform mapping; its colours replace table_rgba), which the ray-caster samples
+    from the compiled model."""
+    asset, table_mat = "", ""
+    if table_checker is not None:
+        rgb1, rgb2, square = table_checker
+        asset = (f'<asset><texture name="table_tex" type="2d" builtin="checker" rgb1="{_f(rgb1)}" '
+                 f'rgb2="{_f(rgb2)}" width="64" height="64"/><material name="table_mat" texture="table_tex" '
+                 f'texrepeat="{_f((1 / square,) * 2)}" texuniform="true"/></asset>')
+        table_mat = 'material="table_mat"'
+
     gripper = f"""
     <body name="hand_mocap" mocap="true" pos="0 0 0.25"/>
     <body name="hand" pos="0 0 0.25">
@@ -177,10 +189,11 @@ def build_xml(objects: list[Obj], fixtures: list[Fixture], table_rgba=(0.55, 0.4
     <global offwidth="640" offheight="640"/><map znear="0.01"/></visual>
   <statistic extent="1.5" center="0 0 0"/>
   <default><geom solref="0.01 1" solimp="0.95 0.99 0.001" condim="3" margin="0"/></default>
+  {asset}
   <worldbody>
     <light name="sun" directional="true" pos="0.3 -0.3 2" dir="-0.25 0.35 -1" diffuse="0.55 0.55 0.55" specular="0 0 0" castshadow="true"/>
     <geom name="floor" type="plane" size="2 2 0.1" pos="0 0 -0.75" rgba="0.42 0.44 0.48 1" {NO_CLS}/>
-    <geom name="table" type="box" size="0.45 0.55 0.375" pos="0 0 -0.375" rgba="{_rgba(table_rgba)}" {S_CLS}/>
+    <geom name="table" type="box" size="0.45 0.55 0.375" pos="0 0 -0.375" {table_mat or f'rgba="{_rgba(table_rgba)}"'} {S_CLS}/>
     <camera name="external_cam" pos="{_f(cam['pos'])}" xyaxes="{_xyaxes(cam['pos'], cam['target'])}" fovy="{cam['fovy']}"/>
     {gripper}
     {''.join(fx.xml() for fx in fixtures)}

@@ -4,8 +4,8 @@ Each task's expert is a phase machine over privileged state (object/fixture pose
 `expert(env, state, carry) -> (action (4,), carry)` with carry {'phase', 'count'} () int32.
 
 Variants (evaluation disturbances, the paper's generalization study): 'default', 'table_color' (unseen
-table colour), 'distractors' (two unseen objects), 'shift' (layout shifted horizontally by 8 cm),
-'height' (the manipulated object raised on a 5 cm platform; for block_on_plate always the red block).
+table colour), 'table_texture' (an unseen checker-textured table), 'distractors' (two unseen objects),
+'shift' (layout shifted horizontally by 8 cm), 'height' (the manipulated object raised on a 5 cm platform; for block_on_plate always the red block).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from evojax.envs import core
 from evojax.envs.scene import HAND_GRASP_DZ, WORKSPACE_HI, WORKSPACE_LO, Fixture, Obj
 
-VARIANTS = ("default", "table_color", "distractors", "shift", "height")
+VARIANTS = ("default", "table_color", "table_texture", "distractors", "shift", "height")
 SHIFT = jnp.array([-0.06, 0.08, 0.0])
 PLATFORM_H = 0.05
 N_LATCH = 2
@@ -86,6 +86,8 @@ class Task:
         spec = {"objects": list(objs), "fixtures": list(fixes)}
         if variant == "table_color":
             spec["table_rgba"] = (0.2, 0.45, 0.55, 1)
+        if variant == "table_texture":  # an unseen 5 cm checker, warm and cool squares
+            spec["table_checker"] = ((0.78, 0.66, 0.5), (0.42, 0.52, 0.7), 0.05)
         if variant == "distractors":
             spec["objects"] += _distractors()
         if variant == "height":
