@@ -1,7 +1,7 @@
 """From-scratch training of the `small` preset on MJX scripted-expert demonstrations (the learning proof).
 
     python -m evojax.envs.generate --tasks press_button place_orange_in_box ball_in_bucket \\
-        --episodes 200 --image-size 112 --out runs/sim_data
+        --episodes 200 --image-size 112 --image-storage parquet --out runs/sim_data
     python train.py --config=sim_scratch --config.data.config_path=runs/sim_data/dataset.yaml
 
 Everything is trained except the random token embedding (freeze table 'scratch'); a larger learning
