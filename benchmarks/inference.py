@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
-import subprocess
 import sys
 import time
+
+from isolated import append_jsonl, emit_result, run_isolated
 
 import numpy as np
 
@@ -26,7 +25,6 @@ import numpy as np
 def _build(args):
     import jax
     import jax.numpy as jnp
-    from flax.core import meta
 
     from evojax.models import evo_depth as ed
     from evojax.serving.testing import random_variables
@@ -139,7 +137,7 @@ def main():
     p.add_argument("--out", default=None, help="append JSON lines here")
     args = p.parse_args()
     if args.single:
-        print("RESULT " + json.dumps(run_case(args)), flush=True)
+        emit_result(lambda: run_case(args))
         return
     rows = []
     for case in args.cases.split(","):
@@ -148,15 +146,11 @@ def main():
         cmd = [sys.executable, __file__, "--single", "--preset", args.preset, "--dtype", args.dtype,
                "--attention", args.attention, "--steps", str(args.steps), "--unroll", unroll or str(args.unroll),
                "--iters", str(args.iters), "--batch", str(b), "--views", str(v)]
-        proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=os.environ.copy())  # stderr streams
-        lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-        if proc.returncode or not lines:
-            print(proc.stdout[-3000:], file=sys.stderr)
-            raise SystemExit(f"case {case} failed (exit {proc.returncode})")
-        rows.append(json.loads(lines[0][7:]))
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(rows[-1]) + "\n")
+        row, code, err = run_isolated(cmd)
+        if row is None:
+            raise SystemExit(f"case {case} failed (exit {code}): {err}")
+        rows.append(row)
+        append_jsonl(args.out, row)
     print(f"\n{rows[0]['device']} ({rows[0]['backend']}, jax {rows[0]['jax']}), preset {args.preset}, "
           f"{args.dtype}, attention {args.attention}, {args.steps} steps")
     print("| batch×views | unroll | median ms | p90 ms | chunks/s | prefix ms | sampler ms | peak GB | compile s |")

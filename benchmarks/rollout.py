@@ -31,15 +31,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
-import subprocess
 import sys
 import time
-import traceback
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from evojax.xla_flags import use_cpu_mjx_flags  # noqa: E402
+from isolated import append_jsonl, emit_result, run_isolated  # noqa: E402
 
 use_cpu_mjx_flags()
 
@@ -232,38 +230,23 @@ def _table(rows) -> str:
 def main(argv=None):
     args = parse(argv)
     if args.single:
-        try:
-            print("RESULT " + json.dumps(run_case(args)), flush=True)
-        except Exception as e:  # e.g. RESOURCE_EXHAUSTED at large B: tell the parent why
-            traceback.print_exc()
-            msg = str(e).strip()
-            print("ERROR " + json.dumps(f"{type(e).__name__}: {msg.splitlines()[0][:300]}" if msg
-                                        else type(e).__name__), flush=True)
-            raise SystemExit(1)
+        emit_result(lambda: run_case(args))
         return
     rows, failed = [], []
     for b in args.batch_sizes:
         t0 = time.perf_counter()
-        proc = subprocess.run([sys.executable, os.path.abspath(__file__)] + _child_argv(args, b),
-                              stdout=subprocess.PIPE, text=True, env=os.environ.copy())  # stderr streams
-        lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-        if proc.returncode or not lines:  # e.g. out of device memory at large B: record it, go on
-            errs = [json.loads(l[len("ERROR "):]) for l in proc.stdout.splitlines() if l.startswith("ERROR ")]
-            failed.append(dict(batch=b, returncode=proc.returncode,
-                               error=errs[0] if errs else "no result (crashed or killed; see stderr above)"))
-            print(f"B = {b} failed (exit {proc.returncode}): {failed[-1]['error']}", file=sys.stderr, flush=True)
-            if args.out:
-                with open(args.out, "a") as f:
-                    f.write(json.dumps(failed[-1]) + "\n")
+        row, code, err = run_isolated([sys.executable, os.path.abspath(__file__)] + _child_argv(args, b))
+        if row is None:  # e.g. out of device memory at large B: record it, go on
+            failed.append(dict(batch=b, returncode=code, error=err))
+            print(f"B = {b} failed (exit {code}): {err}", file=sys.stderr, flush=True)
+            append_jsonl(args.out, failed[-1])
             continue
-        rows.append(json.loads(lines[0][len("RESULT "):]))
+        rows.append(row)
         r = rows[-1]
         print(f"B = {b}: {r['episodes_per_s']:.2f} episodes/s, {r['chunk_ms']:.1f} ms/chunk, policy "
               f"{r['policy_ms']:.1f} / render {r['render_ms']:.1f} / physics {r['physics_ms']:.1f} ms "
               f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(r) + "\n")
+        append_jsonl(args.out, r)
     if rows:
         print("\n" + _table(rows))
     for r in failed:

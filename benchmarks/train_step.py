@@ -11,12 +11,12 @@ FLOPs / step time / (peak TFLOP/s × devices).
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
+
+from isolated import append_jsonl, emit_result, run_isolated
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -105,20 +105,16 @@ def main():
     p.add_argument("--out", default=None)
     args = p.parse_args()
     if args.stage:
-        print("RESULT " + json.dumps(run_stage(args)), flush=True)
+        emit_result(lambda: run_stage(args))
         return
     rows = []
     for stage in args.stages.split(","):
         cmd = [sys.executable, __file__, "--stage", stage] + _without_stages(sys.argv[1:])
-        proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)  # stderr streams
-        lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-        if proc.returncode or not lines:
-            print(proc.stdout[-2000:], file=sys.stderr)
-            raise SystemExit(f"{stage} failed ({proc.returncode})")
-        rows.append(json.loads(lines[0][7:]))
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(rows[-1]) + "\n")
+        row, code, err = run_isolated(cmd)
+        if row is None:
+            raise SystemExit(f"{stage} failed (exit {code}): {err}")
+        rows.append(row)
+        append_jsonl(args.out, row)
     r0 = rows[0]
     print(f"\n{r0['device']} ×{r0['devices']} (jax {r0['jax']}), preset {args.preset}, {args.dtype}, batch {args.batch}, "
           f"remat {args.remat}, scan {args.scan}, attention {args.attention}")

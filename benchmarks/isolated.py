@@ -1,0 +1,46 @@
+"""Benchmark cases in child processes, so each case's peak device memory and compile are its own.
+
+The child prints one `RESULT <json>` line (or `ERROR <json message>` and exits 1); the parent streams
+the child's stderr, parses stdout and appends rows to a JSON-lines file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import traceback
+from typing import Callable
+
+
+def emit_result(case: Callable[[], dict]) -> None:
+    """In the child: run `case` and print its row, or the error's first line for the parent."""
+    try:
+        row = case()
+    except Exception as e:  # e.g. RESOURCE_EXHAUSTED at a large batch: tell the parent why
+        traceback.print_exc()
+        msg = str(e).strip()
+        print("ERROR " + json.dumps(f"{type(e).__name__}: {msg.splitlines()[0][:300]}" if msg
+                                    else type(e).__name__), flush=True)
+        raise SystemExit(1)
+    print("RESULT " + json.dumps(row), flush=True)
+
+
+def run_isolated(cmd: list[str]) -> tuple[dict | None, int, str]:
+    """In the parent: run `cmd` (stderr streams through) -> (row or None, exit code, error message)."""
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=os.environ.copy())
+    out = proc.stdout.splitlines()
+    rows = [json.loads(l[len("RESULT "):]) for l in out if l.startswith("RESULT ")]
+    if proc.returncode == 0 and rows:
+        return rows[0], 0, ""
+    errs = [json.loads(l[len("ERROR "):]) for l in out if l.startswith("ERROR ")]
+    if not errs:
+        print(proc.stdout[-3000:], file=sys.stderr)
+    return None, proc.returncode, errs[0] if errs else "no result (crashed or killed; see stderr above)"
+
+
+def append_jsonl(path: str | None, row: dict) -> None:
+    if path:
+        with open(path, "a") as f:
+            f.write(json.dumps(row) + "\n")
