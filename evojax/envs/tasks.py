@@ -185,60 +185,59 @@ def _released(env, data):
 
 
 # ------------------------------------------------------------------------------------------------- tasks
-class PlaceOrangeInBox(Task):
-    name = "place_orange_in_box"
-    instructions = ("place the orange in the white box", "put the orange into the white box",
-                    "pick up the orange and drop it in the white box")
-    manip = "orange"
-    R, HX, H = 0.03, 0.07, 0.05
+class _DropIntoFixture(Task):
+    """A ball-like object (`manip`, radius R) and an open receptacle (`fixture`, rim height RIM) on two
+    random sites; the expert lifts the object over the rim and lets go above the receptacle's centre."""
 
-    def base_scene(self):
-        return [Obj("orange", "sphere", (self.R,), ORANGE, 0.05)], [Fixture("box", "open_box", (self.HX, self.HX, self.H), WHITE)]
+    fixture = ""
+    R = RIM = 0.0
 
     def layout(self, env, rng):
         p = sites(rng, 2, 0.17)
-        return {"obj_pos": {"orange": _xyz(p[0], self.R)}, "fix_pos": {"box": _xyz(p[1], 0.0)}}
+        return {"obj_pos": {self.manip: _xyz(p[0], self.R)}, "fix_pos": {self.fixture: _xyz(p[1], 0.0)}}
+
+    def expert(self, env, state, carry):
+        d = state.data
+        b = env.fix_pos(d, self.fixture)
+        xyz, g, carry = pick_place(env, d, carry, env.obj_pos(d, self.manip), b[:2], b[2] + self.RIM + self.R + 0.01,
+                                   b[2] + self.RIM + 0.13)
+        return jnp.concatenate([xyz, g[None]]), carry
+
+
+class PlaceOrangeInBox(_DropIntoFixture):
+    name = "place_orange_in_box"
+    instructions = ("place the orange in the white box", "put the orange into the white box",
+                    "pick up the orange and drop it in the white box")
+    manip, fixture = "orange", "box"
+    R, HX, H = 0.03, 0.07, 0.05
+    RIM = H
+
+    def base_scene(self):
+        return [Obj("orange", "sphere", (self.R,), ORANGE, 0.05)], [Fixture("box", "open_box", (self.HX, self.HX, self.H), WHITE)]
 
     def success(self, env, data, params, latch):
         o, b = env.obj_pos(data, "orange"), env.fix_pos(data, "box")
         inside = jnp.all(jnp.abs(o[:2] - b[:2]) < self.HX - 0.006) & (o[2] < b[2] + self.R + 0.02)
         return inside & _released(env, data), latch
 
-    def expert(self, env, state, carry):
-        d = state.data
-        b = env.fix_pos(d, "box")
-        xyz, g, carry = pick_place(env, d, carry, env.obj_pos(d, "orange"), b[:2], b[2] + self.H + self.R + 0.01,
-                                   b[2] + self.H + 0.13)
-        return jnp.concatenate([xyz, g[None]]), carry
 
-
-class TennisBallInBucket(Task):
+class TennisBallInBucket(_DropIntoFixture):
     name = "ball_in_bucket"
     instructions = ("put the tennis ball in the orange bucket", "drop the tennis ball into the orange bucket",
                     "place the yellow ball inside the orange bucket")
-    manip = "ball"
+    manip, fixture = "ball", "bucket"
     R, BR, BH = 0.032, 0.07, 0.08
+    RIM = BH
 
     def base_scene(self):
         # low rolling friction: the ball rolls when pushed
         return ([Obj("ball", "sphere", (self.R,), TENNIS, 0.057)],
                 [Fixture("bucket", "bucket", (self.BR, self.BH), ORANGE)])
 
-    def layout(self, env, rng):
-        p = sites(rng, 2, 0.17)
-        return {"obj_pos": {"ball": _xyz(p[0], self.R)}, "fix_pos": {"bucket": _xyz(p[1], 0.0)}}
-
     def success(self, env, data, params, latch):
         o, b = env.obj_pos(data, "ball"), env.fix_pos(data, "bucket")
         inside = (jnp.linalg.norm(o[:2] - b[:2]) < self.BR - 0.01) & (o[2] < b[2] + self.BH)
         return inside & _released(env, data), latch
-
-    def expert(self, env, state, carry):
-        d = state.data
-        b = env.fix_pos(d, "bucket")
-        xyz, g, carry = pick_place(env, d, carry, env.obj_pos(d, "ball"), b[:2], b[2] + self.BH + self.R + 0.01,
-                                   b[2] + self.BH + 0.13)
-        return jnp.concatenate([xyz, g[None]]), carry
 
 
 class StackCups(Task):
