@@ -33,7 +33,20 @@ class ServerError(RuntimeError):
     """The server answered a request with an error."""
 
 
-class PolicyClient:
+class _Connection:
+    """A websocket client (`self.ws`) usable as a context manager."""
+
+    def close(self):
+        self.ws.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class PolicyClient(_Connection):
     """msgpack-protocol client; reads the server metadata on connect."""
 
     def __init__(self, url: str, timeout: float | None = 120.0):
@@ -65,20 +78,11 @@ class PolicyClient:
         actions = np.asarray(reply["actions"])
         return actions if batch else actions[0]
 
-    def close(self):
-        self.ws.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
 
 P_MAX = 100_000_000
 
 
-class ReferenceClient:
+class ReferenceClient(_Connection):
     """Reference JSON protocol: `client(request_dict)` -> (H, D) float array."""
 
     def __init__(self, url: str, timeout: float | None = 300.0, compression: str | None = None):
@@ -96,15 +100,6 @@ class ReferenceClient:
         if isinstance(reply, dict) and "error" in reply:
             raise ServerError(reply["error"])
         return np.asarray(reply, np.float64)
-
-    def close(self):
-        self.ws.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 class InProcessReference:
