@@ -23,6 +23,21 @@ def connect_policy(server: str | None = None, checkpoint: str | None = None, **o
     return InProcessReference(Policy.from_checkpoint(checkpoint, ServingOptions.from_env(**options)))
 
 
+def client_parser(doc: str | None):
+    """argparse parser with the flags every benchmark client shares: --server | --checkpoint (one
+    required), --video-dir, --out (results JSON), --no-progress; clients add their own."""
+    import argparse
+
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--server", help="ws://host:port of a reference-protocol server")
+    g.add_argument("--checkpoint", help="evojax checkpoint served in-process")
+    p.add_argument("--video-dir", default=None)
+    p.add_argument("--out", default=None, help="write results JSON here")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
 def progress(iterable, desc: str, enabled: bool = True, **kw):
     if not enabled:
         return iterable

@@ -14,7 +14,6 @@ Needs the `libero` package (LIBERO's repo or `hf-libero`) with robosuite.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import pathlib
@@ -22,7 +21,7 @@ import time
 
 import numpy as np
 
-from evojax.evaluation.common import connect_policy, progress, save_video, write_json
+from evojax.evaluation.common import client_parser, connect_policy, progress, save_video, write_json
 
 RESOLUTION = 448
 DUMMY_STEPS = 10
@@ -159,10 +158,7 @@ def evaluate(policy, suites=("libero_spatial",), episodes: int = 10, seed: int =
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--server", help="ws://host:port of a reference-protocol server")
-    g.add_argument("--checkpoint", help="evojax checkpoint served in-process")
+    p = client_parser(__doc__)
     p.add_argument("--suites", nargs="+", default=["libero_spatial"])
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=23)
@@ -170,9 +166,6 @@ def main(argv=None):
     p.add_argument("--plus", action="store_true", help="LIBERO-Plus step limits (x3)")
     p.add_argument("--task-indices", default=None, help="1-based ids/ranges, e.g. 1,3,5-7")
     p.add_argument("--send-bgr", action="store_true", help="send BGR (undoes the server's swap quirk)")
-    p.add_argument("--video-dir", default=None)
-    p.add_argument("--out", default=None)
-    p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     ids = None
     if a.task_indices:

@@ -15,14 +15,13 @@ Needs the `metaworld` package (3.x, gymnasium API; 2.x also handled) and a MuJoC
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
 import cv2
 import numpy as np
 
-from evojax.evaluation.common import connect_policy, progress, save_video, write_json
+from evojax.evaluation.common import client_parser, connect_policy, progress, save_video, write_json
 
 IMAGE_SIZE = 448
 CAMERA = "corner2"
@@ -219,18 +218,12 @@ def evaluate(policy, tasks=MT50, episodes: int = 10, env_factory=None, max_steps
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--server", help="ws://host:port of a reference-protocol server")
-    g.add_argument("--checkpoint", help="evojax checkpoint served in-process")
+    p = client_parser(__doc__)
     p.add_argument("--tasks", default="all", help="comma list (base names or -v3 names), 'all' = MT50, or a split")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=MAX_STEPS)
     p.add_argument("--actions-per-chunk", type=int, default=ACTIONS_PER_CHUNK)
-    p.add_argument("--video-dir", default=None)
-    p.add_argument("--out", default=None, help="write results JSON here")
-    p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     if a.tasks == "all":
         tasks = list(MT50)
