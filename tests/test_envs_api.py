@@ -1,17 +1,12 @@
 """Env API: reset/step/observe, BatchEnv auto-reset and episode statistics, dataset generation round trip."""
 
-import os
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import yaml
 
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import yaml  # noqa: E402
-
-from evojax import envs  # noqa: E402
+from evojax import envs
 
 B = 4
 

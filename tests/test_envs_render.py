@@ -2,8 +2,6 @@
 
 import os
 
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402

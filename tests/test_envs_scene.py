@@ -1,18 +1,13 @@
 """Scenes: every registered task/variant compiles in MuJoCo, passes mjx.put_model and steps without NaN."""
 
-import os
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+from mujoco.mjx._src import collision_driver
 
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):  # MJX on CPU is 80-1000x slower without
-    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-from mujoco import mjx  # noqa: E402
-from mujoco.mjx._src import collision_driver  # noqa: E402
-
-from evojax import envs  # noqa: E402
-from evojax.envs import scene  # noqa: E402
+from evojax import envs
+from evojax.envs import scene
 
 NAMES = envs.registry()
 

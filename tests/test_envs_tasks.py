@@ -2,15 +2,12 @@
 
 import os
 
-if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-from evojax import envs  # noqa: E402
+from evojax import envs
 
 N_EXPERT, N_RANDOM = 12, 4
 # Each task costs one MJX compile (10-40 s on 2 CPU cores), so by default: the tight-tolerance cup stack

@@ -1,10 +1,6 @@
 """eval.py's machinery: chunked execution and episode masking against a Python loop, the expert's
 success through the evaluator, and a tiny Evo-Depth policy in the loop end to end."""
 
-import os
-
-os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
-
 import jax
 import jax.numpy as jnp
 import numpy as np

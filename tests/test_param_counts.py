@@ -4,7 +4,6 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax.core import meta
 
 from evojax.models.backbone import BackboneConfig, VLBackbone

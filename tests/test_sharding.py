@@ -1,7 +1,6 @@
 """The logical-axis rules shard a tiny backbone over 8 simulated CPU devices without changing its output."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax.core import meta
