@@ -1,0 +1,89 @@
+#!/usr/bin/env bash
+# The GPU benchmark suite, in phases that fit the device's 10-minute calls:
+#   bash benchmarks/gpu_suite.sh setup bench            # wheels, inference, train step, envs
+#   bash benchmarks/gpu_suite.sh setup lp_start lp_wait  # learning proof in its own process session
+#   bash benchmarks/gpu_suite.sh lp_wait rollout         # collect it, then the rollout benchmark
+# Logs and JSON lines go to $OUT (or benchmarks/out). Wheels the device image lacks are read from
+# .whl/mj (see RESULTS.md). Knobs: SUITE_SCALE=tiny runs every phase at tiny sizes (CPU smoke test),
+# LP_WAIT_S bounds lp_wait, SUITE_T_* bound each benchmark.
+set -uo pipefail
+cd "$(dirname "$0")/.."
+OUT=$(realpath -m "${OUT:-benchmarks/out}")
+mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/evojax-jax-cache}
+PY=${PY:-python3}
+LP_DIR=${LP_DIR:-/tmp/lp}
+export PYTHONPATH=$PWD:/tmp/site${PYTHONPATH:+:$PYTHONPATH}
+tiny=0; [ "${SUITE_SCALE:-full}" = tiny ] && tiny=1
+
+log() { echo "[$(date +%H:%M:%S)] $*" | tee -a "$OUT/suite.log"; }
+bench() {  # name seconds command...
+  local name=$1 t=$2; shift 2
+  log "start $name (limit ${t}s)"
+  timeout --signal=KILL "$t" "$@" > "$OUT/$name.log" 2>&1
+  log "end $name rc=$?"
+  tail -n 25 "$OUT/$name.log"
+}
+
+for phase in "$@"; do
+  case $phase in
+    setup)
+      if [ -d .whl/mj ] && ! $PY -c 'import mujoco, ml_collections' 2>/dev/null; then
+        $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+          --target /tmp/site .whl/mj/*.whl || exit 1
+      fi
+      nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null \
+        | tee -a "$OUT/suite.log"
+      $PY -c 'import jax; print("jax", jax.__version__, jax.devices())' | tee -a "$OUT/suite.log"
+      ;;
+    bench)
+      if [ $tiny = 1 ]; then
+        bench inference 300 $PY benchmarks/inference.py --preset tiny --dtype float32 --iters 3 \
+          --steps 5 --cases 1x2,1x2u5 --out "$OUT/inference.jsonl"
+        bench train_step 300 $PY benchmarks/train_step.py --preset tiny --batch 2 --steps 2 \
+          --stages stage3,stage1 --out "$OUT/train_step.jsonl"
+        bench envs 300 $PY benchmarks/envs.py --batch-sizes 2 --steps 5 --image-size 32 --sweep 0
+      else
+        bench inference "${SUITE_T_INFER:-210}" $PY benchmarks/inference.py --preset full \
+          --dtype bfloat16 --attention cudnn --cases 1x3,1x3u50,16x3 --iters 20 \
+          --out "$OUT/inference.jsonl"
+        bench train_step "${SUITE_T_TRAIN:-240}" $PY benchmarks/train_step.py --preset full \
+          --batch 16 --stages stage3,stage1 --attention cudnn --steps 6 --out "$OUT/train_step.jsonl"
+        bench envs "${SUITE_T_ENVS:-120}" $PY benchmarks/envs.py --batch-sizes 1 64 512 4096 \
+          --image-size 224 --sweep 0
+      fi
+      ;;
+    lp_start)
+      mkdir -p "$LP_DIR"
+      if [ $tiny = 1 ]; then
+        export LP_TASKS=press_button LP_EPISODES=4 LP_STEPS=4 LP_BATCH=4 LP_EVAL_EPISODES=2
+        export LP_DTYPE=float32 LP_GEN_BATCH=4 LP_TRAIN_FLAGS="--config.model.preset=tiny"
+      fi
+      LP_DIR=$LP_DIR PY=$PY setsid nohup bash scripts/learning_proof.sh > "$LP_DIR/run.log" 2>&1 &
+      log "learning proof started (pid $!, log $LP_DIR/run.log)"
+      ;;
+    lp_wait)
+      t_end=$(( $(date +%s) + ${LP_WAIT_S:-540} ))
+      while [ "$(date +%s)" -lt $t_end ] && ! grep -q "learning proof finished" "$LP_DIR/run.log" 2>/dev/null; do
+        sleep 10
+      done
+      log "lp_wait: $(tail -n 1 "$LP_DIR/run.log" 2>/dev/null)"
+      cp "$LP_DIR/run.log" "$OUT/lp_run.log" 2>/dev/null
+      # one archive: $OUT returns at most 8 files
+      (cd "$LP_DIR" && tar czf "$OUT/lp_logs.tar.gz" \
+        *.log *.eval 2>/dev/null)
+      cat "$OUT/lp_run.log" 2>/dev/null | tail -n 40
+      ;;
+    rollout)
+      if [ $tiny = 1 ]; then
+        bench rollout 300 $PY benchmarks/rollout.py --preset tiny --image-size 56 --batch-sizes 2 \
+          --chunks 2 --num-inference-steps 5 --out "$OUT/rollout.jsonl"
+      else
+        bench rollout "${SUITE_T_ROLLOUT:-240}" $PY benchmarks/rollout.py --batch-sizes 16 32 64 \
+          --out "$OUT/rollout.jsonl"
+      fi
+      ;;
+    *) echo "unknown phase $phase" >&2; exit 2 ;;
+  esac
+done
