@@ -150,19 +150,40 @@ def attention(
     mask: jax.Array | None = None,
     is_causal: bool = False,
     implementation: str | None = None,
+    pad_to: int | None = None,
 ) -> jax.Array:
     """Scaled dot-product attention, q (B,T,N,H), k/v (B,S,K,H) with N % K == 0 -> (B,T,N,H).
 
     `mask` is boolean, broadcastable to (B,N,T,S), True = attend. Goes through
     `jax.nn.dot_product_attention` so GPUs may take the cuDNN fused kernel (`implementation`).
+    `pad_to` (default 8 for cuDNN, whose training kernels reject odd lengths such as InternViT's 1025
+    tokens) pads T and S to a multiple with masked keys and drops the padded queries; the result is
+    unchanged.
     """
+    if pad_to is None and implementation == "cudnn":
+        pad_to = 8
+    b, t, s = q.shape[0], q.shape[1], k.shape[1]
+    tp = -t % pad_to if pad_to else 0
+    sp = -s % pad_to if pad_to else 0
+    lengths = None
+    if tp or sp:
+        q = jnp.pad(q, ((0, 0), (0, tp), (0, 0), (0, 0)))
+        k, v = (jnp.pad(x, ((0, 0), (0, sp), (0, 0), (0, 0))) for x in (k, v))
+        if mask is None:
+            lengths = (jnp.full((b,), t, jnp.int32), jnp.full((b,), s, jnp.int32))
+        else:  # padded keys never attended; padded queries repeat the last row (dropped below)
+            mask = jnp.broadcast_to(mask, (b, mask.shape[1], t, s))
+            mask = jnp.pad(mask, ((0, 0), (0, 0), (0, tp), (0, 0)), mode="edge")
+            mask = jnp.pad(mask, ((0, 0), (0, 0), (0, 0), (0, sp)))
     if implementation == "cudnn" and mask is not None:
         # cuDNN takes a mask only as a bias with full query and key lengths.
-        b, t, s = q.shape[0], q.shape[1], k.shape[1]
-        mask = jnp.broadcast_to(mask, (b, mask.shape[1], t, s))
-    return jax.nn.dot_product_attention(
-        q, k, v, scale=scale, mask=mask, is_causal=is_causal, implementation=implementation
+        mask = jnp.broadcast_to(mask, (b, mask.shape[1], t + tp, s + sp))
+    out = jax.nn.dot_product_attention(
+        q, k, v, scale=scale, mask=mask, is_causal=is_causal, implementation=implementation,
+        query_seq_lengths=None if lengths is None else lengths[0],
+        key_value_seq_lengths=None if lengths is None else lengths[1],
     )
+    return out[:, :t] if tp else out
 
 
 def drop_path(x: jax.Array, rate: jax.Array | float, rng: jax.Array | None, deterministic: bool) -> jax.Array:

@@ -1,0 +1,58 @@
+"""layers.attention: the sequence padding taken for cuDNN (odd lengths) leaves values and gradients unchanged.
+
+cuDNN itself needs a GPU; here the same padded path runs through XLA (`pad_to`), which is what the cuDNN
+call receives apart from the kernel."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from evojax.models.layers import attention
+
+
+def _qkv(b, t, s, n, kv, h, seed=0):
+    ks = jax.random.split(jax.random.key(seed), 3)
+    return (jax.random.normal(ks[0], (b, t, n, h)), jax.random.normal(ks[1], (b, s, kv, h)),
+            jax.random.normal(ks[2], (b, s, kv, h)))
+
+
+@pytest.mark.parametrize("t,s,n,kv,causal,masked", [
+    (1025, 1025, 2, 2, False, False),  # InternViT: 1024 patches + cls
+    (9, 13, 4, 2, False, True),        # expert cross-attention with a key mask, GQA
+    (11, 11, 2, 1, True, False),       # causal LM
+    (7, 7, 2, 2, False, True),         # full (T, S) mask, e.g. a prefix-LM pattern
+])
+def test_padding_preserves_attention(t, s, n, kv, causal, masked):
+    q, k, v = _qkv(2, t, s, n, kv, 8)
+    mask = None
+    if masked:
+        rng = np.random.default_rng(0)
+        if t == s:
+            m = rng.random((2, 1, t, s)) < 0.7
+            m[..., 0] = True  # every query sees at least one key
+        else:
+            m = np.ones((2, 1, 1, s), bool)
+            m[1, ..., s // 2:] = False
+        mask = jnp.asarray(m)
+
+    def f(q, k, v, pad_to):
+        return attention(q, k, v, scale=0.3, mask=mask, is_causal=causal, pad_to=pad_to)
+
+    ref = f(q, k, v, None)
+    out = f(q, k, v, 8)
+    assert out.shape == ref.shape == (2, t, n, 8)
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
+
+    loss = lambda pad_to: lambda q, k, v: jnp.sum(jnp.sin(f(q, k, v, pad_to)))
+    g_ref = jax.grad(loss(None), argnums=(0, 1, 2))(q, k, v)
+    g_out = jax.grad(loss(8), argnums=(0, 1, 2))(q, k, v)
+    for a, b in zip(g_out, g_ref):
+        assert np.all(np.isfinite(a))
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+
+
+def test_padding_is_a_no_op_for_aligned_lengths():
+    q, k, v = _qkv(1, 16, 24, 2, 2, 8)
+    jaxpr = str(jax.make_jaxpr(lambda q, k, v: attention(q, k, v, scale=1.0, pad_to=8))(q, k, v))
+    assert "pad" not in jaxpr
