@@ -413,3 +413,38 @@ def test_cli_parses_and_sets_quirks():
     assert (o.swap_rb, o.pad_state_before_norm, o.denormalize, o.batch_sizes) == (False, True, True, (1, 4))
     o = options_from_args(build_parser().parse_args(["ck", "--no-pad-state-before-norm", "--return-normalized"]))
     assert (o.swap_rb, o.pad_state_before_norm, o.denormalize) == (True, False, False)
+
+
+def test_random_variables_on_device_match_the_model_shapes():
+    """The benchmarks' one-draw fill: every leaf has the init's shape and dtype, N(0, std) weights and
+    norm scales around 1, and the host (numpy) fill has the same structure."""
+    import jax
+    from flax.core import meta
+
+    from evojax.models import evo_depth as ed
+    from evojax.serving.testing import random_variables
+
+    cfg = ed.EvoDepthConfig.tiny()
+    dev = random_variables(cfg, seed=3, std=0.05, on_device=True)
+    host = random_variables(cfg, seed=3, std=0.05)
+    ref = jax.eval_shape(lambda k: meta.unbox(ed.init_variables(cfg, k, 1, 1)), jax.random.key(0))
+    assert jax.tree_util.tree_structure(dev) == jax.tree_util.tree_structure(ref) == jax.tree_util.tree_structure(host)
+    flat = jax.tree_util.tree_leaves_with_path(dev)
+    for (path, x), r in zip(flat, jax.tree_util.tree_leaves(ref)):
+        assert x.shape == r.shape and x.dtype == r.dtype, path
+    big = [np.asarray(x, np.float32) for p, x in flat if x.size >= 1000]
+    scales = [np.asarray(x, np.float32) for p, x in flat if str(getattr(p[-1], "key", p[-1])) == "scale"]
+    np.testing.assert_allclose(np.mean([b.std() for b in big]), 0.05, rtol=0.05)
+    assert scales and abs(np.mean([s.mean() for s in scales]) - 1.0) < 0.01
+    again = random_variables(cfg, seed=3, std=0.05, on_device=True)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(dev), jax.tree_util.tree_leaves(again)))
+
+
+def test_serving_helpers_import_without_websockets():
+    """Benchmarks import `evojax.serving.testing` on machines without websockets (the GPU image)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import evojax.serving.testing, evojax.serving.policy; "
+            "assert 'websockets' not in sys.modules, sorted(m for m in sys.modules if 'websockets' in m)")
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -1,8 +1,18 @@
-"""Policy serving: `python -m evojax.serving CHECKPOINT_DIR` (see docs/serving.md)."""
+"""Policy serving: `python -m evojax.serving CHECKPOINT_DIR` (see docs/serving.md).
 
-from evojax.serving.client import InProcessReference, PolicyClient, ReferenceClient, ServerError
-from evojax.serving.policy import Observation, Policy, RequestError, ServingOptions
-from evojax.serving.server import PolicyServer
+Names resolve on first use, so `evojax.serving.testing` / `.policy` import without websockets."""
 
-__all__ = ["InProcessReference", "Observation", "Policy", "PolicyClient", "PolicyServer", "ReferenceClient",
-           "RequestError", "ServerError", "ServingOptions"]
+import importlib
+
+_EXPORTS = {
+    "InProcessReference": "client", "PolicyClient": "client", "ReferenceClient": "client",
+    "ServerError": "client", "Observation": "policy", "Policy": "policy", "RequestError": "policy",
+    "ServingOptions": "policy", "PolicyServer": "server",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'evojax.serving' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"evojax.serving.{_EXPORTS[name]}"), name)

@@ -20,7 +20,7 @@ def random_variables(cfg, seed: int = 0, std: float = 0.02, views: int = 1, seq_
     """{'params', 'buffers'} of `cfg`'s shapes, N(0, std) with norm scales 1 + N; no compile of the init.
 
     Drawn by numpy (the same values on every machine: test checkpoints), or with `on_device` by one small
-    jitted program on the default device (seconds for the full 0.9B preset; benchmarks)."""
+    jitted program on the default device (benchmarks: the full 0.9B preset in seconds)."""
     import jax
     import jax.numpy as jnp
     from flax.core import meta
@@ -37,11 +37,14 @@ def random_variables(cfg, seed: int = 0, std: float = 0.02, views: int = 1, seq_
             (rng.standard_normal(x.shape).astype(np.float32) * std + off).astype(x.dtype)
             for x, off in zip(leaves, offsets)])
 
+    sizes = [int(np.prod(x.shape)) for x in leaves]
+    starts = np.cumsum([0] + sizes[:-1]).tolist()
+
     @jax.jit
-    def fill(key):
-        keys = jax.random.split(key, len(leaves))
-        return [(std * jax.random.normal(k, x.shape, jnp.float32) + off).astype(x.dtype)
-                for k, x, off in zip(keys, leaves, offsets)]
+    def fill(key):  # one normal draw sliced into the leaves: compiles in seconds (a draw per leaf: minutes)
+        flat = std * jax.random.normal(key, (sum(sizes),), jnp.float32)
+        return [(flat[a:a + n].reshape(x.shape) + off).astype(x.dtype)
+                for a, n, x, off in zip(starts, sizes, leaves, offsets)]
 
     return jax.tree_util.tree_unflatten(treedef, fill(jax.random.key(seed)))
 
