@@ -2,7 +2,9 @@
 
 Runs the real `Trainer` (sharded jitted step, synthetic data, no checkpoints) for each stage at the
 given preset and batch; FLOPs per step come from XLA's cost analysis of the compiled step, MFU is
-FLOPs / step time / (peak TFLOP/s × devices).
+FLOPs / step time / (peak TFLOP/s × devices), where FLOPs are the model's (the step lowered without
+rematerialization, so recomputed forwards do not inflate MFU; the compiled step's own count is
+reported as "HLO TFLOP").
 
   python benchmarks/train_step.py --preset full --batch 16 --stages stage1,stage3     # on the GPU
   python benchmarks/train_step.py --preset tiny --batch 4 --steps 3                   # anywhere
@@ -51,7 +53,18 @@ def run_stage(args) -> dict:
     cost = step.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float((cost or {}).get("flops", float("nan")))
-    log(f"step compiled in {compile_s:.1f}s, {flops / 1e12:.2f} TFLOP")
+    model_flops = tr.model_flops_per_step() if args.remat != "none" else flops  # no recompute counted
+    mem = step.memory_analysis()
+    temp_gb = getattr(mem, "temp_size_in_bytes", float("nan")) / 1e9
+    log(f"step compiled in {compile_s:.1f}s, {flops / 1e12:.2f} TFLOP, XLA temp {temp_gb:.1f} GB")
+    count = lambda t: sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(t))
+    common = dict(stage=args.stage, preset=args.preset, dtype=args.dtype, batch=args.batch, remat=args.remat,
+                  scan=args.scan, attention=args.attention, tflops_per_step=model_flops / 1e12,
+                  hlo_tflops_per_step=flops / 1e12, temp_gb=temp_gb,
+                  trainable=count(tr.state.trainable), frozen=count(tr.state.frozen), compile_s=compile_s,
+                  device=jax.devices()[0].device_kind, jax=jax.__version__)
+    if args.compile_only:
+        return common
     state, m = step(tr.state, batches[0])
     jax.block_until_ready(m)
     for i in range(args.warmup):
@@ -66,25 +79,20 @@ def run_stage(args) -> dict:
     dt = float(np.median(times))
     n_dev = jax.device_count()
     stats = jax.devices()[0].memory_stats() or {}
-    count = lambda t: sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(t))
-    return dict(stage=args.stage, preset=args.preset, dtype=args.dtype, batch=args.batch, remat=args.remat,
-                scan=args.scan, attention=args.attention, devices=n_dev, step_ms=dt * 1e3,
-                samples_per_s=args.batch / dt, tflops_per_step=flops / 1e12,
-                mfu=flops / dt / (args.peak_tflops * 1e12 * n_dev), trainable=count(state.trainable),
-                frozen=count(state.frozen), loss=float(m["loss"]), compile_s=compile_s,
-                peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9,
-                device=jax.devices()[0].device_kind, jax=jax.__version__)
+    return dict(common, devices=n_dev, step_ms=dt * 1e3, samples_per_s=args.batch / dt,
+                mfu=model_flops / dt / (args.peak_tflops * 1e12 * n_dev), loss=float(m["loss"]),
+                peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9)
 
 
-def _without_stages(argv: list[str]) -> list[str]:
-    """argv minus `--stages X` / `--stages=X`."""
+def _child_argv(argv: list[str]) -> list[str]:
+    """argv minus the parent-only `--stages X` / `--remat X` (either form)."""
     out, skip = [], False
     for a in argv:
         if skip:
             skip = False
-        elif a == "--stages":
+        elif a in ("--stages", "--remat"):
             skip = True
-        elif not a.startswith("--stages="):
+        elif not a.startswith(("--stages=", "--remat=")):
             out.append(a)
     return out
 
@@ -97,32 +105,51 @@ def main():
     p.add_argument("--stages", default="stage1,stage3")
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--remat", default="none", choices=["none", "full", "dots"])
+    p.add_argument("--remat", default="full", help="comma-separated, each of none | full | dots")
     p.add_argument("--scan", action="store_true")
     p.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
+    p.add_argument("--compile-only", action="store_true",
+                   help="compile each step and report FLOPs and XLA temp memory only (runs on CPU too)")
     p.add_argument("--peak-tflops", type=float, default=989.0)
     p.add_argument("--stage", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default=None)
     args = p.parse_args()
+    remats = args.remat.split(",")
+    if bad := [r for r in remats if r not in ("none", "full", "dots")]:
+        p.error(f"--remat: {bad} not in none | full | dots")
     if args.stage:
         emit_result(lambda: run_stage(args))
         return
-    rows = []
+    rows, failed = [], 0
     for stage in args.stages.split(","):
-        cmd = [sys.executable, __file__, "--stage", stage] + _without_stages(sys.argv[1:])
-        row, code, err = run_isolated(cmd)
-        if row is None:
-            raise SystemExit(f"{stage} failed (exit {code}): {err}")
-        rows.append(row)
-        append_jsonl(args.out, row)
-    r0 = rows[0]
-    print(f"\n{r0['device']} ×{r0['devices']} (jax {r0['jax']}), preset {args.preset}, {args.dtype}, batch {args.batch}, "
-          f"remat {args.remat}, scan {args.scan}, attention {args.attention}")
-    print("| stage | trainable | frozen | step ms | samples/s | TFLOP/step | MFU | peak GB | compile s |")
-    print("|---|---|---|---|---|---|---|---|---|")
+        for remat in remats:
+            cmd = [sys.executable, __file__, "--stage", stage, "--remat", remat] + _child_argv(sys.argv[1:])
+            row, code, err = run_isolated(cmd)
+            if row is None:  # e.g. out of device memory: report it, run the other cases
+                failed += 1
+                row = dict(stage=stage, remat=remat, error=f"exit {code}: {err}")
+                print(f"{stage} remat {remat} failed (exit {code}): {err}", file=sys.stderr)
+            rows.append(row)
+            append_jsonl(args.out, row)
+    ok = [r for r in rows if "error" not in r]
+    if ok:
+        r0 = ok[0]
+        print(f"\n{r0['device']} (jax {r0['jax']}), preset {args.preset}, {args.dtype}, batch {args.batch}, "
+              f"scan {args.scan}, attention {args.attention}")
+    print("| stage | remat | trainable | frozen | step ms | samples/s | TFLOP/step | HLO TFLOP | MFU | peak GB | XLA temp GB | compile s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['stage']} | {r['trainable']:,} | {r['frozen']:,} | {r['step_ms']:.1f} | {r['samples_per_s']:.1f} | "
-              f"{r['tflops_per_step']:.2f} | {100 * r['mfu']:.1f}% | {r['peak_gb']:.1f} | {r['compile_s']:.0f} |")
+        if "error" in r:
+            print(f"| {r['stage']} | {r['remat']} | failed: {r['error'][:120]} |")
+            continue
+        run = "step_ms" in r
+        print(f"| {r['stage']} | {r['remat']} | {r['trainable']:,} | {r['frozen']:,} | "
+              f"{r['step_ms']:.1f} | {r['samples_per_s']:.1f} | " if run else
+              f"| {r['stage']} | {r['remat']} | {r['trainable']:,} | {r['frozen']:,} | – | – | ", end="")
+        print(f"{r['tflops_per_step']:.2f} | {r['hlo_tflops_per_step']:.2f} | " + (f"{100 * r['mfu']:.1f}% | {r['peak_gb']:.1f} | " if run else "– | – | ")
+              + f"{r['temp_gb']:.1f} | {r['compile_s']:.0f} |")
+    if failed:
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ from configs.common import base_config
 def get_config():
     c = base_config("scratch", num_steps=6000)
     c.model.preset = "small"
+    c.model.remat = "none"           # ~50M params at 112 px: activations fit without recompute
     c.workdir = "runs/sim_scratch"
     c.batch_size = 64
     c.lr = 3e-4

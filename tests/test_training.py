@@ -24,6 +24,7 @@ def tiny_config(workdir, stage="stage1", **kw):
     c = base_config(stage, num_steps=4)
     c.model.preset = "tiny"
     c.model.dtype = "float32"
+    c.model.remat = "none"
     c.model.dropout = 0.0
     c.batch_size = 8
     c.lr, c.warmup_steps = 1e-4, 1

@@ -4,10 +4,8 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 import time
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -123,18 +121,7 @@ class Trainer:
         self.state = jax.jit(make_state, out_shardings=self.state_sh)(variables)
         del variables
         self.batch_sh = NamedSharding(self.mesh, PartitionSpec(("data", "fsdp")))
-        model = self.model
-        augment = AugmentConfig(enabled=bool(c.use_augmentation), size=self.model_cfg.backbone.vision.image_size)
-
-        def loss_fn(vars_, batch, rng):
-            if augment.enabled:
-                rng, k_aug = jax.random.split(rng)
-                batch = dict(batch, images=augment_images(batch["images"], k_aug, augment))
-            return ed.policy_loss(model, vars_, batch, rng)
-
-        step = make_train_step(loss_fn, self.tx, self.seed_key)
-        self.step_fn = jax.jit(step, in_shardings=(self.state_sh, self.batch_sh),
-                               out_shardings=(self.state_sh, repl), donate_argnums=(0,))
+        self.step_fn = self._jit_step(self.model)
         self.ckpts = RunCheckpoints(c.workdir, keep=c.keep_checkpoints, save_every=c.ckpt_every,
                                     async_save=c.async_checkpoints)
         self.start_step = 0
@@ -145,6 +132,32 @@ class Trainer:
             self.source.set_state(meta_["data"])
             log.info("resumed from step %d", self.start_step)
         self._evaluators = None
+
+    def _jit_step(self, model):
+        c = self.config
+        augment = AugmentConfig(enabled=bool(c.use_augmentation), size=self.model_cfg.backbone.vision.image_size)
+
+        def loss_fn(vars_, batch, rng):
+            if augment.enabled:
+                rng, k_aug = jax.random.split(rng)
+                batch = dict(batch, images=augment_images(batch["images"], k_aug, augment))
+            return ed.policy_loss(model, vars_, batch, rng)
+
+        step = make_train_step(loss_fn, self.tx, self.seed_key)
+        repl = NamedSharding(self.mesh, PartitionSpec())
+        return jax.jit(step, in_shardings=(self.state_sh, self.batch_sh),
+                       out_shardings=(self.state_sh, repl), donate_argnums=(0,))
+
+    def model_flops_per_step(self) -> float:
+        """FLOPs of one step without rematerialization's recompute (the MFU numerator): the lowered HLO
+        of the same step with remat 'none' (lowered only, never compiled or run)."""
+        c_model = self.config.model.copy_and_resolve_references()
+        c_model.remat = "none"
+        step = self._jit_step(ed.EvoDepth(build_model_config(c_model)))
+        batch = self._device_batch(self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source)))
+        cost = step.lower(self._abstract_state(), batch).cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        return float((cost or {}).get("flops", float("nan")))
 
     def _abstract_state(self):
         return jax.tree_util.tree_map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
