@@ -146,3 +146,18 @@ def test_v30_episode_shorter_than_metadata(roots, tmp_path):
     pq.write_table(t.slice(0, 3), path)  # episode 2 keeps 3 of its 5 rows
     with pytest.raises(DataError, match=r"file-001\.parquet: episode 2: field 'length': 3 rows, meta/episodes says 5"):
         LeRobotDataset(root)
+
+
+def test_threaded_png_cells_equal_serial_encoding(monkeypatch):
+    """Parquet image cells are PNG-encoded in threads: the same bytes, in the same order, as one at a time."""
+    import io
+
+    from PIL import Image
+
+    from evojax.data import write_lerobot
+
+    imgs = list(np.random.default_rng(0).integers(0, 256, (24, 16, 20, 3), dtype=np.uint8))
+    serial = [write_lerobot._png(img) for img in imgs]
+    monkeypatch.setattr(write_lerobot.os, "cpu_count", lambda: 4)
+    assert write_lerobot._pngs(imgs) == serial and write_lerobot._pngs(imgs[:1]) == serial[:1]
+    np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(serial[5]["bytes"]))), imgs[5])

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import io
 import json
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Sequence
 
@@ -95,6 +97,15 @@ def _png(img: np.ndarray) -> dict:
     return {"bytes": buf.getvalue(), "path": None}
 
 
+def _pngs(images: Sequence[np.ndarray]) -> list[dict]:
+    """`_png` of each (H, W, 3) image, in order; encoded in threads (PIL's zlib encoder releases the GIL)."""
+    workers = min(len(images), os.cpu_count() or 1, 16)
+    if workers <= 1:
+        return [_png(img) for img in images]
+    with ThreadPoolExecutor(workers) as ex:
+        return list(ex.map(_png, images))
+
+
 _IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
 
 
@@ -106,7 +117,7 @@ def _data_table(episodes: Sequence[tuple[int, dict]], task_index: dict[str, int]
         flat = np.concatenate([np.asarray(ep[k], np.float32).reshape(-1) for _, ep in episodes])
         cols[k] = pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float32()), d)
     for k in image_keys:
-        cols[k] = pa.array([_png(img) for _, ep in episodes for img in ep[k]], _IMAGE_TYPE)
+        cols[k] = pa.array(_pngs([img for _, ep in episodes for img in ep[k]]), _IMAGE_TYPE)
     n = [len(ep[STATE_KEY]) for _, ep in episodes]
     cols["timestamp"] = pa.array(np.concatenate([np.arange(m, dtype=np.float32) / np.float32(fps) for m in n]))
     cols["frame_index"] = pa.array(np.concatenate([np.arange(m, dtype=np.int64) for m in n]))

@@ -5,6 +5,10 @@
     benv = BatchEnv(env); bs = benv.reset(key, 8); bs = benv.step(bs, actions)  # auto-reset + stats
 """
 
+from evojax.xla_flags import use_cpu_mjx_flags
+
+use_cpu_mjx_flags()  # read when jax's CPU backend starts, i.e. still in time unless jax has already computed
+
 from evojax.envs.core import ACTION_SCALE, BatchEnv, BatchState, State, TabletopEnv, rollout_expert
 from evojax.envs.tasks import TASKS, VARIANTS
 
