@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The GPU benchmark suite, in phases that fit the device's 10-minute calls:
-#   bash benchmarks/gpu_suite.sh setup bench            # wheels, inference, train step, envs
+#   bash benchmarks/gpu_suite.sh setup bench            # wheels, inference, train steps (≈ 9 min)
+#   bash benchmarks/gpu_suite.sh setup envs             # MJX physics / rendering
+#   bash benchmarks/gpu_suite.sh loader                 # data loader on the GPU host (carry .whl/data)
 #   bash benchmarks/gpu_suite.sh setup lp_start lp_wait  # learning proof in its own process session
 #   bash benchmarks/gpu_suite.sh lp_wait rollout         # collect it, then the rollout benchmark
 # Logs and JSON lines go to $OUT (or benchmarks/out). Wheels the device image lacks are read from
@@ -42,16 +44,40 @@ for phase in "$@"; do
         bench inference 300 $PY benchmarks/inference.py --preset tiny --dtype float32 --iters 3 \
           --steps 5 --cases 1x2,1x2u5 --out "$OUT/inference.jsonl"
         bench train_step 300 $PY benchmarks/train_step.py --preset tiny --batch 2 --steps 2 \
-          --stages stage3,stage1 --out "$OUT/train_step.jsonl"
-        bench envs 300 $PY benchmarks/envs.py --batch-sizes 2 --steps 5 --image-size 32 --sweep 0
+          --stages stage3 --remat full,dots --scan --out "$OUT/train_step.jsonl"
       else
-        bench inference "${SUITE_T_INFER:-210}" $PY benchmarks/inference.py --preset full \
+        bench inference "${SUITE_T_INFER:-200}" $PY benchmarks/inference.py --preset full \
           --dtype bfloat16 --attention cudnn --cases 1x3,1x3u50,16x3 --iters 20 \
           --out "$OUT/inference.jsonl"
-        bench train_step "${SUITE_T_TRAIN:-240}" $PY benchmarks/train_step.py --preset full \
-          --batch 16 --stages stage3,stage1 --attention cudnn --steps 6 --out "$OUT/train_step.jsonl"
+        bench train_step "${SUITE_T_TRAIN:-250}" $PY benchmarks/train_step.py --preset full \
+          --batch 16 --stages stage3 --remat full,dots --scan --attention cudnn --steps 6 \
+          --out "$OUT/train_step.jsonl"
+        bench train_step1 "${SUITE_T_TRAIN1:-130}" $PY benchmarks/train_step.py --preset full \
+          --batch 16 --stages stage1 --remat full --scan --attention cudnn --steps 6 \
+          --out "$OUT/train_step.jsonl"
+      fi
+      ;;
+    envs)
+      if [ $tiny = 1 ]; then
+        bench envs 300 $PY benchmarks/envs.py --batch-sizes 2 --steps 5 --image-size 32 --sweep 0
+      else
         bench envs "${SUITE_T_ENVS:-120}" $PY benchmarks/envs.py --batch-sizes 1 64 512 4096 \
           --image-size 224 --sweep 0
+      fi
+      ;;
+    loader)  # the GPU host's CPUs feeding the loader; carry .whl/data (av + grain), not .whl/mj
+      if [ -d .whl/data ] && ! $PY -c 'import av, grain' 2>/dev/null; then
+        $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+          --target /tmp/site .whl/data/*.whl || exit 1
+      fi
+      if [ $tiny = 1 ]; then
+        bench data_loader 300 $PY benchmarks/data_loader.py --data /tmp/loader_bench_tiny --episodes 2 \
+          --frames 8 --size 64 --batch 2 --batches 2 --workers 0 1 --procs 1
+      else
+        bench data_loader_decode "${SUITE_T_DECODE:-120}" $PY benchmarks/data_loader.py --decode-only \
+          --data /tmp/loader_bench --procs 1 4 8 16
+        bench data_loader "${SUITE_T_LOADER:-300}" $PY benchmarks/data_loader.py --data /tmp/loader_bench \
+          --batch 16 --batches 20 --workers 0 4 8 16
       fi
       ;;
     lp_start)
