@@ -156,3 +156,16 @@ def test_textured_table_matches_mujoco(gl_renderer_ok):
                '<material name="m" texture="t"/></asset><worldbody><geom type="box" size="1 1 1" material="m"/>'
                '<camera name="c" pos="0 0 5"/></worldbody></mujoco>')
         Renderer(mujoco.MjModel.from_xml_string(xml))
+
+
+def test_compiled_render_embeds_no_per_pixel_constants():
+    """A geom type with a single geom (the table plane) once gave XLA constant indices to gather from:
+    it folded a (B * H * W, 3) table into the program (2.4 GB at 4096 envs × 224²)."""
+    import re
+
+    env = envs.make("place_orange_in_box", image_size=32)
+    s = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 4))
+    txt = jax.jit(jax.vmap(lambda st: env.observe(st)["images"])).lower(s).compile().as_text()
+    sizes = [int(np.prod([int(x) for x in dims.split(",")]))
+             for dims in re.findall(r"f32\[([\d,]+)\]\{[^}]*\} constant\(", txt)]
+    assert max(sizes, default=0) < 32 * 32, sorted(sizes)[-3:]

@@ -217,14 +217,19 @@ class Renderer:
             ol = jnp.einsum("pgi,gij->pgj", rel, mat)  # R^T (o - p)
             dl = jnp.einsum("pi,gij->pgj", d, mat)
             t, nl = _FUNCS[typ](ol, dl, size)
-            k = jnp.argmin(t, -1)
-            tk = jnp.take_along_axis(t, k[:, None], -1)[:, 0]
+            if len(ids) == 1:  # no argmin/gather: with constant indices XLA folds a (P, 3) table into the program
+                tk, gk = t[:, 0], jnp.full((P,), int(ids[0]), jnp.int32)
+                nw = nl[:, 0] @ mat[0].T if normals else None
+            else:
+                k = jnp.argmin(t, -1)
+                tk, gk = jnp.take_along_axis(t, k[:, None], -1)[:, 0], jnp.asarray(ids)[k]
+                if normals:
+                    nk = jnp.take_along_axis(nl, k[:, None, None], 1)[:, 0]
+                    nw = jnp.einsum("pij,pj->pi", mat[k], nk)
             better = tk < best_t
             best_t = jnp.where(better, tk, best_t)
-            best_id = jnp.where(better, jnp.asarray(ids)[k], best_id)
+            best_id = jnp.where(better, gk, best_id)
             if normals:
-                nk = jnp.take_along_axis(nl, k[:, None, None], 1)[:, 0]
-                nw = jnp.einsum("pij,pj->pi", mat[k], nk)
                 best_n = jnp.where(better[:, None], nw, best_n)
         return best_t, best_id, best_n
 
