@@ -116,3 +116,58 @@ def test_parquet_image_datasets_need_no_pyav(tmp_path):
                          timeout=120)
     assert out.returncode == 0, out.stderr
     assert "ERR PyAV is needed for mp4 video features: pip install av" in out.stdout
+
+
+@pytest.fixture(scope="module")
+def collected():
+    """collect() on a tiny case: 5 episodes of batch 3 (2 rollouts), chunks of 4 frames."""
+    from evojax.envs import generate
+
+    env = envs.make("press_button", image_size=32)
+    eps, stats = generate.collect(env, 5, seed=7, batch=3, render_batch=4, progress=False)
+    return env, eps, stats
+
+
+def test_collect_frames_match_per_episode_rendering(collected):
+    """Chunked, padded rendering gives exactly the frames of rendering each episode on its own."""
+    from evojax.envs.core import rollout_expert
+    from evojax.envs.generate import VIEW_KEYS
+
+    env, eps, (succ, attempts) = collected
+    render = jax.jit(jax.vmap(lambda gp, gm, cp, cm: env.renderer.render(gp, gm, cp, cm, env.cam_ids)))
+    want, key, rnd = [], jax.random.PRNGKey(7), 0
+    while len(want) < 5:
+        final, ok, first, traj = rollout_expert(env, jax.random.fold_in(key, rnd), 3, record=True)
+        rnd += 1
+        for b in np.nonzero(np.asarray(ok))[0][:5 - len(want)]:
+            n = int(first[b])
+            frames = np.asarray(render(*(traj[k][:n, b] for k in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat"))))
+            want.append({"task": env.instructions[int(final.params["instruction"][b])],
+                         "observation.state": np.asarray(traj["state"][:n, b], np.float32),
+                         "action": np.asarray(traj["action"][:n, b], np.float32),
+                         **{VIEW_KEYS[cam]: frames[:, v] for v, cam in enumerate(env.cameras)}})
+    assert attempts == 3 * rnd and len(eps) == 5
+    assert len({len(e["action"]) for e in eps}) > 1  # episodes of different lengths
+    for got, ref in zip(eps, want):
+        assert list(got) == list(ref) and got["task"] == ref["task"]
+        for k in list(ref)[1:]:
+            assert got[k].dtype == ref[k].dtype and got[k].shape == ref[k].shape, k
+            np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
+
+
+def test_collect_compiles_the_renderer_once(collected):
+    """One renderer compile for all episodes and lengths; a padded last chunk is dropped again."""
+    from evojax.envs import generate
+    from evojax.envs.core import rollout_expert
+
+    env, eps, _ = collected
+    assert len({len(e["action"]) for e in eps}) > 1
+    assert generate._frame_renderer(env)._cache_size() == 1
+    _, _, _, traj = rollout_expert(env, jax.random.PRNGKey(1), 3, record=True)  # same shapes as collect's
+    t, b = np.array([0, 5, 1, 2, 9, 3, 4]), np.array([2, 0, 1, 1, 2, 0, 0])  # 7 frames: 2 chunks of 4
+    got = generate.render_frames(env, traj, t, b, render_batch=4)
+    assert generate._frame_renderer(env)._cache_size() == 1
+    one = jax.jit(jax.vmap(lambda gp, gm, cp, cm: env.renderer.render(gp, gm, cp, cm, env.cam_ids)))
+    want = one(*(traj[k][t, b] for k in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat")))
+    assert got.shape == (7, len(env.cameras), 32, 32, 3) and got.dtype == np.uint8
+    np.testing.assert_array_equal(got, np.asarray(want))

@@ -4,13 +4,15 @@
 
 Per task, experts run batched in MJX (`--batch` envs at a time, seeds derived from `--seed`), successful
 episodes are kept (truncated at the first success step), frames rendered by the pure-JAX renderer. Writes
-`OUT/<task>/` (one LeRobot v3.0 dataset per task; features observation.state (4,), action (4,),
+`OUT/<task>/` (one LeRobot v3.0 dataset per task; features observation.state (4,), action (4,) -- (5,) and
+(5,) with `--yaw`: action [dx, dy, dz, dyaw, grip], state [hand xyz, yaw, opening] --,
 observation.images.{external,wrist} mp4, or PNG cells in the parquet with `--image-storage parquet`) and `OUT/dataset.yaml`. Deterministic given the seed.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from pathlib import Path
 
@@ -34,10 +36,42 @@ def _progress(it, total, desc):
         return it
 
 
+@functools.lru_cache(maxsize=8)
+def _frame_renderer(env):
+    """jit: trajectory geom_xpos, geom_xmat, cam_xpos, cam_xmat (T, B, ...), t (R,), b (R,) int32 ->
+    frames at (t[i], b[i]) as (R, V, H, W, 3) uint8."""
+    one = jax.vmap(lambda gp, gm, cp, cm: env.renderer.render(gp, gm, cp, cm, env.cam_ids))
+
+    @jax.jit
+    def render(gp, gm, cp, cm, t, b):
+        return one(gp[t, b], gm[t, b], cp[t, b], cm[t, b])
+
+    return render
+
+
+def render_frames(env, traj: dict, t: np.ndarray, b: np.ndarray, render_batch: int = 64) -> np.ndarray:
+    """Frames of a recorded trajectory at (time t[i], env b[i]), t/b (N,) -> (N, V, H, W, 3) uint8.
+
+    Rendered in chunks of exactly `render_batch` (the last padded by repeating its final index), so the
+    renderer compiles once per trajectory shape whatever N is."""
+    n = len(t)
+    pad = -n % render_batch
+    t = np.concatenate([t, np.full(pad, t[-1])]).astype(np.int32)
+    b = np.concatenate([b, np.full(pad, b[-1])]).astype(np.int32)
+    render = _frame_renderer(env)
+    arrs = [traj[k] for k in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat")]
+    out, pending = [], []
+    for s in range(0, n + pad, render_batch):
+        pending.append(render(*arrs, t[s:s + render_batch], b[s:s + render_batch]))
+        if len(pending) > 1:  # one chunk in flight while the previous one is copied to the host
+            out.append(np.asarray(pending.pop(0)))
+    out += [np.asarray(x) for x in pending]
+    return np.concatenate(out)[:n]
+
+
 def collect(env, n_episodes: int, seed: int = 0, batch: int = 32, render_batch: int = 64, progress: bool = True):
     """n_episodes successful expert episodes as numpy dicts for `write_lerobot_v30`, and (successes, attempts)
     over all simulated episodes (whole batches)."""
-    render = jax.jit(jax.vmap(lambda gp, gm, cp, cm: env.renderer.render(gp, gm, cp, cm, env.cam_ids)))
     episodes, attempts, successes, rnd = [], 0, 0, 0
     key = jax.random.PRNGKey(seed)
     bar = _progress(range(n_episodes), n_episodes, env.task.name) if progress else None
@@ -47,26 +81,25 @@ def collect(env, n_episodes: int, seed: int = 0, batch: int = 32, render_batch: 
         attempts += batch
         ok, first = np.asarray(ok), np.asarray(first)
         successes += int(ok.sum())
+        keep = np.nonzero(ok)[0][:n_episodes - len(episodes)]
+        if len(keep) == 0:
+            continue
         instr_ids = np.asarray(final.params["instruction"])
         traj_np = {k: np.asarray(v) for k, v in traj.items() if k in ("state", "action")}
-        for b in np.nonzero(ok)[0]:
-            if len(episodes) >= n_episodes:
-                break
-            n = int(first[b])  # frames 0..n-1: the observation before each action; success after action n-1
-            frames = []
-            for s in range(0, n, render_batch):
-                sl = slice(s, min(n, s + render_batch))
-                frames.append(np.asarray(render(traj["geom_xpos"][sl, b], traj["geom_xmat"][sl, b],
-                                                traj["cam_xpos"][sl, b], traj["cam_xmat"][sl, b])))
-            frames = np.concatenate(frames)  # (n, V, H, W, 3)
+        # frames 0..n-1 of each kept env: the observation before each action; success after action n-1
+        lengths = first[keep].astype(np.int64)
+        frames = render_frames(env, traj, np.concatenate([np.arange(n) for n in lengths]),
+                               np.repeat(keep, lengths), render_batch)  # (sum(lengths), V, H, W, 3)
+        starts = np.cumsum(lengths) - lengths
+        for b, n, s in zip(keep.tolist(), lengths.tolist(), starts.tolist()):
             instr = env.instructions[int(instr_ids[b])]
             ep = {"task": instr, "observation.state": traj_np["state"][:n, b].astype(np.float32),
                   "action": traj_np["action"][:n, b].astype(np.float32)}
             for v, cam in enumerate(env.cameras):
-                ep[VIEW_KEYS[cam]] = frames[:, v]
+                ep[VIEW_KEYS[cam]] = frames[s:s + n, v]
             episodes.append(ep)
-            if bar is not None:
-                bar.update(1)
+        if bar is not None:
+            bar.update(len(keep))
     if bar is not None:
         bar.close()
     return episodes, (successes, attempts)
@@ -80,11 +113,11 @@ def dataset_yaml(out: Path, task_dirs: dict[str, Path]) -> dict:
 
 
 def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_size: int = 224,
-             variant: str = "default", progress: bool = True, image_storage: str = "video") -> dict:
+             variant: str = "default", progress: bool = True, image_storage: str = "video", yaw: bool = False) -> dict:
     """Writes the datasets and the YAML; returns {task: (episodes kept, expert successes, attempts)}.
 
     image_storage 'video' (mp4 per camera, as LeRobot records) or 'parquet' (PNG cells in the data
-    parquet: no PyAV needed to write or read)."""
+    parquet: no PyAV needed to write or read). yaw: envs with the yaw action (5-dim action and state)."""
     if image_storage not in ("video", "parquet"):
         raise ValueError(f"image_storage must be 'video' or 'parquet', got {image_storage!r}")
     from evojax.data.write_lerobot import write_lerobot_v30
@@ -93,7 +126,7 @@ def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_si
     out.mkdir(parents=True, exist_ok=True)
     stats, dirs = {}, {}
     for i, name in enumerate(tasks):
-        env = envs.make(name, variant=variant, image_size=image_size)
+        env = envs.make(name, variant=variant, image_size=image_size, yaw=yaw)
         eps, (succ, attempts) = collect(env, episodes, seed=seed + 1000 * i, batch=batch, progress=progress)
         d = out / name.replace("/", "__")
         write_lerobot_v30(d, eps, fps=CONTROL_HZ, episodes_per_file=max(1, min(len(eps), 50)),
@@ -115,9 +148,11 @@ def main(argv=None):
     p.add_argument("--image-size", type=int, default=224)
     p.add_argument("--image-storage", choices=["video", "parquet"], default="video",
                    help="mp4 per camera, or PNG images in the data parquet (no PyAV needed)")
+    p.add_argument("--yaw", action="store_true",
+                   help="yaw action: action (5,) [dx, dy, dz, dyaw, grip], state (5,) [hand xyz, yaw, opening]")
     a = p.parse_args(argv)
     stats = generate(a.tasks, a.episodes, a.out, seed=a.seed, batch=a.batch, image_size=a.image_size,
-                     image_storage=a.image_storage)
+                     image_storage=a.image_storage, yaw=a.yaw)
     for k, (n, succ, att) in stats.items():
         print(f"{k}: kept {n} episodes; expert succeeded in {succ} of {att} simulated")
     print(f"wrote {a.out}/dataset.yaml")
