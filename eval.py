@@ -34,6 +34,7 @@ def parse(argv=None):
     p.add_argument("--execute-steps", type=int, default=8)
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--image-size", type=int, default=64, help="rendered size (resized to the model's input)")
+    p.add_argument("--yaw", action="store_true", help="envs with the yaw action: action (5,), state (5,)")
     p.add_argument("--num-inference-steps", type=int, default=None)
     p.add_argument("--videos", type=int, default=2, help="GIFs per task/variant")
     p.add_argument("--seed", type=int, default=0)
@@ -105,13 +106,13 @@ def run_mjx(args) -> dict:
     rows, t_all = [], time.perf_counter()
     for task in tasks:
         for variant in args.variants:
-            env = envs.make(task, variant, image_size=args.image_size)
+            env = envs.make(task, variant, image_size=args.image_size, yaw=args.yaw)
             params = None
             if args.policy == "expert":
                 policy, init = expert_policy(env)
                 k = 1
             elif args.policy == "random":
-                policy, init = random_policy(args.execute_steps)
+                policy, init = random_policy(args.execute_steps, env.action_dim)
                 k = args.execute_steps
             else:
                 policy, init, params = _model_policy(args, env)
@@ -140,7 +141,7 @@ def run_mjx(args) -> dict:
                   f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  len {row['mean_length']:.0f}  "
                   f"{row['episodes_per_s']:.2f} ep/s", flush=True)
     total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
-    result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, rows=rows,
+    result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, yaw=args.yaw, rows=rows,
                   mean_success=float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0,
                   successes=total[0], episodes=total[1], seconds=time.perf_counter() - t_all)
     with open(os.path.join(args.out, "results.json"), "w") as f:

@@ -2,6 +2,11 @@
 
 Control follows Meta-World: action (4,) in [-1, 1]; `mocap_pos += a[:3] * ACTION_SCALE` (clipped to the
 workspace), the hand follows through a weld; a[3] = +1 closes, -1 opens the two position-actuated fingers.
+
+With `yaw=True` (`envs.make(name, yaw=True)`) the action is (5,) = [dx, dy, dz, dyaw, grip]: the hand mocap's
+yaw (rotation about world z) changes by a[3] * YAW_SCALE rad per env step, clipped to [-YAW_LIMIT, YAW_LIMIT],
+and the state vector is (5,) = [hand xyz, hand yaw, gripper opening]. `env.action_dim` / `env.state_dim`
+give 4 or 5.
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ from mujoco import mjx
 from evojax.envs import scene as sc
 
 ACTION_SCALE = 0.01  # m per env step at |a| = 1
+YAW_SCALE = 0.05  # rad per env step at |dyaw| = 1 (yaw=True envs): about 2.9 deg, a quarter turn in 32 steps
+YAW_LIMIT = float(np.pi / 2)  # the commanded hand yaw stays in [-YAW_LIMIT, YAW_LIMIT] rad
 N_SUBSTEPS = 4  # physics steps per env step (dt 5 ms -> 20 ms per env step, 50 Hz control)
 CONTROL_HZ = 50
 # jaxlib's CPU LAPACK kernels (0.10.x) split a batched call over XLA's intra-op thread pool once
@@ -68,6 +75,17 @@ def _chunked_vmap(fn: Callable, chunk: int) -> Callable:
     return f
 
 
+def quat_yaw(q: jax.Array) -> jax.Array:
+    """() rotation about world z (rad, in (-pi, pi]) of a unit quaternion (w, x, y, z): the heading of its x axis."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+
+
+def yaw_quat(yaw: jax.Array) -> jax.Array:
+    """(4,) quaternion (w, x, y, z) of a rotation by `yaw` rad about world z."""
+    return jnp.stack([jnp.cos(yaw / 2), jnp.zeros_like(yaw), jnp.zeros_like(yaw), jnp.sin(yaw / 2)])
+
+
 @struct.dataclass
 class State:
     """One environment. data: mjx.Data; params: per-episode task parameters (dict of arrays)."""
@@ -82,12 +100,18 @@ class State:
 
 
 class TabletopEnv:
-    """A task in a scene. `task` (evojax.envs.tasks.Task) provides layout, success and expert."""
+    """A task in a scene. `task` (evojax.envs.tasks.Task) provides layout, success and expert.
+
+    yaw: False (default) -> action (4,) = [dx, dy, dz, grip], state (4,) = [hand xyz, opening]; True ->
+    action (5,) = [dx, dy, dz, dyaw, grip], state (5,) = [hand xyz, hand yaw, opening] (see the module doc)."""
 
     def __init__(self, task, variant: str = "default", image_size: int = 64, cameras=("external_cam", "wrist_cam"),
-                 shadows: bool = True):
+                 shadows: bool = True, yaw: bool = False):
         self.task = task
         self.variant = variant
+        self.yaw = bool(yaw)
+        self.action_dim = 5 if self.yaw else 4
+        self.state_dim = 5 if self.yaw else 4
         spec = task.scene(variant)
         self.objects, self.fixtures = spec["objects"], spec["fixtures"]
         self.xml = sc.build_xml(self.objects, self.fixtures, table_rgba=spec.get("table_rgba", (0.55, 0.42, 0.30, 1)),
@@ -143,13 +167,24 @@ class TabletopEnv:
     def hand_pos(self, data) -> jax.Array:
         return data.xpos[self.hand_body]
 
+    def hand_yaw(self, data) -> jax.Array:
+        """() the hand body's rotation about world z (rad)."""
+        return quat_yaw(data.xquat[self.hand_body])
+
+    def mocap_yaw(self, data) -> jax.Array:
+        """() the commanded (hand mocap) yaw (rad), in [-YAW_LIMIT, YAW_LIMIT]."""
+        return quat_yaw(data.mocap_quat[0])
+
     def gripper_opening(self, data) -> jax.Array:
         """() in [0, 1]; 1 fully open."""
         return (data.qpos[self.finger_qadr[0]] + data.qpos[self.finger_qadr[1]]) / (2 * sc.FINGER_MAX)
 
     # ----------------------------------------------------------------- API
     def initial_pose(self, rng: jax.Array):
-        """Layout of a new episode: (qpos (nq,), mocap_pos (nmocap, 3), layout dict) from task.sample."""
+        """Layout of a new episode: (qpos (nq,), mocap_pos (nmocap, 3), layout dict) from task.sample.
+
+        The hand starts level with yaw 0 (identity quaternion); `reset` also sets the hand mocap's
+        quaternion to identity, so a yaw=True env starts every episode at yaw 0."""
         lay = self.task.sample(self, rng)
         d = self._data0
         qpos = d.qpos
@@ -181,6 +216,7 @@ class TabletopEnv:
         qpos, mocap, lay = self.initial_pose(k)
         d = self._data0
         d = d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel), mocap_pos=mocap,
+                      mocap_quat=d.mocap_quat.at[0].set(jnp.array([1.0, 0, 0, 0])),  # hand yaw 0 (= _data0's)
                       ctrl=jnp.full_like(d.ctrl, sc.FINGER_MAX), act=jnp.zeros_like(d.act))
         # positions only (geoms, cameras) for observe/success; mjx.step recomputes the rest. Much cheaper to
         # compile than mjx.forward, which matters because BatchEnv.step contains a reset.
@@ -194,11 +230,14 @@ class TabletopEnv:
                      done=jnp.zeros((), bool), info={"success": succ, "latch": latch})
 
     def step(self, state: State, action: jax.Array) -> State:
-        """One env, action (4,)."""
+        """One env, action (env.action_dim,): [dx, dy, dz, grip], or [dx, dy, dz, dyaw, grip] if yaw."""
         a = jnp.clip(action, -1.0, 1.0)
         d = state.data
         target = jnp.clip(d.mocap_pos[0] + a[:3] * ACTION_SCALE, sc.WORKSPACE_LO, sc.WORKSPACE_HI)
-        grip = sc.FINGER_MAX * (1.0 - a[3]) / 2.0
+        grip = sc.FINGER_MAX * (1.0 - a[self.action_dim - 1]) / 2.0
+        if self.yaw:
+            yaw = jnp.clip(self.mocap_yaw(d) + a[3] * YAW_SCALE, -YAW_LIMIT, YAW_LIMIT)
+            d = d.replace(mocap_quat=d.mocap_quat.at[0].set(yaw_quat(yaw)))
         d = d.replace(mocap_pos=d.mocap_pos.at[0].set(target), ctrl=jnp.full_like(d.ctrl, grip))
         d = self._physics(d)  # N_SUBSTEPS mjx.step; vmapped in LAPACK-safe chunks on CPU (lapack_safe_chunk)
         succ, latch = self.task.success(self, d, state.params, state.info["latch"])
@@ -207,7 +246,9 @@ class TabletopEnv:
                              info={"success": succ, "latch": latch})
 
     def state_vector(self, data) -> jax.Array:
-        """(4,) hand xyz + gripper opening."""
+        """(env.state_dim,): hand xyz + gripper opening, or hand xyz + hand yaw + gripper opening if yaw."""
+        if self.yaw:
+            return jnp.concatenate([self.hand_pos(data), self.hand_yaw(data)[None], self.gripper_opening(data)[None]])
         return jnp.concatenate([self.hand_pos(data), self.gripper_opening(data)[None]])
 
     def render(self, data, segmentation: bool = False):
@@ -215,7 +256,7 @@ class TabletopEnv:
         return self.renderer.render_cameras(data, self.cam_ids, segmentation=segmentation)
 
     def observe(self, state: State) -> dict:
-        """{'images': (V, H, W, 3) uint8, 'state': (4,), 'instruction': () int32 index into self.instructions}."""
+        """{'images': (V, H, W, 3) uint8, 'state': (state_dim,), 'instruction': () int32 index into self.instructions}."""
         return {"images": self.render(state.data), "state": self.state_vector(state.data),
                 "instruction": state.params["instruction"]}
 
@@ -223,8 +264,13 @@ class TabletopEnv:
         return self.instructions[int(idx)]
 
     def expert(self, state: State, carry: dict) -> tuple[jax.Array, dict]:
-        """Scripted expert for one env: (action (4,), carry)."""
-        return self.task.expert(self, state, carry)
+        """Scripted expert for one env: (action (action_dim,), carry). The task experts give (4,) actions;
+        with yaw the inserted dyaw steers the commanded yaw back to 0 (it stays 0 from the reset)."""
+        a, carry = self.task.expert(self, state, carry)
+        if self.yaw:
+            dyaw = jnp.clip((0.0 - self.mocap_yaw(state.data)) / YAW_SCALE, -1.0, 1.0)
+            a = jnp.concatenate([a[:3], dyaw[None].astype(a.dtype), a[3:]])
+        return a, carry
 
     def expert_init(self) -> dict:
         return {"phase": jnp.zeros((), jnp.int32), "count": jnp.zeros((), jnp.int32)}
@@ -262,7 +308,7 @@ class BatchEnv:
                           last_return=z, last_length=zi, episodes=zi)
 
     def _step(self, bs: BatchState, action: jax.Array) -> BatchState:
-        """action (B, 4). Envs that finish are reset (new layout from their own rng) in the same call."""
+        """action (B, env.action_dim). Envs that finish are reset (new layout from their own rng) in the same call."""
         s = jax.vmap(self.env.step)(bs.env, action)
         ret = bs.ep_return + s.reward
         length = bs.ep_length + 1
@@ -286,9 +332,10 @@ def rollout_expert(env: TabletopEnv, rng: jax.Array, batch_size: int, steps: int
                    policy: Callable | None = None, record: bool = False, random_mask=None):
     """Run B episodes (no auto-reset) of the expert (or `policy(state, carry, key) -> (a, carry)`).
 
-    random_mask (B,) bool: those envs take uniform random actions in [-1, 1]^4 instead (same compiled fn).
+    random_mask (B,) bool: those envs take uniform random actions in [-1, 1]^action_dim instead (same compiled fn).
     Returns (final State batch, success_any (B,) bool, first success step (B,), trajectory or None), where the
-    trajectory holds 'state' (T, B, 4), 'action' (T, B, 4) and 'data' leaves needed for rendering.
+    trajectory holds 'state' (T, B, env.state_dim), 'action' (T, B, env.action_dim) and 'data' leaves needed
+    for rendering.
     """
     steps = steps or env.max_steps
     fn = _rollout_fn(env, batch_size, steps, policy, record)

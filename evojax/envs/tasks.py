@@ -1,7 +1,8 @@
 """Tasks: scene, randomised layout, instruction paraphrases, JAX success predicate and a scripted expert.
 
 Each task's expert is a phase machine over privileged state (object/fixture poses), pure JAX, vmappable:
-`expert(env, state, carry) -> (action (4,), carry)` with carry {'phase', 'count'} () int32.
+`expert(env, state, carry) -> (action (4,), carry)` with carry {'phase', 'count'} () int32. The action is
+always [dx, dy, dz, grip]; for a yaw=True env, `TabletopEnv.expert` inserts dyaw (holding the yaw at 0).
 
 Variants (evaluation disturbances, the paper's generalization study): 'default', 'table_color' (unseen
 table colour), 'table_texture' (an unseen checker-textured table), 'distractors' (two unseen objects),

@@ -4,8 +4,9 @@ Every `execute_steps` env steps the policy sees the rendered views and state of 
 an action chunk; the first K actions run through the physics. Envs whose episode has ended (success or
 time limit) are frozen by masking (not reset), so each env plays exactly one episode per call.
 
-A policy is `policy(params, obs, env_states, carry, rng) -> (actions (B, K, 4), carry)` with
-obs = {'images': (B, V, H, W, 3) uint8, 'state': (B, 4), 'instruction': (B,) int32}; `params` is an
+A policy is `policy(params, obs, env_states, carry, rng) -> (actions (B, K, A), carry)` with
+obs = {'images': (B, V, H, W, 3) uint8, 'state': (B, S), 'instruction': (B,) int32}, A = env.action_dim and
+S = env.state_dim (4, or 5 for a yaw=True env; wider actions are cut to the first A); `params` is an
 argument of the compiled rollout (not a constant in it), so new weights reuse the same executable.
 """
 
@@ -50,7 +51,8 @@ def batched_observe(env, num_envs: int, render_chunk: int = 64) -> Callable[[Any
 
 
 def execute_chunk(env, max_steps: int) -> Callable:
-    """-> fn(states, done, ok, length, actions (B, K, >=4)) -> (states, done, ok, length): K env steps of B envs.
+    """-> fn(states, done, ok, length, actions (B, K, >=A)) -> (states, done, ok, length): K env steps of B envs,
+    each taking the first A = env.action_dim action dims.
 
     Envs already done are frozen (their state is kept); `ok` accumulates success, `length` records the
     step at which an episode ends (success, `env.done` or `max_steps`). What the rollout runs after each
@@ -58,7 +60,7 @@ def execute_chunk(env, max_steps: int) -> Callable:
 
     def one(c, a):
         states, done, ok, length = c
-        new = jax.vmap(env.step)(states, a[:, :4])
+        new = jax.vmap(env.step)(states, a[:, :env.action_dim])
         live = ~done
         states = jax.tree.map(lambda n, o: jnp.where(live.reshape(live.shape + (1,) * (n.ndim - 1)), n, o),
                               new, states)
@@ -98,8 +100,10 @@ def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_e
             states, carry, done, ok, length = c
             obs = observe(states)
             actions, carry = policy(params, obs, states, carry, key)
-            if actions.ndim != 3 or actions.shape[0] != b or actions.shape[1] < k_exec:
-                raise ValueError(f"policy returned actions {actions.shape}; need (B={b}, >= {k_exec}, 4)")
+            if (actions.ndim != 3 or actions.shape[0] != b or actions.shape[1] < k_exec
+                    or actions.shape[2] < env.action_dim):
+                raise ValueError(f"policy returned actions {actions.shape}; need (B={b}, >= {k_exec}, "
+                                 f">= {env.action_dim})")
             states, done, ok, length = execute(states, done, ok, length, actions[:, :k_exec])
             frames = obs["images"][:video_envs] if video_envs else None
             return (states, carry, done, ok, length), frames
@@ -121,10 +125,12 @@ def expert_policy(env) -> tuple[Policy, Callable[[int], Any]]:
     return policy, lambda b: jax.vmap(lambda _: env.expert_init())(jnp.arange(b))
 
 
-def random_policy(horizon: int = 1) -> tuple[Policy, Callable[[int], Any]]:
+def random_policy(horizon: int = 1, action_dim: int = 4) -> tuple[Policy, Callable[[int], Any]]:
+    """Uniform actions in [-1, 1]^action_dim (pass env.action_dim: 5 for a yaw=True env)."""
+
     def policy(params, obs, states, carry, rng):
         b = obs["state"].shape[0]
-        return jax.random.uniform(rng, (b, horizon, 4), minval=-1.0, maxval=1.0), carry
+        return jax.random.uniform(rng, (b, horizon, action_dim), minval=-1.0, maxval=1.0), carry
 
     return policy, lambda b: ()
 
@@ -134,12 +140,13 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
     """The Evo-Depth policy (its variables come as the rollout's `params`) on env observations:
     views padded to `num_views` (black, masked), the
     instruction's prompt (tokenized once per paraphrase), state/action (un)normalized with the
-    checkpoint's stats (min/max of one embodiment) and zero-padded to the model's dims."""
+    checkpoint's stats (min/max of one embodiment) and zero-padded to the model's dims; the env takes the
+    first env.action_dim action dims and gives env.state_dim state dims (4, or 5 with yaw)."""
     from evojax.models import evo_depth as ed
 
     cfg = model.cfg
     e = cfg.expert
-    ds, da = 4, 4
+    ds, da = env.state_dim, env.action_dim
     if e.state_dim < ds or e.per_action_dim < da:
         raise ValueError(f"the MJX suite needs state_dim >= {ds} and per_action_dim >= {da}; the model has "
                          f"{e.state_dim} and {e.per_action_dim}")
@@ -149,9 +156,12 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
         arm = next(iter(norm_stats.values()))
         s_lo, s_hi = (jnp.asarray(arm["observation.state"][k], jnp.float32)[:ds] for k in ("min", "max"))
         a_lo, a_hi = (jnp.asarray(arm["action"][k], jnp.float32)[:da] for k in ("min", "max"))
+        if s_lo.shape[0] < ds or a_lo.shape[0] < da:
+            raise ValueError(f"the checkpoint's norm stats cover state {s_lo.shape[0]} / action {a_lo.shape[0]} "
+                             f"dims; this env needs {ds} / {da} (a yaw env needs a yaw-trained checkpoint)")
     else:
-        s_lo = a_lo = -jnp.ones((4,))
-        s_hi = a_hi = jnp.ones((4,))
+        s_lo, a_lo = -jnp.ones((ds,)), -jnp.ones((da,))
+        s_hi, a_hi = jnp.ones((ds,)), jnp.ones((da,))
 
     def policy(variables, obs, states, carry, rng):
         imgs = obs["images"]
