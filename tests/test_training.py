@@ -121,6 +121,17 @@ def test_stage1_step_costs_less_than_stage3(stage1_run, tmp_path):
     assert f1 < 0.8 * f3, (f1, f3)
 
 
+def test_model_flops_exclude_remat_recompute(tmp_path):
+    """MFU's numerator: with remat the compiled step recomputes forwards (more HLO FLOPs), the model's
+    FLOPs stay those of the step without remat."""
+    plain = Trainer(tiny_config(tmp_path / "a", stage="stage3"))
+    remat = Trainer(tiny_config(tmp_path / "b", stage="stage3", **{"model.remat": "full"}))
+    f_plain, f_model = plain.model_flops_per_step(), remat.model_flops_per_step()
+    f_hlo = remat.flops_per_step(compiled=False)
+    np.testing.assert_allclose(f_model, f_plain, rtol=1e-6)
+    assert f_hlo > 1.1 * f_model, (f_hlo, f_model)
+
+
 def test_optimizer_recipe():
     lr = lr_schedule(1e-5, 1000, 5000)
     assert float(lr(0)) == 0.0 and abs(float(lr(500)) - 5e-6) < 1e-12 and abs(float(lr(1000)) - 1e-5) < 1e-12

@@ -151,9 +151,11 @@ class Trainer:
     def model_flops_per_step(self) -> float:
         """FLOPs of one step without rematerialization's recompute (the MFU numerator): the lowered HLO
         of the same step with remat 'none' (lowered only, never compiled or run)."""
-        c_model = self.config.model.copy_and_resolve_references()
-        c_model.remat = "none"
-        step = self._jit_step(ed.EvoDepth(build_model_config(c_model)))
+        step = self.step_fn
+        if self.config.model.remat != "none":
+            c_model = self.config.model.copy_and_resolve_references()
+            c_model.remat = "none"
+            step = self._jit_step(ed.EvoDepth(build_model_config(c_model)))
         batch = self._device_batch(self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source)))
         cost = step.lower(self._abstract_state(), batch).cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
@@ -216,7 +218,7 @@ class Trainer:
         print(f"stage {c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}")
         print(param_table(self.state))
         try:
-            step_flops = self.flops_per_step(compiled=False)
+            step_flops = self.model_flops_per_step()  # MFU counts the model's FLOPs, not remat's recompute
         except Exception as e:  # cost analysis is best-effort on some backends
             log.warning("no FLOP estimate for MFU: %s", e)
             step_flops = float("nan")
