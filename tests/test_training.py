@@ -186,6 +186,29 @@ def test_non_finite_updates_are_skipped_and_counted():
     assert state.frozen["frozen_part"]["b"][0] == 3.0
 
 
+def test_run_stops_after_k_non_finite_steps_and_keeps_the_last_checkpoint(tmp_path):
+    """Metrics are read one step late (the device runs ahead); the stop still names the K-th bad step,
+    and the checkpoint before the bad data stays the latest."""
+    from evojax.training.trainer import NonFiniteError
+
+    tr = Trainer(tiny_config(tmp_path, num_steps=8, ckpt_every=2, max_bad_steps=2))
+    source, calls = tr.source, []
+
+    class PoisonAfter2:  # batches 3.. carry a NaN state
+        def __getattr__(self, name):
+            return getattr(source, name)
+
+        def __next__(self):
+            b = next(source)
+            calls.append(1)
+            return dict(b, state=np.full_like(b["state"], np.nan)) if len(calls) > 2 else b
+
+    tr.source = PoisonAfter2()
+    with pytest.raises(NonFiniteError, match="2 non-finite steps in a row at step 4; last good checkpoint: 2"):
+        tr.run()
+    assert tr.ckpts.latest_step() == 2
+
+
 def test_eval_every_runs_mjx_rollouts_during_training(tmp_path):
     tr = Trainer(tiny_config(tmp_path, num_steps=2, eval_every=2, eval_episodes=2, eval_max_steps=6,
                              eval_execute_steps=3, eval_image_size=16))

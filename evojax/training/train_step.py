@@ -68,7 +68,9 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, seed_ke
             skipped=state.skipped + (~ok).astype(jnp.int32),
             bad_streak=jnp.where(ok, 0, state.bad_streak + 1),
         )
-        metrics = {"loss": loss, "grad_norm": gnorm, "finite": ok}
+        # counters copied out of the (donated) state, so the host can read them while the next step runs
+        metrics = {"loss": loss, "grad_norm": gnorm, "finite": ok, "skipped": new_state.skipped,
+                   "bad_streak": new_state.bad_streak}
         return new_state, metrics
 
     return step

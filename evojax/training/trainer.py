@@ -226,37 +226,53 @@ class Trainer:
         writer = metrics_log.open_writer(c, _jsonable(c.to_dict()))  # TensorBoard, and W&B if asked for
         exit_code = 1  # what the W&B run is finished with unless the loop ends normally
         losses = []
-        t_last, n_last = time.perf_counter(), 0
+        t_last, n_last = time.perf_counter(), self.start_step
         progress = _progress(self.start_step, c.num_steps, c.progress)
         self.eval_history = []
         step = self.start_step
+
+        def account(s: int, metrics: dict) -> None:
+            """Host side of step s (waits for it): non-finite streak, loss, logging."""
+            nonlocal t_last, n_last
+            if int(metrics["bad_streak"]) >= c.max_bad_steps:
+                raise NonFiniteError(f"{c.max_bad_steps} non-finite steps in a row at step {s}; "
+                                     f"last good checkpoint: {self.ckpts.latest_step()}")
+            loss = float(metrics["loss"])
+            losses.append(loss)
+            progress.update(1)
+            if s % c.log_every == 0 or s == c.num_steps:
+                dt = time.perf_counter() - t_last
+                sps = (s - n_last) * c.batch_size / max(dt, 1e-9)
+                lr = float(self.lr_fn(s - 1))
+                mfu = step_flops * sps / c.batch_size / peak
+                scalars = {"loss": loss, "grad_norm": float(metrics["grad_norm"]), "lr": lr,
+                           "samples_per_s": sps, "mfu": mfu, "skipped": int(metrics["skipped"])}
+                progress.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{sps:.1f}", mfu=f"{mfu:.1%}")
+                writer.scalars("train", scalars, s)
+                t_last, n_last = time.perf_counter(), s
+
+        # Step s's metrics are read after step s+1 is queued, so the device never waits for the host
+        # between steps; evaluation and checkpoints (which need step s's state) read them first.
+        pending = None
         try:
             while step < stop:
                 batch = self._device_batch(next(self.source))
                 self.state, metrics = self.step_fn(self.state, batch)
                 step += 1
-                if int(self.state.bad_streak) >= c.max_bad_steps:
-                    raise NonFiniteError(f"{c.max_bad_steps} non-finite steps in a row at step {step}; "
-                                         f"last good checkpoint: {self.ckpts.latest_step()}")
-                loss = float(metrics["loss"])
-                losses.append(loss)
-                progress.update(1)
-                if step % c.log_every == 0 or step == c.num_steps:
-                    dt = time.perf_counter() - t_last
-                    sps = (step - n_last) * c.batch_size / max(dt, 1e-9)
-                    lr = float(self.lr_fn(step - 1))
-                    mfu = step_flops * sps / c.batch_size / peak
-                    scalars = {"loss": loss, "grad_norm": float(metrics["grad_norm"]), "lr": lr,
-                               "samples_per_s": sps, "mfu": mfu, "skipped": int(self.state.skipped)}
-                    progress.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{sps:.1f}", mfu=f"{mfu:.1%}")
-                    writer.scalars("train", scalars, step)
-                    t_last, n_last = time.perf_counter(), step
-                if c.eval_every and step % c.eval_every == 0:
+                if pending is not None:
+                    account(*pending)
+                pending = (step, metrics)
+                evaluate = bool(c.eval_every) and step % c.eval_every == 0
+                save = step % c.ckpt_every == 0 and step < stop
+                if evaluate or save or step == stop:
+                    account(*pending)
+                    pending = None
+                if evaluate:
                     rates = self.evaluate()
                     self.eval_history.append((step, rates))
                     print(f"step {step}: eval success " + ", ".join(f"{k} {v:.0%}" for k, v in rates.items()))
                     writer.scalars("eval", {f"{k}/success": val for k, val in rates.items()}, step)
-                if step % c.ckpt_every == 0 and step < stop:
+                if save:
                     self.ckpts.save(step, self.state, self._meta(step))
             exit_code = 0
         except KeyboardInterrupt:
