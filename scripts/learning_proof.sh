@@ -47,8 +47,13 @@ else
   train depth True
 fi
 echo "training done at $(( $(date +%s) - t0 )) s"
-evaluate depth
-[ "$ABLATION" = 1 ] && evaluate no_depth
+if [ "$ABLATION" = 1 ]; then  # side by side too: most of an evaluation is compiling each task's rollout
+  evaluate depth & p1=$!
+  evaluate no_depth & p2=$!
+  wait $p1; wait $p2
+else
+  evaluate depth
+fi
 echo "eval done at $(( $(date +%s) - t0 )) s"
 for run in depth no_depth; do
   [ -f "$DIR/$run.eval/results.json" ] || continue
