@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
-# The GPU benchmark suite, in phases that fit the device's 10-minute calls:
-#   bash benchmarks/gpu_suite.sh setup bench            # wheels, inference, train steps (≈ 9 min)
-#   bash benchmarks/gpu_suite.sh setup envs             # MJX physics / rendering
-#   bash benchmarks/gpu_suite.sh loader                 # data loader on the GPU host (carry .whl/data)
-#   bash benchmarks/gpu_suite.sh setup lp_start lp_wait  # learning proof in its own process session
-#   bash benchmarks/gpu_suite.sh lp_wait rollout         # collect it, then the rollout benchmark
-# Logs and JSON lines go to $OUT (or benchmarks/out). Wheels the device image lacks are read from
-# .whl/mj (see RESULTS.md). Knobs: SUITE_SCALE=tiny runs every phase at tiny sizes (CPU smoke test),
-# LP_WAIT_S bounds lp_wait, SUITE_T_* bound each benchmark.
+# The GPU benchmark suite, in phases that fit the device's 10-minute calls (one session's plan, ≈ 30 min):
+#   bash benchmarks/gpu_suite.sh setup infer train          # carry .whl/mj: inference, stage-3 steps (≈ 9 min)
+#   bash benchmarks/gpu_suite.sh setup lp_start lp_wait     # learning proof in its own process session
+#   bash benchmarks/gpu_suite.sh lp_wait rollout train1     # collect it; rollout; stage-1 step
+#   bash benchmarks/gpu_suite.sh loader                     # carry .whl/data (av, grain): the data loader
+#   bash benchmarks/gpu_suite.sh setup envs                 # MJX physics / rendering (measured: RESULTS.md)
+# Logs and JSON lines go to $OUT (or benchmarks/out); $OUT returns at most 8 files, so a call runs at
+# most three benchmarks. Wheels the device image lacks are read from .whl/ (see RESULTS.md). Knobs:
+# SUITE_SCALE=tiny runs every phase at tiny sizes (CPU smoke test), LP_WAIT_S bounds lp_wait,
+# SUITE_T_* bound each benchmark.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=$(realpath -m "${OUT:-benchmarks/out}")
@@ -39,22 +40,34 @@ for phase in "$@"; do
         | tee -a "$OUT/suite.log"
       $PY -c 'import jax; print("jax", jax.__version__, jax.devices())' | tee -a "$OUT/suite.log"
       ;;
-    bench)
+    infer)
       if [ $tiny = 1 ]; then
         bench inference 300 $PY benchmarks/inference.py --preset tiny --dtype float32 --iters 3 \
           --steps 5 --cases 1x2,1x2u5 --out "$OUT/inference.jsonl"
+      else  # the issue's cases (b1 × 2 and 3 views, b16), medians of 50, and the unrolled sampler
+        bench inference "${SUITE_T_INFER:-330}" $PY benchmarks/inference.py --preset full \
+          --dtype bfloat16 --attention cudnn --cases 1x3,1x3u50,1x2,16x3 --iters 50 \
+          --out "$OUT/inference.jsonl"
+      fi
+      ;;
+    train)
+      if [ $tiny = 1 ]; then
         bench train_step 300 $PY benchmarks/train_step.py --preset tiny --batch 2 --steps 2 \
           --stages stage3 --remat full,dots --scan --out "$OUT/train_step.jsonl"
       else
-        bench inference "${SUITE_T_INFER:-200}" $PY benchmarks/inference.py --preset full \
-          --dtype bfloat16 --attention cudnn --cases 1x3,1x3u50,16x3 --iters 20 \
-          --out "$OUT/inference.jsonl"
-        bench train_step "${SUITE_T_TRAIN:-250}" $PY benchmarks/train_step.py --preset full \
+        bench train_step "${SUITE_T_TRAIN:-240}" $PY benchmarks/train_step.py --preset full \
           --batch 16 --stages stage3 --remat full,dots --scan --attention cudnn --steps 6 \
           --out "$OUT/train_step.jsonl"
-        bench train_step1 "${SUITE_T_TRAIN1:-130}" $PY benchmarks/train_step.py --preset full \
+      fi
+      ;;
+    train1)
+      if [ $tiny = 1 ]; then
+        bench train_step1 300 $PY benchmarks/train_step.py --preset tiny --batch 2 --steps 2 \
+          --stages stage1 --remat full --scan --out "$OUT/train_step1.jsonl"
+      else
+        bench train_step1 "${SUITE_T_TRAIN1:-150}" $PY benchmarks/train_step.py --preset full \
           --batch 16 --stages stage1 --remat full --scan --attention cudnn --steps 6 \
-          --out "$OUT/train_step.jsonl"
+          --out "$OUT/train_step1.jsonl"
       fi
       ;;
     envs)
