@@ -227,6 +227,7 @@ def test_cli_stage1_then_stage2(tmp_path):
                         cwd=ROOT, capture_output=True, text=True, env=env)
     assert r1.returncode == 0, r1.stderr[-3000:]
     assert "done: 2 steps" in r1.stdout and "action_head" in r1.stdout
+    assert "step 1/2: loss" in r1.stdout and "step 2/2: loss" in r1.stdout  # progress off: one line per log step
     r2 = subprocess.run([sys.executable, "train.py", "--config=stage2", f"--config.workdir={tmp_path}/s2",
                          f"--config.init_from={tmp_path}/s1", *common], cwd=ROOT, capture_output=True, text=True,
                         env=env)

@@ -248,6 +248,9 @@ class Trainer:
                 scalars = {"loss": loss, "grad_norm": float(metrics["grad_norm"]), "lr": lr,
                            "samples_per_s": sps, "mfu": mfu, "skipped": int(metrics["skipped"])}
                 progress.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{sps:.1f}", mfu=f"{mfu:.1%}")
+                if not c.progress:  # logs of unattended runs still show how training goes
+                    print(f"step {s}/{c.num_steps}: loss {loss:.4f}, lr {lr:.2e}, {sps:.1f} samples/s, "
+                          f"MFU {mfu:.1%}", flush=True)
                 writer.scalars("train", scalars, s)
                 t_last, n_last = time.perf_counter(), s
 
