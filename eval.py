@@ -34,6 +34,8 @@ def parse(argv=None):
     p.add_argument("--execute-steps", type=int, default=8)
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--image-size", type=int, default=64, help="rendered size (resized to the model's input)")
+    p.add_argument("--renderer", choices=["jax", "warp"], default="jax",
+                   help="jax: the pure-JAX ray caster; warp: MJX's Warp renderer (pip install warp-lang)")
     p.add_argument("--yaw", action="store_true", help="envs with the yaw action: action (5,), state (5,)")
     p.add_argument("--num-inference-steps", type=int, default=None)
     p.add_argument("--videos", type=int, default=2, help="GIFs per task/variant")
@@ -119,7 +121,7 @@ def run_mjx(args) -> dict:
                 k = args.execute_steps
             b = min(args.num_envs, args.episodes_per_task)
             fn = make_rollout(env, policy, init, num_envs=b, execute_steps=k, max_steps=args.max_steps,
-                              video_envs=min(args.videos, b))
+                              video_envs=min(args.videos, b), renderer=args.renderer)
             succ, lens, n_eps, t0, frames = [], [], 0, time.perf_counter(), None
             rng = jax.random.key(args.seed)
             while n_eps < args.episodes_per_task:
@@ -141,7 +143,8 @@ def run_mjx(args) -> dict:
                   f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  len {row['mean_length']:.0f}  "
                   f"{row['episodes_per_s']:.2f} ep/s", flush=True)
     total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
-    result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, yaw=args.yaw, rows=rows,
+    result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, yaw=args.yaw,
+                  renderer=args.renderer, rows=rows,
                   mean_success=float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0,
                   successes=total[0], episodes=total[1], seconds=time.perf_counter() - t_all)
     with open(os.path.join(args.out, "results.json"), "w") as f:

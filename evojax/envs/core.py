@@ -117,7 +117,7 @@ class TabletopEnv:
         self.xml = sc.build_xml(self.objects, self.fixtures, table_rgba=spec.get("table_rgba", (0.55, 0.42, 0.30, 1)),
                                 table_checker=spec.get("table_checker"))
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
-        self.model = mjx.put_model(self.mj_model)
+        self.model = mjx.put_model(self.mj_model, impl="jax")  # explicit: MJX_GPU_DEFAULT_WARP could switch it
         m = self.mj_model
         self.max_steps = task.max_steps
         self.instructions = list(task.instructions)

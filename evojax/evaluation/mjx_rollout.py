@@ -42,10 +42,18 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def batched_observe(env, num_envs: int, render_chunk: int = 64) -> Callable[[Any], dict]:
+def batched_observe(env, num_envs: int, render_chunk: int = 64, renderer: str = "jax") -> Callable[[Any], dict]:
     """-> fn(states (B,)) -> obs of B envs, rendered `render_chunk` envs at a time (bounds ray-cast memory).
 
-    What the rollout calls once per chunk; not jitted (jit it to time rendering alone)."""
+    renderer 'jax' (the pure-JAX ray caster) or 'warp' (MJX's Warp renderer, all B envs at once; needs
+    warp-lang, see evojax.envs.warp_render). What the rollout calls once per chunk; not jitted (jit it to
+    time rendering alone)."""
+    if renderer == "warp":
+        from evojax.envs.warp_render import warp_renderer
+
+        return warp_renderer(env, num_envs).observe
+    if renderer != "jax":
+        raise ValueError(f"renderer must be 'jax' or 'warp', got {renderer!r}")
     bs = max(1, min(render_chunk, num_envs))
     return lambda states: jax.lax.map(env.observe, states, batch_size=bs)
 
@@ -76,15 +84,17 @@ def execute_chunk(env, max_steps: int) -> Callable:
 
 
 def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_envs: int, execute_steps: int,
-                 max_steps: int | None = None, video_envs: int = 0, render_chunk: int = 64):
-    """-> jitted fn(rng, params=None) -> (success (B,), length (B,), frames or None). One episode per env."""
+                 max_steps: int | None = None, video_envs: int = 0, render_chunk: int = 64,
+                 renderer: str = "jax"):
+    """-> jitted fn(rng, params=None) -> (success (B,), length (B,), frames or None). One episode per env.
+    renderer: 'jax' or 'warp' (see `batched_observe`)."""
     max_steps = max_steps or env.max_steps
     k_exec = int(execute_steps)
     if k_exec < 1:
         raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
     n_chunks = -(-max_steps // k_exec)
     b = num_envs
-    observe = batched_observe(env, b, render_chunk)
+    observe = batched_observe(env, b, render_chunk, renderer)
     execute = execute_chunk(env, max_steps)
 
     @jax.jit
