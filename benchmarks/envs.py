@@ -4,8 +4,8 @@
     python benchmarks/envs.py --batch-sizes 1 64 512 4096 --image-size 224 --sweep 256   # on a GPU
 
 physics: jitted `vmap(step)` scanned over `--steps` env steps (4 MJX steps each) with random actions.
-render: jitted `lax.map(render, batch_size=--render-chunk)` of both cameras at `--image-size`; frames/s
-counts camera images.
+render: jitted `lax.map(render, batch_size=--render-chunk)` of both cameras at `--image-size` (or, with
+`--renderer warp`, one MJX Warp render of all B envs); frames/s counts camera images.
 sweep: expert success over `--sweep` seeds for every task and variant in `--tasks` (0 disables).
 Prints one markdown table row per measurement and the device.
 """
@@ -58,9 +58,14 @@ def physics(env, b, steps):
     return b * steps / dt, compile_s
 
 
-def render(env, b, chunk):
+def render(env, b, chunk, renderer="jax"):
     s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), b))
-    fn = jax.jit(lambda d: jax.lax.map(env.render, d, batch_size=min(b, chunk)))
+    if renderer == "warp":
+        from evojax.envs.warp_render import warp_renderer
+
+        fn = jax.jit(warp_renderer(env, b).render)  # Warp-side mjx.forward + BVH refit included
+    else:
+        fn = jax.jit(lambda d: jax.lax.map(env.render, d, batch_size=min(b, chunk)))
     dt = _time(fn, s.data)
     return b * len(env.cameras) / dt
 
@@ -85,16 +90,18 @@ def main(argv=None):
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--no-render", action="store_true")
     p.add_argument("--render-chunk", type=int, default=64, help="envs ray-cast at once (memory bound)")
+    p.add_argument("--renderer", choices=["jax", "warp"], default="jax",
+                   help="jax ray caster or MJX's Warp renderer (pip install warp-lang)")
     p.add_argument("--sweep", type=int, default=0, help="seeds per task/variant for the expert sweep")
     p.add_argument("--tasks", nargs="*", default=None, help="sweep names (default: every registry entry)")
     a = p.parse_args(argv)
     print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
     env = envs.make(a.task, image_size=a.image_size)
-    print(f"\n| scene | B | env-steps/s | compile s | frames/s ({a.image_size}², {len(env.cameras)} cams) |")
+    print(f"\n| scene | B | env-steps/s | compile s | frames/s ({a.image_size}², {len(env.cameras)} cams, {a.renderer}) |")
     print("|---|---|---|---|---|")
     for b in a.batch_sizes:
         sps, comp = physics(env, b, a.steps)
-        fps = float("nan") if a.no_render else render(env, b, a.render_chunk)
+        fps = float("nan") if a.no_render else render(env, b, a.render_chunk, a.renderer)
         print(f"| {a.task} | {b} | {sps:,.0f} | {comp:.1f} | {fps:,.1f} |", flush=True)
     if a.sweep:
         print("\n| task/variant | seeds | expert success | mean steps | wall |\n|---|---|---|---|---|")
