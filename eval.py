@@ -34,6 +34,9 @@ def parse(argv=None):
     p.add_argument("--execute-steps", type=int, default=8)
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--image-size", type=int, default=64, help="rendered size (resized to the model's input)")
+    p.add_argument("--no-shard", action="store_true",
+                   help="keep all envs on one device (default: split them over the local devices when "
+                        "--num-envs is a multiple of their count)")
     p.add_argument("--renderer", choices=["jax", "warp"], default="jax",
                    help="jax: the pure-JAX ray caster; warp: MJX's Warp renderer (pip install warp-lang)")
     p.add_argument("--yaw", action="store_true", help="envs with the yaw action: action (5,), state (5,)")
@@ -96,6 +99,13 @@ def _gifs(frames, instruction, path_prefix, n):
     return out
 
 
+def _shard(args, num_envs: int) -> bool:
+    import jax
+
+    n = jax.local_device_count()
+    return not args.no_shard and args.renderer == "jax" and n > 1 and num_envs % n == 0
+
+
 def run_mjx(args) -> dict:
     import jax
     import numpy as np
@@ -121,7 +131,8 @@ def run_mjx(args) -> dict:
                 k = args.execute_steps
             b = min(args.num_envs, args.episodes_per_task)
             fn = make_rollout(env, policy, init, num_envs=b, execute_steps=k, max_steps=args.max_steps,
-                              video_envs=min(args.videos, b), renderer=args.renderer)
+                              video_envs=min(args.videos, b), renderer=args.renderer,
+                              shard=_shard(args, b))
             succ, lens, n_eps, t0, frames = [], [], 0, time.perf_counter(), None
             rng = jax.random.key(args.seed)
             while n_eps < args.episodes_per_task:
@@ -144,7 +155,8 @@ def run_mjx(args) -> dict:
                   f"{row['episodes_per_s']:.2f} ep/s", flush=True)
     total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
     result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, yaw=args.yaw,
-                  renderer=args.renderer, rows=rows,
+                  renderer=args.renderer, env_devices=jax.local_device_count() if _shard(args, min(args.num_envs, args.episodes_per_task)) else 1,
+                  rows=rows,
                   mean_success=float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0,
                   successes=total[0], episodes=total[1], seconds=time.perf_counter() - t_all)
     with open(os.path.join(args.out, "results.json"), "w") as f:

@@ -79,6 +79,40 @@ def test_tiny_evojax_policy_in_the_loop(env):
     assert ok.shape == (2,) and np.all(np.asarray(length) == 10)
 
 
+def test_rollout_sharded_over_local_devices_equals_one_device(env):
+    """The env batch (and the policy's batch) split over the 8 simulated CPU devices (conftest) gives
+    the same episodes as the unsharded rollout; the weights stay replicated."""
+    import dataclasses
+
+    from flax.core import meta
+
+    from evojax.data.prompt import PromptBuilder
+    from evojax.data.tokenizer import load_tokenizer
+    from evojax.evaluation.mjx_rollout import env_mesh
+    from evojax.models import evo_depth as ed
+
+    n = jax.local_device_count()
+    assert n == 8
+    cfg = ed.EvoDepthConfig.tiny()
+    cfg = dataclasses.replace(cfg, expert=dataclasses.replace(cfg.expert, per_action_dim=4, state_dim=6))
+    variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 1, 3))
+    builder = PromptBuilder(load_tokenizer(), num_views=3, tokens_per_image=cfg.backbone.vision.tokens_per_image,
+                            max_length=64)
+    pol, init = evojax_policy(ed.EvoDepth(cfg), env, prompt_builder=builder, norm_stats=None,
+                              num_views=3, num_steps=2)
+    kw = dict(num_envs=n, execute_steps=3, max_steps=6, video_envs=1)
+    one = make_rollout(env, pol, init, **kw)(jax.random.key(4), variables)
+    split = make_rollout(env, pol, init, shard=True, **kw)(jax.random.key(4), variables)
+    for a, b in zip(one, split):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2)  # frames: uint8, ±1 from fusion
+    np.testing.assert_array_equal(np.asarray(one[1]), np.asarray(split[1]))
+    assert len(split[0].sharding.device_set) == n
+    with pytest.raises(ValueError, match="multiple of the device count"):
+        env_mesh(n + 2)
+    with pytest.raises(ValueError, match="needs renderer='jax'"):
+        make_rollout(env, pol, init, num_envs=n, execute_steps=1, renderer="warp", shard=True)
+
+
 def test_wilson_interval():
     lo, hi = wilson_interval(8, 10)
     assert 0.49 < lo < 0.5 and 0.94 < hi < 0.95

@@ -19,6 +19,7 @@ from typing import Any, Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 Policy = Callable[[Any, dict, Any, Any, jax.Array], tuple[jax.Array, Any]]
 
@@ -83,12 +84,36 @@ def execute_chunk(env, max_steps: int) -> Callable:
     return run
 
 
+def env_mesh(num_envs: int) -> Mesh | None:
+    """A 1-D mesh ('envs',) over the local devices, or None with one device; B must divide evenly."""
+    devices = jax.local_devices()
+    if len(devices) == 1:
+        return None
+    if num_envs % len(devices):
+        raise ValueError(f"sharding {num_envs} envs over {len(devices)} local devices: the number of envs "
+                         f"must be a multiple of the device count")
+    return Mesh(np.array(devices), ("envs",))
+
+
+def _split_envs(mesh, b: int, tree):
+    """Constrain every leaf whose leading axis is the env batch to be split over the mesh."""
+    if mesh is None:
+        return tree
+    split, repl = NamedSharding(mesh, PartitionSpec("envs")), NamedSharding(mesh, PartitionSpec())
+    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(
+        x, split if (x.ndim and x.shape[0] == b) else repl), tree)
+
+
 def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_envs: int, execute_steps: int,
                  max_steps: int | None = None, video_envs: int = 0, render_chunk: int = 64,
-                 renderer: str = "jax"):
+                 renderer: str = "jax", shard: bool = False):
     """-> jitted fn(rng, params=None) -> (success (B,), length (B,), frames or None). One episode per env.
-    renderer: 'jax' or 'warp' (see `batched_observe`)."""
+    renderer: 'jax' or 'warp' (see `batched_observe`). shard: split the B envs (and so the policy's batch)
+    over all local devices (B must divide evenly; `env_mesh`); the weights are replicated."""
     max_steps = max_steps or env.max_steps
+    mesh = env_mesh(num_envs) if shard else None
+    if mesh is not None and renderer == "warp":
+        raise ValueError("shard=True needs renderer='jax' (Warp renders all envs in one call on one device)")
     k_exec = int(execute_steps)
     if k_exec < 1:
         raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
@@ -107,7 +132,7 @@ def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_e
         length = jnp.full((b,), max_steps, jnp.int32)
 
         def chunk(c, key):
-            states, carry, done, ok, length = c
+            states, carry, done, ok, length = _split_envs(mesh, b, c)
             obs = observe(states)
             actions, carry = policy(params, obs, states, carry, key)
             if (actions.ndim != 3 or actions.shape[0] != b or actions.shape[1] < k_exec
