@@ -57,23 +57,33 @@ def test_expert_through_the_evaluator_succeeds_and_random_fails(env):
     assert not bool(np.any(ok))
 
 
-def test_tiny_evojax_policy_in_the_loop(env):
+def _tiny_policy(env):
+    """A tiny Evo-Depth (4-dim actions, 6-dim state) as a rollout policy: (policy, init, variables)."""
+    import dataclasses
+
     from flax.core import meta
 
     from evojax.data.prompt import PromptBuilder
     from evojax.data.tokenizer import load_tokenizer
     from evojax.models import evo_depth as ed
 
-    import dataclasses
     cfg = ed.EvoDepthConfig.tiny()
-    with pytest.raises(ValueError, match="per_action_dim >= 4"):
-        evojax_policy(ed.EvoDepth(cfg), env, prompt_builder=None, norm_stats=None, num_views=3)
     cfg = dataclasses.replace(cfg, expert=dataclasses.replace(cfg.expert, per_action_dim=4, state_dim=6))
     variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 1, 3))
     builder = PromptBuilder(load_tokenizer(), num_views=3, tokens_per_image=cfg.backbone.vision.tokens_per_image,
                             max_length=64)
     pol, init = evojax_policy(ed.EvoDepth(cfg), env, prompt_builder=builder, norm_stats=None,
                               num_views=3, num_steps=2)
+    return pol, init, variables
+
+
+def test_tiny_evojax_policy_in_the_loop(env):
+    from evojax.models import evo_depth as ed
+
+    with pytest.raises(ValueError, match="per_action_dim >= 4"):
+        evojax_policy(ed.EvoDepth(ed.EvoDepthConfig.tiny()), env, prompt_builder=None, norm_stats=None,
+                      num_views=3)
+    pol, init, variables = _tiny_policy(env)
     run = make_rollout(env, pol, init, num_envs=2, execute_steps=5, max_steps=10)
     ok, length, _ = run(jax.random.key(2), variables)
     assert ok.shape == (2,) and np.all(np.asarray(length) == 10)
@@ -82,24 +92,11 @@ def test_tiny_evojax_policy_in_the_loop(env):
 def test_rollout_sharded_over_local_devices_equals_one_device(env):
     """The env batch (and the policy's batch) split over the 8 simulated CPU devices (conftest) gives
     the same episodes as the unsharded rollout; the weights stay replicated."""
-    import dataclasses
-
-    from flax.core import meta
-
-    from evojax.data.prompt import PromptBuilder
-    from evojax.data.tokenizer import load_tokenizer
     from evojax.evaluation.mjx_rollout import env_mesh
-    from evojax.models import evo_depth as ed
 
     n = jax.local_device_count()
     assert n == 8
-    cfg = ed.EvoDepthConfig.tiny()
-    cfg = dataclasses.replace(cfg, expert=dataclasses.replace(cfg.expert, per_action_dim=4, state_dim=6))
-    variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 1, 3))
-    builder = PromptBuilder(load_tokenizer(), num_views=3, tokens_per_image=cfg.backbone.vision.tokens_per_image,
-                            max_length=64)
-    pol, init = evojax_policy(ed.EvoDepth(cfg), env, prompt_builder=builder, norm_stats=None,
-                              num_views=3, num_steps=2)
+    pol, init, variables = _tiny_policy(env)
     kw = dict(num_envs=n, execute_steps=3, max_steps=6, video_envs=1)
     one = make_rollout(env, pol, init, **kw)(jax.random.key(4), variables)
     split = make_rollout(env, pol, init, shard=True, **kw)(jax.random.key(4), variables)
