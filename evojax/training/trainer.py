@@ -156,10 +156,7 @@ class Trainer:
             c_model = self.config.model.copy_and_resolve_references()
             c_model.remat = "none"
             step = self._jit_step(ed.EvoDepth(build_model_config(c_model)))
-        batch = self._device_batch(self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source)))
-        cost = step.lower(self._abstract_state(), batch).cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        return float((cost or {}).get("flops", float("nan")))
+        return self._step_flops(step, compiled=False)
 
     def _abstract_state(self):
         return jax.tree_util.tree_map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
@@ -175,8 +172,11 @@ class Trainer:
     def flops_per_step(self, compiled: bool = True) -> float:
         """XLA's FLOP count of one train step: of the compiled executable, or (cheaper, no compile)
         of the lowered HLO."""
+        return self._step_flops(self.step_fn, compiled)
+
+    def _step_flops(self, step, compiled: bool) -> float:
         batch = self._device_batch(self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source)))
-        lowered = self.step_fn.lower(self.state, batch)
+        lowered = step.lower(self._abstract_state(), batch)
         cost = lowered.compile().cost_analysis() if compiled else lowered.cost_analysis()
         cost = cost[0] if isinstance(cost, (list, tuple)) else cost
         return float((cost or {}).get("flops", float("nan")))
