@@ -166,18 +166,17 @@ def attention(
     tp = -t % pad_to if pad_to else 0
     sp = -s % pad_to if pad_to else 0
     lengths = None
+    if mask is not None and (tp or sp or implementation == "cudnn"):
+        # cuDNN takes a mask only as a bias with full query and key lengths; padding needs them too.
+        mask = jnp.broadcast_to(mask, (b, mask.shape[1], t, s))
     if tp or sp:
         q = jnp.pad(q, ((0, 0), (0, tp), (0, 0), (0, 0)))
         k, v = (jnp.pad(x, ((0, 0), (0, sp), (0, 0), (0, 0))) for x in (k, v))
         if mask is None:
             lengths = (jnp.full((b,), t, jnp.int32), jnp.full((b,), s, jnp.int32))
         else:  # padded keys never attended; padded queries repeat the last row (dropped below)
-            mask = jnp.broadcast_to(mask, (b, mask.shape[1], t, s))
             mask = jnp.pad(mask, ((0, 0), (0, 0), (0, tp), (0, 0)), mode="edge")
             mask = jnp.pad(mask, ((0, 0), (0, 0), (0, 0), (0, sp)))
-    if implementation == "cudnn" and mask is not None:
-        # cuDNN takes a mask only as a bias with full query and key lengths.
-        mask = jnp.broadcast_to(mask, (b, mask.shape[1], t + tp, s + sp))
     out = jax.nn.dot_product_attention(
         q, k, v, scale=scale, mask=mask, is_causal=is_causal, implementation=implementation,
         query_seq_lengths=None if lengths is None else lengths[0],
