@@ -80,6 +80,30 @@ def _time(fn, iters, warmup=3):
     return float(np.median(ts)), float(np.percentile(ts, 90))
 
 
+def _prefix_parts(cfg, variables, obs, iters) -> dict:
+    """Medians (s) of the prefix's big pieces alone: the InternViT tower (preprocessing included) and IDEM
+    (preprocessing to 504 included); the language model + SEM is the prefix minus these."""
+    import jax
+
+    from evojax.models.idem import IDEM
+    from evojax.models.intern_vit import VisionTower
+    from evojax.models.preprocess import preprocess_da3, preprocess_internvl
+
+    vis, p = cfg.backbone.vision, variables["params"]
+    images = obs["images"]
+    b, v = images.shape[:2]
+    tower = jax.jit(lambda w, x: VisionTower(vis).apply(
+        {"params": w}, preprocess_internvl(x, size=vis.image_size, dtype=vis.dtype).reshape(
+            (b * v, vis.image_size, vis.image_size, 3))))
+    out = {"vision": _time(lambda: tower(p["vlm"]["vision"], images), iters)[0]}
+    if cfg.use_depth:
+        idem_cfg = cfg.idem
+        depth = jax.jit(lambda w, x: IDEM(idem_cfg).apply({"params": w}, preprocess_da3(
+            x, process_res=idem_cfg.image_size, patch_size=idem_cfg.patch_size, dtype=idem_cfg.dtype)))
+        out["idem"] = _time(lambda: depth(p["idem"], images), iters)[0]
+    return out
+
+
 def run_case(args) -> dict:
     import jax
 
@@ -112,11 +136,14 @@ def run_case(args) -> dict:
                                                                      num_steps=cfg.num_inference_steps,
                                                                      unroll=cfg.sampler_unroll))
     head_med, _ = _time(lambda: head(ev, ctx, obs["state"], obs["action_mask"], key), args.iters)
+    parts = _prefix_parts(cfg, variables, obs, args.iters)
+    log("parts " + ", ".join(f"{k} {x * 1e3:.2f} ms" for k, x in parts.items()))
     stats = jax.devices()[0].memory_stats() or {}
     return dict(preset=args.preset, dtype=args.dtype, attention=args.attention, unroll=args.unroll, batch=args.batch,
                 views=args.views,
                 steps=cfg.num_inference_steps, params=n_params, median_ms=med * 1e3, p90_ms=p90 * 1e3,
                 chunks_per_s=args.batch / med, prefix_ms=pre_med * 1e3, sampler_ms=head_med * 1e3,
+                **{f"{k}_ms": x * 1e3 for k, x in parts.items()},
                 compile_s=compile_s, peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9,
                 device=jax.devices()[0].device_kind, backend=jax.default_backend(), jax=jax.__version__)
 
@@ -153,11 +180,12 @@ def main():
         append_jsonl(args.out, row)
     print(f"\n{rows[0]['device']} ({rows[0]['backend']}, jax {rows[0]['jax']}), preset {args.preset}, "
           f"{args.dtype}, attention {args.attention}, {args.steps} steps")
-    print("| batch×views | unroll | median ms | p90 ms | chunks/s | prefix ms | sampler ms | peak GB | compile s |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| batch×views | unroll | median ms | p90 ms | chunks/s | prefix ms | (vision / IDEM) | sampler ms "
+          "| peak GB | compile s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['batch']}×{r['views']} | {r['unroll']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['chunks_per_s']:.1f} | "
-              f"{r['prefix_ms']:.2f} | {r['sampler_ms']:.2f} | {r['peak_gb']:.2f} | {r['compile_s']:.1f} |")
+              f"{r['prefix_ms']:.2f} | {r['vision_ms']:.2f} / {r.get('idem_ms', float('nan')):.2f} | {r['sampler_ms']:.2f} | {r['peak_gb']:.2f} | {r['compile_s']:.1f} |")
 
 
 if __name__ == "__main__":
