@@ -416,8 +416,8 @@ def test_cli_parses_and_sets_quirks():
 
 
 def test_random_variables_on_device_match_the_model_shapes():
-    """The benchmarks' one-draw fill: every leaf has the init's shape and dtype, N(0, std) weights and
-    norm scales around 1, and the host (numpy) fill has the same structure."""
+    """The benchmarks' on-device fill: every leaf has the init's shape and dtype, N(0, std) weights and
+    norm scales around 1, leaves of one shape differ, and the host (numpy) fill has the same structure."""
     import jax
     from flax.core import meta
 
@@ -436,6 +436,11 @@ def test_random_variables_on_device_match_the_model_shapes():
     scales = [np.asarray(x, np.float32) for p, x in flat if str(getattr(p[-1], "key", p[-1])) == "scale"]
     np.testing.assert_allclose(np.mean([b.std() for b in big]), 0.05, rtol=0.05)
     assert scales and abs(np.mean([s.mean() for s in scales]) - 1.0) < 0.01
+    same_shape = {}
+    for p, x in flat:
+        same_shape.setdefault((x.shape, str(x.dtype)), []).append(np.asarray(x, np.float32))
+    pairs = [v for v in same_shape.values() if len(v) > 1 and v[0].size >= 1000]
+    assert pairs and not any(np.array_equal(v[0], v[1]) for v in pairs)
     again = random_variables(cfg, seed=3, std=0.05, on_device=True)
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(dev), jax.tree_util.tree_leaves(again)))
 

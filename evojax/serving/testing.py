@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import numpy as np
 
@@ -19,8 +20,8 @@ def random_variables(cfg, seed: int = 0, std: float = 0.02, views: int = 1, seq_
                      on_device: bool = False) -> dict:
     """{'params', 'buffers'} of `cfg`'s shapes, N(0, std) with norm scales 1 + N; no compile of the init.
 
-    Drawn by numpy (the same values on every machine: test checkpoints), or with `on_device` by one small
-    jitted program on the default device (benchmarks: the full 0.9B preset in seconds)."""
+    Drawn by numpy (the same values on every machine: test checkpoints), or with `on_device` by small jitted
+    programs on the default device (benchmarks: the full 0.9B preset in seconds)."""
     import jax
     import jax.numpy as jnp
     from flax.core import meta
@@ -37,16 +38,15 @@ def random_variables(cfg, seed: int = 0, std: float = 0.02, views: int = 1, seq_
             (rng.standard_normal(x.shape).astype(np.float32) * std + off).astype(x.dtype)
             for x, off in zip(leaves, offsets)])
 
-    sizes = [int(np.prod(x.shape)) for x in leaves]
-    starts = np.cumsum([0] + sizes[:-1]).tolist()
+    # One small program per distinct (shape, dtype): 51 for the full preset. (One draw sliced into all
+    # ~1 000 leaves compiles in seconds on CPU but for minutes on GPU, where XLA fuses the RNG into each slice.)
+    @functools.partial(jax.jit, static_argnums=(2, 3))
+    def draw(key, off, shape, dtype):
+        return (std * jax.random.normal(key, shape, jnp.float32) + off).astype(dtype)
 
-    @jax.jit
-    def fill(key):  # one normal draw sliced into the leaves: compiles in seconds (a draw per leaf: minutes)
-        flat = std * jax.random.normal(key, (sum(sizes),), jnp.float32)
-        return [(flat[a:a + n].reshape(x.shape) + off).astype(x.dtype)
-                for a, n, x, off in zip(starts, sizes, leaves, offsets)]
-
-    return jax.tree_util.tree_unflatten(treedef, fill(jax.random.key(seed)))
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
+    return jax.tree_util.tree_unflatten(treedef, [
+        draw(k, np.float32(off), tuple(x.shape), np.dtype(x.dtype)) for k, x, off in zip(keys, leaves, offsets)])
 
 
 def example_norm_stats(state_dim: int = 8, action_dim: int = 4, seed: int = 0, key: str = "metaworld") -> dict:
