@@ -53,7 +53,7 @@ def run_stage(args) -> dict:
     cost = step.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float((cost or {}).get("flops", float("nan")))
-    model_flops = tr.model_flops_per_step() if args.remat != "none" else flops  # no recompute counted
+    model_flops = tr.model_flops_per_step()  # no recompute, attention counted (cuDNN calls count none in `flops`)
     mem = step.memory_analysis()
     temp_gb = getattr(mem, "temp_size_in_bytes", float("nan")) / 1e9
     log(f"step compiled in {compile_s:.1f}s, {flops / 1e12:.2f} TFLOP, XLA temp {temp_gb:.1f} GB")

@@ -133,7 +133,8 @@ class Trainer:
             log.info("resumed from step %d", self.start_step)
         self._evaluators = None
 
-    def _jit_step(self, model):
+    def _step(self, model, seed_key):
+        """The train step (not jitted) of `model`."""
         c = self.config
         augment = AugmentConfig(enabled=bool(c.use_augmentation), size=self.model_cfg.backbone.vision.image_size)
 
@@ -143,20 +144,30 @@ class Trainer:
                 batch = dict(batch, images=augment_images(batch["images"], k_aug, augment))
             return ed.policy_loss(model, vars_, batch, rng)
 
-        step = make_train_step(loss_fn, self.tx, self.seed_key)
+        return make_train_step(loss_fn, self.tx, seed_key)
+
+    def _jit_step(self, model):
         repl = NamedSharding(self.mesh, PartitionSpec())
-        return jax.jit(step, in_shardings=(self.state_sh, self.batch_sh),
+        return jax.jit(self._step(model, self.seed_key), in_shardings=(self.state_sh, self.batch_sh),
                        out_shardings=(self.state_sh, repl), donate_argnums=(0,))
 
     def model_flops_per_step(self) -> float:
-        """FLOPs of one step without rematerialization's recompute (the MFU numerator): the lowered HLO
-        of the same step with remat 'none' (lowered only, never compiled or run)."""
-        step = self.step_fn
-        if self.config.model.remat != "none":
-            c_model = self.config.model.copy_and_resolve_references()
-            c_model.remat = "none"
-            step = self._jit_step(ed.EvoDepth(build_model_config(c_model)))
-        return self._step_flops(step, compiled=False)
+        """FLOPs of one (global) train step as the model defines them, the MFU numerator: XLA's cost
+        analysis of the same step lowered for the CPU, unsharded, with remat off (no recompute counted)
+        and XLA attention (cuDNN's custom calls count no FLOPs). Lowered only, never compiled or run; the
+        CPU because GPU lowerings have no cost analysis before compiling."""
+        c_model = self.config.model.copy_and_resolve_references()
+        c_model.remat, c_model.attention_impl = "none", "xla"
+        model = ed.EvoDepth(build_model_config(c_model))
+        plain = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), t)
+        batch = self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source))
+        batch = {k: jax.ShapeDtypeStruct((np.shape(v)[0] * jax.process_count(),) + np.shape(v)[1:],
+                                         np.asarray(v).dtype) for k, v in batch.items()}
+        with jax.default_device(jax.devices("cpu")[0]):
+            step = jax.jit(self._step(model, jax.random.key(0)))
+            cost = step.lower(plain(self.state), batch).cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        return float((cost or {}).get("flops", float("nan")))
 
     def _abstract_state(self):
         return jax.tree_util.tree_map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
