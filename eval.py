@@ -41,6 +41,8 @@ def parse(argv=None):
                    help="jax: the pure-JAX ray caster; warp: MJX's Warp renderer (pip install warp-lang)")
     p.add_argument("--yaw", action="store_true", help="envs with the yaw action: action (5,), state (5,)")
     p.add_argument("--num-inference-steps", type=int, default=None)
+    p.add_argument("--gripper", choices=["binary", "continuous"], default="binary",
+                   help="the model's gripper command: binarized to +-1 as the scripted experts give it, or as sampled")
     p.add_argument("--videos", type=int, default=2, help="GIFs per task/variant")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="eval_out")
@@ -59,7 +61,8 @@ def _model_policy(args, env):
     builder = PromptBuilder(load_tokenizer(), num_views=cfg.backbone.max_views, tokens_per_image=vis.tokens_per_image,
                             max_length=args.seq_len or 1024)
     policy, init = evojax_policy(EvoDepth(cfg), env, prompt_builder=builder, norm_stats=stats,
-                                 num_views=cfg.backbone.max_views, num_steps=args.num_inference_steps)
+                                 num_views=cfg.backbone.max_views, num_steps=args.num_inference_steps,
+                                 binary_gripper=args.gripper == "binary")
     return policy, init, variables
 
 
@@ -154,7 +157,8 @@ def run_mjx(args) -> dict:
                   f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  len {row['mean_length']:.0f}  "
                   f"{row['episodes_per_s']:.2f} ep/s", flush=True)
     total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
-    result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, yaw=args.yaw,
+    result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, yaw=args.yaw, gripper=args.gripper,
+                  execute_steps=args.execute_steps,
                   renderer=args.renderer, env_devices=jax.local_device_count() if _shard(args, min(args.num_envs, args.episodes_per_task)) else 1,
                   rows=rows,
                   mean_success=float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0,

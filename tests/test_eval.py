@@ -57,7 +57,7 @@ def test_expert_through_the_evaluator_succeeds_and_random_fails(env):
     assert not bool(np.any(ok))
 
 
-def _tiny_policy(env):
+def _tiny_policy(env, **kw):
     """A tiny Evo-Depth (4-dim actions, 6-dim state) as a rollout policy: (policy, init, variables)."""
     import dataclasses
 
@@ -73,7 +73,7 @@ def _tiny_policy(env):
     builder = PromptBuilder(load_tokenizer(), num_views=3, tokens_per_image=cfg.backbone.vision.tokens_per_image,
                             max_length=64)
     pol, init = evojax_policy(ed.EvoDepth(cfg), env, prompt_builder=builder, norm_stats=None,
-                              num_views=3, num_steps=2)
+                              num_views=3, num_steps=2, **kw)
     return pol, init, variables
 
 
@@ -87,6 +87,21 @@ def test_tiny_evojax_policy_in_the_loop(env):
     run = make_rollout(env, pol, init, num_envs=2, execute_steps=5, max_steps=10)
     ok, length, _ = run(jax.random.key(2), variables)
     assert ok.shape == (2,) and np.all(np.asarray(length) == 10)
+
+
+def test_evojax_policy_binarizes_the_gripper_command(env):
+    """By default the gripper dim (last) leaves the policy as exactly +-1 (>= 0 closes), the other dims
+    untouched; binary_gripper=False passes the sampled value through."""
+    pol_b, _, variables = _tiny_policy(env)
+    pol_c, _, _ = _tiny_policy(env, binary_gripper=False)
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(4), 3))
+    obs = jax.vmap(env.observe)(states)
+    key = jax.random.key(5)
+    a_b, a_c = (np.asarray(p(variables, obs, states, (), key)[0]) for p in (pol_b, pol_c))
+    assert a_b.shape == a_c.shape and a_b.shape[::2] == (3, 4)
+    np.testing.assert_array_equal(a_b[..., :3], a_c[..., :3])
+    np.testing.assert_array_equal(a_b[..., 3], np.where(a_c[..., 3] >= 0, 1.0, -1.0))
+    assert not np.isin(a_c[..., 3], [-1.0, 1.0]).all()  # random weights sample a continuous command
 
 
 def test_rollout_sharded_over_local_devices_equals_one_device(env):

@@ -171,12 +171,16 @@ def random_policy(horizon: int = 1, action_dim: int = 4) -> tuple[Policy, Callab
 
 
 def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_views: int,
-                  num_steps: int | None = None) -> tuple[Policy, Callable[[int], Any]]:
+                  num_steps: int | None = None, binary_gripper: bool = True) -> tuple[Policy, Callable[[int], Any]]:
     """The Evo-Depth policy (its variables come as the rollout's `params`) on env observations:
     views padded to `num_views` (black, masked), the
     instruction's prompt (tokenized once per paraphrase), state/action (un)normalized with the
     checkpoint's stats (min/max of one embodiment) and zero-padded to the model's dims; the env takes the
-    first env.action_dim action dims and gives env.state_dim state dims (4, or 5 with yaw)."""
+    first env.action_dim action dims and gives env.state_dim state dims (4, or 5 with yaw).
+
+    binary_gripper: the gripper command (the last action dim) becomes +1 (close) where it is >= 0, else
+    -1 (open), as the scripted experts command it (LIBERO's clients binarize the same way); off, the
+    sampled value goes through as is."""
     from evojax.models import evo_depth as ed
 
     cfg = model.cfg
@@ -212,7 +216,9 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
                  input_ids=ids_table[obs["instruction"]], attention_mask=attn_table[obs["instruction"]],
                  state=state, action_mask=action_mask)
         chunk = ed.sample_chunk(model, variables, o, rng, num_steps=num_steps)  # (B, H, D)
-        a = (chunk[..., :da] + 1) / 2 * (a_hi - a_lo + 1e-8) + a_lo
-        return jnp.clip(a, -1.0, 1.0), carry
+        a = jnp.clip((chunk[..., :da] + 1) / 2 * (a_hi - a_lo + 1e-8) + a_lo, -1.0, 1.0)
+        if binary_gripper:
+            a = a.at[..., da - 1].set(jnp.where(a[..., da - 1] >= 0, 1.0, -1.0))
+        return a, carry
 
     return policy, lambda b: ()
