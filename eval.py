@@ -41,6 +41,8 @@ def parse(argv=None):
                    help="jax: the pure-JAX ray caster; warp: MJX's Warp renderer (pip install warp-lang)")
     p.add_argument("--yaw", action="store_true", help="envs with the yaw action: action (5,), state (5,)")
     p.add_argument("--num-inference-steps", type=int, default=None)
+    p.add_argument("--seq-len", type=int, default=None,
+                   help="prompt length in tokens (default: the checkpoint's training length, else 1024)")
     p.add_argument("--gripper", choices=["binary", "continuous"], default="binary",
                    help="the model's gripper command: binarized to +-1 as the scripted experts give it, or as sampled")
     p.add_argument("--videos", type=int, default=2, help="GIFs per task/variant")
@@ -50,7 +52,7 @@ def parse(argv=None):
 
 
 def _model_policy(args, env):
-    from evojax.convert.checkpoint import load_checkpoint
+    from evojax.convert.checkpoint import load_checkpoint, prompt_length
     from evojax.data.prompt import PromptBuilder
     from evojax.data.tokenizer import load_tokenizer
     from evojax.evaluation.mjx_rollout import evojax_policy
@@ -59,7 +61,7 @@ def _model_policy(args, env):
     cfg, variables, stats = load_checkpoint(args.checkpoint)
     vis = cfg.backbone.vision
     builder = PromptBuilder(load_tokenizer(), num_views=cfg.backbone.max_views, tokens_per_image=vis.tokens_per_image,
-                            max_length=args.seq_len or 1024)
+                            max_length=args.seq_len or prompt_length(args.checkpoint))
     policy, init = evojax_policy(EvoDepth(cfg), env, prompt_builder=builder, norm_stats=stats,
                                  num_views=cfg.backbone.max_views, num_steps=args.num_inference_steps,
                                  binary_gripper=args.gripper == "binary")
@@ -180,7 +182,6 @@ def main(argv=None):
         from evojax.evaluation import libero_client, metaworld_client
         return (metaworld_client if known.suite == "metaworld" else libero_client).main(rest)
     args = parse(argv)
-    args.seq_len = None
     if args.policy == "model" and not args.checkpoint:
         sys.exit("--checkpoint is required with --policy model")
     return run_mjx(args)

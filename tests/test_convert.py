@@ -455,3 +455,25 @@ def test_sharded_safetensors_without_torch(dirs, converted, tmp_path):
     jax.tree_util.tree_map(np.testing.assert_array_equal, v, v_ref)
     back, _ = _st_tensors(str(tmp_path / "back" / "model.safetensors"))
     _assert_same_tensors(tensors, back, ordered=False)
+
+
+def test_checkpoint_records_the_training_prompt_length(tmp_path):
+    """Evaluation and serving must pad prompts as training did (the expert attends to every context
+    token): the length is stored with the weights; earlier train.py checkpoints give it through
+    training.json; converted reference weights default to 1024."""
+    from evojax.serving.testing import random_variables, serving_tiny_config
+
+    cfg = serving_tiny_config()
+    v = random_variables(cfg)
+    a = C.save_checkpoint(str(tmp_path / "a"), cfg, v, prompt_length=96)
+    b = C.save_checkpoint(str(tmp_path / "b"), cfg, v)
+    assert C.prompt_length(a) == 96 and C.prompt_length(b) == C.REFERENCE_PROMPT_LENGTH == 1024
+    with open(os.path.join(b, "training.json"), "w") as f:
+        json.dump({"step": 1, "config": {"data": {"seq_len": 64}}}, f)
+    assert C.prompt_length(b) == 64
+    with open(os.path.join(a, "tokenizer.json"), "w") as f:
+        json.dump({"tokenizer": "x", "prompt_length": "96"}, f)
+    with pytest.raises(ValueError, match="tokenizer.json: the prompt length"):
+        C.prompt_length(a)
+    with pytest.raises(ValueError, match="prompt_length"):
+        C.save_checkpoint(str(tmp_path / "c"), cfg, v, prompt_length=0)

@@ -29,12 +29,14 @@ SEQ = 64
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
     return write_random_checkpoint(str(tmp_path_factory.mktemp("serving") / "ckpt"), seed=0,
-                                   norm_stats=example_norm_stats(8, 4, seed=1))
+                                   norm_stats=example_norm_stats(8, 4, seed=1), prompt_length=SEQ)
 
 
 @pytest.fixture(scope="module")
 def policy(ckpt):
-    return Policy.from_checkpoint(ckpt, ServingOptions(seq_len=SEQ, batch_sizes=(1, 2), seed=7))
+    p = Policy.from_checkpoint(ckpt, ServingOptions(batch_sizes=(1, 2), seed=7))  # seq_len: the checkpoint's
+    assert p.options.seq_len == SEQ and p.prompts.max_length == SEQ
+    return p
 
 
 @pytest.fixture(scope="module")

@@ -105,9 +105,10 @@ def test_stage2_hand_off_loads_weights_only(stage1_run, tmp_path):
     s1 = stage1_run["trainer"].state
     for a, b in zip(leaves(s1.trainable["action_head"]), leaves(tr2.state.trainable["action_head"])):
         np.testing.assert_array_equal(a, b)
-    from evojax.convert.checkpoint import load_checkpoint
+    from evojax.convert.checkpoint import load_checkpoint, prompt_length
     cfg1, v1, _ = load_checkpoint(os.path.join(stage1_run["workdir"], "final"))
     assert cfg1 == stage1_run["trainer"].model_cfg
+    assert prompt_length(os.path.join(stage1_run["workdir"], "final")) == 64  # data.seq_len, for eval/serving
     np.testing.assert_array_equal(v1["params"]["sem"]["proj"]["kernel"], s1.trainable["sem"]["proj"]["kernel"])
     mu = [x for x in leaves(tr2.state.opt_state) if x.ndim > 0]
     assert all(not x.any() for x in mu)  # fresh optimizer

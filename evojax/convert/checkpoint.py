@@ -4,7 +4,9 @@ Layout of DIR:
   params/                  orbax (StandardCheckpointer) tree {'params': ..., 'buffers': ...}
   model_config.json        {"format": "evojax.EvoDepthConfig", "version": 1, "config": {...}} (dtypes by name)
   norm_stats.json          optional: {arm: {"observation.state": {"min", "max"}, "action": {"min", "max"}}}
-  tokenizer.json           {"tokenizer": <local dir or hub name>} (a reference only; nothing is fetched)
+  tokenizer.json           {"tokenizer": <local dir or hub name>, "prompt_length": L} (a reference only; nothing
+                           is fetched; L = the padded prompt length the weights were trained with, absent
+                           = the reference's 1024)
   conversion.json          optional: source formats, torch dtypes and key order, report (for exact export)
   torch_aside.safetensors  optional: source tensors evojax does not use (DA3 head/cam, original pos_embed ...)
   source_config.<fmt>.json optional: each source's config.json, byte for byte (<fmt> = its naming)
@@ -124,8 +126,10 @@ class Extras:
 
 
 def save_checkpoint(path: str, cfg, variables, *, norm_stats: Mapping | None = None, tokenizer: str | None = None,
-                    extras: Extras | None = None, overwrite: bool = False) -> str:
-    """Writes DIR (see module doc). `variables` = {'params', 'buffers'} (boxed or not; numpy or jax)."""
+                    extras: Extras | None = None, overwrite: bool = False, prompt_length: int | None = None) -> str:
+    """Writes DIR (see module doc). `variables` = {'params', 'buffers'} (boxed or not; numpy or jax);
+    `prompt_length`: the prompt length (tokens) of training, which evaluation and serving must reuse (the
+    action expert attends to every context token, padding included)."""
     import orbax.checkpoint as ocp
     from flax.core import meta
 
@@ -149,8 +153,13 @@ def save_checkpoint(path: str, cfg, variables, *, norm_stats: Mapping | None = N
         with open(os.path.join(path, "norm_stats.json"), "w") as f:
             json.dump(validate_norm_stats(norm_stats), f, indent=1)
     extras = extras or Extras()
+    tok = {"tokenizer": tokenizer or extras.tokenizer or "OpenGVLab/InternVL3-1B"}
+    if prompt_length is not None:
+        if not (isinstance(prompt_length, (int, np.integer)) and prompt_length > 0):
+            raise ValueError(f"prompt_length: expected a positive int, got {prompt_length!r}")
+        tok["prompt_length"] = int(prompt_length)
     with open(os.path.join(path, "tokenizer.json"), "w") as f:
-        json.dump({"tokenizer": tokenizer or extras.tokenizer or "OpenGVLab/InternVL3-1B"}, f)
+        json.dump(tok, f)
     if extras.conversion:
         with open(os.path.join(path, "conversion.json"), "w") as f:
             json.dump(extras.conversion, f, indent=1)
@@ -171,6 +180,29 @@ def _to_numpy(tree):
     if isinstance(tree, Mapping):
         return {k: _to_numpy(v) for k, v in tree.items()}
     return np.asarray(tree)
+
+
+REFERENCE_PROMPT_LENGTH = 1024
+
+
+def prompt_length(path: str) -> int:
+    """The prompt length DIR's weights were trained with: tokenizer.json's `prompt_length`, else the
+    training config train.py stored beside it (training.json, data.seq_len), else the reference's 1024."""
+    path = os.path.abspath(path)
+    n, where = REFERENCE_PROMPT_LENGTH, None
+    tp, trp = os.path.join(path, "tokenizer.json"), os.path.join(path, "training.json")
+    if os.path.exists(tp):
+        with open(tp) as f:
+            if "prompt_length" in (tok := json.load(f)):
+                n, where = tok["prompt_length"], tp
+    if where is None and os.path.exists(trp):
+        with open(trp) as f:
+            seq = json.load(f).get("config", {}).get("data", {}).get("seq_len")
+        if seq is not None:
+            n, where = seq, trp
+    if not (isinstance(n, int) and not isinstance(n, bool) and n > 0):
+        raise ValueError(f"{where}: the prompt length must be a positive int, got {n!r}")
+    return n
 
 
 def load_checkpoint(path: str, *, abstract: Any | None = None):

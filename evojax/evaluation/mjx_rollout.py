@@ -180,7 +180,7 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
 
     binary_gripper: the gripper command (the last action dim) becomes +1 (close) where it is >= 0, else
     -1 (open), as the scripted experts command it (LIBERO's clients binarize the same way); off, the
-    sampled value goes through as is."""
+    sampled value goes through as is. `policy.model_inputs(obs)` is the model's observation dict."""
     from evojax.models import evo_depth as ed
 
     cfg = model.cfg
@@ -189,7 +189,11 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
     if e.state_dim < ds or e.per_action_dim < da:
         raise ValueError(f"the MJX suite needs state_dim >= {ds} and per_action_dim >= {da}; the model has "
                          f"{e.state_dim} and {e.per_action_dim}")
-    enc = prompt_builder.encode(list(env.instructions))
+    n_cams = len(env.cameras)
+    if n_cams > num_views:
+        raise ValueError(f"env renders {n_cams} views, the model takes {num_views}")
+    view_mask = np.arange(num_views) < n_cams  # padded views: black, masked, their image tokens hidden
+    enc = prompt_builder.encode(list(env.instructions), np.tile(view_mask, (len(env.instructions), 1)))
     ids_table, attn_table = jnp.asarray(enc["input_ids"]), jnp.asarray(enc["attention_mask"])
     if norm_stats:
         arm = next(iter(norm_stats.values()))
@@ -202,23 +206,27 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
         s_lo, a_lo = -jnp.ones((ds,)), -jnp.ones((da,))
         s_hi, a_hi = jnp.ones((ds,)), jnp.ones((da,))
 
-    def policy(variables, obs, states, carry, rng):
+    def model_inputs(obs):
+        """Env observations (B envs) -> the model's observation dict, as the training loader builds it."""
         imgs = obs["images"]
         b, v = imgs.shape[:2]
-        if v > num_views:
-            raise ValueError(f"env renders {v} views, the model takes {num_views}")
+        if v != n_cams:
+            raise ValueError(f"observation has {v} views, the env renders {n_cams}")
         pad = jnp.zeros((b, num_views - v) + imgs.shape[2:], jnp.uint8)
-        image_mask = jnp.concatenate([jnp.ones((b, v), bool), jnp.zeros((b, num_views - v), bool)], 1)
+        image_mask = jnp.broadcast_to(jnp.asarray(view_mask), (b, num_views))
         st = jnp.clip(2 * (obs["state"] - s_lo) / (s_hi - s_lo + 1e-8) - 1, -1, 1)
         state = jnp.zeros((b, e.state_dim)).at[:, :ds].set(st)
         action_mask = jnp.zeros((b, e.per_action_dim), bool).at[:, :da].set(True)
-        o = dict(images=jnp.concatenate([imgs, pad], 1), image_mask=image_mask,
-                 input_ids=ids_table[obs["instruction"]], attention_mask=attn_table[obs["instruction"]],
-                 state=state, action_mask=action_mask)
-        chunk = ed.sample_chunk(model, variables, o, rng, num_steps=num_steps)  # (B, H, D)
+        return dict(images=jnp.concatenate([imgs, pad], 1), image_mask=image_mask,
+                    input_ids=ids_table[obs["instruction"]], attention_mask=attn_table[obs["instruction"]],
+                    state=state, action_mask=action_mask)
+
+    def policy(variables, obs, states, carry, rng):
+        chunk = ed.sample_chunk(model, variables, model_inputs(obs), rng, num_steps=num_steps)  # (B, H, D)
         a = jnp.clip((chunk[..., :da] + 1) / 2 * (a_hi - a_lo + 1e-8) + a_lo, -1.0, 1.0)
         if binary_gripper:
             a = a.at[..., da - 1].set(jnp.where(a[..., da - 1] >= 0, 1.0, -1.0))
         return a, carry
 
+    policy.model_inputs = model_inputs
     return policy, lambda b: ()

@@ -23,7 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-sizes", default="1", help="compiled batch buckets, e.g. 1,2,4,8 (default 1)")
     p.add_argument("--batch-wait-ms", type=float, default=2.0, help="how long to gather a batch")
     p.add_argument("--image-size", type=int, default=448, help="host resize target (cv2 INTER_LINEAR)")
-    p.add_argument("--seq-len", type=int, default=1024, help="prompt length in tokens")
+    p.add_argument("--seq-len", type=int, default=None,
+                   help="prompt length in tokens (default: the checkpoint's training length, else 1024)")
     p.add_argument("--embodiment", default=None, help="norm_stats.json key (default: the only one)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first seedless request (k-th: seed+k)")
     p.add_argument("--fixed-seed", action="store_true", help="every seedless request uses --seed")

@@ -31,7 +31,7 @@ RETURN_NORMALIZED_ENV = "EVO_DEPTH_RETURN_NORMALIZED_ACTIONS"
 class ServingOptions:
     """Serving knobs; the defaults reproduce the reference server (spec §9, §11.3-4)."""
     image_size: int = 448               # host resize target (cv2 INTER_LINEAR), as the reference
-    seq_len: int = 1024                 # prompt length (reference: 1024)
+    seq_len: int | None = None          # prompt length; None: the checkpoint's training length, else 1024
     pad_state_before_norm: bool = True  # quirk §11.3: zero-pad to state_dim, then normalize (pads -> -1)
     swap_rb: bool = True                # quirk §11.4: reference protocol treats images as BGR and swaps
     denormalize: bool = True            # reply in robot units (off: EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1)
@@ -123,6 +123,9 @@ class Policy:
         from evojax.models import flow_matching
 
         self.cfg, self.options = cfg, options or ServingOptions()
+        if self.options.seq_len is None:
+            from evojax.convert.checkpoint import REFERENCE_PROMPT_LENGTH
+            self.options = dataclasses.replace(self.options, seq_len=REFERENCE_PROMPT_LENGTH)
         e = cfg.expert
         self.horizon, self.action_dim, self.state_dim = e.horizon, e.per_action_dim, e.state_dim
         self.num_views = cfg.backbone.max_views
@@ -154,7 +157,12 @@ class Policy:
 
     @classmethod
     def from_checkpoint(cls, path: str, options: ServingOptions | None = None, tokenizer=None) -> "Policy":
+        from evojax.convert.checkpoint import prompt_length
+
         cfg, variables, stats, tok_ref = load_serving_checkpoint(path)
+        options = options or ServingOptions()
+        if options.seq_len is None:  # the length the weights were trained with
+            options = dataclasses.replace(options, seq_len=prompt_length(path))
         return cls(cfg, variables, stats, tokenizer if tokenizer is not None else _load_tokenizer(tok_ref), options)
 
     _HOST_OPTIONS = ("pad_state_before_norm", "swap_rb", "denormalize", "seed", "fixed_seed")

@@ -57,9 +57,11 @@ def example_norm_stats(state_dim: int = 8, action_dim: int = 4, seed: int = 0, k
                   "action": {"min": lo_a.tolist(), "max": (lo_a + rng.uniform(1, 3, action_dim)).tolist()}}}
 
 
-def write_random_checkpoint(path: str, cfg=None, seed: int = 0, norm_stats: dict | None = None) -> str:
+def write_random_checkpoint(path: str, cfg=None, seed: int = 0, norm_stats: dict | None = None,
+                            prompt_length: int | None = None) -> str:
     """An evojax checkpoint dir of random weights (tokenizer: the offline-built default)."""
     from evojax.convert.checkpoint import save_checkpoint
     cfg = cfg or serving_tiny_config()
     stats = norm_stats if norm_stats is not None else example_norm_stats()
-    return save_checkpoint(path, cfg, random_variables(cfg, seed), norm_stats=stats, overwrite=True)
+    return save_checkpoint(path, cfg, random_variables(cfg, seed), norm_stats=stats, overwrite=True,
+                           prompt_length=prompt_length)

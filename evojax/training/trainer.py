@@ -305,7 +305,8 @@ class Trainer:
                     "skipped": int(self.state.skipped)}
         final = os.path.join(c.workdir, "final")
         save_checkpoint(final, self.model_cfg, jax.device_get(self.state.variables()),
-                        norm_stats=_jsonable(getattr(self.source, "norm_stats", None)), overwrite=True)
+                        norm_stats=_jsonable(getattr(self.source, "norm_stats", None)), overwrite=True,
+                        prompt_length=int(c.data.seq_len))
         with open(os.path.join(final, "training.json"), "w") as f:
             json.dump({"step": step, "stage": c.stage, "config": c.to_dict()}, f, indent=2, default=str)
         summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
