@@ -46,7 +46,7 @@ for phase in "$@"; do
           --steps 5 --cases 1x2,1x2u5 --out "$OUT/inference.jsonl"
       else  # the cases (b1 × 2 and 3 views, b16), medians of 50, and the unrolled sampler
         bench inference "${SUITE_T_INFER:-330}" $PY benchmarks/inference.py --preset full \
-          --dtype bfloat16 --attention cudnn --cases 1x3,1x3u50,1x2,16x3 --iters 50 \
+          --dtype bfloat16 --attention cudnn --cases 1x3u50,1x3,16x3,1x2 --iters 50 \
           --out "$OUT/inference.jsonl"
       fi
       ;;
