@@ -14,12 +14,16 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import re
 import sys
 import time
 
 from isolated import append_jsonl, emit_result, run_isolated
 
 import numpy as np
+
+GRAPH_FLAGS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 
 
 def _build(args):
@@ -157,7 +161,8 @@ def main():
     p.add_argument("--unroll", type=int, default=1, help="Euler loop unroll factor (steps = fully)")
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--cases", default="1x2,1x3,16x3",
-                   help="comma-separated BATCHxVIEWS, optionally uUNROLL (e.g. 1x3u50: Euler loop fully unrolled)")
+                   help="comma-separated BATCHxVIEWS, optionally uUNROLL (1x3u50: Euler loop fully unrolled) "
+                        "and g (XLA command buffers around while loops too: " + GRAPH_FLAGS + ")")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--views", type=int, default=3)
     p.add_argument("--single", action="store_true", help="run one case in this process (internal)")
@@ -168,23 +173,32 @@ def main():
         return
     rows = []
     for case in args.cases.split(","):
-        shape, _, unroll = case.partition("u")
-        b, v = (int(x) for x in shape.split("x"))
+        m = re.fullmatch(r"(\d+)x(\d+)(?:u(\d+))?(g)?", case.strip())
+        if m is None:
+            raise SystemExit(f"--cases: {case!r} is not BATCHxVIEWS[uUNROLL][g]")
+        b, v, unroll, graphs = m.groups()
         cmd = [sys.executable, __file__, "--single", "--preset", args.preset, "--dtype", args.dtype,
                "--attention", args.attention, "--steps", str(args.steps), "--unroll", unroll or str(args.unroll),
-               "--iters", str(args.iters), "--batch", str(b), "--views", str(v)]
-        row, code, err = run_isolated(cmd)
+               "--iters", str(args.iters), "--batch", b, "--views", v]
+        env = None
+        if graphs:  # XLA command buffers (CUDA graphs) also around while loops and conditionals
+            env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + GRAPH_FLAGS).strip())
+        row, code, err = run_isolated(cmd, env=env)
         if row is None:
-            raise SystemExit(f"case {case} failed (exit {code}): {err}")
+            print(f"case {case} failed (exit {code}): {err}", file=sys.stderr)
+            continue
+        row["case"] = case
         rows.append(row)
         append_jsonl(args.out, row)
+    if not rows:
+        raise SystemExit("every case failed")
     print(f"\n{rows[0]['device']} ({rows[0]['backend']}, jax {rows[0]['jax']}), preset {args.preset}, "
           f"{args.dtype}, attention {args.attention}, {args.steps} steps")
-    print("| batch×views | unroll | median ms | p90 ms | chunks/s | prefix ms | (vision / IDEM) | sampler ms "
+    print("| case | batch×views | unroll | median ms | p90 ms | chunks/s | prefix ms | (vision / IDEM) | sampler ms "
           "| peak GB | compile s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['batch']}×{r['views']} | {r['unroll']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['chunks_per_s']:.1f} | "
+        print(f"| {r['case']} | {r['batch']}×{r['views']} | {r['unroll']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['chunks_per_s']:.1f} | "
               f"{r['prefix_ms']:.2f} | {r['vision_ms']:.2f} / {r.get('idem_ms', float('nan')):.2f} | {r['sampler_ms']:.2f} | {r['peak_gb']:.2f} | {r['compile_s']:.1f} |")
 
 

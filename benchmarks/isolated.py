@@ -13,6 +13,10 @@ import sys
 import traceback
 from typing import Callable
 
+# the repository root, so `python benchmarks/X.py` imports evojax from this checkout without an install
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if _ROOT not in sys.path:
+    sys.path.insert(0, _ROOT)
 
 def emit_result(case: Callable[[], dict]) -> None:
     """In the child: run `case` and print its row, or the error's first line for the parent."""
@@ -27,9 +31,10 @@ def emit_result(case: Callable[[], dict]) -> None:
     print("RESULT " + json.dumps(row), flush=True)
 
 
-def run_isolated(cmd: list[str]) -> tuple[dict | None, int, str]:
-    """In the parent: run `cmd` (stderr streams through) -> (row or None, exit code, error message)."""
-    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=os.environ.copy())
+def run_isolated(cmd: list[str], env: dict | None = None) -> tuple[dict | None, int, str]:
+    """In the parent: run `cmd` (stderr streams through; `env`: the child's environment, default ours)
+    -> (row or None, exit code, error message)."""
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env if env is not None else os.environ.copy())
     out = proc.stdout.splitlines()
     rows = [json.loads(l[len("RESULT "):]) for l in out if l.startswith("RESULT ")]
     if proc.returncode == 0 and rows:
