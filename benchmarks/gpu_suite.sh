@@ -4,7 +4,7 @@
 #   bash benchmarks/gpu_suite.sh setup lp_start lp_wait     # learning proof in its own process session
 #   bash benchmarks/gpu_suite.sh lp_wait infer              # collect it (≈ 600 s in all); inference cases
 #   bash benchmarks/gpu_suite.sh setup train train1         # stage-3 (remat full, dots) and stage-1 steps
-#   bash benchmarks/gpu_suite.sh setup rollout infer_graphs # rollout; inference with CUDA graphs
+#   bash benchmarks/gpu_suite.sh setup rollout infer_graphs # rollout; sampler variants (graphs, XLA attn)
 #   bash benchmarks/gpu_suite.sh loader                     # carry .whl/data (av, grain): the data loader
 #   bash benchmarks/gpu_suite.sh setup envs                 # MJX physics / rendering (measured: RESULTS.md)
 # Logs and JSON lines go to $OUT (or benchmarks/out); $OUT returns at most 8 files, so a call runs at
@@ -43,22 +43,25 @@ for phase in "$@"; do
       $PY -c 'import jax; print("jax", jax.__version__, jax.devices())' | tee -a "$OUT/suite.log"
       ;;
     infer)
+      rm -rf /tmp/evojax-traces
       if [ $tiny = 1 ]; then
         bench inference 300 $PY benchmarks/inference.py --preset tiny --dtype float32 --iters 3 \
-          --steps 5 --cases 1x2,1x2u5 --out "$OUT/inference.jsonl"
+          --steps 5 --cases 1x2,1x2u5 --trace /tmp/evojax-traces --out "$OUT/inference.jsonl"
       else  # the cases (b1 × 2 and 3 views, b16), medians of 50, and the unrolled sampler
         bench inference "${SUITE_T_INFER:-420}" $PY benchmarks/inference.py --preset full \
           --dtype bfloat16 --attention cudnn --cases 1x3u50,1x3,16x3,1x2 --iters 50 \
-          --out "$OUT/inference.jsonl"
+          --trace /tmp/evojax-traces --out "$OUT/inference.jsonl"
       fi
+      $PY benchmarks/trace_summary.py /tmp/evojax-traces > "$OUT/trace_summary.log" 2>&1
+      (cd /tmp/evojax-traces 2>/dev/null && find . -name '*.trace.json.gz' | tar czf "$OUT/traces.tgz" -T -)
       ;;
-    infer_graphs)  # the same with XLA command buffers around the Euler loop (case suffix g)
+    infer_graphs)  # CUDA graphs around the Euler loop (case suffix g); the expert on XLA attention (e)
       if [ $tiny = 1 ]; then
         bench inference_graphs 300 $PY benchmarks/inference.py --preset tiny --dtype float32 --iters 3 \
-          --steps 5 --cases 1x2g --out "$OUT/inference_graphs.jsonl"
+          --steps 5 --cases 1x2g,1x2e --out "$OUT/inference_graphs.jsonl"
       else
-        bench inference_graphs "${SUITE_T_INFER_GRAPHS:-240}" $PY benchmarks/inference.py --preset full \
-          --dtype bfloat16 --attention cudnn --cases 1x3g,1x3u50g --iters 50 --out "$OUT/inference_graphs.jsonl"
+        bench inference_graphs "${SUITE_T_INFER_GRAPHS:-300}" $PY benchmarks/inference.py --preset full \
+          --dtype bfloat16 --attention cudnn --cases 1x3g,1x3u50g,1x3e --iters 50 --out "$OUT/inference_graphs.jsonl"
       fi
       ;;
     train)

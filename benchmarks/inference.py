@@ -43,7 +43,7 @@ def _build(args):
         backbone=dataclasses.replace(bb, vision=dataclasses.replace(bb.vision, attention_impl=impl),
                                      lm=dataclasses.replace(bb.lm, attention_impl=impl)),
         idem=dataclasses.replace(cfg.idem, attention_impl=impl),
-        expert=dataclasses.replace(cfg.expert, attention_impl=impl))
+        expert=dataclasses.replace(cfg.expert, attention_impl=None if args.expert_xla else impl))
     model = ed.EvoDepth(cfg)
     b, v = args.batch, args.views
     seq = 1024 if args.preset == "full" else None
@@ -140,10 +140,16 @@ def run_case(args) -> dict:
                                                                      num_steps=cfg.num_inference_steps,
                                                                      unroll=cfg.sampler_unroll))
     head_med, _ = _time(lambda: head(ev, ctx, obs["state"], obs["action_mask"], key), args.iters)
+    if args.trace:  # a profiler trace of 3 chunks; benchmarks/trace_summary.py sums its device time by op
+        with jax.profiler.trace(args.trace, create_perfetto_trace=True):
+            for _ in range(3):
+                jax.block_until_ready(sample(variables, obs, key))
+        log(f"trace of 3 chunks in {args.trace}")
     parts = _prefix_parts(cfg, variables, obs, args.iters)
     log("parts " + ", ".join(f"{k} {x * 1e3:.2f} ms" for k, x in parts.items()))
     stats = jax.devices()[0].memory_stats() or {}
-    return dict(preset=args.preset, dtype=args.dtype, attention=args.attention, unroll=args.unroll, batch=args.batch,
+    return dict(preset=args.preset, dtype=args.dtype, attention=args.attention, expert_attention="xla" if
+                args.expert_xla else args.attention, unroll=args.unroll, batch=args.batch,
                 views=args.views,
                 steps=cfg.num_inference_steps, params=n_params, median_ms=med * 1e3, p90_ms=p90 * 1e3,
                 chunks_per_s=args.batch / med, prefix_ms=pre_med * 1e3, sampler_ms=head_med * 1e3,
@@ -162,7 +168,10 @@ def main():
     p.add_argument("--iters", type=int, default=50)
     p.add_argument("--cases", default="1x2,1x3,16x3",
                    help="comma-separated BATCHxVIEWS, optionally uUNROLL (1x3u50: Euler loop fully unrolled) "
-                        "and g (XLA command buffers around while loops too: " + GRAPH_FLAGS + ")")
+                        "g (XLA command buffers around while loops too: " + GRAPH_FLAGS + ") and e (the "
+                        "action expert on XLA attention whatever --attention says)")
+    p.add_argument("--expert-xla", action="store_true", help="the action expert on XLA attention (internal)")
+    p.add_argument("--trace", default=None, help="DIR: a profiler trace of 3 chunks of each case (DIR/CASE)")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--views", type=int, default=3)
     p.add_argument("--single", action="store_true", help="run one case in this process (internal)")
@@ -173,13 +182,15 @@ def main():
         return
     rows = []
     for case in args.cases.split(","):
-        m = re.fullmatch(r"(\d+)x(\d+)(?:u(\d+))?(g)?", case.strip())
+        m = re.fullmatch(r"(\d+)x(\d+)(?:u(\d+))?(g)?(e)?", case.strip())
         if m is None:
-            raise SystemExit(f"--cases: {case!r} is not BATCHxVIEWS[uUNROLL][g]")
-        b, v, unroll, graphs = m.groups()
+            raise SystemExit(f"--cases: {case!r} is not BATCHxVIEWS[uUNROLL][g][e]")
+        b, v, unroll, graphs, expert_xla = m.groups()
         cmd = [sys.executable, __file__, "--single", "--preset", args.preset, "--dtype", args.dtype,
                "--attention", args.attention, "--steps", str(args.steps), "--unroll", unroll or str(args.unroll),
-               "--iters", str(args.iters), "--batch", b, "--views", v]
+               "--iters", str(args.iters), "--batch", b, "--views", v] + (["--expert-xla"] if expert_xla else [])
+        if args.trace:
+            cmd += ["--trace", os.path.join(args.trace, case)]
         env = None
         if graphs:  # XLA command buffers (CUDA graphs) also around while loops and conditionals
             env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + GRAPH_FLAGS).strip())
