@@ -49,6 +49,12 @@ def make_source(config, model_cfg):
     raise ValueError(f"data.source must be 'synthetic' or 'lerobot', got {d.source!r}")
 
 
+def _flops(cost) -> float:
+    """The 'flops' entry of an XLA cost analysis (a dict, or a list of one), NaN when absent."""
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float((cost or {}).get("flops", float("nan")))
+
+
 def param_table(state: TrainState) -> str:
     def count(t):
         return sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(t))
@@ -160,14 +166,11 @@ class Trainer:
         c_model.remat, c_model.attention_impl = "none", "xla"
         model = ed.EvoDepth(build_model_config(c_model))
         plain = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), t)
-        batch = self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source))
         batch = {k: jax.ShapeDtypeStruct((np.shape(v)[0] * jax.process_count(),) + np.shape(v)[1:],
-                                         np.asarray(v).dtype) for k, v in batch.items()}
+                                         np.asarray(v).dtype) for k, v in self._probe_batch().items()}
         with jax.default_device(jax.devices("cpu")[0]):
             step = jax.jit(self._step(model, jax.random.key(0)))
-            cost = step.lower(plain(self.state), batch).cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        return float((cost or {}).get("flops", float("nan")))
+            return _flops(step.lower(plain(self.state), batch).cost_analysis())
 
     def _abstract_state(self):
         return jax.tree_util.tree_map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
@@ -183,14 +186,12 @@ class Trainer:
     def flops_per_step(self, compiled: bool = True) -> float:
         """XLA's FLOP count of one train step: of the compiled executable, or (cheaper, no compile)
         of the lowered HLO."""
-        return self._step_flops(self.step_fn, compiled)
+        lowered = self.step_fn.lower(self._abstract_state(), self._device_batch(self._probe_batch()))
+        return _flops(lowered.compile().cost_analysis() if compiled else lowered.cost_analysis())
 
-    def _step_flops(self, step, compiled: bool) -> float:
-        batch = self._device_batch(self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source)))
-        lowered = step.lower(self._abstract_state(), batch)
-        cost = lowered.compile().cost_analysis() if compiled else lowered.cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        return float((cost or {}).get("flops", float("nan")))
+    def _probe_batch(self) -> dict:
+        """One host batch, for lowering (shapes and dtypes only)."""
+        return self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source))
 
     def evaluate(self) -> dict[str, float]:
         """Success rate per MJX task of the current weights (rollouts compiled once, weights passed in)."""
