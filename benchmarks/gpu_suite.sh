@@ -116,9 +116,14 @@ for phase in "$@"; do
       LP_DIR=$LP_DIR PY=$PY setsid nohup bash scripts/learning_proof.sh > "$LP_DIR/run.log" 2>&1 &
       log "learning proof started (pid $!, log $LP_DIR/run.log)"
       ;;
-    lp_wait)
+    lp_wait)  # returns at once on a machine where no proof runs (a fresh one, or the proof died)
+      if [ ! -f "$LP_DIR/run.log" ]; then
+        log "lp_wait: no learning proof on this machine ($LP_DIR/run.log missing)"
+        continue
+      fi
       t_end=$(( $(date +%s) + ${LP_WAIT_S:-540} ))
-      while [ "$(date +%s)" -lt $t_end ] && ! grep -q "learning proof finished" "$LP_DIR/run.log" 2>/dev/null; do
+      while [ "$(date +%s)" -lt $t_end ] && ! grep -q "learning proof finished" "$LP_DIR/run.log" 2>/dev/null \
+            && pgrep -f "[l]earning_proof.sh" > /dev/null; do
         sleep 10
       done
       log "lp_wait: $(tail -n 1 "$LP_DIR/run.log" 2>/dev/null)"
