@@ -121,6 +121,8 @@ def run_mjx(args) -> dict:
     tasks = args.tasks or sorted(envs.TASKS)
     os.makedirs(args.out, exist_ok=True)
     rows, t_all = [], time.perf_counter()
+    b = min(args.num_envs, args.episodes_per_task)  # envs per rollout call
+    shard = _shard(args, b)
     for task in tasks:
         for variant in args.variants:
             env = envs.make(task, variant, image_size=args.image_size, yaw=args.yaw)
@@ -134,10 +136,9 @@ def run_mjx(args) -> dict:
             else:
                 policy, init, params = _model_policy(args, env)
                 k = args.execute_steps
-            b = min(args.num_envs, args.episodes_per_task)
             fn = make_rollout(env, policy, init, num_envs=b, execute_steps=k, max_steps=args.max_steps,
                               video_envs=min(args.videos, b), renderer=args.renderer,
-                              shard=_shard(args, b))
+                              shard=shard)
             succ, lens, n_eps, t0, frames = [], [], 0, time.perf_counter(), None
             rng = jax.random.key(args.seed)
             while n_eps < args.episodes_per_task:
@@ -161,7 +162,7 @@ def run_mjx(args) -> dict:
     total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
     result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, yaw=args.yaw, gripper=args.gripper,
                   execute_steps=args.execute_steps,
-                  renderer=args.renderer, env_devices=jax.local_device_count() if _shard(args, min(args.num_envs, args.episodes_per_task)) else 1,
+                  renderer=args.renderer, env_devices=jax.local_device_count() if shard else 1,
                   rows=rows,
                   mean_success=float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0,
                   successes=total[0], episodes=total[1], seconds=time.perf_counter() - t_all)
