@@ -4,6 +4,7 @@
 # accelerator (run side by side). Everything is a knob so the same script runs on a GPU or, scaled
 # down, on CPU:
 #   LP_DIR LP_TASKS LP_EPISODES LP_STEPS LP_BATCH LP_EVAL_EPISODES LP_DTYPE LP_GEN_BATCH LP_ABLATION
+#   LP_ACTION_NOISE (noise injection in the demos: the experts recover from perturbed motions)
 #   LP_TRAIN_FLAGS (extra train.py flags, e.g. "--config.model.preset=tiny --config.lr=1e-3")
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,13 +17,14 @@ BATCH=${LP_BATCH:-64}
 EVAL_EPISODES=${LP_EVAL_EPISODES:-100}
 DTYPE=${LP_DTYPE:-bfloat16}
 ABLATION=${LP_ABLATION:-1}
+ACTION_NOISE=${LP_ACTION_NOISE:-0.5}
 t0=$(date +%s)
 mkdir -p "$DIR"
 
 if [ ! -f "$DIR/data/dataset.yaml" ]; then
   echo "== demonstrations: $EPISODES per task ($TASKS)"
   $PY -m evojax.envs.generate --tasks $TASKS --episodes "$EPISODES" --batch "${LP_GEN_BATCH:-64}" \
-    --image-size 112 --image-storage parquet --out "$DIR/data"
+    --image-size 112 --image-storage parquet --action-noise "$ACTION_NOISE" --out "$DIR/data"
 fi
 echo "demos done at $(( $(date +%s) - t0 )) s"
 

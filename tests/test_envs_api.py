@@ -171,3 +171,27 @@ def test_collect_compiles_the_renderer_once(collected):
     want = one(*(traj[k][t, b] for k in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat")))
     assert got.shape == (7, len(env.cameras), 32, 32, 3) and got.dtype == np.uint8
     np.testing.assert_array_equal(got, np.asarray(want))
+
+
+def test_action_noise_perturbs_the_executed_motion_and_records_the_clean_action():
+    """Noise injection: a policy that commands 'stay, gripper closed' is recorded as exactly that, but with
+    action_noise the hand wanders (the executed action was perturbed); without noise it stays put."""
+    from evojax.envs.core import rollout_expert
+
+    env = envs.make("press_button", image_size=8)
+    hold = np.zeros(env.action_dim, np.float32)
+    hold[-1] = 1.0
+
+    def stay(state, carry, key):
+        return jnp.asarray(hold), carry
+
+    runs = {sigma: rollout_expert(env, jax.random.PRNGKey(3), 2, steps=6, policy=stay, record=True,
+                                  action_noise=sigma)[3] for sigma in (0.0, 0.5)}
+    for traj in runs.values():
+        np.testing.assert_array_equal(np.asarray(traj["action"]), np.broadcast_to(hold, (6, 2, env.action_dim)))
+    drift = {s: np.abs(np.asarray(t["state"][-1, :, :3]) - np.asarray(t["state"][0, :, :3])).max()
+             for s, t in runs.items()}
+    assert drift[0.0] < 1e-3, drift
+    assert drift[0.5] > 3e-3, drift  # 5 noisy steps of ~5 mm each
+    with pytest.raises(ValueError, match="action_noise"):
+        rollout_expert(env, jax.random.PRNGKey(3), 2, steps=6, policy=stay, action_noise=-0.1)

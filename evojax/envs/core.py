@@ -329,18 +329,24 @@ class BatchEnv:
 
 
 def rollout_expert(env: TabletopEnv, rng: jax.Array, batch_size: int, steps: int | None = None,
-                   policy: Callable | None = None, record: bool = False, random_mask=None):
+                   policy: Callable | None = None, record: bool = False, random_mask=None,
+                   action_noise: float = 0.0):
     """Run B episodes (no auto-reset) of the expert (or `policy(state, carry, key) -> (a, carry)`).
 
     random_mask (B,) bool: those envs take uniform random actions in [-1, 1]^action_dim instead (same compiled fn).
+    action_noise: std of Gaussian noise added to the executed motion dims (all but the gripper) while the
+    trajectory records the expert's own action -- noise injection (DART, Laskey et al. 2017): the closed-loop
+    expert corrects the perturbation, so the demonstrations show recoveries from near-miss states.
     Returns (final State batch, success_any (B,) bool, first success step (B,), trajectory or None), where the
     trajectory holds 'state' (T, B, env.state_dim), 'action' (T, B, env.action_dim) and 'data' leaves needed
     for rendering.
     """
     steps = steps or env.max_steps
+    if not action_noise >= 0.0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     fn = _rollout_fn(env, batch_size, steps, policy, record)
     mask = jnp.zeros((batch_size,), bool) if random_mask is None else jnp.asarray(random_mask, bool)
-    return fn(rng, mask)
+    return fn(rng, mask, jnp.float32(action_noise))
 
 
 @functools.lru_cache(maxsize=32)
@@ -348,22 +354,24 @@ def _rollout_fn(env, batch_size, steps, policy, record):
     pol = policy or (lambda s, c, k: env.expert(s, c))
 
     @jax.jit
-    def run(rng, random_mask):
+    def run(rng, random_mask, noise_std):
         k0, k1 = jax.random.split(rng)
         s = jax.vmap(env.reset)(jax.random.split(k0, batch_size))
         c = jax.vmap(lambda _: env.expert_init())(jnp.arange(batch_size))
 
         def body(carry, k):
             s, c, ok, first = carry
-            ka, kr = jax.random.split(k)
+            ka, kr, kn = jax.random.split(k, 3)
             a, c = jax.vmap(pol)(s, c, jax.random.split(ka, batch_size))
             a = jnp.where(random_mask[:, None], jax.random.uniform(kr, a.shape, minval=-1.0, maxval=1.0), a)
+            motion = jnp.arange(a.shape[-1]) < a.shape[-1] - 1
+            executed = a + jnp.where(motion & ~random_mask[:, None], noise_std, 0.0) * jax.random.normal(kn, a.shape)
             out = None
             if record:
                 out = {"state": jax.vmap(env.state_vector)(s.data), "action": a,
                        "geom_xpos": s.data.geom_xpos, "geom_xmat": s.data.geom_xmat,
                        "cam_xpos": s.data.cam_xpos, "cam_xmat": s.data.cam_xmat, "success": s.info["success"]}
-            s = jax.vmap(env.step)(s, a)
+            s = jax.vmap(env.step)(s, executed)
             newly = s.info["success"] & ~ok
             first = jnp.where(newly, s.t, first)
             return (s, c, ok | s.info["success"], first), out

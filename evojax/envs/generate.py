@@ -69,14 +69,17 @@ def render_frames(env, traj: dict, t: np.ndarray, b: np.ndarray, render_batch: i
     return np.concatenate(out)[:n]
 
 
-def collect(env, n_episodes: int, seed: int = 0, batch: int = 32, render_batch: int = 64, progress: bool = True):
+def collect(env, n_episodes: int, seed: int = 0, batch: int = 32, render_batch: int = 64, progress: bool = True,
+            action_noise: float = 0.0):
     """n_episodes successful expert episodes as numpy dicts for `write_lerobot_v30`, and (successes, attempts)
-    over all simulated episodes (whole batches)."""
+    over all simulated episodes (whole batches). action_noise: see `rollout_expert` (recorded actions stay
+    the expert's)."""
     episodes, attempts, successes, rnd = [], 0, 0, 0
     key = jax.random.PRNGKey(seed)
     bar = _progress(range(n_episodes), n_episodes, env.task.name) if progress else None
     while len(episodes) < n_episodes:
-        final, ok, first, traj = rollout_expert(env, jax.random.fold_in(key, rnd), batch, record=True)
+        final, ok, first, traj = rollout_expert(env, jax.random.fold_in(key, rnd), batch, record=True,
+                                                   action_noise=action_noise)
         rnd += 1
         attempts += batch
         ok, first = np.asarray(ok), np.asarray(first)
@@ -113,11 +116,13 @@ def dataset_yaml(out: Path, task_dirs: dict[str, Path]) -> dict:
 
 
 def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_size: int = 224,
-             variant: str = "default", progress: bool = True, image_storage: str = "video", yaw: bool = False) -> dict:
+             variant: str = "default", progress: bool = True, image_storage: str = "video", yaw: bool = False,
+             action_noise: float = 0.0) -> dict:
     """Writes the datasets and the YAML; returns {task: (episodes kept, expert successes, attempts)}.
 
     image_storage 'video' (mp4 per camera, as LeRobot records) or 'parquet' (PNG cells in the data
-    parquet: no PyAV needed to write or read). yaw: envs with the yaw action (5-dim action and state)."""
+    parquet: no PyAV needed to write or read). yaw: envs with the yaw action (5-dim action and state).
+    action_noise: Gaussian std on the executed motion actions (`rollout_expert`)."""
     if image_storage not in ("video", "parquet"):
         raise ValueError(f"image_storage must be 'video' or 'parquet', got {image_storage!r}")
     from evojax.data.write_lerobot import write_lerobot_v30
@@ -127,7 +132,8 @@ def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_si
     stats, dirs = {}, {}
     for i, name in enumerate(tasks):
         env = envs.make(name, variant=variant, image_size=image_size, yaw=yaw)
-        eps, (succ, attempts) = collect(env, episodes, seed=seed + 1000 * i, batch=batch, progress=progress)
+        eps, (succ, attempts) = collect(env, episodes, seed=seed + 1000 * i, batch=batch, progress=progress,
+                                     action_noise=action_noise)
         d = out / name.replace("/", "__")
         write_lerobot_v30(d, eps, fps=CONTROL_HZ, episodes_per_file=max(1, min(len(eps), 50)),
                           robot_type=EMBODIMENT, video_keys=None if image_storage == "video" else [])
@@ -150,9 +156,12 @@ def main(argv=None):
                    help="mp4 per camera, or PNG images in the data parquet (no PyAV needed)")
     p.add_argument("--yaw", action="store_true",
                    help="yaw action: action (5,) [dx, dy, dz, dyaw, grip], state (5,) [hand xyz, yaw, opening]")
+    p.add_argument("--action-noise", type=float, default=0.0,
+                   help="std of Gaussian noise on the executed motion actions; the dataset keeps the expert's "
+                        "clean actions, so it shows recoveries (DART noise injection)")
     a = p.parse_args(argv)
     stats = generate(a.tasks, a.episodes, a.out, seed=a.seed, batch=a.batch, image_size=a.image_size,
-                     image_storage=a.image_storage, yaw=a.yaw)
+                     image_storage=a.image_storage, yaw=a.yaw, action_noise=a.action_noise)
     for k, (n, succ, att) in stats.items():
         print(f"{k}: kept {n} episodes; expert succeeded in {succ} of {att} simulated")
     print(f"wrote {a.out}/dataset.yaml")
