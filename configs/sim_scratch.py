@@ -4,7 +4,9 @@
         --episodes 200 --image-size 112 --image-storage parquet --out runs/sim_data
     python train.py --config=sim_scratch --config.data.config_path=runs/sim_data/dataset.yaml
 
-Everything is trained except the random token embedding (freeze table 'scratch'); a larger learning
+Everything is trained except the random token embedding (freeze table 'scratch'); SEM's FiLM as
+h·(1+γ)+β with zero-initialised modulation (the depth model starts as Evo-1 and learns what depth adds; the
+reference's h·γ+β would scale every token by a random γ at step 0); a larger learning
 rate than the fine-tuning recipe, no image augmentation (evaluation renders the same scenes), frames
 decoded once and cached (the dataset is small). scripts/learning_proof.sh runs the whole proof.
 """
@@ -13,7 +15,7 @@ from configs.common import base_config
 
 
 def get_config():
-    c = base_config("scratch", num_steps=6000)
+    c = base_config("scratch", num_steps=8000)
     c.model.preset = "small"
     c.model.remat = "none"           # ~50M params at 112 px: activations fit without recompute
     c.workdir = "runs/sim_scratch"
@@ -27,6 +29,7 @@ def get_config():
     c.use_augmentation = False
     c.model.drop_path_rate = 0.0
     c.model.num_inference_steps = 10
+    c.model.film_mode = "one_plus"
     c.data.source = "lerobot"
     c.data.seq_len = 96
     c.data.num_workers = 0

@@ -250,3 +250,30 @@ def test_model_image_size_override():
     c.image_size = 50
     with pytest.raises(ValueError, match="multiple of 28"):
         build_model_config(c)
+
+
+def test_from_scratch_depth_model_starts_as_evo1():
+    """configs/sim_scratch: with film_mode one_plus (zero-initialised modulation) the freshly initialised depth
+    model's context tokens equal those of the same weights without IDEM/SEM (use_depth=False)."""
+    import dataclasses
+
+    from configs import sim_scratch
+    from evojax.models import evo_depth as ed
+    from evojax.training.model_config import build_model_config
+
+    c = sim_scratch.get_config().model
+    c.preset, c.dtype = "tiny", "float32"
+    cfg = build_model_config(c)
+    assert cfg.sem.film_mode == "one_plus" and cfg.use_depth
+    from flax.core import meta
+
+    model = ed.EvoDepth(cfg)
+    images, image_mask, ids, attn, *_ = ed.example_inputs(cfg, 2, 3)
+    images = np.random.default_rng(0).integers(0, 256, images.shape, dtype=np.uint8)
+    args = (jnp.asarray(images), jnp.array([[1, 1, 0], [1, 0, 0]], bool), ids, attn)
+    variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 2, 3))
+    ctx, _ = model.apply(variables, *args, method=ed.EvoDepth.prefix)
+    evo1 = ed.EvoDepth(dataclasses.replace(cfg, use_depth=False))
+    v1 = {"params": {k: variables["params"][k] for k in ("vlm", "action_head")}, "buffers": variables["buffers"]}
+    ctx1, _ = evo1.apply(v1, *args, method=ed.EvoDepth.prefix)
+    np.testing.assert_allclose(np.asarray(ctx), np.asarray(ctx1), rtol=1e-6, atol=1e-6)
