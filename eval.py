@@ -43,6 +43,9 @@ def parse(argv=None):
     p.add_argument("--num-inference-steps", type=int, default=None)
     p.add_argument("--seq-len", type=int, default=None,
                    help="prompt length in tokens (default: the checkpoint's training length, else 1024)")
+    p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
+                   help="the model's attention: auto = cuDNN's fused kernel on GPUs for bf16/fp16 models "
+                        "(XLA's materializes every score matrix), else XLA's")
     p.add_argument("--gripper", choices=["binary", "continuous"], default="binary",
                    help="the model's gripper command: binarized to +-1 as the scripted experts give it, or as sampled")
     p.add_argument("--videos", type=int, default=2, help="GIFs per task/variant")
@@ -57,15 +60,18 @@ def _model_policy(args, env):
     from evojax.data.tokenizer import load_tokenizer
     from evojax.evaluation.mjx_rollout import evojax_policy
     from evojax.models.evo_depth import EvoDepth
+    from evojax.models.layers import resolve_attention
 
     cfg, variables, stats = load_checkpoint(args.checkpoint)
+    impl = resolve_attention(args.attention, cfg.backbone.vision.dtype)
+    cfg = cfg.with_attention(impl)
     vis = cfg.backbone.vision
     builder = PromptBuilder(load_tokenizer(), num_views=cfg.backbone.max_views, tokens_per_image=vis.tokens_per_image,
                             max_length=args.seq_len or prompt_length(args.checkpoint))
     policy, init = evojax_policy(EvoDepth(cfg), env, prompt_builder=builder, norm_stats=stats,
                                  num_views=cfg.backbone.max_views, num_steps=args.num_inference_steps,
                                  binary_gripper=args.gripper == "binary")
-    return policy, init, variables
+    return policy, init, variables, impl or "xla"
 
 
 def _plot(rows, path):
@@ -120,7 +126,7 @@ def run_mjx(args) -> dict:
 
     tasks = args.tasks or sorted(envs.TASKS)
     os.makedirs(args.out, exist_ok=True)
-    rows, t_all = [], time.perf_counter()
+    rows, t_all, attention = [], time.perf_counter(), None
     b = min(args.num_envs, args.episodes_per_task)  # envs per rollout call
     shard = _shard(args, b)
     for task in tasks:
@@ -134,7 +140,7 @@ def run_mjx(args) -> dict:
                 policy, init = random_policy(args.execute_steps, env.action_dim)
                 k = args.execute_steps
             else:
-                policy, init, params = _model_policy(args, env)
+                policy, init, params, attention = _model_policy(args, env)
                 k = args.execute_steps
             fn = make_rollout(env, policy, init, num_envs=b, execute_steps=k, max_steps=args.max_steps,
                               video_envs=min(args.videos, b), renderer=args.renderer,
@@ -161,7 +167,7 @@ def run_mjx(args) -> dict:
                   f"{row['episodes_per_s']:.2f} ep/s", flush=True)
     total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
     result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, yaw=args.yaw, gripper=args.gripper,
-                  execute_steps=args.execute_steps,
+                  execute_steps=args.execute_steps, attention=attention,
                   renderer=args.renderer, env_devices=jax.local_device_count() if shard else 1,
                   rows=rows,
                   mean_success=float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0,

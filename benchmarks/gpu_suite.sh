@@ -138,8 +138,8 @@ for phase in "$@"; do
         bench rollout 300 $PY benchmarks/rollout.py --preset tiny --image-size 56 --batch-sizes 2 \
           --chunks 2 --num-inference-steps 5 --out "$OUT/rollout.jsonl"
       else
-        bench rollout "${SUITE_T_ROLLOUT:-240}" $PY benchmarks/rollout.py --batch-sizes 16 32 64 \
-          --out "$OUT/rollout.jsonl"
+        bench rollout "${SUITE_T_ROLLOUT:-300}" $PY benchmarks/rollout.py --batch-sizes 64 16 \
+          --attention cudnn --out "$OUT/rollout.jsonl"
       fi
       ;;
     *) echo "unknown phase $phase" >&2; exit 2 ;;

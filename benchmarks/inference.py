@@ -13,7 +13,6 @@ and the sampler (context K/V + N steps) alone.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import re
 import sys
@@ -37,14 +36,8 @@ def _build(args):
     preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny
     cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.steps, sampler_unroll=args.unroll)
     impl = None if args.attention == "xla" else args.attention
-    bb = cfg.backbone
-    cfg = dataclasses.replace(
-        cfg,
-        backbone=dataclasses.replace(bb, vision=dataclasses.replace(bb.vision, attention_impl=impl),
-                                     lm=dataclasses.replace(bb.lm, attention_impl=impl)),
-        idem=dataclasses.replace(cfg.idem, attention_impl=impl),
-        expert=dataclasses.replace(cfg.expert, attention_impl=None if args.expert_xla else impl))
-    model = ed.EvoDepth(cfg)
+    cfg = cfg.with_attention(impl, expert_impl=None if args.expert_xla else impl)
+    model, bb = ed.EvoDepth(cfg), cfg.backbone
     b, v = args.batch, args.views
     seq = 1024 if args.preset == "full" else None
     variables = random_variables(cfg, seed=0, views=v, seq_len=seq, on_device=True)  # no compile of the init's forward

@@ -76,15 +76,11 @@ def _config(args):
     preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny
     cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.num_inference_steps)
     impl = None if args.attention == "xla" else args.attention
-    bb, e = cfg.backbone, cfg.expert
+    cfg = cfg.with_attention(impl)
+    e = cfg.expert
     return dataclasses.replace(
-        cfg,
-        backbone=dataclasses.replace(bb, vision=dataclasses.replace(bb.vision, attention_impl=impl),
-                                     lm=dataclasses.replace(bb.lm, attention_impl=impl)),
-        idem=dataclasses.replace(cfg.idem, attention_impl=impl),
-        expert=dataclasses.replace(e, attention_impl=impl, state_dim=max(e.state_dim, 4),
-                                   per_action_dim=max(e.per_action_dim, 4),
-                                   horizon=max(e.horizon, args.execute_steps)))
+        cfg, expert=dataclasses.replace(e, state_dim=max(e.state_dim, 4), per_action_dim=max(e.per_action_dim, 4),
+                                                   horizon=max(e.horizon, args.execute_steps)))
 
 
 def _compile(fn, *args):
@@ -147,11 +143,15 @@ def run_case(args) -> dict:
                            render_chunk=args.render_chunk)
     key = jax.random.key(args.seed + 1)
     roll_c, compile_s = _compile(rollout, key, variables)
-    log(f"rollout compiled in {compile_s:.1f}s")
-    t_roll = _time(roll_c, key, variables, reps=args.reps)
-    log(f"rollout {t_roll:.3f}s for {args.chunks} chunks")
     mem = roll_c.memory_analysis()
     temp_gb = getattr(mem, "temp_size_in_bytes", float("nan")) / 1e9 if mem is not None else float("nan")
+    log(f"rollout compiled in {compile_s:.1f}s, XLA temp {temp_gb:.1f} GB")
+    limit = (jax.devices()[0].memory_stats() or {}).get("bytes_limit")
+    if limit and temp_gb * 1e9 > limit:  # fail in a second instead of at the allocation
+        raise RuntimeError(f"the rollout needs {temp_gb:.1f} GB of XLA temp memory, the device has "
+                           f"{limit / 1e9:.1f} GB (XLA attention materializes the score matrices: --attention cudnn)")
+    t_roll = _time(roll_c, key, variables, reps=args.reps)
+    log(f"rollout {t_roll:.3f}s for {args.chunks} chunks")
 
     # its three parts alone, same shapes
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(args.seed + 2), b))

@@ -34,9 +34,10 @@ train() {  # name use_depth
     --config.data.config_path="$DIR/data/dataset.yaml" --config.progress=False ${LP_TRAIN_FLAGS:-} \
     > "$DIR/$1.train.log" 2>&1
 }
-evaluate() {  # name
+evaluate() {  # name (XLA attention: the path the H100 proofs of sessions 4-5 measured)
   $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --episodes-per-task "$EVAL_EPISODES" \
     --num-envs "$EVAL_EPISODES" --execute-steps 8 --image-size 112 --videos 1 --out "$DIR/$1.eval" \
+    --attention xla \
     > "$DIR/$1.eval.log" 2>&1
 }
 

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evojax.models.layers import attention
+from evojax.models.layers import attention, resolve_attention
 
 
 def _qkv(b, t, s, n, kv, h, seed=0):
@@ -56,3 +56,33 @@ def test_padding_is_a_no_op_for_aligned_lengths():
     q, k, v = _qkv(1, 16, 24, 2, 2, 8)
     jaxpr = str(jax.make_jaxpr(lambda q, k, v: attention(q, k, v, scale=1.0, pad_to=8))(q, k, v))
     assert "pad" not in jaxpr
+
+
+def test_resolve_attention():
+    """'auto' takes cuDNN's fused kernel only on GPUs for half-precision compute; an explicit 'cudnn' that
+    cannot run is an error naming why."""
+    bf16, f32 = jnp.bfloat16, jnp.float32
+    assert resolve_attention("auto", bf16, "gpu") == "cudnn"
+    assert resolve_attention("auto", jnp.float16, "gpu") == "cudnn"
+    assert resolve_attention("auto", f32, "gpu") is None
+    assert resolve_attention("auto", bf16, "cpu") is None
+    assert resolve_attention("xla", bf16, "gpu") is None
+    assert resolve_attention("cudnn", bf16, "gpu") == "cudnn"
+    with pytest.raises(ValueError, match="needs a GPU; the JAX backend is 'cpu'"):
+        resolve_attention("cudnn", bf16, "cpu")
+    with pytest.raises(ValueError, match="computes in float32"):
+        resolve_attention("cudnn", f32, "gpu")
+    with pytest.raises(ValueError, match="one of"):
+        resolve_attention("flash", bf16, "gpu")
+
+
+def test_with_attention_sets_every_tower():
+    from evojax.models.evo_depth import EvoDepthConfig
+
+    cfg = EvoDepthConfig.tiny().with_attention("cudnn")
+    towers = (cfg.backbone.vision, cfg.backbone.lm, cfg.idem, cfg.expert)
+    assert [t.attention_impl for t in towers] == ["cudnn"] * 4
+    cfg = EvoDepthConfig.tiny().with_attention("cudnn", expert_impl=None)
+    towers = (cfg.backbone.vision, cfg.backbone.lm, cfg.idem)
+    assert [t.attention_impl for t in towers] == ["cudnn"] * 3 and cfg.expert.attention_impl is None
+    assert cfg.with_attention(None).idem.attention_impl is None

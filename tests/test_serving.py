@@ -414,7 +414,19 @@ def test_cli_parses_and_sets_quirks():
     o = options_from_args(build_parser().parse_args(["ck", "--protocol", "msgpack", "--batch-sizes", "1,4"]))
     assert (o.swap_rb, o.pad_state_before_norm, o.denormalize, o.batch_sizes) == (False, True, True, (1, 4))
     o = options_from_args(build_parser().parse_args(["ck", "--no-pad-state-before-norm", "--return-normalized"]))
-    assert (o.swap_rb, o.pad_state_before_norm, o.denormalize) == (True, False, False)
+    assert (o.swap_rb, o.pad_state_before_norm, o.denormalize, o.attention) == (True, False, False, "auto")
+    assert options_from_args(build_parser().parse_args(["ck", "--attention", "xla"])).attention == "xla"
+
+
+def test_attention_choice_reaches_the_model(policy):
+    """--attention auto on a CPU keeps XLA's attention; 'cudnn' there is refused, naming why."""
+    from evojax.serving.policy import Policy, ServingOptions
+
+    assert policy.metadata()["attention"] == "xla"
+    assert policy.cfg.idem.attention_impl is None
+    with pytest.raises(ValueError, match="needs a GPU"):
+        Policy(policy.cfg, policy.variables, policy.norm_stats, tokenizer=policy.prompts.tokenizer,
+               options=ServingOptions(attention="cudnn", warmup=False))
 
 
 def test_random_variables_on_device_match_the_model_shapes():

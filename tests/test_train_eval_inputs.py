@@ -48,7 +48,8 @@ def test_eval_inputs_equal_the_training_batch(tmp_path):
 
     env = envs.make("press_button", image_size=SIZE)
     args = eval_cli.parse(["--checkpoint", ckpt, "--image-size", str(SIZE)])
-    policy, _, _ = eval_cli._model_policy(args, env)
+    policy, _, _, attention = eval_cli._model_policy(args, env)
+    assert attention == "xla"  # --attention auto on a CPU
     # the generator's first rollout (collect: key PRNGKey(seed), round 0), replayed step by step
     rng = jax.random.fold_in(jax.random.PRNGKey(SEED), 0)
     _, ok, _, traj = rollout_expert(env, rng, BATCH, record=True)

@@ -47,6 +47,17 @@ class EvoDepthConfig:
             raise ValueError(f"SEM dims ({self.sem.in_dim}->{self.sem.embed_dim}) must be "
                              f"({2 * self.idem.dim}->{e}) for IDEM dim {self.idem.dim} and hidden {e}")
 
+    def with_attention(self, impl: str | None, expert_impl: str | None = "same") -> "EvoDepthConfig":
+        """Every tower's attention `implementation` set to impl (None = XLA's); the action expert's to
+        expert_impl where given."""
+        bb = self.backbone
+        expert_impl = impl if expert_impl == "same" else expert_impl
+        return dataclasses.replace(
+            self, backbone=dataclasses.replace(bb, vision=dataclasses.replace(bb.vision, attention_impl=impl),
+                                               lm=dataclasses.replace(bb.lm, attention_impl=impl)),
+            idem=dataclasses.replace(self.idem, attention_impl=impl),
+            expert=dataclasses.replace(self.expert, attention_impl=expert_impl))
+
     @classmethod
     def full(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> "EvoDepthConfig":
         """The paper's model; `dtype`/`param_dtype` apply to every tower."""

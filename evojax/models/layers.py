@@ -141,6 +141,28 @@ def gelu_exact(x: jax.Array) -> jax.Array:
     return jax.nn.gelu(x, approximate=False)
 
 
+ATTENTION_CHOICES = ("auto", "xla", "cudnn")
+
+
+def resolve_attention(choice: str, dtype, backend: str | None = None) -> str | None:
+    """A user's attention choice -> the `implementation` the model's layers take (None = XLA's).
+
+    'auto' is cuDNN's fused kernel on GPUs for half-precision compute (XLA's attention materializes the
+    (B, heads, T, S) scores: 66 GB at 64 rollout envs of the full model), else XLA's."""
+    if choice not in ATTENTION_CHOICES:
+        raise ValueError(f"attention must be one of {ATTENTION_CHOICES}, got {choice!r}")
+    backend = backend or jax.default_backend()
+    half = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+    if choice == "cudnn":
+        if backend != "gpu":
+            raise ValueError(f"attention 'cudnn' needs a GPU; the JAX backend is {backend!r}")
+        if not half:
+            raise ValueError(f"attention 'cudnn' needs bfloat16/float16 compute; the model computes in "
+                             f"{jnp.dtype(dtype).name}")
+        return "cudnn"
+    return "cudnn" if choice == "auto" and backend == "gpu" and half else None
+
+
 def attention(
     q: jax.Array,
     k: jax.Array,

@@ -25,6 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=448, help="host resize target (cv2 INTER_LINEAR)")
     p.add_argument("--seq-len", type=int, default=None,
                    help="prompt length in tokens (default: the checkpoint's training length, else 1024)")
+    p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
+                   help="auto: cuDNN's fused attention on GPUs for bf16/fp16 models, else XLA's")
     p.add_argument("--embodiment", default=None, help="norm_stats.json key (default: the only one)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first seedless request (k-th: seed+k)")
     p.add_argument("--fixed-seed", action="store_true", help="every seedless request uses --seed")
@@ -48,7 +50,7 @@ def options_from_args(args):
     swap = args.swap_rb if args.swap_rb is not None else args.protocol == "reference"
     kw = dict(image_size=args.image_size, seq_len=args.seq_len, pad_state_before_norm=args.pad_state_before_norm,
               swap_rb=swap, batch_sizes=tuple(int(x) for x in args.batch_sizes.split(",") if x.strip()),
-              seed=args.seed, fixed_seed=args.fixed_seed, embodiment=args.embodiment)
+              seed=args.seed, fixed_seed=args.fixed_seed, embodiment=args.embodiment, attention=args.attention)
     if args.return_normalized:
         kw["denormalize"] = False
     return ServingOptions.from_env(**kw)

@@ -39,6 +39,7 @@ class ServingOptions:
     seed: int = 0                       # first server-drawn seed (request k gets seed + k)
     fixed_seed: bool = False            # every seedless request uses `seed` (deterministic serving)
     embodiment: str | None = None       # norm_stats key; None: the only one
+    attention: str = "auto"             # 'auto' (cuDNN on GPUs for bf16/fp16 models) | 'xla' | 'cudnn'
     warmup: bool = True
 
     @staticmethod
@@ -121,8 +122,11 @@ class Policy:
         from evojax.data.prompt import PromptBuilder
         from evojax.models import evo_depth as ed
         from evojax.models import flow_matching
+        from evojax.models.layers import resolve_attention
 
-        self.cfg, self.options = cfg, options or ServingOptions()
+        options = options or ServingOptions()
+        self.cfg = cfg = cfg.with_attention(resolve_attention(options.attention, cfg.backbone.vision.dtype))
+        self.options = options
         if self.options.seq_len is None:
             from evojax.convert.checkpoint import REFERENCE_PROMPT_LENGTH
             self.options = dataclasses.replace(self.options, seq_len=REFERENCE_PROMPT_LENGTH)
@@ -330,6 +334,7 @@ class Policy:
         o = self.options
         return {"horizon": self.horizon, "action_dim": self.action_dim, "state_dim": self.state_dim,
                 "num_views": self.num_views, "image_size": o.image_size, "seq_len": o.seq_len,
+                "attention": self.cfg.backbone.vision.attention_impl or "xla",
                 "num_inference_steps": self.cfg.num_inference_steps, "batch_sizes": list(self.batch_sizes),
                 "embodiment": self.embodiment, "norm_stats_id": stats_id(self.norm_stats),
                 "quirks": {"pad_state_before_norm": o.pad_state_before_norm, "swap_rb": o.swap_rb,
