@@ -124,13 +124,17 @@ def test_stage1_step_costs_less_than_stage3(stage1_run, tmp_path):
 
 def test_model_flops_exclude_remat_recompute(tmp_path):
     """MFU's numerator: with remat the compiled step recomputes forwards (more HLO FLOPs), the model's
-    FLOPs stay those of the step without remat."""
+    FLOPs stay those of the step without remat; with scanned layers XLA counts the loop body once (fewer
+    HLO FLOPs), the model's FLOPs stay those of the unrolled layers."""
     plain = Trainer(tiny_config(tmp_path / "a", stage="stage3"))
     remat = Trainer(tiny_config(tmp_path / "b", stage="stage3", **{"model.remat": "full"}))
+    scan = Trainer(tiny_config(tmp_path / "c", stage="stage3", **{"model.scan_layers": True}))
     f_plain, f_model = plain.model_flops_per_step(), remat.model_flops_per_step()
     f_hlo = remat.flops_per_step(compiled=False)
     np.testing.assert_allclose(f_model, f_plain, rtol=1e-6)
     assert f_hlo > 1.1 * f_model, (f_hlo, f_model)
+    assert scan.flops_per_step(compiled=False) < 0.98 * f_plain
+    np.testing.assert_allclose(scan.model_flops_per_step(), f_plain, rtol=1e-6)
 
 
 def test_optimizer_recipe():

@@ -105,8 +105,7 @@ class Trainer:
         self.source = make_source(c, self.model_cfg)
         key = jax.random.key(c.seed)
         init_key, self.seed_key = jax.random.split(key)
-        v, s = c.data.num_views, self.model_cfg.backbone.vision.image_size
-        init_fn = lambda k: ed.init_variables(self.model_cfg, k, 1, v, image_size=s, seq_len=c.data.seq_len)
+        init_fn = self._init_fn(self.model_cfg)
         boxed = jax.eval_shape(init_fn, init_key)
         repl = NamedSharding(self.mesh, PartitionSpec())
         self.param_sh = param_shardings(boxed["params"], self.mesh)
@@ -115,13 +114,8 @@ class Trainer:
         if c.init_from:
             variables = load_variables(c.init_from, variables)
             log.info("initialized weights from %s", c.init_from)
-        self.labels = freeze.label_params(variables["params"], freeze.STAGE_TABLES[c.stage])
-        self.tx = make_optimizer(self.labels, lr=c.lr, warmup_steps=c.warmup_steps, max_steps=c.num_steps,
-                                 weight_decay=c.weight_decay, b1=c.b1, b2=c.b2, eps=c.eps,
-                                 clip_norm=c.clip_norm or None)
+        self.labels, self.tx, make_state = self._optimizer_for(variables["params"])
         self.lr_fn = lr_schedule(c.lr, c.warmup_steps, c.num_steps)  # the lr of update k is lr_fn(k)
-        frozen_dtype = jnp.dtype(c.frozen_dtype) if c.frozen_dtype else None
-        make_state = lambda vv: init_train_state(vv, self.labels, self.tx, frozen_dtype)
         abstract = jax.eval_shape(make_state, variables)
         self.state_sh = _state_shardings(abstract, self.param_sh, self.labels, self.mesh)
         self.state = jax.jit(make_state, out_shardings=self.state_sh)(variables)
@@ -139,8 +133,23 @@ class Trainer:
             log.info("resumed from step %d", self.start_step)
         self._evaluators = None
 
-    def _step(self, model, seed_key):
-        """The train step (not jitted) of `model`."""
+    def _init_fn(self, model_cfg):
+        """key -> boxed variables of `model_cfg` at the run's input shapes (batch 1)."""
+        c = self.config
+        v, s = c.data.num_views, model_cfg.backbone.vision.image_size
+        return lambda k: ed.init_variables(model_cfg, k, 1, v, image_size=s, seq_len=c.data.seq_len)
+
+    def _optimizer_for(self, params):
+        """params (or their shapes) -> (labels, optax transform, variables -> TrainState) of this stage."""
+        c = self.config
+        labels = freeze.label_params(params, freeze.STAGE_TABLES[c.stage])
+        tx = make_optimizer(labels, lr=c.lr, warmup_steps=c.warmup_steps, max_steps=c.num_steps,
+                            weight_decay=c.weight_decay, b1=c.b1, b2=c.b2, eps=c.eps, clip_norm=c.clip_norm or None)
+        frozen_dtype = jnp.dtype(c.frozen_dtype) if c.frozen_dtype else None
+        return labels, tx, lambda vv: init_train_state(vv, labels, tx, frozen_dtype)
+
+    def _step(self, model, seed_key, tx=None):
+        """The train step (not jitted) of `model` (with optimizer tx, default the run's)."""
         c = self.config
         augment = AugmentConfig(enabled=bool(c.use_augmentation), size=self.model_cfg.backbone.vision.image_size)
 
@@ -150,7 +159,7 @@ class Trainer:
                 batch = dict(batch, images=augment_images(batch["images"], k_aug, augment))
             return ed.policy_loss(model, vars_, batch, rng)
 
-        return make_train_step(loss_fn, self.tx, seed_key)
+        return make_train_step(loss_fn, tx or self.tx, seed_key)
 
     def _jit_step(self, model):
         repl = NamedSharding(self.mesh, PartitionSpec())
@@ -159,18 +168,24 @@ class Trainer:
 
     def model_flops_per_step(self) -> float:
         """FLOPs of one (global) train step as the model defines them, the MFU numerator: XLA's cost
-        analysis of the same step lowered for the CPU, unsharded, with remat off (no recompute counted)
-        and XLA attention (cuDNN's custom calls count no FLOPs). Lowered only, never compiled or run; the
-        CPU because GPU lowerings have no cost analysis before compiling."""
+        analysis of the same step lowered for the CPU, unsharded, with remat off (no recompute counted),
+        layers unrolled (a scanned layer stack is a while loop whose body XLA counts once) and XLA
+        attention (cuDNN's custom calls count no FLOPs). Lowered only, never compiled or run; the CPU
+        because GPU lowerings have no cost analysis before compiling."""
         c_model = self.config.model.copy_and_resolve_references()
-        c_model.remat, c_model.attention_impl = "none", "xla"
-        model = ed.EvoDepth(build_model_config(c_model))
+        c_model.remat, c_model.attention_impl, c_model.scan_layers = "none", "xla", False
+        model_cfg = build_model_config(c_model)
         plain = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), t)
         batch = {k: jax.ShapeDtypeStruct((np.shape(v)[0] * jax.process_count(),) + np.shape(v)[1:],
                                          np.asarray(v).dtype) for k, v in self._probe_batch().items()}
         with jax.default_device(jax.devices("cpu")[0]):
-            step = jax.jit(self._step(model, jax.random.key(0)))
-            return _flops(step.lower(plain(self.state), batch).cost_analysis())
+            state, tx = plain(self.state), self.tx
+            if self.config.model.scan_layers:  # the unrolled model's state: other param paths, same values
+                variables = jax.eval_shape(lambda k: meta.unbox(self._init_fn(model_cfg)(k)), jax.random.key(0))
+                _, tx, make_state = self._optimizer_for(variables["params"])
+                state = jax.eval_shape(make_state, variables)
+            step = jax.jit(self._step(ed.EvoDepth(model_cfg), jax.random.key(0), tx))
+            return _flops(step.lower(state, batch).cost_analysis())
 
     def _abstract_state(self):
         return jax.tree_util.tree_map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
