@@ -110,10 +110,13 @@ class Trainer:
         repl = NamedSharding(self.mesh, PartitionSpec())
         self.param_sh = param_shardings(boxed["params"], self.mesh)
         var_sh = {"params": self.param_sh, "buffers": jax.tree_util.tree_map(lambda _: repl, meta.unbox(boxed["buffers"]))}
-        variables = jax.jit(lambda k: meta.unbox(init_fn(k)), out_shardings=var_sh)(init_key)
-        if c.init_from:
-            variables = load_variables(c.init_from, variables)
+        if c.init_from:  # restored straight into the shardings: no random init to compile and discard
+            target = jax.tree_util.tree_map(lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
+                                            meta.unbox(boxed), var_sh)
+            variables = load_variables(c.init_from, target)
             log.info("initialized weights from %s", c.init_from)
+        else:
+            variables = jax.jit(lambda k: meta.unbox(init_fn(k)), out_shardings=var_sh)(init_key)
         self.labels, self.tx, make_state = self._optimizer_for(variables["params"])
         self.lr_fn = lr_schedule(c.lr, c.warmup_steps, c.num_steps)  # the lr of update k is lr_fn(k)
         abstract = jax.eval_shape(make_state, variables)
