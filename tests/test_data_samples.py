@@ -123,6 +123,14 @@ def test_normalize_formulas():
     np.testing.assert_allclose(unnormalize(np.asarray([-1.0]), {"min": [5.0], "max": [5.0]}), [5.0])
     np.testing.assert_allclose(normalize(np.asarray([3.0]), {"mean": [1.0], "std": [4.0]}, "normal"), [0.5])
     np.testing.assert_allclose(normalize(np.asarray([0.0]), {"q01": [-1.0], "q99": [3.0]}, "bounds_q99"), [-0.5])
+    import jax
+    import jax.numpy as jnp
+    x = np.asarray([[1.0, 11.0, -1.0], [100.0, -100.0, -8.0]], np.float32)
+    for kind, stk in (("bounds", st), ("normal", {"mean": [1.0, 2.0, 3.0], "std": [4.0, 5.0, 6.0]})):
+        on_device = jax.jit(lambda v: normalize(v, stk, kind, xp=jnp))(x)  # the rollout's traced path
+        np.testing.assert_allclose(np.asarray(on_device), normalize(x, stk, kind), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(unnormalize(on_device, stk, kind, xp=jnp)),
+                                   unnormalize(normalize(x, stk, kind), stk, kind), rtol=1e-6)
     x, m = pad_last(np.asarray([[0.5, -1.0]]), 4)
     np.testing.assert_array_equal(x, [[0.5, -1.0, 0.0, 0.0]])
     np.testing.assert_array_equal(m, [[True, True, False, False]])

@@ -32,17 +32,18 @@ def _stat(stats: Mapping, name: str, dim: int, what: str) -> np.ndarray:
     return v[:dim]
 
 
-def normalize(x: np.ndarray, stats: Mapping, kind: str = "bounds", what: str = "x") -> np.ndarray:
-    """float32 (..., D) -> normalized float32 (..., D) with stats at length >= D (sliced to D)."""
-    x = np.asarray(x, np.float32)
+def normalize(x, stats: Mapping, kind: str = "bounds", what: str = "x", xp=np):
+    """float32 (..., D) -> normalized float32 (..., D) with stats at length >= D (sliced to D);
+    xp = numpy or jax.numpy (traceable: the rollout normalizes on device)."""
+    x = xp.asarray(x, xp.float32)
     d = x.shape[-1]
     if kind in _BOUNDS:
-        lo, hi = (_stat(stats, n, d, what) for n in _BOUNDS[kind])
+        lo, hi = (xp.asarray(_stat(stats, n, d, what)) for n in _BOUNDS[kind])
         y = np.float32(2.0) * (x - lo) / (hi - lo + np.float32(EPS)) - np.float32(1.0)
-        return np.clip(y, -1.0, 1.0).astype(np.float32)
+        return xp.clip(y, -1.0, 1.0).astype(xp.float32)
     if kind == "normal":
-        mean, std = _stat(stats, "mean", d, what), _stat(stats, "std", d, what)
-        return ((x - mean) / (std + np.float32(EPS))).astype(np.float32)
+        mean, std = xp.asarray(_stat(stats, "mean", d, what)), xp.asarray(_stat(stats, "std", d, what))
+        return ((x - mean) / (std + np.float32(EPS))).astype(xp.float32)
     raise ValueError(f"kind: expected bounds, bounds_q99 or normal, got {kind!r}")
 
 

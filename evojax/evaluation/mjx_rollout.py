@@ -181,6 +181,7 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
     binary_gripper: the gripper command (the last action dim) becomes +1 (close) where it is >= 0, else
     -1 (open), as the scripted experts command it (LIBERO's clients binarize the same way); off, the
     sampled value goes through as is. `policy.model_inputs(obs)` is the model's observation dict."""
+    from evojax.data.normalize import ACTION, STATE, normalize, unnormalize
     from evojax.models import evo_depth as ed
 
     cfg = model.cfg
@@ -195,16 +196,15 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
     view_mask = np.arange(num_views) < n_cams  # padded views: black, masked, their image tokens hidden
     enc = prompt_builder.encode(list(env.instructions), np.tile(view_mask, (len(env.instructions), 1)))
     ids_table, attn_table = jnp.asarray(enc["input_ids"]), jnp.asarray(enc["attention_mask"])
-    if norm_stats:
+    if norm_stats:  # min/max of the (first) embodiment, as the reference server uses them
         arm = next(iter(norm_stats.values()))
-        s_lo, s_hi = (jnp.asarray(arm["observation.state"][k], jnp.float32)[:ds] for k in ("min", "max"))
-        a_lo, a_hi = (jnp.asarray(arm["action"][k], jnp.float32)[:da] for k in ("min", "max"))
-        if s_lo.shape[0] < ds or a_lo.shape[0] < da:
-            raise ValueError(f"the checkpoint's norm stats cover state {s_lo.shape[0]} / action {a_lo.shape[0]} "
+        s_stats, a_stats = arm[STATE], arm[ACTION]
+        ns, na = (np.size(st["min"]) for st in (s_stats, a_stats))
+        if ns < ds or na < da:
+            raise ValueError(f"the checkpoint's norm stats cover state {ns} / action {na} "
                              f"dims; this env needs {ds} / {da} (a yaw env needs a yaw-trained checkpoint)")
-    else:
-        s_lo, a_lo = -jnp.ones((ds,)), -jnp.ones((da,))
-        s_hi, a_hi = jnp.ones((ds,)), jnp.ones((da,))
+    else:  # identity bounds
+        s_stats, a_stats = ({"min": -np.ones(n, np.float32), "max": np.ones(n, np.float32)} for n in (ds, da))
 
     def model_inputs(obs):
         """Env observations (B envs) -> the model's observation dict, as the training loader builds it."""
@@ -214,7 +214,7 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
             raise ValueError(f"observation has {v} views, the env renders {n_cams}")
         pad = jnp.zeros((b, num_views - v) + imgs.shape[2:], jnp.uint8)
         image_mask = jnp.broadcast_to(jnp.asarray(view_mask), (b, num_views))
-        st = jnp.clip(2 * (obs["state"] - s_lo) / (s_hi - s_lo + 1e-8) - 1, -1, 1)
+        st = normalize(obs["state"], s_stats, "bounds", "state", xp=jnp)
         state = jnp.zeros((b, e.state_dim)).at[:, :ds].set(st)
         action_mask = jnp.zeros((b, e.per_action_dim), bool).at[:, :da].set(True)
         return dict(images=jnp.concatenate([imgs, pad], 1), image_mask=image_mask,
@@ -223,7 +223,7 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
 
     def policy(variables, obs, states, carry, rng):
         chunk = ed.sample_chunk(model, variables, model_inputs(obs), rng, num_steps=num_steps)  # (B, H, D)
-        a = jnp.clip((chunk[..., :da] + 1) / 2 * (a_hi - a_lo + 1e-8) + a_lo, -1.0, 1.0)
+        a = jnp.clip(unnormalize(chunk[..., :da], a_stats, "bounds", "action", xp=jnp), -1.0, 1.0)
         if binary_gripper:
             a = a.at[..., da - 1].set(jnp.where(a[..., da - 1] >= 0, 1.0, -1.0))
         return a, carry
