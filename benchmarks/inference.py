@@ -30,12 +30,13 @@ def _build(args):
     import jax.numpy as jnp
 
     from evojax.models import evo_depth as ed
+    from evojax.models.layers import resolve_attention
     from evojax.serving.testing import random_variables
 
     dtype = jnp.dtype(args.dtype)
     preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny
     cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.steps, sampler_unroll=args.unroll)
-    impl = None if args.attention == "xla" else args.attention
+    impl = resolve_attention(args.attention, dtype)
     cfg = cfg.with_attention(impl, expert_impl=None if args.expert_xla else impl)
     model, bb = ed.EvoDepth(cfg), cfg.backbone
     b, v = args.batch, args.views
@@ -141,8 +142,8 @@ def run_case(args) -> dict:
     parts = _prefix_parts(cfg, variables, obs, args.iters)
     log("parts " + ", ".join(f"{k} {x * 1e3:.2f} ms" for k, x in parts.items()))
     stats = jax.devices()[0].memory_stats() or {}
-    return dict(preset=args.preset, dtype=args.dtype, attention=args.attention, expert_attention="xla" if
-                args.expert_xla else args.attention, unroll=args.unroll, batch=args.batch,
+    return dict(preset=args.preset, dtype=args.dtype, attention=cfg.idem.attention_impl or "xla",
+                expert_attention=cfg.expert.attention_impl or "xla", unroll=args.unroll, batch=args.batch,
                 views=args.views,
                 steps=cfg.num_inference_steps, params=n_params, median_ms=med * 1e3, p90_ms=p90 * 1e3,
                 chunks_per_s=args.batch / med, prefix_ms=pre_med * 1e3, sampler_ms=head_med * 1e3,
@@ -155,7 +156,8 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
-    p.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
+    p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
+                   help="auto: cuDNN's fused kernel on GPUs for bf16/fp16, else XLA's (as eval.py)")
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--unroll", type=int, default=1, help="Euler loop unroll factor (steps = fully)")
     p.add_argument("--iters", type=int, default=50)
@@ -197,7 +199,7 @@ def main():
     if not rows:
         raise SystemExit("every case failed")
     print(f"\n{rows[0]['device']} ({rows[0]['backend']}, jax {rows[0]['jax']}), preset {args.preset}, "
-          f"{args.dtype}, attention {args.attention}, {args.steps} steps")
+          f"{args.dtype}, attention {rows[0]['attention']}, {args.steps} steps")
     print("| case | batch×views | unroll | median ms | p90 ms | chunks/s | prefix ms | (vision / IDEM) | sampler ms "
           "| peak GB | compile s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")

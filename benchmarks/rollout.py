@@ -48,7 +48,8 @@ def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
-    p.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
+    p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
+                   help="auto: cuDNN's fused kernel on GPUs for bf16/fp16, else XLA's (as eval.py)")
     p.add_argument("--task", default="place_orange_in_box", help="'task' or 'task/variant'")
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[16, 32, 64, 128, 256])
     p.add_argument("--image-size", type=int, default=224, help="rendered size (resized to the model's input)")
@@ -71,11 +72,12 @@ def _config(args):
     import jax.numpy as jnp
 
     from evojax.models import evo_depth as ed
+    from evojax.models.layers import resolve_attention
 
     dtype = jnp.dtype(args.dtype)
     preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny
     cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.num_inference_steps)
-    impl = None if args.attention == "xla" else args.attention
+    impl = resolve_attention(args.attention, dtype)
     cfg = cfg.with_attention(impl)
     e = cfg.expert
     return dataclasses.replace(
@@ -177,7 +179,7 @@ def run_case(args) -> dict:
     per_chunk = t_roll / args.chunks
     full_chunks = -(-env.max_steps // k)
     return dict(
-        preset=args.preset, dtype=args.dtype, attention=args.attention, task=args.task, batch=b,
+        preset=args.preset, dtype=args.dtype, attention=cfg.idem.attention_impl or "xla", task=args.task, batch=b,
         image_size=args.image_size, model_image_size=cfg.backbone.vision.image_size, cameras=len(env.cameras),
         views=views, seq_len=seq, execute_steps=k, num_inference_steps=args.num_inference_steps,
         chunks=args.chunks, horizon=cfg.expert.horizon, params=n_params,
