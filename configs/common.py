@@ -16,6 +16,7 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.init_from = ""                 # previous stage's workdir (weights only) or an evojax params dir
     c.resume = False                 # continue an interrupted run of this stage from workdir
     c.seed = 0
+    c.host_init = True               # random init drawn on the host CPU, then sharded (False: jitted on device)
     c.batch_size = 16                # global batch
     c.num_steps = num_steps
     c.lr = 1e-5

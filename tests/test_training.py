@@ -86,6 +86,20 @@ def test_sharded_step_equals_single_device(stage1_run, tmp_path):
     assert np.linalg.norm(a - b) / np.linalg.norm(b) < 1e-6  # relative error over all updated params
 
 
+def test_host_init_equals_the_sharded_device_init(tmp_path):
+    """host_init (default): the random init drawn on the host and placed into the shardings holds the values
+    the jitted, sharded init draws on the devices, with the same shardings."""
+    host = Trainer(tiny_config(tmp_path / "h", stage="stage3", mesh_shape=(2, 2, 2)))
+    dev = Trainer(tiny_config(tmp_path / "d", stage="stage3", mesh_shape=(2, 2, 2), host_init=False))
+    pairs = list(zip(jax.tree_util.tree_leaves(host.state.trainable), jax.tree_util.tree_leaves(dev.state.trainable)))
+    assert len(pairs) > 50 and any(len(a.sharding.device_set) == 8 for a, _ in pairs)
+    for a, b in pairs:
+        assert a.sharding.is_equivalent_to(b.sharding, a.ndim), (a.sharding, b.sharding)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
+    # a GPU config (cuDNN attention) initialises on the host too: the init traces XLA's attention
+    Trainer(tiny_config(tmp_path / "c", stage="stage3", **{"model.attention_impl": "cudnn"}))
+
+
 def test_resume_is_bitwise_exact(stage1_run, tmp_path):
     first = Trainer(tiny_config(tmp_path)).run(until=2)
     assert first["steps"] == 2

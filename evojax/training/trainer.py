@@ -87,6 +87,17 @@ def _state_shardings(abstract_state: TrainState, param_sh: dict, labels, mesh) -
                       opt_state=opt_sh, skipped=repl, bad_streak=repl)
 
 
+def _host_init(init, key, shardings):
+    """init(key) drawn by the host CPU, then placed into `shardings` (every process draws the same values
+    and keeps its shards). XLA's GPU compile of the jitted random init of the full model took 90 s on an
+    H100; the CPU draws it in about 27 s on 2 cores."""
+    cpu = jax.devices("cpu")[0]
+    with jax.default_device(cpu):
+        host = jax.tree_util.tree_map(np.asarray, jax.jit(init)(jax.device_put(key, cpu)))
+    return jax.tree_util.tree_map(
+        lambda x, sh: jax.make_array_from_callback(x.shape, sh, lambda idx: x[idx]), host, shardings)
+
+
 class Trainer:
     """Builds everything from a config; `run()` trains and returns a summary dict."""
 
@@ -105,7 +116,8 @@ class Trainer:
         self.source = make_source(c, self.model_cfg)
         key = jax.random.key(c.seed)
         init_key, self.seed_key = jax.random.split(key)
-        init_fn = self._init_fn(self.model_cfg)
+        # the init's values do not depend on the attention kernel; XLA's traces anywhere (no cuDNN on a CPU)
+        init_fn = self._init_fn(self.model_cfg.with_attention(None))
         boxed = jax.eval_shape(init_fn, init_key)
         repl = NamedSharding(self.mesh, PartitionSpec())
         self.param_sh = param_shardings(boxed["params"], self.mesh)
@@ -115,6 +127,8 @@ class Trainer:
                                             meta.unbox(boxed), var_sh)
             variables = load_variables(c.init_from, target)
             log.info("initialized weights from %s", c.init_from)
+        elif c.get("host_init", True):
+            variables = _host_init(lambda k: meta.unbox(init_fn(k)), init_key, var_sh)
         else:
             variables = jax.jit(lambda k: meta.unbox(init_fn(k)), out_shardings=var_sh)(init_key)
         self.labels, self.tx, make_state = self._optimizer_for(variables["params"])
