@@ -5,6 +5,7 @@
 # down, on CPU:
 #   LP_DIR LP_TASKS LP_EPISODES LP_STEPS LP_BATCH LP_EVAL_EPISODES LP_DTYPE LP_GEN_BATCH LP_ABLATION
 #   LP_ACTION_NOISE (noise injection in the demos: the experts recover from perturbed motions)
+#   LP_EXECUTE_STEPS (the K values evaluated: actions executed per sampled chunk)
 #   LP_TRAIN_FLAGS (extra train.py flags, e.g. "--config.model.preset=tiny --config.lr=1e-3")
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,6 +19,7 @@ EVAL_EPISODES=${LP_EVAL_EPISODES:-100}
 DTYPE=${LP_DTYPE:-bfloat16}
 ABLATION=${LP_ABLATION:-1}
 ACTION_NOISE=${LP_ACTION_NOISE:-0.5}
+EXECUTE_STEPS=${LP_EXECUTE_STEPS:-"8 4"}
 t0=$(date +%s)
 mkdir -p "$DIR"
 
@@ -34,11 +36,13 @@ train() {  # name use_depth
     --config.data.config_path="$DIR/data/dataset.yaml" --config.progress=False ${LP_TRAIN_FLAGS:-} \
     > "$DIR/$1.train.log" 2>&1
 }
-evaluate() {  # name (XLA attention: the path the H100 proofs of sessions 4-5 measured)
-  $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --episodes-per-task "$EVAL_EPISODES" \
-    --num-envs "$EVAL_EPISODES" --execute-steps 8 --image-size 112 --videos 1 --out "$DIR/$1.eval" \
-    --attention xla \
-    > "$DIR/$1.eval.log" 2>&1
+evaluate() {  # name: one eval.py per K in LP_EXECUTE_STEPS (XLA attention: the path sessions 4-5 measured)
+  local k
+  for k in $EXECUTE_STEPS; do
+    $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --episodes-per-task "$EVAL_EPISODES" \
+      --num-envs "$EVAL_EPISODES" --execute-steps "$k" --image-size 112 --videos 1 --out "$DIR/$1.k$k.eval" \
+      --attention xla > "$DIR/$1.k$k.eval.log" 2>&1
+  done
 }
 
 if [ "$ABLATION" = 1 ]; then
@@ -59,8 +63,11 @@ else
 fi
 echo "eval done at $(( $(date +%s) - t0 )) s"
 for run in depth no_depth; do
-  [ -f "$DIR/$run.eval/results.json" ] || continue
+  [ -f "$DIR/$run.train.log" ] || continue
   echo "== $run"; grep -E "loss" "$DIR/$run.train.log" | tail -2 || true
-  tail -n 12 "$DIR/$run.eval.log"
+  for k in $EXECUTE_STEPS; do
+    [ -f "$DIR/$run.k$k.eval/results.json" ] || continue
+    echo "-- $run, K = $k"; tail -n 4 "$DIR/$run.k$k.eval.log"
+  done
 done
 echo "learning proof finished in $(( $(date +%s) - t0 )) s"
