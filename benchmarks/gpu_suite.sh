@@ -20,7 +20,7 @@ export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/evojax-jax-cache}
 PY=${PY:-python3}
 LP_DIR=${LP_DIR:-/tmp/lp}
-export PYTHONPATH=$PWD:/tmp/site${PYTHONPATH:+:$PYTHONPATH}
+export PYTHONPATH=$PWD:/tmp/site:/tmp/site_data${PYTHONPATH:+:$PYTHONPATH}
 tiny=0; [ "${SUITE_SCALE:-full}" = tiny ] && tiny=1
 
 log() { echo "[$(date +%H:%M:%S)] $*" | tee -a "$OUT/suite.log"; }
@@ -102,8 +102,9 @@ for phase in "$@"; do
       ;;
     loader)  # the GPU host's CPUs feeding the loader; carry .whl/data (av + grain), not .whl/mj
       if [ -d .whl/data ] && ! $PY -c 'import av, grain' 2>/dev/null; then
+        # a target of its own: a learning proof running beside it keeps its /tmp/site untouched
         $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-          --target /tmp/site .whl/data/*.whl || exit 1
+          --target /tmp/site_data .whl/data/*.whl || exit 1
       fi
       if [ $tiny = 1 ]; then
         bench data_loader 300 $PY benchmarks/data_loader.py --data /tmp/loader_bench_tiny --episodes 2 \
