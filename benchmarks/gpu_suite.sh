@@ -3,7 +3,7 @@
 # every call carries .whl/mj, `setup` installs it only on a fresh machine):
 #   bash benchmarks/gpu_suite.sh setup lp_start lp_wait     # learning proof in its own process session
 #   bash benchmarks/gpu_suite.sh lp_wait infer              # collect it (≈ 600 s in all); inference cases
-#   bash benchmarks/gpu_suite.sh setup train train1         # stage-3 (remat full) and stage-1 steps
+#   bash benchmarks/gpu_suite.sh setup train train1         # stage-3 (remat none, full) and stage-1 steps
 #   bash benchmarks/gpu_suite.sh setup train_dots           # stage 3 with remat dots
 #   bash benchmarks/gpu_suite.sh setup rollout infer_graphs # rollout; sampler variants (graphs, XLA attn)
 #   bash benchmarks/gpu_suite.sh loader                     # carry .whl/data (av, grain): the data loader
@@ -70,10 +70,11 @@ for phase in "$@"; do
         bench train_step 300 $PY benchmarks/train_step.py --preset tiny --batch 2 --steps 2 \
           --stages stage3 --remat full,dots --scan --out "$OUT/train_step.jsonl"
       else
-        # one remat policy per phase: on a fresh machine the state init alone compiled for 90 s and
-        # stage 3 with two policies did not finish in 230 s (H100, session 5)
-        bench train_step "${SUITE_T_TRAIN:-330}" $PY benchmarks/train_step.py --preset full \
-          --batch 16 --stages stage3 --remat full --scan --attention cudnn --steps 6 \
+        # remat none first: with cuDNN attention the stage-1 step needed only 1.8 GB of XLA temp memory
+        # (the 345 GB without remat were measured with XLA's attention), so stage 3 may fit without
+        # recompute; a policy that cannot fit stops after its compile (train_step.py checks)
+        bench train_step "${SUITE_T_TRAIN:-420}" $PY benchmarks/train_step.py --preset full \
+          --batch 16 --stages stage3 --remat none,full --scan --attention cudnn --steps 6 \
           --out "$OUT/train_step.jsonl"
       fi
       ;;

@@ -57,6 +57,10 @@ def run_stage(args) -> dict:
     mem = step.memory_analysis()
     temp_gb = getattr(mem, "temp_size_in_bytes", float("nan")) / 1e9
     log(f"step compiled in {compile_s:.1f}s, {flops / 1e12:.2f} TFLOP, XLA temp {temp_gb:.1f} GB")
+    limit = (jax.devices()[0].memory_stats() or {}).get("bytes_limit")
+    if not args.compile_only and limit and temp_gb * 1e9 > limit:  # fail now, not at the allocation
+        raise RuntimeError(f"the step needs {temp_gb:.1f} GB of XLA temp memory, the device has "
+                           f"{limit / 1e9:.1f} GB (try --remat full)")
     count = lambda t: sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(t))
     common = dict(stage=args.stage, preset=args.preset, dtype=args.dtype, batch=args.batch, remat=args.remat,
                   scan=args.scan, attention=args.attention, tflops_per_step=model_flops / 1e12,
