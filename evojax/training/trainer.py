@@ -87,6 +87,13 @@ def _state_shardings(abstract_state: TrainState, param_sh: dict, labels, mesh) -
                       opt_state=opt_sh, skipped=repl, bad_streak=repl)
 
 
+def _has_cpu_backend() -> bool:
+    try:
+        return bool(jax.devices("cpu"))
+    except RuntimeError:  # JAX_PLATFORMS without cpu
+        return False
+
+
 def _host_init(init, key, shardings):
     """init(key) drawn by the host CPU, then placed into `shardings` (every process draws the same values
     and keeps its shards). XLA's GPU compile of the jitted random init of the full model took 90 s on an
@@ -127,7 +134,7 @@ class Trainer:
                                             meta.unbox(boxed), var_sh)
             variables = load_variables(c.init_from, target)
             log.info("initialized weights from %s", c.init_from)
-        elif c.get("host_init", True):
+        elif c.get("host_init", True) and _has_cpu_backend():
             variables = _host_init(lambda k: meta.unbox(init_fn(k)), init_key, var_sh)
         else:
             variables = jax.jit(lambda k: meta.unbox(init_fn(k)), out_shardings=var_sh)(init_key)
