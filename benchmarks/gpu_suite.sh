@@ -3,7 +3,7 @@
 # every call carries .whl/mj, `setup` installs it only on a fresh machine):
 #   bash benchmarks/gpu_suite.sh setup lp_start lp_wait     # learning proof in its own process session
 #   bash benchmarks/gpu_suite.sh lp_wait infer              # collect it (≈ 600 s in all); inference cases
-#   bash benchmarks/gpu_suite.sh setup train train1         # stage-3 (remat none, full) and stage-1 steps
+#   bash benchmarks/gpu_suite.sh setup train train1         # stage-3 (remat image towers, full) and stage-1 steps
 #   bash benchmarks/gpu_suite.sh setup train_dots           # stage 3 with remat dots
 #   bash benchmarks/gpu_suite.sh setup rollout infer_graphs # rollout; sampler variants (graphs, XLA attn)
 #   bash benchmarks/gpu_suite.sh loader                     # carry .whl/data (av, grain): the data loader
@@ -70,11 +70,11 @@ for phase in "$@"; do
         bench train_step 300 $PY benchmarks/train_step.py --preset tiny --batch 2 --steps 2 \
           --stages stage3 --remat full,dots --scan --out "$OUT/train_step.jsonl"
       else
-        # remat none first: with cuDNN attention the stage-1 step needed only 1.8 GB of XLA temp memory
-        # (the 345 GB without remat were measured with XLA's attention), so stage 3 may fit without
-        # recompute; a policy that cannot fit stops after its compile (train_step.py checks)
+        # the image towers recomputed, the LLM and expert not (with cuDNN attention their saved
+        # activations are estimated at ≈ 15 GB at batch 16; all towers without remat ≈ 90 GB), then
+        # everything recomputed; a policy that cannot fit stops after its compile (train_step.py checks)
         bench train_step "${SUITE_T_TRAIN:-420}" $PY benchmarks/train_step.py --preset full \
-          --batch 16 --stages stage3 --remat none,full --scan --attention cudnn --steps 6 \
+          --batch 16 --stages stage3 --remat vision=full+idem=full,full --scan --attention cudnn --steps 6 \
           --out "$OUT/train_step.jsonl"
       fi
       ;;

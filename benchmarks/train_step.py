@@ -109,7 +109,8 @@ def main():
     p.add_argument("--stages", default="stage1,stage3")
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--remat", default="full", help="comma-separated, each of none | full | dots")
+    p.add_argument("--remat", default="full", help="comma-separated, each none | full | dots or a per-tower spec "
+                   "such as vision=full+idem=full (evojax.training.model_config.remat_policies)")
     p.add_argument("--scan", action="store_true")
     p.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
     p.add_argument("--compile-only", action="store_true",
@@ -119,8 +120,14 @@ def main():
     p.add_argument("--out", default=None)
     args = p.parse_args()
     remats = args.remat.split(",")
-    if bad := [r for r in remats if r not in ("none", "full", "dots")]:
-        p.error(f"--remat: {bad} not in none | full | dots")
+    sys.path.insert(0, ROOT)
+    from evojax.training.model_config import remat_policies  # no device is touched by the import
+
+    for r in remats:
+        try:
+            remat_policies(r)
+        except ValueError as e:
+            p.error(f"--remat: {e}")
     if args.stage:
         emit_result(lambda: run_stage(args))
         return

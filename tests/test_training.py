@@ -151,6 +151,25 @@ def test_model_flops_exclude_remat_recompute(tmp_path):
     np.testing.assert_allclose(scan.model_flops_per_step(), f_plain, rtol=1e-6)
 
 
+def test_per_tower_remat(tmp_path):
+    """model.remat 'vision=full+idem=full' recomputes only the image towers: the step's HLO FLOPs lie between
+    those of no remat and full remat; bad specs name what is accepted."""
+    from evojax.training.model_config import build_model_config, model_section, remat_policies
+
+    assert remat_policies("dots") == dict(vision="dots", idem="dots", lm="dots", expert="dots")
+    c = model_section("tiny")
+    c.remat = "vision=full+idem=dots"
+    m = build_model_config(c)
+    assert (m.backbone.vision.remat, m.idem.remat, m.backbone.lm.remat, m.expert.remat) == ("full", "dots", "none", "none")
+    for bad in ("vision=all", "eyes=full", "vision"):
+        with pytest.raises(ValueError, match="tower=policy"):
+            remat_policies(bad)
+    flops = {r: Trainer(tiny_config(tmp_path / r.replace("=", "_").replace("+", "_"), stage="stage3",
+                                    **{"model.remat": r})).flops_per_step(compiled=False)
+             for r in ("none", "vision=full+idem=full", "full")}
+    assert flops["none"] < flops["vision=full+idem=full"] < flops["full"], flops
+
+
 def test_optimizer_recipe():
     lr = lr_schedule(1e-5, 1000, 5000)
     assert float(lr(0)) == 0.0 and abs(float(lr(500)) - 5e-6) < 1e-12 and abs(float(lr(1000)) - 1e-5) < 1e-12

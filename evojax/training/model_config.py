@@ -19,7 +19,7 @@ def model_section(preset: str = "full") -> ml_collections.ConfigDict:
     c.dtype = "bfloat16"         # compute dtype
     c.param_dtype = "float32"    # master params
     c.scan_layers = False        # nn.scan over InternViT / Qwen2 layers
-    c.remat = "none"             # 'none' | 'full' | 'dots'
+    c.remat = "none"             # 'none' | 'full' | 'dots', or per tower: 'vision=full+idem=full' (others none)
     c.mask_mode = "flash"        # LLM masked-query semantics: 'flash' (reference) | 'eager'
     c.film_mode = "reference"    # 'reference' (h·γ+β) | 'one_plus' (h·(1+γ)+β, zero-init)
     c.use_context_mask = False   # key-padding mask in the action head's cross-attention
@@ -37,6 +37,25 @@ def model_section(preset: str = "full") -> ml_collections.ConfigDict:
     return c
 
 
+REMAT_POLICIES = ("none", "full", "dots")
+TOWERS = ("vision", "idem", "lm", "expert")
+
+
+def remat_policies(spec: str) -> dict[str, str]:
+    """model.remat -> {tower: policy}: one policy for every tower ('full'), or 'tower=policy' pairs joined by
+    '+' (e.g. 'vision=full+idem=full': recompute only the two image towers; unnamed towers 'none')."""
+    if spec in REMAT_POLICIES:
+        return dict.fromkeys(TOWERS, spec)
+    out = dict.fromkeys(TOWERS, "none")
+    for item in spec.split("+"):
+        tower, sep, policy = item.partition("=")
+        if not sep or tower not in TOWERS or policy not in REMAT_POLICIES:
+            raise ValueError(f"model.remat: expected one of {REMAT_POLICIES} or 'tower=policy' pairs joined by '+' "
+                             f"(towers {TOWERS}), got {spec!r}")
+        out[tower] = policy
+    return out
+
+
 def build_model_config(c: ml_collections.ConfigDict) -> EvoDepthConfig:
     if c.preset not in PRESETS:
         raise ValueError(f"model.preset must be one of {PRESETS}, got {c.preset!r}")
@@ -47,14 +66,16 @@ def build_model_config(c: ml_collections.ConfigDict) -> EvoDepthConfig:
     size = int(c.get("image_size", 0) or 0)
     if size and size % 28:
         raise ValueError(f"model.image_size must be a multiple of 28 (patch 14, pixel shuffle 2), got {size}")
-    vision = dataclasses.replace(bb.vision, scan_layers=c.scan_layers, remat=c.remat, attention_impl=impl,
+    remat = remat_policies(c.remat)
+    vision = dataclasses.replace(bb.vision, scan_layers=c.scan_layers, remat=remat["vision"], attention_impl=impl,
                                  drop_path_rate=c.drop_path_rate, image_size=size or bb.vision.image_size)
-    idem = dataclasses.replace(base.idem, remat=c.remat, attention_impl=impl, image_size=size or base.idem.image_size)
-    lm = dataclasses.replace(bb.lm, scan_layers=c.scan_layers, remat=c.remat, attention_impl=impl,
+    idem = dataclasses.replace(base.idem, remat=remat["idem"], attention_impl=impl,
+                               image_size=size or base.idem.image_size)
+    lm = dataclasses.replace(bb.lm, scan_layers=c.scan_layers, remat=remat["lm"], attention_impl=impl,
                              mask_mode=c.mask_mode)
     expert = dataclasses.replace(base.expert, dropout=c.dropout, horizon=c.horizon, per_action_dim=c.per_action_dim,
                                  state_dim=c.state_dim, num_categories=c.num_categories,
-                                 use_context_mask=c.use_context_mask, remat=c.remat, attention_impl=impl)
+                                 use_context_mask=c.use_context_mask, remat=remat["expert"], attention_impl=impl)
     return dataclasses.replace(
         base, backbone=dataclasses.replace(bb, vision=vision, lm=lm),
         idem=idem,
