@@ -46,6 +46,7 @@ def parse(argv=None):
     p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
                    help="the model's attention: auto = cuDNN's fused kernel on GPUs for bf16/fp16 models "
                         "(XLA's materializes every score matrix), else XLA's")
+    p.add_argument("--embodiment", default=None, help="the checkpoint's norm_stats key (default: the only one)")
     p.add_argument("--gripper", choices=["binary", "continuous"], default="binary",
                    help="the model's gripper command: binarized to +-1 as the scripted experts give it, or as sampled")
     p.add_argument("--videos", type=int, default=2, help="GIFs per task/variant")
@@ -70,7 +71,7 @@ def _model_policy(args, env):
                             max_length=args.seq_len or prompt_length(args.checkpoint))
     policy, init = evojax_policy(EvoDepth(cfg), env, prompt_builder=builder, norm_stats=stats,
                                  num_views=cfg.backbone.max_views, num_steps=args.num_inference_steps,
-                                 binary_gripper=args.gripper == "binary")
+                                 binary_gripper=args.gripper == "binary", embodiment=args.embodiment)
     return policy, init, variables, impl or "xla"
 
 

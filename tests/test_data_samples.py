@@ -131,6 +131,13 @@ def test_normalize_formulas():
         np.testing.assert_allclose(np.asarray(on_device), normalize(x, stk, kind), rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(np.asarray(unnormalize(on_device, stk, kind, xp=jnp)),
                                    unnormalize(normalize(x, stk, kind), stk, kind), rtol=1e-6)
+    from evojax.data.normalize import select_embodiment
+    assert select_embodiment({"a": st}) == ("a", st)
+    assert select_embodiment({"a": st, "b": {}}, "b") == ("b", {})
+    with pytest.raises(ValueError, match="2 embodiments"):
+        select_embodiment({"a": st, "b": {}})
+    with pytest.raises(ValueError, match="'c' not in norm_stats"):
+        select_embodiment({"a": st}, "c")
     x, m = pad_last(np.asarray([[0.5, -1.0]]), 4)
     np.testing.assert_array_equal(x, [[0.5, -1.0, 0.0, 0.0]])
     np.testing.assert_array_equal(m, [[True, True, False, False]])

@@ -72,8 +72,8 @@ def _tiny_policy(env, **kw):
     variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 1, 3))
     builder = PromptBuilder(load_tokenizer(), num_views=3, tokens_per_image=cfg.backbone.vision.tokens_per_image,
                             max_length=64)
-    pol, init = evojax_policy(ed.EvoDepth(cfg), env, prompt_builder=builder, norm_stats=None,
-                              num_views=3, num_steps=2, **kw)
+    kw.setdefault("norm_stats", None)
+    pol, init = evojax_policy(ed.EvoDepth(cfg), env, prompt_builder=builder, num_views=3, num_steps=2, **kw)
     return pol, init, variables
 
 
@@ -129,3 +129,24 @@ def test_wilson_interval():
     lo, hi = wilson_interval(8, 10)
     assert 0.49 < lo < 0.5 and 0.94 < hi < 0.95
     assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_evojax_policy_uses_the_named_embodiments_stats(env):
+    """With several embodiments in norm_stats the policy needs one named; its bounds normalize the state."""
+    def arm(scale):
+        return {"observation.state": {"min": [-scale] * 4, "max": [scale] * 4},
+                "action": {"min": [-scale] * 4, "max": [scale] * 4}}
+
+    stats = {"big": arm(4.0), "unit": arm(1.0)}
+    with pytest.raises(ValueError, match=r"2 embodiments \['big', 'unit'\]; pick one"):
+        _tiny_policy(env, norm_stats=stats)
+    with pytest.raises(ValueError, match="'nope' not in norm_stats"):
+        _tiny_policy(env, norm_stats=stats, embodiment="nope")
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(4), 2))
+    obs = jax.vmap(env.observe)(states)
+    big, _, _ = _tiny_policy(env, norm_stats=stats, embodiment="big")
+    unit, _, _ = _tiny_policy(env, norm_stats=stats, embodiment="unit")
+    np.testing.assert_allclose(np.asarray(big.model_inputs(obs)["state"])[:, :4],
+                               np.asarray(obs["state"]) / 4.0, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(unit.model_inputs(obs)["state"])[:, :4], np.asarray(obs["state"]),
+                               rtol=1e-5, atol=1e-6)

@@ -60,6 +60,17 @@ def unnormalize(y, stats: Mapping, kind: str = "bounds", what: str = "x", xp=np)
     raise ValueError(f"kind: expected bounds, bounds_q99 or normal, got {kind!r}")
 
 
+def select_embodiment(stats: Mapping, key: str | None = None) -> tuple[str, Mapping]:
+    """norm_stats {embodiment: {...}} -> (key, its stats): `key`, or the only embodiment when None."""
+    if key is None:
+        if len(stats) != 1:
+            raise ValueError(f"norm_stats has {len(stats)} embodiments {sorted(stats)}; pick one (--embodiment)")
+        key = next(iter(stats))
+    if key not in stats:
+        raise ValueError(f"embodiment {key!r} not in norm_stats ({sorted(stats)})")
+    return key, stats[key]
+
+
 def pad_last(x: np.ndarray, dim: int, what: str = "x") -> tuple[np.ndarray, np.ndarray]:
     """(..., d) -> zero-padded float32 (..., dim) and bool mask (..., dim) True on the d native dims."""
     x = np.asarray(x, np.float32)

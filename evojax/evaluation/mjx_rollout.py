@@ -171,7 +171,8 @@ def random_policy(horizon: int = 1, action_dim: int = 4) -> tuple[Policy, Callab
 
 
 def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_views: int,
-                  num_steps: int | None = None, binary_gripper: bool = True) -> tuple[Policy, Callable[[int], Any]]:
+                  num_steps: int | None = None, binary_gripper: bool = True,
+                  embodiment: str | None = None) -> tuple[Policy, Callable[[int], Any]]:
     """The Evo-Depth policy (its variables come as the rollout's `params`) on env observations:
     views padded to `num_views` (black, masked), the
     instruction's prompt (tokenized once per paraphrase), state/action (un)normalized with the
@@ -180,8 +181,9 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
 
     binary_gripper: the gripper command (the last action dim) becomes +1 (close) where it is >= 0, else
     -1 (open), as the scripted experts command it (LIBERO's clients binarize the same way); off, the
-    sampled value goes through as is. `policy.model_inputs(obs)` is the model's observation dict."""
-    from evojax.data.normalize import ACTION, STATE, normalize, unnormalize
+    sampled value goes through as is. embodiment: the norm_stats key (None: the only one).
+    `policy.model_inputs(obs)` is the model's observation dict."""
+    from evojax.data.normalize import ACTION, STATE, normalize, select_embodiment, unnormalize
     from evojax.models import evo_depth as ed
 
     cfg = model.cfg
@@ -196,8 +198,8 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
     view_mask = np.arange(num_views) < n_cams  # padded views: black, masked, their image tokens hidden
     enc = prompt_builder.encode(list(env.instructions), np.tile(view_mask, (len(env.instructions), 1)))
     ids_table, attn_table = jnp.asarray(enc["input_ids"]), jnp.asarray(enc["attention_mask"])
-    if norm_stats:  # min/max of the (first) embodiment, as the reference server uses them
-        arm = next(iter(norm_stats.values()))
+    if norm_stats:  # min/max, as the reference server uses them
+        _, arm = select_embodiment(norm_stats, embodiment)
         s_stats, a_stats = arm[STATE], arm[ACTION]
         ns, na = (np.size(st["min"]) for st in (s_stats, a_stats))
         if ns < ds or na < da:

@@ -187,15 +187,8 @@ class Policy:
     def _pick_stats(self, stats):
         if stats is None:
             return None, None, None
-        key = self.options.embodiment
-        if key is None:
-            if len(stats) != 1:
-                raise ValueError(f"norm_stats has {len(stats)} embodiments {sorted(stats)}; pick one (--embodiment)")
-            key = next(iter(stats))
-        if key not in stats:
-            raise ValueError(f"embodiment {key!r} not in norm_stats ({sorted(stats)})")
-        s, a = stats[key][nz.STATE], stats[key][nz.ACTION]
-        return key, s, a
+        key, arm = nz.select_embodiment(stats, self.options.embodiment)
+        return key, arm[nz.STATE], arm[nz.ACTION]
 
     def normalize_state(self, state: np.ndarray) -> np.ndarray:
         """Raw (d,) -> normalized, padded (state_dim,) float32 (quirk §11.3 unless switched off)."""
