@@ -12,6 +12,7 @@ length and episodes/s; writes results.json, a success plot and a few GIFs to --o
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -55,20 +56,29 @@ def parse(argv=None):
     return p.parse_args(argv)
 
 
-def _model_policy(args, env):
+@functools.lru_cache(maxsize=1)
+def _load_model(checkpoint: str, attention: str, seq_len: int | None):
+    """The checkpoint read once per run (every task/variant reuses it) -> (cfg, variables, stats, prompt
+    builder, attention implementation)."""
     from evojax.convert.checkpoint import load_checkpoint, prompt_length
     from evojax.data.prompt import PromptBuilder
     from evojax.data.tokenizer import load_tokenizer
-    from evojax.evaluation.mjx_rollout import evojax_policy
-    from evojax.models.evo_depth import EvoDepth
     from evojax.models.layers import resolve_attention
 
-    cfg, variables, stats = load_checkpoint(args.checkpoint)
-    impl = resolve_attention(args.attention, cfg.backbone.vision.dtype)
+    cfg, variables, stats = load_checkpoint(checkpoint)
+    impl = resolve_attention(attention, cfg.backbone.vision.dtype)
     cfg = cfg.with_attention(impl)
     vis = cfg.backbone.vision
     builder = PromptBuilder(load_tokenizer(), num_views=cfg.backbone.max_views, tokens_per_image=vis.tokens_per_image,
-                            max_length=args.seq_len or prompt_length(args.checkpoint))
+                            max_length=seq_len or prompt_length(checkpoint))
+    return cfg, variables, stats, builder, impl
+
+
+def _model_policy(args, env):
+    from evojax.evaluation.mjx_rollout import evojax_policy
+    from evojax.models.evo_depth import EvoDepth
+
+    cfg, variables, stats, builder, impl = _load_model(args.checkpoint, args.attention, args.seq_len)
     policy, init = evojax_policy(EvoDepth(cfg), env, prompt_builder=builder, norm_stats=stats,
                                  num_views=cfg.backbone.max_views, num_steps=args.num_inference_steps,
                                  binary_gripper=args.gripper == "binary", embodiment=args.embodiment)

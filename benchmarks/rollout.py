@@ -37,7 +37,7 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from evojax.xla_flags import use_cpu_mjx_flags  # noqa: E402
-from isolated import append_jsonl, emit_result, run_isolated  # noqa: E402
+from isolated import check_fits, append_jsonl, emit_result, run_isolated  # noqa: E402
 
 use_cpu_mjx_flags()
 
@@ -145,13 +145,9 @@ def run_case(args) -> dict:
                            render_chunk=args.render_chunk)
     key = jax.random.key(args.seed + 1)
     roll_c, compile_s = _compile(rollout, key, variables)
-    mem = roll_c.memory_analysis()
-    temp_gb = getattr(mem, "temp_size_in_bytes", float("nan")) / 1e9 if mem is not None else float("nan")
-    log(f"rollout compiled in {compile_s:.1f}s, XLA temp {temp_gb:.1f} GB")
-    limit = (jax.devices()[0].memory_stats() or {}).get("bytes_limit")
-    if limit and temp_gb * 1e9 > limit:  # fail in a second instead of at the allocation
-        raise RuntimeError(f"the rollout needs {temp_gb:.1f} GB of XLA temp memory, the device has "
-                           f"{limit / 1e9:.1f} GB (XLA attention materializes the score matrices: --attention cudnn)")
+    log(f"rollout compiled in {compile_s:.1f}s")
+    temp_gb = check_fits(roll_c, "the rollout", "XLA attention materializes the score matrices: --attention cudnn")
+    log(f"rollout XLA temp {temp_gb:.1f} GB")
     t_roll = _time(roll_c, key, variables, reps=args.reps)
     log(f"rollout {t_roll:.3f}s for {args.chunks} chunks")
 

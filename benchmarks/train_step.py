@@ -13,18 +13,15 @@ reported as "HLO TFLOP").
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time
 
-from isolated import append_jsonl, emit_result, run_isolated
+from isolated import check_fits, append_jsonl, emit_result, run_isolated
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def run_stage(args) -> dict:
-    sys.path.insert(0, ROOT)
     import jax
     import numpy as np
     from configs.common import base_config
@@ -54,13 +51,12 @@ def run_stage(args) -> dict:
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float((cost or {}).get("flops", float("nan")))
     model_flops = tr.model_flops_per_step()  # no recompute, attention counted (cuDNN calls count none in `flops`)
-    mem = step.memory_analysis()
-    temp_gb = getattr(mem, "temp_size_in_bytes", float("nan")) / 1e9
-    log(f"step compiled in {compile_s:.1f}s, {flops / 1e12:.2f} TFLOP, XLA temp {temp_gb:.1f} GB")
-    limit = (jax.devices()[0].memory_stats() or {}).get("bytes_limit")
-    if not args.compile_only and limit and temp_gb * 1e9 > limit:  # fail now, not at the allocation
-        raise RuntimeError(f"the step needs {temp_gb:.1f} GB of XLA temp memory, the device has "
-                           f"{limit / 1e9:.1f} GB (try --remat full)")
+    log(f"step compiled in {compile_s:.1f}s, {flops / 1e12:.2f} TFLOP")
+    if args.compile_only:
+        temp_gb = getattr(step.memory_analysis(), "temp_size_in_bytes", float("nan")) / 1e9
+    else:
+        temp_gb = check_fits(step, "the step", "try --remat full")
+    log(f"step XLA temp {temp_gb:.1f} GB")
     count = lambda t: sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(t))
     common = dict(stage=args.stage, preset=args.preset, dtype=args.dtype, batch=args.batch, remat=args.remat,
                   scan=args.scan, attention=args.attention, tflops_per_step=model_flops / 1e12,
@@ -120,7 +116,6 @@ def main():
     p.add_argument("--out", default=None)
     args = p.parse_args()
     remats = args.remat.split(",")
-    sys.path.insert(0, ROOT)
     from evojax.training.model_config import remat_policies  # no device is touched by the import
 
     for r in remats:

@@ -67,17 +67,16 @@ def build_model_config(c: ml_collections.ConfigDict) -> EvoDepthConfig:
     if size and size % 28:
         raise ValueError(f"model.image_size must be a multiple of 28 (patch 14, pixel shuffle 2), got {size}")
     remat = remat_policies(c.remat)
-    vision = dataclasses.replace(bb.vision, scan_layers=c.scan_layers, remat=remat["vision"], attention_impl=impl,
+    vision = dataclasses.replace(bb.vision, scan_layers=c.scan_layers, remat=remat["vision"],
                                  drop_path_rate=c.drop_path_rate, image_size=size or bb.vision.image_size)
-    idem = dataclasses.replace(base.idem, remat=remat["idem"], attention_impl=impl,
-                               image_size=size or base.idem.image_size)
-    lm = dataclasses.replace(bb.lm, scan_layers=c.scan_layers, remat=remat["lm"], attention_impl=impl,
-                             mask_mode=c.mask_mode)
+    idem = dataclasses.replace(base.idem, remat=remat["idem"], image_size=size or base.idem.image_size)
+    lm = dataclasses.replace(bb.lm, scan_layers=c.scan_layers, remat=remat["lm"], mask_mode=c.mask_mode)
     expert = dataclasses.replace(base.expert, dropout=c.dropout, horizon=c.horizon, per_action_dim=c.per_action_dim,
                                  state_dim=c.state_dim, num_categories=c.num_categories,
-                                 use_context_mask=c.use_context_mask, remat=remat["expert"], attention_impl=impl)
-    return dataclasses.replace(
+                                 use_context_mask=c.use_context_mask, remat=remat["expert"])
+    cfg = dataclasses.replace(
         base, backbone=dataclasses.replace(bb, vision=vision, lm=lm),
         idem=idem,
         sem=dataclasses.replace(base.sem, film_mode=c.film_mode), expert=expert, use_depth=c.use_depth,
         num_inference_steps=c.num_inference_steps, sampler_unroll=int(c.get("sampler_unroll", 1)), t_dtype=jnp.dtype(c.t_dtype))
+    return cfg.with_attention(impl)
