@@ -7,6 +7,7 @@
 #   bash benchmarks/gpu_suite.sh setup train_dots           # stage 3 with remat dots
 #   bash benchmarks/gpu_suite.sh setup rollout infer_graphs # rollout; sampler variants (graphs, XLA attn)
 #   bash benchmarks/gpu_suite.sh loader                     # carry .whl/data (av, grain): the data loader
+#   bash benchmarks/gpu_suite.sh train_loader               # carry .whl/data: `train` with the loader beside it
 #   bash benchmarks/gpu_suite.sh setup envs                 # MJX physics / rendering (measured: RESULTS.md)
 # Logs and JSON lines go to $OUT (or benchmarks/out); $OUT returns at most 8 files, so a call runs at
 # most three benchmarks. Wheels the device image lacks are read from .whl/ (see RESULTS.md). Knobs:
@@ -116,6 +117,25 @@ for phase in "$@"; do
         bench data_loader "${SUITE_T_LOADER:-300}" $PY benchmarks/data_loader.py --data /tmp/loader_bench \
           --batch 16 --batches 20 --workers 0 4 8 16
       fi
+      ;;
+    train_loader)  # carry .whl/data: the loader on the host's CPUs while the stage-3 step runs on the GPU
+      if [ -d .whl/data ] && ! $PY -c 'import av, grain, ml_collections' 2>/dev/null; then
+        $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+          --target /tmp/site_data .whl/data/*.whl || exit 1
+      fi
+      nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null \
+        | tee -a "$OUT/suite.log"
+      (  # at most 8 of the 16 cores (a training run's loader share), so the step's host side keeps its own
+        bench data_loader_decode "${SUITE_T_DECODE:-100}" $PY benchmarks/data_loader.py --decode-only \
+          --data /tmp/loader_bench --procs 1 4 8
+        bench data_loader "${SUITE_T_LOADER:-240}" $PY benchmarks/data_loader.py --data /tmp/loader_bench \
+          --batch 16 --batches 20 --workers 0 4 8
+      ) > "$OUT/loader_bg.log" 2>&1 & loader_pid=$!
+      bench train_step "${SUITE_T_TRAIN:-420}" $PY benchmarks/train_step.py --preset full \
+        --batch 16 --stages stage3 --remat vision=full+idem=full,full --scan --attention cudnn --steps 6 \
+        --out "$OUT/train_step.jsonl"
+      wait $loader_pid
+      cat "$OUT/loader_bg.log"
       ;;
     lp_start)
       mkdir -p "$LP_DIR"
