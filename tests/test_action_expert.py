@@ -170,6 +170,45 @@ def test_cached_kv_equals_uncached():
     close(full, run(variables, kv, d["actions"], time_index=idx, method="velocity"))
 
 
+def test_context_cache_padded_once_equals_unpadded():
+    """The cuDNN layout (the K/V cache padded once to a length multiple, the padded keys never attended) on
+    XLA attention: multiple 3 pads S+1 = 8 keys to 9 and the 5 queries to 6."""
+    import dataclasses
+
+    _, variables, expert, run, _ = setup(TINY)
+    cfg_p = dataclasses.replace(TINY, context_pad_to=3)
+    expert_p, run_p = ActionExpert(cfg_p), setup(cfg_p)[3]
+    d = inputs(TINY)
+    kv = run_p(variables, d["context"], d["state"], method="encode_context")
+    assert kv.keys[0].shape == (B, 9, TINY.num_heads, TINY.head_dim) and kv.mask is None
+    np.testing.assert_array_equal(kv.lengths, [S + 1] * B)
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+    ref = run(variables, d["context"], d["state"], d["actions"], d["t"])
+    close(run_p(variables, kv, d["actions"], d["t"], method="velocity"), ref)
+    # whatever the padded rows hold, they are not attended (also on the training path with dropout)
+    junk = lambda x: x.at[:, S + 1:].set(50.0)
+    kv_junk = kv._replace(keys=tuple(map(junk, kv.keys)), values=tuple(map(junk, kv.values)))
+    close(run_p(variables, kv_junk, d["actions"], d["t"], method="velocity"), ref)
+    train = lambda r, c: r(variables, c, d["actions"], d["t"], method="velocity", deterministic=False,
+                           rngs={"dropout": K(4)})
+    close(train(run_p, kv_junk), train(run_p, kv))
+    assert not np.allclose(train(run_p, kv), ref)  # dropout did act
+    chunk = lambda e: sample_actions(e, variables, d["context"], d["state"], d["dim_mask"], x0=d["x0"], num_steps=6)
+    close(chunk(expert_p), chunk(expert))
+    # with the context mask the padded keys are masked instead
+    cfg_m = ActionExpertConfig.tiny(use_context_mask=True)
+    cfg_mp = dataclasses.replace(cfg_m, context_pad_to=3)
+    mask = np.ones((B, S), bool)
+    mask[0, 4:] = False
+    kv_m = setup(cfg_mp)[3](variables, d["context"], d["state"], context_mask=mask, method="encode_context")
+    assert kv_m.lengths is None and kv_m.mask.shape == (B, 9) and not kv_m.mask[:, S + 1:].any()
+    close(setup(cfg_mp)[3](variables, kv_m, d["actions"], d["t"], method="velocity"),
+          setup(cfg_m)[3](variables, d["context"], d["state"], d["actions"], d["t"], context_mask=mask))
+    with pytest.raises(ValueError, match="context_pad_to"):
+        ActionExpert(dataclasses.replace(TINY, context_pad_to=-1)).init(K(0), d["context"], d["state"], d["actions"],
+                                                                        d["t"])
+
+
 def test_dropout_only_when_not_deterministic():
     _, variables, expert, run, loss_fn = setup(TINY)  # attention dropout 0.2
     d = inputs(TINY)

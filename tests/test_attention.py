@@ -58,6 +58,19 @@ def test_padding_is_a_no_op_for_aligned_lengths():
     assert "pad" not in jaxpr
 
 
+def test_key_lengths_exclude_keys_padded_beforehand():
+    q, k, v = _qkv(2, 5, 9, 2, 2, 8)  # per sample 9 and 6 valid keys, padded to 11 by the caller
+    lengths = jnp.asarray([9, 6])
+    pad = lambda x: jnp.pad(x, ((0, 0), (0, 2), (0, 0), (0, 0)), constant_values=7.0)
+    for pad_to in (None, 8):  # also with the queries padded as for cuDNN
+        out = attention(q, pad(k), pad(v), scale=0.3, key_lengths=lengths, pad_to=pad_to)
+        np.testing.assert_allclose(out[0], attention(q[:1], k[:1], v[:1], scale=0.3)[0], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(out[1], attention(q[1:], k[1:, :6], v[1:, :6], scale=0.3)[0], rtol=1e-5,
+                                   atol=1e-6)
+    with pytest.raises(ValueError, match="mask or key_lengths"):
+        attention(q, k, v, scale=0.3, key_lengths=lengths, mask=jnp.ones((2, 1, 1, 9), bool))
+
+
 def test_resolve_attention():
     """'auto' takes cuDNN's fused kernel only on GPUs for half-precision compute; an explicit 'cudnn' that
     cannot run is an error naming why."""

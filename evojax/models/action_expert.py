@@ -15,7 +15,9 @@ which are loaded instead, so that the checkpoint's exact values are used. Apply 
 `{'params': ..., 'buffers': ...}`; `sinusoid_buffers(config)` builds the buffer tree without `init`.
 
 Cross-attention K/V of the context do not depend on x or t: `encode_context` computes them once
-(`ContextKV`), `velocity` consumes them, and `__call__` = velocity(encode_context(...)).
+(`ContextKV`), `velocity` consumes them, and `__call__` = velocity(encode_context(...)). Where the
+attention implementation wants padded lengths (cuDNN: multiples of 8) the cache is padded once there,
+with the padded keys excluded, instead of in every denoising step.
 Attention dropout (`config.dropout`, on the probabilities as in torch.nn.MultiheadAttention) is active
 only with `deterministic=False` and needs the 'dropout' rng.
 
@@ -41,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.layers import Dense, LayerNorm, attention, gelu_exact
+from evojax.models.layers import Dense, LayerNorm, attention, gelu_exact, pad_multiple
 from evojax.models.stack import RematPolicy
 
 CategoryInit = Literal["xavier", "randn"]
@@ -66,12 +68,18 @@ class ActionExpertConfig:
     category_init: CategoryInit = "xavier"  # C > 1 only; 'randn' = the reference's N(0,1) weight and bias
     remat: RematPolicy = "none"
     attention_impl: str | None = None
+    context_pad_to: int | None = None  # K/V cache length multiple; None = what attention_impl needs
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
     @property
     def head_dim(self) -> int:
         return self.embed_dim // self.num_heads
+
+    @property
+    def kv_pad_to(self) -> int:
+        """Length multiple of the cached context K/V (and of the queries in `attention`); 0 = none."""
+        return pad_multiple(self.attention_impl) if self.context_pad_to is None else self.context_pad_to
 
     @property
     def action_dim(self) -> int:
@@ -96,16 +104,21 @@ class ActionExpertConfig:
             raise ValueError(f"num_categories must be >= 1, got {self.num_categories}")
         if self.category_init not in ("xavier", "randn"):
             raise ValueError(f"category_init must be 'xavier' or 'randn', got {self.category_init!r}")
+        if self.context_pad_to is not None and (not isinstance(self.context_pad_to, int) or self.context_pad_to < 0):
+            raise ValueError(f"context_pad_to must be None or an int >= 0, got {self.context_pad_to!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 
 
 class ContextKV(NamedTuple):
-    """Per-block cross-attention keys/values, each (B, S+1, heads, head_dim); mask (B, S+1) bool or None."""
+    """Per-block cross-attention keys/values, each (B, L, heads, head_dim) with L = S+1 rounded up to the
+    config's pad multiple; mask (B, L) bool or None; lengths (B,) int = S+1 when padded without a mask
+    (keys from there on are padding), else None."""
 
     keys: tuple[jax.Array, ...]
     values: tuple[jax.Array, ...]
     mask: jax.Array | None
+    lengths: jax.Array | None = None
 
 
 def sinusoid_table(length: int, dim: int) -> np.ndarray:
@@ -240,15 +253,18 @@ class CrossAttentionBlock(nn.Module):
         """context (B, S, E) -> k, v (B, S, heads, head_dim)."""
         return self.k(context), self.v(context)
 
-    def __call__(self, a: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None, time_emb: jax.Array,
-                 deterministic: bool) -> jax.Array:
+    def __call__(self, a: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None,
+                 lengths: jax.Array | None, time_emb: jax.Array, deterministic: bool) -> jax.Array:
         cfg = self.config
         q = self.q(self.norm1(a))
         scale = cfg.head_dim ** -0.5
         key_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, S)
         if deterministic or cfg.dropout == 0.0:
-            y = attention(q, k, v, scale=scale, mask=key_mask, implementation=cfg.attention_impl)
+            y = attention(q, k, v, scale=scale, mask=key_mask, implementation=cfg.attention_impl,
+                          pad_to=cfg.kv_pad_to, key_lengths=lengths)
         else:
+            if lengths is not None:
+                key_mask = (jnp.arange(k.shape[1]) < lengths[:, None])[:, None, None, :]
             logits = jnp.einsum("bqnh,bknh->bnqk", q, k).astype(jnp.float32) * scale
             if key_mask is not None:
                 logits = jnp.where(key_mask, logits, jnp.finfo(jnp.float32).min)
@@ -288,7 +304,7 @@ class ActionExpert(nn.Module):
         if cfg.remat != "none":
             policy = {"full": jax.checkpoint_policies.nothing_saveable,
                       "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable}[cfg.remat]
-            block = nn.remat(CrossAttentionBlock, policy=policy, static_argnums=(6,))
+            block = nn.remat(CrossAttentionBlock, policy=policy, static_argnums=(7,))
         self.transformer_blocks = [block(cfg) for _ in range(cfg.num_layers)]
         ln = dict(epsilon=cfg.norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype)  # fp32 out, as autocast
         self.norm_out = LayerNorm(**ln)
@@ -350,8 +366,16 @@ class ActionExpert(nn.Module):
             else:
                 _check("context_mask", context_mask, (b, s))
                 mask = jnp.concatenate([context_mask.astype(bool), jnp.ones((b, 1), bool)], axis=1)
+        lengths = None
+        extra = -(s + 1) % cfg.kv_pad_to if cfg.kv_pad_to else 0
+        if extra:  # padded keys are never attended: masked, or beyond `lengths`
+            ctx = jnp.pad(ctx, ((0, 0), (0, extra), (0, 0)))
+            if mask is None:
+                lengths = jnp.full((b,), s + 1, jnp.int32)
+            else:
+                mask = jnp.pad(mask, ((0, 0), (0, extra)))
         keys, values = zip(*(blk.kv(ctx) for blk in self.transformer_blocks))
-        return ContextKV(tuple(keys), tuple(values), mask)
+        return ContextKV(tuple(keys), tuple(values), mask, lengths)
 
     def velocity(self, kv: ContextKV, noisy_actions: jax.Array, t: jax.Array | None = None, *,
                  time_index: jax.Array | None = None, category_id=None, deterministic: bool = True) -> jax.Array:
@@ -365,7 +389,7 @@ class ActionExpert(nn.Module):
         time_emb = self._time_emb(t, time_index, b)
         a = self.action_encoder(noisy_actions, cid)
         for blk, k, v in zip(self.transformer_blocks, kv.keys, kv.values):
-            a = blk(a, k, v, kv.mask, time_emb, deterministic)
+            a = blk(a, k, v, kv.mask, kv.lengths, time_emb, deterministic)
         a = self.norm_out(a)
         pooled = self.seq_pool_proj(a.reshape(b, cfg.horizon * cfg.embed_dim))
         return self.mlp_head(pooled, cid)

@@ -163,6 +163,11 @@ def resolve_attention(choice: str, dtype, backend: str | None = None) -> str | N
     return "cudnn" if choice == "auto" and backend == "gpu" and half else None
 
 
+def pad_multiple(implementation: str | None) -> int:
+    """Sequence-length multiple `attention` pads to for an implementation (cuDNN: 8; others: none)."""
+    return 8 if implementation == "cudnn" else 0
+
+
 def attention(
     q: jax.Array,
     k: jax.Array,
@@ -173,6 +178,7 @@ def attention(
     is_causal: bool = False,
     implementation: str | None = None,
     pad_to: int | None = None,
+    key_lengths: jax.Array | None = None,
 ) -> jax.Array:
     """Scaled dot-product attention, q (B,T,N,H), k/v (B,S,K,H) with N % K == 0 -> (B,T,N,H).
 
@@ -180,25 +186,30 @@ def attention(
     `jax.nn.dot_product_attention` so GPUs may take the cuDNN fused kernel (`implementation`).
     `pad_to` (default 8 for cuDNN, whose training kernels reject odd lengths such as InternViT's 1025
     tokens) pads T and S to a multiple with masked keys and drops the padded queries; the result is
-    unchanged.
+    unchanged. `key_lengths` (B,) int: only the first key_lengths[b] keys of sample b are attended (k/v
+    padded beforehand, e.g. a cache padded once for many calls); not combined with `mask`.
     """
-    if pad_to is None and implementation == "cudnn":
-        pad_to = 8
+    if pad_to is None:
+        pad_to = pad_multiple(implementation)
+    if key_lengths is not None and mask is not None:
+        raise ValueError("attention: pass either mask or key_lengths, not both")
     b, t, s = q.shape[0], q.shape[1], k.shape[1]
     tp = -t % pad_to if pad_to else 0
     sp = -s % pad_to if pad_to else 0
     lengths = None
+    if key_lengths is not None:
+        lengths = (jnp.full((b,), t, jnp.int32), jnp.asarray(key_lengths, jnp.int32))
     if mask is not None and (tp or sp or implementation == "cudnn"):
         # cuDNN takes a mask only as a bias with full query and key lengths; padding needs them too.
         mask = jnp.broadcast_to(mask, (b, mask.shape[1], t, s))
     if tp or sp:
         q = jnp.pad(q, ((0, 0), (0, tp), (0, 0), (0, 0)))
         k, v = (jnp.pad(x, ((0, 0), (0, sp), (0, 0), (0, 0))) for x in (k, v))
-        if mask is None:
-            lengths = (jnp.full((b,), t, jnp.int32), jnp.full((b,), s, jnp.int32))
-        else:  # padded keys never attended; padded queries repeat the last row (dropped below)
+        if mask is not None:  # padded keys never attended; padded queries repeat the last row (dropped below)
             mask = jnp.pad(mask, ((0, 0), (0, 0), (0, tp), (0, 0)), mode="edge")
             mask = jnp.pad(mask, ((0, 0), (0, 0), (0, 0), (0, sp)))
+        elif lengths is None:
+            lengths = (jnp.full((b,), t, jnp.int32), jnp.full((b,), s, jnp.int32))
     out = jax.nn.dot_product_attention(
         q, k, v, scale=scale, mask=mask, is_causal=is_causal, implementation=implementation,
         query_seq_lengths=None if lengths is None else lengths[0],
