@@ -3,7 +3,7 @@
 # every call carries .whl/mj, `setup` installs it only on a fresh machine):
 #   bash benchmarks/gpu_suite.sh setup lp_start lp_wait     # learning proof in its own process session
 #   bash benchmarks/gpu_suite.sh lp_wait infer              # collect it (≈ 600 s in all); inference cases
-#   bash benchmarks/gpu_suite.sh setup train train1         # stage-3 (remat image towers, full) and stage-1 steps
+#   bash benchmarks/gpu_suite.sh setup train train1         # stage-3 (remat full, dots; traced) and stage-1 steps
 #   bash benchmarks/gpu_suite.sh setup train_dots           # stage 3 with remat dots
 #   bash benchmarks/gpu_suite.sh setup rollout infer_graphs # rollout; sampler variants (graphs, XLA attn)
 #   bash benchmarks/gpu_suite.sh loader                     # carry .whl/data (av, grain): the data loader
@@ -31,6 +31,11 @@ bench() {  # name seconds command...
   timeout --signal=KILL "$t" "$@" > "$OUT/$name.log" 2>&1
   log "end $name rc=$?"
   tail -n 25 "$OUT/$name.log"
+}
+
+train_traces() {  # the op summary and the traces of train_step.py --trace /tmp/evojax-train-traces
+  $PY benchmarks/trace_summary.py /tmp/evojax-train-traces --chunks 2 > "$OUT/train_trace_summary.log" 2>&1
+  (cd /tmp/evojax-train-traces 2>/dev/null && find . -name '*.trace.json.gz' | tar czf "$OUT/train_traces.tgz" -T -)
 }
 
 for phase in "$@"; do
@@ -68,21 +73,26 @@ for phase in "$@"; do
       ;;
     train)
       if [ $tiny = 1 ]; then
+        rm -rf /tmp/evojax-train-traces
         bench train_step 300 $PY benchmarks/train_step.py --preset tiny --batch 2 --steps 2 \
-          --stages stage3 --remat full,dots --scan --out "$OUT/train_step.jsonl"
+          --stages stage3 --remat full,dots --scan --trace /tmp/evojax-train-traces --out "$OUT/train_step.jsonl"
       else
-        # the image towers recomputed, the LLM and expert not (with cuDNN attention their saved
-        # activations are estimated at ≈ 15 GB at batch 16; all towers without remat ≈ 90 GB), then
-        # everything recomputed; a policy that cannot fit stops after its compile (train_step.py checks)
+        # everything recomputed (session 6: 740.8 ms, as fast as recomputing the image towers only), then
+        # matmul outputs saved (the image towers' ≈ 32 GB at batch 16, estimated from the shapes); a policy
+        # that cannot fit stops after its compile (train_step.py checks); both traced
+        rm -rf /tmp/evojax-train-traces
         bench train_step "${SUITE_T_TRAIN:-420}" $PY benchmarks/train_step.py --preset full \
-          --batch 16 --stages stage3 --remat vision=full+idem=full,full --scan --attention cudnn --steps 6 \
-          --out "$OUT/train_step.jsonl"
+          --batch 16 --stages stage3 --remat full,dots --scan --attention cudnn --steps 6 \
+          --trace /tmp/evojax-train-traces --out "$OUT/train_step.jsonl"
       fi
+      train_traces
       ;;
     train_dots)
+      rm -rf /tmp/evojax-train-traces
       bench train_step_dots "${SUITE_T_TRAIN_DOTS:-300}" $PY benchmarks/train_step.py --preset full \
         --batch 16 --stages stage3 --remat dots --scan --attention cudnn --steps 6 \
-        --out "$OUT/train_step_dots.jsonl"
+        --trace /tmp/evojax-train-traces --out "$OUT/train_step_dots.jsonl"
+      train_traces
       ;;
     train1)
       if [ $tiny = 1 ]; then

@@ -8,6 +8,7 @@ reported as "HLO TFLOP").
 
   python benchmarks/train_step.py --preset full --batch 16 --stages stage1,stage3     # on the GPU
   python benchmarks/train_step.py --preset tiny --batch 4 --steps 3                   # anywhere
+  ... --trace DIR; python benchmarks/trace_summary.py DIR --chunks 2                    # where a step's time goes
 """
 
 from __future__ import annotations
@@ -77,6 +78,13 @@ def run_stage(args) -> dict:
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
     dt = float(np.median(times))
+    if args.trace:  # two steps; benchmarks/trace_summary.py DIR --chunks 2 sums their device time by op
+        trace_dir = f"{args.trace}/{args.stage}_{args.remat.replace('=', '-').replace('+', '_')}"
+        with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
+            for i in range(2):
+                state, m = step(state, batches[i % 2])
+            jax.block_until_ready(m)
+        log(f"trace of 2 steps in {trace_dir}")
     n_dev = jax.device_count()
     stats = jax.devices()[0].memory_stats() or {}
     return dict(common, devices=n_dev, step_ms=dt * 1e3, samples_per_s=args.batch / dt,
@@ -112,6 +120,7 @@ def main():
     p.add_argument("--compile-only", action="store_true",
                    help="compile each step and report FLOPs and XLA temp memory only (runs on CPU too)")
     p.add_argument("--peak-tflops", type=float, default=989.0)
+    p.add_argument("--trace", default=None, help="DIR: a profiler trace of 2 steps per case (DIR/STAGE_REMAT)")
     p.add_argument("--stage", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default=None)
     args = p.parse_args()
