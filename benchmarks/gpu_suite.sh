@@ -57,7 +57,7 @@ for phase in "$@"; do
       else  # the issue's cases (b1 × 2 and 3 views, b16), medians of 50, and the expert on XLA attention
         # (session 6's trace: cuDNN's flash kernel takes 20 µs per 50-query cross-attention at batch 1)
         bench inference "${SUITE_T_INFER:-420}" $PY benchmarks/inference.py --preset full \
-          --dtype bfloat16 --attention cudnn --cases 1x3,1x3e,16x3,1x2 --iters 50 \
+          --dtype bfloat16 --attention cudnn --cases 1x3,16x3,1x2,1x3e --iters 50 \
           --trace /tmp/evojax-traces --out "$OUT/inference.jsonl"
       fi
       $PY benchmarks/trace_summary.py /tmp/evojax-traces > "$OUT/trace_summary.log" 2>&1
