@@ -1,6 +1,7 @@
 """Action expert + flow matching: parity with the PyTorch port (loss with fixed t/ε, sampling with fixed x0),
 the context K/V cache, categories, dropout, context mask, buffers, conversion, param counts, bad inputs."""
 
+import dataclasses
 import functools
 import math
 
@@ -173,8 +174,6 @@ def test_cached_kv_equals_uncached():
 def test_context_cache_padded_once_equals_unpadded():
     """The cuDNN layout (the K/V cache padded once to a length multiple, the padded keys never attended) on
     XLA attention: multiple 3 pads S+1 = 8 keys to 9 and the 5 queries to 6."""
-    import dataclasses
-
     _, variables, expert, run, _ = setup(TINY)
     cfg_p = dataclasses.replace(TINY, context_pad_to=3)
     expert_p, run_p = ActionExpert(cfg_p), setup(cfg_p)[3]
