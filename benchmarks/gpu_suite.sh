@@ -33,6 +33,21 @@ bench() {  # name seconds command...
   tail -n 25 "$OUT/$name.log"
 }
 
+wheels() {  # DIR TARGET MODULES: pip-install DIR's wheels into TARGET unless `import MODULES` works already
+  if [ -d "$1" ] && ! $PY -c "import $3" 2>/dev/null; then
+    $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+      --target "$2" "$1"/*.whl || exit 1
+  fi
+}
+gpu_info() {
+  nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null | tee -a "$OUT/suite.log"
+}
+loader_bench() {  # DECODE_S LOADER_S COUNTS: 448² 3-view mp4 samples, decode in 1 + COUNTS processes, loader 0 + COUNTS workers
+  bench data_loader_decode "$1" $PY benchmarks/data_loader.py --decode-only --data /tmp/loader_bench --procs 1 $3
+  bench data_loader "$2" $PY benchmarks/data_loader.py --data /tmp/loader_bench --batch 16 --batches 20 \
+    --workers 0 $3
+}
+
 train_traces() {  # the op summary and the traces of train_step.py --trace /tmp/evojax-train-traces
   $PY benchmarks/trace_summary.py /tmp/evojax-train-traces --chunks 2 > "$OUT/train_trace_summary.log" 2>&1
   (cd /tmp/evojax-train-traces 2>/dev/null && find . -name '*.trace.json.gz' | tar czf "$OUT/train_traces.tgz" -T -)
@@ -41,12 +56,8 @@ train_traces() {  # the op summary and the traces of train_step.py --trace /tmp/
 for phase in "$@"; do
   case $phase in
     setup)
-      if [ -d .whl/mj ] && ! $PY -c 'import mujoco, ml_collections' 2>/dev/null; then
-        $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-          --target /tmp/site .whl/mj/*.whl || exit 1
-      fi
-      nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null \
-        | tee -a "$OUT/suite.log"
+      wheels .whl/mj /tmp/site "mujoco, ml_collections"
+      gpu_info
       $PY -c 'import jax; print("jax", jax.__version__, jax.devices())' | tee -a "$OUT/suite.log"
       ;;
     infer)
@@ -114,34 +125,21 @@ for phase in "$@"; do
       fi
       ;;
     loader)  # the GPU host's CPUs feeding the loader; carry .whl/data (av + grain), not .whl/mj
-      if [ -d .whl/data ] && ! $PY -c 'import av, grain' 2>/dev/null; then
-        # a target of its own: a learning proof running beside it keeps its /tmp/site untouched
-        $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-          --target /tmp/site_data .whl/data/*.whl || exit 1
-      fi
+      # a target of its own: a learning proof running beside it keeps its /tmp/site untouched
+      wheels .whl/data /tmp/site_data "av, grain"
       if [ $tiny = 1 ]; then
         bench data_loader 300 $PY benchmarks/data_loader.py --data /tmp/loader_bench_tiny --episodes 2 \
           --frames 8 --size 64 --batch 2 --batches 2 --workers 0 1 --procs 1
       else
-        bench data_loader_decode "${SUITE_T_DECODE:-120}" $PY benchmarks/data_loader.py --decode-only \
-          --data /tmp/loader_bench --procs 1 4 8 16
-        bench data_loader "${SUITE_T_LOADER:-300}" $PY benchmarks/data_loader.py --data /tmp/loader_bench \
-          --batch 16 --batches 20 --workers 0 4 8 16
+        loader_bench "${SUITE_T_DECODE:-120}" "${SUITE_T_LOADER:-300}" "4 8 16"
       fi
       ;;
     train_loader)  # carry .whl/data: the loader on the host's CPUs while the stage-3 step runs on the GPU
-      if [ -d .whl/data ] && ! $PY -c 'import av, grain, ml_collections' 2>/dev/null; then
-        $PY -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-          --target /tmp/site_data .whl/data/*.whl || exit 1
-      fi
-      nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>/dev/null \
-        | tee -a "$OUT/suite.log"
-      (  # at most 8 of the 16 cores (a training run's loader share), so the step's host side keeps its own
-        bench data_loader_decode "${SUITE_T_DECODE:-100}" $PY benchmarks/data_loader.py --decode-only \
-          --data /tmp/loader_bench --procs 1 4 8
-        bench data_loader "${SUITE_T_LOADER:-240}" $PY benchmarks/data_loader.py --data /tmp/loader_bench \
-          --batch 16 --batches 20 --workers 0 4 8
-      ) > "$OUT/loader_bg.log" 2>&1 & loader_pid=$!
+      wheels .whl/data /tmp/site_data "av, grain, ml_collections"
+      gpu_info
+      # at most 8 of the 16 cores (a training run's loader share), so the step's host side keeps its own
+      loader_bench "${SUITE_T_DECODE:-100}" "${SUITE_T_LOADER:-240}" "4 8" > "$OUT/loader_bg.log" 2>&1 &
+      loader_pid=$!
       bench train_step "${SUITE_T_TRAIN:-420}" $PY benchmarks/train_step.py --preset full \
         --batch 16 --stages stage3 --remat vision=full+idem=full,full --scan --attention cudnn --steps 6 \
         --out "$OUT/train_step.jsonl"

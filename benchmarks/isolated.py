@@ -18,13 +18,19 @@ _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
 
+
+def xla_temp_gb(compiled) -> float:
+    """XLA's temp memory (GB) of a compiled program (nan where the backend does not say)."""
+    mem = compiled.memory_analysis()
+    return (getattr(mem, "temp_size_in_bytes", float("nan")) if mem is not None else float("nan")) / 1e9
+
+
 def check_fits(compiled, what: str, hint: str) -> float:
-    """XLA's temp memory (GB) of a compiled program; raises where it exceeds the device's memory, so a case
-    that cannot fit fails right after compiling instead of at the allocation."""
+    """`xla_temp_gb(compiled)`; raises where it exceeds the device's memory, so a case that cannot fit fails
+    right after compiling instead of at the allocation."""
     import jax
 
-    mem = compiled.memory_analysis()
-    temp = getattr(mem, "temp_size_in_bytes", float("nan")) if mem is not None else float("nan")
+    temp = xla_temp_gb(compiled) * 1e9
     limit = (jax.devices()[0].memory_stats() or {}).get("bytes_limit")
     if limit and temp > limit:
         raise RuntimeError(f"{what} needs {temp / 1e9:.1f} GB of XLA temp memory, the device has "

@@ -18,8 +18,7 @@ import sys
 import tempfile
 import time
 
-from isolated import check_fits, append_jsonl, emit_result, run_isolated
-
+from isolated import append_jsonl, check_fits, emit_result, run_isolated, xla_temp_gb
 
 
 def run_stage(args) -> dict:
@@ -54,7 +53,7 @@ def run_stage(args) -> dict:
     model_flops = tr.model_flops_per_step()  # no recompute, attention counted (cuDNN calls count none in `flops`)
     log(f"step compiled in {compile_s:.1f}s, {flops / 1e12:.2f} TFLOP")
     if args.compile_only:
-        temp_gb = getattr(step.memory_analysis(), "temp_size_in_bytes", float("nan")) / 1e9
+        temp_gb = xla_temp_gb(step)
     else:
         temp_gb = check_fits(step, "the step", "try --remat full")
     log(f"step XLA temp {temp_gb:.1f} GB")
