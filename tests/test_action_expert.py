@@ -7,6 +7,7 @@ import math
 
 import flax
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -50,6 +51,17 @@ def convert(head: torch.nn.Module, cfg: ActionExpertConfig):
     variables, unused = action_expert_variables_from_torch(sd, cfg)
     assert unused == []
     return variables
+
+
+def primitive_inputs(jaxpr, name: str) -> list[tuple]:
+    """Shapes of the first operand of every `name` equation in jaxpr and its sub-jaxprs (jit, remat, ...)."""
+    found = []
+    for e in jaxpr.eqns:
+        if e.primitive.name == name:
+            found.append(tuple(e.invars[0].aval.shape))
+        for sub in jax.extend.core.jaxprs_in_params(e.params):
+            found += primitive_inputs(sub, name)
+    return found
 
 
 B, S = 3, 7  # one batch/context shape for the tiny tests, so that compiled functions are reused
@@ -173,7 +185,7 @@ def test_cached_kv_equals_uncached():
 
 def test_context_cache_padded_once_equals_unpadded():
     """The cuDNN layout (the K/V cache padded once to a length multiple, the padded keys never attended) on
-    XLA attention: multiple 3 pads S+1 = 8 keys to 9 and the 5 queries to 6."""
+    XLA attention: multiple 3 pads S+1 = 8 keys to 9 and the 5 action tokens to 6."""
     _, variables, expert, run, _ = setup(TINY)
     cfg_p = dataclasses.replace(TINY, context_pad_to=3)
     expert_p, run_p = ActionExpert(cfg_p), setup(cfg_p)[3]
@@ -194,6 +206,9 @@ def test_context_cache_padded_once_equals_unpadded():
     assert not np.allclose(train(run_p, kv), ref)  # dropout did act
     chunk = lambda e: sample_actions(e, variables, d["context"], d["state"], d["dim_mask"], x0=d["x0"], num_steps=6)
     close(chunk(expert_p), chunk(expert))
+    # one denoising step pads nothing but the 5 action tokens, once (not the queries in every block)
+    step = jax.make_jaxpr(lambda kv_, x: run_p(variables, kv_, x, d["t"], method="velocity"))(kv, d["actions"])
+    assert primitive_inputs(step.jaxpr, "pad") == [(B, TINY.horizon, TINY.embed_dim)]
     # with the context mask the padded keys are masked instead
     cfg_m = ActionExpertConfig.tiny(use_context_mask=True)
     cfg_mp = dataclasses.replace(cfg_m, context_pad_to=3)

@@ -17,7 +17,8 @@ which are loaded instead, so that the checkpoint's exact values are used. Apply 
 Cross-attention K/V of the context do not depend on x or t: `encode_context` computes them once
 (`ContextKV`), `velocity` consumes them, and `__call__` = velocity(encode_context(...)). Where the
 attention implementation wants padded lengths (cuDNN: multiples of 8) the cache is padded once there,
-with the padded keys excluded, instead of in every denoising step.
+with the padded keys excluded, instead of in every denoising step; likewise `velocity` pads the action
+tokens once before the blocks and drops the padded rows after them, not in every block.
 Attention dropout (`config.dropout`, on the probabilities as in torch.nn.MultiheadAttention) is active
 only with `deterministic=False` and needs the 'dropout' rng.
 
@@ -78,7 +79,7 @@ class ActionExpertConfig:
 
     @property
     def kv_pad_to(self) -> int:
-        """Length multiple of the cached context K/V (and of the queries in `attention`); 0 = none."""
+        """Length multiple of the cached context K/V and of the action tokens in the blocks; 0 = none."""
         return pad_multiple(self.attention_impl) if self.context_pad_to is None else self.context_pad_to
 
     @property
@@ -388,9 +389,13 @@ class ActionExpert(nn.Module):
         cid = self._category(category_id, b)
         time_emb = self._time_emb(t, time_index, b)
         a = self.action_encoder(noisy_actions, cid)
+        pad = cfg.kv_pad_to if deterministic or cfg.dropout == 0.0 else 0  # the dropout path pads nothing
+        rows = -cfg.horizon % pad if pad else 0
+        if rows:  # action tokens attend only to the context: padded rows never reach the real ones
+            a = jnp.pad(a, ((0, 0), (0, rows), (0, 0)))
         for blk, k, v in zip(self.transformer_blocks, kv.keys, kv.values):
             a = blk(a, k, v, kv.mask, kv.lengths, time_emb, deterministic)
-        a = self.norm_out(a)
+        a = self.norm_out(a[:, :cfg.horizon])
         pooled = self.seq_pool_proj(a.reshape(b, cfg.horizon * cfg.embed_dim))
         return self.mlp_head(pooled, cid)
 
