@@ -46,7 +46,7 @@ def parse(argv=None):
                    help="prompt length in tokens (default: the checkpoint's training length, else 1024)")
     p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
                    help="the model's attention: auto = cuDNN's fused kernel on GPUs for bf16/fp16 models "
-                        "(XLA's materializes every score matrix), else XLA's")
+                        "(XLA's materializes every score matrix) and XLA's for the action expert, else XLA's")
     p.add_argument("--embodiment", default=None, help="the checkpoint's norm_stats key (default: the only one)")
     p.add_argument("--gripper", choices=["binary", "continuous"], default="binary",
                    help="the model's gripper command: binarized to +-1 as the scripted experts give it, or as sampled")
@@ -63,11 +63,11 @@ def _load_model(checkpoint: str, attention: str, seq_len: int | None):
     from evojax.convert.checkpoint import load_checkpoint, prompt_length
     from evojax.data.prompt import PromptBuilder
     from evojax.data.tokenizer import load_tokenizer
-    from evojax.models.layers import resolve_attention
+    from evojax.models.layers import resolve_attention_pair
 
     cfg, variables, stats = load_checkpoint(checkpoint)
-    impl = resolve_attention(attention, cfg.backbone.vision.dtype)
-    cfg = cfg.with_attention(impl)
+    impl, expert_impl = resolve_attention_pair(attention, cfg.backbone.vision.dtype)
+    cfg = cfg.with_attention(impl, expert_impl)
     vis = cfg.backbone.vision
     builder = PromptBuilder(load_tokenizer(), num_views=cfg.backbone.max_views, tokens_per_image=vis.tokens_per_image,
                             max_length=seq_len or prompt_length(checkpoint))

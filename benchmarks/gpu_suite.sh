@@ -178,7 +178,7 @@ for phase in "$@"; do
           --chunks 2 --num-inference-steps 5 --out "$OUT/rollout.jsonl"
       else
         bench rollout "${SUITE_T_ROLLOUT:-300}" $PY benchmarks/rollout.py --batch-sizes 64 16 \
-          --attention cudnn --out "$OUT/rollout.jsonl"
+          --attention auto --out "$OUT/rollout.jsonl"  # eval.py's default: towers cuDNN, expert XLA
       fi
       ;;
     *) echo "unknown phase $phase" >&2; exit 2 ;;

@@ -30,14 +30,14 @@ def _build(args):
     import jax.numpy as jnp
 
     from evojax.models import evo_depth as ed
-    from evojax.models.layers import resolve_attention
+    from evojax.models.layers import resolve_attention_pair
     from evojax.serving.testing import random_variables
 
     dtype = jnp.dtype(args.dtype)
     preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny
     cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.steps, sampler_unroll=args.unroll)
-    impl = resolve_attention(args.attention, dtype)
-    cfg = cfg.with_attention(impl, expert_impl=None if args.expert_xla else impl)
+    impl, expert_impl = resolve_attention_pair(args.attention, dtype)
+    cfg = cfg.with_attention(impl, expert_impl=None if args.expert_xla else expert_impl)
     model, bb = ed.EvoDepth(cfg), cfg.backbone
     b, v = args.batch, args.views
     seq = 1024 if args.preset == "full" else None
@@ -157,7 +157,7 @@ def main():
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
     p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
-                   help="auto: cuDNN's fused kernel on GPUs for bf16/fp16, else XLA's (as eval.py)")
+                   help="auto: cuDNN's fused kernel on GPUs for bf16/fp16 (the action expert: XLA's), else XLA's (as eval.py)")
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--unroll", type=int, default=1, help="Euler loop unroll factor (steps = fully)")
     p.add_argument("--iters", type=int, default=50)

@@ -49,7 +49,7 @@ def parse(argv=None):
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
     p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
-                   help="auto: cuDNN's fused kernel on GPUs for bf16/fp16, else XLA's (as eval.py)")
+                   help="auto: cuDNN's fused kernel on GPUs for bf16/fp16 (the action expert: XLA's), else XLA's (as eval.py)")
     p.add_argument("--task", default="place_orange_in_box", help="'task' or 'task/variant'")
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[16, 32, 64, 128, 256])
     p.add_argument("--image-size", type=int, default=224, help="rendered size (resized to the model's input)")
@@ -72,13 +72,12 @@ def _config(args):
     import jax.numpy as jnp
 
     from evojax.models import evo_depth as ed
-    from evojax.models.layers import resolve_attention
+    from evojax.models.layers import resolve_attention_pair
 
     dtype = jnp.dtype(args.dtype)
     preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny
     cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.num_inference_steps)
-    impl = resolve_attention(args.attention, dtype)
-    cfg = cfg.with_attention(impl)
+    cfg = cfg.with_attention(*resolve_attention_pair(args.attention, dtype))
     e = cfg.expert
     return dataclasses.replace(
         cfg, expert=dataclasses.replace(e, state_dim=max(e.state_dim, 4), per_action_dim=max(e.per_action_dim, 4),
@@ -175,7 +174,8 @@ def run_case(args) -> dict:
     per_chunk = t_roll / args.chunks
     full_chunks = -(-env.max_steps // k)
     return dict(
-        preset=args.preset, dtype=args.dtype, attention=cfg.idem.attention_impl or "xla", task=args.task, batch=b,
+        preset=args.preset, dtype=args.dtype, attention=cfg.idem.attention_impl or "xla",
+        expert_attention=cfg.expert.attention_impl or "xla", task=args.task, batch=b,
         image_size=args.image_size, model_image_size=cfg.backbone.vision.image_size, cameras=len(env.cameras),
         views=views, seq_len=seq, execute_steps=k, num_inference_steps=args.num_inference_steps,
         chunks=args.chunks, horizon=cfg.expert.horizon, params=n_params,

@@ -89,6 +89,18 @@ def test_resolve_attention():
         resolve_attention("flash", bf16, "gpu")
 
 
+def test_auto_keeps_the_action_expert_on_xla_attention():
+    from evojax.models.layers import resolve_attention_pair
+
+    bf16, f32 = jnp.bfloat16, jnp.float32
+    assert resolve_attention_pair("auto", bf16, "gpu") == ("cudnn", None)
+    assert resolve_attention_pair("cudnn", bf16, "gpu") == ("cudnn", "cudnn")  # an explicit choice is everywhere
+    assert resolve_attention_pair("auto", f32, "gpu") == (None, None)
+    assert resolve_attention_pair("xla", bf16, "gpu") == (None, None)
+    with pytest.raises(ValueError, match="needs a GPU"):
+        resolve_attention_pair("cudnn", bf16, "cpu")
+
+
 def test_with_attention_sets_every_tower():
     from evojax.models.evo_depth import EvoDepthConfig
 

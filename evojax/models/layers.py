@@ -163,6 +163,15 @@ def resolve_attention(choice: str, dtype, backend: str | None = None) -> str | N
     return "cudnn" if choice == "auto" and backend == "gpu" and half else None
 
 
+def resolve_attention_pair(choice: str, dtype, backend: str | None = None) -> tuple[str | None, str | None]:
+    """(towers' implementation, action expert's) for a user's choice. 'auto' keeps the expert on XLA's
+    attention: its 50 queries fill one cuDNN flash tile per head, and on the H100 at batch 1 XLA's
+    attention made the 50-step sampler 11% faster (benchmarks/RESULTS.md, inference case 1x3e); its
+    score matrices are small ((B, heads, 56, S+1))."""
+    impl = resolve_attention(choice, dtype, backend)
+    return impl, (None if choice == "auto" else impl)
+
+
 def pad_multiple(implementation: str | None) -> int:
     """Sequence-length multiple `attention` pads to for an implementation (cuDNN: 8; others: none)."""
     return 8 if implementation == "cudnn" else 0

@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seq-len", type=int, default=None,
                    help="prompt length in tokens (default: the checkpoint's training length, else 1024)")
     p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
-                   help="auto: cuDNN's fused attention on GPUs for bf16/fp16 models, else XLA's")
+                   help="auto: cuDNN's fused attention on GPUs for bf16/fp16 models (the action expert: XLA's), else XLA's")
     p.add_argument("--embodiment", default=None, help="norm_stats.json key (default: the only one)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first seedless request (k-th: seed+k)")
     p.add_argument("--fixed-seed", action="store_true", help="every seedless request uses --seed")

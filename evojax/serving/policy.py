@@ -122,10 +122,10 @@ class Policy:
         from evojax.data.prompt import PromptBuilder
         from evojax.models import evo_depth as ed
         from evojax.models import flow_matching
-        from evojax.models.layers import resolve_attention
+        from evojax.models.layers import resolve_attention_pair
 
         options = options or ServingOptions()
-        self.cfg = cfg = cfg.with_attention(resolve_attention(options.attention, cfg.backbone.vision.dtype))
+        self.cfg = cfg = cfg.with_attention(*resolve_attention_pair(options.attention, cfg.backbone.vision.dtype))
         self.options = options
         if self.options.seq_len is None:
             from evojax.convert.checkpoint import REFERENCE_PROMPT_LENGTH
