@@ -17,6 +17,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from evojax.models.embedding import embedding_lookup
 from evojax.models.layers import Dense, RMSNorm, attention
 from evojax.models.stack import RematPolicy, run_layers
 
@@ -123,7 +124,7 @@ class Qwen2Embed(nn.Module):
     def __call__(self, ids: jax.Array) -> jax.Array:
         table = self.param("embedding", nn.with_logical_partitioning(nn.initializers.normal(0.02), ("vocab", "embed")),
                            (self.cfg.vocab_size, self.cfg.hidden), self.cfg.param_dtype)
-        return jnp.take(jnp.asarray(table, self.cfg.dtype), ids, axis=0)
+        return embedding_lookup(jnp.asarray(table), ids, self.cfg.dtype)  # sorted-sum gradient (embedding.py)
 
 
 class Qwen2Decoder(nn.Module):
