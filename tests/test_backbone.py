@@ -3,6 +3,7 @@
 import dataclasses
 
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -194,6 +195,42 @@ def test_drop_path_active_only_in_training(hf_model):
     c = tower.apply({"params": params["vision"]}, x, False, rngs={"dropout": jax.random.key(0)})
     d = tower.apply({"params": params["vision"]}, x, False, rngs={"dropout": jax.random.key(1)})
     assert not np.allclose(c, a) and not np.allclose(c, d)
+
+
+def test_tokens_padded_once_equal_unpadded(hf_model):
+    """cuDNN's layout on XLA attention: the 17 tokens padded once to 24 (seq_pad_to=8), the padded ones
+    never attended: the tower's output and gradients are unchanged, and nothing else pads."""
+    cfg = tiny_cfg()
+    params, _ = backbone_params_from_torch(state_dict_np(hf_model), cfg, naming="hf")
+    variables = {"params": params["vision"]}
+    x = np.random.default_rng(4).normal(size=(4, 56, 56, 3)).astype(np.float32)
+    w = np.random.default_rng(5).normal(size=(4, cfg.vision.tokens_per_image, cfg.vision.out_dim)).astype(np.float32)
+    towers = {pad: VisionTower(dataclasses.replace(cfg.vision, seq_pad_to=pad, remat="full", drop_path_rate=0.5))
+              for pad in (0, 8)}
+    assert towers[8].cfg.pad_to == 8 and towers[0].cfg.pad_to == 0
+
+    def loss(tower, v, train):
+        rngs = {"dropout": jax.random.key(2)} if train else None
+        return jnp.sum(tower.apply(v, x, not train, rngs=rngs) * w)
+
+    for train in (False, True):  # drop path draws per image: the same masks with and without padding
+        ref, ref_grad = jax.value_and_grad(lambda v: loss(towers[0], v, train))(variables)
+        out, grad = jax.value_and_grad(lambda v: loss(towers[8], v, train))(variables)
+        assert rel_err(out, ref) <= 1e-6
+        scale = max(float(jnp.abs(r).max()) for r in jax.tree_util.tree_leaves(ref_grad))
+        for g, r in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(ref_grad)):
+            # atol: the key bias's gradient is zero up to rounding (softmax ignores a constant per query)
+            np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-6 * scale)
+    jaxpr = jax.make_jaxpr(lambda v: towers[8].apply(v, x))(variables).jaxpr
+
+    def pads(j):
+        found = [tuple(e.invars[0].aval.shape) for e in j.eqns if e.primitive.name == "pad"]
+        for e in j.eqns:
+            for sub in jax.extend.core.jaxprs_in_params(e.params):
+                found += pads(sub)
+        return found
+
+    assert pads(jaxpr) == [(4, 17, cfg.vision.width)]
 
 
 def test_bad_inputs_raise():

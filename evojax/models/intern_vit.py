@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.layers import Dense, LayerNorm, attention, drop_path, gelu_exact
+from evojax.models.layers import Dense, LayerNorm, attention, drop_path, gelu_exact, pad_multiple
 from evojax.models.stack import RematPolicy, run_layers
 
 
@@ -36,6 +36,7 @@ class VisionConfig:
     scan_layers: bool = False
     remat: RematPolicy = "none"
     attention_impl: str | None = None
+    seq_pad_to: int | None = None  # token-count multiple inside the layers; None = what attention_impl needs
 
     @property
     def grid(self) -> int:
@@ -44,6 +45,11 @@ class VisionConfig:
     @property
     def tokens_per_image(self) -> int:
         return int(self.grid * self.downsample_ratio) ** 2
+
+    @property
+    def pad_to(self) -> int:
+        """Multiple the 1 + G² tokens are padded to once, before the layers (cuDNN: 8); 0 = none."""
+        return pad_multiple(self.attention_impl) if self.seq_pad_to is None else self.seq_pad_to
 
     @classmethod
     def full(cls, **kw) -> "VisionConfig":
@@ -72,7 +78,10 @@ def pixel_shuffle(x: jax.Array, ratio: float = 0.5) -> jax.Array:
 
 
 class VisionAttention(nn.Module):
+    """x (N, T, width) -> (N, T, width); only the first `num_valid` tokens are attended (None: all)."""
+
     cfg: VisionConfig
+    num_valid: int | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -80,7 +89,8 @@ class VisionAttention(nn.Module):
         hd = cfg.width // cfg.num_heads
         kw = dict(dtype=cfg.dtype, param_dtype=cfg.param_dtype)
         qkv = [Dense((cfg.num_heads, hd), ("embed", "heads", "head_dim"), name=n, **kw)(x) for n in "qkv"]
-        y = attention(*qkv, scale=hd ** -0.5, implementation=cfg.attention_impl)
+        lengths = None if self.num_valid is None else jnp.full((x.shape[0],), self.num_valid, jnp.int32)
+        y = attention(*qkv, scale=hd ** -0.5, implementation=cfg.attention_impl, key_lengths=lengths)
         return Dense(cfg.width, ("heads", "head_dim", "embed"), in_dims=2, name="proj", **kw)(y)
 
 
@@ -99,6 +109,7 @@ class VisionLayer(nn.Module):
 
     cfg: VisionConfig
     deterministic: bool = True
+    num_valid: int | None = None  # tokens beyond are padding: never attended
 
     @nn.compact
     def __call__(self, x: jax.Array, drop_rate: jax.Array):
@@ -108,7 +119,7 @@ class VisionLayer(nn.Module):
                                         (cfg.width,), cfg.param_dtype)
         rng = None if self.deterministic else self.make_rng("dropout")
         rngs = (None, None) if rng is None else tuple(jax.random.split(rng))
-        y = VisionAttention(cfg, name="attn")(norm("norm1")(x)) * jnp.asarray(scale("ls1"), cfg.dtype)
+        y = VisionAttention(cfg, self.num_valid, name="attn")(norm("norm1")(x)) * jnp.asarray(scale("ls1"), cfg.dtype)
         x = x + drop_path(y, drop_rate, rngs[0], self.deterministic)
         y = VisionMLP(cfg, name="mlp")(norm("norm2")(x)) * jnp.asarray(scale("ls2"), cfg.dtype)
         x = x + drop_path(y, drop_rate, rngs[1], self.deterministic)
@@ -136,9 +147,14 @@ class InternViT(nn.Module):
                          (None, "tokens", "embed")), (1, g * g + 1, cfg.width), cfg.param_dtype)
         x = jnp.concatenate([jnp.broadcast_to(jnp.asarray(cls, cfg.dtype), (n, 1, cfg.width)), x], axis=1)
         x = x + jnp.asarray(pos, cfg.dtype)
+        t = x.shape[1]
+        extra = -t % cfg.pad_to if cfg.pad_to else 0
+        if extra:  # padded once here, not in every layer's attention; the padded tokens are never attended
+            x = jnp.pad(x, ((0, 0), (0, extra), (0, 0)))
         rates = jnp.asarray(np.linspace(0.0, cfg.drop_path_rate, cfg.depth), jnp.float32)
-        return run_layers(VisionLayer, x, rates, num_layers=cfg.depth, scan=cfg.scan_layers, remat=cfg.remat,
-                          cfg=cfg, deterministic=deterministic)
+        x = run_layers(VisionLayer, x, rates, num_layers=cfg.depth, scan=cfg.scan_layers, remat=cfg.remat,
+                       cfg=cfg, deterministic=deterministic, num_valid=t if extra else None)
+        return x[:, :t]
 
 
 class Projector(nn.Module):
