@@ -64,11 +64,12 @@ for phase in "$@"; do
       rm -rf /tmp/evojax-traces
       if [ $tiny = 1 ]; then
         bench inference 300 $PY benchmarks/inference.py --preset tiny --dtype float32 --iters 3 \
-          --steps 5 --cases 1x2,1x2u5 --trace /tmp/evojax-traces --out "$OUT/inference.jsonl"
-      else  # the issue's cases (b1 × 2 and 3 views, b16), medians of 50, and the expert on XLA attention
-        # (session 6's trace: cuDNN's flash kernel takes 20 µs per 50-query cross-attention at batch 1)
+          --steps 5 --cases 1x2e,1x2ep --trace /tmp/evojax-traces --out "$OUT/inference.jsonl"
+      else  # medians of 50: 1x3e = eval.py's default (towers cuDNN, expert XLA; session 7: 37.33 ms before
+        # InternViT's tokens were padded once), p = the expert's context also padded to 8 (session 7's
+        # trace: XLA pads the 1 025 keys in every GEMM), and batch 16 with the expert on XLA and on cuDNN
         bench inference "${SUITE_T_INFER:-420}" $PY benchmarks/inference.py --preset full \
-          --dtype bfloat16 --attention cudnn --cases 1x3,16x3,1x2,1x3e --iters 50 \
+          --dtype bfloat16 --attention cudnn --cases 1x3e,1x3ep,16x3e,16x3 --iters 50 \
           --trace /tmp/evojax-traces --out "$OUT/inference.jsonl"
       fi
       $PY benchmarks/trace_summary.py /tmp/evojax-traces > "$OUT/trace_summary.log" 2>&1
@@ -89,12 +90,13 @@ for phase in "$@"; do
         bench train_step 300 $PY benchmarks/train_step.py --preset tiny --batch 2 --steps 2 \
           --stages stage3 --remat full,dots --scan --trace /tmp/evojax-train-traces --out "$OUT/train_step.jsonl"
       else
-        # everything recomputed (session 6: 740.8 ms, as fast as recomputing the image towers only), then
-        # matmul outputs saved (the image towers' ≈ 32 GB at batch 16, estimated from the shapes); a policy
-        # that cannot fit stops after its compile (train_step.py checks); both traced
+        # everything recomputed (session 7: 753.7 ms, traced, before the embedding gradient's sort and
+        # InternViT's pad-once), then InternViT's matmul outputs saved (`dots` everywhere needed 47 GB of
+        # XLA temp and ran out of memory); a policy that cannot fit stops after its compile; both traced
         rm -rf /tmp/evojax-train-traces
         bench train_step "${SUITE_T_TRAIN:-420}" $PY benchmarks/train_step.py --preset full \
-          --batch 16 --stages stage3 --remat full,dots --scan --attention cudnn --steps 6 \
+          --batch 16 --stages stage3 --remat full,vision=dots+idem=full+lm=full+expert=full --scan \
+          --attention cudnn --steps 6 \
           --trace /tmp/evojax-train-traces --out "$OUT/train_step.jsonl"
       fi
       train_traces

@@ -12,6 +12,7 @@ and the sampler (context K/V + N steps) alone.
 
 from __future__ import annotations
 
+import dataclasses
 import argparse
 import os
 import re
@@ -38,6 +39,8 @@ def _build(args):
     cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.steps, sampler_unroll=args.unroll)
     impl, expert_impl = resolve_attention_pair(args.attention, dtype)
     cfg = cfg.with_attention(impl, expert_impl=None if args.expert_xla else expert_impl)
+    if args.expert_pad:
+        cfg = dataclasses.replace(cfg, expert=dataclasses.replace(cfg.expert, context_pad_to=args.expert_pad))
     model, bb = ed.EvoDepth(cfg), cfg.backbone
     b, v = args.batch, args.views
     seq = 1024 if args.preset == "full" else None
@@ -164,8 +167,10 @@ def main():
     p.add_argument("--cases", default="1x2,1x3,16x3",
                    help="comma-separated BATCHxVIEWS, optionally uUNROLL (1x3u50: Euler loop fully unrolled) "
                         "g (XLA command buffers around while loops too: " + GRAPH_FLAGS + ") and e (the "
-                        "action expert on XLA attention whatever --attention says)")
+                        "action expert on XLA attention whatever --attention says) and p (the expert's "
+                        "context K/V and action tokens padded once to a multiple of 8 whatever its attention)")
     p.add_argument("--expert-xla", action="store_true", help="the action expert on XLA attention (internal)")
+    p.add_argument("--expert-pad", type=int, default=0, help="the expert's context_pad_to (internal; 0: its default)")
     p.add_argument("--trace", default=None, help="DIR: a profiler trace of 3 chunks of each case (DIR/CASE)")
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--views", type=int, default=3)
@@ -177,13 +182,13 @@ def main():
         return
     rows = []
     for case in args.cases.split(","):
-        m = re.fullmatch(r"(\d+)x(\d+)(?:u(\d+))?(g)?(e)?", case.strip())
+        m = re.fullmatch(r"(\d+)x(\d+)(?:u(\d+))?(g)?(e)?(p)?", case.strip())
         if m is None:
-            raise SystemExit(f"--cases: {case!r} is not BATCHxVIEWS[uUNROLL][g][e]")
-        b, v, unroll, graphs, expert_xla = m.groups()
+            raise SystemExit(f"--cases: {case!r} is not BATCHxVIEWS[uUNROLL][g][e][p]")
+        b, v, unroll, graphs, expert_xla, expert_pad = m.groups()
         cmd = [sys.executable, __file__, "--single", "--preset", args.preset, "--dtype", args.dtype,
                "--attention", args.attention, "--steps", str(args.steps), "--unroll", unroll or str(args.unroll),
-               "--iters", str(args.iters), "--batch", b, "--views", v] + (["--expert-xla"] if expert_xla else [])
+               "--iters", str(args.iters), "--batch", b, "--views", v] + (["--expert-xla"] if expert_xla else []) + (["--expert-pad", "8"] if expert_pad else [])
         if args.trace:
             cmd += ["--trace", os.path.join(args.trace, case)]
         env = None

@@ -26,15 +26,17 @@ def xla_temp_gb(compiled) -> float:
 
 
 def check_fits(compiled, what: str, hint: str) -> float:
-    """`xla_temp_gb(compiled)`; raises where it exceeds the device's memory, so a case that cannot fit fails
-    right after compiling instead of at the allocation."""
+    """`xla_temp_gb(compiled)`; raises where it exceeds the device memory left beside what is allocated
+    already (the state, the batch), so a case that cannot fit fails right after compiling instead of at
+    the allocation."""
     import jax
 
     temp = xla_temp_gb(compiled) * 1e9
-    limit = (jax.devices()[0].memory_stats() or {}).get("bytes_limit")
-    if limit and temp > limit:
-        raise RuntimeError(f"{what} needs {temp / 1e9:.1f} GB of XLA temp memory, the device has "
-                           f"{limit / 1e9:.1f} GB ({hint})")
+    stats = jax.devices()[0].memory_stats() or {}
+    limit, used = stats.get("bytes_limit"), stats.get("bytes_in_use", 0)
+    if limit and temp + used > limit:
+        raise RuntimeError(f"{what} needs {temp / 1e9:.1f} GB of XLA temp memory beside the {used / 1e9:.1f} GB "
+                           f"in use, the device has {limit / 1e9:.1f} GB ({hint})")
     return temp / 1e9
 
 
