@@ -167,7 +167,7 @@ def resolve_attention_pair(choice: str, dtype, backend: str | None = None) -> tu
     """(towers' implementation, action expert's) for a user's choice. 'auto' keeps the expert on XLA's
     attention: its 50 queries fill one cuDNN flash tile per head, and on the H100 at batch 1 XLA's
     attention made the 50-step sampler 11% faster (benchmarks/RESULTS.md, inference case 1x3e); its
-    score matrices are small ((B, heads, 56, S+1))."""
+    score matrices are small ((B, heads, horizon, S+1))."""
     impl = resolve_attention(choice, dtype, backend)
     return impl, (None if choice == "auto" else impl)
 
