@@ -2,9 +2,9 @@
 # The GPU benchmark suite, in phases that fit the device's 10-minute calls (one session's plan, ≈ 30 min;
 # every call carries .whl/mj, `setup` installs it only on a fresh machine):
 #   bash benchmarks/gpu_suite.sh setup lp_start lp_wait     # learning proof in its own process session
-#   bash benchmarks/gpu_suite.sh lp_wait infer              # collect it (≈ 600 s in all); inference cases
-#   bash benchmarks/gpu_suite.sh setup train train1         # stage-3 (remat full, dots; traced) and stage-1 steps
-#   bash benchmarks/gpu_suite.sh setup train_dots           # stage 3 with remat dots
+#   bash benchmarks/gpu_suite.sh lp_wait                    # collect it (≈ 18 min in all)
+#   bash benchmarks/gpu_suite.sh setup train train1         # stage-3 (remat full, vision=dots; traced) and stage-1 steps
+#   bash benchmarks/gpu_suite.sh setup train_dots           # stage 3 with remat dots (47 GB of temp: H200 only)
 #   bash benchmarks/gpu_suite.sh setup rollout infer_graphs # rollout; sampler variants (graphs, XLA attn)
 #   bash benchmarks/gpu_suite.sh loader                     # carry .whl/data (av, grain): the data loader
 #   bash benchmarks/gpu_suite.sh train_loader               # carry .whl/data: `train` with the loader beside it
