@@ -19,7 +19,7 @@ EVAL_EPISODES=${LP_EVAL_EPISODES:-100}
 DTYPE=${LP_DTYPE:-bfloat16}
 ABLATION=${LP_ABLATION:-1}
 ACTION_NOISE=${LP_ACTION_NOISE:-0.5}
-EXECUTE_STEPS=${LP_EXECUTE_STEPS:-"8 4"}
+EXECUTE_STEPS=${LP_EXECUTE_STEPS:-"4 8"}  # K = 4 first: its results arrive first if a call ends early
 t0=$(date +%s)
 mkdir -p "$DIR"
 
