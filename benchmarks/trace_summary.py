@@ -4,8 +4,9 @@ trace that `jax.profiler.trace(DIR, create_perfetto_trace=True)` writes (`benchm
 
   python benchmarks/trace_summary.py DIR [--top 25] [--chunks 3]
 
-Prints the total busy time per trace track (GPU streams, host threads), then the top ops by summed
-duration on the busiest device tracks (or host, on CPU): count, total ms, ms per chunk, mean µs.
+Prints the total busy time per trace track (GPU streams, host threads), then, on the busiest device
+tracks (or host, on CPU), the time per kernel kind (GEMMs, cuDNN attention, fusions, pads, ... by
+kernel name) and the top ops by summed duration: count, total ms, ms per chunk, mean µs.
 """
 
 from __future__ import annotations
@@ -35,6 +36,22 @@ def load_events(path: str) -> tuple[list[dict], dict[tuple[int, int], str]]:
     return [e for e in events if e.get("ph") == "X" and "dur" in e], names
 
 
+KINDS = (  # (kind, test on the kernel name), first match wins; the rest is "elementwise / loop fusions"
+    ("GEMMs", lambda n: n.startswith("nvjet") or "gemm" in n.lower() or "cutlass" in n.lower()),
+    ("attention (cuDNN)", lambda n: "sdpa" in n or "cudnn" in n),
+    ("scatter", lambda n: "scatter" in n),
+    ("pad", lambda n: "pad" in n),
+    ("reduction fusions", lambda n: "reduce" in n),
+    ("copies / memsets", lambda n: "memset" in n.lower() or "memcpy" in n.lower() or "copy" in n
+     or "transpose" in n),
+)
+
+
+def kind_of(name: str) -> str:
+    """The kernel kind of a device op's name (see KINDS)."""
+    return next((kind for kind, match in KINDS if match(name)), "elementwise / loop fusions")
+
+
 def summarize(path: str, top: int = 25, chunks: int = 3) -> str:
     events, names = load_events(path)
     if not events:
@@ -57,6 +74,13 @@ def summarize(path: str, top: int = 25, chunks: int = 3) -> str:
     lines.append(f"top ops on {'device' if device else 'XLA host' if xla_host else 'the busiest'} tracks ({len(focus)}): "
                  f"{total / 1e3:.2f} ms in {sum(n for n, _ in ops.values())} ops, "
                  f"{total / 1e3 / chunks:.2f} ms per chunk")
+    kinds = collections.defaultdict(lambda: [0, 0.0])
+    for name, (n, d) in ops.items():
+        kinds[kind_of(name)][0] += n
+        kinds[kind_of(name)][1] += d
+    lines.append(f"  by kind: {'kernels/chunk':>13} {'ms/chunk':>9} {'share':>6}")
+    for kind, (n, d) in sorted(kinds.items(), key=lambda kv: kv[1][1], reverse=True):
+        lines.append(f"  {kind:<26} {n / chunks:>7.0f} {d / 1e3 / chunks:>9.3f} {d / max(total, 1e-9):>6.1%}")
     lines.append(f"  {'count':>7} {'total ms':>9} {'ms/chunk':>9} {'mean us':>8}  name")
     for name, (n, d) in sorted(ops.items(), key=lambda kv: kv[1][1], reverse=True)[:top]:
         lines.append(f"  {n:>7} {d / 1e3:>9.2f} {d / 1e3 / chunks:>9.3f} {d / n:>8.1f}  {name[:90]}")
