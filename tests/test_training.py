@@ -289,6 +289,28 @@ def test_model_image_size_override():
         build_model_config(c)
 
 
+def test_attention_auto_is_the_default_and_resolves_per_backend():
+    """`python train.py --config=stage3` on a GPU takes cuDNN's fused attention without a flag (XLA's
+    materialized scores need ≈ 214 GB at batch 16 with remat); CPUs and fp32 stay on XLA's."""
+    from configs import sim_scratch, stage3
+    from evojax.training.model_config import build_model_config
+
+    c = stage3.get_config().model
+    assert c.attention_impl == "auto" and c.dtype == "bfloat16"
+    towers = lambda m: [t.attention_impl for t in (m.backbone.vision, m.backbone.lm, m.idem, m.expert)]
+    assert towers(build_model_config(c, backend="gpu")) == ["cudnn", "cudnn", "cudnn", None]
+    assert towers(build_model_config(c, backend="cpu")) == [None] * 4
+    assert towers(build_model_config(c)) == [None] * 4  # this machine's backend
+    c.dtype = "float32"
+    assert towers(build_model_config(c, backend="gpu")) == [None] * 4
+    c.attention_impl = "cudnn"  # explicit: as given, also on a host building a GPU config
+    assert towers(build_model_config(c, backend="cpu")) == ["cudnn"] * 4
+    c.attention_impl = "flash"
+    with pytest.raises(ValueError, match="model.attention_impl must be one of"):
+        build_model_config(c)
+    assert sim_scratch.get_config().model.attention_impl == "xla"  # the learning proof's measured path
+
+
 def test_from_scratch_depth_model_starts_as_evo1():
     """configs/sim_scratch: with film_mode one_plus (zero-initialised modulation) the freshly initialised depth
     model's context tokens equal those of the same weights without IDEM/SEM (use_depth=False)."""

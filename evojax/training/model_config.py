@@ -8,8 +8,10 @@ import jax.numpy as jnp
 import ml_collections
 
 from evojax.models.evo_depth import EvoDepthConfig
+from evojax.models.layers import resolve_attention_pair
 
 PRESETS = ("full", "small", "tiny")
+ATTENTION = ("auto", "cudnn", "xla", "")
 
 
 def model_section(preset: str = "full") -> ml_collections.ConfigDict:
@@ -32,7 +34,8 @@ def model_section(preset: str = "full") -> ml_collections.ConfigDict:
     c.num_inference_steps = 50
     c.sampler_unroll = 1         # Euler loop unroll (50 = fully: no per-step loop sync on GPUs)
     c.t_dtype = "float32"        # 'bfloat16' rounds t as the reference's DeepSpeed run
-    c.attention_impl = ""        # '' (XLA picks) | 'cudnn' | 'xla'
+    c.attention_impl = "auto"    # 'auto' (cuDNN's fused kernels on GPUs for bf16/fp16, the expert on XLA's;
+                                 # XLA's elsewhere) | 'cudnn' | 'xla' | '' (= 'xla')
     c.image_size = 0             # > 0: InternViT and IDEM input size (a multiple of 28); 0 = the preset's
     return c
 
@@ -56,12 +59,18 @@ def remat_policies(spec: str) -> dict[str, str]:
     return out
 
 
-def build_model_config(c: ml_collections.ConfigDict) -> EvoDepthConfig:
+def build_model_config(c: ml_collections.ConfigDict, backend: str | None = None) -> EvoDepthConfig:
+    """`backend` (default: JAX's) decides what model.attention_impl 'auto' means."""
     if c.preset not in PRESETS:
         raise ValueError(f"model.preset must be one of {PRESETS}, got {c.preset!r}")
+    if c.attention_impl not in ATTENTION:
+        raise ValueError(f"model.attention_impl must be one of {ATTENTION}, got {c.attention_impl!r}")
     dt, pdt = jnp.dtype(c.dtype), jnp.dtype(c.param_dtype)
     base = getattr(EvoDepthConfig, c.preset)(dtype=dt, param_dtype=pdt)
-    impl = c.attention_impl or None
+    if c.attention_impl == "auto":
+        impl, expert_impl = resolve_attention_pair("auto", dt, backend)
+    else:  # an explicit choice is taken as given (a GPU config may be built and initialised on a host)
+        impl = expert_impl = c.attention_impl or None
     bb = base.backbone
     size = int(c.get("image_size", 0) or 0)
     if size and size % 28:
@@ -79,4 +88,4 @@ def build_model_config(c: ml_collections.ConfigDict) -> EvoDepthConfig:
         idem=idem,
         sem=dataclasses.replace(base.sem, film_mode=c.film_mode), expert=expert, use_depth=c.use_depth,
         num_inference_steps=c.num_inference_steps, sampler_unroll=int(c.get("sampler_unroll", 1)), t_dtype=jnp.dtype(c.t_dtype))
-    return cfg.with_attention(impl)
+    return cfg.with_attention(impl, expert_impl)
