@@ -4,6 +4,7 @@ import warnings
 
 import flax
 import jax
+import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -216,6 +217,38 @@ def test_parity_with_da3(name, views, three_view_images, monkeypatch):
             np.testing.assert_array_equal(idx, [2, 1])
     else:
         assert calls == []  # DA3 selects only with >= 3 views
+
+
+def _pads(jaxpr) -> list[tuple]:
+    found = [tuple(e.invars[0].aval.shape) for e in jaxpr.eqns if e.primitive.name == "pad"]
+    for e in jaxpr.eqns:
+        for sub in jax.extend.core.jaxprs_in_params(e.params):
+            found += _pads(sub)
+    return found
+
+
+@pytest.mark.parametrize("name", ["A", "B"])
+def test_tokens_padded_once_match_da3(name, three_view_images, monkeypatch):
+    """cuDNN's layout on XLA attention: each view's 17 tokens padded once to 24 (seq_pad_to=8), never attended;
+    the global blocks take the real tokens only. Same features as DA3, same gradients as unpadded."""
+    model, cfg = _torch_model(name), _cfg(name, seq_pad_to=8)
+    assert cfg.pad_to == 8 and _cfg(name).pad_to == 0
+    ref, _ = _torch_forward(model, three_view_images, monkeypatch=monkeypatch)
+    params = _params(model, cfg)
+    out = _jax_forward(cfg, params, three_view_images)
+    rel, mx = _rel(out, ref)
+    assert rel <= 1e-5 and mx <= 1e-4 * np.abs(ref).max(), (rel, mx)
+    images = jnp.asarray(three_view_images)
+    jaxpr = jax.make_jaxpr(lambda p: IDEM(cfg).apply({"params": p}, images))(params).jaxpr
+    n_global = sum(cfg.is_global(i) for i in range(cfg.depth))
+    assert n_global >= 1 and _pads(jaxpr) == [(2, 3, cfg.num_tokens, cfg.dim)] * (1 + n_global)  # once, + after globals
+    if name == "A":
+        w = jnp.asarray(np.random.default_rng(9).normal(size=out.shape).astype(np.float32))
+        grad = lambda c: jax.jit(jax.grad(lambda p: jnp.sum(IDEM(c).apply({"params": p}, images) * w)))(params)
+        g_pad, g_ref = grad(cfg), grad(_cfg(name))
+        scale = max(float(jnp.abs(r).max()) for r in jax.tree_util.tree_leaves(g_ref))
+        for a, b in zip(jax.tree_util.tree_leaves(g_pad), jax.tree_util.tree_leaves(g_ref)):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5 * scale)
 
 
 def test_first_strategy_parity_and_reordering_matters(three_view_images):

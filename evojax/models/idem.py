@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.layers import Dense, LayerNorm, attention, gelu_exact
+from evojax.models.layers import Dense, LayerNorm, attention, gelu_exact, pad_multiple
 from evojax.models.stack import RematPolicy
 
 RefViewStrategy = Literal["saddle_balanced", "first"]
@@ -60,6 +60,7 @@ class IDEMConfig:
     param_dtype: Any = jnp.float32
     remat: RematPolicy = "none"
     attention_impl: str | None = None
+    seq_pad_to: int | None = None  # per-view token multiple in the local blocks; None = what attention_impl needs
 
     def __post_init__(self):
         if self.dim % self.num_heads:
@@ -88,6 +89,11 @@ class IDEMConfig:
     def num_tokens(self) -> int:
         """Tokens per view: token 0 + grid² patches."""
         return 1 + self.grid ** 2
+
+    @property
+    def pad_to(self) -> int:
+        """Multiple each view's tokens are padded to once, before the blocks (cuDNN: 8); 0 = none."""
+        return pad_multiple(self.attention_impl) if self.seq_pad_to is None else self.seq_pad_to
 
     def is_global(self, i: int) -> bool:
         return self.alt_start != -1 and i >= self.alt_start and i % 2 == 1
@@ -183,11 +189,13 @@ def _gather_views(x: jax.Array, idx: jax.Array) -> jax.Array:
 
 # --------------------------------------------------------------------------------------- modules
 class IDEMAttention(nn.Module):
-    """q, k, v (+ per-head LayerNorm, 2D RoPE) -> SDPA (scale hd^-½) -> proj. x (N, T, D) -> (N, T, D)."""
+    """q, k, v (+ per-head LayerNorm, 2D RoPE) -> SDPA (scale hd^-½) -> proj. x (N, T, D) -> (N, T, D);
+    only the first `num_valid` tokens are attended (None: all)."""
 
     cfg: IDEMConfig
     qk_norm: bool
     rope: bool
+    num_valid: int | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, cos: jax.Array | None = None, sin: jax.Array | None = None) -> jax.Array:
@@ -204,7 +212,8 @@ class IDEMAttention(nn.Module):
             q = apply_rope_2d(q.astype(jnp.float32), cos, sin)
             k = apply_rope_2d(k.astype(jnp.float32), cos, sin)
         q, k, v = (a.astype(cfg.dtype) for a in (q, k, v))
-        y = attention(q, k, v, scale=hd ** -0.5, implementation=cfg.attention_impl)
+        lengths = None if self.num_valid is None else jnp.full((x.shape[0],), self.num_valid, jnp.int32)
+        y = attention(q, k, v, scale=hd ** -0.5, implementation=cfg.attention_impl, key_lengths=lengths)
         return Dense(cfg.dim, ("heads", "head_dim", "embed"), in_dims=2, name="proj", **kw)(y)
 
 
@@ -224,6 +233,7 @@ class IDEMBlock(nn.Module):
     cfg: IDEMConfig
     qk_norm: bool
     rope: bool
+    num_valid: int | None = None  # tokens beyond are padding: never attended
 
     @nn.compact
     def __call__(self, x: jax.Array, cos: jax.Array | None = None, sin: jax.Array | None = None) -> jax.Array:
@@ -232,7 +242,7 @@ class IDEMBlock(nn.Module):
         scale = lambda name: jnp.asarray(self.param(
             name, nn.with_logical_partitioning(nn.initializers.ones_init(), ("norm",)), (cfg.dim,),
             cfg.param_dtype), jnp.float32)
-        y = IDEMAttention(cfg, self.qk_norm, self.rope, name="attn")(norm("norm1")(x), cos, sin)
+        y = IDEMAttention(cfg, self.qk_norm, self.rope, self.num_valid, name="attn")(norm("norm1")(x), cos, sin)
         x = x + y.astype(jnp.float32) * scale("ls1")
         y = IDEMMlp(cfg, name="mlp")(norm("norm2")(x))
         return x + y.astype(jnp.float32) * scale("ls2")
@@ -263,6 +273,12 @@ class IDEM(nn.Module):
         pos = self._param("pos_embed", nn.initializers.normal(0.02), (1, t, d), (None, "tokens", "embed"))
         x = jnp.concatenate([jnp.broadcast_to(cls, (b * v, 1, d)), x], axis=1) + pos
         x = x.reshape(b, v, t, d)
+        # Each view's tokens are padded once (cuDNN's multiple), not in every local block's attention; the
+        # global blocks attend over the views' real tokens only (sliced out, padded back after).
+        extra = -t % cfg.pad_to if cfg.pad_to else 0
+        pad_views = lambda a: jnp.pad(a, ((0, 0), (0, 0), (0, extra), (0, 0))) if extra else a
+        x = pad_views(x)
+        tp = t + extra
         cam = None
         if cfg.alt_start != -1:
             cam = self._param("camera_token", nn.initializers.normal(1.0), (1, 2, d), (None, None, "embed"))
@@ -273,6 +289,8 @@ class IDEM(nn.Module):
                 c, sn = rope_2d_tables(rope_positions(g, kind), cfg.head_dim, cfg.rope_base)
                 if kind == "global":
                     c, sn = np.tile(c, (v, 1)), np.tile(sn, (v, 1))
+                else:  # padded tokens rotate by nothing
+                    c, sn = np.pad(c, ((0, extra), (0, 0)), constant_values=1.0), np.pad(sn, ((0, extra), (0, 0)))
                 tables[kind] = (jnp.asarray(c), jnp.asarray(sn))
 
         block_cls = IDEMBlock
@@ -294,13 +312,15 @@ class IDEM(nn.Module):
             glob = cfg.is_global(i)
             rope = cfg.has_rope(i)
             cos, sin = tables["global" if glob else "local"] if rope else (None, None)
-            blk = block_cls(cfg, cfg.has_qk_norm(i), rope, name=f"blocks_{i}")
-            x = blk(x.reshape(b, v * t, d) if glob else x.reshape(b * v, t, d), cos, sin).reshape(b, v, t, d)
-            if not glob:
+            blk = block_cls(cfg, cfg.has_qk_norm(i), rope, None if glob or not extra else t, name=f"blocks_{i}")
+            if glob:
+                x = pad_views(blk(x[:, :, :t].reshape(b, v * t, d), cos, sin).reshape(b, v, t, d))
+            else:
+                x = blk(x.reshape(b * v, tp, d), cos, sin).reshape(b, v, tp, d)
                 local_x = x
 
         y = LayerNorm(cfg.final_norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype, name="norm")(x)
-        out = jnp.concatenate([local_x, y], axis=-1)[:, :, 1:]
+        out = jnp.concatenate([local_x, y], axis=-1)[:, :, 1:t]
         if restore is not None:
             out = _gather_views(out, restore)
         return out
