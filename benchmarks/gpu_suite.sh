@@ -2,7 +2,8 @@
 # The GPU benchmark suite, in phases that fit the device's 10-minute calls (one session's plan, ≈ 30 min;
 # every call carries .whl/mj, `setup` installs it only on a fresh machine):
 #   bash benchmarks/gpu_suite.sh setup lp_start lp_wait     # learning proof in its own process session
-#   bash benchmarks/gpu_suite.sh lp_wait                    # collect it (≈ 18 min in all)
+#   bash benchmarks/gpu_suite.sh lp_wait rollout            # collect it (≈ 18 min in all), then the rollout
+#                                                           # benchmark if the proof has finished
 #   bash benchmarks/gpu_suite.sh setup train train1         # stage-3 (remat full, vision=dots; traced) and stage-1 steps
 #   bash benchmarks/gpu_suite.sh setup train_dots           # stage 3 with remat dots (47 GB of temp: H200 only)
 #   bash benchmarks/gpu_suite.sh setup rollout infer_graphs # rollout; sampler variants (graphs, XLA attn)
@@ -25,8 +26,12 @@ export PYTHONPATH=$PWD:/tmp/site:/tmp/site_data${PYTHONPATH:+:$PYTHONPATH}
 tiny=0; [ "${SUITE_SCALE:-full}" = tiny ] && tiny=1
 
 log() { echo "[$(date +%H:%M:%S)] $*" | tee -a "$OUT/suite.log"; }
-bench() {  # name seconds command...
+bench() {  # name seconds command...; skipped while a learning proof shares the GPU (its timings would mix)
   local name=$1 t=$2; shift 2
+  if pgrep -f "[l]earning_proof.sh" > /dev/null; then
+    log "skip $name: the learning proof is still running on this machine"
+    return
+  fi
   log "start $name (limit ${t}s)"
   timeout --signal=KILL "$t" "$@" > "$OUT/$name.log" 2>&1
   log "end $name rc=$?"
