@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.layers import Dense, LayerNorm, attention, gelu_exact, pad_multiple
+from evojax.models.layers import Dense, LayerNorm, attention, gelu_exact, pad_axis, pad_length, pad_multiple
 from evojax.models.stack import RematPolicy
 
 CategoryInit = Literal["xavier", "randn"]
@@ -368,13 +368,13 @@ class ActionExpert(nn.Module):
                 _check("context_mask", context_mask, (b, s))
                 mask = jnp.concatenate([context_mask.astype(bool), jnp.ones((b, 1), bool)], axis=1)
         lengths = None
-        extra = -(s + 1) % cfg.kv_pad_to if cfg.kv_pad_to else 0
+        extra = pad_length(s + 1, cfg.kv_pad_to)
         if extra:  # padded keys are never attended: masked, or beyond `lengths`
-            ctx = jnp.pad(ctx, ((0, 0), (0, extra), (0, 0)))
+            ctx = pad_axis(ctx, 1, extra)
             if mask is None:
                 lengths = jnp.full((b,), s + 1, jnp.int32)
             else:
-                mask = jnp.pad(mask, ((0, 0), (0, extra)))
+                mask = pad_axis(mask, 1, extra)
         keys, values = zip(*(blk.kv(ctx) for blk in self.transformer_blocks))
         return ContextKV(tuple(keys), tuple(values), mask, lengths)
 
@@ -390,9 +390,8 @@ class ActionExpert(nn.Module):
         time_emb = self._time_emb(t, time_index, b)
         a = self.action_encoder(noisy_actions, cid)
         pad = cfg.kv_pad_to if deterministic or cfg.dropout == 0.0 else 0  # the dropout path pads nothing
-        rows = -cfg.horizon % pad if pad else 0
-        if rows:  # action tokens attend only to the context: padded rows never reach the real ones
-            a = jnp.pad(a, ((0, 0), (0, rows), (0, 0)))
+        # action tokens attend only to the context: padded rows never reach the real ones
+        a = pad_axis(a, 1, pad_length(cfg.horizon, pad))
         for blk, k, v in zip(self.transformer_blocks, kv.keys, kv.values):
             a = blk(a, k, v, kv.mask, kv.lengths, time_emb, deterministic)
         a = self.norm_out(a[:, :cfg.horizon])

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.layers import Dense, LayerNorm, attention, gelu_exact, pad_multiple
+from evojax.models.layers import Dense, LayerNorm, attention, gelu_exact, pad_axis, pad_length, pad_multiple
 from evojax.models.stack import RematPolicy
 
 RefViewStrategy = Literal["saddle_balanced", "first"]
@@ -212,8 +212,7 @@ class IDEMAttention(nn.Module):
             q = apply_rope_2d(q.astype(jnp.float32), cos, sin)
             k = apply_rope_2d(k.astype(jnp.float32), cos, sin)
         q, k, v = (a.astype(cfg.dtype) for a in (q, k, v))
-        lengths = None if self.num_valid is None else jnp.full((x.shape[0],), self.num_valid, jnp.int32)
-        y = attention(q, k, v, scale=hd ** -0.5, implementation=cfg.attention_impl, key_lengths=lengths)
+        y = attention(q, k, v, scale=hd ** -0.5, implementation=cfg.attention_impl, key_lengths=self.num_valid)
         return Dense(cfg.dim, ("heads", "head_dim", "embed"), in_dims=2, name="proj", **kw)(y)
 
 
@@ -275,9 +274,8 @@ class IDEM(nn.Module):
         x = x.reshape(b, v, t, d)
         # Each view's tokens are padded once (cuDNN's multiple), not in every local block's attention; the
         # global blocks attend over the views' real tokens only (sliced out, padded back after).
-        extra = -t % cfg.pad_to if cfg.pad_to else 0
-        pad_views = lambda a: jnp.pad(a, ((0, 0), (0, 0), (0, extra), (0, 0))) if extra else a
-        x = pad_views(x)
+        extra = pad_length(t, cfg.pad_to)
+        x = pad_axis(x, 2, extra)
         tp = t + extra
         cam = None
         if cfg.alt_start != -1:
@@ -314,7 +312,7 @@ class IDEM(nn.Module):
             cos, sin = tables["global" if glob else "local"] if rope else (None, None)
             blk = block_cls(cfg, cfg.has_qk_norm(i), rope, None if glob or not extra else t, name=f"blocks_{i}")
             if glob:
-                x = pad_views(blk(x[:, :, :t].reshape(b, v * t, d), cos, sin).reshape(b, v, t, d))
+                x = pad_axis(blk(x[:, :, :t].reshape(b, v * t, d), cos, sin).reshape(b, v, t, d), 2, extra)
             else:
                 x = blk(x.reshape(b * v, tp, d), cos, sin).reshape(b, v, tp, d)
                 local_x = x

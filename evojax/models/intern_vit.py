@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.layers import Dense, LayerNorm, attention, drop_path, gelu_exact, pad_multiple
+from evojax.models.layers import Dense, LayerNorm, attention, drop_path, gelu_exact, pad_axis, pad_length, pad_multiple
 from evojax.models.stack import RematPolicy, run_layers
 
 
@@ -89,8 +89,7 @@ class VisionAttention(nn.Module):
         hd = cfg.width // cfg.num_heads
         kw = dict(dtype=cfg.dtype, param_dtype=cfg.param_dtype)
         qkv = [Dense((cfg.num_heads, hd), ("embed", "heads", "head_dim"), name=n, **kw)(x) for n in "qkv"]
-        lengths = None if self.num_valid is None else jnp.full((x.shape[0],), self.num_valid, jnp.int32)
-        y = attention(*qkv, scale=hd ** -0.5, implementation=cfg.attention_impl, key_lengths=lengths)
+        y = attention(*qkv, scale=hd ** -0.5, implementation=cfg.attention_impl, key_lengths=self.num_valid)
         return Dense(cfg.width, ("heads", "head_dim", "embed"), in_dims=2, name="proj", **kw)(y)
 
 
@@ -148,9 +147,8 @@ class InternViT(nn.Module):
         x = jnp.concatenate([jnp.broadcast_to(jnp.asarray(cls, cfg.dtype), (n, 1, cfg.width)), x], axis=1)
         x = x + jnp.asarray(pos, cfg.dtype)
         t = x.shape[1]
-        extra = -t % cfg.pad_to if cfg.pad_to else 0
-        if extra:  # padded once here, not in every layer's attention; the padded tokens are never attended
-            x = jnp.pad(x, ((0, 0), (0, extra), (0, 0)))
+        extra = pad_length(t, cfg.pad_to)
+        x = pad_axis(x, 1, extra)  # once here, not in every layer's attention; the padded tokens are never attended
         rates = jnp.asarray(np.linspace(0.0, cfg.drop_path_rate, cfg.depth), jnp.float32)
         x = run_layers(VisionLayer, x, rates, num_layers=cfg.depth, scan=cfg.scan_layers, remat=cfg.remat,
                        cfg=cfg, deterministic=deterministic, num_valid=t if extra else None)

@@ -177,6 +177,20 @@ def pad_multiple(implementation: str | None) -> int:
     return 8 if implementation == "cudnn" else 0
 
 
+def pad_length(n: int, multiple: int) -> int:
+    """How much n grows to reach a multiple of `multiple` (0 for multiple 0: no padding)."""
+    return -n % multiple if multiple else 0
+
+
+def pad_axis(x: jax.Array, axis: int, amount: int, mode: str = "constant") -> jax.Array:
+    """x with `amount` zeros (or, mode='edge', copies of the last entry) appended along `axis`."""
+    if not amount:
+        return x
+    widths = [(0, 0)] * x.ndim
+    widths[axis] = (0, amount)
+    return jnp.pad(x, widths, mode=mode)
+
+
 def attention(
     q: jax.Array,
     k: jax.Array,
@@ -187,7 +201,7 @@ def attention(
     is_causal: bool = False,
     implementation: str | None = None,
     pad_to: int | None = None,
-    key_lengths: jax.Array | None = None,
+    key_lengths: jax.Array | int | None = None,
 ) -> jax.Array:
     """Scaled dot-product attention, q (B,T,N,H), k/v (B,S,K,H) with N % K == 0 -> (B,T,N,H).
 
@@ -195,28 +209,25 @@ def attention(
     `jax.nn.dot_product_attention` so GPUs may take the cuDNN fused kernel (`implementation`).
     `pad_to` (default 8 for cuDNN, whose training kernels reject odd lengths such as InternViT's 1025
     tokens) pads T and S to a multiple with masked keys and drops the padded queries; the result is
-    unchanged. `key_lengths` (B,) int: only the first key_lengths[b] keys of sample b are attended (k/v
-    padded beforehand, e.g. a cache padded once for many calls); not combined with `mask`.
+    unchanged. `key_lengths` (B,) or one int: only the first key_lengths[b] keys of sample b are attended
+    (k/v padded beforehand, e.g. tokens or a cache padded once for many calls); not combined with `mask`.
     """
     if pad_to is None:
         pad_to = pad_multiple(implementation)
     if key_lengths is not None and mask is not None:
         raise ValueError("attention: pass either mask or key_lengths, not both")
     b, t, s = q.shape[0], q.shape[1], k.shape[1]
-    tp = -t % pad_to if pad_to else 0
-    sp = -s % pad_to if pad_to else 0
+    tp, sp = pad_length(t, pad_to), pad_length(s, pad_to)
     lengths = None
     if key_lengths is not None:
-        lengths = (jnp.full((b,), t, jnp.int32), jnp.asarray(key_lengths, jnp.int32))
+        lengths = (jnp.full((b,), t, jnp.int32), jnp.broadcast_to(jnp.asarray(key_lengths, jnp.int32), (b,)))
     if mask is not None and (tp or sp or implementation == "cudnn"):
         # cuDNN takes a mask only as a bias with full query and key lengths; padding needs them too.
         mask = jnp.broadcast_to(mask, (b, mask.shape[1], t, s))
     if tp or sp:
-        q = jnp.pad(q, ((0, 0), (0, tp), (0, 0), (0, 0)))
-        k, v = (jnp.pad(x, ((0, 0), (0, sp), (0, 0), (0, 0))) for x in (k, v))
+        q, k, v = pad_axis(q, 1, tp), pad_axis(k, 1, sp), pad_axis(v, 1, sp)
         if mask is not None:  # padded keys never attended; padded queries repeat the last row (dropped below)
-            mask = jnp.pad(mask, ((0, 0), (0, 0), (0, tp), (0, 0)), mode="edge")
-            mask = jnp.pad(mask, ((0, 0), (0, 0), (0, 0), (0, sp)))
+            mask = pad_axis(pad_axis(mask, 2, tp, mode="edge"), 3, sp)
         elif lengths is None:
             lengths = (jnp.full((b,), t, jnp.int32), jnp.full((b,), s, jnp.int32))
     out = jax.nn.dot_product_attention(
