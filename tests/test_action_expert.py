@@ -7,7 +7,6 @@ import math
 
 import flax
 import jax
-import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -18,6 +17,7 @@ from evojax.convert.evo_head import action_expert_variables_from_torch, action_e
 from evojax.models.action_expert import (ActionExpert, ActionExpertConfig, SinusoidTable, sinusoid_buffers, sinusoid_table,
                                          time_to_index)
 from evojax.models.flow_matching import (flow_matching_loss, reference_time_indices, sample_actions, sample_time)
+from jaxpr_walk import primitive_inputs
 from torch_reference.evo_head import CategorySpecificLinear, EvoHead, FlowmatchingActionHead, velocity_loss
 
 
@@ -51,17 +51,6 @@ def convert(head: torch.nn.Module, cfg: ActionExpertConfig):
     variables, unused = action_expert_variables_from_torch(sd, cfg)
     assert unused == []
     return variables
-
-
-def primitive_inputs(jaxpr, name: str) -> list[tuple]:
-    """Shapes of the first operand of every `name` equation in jaxpr and its sub-jaxprs (jit, remat, ...)."""
-    found = []
-    for e in jaxpr.eqns:
-        if e.primitive.name == name:
-            found.append(tuple(e.invars[0].aval.shape))
-        for sub in jax.extend.core.jaxprs_in_params(e.params):
-            found += primitive_inputs(sub, name)
-    return found
 
 
 B, S = 3, 7  # one batch/context shape for the tiny tests, so that compiled functions are reused

@@ -3,13 +3,13 @@
 import dataclasses
 
 import jax
-import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
 import transformers.models.qwen2.modeling_qwen2 as hf_qwen2
 from convert_fixtures import hf_internvl_config
+from jaxpr_walk import primitive_inputs
 from transformers import InternVLModel
 
 from evojax.convert.internvl import backbone_params_from_torch
@@ -222,15 +222,7 @@ def test_tokens_padded_once_equal_unpadded(hf_model):
             # atol: the key bias's gradient is zero up to rounding (softmax ignores a constant per query)
             np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-6 * scale)
     jaxpr = jax.make_jaxpr(lambda v: towers[8].apply(v, x))(variables).jaxpr
-
-    def pads(j):
-        found = [tuple(e.invars[0].aval.shape) for e in j.eqns if e.primitive.name == "pad"]
-        for e in j.eqns:
-            for sub in jax.extend.core.jaxprs_in_params(e.params):
-                found += pads(sub)
-        return found
-
-    assert pads(jaxpr) == [(4, 17, cfg.vision.width)]
+    assert primitive_inputs(jaxpr, "pad") == [(4, 17, cfg.vision.width)]
 
 
 def test_bad_inputs_raise():

@@ -1,21 +1,13 @@
 """The embedding lookup's sorted-segment-sum gradient equals jnp.take's scatter-add gradient."""
 
 import jax
-import jax.extend
 import jax.numpy as jnp
 import numpy as np
 
+from jaxpr_walk import primitive_names
+
 from evojax.models.embedding import embedding_lookup
 from evojax.models.qwen2 import LMConfig, Qwen2Embed
-
-
-def primitives(jaxpr) -> set[str]:
-    names = set()
-    for e in jaxpr.eqns:
-        names.add(e.primitive.name)
-        for sub in jax.extend.core.jaxprs_in_params(e.params):
-            names |= primitives(sub)
-    return names
 
 
 def batch(seed=0, vocab=50, dim=16):
@@ -39,8 +31,8 @@ def test_forward_is_the_gather_and_gradient_equals_scatter_add():
     unused = np.setdiff1d(np.arange(table.shape[0]), np.asarray(ids))
     assert unused.size and not np.asarray(ours)[unused].any()  # rows never looked up get exactly zero
     jaxpr = jax.make_jaxpr(jax.grad(loss(lambda t: embedding_lookup(t, ids, jnp.float32))))(table).jaxpr
-    assert "scatter-add" not in primitives(jaxpr)  # each distinct row is written once, no atomic adds
-    assert "scatter-add" in primitives(jax.make_jaxpr(jax.grad(loss(lambda t: jnp.take(t, ids, axis=0))))(table).jaxpr)
+    assert "scatter-add" not in primitive_names(jaxpr)  # each distinct row is written once, no atomic adds
+    assert "scatter-add" in primitive_names(jax.make_jaxpr(jax.grad(loss(lambda t: jnp.take(t, ids, axis=0))))(table).jaxpr)
 
 
 def test_bf16_compute_sums_repeats_in_fp32():
@@ -64,4 +56,4 @@ def test_qwen2_embed_uses_it():
     ref = jax.grad(lambda t: jnp.sum(jnp.take(t, ids, axis=0) ** 2))(table)
     np.testing.assert_allclose(grad, ref, rtol=1e-6, atol=1e-6)
     jaxpr = jax.make_jaxpr(jax.grad(lambda p: jnp.sum(module.apply(p, ids) ** 2)))(params).jaxpr
-    assert "scatter-add" not in primitives(jaxpr)
+    assert "scatter-add" not in primitive_names(jaxpr)

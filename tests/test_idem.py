@@ -4,7 +4,6 @@ import warnings
 
 import flax
 import jax
-import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -15,6 +14,8 @@ with warnings.catch_warnings():
     from depth_anything_3.model.dinov2 import vision_transformer as da3_vit
     from depth_anything_3.model.dinov2.dinov2 import DinoV2
     from depth_anything_3.model.dinov2.layers.rope import RotaryPositionEmbedding2D
+
+from jaxpr_walk import primitive_inputs
 
 from evojax.convert.da3 import idem_params_from_torch, interpolate_pos_embed
 from evojax.models.idem import (IDEM, IDEMConfig, apply_rope_2d, reference_permutation, rope_2d_tables,
@@ -219,14 +220,6 @@ def test_parity_with_da3(name, views, three_view_images, monkeypatch):
         assert calls == []  # DA3 selects only with >= 3 views
 
 
-def _pads(jaxpr) -> list[tuple]:
-    found = [tuple(e.invars[0].aval.shape) for e in jaxpr.eqns if e.primitive.name == "pad"]
-    for e in jaxpr.eqns:
-        for sub in jax.extend.core.jaxprs_in_params(e.params):
-            found += _pads(sub)
-    return found
-
-
 @pytest.mark.parametrize("name", ["A", "B"])
 def test_tokens_padded_once_match_da3(name, three_view_images, monkeypatch):
     """cuDNN's layout on XLA attention: each view's 17 tokens padded once to 24 (seq_pad_to=8), never attended;
@@ -241,7 +234,7 @@ def test_tokens_padded_once_match_da3(name, three_view_images, monkeypatch):
     images = jnp.asarray(three_view_images)
     jaxpr = jax.make_jaxpr(lambda p: IDEM(cfg).apply({"params": p}, images))(params).jaxpr
     n_global = sum(cfg.is_global(i) for i in range(cfg.depth))
-    assert n_global >= 1 and _pads(jaxpr) == [(2, 3, cfg.num_tokens, cfg.dim)] * (1 + n_global)  # once, + after globals
+    assert n_global >= 1 and primitive_inputs(jaxpr, "pad") == [(2, 3, cfg.num_tokens, cfg.dim)] * (1 + n_global)  # once, + after globals
     if name == "A":
         w = jnp.asarray(np.random.default_rng(9).normal(size=out.shape).astype(np.float32))
         grad = lambda c: jax.jit(jax.grad(lambda p: jnp.sum(IDEM(c).apply({"params": p}, images) * w)))(params)
