@@ -12,8 +12,8 @@ and the sampler (context K/V + N steps) alone.
 
 from __future__ import annotations
 
-import dataclasses
 import argparse
+import dataclasses
 import os
 import re
 import sys
@@ -188,7 +188,8 @@ def main():
         b, v, unroll, graphs, expert_xla, expert_pad = m.groups()
         cmd = [sys.executable, __file__, "--single", "--preset", args.preset, "--dtype", args.dtype,
                "--attention", args.attention, "--steps", str(args.steps), "--unroll", unroll or str(args.unroll),
-               "--iters", str(args.iters), "--batch", b, "--views", v] + (["--expert-xla"] if expert_xla else []) + (["--expert-pad", "8"] if expert_pad else [])
+               "--iters", str(args.iters), "--batch", b, "--views", v]
+        cmd += (["--expert-xla"] if expert_xla else []) + (["--expert-pad", "8"] if expert_pad else [])
         if args.trace:
             cmd += ["--trace", os.path.join(args.trace, case)]
         env = None

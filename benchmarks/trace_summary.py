@@ -76,8 +76,9 @@ def summarize(path: str, top: int = 25, chunks: int = 3) -> str:
                  f"{total / 1e3 / chunks:.2f} ms per chunk")
     kinds = collections.defaultdict(lambda: [0, 0.0])
     for name, (n, d) in ops.items():
-        kinds[kind_of(name)][0] += n
-        kinds[kind_of(name)][1] += d
+        kind = kinds[kind_of(name)]
+        kind[0] += n
+        kind[1] += d
     lines.append(f"  by kind: {'kernels/chunk':>13} {'ms/chunk':>9} {'share':>6}")
     for kind, (n, d) in sorted(kinds.items(), key=lambda kv: kv[1][1], reverse=True):
         lines.append(f"  {kind:<26} {n / chunks:>7.0f} {d / 1e3 / chunks:>9.3f} {d / max(total, 1e-9):>6.1%}")
