@@ -13,6 +13,7 @@
 # Logs and JSON lines go to $OUT (or benchmarks/out); $OUT returns at most 8 files, so a call runs at
 # most three benchmarks. Wheels the device image lacks are read from .whl/ (see RESULTS.md). Knobs:
 # SUITE_SCALE=tiny runs every phase at tiny sizes (CPU smoke test), LP_WAIT_S bounds lp_wait,
+# LP_BUDGET_S (the device budget left, from `status`) shrinks the proof to fit (lp_shrink),
 # SUITE_T_* bound each benchmark.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -51,6 +52,17 @@ loader_bench() {  # DECODE_S LOADER_S COUNTS: 448² 3-view mp4 samples, decode i
   bench data_loader_decode "$1" $PY benchmarks/data_loader.py --decode-only --data /tmp/loader_bench --procs 1 $3
   bench data_loader "$2" $PY benchmarks/data_loader.py --data /tmp/loader_bench --batch 16 --batches 20 \
     --workers 0 $3
+}
+
+lp_shrink() {  # BUDGET_S: the learning proof's knobs that fit BUDGET_S seconds of device time left,
+  # as `export` lines (session 5's H100 wall: demos ≈ 110 s, 1 000 steps of both runs ≈ 85 s, one
+  # evaluation of both ≈ 140 s). Shrinks K = 8's evaluation first, then the steps, the ablation last.
+  local b=$1
+  if [ "$b" -ge 1150 ]; then echo "export LP_EXECUTE_STEPS='4 8' LP_STEPS=8000 LP_ABLATION=1"
+  elif [ "$b" -ge 1000 ]; then echo "export LP_EXECUTE_STEPS=4 LP_STEPS=8000 LP_ABLATION=1"
+  elif [ "$b" -ge 850 ]; then echo "export LP_EXECUTE_STEPS=4 LP_STEPS=6000 LP_ABLATION=1"
+  else echo "export LP_EXECUTE_STEPS=4 LP_STEPS=8000 LP_ABLATION=0"
+  fi
 }
 
 train_traces() {  # the op summary and the traces of train_step.py --trace /tmp/evojax-train-traces
@@ -155,6 +167,8 @@ for phase in "$@"; do
       ;;
     lp_start)
       mkdir -p "$LP_DIR"
+      [ -n "${LP_BUDGET_S:-}" ] && [ $tiny = 0 ] && eval "$(lp_shrink "$LP_BUDGET_S")" \
+        && log "LP_BUDGET_S=$LP_BUDGET_S: LP_EXECUTE_STEPS='$LP_EXECUTE_STEPS' LP_STEPS=$LP_STEPS LP_ABLATION=$LP_ABLATION"
       if [ $tiny = 1 ]; then
         export LP_TASKS=press_button LP_EPISODES=4 LP_STEPS=4 LP_BATCH=4 LP_EVAL_EPISODES=2
         export LP_DTYPE=float32 LP_GEN_BATCH=4 LP_TRAIN_FLAGS="--config.model.preset=tiny"
