@@ -55,14 +55,22 @@ loader_bench() {  # DECODE_S LOADER_S COUNTS: 448² 3-view mp4 samples, decode i
 }
 
 lp_shrink() {  # BUDGET_S: the learning proof's knobs that fit BUDGET_S seconds of device time left,
-  # as `export` lines (session 5's H100 wall: demos ≈ 110 s, 1 000 steps of both runs ≈ 85 s, one
-  # evaluation of both ≈ 140 s). Shrinks K = 8's evaluation first, then the steps, the ablation last.
-  local b=$1
-  if [ "$b" -ge 1150 ]; then echo "export LP_EXECUTE_STEPS='4 8' LP_STEPS=8000 LP_ABLATION=1"
-  elif [ "$b" -ge 1000 ]; then echo "export LP_EXECUTE_STEPS=4 LP_STEPS=8000 LP_ABLATION=1"
-  elif [ "$b" -ge 850 ]; then echo "export LP_EXECUTE_STEPS=4 LP_STEPS=6000 LP_ABLATION=1"
-  else echo "export LP_EXECUTE_STEPS=4 LP_STEPS=8000 LP_ABLATION=0"
-  fi
+  # as `export` lines. Cost model (session 5's H100 wall, both runs side by side): the machine's start
+  # 120 s (failed starts took 90-180 s), setup 30 s, demos 110 s, 85 ms per training step, 140 s per
+  # evaluated K, 60 s of margin (polls, transfers). Drops K = 8's evaluation first, then steps
+  # (8000 -> 4000; the ablation runs beside the main run at almost no extra wall), the ablation last.
+  local b=$1 ks steps n
+  for ks in "4 8" 4; do
+    n=$(echo $ks | wc -w)
+    for steps in 8000 7000 6000 5000 4000; do
+      [ "$ks" = "4 8" ] && [ $steps -lt 8000 ] && continue
+      if [ $(( 320 + steps * 85 / 1000 + 140 * n )) -le "$b" ]; then
+        echo "export LP_EXECUTE_STEPS='$ks' LP_STEPS=$steps LP_ABLATION=1"
+        return
+      fi
+    done
+  done
+  echo "export LP_EXECUTE_STEPS=4 LP_STEPS=4000 LP_ABLATION=0"
 }
 
 train_traces() {  # the op summary and the traces of train_step.py --trace /tmp/evojax-train-traces

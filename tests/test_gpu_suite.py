@@ -15,8 +15,10 @@ def shrink(budget_s, tmp_path):
     return tuple(out.stdout.strip().splitlines()[-1].split("|"))
 
 
-@pytest.mark.parametrize("budget,want", [(1800, ("4 8", "8000", "1")), (1150, ("4 8", "8000", "1")),
-                                         (1149, ("4", "8000", "1")), (900, ("4", "6000", "1")),
-                                         (600, ("4", "8000", "0"))])
+@pytest.mark.parametrize("budget,want", [(1800, ("4 8", "8000", "1")), (1280, ("4 8", "8000", "1")),
+                                         (1279, ("4", "8000", "1")), (1140, ("4", "8000", "1")),
+                                         (1139, ("4", "7000", "1")), (1054, ("4", "6000", "1")),
+                                         (900, ("4", "5000", "1")), (800, ("4", "4000", "1")),
+                                         (600, ("4", "4000", "0"))])
 def test_lp_shrink_drops_k8_then_steps_then_the_ablation(budget, want, tmp_path):
     assert shrink(budget, tmp_path) == want
