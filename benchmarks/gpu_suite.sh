@@ -59,16 +59,14 @@ lp_shrink() {  # BUDGET_S: the learning proof's knobs that fit BUDGET_S seconds 
   # 120 s (failed starts took 90-180 s), setup 30 s, demos 110 s, 85 ms per training step, 140 s per
   # evaluated K, 60 s of margin (polls, transfers). Drops K = 8's evaluation first, then steps
   # (8000 -> 4000; the ablation runs beside the main run at almost no extra wall), the ablation last.
-  local b=$1 ks steps n fixed=$(( 120 + 30 + 110 + 60 ))  # start + setup + demos + margin
-  for ks in "4 8" 4; do
-    n=$(echo $ks | wc -w)
-    for steps in 8000 7000 6000 5000 4000; do
-      [ "$ks" = "4 8" ] && [ $steps -lt 8000 ] && continue
-      if [ $(( fixed + steps * 85 / 1000 + 140 * n )) -le "$b" ]; then
-        echo "export LP_EXECUTE_STEPS='$ks' LP_STEPS=$steps LP_ABLATION=1"
-        return
-      fi
-    done
+  local b=$1 plan ks steps fixed=$(( 120 + 30 + 110 + 60 ))  # start + setup + demos + margin
+  for plan in "4 8|8000" "4|8000" "4|7000" "4|6000" "4|5000" "4|4000"; do  # K values|steps, best first
+    ks=${plan%|*} steps=${plan#*|}
+    set -- $ks  # $# = the number of evaluations
+    if [ $(( fixed + steps * 85 / 1000 + 140 * $# )) -le "$b" ]; then
+      echo "export LP_EXECUTE_STEPS='$ks' LP_STEPS=$steps LP_ABLATION=1"
+      return
+    fi
   done
   echo "export LP_EXECUTE_STEPS=4 LP_STEPS=4000 LP_ABLATION=0"
 }
