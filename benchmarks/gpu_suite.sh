@@ -14,7 +14,7 @@
 # most three benchmarks. Wheels the device image lacks are read from .whl/ (see RESULTS.md). Knobs:
 # SUITE_SCALE=tiny runs every phase at tiny sizes (CPU smoke test), LP_WAIT_S bounds lp_wait,
 # LP_BUDGET_S (the device budget left, from `status`) shrinks the proof to fit (lp_shrink),
-# SUITE_T_* bound each benchmark.
+# SUITE_T_* bound each benchmark, SUITE_ROLLOUT_B lists the rollout's batch sizes (default "64 16").
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=$(realpath -m "${OUT:-benchmarks/out}")
@@ -204,7 +204,8 @@ for phase in "$@"; do
         bench rollout 300 $PY benchmarks/rollout.py --preset tiny --image-size 56 --batch-sizes 2 \
           --chunks 2 --num-inference-steps 5 --out "$OUT/rollout.jsonl"
       else
-        bench rollout "${SUITE_T_ROLLOUT:-300}" $PY benchmarks/rollout.py --batch-sizes 64 16 \
+        # shellcheck disable=SC2086  # SUITE_ROLLOUT_B is a list of batch sizes
+        bench rollout "${SUITE_T_ROLLOUT:-300}" $PY benchmarks/rollout.py --batch-sizes ${SUITE_ROLLOUT_B:-64 16} \
           --attention auto --out "$OUT/rollout.jsonl"  # eval.py's default: towers cuDNN, expert XLA
       fi
       ;;
