@@ -204,7 +204,6 @@ for phase in "$@"; do
         bench rollout 300 $PY benchmarks/rollout.py --preset tiny --image-size 56 --batch-sizes 2 \
           --chunks 2 --num-inference-steps 5 --out "$OUT/rollout.jsonl"
       else
-        # shellcheck disable=SC2086  # SUITE_ROLLOUT_B is a list of batch sizes
         bench rollout "${SUITE_T_ROLLOUT:-300}" $PY benchmarks/rollout.py --batch-sizes ${SUITE_ROLLOUT_B:-64 16} \
           --attention auto --out "$OUT/rollout.jsonl"  # eval.py's default: towers cuDNN, expert XLA
       fi
