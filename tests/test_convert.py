@@ -477,3 +477,37 @@ def test_checkpoint_records_the_training_prompt_length(tmp_path):
         C.prompt_length(a)
     with pytest.raises(ValueError, match="prompt_length"):
         C.save_checkpoint(str(tmp_path / "c"), cfg, v, prompt_length=0)
+
+
+# ---------------------------------------------------------------------------------------- untrusted input
+
+class _RunsCodeWhenUnpickled:
+    """Unpickling it calls open(marker, 'w'): stands for any code a pickle can run."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return open, (self.marker, "w")
+
+
+def test_checkpoint_cannot_enable_pickle(tmp_path, capsys):
+    """A checkpoint dir whose conversion.json says trust_pickle next to a code-running deepspeed_meta.pt:
+    export refuses (naming the file and --trust-pickle) and runs nothing; only --trust-pickle unpickles."""
+    from evojax.serving.testing import write_random_checkpoint
+
+    src = write_random_checkpoint(str(tmp_path / "ck"))
+    marker = str(tmp_path / "code_ran")
+    with open(os.path.join(src, "conversion.json"), "w") as f:
+        json.dump({"trust_pickle": True, "sources": [{"path": "x", "format": "reference",
+                                                     "container": "deepspeed", "hf_prefix": ""}]}, f)
+    torch.save({"step": 1, "payload": _RunsCodeWhenUnpickled(marker)}, os.path.join(src, "deepspeed_meta.pt"))
+    assert cli(["--to", "reference", src, str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert "deepspeed_meta.pt" in err and "--trust-pickle" in err
+    assert not os.path.exists(marker)
+    with pytest.raises(ValueError, match="deepspeed_meta.pt"):
+        C.load_extras(src)
+    assert not os.path.exists(marker)
+    C.load_extras(src, trust_pickle=True)  # the explicit switch (the command line's --trust-pickle)
+    assert os.path.exists(marker)

@@ -3,7 +3,7 @@
   python -m evojax.convert SRC [SRC ...] DST [--format F ...] [--config model_config.json]
                            [--allow-missing PATTERN ...] [--dtype bfloat16] [--drop-unused] [--trust-pickle]
   python -m evojax.convert --to reference|lerobot|internvl|internvl_hf|da3 [--container pt|safetensors]
-                           EVOJAX_DIR DST [--dtype D]
+                           EVOJAX_DIR DST [--dtype D] [--trust-pickle]
 
 Import: SRC = an InternVL3-1B dir (either naming), a DA3-BASE dir, an Evo-Depth / Evo-1 DeepSpeed step
 dir (mp_rank_00_model_states.pt + config.json + norm_stats.json), a lerobot Evo-1 dir, or a weights
@@ -33,7 +33,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", default=None, help="cast every tensor (e.g. float32, bfloat16); default: keep")
     p.add_argument("--drop-unused", action="store_true",
                    help="do not keep the unused source tensors (DA3 head/cam, dropped LM layers) for export")
-    p.add_argument("--trust-pickle", action="store_true", help="torch.load(weights_only=False) for .pt files")
+    p.add_argument("--trust-pickle", action="store_true",
+                   help="torch.load(weights_only=False) for .pt files (import: the source; export: "
+                        "deepspeed_meta.pt); runs code stored in them: only for files you trust")
     p.add_argument("--tokenizer", help="tokenizer reference stored with the checkpoint (dir or hub name)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--seed", type=int, default=0, help="rng seed of --allow-missing initialisation")
@@ -56,7 +58,7 @@ def main(argv=None) -> int:
             if len(srcs) != 1:
                 raise ValueError("--to exports one evojax checkpoint DIR")
             out = C.export(srcs[0], dst, naming=args.to, container=args.container, dtype=args.dtype,
-                           overwrite=args.overwrite, step=args.step)
+                           overwrite=args.overwrite, step=args.step, trust_pickle=args.trust_pickle)
         else:
             base = C.load_config(args.config) if args.config else None
             out = C.convert(srcs, dst, formats=args.format, base_cfg=base, allow_missing=args.allow_missing,

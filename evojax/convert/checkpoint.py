@@ -244,8 +244,11 @@ def _load_stats(path: str):
         return validate_norm_stats(json.load(f), sp)
 
 
-def load_extras(path: str) -> Extras:
-    """The round-trip extras of a checkpoint directory (empty where absent)."""
+def load_extras(path: str, trust_pickle: bool = False) -> Extras:
+    """The round-trip extras of a checkpoint directory (empty where absent).
+
+    `deepspeed_meta.pt` is read with `torch.load(weights_only=True)`; only the caller's `trust_pickle`
+    (the command line's --trust-pickle) allows full unpickling, never anything in the directory."""
     ex = Extras()
     p = lambda n: os.path.join(path, n)
     if os.path.exists(p("conversion.json")):
@@ -262,11 +265,11 @@ def load_extras(path: str) -> Extras:
         from evojax.convert.formats import _torch
         torch = _torch()
         try:
-            ex.deepspeed_meta = torch.load(p("deepspeed_meta.pt"), weights_only=True)
-        except Exception:
-            if not ex.conversion.get("trust_pickle"):
-                raise
-            ex.deepspeed_meta = torch.load(p("deepspeed_meta.pt"), weights_only=False)
+            ex.deepspeed_meta = torch.load(p("deepspeed_meta.pt"), weights_only=not trust_pickle)
+        except Exception as e:
+            raise ValueError(f"{p('deepspeed_meta.pt')}: torch.load(weights_only={not trust_pickle}) failed "
+                             f"({type(e).__name__}: {str(e)[:300]}); it holds objects other than tensors and "
+                             "plain containers: if you trust this checkpoint, pass --trust-pickle") from e
     if os.path.exists(p("tokenizer.json")):
         with open(p("tokenizer.json")) as f:
             ex.tokenizer = json.load(f).get("tokenizer")
@@ -373,13 +376,15 @@ _DS_CLIENT_DEFAULTS = dict(optimizer=None, frozen_param_shapes=None, shared_para
 
 
 def export(src: str, dst: str, *, naming: str = "reference", container: str | None = None, dtype=None,
-           hf_prefix: str | None = None, overwrite: bool = False, step: int | None = None) -> dict:
+           hf_prefix: str | None = None, overwrite: bool = False, step: int | None = None,
+           trust_pickle: bool = False) -> dict:
     """evojax checkpoint DIR `src` -> PyTorch directory `dst` in `naming`'s layout.
 
     reference: container 'pt' (default) writes mp_rank_00_model_states.pt (DeepSpeed layout: 'module' plus
     the other top-level keys, reused from the source when it was a DeepSpeed file), checkpoint.json;
     'safetensors' writes model.safetensors. Both add config.json and norm_stats.json. Other namings
     write model.safetensors (+ config.json where one is known). Returns {'files': [...], 'warnings': [...]}.
+    `trust_pickle`: read `deepspeed_meta.pt` with full unpickling (only for checkpoints you trust).
     """
     from evojax.convert import formats as F
     from evojax.convert import reference_config as RC
@@ -392,7 +397,7 @@ def export(src: str, dst: str, *, naming: str = "reference", container: str | No
     if container == "pt" and naming != "reference":
         raise ValueError(f"the .pt (DeepSpeed) container holds the reference layout only, not {naming!r}")
     cfg, variables, norm_stats = load_checkpoint(src)
-    ex = load_extras(src)
+    ex = load_extras(src, trust_pickle=trust_pickle)
     conv = ex.conversion
     src_fmts = [s["format"] for s in conv.get("sources", [])]
     if hf_prefix is None:
