@@ -227,3 +227,26 @@ def test_bad_episodes_error_or_skip(setup, tmp_path):
     (tmp_path / "v21b/meta/episodes.jsonl").write_text(lines)
     with pytest.raises(DataError, match=r"v21b/data/chunk-000/episode_000000\.parquet: episode 0: .*shorter than expected"):
         SampleSource(bad_cfg, stats, horizon=3, image_size=32, skip_bad_episodes=False)
+
+
+def test_task_without_text_gets_the_empty_prompt(setup, tmp_path, caplog):
+    """As the reference's dataset: a task_index with no task (or an empty one) gives the empty prompt,
+    counted per dataset and warned about once; strict_prompts rejects it, naming file, episode, row."""
+    import logging
+    import shutil
+
+    _, cfg, stats = setup
+    shutil.copytree(cfg.datasets[0].path.parent / "v21a", tmp_path / "v21a")
+    (tmp_path / "v21a/meta/tasks.jsonl").write_text('{"task_index": 0, "task": "wave"}\n'
+                                                   '{"task_index": 1, "task": "   "}\n')
+    one = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3,
+                        "data_groups": {"arm_a": {"v21a": {"path": str(tmp_path / "v21a")}}}})
+    with caplog.at_level(logging.WARNING, logger="evojax.data.samples"):
+        src = SampleSource(one, stats, horizon=3, image_size=32)
+    assert src.empty_prompts == {str(tmp_path / "v21a"): 2}  # episode 1's two rows
+    assert sum("empty prompt" in r.getMessage() for r in caplog.records) == 1
+    prompts = [src.lowdim(k)["prompt"] for k in range(len(src))]
+    assert prompts == ["wave"] * 4 + [""] * 3
+    with pytest.raises(DataError, match=r"episode_000001\.parquet: episode 1: field 'task_index': row 0: "
+                                        r"task_index 1 has no task"):
+        SampleSource(one, stats, horizon=3, image_size=32, strict_prompts=True)

@@ -104,9 +104,21 @@ def test_image_masks_hide_only_context_tokens(builder):
         builder.encode(["a"], image_masks=np.ones((1, 2), bool))
 
 
+def test_empty_instruction_is_the_reference_prompt(tok, builder):
+    """The reference tokenizes a sample without a task as the prefix + "\\n" + "" (no error); strict
+    mode raises."""
+    enc = builder.encode(["", " \n\t ", "go"])
+    for b in (0, 1):
+        np.testing.assert_array_equal(enc["input_ids"][b], _joint(tok, "")[0])
+        assert enc["attention_mask"][b].sum() == builder.prefix_length + 1
+    strict = PromptBuilder(tok, strict=True)
+    for bad, match in (([""], r"instructions\[0\]: empty"), (["ok", " \n\t "], r"instructions\[1\]: empty")):
+        with pytest.raises(ValueError, match=match):
+            strict.encode(bad)
+
+
 def test_bad_instructions_raise(builder):
-    for bad, match in (([""], r"instructions\[0\]: empty"), (["ok", " \n\t "], r"instructions\[1\]: empty"),
-                       ("a string", "sequence of str"), ([], "non-empty"), ([3], r"instructions\[0\]: expected str"),
+    for bad, match in (("a string", "sequence of str"), ([], "non-empty"), ([3], r"instructions\[0\]: expected str"),
                        (["look at <img> here"], "reserved image token"),
                        (["x<IMG_CONTEXT>"], "reserved image token")):
         with pytest.raises(ValueError, match=match):

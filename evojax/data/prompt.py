@@ -43,11 +43,12 @@ class PromptBuilder:
 
     `encode(instructions)` -> {"input_ids": int32 (B, max_length), "attention_mask": bool (B, max_length)}.
     For V=3, T=256 the prefix is 791 tokens (0..790) and "\\n" sits at 791, leaving 232
-    instruction tokens at 792..1023.
+    instruction tokens at 792..1023. An empty instruction gives the prefix and "\\n" (the reference's
+    prompt for a sample without a task); `strict=True` makes empty instructions raise instead.
     """
 
     def __init__(self, tokenizer: Tokenizer, num_views: int = 3, tokens_per_image: int = 256,
-                 max_length: int = 1024):
+                 max_length: int = 1024, strict: bool = False):
         for name, v in (("num_views", num_views), ("tokens_per_image", tokens_per_image),
                         ("max_length", max_length)):
             if not (isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v > 0):
@@ -59,6 +60,7 @@ class PromptBuilder:
             if tokenizer.token_to_id(token) != tid:
                 raise ValueError(f"tokenizer: {token!r} has id {tokenizer.token_to_id(token)}, expected {tid}")
         self.tokenizer = tokenizer
+        self.strict = bool(strict)
         self.num_views, self.tokens_per_image, self.max_length = int(num_views), int(tokens_per_image), int(max_length)
         self._check_tokenizer_state()
         prefix = prompt_text("", self.num_views, self.tokens_per_image)[:-1]  # up to the last </img>
@@ -94,7 +96,8 @@ class PromptBuilder:
 
         `image_masks` (B, V) bool, optional: views with False get attention_mask 0 over their
         IMG_CONTEXT tokens only (their <img>, </img> and "Image-k: " stay visible), as the reference.
-        Instructions are stripped; empty ones raise, overlong ones are truncated with a warning.
+        Instructions are stripped; empty ones raise only with `strict`; overlong ones are truncated with a
+        warning.
         """
         if isinstance(instructions, str) or not isinstance(instructions, Sequence) or len(instructions) == 0:
             raise ValueError(f"instructions: expected a non-empty sequence of str, got {type(instructions).__name__}")
@@ -103,8 +106,8 @@ class PromptBuilder:
             if not isinstance(s, str):
                 raise ValueError(f"instructions[{i}]: expected str, got {type(s).__name__}")
             s = s.strip()
-            if not s:
-                raise ValueError(f"instructions[{i}]: empty or whitespace-only instruction")
+            if not s and self.strict:
+                raise ValueError(f"instructions[{i}]: empty or whitespace-only instruction (strict mode)")
             if any(t in s for t in _IMAGE_TOKENS):
                 raise ValueError(f"instructions[{i}]: contains a reserved image token {_IMAGE_TOKENS}")
             stripped.append(s)

@@ -50,19 +50,24 @@ class SampleSource:
     """Random-access windows over every dataset of a config (grain-compatible: __len__, __getitem__).
 
     Bad episodes (unreadable or missing parquet columns or files, dims above the maximum, fewer rows
-    than the metadata says, non-finite values, unknown task, missing or unreadable video) raise
+    than the metadata says, non-finite values, missing or unreadable video) raise
     DataError at construction; with `skip_bad_episodes` they are logged, listed in `bad_episodes`
-    and left out. At sample time a failing frame raises, or with skip_bad_episodes returns None
-    (dropped by the loader) and is counted in `runtime_skipped` (per process).
+    and left out. A row whose task_index has no task (or an empty one) gets the empty prompt, as the
+    reference's dataset does: counted per dataset in `empty_prompts` and warned about once per
+    dataset; with `strict_prompts` it is a bad episode instead. At sample time a failing frame raises,
+    or with skip_bad_episodes returns None (dropped by the loader) and is counted in `runtime_skipped`
+    (per process).
     """
 
     def __init__(self, cfg: DataConfig, norm_stats: Mapping, horizon: int = 50, *, image_size: int | None = 448,
                  skip_bad_episodes: bool = False, decoder_cache: int = 16, tolerance_s: float = 1e-4,
-                 probe_videos: bool = True, cache_frames: bool = False):
+                 probe_videos: bool = True, cache_frames: bool = False, strict_prompts: bool = False):
         if horizon <= 0:
             raise ValueError(f"horizon: expected a positive int, got {horizon}")
         self.cfg, self.horizon, self.image_size = cfg, int(horizon), image_size
         self.skip_bad_episodes = skip_bad_episodes
+        self.strict_prompts = bool(strict_prompts)
+        self.empty_prompts: dict[str, int] = {}  # dataset path -> rows given the empty prompt
         self.cache_frames = bool(cache_frames)
         self._frames: dict[tuple[int, str], np.ndarray] = {}
         self._decoder_args = (int(decoder_cache), float(tolerance_s))
@@ -81,11 +86,18 @@ class SampleSource:
                 try:
                     self.episodes.append(self._index_episode(len(self.datasets) - 1, spec, ds, ep, norm_stats,
                                                              durations if probe_videos else None))
+                    empty = sum(1 for p in self.episodes[-1].prompts if not p)
+                    if empty:
+                        self.empty_prompts[str(spec.path)] = self.empty_prompts.get(str(spec.path), 0) + empty
                 except DataError as err:
                     if not skip_bad_episodes:
                         raise
                     log.warning("skipping bad episode: %s", err)
                     self.bad_episodes.append((str(spec.path), ep.index, str(err)))
+            if self.empty_prompts.get(str(spec.path)):
+                log.warning("%s: %d row(s) have a task_index without a task; they get the empty prompt, as "
+                            "in the reference (strict_prompts=True rejects them)", spec.path,
+                            self.empty_prompts[str(spec.path)])
         if not self.episodes:
             raise ValueError("no usable episodes in the config's datasets")
         counts = np.asarray([len(e.timestamp) + 1 for e in self.episodes], np.int64)
@@ -136,7 +148,10 @@ class SampleSource:
         for r, ti in enumerate(cols["task_index"].reshape(n)):
             task = ds.tasks.get(int(ti))
             if task is None or not task.strip():
-                raise DataError(ep.data_file, ep.index, "task_index", f"row {r}: task_index {int(ti)} has no task")
+                if self.strict_prompts:
+                    raise DataError(ep.data_file, ep.index, "task_index", f"row {r}: task_index {int(ti)} has no "
+                                    "task (strict_prompts)")
+                task = ""
             prompts.append(task)
         for key in spec.views:
             if key in ep.videos:
