@@ -511,3 +511,63 @@ def test_checkpoint_cannot_enable_pickle(tmp_path, capsys):
     assert not os.path.exists(marker)
     C.load_extras(src, trust_pickle=True)  # the explicit switch (the command line's --trust-pickle)
     assert os.path.exists(marker)
+
+
+def test_truncated_files_are_named(dirs, converted, tmp_path, capsys):
+    """A truncated .safetensors (source, shard or the aside file) and a truncated JSON: the error names the file."""
+    import shutil
+    src = str(tmp_path / "cut")
+    shutil.copytree(dirs["lerobot"], src)
+    st = os.path.join(src, "model.safetensors")
+    with open(st, "rb") as f:
+        data = f.read()
+    with open(st, "wb") as f:
+        f.write(data[:len(data) - 1000])
+    assert cli([src, str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert st in err and "SafetensorError" in err, err
+    with pytest.raises(ValueError, match="cannot read"):
+        F.SafetensorsSource(st)
+    ck = str(tmp_path / "ck")
+    shutil.copytree(converted["da3"][0], ck)
+    aside = os.path.join(ck, "torch_aside.safetensors")
+    with open(aside, "r+b") as f:
+        f.truncate(40)
+    with pytest.raises(ValueError, match="torch_aside.safetensors: cannot read"):
+        C.load_extras(ck)
+    with open(os.path.join(ck, "model_config.json"), "w") as f:
+        f.write('{"format": ')
+    with pytest.raises(ValueError, match="model_config.json: cannot read"):
+        C.load_checkpoint(ck)
+
+
+def _lerobot_with(dirs, tmp_path, change):
+    """The lerobot fixture rewritten after `change(tensors)`, and an evojax base config for it."""
+    tensors, _ = _st_tensors(os.path.join(dirs["lerobot"], "model.safetensors"))
+    change(tensors)
+    src = cf.write_safetensors(str(tmp_path / "src"), {k: T(v) for k, v in tensors.items()},
+                               cf.lerobot_config(cf.tiny_cfg(use_depth=False)))
+    base = str(tmp_path / "base.json")
+    C.save_config(base, cf.tiny_cfg(use_depth=False))
+    return src, base
+
+
+def test_non_finite_tensor_fails_and_dtype_outlier_warns(dirs, tmp_path, capsys):
+    key = "model.action_head.transformer_blocks.0.ff.0.weight"
+    src, base = _lerobot_with(dirs, tmp_path, lambda t: t[key].fill(np.nan))
+    assert cli([src, str(tmp_path / "nan"), "--config", base]) == 1
+    err = capsys.readouterr().err
+    assert f"non-finite  {key}: {np.prod(_st_tensors(src + '/model.safetensors')[0][key].shape)} NaN" in err, err
+    assert not os.path.exists(tmp_path / "nan")
+    assert cli([src, str(tmp_path / "nan"), "--config", base, "--allow-non-finite"]) == 0
+    capsys.readouterr()
+    # the exporter refuses evojax weights holding NaN too
+    with pytest.raises(F.ConversionError, match="non-finite  params/action_head/"):
+        C.export(str(tmp_path / "nan"), str(tmp_path / "back"), naming="lerobot")
+    assert C.export(str(tmp_path / "nan"), str(tmp_path / "back"), naming="lerobot", allow_non_finite=True)
+
+    half = "model.action_head.transformer_blocks.1.ff.0.weight"
+    src, base = _lerobot_with(dirs, tmp_path / "f16", lambda t: t.__setitem__(half, t[half].astype(np.float16)))
+    assert cli([src, str(tmp_path / "f16out"), "--config", base]) == 0
+    err = capsys.readouterr().err
+    assert "warning:" in err and f"{half} (float16)" in err and "not float32" in err, err

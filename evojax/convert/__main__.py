@@ -2,8 +2,9 @@
 
   python -m evojax.convert SRC [SRC ...] DST [--format F ...] [--config model_config.json]
                            [--allow-missing PATTERN ...] [--dtype bfloat16] [--drop-unused] [--trust-pickle]
+                           [--allow-non-finite]
   python -m evojax.convert --to reference|lerobot|internvl|internvl_hf|da3 [--container pt|safetensors]
-                           EVOJAX_DIR DST [--dtype D] [--trust-pickle]
+                           EVOJAX_DIR DST [--dtype D] [--trust-pickle] [--allow-non-finite]
 
 Import: SRC = an InternVL3-1B dir (either naming), a DA3-BASE dir, an Evo-Depth / Evo-1 DeepSpeed step
 dir (mp_rank_00_model_states.pt + config.json + norm_stats.json), a lerobot Evo-1 dir, or a weights
@@ -36,6 +37,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--trust-pickle", action="store_true",
                    help="torch.load(weights_only=False) for .pt files (import: the source; export: "
                         "deepspeed_meta.pt); runs code stored in them: only for files you trust")
+    p.add_argument("--allow-non-finite", action="store_true",
+                   help="convert tensors holding NaN or inf (by default each is an error, naming it)")
     p.add_argument("--tokenizer", help="tokenizer reference stored with the checkpoint (dir or hub name)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--seed", type=int, default=0, help="rng seed of --allow-missing initialisation")
@@ -58,12 +61,14 @@ def main(argv=None) -> int:
             if len(srcs) != 1:
                 raise ValueError("--to exports one evojax checkpoint DIR")
             out = C.export(srcs[0], dst, naming=args.to, container=args.container, dtype=args.dtype,
-                           overwrite=args.overwrite, step=args.step, trust_pickle=args.trust_pickle)
+                           overwrite=args.overwrite, step=args.step, trust_pickle=args.trust_pickle,
+                           allow_non_finite=args.allow_non_finite)
         else:
             base = C.load_config(args.config) if args.config else None
             out = C.convert(srcs, dst, formats=args.format, base_cfg=base, allow_missing=args.allow_missing,
                             dtype=args.dtype, keep_unused=not args.drop_unused, trust_pickle=args.trust_pickle,
-                            tokenizer=args.tokenizer, overwrite=args.overwrite, seed=args.seed)
+                            tokenizer=args.tokenizer, overwrite=args.overwrite, seed=args.seed,
+                            allow_non_finite=args.allow_non_finite)
     except (ValueError, FileNotFoundError, FileExistsError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

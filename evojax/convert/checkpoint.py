@@ -84,10 +84,16 @@ def save_config(path: str, cfg) -> None:
         json.dump({"format": CONFIG_FORMAT, "version": CONFIG_VERSION, "config": config_to_dict(cfg)}, f, indent=1)
 
 
+def _read_json(path: str):
+    from evojax.convert.formats import reading
+    with reading(path):
+        with open(path) as f:
+            return json.load(f)
+
+
 def load_config(path: str):
-    with open(path) as f:
-        d = json.load(f)
-    if d.get("format") != CONFIG_FORMAT or "config" not in d:
+    d = _read_json(path)
+    if not isinstance(d, dict) or d.get("format") != CONFIG_FORMAT or "config" not in d:
         raise ValueError(f"{path}: not an evojax model config (expected key 'format' = {CONFIG_FORMAT!r} and 'config')")
     if d.get("version") != CONFIG_VERSION:
         raise ValueError(f"{path}: config version {d.get('version')} unsupported (this evojax reads {CONFIG_VERSION})")
@@ -240,8 +246,7 @@ def _load_stats(path: str):
     sp = os.path.join(path, "norm_stats.json")
     if not os.path.exists(sp):
         return None
-    with open(sp) as f:
-        return validate_norm_stats(json.load(f), sp)
+    return validate_norm_stats(_read_json(sp), sp)
 
 
 def load_extras(path: str, trust_pickle: bool = False) -> Extras:
@@ -252,11 +257,13 @@ def load_extras(path: str, trust_pickle: bool = False) -> Extras:
     ex = Extras()
     p = lambda n: os.path.join(path, n)
     if os.path.exists(p("conversion.json")):
-        with open(p("conversion.json")) as f:
-            ex.conversion = json.load(f)
+        ex.conversion = _read_json(p("conversion.json"))
     if os.path.exists(p("torch_aside.safetensors")):
         from safetensors.numpy import load_file
-        ex.aside = load_file(p("torch_aside.safetensors"))
+
+        from evojax.convert.formats import reading
+        with reading(p("torch_aside.safetensors")):
+            ex.aside = load_file(p("torch_aside.safetensors"))
     for fn in sorted(os.listdir(path)):
         if fn.startswith("source_config.") and fn.endswith(".json"):
             with open(p(fn), "rb") as f:
@@ -271,8 +278,7 @@ def load_extras(path: str, trust_pickle: bool = False) -> Extras:
                              f"({type(e).__name__}: {str(e)[:300]}); it holds objects other than tensors and "
                              "plain containers: if you trust this checkpoint, pass --trust-pickle") from e
     if os.path.exists(p("tokenizer.json")):
-        with open(p("tokenizer.json")) as f:
-            ex.tokenizer = json.load(f).get("tokenizer")
+        ex.tokenizer = _read_json(p("tokenizer.json")).get("tokenizer")
     return ex
 
 
@@ -283,12 +289,13 @@ _TOKENIZER_FILES = ("tokenizer_config.json", "tokenizer.json", "vocab.json")
 
 def convert(sources, dst: str, *, formats=None, base_cfg=None, allow_missing=(), dtype=None,
             keep_unused: bool = True, trust_pickle: bool = False, tokenizer: str | None = None,
-            overwrite: bool = False, seed: int = 0) -> dict:
+            overwrite: bool = False, seed: int = 0, allow_non_finite: bool = False) -> dict:
     """PyTorch checkpoint(s) -> evojax checkpoint DIR `dst`; returns the conversion report.
 
     sources: paths (dirs or weight files); formats: one naming (or None: detect) per source.
     The model config: from a reference / lerobot source's config.json on top of `base_cfg` (default
-    `EvoDepthConfig.full()`, which fixes the VLM/DA3 sizes), else `base_cfg` itself.
+    `EvoDepthConfig.full()`, which fixes the VLM/DA3 sizes), else `base_cfg` itself. Tensors with NaN
+    or inf values fail the conversion unless `allow_non_finite`; dtype outliers are in report['warnings'].
     """
     from evojax.convert import formats as F
     from evojax.convert import reference_config as RC
@@ -331,7 +338,7 @@ def convert(sources, dst: str, *, formats=None, base_cfg=None, allow_missing=(),
         hf_prefix = "model." if any(k.startswith("model.vision_tower.") for k in src.keys()) else ""
         maps.append((F.name_map(det.naming, cfg, hf_prefix=hf_prefix), src, hf_prefix))
     res = F.from_torch([(nm, s) for nm, s, _ in maps], cfg, allow_missing=allow_missing, dtype=dtype,
-                       keep_unused=keep_unused, seed=seed)
+                       keep_unused=keep_unused, seed=seed, allow_non_finite=allow_non_finite)
     if dtype is not None:
         import jax.numpy as jnp
         cfg = _with_param_dtype(cfg, jnp.dtype(dtype).type)
@@ -377,7 +384,7 @@ _DS_CLIENT_DEFAULTS = dict(optimizer=None, frozen_param_shapes=None, shared_para
 
 def export(src: str, dst: str, *, naming: str = "reference", container: str | None = None, dtype=None,
            hf_prefix: str | None = None, overwrite: bool = False, step: int | None = None,
-           trust_pickle: bool = False) -> dict:
+           trust_pickle: bool = False, allow_non_finite: bool = False) -> dict:
     """evojax checkpoint DIR `src` -> PyTorch directory `dst` in `naming`'s layout.
 
     reference: container 'pt' (default) writes mp_rank_00_model_states.pt (DeepSpeed layout: 'module' plus
@@ -385,6 +392,7 @@ def export(src: str, dst: str, *, naming: str = "reference", container: str | No
     'safetensors' writes model.safetensors. Both add config.json and norm_stats.json. Other namings
     write model.safetensors (+ config.json where one is known). Returns {'files': [...], 'warnings': [...]}.
     `trust_pickle`: read `deepspeed_meta.pt` with full unpickling (only for checkpoints you trust).
+    Parameters with NaN or inf values raise ConversionError unless `allow_non_finite`.
     """
     from evojax.convert import formats as F
     from evojax.convert import reference_config as RC
@@ -404,7 +412,8 @@ def export(src: str, dst: str, *, naming: str = "reference", container: str | No
         hf_prefix = next((s["hf_prefix"] for s in conv.get("sources", []) if s["format"] == naming), "model.")
     tensors, warnings = F.to_torch(variables, cfg, naming, aside=ex.aside, aside_naming=conv.get("aside_naming"),
                                    torch_dtypes=None if dtype else conv.get("torch_dtypes"),
-                                   key_order=conv.get("key_order", {}).get(naming), dtype=dtype, hf_prefix=hf_prefix)
+                                   key_order=conv.get("key_order", {}).get(naming), dtype=dtype, hf_prefix=hf_prefix,
+                                   allow_non_finite=allow_non_finite)
     if os.path.exists(dst) and os.listdir(dst):
         if not overwrite:
             raise FileExistsError(f"{dst} exists and is not empty (pass overwrite=True / --overwrite)")

@@ -17,6 +17,7 @@ also as safetensors), 'lerobot' (lerobot's Evo-1 `model.safetensors`).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import fnmatch
 import functools
@@ -331,6 +332,32 @@ def matches(key: str, patterns: Iterable[str]) -> bool:
 # ------------------------------------------------------------------------------------ tensor sources
 
 
+@contextlib.contextmanager
+def reading(path: str):
+    """Re-raises any error of the code inside (a truncated or corrupt file) as ValueError naming `path`."""
+    try:
+        yield
+    except Exception as e:
+        if isinstance(e, ValueError) and str(path) in str(e):
+            raise
+        raise ValueError(f"{path}: cannot read it ({type(e).__name__}: {str(e)[:300]}); "
+                         "truncated or corrupt?") from e
+
+
+def is_floating(dtype) -> bool:
+    """float16/32/64 and the ml_dtypes floats (bfloat16, float8_*), which numpy files under kind 'V'."""
+    dt = np.dtype(dtype)
+    return dt.kind == "f" or dt.name.startswith(("bfloat16", "float8"))
+
+
+def non_finite(a: np.ndarray) -> str | None:
+    """None if `a` is finite (or not floating), else a description such as '3 NaN, 1 inf of 40 values'."""
+    if not is_floating(a.dtype) or bool(np.isfinite(a).all()):
+        return None
+    nan = int(np.isnan(a).sum())
+    return f"{nan} NaN, {a.size - nan - int(np.isfinite(a).sum())} inf of {a.size} values"
+
+
 class TensorSource:
     """Lazy {name: array} reader: `keys()`, `shape(k)`, `dtype(k)` without reading, `get(k)` reads one."""
 
@@ -362,29 +389,38 @@ class SafetensorsSource(TensorSource):
     def __init__(self, path: str):
         super().__init__(path)
         from safetensors import safe_open
+        self._file: dict[str, str] = {}  # key -> its file (errors name it)
         if path.endswith(".index.json"):
-            with open(path) as f:
-                wmap = json.load(f)["weight_map"]
+            with reading(path):
+                with open(path) as f:
+                    wmap = json.load(f)["weight_map"]
             base = os.path.dirname(path)
             files = sorted(set(wmap.values()))
-            self._handles = {fn: safe_open(os.path.join(base, fn), "numpy") for fn in files}
+            self._handles = {}
+            for fn in files:
+                with reading(os.path.join(base, fn)):
+                    self._handles[fn] = safe_open(os.path.join(base, fn), "numpy")
             self._where = {k: self._handles[fn] for k, fn in wmap.items()}
+            self._file = {k: os.path.join(base, fn) for k, fn in wmap.items()}
             self._order = list(wmap)
         else:
-            h = safe_open(path, "numpy")
-            self._handles = {path: h}
-            self._order = list(h.keys())
+            with reading(path):
+                h = safe_open(path, "numpy")
+                self._handles = {path: h}
+                self._order = list(h.keys())
+                self.metadata = h.metadata() or {}
             self._where = {k: h for k in self._order}
-            self.metadata = h.metadata() or {}
 
     def keys(self):
         return list(self._order)
 
     def shape(self, k):
-        return tuple(self._where[k].get_slice(k).get_shape())
+        with reading(self._file.get(k, self.path)):
+            return tuple(self._where[k].get_slice(k).get_shape())
 
     def get(self, k):
-        return self._where[k].get_tensor(k)
+        with reading(self._file.get(k, self.path)):
+            return self._where[k].get_tensor(k)
 
 
 def _torch():
@@ -447,7 +483,8 @@ class DeepSpeedSource(TensorSource):
         return tuple(self.module[k].shape)
 
     def get(self, k):
-        return torch_to_numpy(self.module[k])
+        with reading(self.path):
+            return torch_to_numpy(self.module[k])
 
 
 class DictSource(TensorSource):
@@ -633,12 +670,15 @@ def _allowed(patterns: Sequence[str], *names: str) -> bool:
 
 
 def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_missing: Sequence[str] = (),
-               dtype=None, keep_unused: bool = True, seed: int = 0) -> ImportResult:
+               dtype=None, keep_unused: bool = True, seed: int = 0,
+               allow_non_finite: bool = False) -> ImportResult:
     """Reads every source through its name map into evojax variables (strict; one error lists all problems).
 
     Leaves that no source provides and that match an `allow_missing` pattern (fnmatch on the evojax path
     with or without 'params/', or the torch name) get a fresh init from `seed`. Tensors are read one at a
-    time; arrays keep the source dtype unless `dtype` is given.
+    time; arrays keep the source dtype unless `dtype` is given. A tensor with NaN or inf values is a
+    problem unless `allow_non_finite`; floating tensors whose dtype differs from the rest of their
+    source (a float16 tensor in a float32 file) are kept as read and listed in report['warnings'].
     """
     import jax
     shapes = evojax_shapes(cfg)
@@ -651,6 +691,7 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
     problems: list[str] = []
     ignored_report: dict[str, list[str]] = {}
     fresh: list[str] = []
+    warnings: list[str] = []
     reported: set[str] = set()  # evojax leaves whose torch tensors already have a listed problem
     want = np.dtype(dtype) if dtype is not None else None
 
@@ -687,6 +728,11 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
             arrs = [src.get(k) for k in rule.torch]
             for k, a in zip(rule.torch, arrs):
                 torch_dtypes[k] = a.dtype.name
+            bad_values = [(k, d) for k, a in zip(rule.torch, arrs) if not allow_non_finite and (d := non_finite(a))]
+            if bad_values:
+                problems += [f"non-finite  {k}: {d} (--allow-non-finite to convert anyway)" for k, d in bad_values]
+                reported.update(rule.jax)
+                continue
             if rule.t.lossy and keep_unused:
                 for k, a in zip(rule.torch, arrs):
                     aside[k] = np.array(a)
@@ -706,11 +752,14 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
                 if keep_unused:
                     aside[k] = np.array(src.get(k))
                     torch_dtypes[k] = aside[k].dtype.name
+                    if not allow_non_finite and (d := non_finite(aside[k])):
+                        problems.append(f"non-finite  {k}: {d} (--allow-non-finite to convert anyway)")
             else:
                 problems.append(f"unexpected  {k}: checkpoint {_fmt_shape(src.shape(k))} (not used by the "
                                 f"{nm.naming} name map)")
         if ign:
             ignored_report[where] = ign
+        warnings += _dtype_outliers(where, {k: torch_dtypes[k] for k in keys if k in torch_dtypes})
 
     not_provided = [p for p in shapes if p not in flat and p not in reported]
     absent: dict[str, list[str]] = {}
@@ -734,8 +783,28 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
     variables = nest(flat, cfg)
     report = {"sources": [{"path": s.path, "format": nm.naming} for nm, s in sources],
               "tensors_read": len(torch_dtypes), "fresh": fresh, "ignored": ignored_report,
-              "kept_aside": sorted(aside)}
+              "kept_aside": sorted(aside), "warnings": warnings}
     return ImportResult(variables, aside, torch_dtypes, key_order, report)
+
+
+def _dtype_outliers(where: str, dtypes: Mapping[str, str]) -> list[str]:
+    """A warning naming the floating tensors of one source whose dtype is not the source's usual one."""
+    floats = {k: d for k, d in dtypes.items() if is_floating(_np_dtype(d))}
+    if not floats:
+        return []
+    names = sorted(set(floats.values()))
+    usual = max(names, key=lambda d: sum(1 for v in floats.values() if v == d))
+    odd = [f"{k} ({d})" for k, d in floats.items() if d != usual]
+    if not odd:
+        return []
+    shown = ", ".join(odd[:8]) + (f", ... {len(odd) - 8} more" if len(odd) > 8 else "")
+    return [f"{where}: {len(odd)} floating tensor(s) are not {usual} like the other "
+            f"{len(floats) - len(odd)}: {shown}; kept as read (--dtype casts every tensor)"]
+
+
+def _np_dtype(name: str) -> np.dtype:
+    import ml_dtypes  # noqa: F401  (registers bfloat16 / float8 names)
+    return np.dtype(getattr(ml_dtypes, name)) if hasattr(ml_dtypes, name) else np.dtype(name)
 
 
 def _fresh_init(cfg, paths: Sequence[str], seed: int, dtype) -> dict[str, np.ndarray]:
@@ -806,8 +875,11 @@ _ASIDE_PREFIXES = {("da3", "reference"): ("model.", REF_DA3), ("reference", "da3
 
 def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | None = None,
              aside_naming: Mapping[str, str] | None = None, torch_dtypes: Mapping[str, str] | None = None,
-             key_order: Sequence[str] | None = None, dtype=None, hf_prefix: str = "model.") -> tuple[dict, list[str]]:
+             key_order: Sequence[str] | None = None, dtype=None, hf_prefix: str = "model.",
+             allow_non_finite: bool = False) -> tuple[dict, list[str]]:
     """evojax variables -> ({torch key: numpy array}, warnings) in `naming`'s layout.
+
+    Leaves with NaN or inf values raise ConversionError (naming each) unless `allow_non_finite`.
 
     dtype per tensor: `dtype` if given, else the dtype it was read with (`torch_dtypes`), else the
     array's. Kept-aside tensors matching the target's unused-module patterns are emitted too (with
@@ -839,6 +911,11 @@ def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | N
         idem_pos = PosEmbed(cfg.idem.grid).transform(original=aside.get(pk), src_grid=cfg.idem.pos_grid)
     nm = name_map(naming, cfg, hf_prefix=hf_prefix, pos_transform=idem_pos)
     flat = flatten(variables, cfg)
+    if not allow_non_finite:
+        bad = [f"non-finite  {p}: {d}" for p, v in flat.items() if (d := non_finite(v))]
+        if bad:
+            raise ConversionError(f"{len(bad)} evojax tensor(s) hold NaN or inf (--allow-non-finite to export "
+                                  "anyway):\n  " + "\n  ".join(bad))
     out: dict[str, np.ndarray] = {}
     warnings: list[str] = []
     missing = sorted({p for r in nm.rules for p in r.jax if p not in flat})
