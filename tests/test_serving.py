@@ -4,6 +4,7 @@ One tiny random-weight checkpoint (H=50, D=24, state 24, as served) and one comp
 1 and 2) are shared by the module; servers of both protocols run in background threads.
 """
 
+import concurrent.futures
 import json
 import os
 import socket
@@ -207,7 +208,7 @@ def test_malformed_requests_get_errors_and_connection_survives(ref_server, mp_se
         assert "binary" in codec.unpackb(c.ws.recv(30))["error"]
         cases = [({"images": np.zeros((4, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0]}, "views"),
                  ({"images": np.zeros((1, 8, 8, 3), np.float32), "prompt": "x", "state": [0.0]}, "uint8"),
-                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "", "state": [0.0]}, "prompt"),
+                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": 3, "state": [0.0]}, "prompt"),
                  ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [np.inf]}, "non-finite"),
                  ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x"}, "state"),
                  ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0], "colour": 1}, "unknown"),
@@ -467,3 +468,203 @@ def test_serving_helpers_import_without_websockets():
     code = ("import sys; import evojax.serving.testing, evojax.serving.policy; "
             "assert 'websockets' not in sys.modules, sorted(m for m in sys.modules if 'websockets' in m)")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# ---------------------------------------------------------------------------------------- hardening
+
+def _aux_server(policy, protocol="reference", **kw):
+    """A further server on a free port, decoding in threads (no decoder processes to start)."""
+    return PolicyServer(policy, protocol, kw.pop("host", "127.0.0.1"), 0, decode_workers=kw.pop("decode_workers", 0),
+                        **kw).start()
+
+
+def _healthz(port):
+    return json.loads(urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=30).read())
+
+
+def test_defaults_bind_loopback_and_exposure_is_logged(policy, caplog, monkeypatch):
+    import logging
+
+    from evojax.serving.__main__ import build_parser, server_kwargs
+    args = build_parser().parse_args(["ck"])
+    assert args.host == "127.0.0.1" and args.token is None
+    kw = server_kwargs(args)
+    assert kw["ping_interval"] == 20 and kw["ping_timeout"] == 60 and kw["max_message"] is None
+    assert kw["max_observations"] == 32
+    assert server_kwargs(build_parser().parse_args(["ck", "--max-message-mb", "100"]))["max_message"] == 100_000_000
+    assert server_kwargs(build_parser().parse_args(["ck", "--ping-interval", "0"]))["ping_interval"] is None
+    monkeypatch.setenv("EVOJAX_SERVER_TOKEN", "from-env")
+    assert build_parser().parse_args(["ck"]).token == "from-env"
+    s = PolicyServer(policy, "reference", decode_workers=0)
+    assert s.host == "127.0.0.1" and s.max_message == 32_000_000 and s.ping_interval == 20
+    assert s.compression is None and server_kwargs(build_parser().parse_args(
+        ["ck", "--compression", "deflate"]))["compression"] == "deflate"
+    with caplog.at_level(logging.WARNING, logger="evojax.serving"):
+        exposed = _aux_server(policy, host="0.0.0.0")
+        exposed.stop()
+    assert any("reachable from other machines" in r.getMessage() and "no token" in r.getMessage()
+               for r in caplog.records)
+
+
+def test_token_checked_at_handshake(policy, monkeypatch):
+    """With a token the handshake needs it (header or ?token=); /healthz stays open; without one a
+    client that sends nothing connects (the reference's clients)."""
+    from websockets.exceptions import InvalidStatus
+
+    monkeypatch.delenv("EVOJAX_SERVER_TOKEN", raising=False)
+    s = _aux_server(policy, token="s3cret")
+    try:
+        for url, token in ((s.url, None), (s.url, "wrong"), (s.url + "/?token=wrong", None)):
+            with pytest.raises(InvalidStatus, match="401"):
+                ReferenceClient(url, token=token)
+        req = _small_request(4)
+        with ReferenceClient(s.url, token="s3cret") as c:
+            assert c(req).shape == (50, 24)
+        with ReferenceClient(s.url + "/?token=s3cret") as c:  # a client that can only set the URL
+            assert c(req).shape == (50, 24)
+        monkeypatch.setenv("EVOJAX_SERVER_TOKEN", "s3cret")
+        with ReferenceClient(s.url) as c:
+            assert c(req).shape == (50, 24)
+        h = _healthz(s.port)
+        assert h["rejected_connections"] == 3 and h["requests"] == 3
+    finally:
+        s.stop()
+    with pytest.raises(ValueError, match="empty token"):
+        PolicyServer(policy, token="", decode_workers=0)
+
+
+def test_keepalive_ping_drops_a_dead_peer(policy):
+    """A peer that completed the handshake and then went silent (never answers pings) is dropped."""
+    import base64
+
+    s = _aux_server(policy, ping_interval=0.2, ping_timeout=0.3)
+    try:
+        dead = socket.create_connection(("127.0.0.1", s.port))
+        key = base64.b64encode(os.urandom(16)).decode()
+        dead.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                      f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+        got = dead.recv(4096)
+        assert b"101" in got.split(b"\r\n")[0]
+        dead.settimeout(10)
+        while b"keepalive ping timeout" not in got:  # the server's close frame after pings went unanswered
+            chunk = dead.recv(4096)
+            assert chunk, got
+            got += chunk
+        dead.close()
+    finally:
+        s.stop()
+
+
+def test_message_size_limit_is_configurable(policy):
+    from websockets.exceptions import ConnectionClosed
+
+    s = _aux_server(policy, max_message=20_000)
+    try:
+        with ReferenceClient(s.url) as c:
+            with pytest.raises(ConnectionClosed) as e:
+                c.send_raw(json.dumps(_small_request(5, size=40)))  # ~60 kB of JSON
+            assert e.value.rcvd.code == 1009  # message too big
+    finally:
+        s.stop()
+
+
+def test_health_answers_while_a_large_request_decodes(ref_server):
+    """A 448² three-view JSON request takes seconds to inflate and parse: none of it runs on the event
+    loop (deflate, which websockets inflates there, is declined; parsing runs in a decoder process),
+    so /healthz keeps answering meanwhile."""
+    req, _, _ = _mw_request(6)
+    text = json.dumps(req)
+    with ReferenceClient(ref_server.url, compression="deflate") as c:  # as the reference's clients offer
+        assert c.ws.response.headers.get("Sec-WebSocket-Extensions") is None  # declined
+    assert isinstance(ref_server.decode, concurrent.futures.ProcessPoolExecutor)
+    latencies, stop = [], threading.Event()
+
+    def poll():
+        while not stop.is_set():
+            t = time.perf_counter()
+            _healthz(ref_server.port)
+            latencies.append(time.perf_counter() - t)
+            time.sleep(0.02)
+
+    with ReferenceClient(ref_server.url) as c:
+        poller = threading.Thread(target=poll)
+        poller.start()
+        try:
+            for _ in range(2):
+                assert len(json.loads(c.send_raw(text))) == 50
+        finally:
+            stop.set()
+            poller.join(30)
+    slow = sorted(latencies)[-2]  # one scheduling hiccup allowed; a GIL stall happens per request
+    assert len(latencies) >= 10 and slow < 0.3, (len(latencies), sorted(latencies)[-5:])
+
+
+def test_float_images_rejected_integral_floats_accepted(policy, ref_server):
+    """Reference images are integers 0..255: [0, 1] floats are an error (not silently black)."""
+    from evojax.serving import protocols as P
+    req = _small_request(7)
+    as_float = dict(req, image=[(np.asarray(im) / 255.0).tolist() for im in req["image"]])
+    with pytest.raises(ServerError, match=r"integers 0\.\.255.*\[0, 1\]"):
+        with ReferenceClient(ref_server.url) as c:
+            c(as_float)
+    integral = dict(req, image=[np.asarray(im, np.float64).tolist() for im in req["image"]])
+    np.testing.assert_array_equal(P.reference_observation(integral, policy).images,
+                                  P.reference_observation(req, policy).images)
+    for bad, msg in ((np.full((4, 4, 3), np.nan).tolist(), "integers"), ([[[True, False, True]]], "bool"),
+                     ([[["a", "b", "c"]]], "integers"), ([[[-1, 0, 0]]], "0..255")):
+        with pytest.raises(ValueError, match=msg):
+            P.reference_observation(dict(req, image=[bad] * 3), policy)
+
+
+def test_msgpack_errors_echo_the_id_and_say_what_is_wrong(mp_server):
+    obs = {"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0]}
+    noise = np.zeros(50 * 24, np.float32)
+    noise[7] = np.nan
+    cases = [({"id": 123, "observations": [{"images": obs["images"], "prompt": "x"}]}, "missing field 'state'"),
+             ({"id": "abc", "observations": [dict(obs, prompt="a <img> b")]}, "reserved"),
+             ({"id": 5, "observations": [dict(obs, noise=noise)]}, "1 non-finite value(s) (NaN or inf), first at index 7"),
+             ({"id": 6, "observations": [dict(obs, noise=noise[:10])]}, "expected 1200 numbers"),
+             ({"id": 9, "observations": [obs] * 33}, "at most 32")]
+    with PolicyClient(mp_server.url) as c:
+        for msg, want in cases:
+            c.ws.send(codec.packb(msg))
+            reply = codec.unpackb(c.ws.recv(60))
+            assert reply["type"] == "error" and reply["id"] == msg["id"] and want in reply["error"], reply
+        assert c.infer([obs] * 2).shape == (2, 50, 24)
+
+
+def test_empty_prompt_served_counted_and_strict_mode_rejects(policy, ref_server, caplog):
+    import logging
+    req = dict(_small_request(8), prompt="")
+    before = _healthz(ref_server.port)["empty_prompts"]
+    with caplog.at_level(logging.WARNING, logger="evojax.serving"):
+        with ReferenceClient(ref_server.url) as c:
+            assert c(req).shape == (50, 24)
+            assert c(dict(req, prompt="  ")).shape == (50, 24)
+    assert _healthz(ref_server.port)["empty_prompts"] == before + 2
+    assert sum("empty instruction" in r.getMessage() for r in caplog.records) == 1  # once per connection
+    assert InProcessReference(policy)(req).shape == (50, 24)
+    strict = _aux_server(policy.with_options(strict_prompts=True))
+    try:
+        with ReferenceClient(strict.url) as c:
+            with pytest.raises(ServerError, match="empty instruction"):
+                c(req)
+    finally:
+        strict.stop()
+
+
+def test_dead_decoder_process_fails_one_request_and_restarts(policy):
+    import signal
+
+    s = _aux_server(policy, decode_workers=1)
+    try:
+        pid = next(iter(s.decode._processes))
+        os.kill(pid, signal.SIGKILL)
+        req = _small_request(9)
+        with ReferenceClient(s.url) as c:
+            with pytest.raises(ServerError, match="decoder process died"):
+                c(req)
+            assert c(req).shape == (50, 24)
+        assert pid not in s.decode._processes
+    finally:
+        s.stop()

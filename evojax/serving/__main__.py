@@ -3,6 +3,8 @@
 Loads an evojax checkpoint, compiles the sampler for every --batch-sizes bucket (warm-up on a dummy
 request) and serves. Reference quirks are on by default (see docs/serving.md); switch them with
 --no-pad-state-before-norm, --no-swap-rb, --return-normalized (or EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1).
+Listens on 127.0.0.1 unless --host says otherwise (--host 0.0.0.0: every interface); set a shared
+token (EVOJAX_SERVER_TOKEN, or --token) before exposing it.
 """
 
 from __future__ import annotations
@@ -12,12 +14,16 @@ import asyncio
 import logging
 import os
 
+from evojax.serving import protocols as P
+from evojax.serving import server as S
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m evojax.serving", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", help="evojax checkpoint directory (evojax.convert.checkpoint layout)")
-    p.add_argument("--host", default="0.0.0.0")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="interface to bind (default 127.0.0.1: this machine only; 0.0.0.0: every interface)")
     p.add_argument("--port", type=int, default=int(os.environ.get("EVO_DEPTH_SERVER_PORT", "9000")))
     p.add_argument("--protocol", choices=["reference", "msgpack"], default="reference")
     p.add_argument("--batch-sizes", default="1", help="compiled batch buckets, e.g. 1,2,4,8 (default 1)")
@@ -40,6 +46,26 @@ def build_parser() -> argparse.ArgumentParser:
                     help="images are RGB already (default for --protocol msgpack)")
     p.add_argument("--return-normalized", action="store_true",
                    help="reply normalized actions (as EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1)")
+    p.add_argument("--token", default=os.environ.get(P.TOKEN_ENV) or None,
+                   help=f"shared token every websocket handshake must carry (default ${P.TOKEN_ENV}; "
+                        "prefer the variable: a command line is visible to other users)")
+    p.add_argument("--max-message-mb", type=float, default=None,
+                   help="largest accepted message in MB (default: reference "
+                        f"{S.DEFAULT_MAX_MESSAGE_MB['reference']}, msgpack {S.DEFAULT_MAX_MESSAGE_MB['msgpack']}; "
+                        "the reference server's limit: 100)")
+    p.add_argument("--max-observations", type=int, default=P.MAX_OBSERVATIONS,
+                   help="most observations in one msgpack request")
+    p.add_argument("--ping-interval", type=float, default=20.0,
+                   help="seconds between keep-alive pings (0: none)")
+    p.add_argument("--ping-timeout", type=float, default=60.0,
+                   help="a peer that does not answer a ping within this many seconds is dropped (0: never)")
+    p.add_argument("--compression", choices=["none", "deflate"], default="none",
+                   help="offer permessage-deflate (default none: inflating runs on the event loop and stalls "
+                        "the server for large messages; clients that offer it connect either way)")
+    p.add_argument("--decode-workers", type=int, default=2,
+                   help="decoder processes (0: threads of the server process)")
+    p.add_argument("--strict-prompts", action="store_true",
+                   help="reject empty instructions (default: serve them as the reference does)")
     p.add_argument("--tokenizer", default=None, help="local InternVL3-1B checkout (default: built offline)")
     p.add_argument("--log-level", default="INFO")
     return p
@@ -50,10 +76,20 @@ def options_from_args(args):
     swap = args.swap_rb if args.swap_rb is not None else args.protocol == "reference"
     kw = dict(image_size=args.image_size, seq_len=args.seq_len, pad_state_before_norm=args.pad_state_before_norm,
               swap_rb=swap, batch_sizes=tuple(int(x) for x in args.batch_sizes.split(",") if x.strip()),
-              seed=args.seed, fixed_seed=args.fixed_seed, embodiment=args.embodiment, attention=args.attention)
+              seed=args.seed, fixed_seed=args.fixed_seed, embodiment=args.embodiment, attention=args.attention,
+              strict_prompts=args.strict_prompts)
     if args.return_normalized:
         kw["denormalize"] = False
     return ServingOptions.from_env(**kw)
+
+
+def server_kwargs(args) -> dict:
+    """The PolicyServer keywords of the exposure and limit flags."""
+    mb = args.max_message_mb
+    return dict(token=args.token, max_message=None if mb is None else int(mb * S.MB),
+                max_observations=args.max_observations, decode_workers=args.decode_workers,
+                ping_interval=args.ping_interval or None, ping_timeout=args.ping_timeout or None,
+                compression=None if args.compression == "none" else args.compression)
 
 
 def main(argv=None):
@@ -69,7 +105,8 @@ def main(argv=None):
     log.info("compiled buckets %s in %.1f s; H=%d D=%d embodiment=%s quirks: pad_state_before_norm=%s swap_rb=%s "
              "denormalize=%s", policy.batch_sizes, policy.compile_s, policy.horizon, policy.action_dim,
              policy.embodiment, opts.pad_state_before_norm, opts.swap_rb, opts.denormalize)
-    server = PolicyServer(policy, args.protocol, args.host, args.port, batch_wait_ms=args.batch_wait_ms)
+    server = PolicyServer(policy, args.protocol, args.host, args.port, batch_wait_ms=args.batch_wait_ms,
+                          **server_kwargs(args))
     try:
         asyncio.run(server.serve_forever())
     except KeyboardInterrupt:

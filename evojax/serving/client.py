@@ -7,11 +7,15 @@
 
     ReferenceClient(url)(request_dict) -> (H, D)       # reference JSON protocol, as its clients send it
     InProcessReference(policy)(request_dict) -> (H, D) # the same without a socket (eval without a server)
+
+Both clients send the server's shared token when given one (`token=`, default $EVOJAX_SERVER_TOKEN) as
+'Authorization: Bearer <token>'.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 
 import numpy as np
@@ -21,8 +25,12 @@ from evojax.serving import codec
 from evojax.serving import protocols as P
 
 
-def connect(url: str, **kw):
-    """A sync websocket connection held open (not as a context manager)."""
+def connect(url: str, token: str | None = None, **kw):
+    """A sync websocket connection held open (not as a context manager); `token`: the server's shared
+    token (default $EVOJAX_SERVER_TOKEN; none sent when neither is set)."""
+    token = token if token is not None else os.environ.get(P.TOKEN_ENV) or None
+    if token:
+        kw["additional_headers"] = {**dict(kw.get("additional_headers") or {}), "Authorization": f"Bearer {token}"}
     try:
         return _connect(url, legacy=True, **kw)
     except TypeError:  # websockets without the `legacy` switch
@@ -49,8 +57,8 @@ class _Connection:
 class PolicyClient(_Connection):
     """msgpack-protocol client; reads the server metadata on connect."""
 
-    def __init__(self, url: str, timeout: float | None = 120.0):
-        self.ws = connect(url, max_size=P_MAX, compression=None, open_timeout=timeout)
+    def __init__(self, url: str, timeout: float | None = 120.0, token: str | None = None):
+        self.ws = connect(url, token, max_size=P_MAX, compression=None, open_timeout=timeout)
         self.timeout = timeout
         meta = codec.unpackb(self.ws.recv(timeout))
         if not isinstance(meta, dict) or meta.get("protocol") != P.MSGPACK_PROTOCOL:
@@ -85,10 +93,11 @@ P_MAX = 100_000_000
 class ReferenceClient(_Connection):
     """Reference JSON protocol: `client(request_dict)` -> (H, D) float array."""
 
-    def __init__(self, url: str, timeout: float | None = 300.0, compression: str | None = None):
+    def __init__(self, url: str, timeout: float | None = 300.0, compression: str | None = None,
+                 token: str | None = None):
         # compression="deflate" is what the reference's clients negotiate (websockets' default); off by
         # default here since deflating ~9 MB of JSON per request costs about a second of CPU
-        self.ws = connect(url, max_size=2 * P_MAX, open_timeout=timeout, compression=compression)
+        self.ws = connect(url, token, max_size=2 * P_MAX, open_timeout=timeout, compression=compression)
         self.timeout = timeout
 
     def send_raw(self, text: str) -> str:

@@ -40,6 +40,7 @@ class ServingOptions:
     fixed_seed: bool = False            # every seedless request uses `seed` (deterministic serving)
     embodiment: str | None = None       # norm_stats key; None: the only one
     attention: str = "auto"             # 'auto' (cuDNN on GPUs for bf16/fp16 models) | 'xla' | 'cudnn'
+    strict_prompts: bool = False        # reject empty instructions (the reference serves them as "")
     warmup: bool = True
 
     @staticmethod
@@ -51,7 +52,24 @@ class ServingOptions:
 
 
 class RequestError(ValueError):
-    """A request the server rejects; the message names the problem."""
+    """A request the server rejects; the message names the problem. `request_id`: the id the request
+    carried (msgpack), echoed in the error reply."""
+
+    request_id = None
+
+
+def check_prompt(prompt, strict: bool = False, what: str = "prompt") -> str:
+    """A request's instruction: any string (an empty one is what the reference then tokenizes: the
+    image prefix and a newline); with `strict`, empty or whitespace-only ones raise RequestError."""
+    if not isinstance(prompt, str):
+        raise RequestError(f"{what}: expected a string, got {type(prompt).__name__}")
+    if strict and not prompt.strip():
+        raise RequestError(f"{what}: empty instruction (rejected in strict mode, --strict-prompts)")
+    return prompt
+
+
+def is_empty_prompt(prompt: str) -> bool:
+    return not prompt.strip()
 
 
 @dataclasses.dataclass
@@ -169,7 +187,7 @@ class Policy:
             options = dataclasses.replace(options, seq_len=prompt_length(path))
         return cls(cfg, variables, stats, tokenizer if tokenizer is not None else _load_tokenizer(tok_ref), options)
 
-    _HOST_OPTIONS = ("pad_state_before_norm", "swap_rb", "denormalize", "seed", "fixed_seed")
+    _HOST_OPTIONS = ("pad_state_before_norm", "swap_rb", "denormalize", "seed", "fixed_seed", "strict_prompts")
 
     def with_options(self, **changes) -> "Policy":
         """A view sharing this policy's compiled program and weights with other host-side options."""
@@ -213,8 +231,7 @@ class Policy:
     def check(self, obs: Observation, what: str = "observation") -> None:
         """Raises RequestError naming the first problem of an observation."""
         v, s = self.num_views, self.options.image_size
-        if not isinstance(obs.prompt, str) or not obs.prompt.strip():
-            raise RequestError(f"{what}.prompt: expected a non-empty string")
+        check_prompt(obs.prompt, self.options.strict_prompts, f"{what}.prompt")
         if obs.images.shape != (v, s, s, 3) or obs.images.dtype != np.uint8:
             raise RequestError(f"{what}.images: expected uint8 {(v, s, s, 3)}, "
                                f"got {obs.images.dtype} {obs.images.shape}")
@@ -227,9 +244,8 @@ class Policy:
         if obs.action_mask.shape != (self.action_dim,):
             raise RequestError(f"{what}.action_mask: expected {self.action_dim} entries, "
                                f"got shape {obs.action_mask.shape}")
-        n = self.horizon * self.action_dim
-        if obs.noise is not None and (obs.noise.shape != (n,) or not np.all(np.isfinite(obs.noise))):
-            raise RequestError(f"{what}.noise: expected {n} finite float values, got shape {obs.noise.shape}")
+        if obs.noise is not None:
+            check_noise(obs.noise, self.horizon * self.action_dim, f"{what}.noise")
 
     def _encode_prompt(self, o: Observation, what: str = "observation"):
         key = (o.prompt, o.image_mask.tobytes())
@@ -367,8 +383,17 @@ def make_noise(x, n: int, what: str = "noise") -> np.ndarray | None:
         a = np.asarray(x, np.float32).reshape(-1)
     except Exception as e:
         raise RequestError(f"{what}: expected {n} numbers: {e}") from e
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise RequestError(f"{what}: expected {n} finite numbers, got {a.size}")
+    return check_noise(a, n, what)
+
+
+def check_noise(a: np.ndarray, n: int, what: str = "noise") -> np.ndarray:
+    """RequestError unless `a` is n finite numbers (H*D flattened), naming what is wrong."""
+    if a.shape != (n,):
+        raise RequestError(f"{what}: expected {n} numbers (horizon x action_dim), got shape {a.shape}")
+    finite = np.isfinite(a)
+    if not finite.all():
+        bad = np.flatnonzero(~finite)
+        raise RequestError(f"{what}: {bad.size} non-finite value(s) (NaN or inf), first at index {int(bad[0])}")
     return a
 
 

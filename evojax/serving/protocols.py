@@ -1,11 +1,12 @@
 """Request/reply formats of the two protocols (pure functions, no I/O).
 
 reference (spec §9): one JSON text message per request
-  {"image": [V x (H, W, 3) nested uint8 lists, BGR], "state": [<= state_dim floats], "prompt": str,
-   "image_mask": [V ints], "action_mask": [D ints]}
+  {"image": [V x (H, W, 3) nested lists of integers 0..255, BGR], "state": [<= state_dim floats],
+   "prompt": str, "image_mask": [V ints], "action_mask": [D ints]}
   -> a JSON list of H lists of D floats. Each image is cv2-resized (INTER_LINEAR) to 448 and, with
-  `swap_rb` (default), BGR->RGB swapped. Errors reply {"error": "..."} (the reference would drop the
-  connection instead).
+  `swap_rb` (default), BGR->RGB swapped. Pixel values must be integers (255.0 counts as one): floats
+  such as [0, 1]-scaled images are rejected, not truncated to 0. Errors reply {"error": "..."} (the
+  reference would drop the connection instead).
 
 msgpack (evojax): binary msgpack with arrays as raw bytes (`codec`). On connect the server sends
   {"type": "metadata", "protocol": "evojax-msgpack", "version": 1, ...Policy.metadata()}.
@@ -13,13 +14,20 @@ msgpack (evojax): binary msgpack with arrays as raw bytes (`codec`). On connect 
   {"images": uint8 (V', H, W, 3) array or list of (H, W, 3) arrays, V' <= V, any size, RGB unless the
   server swaps; "prompt": str; "state": float array (d,) raw; "image_mask": (V',) optional (all
   true); "action_mask": (D,) optional (all true); "seed": int optional; "noise": (H*D,) optional}.
+  At most `RequestSpec.max_observations` observations per request.
   Reply {"type": "actions", "id", "actions": float32 (B, H, D), "timing": {...ms}}; errors
-  {"type": "error", "id", "error": "..."}.
+  {"type": "error", "id", "error": "..."} (the request's id when it could be read).
+
+Prompts: any string; an empty one is served as the reference does (its tokenized prompt is the image
+prefix and a newline) unless `strict_prompts`. `decode_request` runs in the server's decoder processes,
+so it takes a picklable `RequestSpec` (a `Policy` is accepted too and read for one).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import time
 from typing import Any
 
 import numpy as np
@@ -31,6 +39,7 @@ from evojax.serving.policy import (
     RequestError,
     as_bool_mask,
     as_state,
+    check_prompt,
     make_noise,
     parse_seed,
     resize_view,
@@ -39,6 +48,30 @@ from evojax.serving.policy import (
 PROTOCOLS = ("reference", "msgpack")
 REFERENCE_FIELDS = ("image", "state", "prompt", "image_mask", "action_mask")
 MSGPACK_PROTOCOL, MSGPACK_VERSION = "evojax-msgpack", 1
+MAX_OBSERVATIONS = 32  # default cap on observations per msgpack request
+TOKEN_ENV = "EVOJAX_SERVER_TOKEN"  # the shared token of server and clients (--token)
+
+
+@dataclasses.dataclass(frozen=True)
+class RequestSpec:
+    """What decoding a request needs to know of the served policy (picklable)."""
+    num_views: int
+    image_size: int
+    swap_rb: bool
+    action_dim: int
+    horizon: int
+    strict_prompts: bool = False
+    max_observations: int = MAX_OBSERVATIONS
+
+    @staticmethod
+    def of(policy: Policy, **kw) -> "RequestSpec":
+        o = policy.options
+        return RequestSpec(policy.num_views, o.image_size, o.swap_rb, policy.action_dim, policy.horizon,
+                           o.strict_prompts, **kw)
+
+
+def _spec(x) -> RequestSpec:
+    return x if isinstance(x, RequestSpec) else RequestSpec.of(x)
 
 
 def _swap(img: np.ndarray) -> np.ndarray:
@@ -58,29 +91,50 @@ def decode_reference(message: str | bytes) -> dict:
     return data
 
 
-def reference_observation(data: dict, policy: Policy) -> Observation:
+def reference_image(im, what: str = "image") -> np.ndarray:
+    """One reference image: nested lists (or an array) of integers 0..255 -> uint8 (H, W, C).
+
+    Integral floats (255.0) are accepted; any other float (0.5 of a [0, 1]-scaled image), NaN, a
+    value outside 0..255, a bool or a non-number raises RequestError (never a silent truncation)."""
+    if isinstance(im, np.ndarray) and im.dtype == np.uint8:
+        return im
+    try:
+        a = np.asarray(im)
+    except (ValueError, TypeError, OverflowError) as e:
+        raise RequestError(f"{what}: not an (H, W, 3) list of integers 0..255: {e}") from e
+    if a.dtype.kind not in "iuf":
+        raise RequestError(f"{what}: expected integers 0..255, got {a.dtype.name} values")
+    if a.dtype.kind == "f":
+        frac = ~np.isfinite(a) | (a != np.floor(a))
+        if frac.any():
+            bad = a.reshape(-1)[int(np.argmax(frac.reshape(-1)))]
+            fin = a[np.isfinite(a)]
+            hint = " (an image scaled to [0, 1]? send round(255 * x))" if (
+                fin.size and fin.min() >= 0 and fin.max() <= 1) else ""
+            raise RequestError(f"{what}: pixel values must be integers 0..255, got {bad!r}{hint}")
+    if a.size and (a.min() < 0 or a.max() > 255):
+        raise RequestError(f"{what}: pixel values must be in 0..255, got min {a.min()!r}, max {a.max()!r}")
+    return a.astype(np.uint8)
+
+
+def reference_observation(data: dict, spec: RequestSpec | Policy) -> Observation:
     """A reference request dict -> Observation, as the reference server prepares it."""
+    spec = _spec(spec)
     missing = [k for k in REFERENCE_FIELDS if k not in data]
     if missing:
         raise RequestError(f"missing field(s) {missing} (expected {list(REFERENCE_FIELDS)})")
-    o, v = policy.options, policy.num_views
+    v = spec.num_views
     imgs = data["image"]
     if not isinstance(imgs, list) or len(imgs) != v:
         raise RequestError(f"image: expected a list of exactly {v} images, got "
                            f"{len(imgs) if isinstance(imgs, list) else type(imgs).__name__}")
     views = []
     for i, im in enumerate(imgs):
-        try:
-            a = im if isinstance(im, np.ndarray) else np.array(im, dtype=np.uint8)
-        except (ValueError, TypeError, OverflowError) as e:
-            raise RequestError(f"image[{i}]: not an (H, W, 3) list of uint8: {e}") from e
-        a = resize_view(a, o.image_size, f"image[{i}]")
-        views.append(_swap(a) if o.swap_rb else a)
-    prompt = data["prompt"]
-    if not isinstance(prompt, str) or not prompt.strip():
-        raise RequestError("prompt: expected a non-empty string")
+        a = resize_view(reference_image(im, f"image[{i}]"), spec.image_size, f"image[{i}]")
+        views.append(_swap(a) if spec.swap_rb else a)
+    prompt = check_prompt(data["prompt"], spec.strict_prompts, "prompt")
     return Observation(np.stack(views), as_bool_mask(data["image_mask"], v, "image_mask"), prompt,
-                       as_state(data["state"]), as_bool_mask(data["action_mask"], policy.action_dim, "action_mask"),
+                       as_state(data["state"]), as_bool_mask(data["action_mask"], spec.action_dim, "action_mask"),
                        seed=parse_seed(data.get("seed"), "seed"))
 
 
@@ -112,8 +166,8 @@ def decode_msgpack(message: bytes | str) -> dict:
     return data
 
 
-def _views(x, policy: Policy, what: str) -> tuple[np.ndarray, int]:
-    s, v, o = policy.options.image_size, policy.num_views, policy.options
+def _views(x, spec: RequestSpec, what: str) -> tuple[np.ndarray, int]:
+    s, v = spec.image_size, spec.num_views
     if isinstance(x, np.ndarray) and x.ndim == 4:
         items = list(x)
     elif isinstance(x, (list, tuple)) and all(isinstance(i, np.ndarray) for i in x):
@@ -127,11 +181,12 @@ def _views(x, policy: Policy, what: str) -> tuple[np.ndarray, int]:
     out = np.zeros((v, s, s, 3), np.uint8)
     for i, im in enumerate(items):
         a = resize_view(im, s, f"{what}[{i}]")
-        out[i] = _swap(a) if o.swap_rb else a
+        out[i] = _swap(a) if spec.swap_rb else a
     return out, len(items)
 
 
-def msgpack_observation(d: Any, policy: Policy, what: str = "observation") -> Observation:
+def msgpack_observation(d: Any, spec: RequestSpec | Policy, what: str = "observation") -> Observation:
+    spec = _spec(spec)
     if not isinstance(d, dict):
         raise RequestError(f"{what}: expected a map, got {type(d).__name__}")
     for k in ("images", "prompt", "state"):
@@ -140,8 +195,8 @@ def msgpack_observation(d: Any, policy: Policy, what: str = "observation") -> Ob
     unknown = sorted(set(d) - {"images", "prompt", "state", "image_mask", "action_mask", "seed", "noise"})
     if unknown:
         raise RequestError(f"{what}: unknown field(s) {unknown}")
-    images, n = _views(d["images"], policy, f"{what}.images")
-    v = policy.num_views
+    images, n = _views(d["images"], spec, f"{what}.images")
+    v = spec.num_views
     if d.get("image_mask") is None:
         mask = np.arange(v) < n
     else:
@@ -149,25 +204,51 @@ def msgpack_observation(d: Any, policy: Policy, what: str = "observation") -> Ob
         mask = np.zeros((v,), bool)
         mask[:n] = m
     am = d.get("action_mask")
-    am = np.ones((policy.action_dim,), bool) if am is None else as_bool_mask(am, policy.action_dim,
-                                                                            f"{what}.action_mask")
-    prompt = d["prompt"]
-    if not isinstance(prompt, str) or not prompt.strip():
-        raise RequestError(f"{what}.prompt: expected a non-empty string")
+    am = np.ones((spec.action_dim,), bool) if am is None else as_bool_mask(am, spec.action_dim,
+                                                                          f"{what}.action_mask")
+    prompt = check_prompt(d["prompt"], spec.strict_prompts, f"{what}.prompt")
     return Observation(images, mask, prompt, as_state(d["state"], f"{what}.state"), am,
                        seed=parse_seed(d.get("seed"), f"{what}.seed"),
-                       noise=make_noise(d.get("noise"), policy.horizon * policy.action_dim, f"{what}.noise"))
+                       noise=make_noise(d.get("noise"), spec.horizon * spec.action_dim, f"{what}.noise"))
 
 
-def msgpack_observations(data: dict, policy: Policy) -> list[Observation]:
+def msgpack_observations(data: dict, spec: RequestSpec | Policy) -> list[Observation]:
+    spec = _spec(spec)
     if "observations" in data:
         obs = data["observations"]
         if not isinstance(obs, (list, tuple)) or not obs:
             raise RequestError("observations: expected a non-empty list")
-        return [msgpack_observation(o, policy, f"observations[{i}]") for i, o in enumerate(obs)]
+        if len(obs) > spec.max_observations:
+            raise RequestError(f"observations: {len(obs)} in one request, the server takes at most "
+                               f"{spec.max_observations} (--max-observations)")
+        return [msgpack_observation(o, spec, f"observations[{i}]") for i, o in enumerate(obs)]
     if "observation" in data:
-        return [msgpack_observation(data["observation"], policy)]
+        return [msgpack_observation(data["observation"], spec)]
     raise RequestError("missing field 'observations' (or 'observation')")
+
+
+def decode_request(protocol: str, message: str | bytes, spec: RequestSpec) -> tuple[list[Observation], Any, float]:
+    """One websocket message -> (observations, request id or None, decode_ms).
+
+    Raises RequestError naming the problem, with `request_id` set when the message carried one."""
+    t0 = time.perf_counter()
+    rid = None
+    try:
+        if protocol == "reference":
+            if isinstance(message, bytes):
+                try:
+                    message = message.decode("utf-8", errors="strict")
+                except UnicodeDecodeError as e:
+                    raise RequestError(f"binary message is not UTF-8 JSON text: {e}") from e
+            obs = [reference_observation(decode_reference(message), spec)]
+        else:
+            data = decode_msgpack(message)
+            rid = data.get("id")
+            obs = msgpack_observations(data, spec)
+    except RequestError as e:
+        e.request_id = rid
+        raise
+    return obs, rid, 1e3 * (time.perf_counter() - t0)
 
 
 def msgpack_reply(actions: np.ndarray, timing: dict, request_id=None) -> bytes:

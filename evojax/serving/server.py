@@ -1,30 +1,53 @@
 """Asyncio websocket policy server: one protocol per server, requests batched across clients.
 
 Each connection is served by its own coroutine (request -> reply in order). Decoding (JSON / msgpack,
-host resize) runs in a small thread pool, inference in one device thread fed by a `Batcher`:
-observations that arrive within `batch_wait_ms` of each other (up to the largest compiled bucket) run
-as one batch. A slow or dead client only blocks its own coroutine; a malformed request gets an
-error reply and the connection stays open. `GET /healthz` answers JSON (status, requests, errors).
+host resize) runs in decoder processes (`decode_workers`; 0: threads of this process), so parsing a
+large request (seconds of CPU, much of it holding the GIL) never competes with the event loop:
+`/healthz`, pings and other clients stay responsive. Prompt checks run in a thread; inference in one device thread fed by a
+`Batcher`: observations that arrive within `batch_wait_ms` of each other (up to the largest compiled
+bucket) run as one batch. A slow or dead client only blocks its own coroutine; a malformed request
+gets an error reply and the connection stays open. `GET /healthz` answers JSON (status, counters).
+
+Exposure: binds 127.0.0.1 unless told otherwise; with a `token` every websocket handshake must carry
+it (`Authorization: Bearer <token>` or `?token=<token>`; `/healthz` stays open); keep-alive pings
+drop dead peers; messages above `max_message` bytes close the connection (code 1009).
+permessage-deflate is declined unless `compression="deflate"`: websockets inflates a message on the
+event loop, which then stalls (about a second for a 40 MB JSON request) everything else.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import hmac
 import json
 import logging
+import multiprocessing
 import threading
 import time
+import urllib.parse
 from http import HTTPStatus
 
 import websockets
 from websockets.asyncio.server import serve
 
 from evojax.serving import protocols as P
-from evojax.serving.policy import Policy, RequestError
+from evojax.serving.policy import Policy, RequestError, is_empty_prompt
 
 log = logging.getLogger("evojax.serving")
-MAX_MESSAGE = 100_000_000  # as the reference
+MB = 1_000_000  # the reference server accepts messages up to 100 MB: --max-message-mb 100
+# a 448² three-view reference request is 9.5 MB of JSON; msgpack carries raw uint8 (RequestSpec caps
+# the observations per request)
+DEFAULT_MAX_MESSAGE_MB = {"reference": 32, "msgpack": 64}
+LOOPBACK = ("127.0.0.1", "localhost", "::1")
+
+
+def token_matches(token: str, authorization: str | None, query: str) -> bool:
+    """Whether a handshake carries `token`: header 'Authorization: Bearer <token>' or query ?token=."""
+    given = list(urllib.parse.parse_qs(query).get("token", []))
+    if authorization and authorization[:7].lower() == "bearer ":
+        given.append(authorization[7:].strip())
+    return any(hmac.compare_digest(g.encode(), token.encode()) for g in given)
 
 
 class Batcher:
@@ -84,58 +107,103 @@ class Batcher:
 
 
 class PolicyServer:
-    """Serves `policy` over websockets with protocol 'reference' or 'msgpack'."""
+    """Serves `policy` over websockets with protocol 'reference' or 'msgpack'.
 
-    def __init__(self, policy: Policy, protocol: str = "reference", host: str = "0.0.0.0", port: int = 9000,
-                 batch_wait_ms: float = 2.0, decode_threads: int = 2):
+    token: required at the handshake when set (None: none required). max_message: bytes (None: the
+    protocol's `DEFAULT_MAX_MESSAGE_MB`). ping_interval / ping_timeout: seconds (None: no pings).
+    decode_workers: decoder processes (0: decode in threads of this process; a script that starts a
+    server with decoder processes must do so under `if __name__ == "__main__":`, as multiprocessing's
+    spawn re-imports it). compression: None or "deflate" (offer permessage-deflate)."""
+
+    def __init__(self, policy: Policy, protocol: str = "reference", host: str = "127.0.0.1", port: int = 9000,
+                 batch_wait_ms: float = 2.0, decode_workers: int = 2, *, token: str | None = None,
+                 max_message: int | None = None, max_observations: int = P.MAX_OBSERVATIONS,
+                 ping_interval: float | None = 20.0, ping_timeout: float | None = 60.0,
+                 compression: str | None = None):
         if protocol not in P.PROTOCOLS:
             raise ValueError(f"protocol: expected one of {P.PROTOCOLS}, got {protocol!r}")
+        if max_observations < 1:
+            raise ValueError(f"max_observations: expected a positive int, got {max_observations}")
+        if token is not None and not token:
+            raise ValueError("token: an empty token would admit everyone; pass None for no token")
         self.policy, self.protocol, self.host, self.port = policy, protocol, host, port
+        self.token = token
+        self.max_message = int(max_message if max_message is not None else DEFAULT_MAX_MESSAGE_MB[protocol] * MB)
+        self.ping_interval, self.ping_timeout = ping_interval, ping_timeout
+        if compression not in (None, "deflate"):
+            raise ValueError(f"compression: expected None or 'deflate', got {compression!r}")
+        self.compression = compression
+        self.spec = P.RequestSpec.of(policy, max_observations=int(max_observations))
         self.batcher = Batcher(policy, batch_wait_ms)
-        self.decode = concurrent.futures.ThreadPoolExecutor(decode_threads, thread_name_prefix="evojax-decode")
-        self.stats = {"requests": 0, "errors": 0, "connections": 0, "open_connections": 0}
+        self.decode_workers = int(decode_workers)
+        self.decode = self._decoder_pool()
+        self.check = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="evojax-check")
+        self.stats = {"requests": 0, "errors": 0, "connections": 0, "open_connections": 0,
+                      "rejected_connections": 0, "empty_prompts": 0}
         self._server = None
         self._loop = None
         self._thread = None
         self._ready = threading.Event()
+        self._error: Exception | None = None
         self._metadata = P.metadata_message(policy) if protocol == "msgpack" else None
+
+    def _decoder_pool(self) -> concurrent.futures.Executor:
+        if self.decode_workers <= 0:
+            return concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="evojax-decode")
+        # spawn: a forked child of a process running JAX's threads can deadlock
+        return concurrent.futures.ProcessPoolExecutor(self.decode_workers,
+                                                      mp_context=multiprocessing.get_context("spawn"))
+
+    async def _decode(self, message):
+        """message -> (observations, request id, decode_ms) in the decoder pool (restarted if it died)."""
+        loop = asyncio.get_running_loop()
+        pool = self.decode
+        try:
+            return await loop.run_in_executor(pool, P.decode_request, self.protocol, message, self.spec)
+        except concurrent.futures.process.BrokenProcessPool as e:
+            if self.decode is pool:
+                log.error("a decoder process died (out of memory on a large request?); restarting the pool")
+                self.decode = self._decoder_pool()
+                pool.shutdown(wait=False, cancel_futures=True)
+            raise RuntimeError("the decoder process died while decoding this request") from e
 
     # --------------------------------------------------------------------------------- handlers
 
-    def _health(self, connection, request):
-        if request.path.split("?")[0] == "/healthz":
+    def _process_request(self, connection, request):
+        """Handshake hook: answers /healthz, refuses websocket handshakes without the token."""
+        path, _, query = request.path.partition("?")
+        if path == "/healthz":
             body = json.dumps({"status": "ok", "protocol": self.protocol, "batches": self.batcher.batches,
                                "compile_s": self.policy.compile_s, **self.stats})
             resp = connection.respond(HTTPStatus.OK, body + "\n")
             resp.headers["Content-Type"] = "application/json"
             return resp
+        if self.token is not None and not token_matches(self.token, request.headers.get("Authorization"), query):
+            self.stats["rejected_connections"] += 1
+            log.warning("refused a connection from %s: missing or wrong token", connection.remote_address)
+            return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong token: send the header "
+                                      "'Authorization: Bearer <token>' or connect to ws://host:port/?token=<token>\n")
         return None
 
-    def _prepare(self, message):
-        """Runs in the decode pool: message -> (observations, request id, decode_ms)."""
-        t0 = time.perf_counter()
-        if self.protocol == "reference":
-            if isinstance(message, bytes):
-                message = message.decode("utf-8", errors="strict")
-            obs, rid = [P.reference_observation(P.decode_reference(message), self.policy)], None
-        else:
-            data = P.decode_msgpack(message)
-            rid = data.get("id")
-            obs = P.msgpack_observations(data, self.policy)
+    def _validate(self, obs):
+        """Runs in a thread: policy checks and prompt tokenization (cached) of decoded observations."""
         for i, o in enumerate(obs):
             self.policy.validate(o, f"observations[{i}]" if len(obs) > 1 else "observation")
-        return obs, rid, 1e3 * (time.perf_counter() - t0)
 
-    async def _reply(self, message) -> str | bytes:
+    async def _reply(self, message, conn: dict) -> str | bytes:
         loop = asyncio.get_running_loop()
         t0 = time.perf_counter()
         rid = None
         try:
-            obs, rid, decode_ms = await loop.run_in_executor(self.decode, self._prepare, message)
+            obs, rid, _ = await self._decode(message)
+            await loop.run_in_executor(self.check, self._validate, obs)
+            decode_ms = 1e3 * (time.perf_counter() - t0)  # with the transfers to and from the decoder
+            self._count_empty_prompts(obs, conn)
             results = await self.batcher.submit(obs)
-        except (RequestError, UnicodeDecodeError) as e:
+        except RequestError as e:
             self.stats["errors"] += 1
             msg = str(e)
+            rid = rid if rid is not None else e.request_id
             return P.reference_error(msg) if self.protocol == "reference" else P.msgpack_error(msg, rid)
         except Exception as e:  # noqa: BLE001 - the connection must survive
             self.stats["errors"] += 1
@@ -153,14 +221,25 @@ class PolicyServer:
                   "batch_size": t["batch_size"], "total_ms": 1e3 * (time.perf_counter() - t0)}
         return P.msgpack_reply(actions, timing, rid)
 
+    def _count_empty_prompts(self, obs, conn: dict) -> None:
+        n = sum(1 for o in obs if is_empty_prompt(o.prompt))
+        if n:
+            self.stats["empty_prompts"] += n
+            if not conn["warned_empty"]:
+                conn["warned_empty"] = True
+                log.warning("connection %s sent an empty instruction: served with the empty prompt, as the "
+                            "reference does (--strict-prompts rejects them; warned once per connection)",
+                            conn["peer"])
+
     async def _handle(self, ws):
         self.stats["connections"] += 1
         self.stats["open_connections"] += 1
+        conn = {"peer": ws.remote_address, "warned_empty": False}
         try:
             if self._metadata is not None:
                 await ws.send(self._metadata)
             async for message in ws:
-                reply = await self._reply(message)
+                reply = await self._reply(message, conn)
                 await ws.send(reply)
         except websockets.exceptions.ConnectionClosed:
             pass
@@ -173,12 +252,26 @@ class PolicyServer:
         self._loop = asyncio.get_running_loop()
         worker = asyncio.create_task(self.batcher.run())
         await asyncio.sleep(0)
-        comp = "deflate" if self.protocol == "reference" else None
-        async with serve(self._handle, self.host, self.port, max_size=MAX_MESSAGE, ping_interval=None,
-                         compression=comp, process_request=self._health) as server:
+        # start the decoder processes now, not on the first request
+        try:
+            await asyncio.gather(*[self._loop.run_in_executor(self.decode, P.decode_reference, "{}")
+                                   for _ in range(max(self.decode_workers, 1))])
+        except concurrent.futures.process.BrokenProcessPool as e:
+            worker.cancel()
+            raise RuntimeError("the decoder processes failed to start: a script that starts a PolicyServer "
+                               "must do so under `if __name__ == '__main__':` (multiprocessing's spawn "
+                               "re-imports it), or pass decode_workers=0") from e
+        async with serve(self._handle, self.host, self.port, max_size=self.max_message,
+                         ping_interval=self.ping_interval, ping_timeout=self.ping_timeout,
+                         compression=self.compression, process_request=self._process_request) as server:
             self._server = server
             self.port = server.sockets[0].getsockname()[1]
-            log.info("evojax %s server on ws://%s:%d", self.protocol, self.host, self.port)
+            log.info("evojax %s server on ws://%s:%d (messages up to %.1f MB, %s)", self.protocol, self.host,
+                     self.port, self.max_message / MB, "token required" if self.token else "no token")
+            if self.host not in LOOPBACK:
+                log.warning("listening on %s: reachable from other machines%s", self.host or "all interfaces",
+                            "" if self.token else "; no token is set, so anyone who can reach port "
+                            f"{self.port} can drive this policy (--token or ${P.TOKEN_ENV})")
             self._ready.set()
             if ready is not None:
                 ready.set()
@@ -193,6 +286,8 @@ class PolicyServer:
         self._thread.start()
         if not self._ready.wait(60):
             raise RuntimeError("server did not start")
+        if self._error is not None:
+            raise self._error
         return self
 
     async def _main_quiet(self):
@@ -200,6 +295,9 @@ class PolicyServer:
             await self.serve_forever()
         except asyncio.CancelledError:
             pass
+        except Exception as e:  # noqa: BLE001 - raised by start() in the caller's thread
+            self._error = e
+            self._ready.set()
 
     @property
     def url(self) -> str:
@@ -211,5 +309,6 @@ class PolicyServer:
             self._loop.call_soon_threadsafe(self._server.close)
         if self._thread is not None:
             self._thread.join(10)
-        self.decode.shutdown(wait=False)
+        self.decode.shutdown(wait=False, cancel_futures=True)
+        self.check.shutdown(wait=False)
         self.batcher.device.shutdown(wait=False)
