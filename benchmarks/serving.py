@@ -96,7 +96,7 @@ def main():
     res["json_request_mb"] = len(text) / 1e6
     res["json_decode_ms"] = _median(lambda: P.reference_observation(P.decode_reference(text), policy), args.iters)
 
-    ref = PolicyServer(policy, "reference", "127.0.0.1", 0).start()
+    ref = PolicyServer(policy, "reference", "127.0.0.1", 0, compression="deflate").start()  # both columns
     mp = PolicyServer(policy.with_options(swap_rb=False), "msgpack", "127.0.0.1", 0).start()
     try:
         for comp in (None, "deflate"):
