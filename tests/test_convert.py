@@ -479,7 +479,7 @@ def test_checkpoint_records_the_training_prompt_length(tmp_path):
         C.save_checkpoint(str(tmp_path / "c"), cfg, v, prompt_length=0)
 
 
-# ---------------------------------------------------------------------------------------- untrusted input
+# -------------------------------------------------------------------------------- untrusted input
 
 class _RunsCodeWhenUnpickled:
     """Unpickling it calls open(marker, 'w'): stands for any code a pickle can run."""
@@ -492,16 +492,18 @@ class _RunsCodeWhenUnpickled:
 
 
 def test_checkpoint_cannot_enable_pickle(tmp_path, capsys):
-    """A checkpoint dir whose conversion.json says trust_pickle next to a code-running deepspeed_meta.pt:
-    export refuses (naming the file and --trust-pickle) and runs nothing; only --trust-pickle unpickles."""
+    """A checkpoint dir whose conversion.json says trust_pickle next to a code-running
+    deepspeed_meta.pt: export refuses (naming the file and --trust-pickle) and runs nothing; only
+    --trust-pickle unpickles."""
     from evojax.serving.testing import write_random_checkpoint
 
     src = write_random_checkpoint(str(tmp_path / "ck"))
     marker = str(tmp_path / "code_ran")
+    source = {"path": "x", "format": "reference", "container": "deepspeed", "hf_prefix": ""}
     with open(os.path.join(src, "conversion.json"), "w") as f:
-        json.dump({"trust_pickle": True, "sources": [{"path": "x", "format": "reference",
-                                                     "container": "deepspeed", "hf_prefix": ""}]}, f)
-    torch.save({"step": 1, "payload": _RunsCodeWhenUnpickled(marker)}, os.path.join(src, "deepspeed_meta.pt"))
+        json.dump({"trust_pickle": True, "sources": [source]}, f)
+    torch.save({"step": 1, "payload": _RunsCodeWhenUnpickled(marker)},
+               os.path.join(src, "deepspeed_meta.pt"))
     assert cli(["--to", "reference", src, str(tmp_path / "out")]) == 1
     err = capsys.readouterr().err
     assert "deepspeed_meta.pt" in err and "--trust-pickle" in err
@@ -514,7 +516,8 @@ def test_checkpoint_cannot_enable_pickle(tmp_path, capsys):
 
 
 def test_truncated_files_are_named(dirs, converted, tmp_path, capsys):
-    """A truncated .safetensors (source, shard or the aside file) and a truncated JSON: the error names the file."""
+    """A truncated .safetensors (source or the aside file) and a truncated JSON: the error names the
+    file."""
     import shutil
     src = str(tmp_path / "cut")
     shutil.copytree(dirs["lerobot"], src)
@@ -557,17 +560,20 @@ def test_non_finite_tensor_fails_and_dtype_outlier_warns(dirs, tmp_path, capsys)
     src, base = _lerobot_with(dirs, tmp_path, lambda t: t[key].fill(np.nan))
     assert cli([src, str(tmp_path / "nan"), "--config", base]) == 1
     err = capsys.readouterr().err
-    assert f"non-finite  {key}: {np.prod(_st_tensors(src + '/model.safetensors')[0][key].shape)} NaN" in err, err
+    size = np.prod(_st_tensors(src + "/model.safetensors")[0][key].shape)
+    assert f"non-finite  {key}: {size} NaN" in err, err
     assert not os.path.exists(tmp_path / "nan")
     assert cli([src, str(tmp_path / "nan"), "--config", base, "--allow-non-finite"]) == 0
     capsys.readouterr()
     # the exporter refuses evojax weights holding NaN too
     with pytest.raises(F.ConversionError, match="non-finite  params/action_head/"):
         C.export(str(tmp_path / "nan"), str(tmp_path / "back"), naming="lerobot")
-    assert C.export(str(tmp_path / "nan"), str(tmp_path / "back"), naming="lerobot", allow_non_finite=True)
+    assert C.export(str(tmp_path / "nan"), str(tmp_path / "back"), naming="lerobot",
+                    allow_non_finite=True)
 
     half = "model.action_head.transformer_blocks.1.ff.0.weight"
-    src, base = _lerobot_with(dirs, tmp_path / "f16", lambda t: t.__setitem__(half, t[half].astype(np.float16)))
+    src, base = _lerobot_with(dirs, tmp_path / "f16",
+                              lambda t: t.__setitem__(half, t[half].astype(np.float16)))
     assert cli([src, str(tmp_path / "f16out"), "--config", base]) == 0
     err = capsys.readouterr().err
     assert "warning:" in err and f"{half} (float16)" in err and "not float32" in err, err

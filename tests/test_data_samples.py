@@ -230,8 +230,9 @@ def test_bad_episodes_error_or_skip(setup, tmp_path):
 
 
 def test_task_without_text_gets_the_empty_prompt(setup, tmp_path, caplog):
-    """As the reference's dataset: a task_index with no task (or an empty one) gives the empty prompt,
-    counted per dataset and warned about once; strict_prompts rejects it, naming file, episode, row."""
+    """As the reference's dataset: a task_index with no task (or an empty one) gives the empty
+    prompt, counted per dataset and warned about once; strict_prompts rejects it, naming file,
+    episode and row."""
     import logging
     import shutil
 
@@ -247,6 +248,6 @@ def test_task_without_text_gets_the_empty_prompt(setup, tmp_path, caplog):
     assert sum("empty prompt" in r.getMessage() for r in caplog.records) == 1
     prompts = [src.lowdim(k)["prompt"] for k in range(len(src))]
     assert prompts == ["wave"] * 4 + [""] * 3
-    with pytest.raises(DataError, match=r"episode_000001\.parquet: episode 1: field 'task_index': row 0: "
-                                        r"task_index 1 has no task"):
+    with pytest.raises(DataError, match=r"episode_000001\.parquet: episode 1: field 'task_index': "
+                                        r"row 0: task_index 1 has no task"):
         SampleSource(one, stats, horizon=3, image_size=32, strict_prompts=True)

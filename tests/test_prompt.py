@@ -112,13 +112,15 @@ def test_empty_instruction_is_the_reference_prompt(tok, builder):
         np.testing.assert_array_equal(enc["input_ids"][b], _joint(tok, "")[0])
         assert enc["attention_mask"][b].sum() == builder.prefix_length + 1
     strict = PromptBuilder(tok, strict=True)
-    for bad, match in (([""], r"instructions\[0\]: empty"), (["ok", " \n\t "], r"instructions\[1\]: empty")):
+    for bad, match in (([""], r"instructions\[0\]: empty"),
+                       (["ok", " \n\t "], r"instructions\[1\]: empty")):
         with pytest.raises(ValueError, match=match):
             strict.encode(bad)
 
 
 def test_bad_instructions_raise(builder):
-    for bad, match in (("a string", "sequence of str"), ([], "non-empty"), ([3], r"instructions\[0\]: expected str"),
+    for bad, match in (("a string", "sequence of str"), ([], "non-empty"),
+                       ([3], r"instructions\[0\]: expected str"),
                        (["look at <img> here"], "reserved image token"),
                        (["x<IMG_CONTEXT>"], "reserved image token")):
         with pytest.raises(ValueError, match=match):

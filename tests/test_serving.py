@@ -474,8 +474,8 @@ def test_serving_helpers_import_without_websockets():
 
 def _aux_server(policy, protocol="reference", **kw):
     """A further server on a free port, decoding in threads (no decoder processes to start)."""
-    return PolicyServer(policy, protocol, kw.pop("host", "127.0.0.1"), 0, decode_workers=kw.pop("decode_workers", 0),
-                        **kw).start()
+    host, workers = kw.pop("host", "127.0.0.1"), kw.pop("decode_workers", 0)
+    return PolicyServer(policy, protocol, host, 0, decode_workers=workers, **kw).start()
 
 
 def _healthz(port):
@@ -491,8 +491,10 @@ def test_defaults_bind_loopback_and_exposure_is_logged(policy, caplog, monkeypat
     kw = server_kwargs(args)
     assert kw["ping_interval"] == 20 and kw["ping_timeout"] == 60 and kw["max_message"] is None
     assert kw["max_observations"] == 32
-    assert server_kwargs(build_parser().parse_args(["ck", "--max-message-mb", "100"]))["max_message"] == 100_000_000
-    assert server_kwargs(build_parser().parse_args(["ck", "--ping-interval", "0"]))["ping_interval"] is None
+    def kwargs(*flags):
+        return server_kwargs(build_parser().parse_args(["ck", *flags]))
+    assert kwargs("--max-message-mb", "100")["max_message"] == 100_000_000  # the reference's limit
+    assert kwargs("--ping-interval", "0")["ping_interval"] is None
     monkeypatch.setenv("EVOJAX_SERVER_TOKEN", "from-env")
     assert build_parser().parse_args(["ck"]).token == "from-env"
     s = PolicyServer(policy, "reference", decode_workers=0)
@@ -541,12 +543,13 @@ def test_keepalive_ping_drops_a_dead_peer(policy):
     try:
         dead = socket.create_connection(("127.0.0.1", s.port))
         key = base64.b64encode(os.urandom(16)).decode()
-        dead.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-                      f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n").encode())
+        dead.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+                      f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                      "Sec-WebSocket-Version: 13\r\n\r\n").encode())
         got = dead.recv(4096)
         assert b"101" in got.split(b"\r\n")[0]
         dead.settimeout(10)
-        while b"keepalive ping timeout" not in got:  # the server's close frame after pings went unanswered
+        while b"keepalive ping timeout" not in got:  # the close frame after unanswered pings
             chunk = dead.recv(4096)
             assert chunk, got
             got += chunk
@@ -569,12 +572,12 @@ def test_message_size_limit_is_configurable(policy):
 
 
 def test_health_answers_while_a_large_request_decodes(ref_server):
-    """A 448² three-view JSON request takes seconds to inflate and parse: none of it runs on the event
-    loop (deflate, which websockets inflates there, is declined; parsing runs in a decoder process),
-    so /healthz keeps answering meanwhile."""
+    """A 448² three-view JSON request takes seconds to inflate and parse: none of it runs on the
+    event loop (deflate, which websockets inflates there, is declined; parsing runs in a decoder
+    process), so /healthz keeps answering meanwhile."""
     req, _, _ = _mw_request(6)
     text = json.dumps(req)
-    with ReferenceClient(ref_server.url, compression="deflate") as c:  # as the reference's clients offer
+    with ReferenceClient(ref_server.url, compression="deflate") as c:  # as the reference's clients
         assert c.ws.response.headers.get("Sec-WebSocket-Extensions") is None  # declined
     assert isinstance(ref_server.decode, concurrent.futures.ProcessPoolExecutor)
     latencies, stop = [], threading.Event()
@@ -610,8 +613,9 @@ def test_float_images_rejected_integral_floats_accepted(policy, ref_server):
     integral = dict(req, image=[np.asarray(im, np.float64).tolist() for im in req["image"]])
     np.testing.assert_array_equal(P.reference_observation(integral, policy).images,
                                   P.reference_observation(req, policy).images)
-    for bad, msg in ((np.full((4, 4, 3), np.nan).tolist(), "integers"), ([[[True, False, True]]], "bool"),
-                     ([[["a", "b", "c"]]], "integers"), ([[[-1, 0, 0]]], "0..255")):
+    for bad, msg in ((np.full((4, 4, 3), np.nan).tolist(), "integers"),
+                     ([[[True, False, True]]], "bool"), ([[["a", "b", "c"]]], "integers"),
+                     ([[[-1, 0, 0]]], "0..255")):
         with pytest.raises(ValueError, match=msg):
             P.reference_observation(dict(req, image=[bad] * 3), policy)
 
@@ -620,16 +624,19 @@ def test_msgpack_errors_echo_the_id_and_say_what_is_wrong(mp_server):
     obs = {"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0]}
     noise = np.zeros(50 * 24, np.float32)
     noise[7] = np.nan
-    cases = [({"id": 123, "observations": [{"images": obs["images"], "prompt": "x"}]}, "missing field 'state'"),
+    cases = [({"id": 123, "observations": [{"images": obs["images"], "prompt": "x"}]},
+              "missing field 'state'"),
              ({"id": "abc", "observations": [dict(obs, prompt="a <img> b")]}, "reserved"),
-             ({"id": 5, "observations": [dict(obs, noise=noise)]}, "1 non-finite value(s) (NaN or inf), first at index 7"),
+             ({"id": 5, "observations": [dict(obs, noise=noise)]},
+              "1 non-finite value(s) (NaN or inf), first at index 7"),
              ({"id": 6, "observations": [dict(obs, noise=noise[:10])]}, "expected 1200 numbers"),
              ({"id": 9, "observations": [obs] * 33}, "at most 32")]
     with PolicyClient(mp_server.url) as c:
         for msg, want in cases:
             c.ws.send(codec.packb(msg))
             reply = codec.unpackb(c.ws.recv(60))
-            assert reply["type"] == "error" and reply["id"] == msg["id"] and want in reply["error"], reply
+            assert reply["type"] == "error" and reply["id"] == msg["id"], reply
+            assert want in reply["error"], reply
         assert c.infer([obs] * 2).shape == (2, 50, 24)
 
 
@@ -642,7 +649,8 @@ def test_empty_prompt_served_counted_and_strict_mode_rejects(policy, ref_server,
             assert c(req).shape == (50, 24)
             assert c(dict(req, prompt="  ")).shape == (50, 24)
     assert _healthz(ref_server.port)["empty_prompts"] == before + 2
-    assert sum("empty instruction" in r.getMessage() for r in caplog.records) == 1  # once per connection
+    warned = sum("empty instruction" in r.getMessage() for r in caplog.records)
+    assert warned == 1  # once per connection
     assert InProcessReference(policy)(req).shape == (50, 24)
     strict = _aux_server(policy.with_options(strict_prompts=True))
     try:

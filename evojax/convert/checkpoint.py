@@ -274,9 +274,10 @@ def load_extras(path: str, trust_pickle: bool = False) -> Extras:
         try:
             ex.deepspeed_meta = torch.load(p("deepspeed_meta.pt"), weights_only=not trust_pickle)
         except Exception as e:
-            raise ValueError(f"{p('deepspeed_meta.pt')}: torch.load(weights_only={not trust_pickle}) failed "
-                             f"({type(e).__name__}: {str(e)[:300]}); it holds objects other than tensors and "
-                             "plain containers: if you trust this checkpoint, pass --trust-pickle") from e
+            raise ValueError(f"{p('deepspeed_meta.pt')}: torch.load(weights_only={not trust_pickle}) "
+                             f"failed ({type(e).__name__}: {str(e)[:300]}); it holds objects other than "
+                             "tensors and plain containers: if you trust this checkpoint, pass "
+                             "--trust-pickle") from e
     if os.path.exists(p("tokenizer.json")):
         ex.tokenizer = _read_json(p("tokenizer.json")).get("tokenizer")
     return ex
@@ -295,7 +296,8 @@ def convert(sources, dst: str, *, formats=None, base_cfg=None, allow_missing=(),
     sources: paths (dirs or weight files); formats: one naming (or None: detect) per source.
     The model config: from a reference / lerobot source's config.json on top of `base_cfg` (default
     `EvoDepthConfig.full()`, which fixes the VLM/DA3 sizes), else `base_cfg` itself. Tensors with NaN
-    or inf values fail the conversion unless `allow_non_finite`; dtype outliers are in report['warnings'].
+    or inf values fail the conversion unless `allow_non_finite`; dtype outliers are listed in
+    report['warnings'].
     """
     from evojax.convert import formats as F
     from evojax.convert import reference_config as RC
@@ -412,8 +414,8 @@ def export(src: str, dst: str, *, naming: str = "reference", container: str | No
         hf_prefix = next((s["hf_prefix"] for s in conv.get("sources", []) if s["format"] == naming), "model.")
     tensors, warnings = F.to_torch(variables, cfg, naming, aside=ex.aside, aside_naming=conv.get("aside_naming"),
                                    torch_dtypes=None if dtype else conv.get("torch_dtypes"),
-                                   key_order=conv.get("key_order", {}).get(naming), dtype=dtype, hf_prefix=hf_prefix,
-                                   allow_non_finite=allow_non_finite)
+                                   key_order=conv.get("key_order", {}).get(naming), dtype=dtype,
+                                   hf_prefix=hf_prefix, allow_non_finite=allow_non_finite)
     if os.path.exists(dst) and os.listdir(dst):
         if not overwrite:
             raise FileExistsError(f"{dst} exists and is not empty (pass overwrite=True / --overwrite)")

@@ -334,7 +334,8 @@ def matches(key: str, patterns: Iterable[str]) -> bool:
 
 @contextlib.contextmanager
 def reading(path: str):
-    """Re-raises any error of the code inside (a truncated or corrupt file) as ValueError naming `path`."""
+    """Re-raises any error of the code inside (a truncated or corrupt file) as ValueError naming
+    `path`."""
     try:
         yield
     except Exception as e:
@@ -351,7 +352,7 @@ def is_floating(dtype) -> bool:
 
 
 def non_finite(a: np.ndarray) -> str | None:
-    """None if `a` is finite (or not floating), else a description such as '3 NaN, 1 inf of 40 values'."""
+    """None if `a` is finite (or not floating), else e.g. '3 NaN, 1 inf of 40 values'."""
     if not is_floating(a.dtype) or bool(np.isfinite(a).all()):
         return None
     nan = int(np.isnan(a).sum())
@@ -728,9 +729,11 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
             arrs = [src.get(k) for k in rule.torch]
             for k, a in zip(rule.torch, arrs):
                 torch_dtypes[k] = a.dtype.name
-            bad_values = [(k, d) for k, a in zip(rule.torch, arrs) if not allow_non_finite and (d := non_finite(a))]
+            bad_values = [] if allow_non_finite else [
+                (k, d) for k, a in zip(rule.torch, arrs) if (d := non_finite(a))]
             if bad_values:
-                problems += [f"non-finite  {k}: {d} (--allow-non-finite to convert anyway)" for k, d in bad_values]
+                problems += [f"non-finite  {k}: {d} (--allow-non-finite to convert anyway)"
+                             for k, d in bad_values]
                 reported.update(rule.jax)
                 continue
             if rule.t.lossy and keep_unused:
@@ -914,8 +917,8 @@ def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | N
     if not allow_non_finite:
         bad = [f"non-finite  {p}: {d}" for p, v in flat.items() if (d := non_finite(v))]
         if bad:
-            raise ConversionError(f"{len(bad)} evojax tensor(s) hold NaN or inf (--allow-non-finite to export "
-                                  "anyway):\n  " + "\n  ".join(bad))
+            raise ConversionError(f"{len(bad)} evojax tensor(s) hold NaN or inf (--allow-non-finite to "
+                                  "export anyway):\n  " + "\n  ".join(bad))
     out: dict[str, np.ndarray] = {}
     warnings: list[str] = []
     missing = sorted({p for r in nm.rules for p in r.jax if p not in flat})

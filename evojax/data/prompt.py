@@ -96,8 +96,8 @@ class PromptBuilder:
 
         `image_masks` (B, V) bool, optional: views with False get attention_mask 0 over their
         IMG_CONTEXT tokens only (their <img>, </img> and "Image-k: " stay visible), as the reference.
-        Instructions are stripped; empty ones raise only with `strict`; overlong ones are truncated with a
-        warning.
+        Instructions are stripped; empty ones raise only with `strict`; overlong ones are truncated
+        with a warning.
         """
         if isinstance(instructions, str) or not isinstance(instructions, Sequence) or len(instructions) == 0:
             raise ValueError(f"instructions: expected a non-empty sequence of str, got {type(instructions).__name__}")
@@ -107,7 +107,8 @@ class PromptBuilder:
                 raise ValueError(f"instructions[{i}]: expected str, got {type(s).__name__}")
             s = s.strip()
             if not s and self.strict:
-                raise ValueError(f"instructions[{i}]: empty or whitespace-only instruction (strict mode)")
+                raise ValueError(f"instructions[{i}]: empty or whitespace-only instruction "
+                                 "(strict mode)")
             if any(t in s for t in _IMAGE_TOKENS):
                 raise ValueError(f"instructions[{i}]: contains a reserved image token {_IMAGE_TOKENS}")
             stripped.append(s)

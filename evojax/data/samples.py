@@ -88,15 +88,16 @@ class SampleSource:
                                                              durations if probe_videos else None))
                     empty = sum(1 for p in self.episodes[-1].prompts if not p)
                     if empty:
-                        self.empty_prompts[str(spec.path)] = self.empty_prompts.get(str(spec.path), 0) + empty
+                        key = str(spec.path)
+                        self.empty_prompts[key] = self.empty_prompts.get(key, 0) + empty
                 except DataError as err:
                     if not skip_bad_episodes:
                         raise
                     log.warning("skipping bad episode: %s", err)
                     self.bad_episodes.append((str(spec.path), ep.index, str(err)))
             if self.empty_prompts.get(str(spec.path)):
-                log.warning("%s: %d row(s) have a task_index without a task; they get the empty prompt, as "
-                            "in the reference (strict_prompts=True rejects them)", spec.path,
+                log.warning("%s: %d row(s) have a task_index without a task; they get the empty "
+                            "prompt, as in the reference (strict_prompts=True rejects them)", spec.path,
                             self.empty_prompts[str(spec.path)])
         if not self.episodes:
             raise ValueError("no usable episodes in the config's datasets")
@@ -149,8 +150,8 @@ class SampleSource:
             task = ds.tasks.get(int(ti))
             if task is None or not task.strip():
                 if self.strict_prompts:
-                    raise DataError(ep.data_file, ep.index, "task_index", f"row {r}: task_index {int(ti)} has no "
-                                    "task (strict_prompts)")
+                    raise DataError(ep.data_file, ep.index, "task_index",
+                                    f"row {r}: task_index {int(ti)} has no task (strict_prompts)")
                 task = ""
             prompts.append(task)
         for key in spec.views:

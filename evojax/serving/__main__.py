@@ -23,7 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint", help="evojax checkpoint directory (evojax.convert.checkpoint layout)")
     p.add_argument("--host", default="127.0.0.1",
-                   help="interface to bind (default 127.0.0.1: this machine only; 0.0.0.0: every interface)")
+                   help="interface to bind (default 127.0.0.1: this machine only; "
+                        "0.0.0.0: every interface)")
     p.add_argument("--port", type=int, default=int(os.environ.get("EVO_DEPTH_SERVER_PORT", "9000")))
     p.add_argument("--protocol", choices=["reference", "msgpack"], default="reference")
     p.add_argument("--batch-sizes", default="1", help="compiled batch buckets, e.g. 1,2,4,8 (default 1)")
@@ -51,17 +52,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "prefer the variable: a command line is visible to other users)")
     p.add_argument("--max-message-mb", type=float, default=None,
                    help="largest accepted message in MB (default: reference "
-                        f"{S.DEFAULT_MAX_MESSAGE_MB['reference']}, msgpack {S.DEFAULT_MAX_MESSAGE_MB['msgpack']}; "
-                        "the reference server's limit: 100)")
+                        f"{S.DEFAULT_MAX_MESSAGE_MB['reference']}, "
+                        f"msgpack {S.DEFAULT_MAX_MESSAGE_MB['msgpack']}; the reference server's limit: 100)")
     p.add_argument("--max-observations", type=int, default=P.MAX_OBSERVATIONS,
                    help="most observations in one msgpack request")
     p.add_argument("--ping-interval", type=float, default=20.0,
                    help="seconds between keep-alive pings (0: none)")
     p.add_argument("--ping-timeout", type=float, default=60.0,
-                   help="a peer that does not answer a ping within this many seconds is dropped (0: never)")
+                   help="a peer that does not answer a ping within this many seconds is dropped "
+                        "(0: never)")
     p.add_argument("--compression", choices=["none", "deflate"], default="none",
-                   help="offer permessage-deflate (default none: inflating runs on the event loop and stalls "
-                        "the server for large messages; clients that offer it connect either way)")
+                   help="offer permessage-deflate (default none: inflating runs on the event loop and "
+                        "stalls the server for large messages; clients that offer it connect either way)")
     p.add_argument("--decode-workers", type=int, default=2,
                    help="decoder processes (0: threads of the server process)")
     p.add_argument("--strict-prompts", action="store_true",
@@ -76,8 +78,8 @@ def options_from_args(args):
     swap = args.swap_rb if args.swap_rb is not None else args.protocol == "reference"
     kw = dict(image_size=args.image_size, seq_len=args.seq_len, pad_state_before_norm=args.pad_state_before_norm,
               swap_rb=swap, batch_sizes=tuple(int(x) for x in args.batch_sizes.split(",") if x.strip()),
-              seed=args.seed, fixed_seed=args.fixed_seed, embodiment=args.embodiment, attention=args.attention,
-              strict_prompts=args.strict_prompts)
+              seed=args.seed, fixed_seed=args.fixed_seed, embodiment=args.embodiment,
+              attention=args.attention, strict_prompts=args.strict_prompts)
     if args.return_normalized:
         kw["denormalize"] = False
     return ServingOptions.from_env(**kw)

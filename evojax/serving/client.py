@@ -30,7 +30,8 @@ def connect(url: str, token: str | None = None, **kw):
     token (default $EVOJAX_SERVER_TOKEN; none sent when neither is set)."""
     token = token if token is not None else os.environ.get(P.TOKEN_ENV) or None
     if token:
-        kw["additional_headers"] = {**dict(kw.get("additional_headers") or {}), "Authorization": f"Bearer {token}"}
+        headers = dict(kw.get("additional_headers") or {})
+        kw["additional_headers"] = {**headers, "Authorization": f"Bearer {token}"}
     try:
         return _connect(url, legacy=True, **kw)
     except TypeError:  # websockets without the `legacy` switch

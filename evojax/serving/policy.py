@@ -187,7 +187,8 @@ class Policy:
             options = dataclasses.replace(options, seq_len=prompt_length(path))
         return cls(cfg, variables, stats, tokenizer if tokenizer is not None else _load_tokenizer(tok_ref), options)
 
-    _HOST_OPTIONS = ("pad_state_before_norm", "swap_rb", "denormalize", "seed", "fixed_seed", "strict_prompts")
+    _HOST_OPTIONS = ("pad_state_before_norm", "swap_rb", "denormalize", "seed", "fixed_seed",
+                     "strict_prompts")
 
     def with_options(self, **changes) -> "Policy":
         """A view sharing this policy's compiled program and weights with other host-side options."""
@@ -393,7 +394,8 @@ def check_noise(a: np.ndarray, n: int, what: str = "noise") -> np.ndarray:
     finite = np.isfinite(a)
     if not finite.all():
         bad = np.flatnonzero(~finite)
-        raise RequestError(f"{what}: {bad.size} non-finite value(s) (NaN or inf), first at index {int(bad[0])}")
+        raise RequestError(f"{what}: {bad.size} non-finite value(s) (NaN or inf), "
+                           f"first at index {int(bad[0])}")
     return a
 
 

@@ -113,7 +113,8 @@ def reference_image(im, what: str = "image") -> np.ndarray:
                 fin.size and fin.min() >= 0 and fin.max() <= 1) else ""
             raise RequestError(f"{what}: pixel values must be integers 0..255, got {bad!r}{hint}")
     if a.size and (a.min() < 0 or a.max() > 255):
-        raise RequestError(f"{what}: pixel values must be in 0..255, got min {a.min()!r}, max {a.max()!r}")
+        raise RequestError(f"{what}: pixel values must be in 0..255, "
+                           f"got min {a.min()!r}, max {a.max()!r}")
     return a.astype(np.uint8)
 
 
@@ -134,7 +135,8 @@ def reference_observation(data: dict, spec: RequestSpec | Policy) -> Observation
         views.append(_swap(a) if spec.swap_rb else a)
     prompt = check_prompt(data["prompt"], spec.strict_prompts, "prompt")
     return Observation(np.stack(views), as_bool_mask(data["image_mask"], v, "image_mask"), prompt,
-                       as_state(data["state"]), as_bool_mask(data["action_mask"], spec.action_dim, "action_mask"),
+                       as_state(data["state"]),
+                       as_bool_mask(data["action_mask"], spec.action_dim, "action_mask"),
                        seed=parse_seed(data.get("seed"), "seed"))
 
 
@@ -227,7 +229,8 @@ def msgpack_observations(data: dict, spec: RequestSpec | Policy) -> list[Observa
     raise RequestError("missing field 'observations' (or 'observation')")
 
 
-def decode_request(protocol: str, message: str | bytes, spec: RequestSpec) -> tuple[list[Observation], Any, float]:
+def decode_request(protocol: str, message: str | bytes,
+                   spec: RequestSpec) -> tuple[list[Observation], Any, float]:
     """One websocket message -> (observations, request id or None, decode_ms).
 
     Raises RequestError naming the problem, with `request_id` set when the message carried one."""

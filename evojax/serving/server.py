@@ -3,10 +3,11 @@
 Each connection is served by its own coroutine (request -> reply in order). Decoding (JSON / msgpack,
 host resize) runs in decoder processes (`decode_workers`; 0: threads of this process), so parsing a
 large request (seconds of CPU, much of it holding the GIL) never competes with the event loop:
-`/healthz`, pings and other clients stay responsive. Prompt checks run in a thread; inference in one device thread fed by a
-`Batcher`: observations that arrive within `batch_wait_ms` of each other (up to the largest compiled
-bucket) run as one batch. A slow or dead client only blocks its own coroutine; a malformed request
-gets an error reply and the connection stays open. `GET /healthz` answers JSON (status, counters).
+`/healthz`, pings and other clients stay responsive. Prompt checks run in a thread; inference in one
+device thread fed by a `Batcher`: observations that arrive within `batch_wait_ms` of each other (up
+to the largest compiled bucket) run as one batch. A slow or dead client only blocks its own
+coroutine; a malformed request gets an error reply and the connection stays open. `GET /healthz`
+answers JSON (status, counters).
 
 Exposure: binds 127.0.0.1 unless told otherwise; with a `token` every websocket handshake must carry
 it (`Authorization: Bearer <token>` or `?token=<token>`; `/healthz` stays open); keep-alive pings
@@ -115,9 +116,10 @@ class PolicyServer:
     server with decoder processes must do so under `if __name__ == "__main__":`, as multiprocessing's
     spawn re-imports it). compression: None or "deflate" (offer permessage-deflate)."""
 
-    def __init__(self, policy: Policy, protocol: str = "reference", host: str = "127.0.0.1", port: int = 9000,
-                 batch_wait_ms: float = 2.0, decode_workers: int = 2, *, token: str | None = None,
-                 max_message: int | None = None, max_observations: int = P.MAX_OBSERVATIONS,
+    def __init__(self, policy: Policy, protocol: str = "reference", host: str = "127.0.0.1",
+                 port: int = 9000, batch_wait_ms: float = 2.0, decode_workers: int = 2, *,
+                 token: str | None = None, max_message: int | None = None,
+                 max_observations: int = P.MAX_OBSERVATIONS,
                  ping_interval: float | None = 20.0, ping_timeout: float | None = 60.0,
                  compression: str | None = None):
         if protocol not in P.PROTOCOLS:
@@ -128,7 +130,8 @@ class PolicyServer:
             raise ValueError("token: an empty token would admit everyone; pass None for no token")
         self.policy, self.protocol, self.host, self.port = policy, protocol, host, port
         self.token = token
-        self.max_message = int(max_message if max_message is not None else DEFAULT_MAX_MESSAGE_MB[protocol] * MB)
+        default_max = DEFAULT_MAX_MESSAGE_MB[protocol] * MB
+        self.max_message = int(max_message if max_message is not None else default_max)
         self.ping_interval, self.ping_timeout = ping_interval, ping_timeout
         if compression not in (None, "deflate"):
             raise ValueError(f"compression: expected None or 'deflate', got {compression!r}")
@@ -155,14 +158,16 @@ class PolicyServer:
                                                       mp_context=multiprocessing.get_context("spawn"))
 
     async def _decode(self, message):
-        """message -> (observations, request id, decode_ms) in the decoder pool (restarted if it died)."""
+        """message -> (observations, request id, decode_ms) in the decoder pool (restarted if it
+        died)."""
         loop = asyncio.get_running_loop()
         pool = self.decode
         try:
             return await loop.run_in_executor(pool, P.decode_request, self.protocol, message, self.spec)
         except concurrent.futures.process.BrokenProcessPool as e:
             if self.decode is pool:
-                log.error("a decoder process died (out of memory on a large request?); restarting the pool")
+                log.error("a decoder process died (out of memory on a large request?); "
+                          "restarting the pool")
                 self.decode = self._decoder_pool()
                 pool.shutdown(wait=False, cancel_futures=True)
             raise RuntimeError("the decoder process died while decoding this request") from e
@@ -178,11 +183,14 @@ class PolicyServer:
             resp = connection.respond(HTTPStatus.OK, body + "\n")
             resp.headers["Content-Type"] = "application/json"
             return resp
-        if self.token is not None and not token_matches(self.token, request.headers.get("Authorization"), query):
+        auth = request.headers.get("Authorization")
+        if self.token is not None and not token_matches(self.token, auth, query):
             self.stats["rejected_connections"] += 1
-            log.warning("refused a connection from %s: missing or wrong token", connection.remote_address)
-            return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong token: send the header "
-                                      "'Authorization: Bearer <token>' or connect to ws://host:port/?token=<token>\n")
+            log.warning("refused a connection from %s: missing or wrong token",
+                        connection.remote_address)
+            return connection.respond(HTTPStatus.UNAUTHORIZED,
+                                      "missing or wrong token: send the header 'Authorization: Bearer "
+                                      "<token>' or connect to ws://host:port/?token=<token>\n")
         return None
 
     def _validate(self, obs):
@@ -227,9 +235,9 @@ class PolicyServer:
             self.stats["empty_prompts"] += n
             if not conn["warned_empty"]:
                 conn["warned_empty"] = True
-                log.warning("connection %s sent an empty instruction: served with the empty prompt, as the "
-                            "reference does (--strict-prompts rejects them; warned once per connection)",
-                            conn["peer"])
+                log.warning("connection %s sent an empty instruction: served with the empty prompt, "
+                            "as the reference does (--strict-prompts rejects them; warned once per "
+                            "connection)", conn["peer"])
 
     async def _handle(self, ws):
         self.stats["connections"] += 1
@@ -258,18 +266,20 @@ class PolicyServer:
                                    for _ in range(max(self.decode_workers, 1))])
         except concurrent.futures.process.BrokenProcessPool as e:
             worker.cancel()
-            raise RuntimeError("the decoder processes failed to start: a script that starts a PolicyServer "
-                               "must do so under `if __name__ == '__main__':` (multiprocessing's spawn "
-                               "re-imports it), or pass decode_workers=0") from e
+            raise RuntimeError("the decoder processes failed to start: a script that starts a "
+                               "PolicyServer must do so under `if __name__ == '__main__':` "
+                               "(multiprocessing's spawn re-imports it), or pass decode_workers=0") from e
         async with serve(self._handle, self.host, self.port, max_size=self.max_message,
                          ping_interval=self.ping_interval, ping_timeout=self.ping_timeout,
                          compression=self.compression, process_request=self._process_request) as server:
             self._server = server
             self.port = server.sockets[0].getsockname()[1]
-            log.info("evojax %s server on ws://%s:%d (messages up to %.1f MB, %s)", self.protocol, self.host,
-                     self.port, self.max_message / MB, "token required" if self.token else "no token")
+            log.info("evojax %s server on ws://%s:%d (messages up to %.1f MB, %s)", self.protocol,
+                     self.host, self.port, self.max_message / MB,
+                     "token required" if self.token else "no token")
             if self.host not in LOOPBACK:
-                log.warning("listening on %s: reachable from other machines%s", self.host or "all interfaces",
+                log.warning("listening on %s: reachable from other machines%s",
+                            self.host or "all interfaces",
                             "" if self.token else "; no token is set, so anyone who can reach port "
                             f"{self.port} can drive this policy (--token or ${P.TOKEN_ENV})")
             self._ready.set()
