@@ -9,11 +9,12 @@ PYTEST_ARGS ?=
 
 setup: $(STAMP)
 
-$(STAMP): requirements/runtime.txt requirements/test.txt requirements/test-nodeps.txt pyproject.toml
+$(STAMP): requirements/runtime.txt requirements/test.txt requirements/test-nodeps.txt requirements/metaworld.txt pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -r requirements/runtime.txt -r requirements/test.txt
 	$(PY) -m pip install -q --no-deps -r requirements/test-nodeps.txt
+	$(PY) -m pip install -q --no-deps -r requirements/metaworld.txt
 	$(PY) -m pip install -q --no-deps -e .
 	touch $(STAMP)
 

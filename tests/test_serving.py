@@ -4,6 +4,7 @@ One tiny random-weight checkpoint (H=50, D=24, state 24, as served) and one comp
 1 and 2) are shared by the module; servers of both protocols run in background threads.
 """
 
+import importlib.util
 import json
 import os
 import socket
@@ -314,23 +315,53 @@ def test_metaworld_episode_end_to_end(policy, ref_server):
     assert len(metaworld_client.MT50) == 50 and len(set(metaworld_client.MT50)) == 50
 
 
-def _metaworld_site():
-    site = os.environ.get("EVOJAX_METAWORLD_PATH", "/tmp/mw_site")
-    return site if os.path.isdir(os.path.join(site, "metaworld")) else None
+_REAL_MW_CLIENT = r"""
+import json, sys
+import numpy as np
+from evojax.evaluation import metaworld_client as mw
+from evojax.serving.client import ReferenceClient
+
+class Recording(ReferenceClient):
+    def send_raw(self, text):
+        self.sent.append(json.loads(text))
+        return super().send_raw(text)
+
+url, out = sys.argv[1:3]
+envs = mw.MetaWorldTaskEnvs(seed=0)
+obs0 = mw._reset(envs("reach", 0)).tolist()
+with Recording(url) as client:
+    client.sent = []
+    r = mw.run_episode(envs("reach", 0), client, mw.task_prompt("reach"), max_steps=20)
+    req = client.sent[0]
+envs.close()
+layout = {"keys": sorted(req), "image": [np.asarray(i).shape for i in req["image"]],
+          "image_types": sorted({type(v).__name__ for v in req["image"][0][0][0]}),
+          "dummy_max": max(int(np.max(i)) for i in req["image"][1:]), "first_max": int(np.max(req["image"][0])),
+          "state": req["state"], "obs0": obs0, "prompt": req["prompt"], "image_mask": req["image_mask"],
+          "action_mask": req["action_mask"], "requests": len(client.sent)}
+json.dump({"episode": r, "layout": layout}, open(out, "w"))
+"""
 
 
-@pytest.mark.skipif(_metaworld_site() is None, reason="metaworld not installed (set EVOJAX_METAWORLD_PATH)")
+@pytest.mark.skipif(importlib.util.find_spec("metaworld") is None, reason="needs requirements/metaworld.txt")
 def test_real_metaworld_episode(ref_server, tmp_path):
-    """The real MT50 `reach` env (MuJoCo, EGL) for 2 chunks through the server, in a subprocess."""
-    env = dict(os.environ, PYTHONPATH=_metaworld_site() + os.pathsep + os.getcwd(), MUJOCO_GL="egl",
-               PYOPENGL_PLATFORM="egl")
+    """The real Meta-World `reach` env (MuJoCo, EGL; a subprocess so MuJoCo picks EGL at import) for two
+    chunks through the server; the first request has the reference Meta-World client's layout."""
+    env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl",
+               PYTHONPATH=os.getcwd() + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = tmp_path / "mw.json"
-    cmd = [sys.executable, "-m", "evojax.evaluation.metaworld_client", "--server", ref_server.url, "--tasks", "reach",
-           "--episodes", "1", "--max-steps", "34", "--no-progress", "--out", str(out)]
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
+    p = subprocess.run([sys.executable, "-c", _REAL_MW_CLIENT, ref_server.url, str(out)], env=env,
+                       capture_output=True, text=True, timeout=180)
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads(out.read_text())
-    assert res["episodes"] == 1 and res["records"][0]["requests"] == 2 and res["records"][0]["steps"] == 34
+    ep, lay = res["episode"], res["layout"]
+    assert (ep["steps"], ep["requests"], lay["requests"]) == (20, 2, 2)  # 17 + 3 actions
+    assert lay["keys"] == ["action_mask", "image", "image_mask", "prompt", "state"]
+    assert lay["image"] == [[448, 448, 3]] * 3 and lay["image_types"] == ["int"]
+    assert lay["dummy_max"] == 0 and lay["first_max"] > 0  # one rendered view, two black dummies
+    assert lay["state"] == pytest.approx(lay["obs0"][:8]) and len(lay["state"]) == 8
+    assert lay["prompt"] == "reach" and lay["image_mask"] == [1, 0, 0]
+    assert lay["action_mask"] == [1, 1, 1, 1] + [0] * 20
 
 
 class FakeLibero:

@@ -31,6 +31,7 @@ ACTION_DIMS = 4
 ACTIONS_PER_CHUNK = 17
 MAX_STEPS = 400
 NUM_VIEWS, ACTION_MASK_DIMS = 3, 24
+VARIATIONS_PER_SEED = 50  # goal variations metaworld.MT1 draws per seed (its train_tasks)
 
 DIFFICULTY = {
     "easy": ["button-press", "button-press-topdown", "button-press-topdown-wall", "button-press-wall",
@@ -60,15 +61,20 @@ def task_prompt(task: str) -> str:
     return base_name(task).replace("-", " ")
 
 
-def preprocess_frame(rgb: np.ndarray, size: int = IMAGE_SIZE, crop: float = CROP_FRACTION) -> np.ndarray:
-    """Rendered RGB (H, W, 3) -> BGR (size, size, 3): rotate 180°, center-crop `crop`, cv2 INTER_LINEAR resize."""
+def reference_view(rgb: np.ndarray, size: int = IMAGE_SIZE, crop: float = CROP_FRACTION) -> np.ndarray:
+    """Rendered RGB (H, W, 3) -> RGB (size, size, 3): rotate 180°, center-crop `crop`, cv2 INTER_LINEAR
+    resize (the picture the reference client sends, before its BGR conversion)."""
     img = np.ascontiguousarray(rgb[::-1, ::-1])
     h, w = img.shape[:2]
     ch, cw = int(round(h * crop)), int(round(w * crop))
     y0, x0 = (h - ch) // 2, (w - cw) // 2
     img = np.ascontiguousarray(img[y0:y0 + ch, x0:x0 + cw])
-    img = cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR)
-    return cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    return cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR)
+
+
+def preprocess_frame(rgb: np.ndarray, size: int = IMAGE_SIZE, crop: float = CROP_FRACTION) -> np.ndarray:
+    """Rendered RGB (H, W, 3) -> BGR (size, size, 3): `reference_view`, then RGB -> BGR."""
+    return cv2.cvtColor(reference_view(rgb, size, crop), cv2.COLOR_RGB2BGR)
 
 
 def build_request(frame_rgb: np.ndarray, obs: np.ndarray, prompt: str, as_lists: bool = True) -> dict:
@@ -121,31 +127,49 @@ def full_task_name(task: str) -> str:
 
 
 class MetaWorldTaskEnvs:
-    """One rendering env per task (`metaworld.MT1`, cached); episode `ep` gets train task variation ep."""
+    """One env per task (cached), rendering `camera` at size² unless render=False.
 
-    def __init__(self, seed: int = 0, size: int = IMAGE_SIZE, camera: str = CAMERA):
+    Episode `ep` gets goal variation ep % 50 of `metaworld.MT1(task, seed=seed + ep // 50)`, so every
+    episode index has its own variation and different `seed`s give disjoint ones (demonstrations are
+    recorded at another seed than evaluation uses). The MuJoCo compatibility fix
+    (`metaworld_compat.fix_mocap_weld_reset`) is applied before the first env is built."""
+
+    def __init__(self, seed: int = 0, size: int = IMAGE_SIZE, camera: str = CAMERA, render: bool = True):
         os.environ.setdefault("MUJOCO_GL", "egl")
-        self.seed, self.size, self.camera = seed, size, camera
+        self.seed, self.size, self.camera, self.render = seed, size, camera, render
         self._envs: dict = {}
+        self._variations: dict = {}
+
+    def _benchmark(self, name: str, episode: int):
+        """The cached `metaworld.MT1(name, seed)` that holds episode `episode`'s variation."""
+        import metaworld
+        key = (name, self.seed + episode // VARIATIONS_PER_SEED)
+        if key not in self._variations:
+            self._variations[key] = metaworld.MT1(name, seed=key[1])
+        return self._variations[key]
 
     def __call__(self, task: str, episode: int):
-        import metaworld
+        from evojax.evaluation.metaworld_compat import fix_mocap_weld_reset
+        fix_mocap_weld_reset()
         name = full_task_name(task)
+        bench = self._benchmark(name, episode)
+        tasks = bench.train_tasks
+        variation = tasks[episode % VARIATIONS_PER_SEED % len(tasks)]
         if name not in self._envs:
-            ml = metaworld.MT1(name, seed=self.seed)
-            cls = ml.train_classes[name]
+            cls = bench.train_classes[name]
+            kw = dict(render_mode="rgb_array", camera_name=self.camera, width=self.size, height=self.size)
             try:
-                env = cls(render_mode="rgb_array", camera_name=self.camera, width=self.size, height=self.size)
+                env = cls(**kw) if self.render else cls()
             except TypeError:  # metaworld 2.x
                 env = cls()
-                env.render_mode = "rgb_array"
-            self._envs[name] = (ml.train_tasks, env)
-        tasks, env = self._envs[name]
-        env.set_task(tasks[episode % len(tasks)])
+                env.render_mode = "rgb_array" if self.render else None
+            self._envs[name] = env
+        env = self._envs[name]
+        env.set_task(variation)
         return env
 
     def close(self):
-        for _, env in self._envs.values():
+        for env in self._envs.values():
             env.close()
         self._envs.clear()
 

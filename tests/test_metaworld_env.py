@@ -1,0 +1,59 @@
+"""The real Meta-World (metaworld 3.1.1) on the project's MuJoCo: the weld-reset compatibility fix."""
+
+import mujoco
+import numpy as np
+import pytest
+
+pytest.importorskip("metaworld")
+
+from evojax.evaluation import metaworld_client as mw  # noqa: E402
+from evojax.evaluation import metaworld_compat as compat  # noqa: E402
+
+WELD_XML = """<mujoco><worldbody><body name="m" mocap="true"/>
+<body name="b"><freejoint/><geom size=".1"/></body></worldbody>
+<equality><weld body1="m" body2="b"/></equality></mujoco>"""
+
+
+def test_reset_mocap_welds_writes_the_first_entries():
+    model = mujoco.MjModel.from_xml_string(WELD_XML)
+    width = compat.eq_data_width()
+    assert model.eq_data.shape == (1, width)
+    tail = model.eq_data[0, len(compat.WELD_RESET):].copy()
+    if width != len(compat.WELD_RESET):  # what metaworld's own reset does on this MuJoCo
+        with pytest.raises(ValueError, match="broadcast"):
+            model.eq_data[0] = np.asarray(compat.WELD_RESET)
+    compat.reset_mocap_welds(model)
+    assert model.eq_data[0, :len(compat.WELD_RESET)].tolist() == list(compat.WELD_RESET)
+    assert model.eq_data[0, len(compat.WELD_RESET):].tolist() == tail.tolist()
+
+
+def test_fix_is_a_no_op_where_shapes_agree():
+    from metaworld.sawyer_xyz_env import SawyerMocapBase
+
+    before = SawyerMocapBase.__dict__["reset_mocap_welds"]
+    assert compat.fix_mocap_weld_reset(width=len(compat.WELD_RESET)) is False
+    assert SawyerMocapBase.__dict__["reset_mocap_welds"] is before
+
+
+def test_real_env_scripted_reach_succeeds():
+    """evojax's env factory builds the real env (fix applied) and Meta-World's scripted policy solves it."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    envs = mw.MetaWorldTaskEnvs(seed=0, render=False)
+    env = envs("reach", 0)
+    weld = [i for i in range(env.model.neq) if env.model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD]
+    assert weld and env.model.eq_data[weld[0], :11].tolist() == list(compat.WELD_RESET)
+    assert compat.fix_mocap_weld_reset() is (compat.eq_data_width() != len(compat.WELD_RESET))
+    policy = ENV_POLICY_MAP[mw.full_task_name("reach")]()
+    obs, success = mw._reset(env), False
+    for _ in range(200):
+        obs, _, done, info = mw._step(env, np.clip(policy.get_action(obs), -1, 1))
+        success = info["success"] > 0
+        if success or done:
+            break
+    assert success
+    assert obs.shape == (39,)
+    # episode indices 50 apart get different goal variations (MT1 draws 50 per seed)
+    goal = [mw._reset(envs("reach", ep))[-3:] for ep in (0, 50, 0)]
+    assert not np.allclose(goal[0], goal[1]) and np.allclose(goal[0], goal[2])
+    envs.close()
