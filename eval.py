@@ -196,9 +196,12 @@ def main(argv=None):
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--suite", default="mjx", choices=["mjx", "metaworld", "libero"])
     known, rest = pre.parse_known_args(argv)
+    if known.suite == "metaworld":  # parallel episodes against one batching server
+        from evojax.evaluation import metaworld_eval
+        return metaworld_eval.main(rest)
     if known.suite != "mjx":  # the real benchmarks run through the serving issue's clients
-        from evojax.evaluation import libero_client, metaworld_client
-        return (metaworld_client if known.suite == "metaworld" else libero_client).main(rest)
+        from evojax.evaluation import libero_client
+        return libero_client.main(rest)
     args = parse(argv)
     if args.policy == "model" and not args.checkpoint:
         sys.exit("--checkpoint is required with --policy model")
