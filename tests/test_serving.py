@@ -364,6 +364,27 @@ def test_real_metaworld_episode(ref_server, tmp_path):
     assert lay["action_mask"] == [1, 1, 1, 1] + [0] * 20
 
 
+@pytest.mark.skipif(importlib.util.find_spec("metaworld") is None, reason="needs requirements/metaworld.txt")
+def test_metaworld_parallel_eval(ref_server, tmp_path):
+    """Two worker processes (real env, 64² renders) against the batching server: one chunk per episode,
+    records in (task, episode) order, the first episode's video, the table with Wilson intervals."""
+    from evojax.evaluation import metaworld_eval
+
+    assert len(metaworld_eval.parse_tasks("mt10")) == 10 and len(metaworld_eval.parse_tasks(["mt50"])) == 50
+    assert metaworld_eval.parse_tasks(["reach", "push-v3"]) == ["reach", "push"]
+    res = metaworld_eval.evaluate_parallel(ref_server.url, ["reach", "handle-press"], 2, workers=2,
+                                           render_size=64, max_steps=17, video_dir=str(tmp_path),
+                                           show_progress=False)
+    assert [(r["task"], r["episode"], r["requests"], r["steps"]) for r in res["records"]] == [
+        ("reach", 0, 1, 17), ("reach", 1, 1, 17), ("handle-press", 0, 1, 17), ("handle-press", 1, 1, 17)]
+    assert sorted(os.listdir(tmp_path)) == ["handle-press_ep0.mp4", "reach_ep0.mp4"]
+    row = res["rows"][0]
+    assert (row["task"], row["episodes"], row["successes"], row["difficulty"]) == ("reach", 2, 0, "easy")
+    assert row["ci95"][0] == 0.0 and 0.5 < row["ci95"][1] < 0.9
+    table = metaworld_eval.format_table(res)
+    assert "reach" in table and "episodes/min with 2 workers" in table
+
+
 class FakeLibero:
     """LIBERO's benchmark/env API (task suite, init states, OffScreenRenderEnv)."""
 
