@@ -1,4 +1,4 @@
-"""The real Meta-World (metaworld 3.1.1) on the project's MuJoCo: the weld-reset compatibility fix."""
+"""The real Meta-World (metaworld 3.1.1) on the project's MuJoCo: the weld-reset fix."""
 
 import mujoco
 import numpy as np
@@ -18,13 +18,13 @@ def test_reset_mocap_welds_writes_the_first_entries():
     model = mujoco.MjModel.from_xml_string(WELD_XML)
     width = compat.eq_data_width()
     assert model.eq_data.shape == (1, width)
-    tail = model.eq_data[0, len(compat.WELD_RESET):].copy()
+    tail = model.eq_data[0, len(compat.WELD_RESET) :].copy()
     if width != len(compat.WELD_RESET):  # what metaworld's own reset does on this MuJoCo
         with pytest.raises(ValueError, match="broadcast"):
             model.eq_data[0] = np.asarray(compat.WELD_RESET)
     compat.reset_mocap_welds(model)
-    assert model.eq_data[0, :len(compat.WELD_RESET)].tolist() == list(compat.WELD_RESET)
-    assert model.eq_data[0, len(compat.WELD_RESET):].tolist() == tail.tolist()
+    assert model.eq_data[0, : len(compat.WELD_RESET)].tolist() == list(compat.WELD_RESET)
+    assert model.eq_data[0, len(compat.WELD_RESET) :].tolist() == tail.tolist()
 
 
 def test_fix_is_a_no_op_where_shapes_agree():
@@ -36,7 +36,7 @@ def test_fix_is_a_no_op_where_shapes_agree():
 
 
 def test_real_env_scripted_reach_succeeds():
-    """evojax's env factory builds the real env (fix applied) and Meta-World's scripted policy solves it."""
+    """evojax's env factory builds the real env; Meta-World's scripted policy solves it."""
     from metaworld.policies import ENV_POLICY_MAP
 
     envs = mw.MetaWorldTaskEnvs(seed=0, render=False)

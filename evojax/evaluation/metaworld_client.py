@@ -61,9 +61,10 @@ def task_prompt(task: str) -> str:
     return base_name(task).replace("-", " ")
 
 
-def reference_view(rgb: np.ndarray, size: int = IMAGE_SIZE, crop: float = CROP_FRACTION) -> np.ndarray:
-    """Rendered RGB (H, W, 3) -> RGB (size, size, 3): rotate 180°, center-crop `crop`, cv2 INTER_LINEAR
-    resize (the picture the reference client sends, before its BGR conversion)."""
+def reference_view(rgb: np.ndarray, size: int = IMAGE_SIZE,
+                   crop: float = CROP_FRACTION) -> np.ndarray:
+    """Rendered RGB (H, W, 3) -> RGB (size, size, 3): rotate 180°, center-crop `crop`, cv2
+    INTER_LINEAR resize (the picture the reference client sends, before its BGR conversion)."""
     img = np.ascontiguousarray(rgb[::-1, ::-1])
     h, w = img.shape[:2]
     ch, cw = int(round(h * crop)), int(round(w * crop))
@@ -129,12 +130,13 @@ def full_task_name(task: str) -> str:
 class MetaWorldTaskEnvs:
     """One env per task (cached), rendering `camera` at size² unless render=False.
 
-    Episode `ep` gets goal variation ep % 50 of `metaworld.MT1(task, seed=seed + ep // 50)`, so every
-    episode index has its own variation and different `seed`s give disjoint ones (demonstrations are
-    recorded at another seed than evaluation uses). The MuJoCo compatibility fix
+    Episode `ep` gets goal variation ep % 50 of `metaworld.MT1(task, seed=seed + ep // 50)`, so
+    every episode index has its own variation and different `seed`s give disjoint ones
+    (demonstrations are recorded at another seed than evaluation uses). The MuJoCo compatibility fix
     (`metaworld_compat.fix_mocap_weld_reset`) is applied before the first env is built."""
 
-    def __init__(self, seed: int = 0, size: int = IMAGE_SIZE, camera: str = CAMERA, render: bool = True):
+    def __init__(self, seed: int = 0, size: int = IMAGE_SIZE, camera: str = CAMERA,
+                 render: bool = True):
         os.environ.setdefault("MUJOCO_GL", "egl")
         self.seed, self.size, self.camera, self.render = seed, size, camera, render
         self._envs: dict = {}
@@ -157,7 +159,8 @@ class MetaWorldTaskEnvs:
         variation = tasks[episode % VARIATIONS_PER_SEED % len(tasks)]
         if name not in self._envs:
             cls = bench.train_classes[name]
-            kw = dict(render_mode="rgb_array", camera_name=self.camera, width=self.size, height=self.size)
+            kw = dict(render_mode="rgb_array", camera_name=self.camera, width=self.size,
+                      height=self.size)
             try:
                 env = cls(**kw) if self.render else cls()
             except TypeError:  # metaworld 2.x

@@ -1,25 +1,28 @@
-"""Meta-World demonstrations from its own scripted policies -> LeRobot v3.0 datasets, YAML, norm stats.
+"""Meta-World demonstrations from its own scripted policies -> LeRobot v3.0, YAML, norm stats.
 
-    python -m evojax.evaluation.metaworld_demos --tasks reach,button-press,drawer-close --episodes 50 \\
+    python -m evojax.evaluation.metaworld_demos --tasks reach,button-press,drawer-close \\
+        --episodes 50 \\
         --out runs/mw_data
     python train.py --config=sim_scratch --config.data.config_path=runs/mw_data/dataset.yaml
 
 Per task, `metaworld.policies` drives the real env (metaworld 3.x) on the goal variations that
 `MetaWorldTaskEnvs(seed=--seed)` gives episode indices 0, 1, ... (evaluation uses seed 0, so the
-default seed 1000 keeps demonstrations off the evaluated variations). An episode is first run without
-rendering; only a successful one is replayed with rendering (the env and the policy are deterministic,
-and the replay must succeed at the same step). `--episodes` successful episodes are kept per task,
-attempting at most `--max-attempts-factor` times as many; the policy's success rate is printed.
+default seed 1000 keeps demonstrations off the evaluated variations). An episode is first run
+without rendering; only a successful one is replayed with rendering (the env and the policy are
+deterministic, and the replay must succeed at the same step). `--episodes` successful episodes are
+kept per task, attempting at most `--max-attempts-factor` times as many; the policy's success rate
+is printed.
 
 Each recorded step is what the evaluation client sends before that step's action, so training and
 evaluation see the same inputs: the `corner2` camera rendered at --render-size², rotated 180°,
-center-cropped to 2/3 and resized to --image-size (stored RGB; the client sends the same picture as BGR
-and the server swaps it back), state = obs[:8], and the 4-dim action as executed (clipped to the action
-space). Episodes end at the first success step. fps = the env's control rate (80 Hz: frame skip 5 at
-dt 0.0025). The task string is the prompt the client sends ('button-press' -> 'button press').
-Writes OUT/<task>/ (one dataset per task; image feature `observation.images.corner2`, mp4 or PNG cells
-with --image-storage parquet), OUT/dataset.yaml (embodiment 'metaworld') and OUT/norm_stats.json.
-Episodes run in --workers processes, each with its own renderer (MUJOCO_GL=egl by default).
+center-cropped to 2/3 and resized to --image-size (stored RGB; the client sends the same picture as
+BGR and the server swaps it back), state = obs[:8], and the 4-dim action as executed (clipped to the
+action space). Episodes end at the first success step. fps = the env's control rate (80 Hz: frame
+skip 5 at dt 0.0025). The task string is the prompt the client sends ('button-press' -> 'button
+press'). Writes OUT/<task>/ (one dataset per task; image feature `observation.images.corner2`, mp4
+or PNG cells with --image-storage parquet), OUT/dataset.yaml (embodiment 'metaworld') and
+OUT/norm_stats.json. Episodes run in --workers processes, each with its own renderer (MUJOCO_GL=egl
+by default).
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ def _run(env, policy, max_steps: int, frame_fn=None):
         if frame_fn is not None:
             frames.append(frame_fn(env))
         action = np.clip(policy.get_action(obs), low, high).astype(np.float32)
-        states.append(np.asarray(obs, np.float32)[:mw.STATE_DIMS])
+        states.append(np.asarray(obs, np.float32)[: mw.STATE_DIMS])
         actions.append(action)
         obs, _, done, info = mw._step(env, action)
         success = float(info.get("success", 0.0)) > 0.0
@@ -71,11 +74,18 @@ def _run(env, policy, max_steps: int, frame_fn=None):
     return success, len(actions), np.stack(states), np.stack(actions), frames if frame_fn else None
 
 
-def record_episode(task: str, episode: int, seed: int = DEFAULT_SEED, render_size: int = mw.IMAGE_SIZE,
-                   image_size: int = mw.IMAGE_SIZE, max_steps: int = mw.MAX_STEPS) -> dict:
-    """One scripted episode of `task` on variation `episode` -> {task, episode, success, steps, seconds,
-    demo}; demo (None unless successful) is a `write_lerobot_v30` episode: task (the prompt),
-    observation.state (n, 8), action (n, 4), IMAGE_KEY (n, image_size, image_size, 3) uint8."""
+def record_episode(
+    task: str,
+    episode: int,
+    seed: int = DEFAULT_SEED,
+    render_size: int = mw.IMAGE_SIZE,
+    image_size: int = mw.IMAGE_SIZE,
+    max_steps: int = mw.MAX_STEPS,
+) -> dict:
+    """One scripted episode of `task` on variation `episode` -> {task, episode, success, steps,
+    seconds, demo}; demo (None unless successful) is a `write_lerobot_v30` episode: task (the
+    prompt), observation.state (n, 8), action (n, 4), IMAGE_KEY (n, image_size, image_size, 3)
+    uint8."""
     t0 = time.perf_counter()
     key = (seed, render_size)
     if key not in _ENVS:
@@ -86,18 +96,28 @@ def record_episode(task: str, episode: int, seed: int = DEFAULT_SEED, render_siz
     if success:
         env = _ENVS[key](task, episode)
         ok, n, states, actions, frames = _run(
-            env, scripted_policy(task), max_steps, lambda e: mw.reference_view(mw._render(e), image_size))
+            env,
+            scripted_policy(task),
+            max_steps,
+            lambda e: mw.reference_view(mw._render(e), image_size),
+        )
         if not ok or n != steps:
-            raise RuntimeError(f"{task} episode {episode}: the rendered replay ended at step {n} "
-                               f"(success {ok}), the first run succeeded at step {steps}")
-        out["demo"] = {"task": mw.task_prompt(task), "observation.state": states, "action": actions,
-                       IMAGE_KEY: np.stack(frames)}
+            raise RuntimeError(
+                f"{task} episode {episode}: the rendered replay ended at step {n} "
+                f"(success {ok}), the first run succeeded at step {steps}"
+            )
+        out["demo"] = {
+            "task": mw.task_prompt(task),
+            "observation.state": states,
+            "action": actions,
+            IMAGE_KEY: np.stack(frames),
+        }
     out["seconds"] = time.perf_counter() - t0
     return out
 
 
 def control_fps() -> int:
-    """The envs' control rate (frames per second of the recorded data): 1 / (frame_skip * timestep)."""
+    """The envs' control rate, the recorded data's fps: 1 / (frame_skip * timestep)."""
     envs = mw.MetaWorldTaskEnvs(render=False)
     env = envs("reach", 0)
     fps = int(round(1.0 / env.dt))
@@ -107,9 +127,18 @@ def control_fps() -> int:
 
 def dataset_yaml(task_dirs: dict[str, Path]) -> dict:
     """The reference's dataset YAML for the per-task datasets (one view, image_1)."""
-    return {"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "normalization_type": "bounds",
-            "data_groups": {EMBODIMENT: {name: {"path": str(p.resolve()), "view_map": {"image_1": IMAGE_KEY}}
-                                         for name, p in task_dirs.items()}}}
+    return {
+        "max_action_dim": 24,
+        "max_state_dim": 24,
+        "max_views": 3,
+        "normalization_type": "bounds",
+        "data_groups": {
+            EMBODIMENT: {
+                name: {"path": str(p.resolve()), "view_map": {"image_1": IMAGE_KEY}}
+                for name, p in task_dirs.items()
+            }
+        },
+    }
 
 
 def _bar(total: int, enabled: bool):
@@ -122,13 +151,22 @@ def _bar(total: int, enabled: bool):
     return tqdm(total=total, desc="Meta-World demos", unit="ep", file=sys.stderr)
 
 
-def collect(tasks, episodes: int, seed: int = DEFAULT_SEED, workers: int = 2, render_size: int = mw.IMAGE_SIZE,
-            image_size: int = mw.IMAGE_SIZE, max_steps: int = mw.MAX_STEPS, max_attempts_factor: float = 2.0,
-            progress: bool = True, on_task_done=None) -> dict:
-    """Runs scripted episodes in `workers` processes until each task has `episodes` successes (at most
-    ceil(episodes * max_attempts_factor) attempts) -> {task: {"demos": [episode dicts, by index],
-    "successes": int, "attempts": int}}. on_task_done(task, demos) is called as each task finishes (its
-    demos are then dropped from memory); without it they are returned."""
+def collect(
+    tasks,
+    episodes: int,
+    seed: int = DEFAULT_SEED,
+    workers: int = 2,
+    render_size: int = mw.IMAGE_SIZE,
+    image_size: int = mw.IMAGE_SIZE,
+    max_steps: int = mw.MAX_STEPS,
+    max_attempts_factor: float = 2.0,
+    progress: bool = True,
+    on_task_done=None,
+) -> dict:
+    """Runs scripted episodes in `workers` processes until each task has `episodes` successes (at
+    most ceil(episodes * max_attempts_factor) attempts) -> {task: {"demos": [episode dicts, by
+    index], "successes": int, "attempts": int}}. on_task_done(task, demos) is called as each task
+    finishes (its demos are then dropped from memory); without it they are returned."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     max_attempts = int(np.ceil(episodes * max_attempts_factor))
@@ -141,7 +179,9 @@ def collect(tasks, episodes: int, seed: int = DEFAULT_SEED, workers: int = 2, re
 
         def submit(task):
             s = state[task]
-            fut = pool.submit(record_episode, task, s["attempts"], seed, render_size, image_size, max_steps)
+            fut = pool.submit(
+                record_episode, task, s["attempts"], seed, render_size, image_size, max_steps
+            )
             pending[fut] = task
             s["attempts"] += 1
             s["inflight"] += 1
@@ -172,15 +212,30 @@ def collect(tasks, episodes: int, seed: int = DEFAULT_SEED, workers: int = 2, re
     out = {}
     for t, s in state.items():
         demos = [s["demos"][k] for k in sorted(s["demos"])]
-        out[t] = {"demos": demos if on_task_done is None else [], "successes": s["successes"],
-                  "attempts": s["attempts"], "kept": len(demos)}
+        out[t] = {
+            "demos": demos if on_task_done is None else [],
+            "successes": s["successes"],
+            "attempts": s["attempts"],
+            "kept": len(demos),
+        }
     return out
 
 
-def generate(tasks, episodes: int, out, seed: int = DEFAULT_SEED, workers: int = 2,
-             render_size: int = mw.IMAGE_SIZE, image_size: int = mw.IMAGE_SIZE, max_steps: int = mw.MAX_STEPS,
-             max_attempts_factor: float = 2.0, image_storage: str = "video", progress: bool = True) -> dict:
-    """Writes OUT/<task>/ (LeRobot v3.0), OUT/dataset.yaml and OUT/norm_stats.json -> collect()'s counts."""
+def generate(
+    tasks,
+    episodes: int,
+    out,
+    seed: int = DEFAULT_SEED,
+    workers: int = 2,
+    render_size: int = mw.IMAGE_SIZE,
+    image_size: int = mw.IMAGE_SIZE,
+    max_steps: int = mw.MAX_STEPS,
+    max_attempts_factor: float = 2.0,
+    image_storage: str = "video",
+    progress: bool = True,
+) -> dict:
+    """Writes OUT/<task>/ (LeRobot v3.0), OUT/dataset.yaml and OUT/norm_stats.json -> collect()'s
+    counts."""
     import yaml
 
     from evojax.data.dataset_config import load_config
@@ -201,11 +256,27 @@ def generate(tasks, episodes: int, out, seed: int = DEFAULT_SEED, workers: int =
     def write(task, demos):
         if not demos:
             return
-        dirs[task] = write_lerobot_v30(out / task, demos, fps=fps, episodes_per_file=max(1, min(len(demos), 50)),
-                                       robot_type=EMBODIMENT, video_keys=None if image_storage == "video" else [])
+        dirs[task] = write_lerobot_v30(
+            out / task,
+            demos,
+            fps=fps,
+            episodes_per_file=max(1, min(len(demos), 50)),
+            robot_type=EMBODIMENT,
+            video_keys=None if image_storage == "video" else [],
+        )
 
-    counts = collect(tasks, episodes, seed, workers, render_size, image_size, max_steps, max_attempts_factor,
-                     progress, on_task_done=write)
+    counts = collect(
+        tasks,
+        episodes,
+        seed,
+        workers,
+        render_size,
+        image_size,
+        max_steps,
+        max_attempts_factor,
+        progress,
+        on_task_done=write,
+    )
     missing = [t for t in tasks if t not in dirs]
     if missing:
         raise RuntimeError(f"no successful scripted episode for {missing}")
@@ -214,7 +285,9 @@ def generate(tasks, episodes: int, out, seed: int = DEFAULT_SEED, workers: int =
     with open(tmp, "w") as f:
         yaml.safe_dump(dataset_yaml({t: dirs[t] for t in tasks}), f, sort_keys=False)
     os.replace(tmp, cfg_path)
-    save_norm_stats(out / "norm_stats.json", compute_norm_stats(load_config(cfg_path), progress=False))
+    save_norm_stats(
+        out / "norm_stats.json", compute_norm_stats(load_config(cfg_path), progress=False)
+    )
     return counts
 
 
@@ -225,6 +298,7 @@ def parse_tasks(spec: str) -> list[str]:
         return list(mw.MT50)
     if key == "mt10":
         from metaworld.env_dict import MT10_V3
+
         return [mw.base_name(t) for t in MT10_V3]
     if key in mw.DIFFICULTY:
         return list(mw.DIFFICULTY[key])
@@ -235,31 +309,60 @@ def parse_tasks(spec: str) -> list[str]:
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tasks", required=True, help="comma list of task names, mt10, mt50 or a difficulty split")
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--tasks", required=True, help="comma list of task names, mt10, mt50 or a difficulty split"
+    )
     p.add_argument("--episodes", type=int, default=50, help="successful episodes kept per task")
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="MT1 seed of the goal variations")
-    p.add_argument("--workers", type=int, default=max(1, min(8, os.cpu_count() or 1)),
-                   help="processes (each renders on its own)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=max(1, min(8, os.cpu_count() or 1)),
+        help="processes (each renders on its own)",
+    )
     p.add_argument("--render-size", type=int, default=mw.IMAGE_SIZE, help="rendered frame size")
-    p.add_argument("--image-size", type=int, default=mw.IMAGE_SIZE, help="stored frame size (after the crop)")
+    p.add_argument(
+        "--image-size", type=int, default=mw.IMAGE_SIZE, help="stored frame size (after the crop)"
+    )
     p.add_argument("--max-steps", type=int, default=mw.MAX_STEPS)
-    p.add_argument("--max-attempts-factor", type=float, default=2.0,
-                   help="attempt at most this many times --episodes per task")
+    p.add_argument(
+        "--max-attempts-factor",
+        type=float,
+        default=2.0,
+        help="attempt at most this many times --episodes per task",
+    )
     p.add_argument("--image-storage", choices=["video", "parquet"], default="video")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
-    counts = generate(parse_tasks(a.tasks), a.episodes, a.out, a.seed, a.workers, a.render_size, a.image_size,
-                      a.max_steps, a.max_attempts_factor, a.image_storage, not a.no_progress)
+    counts = generate(
+        parse_tasks(a.tasks),
+        a.episodes,
+        a.out,
+        a.seed,
+        a.workers,
+        a.render_size,
+        a.image_size,
+        a.max_steps,
+        a.max_attempts_factor,
+        a.image_storage,
+        not a.no_progress,
+    )
     for t, c in counts.items():
-        print(f"{t}: kept {c['kept']} episodes; scripted policy succeeded in {c['successes']} of "
-              f"{c['attempts']} ({c['successes'] / max(1, c['attempts']):.0%})")
+        print(
+            f"{t}: kept {c['kept']} episodes; scripted policy succeeded in {c['successes']} of "
+            f"{c['attempts']} ({c['successes'] / max(1, c['attempts']):.0%})"
+        )
     kept = sum(c["kept"] for c in counts.values())
     dt = time.perf_counter() - t0
-    print(f"wrote {a.out}/dataset.yaml and norm_stats.json: {kept} episodes in {dt:.0f} s "
-          f"({kept / dt:.2f} episodes/s, {a.workers} workers)")
+    print(
+        f"wrote {a.out}/dataset.yaml and norm_stats.json: {kept} episodes in {dt:.0f} s "
+        f"({kept / dt:.2f} episodes/s, {a.workers} workers)"
+    )
     return counts
 
 

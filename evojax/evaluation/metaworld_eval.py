@@ -1,16 +1,17 @@
-"""Meta-World evaluation at scale: episodes in parallel processes against one batching policy server.
+"""Meta-World evaluation at scale: episodes in parallel processes against one batching server.
 
     python eval.py --suite=metaworld --tasks mt10 --episodes 10 --checkpoint CKPT --workers 4
     python eval.py --suite=metaworld --tasks reach,button-press --server ws://127.0.0.1:9000
 
-Every worker process owns its renderer (`MetaWorldTaskEnvs`, MUJOCO_GL=egl by default) and a reference-
-protocol websocket connection; each episode runs exactly as `metaworld_client.run_episode` (the reference
-client's settings). With --checkpoint the server runs in this process (`PolicyServer`, requests that
-arrive within --batch-wait-ms of each other run as one batch, compiled for batch sizes up to
---workers); with --server the workers connect to that one. Episode `ep` of a task is goal variation ep of
-`MetaWorldTaskEnvs(seed=--seed)`, whichever worker runs it, so results do not depend on --workers.
-Prints a progress bar (episodes/s, running success), then one row per task with the 95% Wilson interval,
-the per-difficulty and overall success; writes --out (JSON) and an mp4 of each task's first episode.
+Every worker process owns its renderer (`MetaWorldTaskEnvs`, MUJOCO_GL=egl by default) and a
+reference- protocol websocket connection; each episode runs exactly as
+`metaworld_client.run_episode` (the reference client's settings). With --checkpoint the server runs
+in this process (`PolicyServer`, requests that arrive within --batch-wait-ms of each other run as
+one batch, compiled for batch sizes up to --workers); with --server the workers connect to that one.
+Episode `ep` of a task is goal variation ep of `MetaWorldTaskEnvs(seed=--seed)`, whichever worker
+runs it, so results do not depend on --workers. Prints a progress bar (episodes/s, running success),
+then one row per task with the 95% Wilson interval, the per-difficulty and overall success; writes
+--out (JSON) and an mp4 of each task's first episode.
 """
 
 from __future__ import annotations
@@ -34,41 +35,69 @@ def _init_worker(url: str, seed: int, render_size: int):
     _WORKER["client"] = ReferenceClient(url)
 
 
-def run_one(task: str, episode: int, max_steps: int, actions_per_chunk: int, video_path: str | None) -> dict:
+def run_one(
+    task: str, episode: int, max_steps: int, actions_per_chunk: int, video_path: str | None
+) -> dict:
     """One episode in this worker -> run_episode's record plus task, episode, seconds, video."""
     t0 = time.perf_counter()
     env = _WORKER["envs"](task, episode)
     try:
-        r = mw.run_episode(env, _WORKER["client"], mw.task_prompt(task), max_steps, actions_per_chunk,
-                           record=video_path is not None)
+        r = mw.run_episode(
+            env,
+            _WORKER["client"],
+            mw.task_prompt(task),
+            max_steps,
+            actions_per_chunk,
+            record=video_path is not None,
+        )
     except Exception as e:
         raise RuntimeError(f"{task} episode {episode}: {type(e).__name__}: {e}") from e
     frames = r.pop("frames", None)
-    r.update(task=task, episode=episode, seconds=time.perf_counter() - t0,
-             video=save_video(frames, video_path) if video_path else None)
+    r.update(
+        task=task,
+        episode=episode,
+        seconds=time.perf_counter() - t0,
+        video=save_video(frames, video_path) if video_path else None,
+    )
     return r
 
 
-def evaluate_parallel(url: str, tasks, episodes: int, workers: int = 2, seed: int = 0,
-                      render_size: int = mw.IMAGE_SIZE, max_steps: int = mw.MAX_STEPS,
-                      actions_per_chunk: int = mw.ACTIONS_PER_CHUNK, video_dir: str | None = None,
-                      show_progress: bool = True) -> dict:
+def evaluate_parallel(
+    url: str,
+    tasks,
+    episodes: int,
+    workers: int = 2,
+    seed: int = 0,
+    render_size: int = mw.IMAGE_SIZE,
+    max_steps: int = mw.MAX_STEPS,
+    actions_per_chunk: int = mw.ACTIONS_PER_CHUNK,
+    video_dir: str | None = None,
+    show_progress: bool = True,
+) -> dict:
     """`episodes` per task over `workers` processes against the server at `url` -> `summarize` plus
-    rows (per task: successes, episodes, success_rate, ci95, mean_steps), records (by task, episode),
-    seconds and episodes_per_minute."""
+    rows (per task: successes, episodes, success_rate, ci95, mean_steps), records (by task,
+    episode), seconds and episodes_per_minute."""
     os.environ.setdefault("MUJOCO_GL", "egl")  # read by MuJoCo when the workers import it
-    jobs = [(t, ep) for ep in range(episodes) for t in tasks]  # first episodes first: videos come early
+    jobs = [
+        (t, ep) for ep in range(episodes) for t in tasks
+    ]  # first episodes first: videos come early
     bar = None
     if show_progress:
         from tqdm import tqdm
+
         bar = tqdm(total=len(jobs), desc="Meta-World episodes", unit="ep", file=sys.stderr)
     records, t0 = [], time.perf_counter()
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max(1, workers), mp_context=ctx, initializer=_init_worker,
-                             initargs=(url, seed, render_size)) as pool:
+    with ProcessPoolExecutor(
+        max(1, workers), mp_context=ctx, initializer=_init_worker, initargs=(url, seed, render_size)
+    ) as pool:
         pending = set()
         for t, ep in jobs:
-            video = os.path.join(video_dir, f"{mw.base_name(t)}_ep{ep}.mp4") if video_dir and ep == 0 else None
+            video = (
+                os.path.join(video_dir, f"{mw.base_name(t)}_ep{ep}.mp4")
+                if video_dir and ep == 0
+                else None
+            )
             pending.add(pool.submit(run_one, t, ep, max_steps, actions_per_chunk, video))
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -85,8 +114,12 @@ def evaluate_parallel(url: str, tasks, episodes: int, workers: int = 2, seed: in
     per_task = {t: [r["success"] for r in records if r["task"] == t] for t in tasks}
     out = mw.summarize(per_task)
     out["rows"] = [task_row(t, [r for r in records if r["task"] == t]) for t in tasks]
-    out.update(records=records, seconds=seconds, workers=workers,
-               episodes_per_minute=60.0 * len(records) / seconds if seconds > 0 else float("nan"))
+    out.update(
+        records=records,
+        seconds=seconds,
+        workers=workers,
+        episodes_per_minute=60.0 * len(records) / seconds if seconds > 0 else float("nan"),
+    )
     return out
 
 
@@ -94,20 +127,30 @@ def task_row(task: str, records) -> dict:
     from evojax.evaluation.mjx_rollout import wilson_interval
 
     s, n = sum(bool(r["success"]) for r in records), len(records)
-    return {"task": task, "difficulty": mw.TASK_DIFFICULTY.get(mw.base_name(task)), "successes": s,
-            "episodes": n, "success_rate": s / n if n else float("nan"), "ci95": wilson_interval(s, n),
-            "mean_steps": sum(r["steps"] for r in records) / n if n else float("nan")}
+    return {
+        "task": task,
+        "difficulty": mw.TASK_DIFFICULTY.get(mw.base_name(task)),
+        "successes": s,
+        "episodes": n,
+        "success_rate": s / n if n else float("nan"),
+        "ci95": wilson_interval(s, n),
+        "mean_steps": sum(r["steps"] for r in records) / n if n else float("nan"),
+    }
 
 
 def format_table(result: dict) -> str:
     lines = [f"{'task':<28} {'split':<10} {'success':>9} {'rate':>7}  {'95% CI':<14} {'steps':>6}"]
     for r in result["rows"]:
         lo, hi = r["ci95"]
-        lines.append(f"{r['task']:<28} {r['difficulty'] or '-':<10} {r['successes']:>4}/{r['episodes']:<4} "
-                     f"{r['success_rate']:>7.1%}  [{lo:.2f}, {hi:.2f}]   {r['mean_steps']:>6.0f}")
+        lines.append(
+            f"{r['task']:<28} {r['difficulty'] or '-':<10} {r['successes']:>4}/{r['episodes']:<4} "
+            f"{r['success_rate']:>7.1%}  [{lo:.2f}, {hi:.2f}]   {r['mean_steps']:>6.0f}"
+        )
     splits = ", ".join(f"{k} {v:.1%}" for k, v in result["per_difficulty"].items())
-    lines.append(f"overall {result['overall']:.1%} over {result['episodes']} episodes ({splits}); "
-                 f"{result['episodes_per_minute']:.1f} episodes/min with {result['workers']} workers")
+    lines.append(
+        f"overall {result['overall']:.1%} over {result['episodes']} episodes ({splits}); "
+        f"{result['episodes_per_minute']:.1f} episodes/min with {result['workers']} workers"
+    )
     return "\n".join(lines)
 
 
@@ -122,7 +165,7 @@ def _local_server(checkpoint: str, workers: int, batch_wait_ms: float):
     from evojax.serving.policy import Policy, ServingOptions
     from evojax.serving.server import PolicyServer
 
-    sizes = tuple(sorted({1, *(2 ** k for k in range(1, 8) if 2 ** k <= workers), max(1, workers)}))
+    sizes = tuple(sorted({1, *(2**k for k in range(1, 8) if 2**k <= workers), max(1, workers)}))
     policy = Policy.from_checkpoint(checkpoint, ServingOptions.from_env(batch_sizes=sizes))
     return PolicyServer(policy, "reference", "127.0.0.1", 0, batch_wait_ms=batch_wait_ms).start()
 
@@ -132,21 +175,41 @@ def main(argv=None):
     p.set_defaults(out="eval_out/metaworld/results.json")
     p.add_argument("--tasks", nargs="+", default=["mt50"], help="mt10, mt50, a split or task names")
     p.add_argument("--episodes", type=int, default=10, help="episodes per task")
-    p.add_argument("--workers", type=int, default=max(1, min(8, os.cpu_count() or 1)),
-                   help="episode processes (each renders on its own)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=max(1, min(8, os.cpu_count() or 1)),
+        help="episode processes (each renders on its own)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--render-size", type=int, default=mw.IMAGE_SIZE)
     p.add_argument("--max-steps", type=int, default=mw.MAX_STEPS)
     p.add_argument("--actions-per-chunk", type=int, default=mw.ACTIONS_PER_CHUNK)
-    p.add_argument("--batch-wait-ms", type=float, default=20.0, help="in-process server: batch gathering")
+    p.add_argument(
+        "--batch-wait-ms", type=float, default=20.0, help="in-process server: batch gathering"
+    )
     p.add_argument("--no-video", action="store_true", help="skip the first-episode videos")
     a = p.parse_args(argv)
     tasks = parse_tasks(a.tasks)
-    video_dir = None if a.no_video else (a.video_dir or os.path.join(os.path.dirname(a.out) or ".", "videos"))
+    video_dir = (
+        None
+        if a.no_video
+        else (a.video_dir or os.path.join(os.path.dirname(a.out) or ".", "videos"))
+    )
     server = _local_server(a.checkpoint, a.workers, a.batch_wait_ms) if a.checkpoint else None
     try:
-        res = evaluate_parallel(server.url if server else a.server, tasks, a.episodes, a.workers, a.seed,
-                                a.render_size, a.max_steps, a.actions_per_chunk, video_dir, not a.no_progress)
+        res = evaluate_parallel(
+            server.url if server else a.server,
+            tasks,
+            a.episodes,
+            a.workers,
+            a.seed,
+            a.render_size,
+            a.max_steps,
+            a.actions_per_chunk,
+            video_dir,
+            not a.no_progress,
+        )
         if server is not None:
             res["server"] = dict(server.stats, batches=server.batcher.batches)
     finally:
