@@ -28,6 +28,7 @@ by default).
 from __future__ import annotations
 
 import argparse
+import atexit
 import multiprocessing
 import os
 import sys
@@ -74,6 +75,12 @@ def _run(env, policy, max_steps: int, frame_fn=None):
     return success, len(actions), np.stack(states), np.stack(actions), frames if frame_fn else None
 
 
+def _close_envs():
+    for envs in _ENVS.values():
+        envs.close()
+    _ENVS.clear()
+
+
 def record_episode(
     task: str,
     episode: int,
@@ -89,6 +96,8 @@ def record_episode(
     t0 = time.perf_counter()
     key = (seed, render_size)
     if key not in _ENVS:
+        if not _ENVS:
+            atexit.register(_close_envs)  # renderers freed while the EGL module is still loaded
         _ENVS[key] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size)
     env = _ENVS[key](task, episode)
     success, steps, _, _, _ = _run(env, scripted_policy(task), max_steps)

@@ -16,6 +16,7 @@ then one row per task with the 95% Wilson interval, the per-difficulty and overa
 
 from __future__ import annotations
 
+import atexit
 import multiprocessing
 import os
 import sys
@@ -33,6 +34,12 @@ def _init_worker(url: str, seed: int, render_size: int):
 
     _WORKER["envs"] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size)
     _WORKER["client"] = ReferenceClient(url)
+    atexit.register(_close_worker)  # renderers freed while the EGL module is still loaded
+
+
+def _close_worker():
+    _WORKER.pop("envs").close()
+    _WORKER.pop("client").close()
 
 
 def run_one(
