@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import linen as nn
 from flax.core import meta
 
 from evojax.models import evo_depth as ed
@@ -114,13 +115,52 @@ def test_film_modulates_and_evo1_skips_it(tiny):
     assert ctx.shape == ctx1.shape and not np.allclose(ctx, ctx1)
 
     def parts(m, images, image_mask, ids, attn):
-        from evojax.models.preprocess import preprocess_da3, preprocess_internvl
-        h = m.vlm(preprocess_internvl(images, size=56), ids, attn, image_mask)
+        from evojax.models.preprocess import preprocess_da3
+        h = m.vlm(ed.vit_pixels(images, 56, jnp.float32), ids, attn, image_mask)
         return h, m.sem(m.idem(preprocess_da3(images, process_res=56)), image_mask)
 
     h, (gamma, beta) = model.apply(variables, *args, method=parts)
     np.testing.assert_allclose(ctx, h * gamma[:, None] + beta[:, None], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(ctx1, h, rtol=1e-6, atol=1e-6)
+
+
+def _vit_inputs(cfg, variables, batch):
+    """The pixels the InternViT tower receives in EvoDepth.prefix."""
+    seen = []
+
+    def record(next_fun, args, kwargs, context):
+        if context.method_name == "__call__" and type(context.module).__name__ == "VLBackbone":
+            seen.append(np.asarray(args[0]))
+        return next_fun(*args, **kwargs)
+
+    with nn.intercept_methods(record):
+        ed.EvoDepth(cfg).apply(variables, batch["images"], batch["image_mask"], batch["input_ids"],
+                               batch["attention_mask"], method=ed.EvoDepth.prefix)
+    (pixels,) = seen
+    return pixels
+
+
+def test_vit_pixels_are_bf16_rounded_as_the_reference_unless_switched_off(tiny):
+    """fp32 model: InternViT gets the normalized pixels rounded to bf16 (the reference casts them to
+    bf16 whatever its dtype) by default, the exact fp32 pixels with vit_pixels_bf16=False."""
+    from evojax.models.preprocess import preprocess_internvl
+
+    cfg, _, variables = tiny
+    assert cfg.backbone.vision.dtype == jnp.float32 and cfg.vit_pixels_bf16
+    batch = _tiny_batch(cfg)
+    exact = np.asarray(preprocess_internvl(batch["images"], size=cfg.backbone.vision.image_size))
+    rounded = exact.astype(jnp.bfloat16).astype(np.float32)
+    assert not np.array_equal(exact, rounded)
+    by_default = _vit_inputs(cfg, variables, batch)
+    assert by_default.dtype == np.float32
+    np.testing.assert_array_equal(by_default.reshape(exact.shape), rounded)
+    switched_off = _vit_inputs(dataclasses.replace(cfg, vit_pixels_bf16=False), variables, batch)
+    np.testing.assert_array_equal(switched_off.reshape(exact.shape), exact)
+    from evojax.training.model_config import build_model_config, model_section
+    section = model_section("tiny")
+    assert build_model_config(section).vit_pixels_bf16
+    section.vit_pixels_bf16 = False
+    assert not build_model_config(section).vit_pixels_bf16
 
 
 def test_bad_inputs_raise(tiny):

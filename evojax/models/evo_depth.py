@@ -38,6 +38,9 @@ class EvoDepthConfig:
     sampler_unroll: int = 1  # Euler loop unroll factor (>= num_inference_steps: fully unrolled)
     # dtype t is rounded to before use in training (bfloat16 replicates the reference's DeepSpeed run)
     t_dtype: Any = jnp.float32
+    # InternViT pixels rounded to bfloat16 (then cast to the vision dtype), as the reference's embedder
+    # casts them whatever the model dtype; False feeds the exact normalized pixels
+    vit_pixels_bf16: bool = True
 
     def __post_init__(self):
         e = self.backbone.lm.hidden
@@ -105,6 +108,15 @@ def _check_images(images, image_mask, max_views):
         raise ValueError(f"image_mask: expected shape {(b, v)}, got {image_mask.shape}")
 
 
+def vit_pixels(images, size: int, dtype, round_to_bf16: bool = True) -> jax.Array:
+    """uint8 (..., H, W, 3) -> InternViT's normalized pixels (..., size, size, 3) in `dtype`, first
+    rounded to bfloat16 when `round_to_bf16`."""
+    pixels = preprocess_internvl(images, size=size, dtype=jnp.float32)
+    if round_to_bf16:
+        pixels = pixels.astype(jnp.bfloat16)
+    return pixels.astype(dtype)
+
+
 class EvoDepth(nn.Module):
     cfg: EvoDepthConfig
 
@@ -122,7 +134,7 @@ class EvoDepth(nn.Module):
         _check_images(images, image_mask, cfg.backbone.max_views)
         image_mask = image_mask.astype(bool)
         vis = cfg.backbone.vision
-        pixels = preprocess_internvl(images, size=vis.image_size, dtype=vis.dtype)
+        pixels = vit_pixels(images, vis.image_size, vis.dtype, cfg.vit_pixels_bf16)
         h = self.vlm(pixels, input_ids, attention_mask, image_mask, deterministic)
         if cfg.use_depth:
             depth_px = preprocess_da3(images, process_res=cfg.idem.image_size, patch_size=cfg.idem.patch_size,

@@ -11,7 +11,7 @@ Valid positions are identical in both modes.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import flax.linen as nn
 import jax
@@ -22,6 +22,7 @@ from evojax.models.layers import Dense, RMSNorm, attention
 from evojax.models.stack import RematPolicy, run_layers
 
 MaskMode = Literal["flash", "eager"]
+MASK_MODES: tuple[str, ...] = get_args(MaskMode)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,8 +136,8 @@ class Qwen2Decoder(nn.Module):
     @nn.compact
     def __call__(self, inputs_embeds: jax.Array, mask: jax.Array) -> jax.Array:
         cfg = self.cfg
-        if cfg.mask_mode not in ("flash", "eager"):
-            raise ValueError(f"mask_mode must be 'flash' or 'eager', got {cfg.mask_mode!r}")
+        if cfg.mask_mode not in MASK_MODES:
+            raise ValueError(f"mask_mode must be one of {MASK_MODES}, got {cfg.mask_mode!r}")
         b, length, _ = inputs_embeds.shape
         if mask.shape != (b, length):
             raise ValueError(f"attention mask: expected shape {(b, length)}, got {mask.shape}")

@@ -16,7 +16,7 @@ whatever `dtype` is.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import flax.linen as nn
 import jax
@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from evojax.models.layers import Dense, LayerNorm
 
 FilmMode = Literal["reference", "one_plus"]
+FILM_MODES: tuple[str, ...] = get_args(FilmMode)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,7 +48,7 @@ class SEMConfig:
 
 def apply_film(h: jax.Array, gamma: jax.Array, beta: jax.Array, mode: FilmMode = "reference") -> jax.Array:
     """h (B, L, E) with gamma, beta (B, E) -> (B, L, E) in h's dtype (promoted with gamma's)."""
-    if mode not in ("reference", "one_plus"):
+    if mode not in FILM_MODES:
         raise ValueError(f"mode must be 'reference' or 'one_plus', got {mode!r}")
     if h.ndim != 3:
         raise ValueError(f"h: expected shape (B, L, E), got {h.shape}")
@@ -67,7 +68,7 @@ class SEM(nn.Module):
     @nn.compact
     def __call__(self, z: jax.Array, view_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
         cfg = self.config
-        if cfg.film_mode not in ("reference", "one_plus"):
+        if cfg.film_mode not in FILM_MODES:
             raise ValueError(f"film_mode must be 'reference' or 'one_plus', got {cfg.film_mode!r}")
         if z.ndim != 4 or z.shape[-1] != cfg.in_dim:
             raise ValueError(f"z: expected shape (B, V, T, {cfg.in_dim}), got {z.shape}")
