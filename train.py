@@ -1,7 +1,8 @@
 """Train Evo-Depth: `python train.py --config=stage3 [--config.batch_size=64 --config.workdir=DIR ...]`.
 
 `--config` names a file in configs/ (stage1, stage2, stage3, ...) or a path; `--config.KEY=VALUE`
-overrides any field (unknown keys and wrong types are errors).
+overrides any field. Unknown keys, wrong types and bad values are errors reported one line per key
+(exit status 2) before anything is built.
 """
 
 import os
@@ -35,10 +36,47 @@ def _resolve_config_arg(argv):
 _CONFIG = config_flags.DEFINE_config_file("config", None, "training config file", lock_config=True)
 
 
+def _exit_invalid(problems):
+    print("invalid training config:\n" + "\n".join(f"  {p}" for p in problems), file=sys.stderr)
+    sys.exit(2)
+
+
+def _default_config(argv):
+    """The config that --config names, before any override (None when it cannot be loaded)."""
+    import runpy
+
+    for a in argv:
+        if a.startswith("--config="):
+            path, _, arg = a[len("--config="):].partition(":")
+            try:
+                get_config = runpy.run_path(path)["get_config"]
+                return get_config(arg) if arg else get_config()
+            except Exception:  # the flag parser's own error is reported instead
+                return None
+    return None
+
+
+def _parse_flags(argv):
+    """absl's flag parsing; an override of a key the config lacks exits with one line per such key."""
+    try:
+        return flags.FLAGS(argv)
+    except (AttributeError, KeyError) as err:
+        from evojax.training.config_check import override_problems
+
+        config = _default_config(argv)
+        problems = override_problems(config, argv) if config is not None else []
+        _exit_invalid(problems or [str(err)])
+
+
 def main(_):
     from absl import logging as absl_logging
 
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every file operation at INFO
+    from evojax.training.config_check import config_problems
+
+    problems = config_problems(_CONFIG.value)
+    if problems:
+        _exit_invalid(problems)
     if os.environ.get("JAX_COORDINATOR_ADDRESS") or os.environ.get("SLURM_NTASKS", "1") != "1":
         import jax
         jax.distributed.initialize()  # multi-host: one process per host; reads the launcher's env
@@ -50,4 +88,4 @@ def main(_):
 if __name__ == "__main__":
     sys.path.insert(0, _HERE)
     flags.mark_flag_as_required("config")
-    app.run(main, argv=_resolve_config_arg(sys.argv))
+    app.run(main, argv=_resolve_config_arg(sys.argv), flags_parser=_parse_flags)

@@ -15,6 +15,7 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.workdir = f"runs/{stage}"
     c.init_from = ""                 # previous stage's workdir (weights only) or an evojax params dir
     c.resume = False                 # continue an interrupted run of this stage from workdir
+    c.overwrite = False              # a fresh run in a workdir with checkpoints: delete them first
     c.seed = 0
     c.host_init = True               # random init drawn on the host CPU, then sharded (False: jitted on device)
     c.batch_size = 16                # global batch

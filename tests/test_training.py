@@ -336,3 +336,58 @@ def test_from_scratch_depth_model_starts_as_evo1():
     v1 = {"params": {k: variables["params"][k] for k in ("vlm", "action_head")}, "buffers": variables["buffers"]}
     ctx1, _ = evo1.apply(v1, *args, method=ed.EvoDepth.prefix)
     np.testing.assert_allclose(np.asarray(ctx), np.asarray(ctx1), rtol=1e-6, atol=1e-6)
+
+
+class _Killed(BaseException):
+    """Stands for the process being killed (not an Exception: nothing may catch it)."""
+
+
+def test_final_export_killed_midway_leaves_no_half_export_and_resume_redoes_it(tmp_path, monkeypatch):
+    """A run killed while writing final/ leaves no half-written final/; resume=True (latest checkpoint
+    already at num_steps) saves nothing again and writes final/; a kill during that re-export keeps the
+    complete final/ in place."""
+    import evojax.training.trainer as trainer_mod
+    from evojax.convert.checkpoint import load_checkpoint
+
+    real = trainer_mod.save_checkpoint
+
+    def killed_midway(path, *args, **kwargs):
+        real(path, *args, **kwargs)
+        os.remove(os.path.join(path, "model_config.json"))  # the params are written, the rest is not
+        raise _Killed
+
+    monkeypatch.setattr(trainer_mod, "save_checkpoint", killed_midway)
+    with pytest.raises(_Killed):
+        Trainer(tiny_config(tmp_path, num_steps=2)).run()
+    final = tmp_path / "final"
+    assert not final.exists() and not list(tmp_path.glob(".final*"))
+    monkeypatch.setattr(trainer_mod, "save_checkpoint", real)
+    resumed = Trainer(tiny_config(tmp_path, num_steps=2, resume=True))
+    assert resumed.start_step == 2
+    assert resumed.run()["steps"] == 2
+    cfg, variables, _ = load_checkpoint(str(final))
+    assert cfg == resumed.model_cfg
+    np.testing.assert_array_equal(variables["params"]["sem"]["proj"]["kernel"],
+                                  resumed.state.trainable["sem"]["proj"]["kernel"])
+    monkeypatch.setattr(trainer_mod, "save_checkpoint", killed_midway)
+    with pytest.raises(_Killed):
+        Trainer(tiny_config(tmp_path, num_steps=2, resume=True)).run()
+    assert load_checkpoint(str(final))[0] == resumed.model_cfg  # the previous export, complete
+    assert (final / "training.json").exists() and not list(tmp_path.glob(".final*"))
+
+
+def test_fresh_run_refuses_a_used_workdir_unless_overwrite(stage1_run, tmp_path):
+    import shutil
+
+    from evojax.training.checkpoints import WorkdirInUse, checkpoint_steps
+
+    used = stage1_run["workdir"]
+    with pytest.raises(WorkdirInUse, match=r"checkpoints at steps \[2, 4\] and final/.*resume=True.*"
+                                           r"another --config.workdir.*overwrite=True"):
+        Trainer(tiny_config(used))
+    assert checkpoint_steps(used) == [2, 4]  # untouched
+    shutil.copytree(used, tmp_path, dirs_exist_ok=True)
+    summary = Trainer(tiny_config(tmp_path, num_steps=2, overwrite=True)).run()
+    assert summary["steps"] == 2 and checkpoint_steps(tmp_path) == [2]
+    import json
+    assert json.loads((tmp_path / "final" / "training.json").read_text())["step"] == 2

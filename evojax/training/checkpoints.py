@@ -1,17 +1,100 @@
-"""Orbax checkpoints of a training run: `WORKDIR/checkpoints/<step>/{state, meta}`.
+"""Orbax checkpoints of a training run: `WORKDIR/checkpoints/<step>/{state, meta}`, and its export.
 
 `state` holds the TrainState arrays; `meta` (JSON) holds the data-iterator state, the config, norm
 stats and the run's counters. Saves are asynchronous and atomic (orbax writes to a temporary
 directory and renames it when complete); keep-last-K plus the final step.
+
+`export_final` writes `WORKDIR/final/` (an evojax checkpoint directory) atomically: into a temporary
+directory beside it, then renamed into place, so a run killed while exporting keeps the previous
+complete `final/` (or none). `claim_workdir` refuses a fresh run in a workdir that holds an earlier
+run's results, unless told to delete them.
 """
 
 from __future__ import annotations
 
+import glob
+import json
 import os
-from typing import Any
+import shutil
+import tempfile
+from typing import Any, Callable
 
 import jax
 import orbax.checkpoint as ocp
+
+from evojax.training.metrics_log import RUN_ID_FILE
+
+FINAL = "final"
+# What a run writes into its workdir (TensorBoard, W&B's run id and norm stats included).
+RUN_OUTPUTS = ("checkpoints", FINAL, "summary.json", "tb", RUN_ID_FILE, "norm_stats.json")
+
+
+class WorkdirInUse(RuntimeError):
+    """A fresh run was started in a workdir that holds an earlier run's checkpoints or export."""
+
+
+def checkpoint_steps(workdir: str) -> list[int]:
+    """Steps of the complete orbax checkpoints under WORKDIR/checkpoints (sorted)."""
+    root = os.path.join(workdir, "checkpoints")
+    if not os.path.isdir(root):
+        return []
+    return sorted(int(n) for n in os.listdir(root) if n.isdigit() and os.path.isdir(os.path.join(root, n)))
+
+
+def claim_workdir(workdir: str, *, resume: bool, overwrite: bool) -> None:
+    """Before a run starts: a fresh run (not `resume`) refuses a workdir holding checkpoints or a
+    `final/` of an earlier run (orbax would skip every save older than the existing steps and the run
+    would end without results); with `overwrite` those outputs are deleted first (by process 0)."""
+    if resume:
+        return
+    steps = checkpoint_steps(workdir)
+    has_final = os.path.isdir(os.path.join(workdir, FINAL))
+    if not steps and not has_final:
+        return
+    if not overwrite:
+        found = [f"checkpoints at steps {steps}"] if steps else []
+        found += ["final/"] if has_final else []
+        raise WorkdirInUse(f"workdir {os.path.abspath(workdir)} holds an earlier run's {' and '.join(found)}: "
+                           "pass --config.resume=True to continue that run, choose another "
+                           "--config.workdir, or pass --config.overwrite=True to delete them")
+    if jax.process_index() == 0:
+        for name in RUN_OUTPUTS:
+            path = os.path.join(workdir, name)
+            if os.path.isdir(path):
+                shutil.rmtree(path)
+            elif os.path.exists(path):
+                os.remove(path)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+        multihost_utils.sync_global_devices("evojax.claim_workdir")
+
+
+def export_final(workdir: str, write: Callable[[str], Any], training: dict) -> str:
+    """WORKDIR/final/, replaced atomically: `write(tmp_dir)` writes the evojax checkpoint (it may
+    replace tmp_dir), `training` goes to training.json in it, then the directory is renamed into
+    place. Leftovers of an export that was killed are removed first. Returns the final path."""
+    workdir = os.path.abspath(workdir)
+    final = os.path.join(workdir, FINAL)
+    for stale in glob.glob(os.path.join(workdir, f".{FINAL}.tmp-*")) + glob.glob(os.path.join(workdir, f".{FINAL}.old-*")):
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = tempfile.mkdtemp(prefix=f".{FINAL}.tmp-", dir=workdir)
+    old = None
+    try:
+        write(tmp)
+        with open(os.path.join(tmp, "training.json"), "w") as f:
+            json.dump(training, f, indent=2, default=str)
+        if os.path.exists(final):
+            old = tempfile.mkdtemp(prefix=f".{FINAL}.old-", dir=workdir)
+            os.rename(final, os.path.join(old, FINAL))
+        os.rename(tmp, final)
+    except BaseException:
+        if old is not None and not os.path.exists(final):  # put the previous export back
+            os.rename(os.path.join(old, FINAL), final)
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
 
 
 class RunCheckpoints:
@@ -27,6 +110,10 @@ class RunCheckpoints:
         return self.manager.latest_step()
 
     def save(self, step: int, state: Any, meta: dict, *, force: bool = False) -> bool:
+        """Saves step (every `save_every` steps, or any step with `force`); a step already saved (a
+        run resumed from its last step) is not saved again."""
+        if step in self.manager.all_steps():
+            return False
         return self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                                                meta=ocp.args.JsonSave(meta)), force=force)
 

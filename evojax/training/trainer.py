@@ -18,7 +18,8 @@ from evojax.data.augment import AugmentConfig, augment_images
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
 from evojax.training import freeze, metrics_log
-from evojax.training.checkpoints import RunCheckpoints
+from evojax.training.checkpoints import RunCheckpoints, claim_workdir, export_final
+from evojax.training.config_check import check_config
 from evojax.training.model_config import build_model_config
 from evojax.training.optimizer import lr_schedule, make_optimizer
 from evojax.convert.checkpoint import save_checkpoint
@@ -111,6 +112,8 @@ class Trainer:
     def __init__(self, config: ml_collections.ConfigDict):
         self.config = config
         c = config
+        check_config(c)  # every bad value, one line per key, before anything is built
+        claim_workdir(c.workdir, resume=bool(c.resume), overwrite=bool(c.get("overwrite", False)))
         if c.stage not in freeze.STAGE_TABLES:
             raise ValueError(f"stage must be one of {sorted(freeze.STAGE_TABLES)}, got {c.stage!r}")
         metrics_log.check_config(c)  # W&B asked for but not installed: fail before building anything
@@ -343,16 +346,17 @@ class Trainer:
         if step < c.num_steps:
             return {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
                     "skipped": int(self.state.skipped)}
-        final = os.path.join(c.workdir, "final")
-        save_checkpoint(final, self.model_cfg, jax.device_get(self.state.variables()),
-                        norm_stats=_jsonable(getattr(self.source, "norm_stats", None)), overwrite=True,
-                        prompt_length=int(c.data.seq_len))
-        with open(os.path.join(final, "training.json"), "w") as f:
-            json.dump({"step": step, "stage": c.stage, "config": c.to_dict()}, f, indent=2, default=str)
+        variables = jax.device_get(self.state.variables())
+        export_final(c.workdir, lambda path: save_checkpoint(
+            path, self.model_cfg, variables, norm_stats=_jsonable(getattr(self.source, "norm_stats", None)),
+            overwrite=True, prompt_length=int(c.data.seq_len)),
+            {"step": step, "stage": c.stage, "config": c.to_dict()})
         summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
                    "skipped": int(self.state.skipped)}
-        with open(os.path.join(c.workdir, "summary.json"), "w") as f:
+        path = os.path.join(c.workdir, "summary.json")
+        with open(path + ".tmp", "w") as f:
             json.dump({k: v for k, v in summary.items() if k != "losses"}, f, indent=2)
+        os.replace(path + ".tmp", path)
         return summary
 
 

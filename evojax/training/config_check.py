@@ -1,0 +1,180 @@
+"""Validation of a training config (configs/common.py) before anything is built.
+
+`config_problems(config)` -> one line per problem, each naming the key's full path
+(`config.data.config_path: ...`); `check_config(config)` raises `ConfigProblems` listing them all.
+`override_problems(config, argv)` names `--config.KEY=VALUE` overrides whose key the config lacks.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any, Iterable
+
+from evojax.training.model_config import (ATTENTION, COMPUTE_DTYPES, FILM_MODES, MASK_MODES, PRESETS,
+                                          remat_policies)
+
+DATA_SOURCES = ("synthetic", "lerobot")
+
+
+class ConfigProblems(ValueError):
+    """Bad training config values; `problems` holds one line per bad key."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = list(problems)
+        super().__init__("invalid training config:\n" + "\n".join(f"  {p}" for p in self.problems))
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_real(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+class _Checker:
+    def __init__(self, config):
+        self.config, self.problems = config, []
+
+    def get(self, path: str, default: Any = None) -> Any:
+        node = self.config
+        for part in path.split("."):
+            if not hasattr(node, "get") or part not in node:
+                return default
+            node = node[part]
+        return node
+
+    def bad(self, path: str, message: str) -> None:
+        self.problems.append(f"config.{path}: {message}")
+
+    def int_at_least(self, path: str, low: int, what: str | None = None) -> None:
+        v = self.get(path)
+        if not _is_int(v) or v < low:
+            self.bad(path, f"expected {what or f'an int >= {low}'}, got {v!r}")
+
+    def real_in(self, path: str, low: float, high: float | None, *, low_open: bool = False,
+                high_open: bool = True, what: str) -> None:
+        v = self.get(path)
+        ok = _is_real(v) and (v > low if low_open else v >= low)
+        if ok and high is not None:
+            ok = v < high if high_open else v <= high
+        if not ok:
+            self.bad(path, f"expected {what}, got {v!r}")
+
+    def choice(self, path: str, choices: Iterable) -> None:
+        choices = tuple(choices)
+        v = self.get(path)
+        if v not in choices:
+            self.bad(path, f"expected one of {choices}, got {v!r}")
+
+
+def config_problems(config) -> list[str]:
+    """Every problem of `config` (an ml_collections.ConfigDict of configs/common.py), one line each."""
+    from evojax.training.freeze import STAGE_TABLES
+
+    ck = _Checker(config)
+    ck.choice("stage", sorted(STAGE_TABLES))
+    ck.int_at_least("batch_size", 1, "a positive int")
+    ck.int_at_least("num_steps", 1, "a positive int")
+    ck.int_at_least("warmup_steps", 0)
+    ck.int_at_least("log_every", 1, "a positive int")
+    ck.int_at_least("ckpt_every", 1, "a positive int")
+    ck.int_at_least("keep_checkpoints", 1, "a positive int")
+    ck.int_at_least("max_bad_steps", 1, "a positive int")
+    ck.int_at_least("eval_every", 0, "an int >= 0 (0: no evaluation)")
+    ck.real_in("lr", 0.0, None, low_open=True, what="a finite learning rate > 0")
+    ck.real_in("weight_decay", 0.0, None, what="a finite value >= 0")
+    ck.real_in("clip_norm", 0.0, None, what="a finite value >= 0 (0: no clipping)")
+    for b in ("b1", "b2"):
+        ck.real_in(b, 0.0, 1.0, what="a value in [0, 1)")
+    ck.real_in("eps", 0.0, None, low_open=True, what="a finite value > 0")
+    ck.choice("frozen_dtype", ("",) + COMPUTE_DTYPES)
+    ck.real_in("peak_tflops_per_device", 0.0, None, low_open=True, what="a finite value > 0")
+    mesh = ck.get("mesh_shape")
+    if (not isinstance(mesh, (tuple, list)) or len(mesh) != 3
+            or not all(_is_int(m) and (m > 0 or m == -1) for m in mesh)
+            or sum(m == -1 for m in mesh) > 1):
+        ck.bad("mesh_shape", f"expected 3 ints (data, fsdp, tensor), each > 0 or one -1, got {mesh!r}")
+    if ck.get("resume") and ck.get("overwrite"):
+        ck.bad("overwrite", "cannot be combined with resume=True (overwrite deletes what resume reads)")
+    if ck.get("eval_every"):
+        ck.int_at_least("eval_episodes", 1, "a positive int")
+        ck.int_at_least("eval_execute_steps", 1, "a positive int")
+        ck.int_at_least("eval_max_steps", 0, "an int >= 0 (0: the task's own limit)")
+        ck.int_at_least("eval_image_size", 1, "a positive int")
+        if not str(ck.get("eval_tasks", "")).split():
+            ck.bad("eval_tasks", "no task named (space-separated MJX task names)")
+    _data_problems(ck)
+    _model_problems(ck)
+    return ck.problems
+
+
+def _data_problems(ck: _Checker) -> None:
+    ck.choice("data.source", DATA_SOURCES)
+    ck.int_at_least("data.num_views", 1, "a positive int")
+    ck.int_at_least("data.seq_len", 1, "a positive int")
+    ck.int_at_least("data.action_dims", 1, "a positive int")
+    ck.int_at_least("data.num_workers", 0)
+    ck.int_at_least("data.num_threads", 1, "a positive int")
+    if ck.get("data.source") != "lerobot":
+        return
+    path = ck.get("data.config_path")
+    if not path:
+        ck.bad("data.config_path", "required with data.source='lerobot' (the dataset YAML)")
+    elif not os.path.isfile(str(path)):
+        ck.bad("data.config_path", f"no such file {path!r}")
+    stats = ck.get("data.norm_stats_path")
+    if stats and not os.path.isfile(str(stats)):
+        ck.bad("data.norm_stats_path", f"no such file {stats!r}")
+
+
+def _model_problems(ck: _Checker) -> None:
+    ck.choice("model.preset", PRESETS)
+    for key in ("dtype", "param_dtype"):
+        ck.choice(f"model.{key}", COMPUTE_DTYPES)
+    ck.choice("model.t_dtype", ("float32", "bfloat16"))
+    ck.choice("model.attention_impl", ATTENTION)
+    ck.choice("model.mask_mode", MASK_MODES)
+    ck.choice("model.film_mode", FILM_MODES)
+    remat = ck.get("model.remat")
+    try:
+        remat_policies(str(remat))
+    except ValueError as err:
+        ck.bad("model.remat", str(err).removeprefix("model.remat: "))
+    for key in ("dropout", "drop_path_rate"):
+        ck.real_in(f"model.{key}", 0.0, 1.0, what="a probability in [0, 1)")
+    for key in ("horizon", "per_action_dim", "state_dim", "num_categories", "num_inference_steps",
+                "sampler_unroll"):
+        ck.int_at_least(f"model.{key}", 1, "a positive int")
+    size = ck.get("model.image_size", 0)
+    if not _is_int(size) or size < 0 or size % 28:
+        ck.bad("model.image_size", f"expected 0 (the preset's) or a positive multiple of 28, got {size!r}")
+
+
+def check_config(config) -> None:
+    """Raises ConfigProblems naming every bad key of `config`."""
+    problems = config_problems(config)
+    if problems:
+        raise ConfigProblems(problems)
+
+
+def override_problems(config, argv: Iterable[str], flag: str = "config") -> list[str]:
+    """`--config.KEY=VALUE` (or `--config.KEY VALUE`) arguments whose KEY path `config` lacks."""
+    problems = []
+    prefix = f"--{flag}."
+    for arg in argv:
+        if not arg.startswith(prefix):
+            continue
+        path = arg[len(prefix):].split("=", 1)[0]
+        node, walked = config, []
+        for part in path.split("."):
+            if not hasattr(node, "keys") or part not in node:
+                known = sorted(node.keys()) if hasattr(node, "keys") else []
+                where = ".".join([flag, *walked]) or flag
+                hint = f" ({where} has: {', '.join(known)})" if known else f" ({where} is not a section)"
+                problems.append(f"{flag}.{path}: unknown key{hint}")
+                break
+            node = node[part]
+            walked.append(part)
+    return problems
