@@ -342,52 +342,63 @@ class _Killed(BaseException):
     """Stands for the process being killed (not an Exception: nothing may catch it)."""
 
 
-def test_final_export_killed_midway_leaves_no_half_export_and_resume_redoes_it(tmp_path, monkeypatch):
-    """A run killed while writing final/ leaves no half-written final/; resume=True (latest checkpoint
-    already at num_steps) saves nothing again and writes final/; a kill during that re-export keeps the
-    complete final/ in place."""
-    import evojax.training.trainer as trainer_mod
+def test_resume_at_num_steps_rewrites_a_half_written_final(stage1_run, tmp_path, monkeypatch):
+    """The workdir of a run killed while writing final/ (all checkpoints saved, final/ half-written):
+    resume=True saves no checkpoint again (orbax: StepAlreadyExistsError) and writes final/ anew."""
+    import shutil
+
     from evojax.convert.checkpoint import load_checkpoint
 
-    real = trainer_mod.save_checkpoint
-
-    def killed_midway(path, *args, **kwargs):
-        real(path, *args, **kwargs)
-        os.remove(os.path.join(path, "model_config.json"))  # the params are written, the rest is not
-        raise _Killed
-
-    monkeypatch.setattr(trainer_mod, "save_checkpoint", killed_midway)
-    with pytest.raises(_Killed):
-        Trainer(tiny_config(tmp_path, num_steps=2)).run()
+    monkeypatch.setattr(Trainer, "model_flops_per_step", lambda self: float("nan"))  # MFU: not tested here
+    shutil.copytree(stage1_run["workdir"], tmp_path, dirs_exist_ok=True)
     final = tmp_path / "final"
-    assert not final.exists() and not list(tmp_path.glob(".final*"))
-    monkeypatch.setattr(trainer_mod, "save_checkpoint", real)
-    resumed = Trainer(tiny_config(tmp_path, num_steps=2, resume=True))
-    assert resumed.start_step == 2
-    assert resumed.run()["steps"] == 2
+    os.remove(final / "model_config.json")
+    resumed = Trainer(tiny_config(tmp_path, resume=True))
+    assert resumed.start_step == 4
+    assert resumed.run()["steps"] == 4
     cfg, variables, _ = load_checkpoint(str(final))
     assert cfg == resumed.model_cfg
     np.testing.assert_array_equal(variables["params"]["sem"]["proj"]["kernel"],
-                                  resumed.state.trainable["sem"]["proj"]["kernel"])
-    monkeypatch.setattr(trainer_mod, "save_checkpoint", killed_midway)
+                                  stage1_run["trainer"].state.trainable["sem"]["proj"]["kernel"])
+
+
+def test_export_final_replaces_final_atomically(tmp_path):
+    """A kill while the new export is written keeps the previous final/ whole; a completed export
+    replaces it; leftovers of a killed export are cleaned up by the next one."""
+    from evojax.training.checkpoints import export_final
+
+    def write(marker, die=False):
+        def fn(path):
+            with open(os.path.join(path, "params"), "w") as f:
+                f.write(marker)
+            if die:
+                raise _Killed
+        return fn
+
+    export_final(str(tmp_path), write("one"), {"step": 1})
     with pytest.raises(_Killed):
-        Trainer(tiny_config(tmp_path, num_steps=2, resume=True)).run()
-    assert load_checkpoint(str(final))[0] == resumed.model_cfg  # the previous export, complete
-    assert (final / "training.json").exists() and not list(tmp_path.glob(".final*"))
+        export_final(str(tmp_path), write("two", die=True), {"step": 2})
+    assert (tmp_path / "final" / "params").read_text() == "one" and not list(tmp_path.glob(".final*"))
+    os.makedirs(tmp_path / ".final.tmp-left-by-a-kill")
+    export_final(str(tmp_path), write("three"), {"step": 3})
+    assert (tmp_path / "final" / "params").read_text() == "three"
+    assert '"step": 3' in (tmp_path / "final" / "training.json").read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["final"]
 
 
 def test_fresh_run_refuses_a_used_workdir_unless_overwrite(stage1_run, tmp_path):
     import shutil
 
-    from evojax.training.checkpoints import WorkdirInUse, checkpoint_steps
+    from evojax.training.checkpoints import WorkdirInUse, checkpoint_steps, claim_workdir
 
     used = stage1_run["workdir"]
     with pytest.raises(WorkdirInUse, match=r"checkpoints at steps \[2, 4\] and final/.*resume=True.*"
                                            r"another --config.workdir.*overwrite=True"):
         Trainer(tiny_config(used))
     assert checkpoint_steps(used) == [2, 4]  # untouched
+    claim_workdir(str(used), resume=True, overwrite=False)  # resuming is what a used workdir is for
     shutil.copytree(used, tmp_path, dirs_exist_ok=True)
-    summary = Trainer(tiny_config(tmp_path, num_steps=2, overwrite=True)).run()
-    assert summary["steps"] == 2 and checkpoint_steps(tmp_path) == [2]
-    import json
-    assert json.loads((tmp_path / "final" / "training.json").read_text())["step"] == 2
+    (tmp_path / "notes.txt").write_text("kept")
+    claim_workdir(str(tmp_path), resume=False, overwrite=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+    claim_workdir(str(tmp_path), resume=False, overwrite=False)  # nothing left to refuse
