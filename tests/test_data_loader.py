@@ -159,3 +159,53 @@ def test_training_loader_feeds_jax_arrays(source, tmp_path):
     tl.set_state(state)
     np.testing.assert_array_equal(next(tl)["index"], b["index"])
     np.testing.assert_array_equal(tl.batch(0)["index"], first["index"])  # single-process order
+
+
+_BAD_VIDEO_WITH_WORKERS = """
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from evojax.data.dataset_config import parse_config
+from evojax.data.loader import Loader
+from evojax.data.samples import SampleSource
+from evojax.data.stats import compute_norm_stats
+from evojax.data.write_lerobot import color_frames, write_lerobot_v21
+
+CAM = "observation.images.front"
+if __name__ == "__main__":
+    root = Path(sys.argv[1])
+    write_lerobot_v21(root, [{"task": "t", "observation.state": np.zeros((4, 2), np.float32),
+                              "action": np.zeros((4, 3), np.float32), CAM: color_frames(np.arange(4), (16, 16))}])
+    cfg = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "data_groups": {
+        "arm": {"d": {"path": str(root), "view_map": {"image_1": CAM}}}}})
+    source = SampleSource(cfg, compute_norm_stats(cfg, progress=False), horizon=4, image_size=16)
+    for video in root.rglob("*.mp4"):
+        video.write_bytes(b"not a video")  # indexed fine, fails when a worker decodes a frame
+    with iter(Loader(source, 2, num_workers=1)) as it:
+        next(it)
+"""
+
+
+def test_data_error_pickles_and_reaches_the_user_from_a_loader_worker(tmp_path):
+    """A DataError raised in a loader worker arrives in the main process naming file, episode and
+    field (it used to fail to unpickle there: TypeError, and leaked shared memory)."""
+    import pickle
+    import subprocess
+    import sys
+
+    from evojax.data.lerobot import DataError
+
+    err = pickle.loads(pickle.dumps(DataError("/d/x.parquet", 3, "action", "non-finite values")))
+    assert isinstance(err, DataError) and (err.path, err.episode, err.field) == ("/d/x.parquet", 3, "action")
+    assert str(err) == "/d/x.parquet: episode 3: field 'action': non-finite values"
+    script = tmp_path / "bad_video.py"
+    script.write_text(_BAD_VIDEO_WITH_WORKERS)
+    r = subprocess.run([sys.executable, str(script), str(tmp_path / "ds")], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode != 0
+    last = r.stderr.strip().splitlines()
+    (line,) = [ln for ln in last if ln.startswith("evojax.data.video.DataError: ")]
+    assert "episode_000000.mp4: episode 0: field 'observation.images.front': corrupt or truncated video" in line
+    assert "TypeError" not in r.stderr and "leaked" not in r.stderr
