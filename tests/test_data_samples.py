@@ -2,6 +2,7 @@
 
 import json
 import pickle
+import re
 
 import numpy as np
 import pytest
@@ -58,7 +59,7 @@ def setup(tmp_path_factory):
     base = tmp_path_factory.mktemp("cfg")
     cfg_path = build(base)
     cfg = load_config(cfg_path)
-    stats = compute_norm_stats(cfg, progress=False)
+    stats = compute_norm_stats(cfg, progress=False, allow_missing_cameras=True)
     return cfg_path, cfg, stats
 
 
@@ -103,7 +104,7 @@ def test_norm_stats_per_embodiment(setup):
 def test_stats_cli_writes_reference_format(setup, tmp_path, capsys):
     cfg_path, _, stats = setup
     out = tmp_path / "norm_stats.json"
-    assert stats_main([str(cfg_path), "--out", str(out)]) == 0
+    assert stats_main([str(cfg_path), "--out", str(out), "--allow-missing-cameras"]) == 0
     assert "arm_b: 14 frames" in capsys.readouterr().out
     raw = json.loads(out.read_text())
     assert set(raw) == {"arm_a", "arm_b"} and set(raw["arm_a"]) == {"observation.state", "action"}
@@ -147,7 +148,7 @@ def test_normalize_formulas():
 
 def test_windows_padding_masks_prompts_views(setup):
     _, cfg, stats = setup
-    src = SampleSource(cfg, stats, horizon=3, image_size=32)
+    src = SampleSource(cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True)
     assert len(src) == (4 + 1) + (3 + 1) + (5 + 1) + (2 + 1) + (3 + 1) + (2 + 1)  # N + 1 windows per episode
     # windows follow config order (arm_b's datasets, then arm_a's); find them by episode.
     by = {(src.datasets[e.ds][0].name, e.ep.index): j for j, e in enumerate(src.episodes)}
@@ -185,8 +186,8 @@ def test_windows_padding_masks_prompts_views(setup):
 
 def test_cached_frames_equal_decoded_frames_and_decode_once(setup):
     _, cfg, stats = setup
-    plain = SampleSource(cfg, stats, horizon=3, image_size=32)
-    cached = SampleSource(cfg, stats, horizon=3, image_size=32, cache_frames=True)
+    plain = SampleSource(cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True)
+    cached = SampleSource(cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True, cache_frames=True)
     order = np.random.default_rng(0).permutation(len(plain))
     for k in order:
         a, b = plain[int(k)], cached[int(k)]
@@ -210,8 +211,8 @@ def test_bad_episodes_error_or_skip(setup, tmp_path):
     bad_cfg = load_config(tmp_path / "config.yaml")
     (tmp_path / "v21a/videos/chunk-000" / CAM1 / "episode_000001.mp4").write_bytes(b"garbage")
     with pytest.raises(DataError, match=rf"episode_000001\.mp4: episode 1: field '{CAM1}': corrupt"):
-        SampleSource(bad_cfg, stats, horizon=3, image_size=32)
-    src = SampleSource(bad_cfg, stats, horizon=3, image_size=32, skip_bad_episodes=True)
+        SampleSource(bad_cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True)
+    src = SampleSource(bad_cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True, skip_bad_episodes=True)
     assert len(src.bad_episodes) == 1 and src.bad_episodes[0][1] == 1 and "corrupt" in src.bad_episodes[0][2]
     assert len(src) == 25 - 3  # episode 1 of v21a (2 rows, 3 windows) left out
     # a dimension above the maximum names file, episode and field
@@ -226,4 +227,26 @@ def test_bad_episodes_error_or_skip(setup, tmp_path):
     lines = (tmp_path / "v21b/meta/episodes.jsonl").read_text().replace('"length": 2', '"length": 3')
     (tmp_path / "v21b/meta/episodes.jsonl").write_text(lines)
     with pytest.raises(DataError, match=r"v21b/data/chunk-000/episode_000000\.parquet: episode 0: .*shorter than expected"):
-        SampleSource(bad_cfg, stats, horizon=3, image_size=32, skip_bad_episodes=False)
+        SampleSource(bad_cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True, skip_bad_episodes=False)
+
+
+def test_view_map_camera_absent_from_the_dataset_fails_at_load_listing_its_cameras(setup):
+    """v3set's view_map names observation.images.side, which the dataset lacks (its views would be
+    skipped silently); a dataset with no view_map and none of the default cameras would train on
+    black views only. Both fail at load (stats and samples), listing the dataset's cameras."""
+    cfg_path, cfg, stats = setup
+    cams = re.escape(str(sorted([FRONT, WRIST])))
+    with pytest.raises(ConfigError, match=r"data_groups\.arm_b\.v3set\.view_map: camera 'observation.images.side' "
+                                          rf"not in the dataset \(dataset .*v3set has cameras {cams}\)"):
+        compute_norm_stats(cfg, progress=False)
+    with pytest.raises(ConfigError, match=r"v3set\.view_map: camera 'observation.images.side' not in"):
+        SampleSource(cfg, stats, horizon=3, image_size=32)
+    v21b = next(s for s in cfg.datasets if s.name == "v21b")
+    no_map = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3,
+                           "data_groups": {"arm_b": {"v21b": {"path": str(v21b.path)}}}})
+    with pytest.raises(ConfigError, match=r"data_groups\.arm_b\.v21b\.view_map: missing, and none of the default "
+                                          rf"cameras .* exists \(dataset .*v21b has cameras \['{FRONT}'\]\)"):
+        SampleSource(no_map, stats, horizon=3, image_size=32)
+    named = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3,
+                          "data_groups": {"arm_b": {"v21b": {"path": str(v21b.path), "view_map": {"image_1": FRONT}}}}})
+    assert SampleSource(named, stats, horizon=3, image_size=32)[0]["image_mask"].tolist() == [True, False, False]

@@ -12,19 +12,25 @@
           suite_config: {state_key: observation.state, action_key: action}   # optional
 
 embodiment_id = index of the embodiment in the sorted group names. A missing view_map means
-image_k -> observation.images.image_k for k = 1..3. Other per-dataset keys of the reference
+image_k -> observation.images.image_k for k = 1..3. Every camera a view_map names must be a video or
+image feature of its dataset; without a view_map the default cameras the dataset has are used, and
+at least one must exist (`check_cameras`, at load: else training would see only black views). The
+reference instead skips absent cameras silently; `allow_missing_cameras` (SampleSource,
+compute_norm_stats, training config data.allow_missing_cameras) does so too, with a warning. Other per-dataset keys of the reference
 (process_suite, decoder_cache_size, ...) are accepted and ignored, except use_delta_action: true,
 which is not implemented and raises.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+log = logging.getLogger(__name__)
 NORMALIZATION_TYPES = ("bounds", "normal", "bounds_q99")
 DEFAULT_VIEW_MAP = {f"image_{k}": f"observation.images.image_{k}" for k in (1, 2, 3)}
 
@@ -43,6 +49,7 @@ class DatasetSpec:
     views: tuple[str, ...]
     state_key: str = "observation.state"
     action_key: str = "action"
+    default_views: bool = False  # no view_map in the YAML: `views` are DEFAULT_VIEW_MAP's cameras
 
 
 @dataclass(frozen=True)
@@ -87,7 +94,8 @@ def parse_config(raw: dict[str, Any], base_dir: str | Path | None = None) -> Dat
                 raise ConfigError(f"{where}path: missing")
             if d.get("use_delta_action", False):
                 raise ConfigError(f"{where}use_delta_action: true is not implemented")
-            view_map = d.get("view_map") or DEFAULT_VIEW_MAP
+            default_views = not d.get("view_map")
+            view_map = DEFAULT_VIEW_MAP if default_views else d["view_map"]
             if not isinstance(view_map, dict) or not all(isinstance(v, str) for v in view_map.values()):
                 raise ConfigError(f"{where}view_map: expected a mapping image_k -> camera feature key")
             if len(view_map) > max_v:
@@ -98,8 +106,31 @@ def parse_config(raw: dict[str, Any], base_dir: str | Path | None = None) -> Dat
                 path = Path(base_dir) / path
             specs.append(DatasetSpec(str(emb), str(name), path, tuple(view_map.values()),
                                      str(suite.get("state_key", "observation.state")),
-                                     str(suite.get("action_key", "action"))))
+                                     str(suite.get("action_key", "action")), default_views))
     return DataConfig(max_a, max_s, max_v, norm, tuple(specs), tuple(sorted(str(g) for g in groups)), raw)
+
+
+def check_cameras(spec: DatasetSpec, cameras: list[str], allow_missing: bool = False) -> None:
+    """Raises ConfigError when the view_map of `spec` names a camera not among `cameras` (the
+    dataset's video and image feature keys), or, without a view_map, when none of the default
+    cameras exists. `allow_missing`: logs a warning instead (absent cameras are skipped)."""
+    if allow_missing:
+        missing = [k for k in spec.views if k not in cameras]
+        if missing and not (spec.default_views and set(spec.views) & set(cameras)):
+            log.warning("dataset %s (%s.%s): cameras %s absent (it has %s): their views are skipped",
+                        spec.path, spec.embodiment, spec.name, missing, sorted(cameras))
+        return
+    where = f"data_groups.{spec.embodiment}.{spec.name}.view_map"
+    has = f"dataset {spec.path} has cameras {sorted(cameras)}"
+    if spec.default_views:
+        if not set(spec.views) & set(cameras):
+            raise ConfigError(f"{where}: missing, and none of the default cameras {list(spec.views)} "
+                              f"exists ({has}); name them in a view_map")
+        return
+    missing = [k for k in spec.views if k not in cameras]
+    if missing:
+        raise ConfigError(f"{where}: {'camera' if len(missing) == 1 else 'cameras'} "
+                          f"{', '.join(map(repr, missing))} not in the dataset ({has})")
 
 
 def load_config(path: str | Path) -> DataConfig:

@@ -216,7 +216,7 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
 
     Reads config.data.{config_path, num_views, seq_len, num_workers} and optionally
     config.data.{norm_stats_path, num_threads, prefetch, skip_bad_episodes, image_size, shuffle,
-    cache_frames};
+    cache_frames, allow_missing_cameras};
     config.batch_size is global (split over jax processes), config.seed seeds the shuffle. Without
     norm_stats_path the stats are computed from parquet and written to <workdir>/norm_stats.json.
     """
@@ -233,11 +233,12 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
     cfg = load_config(d.config_path)
     if cfg.max_views != d.num_views:
         raise ValueError(f"data.num_views {d.num_views} != the dataset config's max_views {cfg.max_views}")
+    allow_missing = bool(get("allow_missing_cameras", False))
     stats_path = get("norm_stats_path", "")
     if stats_path:
         stats = load_norm_stats(stats_path)
     else:
-        stats = compute_norm_stats(cfg, progress=jax.process_index() == 0)
+        stats = compute_norm_stats(cfg, progress=jax.process_index() == 0, allow_missing_cameras=allow_missing)
         workdir = getattr(config, "workdir", "") or ""
         if workdir and jax.process_index() == 0:
             import os
@@ -246,7 +247,7 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
     vis = model_cfg.backbone.vision
     source = SampleSource(cfg, stats, horizon=model_cfg.expert.horizon, image_size=get("image_size", vis.image_size),
                           skip_bad_episodes=bool(get("skip_bad_episodes", False)),
-                          cache_frames=bool(get("cache_frames", False)))
+                          cache_frames=bool(get("cache_frames", False)), allow_missing_cameras=allow_missing)
     if source.bad_episodes:
         log.warning("skip_bad_episodes: left out %d bad episodes: %s", len(source.bad_episodes),
                     "; ".join(err for _, _, err in source.bad_episodes[:5]))

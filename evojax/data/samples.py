@@ -3,8 +3,9 @@
 Episode of N rows -> N + 1 windows i = 0..N (the reference appends H copies of the last row):
   state   = row min(i, N-1);  actions = rows min(i..i+H-1, N-1) (the end repeats the last action,
   which stays unmasked);  prompt = task of row min(i, N-1)'s task_index;  frame time = its timestamp.
-Views: the dataset's view_map cameras in order; a camera the dataset lacks is skipped and later views
-shift forward; real views first, then black views; image_mask = [True]*n_real + [False]*rest.
+Views: the dataset's view_map cameras in order (each must exist in the dataset unless
+allow_missing_cameras; a camera the dataset lacks is skipped and later views shift forward); real
+views first, then black views; image_mask = [True]*n_real + [False]*rest.
 State/action are normalized with the embodiment's stats, THEN zero-padded to max dims with masks.
 
 `SampleSource(cfg, norm_stats, horizon)[k]` -> dict:
@@ -24,7 +25,7 @@ from typing import Mapping
 import numpy as np
 from PIL import Image
 
-from evojax.data.dataset_config import DataConfig, DatasetSpec
+from evojax.data.dataset_config import DataConfig, DatasetSpec, check_cameras
 from evojax.data.lerobot import DataError, Episode, FrameDecoder, LeRobotDataset, probe_video
 from evojax.data.normalize import ACTION, STATE, normalize, pad_last
 
@@ -51,14 +52,15 @@ class SampleSource:
 
     Bad episodes (unreadable or missing parquet columns or files, dims above the maximum, fewer rows
     than the metadata says, non-finite values, unknown task, missing or unreadable video) raise
-    DataError at construction; with `skip_bad_episodes` they are logged, listed in `bad_episodes`
+    DataError at construction (a view_map camera the dataset lacks: ConfigError, see
+    `check_cameras`); with `skip_bad_episodes` they are logged, listed in `bad_episodes`
     and left out. At sample time a failing frame raises, or with skip_bad_episodes returns None
     (dropped by the loader) and is counted in `runtime_skipped` (per process).
     """
 
     def __init__(self, cfg: DataConfig, norm_stats: Mapping, horizon: int = 50, *, image_size: int | None = 448,
                  skip_bad_episodes: bool = False, decoder_cache: int = 16, tolerance_s: float = 1e-4,
-                 probe_videos: bool = True, cache_frames: bool = False):
+                 probe_videos: bool = True, cache_frames: bool = False, allow_missing_cameras: bool = False):
         if horizon <= 0:
             raise ValueError(f"horizon: expected a positive int, got {horizon}")
         self.cfg, self.horizon, self.image_size = cfg, int(horizon), image_size
@@ -75,6 +77,7 @@ class SampleSource:
             if spec.embodiment not in norm_stats:
                 raise KeyError(f"norm stats have no embodiment {spec.embodiment!r} (have {sorted(norm_stats)})")
             ds = LeRobotDataset(spec.path)
+            check_cameras(spec, ds.video_keys + ds.image_keys, allow_missing_cameras)
             self.datasets.append((spec, ds))
             durations: dict[str, float] = {}
             for ep in ds.episodes:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from evojax.data.dataset_config import DataConfig, load_config
+from evojax.data.dataset_config import DataConfig, check_cameras, load_config
 from evojax.data.lerobot import DataError, LeRobotDataset
 from evojax.data.normalize import ACTION, STATE, save_norm_stats
 
@@ -29,9 +29,12 @@ def summarize(x: np.ndarray) -> dict[str, np.ndarray]:
             "count": np.asarray([x.shape[0]])}
 
 
-def compute_norm_stats(cfg: DataConfig, progress: bool = True) -> dict:
-    """{embodiment: {"observation.state": stats, "action": stats}} from the config's datasets."""
+def compute_norm_stats(cfg: DataConfig, progress: bool = True, allow_missing_cameras: bool = False) -> dict:
+    """{embodiment: {"observation.state": stats, "action": stats}} from the config's datasets (their
+    view_maps are checked first: `check_cameras`)."""
     opened = [(spec, LeRobotDataset(spec.path)) for spec in cfg.datasets]
+    for spec, ds in opened:  # a view_map naming a camera its dataset lacks fails before the long pass
+        check_cameras(spec, ds.video_keys + ds.image_keys, allow_missing_cameras)
     total = sum(len(ds.episodes) for _, ds in opened)
     pooled: dict[str, dict[str, list]] = {e: {STATE: [], ACTION: []} for e in cfg.embodiments}
     dims: dict[tuple[str, str], tuple[int, str]] = {}
@@ -64,9 +67,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m evojax.data.stats", description=__doc__.splitlines()[0])
     p.add_argument("config", help="the reference dataset YAML")
     p.add_argument("--out", default=None, help="output path (default: norm_stats.json beside the config)")
+    p.add_argument("--allow-missing-cameras", action="store_true",
+                   help="skip view_map cameras a dataset lacks (with a warning) instead of failing")
     args = p.parse_args(argv)
     cfg = load_config(args.config)
-    stats = compute_norm_stats(cfg)
+    stats = compute_norm_stats(cfg, allow_missing_cameras=args.allow_missing_cameras)
     out = Path(args.out) if args.out else Path(args.config).parent / "norm_stats.json"
     save_norm_stats(out, stats)
     counts = ", ".join(f"{e}: {int(s[STATE]['count'][0])} frames" for e, s in stats.items())
