@@ -250,3 +250,55 @@ def test_view_map_camera_absent_from_the_dataset_fails_at_load_listing_its_camer
     named = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3,
                           "data_groups": {"arm_b": {"v21b": {"path": str(v21b.path), "view_map": {"image_1": FRONT}}}}})
     assert SampleSource(named, stats, horizon=3, image_size=32)[0]["image_mask"].tolist() == [True, False, False]
+
+
+def _overwrite_float32(path, old: float, new: float) -> None:
+    """Rewrites `path` uncompressed (same values), then replaces the bytes of float32 `old` (once) by
+    `new`'s: a change inside the data pages, footer intact (parquet keeps no checksum here)."""
+    import pyarrow.parquet as pq
+
+    pq.write_table(pq.read_table(path), path, compression="NONE", use_dictionary=False)
+    raw = path.read_bytes()
+    pattern = np.float32(old).tobytes()
+    assert raw.count(pattern) == 1
+    path.write_bytes(raw.replace(pattern, np.float32(new).tobytes()))
+
+
+@pytest.mark.parametrize("layout", ["v2.1", "v3.0", "dataset stats only"])
+def test_changed_parquet_bytes_leave_the_recorded_bounds_and_name_the_episode(tmp_path, layout):
+    """Parquet bytes changed after writing load silently (no checksum): the state values then leave the
+    bounds the dataset recorded (per episode, else meta/stats.json), which stats computation and
+    sample indexing check, naming file, episode and field."""
+    import pyarrow.parquet as pq
+
+    t = np.arange(6, dtype=np.float32)
+    eps = [_ep("a", np.stack([10 + t, -t], 1), np.stack([t, t], 1), **{FRONT: color_frames(t)}),
+           _ep("b", np.stack([20 + t, 0.25 * t], 1), np.stack([t, -t], 1), **{FRONT: color_frames(t)})]
+    root = tmp_path / "ds"
+    (write_lerobot_v30 if layout == "v3.0" else write_lerobot_v21)(root, eps, fps=10)
+    cfg = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3,
+                        "data_groups": {"arm": {"ds": {"path": str(root), "view_map": {"image_1": FRONT}}}}})
+    stats = compute_norm_stats(cfg, progress=False)  # the intact dataset passes
+    (data_file,) = [p for p in root.rglob("*.parquet") if "data" in p.parts and
+                    "observation.state" in pq.read_schema(p).names and 22.0 in
+                    np.concatenate(pq.read_table(p).column("observation.state").to_pylist())]
+    _overwrite_float32(data_file, 22.0, 2200.0)  # episode 1, row 2, dim 0
+    if layout == "dataset stats only":  # as v2.0: meta/stats.json, no per-episode stats
+        per_episode = (root / "meta" / "episodes_stats.jsonl").read_text().splitlines()
+        recs = [json.loads(line)["stats"]["observation.state"] for line in per_episode]
+        (root / "meta" / "stats.json").write_text(json.dumps({"observation.state": {
+            "min": np.min([r["min"] for r in recs], 0).tolist(), "max": np.max([r["max"] for r in recs], 0).tolist()}}))
+        (root / "meta" / "episodes_stats.jsonl").unlink()
+        recorded, episode_bounds_hit = "meta/stats.json", False
+    else:
+        recorded, episode_bounds_hit = "episodes" if layout == "v3.0" else "episodes_stats.jsonl", True
+    want = (rf"{re.escape(data_file.name)}: episode 1: field 'observation.state': 1 of 6 rows outside the bounds "
+            rf"recorded in .*{recorded} \(row 2 dim 0: 2200 not in \[20, 25\]\)")
+    if not episode_bounds_hit:  # the whole dataset's state dim 0 spans [10, 25]
+        want = want.replace(r"\[20, 25\]", r"\[10, 25\]")
+    with pytest.raises(DataError, match=want):
+        compute_norm_stats(cfg, progress=False)
+    with pytest.raises(DataError, match=want):
+        SampleSource(cfg, stats, horizon=3, image_size=16)
+    src = SampleSource(cfg, stats, horizon=3, image_size=16, skip_bad_episodes=True)
+    assert [b[1] for b in src.bad_episodes] == [1] and len(src) == 7

@@ -9,6 +9,12 @@
 - v3.0: multi-episode parquet/mp4 files; meta/episodes/*.parquet gives each episode's files and its
   video offset `videos/<key>/from_timestamp`; video time = from_timestamp + the row's timestamp.
 Every data problem raises `DataError` naming file, episode and field.
+
+Parquet carries no checksum of the values here, so `check_recorded_bounds` compares an episode's
+low-dim values with the bounds the dataset recorded when it was written: the episode's own min/max
+(v2.1 meta/episodes_stats.jsonl, v3.0 meta/episodes `stats/<key>/{min,max}`), else the dataset's
+(meta/stats.json). Values outside them by more than BOUNDS_TOLERANCE (of the feature's scale) mean
+the file changed after its stats were recorded.
 """
 
 from __future__ import annotations
@@ -27,6 +33,8 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from evojax.data.video import DataError, FrameDecoder, probe_video  # noqa: F401 (re-exported)
+
+BOUNDS_TOLERANCE = 1e-4  # relative to max(1, |min|, |max|) of each dimension
 
 
 @dataclass
@@ -155,6 +163,8 @@ class LeRobotDataset:
         self.features: dict = self.info["features"]
         self.video_keys = [k for k, f in self.features.items() if f.get("dtype") == "video"]
         self.image_keys = [k for k, f in self.features.items() if f.get("dtype") == "image"]
+        self._episode_bounds: dict[int, dict[str, tuple[list, list]]] = {}  # episode -> key -> (min, max)
+        self._episode_bounds_file = self.root / "meta" / "episodes_stats.jsonl"
         if self.version.startswith("v2."):
             self.tasks, self.episodes = self._load_v2()
         elif self.version.startswith("v3."):
@@ -184,6 +194,11 @@ class LeRobotDataset:
 
     def _load_v2(self):
         meta = self.root / "meta"
+        if self._episode_bounds_file.exists():
+            for rec in _read_jsonl(self._episode_bounds_file, "episodes_stats.jsonl"):
+                self._episode_bounds[int(rec.get("episode_index", -1))] = {
+                    k: (v["min"], v["max"]) for k, v in (rec.get("stats") or {}).items()
+                    if isinstance(v, dict) and "min" in v and "max" in v}
         tasks = {}
         for rec in _read_jsonl(meta / "tasks.jsonl", "tasks.jsonl"):
             if "task_index" not in rec or "task" not in rec:
@@ -228,10 +243,15 @@ class LeRobotDataset:
             for c in need:
                 if c not in t.column_names:
                     raise DataError(f, "-", c, "missing column in meta/episodes")
-            rows += t.select([c for c in need + ["tasks"] if c in t.column_names]).to_pylist()
+            bounds = [c for c in t.column_names if c.startswith("stats/") and c.endswith(("/min", "/max"))]
+            rows += t.select([c for c in need + ["tasks"] + bounds if c in t.column_names]).to_pylist()
+            self._episode_bounds_file = meta / "episodes"
         episodes = []
         for r in sorted(rows, key=lambda r: r["episode_index"]):
             e = int(r["episode_index"])
+            keys = {c[len("stats/"):-len("/min")] for c in r if c.startswith("stats/") and c.endswith("/min")}
+            self._episode_bounds[e] = {k: (r[f"stats/{k}/min"], r[f"stats/{k}/max"]) for k in keys
+                                       if r.get(f"stats/{k}/min") is not None and r.get(f"stats/{k}/max") is not None}
             loc = {"chunk_index": int(r["data/chunk_index"]), "file_index": int(r["data/file_index"])}
             videos = {}
             for k in self.video_keys:
@@ -290,6 +310,48 @@ class LeRobotDataset:
             col = t.column(k).slice(ep.row_start, ep.length)
             out[k] = column_to_numpy(col, dim, ep.data_file, ep.index, k)
         return out
+
+    def recorded_bounds(self, ep: Episode, key: str) -> tuple[np.ndarray, np.ndarray, Path] | None:
+        """(min, max) float64 (D,) the dataset recorded for feature `key`: of episode `ep` where its
+        per-episode stats have them, else of the dataset (meta/stats.json); and the file they come
+        from. None when neither has them."""
+        rec = self._episode_bounds.get(ep.index, {}).get(key)
+        where = self._episode_bounds_file
+        if rec is None:
+            if not hasattr(self, "_dataset_bounds"):
+                path = self.root / "meta" / "stats.json"
+                stats = _read_json(path, "stats.json") if path.exists() else {}
+                self._dataset_bounds = {k: (v["min"], v["max"]) for k, v in stats.items()
+                                        if isinstance(v, dict) and "min" in v and "max" in v}
+            rec, where = self._dataset_bounds.get(key), self.root / "meta" / "stats.json"
+        if rec is None:
+            return None
+        try:
+            lo, hi = (np.asarray(b, np.float64).reshape(-1) for b in rec)
+        except (TypeError, ValueError):
+            raise DataError(where, ep.index, key, f"recorded min/max are not numbers: {rec!r}") from None
+        return lo, hi, where
+
+    def check_recorded_bounds(self, ep: Episode, key: str, x: np.ndarray) -> None:
+        """Raises DataError when episode values x (N, D) leave the bounds the dataset recorded for
+        `key` (see the module doc): the file's values changed after it was written."""
+        bounds = self.recorded_bounds(ep, key)
+        if bounds is None:
+            return
+        lo, hi, where = bounds
+        x = np.asarray(x, np.float64).reshape(len(x), -1)
+        if lo.shape != (x.shape[1],) or hi.shape != (x.shape[1],):
+            raise DataError(where, ep.index, key, f"recorded min/max have {lo.size}/{hi.size} values, "
+                            f"the data {x.shape[1]} per row")
+        tol = BOUNDS_TOLERANCE * np.maximum(1.0, np.maximum(np.abs(lo), np.abs(hi)))
+        bad = (x < lo - tol) | (x > hi + tol)
+        if bad.any():
+            rows, dims = np.nonzero(bad)
+            r, d = int(rows[0]), int(dims[0])
+            raise DataError(ep.data_file, ep.index, key,
+                            f"{len(set(rows.tolist()))} of {len(x)} rows outside the bounds recorded in {where} "
+                            f"(row {r} dim {d}: {x[r, d]:.6g} not in [{lo[d]:.6g}, {hi[d]:.6g}]): the file "
+                            "changed after its stats were written (corrupt?)")
 
     def image(self, ep: Episode, key: str, row: int) -> np.ndarray:
         """uint8 (H, W, 3) parquet image of feature `key` at episode row `row`."""

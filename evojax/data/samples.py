@@ -51,7 +51,8 @@ class SampleSource:
     """Random-access windows over every dataset of a config (grain-compatible: __len__, __getitem__).
 
     Bad episodes (unreadable or missing parquet columns or files, dims above the maximum, fewer rows
-    than the metadata says, non-finite values, unknown task, missing or unreadable video) raise
+    than the metadata says, non-finite values, state/action outside the dataset's recorded stats
+    bounds, unknown task, missing or unreadable video) raise
     DataError at construction (a view_map camera the dataset lacks: ConfigError, see
     `check_cameras`); with `skip_bad_episodes` they are logged, listed in `bad_episodes`
     and left out. At sample time a failing frame raises, or with skip_bad_episodes returns None
@@ -126,6 +127,7 @@ class SampleSource:
                 raise DataError(ep.data_file, ep.index, key, f"{x.shape[1]} dims > maximum {limit}")
             if not np.all(np.isfinite(x)):
                 raise DataError(ep.data_file, ep.index, key, "non-finite values")
+            ds.check_recorded_bounds(ep, key, x)
             st = norm_stats[spec.embodiment][feat]
             if len(st["min"]) < x.shape[1]:
                 raise DataError(ep.data_file, ep.index, key, f"{x.shape[1]} dims, norm stats of "

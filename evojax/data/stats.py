@@ -49,6 +49,7 @@ def compute_norm_stats(cfg: DataConfig, progress: bool = True, allow_missing_cam
                         raise DataError(ep.data_file, ep.index, key, f"{x.shape[1]} dims > maximum {limit}")
                     if not np.all(np.isfinite(x)):
                         raise DataError(ep.data_file, ep.index, key, "non-finite values")
+                    ds.check_recorded_bounds(ep, key, x)
                     d0 = dims.setdefault((spec.embodiment, feat), (x.shape[1], spec.name))
                     if d0[0] != x.shape[1]:
                         raise DataError(ep.data_file, ep.index, key, f"{x.shape[1]} dims, but dataset {d0[1]} "
