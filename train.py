@@ -57,7 +57,7 @@ def _default_config(argv):
 
 
 def _parse_flags(argv):
-    """absl's flag parsing; an override of a key the config lacks exits with one line per such key."""
+    """absl's flag parsing; overrides of keys the config lacks exit with one line per such key."""
     try:
         return flags.FLAGS(argv)
     except (AttributeError, KeyError) as err:

@@ -56,5 +56,5 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.data.norm_stats_path = ""      # '' computes them from parquet (written to WORKDIR/norm_stats.json)
     c.data.skip_bad_episodes = False
     c.data.cache_frames = False      # decode each episode's video once and keep the frames in memory
-    c.data.allow_missing_cameras = False  # True: view_map cameras a dataset lacks are skipped (reference)
+    c.data.allow_missing_cameras = False  # True: skip view_map cameras a dataset lacks (reference)
     return c

@@ -1,5 +1,5 @@
 """Training config validation: every bad value is reported before anything is built, one line per
-key with its full path; unknown --config overrides name the key; train.py exits 2 without a traceback."""
+key with its full path; unknown --config overrides name the key; train.py exits 2, no traceback."""
 
 import os
 import subprocess
@@ -7,7 +7,8 @@ import sys
 
 import pytest
 
-from evojax.training.config_check import ConfigProblems, check_config, config_problems, override_problems
+from evojax.training.config_check import (ConfigProblems, check_config, config_problems,
+                                          override_problems)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -38,11 +39,13 @@ def test_the_shipped_configs_are_valid():
     ("b2", 1.0, "config.b2: expected a value in [0, 1), got 1.0"),
     ("mesh_shape", (-1, -1, 1), "config.mesh_shape: expected 3 ints"),
     ("stage", "stage9", "config.stage: expected one of"),
-    ("frozen_dtype", "int8", "config.frozen_dtype: expected one of ('', 'float32', 'bfloat16', 'float16')"),
-    ("model.dtype", "float8", "config.model.dtype: expected one of ('float32', 'bfloat16', 'float16'), "
-                              "got 'float8'"),
+    ("frozen_dtype", "int8",
+     "config.frozen_dtype: expected one of ('', 'float32', 'bfloat16', 'float16')"),
+    ("model.dtype", "float8",
+     "config.model.dtype: expected one of ('float32', 'bfloat16', 'float16'), got 'float8'"),
     ("model.remat", "vision=some", "config.model.remat: expected one of"),
-    ("model.image_size", 30, "config.model.image_size: expected 0 (the preset's) or a positive multiple of 28"),
+    ("model.image_size", 30,
+     "config.model.image_size: expected 0 (the preset's) or a positive multiple of 28"),
     ("model.dropout", 1.5, "config.model.dropout: expected a probability in [0, 1)"),
     ("model.mask_mode", "causal", "config.model.mask_mode: expected one of ('flash', 'eager')"),
     ("model.film_mode", "x", "config.model.film_mode: expected one of ('reference', 'one_plus')"),
@@ -68,7 +71,8 @@ def test_lerobot_source_needs_an_existing_dataset_yaml(tmp_path):
     c.data.config_path = str(tmp_path)  # a directory (IsADirectoryError once, deep in the loader)
     assert config_problems(c) == [f"config.data.config_path: no such file {str(tmp_path)!r}"]
     c.data.config_path, c.data.norm_stats_path = __file__, str(tmp_path / "stats.json")
-    assert config_problems(c) == [f"config.data.norm_stats_path: no such file {str(tmp_path / 'stats.json')!r}"]
+    missing = str(tmp_path / "stats.json")
+    assert config_problems(c) == [f"config.data.norm_stats_path: no such file {missing!r}"]
 
 
 def test_all_problems_are_reported_together_and_resume_excludes_overwrite():
@@ -85,10 +89,13 @@ def test_all_problems_are_reported_together_and_resume_excludes_overwrite():
 def test_unknown_overrides_name_the_key_and_what_its_section_has():
     c = base()
     problems = override_problems(c, ["train.py", "--config=x.py", "--config.nonexistent=1",
-                                     "--config.model.dtyp=float32", "--config.lr=1", "--config.lr.x=2"])
+                                     "--config.model.dtyp=float32", "--config.lr=1",
+                                     "--config.lr.x=2"])
     assert len(problems) == 3
-    assert problems[0].startswith("config.nonexistent: unknown key (config has: ") and "batch_size" in problems[0]
-    assert problems[1].startswith("config.model.dtyp: unknown key (config.model has: ") and "dtype" in problems[1]
+    assert problems[0].startswith("config.nonexistent: unknown key (config has: ")
+    assert "batch_size" in problems[0]
+    assert problems[1].startswith("config.model.dtyp: unknown key (config.model has: ")
+    assert "dtype" in problems[1]
     assert problems[2] == "config.lr.x: unknown key (config.lr is not a section)"
 
 
@@ -99,14 +106,15 @@ def _train(*args):
 
 
 def test_train_py_reports_bad_values_one_line_each_and_exits_2():
-    r = _train("--config.batch_size=0", "--config.ckpt_every=0", "--config.lr=-1", "--config.num_steps=-5",
-               "--config.data.source=lerobot", "--config.model.dtype=float8")
+    r = _train("--config.batch_size=0", "--config.ckpt_every=0", "--config.lr=-1",
+               "--config.num_steps=-5", "--config.data.source=lerobot",
+               "--config.model.dtype=float8")
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
     lines = r.stderr.strip().splitlines()
     assert lines[0] == "invalid training config:"
     assert [ln.split(":")[0].strip() for ln in lines[1:]] == [
-        "config.batch_size", "config.num_steps", "config.ckpt_every", "config.lr", "config.data.config_path",
-        "config.model.dtype"]
+        "config.batch_size", "config.num_steps", "config.ckpt_every", "config.lr",
+        "config.data.config_path", "config.model.dtype"]
 
 
 def test_train_py_reports_an_unknown_key_without_a_traceback():

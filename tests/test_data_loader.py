@@ -177,7 +177,8 @@ CAM = "observation.images.front"
 if __name__ == "__main__":
     root = Path(sys.argv[1])
     write_lerobot_v21(root, [{"task": "t", "observation.state": np.zeros((4, 2), np.float32),
-                              "action": np.zeros((4, 3), np.float32), CAM: color_frames(np.arange(4), (16, 16))}])
+                              "action": np.zeros((4, 3), np.float32),
+                              CAM: color_frames(np.arange(4), (16, 16))}])
     cfg = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "data_groups": {
         "arm": {"d": {"path": str(root), "view_map": {"image_1": CAM}}}}})
     source = SampleSource(cfg, compute_norm_stats(cfg, progress=False), horizon=4, image_size=16)
@@ -198,14 +199,16 @@ def test_data_error_pickles_and_reaches_the_user_from_a_loader_worker(tmp_path):
     from evojax.data.lerobot import DataError
 
     err = pickle.loads(pickle.dumps(DataError("/d/x.parquet", 3, "action", "non-finite values")))
-    assert isinstance(err, DataError) and (err.path, err.episode, err.field) == ("/d/x.parquet", 3, "action")
+    assert isinstance(err, DataError)
+    assert (err.path, err.episode, err.field) == ("/d/x.parquet", 3, "action")
     assert str(err) == "/d/x.parquet: episode 3: field 'action': non-finite values"
     script = tmp_path / "bad_video.py"
     script.write_text(_BAD_VIDEO_WITH_WORKERS)
-    r = subprocess.run([sys.executable, str(script), str(tmp_path / "ds")], capture_output=True, text=True,
-                       timeout=300)
+    r = subprocess.run([sys.executable, str(script), str(tmp_path / "ds")], capture_output=True,
+                       text=True, timeout=300)
     assert r.returncode != 0
     last = r.stderr.strip().splitlines()
     (line,) = [ln for ln in last if ln.startswith("evojax.data.video.DataError: ")]
-    assert "episode_000000.mp4: episode 0: field 'observation.images.front': corrupt or truncated video" in line
+    assert ("episode_000000.mp4: episode 0: field 'observation.images.front': "
+            "corrupt or truncated video") in line
     assert "TypeError" not in r.stderr and "leaked" not in r.stderr

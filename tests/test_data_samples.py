@@ -187,7 +187,8 @@ def test_windows_padding_masks_prompts_views(setup):
 def test_cached_frames_equal_decoded_frames_and_decode_once(setup):
     _, cfg, stats = setup
     plain = SampleSource(cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True)
-    cached = SampleSource(cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True, cache_frames=True)
+    cached = SampleSource(cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True,
+                          cache_frames=True)
     order = np.random.default_rng(0).permutation(len(plain))
     for k in order:
         a, b = plain[int(k)], cached[int(k)]
@@ -212,7 +213,8 @@ def test_bad_episodes_error_or_skip(setup, tmp_path):
     (tmp_path / "v21a/videos/chunk-000" / CAM1 / "episode_000001.mp4").write_bytes(b"garbage")
     with pytest.raises(DataError, match=rf"episode_000001\.mp4: episode 1: field '{CAM1}': corrupt"):
         SampleSource(bad_cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True)
-    src = SampleSource(bad_cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True, skip_bad_episodes=True)
+    src = SampleSource(bad_cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True,
+                       skip_bad_episodes=True)
     assert len(src.bad_episodes) == 1 and src.bad_episodes[0][1] == 1 and "corrupt" in src.bad_episodes[0][2]
     assert len(src) == 25 - 3  # episode 1 of v21a (2 rows, 3 windows) left out
     # a dimension above the maximum names file, episode and field
@@ -227,7 +229,8 @@ def test_bad_episodes_error_or_skip(setup, tmp_path):
     lines = (tmp_path / "v21b/meta/episodes.jsonl").read_text().replace('"length": 2', '"length": 3')
     (tmp_path / "v21b/meta/episodes.jsonl").write_text(lines)
     with pytest.raises(DataError, match=r"v21b/data/chunk-000/episode_000000\.parquet: episode 0: .*shorter than expected"):
-        SampleSource(bad_cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True, skip_bad_episodes=False)
+        SampleSource(bad_cfg, stats, horizon=3, image_size=32, allow_missing_cameras=True,
+                     skip_bad_episodes=False)
 
 
 def test_view_map_camera_absent_from_the_dataset_fails_at_load_listing_its_cameras(setup):
@@ -236,25 +239,29 @@ def test_view_map_camera_absent_from_the_dataset_fails_at_load_listing_its_camer
     black views only. Both fail at load (stats and samples), listing the dataset's cameras."""
     cfg_path, cfg, stats = setup
     cams = re.escape(str(sorted([FRONT, WRIST])))
-    with pytest.raises(ConfigError, match=r"data_groups\.arm_b\.v3set\.view_map: camera 'observation.images.side' "
-                                          rf"not in the dataset \(dataset .*v3set has cameras {cams}\)"):
+    side = "camera 'observation.images.side'"
+    with pytest.raises(ConfigError, match=rf"data_groups\.arm_b\.v3set\.view_map: {side} not in "
+                                          rf"the dataset \(dataset .*v3set has cameras {cams}\)"):
         compute_norm_stats(cfg, progress=False)
-    with pytest.raises(ConfigError, match=r"v3set\.view_map: camera 'observation.images.side' not in"):
+    with pytest.raises(ConfigError, match=rf"v3set\.view_map: {side} not in"):
         SampleSource(cfg, stats, horizon=3, image_size=32)
     v21b = next(s for s in cfg.datasets if s.name == "v21b")
     no_map = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3,
                            "data_groups": {"arm_b": {"v21b": {"path": str(v21b.path)}}}})
-    with pytest.raises(ConfigError, match=r"data_groups\.arm_b\.v21b\.view_map: missing, and none of the default "
-                                          rf"cameras .* exists \(dataset .*v21b has cameras \['{FRONT}'\]\)"):
+    with pytest.raises(ConfigError, match=r"data_groups\.arm_b\.v21b\.view_map: missing, and none "
+                                          r"of the default cameras .* exists \(dataset .*v21b has "
+                                          rf"cameras \['{FRONT}'\]\)"):
         SampleSource(no_map, stats, horizon=3, image_size=32)
     named = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3,
-                          "data_groups": {"arm_b": {"v21b": {"path": str(v21b.path), "view_map": {"image_1": FRONT}}}}})
-    assert SampleSource(named, stats, horizon=3, image_size=32)[0]["image_mask"].tolist() == [True, False, False]
+                          "data_groups": {"arm_b": {"v21b": {"path": str(v21b.path),
+                                                             "view_map": {"image_1": FRONT}}}}})
+    mask = SampleSource(named, stats, horizon=3, image_size=32)[0]["image_mask"]
+    assert mask.tolist() == [True, False, False]
 
 
 def _overwrite_float32(path, old: float, new: float) -> None:
-    """Rewrites `path` uncompressed (same values), then replaces the bytes of float32 `old` (once) by
-    `new`'s: a change inside the data pages, footer intact (parquet keeps no checksum here)."""
+    """Rewrites `path` uncompressed (same values), then replaces the bytes of float32 `old` (once)
+    by `new`'s: a change inside the data pages, footer intact (parquet keeps no checksum here)."""
     import pyarrow.parquet as pq
 
     pq.write_table(pq.read_table(path), path, compression="NONE", use_dictionary=False)
@@ -266,18 +273,19 @@ def _overwrite_float32(path, old: float, new: float) -> None:
 
 @pytest.mark.parametrize("layout", ["v2.1", "v3.0", "dataset stats only"])
 def test_changed_parquet_bytes_leave_the_recorded_bounds_and_name_the_episode(tmp_path, layout):
-    """Parquet bytes changed after writing load silently (no checksum): the state values then leave the
-    bounds the dataset recorded (per episode, else meta/stats.json), which stats computation and
+    """Parquet bytes changed after writing load silently (no checksum): the state values then leave
+    the bounds the dataset recorded (per episode, else meta/stats.json), which stats computation and
     sample indexing check, naming file, episode and field."""
     import pyarrow.parquet as pq
 
     t = np.arange(6, dtype=np.float32)
     eps = [_ep("a", np.stack([10 + t, -t], 1), np.stack([t, t], 1), **{FRONT: color_frames(t)}),
-           _ep("b", np.stack([20 + t, 0.25 * t], 1), np.stack([t, -t], 1), **{FRONT: color_frames(t)})]
+           _ep("b", np.stack([20 + t, 0.25 * t], 1), np.stack([t, -t], 1),
+               **{FRONT: color_frames(t)})]
     root = tmp_path / "ds"
     (write_lerobot_v30 if layout == "v3.0" else write_lerobot_v21)(root, eps, fps=10)
-    cfg = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3,
-                        "data_groups": {"arm": {"ds": {"path": str(root), "view_map": {"image_1": FRONT}}}}})
+    cfg = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "data_groups": {
+        "arm": {"ds": {"path": str(root), "view_map": {"image_1": FRONT}}}}})
     stats = compute_norm_stats(cfg, progress=False)  # the intact dataset passes
     (data_file,) = [p for p in root.rglob("*.parquet") if "data" in p.parts and
                     "observation.state" in pq.read_schema(p).names and 22.0 in
@@ -286,14 +294,16 @@ def test_changed_parquet_bytes_leave_the_recorded_bounds_and_name_the_episode(tm
     if layout == "dataset stats only":  # as v2.0: meta/stats.json, no per-episode stats
         per_episode = (root / "meta" / "episodes_stats.jsonl").read_text().splitlines()
         recs = [json.loads(line)["stats"]["observation.state"] for line in per_episode]
+        lo, hi = np.min([r["min"] for r in recs], 0), np.max([r["max"] for r in recs], 0)
         (root / "meta" / "stats.json").write_text(json.dumps({"observation.state": {
-            "min": np.min([r["min"] for r in recs], 0).tolist(), "max": np.max([r["max"] for r in recs], 0).tolist()}}))
+            "min": lo.tolist(), "max": hi.tolist()}}))
         (root / "meta" / "episodes_stats.jsonl").unlink()
         recorded, episode_bounds_hit = "meta/stats.json", False
     else:
-        recorded, episode_bounds_hit = "episodes" if layout == "v3.0" else "episodes_stats.jsonl", True
-    want = (rf"{re.escape(data_file.name)}: episode 1: field 'observation.state': 1 of 6 rows outside the bounds "
-            rf"recorded in .*{recorded} \(row 2 dim 0: 2200 not in \[20, 25\]\)")
+        recorded = "episodes" if layout == "v3.0" else "episodes_stats.jsonl"
+        episode_bounds_hit = True
+    want = (rf"{re.escape(data_file.name)}: episode 1: field 'observation.state': 1 of 6 rows "
+            rf"outside the bounds recorded in .*{recorded} \(row 2 dim 0: 2200 not in \[20, 25\]\)")
     if not episode_bounds_hit:  # the whole dataset's state dim 0 spans [10, 25]
         want = want.replace(r"\[20, 25\]", r"\[10, 25\]")
     with pytest.raises(DataError, match=want):

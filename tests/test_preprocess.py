@@ -234,7 +234,7 @@ def test_bad_inputs_raise():
         P.preprocess_internvl(img.astype(np.int32))
 
 
-DA3_CUBIC_TIE_WINDOW = 1e-4  # |exact resample - (k + 0.5)| of every pixel where evojax and OpenCV differ
+DA3_CUBIC_TIE_WINDOW = 1e-4  # |exact resample - (k + 0.5)| where evojax and OpenCV differ
 DA3_CUBIC_MAX_FRACTION = 1e-4  # of values that differ (by one level), 448 -> 504
 DA3_CUBIC_MAX_RELATIVE = 1e-4  # ||normalized difference|| / ||normalized OpenCV input||
 
@@ -242,9 +242,9 @@ DA3_CUBIC_MAX_RELATIVE = 1e-4  # ||normalized difference|| / ||normalized OpenCV
 @needs_cv2
 def test_da3_cubic_resize_bound_against_opencv():
     """The DA3 448 -> 504 cubic resize (docs/preprocessing.md states these bounds): evojax and
-    cv2.resize(INTER_CUBIC) differ by at most one level, only on pixels whose exact resample (float64)
-    lies on a half-level tie, which IPP's float arithmetic breaks either way; the normalized DA3 input
-    then differs by under 1e-4 relative."""
+    cv2.resize(INTER_CUBIC) differ by at most one level, only on pixels whose exact resample
+    (float64) lies on a half-level tie, which IPP's float arithmetic breaks either way; the
+    normalized DA3 input then differs by under 1e-4 relative."""
     if not cv2.ipp.useIPP():
         pytest.skip("cv2_cubic follows OpenCV's IPP path; IPP is off here")
     ry = P.resize_matrix(448, 504, "cv2_cubic").astype(np.float64)
@@ -258,8 +258,10 @@ def test_da3_cubic_resize_bound_against_opencv():
         assert worst <= 1 and frac <= DA3_CUBIC_MAX_FRACTION, (seed, worst, frac)
         exact = np.einsum("uh,hwc,vw->uvc", ry64, img.astype(np.float64), ry64, optimize=True)
         off = got != want
-        assert np.all(np.abs(exact[off] - np.floor(exact[off]) - 0.5) < DA3_CUBIC_TIE_WINDOW), exact[off]
-        a, b = np.asarray(P.preprocess_da3(img), np.float64), _torch_normalize(want.astype(np.uint8))
+        tie_distance = np.abs(exact[off] - np.floor(exact[off]) - 0.5)
+        assert np.all(tie_distance < DA3_CUBIC_TIE_WINDOW), exact[off]
+        a = np.asarray(P.preprocess_da3(img), np.float64)
+        b = _torch_normalize(want.astype(np.uint8))
         rel = np.linalg.norm(a - b) / np.linalg.norm(b)
         assert rel <= DA3_CUBIC_MAX_RELATIVE, (seed, rel)
         print(f"seed {seed}: {int(off.sum())} of {off.size} values differ, relative {rel:.2e}")

@@ -343,13 +343,13 @@ class _Killed(BaseException):
 
 
 def test_resume_at_num_steps_rewrites_a_half_written_final(stage1_run, tmp_path, monkeypatch):
-    """The workdir of a run killed while writing final/ (all checkpoints saved, final/ half-written):
+    """The workdir of a run killed while writing final/ (checkpoints saved, final/ half-written):
     resume=True saves no checkpoint again (orbax: StepAlreadyExistsError) and writes final/ anew."""
     import shutil
 
     from evojax.convert.checkpoint import load_checkpoint
 
-    monkeypatch.setattr(Trainer, "model_flops_per_step", lambda self: float("nan"))  # MFU: not tested here
+    monkeypatch.setattr(Trainer, "model_flops_per_step", lambda self: float("nan"))  # no MFU here
     shutil.copytree(stage1_run["workdir"], tmp_path, dirs_exist_ok=True)
     final = tmp_path / "final"
     os.remove(final / "model_config.json")
@@ -378,7 +378,8 @@ def test_export_final_replaces_final_atomically(tmp_path):
     export_final(str(tmp_path), write("one"), {"step": 1})
     with pytest.raises(_Killed):
         export_final(str(tmp_path), write("two", die=True), {"step": 2})
-    assert (tmp_path / "final" / "params").read_text() == "one" and not list(tmp_path.glob(".final*"))
+    assert (tmp_path / "final" / "params").read_text() == "one"
+    assert not list(tmp_path.glob(".final*"))
     os.makedirs(tmp_path / ".final.tmp-left-by-a-kill")
     export_final(str(tmp_path), write("three"), {"step": 3})
     assert (tmp_path / "final" / "params").read_text() == "three"
@@ -392,8 +393,8 @@ def test_fresh_run_refuses_a_used_workdir_unless_overwrite(stage1_run, tmp_path)
     from evojax.training.checkpoints import WorkdirInUse, checkpoint_steps, claim_workdir
 
     used = stage1_run["workdir"]
-    with pytest.raises(WorkdirInUse, match=r"checkpoints at steps \[2, 4\] and final/.*resume=True.*"
-                                           r"another --config.workdir.*overwrite=True"):
+    with pytest.raises(WorkdirInUse, match=r"checkpoints at steps \[2, 4\] and final/.*resume=True"
+                                           r".*another --config.workdir.*overwrite=True"):
         Trainer(tiny_config(used))
     assert checkpoint_steps(used) == [2, 4]  # untouched
     claim_workdir(str(used), resume=True, overwrite=False)  # resuming is what a used workdir is for

@@ -16,9 +16,9 @@ image_k -> observation.images.image_k for k = 1..3. Every camera a view_map name
 image feature of its dataset; without a view_map the default cameras the dataset has are used, and
 at least one must exist (`check_cameras`, at load: else training would see only black views). The
 reference instead skips absent cameras silently; `allow_missing_cameras` (SampleSource,
-compute_norm_stats, training config data.allow_missing_cameras) does so too, with a warning. Other per-dataset keys of the reference
-(process_suite, decoder_cache_size, ...) are accepted and ignored, except use_delta_action: true,
-which is not implemented and raises.
+compute_norm_stats, training config data.allow_missing_cameras) does so too, with a warning.
+Other per-dataset keys of the reference (process_suite, decoder_cache_size, ...) are accepted and
+ignored, except use_delta_action: true, which is not implemented and raises.
 """
 
 from __future__ import annotations
@@ -117,15 +117,15 @@ def check_cameras(spec: DatasetSpec, cameras: list[str], allow_missing: bool = F
     if allow_missing:
         missing = [k for k in spec.views if k not in cameras]
         if missing and not (spec.default_views and set(spec.views) & set(cameras)):
-            log.warning("dataset %s (%s.%s): cameras %s absent (it has %s): their views are skipped",
-                        spec.path, spec.embodiment, spec.name, missing, sorted(cameras))
+            log.warning("dataset %s (%s.%s): cameras %s absent (it has %s): their views are "
+                        "skipped", spec.path, spec.embodiment, spec.name, missing, sorted(cameras))
         return
     where = f"data_groups.{spec.embodiment}.{spec.name}.view_map"
     has = f"dataset {spec.path} has cameras {sorted(cameras)}"
     if spec.default_views:
         if not set(spec.views) & set(cameras):
-            raise ConfigError(f"{where}: missing, and none of the default cameras {list(spec.views)} "
-                              f"exists ({has}); name them in a view_map")
+            raise ConfigError(f"{where}: missing, and none of the default cameras "
+                              f"{list(spec.views)} exists ({has}); name them in a view_map")
         return
     missing = [k for k in spec.views if k not in cameras]
     if missing:

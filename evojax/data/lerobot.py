@@ -163,7 +163,8 @@ class LeRobotDataset:
         self.features: dict = self.info["features"]
         self.video_keys = [k for k, f in self.features.items() if f.get("dtype") == "video"]
         self.image_keys = [k for k, f in self.features.items() if f.get("dtype") == "image"]
-        self._episode_bounds: dict[int, dict[str, tuple[list, list]]] = {}  # episode -> key -> (min, max)
+        # episode -> feature key -> (min, max) of its recorded per-episode stats
+        self._episode_bounds: dict[int, dict[str, tuple[list, list]]] = {}
         self._episode_bounds_file = self.root / "meta" / "episodes_stats.jsonl"
         if self.version.startswith("v2."):
             self.tasks, self.episodes = self._load_v2()
@@ -243,15 +244,18 @@ class LeRobotDataset:
             for c in need:
                 if c not in t.column_names:
                     raise DataError(f, "-", c, "missing column in meta/episodes")
-            bounds = [c for c in t.column_names if c.startswith("stats/") and c.endswith(("/min", "/max"))]
-            rows += t.select([c for c in need + ["tasks"] + bounds if c in t.column_names]).to_pylist()
+            bounds = [c for c in t.column_names
+                      if c.startswith("stats/") and c.endswith(("/min", "/max"))]
+            keep = [c for c in need + ["tasks"] + bounds if c in t.column_names]
+            rows += t.select(keep).to_pylist()
             self._episode_bounds_file = meta / "episodes"
         episodes = []
         for r in sorted(rows, key=lambda r: r["episode_index"]):
             e = int(r["episode_index"])
-            keys = {c[len("stats/"):-len("/min")] for c in r if c.startswith("stats/") and c.endswith("/min")}
-            self._episode_bounds[e] = {k: (r[f"stats/{k}/min"], r[f"stats/{k}/max"]) for k in keys
-                                       if r.get(f"stats/{k}/min") is not None and r.get(f"stats/{k}/max") is not None}
+            keys = {c[len("stats/"):-len("/min")] for c in r
+                    if c.startswith("stats/") and c.endswith("/min")}
+            lo_hi = {k: (r.get(f"stats/{k}/min"), r.get(f"stats/{k}/max")) for k in keys}
+            self._episode_bounds[e] = {k: b for k, b in lo_hi.items() if None not in b}
             loc = {"chunk_index": int(r["data/chunk_index"]), "file_index": int(r["data/file_index"])}
             videos = {}
             for k in self.video_keys:
@@ -329,7 +333,8 @@ class LeRobotDataset:
         try:
             lo, hi = (np.asarray(b, np.float64).reshape(-1) for b in rec)
         except (TypeError, ValueError):
-            raise DataError(where, ep.index, key, f"recorded min/max are not numbers: {rec!r}") from None
+            raise DataError(where, ep.index, key,
+                            f"recorded min/max are not numbers: {rec!r}") from None
         return lo, hi, where
 
     def check_recorded_bounds(self, ep: Episode, key: str, x: np.ndarray) -> None:
@@ -341,17 +346,18 @@ class LeRobotDataset:
         lo, hi, where = bounds
         x = np.asarray(x, np.float64).reshape(len(x), -1)
         if lo.shape != (x.shape[1],) or hi.shape != (x.shape[1],):
-            raise DataError(where, ep.index, key, f"recorded min/max have {lo.size}/{hi.size} values, "
-                            f"the data {x.shape[1]} per row")
+            raise DataError(where, ep.index, key, f"recorded min/max have {lo.size}/{hi.size} "
+                            f"values, the data {x.shape[1]} per row")
         tol = BOUNDS_TOLERANCE * np.maximum(1.0, np.maximum(np.abs(lo), np.abs(hi)))
         bad = (x < lo - tol) | (x > hi + tol)
         if bad.any():
             rows, dims = np.nonzero(bad)
             r, d = int(rows[0]), int(dims[0])
             raise DataError(ep.data_file, ep.index, key,
-                            f"{len(set(rows.tolist()))} of {len(x)} rows outside the bounds recorded in {where} "
-                            f"(row {r} dim {d}: {x[r, d]:.6g} not in [{lo[d]:.6g}, {hi[d]:.6g}]): the file "
-                            "changed after its stats were written (corrupt?)")
+                            f"{len(set(rows.tolist()))} of {len(x)} rows outside the bounds "
+                            f"recorded in {where} (row {r} dim {d}: {x[r, d]:.6g} not in "
+                            f"[{lo[d]:.6g}, {hi[d]:.6g}]): the file changed after its stats were "
+                            "written (corrupt?)")
 
     def image(self, ep: Episode, key: str, row: int) -> np.ndarray:
         """uint8 (H, W, 3) parquet image of feature `key` at episode row `row`."""

@@ -238,7 +238,8 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
     if stats_path:
         stats = load_norm_stats(stats_path)
     else:
-        stats = compute_norm_stats(cfg, progress=jax.process_index() == 0, allow_missing_cameras=allow_missing)
+        stats = compute_norm_stats(cfg, progress=jax.process_index() == 0,
+                                   allow_missing_cameras=allow_missing)
         workdir = getattr(config, "workdir", "") or ""
         if workdir and jax.process_index() == 0:
             import os
@@ -247,7 +248,8 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
     vis = model_cfg.backbone.vision
     source = SampleSource(cfg, stats, horizon=model_cfg.expert.horizon, image_size=get("image_size", vis.image_size),
                           skip_bad_episodes=bool(get("skip_bad_episodes", False)),
-                          cache_frames=bool(get("cache_frames", False)), allow_missing_cameras=allow_missing)
+                          cache_frames=bool(get("cache_frames", False)),
+                          allow_missing_cameras=allow_missing)
     if source.bad_episodes:
         log.warning("skip_bad_episodes: left out %d bad episodes: %s", len(source.bad_episodes),
                     "; ".join(err for _, _, err in source.bad_episodes[:5]))

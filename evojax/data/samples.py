@@ -61,7 +61,8 @@ class SampleSource:
 
     def __init__(self, cfg: DataConfig, norm_stats: Mapping, horizon: int = 50, *, image_size: int | None = 448,
                  skip_bad_episodes: bool = False, decoder_cache: int = 16, tolerance_s: float = 1e-4,
-                 probe_videos: bool = True, cache_frames: bool = False, allow_missing_cameras: bool = False):
+                 probe_videos: bool = True, cache_frames: bool = False,
+                 allow_missing_cameras: bool = False):
         if horizon <= 0:
             raise ValueError(f"horizon: expected a positive int, got {horizon}")
         self.cfg, self.horizon, self.image_size = cfg, int(horizon), image_size

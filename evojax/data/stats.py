@@ -29,11 +29,12 @@ def summarize(x: np.ndarray) -> dict[str, np.ndarray]:
             "count": np.asarray([x.shape[0]])}
 
 
-def compute_norm_stats(cfg: DataConfig, progress: bool = True, allow_missing_cameras: bool = False) -> dict:
+def compute_norm_stats(cfg: DataConfig, progress: bool = True,
+                       allow_missing_cameras: bool = False) -> dict:
     """{embodiment: {"observation.state": stats, "action": stats}} from the config's datasets (their
     view_maps are checked first: `check_cameras`)."""
     opened = [(spec, LeRobotDataset(spec.path)) for spec in cfg.datasets]
-    for spec, ds in opened:  # a view_map naming a camera its dataset lacks fails before the long pass
+    for spec, ds in opened:  # a view_map camera its dataset lacks fails before the long pass
         check_cameras(spec, ds.video_keys + ds.image_keys, allow_missing_cameras)
     total = sum(len(ds.episodes) for _, ds in opened)
     pooled: dict[str, dict[str, list]] = {e: {STATE: [], ACTION: []} for e in cfg.embodiments}

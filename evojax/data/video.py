@@ -31,10 +31,11 @@ class DataError(ValueError):
     """Bad dataset content; the message names file, episode and field."""
 
     def __init__(self, path, episode, field_name, problem):
-        self.path, self.episode, self.field, self.problem = str(path), episode, field_name, str(problem)
+        self.path, self.episode, self.field = str(path), episode, field_name
+        self.problem = str(problem)
         super().__init__(f"{path}: episode {episode}: field {field_name!r}: {problem}")
 
-    def __reduce__(self):  # rebuilt from its four parts (a loader worker sends it to the main process)
+    def __reduce__(self):  # rebuilt from its parts: a loader worker sends it to the main process
         return type(self), (self.path, self.episode, self.field, self.problem)
 
 

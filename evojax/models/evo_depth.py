@@ -38,8 +38,8 @@ class EvoDepthConfig:
     sampler_unroll: int = 1  # Euler loop unroll factor (>= num_inference_steps: fully unrolled)
     # dtype t is rounded to before use in training (bfloat16 replicates the reference's DeepSpeed run)
     t_dtype: Any = jnp.float32
-    # InternViT pixels rounded to bfloat16 (then cast to the vision dtype), as the reference's embedder
-    # casts them whatever the model dtype; False feeds the exact normalized pixels
+    # InternViT pixels rounded to bfloat16 (then cast to the vision dtype), as the reference's
+    # embedder casts them whatever the model dtype; False feeds the exact normalized pixels
     vit_pixels_bf16: bool = True
 
     def __post_init__(self):

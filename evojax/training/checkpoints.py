@@ -38,13 +38,14 @@ def checkpoint_steps(workdir: str) -> list[int]:
     root = os.path.join(workdir, "checkpoints")
     if not os.path.isdir(root):
         return []
-    return sorted(int(n) for n in os.listdir(root) if n.isdigit() and os.path.isdir(os.path.join(root, n)))
+    return sorted(int(n) for n in os.listdir(root)
+                  if n.isdigit() and os.path.isdir(os.path.join(root, n)))
 
 
 def claim_workdir(workdir: str, *, resume: bool, overwrite: bool) -> None:
     """Before a run starts: a fresh run (not `resume`) refuses a workdir holding checkpoints or a
-    `final/` of an earlier run (orbax would skip every save older than the existing steps and the run
-    would end without results); with `overwrite` those outputs are deleted first (by process 0)."""
+    `final/` of an earlier run (orbax would skip every save older than the existing steps and the
+    run would end without results); with `overwrite` those outputs are deleted first (process 0)."""
     if resume:
         return
     steps = checkpoint_steps(workdir)
@@ -54,9 +55,10 @@ def claim_workdir(workdir: str, *, resume: bool, overwrite: bool) -> None:
     if not overwrite:
         found = [f"checkpoints at steps {steps}"] if steps else []
         found += ["final/"] if has_final else []
-        raise WorkdirInUse(f"workdir {os.path.abspath(workdir)} holds an earlier run's {' and '.join(found)}: "
-                           "pass --config.resume=True to continue that run, choose another "
-                           "--config.workdir, or pass --config.overwrite=True to delete them")
+        raise WorkdirInUse(f"workdir {os.path.abspath(workdir)} holds an earlier run's "
+                           f"{' and '.join(found)}: pass --config.resume=True to continue "
+                           "that run, choose another --config.workdir, or pass "
+                           "--config.overwrite=True to delete them")
     if jax.process_index() == 0:
         for name in RUN_OUTPUTS:
             path = os.path.join(workdir, name)
@@ -75,8 +77,9 @@ def export_final(workdir: str, write: Callable[[str], Any], training: dict) -> s
     place. Leftovers of an export that was killed are removed first. Returns the final path."""
     workdir = os.path.abspath(workdir)
     final = os.path.join(workdir, FINAL)
-    for stale in glob.glob(os.path.join(workdir, f".{FINAL}.tmp-*")) + glob.glob(os.path.join(workdir, f".{FINAL}.old-*")):
-        shutil.rmtree(stale, ignore_errors=True)
+    for kind in ("tmp", "old"):
+        for stale in glob.glob(os.path.join(workdir, f".{FINAL}.{kind}-*")):
+            shutil.rmtree(stale, ignore_errors=True)
     tmp = tempfile.mkdtemp(prefix=f".{FINAL}.tmp-", dir=workdir)
     old = None
     try:

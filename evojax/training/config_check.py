@@ -11,8 +11,8 @@ import math
 import os
 from typing import Any, Iterable
 
-from evojax.training.model_config import (ATTENTION, COMPUTE_DTYPES, FILM_MODES, MASK_MODES, PRESETS,
-                                          remat_policies)
+from evojax.training.model_config import (ATTENTION, COMPUTE_DTYPES, FILM_MODES, MASK_MODES,
+                                          PRESETS, remat_policies)
 
 DATA_SOURCES = ("synthetic", "lerobot")
 
@@ -70,7 +70,7 @@ class _Checker:
 
 
 def config_problems(config) -> list[str]:
-    """Every problem of `config` (an ml_collections.ConfigDict of configs/common.py), one line each."""
+    """Every problem of `config` (a ConfigDict of configs/common.py), one line each."""
     from evojax.training.freeze import STAGE_TABLES
 
     ck = _Checker(config)
@@ -95,9 +95,10 @@ def config_problems(config) -> list[str]:
     if (not isinstance(mesh, (tuple, list)) or len(mesh) != 3
             or not all(_is_int(m) and (m > 0 or m == -1) for m in mesh)
             or sum(m == -1 for m in mesh) > 1):
-        ck.bad("mesh_shape", f"expected 3 ints (data, fsdp, tensor), each > 0 or one -1, got {mesh!r}")
+        ck.bad("mesh_shape", f"expected 3 ints (data, fsdp, tensor), each > 0 or one -1, "
+                             f"got {mesh!r}")
     if ck.get("resume") and ck.get("overwrite"):
-        ck.bad("overwrite", "cannot be combined with resume=True (overwrite deletes what resume reads)")
+        ck.bad("overwrite", "cannot be combined with resume=True (it deletes what resume reads)")
     if ck.get("eval_every"):
         ck.int_at_least("eval_episodes", 1, "a positive int")
         ck.int_at_least("eval_execute_steps", 1, "a positive int")
@@ -149,7 +150,8 @@ def _model_problems(ck: _Checker) -> None:
         ck.int_at_least(f"model.{key}", 1, "a positive int")
     size = ck.get("model.image_size", 0)
     if not _is_int(size) or size < 0 or size % 28:
-        ck.bad("model.image_size", f"expected 0 (the preset's) or a positive multiple of 28, got {size!r}")
+        ck.bad("model.image_size", f"expected 0 (the preset's) or a positive multiple of 28, "
+                                   f"got {size!r}")
 
 
 def check_config(config) -> None:
@@ -172,7 +174,8 @@ def override_problems(config, argv: Iterable[str], flag: str = "config") -> list
             if not hasattr(node, "keys") or part not in node:
                 known = sorted(node.keys()) if hasattr(node, "keys") else []
                 where = ".".join([flag, *walked]) or flag
-                hint = f" ({where} has: {', '.join(known)})" if known else f" ({where} is not a section)"
+                hint = (f" ({where} has: {', '.join(known)})" if known
+                        else f" ({where} is not a section)")
                 problems.append(f"{flag}.{path}: unknown key{hint}")
                 break
             node = node[part]

@@ -14,7 +14,7 @@ from evojax.models.sem import FILM_MODES
 
 PRESETS = ("full", "small", "tiny")
 ATTENTION = ("auto", "cudnn", "xla", "")
-COMPUTE_DTYPES = ("float32", "bfloat16", "float16")  # model.dtype / param_dtype / training frozen_dtype
+COMPUTE_DTYPES = ("float32", "bfloat16", "float16")  # model.dtype, param_dtype; frozen_dtype
 
 
 def model_section(preset: str = "full") -> ml_collections.ConfigDict:
@@ -40,7 +40,7 @@ def model_section(preset: str = "full") -> ml_collections.ConfigDict:
     c.attention_impl = "auto"    # 'auto' (cuDNN's fused kernels on GPUs for bf16/fp16, the expert on XLA's;
                                  # XLA's elsewhere) | 'cudnn' | 'xla' | '' (= 'xla')
     c.image_size = 0             # > 0: InternViT and IDEM input size (a multiple of 28); 0 = the preset's
-    c.vit_pixels_bf16 = True     # InternViT pixels rounded to bf16 whatever the dtype, as the reference
+    c.vit_pixels_bf16 = True     # InternViT pixels rounded to bf16 whatever the dtype (reference)
     return c
 
 
@@ -91,6 +91,6 @@ def build_model_config(c: ml_collections.ConfigDict, backend: str | None = None)
         base, backbone=dataclasses.replace(bb, vision=vision, lm=lm),
         idem=idem,
         sem=dataclasses.replace(base.sem, film_mode=c.film_mode), expert=expert, use_depth=c.use_depth,
-        num_inference_steps=c.num_inference_steps, sampler_unroll=int(c.get("sampler_unroll", 1)), t_dtype=jnp.dtype(c.t_dtype),
-        vit_pixels_bf16=bool(c.get("vit_pixels_bf16", True)))
+        num_inference_steps=c.num_inference_steps, sampler_unroll=int(c.get("sampler_unroll", 1)),
+        t_dtype=jnp.dtype(c.t_dtype), vit_pixels_bf16=bool(c.get("vit_pixels_bf16", True)))
     return cfg.with_attention(impl, expert_impl)

@@ -347,9 +347,10 @@ class Trainer:
             return {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
                     "skipped": int(self.state.skipped)}
         variables = jax.device_get(self.state.variables())
+        norm_stats = _jsonable(getattr(self.source, "norm_stats", None))
         export_final(c.workdir, lambda path: save_checkpoint(
-            path, self.model_cfg, variables, norm_stats=_jsonable(getattr(self.source, "norm_stats", None)),
-            overwrite=True, prompt_length=int(c.data.seq_len)),
+            path, self.model_cfg, variables, norm_stats=norm_stats, overwrite=True,
+            prompt_length=int(c.data.seq_len)),
             {"step": step, "stage": c.stage, "config": c.to_dict()})
         summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
                    "skipped": int(self.state.skipped)}
