@@ -25,8 +25,9 @@ import orbax.checkpoint as ocp
 from evojax.training.metrics_log import RUN_ID_FILE
 
 FINAL = "final"
-# What a run writes into its workdir (TensorBoard, W&B's run id and norm stats included).
-RUN_OUTPUTS = ("checkpoints", FINAL, "summary.json", "tb", RUN_ID_FILE, "norm_stats.json")
+# What a run's results are in its workdir, deleted by `overwrite` (norm_stats.json is kept: it may
+# be the input data.norm_stats_path, and a run that computes stats rewrites it).
+RUN_OUTPUTS = ("checkpoints", FINAL, "summary.json", "tb", RUN_ID_FILE)
 
 
 class WorkdirInUse(RuntimeError):
