@@ -15,6 +15,7 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.workdir = f"runs/{stage}"
     c.init_from = ""                 # previous stage's workdir (weights only) or an evojax params dir
     c.resume = False                 # continue an interrupted run of this stage from workdir
+    c.overwrite = False              # a fresh run in a workdir with checkpoints: delete them first
     c.seed = 0
     c.host_init = True               # random init drawn on the host CPU, then sharded (False: jitted on device)
     c.batch_size = 16                # global batch
@@ -55,4 +56,5 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.data.norm_stats_path = ""      # '' computes them from parquet (written to WORKDIR/norm_stats.json)
     c.data.skip_bad_episodes = False
     c.data.cache_frames = False      # decode each episode's video once and keep the frames in memory
+    c.data.allow_missing_cameras = False  # True: skip view_map cameras a dataset lacks (reference)
     return c
