@@ -1,27 +1,40 @@
-# One-command setup + tests on a fresh machine (only Python 3.11 needed): `make test`.
-PYTHON ?= python3
+# `make demo`: runtime dependencies into .venv/, then scripts/demo.sh. `make test`: adds the test set
+# and runs the suite. Needs Python 3.11 or 3.12 (found automatically, or `make ... PYTHON=/path/to/python`).
+PYTHON ?=
 VENV ?= .venv
 PY := $(VENV)/bin/python
+RUNTIME_STAMP := $(VENV)/.evojax-runtime
 STAMP := $(VENV)/.evojax-installed
 PYTEST_ARGS ?=
 
-.PHONY: test demo setup clean-venv
+.PHONY: test demo demo-full setup setup-runtime clean-venv
 
+setup-runtime: $(RUNTIME_STAMP)
 setup: $(STAMP)
 
-$(STAMP): requirements/runtime.txt requirements/test.txt requirements/test-nodeps.txt pyproject.toml
-	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+$(RUNTIME_STAMP): requirements/runtime.txt pyproject.toml
+	test -x $(PY) || { py=$$(bash scripts/find_python.sh "$(PYTHON)") && $$py -m venv $(VENV); }
 	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -r requirements/runtime.txt
+	$(PY) -m pip install -q --no-deps -e .
+	touch $@
+
+# The test set on top of the runtime set (installed together, so the runtime pins hold).
+$(STAMP): $(RUNTIME_STAMP) requirements/test.txt requirements/test-nodeps.txt
 	$(PY) -m pip install -q -r requirements/runtime.txt -r requirements/test.txt
 	$(PY) -m pip install -q --no-deps -r requirements/test-nodeps.txt
-	$(PY) -m pip install -q --no-deps -e .
-	touch $(STAMP)
+	touch $@
 
 test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadfile tests $(PYTEST_ARGS)
 
-demo: $(STAMP)
+demo: $(RUNTIME_STAMP)
 	PY=$(PY) bash scripts/demo.sh
+
+# About an hour on 2 CPU cores: two tasks, image augmentation, evaluated on an unseen table colour too.
+demo-full: $(RUNTIME_STAMP)
+	PY=$(PY) DEMO_CONFIG=demo_full DEMO_TASKS="press_button place_orange_in_box" \
+	  DEMO_VARIANTS="default table_color" bash scripts/demo.sh
 
 clean-venv:
 	rm -rf $(VENV)

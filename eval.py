@@ -18,6 +18,7 @@ import os
 import sys
 import time
 
+from evojax.cli import name_list
 from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()  # before jax is imported
@@ -28,8 +29,8 @@ def parse(argv=None):
     p.add_argument("--suite", default="mjx", choices=["mjx", "metaworld", "libero"])
     p.add_argument("--checkpoint", default=None, help="an evojax checkpoint dir (train.py's WORKDIR/final, or converted)")
     p.add_argument("--policy", default="model", choices=["model", "expert", "random"])
-    p.add_argument("--tasks", nargs="*", default=None, help="task names (default: all)")
-    p.add_argument("--variants", nargs="*", default=["default"])
+    p.add_argument("--tasks", nargs="*", default=None, help="task names, space- or comma-separated (default: all)")
+    p.add_argument("--variants", nargs="*", default=["default"], help="space- or comma-separated")
     p.add_argument("--episodes-per-task", type=int, default=16)
     p.add_argument("--num-envs", type=int, default=16)
     p.add_argument("--execute-steps", type=int, default=8)
@@ -50,10 +51,15 @@ def parse(argv=None):
     p.add_argument("--embodiment", default=None, help="the checkpoint's norm_stats key (default: the only one)")
     p.add_argument("--gripper", choices=["binary", "continuous"], default="binary",
                    help="the model's gripper command: binarized to +-1 as the scripted experts give it, or as sampled")
-    p.add_argument("--videos", type=int, default=2, help="GIFs per task/variant")
+    p.add_argument("--videos", type=int, default=8,
+                   help="envs recorded per rollout call; the first success and the first failure among them "
+                        "are written as TASK_VARIANT_{success,failure}_epN.gif (0: no GIFs)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="eval_out")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    args.tasks = name_list(args.tasks) or None
+    args.variants = name_list(args.variants) or ["default"]
+    return args
 
 
 @functools.lru_cache(maxsize=1)
@@ -86,39 +92,57 @@ def _model_policy(args, env):
 
 
 def _plot(rows, path):
+    """Success rate per task/variant as a point with its 95% CI as error bars on a 0-100% axis."""
     from PIL import Image, ImageDraw
 
-    w, bar_h = 640, 22
-    img = Image.new("RGB", (w, 30 + bar_h * len(rows)), "white")
+    w, row_h, x0, x1, top = 720, 26, 250, 600, 34
+    img = Image.new("RGB", (w, top + row_h * len(rows) + 24), "white")
     d = ImageDraw.Draw(img)
-    d.text((8, 8), "success rate (95% CI)", fill="black")
+    d.text((8, 8), "success rate, 95% Wilson CI", fill="black")
+    x = lambda r: x0 + round((x1 - x0) * r)
+    bottom = top + row_h * len(rows)
+    for t in (0, 0.25, 0.5, 0.75, 1.0):
+        d.line([x(t), top - 4, x(t), bottom], fill=(210, 210, 210))
+        d.text((x(t) - 10, bottom + 6), f"{t:.0%}", fill="black")
     for i, r in enumerate(rows):
-        y = 30 + i * bar_h
-        d.text((8, y + 5), r["name"][:34], fill="black")
-        x0, span = 260, w - 280
-        d.rectangle([x0, y + 3, x0 + int(span * r["success_rate"]), y + bar_h - 3], fill=(70, 130, 180))
+        y = top + i * row_h + row_h // 2
         lo, hi = r["ci95"]
-        d.line([x0 + int(span * lo), y + bar_h // 2, x0 + int(span * hi), y + bar_h // 2], fill="black", width=2)
-        d.text((x0 + span + 4, y + 5), f"{r['success_rate']:.0%}", fill="black")
+        d.text((8, y - 6), r["name"][:38], fill="black")
+        d.line([x(lo), y, x(hi), y], fill="black", width=2)
+        for e in (lo, hi):
+            d.line([x(e), y - 5, x(e), y + 5], fill="black", width=2)
+        p = x(r["success_rate"])
+        d.ellipse([p - 5, y - 5, p + 5, y + 5], fill=(70, 130, 180), outline="black")
+        d.text((x1 + 12, y - 6), f"{r['successes']}/{r['episodes']} {r['success_rate']:.0%}", fill="black")
     img.save(path)
 
 
-def _gifs(frames, instruction, path_prefix, n):
-    """frames (chunks, n_video, V, H, W, 3): one GIF per env with the views side by side."""
+def _episode_gif(frames, cameras, instruction, execute_steps, success, length, path):
+    """One episode's frames (chunks, V, H, W, 3) -> a GIF: views side by side, each labelled with its
+    camera, the env step and, once the episode has ended, SUCCESS or FAILURE."""
     import numpy as np
     from PIL import Image, ImageDraw
 
-    out = []
-    for j in range(min(n, frames.shape[1])):
-        pics = []
-        for f in frames[:, j]:
-            im = Image.fromarray(np.concatenate(list(f), axis=1)).resize((f.shape[0] * 192, 192))
-            ImageDraw.Draw(im).text((4, 4), instruction, fill="white")
-            pics.append(im)
-        p = f"{path_prefix}_{j}.gif"
-        pics[0].save(p, save_all=True, append_images=pics[1:], duration=160, loop=0)
-        out.append(p)
-    return out
+    side, head = 192, 30
+    n_frames = min(len(frames), -(-int(length) // execute_steps) + 2)  # a few frames past the end
+    pics = []
+    for c, f in enumerate(frames[:n_frames]):
+        im = Image.new("RGB", (side * len(f), side + head), "black")
+        for v, view in enumerate(f):
+            im.paste(Image.fromarray(np.asarray(view)).resize((side, side)), (v * side, head))
+        d = ImageDraw.Draw(im)
+        step = c * execute_steps
+        d.text((4, 2), instruction[:60], fill="white")
+        d.text((4, 16), f"step {min(step, int(length))}", fill="white")
+        if step >= length:
+            mark, colour = ("SUCCESS", (60, 220, 60)) if success else ("FAILURE", (240, 70, 70))
+            d.text((side * len(f) - 70, 16), mark, fill=colour)
+        for v, name in enumerate(cameras):
+            d.rectangle([v * side, head, v * side + 6 * len(name) + 6, head + 13], fill="black")
+            d.text((v * side + 3, head + 1), name, fill="white")
+        pics.append(im)
+    pics[0].save(path, save_all=True, append_images=pics[1:], duration=160, loop=0)
+    return path
 
 
 def _shard(args, num_envs: int) -> bool:
@@ -156,22 +180,28 @@ def run_mjx(args) -> dict:
             fn = make_rollout(env, policy, init, num_envs=b, execute_steps=k, max_steps=args.max_steps,
                               video_envs=min(args.videos, b), renderer=args.renderer,
                               shard=shard)
-            succ, lens, n_eps, t0, frames = [], [], 0, time.perf_counter(), None
+            succ, lens, n_eps, t0 = [], [], 0, time.perf_counter()
+            videos, prefix = {}, os.path.join(args.out, f"{task}_{variant}")
             rng = jax.random.key(args.seed)
             while n_eps < args.episodes_per_task:
                 rng, k_run = jax.random.split(rng)
                 ok, length, fr = jax.device_get(fn(k_run, params))
                 take = min(b, args.episodes_per_task - n_eps)
+                for j in range(min(take, args.videos) if fr is not None else 0):
+                    outcome = "success" if ok[j] else "failure"
+                    if outcome not in videos:  # the first of each outcome, written once timed
+                        videos[outcome] = (np.asarray(fr[:, j]), bool(ok[j]), int(length[j]),
+                                           f"{prefix}_{outcome}_ep{n_eps + j}.gif")
                 succ += list(ok[:take]); lens += list(length[:take]); n_eps += take
-                frames = fr if frames is None else frames
             dt = time.perf_counter() - t0
+            videos = {o: _episode_gif(f, env.cameras, env.instructions[0], k, ok_j, len_j, path)
+                      for o, (f, ok_j, len_j, path) in sorted(videos.items(), reverse=True)}
             s = int(np.sum(succ))
             row = dict(name=f"{task}/{variant}", task=task, variant=variant, episodes=n_eps, successes=s,
                        success_rate=s / n_eps, ci95=wilson_interval(s, n_eps), mean_length=float(np.mean(lens)),
                        episodes_per_s=n_eps / dt, seconds=dt)
-            if frames is not None and args.videos:
-                row["videos"] = _gifs(np.asarray(frames), env.instructions[0],
-                                      os.path.join(args.out, f"{task}_{variant}"), args.videos)
+            if videos:
+                row["videos"] = videos
             rows.append(row)
             print(f"{row['name']:<40} {s:>4}/{n_eps:<4} {row['success_rate']:6.1%}  "
                   f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  len {row['mean_length']:.0f}  "

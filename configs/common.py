@@ -39,7 +39,7 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.wandb_mode = ""                # '' (wandb's default / WANDB_MODE) | 'online' | 'offline' | 'disabled'
     c.use_augmentation = True        # the reference's image augmentation (p = 0.5 per view), on device
     c.eval_every = 0                 # > 0: batched MJX rollouts every N steps, success to TensorBoard
-    c.eval_tasks = "place_orange_in_box"  # space-separated MJX task names
+    c.eval_tasks = "place_orange_in_box"  # MJX task names, space- or comma-separated
     c.eval_episodes = 16             # per task (one batch of envs)
     c.eval_execute_steps = 8
     c.eval_max_steps = 0             # 0: the task's own limit

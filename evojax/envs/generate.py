@@ -21,6 +21,7 @@ import numpy as np
 import yaml
 
 from evojax import envs
+from evojax.cli import name_list
 from evojax.envs.core import CONTROL_HZ, rollout_expert
 
 VIEW_KEYS = {"external_cam": "observation.images.external", "wrist_cam": "observation.images.wrist"}
@@ -146,7 +147,8 @@ def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_si
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="+", default=list(envs.TASKS), help=f"names from {envs.registry()}")
+    p.add_argument("--tasks", nargs="+", default=list(envs.TASKS),
+                   help=f"space- or comma-separated names from {envs.registry()}")
     p.add_argument("--episodes", type=int, default=10, help="successful episodes per task")
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
@@ -160,7 +162,7 @@ def main(argv=None):
                    help="std of Gaussian noise on the executed motion actions; the dataset keeps the expert's "
                         "clean actions, so it shows recoveries (DART noise injection)")
     a = p.parse_args(argv)
-    stats = generate(a.tasks, a.episodes, a.out, seed=a.seed, batch=a.batch, image_size=a.image_size,
+    stats = generate(name_list(a.tasks), a.episodes, a.out, seed=a.seed, batch=a.batch, image_size=a.image_size,
                      image_storage=a.image_storage, yaw=a.yaw, action_noise=a.action_noise)
     for k, (n, succ, att) in stats.items():
         print(f"{k}: kept {n} episodes; expert succeeded in {succ} of {att} simulated")

@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from evojax.cli import name_list
 from evojax.evaluation.common import client_parser, connect_policy, progress, save_video, write_json
 
 RESOLUTION = 448
@@ -159,7 +160,7 @@ def evaluate(policy, suites=("libero_spatial",), episodes: int = 10, seed: int =
 
 def main(argv=None):
     p = client_parser(__doc__)
-    p.add_argument("--suites", nargs="+", default=["libero_spatial"])
+    p.add_argument("--suites", nargs="+", default=["libero_spatial"], help="space- or comma-separated")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=23)
     p.add_argument("--horizon", type=int, default=None, help="override the per-suite execution horizon")
@@ -174,7 +175,7 @@ def main(argv=None):
             lo, _, hi = part.partition("-")
             ids += list(range(int(lo) - 1, int(hi or lo)))
     policy = connect_policy(a.server, a.checkpoint)
-    res = evaluate(policy, a.suites, a.episodes, a.seed, a.plus, a.horizon, ids, send_bgr=a.send_bgr,
+    res = evaluate(policy, name_list(a.suites), a.episodes, a.seed, a.plus, a.horizon, ids, send_bgr=a.send_bgr,
                    video_dir=a.video_dir, show_progress=not a.no_progress, as_lists=a.server is not None)
     for s, r in res.items():
         print(f"{s}: success {r['success_rate']:.3f} over {r['episodes']} episodes")

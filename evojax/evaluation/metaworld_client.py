@@ -21,6 +21,7 @@ import time
 import cv2
 import numpy as np
 
+from evojax.cli import name_list
 from evojax.evaluation.common import client_parser, connect_policy, progress, save_video, write_json
 
 IMAGE_SIZE = 448
@@ -219,18 +220,20 @@ def evaluate(policy, tasks=MT50, episodes: int = 10, env_factory=None, max_steps
 
 def main(argv=None):
     p = client_parser(__doc__)
-    p.add_argument("--tasks", default="all", help="comma list (base names or -v3 names), 'all' = MT50, or a split")
+    p.add_argument("--tasks", nargs="+", default=["all"],
+                   help="names (base or -v3), space- or comma-separated; 'all' = MT50, or a split")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=MAX_STEPS)
     p.add_argument("--actions-per-chunk", type=int, default=ACTIONS_PER_CHUNK)
     a = p.parse_args(argv)
-    if a.tasks == "all":
+    names = name_list(a.tasks)
+    if names == ["all"]:
         tasks = list(MT50)
-    elif a.tasks in DIFFICULTY:
-        tasks = DIFFICULTY[a.tasks]
+    elif len(names) == 1 and names[0] in DIFFICULTY:
+        tasks = DIFFICULTY[names[0]]
     else:
-        tasks = [t.strip() for t in a.tasks.split(",") if t.strip()]
+        tasks = names
     policy = connect_policy(a.server, a.checkpoint)
     res = evaluate(policy, tasks, a.episodes, MetaWorldTaskEnvs(a.seed), a.max_steps, a.actions_per_chunk,
                    a.video_dir, not a.no_progress, as_lists=a.server is not None)

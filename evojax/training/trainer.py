@@ -14,6 +14,7 @@ import numpy as np
 from flax.core import meta
 from jax.sharding import NamedSharding, PartitionSpec
 
+from evojax.cli import name_list
 from evojax.data.augment import AugmentConfig, augment_images
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
@@ -245,7 +246,7 @@ class Trainer:
             builder = PromptBuilder(load_tokenizer(), num_views=c.data.num_views, tokens_per_image=vis.tokens_per_image,
                                     max_length=c.data.seq_len)
             self._evaluators = {}
-            for task in c.eval_tasks.split():
+            for task in name_list(c.eval_tasks):
                 env = envs.make(task, image_size=c.eval_image_size)
                 policy, init = evojax_policy(self.model, env, prompt_builder=builder,
                                              norm_stats=_jsonable(getattr(self.source, "norm_stats", None)),
@@ -266,19 +267,20 @@ class Trainer:
         """Trains to `num_steps` (or stops after step `until`, checkpointing as an interruption would)."""
         c = self.config
         stop = c.num_steps if until is None else min(until, c.num_steps)
-        print(f"stage {c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}")
+        print(f"{c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}")
         print(param_table(self.state))
-        try:
-            step_flops = self.model_flops_per_step()  # MFU counts the model's FLOPs, not remat's recompute
-        except Exception as e:  # cost analysis is best-effort on some backends
-            log.warning("no FLOP estimate for MFU: %s", e)
-            step_flops = float("nan")
-        peak = c.peak_tflops_per_device * 1e12 * jax.device_count()
+        peak = peak_flops(c)
+        step_flops = float("nan")
+        if peak:
+            try:
+                step_flops = self.model_flops_per_step()  # MFU counts the model's FLOPs, not remat's recompute
+            except Exception as e:  # cost analysis is best-effort on some backends
+                log.warning("no FLOP estimate for MFU: %s", e)
         writer = metrics_log.open_writer(c, _jsonable(c.to_dict()))  # TensorBoard, and W&B if asked for
         exit_code = 1  # what the W&B run is finished with unless the loop ends normally
         losses = []
         t_last, n_last = time.perf_counter(), self.start_step
-        progress = _progress(self.start_step, c.num_steps, c.progress)
+        progress = _NoProgress()  # opened once the first step has compiled, so its ETA leaves compiling out
         self.eval_history = []
         step = self.start_step
 
@@ -295,13 +297,19 @@ class Trainer:
                 dt = time.perf_counter() - t_last
                 sps = (s - n_last) * c.batch_size / max(dt, 1e-9)
                 lr = float(self.lr_fn(s - 1))
-                mfu = step_flops * sps / c.batch_size / peak
                 scalars = {"loss": loss, "grad_norm": float(metrics["grad_norm"]), "lr": lr,
-                           "samples_per_s": sps, "mfu": mfu, "skipped": int(metrics["skipped"])}
-                progress.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{sps:.1f}", mfu=f"{mfu:.1%}")
+                           "samples_per_s": sps, "skipped": int(metrics["skipped"])}
+                shown = {"loss": f"{loss:.4g}", "lr": f"{lr:.2e}"}
+                if s > n_last:  # no step timed yet at the first step's log
+                    shown["samples/s"] = f"{sps:.1f}"
+                if peak:
+                    scalars["mfu"] = step_flops * sps / c.batch_size / peak
+                    shown["MFU"] = f"{scalars['mfu']:.1%}"
+                progress.set_postfix(shown)
                 if not c.progress:  # logs of unattended runs still show how training goes
-                    print(f"step {s}/{c.num_steps}: loss {loss:.4f}, lr {lr:.2e}, {sps:.1f} samples/s, "
-                          f"MFU {mfu:.1%}", flush=True)
+                    left = f", {(c.num_steps - s) * c.batch_size / sps / 60:.1f} min left" if s > n_last else ""
+                    print(f"step {s}/{c.num_steps}: " + ", ".join(f"{k} {v}" for k, v in shown.items()) + left,
+                          flush=True)
                 writer.scalars("train", scalars, s)
                 t_last, n_last = time.perf_counter(), s
 
@@ -311,8 +319,17 @@ class Trainer:
         try:
             while step < stop:
                 batch = self._device_batch(next(self.source))
+                first = step == self.start_step
+                if first:
+                    print("compiling the train step (the first step waits for XLA)...", flush=True)
+                    t_compile = time.perf_counter()
                 self.state, metrics = self.step_fn(self.state, batch)
                 step += 1
+                if first:
+                    jax.block_until_ready(metrics)
+                    print(f"first step done in {time.perf_counter() - t_compile:.0f} s", flush=True)
+                    progress = _progress(self.start_step, c.num_steps, c.progress)
+                    t_last, n_last = time.perf_counter(), step
                 if pending is not None:
                     account(*pending)
                 pending = (step, metrics)
@@ -355,6 +372,14 @@ class Trainer:
             json.dump({k: v for k, v in summary.items() if k != "losses"}, f, indent=2)
         return summary
 
+
+
+def peak_flops(config) -> float:
+    """Peak FLOP/s of all devices for the MFU estimate; 0 where none is known (config 0, or a CPU:
+    `peak_tflops_per_device` is an accelerator's figure)."""
+    if config.peak_tflops_per_device <= 0 or jax.default_backend() == "cpu":
+        return 0.0
+    return config.peak_tflops_per_device * 1e12 * jax.device_count()
 
 
 def _jsonable(x):
