@@ -1,5 +1,5 @@
-# `make demo`: runtime dependencies into .venv/, then scripts/demo.sh. `make test`: adds the test set
-# and runs the suite. Needs Python 3.11 or 3.12 (found automatically, or `make ... PYTHON=/path/to/python`).
+# `make demo`: runtime dependencies into .venv/, then scripts/demo.sh. `make test`: adds the test
+# set and runs the suite. Needs Python 3.11 or 3.12: found, or given as `make ... PYTHON=/path/to/it`.
 PYTHON ?=
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -19,7 +19,8 @@ $(RUNTIME_STAMP): requirements/runtime.txt pyproject.toml
 	$(PY) -m pip install -q --no-deps -e .
 	touch $@
 
-# The test set on top of the runtime set (installed together, so the runtime pins hold).
+# The test set on top of the runtime set (installed together, so the runtime pins hold); optional
+# benchmark-client sets (requirements/*.txt beyond these) are installed in this recipe too.
 $(STAMP): $(RUNTIME_STAMP) requirements/test.txt requirements/test-nodeps.txt
 	$(PY) -m pip install -q -r requirements/runtime.txt -r requirements/test.txt
 	$(PY) -m pip install -q --no-deps -r requirements/test-nodeps.txt
@@ -31,7 +32,7 @@ test: $(STAMP)
 demo: $(RUNTIME_STAMP)
 	PY=$(PY) bash scripts/demo.sh
 
-# About an hour on 2 CPU cores: two tasks, image augmentation, evaluated on an unseen table colour too.
+# The longer run: two tasks, image augmentation, evaluated on an unseen table colour too.
 demo-full: $(RUNTIME_STAMP)
 	PY=$(PY) DEMO_CONFIG=demo_full DEMO_TASKS="press_button place_orange_in_box" \
 	  DEMO_VARIANTS="default table_color" bash scripts/demo.sh

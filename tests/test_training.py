@@ -2,6 +2,7 @@
 stage hand-off, the optimizer recipe, FLOPs of stage 1 < stage 3, and the train.py CLI."""
 
 import os
+import re
 import subprocess
 import sys
 
@@ -266,6 +267,12 @@ def test_cli_stage1_then_stage2(tmp_path):
     assert r1.returncode == 0, r1.stderr[-3000:]
     assert "done: 2 steps" in r1.stdout and "action_head" in r1.stdout
     assert "step 1/2: loss" in r1.stdout and "step 2/2: loss" in r1.stdout  # progress off: one line per log step
+    out = r1.stdout
+    assert "stage1: mesh" in out and "stage stage1" not in out  # the stage named once
+    assert out.index("compiling the train step") < out.index("step 1/2")
+    assert "MFU" not in out  # no peak FLOP/s is known for a CPU
+    loss = re.search(r"step 2/2: loss ([-+.e\d]+),", out).group(1)
+    assert loss == f"{float(loss):.4g}"  # 4 significant digits
     r2 = subprocess.run([sys.executable, "train.py", "--config=stage2", f"--config.workdir={tmp_path}/s2",
                          f"--config.init_from={tmp_path}/s1", *common], cwd=ROOT, capture_output=True, text=True,
                         env=env)
@@ -274,6 +281,18 @@ def test_cli_stage1_then_stage2(tmp_path):
     bad = subprocess.run([sys.executable, "train.py", "--config=stage1", "--config.no_such_key=1"], cwd=ROOT,
                          capture_output=True, text=True, env=env)
     assert bad.returncode != 0 and "no_such_key" in bad.stderr
+
+
+def test_mfu_needs_a_known_peak(monkeypatch):
+    from configs.common import base_config
+    from evojax.training.trainer import peak_flops
+
+    c = base_config("stage1", num_steps=1)
+    assert peak_flops(c) == 0.0  # the CPU: the configured figure is an accelerator's
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert peak_flops(c) == c.peak_tflops_per_device * 1e12 * jax.device_count()
+    c.peak_tflops_per_device = 0.0
+    assert peak_flops(c) == 0.0
 
 
 def test_model_image_size_override():

@@ -65,7 +65,9 @@ def test_wandb_logs_metrics_finishes_and_resumes_the_same_run(fake_wandb, tmp_pa
     train = [(d, s) for d, s in run.logged if "train/loss" in d]
     assert [s for _, s in train] == [1, 2]
     assert [d["train/loss"] for d, _ in train] == first["losses"]
-    assert {"train/grad_norm", "train/lr", "train/samples_per_s", "train/mfu", "train/skipped"} <= set(train[0][0])
+    assert {"train/grad_norm", "train/lr", "train/samples_per_s", "train/skipped"} <= set(
+        train[0][0])
+    assert "train/mfu" not in train[0][0]  # no peak FLOP/s is known for a CPU
     assert ({f"eval/{TASK}/success": 0.25}, 2) in run.logged
     assert run.finished == [0]
     with open(tmp_path / metrics_log.RUN_ID_FILE) as f:
