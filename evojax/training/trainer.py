@@ -305,7 +305,7 @@ class Trainer:
                 if peak:
                     scalars["mfu"] = step_flops * sps / c.batch_size / peak
                     shown["MFU"] = f"{scalars['mfu']:.1%}"
-                progress.set_postfix(shown)
+                progress.set_postfix(**shown)
                 if not c.progress:  # logs of unattended runs still show how training goes
                     left = f", {(c.num_steps - s) * c.batch_size / sps / 60:.1f} min left" if s > n_last else ""
                     print(f"step {s}/{c.num_steps}: " + ", ".join(f"{k} {v}" for k, v in shown.items()) + left,
