@@ -1,4 +1,4 @@
-"""The reference recipe shared by the three stages (spec §7); stage files override what differs."""
+"""The reference recipe shared by the three stages; stage files override what differs."""
 
 import ml_collections
 
