@@ -3,7 +3,8 @@
 Environments run batched on device; every `--execute-steps` steps the policy samples an action chunk for
 all envs at once; physics, rendering, preprocessing, policy and action post-processing run inside one
 jitted scan per (task, variant). Prints per-task/variant success with a 95% Wilson interval, mean episode
-length and episodes/s; writes results.json, a success plot and a few GIFs to --out.
+length and episodes/s; writes results.json, a success plot and GIFs of the first success and the first
+failure per task/variant to --out.
 `--policy expert|random` evaluates the scripted experts / uniform actions through the same machinery.
 `--suite=metaworld|libero` hands the remaining flags to those clients (`--server ws://...` or
 `--checkpoint DIR`; see docs/serving.md).
