@@ -44,7 +44,9 @@ def main(_):
         jax.distributed.initialize()  # multi-host: one process per host; reads the launcher's env
     from evojax.training.trainer import Trainer
     summary = Trainer(_CONFIG.value).run()
-    print(f"done: {summary['steps']} steps, final loss {summary['final_loss']}, skipped {summary['skipped']}")
+    loss = summary['final_loss']
+    print(f"done: {summary['steps']} steps, final loss {'-' if loss is None else f'{loss:.4g}'}, "
+          f"skipped {summary['skipped']}")
 
 
 if __name__ == "__main__":
