@@ -1,4 +1,4 @@
-"""The reference recipe shared by the three stages (spec §7); stage files override what differs."""
+"""The reference recipe shared by the three stages; stage files override what differs."""
 
 import ml_collections
 
@@ -40,7 +40,7 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.wandb_mode = ""                # '' (wandb's default / WANDB_MODE) | 'online' | 'offline' | 'disabled'
     c.use_augmentation = True        # the reference's image augmentation (p = 0.5 per view), on device
     c.eval_every = 0                 # > 0: batched MJX rollouts every N steps, success to TensorBoard
-    c.eval_tasks = "place_orange_in_box"  # space-separated MJX task names
+    c.eval_tasks = "place_orange_in_box"  # MJX task names, space- or comma-separated
     c.eval_episodes = 16             # per task (one batch of envs)
     c.eval_execute_steps = 8
     c.eval_max_steps = 0             # 0: the task's own limit
