@@ -39,12 +39,16 @@ def main(_):
     from absl import logging as absl_logging
 
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every file operation at INFO
-    if os.environ.get("JAX_COORDINATOR_ADDRESS") or os.environ.get("SLURM_NTASKS", "1") != "1":
-        import jax
-        jax.distributed.initialize()  # multi-host: one process per host; reads the launcher's env
+    from evojax.distributed import DistributedInitError, initialize_from_config, is_primary
+
+    try:
+        initialize_from_config(_CONFIG.value)  # multi-host: one process per host, from the launcher's env
+    except DistributedInitError as e:
+        sys.exit(f"distributed: {e}")
     from evojax.training.trainer import Trainer
     summary = Trainer(_CONFIG.value).run()
-    print(f"done: {summary['steps']} steps, final loss {summary['final_loss']}, skipped {summary['skipped']}")
+    if is_primary():
+        print(f"done: {summary['steps']} steps, final loss {summary['final_loss']}, skipped {summary['skipped']}")
 
 
 if __name__ == "__main__":

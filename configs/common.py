@@ -26,6 +26,10 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.b1, c.b2, c.eps = 0.9, 0.999, 1e-8
     c.frozen_dtype = "bfloat16"      # frozen params are stored in this dtype ('' keeps param_dtype)
     c.mesh_shape = (-1, 1, 1)        # (data, fsdp, tensor); -1 = the remaining devices
+    c.distributed = "auto"           # 'auto' | 'on' | 'off': jax.distributed process group (evojax/distributed.py)
+    c.distributed_init_timeout_s = 300       # coordinator unreachable / a process missing: fail after this
+    c.distributed_heartbeat_timeout_s = 100  # a process silent this long is declared dead; the others stop
+    c.distributed_shutdown_timeout_s = 300   # how long a finished process waits for the others at exit
     c.log_every = 50
     c.ckpt_every = 2500
     c.keep_checkpoints = 2

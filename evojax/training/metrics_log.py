@@ -1,5 +1,5 @@
-"""Scalar metrics of a training run: TensorBoard events (when tensorboardX is installed) and, when
-`config.wandb_project` is set, a Weights & Biases run on process 0.
+"""Scalar metrics of a training run, written by process 0 only (the values are global): TensorBoard
+events (when tensorboardX is installed) and, when `config.wandb_project` is set, a Weights & Biases run.
 
 W&B is imported lazily and only when asked for; its run id is kept in WORKDIR/wandb_run_id so that a
 `--config.resume=True` run continues the same W&B run.
@@ -99,7 +99,7 @@ def _wandb_run(config, config_dict: dict[str, Any]):
 def open_writer(config, config_dict: dict[str, Any]) -> MetricsWriter:
     """TensorBoard under WORKDIR/tb, plus W&B on process 0 when `config.wandb_project` is set.
     `config_dict` is the config as plain (JSON-able) Python values, recorded as the W&B run's config."""
-    tb = _tensorboard(config.workdir)
+    tb = _tensorboard(config.workdir) if jax.process_index() == 0 else None
     run = None
     if wandb_requested(config) and jax.process_index() == 0:
         try:

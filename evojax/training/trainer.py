@@ -14,6 +14,7 @@ import numpy as np
 from flax.core import meta
 from jax.sharding import NamedSharding, PartitionSpec
 
+from evojax import distributed
 from evojax.data.augment import AugmentConfig, augment_images
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
@@ -98,7 +99,7 @@ def _host_init(init, key, shardings):
     """init(key) drawn by the host CPU, then placed into `shardings` (every process draws the same values
     and keeps its shards). XLA's GPU compile of the jitted random init of the full model took 90 s on an
     H100; the CPU draws it in about 27 s on 2 cores."""
-    cpu = jax.devices("cpu")[0]
+    cpu = jax.local_devices(backend="cpu")[0]
     with jax.default_device(cpu):
         host = jax.tree_util.tree_map(np.asarray, jax.jit(init)(jax.device_put(key, cpu)))
     return jax.tree_util.tree_map(
@@ -145,6 +146,7 @@ class Trainer:
         self.state = jax.jit(make_state, out_shardings=self.state_sh)(variables)
         del variables
         self.batch_sh = NamedSharding(self.mesh, PartitionSpec(("data", "fsdp")))
+        distributed.check_process_rows(self.batch_sh, c.batch_size)
         self.step_fn = self._jit_step(self.model)
         self.ckpts = RunCheckpoints(c.workdir, keep=c.keep_checkpoints, save_every=c.ckpt_every,
                                     async_save=c.async_checkpoints)
@@ -153,7 +155,8 @@ class Trainer:
             if self.ckpts.latest_step() is None:
                 raise FileNotFoundError(f"resume: no checkpoint under {self.ckpts.directory}")
             self.state, meta_, self.start_step = self.ckpts.restore(self._abstract_state())
-            self.source.set_state(meta_["data"])
+            self.source.set_state(distributed.data_state_for_process(meta_, jax.process_index(),
+                                                                     jax.process_count()))
             log.info("resumed from step %d", self.start_step)
         self._evaluators = None
 
@@ -202,7 +205,7 @@ class Trainer:
         plain = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), t)
         batch = {k: jax.ShapeDtypeStruct((np.shape(v)[0] * jax.process_count(),) + np.shape(v)[1:],
                                          np.asarray(v).dtype) for k, v in self._probe_batch().items()}
-        with jax.default_device(jax.devices("cpu")[0]):
+        with jax.default_device(jax.local_devices(backend="cpu")[0]):
             state, tx = plain(self.state), self.tx
             if self.config.model.scan_layers:  # the unrolled model's state: other param paths, same values
                 variables = jax.eval_shape(lambda k: meta.unbox(self._init_fn(model_cfg)(k)), jax.random.key(0))
@@ -259,15 +262,20 @@ class Trainer:
                 for task, run in self._evaluators.items()}
 
     def _meta(self, step: int) -> dict:
-        return _jsonable({"step": step, "data": self.source.get_state(), "config": self.config.to_dict(),
+        data = self.source.get_state()  # every process's iterator position (a collective)
+        return _jsonable({"step": step, "data": data, "data_shards": distributed.allgather_json(_jsonable(data)),
+                          "config": self.config.to_dict(),
                           "skipped": int(self.state.skipped), "norm_stats": getattr(self.source, "norm_stats", None)})
 
     def run(self, until: int | None = None) -> dict:
         """Trains to `num_steps` (or stops after step `until`, checkpointing as an interruption would)."""
         c = self.config
         stop = c.num_steps if until is None else min(until, c.num_steps)
-        print(f"stage {c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}")
-        print(param_table(self.state))
+        primary = distributed.is_primary()  # prints and run-level files come from process 0 only
+        if primary:
+            print(f"stage {c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}, "
+                  f"{jax.process_count()} process(es)")
+            print(param_table(self.state))
         try:
             step_flops = self.model_flops_per_step()  # MFU counts the model's FLOPs, not remat's recompute
         except Exception as e:  # cost analysis is best-effort on some backends
@@ -278,7 +286,7 @@ class Trainer:
         exit_code = 1  # what the W&B run is finished with unless the loop ends normally
         losses = []
         t_last, n_last = time.perf_counter(), self.start_step
-        progress = _progress(self.start_step, c.num_steps, c.progress)
+        progress = _progress(self.start_step, c.num_steps, c.progress and primary)
         self.eval_history = []
         step = self.start_step
 
@@ -299,7 +307,7 @@ class Trainer:
                 scalars = {"loss": loss, "grad_norm": float(metrics["grad_norm"]), "lr": lr,
                            "samples_per_s": sps, "mfu": mfu, "skipped": int(metrics["skipped"])}
                 progress.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{sps:.1f}", mfu=f"{mfu:.1%}")
-                if not c.progress:  # logs of unattended runs still show how training goes
+                if not c.progress and primary:  # logs of unattended runs still show how training goes
                     print(f"step {s}/{c.num_steps}: loss {loss:.4f}, lr {lr:.2e}, {sps:.1f} samples/s, "
                           f"MFU {mfu:.1%}", flush=True)
                 writer.scalars("train", scalars, s)
@@ -324,7 +332,8 @@ class Trainer:
                 if evaluate:
                     rates = self.evaluate()
                     self.eval_history.append((step, rates))
-                    print(f"step {step}: eval success " + ", ".join(f"{k} {v:.0%}" for k, v in rates.items()))
+                    if primary:
+                        print(f"step {step}: eval success " + ", ".join(f"{k} {v:.0%}" for k, v in rates.items()))
                     writer.scalars("eval", {f"{k}/success": val for k, val in rates.items()}, step)
                 if save:
                     self.ckpts.save(step, self.state, self._meta(step))
@@ -343,14 +352,17 @@ class Trainer:
         if step < c.num_steps:
             return {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
                     "skipped": int(self.state.skipped)}
+        variables = distributed.fetch(self.state.variables())  # every process joins the gather
+        summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
+                   "skipped": int(self.state.skipped)}
+        if not primary:
+            return summary
         final = os.path.join(c.workdir, "final")
-        save_checkpoint(final, self.model_cfg, jax.device_get(self.state.variables()),
+        save_checkpoint(final, self.model_cfg, variables,
                         norm_stats=_jsonable(getattr(self.source, "norm_stats", None)), overwrite=True,
                         prompt_length=int(c.data.seq_len))
         with open(os.path.join(final, "training.json"), "w") as f:
             json.dump({"step": step, "stage": c.stage, "config": c.to_dict()}, f, indent=2, default=str)
-        summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
-                   "skipped": int(self.state.skipped)}
         with open(os.path.join(c.workdir, "summary.json"), "w") as f:
             json.dump({k: v for k, v in summary.items() if k != "losses"}, f, indent=2)
         return summary

@@ -1,0 +1,245 @@
+"""Multi-process (multi-host) JAX: starting the process group, and the few host-side exchanges the
+trainer and the evaluator need across processes.
+
+One JAX process runs per host (or per GPU under SLURM); together they see one global device list and
+one mesh. The process group comes from the launcher, the way JAX reads it:
+
+- `JAX_COORDINATOR_ADDRESS` (host:port of process 0), `JAX_NUM_PROCESSES`, `JAX_PROCESS_ID` set by
+  hand or by a script;
+- otherwise `jax.distributed.initialize()` with no arguments detects SLURM (`srun`), Open MPI and
+  Cloud TPU pod slices itself.
+
+`mode` (`--config.distributed`): 'auto' initializes when one of those launchers says there is more
+than one process, 'on' always initializes (and fails if no process group can be found), 'off' never
+does. CPU processes exchange collectives through gloo, so the same code path runs on a CPU machine.
+
+Failure bounds: a coordinator that cannot be reached fails initialization after `init_timeout_s`; a
+process that dies is noticed by the coordination service within `heartbeat_timeout_s`, after which
+the survivors stop with an error (a collective that loses its peer fails sooner).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+DISTRIBUTED_MODES = ("auto", "on", "off")
+# environment variable -> what it holds, for error messages and docs
+LAUNCH_VARIABLES = {
+    "JAX_COORDINATOR_ADDRESS": "host:port of process 0's coordination service",
+    "JAX_NUM_PROCESSES": "number of processes",
+    "JAX_PROCESS_ID": "this process's index in [0, JAX_NUM_PROCESSES)",
+}
+
+
+class DistributedInitError(RuntimeError):
+    """The process group could not be formed (bad variables, unreachable coordinator, wrong counts)."""
+
+
+def _int_env(name: str, env) -> int | None:
+    raw = env.get(name, "")
+    if raw == "":
+        return None
+    try:
+        return int(raw)
+    except ValueError:
+        raise DistributedInitError(f"{name}={raw!r}: expected an integer ({LAUNCH_VARIABLES[name]})") from None
+
+
+def launcher_process_count(env=None) -> int | None:
+    """The number of processes a launcher announces in the environment, or None when none does.
+
+    Explicit variables first (JAX_NUM_PROCESSES, or 0 for 'some' when only JAX_COORDINATOR_ADDRESS is
+    set), then SLURM's step size (set by `srun`), Open MPI's world size and a TPU slice's worker list.
+    """
+    env = os.environ if env is None else env
+    n = _int_env("JAX_NUM_PROCESSES", env)
+    if n is not None:
+        return n
+    if env.get("JAX_COORDINATOR_ADDRESS"):
+        return 0  # the count is left to jax's cluster detection
+    for name in ("SLURM_STEP_NUM_TASKS", "SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE"):
+        if env.get(name, "").isdigit():
+            return int(env[name])
+    hosts = env.get("TPU_PROCESS_ADDRESSES") or env.get("TPU_WORKER_HOSTNAMES")
+    if hosts:
+        return len([h for h in hosts.split(",") if h.strip()])
+    return None
+
+
+def should_initialize(mode: str, env=None) -> bool:
+    """Whether `initialize(mode)` starts a process group in this environment."""
+    if mode not in DISTRIBUTED_MODES:
+        raise ValueError(f"distributed must be one of {DISTRIBUTED_MODES}, got {mode!r}")
+    if mode != "auto":
+        return mode == "on"
+    n = launcher_process_count(env)
+    return n is not None and n != 1
+
+
+def initialize(mode: str = "auto", *, init_timeout_s: int = 300, heartbeat_timeout_s: int = 100,
+               shutdown_timeout_s: int = 300, env=None) -> bool:
+    """Starts JAX's multi-controller runtime if `mode` and the environment ask for it (see the module
+    docstring). Must run before anything touches a JAX backend. Returns whether it initialized.
+
+    Raises DistributedInitError with the addresses and counts involved when the variables are
+    inconsistent, the coordinator cannot be reached within `init_timeout_s`, or the process count
+    JAX ends up with differs from the one the launcher announced.
+    """
+    env = os.environ if env is None else env
+    if not should_initialize(mode, env):
+        return False
+    import jax
+
+    address = env.get("JAX_COORDINATOR_ADDRESS") or None
+    num = _int_env("JAX_NUM_PROCESSES", env)
+    pid = _int_env("JAX_PROCESS_ID", env)
+    if address is not None and (num is None) != (pid is None):
+        missing = "JAX_PROCESS_ID" if pid is None else "JAX_NUM_PROCESSES"
+        raise DistributedInitError(f"JAX_COORDINATOR_ADDRESS={address} is set but {missing} is not; set all "
+                                   f"three ({', '.join(LAUNCH_VARIABLES)}) or let the launcher provide them")
+    if num is not None and num < 1:
+        raise DistributedInitError(f"JAX_NUM_PROCESSES={num}: expected at least 1")
+    if num is not None and pid is not None and not 0 <= pid < num:
+        raise DistributedInitError(f"JAX_PROCESS_ID={pid} is not in [0, JAX_NUM_PROCESSES={num})")
+    # CPU processes run their cross-process collectives through gloo (no effect on GPU/TPU devices)
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    where = (f"coordinator {address or '(from the cluster environment)'}, "
+             f"process {pid if pid is not None else '?'} of {num if num is not None else '?'}")
+    print(f"evojax.distributed: joining the process group ({where}, timeout {init_timeout_s} s)",
+          file=sys.stderr, flush=True)
+    if address is not None and pid not in (None, 0):
+        # JAX's client aborts the process (no Python exception) when it cannot register in time
+        _wait_for_coordinator(address, init_timeout_s, where)
+    try:
+        jax.distributed.initialize(coordinator_address=address, num_processes=num, process_id=pid,
+                                   initialization_timeout=int(init_timeout_s),
+                                   heartbeat_timeout_seconds=int(heartbeat_timeout_s),
+                                   shutdown_timeout_seconds=int(shutdown_timeout_s))
+        count = jax.process_count()  # forms the global device list: every process must have joined
+    except DistributedInitError:
+        raise
+    except Exception as e:
+        raise DistributedInitError(
+            f"jax.distributed.initialize failed ({where}, timeout {init_timeout_s} s): {e}. Check that "
+            f"process 0 runs and is reachable at that address, and that every process was started with "
+            f"the same JAX_NUM_PROCESSES and a distinct JAX_PROCESS_ID") from e
+    expected = launcher_process_count(env)
+    if expected and count != expected:
+        raise DistributedInitError(f"the launcher announced {expected} processes but JAX formed a group of "
+                                   f"{count} ({where}): every process must be started with the same count")
+    local = allgather_json(jax.local_device_count())
+    if len(set(local)) != 1:
+        raise DistributedInitError(f"processes see different numbers of local devices {local}: one mesh "
+                                   "needs the same count on every process")
+    return True
+
+
+def _wait_for_coordinator(address: str, timeout_s: float, where: str) -> None:
+    """Returns once a TCP connection to `address` (host:port) succeeds; DistributedInitError after
+    `timeout_s` seconds of refused or unanswered connections."""
+    host, _, port = address.rpartition(":")
+    host = host.strip("[]")
+    deadline = time.monotonic() + float(timeout_s)
+    while True:
+        try:
+            with socket.create_connection((host, int(port)), timeout=max(0.1, min(5.0, timeout_s))):
+                return
+        except OSError as e:
+            if time.monotonic() >= deadline:
+                raise DistributedInitError(
+                    f"the coordinator cannot be reached ({where}) within {timeout_s} s: {e}. Check that "
+                    f"process 0 runs and that this host can reach {address}") from None
+            time.sleep(0.2)
+
+
+def initialize_from_config(config) -> bool:
+    """`initialize` with the config's `distributed*` fields (configs/common.py)."""
+    get = lambda k, default: config.get(k, default)
+    return initialize(get("distributed", "auto"), init_timeout_s=get("distributed_init_timeout_s", 300),
+                      heartbeat_timeout_s=get("distributed_heartbeat_timeout_s", 100),
+                      shutdown_timeout_s=get("distributed_shutdown_timeout_s", 300))
+
+
+def is_primary() -> bool:
+    """Process 0: the one that logs, prints and writes run-level files."""
+    import jax
+
+    return jax.process_index() == 0
+
+
+def allgather_json(obj: Any) -> list:
+    """Every process's `obj` (JSON-serializable), as a list indexed by process; identical on all."""
+    import jax
+
+    if jax.process_count() == 1:
+        return [json.loads(json.dumps(obj))]
+    from jax.experimental import multihost_utils
+
+    raw = np.frombuffer(json.dumps(obj, sort_keys=True).encode(), np.uint8)
+    sizes = np.asarray(multihost_utils.process_allgather(np.asarray([raw.size], np.int64))).reshape(-1)
+    padded = np.zeros((int(sizes.max()),), np.uint8)
+    padded[:raw.size] = raw
+    rows = np.asarray(multihost_utils.process_allgather(padded)).reshape(len(sizes), -1)
+    return [json.loads(bytes(r[:int(s)]).decode()) for r, s in zip(rows, sizes)]
+
+
+def fetch(tree: Any) -> Any:
+    """Numpy copies of a tree of global jax.Arrays on every process (gathers arrays whose shards live
+    on other processes; a collective, so every process must call it)."""
+    import jax
+
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    def one(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable and not x.is_fully_replicated:
+            return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+        return np.asarray(x)
+
+    return jax.tree_util.tree_map(one, tree)
+
+
+def check_process_rows(sharding, global_rows: int) -> None:
+    """The trainer's sources give process i rows [i·R, (i+1)·R) of each global batch (R = rows per
+    process); raises if the batch sharding gives this process other rows (a device order in which
+    processes do not own contiguous, ordered blocks of the batch axis)."""
+    import jax
+
+    n, i = jax.process_count(), jax.process_index()
+    if n == 1:
+        return
+    if global_rows % n:
+        raise ValueError(f"global batch {global_rows} is not divisible by {n} processes")
+    per = global_rows // n
+    idx = sharding.addressable_devices_indices_map((global_rows,))
+    starts = sorted({(s[0].start or 0) for s in idx.values()})
+    stops = sorted({(s[0].stop if s[0].stop is not None else global_rows) for s in idx.values()})
+    if starts[0] != i * per or stops[-1] != (i + 1) * per:
+        raise ValueError(f"process {i} of {n} holds batch rows [{starts[0]}, {stops[-1]}) but reads rows "
+                         f"[{i * per}, {(i + 1) * per}): the mesh must order devices by process")
+
+
+def data_state_for_process(meta: dict, index: int, count: int) -> dict:
+    """The data-iterator state process `index` of `count` resumes from, out of a checkpoint's meta.
+
+    A checkpoint holds one state per process that wrote it (`data_shards`) and `data` (process 0's,
+    the only one of single-process checkpoints). Same count: each process takes its own. Another
+    count: allowed when every saved state is the same (a source whose position does not depend on
+    the process, like the synthetic one), else a ValueError saying why.
+    """
+    shards = meta.get("data_shards") or [meta["data"]]
+    if len(shards) == count:
+        return shards[index]
+    if all(s == shards[0] for s in shards):
+        return shards[0]
+    raise ValueError(f"the checkpoint's data positions are per process for {len(shards)} processes and "
+                     f"differ between them; this run has {count}. Resume with {len(shards)} processes "
+                     f"(a sharded loader's position cannot be mapped onto another shard count)")

@@ -1,0 +1,143 @@
+"""Launching N JAX processes on this machine (127.0.0.1, a free port), each with M CPU devices, the way
+a multi-host launcher would: JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID.
+
+`python tests/multiprocess.py OUT.json KEY=VALUE ...` is the worker: it forms the process group with
+evojax.distributed (as train.py does), trains the tiny preset with the overrides (values are Python
+literals) and process 0 writes the losses and the final params (an .npz next to OUT.json).
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def process_env(num_processes: int, process_id: int, local_devices: int, port: int) -> dict:
+    env = dict(os.environ)
+    flags = [f for f in env.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
+    env.update(JAX_PLATFORMS="cpu", PYTHONPATH=ROOT + os.pathsep + env.get("PYTHONPATH", ""),
+               XLA_FLAGS=" ".join(flags + [f"--xla_force_host_platform_device_count={local_devices}"]),
+               JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES=str(num_processes),
+               JAX_PROCESS_ID=str(process_id))
+    return env
+
+
+def launch(argv: list[str], num_processes: int, local_devices: int, log_prefix: str,
+           port: int | None = None) -> list[subprocess.Popen]:
+    """Starts `python argv...` as process 0..N-1 of one group; stdout+stderr to LOG_PREFIX.pI.log."""
+    port = port or free_port()
+    procs = []
+    for i in range(num_processes):
+        log = open(f"{log_prefix}.p{i}.log", "w")
+        procs.append(subprocess.Popen([sys.executable, *argv], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+                                      env=process_env(num_processes, i, local_devices, port)))
+        log.close()
+    return procs
+
+
+def wait_all(procs: list[subprocess.Popen], timeout: float) -> list[int]:
+    """Return codes of all processes; kills the survivors and raises after `timeout` seconds."""
+    deadline = time.monotonic() + timeout
+    codes = []
+    for p in procs:
+        try:
+            codes.append(p.wait(timeout=max(1.0, deadline - time.monotonic())))
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                if q.poll() is None:
+                    q.kill()
+            raise
+    return codes
+
+
+def log_tail(log_prefix: str, num_processes: int, chars: int = 3000) -> str:
+    out = []
+    for i in range(num_processes):
+        with open(f"{log_prefix}.p{i}.log") as f:
+            lines = [ln for ln in f if "[Gloo]" not in ln and "spmd_partitioner" not in ln]
+        out.append(f"--- process {i} ---\n" + "".join(lines)[-chars:])
+    return "\n".join(out)
+
+
+def tiny_mp_config(workdir: str, **kw):
+    """The tiny preset, stage 1, global batch 8 on a (data=2, fsdp=4) mesh, 4 steps, a checkpoint every
+    2 steps; short distributed time-outs so that a lost process ends the run in seconds."""
+    sys.path.insert(0, ROOT)
+    from configs.common import base_config
+
+    c = base_config("stage1", num_steps=4)
+    c.model.preset, c.model.dtype, c.model.remat, c.model.dropout = "tiny", "float32", "none", 0.0
+    c.batch_size, c.lr, c.warmup_steps = 8, 1e-4, 1
+    c.log_every, c.ckpt_every, c.async_checkpoints = 1, 2, False
+    c.workdir, c.data.seq_len, c.progress, c.use_augmentation = str(workdir), 64, False, False
+    c.mesh_shape = (2, 4, 1)
+    c.distributed_init_timeout_s, c.distributed_heartbeat_timeout_s = 60, 10
+    c.distributed_shutdown_timeout_s = 30
+    for k, v in kw.items():
+        node = c
+        *parents, leaf = k.split(".")
+        for p in parents:
+            node = node[p]
+        node[leaf] = v
+    return c
+
+
+def _worker(out_path: str, overrides: list[str]) -> None:
+    """Trains tiny_mp_config(**overrides) (`until=K` stops after step K; `hold_after_save=K` makes
+    process 1 write OUT.json.heldK and sleep once the step-K checkpoint is saved, to be killed)."""
+    import jax
+
+    jax.config.update("jax_default_matmul_precision", "highest")  # as tests/conftest.py
+    from evojax import distributed
+
+    kw = {}
+    for item in overrides:
+        k, v = item.split("=", 1)
+        kw[k] = ast.literal_eval(v)
+    until, hold = kw.pop("until", None), kw.pop("hold_after_save", None)
+    config = tiny_mp_config(**kw)
+    distributed.initialize_from_config(config)
+    import numpy as np
+
+    from evojax.training.trainer import Trainer
+
+    trainer = Trainer(config)
+    if hold is not None and jax.process_index() == 1:
+        save = trainer.ckpts.save
+
+        def save_then_hold(step, *a, **k):
+            out = save(step, *a, **k)
+            if step == hold:
+                trainer.ckpts.wait()
+                open(f"{out_path}.held{hold}", "w").close()
+                time.sleep(600)
+            return out
+
+        trainer.ckpts.save = save_then_hold
+    summary = trainer.run(until=until)
+    params = distributed.fetch(trainer.state.variables()["params"])
+    if jax.process_index() == 0:
+        flat = {"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(x)
+                for path, x in jax.tree_util.tree_flatten_with_path(params)[0]}
+        np.savez(out_path[:-len(".json")] + ".npz", **flat)
+        with open(out_path, "w") as f:
+            json.dump({"losses": summary["losses"], "steps": summary["steps"],
+                       "start_step": trainer.start_step, "process_count": jax.process_count(),
+                       "device_count": jax.device_count()}, f)
+
+
+if __name__ == "__main__":
+    _worker(sys.argv[1], sys.argv[2:])
