@@ -174,6 +174,17 @@ def is_primary() -> bool:
     return jax.process_index() == 0
 
 
+def sync(name: str) -> None:
+    """A barrier of all processes (no-op for one): e.g. no process leaves before process 0 has
+    written the run's files."""
+    import jax
+
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
 def allgather_json(obj: Any) -> list:
     """Every process's `obj` (JSON-serializable), as a list indexed by process; identical on all."""
     import jax
@@ -182,7 +193,7 @@ def allgather_json(obj: Any) -> list:
         return [json.loads(json.dumps(obj))]
     from jax.experimental import multihost_utils
 
-    raw = np.frombuffer(json.dumps(obj, sort_keys=True).encode(), np.uint8)
+    raw = np.frombuffer(json.dumps(obj).encode(), np.uint8)
     sizes = np.asarray(multihost_utils.process_allgather(np.asarray([raw.size], np.int64))).reshape(-1)
     padded = np.zeros((int(sizes.max()),), np.uint8)
     padded[:raw.size] = raw
@@ -227,19 +238,20 @@ def check_process_rows(sharding, global_rows: int) -> None:
                          f"[{i * per}, {(i + 1) * per}): the mesh must order devices by process")
 
 
-def data_state_for_process(meta: dict, index: int, count: int) -> dict:
+def data_state_for_process(meta: dict, index: int, count: int, *, global_position: bool) -> dict:
     """The data-iterator state process `index` of `count` resumes from, out of a checkpoint's meta.
 
     A checkpoint holds one state per process that wrote it (`data_shards`) and `data` (process 0's,
     the only one of single-process checkpoints). Same count: each process takes its own. Another
-    count: allowed when every saved state is the same (a source whose position does not depend on
-    the process, like the synthetic one), else a ValueError saying why.
+    count: only for a source whose position is global (`global_position`: the same global batch
+    index on every process, as the synthetic source's), else a ValueError saying why; a sharded
+    loader's position counts samples of its own shard, which another shard count splits otherwise.
     """
     shards = meta.get("data_shards") or [meta["data"]]
     if len(shards) == count:
         return shards[index]
-    if all(s == shards[0] for s in shards):
+    if global_position and all(s == shards[0] for s in shards):
         return shards[0]
-    raise ValueError(f"the checkpoint's data positions are per process for {len(shards)} processes and "
-                     f"differ between them; this run has {count}. Resume with {len(shards)} processes "
-                     f"(a sharded loader's position cannot be mapped onto another shard count)")
+    raise ValueError(f"the checkpoint's data positions are per process for {len(shards)} processes; this "
+                     f"run has {count} and its data source's positions are per shard, so they cannot be "
+                     f"mapped. Resume with {len(shards)} processes")

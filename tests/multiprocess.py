@@ -85,7 +85,7 @@ def tiny_mp_config(workdir: str, **kw):
     c.workdir, c.data.seq_len, c.progress, c.use_augmentation = str(workdir), 64, False, False
     c.mesh_shape = (2, 4, 1)
     c.distributed_init_timeout_s, c.distributed_heartbeat_timeout_s = 60, 10
-    c.distributed_shutdown_timeout_s = 30
+    c.distributed_shutdown_timeout_s = 120
     for k, v in kw.items():
         node = c
         *parents, leaf = k.split(".")
@@ -137,6 +137,7 @@ def _worker(out_path: str, overrides: list[str]) -> None:
             json.dump({"losses": summary["losses"], "steps": summary["steps"],
                        "start_step": trainer.start_step, "process_count": jax.process_count(),
                        "device_count": jax.device_count()}, f)
+    distributed.sync("worker_results_written")
 
 
 if __name__ == "__main__":

@@ -50,15 +50,17 @@ def test_inconsistent_launcher_variables_fail_before_connecting(env, message):
 
 
 def test_data_positions_map_across_process_counts_or_fail_clearly():
+    state = distributed.data_state_for_process
     same = {"data": {"index": 3}, "data_shards": [{"index": 3}, {"index": 3}]}
-    assert distributed.data_state_for_process(same, 0, 1) == {"index": 3}
-    assert distributed.data_state_for_process(same, 1, 2) == {"index": 3}
+    assert state(same, 0, 1, global_position=True) == {"index": 3}
     single = {"data": {"index": 5}}  # a checkpoint written before per-process positions existed
-    assert distributed.data_state_for_process(single, 2, 4) == {"index": 5}
+    assert state(single, 2, 4, global_position=True) == {"index": 5}
     sharded = {"data": {"pos": 1}, "data_shards": [{"pos": 1}, {"pos": 9}]}
-    assert distributed.data_state_for_process(sharded, 1, 2) == {"pos": 9}
-    with pytest.raises(ValueError, match="per process for 2 processes and differ.*this run has 1"):
-        distributed.data_state_for_process(sharded, 0, 1)
+    assert state(sharded, 1, 2, global_position=False) == {"pos": 9}
+    # equal per-shard positions still mean other samples under another shard count
+    for meta in (sharded, same):
+        with pytest.raises(ValueError, match="per process for 2 processes; this run has 1.*cannot be mapped"):
+            state(meta, 0, 1, global_position=False)
 
 
 # ---------------------------------------------------------------- multi-process runs
@@ -100,20 +102,35 @@ def _assert_params_equal(a, b):
 
 
 @pytest.fixture(scope="module")
-def one_process(tmp_path_factory):
+def init_dir(tmp_path_factory):
+    """The random init of tiny_mp_config as an evojax params dir: every run below starts from it
+    (init_from), so no process compiles the random init (minutes on a loaded 2-core machine)."""
+    import jax
+
+    from evojax.convert.checkpoint import save_checkpoint
+    from evojax.training.trainer import Trainer
+
+    tmp = tmp_path_factory.mktemp("mp_init")
+    trainer = Trainer(tiny_mp_config(tmp / "unused"))
+    return save_checkpoint(str(tmp / "init"), trainer.model_cfg, jax.device_get(trainer.state.variables()),
+                           prompt_length=64)
+
+
+@pytest.fixture(scope="module")
+def one_process(init_dir, tmp_path_factory):
     """The reference: 1 process × 8 devices, same mesh and config, in this pytest process."""
     from evojax.training.trainer import Trainer
 
     wd = tmp_path_factory.mktemp("mp_ref")
-    trainer = Trainer(tiny_mp_config(wd))
+    trainer = Trainer(tiny_mp_config(wd, init_from=init_dir))
     summary = trainer.run()
-    return {"workdir": wd, "losses": summary["losses"], "params": _flat_params(trainer)}
+    return {"workdir": wd, "losses": summary["losses"], "params": _flat_params(trainer), "init": init_dir}
 
 
 @pytest.fixture(scope="module")
-def two_process(tmp_path_factory):
+def two_process(one_process, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("mp_two")
-    return _run_group(tmp, "run", workdir=str(tmp / "wd"))
+    return _run_group(tmp, "run", workdir=str(tmp / "wd"), init_from=one_process["init"])
 
 
 def test_two_processes_train_exactly_as_one(one_process, two_process):
@@ -128,7 +145,8 @@ def test_two_processes_train_exactly_as_one(one_process, two_process):
 def test_killed_process_stops_the_other_and_resume_reproduces_the_run(one_process, tmp_path):
     wd = tmp_path / "wd"
     out = str(tmp_path / "killed.json")
-    argv = ["tests/multiprocess.py", out, f"workdir={str(wd)!r}", "hold_after_save=2"]
+    argv = ["tests/multiprocess.py", out, f"workdir={str(wd)!r}", "hold_after_save=2",
+            f"init_from={one_process['init']!r}"]
     procs = launch(argv, 2, 4, str(tmp_path / "killed"))
     held = out + ".held2"
     deadline = time.monotonic() + RUN_TIMEOUT_S
@@ -148,7 +166,7 @@ def test_killed_process_stops_the_other_and_resume_reproduces_the_run(one_proces
     print(f"process 0 exited {code0} {lost_s:.1f} s after process 1 was killed")
     shutil.copytree(wd, tmp_path / "wd_copy")  # the step-2 checkpoint, for the 2 -> 1 restore below
 
-    resumed = _run_group(tmp_path, "resumed", workdir=str(wd), resume=True)
+    resumed = _run_group(tmp_path, "resumed", workdir=str(wd), resume=True, init_from=one_process["init"])
     assert resumed["start_step"] == 2
     assert resumed["losses"] == one_process["losses"][2:]
     _assert_params_equal(resumed["params"], one_process["params"])
@@ -156,7 +174,7 @@ def test_killed_process_stops_the_other_and_resume_reproduces_the_run(one_proces
     # 2 -> 1: the 2-process step-2 checkpoint resumed by one process with 8 devices
     from evojax.training.trainer import Trainer
 
-    single = Trainer(tiny_mp_config(tmp_path / "wd_copy", resume=True))
+    single = Trainer(tiny_mp_config(tmp_path / "wd_copy", resume=True, init_from=one_process["init"]))
     assert single.start_step == 2
     summary = single.run()
     assert summary["losses"] == one_process["losses"][2:]
@@ -168,7 +186,7 @@ def test_one_process_checkpoint_resumes_in_two(one_process, tmp_path):
     shutil.copytree(one_process["workdir"], wd)
     shutil.rmtree(wd / "checkpoints" / "4")  # keep the step-2 checkpoint only
     shutil.rmtree(wd / "final")
-    resumed = _run_group(tmp_path, "resumed", workdir=str(wd), resume=True)
+    resumed = _run_group(tmp_path, "resumed", workdir=str(wd), resume=True, init_from=one_process["init"])
     assert resumed["start_step"] == 2
     assert resumed["losses"] == one_process["losses"][2:]
     _assert_params_equal(resumed["params"], one_process["params"])
@@ -185,3 +203,26 @@ def test_unreachable_coordinator_fails_at_start_with_a_clear_error(tmp_path):
     assert "distributed: the coordinator cannot be reached" in r.stderr, r.stderr[-2000:]
     assert "process 1 of 2" in r.stderr and "within 3 s" in r.stderr
     assert elapsed < 60, elapsed
+
+
+def test_two_process_eval_covers_every_episode_once_with_the_same_successes(tmp_path):
+    import eval as eval_cli
+
+    flags = ["--policy", "expert", "--tasks", "press_button", "place_orange_in_box", "block_on_plate",
+             "--episodes-per-task", "4", "--num-envs", "4", "--max-steps", "40", "--image-size", "16",
+             "--videos", "0"]
+    one = eval_cli.run_mjx(eval_cli.parse(flags + ["--out", str(tmp_path / "one")]))
+    t0 = time.monotonic()
+    procs = launch(["eval.py", *flags, "--out", str(tmp_path / "two")], 2, 4, str(tmp_path / "eval"))
+    assert wait_all(procs, RUN_TIMEOUT_S) == [0, 0], log_tail(str(tmp_path / "eval"), 2)
+    print(f"2-process eval: {time.monotonic() - t0:.1f} s")
+    with open(tmp_path / "two" / "results.json") as f:
+        two = json.load(f)
+    assert two["processes"] == 2 and two["episodes"] == one["episodes"] == 12
+    key = lambda r: (r["name"], r["episodes"], r["successes"], r["mean_length"])
+    assert [key(r) for r in two["rows"]] == [key(r) for r in one["rows"]]
+    with open(f"{tmp_path / 'eval'}.p0.log") as f:
+        table = f.read()
+    assert all(r["name"] in table for r in one["rows"])  # process 0 prints every task's row
+    with open(f"{tmp_path / 'eval'}.p1.log") as f:
+        assert "press_button" not in f.read()  # and process 1 none

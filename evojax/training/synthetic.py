@@ -10,6 +10,8 @@ import numpy as np
 
 
 class SyntheticSource:
+    global_position = True  # get_state() is the global batch index, the same on every process
+
     def __init__(self, *, batch_size: int, num_views: int, image_size: int, seq_len: int, tokens_per_image: int,
                  context_id: int, horizon: int, action_dim: int, state_dim: int, action_dims: int | None = None,
                  seed: int = 0):

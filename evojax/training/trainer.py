@@ -155,8 +155,9 @@ class Trainer:
             if self.ckpts.latest_step() is None:
                 raise FileNotFoundError(f"resume: no checkpoint under {self.ckpts.directory}")
             self.state, meta_, self.start_step = self.ckpts.restore(self._abstract_state())
-            self.source.set_state(distributed.data_state_for_process(meta_, jax.process_index(),
-                                                                     jax.process_count()))
+            self.source.set_state(distributed.data_state_for_process(
+                meta_, jax.process_index(), jax.process_count(),
+                global_position=getattr(self.source, "global_position", False)))
             log.info("resumed from step %d", self.start_step)
         self._evaluators = None
 
@@ -355,8 +356,14 @@ class Trainer:
         variables = distributed.fetch(self.state.variables())  # every process joins the gather
         summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
                    "skipped": int(self.state.skipped)}
-        if not primary:
-            return summary
+        if primary:
+            self._write_final(step, variables, summary)
+        distributed.sync("evojax_final_written")
+        return summary
+
+    def _write_final(self, step: int, variables: dict, summary: dict) -> None:
+        """WORKDIR/final (the weights for eval.py / the next stage) and WORKDIR/summary.json."""
+        c = self.config
         final = os.path.join(c.workdir, "final")
         save_checkpoint(final, self.model_cfg, variables,
                         norm_stats=_jsonable(getattr(self.source, "norm_stats", None)), overwrite=True,
@@ -365,7 +372,6 @@ class Trainer:
             json.dump({"step": step, "stage": c.stage, "config": c.to_dict()}, f, indent=2, default=str)
         with open(os.path.join(c.workdir, "summary.json"), "w") as f:
             json.dump({k: v for k, v in summary.items() if k != "losses"}, f, indent=2)
-        return summary
 
 
 
