@@ -92,10 +92,13 @@ def initialize(mode: str = "auto", *, init_timeout_s: int = 300, heartbeat_timeo
     inconsistent, the coordinator cannot be reached within `init_timeout_s`, or the process count
     JAX ends up with differs from the one the launcher announced.
     """
+    global _sync_timeout_s
     env = os.environ if env is None else env
     if not should_initialize(mode, env):
         return False
     import jax
+
+    _sync_timeout_s = max(int(init_timeout_s), 1)
 
     address = env.get("JAX_COORDINATOR_ADDRESS") or None
     num = _int_env("JAX_NUM_PROCESSES", env)
@@ -174,31 +177,51 @@ def is_primary() -> bool:
     return jax.process_index() == 0
 
 
-def sync(name: str) -> None:
-    """A barrier of all processes (no-op for one): e.g. no process leaves before process 0 has
-    written the run's files."""
+# Host-side exchanges (barriers, gathered JSON) go through the coordination service rather than a
+# device collective: a CPU (gloo) collective whose peer is late fails after gloo's own fixed time-out,
+# shorter than the time by which processes can drift apart (one compiles while another hits its
+# cache, one evaluates more tasks).
+_sync_timeout_s = 300
+_exchange_count = 0
+
+
+def _client():
+    from jax._src import distributed as jax_distributed  # the client orbax's barriers use as well
+
+    client = jax_distributed.global_state.client
+    if client is None:
+        raise RuntimeError("several JAX processes but no jax.distributed client: call "
+                           "evojax.distributed.initialize first")
+    return client
+
+
+def _next_id(name: str) -> str:
+    global _exchange_count
+    _exchange_count += 1  # every process makes the same sequence of exchanges
+    return f"evojax/{name}/{_exchange_count}"
+
+
+def sync(name: str, timeout_s: float | None = None) -> None:
+    """A barrier of all processes (no-op for one), e.g. so that no process leaves before process 0
+    has written the run's files. Fails after `timeout_s` (default: the initialization time-out)."""
     import jax
 
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)
+        _client().wait_at_barrier(_next_id(name), int(1000 * (timeout_s or _sync_timeout_s)))
 
 
-def allgather_json(obj: Any) -> list:
+def allgather_json(obj: Any, timeout_s: float | None = None) -> list:
     """Every process's `obj` (JSON-serializable), as a list indexed by process; identical on all."""
     import jax
 
     if jax.process_count() == 1:
         return [json.loads(json.dumps(obj))]
-    from jax.experimental import multihost_utils
-
-    raw = np.frombuffer(json.dumps(obj).encode(), np.uint8)
-    sizes = np.asarray(multihost_utils.process_allgather(np.asarray([raw.size], np.int64))).reshape(-1)
-    padded = np.zeros((int(sizes.max()),), np.uint8)
-    padded[:raw.size] = raw
-    rows = np.asarray(multihost_utils.process_allgather(padded)).reshape(len(sizes), -1)
-    return [json.loads(bytes(r[:int(s)]).decode()) for r, s in zip(rows, sizes)]
+    key, client = _next_id("gather"), _client()
+    client.key_value_set(f"{key}/{jax.process_index()}", json.dumps(obj))
+    ms = int(1000 * (timeout_s or _sync_timeout_s))
+    out = [json.loads(client.blocking_key_value_get(f"{key}/{i}", ms)) for i in range(jax.process_count())]
+    sync(f"{key}/read", timeout_s)  # all have read: the keys could be deleted now
+    return out
 
 
 def fetch(tree: Any) -> Any:
@@ -208,14 +231,16 @@ def fetch(tree: Any) -> Any:
 
     if jax.process_count() == 1:
         return jax.device_get(tree)
-    from jax.experimental import multihost_utils
+    from jax.sharding import NamedSharding, PartitionSpec
 
-    def one(x):
-        if isinstance(x, jax.Array) and not x.is_fully_addressable and not x.is_fully_replicated:
-            return np.asarray(multihost_utils.process_allgather(x, tiled=True))
-        return np.asarray(x)
-
-    return jax.tree_util.tree_map(one, tree)
+    sync("fetch")  # the gather below is a device collective: start it together
+    meshes = {x.sharding.mesh for x in jax.tree_util.tree_leaves(tree) if isinstance(x.sharding, NamedSharding)}
+    if len(meshes) != 1:
+        raise ValueError(f"fetch: expected arrays on one mesh, got {len(meshes)}")
+    repl = NamedSharding(meshes.pop(), PartitionSpec())
+    # one program replicates every leaf (a gather per leaf would compile once per shape)
+    full = jax.jit(lambda t: t, out_shardings=jax.tree_util.tree_map(lambda _: repl, tree))(tree)
+    return jax.tree_util.tree_map(np.asarray, full)
 
 
 def check_process_rows(sharding, global_rows: int) -> None:

@@ -84,7 +84,7 @@ def tiny_mp_config(workdir: str, **kw):
     c.log_every, c.ckpt_every, c.async_checkpoints = 1, 2, False
     c.workdir, c.data.seq_len, c.progress, c.use_augmentation = str(workdir), 64, False, False
     c.mesh_shape = (2, 4, 1)
-    c.distributed_init_timeout_s, c.distributed_heartbeat_timeout_s = 60, 10
+    c.distributed_init_timeout_s, c.distributed_heartbeat_timeout_s = 300, 10
     c.distributed_shutdown_timeout_s = 120
     for k, v in kw.items():
         node = c

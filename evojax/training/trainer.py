@@ -317,10 +317,15 @@ class Trainer:
         # Step s's metrics are read after step s+1 is queued, so the device never waits for the host
         # between steps; evaluation and checkpoints (which need step s's state) read them first.
         pending = None
+        step_fn = self.step_fn
         try:
             while step < stop:
                 batch = self._device_batch(next(self.source))
-                self.state, metrics = self.step_fn(self.state, batch)
+                if step == self.start_step and jax.process_count() > 1:
+                    # compile times differ across processes; the first step's collectives must not wait
+                    step_fn = step_fn.lower(self.state, batch).compile()
+                    distributed.sync("train_step_compiled")
+                self.state, metrics = step_fn(self.state, batch)
                 step += 1
                 if pending is not None:
                     account(*pending)
