@@ -145,7 +145,9 @@ def save_checkpoint(path: str, cfg, variables, *, norm_stats: Mapping | None = N
                          f"{sorted(tree) if isinstance(tree, Mapping) else type(tree).__name__}")
     import jax
     tree = jax.tree_util.tree_map(jax.device_put, tree)  # orbax saves jax arrays with less host copying
-    ck = ocp.StandardCheckpointer()
+    # the caller's host arrays, written by this process alone (of several JAX processes, process 0)
+    ck = ocp.StandardCheckpointer(multiprocessing_options=ocp.options.MultiprocessingOptions(
+        primary_host=jax.process_index(), active_processes={jax.process_index()}))
     ck.save(os.path.join(path, "params"), tree)
     ck.wait_until_finished()
     save_config(os.path.join(path, "model_config.json"), cfg)
