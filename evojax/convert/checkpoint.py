@@ -144,7 +144,10 @@ def save_checkpoint(path: str, cfg, variables, *, norm_stats: Mapping | None = N
         raise ValueError(f"variables: expected collections {{'params', 'buffers'}}, got "
                          f"{sorted(tree) if isinstance(tree, Mapping) else type(tree).__name__}")
     import jax
-    tree = jax.tree_util.tree_map(jax.device_put, tree)  # orbax saves jax arrays with less host copying
+    # orbax saves jax arrays with less host copying; with several JAX processes it accepts only global
+    # jax arrays, and host (numpy) arrays are written as they are
+    if jax.process_count() == 1:
+        tree = jax.tree_util.tree_map(jax.device_put, tree)
     # the caller's host arrays, written by this process alone (of several JAX processes, process 0)
     ck = ocp.StandardCheckpointer(multiprocessing_options=ocp.options.MultiprocessingOptions(
         primary_host=jax.process_index(), active_processes={jax.process_index()}))
