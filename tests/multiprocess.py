@@ -3,7 +3,7 @@ a multi-host launcher would: JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_P
 
 `python tests/multiprocess.py OUT.json KEY=VALUE ...` is the worker: it forms the process group with
 evojax.distributed (as train.py does), trains the tiny preset with the overrides (values are Python
-literals) and process 0 writes the losses and the final params (an .npz next to OUT.json).
+literals); process 0 writes the losses to OUT.json, the params are the run's WORKDIR/final.
 """
 
 from __future__ import annotations
@@ -110,8 +110,6 @@ def _worker(out_path: str, overrides: list[str]) -> None:
     until, hold = kw.pop("until", None), kw.pop("hold_after_save", None)
     config = tiny_mp_config(**kw)
     distributed.initialize_from_config(config)
-    import numpy as np
-
     from evojax.training.trainer import Trainer
 
     trainer = Trainer(config)
@@ -128,11 +126,7 @@ def _worker(out_path: str, overrides: list[str]) -> None:
 
         trainer.ckpts.save = save_then_hold
     summary = trainer.run(until=until)
-    params = distributed.fetch(trainer.state.variables()["params"])
-    if jax.process_index() == 0:
-        flat = {"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(x)
-                for path, x in jax.tree_util.tree_flatten_with_path(params)[0]}
-        np.savez(out_path[:-len(".json")] + ".npz", **flat)
+    if jax.process_index() == 0:  # the params: the run's final/ (written by process 0)
         with open(out_path, "w") as f:
             json.dump({"losses": summary["losses"], "steps": summary["steps"],
                        "start_step": trainer.start_step, "process_count": jax.process_count(),
