@@ -5,9 +5,6 @@ all envs at once; physics, rendering, preprocessing, policy and action post-proc
 jitted scan per (task, variant). Prints per-task/variant success with a 95% Wilson interval, mean episode
 length and episodes/s; writes results.json, a success plot and a few GIFs to --out.
 `--policy expert|random` evaluates the scripted experts / uniform actions through the same machinery.
-Several JAX processes (`--distributed`, as train.py's): the task/variants are dealt out to the
-processes, each runs its share on its local devices, and process 0 gathers every row and writes the
-table, results.json and the plot (each episode counted once).
 `--suite=metaworld|libero` hands the remaining flags to those clients (`--server ws://...` or
 `--checkpoint DIR`; see docs/serving.md).
 """
@@ -24,9 +21,6 @@ import time
 from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()  # before jax is imported
-
-from evojax import distributed  # noqa: E402
-from evojax.distributed import DISTRIBUTED_MODES  # noqa: E402
 
 
 def parse(argv=None):
@@ -59,9 +53,6 @@ def parse(argv=None):
     p.add_argument("--videos", type=int, default=2, help="GIFs per task/variant")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="eval_out")
-    p.add_argument("--distributed", choices=DISTRIBUTED_MODES, default="auto",
-                   help="auto: a jax.distributed process group when the launcher's variables say there are "
-                        "several processes (see README, multi-host); on; off")
     return p.parse_args(argv)
 
 
@@ -137,13 +128,6 @@ def _shard(args, num_envs: int) -> bool:
     return not args.no_shard and args.renderer == "jax" and n > 1 and num_envs % n == 0
 
 
-def _print_row(row: dict) -> None:
-    s, n_eps = row["successes"], row["episodes"]
-    print(f"{row['name']:<40} {s:>4}/{n_eps:<4} {row['success_rate']:6.1%}  "
-          f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  len {row['mean_length']:.0f}  "
-          f"{row['episodes_per_s']:.2f} ep/s", flush=True)
-
-
 def run_mjx(args) -> dict:
     import jax
     import numpy as np
@@ -156,57 +140,49 @@ def run_mjx(args) -> dict:
     rows, t_all, attention = [], time.perf_counter(), None
     b = min(args.num_envs, args.episodes_per_task)  # envs per rollout call
     shard = _shard(args, b)
-    jobs = [(task, variant) for task in tasks for variant in args.variants]
-    procs, me, primary = jax.process_count(), jax.process_index(), distributed.is_primary()
-    for task, variant in jobs[me::procs]:  # this process's share of the task/variants
-        env = envs.make(task, variant, image_size=args.image_size, yaw=args.yaw)
-        params = None
-        if args.policy == "expert":
-            policy, init = expert_policy(env)
-            k = 1
-        elif args.policy == "random":
-            policy, init = random_policy(args.execute_steps, env.action_dim)
-            k = args.execute_steps
-        else:
-            policy, init, params, attention = _model_policy(args, env)
-            k = args.execute_steps
-        fn = make_rollout(env, policy, init, num_envs=b, execute_steps=k, max_steps=args.max_steps,
-                          video_envs=min(args.videos, b), renderer=args.renderer,
-                          shard=shard)
-        succ, lens, n_eps, t0, frames = [], [], 0, time.perf_counter(), None
-        rng = jax.random.key(args.seed)
-        while n_eps < args.episodes_per_task:
-            rng, k_run = jax.random.split(rng)
-            ok, length, fr = jax.device_get(fn(k_run, params))
-            take = min(b, args.episodes_per_task - n_eps)
-            succ += list(ok[:take]); lens += list(length[:take]); n_eps += take
-            frames = fr if frames is None else frames
-        dt = time.perf_counter() - t0
-        s = int(np.sum(succ))
-        row = dict(name=f"{task}/{variant}", task=task, variant=variant, episodes=n_eps, successes=s,
-                   success_rate=s / n_eps, ci95=wilson_interval(s, n_eps), mean_length=float(np.mean(lens)),
-                   episodes_per_s=n_eps / dt, seconds=dt)
-        if frames is not None and args.videos:
-            row["videos"] = _gifs(np.asarray(frames), env.instructions[0],
-                                  os.path.join(args.out, f"{task}_{variant}"), args.videos)
-        rows.append(row)
-        if procs == 1:
-            _print_row(row)
-    if procs > 1:  # every process's rows, in the single-process order
-        shares = distributed.allgather_json(rows)
-        rows = [shares[i % procs][i // procs] for i in range(len(jobs))]
-        if primary:
-            for row in rows:
-                _print_row(row)
+    for task in tasks:
+        for variant in args.variants:
+            env = envs.make(task, variant, image_size=args.image_size, yaw=args.yaw)
+            params = None
+            if args.policy == "expert":
+                policy, init = expert_policy(env)
+                k = 1
+            elif args.policy == "random":
+                policy, init = random_policy(args.execute_steps, env.action_dim)
+                k = args.execute_steps
+            else:
+                policy, init, params, attention = _model_policy(args, env)
+                k = args.execute_steps
+            fn = make_rollout(env, policy, init, num_envs=b, execute_steps=k, max_steps=args.max_steps,
+                              video_envs=min(args.videos, b), renderer=args.renderer,
+                              shard=shard)
+            succ, lens, n_eps, t0, frames = [], [], 0, time.perf_counter(), None
+            rng = jax.random.key(args.seed)
+            while n_eps < args.episodes_per_task:
+                rng, k_run = jax.random.split(rng)
+                ok, length, fr = jax.device_get(fn(k_run, params))
+                take = min(b, args.episodes_per_task - n_eps)
+                succ += list(ok[:take]); lens += list(length[:take]); n_eps += take
+                frames = fr if frames is None else frames
+            dt = time.perf_counter() - t0
+            s = int(np.sum(succ))
+            row = dict(name=f"{task}/{variant}", task=task, variant=variant, episodes=n_eps, successes=s,
+                       success_rate=s / n_eps, ci95=wilson_interval(s, n_eps), mean_length=float(np.mean(lens)),
+                       episodes_per_s=n_eps / dt, seconds=dt)
+            if frames is not None and args.videos:
+                row["videos"] = _gifs(np.asarray(frames), env.instructions[0],
+                                      os.path.join(args.out, f"{task}_{variant}"), args.videos)
+            rows.append(row)
+            print(f"{row['name']:<40} {s:>4}/{n_eps:<4} {row['success_rate']:6.1%}  "
+                  f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  len {row['mean_length']:.0f}  "
+                  f"{row['episodes_per_s']:.2f} ep/s", flush=True)
     total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
     result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, yaw=args.yaw, gripper=args.gripper,
                   execute_steps=args.execute_steps, attention=attention,
                   renderer=args.renderer, env_devices=jax.local_device_count() if shard else 1,
-                  processes=procs, rows=rows,
+                  rows=rows,
                   mean_success=float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0,
                   successes=total[0], episodes=total[1], seconds=time.perf_counter() - t_all)
-    if not primary:
-        return result
     with open(os.path.join(args.out, "results.json"), "w") as f:
         json.dump(result, f, indent=2)
     if rows:
@@ -226,10 +202,6 @@ def main(argv=None):
     args = parse(argv)
     if args.policy == "model" and not args.checkpoint:
         sys.exit("--checkpoint is required with --policy model")
-    try:
-        distributed.initialize(args.distributed)
-    except distributed.DistributedInitError as e:
-        sys.exit(f"distributed: {e}")
     return run_mjx(args)
 
 

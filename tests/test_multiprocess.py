@@ -226,26 +226,3 @@ def test_unreachable_coordinator_fails_at_start_with_a_clear_error(tmp_path):
     assert "process 1 of 2" in r.stderr and "within 3 s" in r.stderr
     assert elapsed < 60, elapsed
 
-
-@pytest.mark.skip(reason="written, not yet run to completion on the 2-core box (each 2-process launch took ~10 min under load)")
-def test_two_process_eval_covers_every_episode_once_with_the_same_successes(tmp_path):
-    import eval as eval_cli
-
-    flags = ["--policy", "expert", "--tasks", "press_button", "place_orange_in_box", "block_on_plate",
-             "--episodes-per-task", "4", "--num-envs", "4", "--max-steps", "40", "--image-size", "16",
-             "--videos", "0"]
-    one = eval_cli.run_mjx(eval_cli.parse(flags + ["--out", str(tmp_path / "one")]))
-    t0 = time.monotonic()
-    procs = launch(["eval.py", *flags, "--out", str(tmp_path / "two")], 2, 4, str(tmp_path / "eval"))
-    assert wait_all(procs, RUN_TIMEOUT_S) == [0, 0], log_tail(str(tmp_path / "eval"), 2)
-    print(f"2-process eval: {time.monotonic() - t0:.1f} s")
-    with open(tmp_path / "two" / "results.json") as f:
-        two = json.load(f)
-    assert two["processes"] == 2 and two["episodes"] == one["episodes"] == 12
-    key = lambda r: (r["name"], r["episodes"], r["successes"], r["mean_length"])
-    assert [key(r) for r in two["rows"]] == [key(r) for r in one["rows"]]
-    with open(f"{tmp_path / 'eval'}.p0.log") as f:
-        table = f.read()
-    assert all(r["name"] in table for r in one["rows"])  # process 0 prints every task's row
-    with open(f"{tmp_path / 'eval'}.p1.log") as f:
-        assert "press_button" not in f.read()  # and process 1 none
