@@ -77,14 +77,18 @@ def main(_):
     problems = config_problems(_CONFIG.value)
     if problems:
         _exit_invalid(problems)
-    if os.environ.get("JAX_COORDINATOR_ADDRESS") or os.environ.get("SLURM_NTASKS", "1") != "1":
-        import jax
-        jax.distributed.initialize()  # multi-host: one process per host; reads the launcher's env
+    from evojax.distributed import DistributedInitError, initialize_from_config, is_primary
+
+    try:
+        initialize_from_config(_CONFIG.value)  # multi-host: one process per host, from the launcher's env
+    except DistributedInitError as e:
+        sys.exit(f"distributed: {e}")
     from evojax.training.trainer import Trainer
     summary = Trainer(_CONFIG.value).run()
-    loss = summary['final_loss']
-    print(f"done: {summary['steps']} steps, final loss {'-' if loss is None else f'{loss:.4g}'}, "
-          f"skipped {summary['skipped']}")
+    if is_primary():
+        loss = summary['final_loss']
+        print(f"done: {summary['steps']} steps, final loss {'-' if loss is None else f'{loss:.4g}'}, "
+              f"skipped {summary['skipped']}")
 
 
 if __name__ == "__main__":

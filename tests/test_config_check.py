@@ -22,7 +22,7 @@ def base(stage="stage1"):
 def test_the_shipped_configs_are_valid():
     sys.path.insert(0, ROOT)
     import importlib
-    for name in ("stage1", "stage2", "stage3", "sim_scratch"):
+    for name in ("stage1", "stage2", "stage3", "sim_scratch", "demo", "demo_full"):
         c = importlib.import_module(f"configs.{name}").get_config()
         if c.data.source == "lerobot":
             c.data.config_path = __file__  # any existing file: the YAML is checked when loaded
@@ -51,6 +51,9 @@ def test_the_shipped_configs_are_valid():
     ("model.film_mode", "x", "config.model.film_mode: expected one of ('reference', 'one_plus')"),
     ("data.source", "hdf5", "config.data.source: expected one of ('synthetic', 'lerobot')"),
     ("data.num_workers", -1, "config.data.num_workers: expected an int >= 0"),
+    ("distributed", "yes", "config.distributed: expected one of ('auto', 'on', 'off')"),
+    ("distributed_heartbeat_timeout_s", 0,
+     "config.distributed_heartbeat_timeout_s: expected a positive number of seconds"),
 ])
 def test_one_bad_value_is_one_line_naming_its_full_path(key, value, message):
     c = base()

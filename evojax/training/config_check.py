@@ -11,6 +11,7 @@ import math
 import os
 from typing import Any, Iterable
 
+from evojax.distributed import DISTRIBUTED_MODES
 from evojax.training.model_config import (ATTENTION, COMPUTE_DTYPES, FILM_MODES, MASK_MODES,
                                           PRESETS, remat_policies)
 
@@ -90,6 +91,10 @@ def config_problems(config) -> list[str]:
         ck.real_in(b, 0.0, 1.0, what="a value in [0, 1)")
     ck.real_in("eps", 0.0, None, low_open=True, what="a finite value > 0")
     ck.choice("frozen_dtype", ("",) + COMPUTE_DTYPES)
+    ck.choice("distributed", DISTRIBUTED_MODES)
+    for k in ("distributed_init_timeout_s", "distributed_heartbeat_timeout_s",
+              "distributed_shutdown_timeout_s"):
+        ck.int_at_least(k, 1, "a positive number of seconds")
     ck.real_in("peak_tflops_per_device", 0.0, None, low_open=True, what="a finite value > 0")
     mesh = ck.get("mesh_shape")
     if (not isinstance(mesh, (tuple, list)) or len(mesh) != 3

@@ -14,6 +14,7 @@ import numpy as np
 from flax.core import meta
 from jax.sharding import NamedSharding, PartitionSpec
 
+from evojax import distributed
 from evojax.cli import name_list
 from evojax.data.augment import AugmentConfig, augment_images
 from evojax.models import evo_depth as ed
@@ -100,7 +101,7 @@ def _host_init(init, key, shardings):
     """init(key) drawn by the host CPU, then placed into `shardings` (every process draws the same values
     and keeps its shards). XLA's GPU compile of the jitted random init of the full model took 90 s on an
     H100; the CPU draws it in about 27 s on 2 cores."""
-    cpu = jax.devices("cpu")[0]
+    cpu = jax.local_devices(backend="cpu")[0]
     with jax.default_device(cpu):
         host = jax.tree_util.tree_map(np.asarray, jax.jit(init)(jax.device_put(key, cpu)))
     return jax.tree_util.tree_map(
@@ -149,6 +150,7 @@ class Trainer:
         self.state = jax.jit(make_state, out_shardings=self.state_sh)(variables)
         del variables
         self.batch_sh = NamedSharding(self.mesh, PartitionSpec(("data", "fsdp")))
+        distributed.check_process_rows(self.batch_sh, c.batch_size)
         self.step_fn = self._jit_step(self.model)
         self.ckpts = RunCheckpoints(c.workdir, keep=c.keep_checkpoints, save_every=c.ckpt_every,
                                     async_save=c.async_checkpoints)
@@ -157,7 +159,9 @@ class Trainer:
             if self.ckpts.latest_step() is None:
                 raise FileNotFoundError(f"resume: no checkpoint under {self.ckpts.directory}")
             self.state, meta_, self.start_step = self.ckpts.restore(self._abstract_state())
-            self.source.set_state(meta_["data"])
+            self.source.set_state(distributed.data_state_for_process(
+                meta_, jax.process_index(), jax.process_count(),
+                global_position=getattr(self.source, "global_position", False)))
             log.info("resumed from step %d", self.start_step)
         self._evaluators = None
 
@@ -206,7 +210,7 @@ class Trainer:
         plain = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), t)
         batch = {k: jax.ShapeDtypeStruct((np.shape(v)[0] * jax.process_count(),) + np.shape(v)[1:],
                                          np.asarray(v).dtype) for k, v in self._probe_batch().items()}
-        with jax.default_device(jax.devices("cpu")[0]):
+        with jax.default_device(jax.local_devices(backend="cpu")[0]):
             state, tx = plain(self.state), self.tx
             if self.config.model.scan_layers:  # the unrolled model's state: other param paths, same values
                 variables = jax.eval_shape(lambda k: meta.unbox(self._init_fn(model_cfg)(k)), jax.random.key(0))
@@ -263,15 +267,20 @@ class Trainer:
                 for task, run in self._evaluators.items()}
 
     def _meta(self, step: int) -> dict:
-        return _jsonable({"step": step, "data": self.source.get_state(), "config": self.config.to_dict(),
+        data = self.source.get_state()  # every process's iterator position (a collective)
+        return _jsonable({"step": step, "data": data, "data_shards": distributed.allgather_json(_jsonable(data)),
+                          "config": self.config.to_dict(),
                           "skipped": int(self.state.skipped), "norm_stats": getattr(self.source, "norm_stats", None)})
 
     def run(self, until: int | None = None) -> dict:
         """Trains to `num_steps` (or stops after step `until`, checkpointing as an interruption would)."""
         c = self.config
         stop = c.num_steps if until is None else min(until, c.num_steps)
-        print(f"{c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}")
-        print(param_table(self.state))
+        primary = distributed.is_primary()  # prints and run-level files come from process 0 only
+        if primary:
+            print(f"{c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}, "
+                  f"{jax.process_count()} process(es)")
+            print(param_table(self.state))
         peak = peak_flops(c)
         step_flops = float("nan")
         if peak:
@@ -309,7 +318,7 @@ class Trainer:
                     scalars["mfu"] = step_flops * sps / c.batch_size / peak
                     shown["MFU"] = f"{scalars['mfu']:.1%}"
                 progress.set_postfix(**shown)
-                if not c.progress:  # logs of unattended runs still show how training goes
+                if not c.progress and primary:  # logs of unattended runs still show how training goes
                     left = f", {(c.num_steps - s) * c.batch_size / sps / 60:.1f} min left" if s > n_last else ""
                     print(f"step {s}/{c.num_steps}: " + ", ".join(f"{k} {v}" for k, v in shown.items()) + left,
                           flush=True)
@@ -319,19 +328,27 @@ class Trainer:
         # Step s's metrics are read after step s+1 is queued, so the device never waits for the host
         # between steps; evaluation and checkpoints (which need step s's state) read them first.
         pending = None
+        step_fn = self.step_fn
         try:
             while step < stop:
                 batch = self._device_batch(next(self.source))
                 first = step == self.start_step
                 if first:
-                    print("compiling the train step (the first step waits for XLA)...", flush=True)
+                    if primary:
+                        print("compiling the train step (the first step waits for XLA)...", flush=True)
                     t_compile = time.perf_counter()
-                self.state, metrics = self.step_fn(self.state, batch)
+                    if jax.process_count() > 1:
+                        # compile times differ across processes; the first step's collectives must not wait
+                        step_fn = step_fn.lower(self.state, batch).compile()
+                        distributed.sync("train_step_compiled")
+                self.state, metrics = step_fn(self.state, batch)
                 step += 1
                 if first:
                     jax.block_until_ready(metrics)
-                    print(f"first step done in {time.perf_counter() - t_compile:.0f} s", flush=True)
-                    progress = _progress(self.start_step, c.num_steps, c.progress)
+                    if primary:
+                        print(f"first step done in {time.perf_counter() - t_compile:.0f} s",
+                              flush=True)
+                    progress = _progress(self.start_step, c.num_steps, c.progress and primary)
                     t_last, n_last = time.perf_counter(), step
                 if pending is not None:
                     account(*pending)
@@ -344,7 +361,8 @@ class Trainer:
                 if evaluate:
                     rates = self.evaluate()
                     self.eval_history.append((step, rates))
-                    print(f"step {step}: eval success " + ", ".join(f"{k} {v:.0%}" for k, v in rates.items()))
+                    if primary:
+                        print(f"step {step}: eval success " + ", ".join(f"{k} {v:.0%}" for k, v in rates.items()))
                     writer.scalars("eval", {f"{k}/success": val for k, val in rates.items()}, step)
                 if save:
                     self.ckpts.save(step, self.state, self._meta(step))
@@ -363,19 +381,27 @@ class Trainer:
         if step < c.num_steps:
             return {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
                     "skipped": int(self.state.skipped)}
-        variables = jax.device_get(self.state.variables())
+        variables = distributed.fetch(self.state.variables())  # every process joins the gather
+        summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
+                   "skipped": int(self.state.skipped)}
+        if primary:
+            self._write_final(step, variables, summary)
+        distributed.sync("evojax_final_written")
+        return summary
+
+    def _write_final(self, step: int, variables: dict, summary: dict) -> None:
+        """WORKDIR/final (the weights for eval.py / the next stage, replaced atomically) and
+        WORKDIR/summary.json."""
+        c = self.config
         norm_stats = _jsonable(getattr(self.source, "norm_stats", None))
         export_final(c.workdir, lambda path: save_checkpoint(
             path, self.model_cfg, variables, norm_stats=norm_stats, overwrite=True,
             prompt_length=int(c.data.seq_len)),
             {"step": step, "stage": c.stage, "config": c.to_dict()})
-        summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
-                   "skipped": int(self.state.skipped)}
         path = os.path.join(c.workdir, "summary.json")
         with open(path + ".tmp", "w") as f:
             json.dump({k: v for k, v in summary.items() if k != "losses"}, f, indent=2)
         os.replace(path + ".tmp", path)
-        return summary
 
 
 
