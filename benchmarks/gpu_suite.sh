@@ -1,20 +1,20 @@
 #!/usr/bin/env bash
-# The GPU benchmark suite, in phases that fit the device's 10-minute calls (one session's plan, ≈ 30 min;
-# every call carries .whl/mj, `setup` installs it only on a fresh machine):
-#   bash benchmarks/gpu_suite.sh setup lp_start lp_wait     # learning proof in its own process session
-#   bash benchmarks/gpu_suite.sh lp_wait rollout            # collect it (≈ 18 min in all), then the rollout
-#                                                           # benchmark if the proof has finished
+# The GPU benchmark suite, in phases; each phase fits a 10-minute command. Run them in order, e.g.
+#   bash benchmarks/gpu_suite.sh setup lp_start lp_wait     # the learning proof, in its own process session
+#   bash benchmarks/gpu_suite.sh lp_wait rollout            # collect it, then the rollout benchmark
+#                                                           # (skipped while the proof still runs)
 #   bash benchmarks/gpu_suite.sh setup train train1         # stage-3 (remat full, vision=dots; traced) and stage-1 steps
-#   bash benchmarks/gpu_suite.sh setup train_dots           # stage 3 with remat dots (47 GB of temp: H200 only)
+#   bash benchmarks/gpu_suite.sh setup train_dots           # stage 3 with remat dots (out of memory on 80 GB)
+#   bash benchmarks/gpu_suite.sh setup infer                # inference cases, traced
 #   bash benchmarks/gpu_suite.sh setup rollout infer_graphs # rollout; sampler variants (graphs, XLA attn)
-#   bash benchmarks/gpu_suite.sh loader                     # carry .whl/data (av, grain): the data loader
-#   bash benchmarks/gpu_suite.sh train_loader               # carry .whl/data: `train` with the loader beside it
-#   bash benchmarks/gpu_suite.sh setup envs                 # MJX physics / rendering (measured: RESULTS.md)
-# Logs and JSON lines go to $OUT (or benchmarks/out); $OUT returns at most 8 files, so a call runs at
-# most three benchmarks. Wheels the device image lacks are read from .whl/ (see RESULTS.md). Knobs:
-# SUITE_SCALE=tiny runs every phase at tiny sizes (CPU smoke test), LP_WAIT_S bounds lp_wait,
-# LP_BUDGET_S (the device budget left, from `status`) shrinks the proof to fit (lp_shrink),
-# SUITE_T_* bound each benchmark, SUITE_ROLLOUT_B lists the rollout's batch sizes (default "64 16").
+#   bash benchmarks/gpu_suite.sh loader                     # the data loader (needs .whl/data: av, grain)
+#   bash benchmarks/gpu_suite.sh train_loader               # `train` with the loader beside it
+#   bash benchmarks/gpu_suite.sh setup envs                 # MJX physics / rendering
+# Results: benchmarks/RESULTS.md. Logs and JSON lines go to $OUT (or benchmarks/out). `setup` installs
+# the wheels in .whl/mj (mujoco, mujoco-mjx, ml-collections, ...) where the image lacks them. Knobs:
+# SUITE_SCALE=tiny runs every phase at tiny sizes (CPU smoke test), LP_WAIT_S bounds lp_wait, LP_* set
+# scripts/learning_proof.sh's knobs (LP_STEPS, LP_EXECUTE_STEPS, LP_ABLATION, ...), SUITE_T_* bound each
+# benchmark, SUITE_ROLLOUT_B lists the rollout's batch sizes (default "64 16").
 set -uo pipefail
 cd "$(dirname "$0")/.."
 OUT=$(realpath -m "${OUT:-benchmarks/out}")
@@ -54,23 +54,6 @@ loader_bench() {  # DECODE_S LOADER_S COUNTS: 448² 3-view mp4 samples, decode i
     --workers 0 $3
 }
 
-lp_shrink() {  # BUDGET_S: the learning proof's knobs that fit BUDGET_S seconds of device time left,
-  # as `export` lines. Cost model (session 5's H100 wall, both runs side by side): the machine's start
-  # 120 s (failed starts took 90-180 s), setup 30 s, demos 110 s, 85 ms per training step, 140 s per
-  # evaluated K, 60 s of margin (polls, transfers). Drops K = 8's evaluation first, then steps
-  # (8000 -> 4000; the ablation runs beside the main run at almost no extra wall), the ablation last.
-  local b=$1 plan ks steps fixed=$(( 120 + 30 + 110 + 60 ))  # start + setup + demos + margin
-  for plan in "4 8|8000" "4|8000" "4|7000" "4|6000" "4|5000" "4|4000"; do  # K values|steps, best first
-    ks=${plan%|*} steps=${plan#*|}
-    set -- $ks  # $# = the number of evaluations
-    if [ $(( fixed + steps * 85 / 1000 + 140 * $# )) -le "$b" ]; then
-      echo "export LP_EXECUTE_STEPS='$ks' LP_STEPS=$steps LP_ABLATION=1"
-      return
-    fi
-  done
-  echo "export LP_EXECUTE_STEPS=4 LP_STEPS=4000 LP_ABLATION=0"
-}
-
 train_traces() {  # the op summary and the traces of train_step.py --trace /tmp/evojax-train-traces
   $PY benchmarks/trace_summary.py /tmp/evojax-train-traces --chunks 2 > "$OUT/train_trace_summary.log" 2>&1
   (cd /tmp/evojax-train-traces 2>/dev/null && find . -name '*.trace.json.gz' | tar czf "$OUT/train_traces.tgz" -T -)
@@ -88,9 +71,9 @@ for phase in "$@"; do
       if [ $tiny = 1 ]; then
         bench inference 300 $PY benchmarks/inference.py --preset tiny --dtype float32 --iters 3 \
           --steps 5 --cases 1x2e,1x2ep --trace /tmp/evojax-traces --out "$OUT/inference.jsonl"
-      else  # medians of 50: 1x3e = eval.py's default (towers cuDNN, expert XLA; session 7: 37.33 ms before
-        # InternViT's tokens were padded once), p = the expert's context also padded to 8 (session 7's
-        # trace: XLA pads the 1 025 keys in every GEMM), and batch 16 with the expert on XLA and on cuDNN
+      else  # medians of 50: 1x3e = eval.py's default (towers cuDNN, expert XLA), p = the expert's
+        # context also padded to a multiple of 8 (else XLA pads the 1 025 keys in every GEMM), and
+        # batch 16 with the expert on XLA and on cuDNN
         bench inference "${SUITE_T_INFER:-420}" $PY benchmarks/inference.py --preset full \
           --dtype bfloat16 --attention cudnn --cases 1x3e,1x3ep,16x3e,16x3 --iters 50 \
           --trace /tmp/evojax-traces --out "$OUT/inference.jsonl"
@@ -113,9 +96,8 @@ for phase in "$@"; do
         bench train_step 300 $PY benchmarks/train_step.py --preset tiny --batch 2 --steps 2 \
           --stages stage3 --remat full,dots --scan --trace /tmp/evojax-train-traces --out "$OUT/train_step.jsonl"
       else
-        # everything recomputed (session 7: 753.7 ms, traced, before the embedding gradient's sort and
-        # InternViT's pad-once), then InternViT's matmul outputs saved (`dots` everywhere needed 47 GB of
-        # XLA temp and ran out of memory); a policy that cannot fit stops after its compile; both traced
+        # everything recomputed, then InternViT's matmul outputs saved (`dots` everywhere needs 47 GB
+        # of XLA temp beside the state); a policy that cannot fit stops after its compile; both traced
         rm -rf /tmp/evojax-train-traces
         bench train_step "${SUITE_T_TRAIN:-420}" $PY benchmarks/train_step.py --preset full \
           --batch 16 --stages stage3 --remat full,vision=dots+idem=full+lm=full+expert=full --scan \
@@ -173,8 +155,6 @@ for phase in "$@"; do
       ;;
     lp_start)
       mkdir -p "$LP_DIR"
-      [ -n "${LP_BUDGET_S:-}" ] && [ $tiny = 0 ] && eval "$(lp_shrink "$LP_BUDGET_S")" \
-        && log "LP_BUDGET_S=$LP_BUDGET_S: LP_EXECUTE_STEPS='$LP_EXECUTE_STEPS' LP_STEPS=$LP_STEPS LP_ABLATION=$LP_ABLATION"
       if [ $tiny = 1 ]; then
         export LP_TASKS=press_button LP_EPISODES=4 LP_STEPS=4 LP_BATCH=4 LP_EVAL_EPISODES=2
         export LP_DTYPE=float32 LP_GEN_BATCH=4 LP_TRAIN_FLAGS="--config.model.preset=tiny"
@@ -194,7 +174,6 @@ for phase in "$@"; do
       done
       log "lp_wait: $(tail -n 1 "$LP_DIR/run.log" 2>/dev/null)"
       cp "$LP_DIR/run.log" "$OUT/lp_run.log" 2>/dev/null
-      # one archive: $OUT returns at most 8 files
       (cd "$LP_DIR" && tar czf "$OUT/lp_logs.tar.gz" \
         *.log *.eval 2>/dev/null)
       cat "$OUT/lp_run.log" 2>/dev/null | tail -n 40

@@ -110,7 +110,6 @@ def run_case(args) -> dict:
 
     from evojax.models import evo_depth as ed
     from evojax.models import flow_matching
-    from evojax.models.action_expert import ActionExpert
 
     t_start = time.perf_counter()
     log = lambda msg: print(f"[{args.batch}x{args.views} {time.perf_counter() - t_start:6.1f}s] {msg}",
@@ -131,12 +130,11 @@ def run_case(args) -> dict:
     ctx, _ = prefix(variables, obs)
     pre_med, _ = _time(lambda: prefix(variables, obs), args.iters)
     log(f"prefix {pre_med * 1e3:.2f} ms")
-    expert = ActionExpert(cfg.expert)
-    ev = ed.expert_variables(variables)
-    head = jax.jit(lambda v, c, s, m, k: flow_matching.sample_actions(expert, v, c, s, m, k,
+    policy_head = ed.PolicyHead(model)
+    head = jax.jit(lambda v, c, s, m, k: flow_matching.sample_actions(policy_head, v, c, s, m, k,
                                                                      num_steps=cfg.num_inference_steps,
                                                                      unroll=cfg.sampler_unroll))
-    head_med, _ = _time(lambda: head(ev, ctx, obs["state"], obs["action_mask"], key), args.iters)
+    head_med, _ = _time(lambda: head(variables, ctx, obs["state"], obs["action_mask"], key), args.iters)
     if args.trace:  # a profiler trace of 3 chunks; benchmarks/trace_summary.py sums its device time by op
         with jax.profiler.trace(args.trace, create_perfetto_trace=True):
             for _ in range(3):

@@ -1,4 +1,4 @@
-"""The reference recipe shared by the three stages (spec §7); stage files override what differs."""
+"""The reference recipe shared by the three stages; stage files override what differs."""
 
 import ml_collections
 
@@ -32,6 +32,7 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.async_checkpoints = True
     c.max_bad_steps = 20             # this many non-finite steps in a row stop the run
     c.peak_tflops_per_device = 989.0  # H100 bf16 dense, for the MFU estimate
+    c.mfu_estimate = False           # True: log MFU (lowers a second train step at start to count FLOPs)
     c.progress = True
     c.wandb_project = ""             # set: also log to Weights & Biases (process 0; needs `pip install wandb`)
     c.wandb_entity = ""              # '' = wandb's default entity

@@ -30,7 +30,7 @@ def get_config():
     c.model.drop_path_rate = 0.0
     c.model.num_inference_steps = 10
     c.model.film_mode = "one_plus"
-    c.model.attention_impl = "xla"   # the path the learning proof was measured on (sessions 4-5)
+    c.model.attention_impl = "xla"   # the learning proof's measured path (benchmarks/RESULTS.md)
     c.data.source = "lerobot"
     c.data.seq_len = 96
     c.data.num_workers = 0

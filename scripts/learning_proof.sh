@@ -19,7 +19,7 @@ EVAL_EPISODES=${LP_EVAL_EPISODES:-100}
 DTYPE=${LP_DTYPE:-bfloat16}
 ABLATION=${LP_ABLATION:-1}
 ACTION_NOISE=${LP_ACTION_NOISE:-0.5}
-EXECUTE_STEPS=${LP_EXECUTE_STEPS:-"4 8"}  # K = 4 first: its results arrive first if a call ends early
+EXECUTE_STEPS=${LP_EXECUTE_STEPS:-"4 8"}  # K = 4 first: its results are written first
 t0=$(date +%s)
 mkdir -p "$DIR"
 
@@ -36,7 +36,7 @@ train() {  # name use_depth
     --config.data.config_path="$DIR/data/dataset.yaml" --config.progress=False ${LP_TRAIN_FLAGS:-} \
     > "$DIR/$1.train.log" 2>&1
 }
-evaluate() {  # name: one eval.py per K in LP_EXECUTE_STEPS (XLA attention: the path sessions 4-5 measured)
+evaluate() {  # name: one eval.py per K in LP_EXECUTE_STEPS (XLA attention, as configs/sim_scratch.py)
   local k
   for k in $EXECUTE_STEPS; do
     $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --episodes-per-task "$EVAL_EPISODES" \

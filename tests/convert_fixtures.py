@@ -93,7 +93,7 @@ def sd(model: torch.nn.Module, prefix: str = "") -> "OrderedDict[str, torch.Tens
     return OrderedDict((prefix + k, v.detach().clone()) for k, v in model.state_dict().items())
 
 
-_ORIGINAL = [  # HF-native -> InternVL remote-code names (spec §3 "HF-native InternVL names")
+_ORIGINAL = [  # HF-native -> InternVL remote-code names
     ("model.vision_tower.embeddings.cls_token", "vision_model.embeddings.class_embedding"),
     ("model.vision_tower.embeddings.position_embeddings", "vision_model.embeddings.position_embedding"),
     ("model.vision_tower.embeddings.patch_embeddings.projection", "vision_model.embeddings.patch_embedding"),
@@ -177,7 +177,7 @@ NORM_STATS = {"libero": {"observation.state": {"min": [-1.0, 0.0, 0.5], "max": [
 
 
 def reference_module(cfg, vlm, da3=None, head=None) -> "OrderedDict[str, torch.Tensor]":
-    """The DeepSpeed `module` dict (spec §7.1) in bf16."""
+    """The DeepSpeed `module` dict (the reference checkpoint's names, docs/conversion.md) in bf16."""
     m = OrderedDict((("embedder.model." + k), v) for k, v in to_original_naming(sd(vlm)).items()
                     if "lm_head" not in k and ".layers.%d." % cfg.backbone.lm.num_layers not in k)
     if cfg.use_depth:

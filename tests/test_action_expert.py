@@ -13,12 +13,12 @@ import pytest
 import torch
 from flax.core import meta
 
-from evojax.convert.evo_head import action_expert_variables_from_torch, action_expert_variables_to_torch
 from evojax.models.action_expert import (ActionExpert, ActionExpertConfig, SinusoidTable, sinusoid_buffers, sinusoid_table,
                                          time_to_index)
 from evojax.models.flow_matching import (flow_matching_loss, reference_time_indices, sample_actions, sample_time)
 from jaxpr_walk import primitive_inputs
 from torch_reference.evo_head import CategorySpecificLinear, EvoHead, FlowmatchingActionHead, velocity_loss
+from torch_to_flax.evo_head import action_expert_variables_from_torch, action_expert_variables_to_torch
 
 
 def rel(a, b) -> float:
@@ -81,7 +81,7 @@ def setup(cfg: ActionExpertConfig):
     head = torch_head(cfg)
     expert = ActionExpert(cfg)
     run = jax.jit(expert.apply, static_argnames=("method", "deterministic"))
-    loss = jax.jit(functools.partial(flow_matching_loss, expert.apply), static_argnames=("deterministic",))
+    loss = jax.jit(functools.partial(flow_matching_loss, expert), static_argnames=("deterministic",))
     return head, convert(head, cfg), expert, run, loss
 
 
@@ -334,7 +334,7 @@ def test_conversion_round_trip():
         for k, v in back.items():
             np.testing.assert_array_equal(v, sd[k], err_msg=k)
     with torch.device("meta"):  # shapes only
-        full_sd = EvoHead().state_dict()  # the full-size port: the reference names (§7.1)
+        full_sd = EvoHead().state_dict()  # the full-size port: the reference names
     for key in ("dpt_linear_film.proj_c.0.weight", "action_head.time_pos_enc.pe",
                 "action_head.transformer_blocks.7.attn.in_proj_weight", "action_head.transformer_blocks.0.ff.2.bias",
                 "action_head.mlp_head.fc1.linear.weight", "action_head.state_encoder.fc2.linear.bias",
@@ -427,7 +427,7 @@ def test_bad_inputs():
         masked(variables, ctx, st, act, t, context_mask=np.ones((B, S + 1), bool))
     with pytest.raises(ValueError, match="divisible"):
         jax.eval_shape(ActionExpert(ActionExpertConfig.tiny(num_heads=5)).init, jax.random.key(0), ctx, st, act, t)
-    loss = lambda **k: flow_matching_loss(expert.apply, variables, **{**dict(
+    loss = lambda **k: flow_matching_loss(expert, variables, **{**dict(
         context=ctx, state=st, actions=act, action_mask=d["action_mask"], rng=jax.random.key(0)), **k})
     with pytest.raises(ValueError, match=r"action_mask: expected shape \(3, 5, 3\)"):
         loss(action_mask=d["dim_mask"])

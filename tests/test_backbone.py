@@ -10,9 +10,9 @@ import torch
 import transformers.models.qwen2.modeling_qwen2 as hf_qwen2
 from convert_fixtures import hf_internvl_config
 from jaxpr_walk import primitive_inputs
+from torch_to_flax.internvl import backbone_params_from_torch
 from transformers import InternVLModel
 
-from evojax.convert.internvl import backbone_params_from_torch
 from evojax.models.backbone import IMG_CONTEXT_ID, BackboneConfig, VLBackbone, fuse_image_tokens
 from evojax.models.intern_vit import VisionConfig, VisionTower, pixel_shuffle
 from evojax.models.qwen2 import LMConfig

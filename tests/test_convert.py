@@ -31,6 +31,9 @@ from evojax.models.idem import IDEM
 from evojax.models.intern_vit import VisionTower
 from evojax.models.sem import SEM
 from torch_reference.evo_head import sem_per_sample
+from torch_to_flax.da3 import idem_params_from_torch
+from torch_to_flax.evo_head import action_expert_variables_from_torch, sem_params_from_torch
+from torch_to_flax.internvl import backbone_params_from_torch
 
 T = torch.from_numpy
 
@@ -228,9 +231,6 @@ def test_evo1_and_lerobot_parity(converted, models):
 
 def test_table_agrees_with_module_mappers(converted, models):
     """The declarative table gives the same trees as the per-module mapping functions."""
-    from evojax.convert.da3 import idem_params_from_torch
-    from evojax.convert.evo_head import action_expert_variables_from_torch, sem_params_from_torch
-    from evojax.convert.internvl import backbone_params_from_torch
     cfg, vlm, (backbone, others), head = models
     _, v, _ = C.load_checkpoint(converted["evo_depth"][0])
     v = f32(v)

@@ -71,7 +71,7 @@ def test_generate_roundtrip(tmp_path):
     assert ds.version == "v3.0" and len(ds.episodes) == 2
     assert set(spec.views) == set(ds.video_keys) == {"observation.images.external", "observation.images.wrist"}
     assert all(t in envs.TASKS["press_button"].instructions for t in ds.tasks.values())
-    assert ds.fps == envs.core.CONTROL_HZ
+    assert ds.fps == envs.control.CONTROL_HZ
     from evojax.data.lerobot import FrameDecoder
 
     ep = ds.episodes[0]

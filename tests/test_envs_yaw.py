@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from evojax import envs
-from evojax.envs.core import ACTION_SCALE, YAW_LIMIT, YAW_SCALE, quat_yaw, yaw_quat
+from evojax.envs.control import ACTION_SCALE, YAW_LIMIT, YAW_SCALE
+from evojax.envs.core import quat_yaw, yaw_quat
 
 TASK = "press_button"
 

@@ -19,7 +19,7 @@ def count(tree) -> int:
 def test_full_preset_param_count_and_output_shapes():
     cfg = ed.EvoDepthConfig.full()
     shapes = jax.eval_shape(lambda: ed.init_variables(cfg, jax.random.key(0), 2, 3, seq_len=1024))
-    # spec §10: 864,768,304 used in the forward pass, with DA3's pos_embed at 37² + 1 = 1370 tokens;
+    # the reference model has 864,768,304 parameters used in the forward pass, with DA3's pos_embed at 37² + 1 = 1370 tokens;
     # evojax stores it interpolated to the 36² + 1 = 1297 tokens of 504 px (precomputed at conversion).
     assert count(shapes["params"]) == 864_768_304 - (1370 - 1297) * 768
     assert set(shapes["params"]) == {"vlm", "idem", "sem", "action_head"}

@@ -16,8 +16,9 @@ with warnings.catch_warnings():
     from depth_anything_3.model.dinov2.layers.rope import RotaryPositionEmbedding2D
 
 from jaxpr_walk import primitive_inputs
+from torch_to_flax.da3 import idem_params_from_torch
 
-from evojax.convert.da3 import idem_params_from_torch, interpolate_pos_embed
+from evojax.convert.pos_embed import interpolate_pos_embed
 from evojax.models.idem import (IDEM, IDEMConfig, apply_rope_2d, reference_permutation, rope_2d_tables,
                                 rope_positions, saddle_balanced_scores)
 

@@ -1,4 +1,4 @@
-"""Full-size presets: parameter counts from `jax.eval_shape` equal the spec (§10)."""
+"""Full-size presets: parameter counts from `jax.eval_shape` equal the reference model's."""
 
 import math
 

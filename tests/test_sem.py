@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from evojax.convert.evo_head import sem_params_from_torch, sem_params_to_torch
 from evojax.models.sem import SEM, SEMConfig, apply_film
 from torch_reference.evo_head import DPTLinearFilM, sem_per_sample
+from torch_to_flax.evo_head import sem_params_from_torch, sem_params_to_torch
 
 
 def rel(a, b) -> float:

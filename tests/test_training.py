@@ -259,7 +259,7 @@ def test_eval_every_runs_mjx_rollouts_during_training(tmp_path):
 def test_cli_stage1_then_stage2(tmp_path):
     common = ["--config.model.preset=tiny", "--config.model.dtype=float32", "--config.batch_size=2",
               "--config.num_steps=2", "--config.data.seq_len=64", "--config.progress=False",
-              "--config.log_every=1", "--config.mesh_shape=(1,1,1)"]
+              "--config.log_every=1", "--config.mesh_shape=(1,1,1)", "--config.mfu_estimate=False"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     r1 = subprocess.run([sys.executable, "train.py", "--config=stage1", f"--config.workdir={tmp_path}/s1", *common],
                         cwd=ROOT, capture_output=True, text=True, env=env)

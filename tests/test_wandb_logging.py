@@ -47,7 +47,7 @@ def fake_wandb(monkeypatch):
 
 def wb_config(workdir, **kw):
     kw = {"wandb_project": "evo-test", "wandb_entity": "lab", "wandb_run_name": "tiny", "wandb_mode": "offline",
-          "eval_every": 2, **kw}
+          "eval_every": 2, "mfu_estimate": True, **kw}
     return tiny_config(workdir, **kw)
 
 

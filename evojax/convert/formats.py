@@ -3,7 +3,7 @@
 A `Rule` ties torch key(s) to evojax leaf path(s) ('params/vlm/...', 'buffers/action_head/...') through a
 `Transform` with `fwd` (torch arrays -> evojax arrays) and `inv` (evojax -> torch). Expected torch
 shapes are derived from the evojax shapes by running `inv` on zero-stride placeholders, so the table is
-the only place a layout is written down. Layouts (spec §7.1):
+the only place a layout is written down. Layouts:
   Linear (out, in) <-> kernel (in, out); heads: (h·hd, in) <-> (in, h, hd), (out, h·hd) <-> (h, hd, out);
   fused qkv / in_proj rows [q; k; v] <-> three head-major kernels; Conv (O, I, kh, kw) <-> (kh, kw, I, O);
   buffers (1, L, E) <-> (L, E); DA3 pos_embed (1, 1 + M², D) -> interpolated (1, 1 + G², D) (lossy: the
@@ -27,7 +27,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from evojax.convert.da3 import bicubic_matrix, interpolate_pos_embed
+from evojax.convert.pos_embed import bicubic_matrix, interpolate_pos_embed
 
 NAMINGS = ("internvl", "internvl_hf", "da3", "reference", "lerobot")
 
@@ -448,23 +448,6 @@ class DeepSpeedSource(TensorSource):
 
     def get(self, k):
         return torch_to_numpy(self.module[k])
-
-
-class DictSource(TensorSource):
-    """In-memory {name: array} (tests, API use)."""
-
-    def __init__(self, tensors: Mapping[str, np.ndarray], path: str = "<dict>"):
-        super().__init__(path)
-        self._t = tensors
-
-    def keys(self):
-        return list(self._t)
-
-    def shape(self, k):
-        return tuple(np.shape(self._t[k]))
-
-    def get(self, k):
-        return np.asarray(self._t[k])
 
 
 # ------------------------------------------------------------------------------------ detection

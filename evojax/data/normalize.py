@@ -5,7 +5,7 @@ bounds_q99:  the same with q01/q99
 normal:      x_hat = (x - mean) / (std + 1e-8);                          inverse x_hat (std + 1e-8) + mean
 Stats are at native (unpadded) length; padding to 24 dims happens AFTER normalization (zeros, mask False).
 
-norm_stats.json (spec §7): {embodiment: {"observation.state": {"min": [...], "max": [...], ...},
+norm_stats.json, the reference's layout: {embodiment: {"observation.state": {"min": [...], "max": [...], ...},
 "action": {...}}}; we also store mean, std, q01, q99 and count beside min/max.
 """
 
@@ -19,7 +19,6 @@ import numpy as np
 
 EPS = 1e-8
 STATE, ACTION = "observation.state", "action"
-STAT_NAMES = ("min", "max", "mean", "std", "q01", "q99")
 _BOUNDS = {"bounds": ("min", "max"), "bounds_q99": ("q01", "q99")}
 
 

@@ -1,4 +1,4 @@
-"""Training samples exactly as the reference builds them (spec §8), as a random-access source.
+"""Training samples exactly as the reference builds them, as a random-access source.
 
 Episode of N rows -> N + 1 windows i = 0..N (the reference appends H copies of the last row):
   state   = row min(i, N-1);  actions = rows min(i..i+H-1, N-1) (the end repeats the last action,

@@ -4,7 +4,8 @@
 
 For each embodiment of the config, the state and action columns of all its datasets' episodes are
 pooled: element-wise min/max (as the reference: min/max over its datasets), mean/std (population),
-q01/q99 (exact, linear interpolation) and count, written as norm_stats.json (spec §7 plus extras).
+q01/q99 (exact, linear interpolation) and count, written as norm_stats.json (the reference's
+min/max, plus the extras).
 """
 
 from __future__ import annotations

@@ -38,7 +38,7 @@ NUM_MERGES = NUM_BPE_TOKENS - 256  # 151,387, the line count of Qwen2's public m
 # (github shivangjhalani/multicoco, InternVL3-1B_data.md @7741240): every id, string and special
 # flag below, and eos `<|im_end|>`, pad `<|endoftext|>`. `<img>`/`</img>`/`<IMG_CONTEXT>` =
 # 151665/151666/151667 also in OpenGVLab-derived internvl/train/constants.py (SaraGhazanfari/CoF)
-# and the spec §3.3. All have lstrip=rstrip=single_word=normalized=False.
+# All have lstrip=rstrip=single_word=normalized=False.
 ADDED_TOKENS: tuple[tuple[int, str, bool], ...] = (
     # Qwen2.5
     (151643, "<|endoftext|>", True),

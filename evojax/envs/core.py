@@ -21,13 +21,10 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from evojax.envs import render as rd
 from evojax.envs import scene as sc
+from evojax.envs.control import ACTION_SCALE, N_LATCH, N_SUBSTEPS, YAW_LIMIT, YAW_SCALE
 
-ACTION_SCALE = 0.01  # m per env step at |a| = 1
-YAW_SCALE = 0.05  # rad per env step at |dyaw| = 1 (yaw=True envs): about 2.9 deg, a quarter turn in 32 steps
-YAW_LIMIT = float(np.pi / 2)  # the commanded hand yaw stays in [-YAW_LIMIT, YAW_LIMIT] rad
-N_SUBSTEPS = 4  # physics steps per env step (dt 5 ms -> 20 ms per env step, 50 Hz control)
-CONTROL_HZ = 50
 # jaxlib's CPU LAPACK kernels (0.10.x) split a batched call over XLA's intra-op thread pool once
 # batch * cost_per_matrix >= 2e5 FLOP (Cholesky: n^3 / 3) and then block a pool thread until the pieces
 # finish. MJX's step has several independent Choleskys (mass matrix, Newton solver, implicitfast); when
@@ -142,8 +139,6 @@ class TabletopEnv:
         self.cameras = tuple(cameras)
         self.cam_ids = np.array([m.camera(c).id for c in self.cameras])
         self.image_size = image_size
-        from evojax.envs import render as rd
-
         self.renderer = rd.Renderer(m, height=image_size, width=image_size, shadows=shadows)
 
     # ----------------------------------------------------------------- accessors (work on one env's mjx.Data)
@@ -223,8 +218,6 @@ class TabletopEnv:
         d = mjx.camlight(self.model, mjx.com_pos(self.model, mjx.kinematics(self.model, d)))
         params = dict(lay.get("params", {}))
         params["instruction"] = jnp.asarray(lay["instruction"], jnp.int32)
-        from evojax.envs.tasks import N_LATCH
-
         succ, latch = self.task.success(self, d, params, jnp.zeros((N_LATCH,), bool))
         return State(data=d, params=params, t=jnp.zeros((), jnp.int32), rng=rng, reward=succ.astype(jnp.float32),
                      done=jnp.zeros((), bool), info={"success": succ, "latch": latch})

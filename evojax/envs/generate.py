@@ -21,7 +21,8 @@ import numpy as np
 import yaml
 
 from evojax import envs
-from evojax.envs.core import CONTROL_HZ, rollout_expert
+from evojax.envs.control import CONTROL_HZ
+from evojax.envs.core import rollout_expert
 
 VIEW_KEYS = {"external_cam": "observation.images.external", "wrist_cam": "observation.images.wrist"}
 EMBODIMENT = "evojax_sim_gripper"

@@ -23,7 +23,6 @@ O_CLS = 'contype="2" conaffinity="7"'
 G_CLS = 'contype="4" conaffinity="0"'
 NO_CLS = 'contype="0" conaffinity="0"'
 
-TABLE_Z = 0.0  # table top height
 FINGER_MAX = 0.045  # max half-opening of the gripper (m)
 HAND_GRASP_DZ = 0.042  # hand origin height above a grasped object's centre
 WORKSPACE_LO = np.array([-0.35, -0.38, 0.045])  # mocap (hand) bounds

@@ -14,13 +14,12 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from evojax.envs import core
+from evojax.envs.control import ACTION_SCALE, N_LATCH
 from evojax.envs.scene import HAND_GRASP_DZ, WORKSPACE_HI, WORKSPACE_LO, Fixture, Obj
 
 VARIANTS = ("default", "table_color", "table_texture", "distractors", "shift", "height")
 SHIFT = jnp.array([-0.06, 0.08, 0.0])
 PLATFORM_H = 0.05
-N_LATCH = 2
 
 ORANGE = (1.0, 0.5, 0.05, 1)
 WHITE = (0.93, 0.93, 0.9, 1)
@@ -130,7 +129,7 @@ class Task:
 def _move(env, data, target):
     """xyz action (3,) driving the mocap to target at <= 1 cm per step."""
     t = jnp.clip(target, jnp.asarray(WORKSPACE_LO), jnp.asarray(WORKSPACE_HI))
-    return jnp.clip((t - data.mocap_pos[0]) / core.ACTION_SCALE, -1.0, 1.0)
+    return jnp.clip((t - data.mocap_pos[0]) / ACTION_SCALE, -1.0, 1.0)
 
 
 def pick_place(env, data, carry, obj_p, goal_xy, place_obj_z, lift_z, phase0: int = 0):

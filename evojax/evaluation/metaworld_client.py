@@ -1,6 +1,6 @@
 """Meta-World MT50 evaluation with the reference's client settings, over the reference protocol.
 
-Per step of the policy (spec §9): render camera `corner2` at 448², rotate 180°, center-crop to 2/3,
+Per step of the policy (as the reference client): render camera `corner2` at 448², rotate 180°, center-crop to 2/3,
 resize back to 448 (cv2 INTER_LINEAR), send as BGR with image_mask [1, 0, 0] (two black 448² dummies),
 state = obs[:8], action_mask = 4 ones; execute the first 17 actions of the chunk, a[:4] clipped to the
 action space; an episode ends on success (info["success"]) or after 400 env steps.

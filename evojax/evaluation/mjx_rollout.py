@@ -12,7 +12,6 @@ argument of the compiled rollout (not a constant in it), so new weights reuse th
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any, Callable
 
@@ -22,14 +21,6 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 Policy = Callable[[Any, dict, Any, Any, jax.Array], tuple[jax.Array, Any]]
-
-
-@dataclasses.dataclass
-class RolloutResult:
-    success: np.ndarray        # (B,) bool: success at any step of the episode
-    length: np.ndarray         # (B,) int: env steps until done (max_steps if never done)
-    frames: np.ndarray | None  # (chunks, n_video, V, H, W, 3) uint8 of the first envs, if recorded
-    seconds: float
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:

@@ -86,6 +86,10 @@ class ActionExpertConfig:
     def action_dim(self) -> int:
         return self.horizon * self.per_action_dim
 
+    def build(self) -> "ActionExpert":
+        """The head's module (the `evojax.models.action_head` interface)."""
+        return ActionExpert(self)
+
     @classmethod
     def full(cls, **kw) -> "ActionExpertConfig":
         return cls(**kw)

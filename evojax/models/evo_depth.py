@@ -18,10 +18,13 @@ import jax
 import jax.numpy as jnp
 
 from evojax.models import flow_matching
-from evojax.models.action_expert import ActionExpert, ActionExpertConfig
+from evojax.models.action_expert import ActionExpertConfig
+from evojax.models.action_head import ActionHeadConfig
 from evojax.models.backbone import BackboneConfig, VLBackbone, view_attention_mask
 from evojax.models.idem import IDEM, IDEMConfig
+from evojax.models.intern_vit import VisionConfig
 from evojax.models.preprocess import preprocess_da3, preprocess_internvl
+from evojax.models.qwen2 import LMConfig
 from evojax.models.sem import SEM, SEMConfig
 
 Variables = Any
@@ -32,7 +35,7 @@ class EvoDepthConfig:
     backbone: BackboneConfig = BackboneConfig()
     idem: IDEMConfig = IDEMConfig()
     sem: SEMConfig = SEMConfig()
-    expert: ActionExpertConfig = ActionExpertConfig()
+    expert: ActionHeadConfig = ActionExpertConfig()  # the action head (`evojax.models.action_head`)
     use_depth: bool = True
     num_inference_steps: int = 50
     sampler_unroll: int = 1  # Euler loop unroll factor (>= num_inference_steps: fully unrolled)
@@ -61,8 +64,6 @@ class EvoDepthConfig:
     @classmethod
     def full(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> "EvoDepthConfig":
         """The paper's model; `dtype`/`param_dtype` apply to every tower."""
-        from evojax.models.intern_vit import VisionConfig
-        from evojax.models.qwen2 import LMConfig
         d = dict(dtype=dtype, param_dtype=param_dtype)
         return cls(backbone=BackboneConfig(vision=VisionConfig.full(**d), lm=LMConfig.full(**d)),
                    idem=IDEMConfig.full(**d), sem=SEMConfig.full(**d), expert=ActionExpertConfig.full(**d), **kw)
@@ -71,8 +72,6 @@ class EvoDepthConfig:
     def small(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> "EvoDepthConfig":
         """A ~50M-parameter model at 112 px (16 LLM tokens per view) for from-scratch runs on the
         MJX suite; most of its parameters are the 151k-row token embedding."""
-        from evojax.models.intern_vit import VisionConfig
-        from evojax.models.qwen2 import LMConfig
         d = dict(dtype=dtype, param_dtype=param_dtype)
         idem = IDEMConfig.tiny(dim=128, depth=6, num_heads=4, mlp_dim=512, image_size=112, pos_grid=8, **d)
         vision = VisionConfig.tiny(image_size=112, width=192, depth=4, num_heads=3, mlp_dim=768, out_dim=256, **d)
@@ -84,8 +83,6 @@ class EvoDepthConfig:
 
     @classmethod
     def tiny(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> "EvoDepthConfig":
-        from evojax.models.intern_vit import VisionConfig
-        from evojax.models.qwen2 import LMConfig
         d = dict(dtype=dtype, param_dtype=param_dtype)
         idem = IDEMConfig.tiny(**d)
         return cls(backbone=BackboneConfig(vision=VisionConfig.tiny(**d), lm=LMConfig.tiny(**d)), idem=idem,
@@ -114,7 +111,7 @@ class EvoDepth(nn.Module):
         if cfg.use_depth:
             self.idem = IDEM(cfg.idem)
             self.sem = SEM(cfg.sem)
-        self.action_head = ActionExpert(cfg.expert)
+        self.action_head = cfg.expert.build()
 
     def prefix(self, images, image_mask, input_ids, attention_mask, deterministic: bool = True):
         """-> (context (B, L, E) fused tokens, context_mask (B, L) bool: valid text/visible-image tokens)."""
@@ -138,6 +135,14 @@ class EvoDepth(nn.Module):
     def head(self, context, state, noisy_actions, t=None, **kw):
         """The expert's velocity: context (B, S, E), state (B, Ds), noisy_actions (B, H, D), t (B,) -> (B, H·D)."""
         return self.action_head(context, state, noisy_actions, t, **kw)
+
+    def head_encode_context(self, context, state, category_id=None, context_mask=None):
+        """The action head's per-chunk cache (`ActionHead.encode_context`)."""
+        return self.action_head.encode_context(context, state, category_id, context_mask)
+
+    def head_velocity(self, cache, noisy_actions, t=None, **kw):
+        """The action head's velocity from its cache (`ActionHead.velocity`) -> (B, H·D)."""
+        return self.action_head.velocity(cache, noisy_actions, t, **kw)
 
     def __call__(self, images, image_mask, input_ids, attention_mask, state, noisy_actions, t):
         """Full forward (used by `init`): -> velocity (B, H·D)."""
@@ -166,6 +171,23 @@ def example_inputs(cfg: EvoDepthConfig, batch: int = 1, num_views: int | None = 
             jnp.zeros((batch, e.horizon, e.per_action_dim)), jnp.full((batch,), 0.5))
 
 
+@dataclasses.dataclass(frozen=True)
+class PolicyHead:
+    """The policy's action head as an `ActionHead` for the loss and the sampler: applied through the
+    policy, so it takes the policy's variables and is built once (`EvoDepth.setup`)."""
+
+    model: EvoDepth
+
+    @property
+    def config(self) -> ActionHeadConfig:
+        return self.model.cfg.expert
+
+    def apply(self, variables: Variables, *args, method: str | None = None, **kwargs):
+        fn = {None: EvoDepth.head, "encode_context": EvoDepth.head_encode_context,
+              "velocity": EvoDepth.head_velocity}[method]
+        return self.model.apply(variables, *args, method=fn, **kwargs)
+
+
 def _context_mask(cfg, mask):
     return mask if cfg.expert.use_context_mask else None
 
@@ -183,11 +205,8 @@ def policy_loss(model: EvoDepth, variables: Variables, batch: dict, rng: jax.Arr
     ctx, mask = model.apply(variables, batch["images"], batch["image_mask"], batch["input_ids"],
                             batch["attention_mask"], deterministic, method=EvoDepth.prefix, rngs=rngs)
 
-    def expert_apply(v, context, state, x_t, t_, **kw):
-        return model.apply(v, context, state, x_t, t_, method=EvoDepth.head, **kw)
-
     return flow_matching.flow_matching_loss(
-        expert_apply, variables, ctx, batch["state"], batch["actions"], batch["action_mask"], k_loss,
+        PolicyHead(model), variables, ctx, batch["state"], batch["actions"], batch["action_mask"], k_loss,
         t=t, noise=noise, category_id=batch.get("embodiment_id"), context_mask=_context_mask(cfg, mask),
         deterministic=deterministic, t_dtype=cfg.t_dtype)
 
@@ -204,9 +223,8 @@ def sample_chunk(model: EvoDepth, variables: Variables, obs: dict, rng: jax.Arra
     cfg = model.cfg
     ctx, mask = model.apply(variables, obs["images"], obs["image_mask"], obs["input_ids"], obs["attention_mask"],
                             method=EvoDepth.prefix)
-    expert = ActionExpert(cfg.expert)
     x = flow_matching.sample_actions(
-        expert, expert_variables(variables), ctx, obs["state"], obs["action_mask"], rng, x0=x0,
+        PolicyHead(model), variables, ctx, obs["state"], obs["action_mask"], rng, x0=x0,
         num_steps=num_steps or cfg.num_inference_steps, category_id=obs.get("embodiment_id"),
         context_mask=_context_mask(cfg, mask), mask_output=mask_output, unroll=cfg.sampler_unroll)
     return x.reshape(x.shape[0], cfg.expert.horizon, cfg.expert.per_action_dim)

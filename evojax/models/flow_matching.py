@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.action_expert import ActionExpert
+from evojax.models.action_head import ActionHead
 
 Variables = Any
 
@@ -51,8 +51,8 @@ def masked_velocity_mse(pred: jax.Array, target: jax.Array, mask: jax.Array) -> 
 
 
 def flow_matching_loss(
-    expert_apply: Callable[..., jax.Array],
-    params: Variables,
+    head: ActionHead,
+    variables: Variables,
     context: jax.Array,
     state: jax.Array,
     actions: jax.Array,
@@ -70,9 +70,8 @@ def flow_matching_loss(
 ) -> tuple[jax.Array, dict]:
     """Flow-matching loss of one batch -> (scalar fp32 loss, aux).
 
-    expert_apply(params, context, state, noisy_actions (B,H,D), t (B,), *, category_id, context_mask,
-    deterministic, rngs) -> velocity (B, H·D); `ActionExpert(cfg).apply` fits, with params =
-    {'params': ..., 'buffers': ...}. context (B,S,E), state (B,state_dim), actions (B,H,D),
+    head: an action head (`evojax.models.action_head`), variables its {'params', 'buffers'}; the loss
+    runs `head(context, state, noisy_actions (B,H,D), t (B,), ...)` -> velocity (B, H·D). context (B,S,E), state (B,state_dim), actions (B,H,D),
     action_mask (B,H,D) bool. `t` (B,) and `noise` (B,H,D) may be given explicitly (parity tests);
     `noise` is multiplied by the mask either way. `t_dtype` is the dtype t is cast to before it is used
     (bfloat16 replicates the reference under DeepSpeed, whose t and t·1000 are bf16-rounded).
@@ -108,9 +107,9 @@ def flow_matching_loss(
     kwargs = dict(category_id=category_id, context_mask=context_mask, deterministic=deterministic)
     if not deterministic:
         kwargs["rngs"] = {"dropout": k_drop}
-    pred = expert_apply(params, context, state, x_t, t, **kwargs)
+    pred = head.apply(variables, context, state, x_t, t, **kwargs)
     if pred.shape != (b, h * d):
-        raise ValueError(f"expert_apply returned shape {pred.shape}, expected {(b, h * d)}")
+        raise ValueError(f"the action head returned shape {pred.shape}, expected {(b, h * d)}")
     pred = pred.astype(jnp.float32)
     target = (a - eps).reshape(b, h * d)
     loss = masked_velocity_mse(pred, target, m.reshape(b, h * d))
@@ -153,9 +152,9 @@ def euler_integrate(velocity_fn: Callable[[jax.Array, jax.Array], jax.Array], x0
     return jax.lax.fori_loop(0, num_steps, body, x0.astype(jnp.float32), unroll=unroll)
 
 
-@functools.partial(jax.jit, static_argnames=("expert", "num_steps", "mask_output", "unroll"))
+@functools.partial(jax.jit, static_argnames=("head", "num_steps", "mask_output", "unroll"))
 def sample_actions(
-    expert: ActionExpert,
+    head: ActionHead,
     variables: Variables,
     context: jax.Array,
     state: jax.Array,
@@ -171,12 +170,12 @@ def sample_actions(
 ) -> jax.Array:
     """Euler sampling of an action chunk -> (B, H·D) fp32, laid out h·D + d.
 
-    expert: the `ActionExpert` module, variables {'params', 'buffers'}; context (B,S,E), state
+    head: an action head (`evojax.models.action_head`), variables its {'params', 'buffers'}; context (B,S,E), state
     (B,state_dim), action_mask (B,D) (tiled over H, the reference's form) or (B,H,D); x0 (B,H·D)
     explicit start (else drawn from rng as U[−1,1)). Context K/V are computed once for all steps.
     `mask_output` zeroes the padded dims of the result (the reference returns them unmasked).
     """
-    cfg = expert.config
+    cfg = head.config
     if context.ndim != 3:
         raise ValueError(f"context: expected shape (B, S, {cfg.embed_dim}), got {context.shape}")
     b, h, d = context.shape[0], cfg.horizon, cfg.per_action_dim
@@ -187,10 +186,10 @@ def sample_actions(
         x0 = sample_noise(rng, (b, h * d))
     elif x0.shape != (b, h * d):
         raise _shape_error("x0", (b, h * d), x0.shape)
-    kv = expert.apply(variables, context, state, category_id, context_mask, method="encode_context")
+    cache = head.apply(variables, context, state, category_id, context_mask, method="encode_context")
 
     def velocity_fn(x, idx):
-        return expert.apply(variables, kv, x, time_index=idx, category_id=category_id, method="velocity")
+        return head.apply(variables, cache, x, time_index=idx, category_id=category_id, method="velocity")
 
     x = euler_integrate(velocity_fn, x0, mask, num_steps, cfg.num_time_positions, unroll=unroll)
     return x * mask.reshape(b, h * d) if mask_output else x

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from typing import Sequence
 
-import flax.linen as nn
 import jax
 import numpy as np
 from flax.core import meta
@@ -91,12 +90,3 @@ def param_shardings(boxed_params, mesh: Mesh, rules=LOGICAL_AXIS_RULES):
         return NamedSharding(mesh, PartitionSpec())
 
     return jax.tree_util.tree_map(one, boxed_params, is_leaf=lambda l: isinstance(l, meta.Partitioned))
-
-
-def logical_names(boxed_params):
-    """The logical axis names of every leaf (None for an unnamed leaf), as a plain tree."""
-    return jax.tree_util.tree_map(lambda l: l.names if isinstance(l, meta.Partitioned) else None,
-                                  boxed_params, is_leaf=lambda l: isinstance(l, meta.Partitioned))
-
-
-unbox = nn.unbox

@@ -29,11 +29,12 @@ RETURN_NORMALIZED_ENV = "EVO_DEPTH_RETURN_NORMALIZED_ACTIONS"
 
 @dataclasses.dataclass(frozen=True)
 class ServingOptions:
-    """Serving knobs; the defaults reproduce the reference server (spec §9, §11.3-4)."""
+    """Serving knobs; the defaults reproduce the reference server and its quirks
+    (docs/serving.md)."""
     image_size: int = 448               # host resize target (cv2 INTER_LINEAR), as the reference
     seq_len: int | None = None          # prompt length; None: the checkpoint's training length, else 1024
-    pad_state_before_norm: bool = True  # quirk §11.3: zero-pad to state_dim, then normalize (pads -> -1)
-    swap_rb: bool = True                # quirk §11.4: reference protocol treats images as BGR and swaps
+    pad_state_before_norm: bool = True  # reference quirk: zero-pad to state_dim, then normalize (pads -> -1)
+    swap_rb: bool = True                # reference quirk: reference protocol treats images as BGR and swaps
     denormalize: bool = True            # reply in robot units (off: EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1)
     batch_sizes: tuple[int, ...] = (1,)  # compiled batch buckets; larger batches are split
     seed: int = 0                       # first server-drawn seed (request k gets seed + k)
@@ -191,7 +192,7 @@ class Policy:
         return key, arm[nz.STATE], arm[nz.ACTION]
 
     def normalize_state(self, state: np.ndarray) -> np.ndarray:
-        """Raw (d,) -> normalized, padded (state_dim,) float32 (quirk §11.3 unless switched off)."""
+        """Raw (d,) -> normalized, padded (state_dim,) float32 (the reference quirk unless switched off)."""
         state = np.asarray(state, np.float32).reshape(-1)
         if self._state_stats is None:
             return nz.pad_last(state, self.state_dim, "state")[0]

@@ -1,6 +1,6 @@
 """Request/reply formats of the two protocols (pure functions, no I/O).
 
-reference (spec §9): one JSON text message per request
+reference (the reference server's): one JSON text message per request
   {"image": [V x (H, W, 3) nested uint8 lists, BGR], "state": [<= state_dim floats], "prompt": str,
    "image_mask": [V ints], "action_mask": [D ints]}
   -> a JSON list of H lists of D floats. Each image is cv2-resized (INTER_LINEAR) to 448 and, with

@@ -14,7 +14,7 @@ import jax
 
 TRAINABLE, FROZEN = "trainable", "frozen"
 
-# The reference recipe (post-a15aeec freeze logic, spec §7): stage 1 trains SEM + action head,
+# The reference recipe (its freeze logic since commit a15aeec): stage 1 trains SEM + action head,
 # stage 2 adds the DA3 module (IDEM), stage 3 trains everything.
 STAGE_TABLES: dict[str, tuple[tuple[str, str], ...]] = {
     "stage1": ((r"^sem/", TRAINABLE), (r"^action_head/", TRAINABLE), (r".*", FROZEN)),

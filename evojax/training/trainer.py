@@ -268,11 +268,13 @@ class Trainer:
         stop = c.num_steps if until is None else min(until, c.num_steps)
         print(f"stage {c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}")
         print(param_table(self.state))
-        try:
-            step_flops = self.model_flops_per_step()  # MFU counts the model's FLOPs, not remat's recompute
-        except Exception as e:  # cost analysis is best-effort on some backends
-            log.warning("no FLOP estimate for MFU: %s", e)
-            step_flops = float("nan")
+        step_flops = float("nan")  # MFU counts the model's FLOPs, not remat's recompute
+        with_mfu = bool(c.get("mfu_estimate", False))  # lowers a second train step
+        if with_mfu:
+            try:
+                step_flops = self.model_flops_per_step()
+            except Exception as e:  # cost analysis is best-effort on some backends
+                log.warning("no FLOP estimate for MFU: %s", e)
         peak = c.peak_tflops_per_device * 1e12 * jax.device_count()
         writer = metrics_log.open_writer(c, _jsonable(c.to_dict()))  # TensorBoard, and W&B if asked for
         exit_code = 1  # what the W&B run is finished with unless the loop ends normally
@@ -297,11 +299,14 @@ class Trainer:
                 lr = float(self.lr_fn(s - 1))
                 mfu = step_flops * sps / c.batch_size / peak
                 scalars = {"loss": loss, "grad_norm": float(metrics["grad_norm"]), "lr": lr,
-                           "samples_per_s": sps, "mfu": mfu, "skipped": int(metrics["skipped"])}
-                progress.set_postfix(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{sps:.1f}", mfu=f"{mfu:.1%}")
+                           "samples_per_s": sps, "skipped": int(metrics["skipped"])}
+                shown = dict(loss=f"{loss:.4f}", lr=f"{lr:.2e}", sps=f"{sps:.1f}")
+                if with_mfu:
+                    scalars["mfu"], shown["mfu"] = mfu, f"{mfu:.1%}"
+                progress.set_postfix(**shown)
                 if not c.progress:  # logs of unattended runs still show how training goes
-                    print(f"step {s}/{c.num_steps}: loss {loss:.4f}, lr {lr:.2e}, {sps:.1f} samples/s, "
-                          f"MFU {mfu:.1%}", flush=True)
+                    print(f"step {s}/{c.num_steps}: loss {loss:.4f}, lr {lr:.2e}, {sps:.1f} samples/s"
+                          + (f", MFU {mfu:.1%}" if with_mfu else ""), flush=True)
                 writer.scalars("train", scalars, s)
                 t_last, n_last = time.perf_counter(), s
 

@@ -1,6 +1,6 @@
 """PyTorch port of the Evo-Depth SEM (`dpt_linear_film`) and flow-matching action head (`action_head`).
 
-Written from EVO_DEPTH_SPEC §5–7; module and parameter names equal the reference checkpoint's
+Written from the paper and reference descriptions; module and parameter names equal the reference checkpoint's
 (`EvoHead().state_dict()` keys = the checkpoint's `embedder.dpt_linear_film.*` without `embedder.`,
 and `action_head.*`). Behaviour follows the reference, including its batch-1 SEM pooling; optional
 extras for tests: explicit t / noise / x0 and a context key-padding mask. fp32, no autocast.

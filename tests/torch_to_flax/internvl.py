@@ -15,8 +15,9 @@ from typing import Literal, Mapping
 
 import numpy as np
 
-from evojax.convert.torch_layout import (StateDict, bias_heads, conv_patch, linear, linear_from_heads,
-                                         linear_heads, split_rows)
+from torch_to_flax.layout import (StateDict, bias_heads, conv_patch, linear, linear_from_heads,
+                                  linear_heads, split_rows)
+
 from evojax.models.backbone import BackboneConfig
 from evojax.models.stack import stack_layer_params
 

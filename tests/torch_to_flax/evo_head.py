@@ -1,6 +1,6 @@
 """Evo-Depth SEM and action head: PyTorch state dict (numpy arrays) <-> evojax `SEM` / `ActionExpert` trees.
 
-Torch names (spec §7.1, relative to `prefix`):
+Torch names (the reference checkpoint's, relative to `prefix`):
   SEM  (prefix e.g. 'embedder.dpt_linear_film.'): proj, norm, proj_c.0 .{weight, bias}
   head (prefix e.g. 'action_head.'): time_pos_enc.pe (1, 1000, E); action_encoder.pos_encoding.pe (1, H, E);
     transformer_blocks.N.{attn.in_proj_weight (3E, E) = [Wq; Wk; Wv], attn.in_proj_bias, attn.out_proj,
@@ -21,7 +21,9 @@ from typing import Mapping
 import flax.linen as nn
 import numpy as np
 
-from evojax.convert.torch_layout import StateDict, bias_heads, linear, linear_from_heads, linear_heads, split_rows
+from torch_to_flax.layout import (StateDict, bias_heads, linear, linear_from_heads, linear_heads,
+                                  split_rows)
+
 from evojax.models.action_expert import ActionExpertConfig
 from evojax.models.sem import SEMConfig
 
