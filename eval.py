@@ -22,6 +22,8 @@ from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()  # before jax is imported
 
+from evojax.models.layers import ATTENTION_CHOICES  # noqa: E402
+
 
 def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -44,7 +46,7 @@ def parse(argv=None):
     p.add_argument("--num-inference-steps", type=int, default=None)
     p.add_argument("--seq-len", type=int, default=None,
                    help="prompt length in tokens (default: the checkpoint's training length, else 1024)")
-    p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
+    p.add_argument("--attention", choices=ATTENTION_CHOICES, default="auto",
                    help="the model's attention: auto = cuDNN's fused kernel on GPUs for bf16/fp16 models "
                         "(XLA's materializes every score matrix) and XLA's for the action expert, else XLA's")
     p.add_argument("--embodiment", default=None, help="the checkpoint's norm_stats key (default: the only one)")

@@ -23,6 +23,8 @@ from isolated import append_jsonl, emit_result, run_isolated
 
 import numpy as np
 
+from evojax.models.layers import ATTENTION_CHOICES
+
 GRAPH_FLAGS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 
 
@@ -157,7 +159,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
-    p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
+    p.add_argument("--attention", choices=ATTENTION_CHOICES, default="auto",
                    help="auto: cuDNN's fused kernel on GPUs for bf16/fp16 (the action expert: XLA's), else XLA's (as eval.py)")
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--unroll", type=int, default=1, help="Euler loop unroll factor (steps = fully)")

@@ -40,6 +40,7 @@ from evojax.xla_flags import use_cpu_mjx_flags  # noqa: E402
 from isolated import check_fits, append_jsonl, emit_result, run_isolated  # noqa: E402
 
 use_cpu_mjx_flags()
+from evojax.models.layers import ATTENTION_CHOICES  # noqa: E402
 
 TARGET_B, TARGET_RATIO = 64, 0.25
 
@@ -48,7 +49,7 @@ def parse(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
-    p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
+    p.add_argument("--attention", choices=ATTENTION_CHOICES, default="auto",
                    help="auto: cuDNN's fused kernel on GPUs for bf16/fp16 (the action expert: XLA's), else XLA's (as eval.py)")
     p.add_argument("--task", default="place_orange_in_box", help="'task' or 'task/variant'")
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[16, 32, 64, 128, 256])

@@ -12,6 +12,8 @@ import asyncio
 import logging
 import os
 
+from evojax.models.layers import ATTENTION_CHOICES
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m evojax.serving", description=__doc__,
@@ -25,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--image-size", type=int, default=448, help="host resize target (cv2 INTER_LINEAR)")
     p.add_argument("--seq-len", type=int, default=None,
                    help="prompt length in tokens (default: the checkpoint's training length, else 1024)")
-    p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
+    p.add_argument("--attention", choices=ATTENTION_CHOICES, default="auto",
                    help="auto: cuDNN's fused attention on GPUs for bf16/fp16 models (the action expert: XLA's), else XLA's")
     p.add_argument("--embodiment", default=None, help="norm_stats.json key (default: the only one)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first seedless request (k-th: seed+k)")

@@ -8,10 +8,10 @@ import jax.numpy as jnp
 import ml_collections
 
 from evojax.models.evo_depth import EvoDepthConfig
-from evojax.models.layers import resolve_attention_pair
+from evojax.models.layers import ATTENTION_CHOICES, resolve_attention_pair
 
 PRESETS = ("full", "small", "tiny")
-ATTENTION = ("auto", "cudnn", "xla", "")
+ATTENTION = (*ATTENTION_CHOICES, "")  # model.attention_impl: '' = 'xla'
 
 
 def model_section(preset: str = "full") -> ml_collections.ConfigDict:
