@@ -59,6 +59,37 @@ def stage1_run(tmp_path_factory):
     return dict(trainer=tr, workdir=wd, summary=summary, frozen0=frozen0, trainable0=trainable0)
 
 
+@pytest.fixture(scope="module")
+def stage3(tmp_path_factory):
+    """stage3(remat=..., scan_layers=...) -> a stage-3 Trainer of the tiny config (`.trainer`), each
+    built once for the module (an init each), its FLOP counts memoized (`.flops`, `.model_flops`)."""
+    root = tmp_path_factory.mktemp("s3")
+    made = {}
+
+    class Stage3:
+        def __init__(self, trainer):
+            self.trainer, self._flops = trainer, {}
+
+        def flops(self, compiled: bool) -> float:
+            if compiled not in self._flops:
+                self._flops[compiled] = self.trainer.flops_per_step(compiled=compiled)
+            return self._flops[compiled]
+
+        def model_flops(self) -> float:
+            if "model" not in self._flops:
+                self._flops["model"] = self.trainer.model_flops_per_step()
+            return self._flops["model"]
+
+    def get(remat: str = "none", scan_layers: bool = False) -> Stage3:
+        if (remat, scan_layers) not in made:
+            wd = root / f"{remat.replace('=', '_').replace('+', '_')}_{int(scan_layers)}"
+            made[remat, scan_layers] = Stage3(Trainer(tiny_config(
+                wd, stage="stage3", **{"model.remat": remat, "model.scan_layers": scan_layers})))
+        return made[remat, scan_layers]
+
+    return get
+
+
 def test_stage1_trains_only_sem_and_head_and_frozen_is_bitwise_constant(stage1_run):
     tr = stage1_run["trainer"]
     assert set(tr.state.trainable) == {"sem", "action_head"}
@@ -130,28 +161,26 @@ def test_stage2_hand_off_loads_weights_only(stage1_run, tmp_path):
         Trainer(tiny_config(tmp_path / "x", init_from=str(tmp_path / "nowhere")))
 
 
-def test_stage1_step_costs_less_than_stage3(stage1_run, tmp_path):
+def test_stage1_step_costs_less_than_stage3(stage1_run, stage3):
     f1 = stage1_run["trainer"].flops_per_step()
-    f3 = Trainer(tiny_config(tmp_path, stage="stage3")).flops_per_step()
+    f3 = stage3().flops(compiled=True)
     assert f1 < 0.8 * f3, (f1, f3)
 
 
-def test_model_flops_exclude_remat_recompute(tmp_path):
+def test_model_flops_exclude_remat_recompute(stage3):
     """MFU's numerator: with remat the compiled step recomputes forwards (more HLO FLOPs), the model's
     FLOPs stay those of the step without remat; with scanned layers XLA counts the loop body once (fewer
     HLO FLOPs), the model's FLOPs stay those of the unrolled layers."""
-    plain = Trainer(tiny_config(tmp_path / "a", stage="stage3"))
-    remat = Trainer(tiny_config(tmp_path / "b", stage="stage3", **{"model.remat": "full"}))
-    scan = Trainer(tiny_config(tmp_path / "c", stage="stage3", **{"model.scan_layers": True}))
-    f_plain, f_model = plain.model_flops_per_step(), remat.model_flops_per_step()
-    f_hlo = remat.flops_per_step(compiled=False)
+    plain, remat, scan = stage3(), stage3(remat="full"), stage3(scan_layers=True)
+    f_plain, f_model = plain.model_flops(), remat.model_flops()
+    f_hlo = remat.flops(compiled=False)
     np.testing.assert_allclose(f_model, f_plain, rtol=1e-6)
     assert f_hlo > 1.1 * f_model, (f_hlo, f_model)
-    assert scan.flops_per_step(compiled=False) < 0.98 * f_plain
-    np.testing.assert_allclose(scan.model_flops_per_step(), f_plain, rtol=1e-6)
+    assert scan.flops(compiled=False) < 0.98 * f_plain
+    np.testing.assert_allclose(scan.model_flops(), f_plain, rtol=1e-6)
 
 
-def test_per_tower_remat(tmp_path):
+def test_per_tower_remat(stage3):
     """model.remat 'vision=full+idem=full' recomputes only the image towers: the step's HLO FLOPs lie between
     those of no remat and full remat; bad specs name what is accepted."""
     from evojax.training.model_config import build_model_config, model_section, remat_policies
@@ -164,9 +193,7 @@ def test_per_tower_remat(tmp_path):
     for bad in ("vision=all", "eyes=full", "vision"):
         with pytest.raises(ValueError, match="tower=policy"):
             remat_policies(bad)
-    flops = {r: Trainer(tiny_config(tmp_path / r.replace("=", "_").replace("+", "_"), stage="stage3",
-                                    **{"model.remat": r})).flops_per_step(compiled=False)
-             for r in ("none", "vision=full+idem=full", "full")}
+    flops = {r: stage3(remat=r).flops(compiled=False) for r in ("none", "vision=full+idem=full", "full")}
     assert flops["none"] < flops["vision=full+idem=full"] < flops["full"], flops
 
 

@@ -1,5 +1,5 @@
-"""Control constants of the tabletop envs, shared by the env step (`core`) and the tasks' experts and
-success predicates (`tasks`)."""
+"""Control constants of the tabletop envs, shared by the env step (`core`) and the tasks' experts
+and success predicates (`tasks`)."""
 
 import math
 

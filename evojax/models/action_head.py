@@ -1,4 +1,4 @@
-"""The action-head interface: what the policy, the flow-matching loss and the sampler need from a head.
+"""The action-head interface: what the policy, the flow-matching loss and the sampler need of a head.
 
 A head is a flax Module built from its config (`config.build()`), with parameters under the policy's
 `action_head` and its constants in the 'buffers' collection. With B the batch, S the context length,
@@ -8,12 +8,12 @@ E = config.embed_dim, H = config.horizon and D = config.per_action_dim:
       -> cache: whatever does not depend on the noisy actions or t (computed once per chunk);
   velocity(cache, noisy_actions (B, H, D), t (B,) | None, *, time_index (B,) int | None,
            category_id, deterministic) -> velocity (B, H·D);
-  __call__(context, state, noisy_actions, t, *, time_index, category_id, context_mask, deterministic)
-      = velocity(encode_context(...), ...) (what `init` and the training loss run).
+  __call__(context, state, noisy_actions, t, *, time_index, category_id, context_mask,
+           deterministic) = velocity(encode_context(...), ...) (what `init` and the training loss run).
 
-`ActionExpert` (`action_expert.py`, the Evo-1 cross-attention flow-matching head) is the one head. Another
-head is a new file with a config dataclass (the fields of `ActionHeadConfig`, plus `build()`) and its
-module, selected by setting `EvoDepthConfig.expert` to that config.
+`ActionExpert` (`action_expert.py`, the Evo-1 cross-attention flow-matching head) is the one head.
+Another head is a new file with a config dataclass (the fields of `ActionHeadConfig`, plus `build()`)
+and its module, selected by setting `EvoDepthConfig.expert` to that config.
 """
 
 from __future__ import annotations

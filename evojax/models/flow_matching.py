@@ -71,8 +71,8 @@ def flow_matching_loss(
     """Flow-matching loss of one batch -> (scalar fp32 loss, aux).
 
     head: an action head (`evojax.models.action_head`), variables its {'params', 'buffers'}; the loss
-    runs `head(context, state, noisy_actions (B,H,D), t (B,), ...)` -> velocity (B, H·D). context (B,S,E), state (B,state_dim), actions (B,H,D),
-    action_mask (B,H,D) bool. `t` (B,) and `noise` (B,H,D) may be given explicitly (parity tests);
+    runs `head(context, state, noisy_actions (B,H,D), t (B,), ...)` -> velocity (B, H·D).
+    context (B,S,E), state (B,state_dim), actions (B,H,D), action_mask (B,H,D) bool. `t` (B,) and `noise` (B,H,D) may be given explicitly (parity tests);
     `noise` is multiplied by the mask either way. `t_dtype` is the dtype t is cast to before it is used
     (bfloat16 replicates the reference under DeepSpeed, whose t and t·1000 are bf16-rounded).
     rng draws t, noise and attention dropout (`deterministic=False`); it may be None only when none
@@ -170,8 +170,8 @@ def sample_actions(
 ) -> jax.Array:
     """Euler sampling of an action chunk -> (B, H·D) fp32, laid out h·D + d.
 
-    head: an action head (`evojax.models.action_head`), variables its {'params', 'buffers'}; context (B,S,E), state
-    (B,state_dim), action_mask (B,D) (tiled over H, the reference's form) or (B,H,D); x0 (B,H·D)
+    head: an action head (`evojax.models.action_head`), variables its {'params', 'buffers'};
+    context (B,S,E), state (B,state_dim), action_mask (B,D) (tiled over H, the reference's form) or (B,H,D); x0 (B,H·D)
     explicit start (else drawn from rng as U[−1,1)). Context K/V are computed once for all steps.
     `mask_output` zeroes the padded dims of the result (the reference returns them unmasked).
     """
