@@ -23,11 +23,19 @@ import functools
 import json
 import os
 import re
+import warnings
 from typing import Callable, Iterable, Mapping, Sequence
 
+import jax
+import ml_dtypes
 import numpy as np
+from flax import traverse_util
+from flax.core import meta
+from safetensors import safe_open
 
 from evojax.convert.pos_embed import bicubic_matrix, interpolate_pos_embed
+from evojax.models.evo_depth import EvoDepth, init_variables
+from evojax.models.stack import stack_layer_params, unstack_layer_params
 
 NAMINGS = ("internvl", "internvl_hf", "da3", "reference", "lerobot")
 
@@ -361,7 +369,6 @@ class SafetensorsSource(TensorSource):
 
     def __init__(self, path: str):
         super().__init__(path)
-        from safetensors import safe_open
         if path.endswith(".index.json"):
             with open(path) as f:
                 wmap = json.load(f)["weight_map"]
@@ -400,14 +407,12 @@ def torch_to_numpy(t) -> np.ndarray:
     torch = _torch()
     t = t.detach().cpu()
     if t.dtype == torch.bfloat16:
-        import ml_dtypes
         return t.contiguous().view(torch.int16).numpy().view(ml_dtypes.bfloat16)
     return t.numpy()
 
 
 def numpy_to_torch(a: np.ndarray):
     """numpy -> torch sharing memory (read-only arrays too: the result is only serialized)."""
-    import warnings
     torch = _torch()
     a = np.ascontiguousarray(a)
     with warnings.catch_warnings():
@@ -529,11 +534,7 @@ def evojax_shapes(cfg) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
 
 @functools.lru_cache(maxsize=16)
 def _evojax_shapes(cfg) -> tuple:
-    import jax
-    from flax import traverse_util
-    from flax.core import meta
 
-    from evojax.models.evo_depth import init_variables
     tree = meta.unbox(jax.eval_shape(lambda: init_variables(cfg, jax.random.key(0), 1)))
     flat = traverse_util.flatten_dict(tree, sep="/")
     return tuple((k, (tuple(v.shape), np.dtype(v.dtype))) for k, v in flat.items())
@@ -551,9 +552,7 @@ _STACKED = (("params/vlm/vision/vision_model", "vision"), ("params/vlm/language_
 
 def nest(flat: Mapping[str, np.ndarray], cfg) -> dict:
     """Flat unrolled leaves -> nested variables in `cfg`'s layout (layers stacked where it scans)."""
-    from flax import traverse_util
 
-    from evojax.models.stack import stack_layer_params
     tree = traverse_util.unflatten_dict({tuple(k.split("/")): v for k, v in flat.items()})
     for path, which in _STACKED:
         sub = getattr(cfg.backbone, which)
@@ -568,10 +567,7 @@ def nest(flat: Mapping[str, np.ndarray], cfg) -> dict:
 
 def flatten(variables, cfg) -> dict[str, np.ndarray]:
     """Nested variables (either layout) -> flat unrolled {'params/...': numpy array}."""
-    from flax import traverse_util
-    from flax.core import meta
 
-    from evojax.models.stack import unstack_layer_params
     tree = meta.unbox(variables)
     tree = jax_tree_to_dict(tree)
     for path, which in _STACKED:
@@ -623,7 +619,6 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
     with or without 'params/', or the torch name) get a fresh init from `seed`. Tensors are read one at a
     time; arrays keep the source dtype unless `dtype` is given.
     """
-    import jax
     shapes = evojax_shapes(cfg)
     jshapes = {k: v[0] for k, v in shapes.items()}
     flat: dict[str, np.ndarray] = {}
@@ -723,7 +718,6 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
 
 def _fresh_init(cfg, paths: Sequence[str], seed: int, dtype) -> dict[str, np.ndarray]:
     """Random init of `paths`: each top-level module holding them is initialised alone (jitted)."""
-    import jax
     out: dict[str, np.ndarray] = {}
     for mod in sorted({p.split("/")[1] for p in paths}):
         want = tuple(p for p in paths if p.split("/")[1] == mod)
@@ -751,12 +745,8 @@ class _Key:
 @functools.lru_cache(maxsize=16)
 def _module_init(key, mod: str, want: tuple[str, ...]):
     """(jitted init of one EvoDepth submodule returning the `want` leaves, its dummy inputs)."""
-    import jax
     ucfg = key.cfg if isinstance(key, _Key) else key
-    from flax import traverse_util
-    from flax.core import meta
 
-    from evojax.models.evo_depth import EvoDepth
     b, e, ic = ucfg.backbone, ucfg.expert, ucfg.idem
     s, tpi = b.vision.image_size, b.vision.tokens_per_image
     ids = np.zeros((1, tpi + 4), np.int32)
@@ -796,7 +786,6 @@ def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | N
     array's. Kept-aside tensors matching the target's unused-module patterns are emitted too (with
     `aside_naming` telling each aside key's own naming, translated where the prefixes differ).
     """
-    import ml_dtypes  # noqa: F401  (bfloat16 dtype names)
     aside = dict(aside or {})
     aside_naming = dict(aside_naming or {})
     torch_dtypes = dict(torch_dtypes or {})
@@ -847,7 +836,6 @@ def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | N
 def _cast(a, dtype) -> np.ndarray:
     a = np.asarray(a)
     if dtype is not None:
-        import ml_dtypes
         dt = np.dtype(ml_dtypes.bfloat16) if str(dtype) in ("bfloat16", "bf16") else np.dtype(dtype)
         if a.dtype != dt:
             a = a.astype(dt)

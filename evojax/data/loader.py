@@ -18,13 +18,20 @@ from __future__ import annotations
 
 import functools
 import logging
+import os
 import sys
 from typing import Any, Callable, Sequence
 
 import grain
+import jax
 import numpy as np
 
+from evojax.data.dataset_config import load_config
+from evojax.data.normalize import load_norm_stats, save_norm_stats
+from evojax.data.prompt import PromptBuilder
 from evojax.data.samples import SampleSource
+from evojax.data.stats import compute_norm_stats
+from evojax.data.tokenizer import load_tokenizer
 
 log = logging.getLogger(__name__)
 
@@ -158,8 +165,6 @@ class Loader:
 
 def host_shard() -> tuple[int, int]:
     """(jax.process_index(), jax.process_count()) for the Loader's shard_index/shard_count."""
-    import jax
-
     return jax.process_index(), jax.process_count()
 
 
@@ -220,14 +225,6 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
     config.batch_size is global (split over jax processes), config.seed seeds the shuffle. Without
     norm_stats_path the stats are computed from parquet and written to <workdir>/norm_stats.json.
     """
-    import jax
-
-    from evojax.data.dataset_config import load_config
-    from evojax.data.normalize import load_norm_stats, save_norm_stats
-    from evojax.data.prompt import PromptBuilder
-    from evojax.data.stats import compute_norm_stats
-    from evojax.data.tokenizer import load_tokenizer
-
     d = config.data
     get = lambda k, default: d.get(k, default) if hasattr(d, "get") else getattr(d, k, default)
     cfg = load_config(d.config_path)
@@ -240,8 +237,6 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
         stats = compute_norm_stats(cfg, progress=jax.process_index() == 0)
         workdir = getattr(config, "workdir", "") or ""
         if workdir and jax.process_index() == 0:
-            import os
-
             save_norm_stats(os.path.join(workdir, "norm_stats.json"), stats)
     vis = model_cfg.backbone.vision
     source = SampleSource(cfg, stats, horizon=model_cfg.expert.horizon, image_size=get("image_size", vis.image_size),

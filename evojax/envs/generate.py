@@ -21,6 +21,7 @@ import numpy as np
 import yaml
 
 from evojax import envs
+from evojax.data.write_lerobot import write_lerobot_v30
 from evojax.envs.control import CONTROL_HZ
 from evojax.envs.core import rollout_expert
 
@@ -126,8 +127,6 @@ def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_si
     action_noise: Gaussian std on the executed motion actions (`rollout_expert`)."""
     if image_storage not in ("video", "parquet"):
         raise ValueError(f"image_storage must be 'video' or 'parquet', got {image_storage!r}")
-    from evojax.data.write_lerobot import write_lerobot_v30
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stats, dirs = {}, {}
