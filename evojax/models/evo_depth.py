@@ -35,7 +35,9 @@ class EvoDepthConfig:
     backbone: BackboneConfig = BackboneConfig()
     idem: IDEMConfig = IDEMConfig()
     sem: SEMConfig = SEMConfig()
-    expert: ActionHeadConfig = ActionExpertConfig()  # the action head (`evojax.models.action_head`)
+    # the action head's config (`evojax.models.action_head`); the checkpoint's model_config.json
+    # rebuilds it from this annotation
+    expert: ActionExpertConfig = ActionExpertConfig()
     use_depth: bool = True
     num_inference_steps: int = 50
     sampler_unroll: int = 1  # Euler loop unroll factor (>= num_inference_steps: fully unrolled)
