@@ -23,6 +23,8 @@ from isolated import append_jsonl, emit_result, run_isolated
 
 import numpy as np
 
+from evojax.models.layers import ATTENTION_CHOICES
+
 GRAPH_FLAGS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 
 
@@ -110,7 +112,6 @@ def run_case(args) -> dict:
 
     from evojax.models import evo_depth as ed
     from evojax.models import flow_matching
-    from evojax.models.action_expert import ActionExpert
 
     t_start = time.perf_counter()
     log = lambda msg: print(f"[{args.batch}x{args.views} {time.perf_counter() - t_start:6.1f}s] {msg}",
@@ -131,12 +132,11 @@ def run_case(args) -> dict:
     ctx, _ = prefix(variables, obs)
     pre_med, _ = _time(lambda: prefix(variables, obs), args.iters)
     log(f"prefix {pre_med * 1e3:.2f} ms")
-    expert = ActionExpert(cfg.expert)
-    ev = ed.expert_variables(variables)
-    head = jax.jit(lambda v, c, s, m, k: flow_matching.sample_actions(expert, v, c, s, m, k,
+    policy_head = ed.PolicyHead(model)
+    head = jax.jit(lambda v, c, s, m, k: flow_matching.sample_actions(policy_head, v, c, s, m, k,
                                                                      num_steps=cfg.num_inference_steps,
                                                                      unroll=cfg.sampler_unroll))
-    head_med, _ = _time(lambda: head(ev, ctx, obs["state"], obs["action_mask"], key), args.iters)
+    head_med, _ = _time(lambda: head(variables, ctx, obs["state"], obs["action_mask"], key), args.iters)
     if args.trace:  # a profiler trace of 3 chunks; benchmarks/trace_summary.py sums its device time by op
         with jax.profiler.trace(args.trace, create_perfetto_trace=True):
             for _ in range(3):
@@ -159,7 +159,7 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
-    p.add_argument("--attention", choices=["auto", "xla", "cudnn"], default="auto",
+    p.add_argument("--attention", choices=ATTENTION_CHOICES, default="auto",
                    help="auto: cuDNN's fused kernel on GPUs for bf16/fp16 (the action expert: XLA's), else XLA's (as eval.py)")
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--unroll", type=int, default=1, help="Euler loop unroll factor (steps = fully)")

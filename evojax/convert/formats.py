@@ -3,7 +3,7 @@
 A `Rule` ties torch key(s) to evojax leaf path(s) ('params/vlm/...', 'buffers/action_head/...') through a
 `Transform` with `fwd` (torch arrays -> evojax arrays) and `inv` (evojax -> torch). Expected torch
 shapes are derived from the evojax shapes by running `inv` on zero-stride placeholders, so the table is
-the only place a layout is written down. Layouts (spec §7.1):
+the only place a layout is written down. Layouts:
   Linear (out, in) <-> kernel (in, out); heads: (h·hd, in) <-> (in, h, hd), (out, h·hd) <-> (h, hd, out);
   fused qkv / in_proj rows [q; k; v] <-> three head-major kernels; Conv (O, I, kh, kw) <-> (kh, kw, I, O);
   buffers (1, L, E) <-> (L, E); DA3 pos_embed (1, 1 + M², D) -> interpolated (1, 1 + G², D) (lossy: the
@@ -24,11 +24,19 @@ import functools
 import json
 import os
 import re
+import warnings
 from typing import Callable, Iterable, Mapping, Sequence
 
+import jax
+import ml_dtypes
 import numpy as np
+from flax import traverse_util
+from flax.core import meta
+from safetensors import safe_open
 
-from evojax.convert.da3 import bicubic_matrix, interpolate_pos_embed
+from evojax.convert.pos_embed import bicubic_matrix, interpolate_pos_embed
+from evojax.models.evo_depth import EvoDepth, init_variables
+from evojax.models.stack import stack_layer_params, unstack_layer_params
 
 NAMINGS = ("internvl", "internvl_hf", "da3", "reference", "lerobot")
 
@@ -389,7 +397,6 @@ class SafetensorsSource(TensorSource):
 
     def __init__(self, path: str):
         super().__init__(path)
-        from safetensors import safe_open
         self._file: dict[str, str] = {}  # key -> its file (errors name it)
         if path.endswith(".index.json"):
             with reading(path):
@@ -437,14 +444,12 @@ def torch_to_numpy(t) -> np.ndarray:
     torch = _torch()
     t = t.detach().cpu()
     if t.dtype == torch.bfloat16:
-        import ml_dtypes
         return t.contiguous().view(torch.int16).numpy().view(ml_dtypes.bfloat16)
     return t.numpy()
 
 
 def numpy_to_torch(a: np.ndarray):
     """numpy -> torch sharing memory (read-only arrays too: the result is only serialized)."""
-    import warnings
     torch = _torch()
     a = np.ascontiguousarray(a)
     with warnings.catch_warnings():
@@ -486,23 +491,6 @@ class DeepSpeedSource(TensorSource):
     def get(self, k):
         with reading(self.path):
             return torch_to_numpy(self.module[k])
-
-
-class DictSource(TensorSource):
-    """In-memory {name: array} (tests, API use)."""
-
-    def __init__(self, tensors: Mapping[str, np.ndarray], path: str = "<dict>"):
-        super().__init__(path)
-        self._t = tensors
-
-    def keys(self):
-        return list(self._t)
-
-    def shape(self, k):
-        return tuple(np.shape(self._t[k]))
-
-    def get(self, k):
-        return np.asarray(self._t[k])
 
 
 # ------------------------------------------------------------------------------------ detection
@@ -584,11 +572,7 @@ def evojax_shapes(cfg) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
 
 @functools.lru_cache(maxsize=16)
 def _evojax_shapes(cfg) -> tuple:
-    import jax
-    from flax import traverse_util
-    from flax.core import meta
 
-    from evojax.models.evo_depth import init_variables
     tree = meta.unbox(jax.eval_shape(lambda: init_variables(cfg, jax.random.key(0), 1)))
     flat = traverse_util.flatten_dict(tree, sep="/")
     return tuple((k, (tuple(v.shape), np.dtype(v.dtype))) for k, v in flat.items())
@@ -606,9 +590,7 @@ _STACKED = (("params/vlm/vision/vision_model", "vision"), ("params/vlm/language_
 
 def nest(flat: Mapping[str, np.ndarray], cfg) -> dict:
     """Flat unrolled leaves -> nested variables in `cfg`'s layout (layers stacked where it scans)."""
-    from flax import traverse_util
 
-    from evojax.models.stack import stack_layer_params
     tree = traverse_util.unflatten_dict({tuple(k.split("/")): v for k, v in flat.items()})
     for path, which in _STACKED:
         sub = getattr(cfg.backbone, which)
@@ -623,10 +605,7 @@ def nest(flat: Mapping[str, np.ndarray], cfg) -> dict:
 
 def flatten(variables, cfg) -> dict[str, np.ndarray]:
     """Nested variables (either layout) -> flat unrolled {'params/...': numpy array}."""
-    from flax import traverse_util
-    from flax.core import meta
 
-    from evojax.models.stack import unstack_layer_params
     tree = meta.unbox(variables)
     tree = jax_tree_to_dict(tree)
     for path, which in _STACKED:
@@ -681,7 +660,6 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
     problem unless `allow_non_finite`; floating tensors whose dtype differs from the rest of their
     source (a float16 tensor in a float32 file) are kept as read and listed in report['warnings'].
     """
-    import jax
     shapes = evojax_shapes(cfg)
     jshapes = {k: v[0] for k, v in shapes.items()}
     flat: dict[str, np.ndarray] = {}
@@ -812,7 +790,6 @@ def _np_dtype(name: str) -> np.dtype:
 
 def _fresh_init(cfg, paths: Sequence[str], seed: int, dtype) -> dict[str, np.ndarray]:
     """Random init of `paths`: each top-level module holding them is initialised alone (jitted)."""
-    import jax
     out: dict[str, np.ndarray] = {}
     for mod in sorted({p.split("/")[1] for p in paths}):
         want = tuple(p for p in paths if p.split("/")[1] == mod)
@@ -840,12 +817,8 @@ class _Key:
 @functools.lru_cache(maxsize=16)
 def _module_init(key, mod: str, want: tuple[str, ...]):
     """(jitted init of one EvoDepth submodule returning the `want` leaves, its dummy inputs)."""
-    import jax
     ucfg = key.cfg if isinstance(key, _Key) else key
-    from flax import traverse_util
-    from flax.core import meta
 
-    from evojax.models.evo_depth import EvoDepth
     b, e, ic = ucfg.backbone, ucfg.expert, ucfg.idem
     s, tpi = b.vision.image_size, b.vision.tokens_per_image
     ids = np.zeros((1, tpi + 4), np.int32)
@@ -888,7 +861,6 @@ def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | N
     array's. Kept-aside tensors matching the target's unused-module patterns are emitted too (with
     `aside_naming` telling each aside key's own naming, translated where the prefixes differ).
     """
-    import ml_dtypes  # noqa: F401  (bfloat16 dtype names)
     aside = dict(aside or {})
     aside_naming = dict(aside_naming or {})
     torch_dtypes = dict(torch_dtypes or {})
@@ -944,7 +916,6 @@ def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | N
 def _cast(a, dtype) -> np.ndarray:
     a = np.asarray(a)
     if dtype is not None:
-        import ml_dtypes
         dt = np.dtype(ml_dtypes.bfloat16) if str(dtype) in ("bfloat16", "bf16") else np.dtype(dtype)
         if a.dtype != dt:
             a = a.astype(dt)

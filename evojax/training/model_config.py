@@ -8,12 +8,12 @@ import jax.numpy as jnp
 import ml_collections
 
 from evojax.models.evo_depth import EvoDepthConfig
-from evojax.models.layers import resolve_attention_pair
+from evojax.models.layers import ATTENTION_CHOICES, resolve_attention_pair
 from evojax.models.qwen2 import MASK_MODES
 from evojax.models.sem import FILM_MODES
 
 PRESETS = ("full", "small", "tiny")
-ATTENTION = ("auto", "cudnn", "xla", "")
+ATTENTION = (*ATTENTION_CHOICES, "")  # model.attention_impl: '' = 'xla'
 COMPUTE_DTYPES = ("float32", "bfloat16", "float16")  # model.dtype, param_dtype; frozen_dtype
 
 

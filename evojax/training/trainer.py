@@ -281,11 +281,12 @@ class Trainer:
             print(f"{c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}, "
                   f"{jax.process_count()} process(es)")
             print(param_table(self.state))
-        peak = peak_flops(c)
-        step_flops = float("nan")
-        if peak:
+        peak = peak_flops(c)  # 0 where no peak is known (the CPU): no MFU
+        with_mfu = bool(peak) and bool(c.get("mfu_estimate", False))  # lowers a second train step
+        step_flops = float("nan")  # MFU counts the model's FLOPs, not remat's recompute
+        if with_mfu:
             try:
-                step_flops = self.model_flops_per_step()  # MFU counts the model's FLOPs, not remat's recompute
+                step_flops = self.model_flops_per_step()
             except Exception as e:  # cost analysis is best-effort on some backends
                 log.warning("no FLOP estimate for MFU: %s", e)
         writer = metrics_log.open_writer(c, _jsonable(c.to_dict()))  # TensorBoard, and W&B if asked for
@@ -314,7 +315,7 @@ class Trainer:
                 shown = {"loss": f"{loss:.4g}", "lr": f"{lr:.2e}"}
                 if s > n_last:  # no step timed yet at the first step's log
                     shown["samples/s"] = f"{sps:.1f}"
-                if peak:
+                if with_mfu:
                     scalars["mfu"] = step_flops * sps / c.batch_size / peak
                     shown["MFU"] = f"{scalars['mfu']:.1%}"
                 progress.set_postfix(**shown)
