@@ -28,35 +28,75 @@ from evojax.models.layers import ATTENTION_CHOICES  # noqa: E402
 
 
 def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--suite", default="mjx", choices=["mjx", "metaworld", "libero"])
-    p.add_argument("--checkpoint", default=None, help="an evojax checkpoint dir (train.py's WORKDIR/final, or converted)")
+    p.add_argument(
+        "--checkpoint",
+        default=None,
+        help="an evojax checkpoint dir (train.py's WORKDIR/final, or converted)",
+    )
     p.add_argument("--policy", default="model", choices=["model", "expert", "random"])
-    p.add_argument("--tasks", nargs="*", default=None, help="task names, space- or comma-separated (default: all)")
+    p.add_argument(
+        "--tasks",
+        nargs="*",
+        default=None,
+        help="task names, space- or comma-separated (default: all)",
+    )
     p.add_argument("--variants", nargs="*", default=["default"], help="space- or comma-separated")
     p.add_argument("--episodes-per-task", type=int, default=16)
     p.add_argument("--num-envs", type=int, default=16)
     p.add_argument("--execute-steps", type=int, default=8)
     p.add_argument("--max-steps", type=int, default=None)
-    p.add_argument("--image-size", type=int, default=64, help="rendered size (resized to the model's input)")
-    p.add_argument("--no-shard", action="store_true",
-                   help="keep all envs on one device (default: split them over the local devices when "
-                        "--num-envs is a multiple of their count)")
-    p.add_argument("--renderer", choices=["jax", "warp"], default="jax",
-                   help="jax: the pure-JAX ray caster; warp: MJX's Warp renderer (pip install warp-lang)")
-    p.add_argument("--yaw", action="store_true", help="envs with the yaw action: action (5,), state (5,)")
+    p.add_argument(
+        "--image-size", type=int, default=64, help="rendered size (resized to the model's input)"
+    )
+    p.add_argument(
+        "--no-shard",
+        action="store_true",
+        help="keep all envs on one device (default: split them over the local devices when "
+        "--num-envs is a multiple of their count)",
+    )
+    p.add_argument(
+        "--renderer",
+        choices=["jax", "warp"],
+        default="jax",
+        help="jax: the pure-JAX ray caster; warp: MJX's Warp renderer (pip install warp-lang)",
+    )
+    p.add_argument(
+        "--yaw", action="store_true", help="envs with the yaw action: action (5,), state (5,)"
+    )
     p.add_argument("--num-inference-steps", type=int, default=None)
-    p.add_argument("--seq-len", type=int, default=None,
-                   help="prompt length in tokens (default: the checkpoint's training length, else 1024)")
-    p.add_argument("--attention", choices=ATTENTION_CHOICES, default="auto",
-                   help="the model's attention: auto = cuDNN's fused kernel on GPUs for bf16/fp16 models "
-                        "(XLA's materializes every score matrix) and XLA's for the action expert, else XLA's")
-    p.add_argument("--embodiment", default=None, help="the checkpoint's norm_stats key (default: the only one)")
-    p.add_argument("--gripper", choices=["binary", "continuous"], default="binary",
-                   help="the model's gripper command: binarized to +-1 as the scripted experts give it, or as sampled")
-    p.add_argument("--videos", type=int, default=8,
-                   help="envs recorded per rollout call; the first success and the first failure among them "
-                        "are written as TASK_VARIANT_{success,failure}_epN.gif (0: no GIFs)")
+    p.add_argument(
+        "--seq-len",
+        type=int,
+        default=None,
+        help="prompt length in tokens (default: the checkpoint's training length, else 1024)",
+    )
+    p.add_argument(
+        "--attention",
+        choices=ATTENTION_CHOICES,
+        default="auto",
+        help="the model's attention: auto = cuDNN's fused kernel on GPUs for bf16/fp16 models "
+        "(XLA's materializes every score matrix) and XLA's for the action expert, else XLA's",
+    )
+    p.add_argument(
+        "--embodiment", default=None, help="the checkpoint's norm_stats key (default: the only one)"
+    )
+    p.add_argument(
+        "--gripper",
+        choices=["binary", "continuous"],
+        default="binary",
+        help="the model's gripper command: binarized to +-1 as the scripted experts give it, or as sampled",
+    )
+    p.add_argument(
+        "--videos",
+        type=int,
+        default=8,
+        help="envs recorded per rollout call; the first success and the first failure among them "
+        "are written as TASK_VARIANT_{success,failure}_epN.gif (0: no GIFs)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="eval_out")
     args = p.parse_args(argv)
@@ -78,8 +118,12 @@ def _load_model(checkpoint: str, attention: str, seq_len: int | None):
     impl, expert_impl = resolve_attention_pair(attention, cfg.backbone.vision.dtype)
     cfg = cfg.with_attention(impl, expert_impl)
     vis = cfg.backbone.vision
-    builder = PromptBuilder(load_tokenizer(), num_views=cfg.backbone.max_views, tokens_per_image=vis.tokens_per_image,
-                            max_length=seq_len or prompt_length(checkpoint))
+    builder = PromptBuilder(
+        load_tokenizer(),
+        num_views=cfg.backbone.max_views,
+        tokens_per_image=vis.tokens_per_image,
+        max_length=seq_len or prompt_length(checkpoint),
+    )
     return cfg, variables, stats, builder, impl
 
 
@@ -87,10 +131,19 @@ def _model_policy(args, env):
     from evojax.evaluation.mjx_rollout import evojax_policy
     from evojax.models.evo_depth import EvoDepth
 
-    cfg, variables, stats, builder, impl = _load_model(args.checkpoint, args.attention, args.seq_len)
-    policy, init = evojax_policy(EvoDepth(cfg), env, prompt_builder=builder, norm_stats=stats,
-                                 num_views=cfg.backbone.max_views, num_steps=args.num_inference_steps,
-                                 binary_gripper=args.gripper == "binary", embodiment=args.embodiment)
+    cfg, variables, stats, builder, impl = _load_model(
+        args.checkpoint, args.attention, args.seq_len
+    )
+    policy, init = evojax_policy(
+        EvoDepth(cfg),
+        env,
+        prompt_builder=builder,
+        norm_stats=stats,
+        num_views=cfg.backbone.max_views,
+        num_steps=args.num_inference_steps,
+        binary_gripper=args.gripper == "binary",
+        embodiment=args.embodiment,
+    )
     return policy, init, variables, impl or "xla"
 
 
@@ -116,7 +169,11 @@ def _plot(rows, path):
             d.line([x(e), y - 5, x(e), y + 5], fill="black", width=2)
         p = x(r["success_rate"])
         d.ellipse([p - 5, y - 5, p + 5, y + 5], fill=(70, 130, 180), outline="black")
-        d.text((x1 + 12, y - 6), f"{r['successes']}/{r['episodes']} {r['success_rate']:.0%}", fill="black")
+        d.text(
+            (x1 + 12, y - 6),
+            f"{r['successes']}/{r['episodes']} {r['success_rate']:.0%}",
+            fill="black",
+        )
     img.save(path)
 
 
@@ -160,7 +217,12 @@ def run_mjx(args) -> dict:
     import numpy as np
 
     from evojax import envs
-    from evojax.evaluation.mjx_rollout import expert_policy, make_rollout, random_policy, wilson_interval
+    from evojax.evaluation.mjx_rollout import (
+        expert_policy,
+        make_rollout,
+        random_policy,
+        wilson_interval,
+    )
 
     tasks = args.tasks or sorted(envs.TASKS)
     os.makedirs(args.out, exist_ok=True)
@@ -180,9 +242,17 @@ def run_mjx(args) -> dict:
             else:
                 policy, init, params, attention = _model_policy(args, env)
                 k = args.execute_steps
-            fn = make_rollout(env, policy, init, num_envs=b, execute_steps=k, max_steps=args.max_steps,
-                              video_envs=min(args.videos, b), renderer=args.renderer,
-                              shard=shard)
+            fn = make_rollout(
+                env,
+                policy,
+                init,
+                num_envs=b,
+                execute_steps=k,
+                max_steps=args.max_steps,
+                video_envs=min(args.videos, b),
+                renderer=args.renderer,
+                shard=shard,
+            )
             succ, lens, n_eps, t0 = [], [], 0, time.perf_counter()
             videos, prefix = {}, os.path.join(args.out, f"{task}_{variant}")
             rng = jax.random.key(args.seed)
@@ -193,34 +263,66 @@ def run_mjx(args) -> dict:
                 for j in range(min(take, args.videos) if fr is not None else 0):
                     outcome = "success" if ok[j] else "failure"
                     if outcome not in videos:  # the first of each outcome, written once timed
-                        videos[outcome] = (np.asarray(fr[:, j]), bool(ok[j]), int(length[j]),
-                                           f"{prefix}_{outcome}_ep{n_eps + j}.gif")
-                succ += list(ok[:take]); lens += list(length[:take]); n_eps += take
+                        videos[outcome] = (
+                            np.asarray(fr[:, j]),
+                            bool(ok[j]),
+                            int(length[j]),
+                            f"{prefix}_{outcome}_ep{n_eps + j}.gif",
+                        )
+                succ += list(ok[:take])
+                lens += list(length[:take])
+                n_eps += take
             dt = time.perf_counter() - t0
-            videos = {o: _episode_gif(f, env.cameras, env.instructions[0], k, ok_j, len_j, path)
-                      for o, (f, ok_j, len_j, path) in sorted(videos.items(), reverse=True)}
+            videos = {
+                o: _episode_gif(f, env.cameras, env.instructions[0], k, ok_j, len_j, path)
+                for o, (f, ok_j, len_j, path) in sorted(videos.items(), reverse=True)
+            }
             s = int(np.sum(succ))
-            row = dict(name=f"{task}/{variant}", task=task, variant=variant, episodes=n_eps, successes=s,
-                       success_rate=s / n_eps, ci95=wilson_interval(s, n_eps), mean_length=float(np.mean(lens)),
-                       episodes_per_s=n_eps / dt, seconds=dt)
+            row = dict(
+                name=f"{task}/{variant}",
+                task=task,
+                variant=variant,
+                episodes=n_eps,
+                successes=s,
+                success_rate=s / n_eps,
+                ci95=wilson_interval(s, n_eps),
+                mean_length=float(np.mean(lens)),
+                episodes_per_s=n_eps / dt,
+                seconds=dt,
+            )
             if videos:
                 row["videos"] = videos
             rows.append(row)
-            print(f"{row['name']:<40} {s:>4}/{n_eps:<4} {row['success_rate']:6.1%}  "
-                  f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  len {row['mean_length']:.0f}  "
-                  f"{row['episodes_per_s']:.2f} ep/s", flush=True)
+            print(
+                f"{row['name']:<40} {s:>4}/{n_eps:<4} {row['success_rate']:6.1%}  "
+                f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  len {row['mean_length']:.0f}  "
+                f"{row['episodes_per_s']:.2f} ep/s",
+                flush=True,
+            )
     total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
-    result = dict(suite="mjx", policy=args.policy, checkpoint=args.checkpoint, yaw=args.yaw, gripper=args.gripper,
-                  execute_steps=args.execute_steps, attention=attention,
-                  renderer=args.renderer, env_devices=jax.local_device_count() if shard else 1,
-                  rows=rows,
-                  mean_success=float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0,
-                  successes=total[0], episodes=total[1], seconds=time.perf_counter() - t_all)
+    result = dict(
+        suite="mjx",
+        policy=args.policy,
+        checkpoint=args.checkpoint,
+        yaw=args.yaw,
+        gripper=args.gripper,
+        execute_steps=args.execute_steps,
+        attention=attention,
+        renderer=args.renderer,
+        env_devices=jax.local_device_count() if shard else 1,
+        rows=rows,
+        mean_success=float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0,
+        successes=total[0],
+        episodes=total[1],
+        seconds=time.perf_counter() - t_all,
+    )
     with open(os.path.join(args.out, "results.json"), "w") as f:
         json.dump(result, f, indent=2)
     if rows:
         _plot(rows, os.path.join(args.out, "success.png"))
-    print(f"mean success {result['mean_success']:.1%} over {len(rows)} task/variants; results in {args.out}/")
+    print(
+        f"mean success {result['mean_success']:.1%} over {len(rows)} task/variants; results in {args.out}/"
+    )
     return result
 
 
@@ -231,9 +333,11 @@ def main(argv=None):
     known, rest = pre.parse_known_args(argv)
     if known.suite == "metaworld":  # parallel episodes against one batching server
         from evojax.evaluation import metaworld_eval
+
         return metaworld_eval.main(rest)
     if known.suite != "mjx":  # the real benchmarks run through the serving issue's clients
         from evojax.evaluation import libero_client
+
         return libero_client.main(rest)
     args = parse(argv)
     if args.policy == "model" and not args.checkpoint:

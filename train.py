@@ -21,12 +21,15 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 def _resolve_config_arg(argv):
     out = []
     for a in argv:
-        if a.startswith("--config=") and not a[len("--config="):].endswith(".py"):
-            name = a[len("--config="):]
+        if a.startswith("--config=") and not a[len("--config=") :].endswith(".py"):
+            name = a[len("--config=") :]
             path = os.path.join(_HERE, "configs", f"{name}.py")
             if not os.path.exists(path):
-                choices = sorted(f[:-3] for f in os.listdir(os.path.join(_HERE, "configs"))
-                                 if f.endswith(".py") and not f.startswith("_") and f != "common.py")
+                choices = sorted(
+                    f[:-3]
+                    for f in os.listdir(os.path.join(_HERE, "configs"))
+                    if f.endswith(".py") and not f.startswith("_") and f != "common.py"
+                )
                 sys.exit(f"--config={name}: no configs/{name}.py (choices: {', '.join(choices)})")
             a = f"--config={path}"
         out.append(a)
@@ -47,7 +50,7 @@ def _default_config(argv):
 
     for a in argv:
         if a.startswith("--config="):
-            path, _, arg = a[len("--config="):].partition(":")
+            path, _, arg = a[len("--config=") :].partition(":")
             try:
                 get_config = runpy.run_path(path)["get_config"]
                 return get_config(arg) if arg else get_config()
@@ -80,15 +83,20 @@ def main(_):
     from evojax.distributed import DistributedInitError, initialize_from_config, is_primary
 
     try:
-        initialize_from_config(_CONFIG.value)  # multi-host: one process per host, from the launcher's env
+        initialize_from_config(
+            _CONFIG.value
+        )  # multi-host: one process per host, from the launcher's env
     except DistributedInitError as e:
         sys.exit(f"distributed: {e}")
     from evojax.training.trainer import Trainer
+
     summary = Trainer(_CONFIG.value).run()
     if is_primary():
-        loss = summary['final_loss']
-        print(f"done: {summary['steps']} steps, final loss {'-' if loss is None else f'{loss:.4g}'}, "
-              f"skipped {summary['skipped']}")
+        loss = summary["final_loss"]
+        print(
+            f"done: {summary['steps']} steps, final loss {'-' if loss is None else f'{loss:.4g}'}, "
+            f"skipped {summary['skipped']}"
+        )
 
 
 if __name__ == "__main__":

@@ -30,8 +30,14 @@ def make_frames(n: int, size: int, seed: int) -> np.ndarray:
     noise = rng.normal(0, 12, (size, size, 3)).astype(np.float32)
     out = np.empty((n, size, size, 3), np.uint8)
     for t in range(n):
-        base = np.stack([128 + 100 * np.sin((xx + 3 * t) / 37.0), 128 + 100 * np.cos((yy - 2 * t) / 23.0),
-                         128 + 80 * np.sin((xx + yy + 5 * t) / 51.0)], -1)
+        base = np.stack(
+            [
+                128 + 100 * np.sin((xx + 3 * t) / 37.0),
+                128 + 100 * np.cos((yy - 2 * t) / 23.0),
+                128 + 80 * np.sin((xx + yy + 5 * t) / 51.0),
+            ],
+            -1,
+        )
         out[t] = np.clip(base + np.roll(noise, t, axis=1), 0, 255).astype(np.uint8)
     return out
 
@@ -44,10 +50,18 @@ def ensure_dataset(root: Path, episodes: int, frames: int, size: int, gop: int) 
         return tag
     eps = []
     for e in range(episodes):
-        eps.append({"task": f"benchmark task {e % 3}",
-                    "observation.state": np.random.default_rng(e).normal(size=(frames, 8)).astype(np.float32),
-                    "action": np.random.default_rng(100 + e).normal(size=(frames, 7)).astype(np.float32),
-                    **{c: make_frames(frames, size, 10 * e + k) for k, c in enumerate(CAMS)}})
+        eps.append(
+            {
+                "task": f"benchmark task {e % 3}",
+                "observation.state": np.random.default_rng(e)
+                .normal(size=(frames, 8))
+                .astype(np.float32),
+                "action": np.random.default_rng(100 + e)
+                .normal(size=(frames, 7))
+                .astype(np.float32),
+                **{c: make_frames(frames, size, 10 * e + k) for k, c in enumerate(CAMS)},
+            }
+        )
     t = time.perf_counter()
     write_lerobot_v30(tag, eps, fps=10, episodes_per_file=2, gop=gop, crf=23)
     print(f"wrote {tag} in {time.perf_counter() - t:.1f}s")
@@ -76,7 +90,9 @@ def decode_only(args) -> None:
             encode_video(f, make_frames(args.frames, args.size, k), 10, gop=args.gop, crf=23)
     per = 40
     ctx = mp.get_context("spawn")
-    print(f"cpus: {os.cpu_count()}; {args.frames}-frame 3-camera {args.size}^2 mp4s, gop {args.gop}")
+    print(
+        f"cpus: {os.cpu_count()}; {args.frames}-frame 3-camera {args.size}^2 mp4s, gop {args.gop}"
+    )
     for p in args.procs:
         with ctx.Pool(p) as pool:
             pool.map(_decode_worker, [(files, 10, args.frames, 2, s) for s in range(p)])  # warm-up
@@ -97,7 +113,11 @@ def main(argv=None) -> None:
     p.add_argument("--batches", type=int, default=12)
     p.add_argument("--workers", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--threads", type=int, default=1)
-    p.add_argument("--decode-only", action="store_true", help="PyAV + numpy only: seek/decode of 3-view samples")
+    p.add_argument(
+        "--decode-only",
+        action="store_true",
+        help="PyAV + numpy only: seek/decode of 3-view samples",
+    )
     p.add_argument("--procs", type=int, nargs="+", default=[1, 2])
     args = p.parse_args(argv)
     if args.decode_only:
@@ -108,17 +128,36 @@ def main(argv=None) -> None:
     from evojax.data.stats import compute_norm_stats
 
     root = ensure_dataset(Path(args.data), args.episodes, args.frames, args.size, args.gop)
-    cfg = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "data_groups": {
-        "bench": {"d": {"path": str(root), "view_map": {f"image_{k + 1}": c for k, c in enumerate(CAMS)}}}}})
-    src = SampleSource(cfg, compute_norm_stats(cfg, progress=False), horizon=50, image_size=args.size)
+    cfg = parse_config(
+        {
+            "max_action_dim": 24,
+            "max_state_dim": 24,
+            "max_views": 3,
+            "data_groups": {
+                "bench": {
+                    "d": {
+                        "path": str(root),
+                        "view_map": {f"image_{k + 1}": c for k, c in enumerate(CAMS)},
+                    }
+                }
+            },
+        }
+    )
+    src = SampleSource(
+        cfg, compute_norm_stats(cfg, progress=False), horizon=50, image_size=args.size
+    )
     t = time.perf_counter()
     for k in range(0, len(src), max(1, len(src) // 20)):
         src[k]
     per = (time.perf_counter() - t) / len(range(0, len(src), max(1, len(src) // 20)))
-    print(f"{len(src)} samples; one sample in the main process: {1e3 * per:.1f} ms "
-          f"(3 x {args.size}^2 frames, gop {args.gop}); cpus: {os.cpu_count()}")
+    print(
+        f"{len(src)} samples; one sample in the main process: {1e3 * per:.1f} ms "
+        f"(3 x {args.size}^2 frames, gop {args.gop}); cpus: {os.cpu_count()}"
+    )
     for n in args.workers:
-        loader = Loader(src, args.batch, seed=0, num_workers=n, num_threads=args.threads, prefetch=2)
+        loader = Loader(
+            src, args.batch, seed=0, num_workers=n, num_threads=args.threads, prefetch=2
+        )
         with iter(loader) as it:
             next(it)  # warm-up (starts workers)
             t = time.perf_counter()
@@ -126,8 +165,10 @@ def main(argv=None) -> None:
                 b = next(it)
             dt = time.perf_counter() - t
         mb = b["images"].nbytes / 2**20
-        print(f"workers={n} threads={args.threads}: {args.batches * args.batch / dt:7.1f} samples/s "
-              f"({dt / args.batches * 1e3:.0f} ms per batch of {args.batch}, images {mb:.0f} MiB)")
+        print(
+            f"workers={n} threads={args.threads}: {args.batches * args.batch / dt:7.1f} samples/s "
+            f"({dt / args.batches * 1e3:.0f} ms per batch of {args.batch}, images {mb:.0f} MiB)"
+        )
 
 
 if __name__ == "__main__":

@@ -18,12 +18,11 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from evojax.xla_flags import use_cpu_mjx_flags  # noqa: E402
+from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()
 
 import jax  # noqa: E402
-
 import numpy as np  # noqa: E402
 
 from evojax import envs  # noqa: E402
@@ -77,8 +76,18 @@ def sweep(names, n, seed=123):
         t0 = time.perf_counter()
         _, ok, first, _ = envs.rollout_expert(env, jax.random.PRNGKey(seed), n)
         ok, first = np.asarray(ok), np.asarray(first)
-        rows.append((name, ok.mean(), float(first[ok].mean()) if ok.any() else float("nan"), time.perf_counter() - t0))
-        print(f"| {name} | {n} | {ok.mean():.3f} | {rows[-1][2]:.0f} | {rows[-1][3]:.0f} s |", flush=True)
+        rows.append(
+            (
+                name,
+                ok.mean(),
+                float(first[ok].mean()) if ok.any() else float("nan"),
+                time.perf_counter() - t0,
+            )
+        )
+        print(
+            f"| {name} | {n} | {ok.mean():.3f} | {rows[-1][2]:.0f} | {rows[-1][3]:.0f} s |",
+            flush=True,
+        )
     return rows
 
 
@@ -89,22 +98,38 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--no-render", action="store_true")
-    p.add_argument("--render-chunk", type=int, default=64, help="envs ray-cast at once (memory bound)")
-    p.add_argument("--renderer", choices=["jax", "warp"], default="jax",
-                   help="jax ray caster or MJX's Warp renderer (pip install warp-lang)")
-    p.add_argument("--sweep", type=int, default=0, help="seeds per task/variant for the expert sweep")
-    p.add_argument("--tasks", nargs="*", default=None, help="sweep names (default: every registry entry)")
+    p.add_argument(
+        "--render-chunk", type=int, default=64, help="envs ray-cast at once (memory bound)"
+    )
+    p.add_argument(
+        "--renderer",
+        choices=["jax", "warp"],
+        default="jax",
+        help="jax ray caster or MJX's Warp renderer (pip install warp-lang)",
+    )
+    p.add_argument(
+        "--sweep", type=int, default=0, help="seeds per task/variant for the expert sweep"
+    )
+    p.add_argument(
+        "--tasks", nargs="*", default=None, help="sweep names (default: every registry entry)"
+    )
     a = p.parse_args(argv)
-    print(f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}")
+    print(
+        f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}"
+    )
     env = envs.make(a.task, image_size=a.image_size)
-    print(f"\n| scene | B | env-steps/s | compile s | frames/s ({a.image_size}², {len(env.cameras)} cams, {a.renderer}) |")
+    print(
+        f"\n| scene | B | env-steps/s | compile s | frames/s ({a.image_size}², {len(env.cameras)} cams, {a.renderer}) |"
+    )
     print("|---|---|---|---|---|")
     for b in a.batch_sizes:
         sps, comp = physics(env, b, a.steps)
         fps = float("nan") if a.no_render else render(env, b, a.render_chunk, a.renderer)
         print(f"| {a.task} | {b} | {sps:,.0f} | {comp:.1f} | {fps:,.1f} |", flush=True)
     if a.sweep:
-        print("\n| task/variant | seeds | expert success | mean steps | wall |\n|---|---|---|---|---|")
+        print(
+            "\n| task/variant | seeds | expert success | mean steps | wall |\n|---|---|---|---|---|"
+        )
         sweep(a.tasks or envs.registry(), a.sweep)
 
 

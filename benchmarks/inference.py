@@ -19,13 +19,14 @@ import re
 import sys
 import time
 
-from isolated import append_jsonl, emit_result, run_isolated
-
 import numpy as np
+from isolated import append_jsonl, emit_result, run_isolated
 
 from evojax.models.layers import ATTENTION_CHOICES
 
-GRAPH_FLAGS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+GRAPH_FLAGS = (
+    "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+)
 
 
 def _build(args):
@@ -38,15 +39,21 @@ def _build(args):
 
     dtype = jnp.dtype(args.dtype)
     preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny
-    cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.steps, sampler_unroll=args.unroll)
+    cfg = preset(
+        dtype=dtype, param_dtype=dtype, num_inference_steps=args.steps, sampler_unroll=args.unroll
+    )
     impl, expert_impl = resolve_attention_pair(args.attention, dtype)
     cfg = cfg.with_attention(impl, expert_impl=None if args.expert_xla else expert_impl)
     if args.expert_pad:
-        cfg = dataclasses.replace(cfg, expert=dataclasses.replace(cfg.expert, context_pad_to=args.expert_pad))
+        cfg = dataclasses.replace(
+            cfg, expert=dataclasses.replace(cfg.expert, context_pad_to=args.expert_pad)
+        )
     model, bb = ed.EvoDepth(cfg), cfg.backbone
     b, v = args.batch, args.views
     seq = 1024 if args.preset == "full" else None
-    variables = random_variables(cfg, seed=0, views=v, seq_len=seq, on_device=True)  # no compile of the init's forward
+    variables = random_variables(
+        cfg, seed=0, views=v, seq_len=seq, on_device=True
+    )  # no compile of the init's forward
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))
 
     rng = np.random.default_rng(0)
@@ -61,18 +68,23 @@ def _build(args):
         for _ in range(v):
             row += [1906, 12, 16, 25, 220] + [151665] + [bb.img_context_id] * tpi + [151666, 198]
         row += list(rng.integers(100, 5000, 12))
-        ids[i, :len(row)] = row
-        attn[i, :len(row)] = True
+        ids[i, : len(row)] = row
+        attn[i, : len(row)] = True
     e = cfg.expert
-    obs = dict(images=jnp.asarray(images), image_mask=jnp.asarray(np.ones((b, v), bool)),
-               input_ids=jnp.asarray(ids), attention_mask=jnp.asarray(attn),
-               state=jnp.asarray(rng.uniform(-1, 1, (b, e.state_dim)).astype(np.float32)),
-               action_mask=jnp.asarray(np.ones((b, e.per_action_dim), bool)))
+    obs = dict(
+        images=jnp.asarray(images),
+        image_mask=jnp.asarray(np.ones((b, v), bool)),
+        input_ids=jnp.asarray(ids),
+        attention_mask=jnp.asarray(attn),
+        state=jnp.asarray(rng.uniform(-1, 1, (b, e.state_dim)).astype(np.float32)),
+        action_mask=jnp.asarray(np.ones((b, e.per_action_dim), bool)),
+    )
     return cfg, model, variables, obs, n_params
 
 
 def _time(fn, iters, warmup=3):
     import jax
+
     for _ in range(warmup):
         jax.block_until_ready(fn())
     ts = []
@@ -95,14 +107,28 @@ def _prefix_parts(cfg, variables, obs, iters) -> dict:
     vis, p = cfg.backbone.vision, variables["params"]
     images = obs["images"]
     b, v = images.shape[:2]
-    tower = jax.jit(lambda w, x: VisionTower(vis).apply(
-        {"params": w}, preprocess_internvl(x, size=vis.image_size, dtype=vis.dtype).reshape(
-            (b * v, vis.image_size, vis.image_size, 3))))
+    tower = jax.jit(
+        lambda w, x: VisionTower(vis).apply(
+            {"params": w},
+            preprocess_internvl(x, size=vis.image_size, dtype=vis.dtype).reshape(
+                (b * v, vis.image_size, vis.image_size, 3)
+            ),
+        )
+    )
     out = {"vision": _time(lambda: tower(p["vlm"]["vision"], images), iters)[0]}
     if cfg.use_depth:
         idem_cfg = cfg.idem
-        depth = jax.jit(lambda w, x: IDEM(idem_cfg).apply({"params": w}, preprocess_da3(
-            x, process_res=idem_cfg.image_size, patch_size=idem_cfg.patch_size, dtype=idem_cfg.dtype)))
+        depth = jax.jit(
+            lambda w, x: IDEM(idem_cfg).apply(
+                {"params": w},
+                preprocess_da3(
+                    x,
+                    process_res=idem_cfg.image_size,
+                    patch_size=idem_cfg.patch_size,
+                    dtype=idem_cfg.dtype,
+                ),
+            )
+        )
         out["idem"] = _time(lambda: depth(p["idem"], images), iters)[0]
     return out
 
@@ -114,8 +140,11 @@ def run_case(args) -> dict:
     from evojax.models import flow_matching
 
     t_start = time.perf_counter()
-    log = lambda msg: print(f"[{args.batch}x{args.views} {time.perf_counter() - t_start:6.1f}s] {msg}",
-                            file=sys.stderr, flush=True)
+    log = lambda msg: print(
+        f"[{args.batch}x{args.views} {time.perf_counter() - t_start:6.1f}s] {msg}",
+        file=sys.stderr,
+        flush=True,
+    )
     cfg, model, variables, obs, n_params = _build(args)
     log(f"built {n_params:,} params")
     key = jax.random.key(1)
@@ -126,18 +155,32 @@ def run_case(args) -> dict:
     log(f"sampler compiled in {compile_s:.1f}s")
     med, p90 = _time(lambda: sample(variables, obs, key), args.iters)
 
-    prefix = jax.jit(lambda v, o: model.apply(v, o["images"], o["image_mask"], o["input_ids"],
-                                              o["attention_mask"], method=ed.EvoDepth.prefix))
+    prefix = jax.jit(
+        lambda v, o: model.apply(
+            v,
+            o["images"],
+            o["image_mask"],
+            o["input_ids"],
+            o["attention_mask"],
+            method=ed.EvoDepth.prefix,
+        )
+    )
     log(f"end to end {med * 1e3:.2f} ms")
     ctx, _ = prefix(variables, obs)
     pre_med, _ = _time(lambda: prefix(variables, obs), args.iters)
     log(f"prefix {pre_med * 1e3:.2f} ms")
     policy_head = ed.PolicyHead(model)
-    head = jax.jit(lambda v, c, s, m, k: flow_matching.sample_actions(policy_head, v, c, s, m, k,
-                                                                     num_steps=cfg.num_inference_steps,
-                                                                     unroll=cfg.sampler_unroll))
-    head_med, _ = _time(lambda: head(variables, ctx, obs["state"], obs["action_mask"], key), args.iters)
-    if args.trace:  # a profiler trace of 3 chunks; benchmarks/trace_summary.py sums its device time by op
+    head = jax.jit(
+        lambda v, c, s, m, k: flow_matching.sample_actions(
+            policy_head, v, c, s, m, k, num_steps=cfg.num_inference_steps, unroll=cfg.sampler_unroll
+        )
+    )
+    head_med, _ = _time(
+        lambda: head(variables, ctx, obs["state"], obs["action_mask"], key), args.iters
+    )
+    if (
+        args.trace
+    ):  # a profiler trace of 3 chunks; benchmarks/trace_summary.py sums its device time by op
         with jax.profiler.trace(args.trace, create_perfetto_trace=True):
             for _ in range(3):
                 jax.block_until_ready(sample(variables, obs, key))
@@ -145,33 +188,65 @@ def run_case(args) -> dict:
     parts = _prefix_parts(cfg, variables, obs, args.iters)
     log("parts " + ", ".join(f"{k} {x * 1e3:.2f} ms" for k, x in parts.items()))
     stats = jax.devices()[0].memory_stats() or {}
-    return dict(preset=args.preset, dtype=args.dtype, attention=cfg.idem.attention_impl or "xla",
-                expert_attention=cfg.expert.attention_impl or "xla", unroll=args.unroll, batch=args.batch,
-                views=args.views,
-                steps=cfg.num_inference_steps, params=n_params, median_ms=med * 1e3, p90_ms=p90 * 1e3,
-                chunks_per_s=args.batch / med, prefix_ms=pre_med * 1e3, sampler_ms=head_med * 1e3,
-                **{f"{k}_ms": x * 1e3 for k, x in parts.items()},
-                compile_s=compile_s, peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9,
-                device=jax.devices()[0].device_kind, backend=jax.default_backend(), jax=jax.__version__)
+    return dict(
+        preset=args.preset,
+        dtype=args.dtype,
+        attention=cfg.idem.attention_impl or "xla",
+        expert_attention=cfg.expert.attention_impl or "xla",
+        unroll=args.unroll,
+        batch=args.batch,
+        views=args.views,
+        steps=cfg.num_inference_steps,
+        params=n_params,
+        median_ms=med * 1e3,
+        p90_ms=p90 * 1e3,
+        chunks_per_s=args.batch / med,
+        prefix_ms=pre_med * 1e3,
+        sampler_ms=head_med * 1e3,
+        **{f"{k}_ms": x * 1e3 for k, x in parts.items()},
+        compile_s=compile_s,
+        peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9,
+        device=jax.devices()[0].device_kind,
+        backend=jax.default_backend(),
+        jax=jax.__version__,
+    )
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
-    p.add_argument("--attention", choices=ATTENTION_CHOICES, default="auto",
-                   help="auto: cuDNN's fused kernel on GPUs for bf16/fp16 (the action expert: XLA's), else XLA's (as eval.py)")
+    p.add_argument(
+        "--attention",
+        choices=ATTENTION_CHOICES,
+        default="auto",
+        help="auto: cuDNN's fused kernel on GPUs for bf16/fp16 (the action expert: XLA's), else XLA's (as eval.py)",
+    )
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--unroll", type=int, default=1, help="Euler loop unroll factor (steps = fully)")
     p.add_argument("--iters", type=int, default=50)
-    p.add_argument("--cases", default="1x2,1x3,16x3",
-                   help="comma-separated BATCHxVIEWS, optionally uUNROLL (1x3u50: Euler loop fully unrolled) "
-                        "g (XLA command buffers around while loops too: " + GRAPH_FLAGS + ") and e (the "
-                        "action expert on XLA attention whatever --attention says) and p (the expert's "
-                        "context K/V and action tokens padded once to a multiple of 8 whatever its attention)")
-    p.add_argument("--expert-xla", action="store_true", help="the action expert on XLA attention (internal)")
-    p.add_argument("--expert-pad", type=int, default=0, help="the expert's context_pad_to (internal; 0: its default)")
-    p.add_argument("--trace", default=None, help="DIR: a profiler trace of 3 chunks of each case (DIR/CASE)")
+    p.add_argument(
+        "--cases",
+        default="1x2,1x3,16x3",
+        help="comma-separated BATCHxVIEWS, optionally uUNROLL (1x3u50: Euler loop fully unrolled) "
+        "g (XLA command buffers around while loops too: " + GRAPH_FLAGS + ") and e (the "
+        "action expert on XLA attention whatever --attention says) and p (the expert's "
+        "context K/V and action tokens padded once to a multiple of 8 whatever its attention)",
+    )
+    p.add_argument(
+        "--expert-xla", action="store_true", help="the action expert on XLA attention (internal)"
+    )
+    p.add_argument(
+        "--expert-pad",
+        type=int,
+        default=0,
+        help="the expert's context_pad_to (internal; 0: its default)",
+    )
+    p.add_argument(
+        "--trace", default=None, help="DIR: a profiler trace of 3 chunks of each case (DIR/CASE)"
+    )
     p.add_argument("--batch", type=int, default=1)
     p.add_argument("--views", type=int, default=3)
     p.add_argument("--single", action="store_true", help="run one case in this process (internal)")
@@ -186,15 +261,37 @@ def main():
         if m is None:
             raise SystemExit(f"--cases: {case!r} is not BATCHxVIEWS[uUNROLL][g][e][p]")
         b, v, unroll, graphs, expert_xla, expert_pad = m.groups()
-        cmd = [sys.executable, __file__, "--single", "--preset", args.preset, "--dtype", args.dtype,
-               "--attention", args.attention, "--steps", str(args.steps), "--unroll", unroll or str(args.unroll),
-               "--iters", str(args.iters), "--batch", b, "--views", v]
-        cmd += (["--expert-xla"] if expert_xla else []) + (["--expert-pad", "8"] if expert_pad else [])
+        cmd = [
+            sys.executable,
+            __file__,
+            "--single",
+            "--preset",
+            args.preset,
+            "--dtype",
+            args.dtype,
+            "--attention",
+            args.attention,
+            "--steps",
+            str(args.steps),
+            "--unroll",
+            unroll or str(args.unroll),
+            "--iters",
+            str(args.iters),
+            "--batch",
+            b,
+            "--views",
+            v,
+        ]
+        cmd += (["--expert-xla"] if expert_xla else []) + (
+            ["--expert-pad", "8"] if expert_pad else []
+        )
         if args.trace:
             cmd += ["--trace", os.path.join(args.trace, case)]
         env = None
         if graphs:  # XLA command buffers (CUDA graphs) also around while loops and conditionals
-            env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + GRAPH_FLAGS).strip())
+            env = dict(
+                os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + GRAPH_FLAGS).strip()
+            )
         row, code, err = run_isolated(cmd, env=env)
         if row is None:
             print(f"case {case} failed (exit {code}): {err}", file=sys.stderr)
@@ -204,14 +301,20 @@ def main():
         append_jsonl(args.out, row)
     if not rows:
         raise SystemExit("every case failed")
-    print(f"\n{rows[0]['device']} ({rows[0]['backend']}, jax {rows[0]['jax']}), preset {args.preset}, "
-          f"{args.dtype}, attention {rows[0]['attention']}, {args.steps} steps")
-    print("| case | batch×views | unroll | median ms | p90 ms | chunks/s | prefix ms | (vision / IDEM) | sampler ms "
-          "| peak GB | compile s |")
+    print(
+        f"\n{rows[0]['device']} ({rows[0]['backend']}, jax {rows[0]['jax']}), preset {args.preset}, "
+        f"{args.dtype}, attention {rows[0]['attention']}, {args.steps} steps"
+    )
+    print(
+        "| case | batch×views | unroll | median ms | p90 ms | chunks/s | prefix ms | (vision / IDEM) | sampler ms "
+        "| peak GB | compile s |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['case']} | {r['batch']}×{r['views']} | {r['unroll']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['chunks_per_s']:.1f} | "
-              f"{r['prefix_ms']:.2f} | {r['vision_ms']:.2f} / {r.get('idem_ms', float('nan')):.2f} | {r['sampler_ms']:.2f} | {r['peak_gb']:.2f} | {r['compile_s']:.1f} |")
+        print(
+            f"| {r['case']} | {r['batch']}×{r['views']} | {r['unroll']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['chunks_per_s']:.1f} | "
+            f"{r['prefix_ms']:.2f} | {r['vision_ms']:.2f} / {r.get('idem_ms', float('nan')):.2f} | {r['sampler_ms']:.2f} | {r['peak_gb']:.2f} | {r['compile_s']:.1f} |"
+        )
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ import os
 import subprocess
 import sys
 import traceback
-from typing import Callable
+from collections.abc import Callable
 
 # the repository root, so `python benchmarks/X.py` imports evojax from this checkout without an install
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -22,7 +22,9 @@ if _ROOT not in sys.path:
 def xla_temp_gb(compiled) -> float:
     """XLA's temp memory (GB) of a compiled program (nan where the backend does not say)."""
     mem = compiled.memory_analysis()
-    return (getattr(mem, "temp_size_in_bytes", float("nan")) if mem is not None else float("nan")) / 1e9
+    return (
+        getattr(mem, "temp_size_in_bytes", float("nan")) if mem is not None else float("nan")
+    ) / 1e9
 
 
 def check_fits(compiled, what: str, hint: str) -> float:
@@ -35,8 +37,10 @@ def check_fits(compiled, what: str, hint: str) -> float:
     stats = jax.devices()[0].memory_stats() or {}
     limit, used = stats.get("bytes_limit"), stats.get("bytes_in_use", 0)
     if limit and temp + used > limit:
-        raise RuntimeError(f"{what} needs {temp / 1e9:.1f} GB of XLA temp memory beside the {used / 1e9:.1f} GB "
-                           f"in use, the device has {limit / 1e9:.1f} GB ({hint})")
+        raise RuntimeError(
+            f"{what} needs {temp / 1e9:.1f} GB of XLA temp memory beside the {used / 1e9:.1f} GB "
+            f"in use, the device has {limit / 1e9:.1f} GB ({hint})"
+        )
     return temp / 1e9
 
 
@@ -47,8 +51,13 @@ def emit_result(case: Callable[[], dict]) -> None:
     except Exception as e:  # e.g. RESOURCE_EXHAUSTED at a large batch: tell the parent why
         traceback.print_exc()
         msg = str(e).strip()
-        print("ERROR " + json.dumps(f"{type(e).__name__}: {msg.splitlines()[0][:300]}" if msg
-                                    else type(e).__name__), flush=True)
+        print(
+            "ERROR "
+            + json.dumps(
+                f"{type(e).__name__}: {msg.splitlines()[0][:300]}" if msg else type(e).__name__
+            ),
+            flush=True,
+        )
         raise SystemExit(1)
     print("RESULT " + json.dumps(row), flush=True)
 
@@ -56,15 +65,21 @@ def emit_result(case: Callable[[], dict]) -> None:
 def run_isolated(cmd: list[str], env: dict | None = None) -> tuple[dict | None, int, str]:
     """In the parent: run `cmd` (stderr streams through; `env`: the child's environment, default ours)
     -> (row or None, exit code, error message)."""
-    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, env=env if env is not None else os.environ.copy())
+    proc = subprocess.run(
+        cmd, stdout=subprocess.PIPE, text=True, env=env if env is not None else os.environ.copy()
+    )
     out = proc.stdout.splitlines()
-    rows = [json.loads(l[len("RESULT "):]) for l in out if l.startswith("RESULT ")]
+    rows = [json.loads(l[len("RESULT ") :]) for l in out if l.startswith("RESULT ")]
     if proc.returncode == 0 and rows:
         return rows[0], 0, ""
-    errs = [json.loads(l[len("ERROR "):]) for l in out if l.startswith("ERROR ")]
+    errs = [json.loads(l[len("ERROR ") :]) for l in out if l.startswith("ERROR ")]
     if not errs:
         print(proc.stdout[-3000:], file=sys.stderr)
-    return None, proc.returncode, errs[0] if errs else "no result (crashed or killed; see stderr above)"
+    return (
+        None,
+        proc.returncode,
+        errs[0] if errs else "no result (crashed or killed; see stderr above)",
+    )
 
 
 def append_jsonl(path: str | None, row: dict) -> None:

@@ -36,8 +36,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from evojax.xla_flags import use_cpu_mjx_flags  # noqa: E402
-from isolated import check_fits, append_jsonl, emit_result, run_isolated  # noqa: E402
+from isolated import append_jsonl, check_fits, emit_result, run_isolated
+
+from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()
 from evojax.models.layers import ATTENTION_CHOICES  # noqa: E402
@@ -46,23 +47,37 @@ TARGET_B, TARGET_RATIO = 64, 0.25
 
 
 def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
-    p.add_argument("--attention", choices=ATTENTION_CHOICES, default="auto",
-                   help="auto: cuDNN's fused kernel on GPUs for bf16/fp16 (the action expert: XLA's), else XLA's (as eval.py)")
+    p.add_argument(
+        "--attention",
+        choices=ATTENTION_CHOICES,
+        default="auto",
+        help="auto: cuDNN's fused kernel on GPUs for bf16/fp16 (the action expert: XLA's), else XLA's (as eval.py)",
+    )
     p.add_argument("--task", default="place_orange_in_box", help="'task' or 'task/variant'")
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[16, 32, 64, 128, 256])
-    p.add_argument("--image-size", type=int, default=224, help="rendered size (resized to the model's input)")
+    p.add_argument(
+        "--image-size", type=int, default=224, help="rendered size (resized to the model's input)"
+    )
     p.add_argument("--execute-steps", type=int, default=8, help="K: actions executed per chunk")
     p.add_argument("--num-inference-steps", type=int, default=50)
     p.add_argument("--chunks", type=int, default=4, help="policy calls per timed rollout")
     p.add_argument("--reps", type=int, default=3, help="timed calls per measurement (median)")
-    p.add_argument("--render-chunk", type=int, default=64, help="envs ray-cast at once (as eval.py)")
-    p.add_argument("--seq-len", type=int, default=None, help="prompt length (default 1024 full, 64 tiny)")
+    p.add_argument(
+        "--render-chunk", type=int, default=64, help="envs ray-cast at once (as eval.py)"
+    )
+    p.add_argument(
+        "--seq-len", type=int, default=None, help="prompt length (default 1024 full, 64 tiny)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="append one JSON line per batch size here")
-    p.add_argument("--batch", type=int, default=None, help=argparse.SUPPRESS)  # internal: the one case to run
+    p.add_argument(
+        "--batch", type=int, default=None, help=argparse.SUPPRESS
+    )  # internal: the one case to run
     p.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     return p.parse_args(argv)
 
@@ -81,8 +96,14 @@ def _config(args):
     cfg = cfg.with_attention(*resolve_attention_pair(args.attention, dtype))
     e = cfg.expert
     return dataclasses.replace(
-        cfg, expert=dataclasses.replace(e, state_dim=max(e.state_dim, 4), per_action_dim=max(e.per_action_dim, 4),
-                                                   horizon=max(e.horizon, args.execute_steps)))
+        cfg,
+        expert=dataclasses.replace(
+            e,
+            state_dim=max(e.state_dim, 4),
+            per_action_dim=max(e.per_action_dim, 4),
+            horizon=max(e.horizon, args.execute_steps),
+        ),
+    )
 
 
 def _compile(fn, *args):
@@ -113,7 +134,12 @@ def run_case(args) -> dict:
     from evojax import envs
     from evojax.data.prompt import PromptBuilder
     from evojax.data.tokenizer import load_tokenizer
-    from evojax.evaluation.mjx_rollout import batched_observe, evojax_policy, execute_chunk, make_rollout
+    from evojax.evaluation.mjx_rollout import (
+        batched_observe,
+        evojax_policy,
+        execute_chunk,
+        make_rollout,
+    )
     from evojax.models import evo_depth as ed
     from evojax.serving.testing import random_variables
 
@@ -129,31 +155,54 @@ def run_case(args) -> dict:
     seq = args.seq_len or (1024 if args.preset == "full" else 64)
     env = envs.make(args.task, image_size=args.image_size)
     model = ed.EvoDepth(cfg)
-    builder = PromptBuilder(load_tokenizer(), num_views=views, tokens_per_image=cfg.backbone.vision.tokens_per_image,
-                            max_length=seq)
-    policy, init = evojax_policy(model, env, prompt_builder=builder, norm_stats=None, num_views=views,
-                                 num_steps=args.num_inference_steps)
+    builder = PromptBuilder(
+        load_tokenizer(),
+        num_views=views,
+        tokens_per_image=cfg.backbone.vision.tokens_per_image,
+        max_length=seq,
+    )
+    policy, init = evojax_policy(
+        model,
+        env,
+        prompt_builder=builder,
+        norm_stats=None,
+        num_views=views,
+        num_steps=args.num_inference_steps,
+    )
     t0 = time.perf_counter()
-    variables = random_variables(cfg, seed=args.seed, on_device=True)  # N(0, 0.02), norm scales 1 + N
+    variables = random_variables(
+        cfg, seed=args.seed, on_device=True
+    )  # N(0, 0.02), norm scales 1 + N
     jax.block_until_ready(variables)
     init_s = time.perf_counter() - t0
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))
     log(f"{n_params:,} random params on {jax.devices()[0].device_kind} in {init_s:.1f}s")
 
     # the complete rollout, exactly as eval.py builds it
-    rollout = make_rollout(env, policy, init, num_envs=b, execute_steps=k, max_steps=max_steps,
-                           render_chunk=args.render_chunk)
+    rollout = make_rollout(
+        env,
+        policy,
+        init,
+        num_envs=b,
+        execute_steps=k,
+        max_steps=max_steps,
+        render_chunk=args.render_chunk,
+    )
     key = jax.random.key(args.seed + 1)
     roll_c, compile_s = _compile(rollout, key, variables)
     log(f"rollout compiled in {compile_s:.1f}s")
-    temp_gb = check_fits(roll_c, "the rollout", "XLA attention materializes the score matrices: --attention cudnn")
+    temp_gb = check_fits(
+        roll_c, "the rollout", "XLA attention materializes the score matrices: --attention cudnn"
+    )
     log(f"rollout XLA temp {temp_gb:.1f} GB")
     t_roll = _time(roll_c, key, variables, reps=args.reps)
     log(f"rollout {t_roll:.3f}s for {args.chunks} chunks")
 
     # its three parts alone, same shapes
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(args.seed + 2), b))
-    observe_c, render_compile_s = _compile(jax.jit(batched_observe(env, b, args.render_chunk)), states)
+    observe_c, render_compile_s = _compile(
+        jax.jit(batched_observe(env, b, args.render_chunk)), states
+    )
     obs = observe_c(states)
     t_render = _time(observe_c, states, reps=args.reps)
     log(f"render {t_render * 1e3:.1f} ms (compiled in {render_compile_s:.1f}s)")
@@ -166,7 +215,9 @@ def run_case(args) -> dict:
 
     execute = jax.jit(execute_chunk(env, max_steps))
     flags = (jnp.zeros((b,), bool), jnp.zeros((b,), bool), jnp.full((b,), max_steps, jnp.int32))
-    acts = jax.random.uniform(jax.random.key(args.seed + 3), (b, k, actions.shape[-1]), minval=-1.0, maxval=1.0)
+    acts = jax.random.uniform(
+        jax.random.key(args.seed + 3), (b, k, actions.shape[-1]), minval=-1.0, maxval=1.0
+    )
     exec_c, physics_compile_s = _compile(execute, states, *flags, acts)
     t_physics = _time(exec_c, states, *flags, acts, reps=args.reps)
     log(f"physics {t_physics * 1e3:.1f} ms (compiled in {physics_compile_s:.1f}s)")
@@ -175,26 +226,62 @@ def run_case(args) -> dict:
     per_chunk = t_roll / args.chunks
     full_chunks = -(-env.max_steps // k)
     return dict(
-        preset=args.preset, dtype=args.dtype, attention=cfg.idem.attention_impl or "xla",
-        expert_attention=cfg.expert.attention_impl or "xla", task=args.task, batch=b,
-        image_size=args.image_size, model_image_size=cfg.backbone.vision.image_size, cameras=len(env.cameras),
-        views=views, seq_len=seq, execute_steps=k, num_inference_steps=args.num_inference_steps,
-        chunks=args.chunks, horizon=cfg.expert.horizon, params=n_params,
-        rollout_s=t_roll, episodes_per_s=b / t_roll, env_steps_per_s=b * max_steps / t_roll,
-        task_max_steps=env.max_steps, episodes_per_s_full=b / (per_chunk * full_chunks),
-        chunk_ms=per_chunk * 1e3, policy_ms=t_policy * 1e3, render_ms=t_render * 1e3, physics_ms=t_physics * 1e3,
+        preset=args.preset,
+        dtype=args.dtype,
+        attention=cfg.idem.attention_impl or "xla",
+        expert_attention=cfg.expert.attention_impl or "xla",
+        task=args.task,
+        batch=b,
+        image_size=args.image_size,
+        model_image_size=cfg.backbone.vision.image_size,
+        cameras=len(env.cameras),
+        views=views,
+        seq_len=seq,
+        execute_steps=k,
+        num_inference_steps=args.num_inference_steps,
+        chunks=args.chunks,
+        horizon=cfg.expert.horizon,
+        params=n_params,
+        rollout_s=t_roll,
+        episodes_per_s=b / t_roll,
+        env_steps_per_s=b * max_steps / t_roll,
+        task_max_steps=env.max_steps,
+        episodes_per_s_full=b / (per_chunk * full_chunks),
+        chunk_ms=per_chunk * 1e3,
+        policy_ms=t_policy * 1e3,
+        render_ms=t_render * 1e3,
+        physics_ms=t_physics * 1e3,
         other_ms=(per_chunk - t_policy - t_render - t_physics) * 1e3,
         sim_over_policy=(t_render + t_physics) / t_policy,
-        peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9, rollout_temp_gb=temp_gb,
-        compile_s=compile_s, policy_compile_s=pol_compile_s, render_compile_s=render_compile_s,
-        physics_compile_s=physics_compile_s, init_s=init_s,
-        device=jax.devices()[0].device_kind, backend=jax.default_backend(), jax=jax.__version__)
+        peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9,
+        rollout_temp_gb=temp_gb,
+        compile_s=compile_s,
+        policy_compile_s=pol_compile_s,
+        render_compile_s=render_compile_s,
+        physics_compile_s=physics_compile_s,
+        init_s=init_s,
+        device=jax.devices()[0].device_kind,
+        backend=jax.default_backend(),
+        jax=jax.__version__,
+    )
 
 
 def _child_argv(args, b):
     out = ["--single", "--batch", str(b)]
-    for name in ("preset", "dtype", "attention", "task", "image_size", "execute_steps", "num_inference_steps",
-                 "chunks", "reps", "render_chunk", "seq_len", "seed"):
+    for name in (
+        "preset",
+        "dtype",
+        "attention",
+        "task",
+        "image_size",
+        "execute_steps",
+        "num_inference_steps",
+        "chunks",
+        "reps",
+        "render_chunk",
+        "seq_len",
+        "seed",
+    ):
         v = getattr(args, name)
         if v is not None:
             out += ["--" + name.replace("_", "-"), str(v)]
@@ -203,26 +290,36 @@ def _child_argv(args, b):
 
 def _table(rows) -> str:
     r0 = rows[0]
-    head = (f"{r0['device']} ({r0['backend']}, jax {r0['jax']}), preset {r0['preset']} {r0['dtype']} "
-            f"({r0['params'] / 1e6:.1f} M params), attention {r0['attention']}, {r0['task']}, "
-            f"{r0['cameras']} cams at {r0['image_size']}² -> {r0['views']} views at {r0['model_image_size']}², "
-            f"seq {r0['seq_len']}, K = {r0['execute_steps']}, {r0['num_inference_steps']} Euler steps, "
-            f"{r0['chunks']} chunks per rollout")
-    lines = [head, "",
-             f"| B | episodes/s | env-steps/s | ep/s @{r0['task_max_steps']} | ms/chunk | policy ms | render ms | "
-             "physics ms | other ms | (phys+rend)/policy | peak GB | temp GB | compile s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    head = (
+        f"{r0['device']} ({r0['backend']}, jax {r0['jax']}), preset {r0['preset']} {r0['dtype']} "
+        f"({r0['params'] / 1e6:.1f} M params), attention {r0['attention']}, {r0['task']}, "
+        f"{r0['cameras']} cams at {r0['image_size']}² -> {r0['views']} views at {r0['model_image_size']}², "
+        f"seq {r0['seq_len']}, K = {r0['execute_steps']}, {r0['num_inference_steps']} Euler steps, "
+        f"{r0['chunks']} chunks per rollout"
+    )
+    lines = [
+        head,
+        "",
+        f"| B | episodes/s | env-steps/s | ep/s @{r0['task_max_steps']} | ms/chunk | policy ms | render ms | "
+        "physics ms | other ms | (phys+rend)/policy | peak GB | temp GB | compile s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        lines.append(f"| {r['batch']} | {r['episodes_per_s']:,.2f} | {r['env_steps_per_s']:,.0f} | "
-                     f"{r['episodes_per_s_full']:,.3f} | {r['chunk_ms']:,.1f} | {r['policy_ms']:,.1f} | "
-                     f"{r['render_ms']:,.1f} | {r['physics_ms']:,.1f} | {r['other_ms']:,.1f} | "
-                     f"{r['sim_over_policy']:.3f} | {r['peak_gb']:.2f} | {r['rollout_temp_gb']:.3f} | "
-                     f"{r['compile_s']:.1f} |")
+        lines.append(
+            f"| {r['batch']} | {r['episodes_per_s']:,.2f} | {r['env_steps_per_s']:,.0f} | "
+            f"{r['episodes_per_s_full']:,.3f} | {r['chunk_ms']:,.1f} | {r['policy_ms']:,.1f} | "
+            f"{r['render_ms']:,.1f} | {r['physics_ms']:,.1f} | {r['other_ms']:,.1f} | "
+            f"{r['sim_over_policy']:.3f} | {r['peak_gb']:.2f} | {r['rollout_temp_gb']:.3f} | "
+            f"{r['compile_s']:.1f} |"
+        )
     at = [r for r in rows if r["batch"] == TARGET_B]
     if at:
         ok = at[0]["sim_over_policy"] <= TARGET_RATIO
-        lines += ["", f"B = {TARGET_B}: (physics + render) / policy = {at[0]['sim_over_policy']:.3f} "
-                      f"({'meets' if ok else 'misses'} the ≤ {TARGET_RATIO} target; it is set for the GPU)"]
+        lines += [
+            "",
+            f"B = {TARGET_B}: (physics + render) / policy = {at[0]['sim_over_policy']:.3f} "
+            f"({'meets' if ok else 'misses'} the ≤ {TARGET_RATIO} target; it is set for the GPU)",
+        ]
     return "\n".join(lines)
 
 
@@ -234,7 +331,9 @@ def main(argv=None):
     rows, failed = [], []
     for b in args.batch_sizes:
         t0 = time.perf_counter()
-        row, code, err = run_isolated([sys.executable, os.path.abspath(__file__)] + _child_argv(args, b))
+        row, code, err = run_isolated(
+            [sys.executable, os.path.abspath(__file__)] + _child_argv(args, b)
+        )
         if row is None:  # e.g. out of device memory at large B: record it, go on
             failed.append(dict(batch=b, returncode=code, error=err))
             print(f"B = {b} failed (exit {code}): {err}", file=sys.stderr, flush=True)
@@ -242,9 +341,13 @@ def main(argv=None):
             continue
         rows.append(row)
         r = rows[-1]
-        print(f"B = {b}: {r['episodes_per_s']:.2f} episodes/s, {r['chunk_ms']:.1f} ms/chunk, policy "
-              f"{r['policy_ms']:.1f} / render {r['render_ms']:.1f} / physics {r['physics_ms']:.1f} ms "
-              f"({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+        print(
+            f"B = {b}: {r['episodes_per_s']:.2f} episodes/s, {r['chunk_ms']:.1f} ms/chunk, policy "
+            f"{r['policy_ms']:.1f} / render {r['render_ms']:.1f} / physics {r['physics_ms']:.1f} ms "
+            f"({time.perf_counter() - t0:.0f} s)",
+            file=sys.stderr,
+            flush=True,
+        )
         append_jsonl(args.out, r)
     if rows:
         print("\n" + _table(rows))

@@ -42,8 +42,10 @@ KINDS = (  # (kind, test on the kernel name), first match wins; the rest is "ele
     ("scatter", lambda n: "scatter" in n),
     ("pad", lambda n: "pad" in n),
     ("reduction fusions", lambda n: "reduce" in n),
-    ("copies / memsets", lambda n: "memset" in n.lower() or "memcpy" in n.lower() or "copy" in n
-     or "transpose" in n),
+    (
+        "copies / memsets",
+        lambda n: "memset" in n.lower() or "memcpy" in n.lower() or "copy" in n or "transpose" in n,
+    ),
 )
 
 
@@ -64,16 +66,21 @@ def summarize(path: str, top: int = 25, chunks: int = 3) -> str:
     xla_host = [k for k in busy if "xla" in track(k).lower()]  # CPU runs: XLA's worker threads
     focus = device or xla_host or [max(busy, key=busy.get)]
     lines = [f"{path}", "busy time per track (ms):"]
-    lines += [f"  {busy[k] / 1e3:10.2f}  {track(k)}" for k in sorted(busy, key=busy.get, reverse=True)[:12]]
+    lines += [
+        f"  {busy[k] / 1e3:10.2f}  {track(k)}"
+        for k in sorted(busy, key=busy.get, reverse=True)[:12]
+    ]
     ops = collections.defaultdict(lambda: [0, 0.0])
     for e in events:
         if (e["pid"], e["tid"]) in focus:
             ops[e["name"]][0] += 1
             ops[e["name"]][1] += e["dur"]
     total = sum(d for _, d in ops.values())
-    lines.append(f"top ops on {'device' if device else 'XLA host' if xla_host else 'the busiest'} tracks ({len(focus)}): "
-                 f"{total / 1e3:.2f} ms in {sum(n for n, _ in ops.values())} ops, "
-                 f"{total / 1e3 / chunks:.2f} ms per chunk")
+    lines.append(
+        f"top ops on {'device' if device else 'XLA host' if xla_host else 'the busiest'} tracks ({len(focus)}): "
+        f"{total / 1e3:.2f} ms in {sum(n for n, _ in ops.values())} ops, "
+        f"{total / 1e3 / chunks:.2f} ms per chunk"
+    )
     kinds = collections.defaultdict(lambda: [0, 0.0])
     for name, (n, d) in ops.items():
         kind = kinds[kind_of(name)]
@@ -81,22 +88,30 @@ def summarize(path: str, top: int = 25, chunks: int = 3) -> str:
         kind[1] += d
     lines.append(f"  by kind: {'kernels/chunk':>13} {'ms/chunk':>9} {'share':>6}")
     for kind, (n, d) in sorted(kinds.items(), key=lambda kv: kv[1][1], reverse=True):
-        lines.append(f"  {kind:<26} {n / chunks:>7.0f} {d / 1e3 / chunks:>9.3f} {d / max(total, 1e-9):>6.1%}")
+        lines.append(
+            f"  {kind:<26} {n / chunks:>7.0f} {d / 1e3 / chunks:>9.3f} {d / max(total, 1e-9):>6.1%}"
+        )
     lines.append(f"  {'count':>7} {'total ms':>9} {'ms/chunk':>9} {'mean us':>8}  name")
     for name, (n, d) in sorted(ops.items(), key=lambda kv: kv[1][1], reverse=True)[:top]:
-        lines.append(f"  {n:>7} {d / 1e3:>9.2f} {d / 1e3 / chunks:>9.3f} {d / n:>8.1f}  {name[:90]}")
+        lines.append(
+            f"  {n:>7} {d / 1e3:>9.2f} {d / 1e3 / chunks:>9.3f} {d / n:>8.1f}  {name[:90]}"
+        )
     return "\n".join(lines)
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("dir", help="a trace directory (searched recursively for *.trace.json.gz)")
     p.add_argument("--top", type=int, default=25)
     p.add_argument("--chunks", type=int, default=3, help="chunks the trace holds (inference.py: 3)")
     args = p.parse_args(argv)
     paths = sorted(glob.glob(os.path.join(args.dir, "**", "*.trace.json.gz"), recursive=True))
     if not paths:
-        sys.exit(f"{args.dir}: no *.trace.json.gz (made by jax.profiler.trace(..., create_perfetto_trace=True))")
+        sys.exit(
+            f"{args.dir}: no *.trace.json.gz (made by jax.profiler.trace(..., create_perfetto_trace=True))"
+        )
     for path in paths:
         print(summarize(path, args.top, args.chunks), end="\n\n")
 

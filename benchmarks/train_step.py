@@ -24,8 +24,8 @@ from isolated import append_jsonl, check_fits, emit_result, run_isolated, xla_te
 def run_stage(args) -> dict:
     import jax
     import numpy as np
-    from configs.common import base_config
 
+    from configs.common import base_config
     from evojax.training.trainer import Trainer
 
     c = base_config(args.stage, num_steps=args.steps + args.warmup)
@@ -38,19 +38,25 @@ def run_stage(args) -> dict:
     c.data.seq_len = 1024 if args.preset == "full" else 64
     c.progress = False
     c.workdir = tempfile.mkdtemp()
-    c.ckpt_every = 10 ** 9
+    c.ckpt_every = 10**9
     t_start = time.perf_counter()
-    log = lambda msg: print(f"[{args.stage} {time.perf_counter() - t_start:6.1f}s] {msg}", file=sys.stderr, flush=True)
+    log = lambda msg: print(
+        f"[{args.stage} {time.perf_counter() - t_start:6.1f}s] {msg}", file=sys.stderr, flush=True
+    )
     tr = Trainer(c)
     log("state initialised")
     batches = [tr._device_batch(tr.source.batch(i)) for i in range(2)]
     t0 = time.perf_counter()
-    step = tr.step_fn.lower(tr.state, batches[0]).compile()  # compiled once; its cost analysis gives the FLOPs
+    step = tr.step_fn.lower(
+        tr.state, batches[0]
+    ).compile()  # compiled once; its cost analysis gives the FLOPs
     compile_s = time.perf_counter() - t0
     cost = step.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float((cost or {}).get("flops", float("nan")))
-    model_flops = tr.model_flops_per_step()  # no recompute, attention counted (cuDNN calls count none in `flops`)
+    model_flops = (
+        tr.model_flops_per_step()
+    )  # no recompute, attention counted (cuDNN calls count none in `flops`)
     log(f"step compiled in {compile_s:.1f}s, {flops / 1e12:.2f} TFLOP")
     if args.compile_only:
         temp_gb = xla_temp_gb(step)
@@ -58,11 +64,23 @@ def run_stage(args) -> dict:
         temp_gb = check_fits(step, "the step", "try --remat full")
     log(f"step XLA temp {temp_gb:.1f} GB")
     count = lambda t: sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(t))
-    common = dict(stage=args.stage, preset=args.preset, dtype=args.dtype, batch=args.batch, remat=args.remat,
-                  scan=args.scan, attention=args.attention, tflops_per_step=model_flops / 1e12,
-                  hlo_tflops_per_step=flops / 1e12, temp_gb=temp_gb,
-                  trainable=count(tr.state.trainable), frozen=count(tr.state.frozen), compile_s=compile_s,
-                  device=jax.devices()[0].device_kind, jax=jax.__version__)
+    common = dict(
+        stage=args.stage,
+        preset=args.preset,
+        dtype=args.dtype,
+        batch=args.batch,
+        remat=args.remat,
+        scan=args.scan,
+        attention=args.attention,
+        tflops_per_step=model_flops / 1e12,
+        hlo_tflops_per_step=flops / 1e12,
+        temp_gb=temp_gb,
+        trainable=count(tr.state.trainable),
+        frozen=count(tr.state.frozen),
+        compile_s=compile_s,
+        device=jax.devices()[0].device_kind,
+        jax=jax.__version__,
+    )
     if args.compile_only:
         return common
     state, m = step(tr.state, batches[0])
@@ -77,7 +95,9 @@ def run_stage(args) -> dict:
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t0)
     dt = float(np.median(times))
-    if args.trace:  # two steps; benchmarks/trace_summary.py DIR --chunks 2 sums their device time by op
+    if (
+        args.trace
+    ):  # two steps; benchmarks/trace_summary.py DIR --chunks 2 sums their device time by op
         trace_dir = f"{args.trace}/{args.stage}_{args.remat.replace('=', '-').replace('+', '_')}"
         with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
             for i in range(2):
@@ -86,9 +106,15 @@ def run_stage(args) -> dict:
         log(f"trace of 2 steps in {trace_dir}")
     n_dev = jax.device_count()
     stats = jax.devices()[0].memory_stats() or {}
-    return dict(common, devices=n_dev, step_ms=dt * 1e3, samples_per_s=args.batch / dt,
-                mfu=model_flops / dt / (args.peak_tflops * 1e12 * n_dev), loss=float(m["loss"]),
-                peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9)
+    return dict(
+        common,
+        devices=n_dev,
+        step_ms=dt * 1e3,
+        samples_per_s=args.batch / dt,
+        mfu=model_flops / dt / (args.peak_tflops * 1e12 * n_dev),
+        loss=float(m["loss"]),
+        peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9,
+    )
 
 
 def _child_argv(argv: list[str]) -> list[str]:
@@ -105,21 +131,32 @@ def _child_argv(argv: list[str]) -> list[str]:
 
 
 def main():
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", default="bfloat16")
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--stages", default="stage1,stage3")
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--remat", default="full", help="comma-separated, each none | full | dots or a per-tower spec "
-                   "such as vision=full+idem=full (evojax.training.model_config.remat_policies)")
+    p.add_argument(
+        "--remat",
+        default="full",
+        help="comma-separated, each none | full | dots or a per-tower spec "
+        "such as vision=full+idem=full (evojax.training.model_config.remat_policies)",
+    )
     p.add_argument("--scan", action="store_true")
     p.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
-    p.add_argument("--compile-only", action="store_true",
-                   help="compile each step and report FLOPs and XLA temp memory only (runs on CPU too)")
+    p.add_argument(
+        "--compile-only",
+        action="store_true",
+        help="compile each step and report FLOPs and XLA temp memory only (runs on CPU too)",
+    )
     p.add_argument("--peak-tflops", type=float, default=989.0)
-    p.add_argument("--trace", default=None, help="DIR: a profiler trace of 2 steps per case (DIR/STAGE_REMAT)")
+    p.add_argument(
+        "--trace", default=None, help="DIR: a profiler trace of 2 steps per case (DIR/STAGE_REMAT)"
+    )
     p.add_argument("--stage", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default=None)
     args = p.parse_args()
@@ -137,7 +174,9 @@ def main():
     rows, failed = [], 0
     for stage in args.stages.split(","):
         for remat in remats:
-            cmd = [sys.executable, __file__, "--stage", stage, "--remat", remat] + _child_argv(sys.argv[1:])
+            cmd = [sys.executable, __file__, "--stage", stage, "--remat", remat] + _child_argv(
+                sys.argv[1:]
+            )
             row, code, err = run_isolated(cmd)
             if row is None:  # e.g. out of device memory: report it, run the other cases
                 failed += 1
@@ -148,20 +187,31 @@ def main():
     ok = [r for r in rows if "error" not in r]
     if ok:
         r0 = ok[0]
-        print(f"\n{r0['device']} (jax {r0['jax']}), preset {args.preset}, {args.dtype}, batch {args.batch}, "
-              f"scan {args.scan}, attention {args.attention}")
-    print("| stage | remat | trainable | frozen | step ms | samples/s | TFLOP/step | HLO TFLOP | MFU | peak GB | XLA temp GB | compile s |")
+        print(
+            f"\n{r0['device']} (jax {r0['jax']}), preset {args.preset}, {args.dtype}, batch {args.batch}, "
+            f"scan {args.scan}, attention {args.attention}"
+        )
+    print(
+        "| stage | remat | trainable | frozen | step ms | samples/s | TFLOP/step | HLO TFLOP | MFU | peak GB | XLA temp GB | compile s |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "error" in r:
             print(f"| {r['stage']} | {r['remat']} | failed: {r['error'][:120]} |")
             continue
         run = "step_ms" in r
-        print(f"| {r['stage']} | {r['remat']} | {r['trainable']:,} | {r['frozen']:,} | "
-              f"{r['step_ms']:.1f} | {r['samples_per_s']:.1f} | " if run else
-              f"| {r['stage']} | {r['remat']} | {r['trainable']:,} | {r['frozen']:,} | – | – | ", end="")
-        print(f"{r['tflops_per_step']:.2f} | {r['hlo_tflops_per_step']:.2f} | " + (f"{100 * r['mfu']:.1f}% | {r['peak_gb']:.1f} | " if run else "– | – | ")
-              + f"{r['temp_gb']:.1f} | {r['compile_s']:.0f} |")
+        print(
+            f"| {r['stage']} | {r['remat']} | {r['trainable']:,} | {r['frozen']:,} | "
+            f"{r['step_ms']:.1f} | {r['samples_per_s']:.1f} | "
+            if run
+            else f"| {r['stage']} | {r['remat']} | {r['trainable']:,} | {r['frozen']:,} | – | – | ",
+            end="",
+        )
+        print(
+            f"{r['tflops_per_step']:.2f} | {r['hlo_tflops_per_step']:.2f} | "
+            + (f"{100 * r['mfu']:.1f}% | {r['peak_gb']:.1f} | " if run else "– | – | ")
+            + f"{r['temp_gb']:.1f} | {r['compile_s']:.0f} |"
+        )
     if failed:
         raise SystemExit(1)
 

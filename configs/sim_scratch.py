@@ -17,7 +17,7 @@ from configs.common import base_config
 def get_config():
     c = base_config("scratch", num_steps=8000)
     c.model.preset = "small"
-    c.model.remat = "none"           # ~50M params at 112 px: activations fit without recompute
+    c.model.remat = "none"  # ~50M params at 112 px: activations fit without recompute
     c.workdir = "runs/sim_scratch"
     c.batch_size = 64
     c.lr = 3e-4
@@ -30,7 +30,7 @@ def get_config():
     c.model.drop_path_rate = 0.0
     c.model.num_inference_steps = 10
     c.model.film_mode = "one_plus"
-    c.model.attention_impl = "xla"   # the learning proof's measured path (benchmarks/RESULTS.md)
+    c.model.attention_impl = "xla"  # the learning proof's measured path (benchmarks/RESULTS.md)
     c.data.source = "lerobot"
     c.data.seq_len = 96
     c.data.num_workers = 0

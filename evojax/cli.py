@@ -3,7 +3,7 @@ generation, the trainer's `eval_tasks`)."""
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 
 def name_list(values: str | Iterable[str] | None) -> list[str]:

@@ -49,7 +49,9 @@ def _int_env(name: str, env) -> int | None:
     try:
         return int(raw)
     except ValueError:
-        raise DistributedInitError(f"{name}={raw!r}: expected an integer ({LAUNCH_VARIABLES[name]})") from None
+        raise DistributedInitError(
+            f"{name}={raw!r}: expected an integer ({LAUNCH_VARIABLES[name]})"
+        ) from None
 
 
 def launcher_process_count(env=None) -> int | None:
@@ -83,8 +85,14 @@ def should_initialize(mode: str, env=None) -> bool:
     return n is not None and n != 1
 
 
-def initialize(mode: str = "auto", *, init_timeout_s: int = 300, heartbeat_timeout_s: int = 100,
-               shutdown_timeout_s: int = 300, env=None) -> bool:
+def initialize(
+    mode: str = "auto",
+    *,
+    init_timeout_s: int = 300,
+    heartbeat_timeout_s: int = 100,
+    shutdown_timeout_s: int = 300,
+    env=None,
+) -> bool:
     """Starts JAX's multi-controller runtime if `mode` and the environment ask for it (see the module
     docstring). Must run before anything touches a JAX backend. Returns whether it initialized.
 
@@ -105,26 +113,37 @@ def initialize(mode: str = "auto", *, init_timeout_s: int = 300, heartbeat_timeo
     pid = _int_env("JAX_PROCESS_ID", env)
     if address is not None and (num is None) != (pid is None):
         missing = "JAX_PROCESS_ID" if pid is None else "JAX_NUM_PROCESSES"
-        raise DistributedInitError(f"JAX_COORDINATOR_ADDRESS={address} is set but {missing} is not; set all "
-                                   f"three ({', '.join(LAUNCH_VARIABLES)}) or let the launcher provide them")
+        raise DistributedInitError(
+            f"JAX_COORDINATOR_ADDRESS={address} is set but {missing} is not; set all "
+            f"three ({', '.join(LAUNCH_VARIABLES)}) or let the launcher provide them"
+        )
     if num is not None and num < 1:
         raise DistributedInitError(f"JAX_NUM_PROCESSES={num}: expected at least 1")
     if num is not None and pid is not None and not 0 <= pid < num:
         raise DistributedInitError(f"JAX_PROCESS_ID={pid} is not in [0, JAX_NUM_PROCESSES={num})")
     # CPU processes run their cross-process collectives through gloo (no effect on GPU/TPU devices)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    where = (f"coordinator {address or '(from the cluster environment)'}, "
-             f"process {pid if pid is not None else '?'} of {num if num is not None else '?'}")
-    print(f"evojax.distributed: joining the process group ({where}, timeout {init_timeout_s} s)",
-          file=sys.stderr, flush=True)
+    where = (
+        f"coordinator {address or '(from the cluster environment)'}, "
+        f"process {pid if pid is not None else '?'} of {num if num is not None else '?'}"
+    )
+    print(
+        f"evojax.distributed: joining the process group ({where}, timeout {init_timeout_s} s)",
+        file=sys.stderr,
+        flush=True,
+    )
     if address is not None and pid not in (None, 0):
         # JAX's client aborts the process (no Python exception) when it cannot register in time
         _wait_for_coordinator(address, init_timeout_s, where)
     try:
-        jax.distributed.initialize(coordinator_address=address, num_processes=num, process_id=pid,
-                                   initialization_timeout=int(init_timeout_s),
-                                   heartbeat_timeout_seconds=int(heartbeat_timeout_s),
-                                   shutdown_timeout_seconds=int(shutdown_timeout_s))
+        jax.distributed.initialize(
+            coordinator_address=address,
+            num_processes=num,
+            process_id=pid,
+            initialization_timeout=int(init_timeout_s),
+            heartbeat_timeout_seconds=int(heartbeat_timeout_s),
+            shutdown_timeout_seconds=int(shutdown_timeout_s),
+        )
         count = jax.process_count()  # forms the global device list: every process must have joined
     except DistributedInitError:
         raise
@@ -132,15 +151,20 @@ def initialize(mode: str = "auto", *, init_timeout_s: int = 300, heartbeat_timeo
         raise DistributedInitError(
             f"jax.distributed.initialize failed ({where}, timeout {init_timeout_s} s): {e}. Check that "
             f"process 0 runs and is reachable at that address, and that every process was started with "
-            f"the same JAX_NUM_PROCESSES and a distinct JAX_PROCESS_ID") from e
+            f"the same JAX_NUM_PROCESSES and a distinct JAX_PROCESS_ID"
+        ) from e
     expected = launcher_process_count(env)
     if expected and count != expected:
-        raise DistributedInitError(f"the launcher announced {expected} processes but JAX formed a group of "
-                                   f"{count} ({where}): every process must be started with the same count")
+        raise DistributedInitError(
+            f"the launcher announced {expected} processes but JAX formed a group of "
+            f"{count} ({where}): every process must be started with the same count"
+        )
     local = allgather_json(jax.local_device_count())
     if len(set(local)) != 1:
-        raise DistributedInitError(f"processes see different numbers of local devices {local}: one mesh "
-                                   "needs the same count on every process")
+        raise DistributedInitError(
+            f"processes see different numbers of local devices {local}: one mesh "
+            "needs the same count on every process"
+        )
     return True
 
 
@@ -158,16 +182,20 @@ def _wait_for_coordinator(address: str, timeout_s: float, where: str) -> None:
             if time.monotonic() >= deadline:
                 raise DistributedInitError(
                     f"the coordinator cannot be reached ({where}) within {timeout_s} s: {e}. Check that "
-                    f"process 0 runs and that this host can reach {address}") from None
+                    f"process 0 runs and that this host can reach {address}"
+                ) from None
             time.sleep(0.2)
 
 
 def initialize_from_config(config) -> bool:
     """`initialize` with the config's `distributed*` fields (configs/common.py)."""
     get = lambda k, default: config.get(k, default)
-    return initialize(get("distributed", "auto"), init_timeout_s=get("distributed_init_timeout_s", 300),
-                      heartbeat_timeout_s=get("distributed_heartbeat_timeout_s", 100),
-                      shutdown_timeout_s=get("distributed_shutdown_timeout_s", 300))
+    return initialize(
+        get("distributed", "auto"),
+        init_timeout_s=get("distributed_init_timeout_s", 300),
+        heartbeat_timeout_s=get("distributed_heartbeat_timeout_s", 100),
+        shutdown_timeout_s=get("distributed_shutdown_timeout_s", 300),
+    )
 
 
 def is_primary() -> bool:
@@ -190,8 +218,10 @@ def _client():
 
     client = jax_distributed.global_state.client
     if client is None:
-        raise RuntimeError("several JAX processes but no jax.distributed client: call "
-                           "evojax.distributed.initialize first")
+        raise RuntimeError(
+            "several JAX processes but no jax.distributed client: call "
+            "evojax.distributed.initialize first"
+        )
     return client
 
 
@@ -219,7 +249,10 @@ def allgather_json(obj: Any, timeout_s: float | None = None) -> list:
     key, client = _next_id("gather"), _client()
     client.key_value_set(f"{key}/{jax.process_index()}", json.dumps(obj))
     ms = int(1000 * (timeout_s or _sync_timeout_s))
-    out = [json.loads(client.blocking_key_value_get(f"{key}/{i}", ms)) for i in range(jax.process_count())]
+    out = [
+        json.loads(client.blocking_key_value_get(f"{key}/{i}", ms))
+        for i in range(jax.process_count())
+    ]
     sync(f"{key}/read", timeout_s)  # all have read: the keys could be deleted now
     return out
 
@@ -234,7 +267,11 @@ def fetch(tree: Any) -> Any:
     from jax.sharding import NamedSharding, PartitionSpec
 
     sync("fetch")  # the gather below is a device collective: start it together
-    meshes = {x.sharding.mesh for x in jax.tree_util.tree_leaves(tree) if isinstance(x.sharding, NamedSharding)}
+    meshes = {
+        x.sharding.mesh
+        for x in jax.tree_util.tree_leaves(tree)
+        if isinstance(x.sharding, NamedSharding)
+    }
     if len(meshes) != 1:
         raise ValueError(f"fetch: expected arrays on one mesh, got {len(meshes)}")
     repl = NamedSharding(meshes.pop(), PartitionSpec())
@@ -259,8 +296,10 @@ def check_process_rows(sharding, global_rows: int) -> None:
     starts = sorted({(s[0].start or 0) for s in idx.values()})
     stops = sorted({(s[0].stop if s[0].stop is not None else global_rows) for s in idx.values()})
     if starts[0] != i * per or stops[-1] != (i + 1) * per:
-        raise ValueError(f"process {i} of {n} holds batch rows [{starts[0]}, {stops[-1]}) but reads rows "
-                         f"[{i * per}, {(i + 1) * per}): the mesh must order devices by process")
+        raise ValueError(
+            f"process {i} of {n} holds batch rows [{starts[0]}, {stops[-1]}) but reads rows "
+            f"[{i * per}, {(i + 1) * per}): the mesh must order devices by process"
+        )
 
 
 def data_state_for_process(meta: dict, index: int, count: int, *, global_position: bool) -> dict:
@@ -277,6 +316,8 @@ def data_state_for_process(meta: dict, index: int, count: int, *, global_positio
         return shards[index]
     if global_position and all(s == shards[0] for s in shards):
         return shards[0]
-    raise ValueError(f"the checkpoint's data positions are per process for {len(shards)} processes; this "
-                     f"run has {count} and its data source's positions are per shard, so they cannot be "
-                     f"mapped. Resume with {len(shards)} processes")
+    raise ValueError(
+        f"the checkpoint's data positions are per process for {len(shards)} processes; this "
+        f"run has {count} and its data source's positions are per shard, so they cannot be "
+        f"mapped. Resume with {len(shards)} processes"
+    )

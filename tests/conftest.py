@@ -5,14 +5,18 @@ import os
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # Append (never clobber) the XLA flags the suite needs: 8 simulated devices, and MJX's CPU fast path.
 if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8").strip()
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+    ).strip()
 
-from evojax.xla_flags import use_cpu_mjx_flags  # noqa: E402
+from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 # Identical programs (e.g. a resumed run's train step) compile once per machine; subprocesses share it.
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "evojax-jax-tests"))
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "evojax-jax-tests")
+)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "2")
 
 import jax  # noqa: E402

@@ -27,23 +27,43 @@ def free_port() -> int:
 
 def process_env(num_processes: int, process_id: int, local_devices: int, port: int) -> dict:
     env = dict(os.environ)
-    flags = [f for f in env.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
-    env.update(JAX_PLATFORMS="cpu", PYTHONPATH=ROOT + os.pathsep + env.get("PYTHONPATH", ""),
-               XLA_FLAGS=" ".join(flags + [f"--xla_force_host_platform_device_count={local_devices}"]),
-               JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES=str(num_processes),
-               JAX_PROCESS_ID=str(process_id))
+    flags = [
+        f
+        for f in env.get("XLA_FLAGS", "").split()
+        if "xla_force_host_platform_device_count" not in f
+    ]
+    env.update(
+        JAX_PLATFORMS="cpu",
+        PYTHONPATH=ROOT + os.pathsep + env.get("PYTHONPATH", ""),
+        XLA_FLAGS=" ".join(flags + [f"--xla_force_host_platform_device_count={local_devices}"]),
+        JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+        JAX_NUM_PROCESSES=str(num_processes),
+        JAX_PROCESS_ID=str(process_id),
+    )
     return env
 
 
-def launch(argv: list[str], num_processes: int, local_devices: int, log_prefix: str,
-           port: int | None = None) -> list[subprocess.Popen]:
+def launch(
+    argv: list[str],
+    num_processes: int,
+    local_devices: int,
+    log_prefix: str,
+    port: int | None = None,
+) -> list[subprocess.Popen]:
     """Starts `python argv...` as process 0..N-1 of one group; stdout+stderr to LOG_PREFIX.pI.log."""
     port = port or free_port()
     procs = []
     for i in range(num_processes):
         log = open(f"{log_prefix}.p{i}.log", "w")
-        procs.append(subprocess.Popen([sys.executable, *argv], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
-                                      env=process_env(num_processes, i, local_devices, port)))
+        procs.append(
+            subprocess.Popen(
+                [sys.executable, *argv],
+                cwd=ROOT,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=process_env(num_processes, i, local_devices, port),
+            )
+        )
         log.close()
     return procs
 
@@ -128,9 +148,16 @@ def _worker(out_path: str, overrides: list[str]) -> None:
     summary = trainer.run(until=until)
     if jax.process_index() == 0:  # the params: the run's final/ (written by process 0)
         with open(out_path, "w") as f:
-            json.dump({"losses": summary["losses"], "steps": summary["steps"],
-                       "start_step": trainer.start_step, "process_count": jax.process_count(),
-                       "device_count": jax.device_count()}, f)
+            json.dump(
+                {
+                    "losses": summary["losses"],
+                    "steps": summary["steps"],
+                    "start_step": trainer.start_step,
+                    "process_count": jax.process_count(),
+                    "device_count": jax.device_count(),
+                },
+                f,
+            )
     distributed.sync("worker_results_written")
 
 

@@ -12,13 +12,32 @@ import numpy as np
 import pytest
 import torch
 from flax.core import meta
-
-from evojax.models.action_expert import (ActionExpert, ActionExpertConfig, SinusoidTable, sinusoid_buffers, sinusoid_table,
-                                         time_to_index)
-from evojax.models.flow_matching import (flow_matching_loss, reference_time_indices, sample_actions, sample_time)
 from jaxpr_walk import primitive_inputs
-from torch_reference.evo_head import CategorySpecificLinear, EvoHead, FlowmatchingActionHead, velocity_loss
-from torch_to_flax.evo_head import action_expert_variables_from_torch, action_expert_variables_to_torch
+from torch_reference.evo_head import (
+    CategorySpecificLinear,
+    EvoHead,
+    FlowmatchingActionHead,
+    velocity_loss,
+)
+from torch_to_flax.evo_head import (
+    action_expert_variables_from_torch,
+    action_expert_variables_to_torch,
+)
+
+from evojax.models.action_expert import (
+    ActionExpert,
+    ActionExpertConfig,
+    SinusoidTable,
+    sinusoid_buffers,
+    sinusoid_table,
+    time_to_index,
+)
+from evojax.models.flow_matching import (
+    flow_matching_loss,
+    reference_time_indices,
+    sample_actions,
+    sample_time,
+)
 
 
 def rel(a, b) -> float:
@@ -30,16 +49,24 @@ def torch_head(cfg: ActionExpertConfig, seed: int = 0) -> FlowmatchingActionHead
     assert cfg.ff_dim == 4 * cfg.embed_dim  # the reference hard-codes FF = 4·E
     torch.manual_seed(seed)
     head = FlowmatchingActionHead(
-        embed_dim=cfg.embed_dim, num_heads=cfg.num_heads, num_layers=cfg.num_layers, hidden_dim=cfg.hidden_dim,
-        state_hidden_dim=cfg.state_hidden_dim, horizon=cfg.horizon, per_action_dim=cfg.per_action_dim,
-        state_dim=cfg.state_dim, num_categories=cfg.num_categories, dropout=cfg.dropout)
+        embed_dim=cfg.embed_dim,
+        num_heads=cfg.num_heads,
+        num_layers=cfg.num_layers,
+        hidden_dim=cfg.hidden_dim,
+        state_hidden_dim=cfg.state_hidden_dim,
+        horizon=cfg.horizon,
+        per_action_dim=cfg.per_action_dim,
+        state_dim=cfg.state_dim,
+        num_categories=cfg.num_categories,
+        dropout=cfg.dropout,
+    )
     with torch.no_grad():
         for name, p in head.named_parameters():
             if "norm" in name and name.endswith("weight"):
                 p.uniform_(0.5, 1.5)  # non-trivial LayerNorm affine
             elif "norm" in name or name.endswith("in_proj_bias") or name.endswith("out_proj.bias"):
-                p.normal_(0.0, 0.1)   # torch zero-initialises these
-        for mod in head.modules():   # tame the reference's N(0, 1) category-specific weights
+                p.normal_(0.0, 0.1)  # torch zero-initialises these
+        for mod in head.modules():  # tame the reference's N(0, 1) category-specific weights
             if isinstance(mod, CategorySpecificLinear) and mod.num_categories > 1:
                 mod.weight.mul_(mod.weight.shape[1] ** -0.5)
                 mod.bias.mul_(0.1)
@@ -59,7 +86,11 @@ B, S = 3, 7  # one batch/context shape for the tiny tests, so that compiled func
 def inputs(cfg: ActionExpertConfig, b: int = B, s: int = S, seed: int = 0):
     rng = np.random.default_rng(seed)
     f = lambda *shape: rng.normal(size=shape).astype(np.float32)
-    context, state, actions = f(b, s, cfg.embed_dim), f(b, cfg.state_dim), np.tanh(f(b, cfg.horizon, cfg.per_action_dim))
+    context, state, actions = (
+        f(b, s, cfg.embed_dim),
+        f(b, cfg.state_dim),
+        np.tanh(f(b, cfg.horizon, cfg.per_action_dim)),
+    )
     dim_mask = np.ones((b, cfg.per_action_dim), bool)
     dim_mask[0, -2:] = False  # sample 0 has padded action dims
     action_mask = np.broadcast_to(dim_mask[:, None], actions.shape).copy()
@@ -67,21 +98,33 @@ def inputs(cfg: ActionExpertConfig, b: int = B, s: int = S, seed: int = 0):
     t = rng.uniform(0.02, 0.98, size=(b,)).astype(np.float32)
     noise = rng.uniform(-1, 1, size=actions.shape).astype(np.float32)
     x0 = rng.uniform(-1, 1, size=(b, cfg.action_dim)).astype(np.float32)
-    return dict(context=context, state=state, actions=actions, action_mask=action_mask, dim_mask=dim_mask, t=t,
-                noise=noise, x0=x0)
+    return dict(
+        context=context,
+        state=state,
+        actions=actions,
+        action_mask=action_mask,
+        dim_mask=dim_mask,
+        t=t,
+        noise=noise,
+        x0=x0,
+    )
 
 
 T = lambda x: torch.from_numpy(np.asarray(x))
-K = lambda seed: jax.random.key(seed, impl="rbg")  # random keys for the tests: much faster to compile on CPU
+K = lambda seed: jax.random.key(
+    seed, impl="rbg"
+)  # random keys for the tests: much faster to compile on CPU
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def setup(cfg: ActionExpertConfig):
     """(torch head, converted variables, expert, jitted apply, jitted loss) for a config, built once."""
     head = torch_head(cfg)
     expert = ActionExpert(cfg)
     run = jax.jit(expert.apply, static_argnames=("method", "deterministic"))
-    loss = jax.jit(functools.partial(flow_matching_loss, expert), static_argnames=("deterministic",))
+    loss = jax.jit(
+        functools.partial(flow_matching_loss, expert), static_argnames=("deterministic",)
+    )
     return head, convert(head, cfg), expert, run, loss
 
 
@@ -91,16 +134,55 @@ def check_parity(cfg, b=B, s=S, num_steps=10, category_id=None, context_mask=Non
     cat_t = None if category_id is None else T(category_id).long()
     cm_t = None if context_mask is None else T(context_mask)
     with torch.no_grad():
-        pred_ref, noise_ref = head(T(d["context"]), T(d["state"]), T(d["actions"]), T(d["action_mask"]), cat_t,
-                                   t=T(d["t"]), noise=T(d["noise"]), context_mask=cm_t)
+        pred_ref, noise_ref = head(
+            T(d["context"]),
+            T(d["state"]),
+            T(d["actions"]),
+            T(d["action_mask"]),
+            cat_t,
+            t=T(d["t"]),
+            noise=T(d["noise"]),
+            context_mask=cm_t,
+        )
         loss_ref = velocity_loss(pred_ref, T(d["actions"]), noise_ref, T(d["action_mask"]))
-        chunk_ref = head.get_action(T(d["context"]), T(d["state"]), T(d["dim_mask"]), cat_t, num_steps=num_steps,
-                                    x0=T(d["x0"]), context_mask=cm_t)
-    loss, aux = loss_fn(variables, d["context"], d["state"], d["actions"], d["action_mask"], None, t=d["t"],
-                        noise=d["noise"], category_id=category_id, context_mask=context_mask, deterministic=True)
-    chunk = sample_actions(expert, variables, d["context"], d["state"], d["dim_mask"], x0=d["x0"],
-                           num_steps=num_steps, category_id=category_id, context_mask=context_mask)
-    errs = dict(pred=rel(aux["pred_velocity"], pred_ref), loss=rel(loss, loss_ref), chunk=rel(chunk, chunk_ref))
+        chunk_ref = head.get_action(
+            T(d["context"]),
+            T(d["state"]),
+            T(d["dim_mask"]),
+            cat_t,
+            num_steps=num_steps,
+            x0=T(d["x0"]),
+            context_mask=cm_t,
+        )
+    loss, aux = loss_fn(
+        variables,
+        d["context"],
+        d["state"],
+        d["actions"],
+        d["action_mask"],
+        None,
+        t=d["t"],
+        noise=d["noise"],
+        category_id=category_id,
+        context_mask=context_mask,
+        deterministic=True,
+    )
+    chunk = sample_actions(
+        expert,
+        variables,
+        d["context"],
+        d["state"],
+        d["dim_mask"],
+        x0=d["x0"],
+        num_steps=num_steps,
+        category_id=category_id,
+        context_mask=context_mask,
+    )
+    errs = dict(
+        pred=rel(aux["pred_velocity"], pred_ref),
+        loss=rel(loss, loss_ref),
+        chunk=rel(chunk, chunk_ref),
+    )
     np.testing.assert_array_equal(aux["noise"], noise_ref.numpy())
     assert chunk.shape == (b, cfg.action_dim) and chunk.dtype == jnp.float32
     assert all(e <= 1e-5 for e in errs.values()), errs
@@ -132,10 +214,16 @@ def test_parity_multi_category():
     assert not np.allclose(v0[1], v1[1])
     np.testing.assert_allclose(v0, run(variables, *args, category_id=0), rtol=1e-6)
     p = variables["params"]["mlp_head"]["fc1"]
-    assert p["weight"].shape == (3, cfg.embed_dim, cfg.hidden_dim) and p["bias"].shape == (3, cfg.hidden_dim)
+    assert p["weight"].shape == (3, cfg.embed_dim, cfg.hidden_dim) and p["bias"].shape == (
+        3,
+        cfg.hidden_dim,
+    )
     shapes = jax.eval_shape(ActionExpert(cfg).init, jax.random.key(0), *args)
-    assert meta.unbox(shapes)["params"]["state_encoder"]["fc1"]["weight"].shape == (3, cfg.state_dim,
-                                                                                  cfg.state_hidden_dim)
+    assert meta.unbox(shapes)["params"]["state_encoder"]["fc1"]["weight"].shape == (
+        3,
+        cfg.state_dim,
+        cfg.state_hidden_dim,
+    )
 
 
 def test_parity_context_mask():
@@ -161,10 +249,17 @@ def test_cached_kv_equals_uncached():
     d = inputs(TINY)
     full = run(variables, d["context"], d["state"], d["actions"], d["t"])
     kv = run(variables, d["context"], d["state"], method="encode_context")
-    assert len(kv.keys) == TINY.num_layers and kv.keys[0].shape == (B, S + 1, TINY.num_heads, TINY.head_dim)
+    assert len(kv.keys) == TINY.num_layers and kv.keys[0].shape == (
+        B,
+        S + 1,
+        TINY.num_heads,
+        TINY.head_dim,
+    )
     close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
     close(full, run(variables, kv, d["actions"], d["t"], method="velocity"))
-    other = run(variables, kv, d["noise"], d["t"][::-1], method="velocity")  # the cache reused for another step
+    other = run(
+        variables, kv, d["noise"], d["t"][::-1], method="velocity"
+    )  # the cache reused for another step
     close(other, run(variables, d["context"], d["state"], d["noise"], d["t"][::-1]))
     assert not np.allclose(other, full)
     # an explicit time index equals the t path
@@ -186,30 +281,48 @@ def test_context_cache_padded_once_equals_unpadded():
     ref = run(variables, d["context"], d["state"], d["actions"], d["t"])
     close(run_p(variables, kv, d["actions"], d["t"], method="velocity"), ref)
     # whatever the padded rows hold, they are not attended (also on the training path with dropout)
-    junk = lambda x: x.at[:, S + 1:].set(50.0)
+    junk = lambda x: x.at[:, S + 1 :].set(50.0)
     kv_junk = kv._replace(keys=tuple(map(junk, kv.keys)), values=tuple(map(junk, kv.values)))
     close(run_p(variables, kv_junk, d["actions"], d["t"], method="velocity"), ref)
-    train = lambda r, c: r(variables, c, d["actions"], d["t"], method="velocity", deterministic=False,
-                           rngs={"dropout": K(4)})
+    train = lambda r, c: r(
+        variables,
+        c,
+        d["actions"],
+        d["t"],
+        method="velocity",
+        deterministic=False,
+        rngs={"dropout": K(4)},
+    )
     close(train(run_p, kv_junk), train(run_p, kv))
     assert not np.allclose(train(run_p, kv), ref)  # dropout did act
-    chunk = lambda e: sample_actions(e, variables, d["context"], d["state"], d["dim_mask"], x0=d["x0"], num_steps=6)
+    chunk = lambda e: sample_actions(
+        e, variables, d["context"], d["state"], d["dim_mask"], x0=d["x0"], num_steps=6
+    )
     close(chunk(expert_p), chunk(expert))
     # one denoising step pads nothing but the 5 action tokens, once (not the queries in every block)
-    step = jax.make_jaxpr(lambda kv_, x: run_p(variables, kv_, x, d["t"], method="velocity"))(kv, d["actions"])
+    step = jax.make_jaxpr(lambda kv_, x: run_p(variables, kv_, x, d["t"], method="velocity"))(
+        kv, d["actions"]
+    )
     assert primitive_inputs(step.jaxpr, "pad") == [(B, TINY.horizon, TINY.embed_dim)]
     # with the context mask the padded keys are masked instead
     cfg_m = ActionExpertConfig.tiny(use_context_mask=True)
     cfg_mp = dataclasses.replace(cfg_m, context_pad_to=3)
     mask = np.ones((B, S), bool)
     mask[0, 4:] = False
-    kv_m = setup(cfg_mp)[3](variables, d["context"], d["state"], context_mask=mask, method="encode_context")
-    assert kv_m.lengths is None and kv_m.mask.shape == (B, 9) and not kv_m.mask[:, S + 1:].any()
-    close(setup(cfg_mp)[3](variables, kv_m, d["actions"], d["t"], method="velocity"),
-          setup(cfg_m)[3](variables, d["context"], d["state"], d["actions"], d["t"], context_mask=mask))
+    kv_m = setup(cfg_mp)[3](
+        variables, d["context"], d["state"], context_mask=mask, method="encode_context"
+    )
+    assert kv_m.lengths is None and kv_m.mask.shape == (B, 9) and not kv_m.mask[:, S + 1 :].any()
+    close(
+        setup(cfg_mp)[3](variables, kv_m, d["actions"], d["t"], method="velocity"),
+        setup(cfg_m)[3](
+            variables, d["context"], d["state"], d["actions"], d["t"], context_mask=mask
+        ),
+    )
     with pytest.raises(ValueError, match="context_pad_to"):
-        ActionExpert(dataclasses.replace(TINY, context_pad_to=-1)).init(K(0), d["context"], d["state"], d["actions"],
-                                                                        d["t"])
+        ActionExpert(dataclasses.replace(TINY, context_pad_to=-1)).init(
+            K(0), d["context"], d["state"], d["actions"], d["t"]
+        )
 
 
 def test_dropout_only_when_not_deterministic():
@@ -228,11 +341,18 @@ def test_dropout_only_when_not_deterministic():
     mask = np.ones((B, S), bool)
     mask[0, 3:] = False
     np.testing.assert_allclose(
-        run_almost(variables, *args, context_mask=mask, deterministic=False, rngs={"dropout": K(3)}),
-        run_almost(variables, *args, context_mask=mask), rtol=1e-5, atol=1e-6)
+        run_almost(
+            variables, *args, context_mask=mask, deterministic=False, rngs={"dropout": K(3)}
+        ),
+        run_almost(variables, *args, context_mask=mask),
+        rtol=1e-5,
+        atol=1e-6,
+    )
     # the loss: deterministic=True never drops (equal to the parity-tested value), the default does
     kw = dict(t=d["t"], noise=d["noise"])
-    l_det = loss_fn(variables, *args[:2], d["actions"], d["action_mask"], None, deterministic=True, **kw)[0]
+    l_det = loss_fn(
+        variables, *args[:2], d["actions"], d["action_mask"], None, deterministic=True, **kw
+    )[0]
     l_tr = loss_fn(variables, *args[:2], d["actions"], d["action_mask"], K(0), **kw)[0]
     assert float(l_det) != float(l_tr)
 
@@ -240,14 +360,27 @@ def test_dropout_only_when_not_deterministic():
 def test_loss_draws_t_and_noise_and_has_gradients():
     _, variables, _, _, loss_fn = setup(TINY)
     d = inputs(TINY)
-    grad_fn = jax.jit(jax.value_and_grad(
-        lambda p, r: loss_fn({"params": p, "buffers": variables["buffers"]}, d["context"], d["state"], d["actions"],
-                             d["action_mask"], r, deterministic=True), has_aux=True))
+    grad_fn = jax.jit(
+        jax.value_and_grad(
+            lambda p, r: loss_fn(
+                {"params": p, "buffers": variables["buffers"]},
+                d["context"],
+                d["state"],
+                d["actions"],
+                d["action_mask"],
+                r,
+                deterministic=True,
+            ),
+            has_aux=True,
+        )
+    )
     (loss, aux), grads = grad_fn(variables["params"], K(7))
     assert np.isfinite(float(loss)) and float(loss) > 0
     assert np.all((aux["t"] >= 0.02) & (aux["t"] <= 0.98))
     n = np.asarray(aux["noise"])
-    assert np.all(n[~d["action_mask"]] == 0) and np.all((n >= -1) & (n < 1)) and np.abs(n).max() > 0.5
+    assert (
+        np.all(n[~d["action_mask"]] == 0) and np.all((n >= -1) & (n < 1)) and np.abs(n).max() > 0.5
+    )
     gnorm = sum(float(jnp.sum(jnp.square(g))) for g in jax.tree_util.tree_leaves(grads))
     assert np.isfinite(gnorm) and gnorm > 0
     # the loss is the squared error over the valid elements divided by their count
@@ -256,7 +389,12 @@ def test_loss_draws_t_and_noise_and_has_gradients():
     np.testing.assert_allclose(float(loss), ((pred * m - target) ** 2).sum() / m.sum(), rtol=1e-5)
     # t ~ Beta(2, 2): mean 1/2, variance 1/20 (a uniform t would give 1/12)
     ts = np.asarray(sample_time(K(0), 20000))
-    assert abs(ts.mean() - 0.5) < 0.01 and abs(ts.var() - 0.05) < 0.004 and ts.min() >= 0.02 and ts.max() <= 0.98
+    assert (
+        abs(ts.mean() - 0.5) < 0.01
+        and abs(ts.var() - 0.05) < 0.004
+        and ts.min() >= 0.02
+        and ts.max() <= 0.98
+    )
 
 
 def test_bf16_compute_and_remat():
@@ -266,18 +404,32 @@ def test_bf16_compute_and_remat():
     v16 = run(variables, d["context"], d["state"], d["actions"], d["t"])
     v32 = setup(TINY)[3](variables, d["context"], d["state"], d["actions"], d["t"])
     assert v16.dtype == jnp.bfloat16 and 0 < rel(v16, v32) < 3e-2
-    chunk = sample_actions(expert, variables, d["context"], d["state"], d["dim_mask"], x0=d["x0"], num_steps=4)
+    chunk = sample_actions(
+        expert, variables, d["context"], d["state"], d["dim_mask"], x0=d["x0"], num_steps=4
+    )
     assert chunk.dtype == jnp.float32 and np.all(np.isfinite(chunk))
 
 
 def test_unrolled_euler_loop_equals_rolled():
     _, variables, expert, _, _ = setup(TINY)
     d = inputs(TINY)
-    go = lambda u: np.asarray(sample_actions(expert, variables, d["context"], d["state"], d["dim_mask"], x0=d["x0"],
-                                             num_steps=6, unroll=u))
+    go = lambda u: np.asarray(
+        sample_actions(
+            expert,
+            variables,
+            d["context"],
+            d["state"],
+            d["dim_mask"],
+            x0=d["x0"],
+            num_steps=6,
+            unroll=u,
+        )
+    )
     rolled = go(1)
     np.testing.assert_allclose(go(True), rolled, rtol=1e-6, atol=1e-7)
-    np.testing.assert_allclose(go(4), rolled, rtol=1e-6, atol=1e-7)  # 6 steps, unroll 4: a remainder step
+    np.testing.assert_allclose(
+        go(4), rolled, rtol=1e-6, atol=1e-7
+    )  # 6 steps, unroll 4: a remainder step
     assert np.abs(rolled - np.asarray(d["x0"])).max() > 1e-3  # the steps did move x
 
 
@@ -285,13 +437,21 @@ def test_time_indices_match_reference_arithmetic():
     np.testing.assert_array_equal(reference_time_indices(50), 20 * np.arange(50))
     np.testing.assert_array_equal(reference_time_indices(3), [0, 333, 666])
     for n in (7, 32, 64):
-        np.testing.assert_array_equal(reference_time_indices(n), [int((k / n) * 1000) for k in range(n)])
+        np.testing.assert_array_equal(
+            reference_time_indices(n), [int((k / n) * 1000) for k in range(n)]
+        )
     t = np.array([0.02, 0.5371, 0.731, 0.98], np.float32)
-    np.testing.assert_array_equal(time_to_index(jnp.asarray(t)), (torch.from_numpy(t) * 1000).long().numpy())
+    np.testing.assert_array_equal(
+        time_to_index(jnp.asarray(t)), (torch.from_numpy(t) * 1000).long().numpy()
+    )
     # bf16 (the reference under DeepSpeed): t and t·1000 are bf16-rounded before the floor
     tb = torch.from_numpy(t).to(torch.bfloat16)
-    np.testing.assert_array_equal(time_to_index(jnp.asarray(t).astype(jnp.bfloat16)), (tb * 1000).long().numpy())
-    assert not np.array_equal(time_to_index(jnp.asarray(t).astype(jnp.bfloat16)), time_to_index(jnp.asarray(t)))
+    np.testing.assert_array_equal(
+        time_to_index(jnp.asarray(t).astype(jnp.bfloat16)), (tb * 1000).long().numpy()
+    )
+    assert not np.array_equal(
+        time_to_index(jnp.asarray(t).astype(jnp.bfloat16)), time_to_index(jnp.asarray(t))
+    )
 
 
 def test_buffers_formula_init_and_loading():
@@ -299,33 +459,45 @@ def test_buffers_formula_init_and_loading():
     e = TINY.embed_dim
     # torch's float32 exp is 1 ulp off numpy's for some frequencies, which grows to ~1.5e-5 at p ~ 1000
     np.testing.assert_allclose(sinusoid_table(1000, e), head.time_pos_enc.pe[0].numpy(), atol=3e-5)
-    np.testing.assert_allclose(sinusoid_table(TINY.horizon, e), head.action_encoder.pos_encoding.pe[0].numpy(),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        sinusoid_table(TINY.horizon, e), head.action_encoder.pos_encoding.pe[0].numpy(), atol=1e-6
+    )
     p, i = np.arange(1000)[:, None], np.arange(0, e, 2)[None, :]
-    exact = np.stack([np.sin(p * 10000.0 ** (-i / e)), np.cos(p * 10000.0 ** (-i / e))], -1).reshape(1000, e)
+    exact = np.stack(
+        [np.sin(p * 10000.0 ** (-i / e)), np.cos(p * 10000.0 ** (-i / e))], -1
+    ).reshape(1000, e)
     np.testing.assert_allclose(sinusoid_table(1000, e), exact, atol=1e-4)
     d = inputs(TINY)
     args = (d["context"], d["state"], d["actions"], d["t"])
     built = sinusoid_buffers(TINY)
     shapes = jax.eval_shape(expert.init, jax.random.key(0), *args)
     assert set(shapes) == {"params", "buffers"}
-    assert jax.tree_util.tree_map(lambda x: x.shape, shapes["buffers"]) == jax.tree_util.tree_map(jnp.shape, built)
+    assert jax.tree_util.tree_map(lambda x: x.shape, shapes["buffers"]) == jax.tree_util.tree_map(
+        jnp.shape, built
+    )
     table = SinusoidTable(TINY.num_time_positions, e)
-    np.testing.assert_array_equal(table.init(jax.random.key(0))["buffers"]["pe"], built["time_pos_enc"]["pe"])
+    np.testing.assert_array_equal(
+        table.init(jax.random.key(0))["buffers"]["pe"], built["time_pos_enc"]["pe"]
+    )
     assert "params" not in table.init(jax.random.key(0))
     # loaded (e.g. bf16-rounded) tables are used instead of the formula
     rounded = jax.tree_util.tree_map(lambda x: x.astype(jnp.bfloat16).astype(jnp.float32), built)
     a = run({"params": variables["params"], "buffers": built}, *args)
     b = run({"params": variables["params"], "buffers": rounded}, *args)
     assert not np.array_equal(a, b)
-    bad = {"time_pos_enc": built["time_pos_enc"], "action_encoder": {"pos_encoding": {"pe": jnp.zeros((4, e))}}}
+    bad = {
+        "time_pos_enc": built["time_pos_enc"],
+        "action_encoder": {"pos_encoding": {"pe": jnp.zeros((4, e))}},
+    }
     with pytest.raises(ValueError, match=r"pos_encoding/pe: expected shape \(5, 32\)"):
         run({"params": variables["params"], "buffers": bad}, *args)
 
 
 def test_conversion_round_trip():
     for cfg in (TINY, ActionExpertConfig.tiny(num_categories=2)):
-        sd = {"action_head." + k: v.detach().numpy() for k, v in torch_head(cfg).state_dict().items()}
+        sd = {
+            "action_head." + k: v.detach().numpy() for k, v in torch_head(cfg).state_dict().items()
+        }
         sd["embedder.other.weight"] = np.zeros(3, np.float32)
         variables, unused = action_expert_variables_from_torch(sd, cfg, prefix="action_head.")
         assert unused == []
@@ -335,20 +507,38 @@ def test_conversion_round_trip():
             np.testing.assert_array_equal(v, sd[k], err_msg=k)
     with torch.device("meta"):  # shapes only
         full_sd = EvoHead().state_dict()  # the full-size port: the reference names
-    for key in ("dpt_linear_film.proj_c.0.weight", "action_head.time_pos_enc.pe",
-                "action_head.transformer_blocks.7.attn.in_proj_weight", "action_head.transformer_blocks.0.ff.2.bias",
-                "action_head.mlp_head.fc1.linear.weight", "action_head.state_encoder.fc2.linear.bias",
-                "action_head.action_encoder.W3.linear.weight", "action_head.action_encoder.pos_encoding.pe",
-                "action_head.seq_pool_proj.weight", "action_head.norm_out.bias"):
+    for key in (
+        "dpt_linear_film.proj_c.0.weight",
+        "action_head.time_pos_enc.pe",
+        "action_head.transformer_blocks.7.attn.in_proj_weight",
+        "action_head.transformer_blocks.0.ff.2.bias",
+        "action_head.mlp_head.fc1.linear.weight",
+        "action_head.state_encoder.fc2.linear.bias",
+        "action_head.action_encoder.W3.linear.weight",
+        "action_head.action_encoder.pos_encoding.pe",
+        "action_head.seq_pool_proj.weight",
+        "action_head.norm_out.bias",
+    ):
         assert key in full_sd, key
     full = ActionExpertConfig.full()
-    fake = {k: np.zeros(tuple(v.shape), np.float32) for k, v in full_sd.items() if k.startswith("action_head.")}
+    fake = {
+        k: np.zeros(tuple(v.shape), np.float32)
+        for k, v in full_sd.items()
+        if k.startswith("action_head.")
+    }
     variables, unused = action_expert_variables_from_torch(fake, full, prefix="action_head.")
     assert unused == []
-    ref = jax.eval_shape(ActionExpert(full).init, jax.random.key(0), jnp.zeros((1, 3, 896)), jnp.zeros((1, 24)),
-                         jnp.zeros((1, 50, 24)), jnp.zeros((1,)))
-    assert jax.tree_util.tree_map(lambda x: x.shape, variables) == jax.tree_util.tree_map(lambda x: x.shape,
-                                                                                          meta.unbox(ref))
+    ref = jax.eval_shape(
+        ActionExpert(full).init,
+        jax.random.key(0),
+        jnp.zeros((1, 3, 896)),
+        jnp.zeros((1, 24)),
+        jnp.zeros((1, 50, 24)),
+        jnp.zeros((1,)),
+    )
+    assert jax.tree_util.tree_map(lambda x: x.shape, variables) == jax.tree_util.tree_map(
+        lambda x: x.shape, meta.unbox(ref)
+    )
     fake["action_head.seq_pool_proj.weight"] = np.zeros((896, 44801), np.float32)
     with pytest.raises(ValueError, match="seq_pool_proj.weight"):
         action_expert_variables_from_torch(fake, full, prefix="action_head.")
@@ -359,8 +549,14 @@ def test_conversion_round_trip():
 
 def test_full_param_count():
     full = ActionExpertConfig.full()
-    shapes = jax.eval_shape(ActionExpert(full).init, jax.random.key(0), jnp.zeros((1, 1024, 896)), jnp.zeros((1, 24)),
-                            jnp.zeros((1, 50, 24)), jnp.zeros((1,)))
+    shapes = jax.eval_shape(
+        ActionExpert(full).init,
+        jax.random.key(0),
+        jnp.zeros((1, 1024, 896)),
+        jnp.zeros((1, 24)),
+        jnp.zeros((1, 50, 24)),
+        jnp.zeros((1,)),
+    )
     count = lambda tree: sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(tree))
     p = shapes["params"]
     assert count(p) == 122_029_360
@@ -368,8 +564,17 @@ def test_full_param_count():
     assert count(p["seq_pool_proj"]) == 40_141_696 and count(p["mlp_head"]) == 2_148_528
     assert count(p["state_encoder"]) == 944_000 and count(p["action_encoder"]) == 1_629_824
     assert count(shapes["buffers"]) == 940_800
-    out = jax.eval_shape(lambda v: sample_actions(ActionExpert(full), v, jnp.zeros((2, 1024, 896)), jnp.zeros((2, 24)),
-                                                  jnp.ones((2, 24), bool), jax.random.key(0)), meta.unbox(shapes))
+    out = jax.eval_shape(
+        lambda v: sample_actions(
+            ActionExpert(full),
+            v,
+            jnp.zeros((2, 1024, 896)),
+            jnp.zeros((2, 24)),
+            jnp.ones((2, 24), bool),
+            jax.random.key(0),
+        ),
+        meta.unbox(shapes),
+    )
     assert out.shape == (2, 1200) and out.dtype == jnp.float32
 
 
@@ -377,12 +582,24 @@ def test_sampler_batch_sizes_and_masking():
     _, variables, expert, _, _ = setup(TINY)
     d = inputs(TINY)
     h, dd = TINY.horizon, TINY.per_action_dim
-    sample = lambda **k: np.asarray(sample_actions(expert, variables, **{**dict(
-        context=d["context"], state=d["state"], action_mask=d["dim_mask"], x0=d["x0"]), **k}))  # 50 steps
+    sample = lambda **k: np.asarray(
+        sample_actions(
+            expert,
+            variables,
+            **{
+                **dict(
+                    context=d["context"], state=d["state"], action_mask=d["dim_mask"], x0=d["x0"]
+                ),
+                **k,
+            },
+        )
+    )  # 50 steps
     three = sample()
     # batch 1 (with the (B, H, D) mask form) gives sample 0 of batch 3
     full_mask = np.broadcast_to(d["dim_mask"][:, None], (B, h, dd))
-    one = sample(context=d["context"][:1], state=d["state"][:1], action_mask=full_mask[:1], x0=d["x0"][:1])
+    one = sample(
+        context=d["context"][:1], state=d["state"][:1], action_mask=full_mask[:1], x0=d["x0"][:1]
+    )
     np.testing.assert_allclose(one[0], three[0], rtol=1e-5, atol=1e-6)
     # the velocity only sees x ⊙ mask: start values in padded dims do not change the valid dims
     x0b = d["x0"].copy().reshape(B, h, dd)
@@ -390,10 +607,14 @@ def test_sampler_batch_sizes_and_masking():
     moved = sample(x0=x0b.reshape(B, -1)).reshape(B, h, dd)
     ref = three.reshape(B, h, dd)
     np.testing.assert_allclose(moved[0, :, :-2], ref[0, :, :-2], rtol=1e-6)
-    np.testing.assert_allclose(moved[0, :, -2:] - ref[0, :, -2:], 0.7, rtol=1e-5)  # unmasked, as the reference
+    np.testing.assert_allclose(
+        moved[0, :, -2:] - ref[0, :, -2:], 0.7, rtol=1e-5
+    )  # unmasked, as the reference
     drawn = sample(x0=None, rng=K(1), mask_output=True)
     assert drawn.shape == (B, TINY.action_dim) and not np.allclose(drawn, three)
-    assert np.all(drawn.reshape(B, h, dd)[0, :, -2:] == 0) and np.all(drawn.reshape(B, h, dd)[1:] != 0)
+    assert np.all(drawn.reshape(B, h, dd)[0, :, -2:] == 0) and np.all(
+        drawn.reshape(B, h, dd)[1:] != 0
+    )
 
 
 def test_bad_inputs():
@@ -426,9 +647,28 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match=r"context_mask: expected shape \(3, 7\)"):
         masked(variables, ctx, st, act, t, context_mask=np.ones((B, S + 1), bool))
     with pytest.raises(ValueError, match="divisible"):
-        jax.eval_shape(ActionExpert(ActionExpertConfig.tiny(num_heads=5)).init, jax.random.key(0), ctx, st, act, t)
-    loss = lambda **k: flow_matching_loss(expert, variables, **{**dict(
-        context=ctx, state=st, actions=act, action_mask=d["action_mask"], rng=jax.random.key(0)), **k})
+        jax.eval_shape(
+            ActionExpert(ActionExpertConfig.tiny(num_heads=5)).init,
+            jax.random.key(0),
+            ctx,
+            st,
+            act,
+            t,
+        )
+    loss = lambda **k: flow_matching_loss(
+        expert,
+        variables,
+        **{
+            **dict(
+                context=ctx,
+                state=st,
+                actions=act,
+                action_mask=d["action_mask"],
+                rng=jax.random.key(0),
+            ),
+            **k,
+        },
+    )
     with pytest.raises(ValueError, match=r"action_mask: expected shape \(3, 5, 3\)"):
         loss(action_mask=d["dim_mask"])
     with pytest.raises(ValueError, match=r"noise: expected shape \(3, 5, 3\)"):
@@ -441,8 +681,16 @@ def test_bad_inputs():
         loss(actions=act.reshape(B, -1))
     with pytest.raises(ValueError, match=r"state: expected shape \(3, state_dim\)"):
         loss(state=st[:2])
-    sample = lambda **k: sample_actions(expert, variables, **{**dict(
-        context=ctx, state=st, action_mask=d["dim_mask"], rng=jax.random.key(0), num_steps=2), **k})
+    sample = lambda **k: sample_actions(
+        expert,
+        variables,
+        **{
+            **dict(
+                context=ctx, state=st, action_mask=d["dim_mask"], rng=jax.random.key(0), num_steps=2
+            ),
+            **k,
+        },
+    )
     with pytest.raises(ValueError, match=r"x0: expected shape \(3, 15\)"):
         sample(x0=d["x0"][:, :4])
     with pytest.raises(ValueError, match=r"action_mask: expected shape \(3, 3\) or \(3, 5, 3\)"):

@@ -13,16 +13,22 @@ from evojax.models.layers import attention, resolve_attention
 
 def _qkv(b, t, s, n, kv, h, seed=0):
     ks = jax.random.split(jax.random.key(seed), 3)
-    return (jax.random.normal(ks[0], (b, t, n, h)), jax.random.normal(ks[1], (b, s, kv, h)),
-            jax.random.normal(ks[2], (b, s, kv, h)))
+    return (
+        jax.random.normal(ks[0], (b, t, n, h)),
+        jax.random.normal(ks[1], (b, s, kv, h)),
+        jax.random.normal(ks[2], (b, s, kv, h)),
+    )
 
 
-@pytest.mark.parametrize("t,s,n,kv,causal,masked", [
-    (1025, 1025, 2, 2, False, False),  # InternViT: 1024 patches + cls
-    (9, 13, 4, 2, False, True),        # expert cross-attention with a key mask, GQA
-    (11, 11, 2, 1, True, False),       # causal LM
-    (7, 7, 2, 2, False, True),         # full (T, S) mask, e.g. a prefix-LM pattern
-])
+@pytest.mark.parametrize(
+    "t,s,n,kv,causal,masked",
+    [
+        (1025, 1025, 2, 2, False, False),  # InternViT: 1024 patches + cls
+        (9, 13, 4, 2, False, True),  # expert cross-attention with a key mask, GQA
+        (11, 11, 2, 1, True, False),  # causal LM
+        (7, 7, 2, 2, False, True),  # full (T, S) mask, e.g. a prefix-LM pattern
+    ],
+)
 def test_padding_preserves_attention(t, s, n, kv, causal, masked):
     q, k, v = _qkv(2, t, s, n, kv, 8)
     mask = None
@@ -33,7 +39,7 @@ def test_padding_preserves_attention(t, s, n, kv, causal, masked):
             m[..., 0] = True  # every query sees at least one key
         else:
             m = np.ones((2, 1, 1, s), bool)
-            m[1, ..., s // 2:] = False
+            m[1, ..., s // 2 :] = False
         mask = jnp.asarray(m)
 
     def f(q, k, v, pad_to):
@@ -64,9 +70,12 @@ def test_key_lengths_exclude_keys_padded_beforehand():
     pad = lambda x: jnp.pad(x, ((0, 0), (0, 2), (0, 0), (0, 0)), constant_values=7.0)
     for pad_to in (None, 8):  # also with the queries padded as for cuDNN
         out = attention(q, pad(k), pad(v), scale=0.3, key_lengths=lengths, pad_to=pad_to)
-        np.testing.assert_allclose(out[0], attention(q[:1], k[:1], v[:1], scale=0.3)[0], rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(out[1], attention(q[1:], k[1:, :6], v[1:, :6], scale=0.3)[0], rtol=1e-5,
-                                   atol=1e-6)
+        np.testing.assert_allclose(
+            out[0], attention(q[:1], k[:1], v[:1], scale=0.3)[0], rtol=1e-5, atol=1e-6
+        )
+        np.testing.assert_allclose(
+            out[1], attention(q[1:], k[1:, :6], v[1:, :6], scale=0.3)[0], rtol=1e-5, atol=1e-6
+        )
     with pytest.raises(ValueError, match="mask or key_lengths"):
         attention(q, k, v, scale=0.3, key_lengths=lengths, mask=jnp.ones((2, 1, 1, 9), bool))
 
@@ -94,7 +103,10 @@ def test_auto_keeps_the_action_expert_on_xla_attention():
 
     bf16, f32 = jnp.bfloat16, jnp.float32
     assert resolve_attention_pair("auto", bf16, "gpu") == ("cudnn", None)
-    assert resolve_attention_pair("cudnn", bf16, "gpu") == ("cudnn", "cudnn")  # an explicit choice is everywhere
+    assert resolve_attention_pair("cudnn", bf16, "gpu") == (
+        "cudnn",
+        "cudnn",
+    )  # an explicit choice is everywhere
     assert resolve_attention_pair("auto", f32, "gpu") == (None, None)
     assert resolve_attention_pair("xla", bf16, "gpu") == (None, None)
     with pytest.raises(ValueError, match="needs a GPU"):

@@ -54,8 +54,8 @@ def make_inputs(cfg: BackboneConfig, seed=0):
         for k in range(V):
             row += list(rng.integers(100, 1000, 3)) + [IMG_START] + [IMG_CONTEXT_ID] * t + [IMG_END]
         row += list(rng.integers(100, 1000, n_text))
-        ids[b, :len(row)] = row
-        attn[b, :len(row)] = True
+        ids[b, : len(row)] = row
+        attn[b, : len(row)] = True
     image_mask = np.array([[True, True, False], [True, False, True]])
     s = cfg.vision.image_size
     pixels = rng.normal(size=(B, V, s, s, 3)).astype(np.float32)
@@ -67,14 +67,18 @@ def hf_forward(model, pixels, ids, attn, image_mask, cfg, mask_mode):
     pv = torch.from_numpy(pixels.reshape((B * V,) + pixels.shape[2:])).permute(0, 3, 1, 2)
     ids_t = torch.from_numpy(ids)
     with torch.no_grad():
-        feats = model.get_image_features(pixel_values=pv, vision_feature_layer=-1,
-                                         vision_feature_select_strategy="default").pooler_output
+        feats = model.get_image_features(
+            pixel_values=pv, vision_feature_layer=-1, vision_feature_select_strategy="default"
+        ).pooler_output
         emb = model.language_model.embed_tokens(ids_t)
         is_ctx = ids_t == IMG_CONTEXT_ID
         emb = emb.clone()
         emb[is_ctx] = feats.reshape(B, V * t, -1).reshape(-1, feats.shape[-1])
         ctx_view = (np.cumsum(ids == IMG_CONTEXT_ID, 1) - 1) // t
-        mask = attn & ~((ids == IMG_CONTEXT_ID) & ~np.take_along_axis(image_mask, np.clip(ctx_view, 0, V - 1), 1))
+        mask = attn & ~(
+            (ids == IMG_CONTEXT_ID)
+            & ~np.take_along_axis(image_mask, np.clip(ctx_view, 0, V - 1), 1)
+        )
         orig = hf_qwen2.eager_attention_forward
 
         def flash_like(module, query, key, value, attention_mask, scaling, dropout=0.0, **kw):
@@ -88,7 +92,9 @@ def hf_forward(model, pixels, ids, attn, image_mask, cfg, mask_mode):
             keep = cfg.lm.num_layers
             all_layers = lm.layers
             lm.layers = all_layers[:keep]
-            h = lm(inputs_embeds=emb, attention_mask=torch.from_numpy(mask).long()).last_hidden_state
+            h = lm(
+                inputs_embeds=emb, attention_mask=torch.from_numpy(mask).long()
+            ).last_hidden_state
             lm.layers = all_layers
         finally:
             hf_qwen2.eager_attention_forward = orig
@@ -107,14 +113,18 @@ def test_backbone_matches_transformers(hf_model, mask_mode):
     params, unused = backbone_params_from_torch(state_dict_np(hf_model), cfg, naming="hf")
     assert unused and all(k.startswith("language_model.layers.3.") for k in unused), unused
     model = VLBackbone(cfg)
-    vis = VisionTower(cfg.vision).apply({"params": params["vision"]}, pixels.reshape((B * V,) + pixels.shape[2:]))
+    vis = VisionTower(cfg.vision).apply(
+        {"params": params["vision"]}, pixels.reshape((B * V,) + pixels.shape[2:])
+    )
     assert rel_err(vis, feats) < 1e-5
     h = model.apply({"params": params}, pixels, ids, attn, image_mask)
     assert h.shape == (B, L, cfg.lm.hidden) and h.dtype == jnp.float32
     assert rel_err(h, h_ref) < 1e-5
     # masked positions really differ between the two modes (so the switch is exercised)
     if mask_mode == "flash":
-        eager = VLBackbone(dataclasses.replace(cfg, lm=dataclasses.replace(cfg.lm, mask_mode="eager")))
+        eager = VLBackbone(
+            dataclasses.replace(cfg, lm=dataclasses.replace(cfg.lm, mask_mode="eager"))
+        )
         h_e = eager.apply({"params": params}, pixels, ids, attn, image_mask)
         np.testing.assert_allclose(np.asarray(h_e)[mask], np.asarray(h)[mask], rtol=1e-4, atol=1e-5)
         assert np.abs(np.asarray(h_e)[~mask] - np.asarray(h)[~mask]).max() > 1e-3
@@ -126,22 +136,39 @@ def test_original_naming_and_scan_agree(hf_model):
     hf_sd = state_dict_np(hf_model)
     orig = {}
     for k, v in hf_sd.items():
-        k2 = (k.replace("vision_tower.embeddings.cls_token", "vision_model.embeddings.class_embedding")
-              .replace("vision_tower.embeddings.position_embeddings", "vision_model.embeddings.position_embedding")
-              .replace("vision_tower.embeddings.patch_embeddings.projection", "vision_model.embeddings.patch_embedding")
-              .replace("vision_tower.encoder.layer.", "vision_model.encoder.layers.")
-              .replace("attention.projection_layer", "attn.proj").replace("lambda_", "ls")
-              .replace("layernorm_before", "norm1").replace("layernorm_after", "norm2")
-              .replace("multi_modal_projector.layer_norm", "mlp1.0").replace("multi_modal_projector.linear_1", "mlp1.1")
-              .replace("multi_modal_projector.linear_2", "mlp1.3").replace("language_model.", "language_model.model."))
+        k2 = (
+            k.replace(
+                "vision_tower.embeddings.cls_token", "vision_model.embeddings.class_embedding"
+            )
+            .replace(
+                "vision_tower.embeddings.position_embeddings",
+                "vision_model.embeddings.position_embedding",
+            )
+            .replace(
+                "vision_tower.embeddings.patch_embeddings.projection",
+                "vision_model.embeddings.patch_embedding",
+            )
+            .replace("vision_tower.encoder.layer.", "vision_model.encoder.layers.")
+            .replace("attention.projection_layer", "attn.proj")
+            .replace("lambda_", "ls")
+            .replace("layernorm_before", "norm1")
+            .replace("layernorm_after", "norm2")
+            .replace("multi_modal_projector.layer_norm", "mlp1.0")
+            .replace("multi_modal_projector.linear_1", "mlp1.1")
+            .replace("multi_modal_projector.linear_2", "mlp1.3")
+            .replace("language_model.", "language_model.model.")
+        )
         orig["embedder.model." + k2] = v
     for i in range(cfg.vision.depth):
         p = f"embedder.model.vision_model.encoder.layers.{i}.attention."
         for s in ("weight", "bias"):
             orig[f"embedder.model.vision_model.encoder.layers.{i}.attn.qkv.{s}"] = np.concatenate(
-                [orig.pop(f"{p}{n}_proj.{s}") for n in "qkv"])
+                [orig.pop(f"{p}{n}_proj.{s}") for n in "qkv"]
+            )
     p_hf, _ = backbone_params_from_torch(hf_sd, cfg, naming="hf")
-    p_orig, unused = backbone_params_from_torch(orig, cfg, naming="original", prefix="embedder.model.")
+    p_orig, unused = backbone_params_from_torch(
+        orig, cfg, naming="original", prefix="embedder.model."
+    )
     jax.tree_util.tree_map(np.testing.assert_array_equal, p_hf, p_orig)
     assert unused and all(".layers.3." in k for k in unused)
 
@@ -204,16 +231,27 @@ def test_tokens_padded_once_equal_unpadded(hf_model):
     params, _ = backbone_params_from_torch(state_dict_np(hf_model), cfg, naming="hf")
     variables = {"params": params["vision"]}
     x = np.random.default_rng(4).normal(size=(4, 56, 56, 3)).astype(np.float32)
-    w = np.random.default_rng(5).normal(size=(4, cfg.vision.tokens_per_image, cfg.vision.out_dim)).astype(np.float32)
-    towers = {pad: VisionTower(dataclasses.replace(cfg.vision, seq_pad_to=pad, remat="full", drop_path_rate=0.5))
-              for pad in (0, 8)}
+    w = (
+        np.random.default_rng(5)
+        .normal(size=(4, cfg.vision.tokens_per_image, cfg.vision.out_dim))
+        .astype(np.float32)
+    )
+    towers = {
+        pad: VisionTower(
+            dataclasses.replace(cfg.vision, seq_pad_to=pad, remat="full", drop_path_rate=0.5)
+        )
+        for pad in (0, 8)
+    }
     assert towers[8].cfg.pad_to == 8 and towers[0].cfg.pad_to == 0
 
     def loss(tower, v, train):
         rngs = {"dropout": jax.random.key(2)} if train else None
         return jnp.sum(tower.apply(v, x, not train, rngs=rngs) * w)
 
-    for train in (False, True):  # drop path draws per image: the same masks with and without padding
+    for train in (
+        False,
+        True,
+    ):  # drop path draws per image: the same masks with and without padding
         ref, ref_grad = jax.value_and_grad(lambda v: loss(towers[0], v, train))(variables)
         out, grad = jax.value_and_grad(lambda v: loss(towers[8], v, train))(variables)
         assert rel_err(out, ref) <= 1e-6

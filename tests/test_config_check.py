@@ -7,8 +7,12 @@ import sys
 
 import pytest
 
-from evojax.training.config_check import (ConfigProblems, check_config, config_problems,
-                                          override_problems)
+from evojax.training.config_check import (
+    ConfigProblems,
+    check_config,
+    config_problems,
+    override_problems,
+)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -16,12 +20,14 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def base(stage="stage1"):
     sys.path.insert(0, ROOT)
     from configs.common import base_config
+
     return base_config(stage, num_steps=10)
 
 
 def test_the_shipped_configs_are_valid():
     sys.path.insert(0, ROOT)
     import importlib
+
     for name in ("stage1", "stage2", "stage3", "sim_scratch", "demo", "demo_full"):
         c = importlib.import_module(f"configs.{name}").get_config()
         if c.data.source == "lerobot":
@@ -29,32 +35,51 @@ def test_the_shipped_configs_are_valid():
         assert config_problems(c) == [], name
 
 
-@pytest.mark.parametrize("key, value, message", [
-    ("batch_size", 0, "config.batch_size: expected a positive int, got 0"),
-    ("ckpt_every", 0, "config.ckpt_every: expected a positive int, got 0"),
-    ("lr", -1.0, "config.lr: expected a finite learning rate > 0, got -1.0"),
-    ("lr", float("nan"), "config.lr: expected a finite learning rate > 0, got nan"),
-    ("num_steps", -5, "config.num_steps: expected a positive int, got -5"),
-    ("log_every", 0, "config.log_every: expected a positive int, got 0"),
-    ("b2", 1.0, "config.b2: expected a value in [0, 1), got 1.0"),
-    ("mesh_shape", (-1, -1, 1), "config.mesh_shape: expected 3 ints"),
-    ("stage", "stage9", "config.stage: expected one of"),
-    ("frozen_dtype", "int8",
-     "config.frozen_dtype: expected one of ('', 'float32', 'bfloat16', 'float16')"),
-    ("model.dtype", "float8",
-     "config.model.dtype: expected one of ('float32', 'bfloat16', 'float16'), got 'float8'"),
-    ("model.remat", "vision=some", "config.model.remat: expected one of"),
-    ("model.image_size", 30,
-     "config.model.image_size: expected 0 (the preset's) or a positive multiple of 28"),
-    ("model.dropout", 1.5, "config.model.dropout: expected a probability in [0, 1)"),
-    ("model.mask_mode", "causal", "config.model.mask_mode: expected one of ('flash', 'eager')"),
-    ("model.film_mode", "x", "config.model.film_mode: expected one of ('reference', 'one_plus')"),
-    ("data.source", "hdf5", "config.data.source: expected one of ('synthetic', 'lerobot')"),
-    ("data.num_workers", -1, "config.data.num_workers: expected an int >= 0"),
-    ("distributed", "yes", "config.distributed: expected one of ('auto', 'on', 'off')"),
-    ("distributed_heartbeat_timeout_s", 0,
-     "config.distributed_heartbeat_timeout_s: expected a positive number of seconds"),
-])
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("batch_size", 0, "config.batch_size: expected a positive int, got 0"),
+        ("ckpt_every", 0, "config.ckpt_every: expected a positive int, got 0"),
+        ("lr", -1.0, "config.lr: expected a finite learning rate > 0, got -1.0"),
+        ("lr", float("nan"), "config.lr: expected a finite learning rate > 0, got nan"),
+        ("num_steps", -5, "config.num_steps: expected a positive int, got -5"),
+        ("log_every", 0, "config.log_every: expected a positive int, got 0"),
+        ("b2", 1.0, "config.b2: expected a value in [0, 1), got 1.0"),
+        ("mesh_shape", (-1, -1, 1), "config.mesh_shape: expected 3 ints"),
+        ("stage", "stage9", "config.stage: expected one of"),
+        (
+            "frozen_dtype",
+            "int8",
+            "config.frozen_dtype: expected one of ('', 'float32', 'bfloat16', 'float16')",
+        ),
+        (
+            "model.dtype",
+            "float8",
+            "config.model.dtype: expected one of ('float32', 'bfloat16', 'float16'), got 'float8'",
+        ),
+        ("model.remat", "vision=some", "config.model.remat: expected one of"),
+        (
+            "model.image_size",
+            30,
+            "config.model.image_size: expected 0 (the preset's) or a positive multiple of 28",
+        ),
+        ("model.dropout", 1.5, "config.model.dropout: expected a probability in [0, 1)"),
+        ("model.mask_mode", "causal", "config.model.mask_mode: expected one of ('flash', 'eager')"),
+        (
+            "model.film_mode",
+            "x",
+            "config.model.film_mode: expected one of ('reference', 'one_plus')",
+        ),
+        ("data.source", "hdf5", "config.data.source: expected one of ('synthetic', 'lerobot')"),
+        ("data.num_workers", -1, "config.data.num_workers: expected an int >= 0"),
+        ("distributed", "yes", "config.distributed: expected one of ('auto', 'on', 'off')"),
+        (
+            "distributed_heartbeat_timeout_s",
+            0,
+            "config.distributed_heartbeat_timeout_s: expected a positive number of seconds",
+        ),
+    ],
+)
 def test_one_bad_value_is_one_line_naming_its_full_path(key, value, message):
     c = base()
     *parents, leaf = key.split(".")
@@ -69,8 +94,9 @@ def test_one_bad_value_is_one_line_naming_its_full_path(key, value, message):
 def test_lerobot_source_needs_an_existing_dataset_yaml(tmp_path):
     c = base()
     c.data.source = "lerobot"
-    assert config_problems(c) == ["config.data.config_path: required with data.source='lerobot' "
-                                  "(the dataset YAML)"]
+    assert config_problems(c) == [
+        "config.data.config_path: required with data.source='lerobot' (the dataset YAML)"
+    ]
     c.data.config_path = str(tmp_path)  # a directory (IsADirectoryError once, deep in the loader)
     assert config_problems(c) == [f"config.data.config_path: no such file {str(tmp_path)!r}"]
     c.data.config_path, c.data.norm_stats_path = __file__, str(tmp_path / "stats.json")
@@ -85,15 +111,27 @@ def test_all_problems_are_reported_together_and_resume_excludes_overwrite():
     with pytest.raises(ConfigProblems) as err:
         check_config(c)
     assert [p.split(":")[0] for p in err.value.problems] == [
-        "config.batch_size", "config.lr", "config.overwrite", "config.model.dtype"]
+        "config.batch_size",
+        "config.lr",
+        "config.overwrite",
+        "config.model.dtype",
+    ]
     assert str(err.value).count("\n") == 4
 
 
 def test_unknown_overrides_name_the_key_and_what_its_section_has():
     c = base()
-    problems = override_problems(c, ["train.py", "--config=x.py", "--config.nonexistent=1",
-                                     "--config.model.dtyp=float32", "--config.lr=1",
-                                     "--config.lr.x=2"])
+    problems = override_problems(
+        c,
+        [
+            "train.py",
+            "--config=x.py",
+            "--config.nonexistent=1",
+            "--config.model.dtyp=float32",
+            "--config.lr=1",
+            "--config.lr.x=2",
+        ],
+    )
     assert len(problems) == 3
     assert problems[0].startswith("config.nonexistent: unknown key (config has: ")
     assert "batch_size" in problems[0]
@@ -104,20 +142,36 @@ def test_unknown_overrides_name_the_key_and_what_its_section_has():
 
 def _train(*args):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    return subprocess.run([sys.executable, "train.py", "--config=stage1", *args], cwd=ROOT,
-                          capture_output=True, text=True, env=env, timeout=300)
+    return subprocess.run(
+        [sys.executable, "train.py", "--config=stage1", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
 
 
 def test_train_py_reports_bad_values_one_line_each_and_exits_2():
-    r = _train("--config.batch_size=0", "--config.ckpt_every=0", "--config.lr=-1",
-               "--config.num_steps=-5", "--config.data.source=lerobot",
-               "--config.model.dtype=float8")
+    r = _train(
+        "--config.batch_size=0",
+        "--config.ckpt_every=0",
+        "--config.lr=-1",
+        "--config.num_steps=-5",
+        "--config.data.source=lerobot",
+        "--config.model.dtype=float8",
+    )
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
     lines = r.stderr.strip().splitlines()
     assert lines[0] == "invalid training config:"
     assert [ln.split(":")[0].strip() for ln in lines[1:]] == [
-        "config.batch_size", "config.num_steps", "config.ckpt_every", "config.lr",
-        "config.data.config_path", "config.model.dtype"]
+        "config.batch_size",
+        "config.num_steps",
+        "config.ckpt_every",
+        "config.lr",
+        "config.data.config_path",
+        "config.model.dtype",
+    ]
 
 
 def test_train_py_reports_an_unknown_key_without_a_traceback():

@@ -9,6 +9,7 @@ import json
 import os
 from collections import OrderedDict
 
+import convert_fixtures as cf
 import jax
 import jax.numpy as jnp
 import ml_dtypes
@@ -17,8 +18,11 @@ import pytest
 import torch
 from safetensors import safe_open
 from safetensors.torch import load_file
+from torch_reference.evo_head import sem_per_sample
+from torch_to_flax.da3 import idem_params_from_torch
+from torch_to_flax.evo_head import action_expert_variables_from_torch, sem_params_from_torch
+from torch_to_flax.internvl import backbone_params_from_torch
 
-import convert_fixtures as cf
 from evojax.convert import checkpoint as C
 from evojax.convert import formats as F
 from evojax.convert import reference_config as RC
@@ -30,10 +34,6 @@ from evojax.models.flow_matching import sample_actions
 from evojax.models.idem import IDEM
 from evojax.models.intern_vit import VisionTower
 from evojax.models.sem import SEM
-from torch_reference.evo_head import sem_per_sample
-from torch_to_flax.da3 import idem_params_from_torch
-from torch_to_flax.evo_head import action_expert_variables_from_torch, sem_params_from_torch
-from torch_to_flax.internvl import backbone_params_from_torch
 
 T = torch.from_numpy
 
@@ -60,17 +60,25 @@ def dirs(models, tmp_path_factory):
     root = tmp_path_factory.mktemp("sources")
     hf = cf.sd(vlm)
     out = {
-        "internvl_hf": cf.write_safetensors(str(root / "InternVL3-1B-hf"), hf, vlm.config.to_dict(),
-                                            extra_files=["tokenizer_config.json"]),
+        "internvl_hf": cf.write_safetensors(
+            str(root / "InternVL3-1B-hf"),
+            hf,
+            vlm.config.to_dict(),
+            extra_files=["tokenizer_config.json"],
+        ),
         "internvl": cf.write_safetensors(str(root / "InternVL3-1B"), cf.to_original_naming(hf)),
         "da3": cf.write_safetensors(str(root / "DA3-BASE"), cf.da3_state_dict(*da3)),
-        "evo_depth": cf.write_deepspeed(str(root / "evo_depth" / "step_2500"), cfg,
-                                        cf.reference_module(cfg, vlm, da3, head)),
+        "evo_depth": cf.write_deepspeed(
+            str(root / "evo_depth" / "step_2500"), cfg, cf.reference_module(cfg, vlm, da3, head)
+        ),
     }
     cfg1 = cf.tiny_cfg(use_depth=False)
-    out["evo1"] = cf.write_deepspeed(str(root / "evo1" / "step_best"), cfg1, cf.reference_module(cfg1, vlm, None, head))
-    out["lerobot"] = cf.write_safetensors(str(root / "lerobot_evo1"), cf.lerobot_state_dict(cfg1, vlm, head),
-                                          cf.lerobot_config(cfg1))
+    out["evo1"] = cf.write_deepspeed(
+        str(root / "evo1" / "step_best"), cfg1, cf.reference_module(cfg1, vlm, None, head)
+    )
+    out["lerobot"] = cf.write_safetensors(
+        str(root / "lerobot_evo1"), cf.lerobot_state_dict(cfg1, vlm, head), cf.lerobot_config(cfg1)
+    )
     return out
 
 
@@ -81,9 +89,14 @@ def converted(dirs, models, tmp_path_factory):
     out = {}
     for name, src in dirs.items():
         base = cf.tiny_cfg(use_depth=name not in ("evo1", "lerobot", "internvl", "internvl_hf"))
-        allow = {"internvl": ["action_head/*"], "internvl_hf": ["action_head/*"],
-                 "da3": ["sem/*", "action_head/*"]}.get(name, [])
-        srcs = [dirs["internvl_hf"], src] if name == "da3" else [src]  # DA3-BASE: with a VLM, as for stage 1
+        allow = {
+            "internvl": ["action_head/*"],
+            "internvl_hf": ["action_head/*"],
+            "da3": ["sem/*", "action_head/*"],
+        }.get(name, [])
+        srcs = (
+            [dirs["internvl_hf"], src] if name == "da3" else [src]
+        )  # DA3-BASE: with a VLM, as for stage 1
         dst = str(root / name)
         report = C.convert(srcs, dst, base_cfg=base, allow_missing=allow)
         out[name] = (dst, report)
@@ -91,6 +104,7 @@ def converted(dirs, models, tmp_path_factory):
 
 
 # ---------------------------------------------------------------------------------------- parity
+
 
 def _vlm_inputs(cfg, seed=0):
     rng = np.random.default_rng(seed)
@@ -111,13 +125,14 @@ def _hf_vlm_forward(model, cfg, pixels, ids):
     pv = T(pixels.reshape((b * v,) + pixels.shape[2:])).permute(0, 3, 1, 2)
     with torch.no_grad():
         m = model.model
-        feats = m.get_image_features(pixel_values=pv, vision_feature_layer=-1,
-                                     vision_feature_select_strategy="default").pooler_output
+        feats = m.get_image_features(
+            pixel_values=pv, vision_feature_layer=-1, vision_feature_select_strategy="default"
+        ).pooler_output
         emb = m.language_model.embed_tokens(T(ids)).clone()
         emb[T(ids) == IMG_CONTEXT_ID] = feats.reshape(-1, feats.shape[-1])
         lm = m.language_model
         layers = lm.layers
-        lm.layers = layers[:cfg.backbone.lm.num_layers]
+        lm.layers = layers[: cfg.backbone.lm.num_layers]
         try:
             h = lm(inputs_embeds=emb, attention_mask=torch.ones_like(T(ids))).last_hidden_state
         finally:
@@ -125,11 +140,14 @@ def _hf_vlm_forward(model, cfg, pixels, ids):
     return feats.reshape(b, v * t, -1).numpy(), h.numpy()
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _vlm_fn(backbone_cfg):
     def run(p, pixels, ids, attn, image_mask):
-        vis = VisionTower(backbone_cfg.vision).apply({"params": p["vision"]}, pixels.reshape((-1,) + pixels.shape[2:]))
+        vis = VisionTower(backbone_cfg.vision).apply(
+            {"params": p["vision"]}, pixels.reshape((-1,) + pixels.shape[2:])
+        )
         return vis, VLBackbone(backbone_cfg).apply({"params": p}, pixels, ids, attn, image_mask)
+
     return jax.jit(run)
 
 
@@ -143,10 +161,15 @@ def _check_vlm(cfg, variables, vlm_torch, seed=0):
 
 
 def _check_idem(cfg, variables, backbone):
-    x = np.random.default_rng(3).standard_normal((1, 2, cfg.idem.image_size, cfg.idem.image_size, 3)).astype(np.float32)
+    x = (
+        np.random.default_rng(3)
+        .standard_normal((1, 2, cfg.idem.image_size, cfg.idem.image_size, 3))
+        .astype(np.float32)
+    )
     with torch.no_grad():
-        feats, _ = backbone.get_intermediate_layers(T(np.ascontiguousarray(x.transpose(0, 1, 4, 2, 3))),
-                                                   n=[backbone.n_blocks - 1])
+        feats, _ = backbone.get_intermediate_layers(
+            T(np.ascontiguousarray(x.transpose(0, 1, 4, 2, 3))), n=[backbone.n_blocks - 1]
+        )
     ref = feats[0][0].numpy()
     z = jax.jit(IDEM(cfg.idem).apply)({"params": f32(variables["params"]["idem"])}, x)
     assert z.shape == ref.shape
@@ -171,7 +194,9 @@ def _check_head(cfg, variables, head, z=None):
     dim_mask[0, -1] = False
     x0 = rng.uniform(-1, 1, (1, e.action_dim)).astype(np.float32)
     with torch.no_grad():
-        ref = head.action_head.get_action(T(ctx), T(state), T(dim_mask), num_steps=4, x0=T(x0)).numpy()
+        ref = head.action_head.get_action(
+            T(ctx), T(state), T(dim_mask), num_steps=4, x0=T(x0)
+        ).numpy()
     ev = {c: f32(variables[c]["action_head"]) for c in ("params", "buffers")}
     chunk = sample_actions(ActionExpert(cfg.expert), ev, ctx, state, dim_mask, x0=x0, num_steps=4)
     assert rel(chunk, ref) <= 1e-5
@@ -183,8 +208,10 @@ def test_evo_depth_deepspeed_parity(converted, models):
     cfg, variables, stats = C.load_checkpoint(converted["evo_depth"][0])
     assert stats == cf.NORM_STATS
     assert cfg.use_depth and cfg.expert.dropout == 0.2 and cfg.expert.horizon == 5
-    pe = variables["params"]["idem"].pop("pos_embed")  # the interpolated table is derived, kept fp32
-    assert pe.dtype == np.float32 and pe.shape == (1, 1 + cfg.idem.grid ** 2, cfg.idem.dim)
+    pe = variables["params"]["idem"].pop(
+        "pos_embed"
+    )  # the interpolated table is derived, kept fp32
+    assert pe.dtype == np.float32 and pe.shape == (1, 1 + cfg.idem.grid**2, cfg.idem.dim)
     assert {x.dtype for x in jax.tree_util.tree_leaves(variables)} == {np.dtype(ml_dtypes.bfloat16)}
     variables["params"]["idem"]["pos_embed"] = pe
     _check_vlm(cfg, variables, vlm)
@@ -200,20 +227,31 @@ def test_hub_sources_parity_and_tokenizer(converted, models):
     c_hf, v_hf, _ = C.load_checkpoint(converted["internvl_hf"][0])
     _, v_orig, _ = C.load_checkpoint(converted["internvl"][0])
     _, v_ds, _ = C.load_checkpoint(converted["evo_depth"][0])  # its VLM/IDEM pass the parity test
-    jax.tree_util.tree_map(np.testing.assert_array_equal, v_hf["params"]["vlm"], v_orig["params"]["vlm"])
-    jax.tree_util.tree_map(lambda a, b: np.testing.assert_array_equal(a, np.asarray(b, np.float32)),
-                           v_hf["params"]["vlm"], v_ds["params"]["vlm"])
+    jax.tree_util.tree_map(
+        np.testing.assert_array_equal, v_hf["params"]["vlm"], v_orig["params"]["vlm"]
+    )
+    jax.tree_util.tree_map(
+        lambda a, b: np.testing.assert_array_equal(a, np.asarray(b, np.float32)),
+        v_hf["params"]["vlm"],
+        v_ds["params"]["vlm"],
+    )
     with open(os.path.join(converted["internvl_hf"][0], "tokenizer.json")) as f:
         assert json.load(f)["tokenizer"].endswith("InternVL3-1B-hf")
     ignored = sum(converted["internvl_hf"][1]["ignored"].values(), [])
-    assert "lm_head.weight" in ignored and any(".layers.2." in k for k in ignored)  # layer 2 = beyond the 2 kept
-    assert converted["internvl_hf"][1]["fresh"] and all(p.startswith("params/action_head") or
-                                                        p.startswith("buffers/action_head")
-                                                        for p in converted["internvl_hf"][1]["fresh"])
+    assert "lm_head.weight" in ignored and any(
+        ".layers.2." in k for k in ignored
+    )  # layer 2 = beyond the 2 kept
+    assert converted["internvl_hf"][1]["fresh"] and all(
+        p.startswith("params/action_head") or p.startswith("buffers/action_head")
+        for p in converted["internvl_hf"][1]["fresh"]
+    )
     cfg_d, v_d, _ = C.load_checkpoint(converted["da3"][0])
-    jax.tree_util.tree_map(lambda a, b: np.testing.assert_array_equal(a, np.asarray(b, np.float32)),
-                           v_d["params"]["idem"], v_ds["params"]["idem"])
-    assert v_d["params"]["idem"]["pos_embed"].shape == (1, 1 + cfg.idem.grid ** 2, cfg.idem.dim)
+    jax.tree_util.tree_map(
+        lambda a, b: np.testing.assert_array_equal(a, np.asarray(b, np.float32)),
+        v_d["params"]["idem"],
+        v_ds["params"]["idem"],
+    )
+    assert v_d["params"]["idem"]["pos_embed"].shape == (1, 1 + cfg.idem.grid**2, cfg.idem.dim)
 
 
 def test_evo1_and_lerobot_parity(converted, models):
@@ -223,8 +261,9 @@ def test_evo1_and_lerobot_parity(converted, models):
     cfg2, v2, _ = C.load_checkpoint(converted["lerobot"][0])
     assert not cfg1.use_depth and not cfg2.use_depth and set(v1["params"]) == {"vlm", "action_head"}
     assert cfg2.num_inference_steps == 32 and cfg1.num_inference_steps == 50
-    jax.tree_util.tree_map(lambda a, b: np.testing.assert_array_equal(np.asarray(a, np.float32), b),
-                           v1, v2)  # bf16 (DeepSpeed) vs fp32 (lerobot) of the same bf16-exact values
+    jax.tree_util.tree_map(
+        lambda a, b: np.testing.assert_array_equal(np.asarray(a, np.float32), b), v1, v2
+    )  # bf16 (DeepSpeed) vs fp32 (lerobot) of the same bf16-exact values
     _check_vlm(cfg2, v2, vlm, seed=2)
     _check_head(cfg2, v2, head)
 
@@ -238,17 +277,23 @@ def test_table_agrees_with_module_mappers(converted, models):
     p_vlm, _ = backbone_params_from_torch(hf, cfg.backbone, naming="hf", prefix="model.")
     jax.tree_util.tree_map(np.testing.assert_array_equal, p_vlm, v["params"]["vlm"])
     da3 = {k: t.numpy() for k, t in cf.sd(backbone, "b.").items()}
-    jax.tree_util.tree_map(np.testing.assert_array_equal, idem_params_from_torch(da3, "b.", cfg.idem),
-                           v["params"]["idem"])
+    jax.tree_util.tree_map(
+        np.testing.assert_array_equal,
+        idem_params_from_torch(da3, "b.", cfg.idem),
+        v["params"]["idem"],
+    )
     hsd = {k: t.numpy() for k, t in cf.sd(head).items()}
     sem, _ = sem_params_from_torch(hsd, cfg.sem, prefix="dpt_linear_film.")
     jax.tree_util.tree_map(np.testing.assert_array_equal, sem, v["params"]["sem"])
     ae, _ = action_expert_variables_from_torch(hsd, cfg.expert, prefix="action_head.")
     jax.tree_util.tree_map(np.testing.assert_array_equal, ae["params"], v["params"]["action_head"])
-    jax.tree_util.tree_map(np.testing.assert_array_equal, ae["buffers"], v["buffers"]["action_head"])
+    jax.tree_util.tree_map(
+        np.testing.assert_array_equal, ae["buffers"], v["buffers"]["action_head"]
+    )
 
 
 # ---------------------------------------------------------------------------------------- round trips
+
 
 def _st_tensors(path):
     with safe_open(path, "numpy") as f:
@@ -256,26 +301,38 @@ def _st_tensors(path):
 
 
 def _assert_same_tensors(a: dict, b: dict, ordered=True):
-    assert list(a) == list(b) if ordered else set(a) == set(b), (set(a) ^ set(b))
+    assert list(a) == list(b) if ordered else set(a) == set(b), set(a) ^ set(b)
     for k in a:
         x, y = a[k], b[k]
         assert x.dtype == y.dtype and x.shape == y.shape, (k, x.dtype, y.dtype, x.shape, y.shape)
         if isinstance(x, torch.Tensor):
-            assert torch.equal(x.view(torch.uint8) if x.dtype == torch.bfloat16 else x,
-                               y.view(torch.uint8) if y.dtype == torch.bfloat16 else y), k
+            assert torch.equal(
+                x.view(torch.uint8) if x.dtype == torch.bfloat16 else x,
+                y.view(torch.uint8) if y.dtype == torch.bfloat16 else y,
+            ), k
         else:
             np.testing.assert_array_equal(x.view(np.uint8), y.view(np.uint8), err_msg=k)
 
 
-@pytest.mark.parametrize("name,naming", [("internvl_hf", "internvl_hf"), ("internvl", "internvl"), ("da3", "da3"),
-                                         ("lerobot", "lerobot")])
+@pytest.mark.parametrize(
+    "name,naming",
+    [
+        ("internvl_hf", "internvl_hf"),
+        ("internvl", "internvl"),
+        ("da3", "da3"),
+        ("lerobot", "lerobot"),
+    ],
+)
 def test_safetensors_round_trip_is_bit_exact(converted, dirs, name, naming, tmp_path):
     out = C.export(converted[name][0], str(tmp_path / "out"), naming=naming)
     a, _ = _st_tensors(os.path.join(dirs[name], "model.safetensors"))
     b, _ = _st_tensors(os.path.join(str(tmp_path / "out"), "model.safetensors"))
     _assert_same_tensors(a, b)
     if os.path.exists(os.path.join(dirs[name], "config.json")):
-        with open(os.path.join(dirs[name], "config.json"), "rb") as f1, open(tmp_path / "out" / "config.json", "rb") as f2:
+        with (
+            open(os.path.join(dirs[name], "config.json"), "rb") as f1,
+            open(tmp_path / "out" / "config.json", "rb") as f2,
+        ):
             assert f1.read() == f2.read()
     assert out["warnings"] == []
 
@@ -293,12 +350,17 @@ def test_deepspeed_round_trip_is_bit_exact(converted, dirs, name, tmp_path):
     for fn in ("config.json", "norm_stats.json", "checkpoint.json"):
         with open(os.path.join(dirs[name], fn)) as f1, open(os.path.join(dst, fn)) as f2:
             assert json.load(f1) == json.load(f2), fn
-    with open(os.path.join(dirs[name], "config.json"), "rb") as f1, open(os.path.join(dst, "config.json"), "rb") as f2:
+    with (
+        open(os.path.join(dirs[name], "config.json"), "rb") as f1,
+        open(os.path.join(dst, "config.json"), "rb") as f2,
+    ):
         assert f1.read() == f2.read()
     # the same tensors as safetensors (+ config.json / norm_stats.json)
     st = str(tmp_path / "st")
     C.export(converted[name][0], st, naming="reference", container="safetensors")
-    module = torch.load(os.path.join(dirs[name], "mp_rank_00_model_states.pt"), weights_only=True)["module"]
+    module = torch.load(os.path.join(dirs[name], "mp_rank_00_model_states.pt"), weights_only=True)[
+        "module"
+    ]
     _assert_same_tensors(module, load_file(os.path.join(st, "model.safetensors")), ordered=False)
     assert os.path.exists(os.path.join(st, "norm_stats.json"))
 
@@ -307,6 +369,7 @@ def test_trained_params_export_and_reimport(converted, tmp_path):
     """Changed evojax params (incl. the interpolated DA3 pos_embed) survive evojax -> torch -> evojax;
     a config not matching the source config.json is written explicitly."""
     import dataclasses
+
     cfg, v, stats = C.load_checkpoint(converted["evo_depth"][0])
     v = f32(v)
     rng = np.random.default_rng(0)
@@ -318,19 +381,36 @@ def test_trained_params_export_and_reimport(converted, tmp_path):
     C.save_checkpoint(str(tmp_path / "trained"), cfg, v, norm_stats=stats)
     C.export(str(tmp_path / "trained"), str(tmp_path / "pt"), naming="reference", container="pt")
     top = torch.load(str(tmp_path / "pt" / "mp_rank_00_model_states.pt"), weights_only=True)
-    assert {"module", "buffer_names", "param_shapes", "ds_version", "global_steps", "step", "config"} <= set(top)
+    assert {
+        "module",
+        "buffer_names",
+        "param_shapes",
+        "ds_version",
+        "global_steps",
+        "step",
+        "config",
+    } <= set(top)
     with open(tmp_path / "pt" / "config.json") as f:
         ref = json.load(f)
     assert ref["num_inference_timesteps"] == 10 and ref["use_da3"] is True
     assert RC.from_reference(ref, cfg) == cfg
-    C.convert(str(tmp_path / "pt"), str(tmp_path / "back"), base_cfg=cf.tiny_cfg(),
-              allow_missing=[])  # strict: nothing missing, nothing unexpected
+    C.convert(
+        str(tmp_path / "pt"), str(tmp_path / "back"), base_cfg=cf.tiny_cfg(), allow_missing=[]
+    )  # strict: nothing missing, nothing unexpected
     cfg2, v2, _ = C.load_checkpoint(str(tmp_path / "back"))
     assert cfg2 == cfg
-    np.testing.assert_allclose(v2["params"]["idem"]["pos_embed"], v["params"]["idem"]["pos_embed"], atol=2e-6)
-    np.testing.assert_array_equal(v2["params"]["sem"]["proj"]["kernel"], v["params"]["sem"]["proj"]["kernel"])
+    np.testing.assert_allclose(
+        v2["params"]["idem"]["pos_embed"], v["params"]["idem"]["pos_embed"], atol=2e-6
+    )
+    np.testing.assert_array_equal(
+        v2["params"]["sem"]["proj"]["kernel"], v["params"]["sem"]["proj"]["kernel"]
+    )
     # the exported pos_embed is at the checkpoint grid, not the evojax one
-    assert top["module"][F.REF_DA3_BACKBONE + "pos_embed"].shape == (1, 1 + cfg.idem.pos_grid ** 2, cfg.idem.dim)
+    assert top["module"][F.REF_DA3_BACKBONE + "pos_embed"].shape == (
+        1,
+        1 + cfg.idem.pos_grid**2,
+        cfg.idem.dim,
+    )
 
 
 def test_stage1_init_from_hub_dirs_via_cli(dirs, tmp_path):
@@ -338,25 +418,56 @@ def test_stage1_init_from_hub_dirs_via_cli(dirs, tmp_path):
     base = str(tmp_path / "tiny_config.json")
     C.save_config(base, cf.tiny_cfg())
     dst = str(tmp_path / "stage1")
-    assert cli([dirs["internvl_hf"], dirs["da3"], dst, "--config", base]) == 1  # strict: SEM/head missing
-    assert cli([dirs["internvl_hf"], dirs["da3"], dst, "--config", base, "--allow-missing", "sem/*",
-                "--allow-missing", "action_head/*", "--dtype", "bfloat16"]) == 0
+    assert (
+        cli([dirs["internvl_hf"], dirs["da3"], dst, "--config", base]) == 1
+    )  # strict: SEM/head missing
+    assert (
+        cli(
+            [
+                dirs["internvl_hf"],
+                dirs["da3"],
+                dst,
+                "--config",
+                base,
+                "--allow-missing",
+                "sem/*",
+                "--allow-missing",
+                "action_head/*",
+                "--dtype",
+                "bfloat16",
+            ]
+        )
+        == 0
+    )
     cfg, v, _ = C.load_checkpoint(dst)
     assert cfg.sem.param_dtype == jnp.bfloat16
     assert {x.dtype for x in jax.tree_util.tree_leaves(v)} == {np.dtype(ml_dtypes.bfloat16)}
     out = C.export(dst, str(tmp_path / "ref"), naming="reference")
     assert out["warnings"] == []
-    module = torch.load(str(tmp_path / "ref" / "mp_rank_00_model_states.pt"), weights_only=True)["module"]
-    want = cf.reference_module(cf.tiny_cfg(), cf.hf_internvl(cf.tiny_cfg()), cf.da3_modules(cf.tiny_cfg()),
-                               cf.evo_head(cf.tiny_cfg()))
-    assert set(module) == set(want)  # DA3 head/cam came along from the hub dir, under the reference prefix
+    module = torch.load(str(tmp_path / "ref" / "mp_rank_00_model_states.pt"), weights_only=True)[
+        "module"
+    ]
+    want = cf.reference_module(
+        cf.tiny_cfg(),
+        cf.hf_internvl(cf.tiny_cfg()),
+        cf.da3_modules(cf.tiny_cfg()),
+        cf.evo_head(cf.tiny_cfg()),
+    )
+    assert set(module) == set(
+        want
+    )  # DA3 head/cam came along from the hub dir, under the reference prefix
     assert all(module[k].shape == want[k].shape for k in want)
     hub = load_file(os.path.join(dirs["da3"], "model.safetensors"))
-    assert torch.equal(module[F.REF_DA3 + "cam_dec.backbone.0.weight"], hub["model.cam_dec.backbone.0.weight"])
-    assert torch.equal(module[F.REF_DA3_BACKBONE + "pos_embed"], hub["model.backbone.pretrained.pos_embed"])
+    assert torch.equal(
+        module[F.REF_DA3 + "cam_dec.backbone.0.weight"], hub["model.cam_dec.backbone.0.weight"]
+    )
+    assert torch.equal(
+        module[F.REF_DA3_BACKBONE + "pos_embed"], hub["model.backbone.pretrained.pos_embed"]
+    )
 
 
 # ---------------------------------------------------------------------------------------- errors
+
 
 def test_strict_errors_listed_in_one_message(dirs, models, tmp_path):
     cfg, vlm, da3, head = models
@@ -379,8 +490,12 @@ def test_strict_errors_listed_in_one_message(dirs, models, tmp_path):
     assert not os.path.exists(tmp_path / "out")
     # --allow-missing covers the deliberate gap only; the other two problems remain
     with pytest.raises(F.ConversionError, match="2 problem"):
-        C.convert(str(tmp_path / "broken"), str(tmp_path / "out"), base_cfg=cf.tiny_cfg(),
-                  allow_missing=["action_head/transformer_blocks_1/ff_2/*"])
+        C.convert(
+            str(tmp_path / "broken"),
+            str(tmp_path / "out"),
+            base_cfg=cf.tiny_cfg(),
+            allow_missing=["action_head/transformer_blocks_1/ff_2/*"],
+        )
 
 
 def test_bad_inputs_raise(dirs, tmp_path, capsys):
@@ -390,15 +505,23 @@ def test_bad_inputs_raise(dirs, tmp_path, capsys):
         F.detect_naming(["foo.weight"], "x.safetensors")
     with pytest.raises(ValueError, match="lerobot's Evo-1 layout has no depth"):
         F.name_map("lerobot", cf.tiny_cfg())
-    with pytest.raises(ValueError, match=r"config.json: action_dim 7 != horizon 5 x per_action_dim 3"):
+    with pytest.raises(
+        ValueError, match=r"config.json: action_dim 7 != horizon 5 x per_action_dim 3"
+    ):
         RC.from_reference({"horizon": 5, "per_action_dim": 3, "action_dim": 7})
     with pytest.raises(ValueError, match=r"key 'num_layers' must be an int"):
         RC.from_reference({"num_layers": "8"})
     with pytest.raises(ValueError, match=r"'libero' lacks 'action'"):
         C.validate_norm_stats({"libero": {"observation.state": {"min": [0], "max": [1]}}})
     with pytest.raises(ValueError, match=r"min shape \(2,\) vs max shape \(3,\)"):
-        C.validate_norm_stats({"a": {"observation.state": {"min": [0, 1], "max": [1, 2, 3]},
-                                     "action": {"min": [0], "max": [1]}}})
+        C.validate_norm_stats(
+            {
+                "a": {
+                    "observation.state": {"min": [0, 1], "max": [1, 2, 3]},
+                    "action": {"min": [0], "max": [1]},
+                }
+            }
+        )
     with pytest.raises(ValueError, match=r"unknown SEMConfig keys \['bogus'\]"):
         C.config_from_dict({"sem": {"bogus": 1}})
     assert cli([dirs["da3"], str(tmp_path / "x"), "--format", "lerobot"]) == 1
@@ -413,39 +536,59 @@ def test_config_json_and_reference_defaults(tmp_path):
     assert C.load_config(str(tmp_path / "c.json")) == cfg
     d = RC.from_reference({})  # every key absent: the reference model code's defaults
     e = d.expert
-    assert (e.horizon, e.per_action_dim, e.state_dim, e.embed_dim, e.hidden_dim, e.state_hidden_dim, e.num_heads,
-            e.num_layers, e.num_categories, e.dropout, e.ff_dim) == (16, 7, 7, 896, 1024, 1024, 8, 8, 1, 0.0, 3584)
+    assert (
+        e.horizon,
+        e.per_action_dim,
+        e.state_dim,
+        e.embed_dim,
+        e.hidden_dim,
+        e.state_hidden_dim,
+        e.num_heads,
+        e.num_layers,
+        e.num_categories,
+        e.dropout,
+        e.ff_dim,
+    ) == (16, 7, 7, 896, 1024, 1024, 8, 8, 1, 0.0, 3584)
     assert d.num_inference_steps == 50 and not d.use_depth and d.backbone.lm.num_layers == 14
     assert RC.from_reference({"action_horizon": 50, "horizon": 9}).expert.horizon == 50
     lr = RC.from_lerobot({"type": "evo1"})
     assert (lr.expert.horizon, lr.expert.per_action_dim, lr.num_inference_steps) == (50, 24, 32)
-    assert RC.from_reference(RC.to_reference(d), d) == d and RC.from_lerobot(RC.to_lerobot(lr), lr) == lr
+    assert (
+        RC.from_reference(RC.to_reference(d), d) == d
+        and RC.from_lerobot(RC.to_lerobot(lr), lr) == lr
+    )
 
 
 def test_sharded_safetensors_without_torch(dirs, converted, tmp_path):
     """A sharded (index.json) lerobot dir converts and exports in a process that never imports torch."""
     import subprocess
     import sys
+
     from safetensors.numpy import save_file
+
     src = str(tmp_path / "sharded")
     os.makedirs(src)
     tensors, _ = _st_tensors(os.path.join(dirs["lerobot"], "model.safetensors"))
     keys = list(tensors)
     wmap = {}
-    for i, part in enumerate((keys[: len(keys) // 2], keys[len(keys) // 2:])):
+    for i, part in enumerate((keys[: len(keys) // 2], keys[len(keys) // 2 :])):
         fn = f"model-0000{i + 1}-of-00002.safetensors"
         save_file({k: tensors[k] for k in part}, os.path.join(src, fn))
         wmap.update({k: fn for k in part})
     with open(os.path.join(src, "model.safetensors.index.json"), "w") as f:
         json.dump({"metadata": {}, "weight_map": wmap}, f)
-    with open(os.path.join(dirs["lerobot"], "config.json")) as f1, open(os.path.join(src, "config.json"), "w") as f2:
+    with (
+        open(os.path.join(dirs["lerobot"], "config.json")) as f1,
+        open(os.path.join(src, "config.json"), "w") as f2,
+    ):
         f2.write(f1.read())
     code = (
         "import sys\n"
         "from evojax.convert.__main__ import main\n"
         f"assert main([{src!r}, {str(tmp_path / 'ev')!r}, '--config', {str(tmp_path / 'base.json')!r}]) == 0\n"
         f"assert main(['--to', 'lerobot', {str(tmp_path / 'ev')!r}, {str(tmp_path / 'back')!r}]) == 0\n"
-        "assert 'torch' not in sys.modules, 'torch was imported'\n")
+        "assert 'torch' not in sys.modules, 'torch was imported'\n"
+    )
     C.save_config(str(tmp_path / "base.json"), cf.tiny_cfg(use_depth=False))
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.getcwd()}
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
@@ -481,6 +624,7 @@ def test_checkpoint_records_the_training_prompt_length(tmp_path):
 
 # -------------------------------------------------------------------------------- untrusted input
 
+
 class _RunsCodeWhenUnpickled:
     """Unpickling it calls open(marker, 'w'): stands for any code a pickle can run."""
 
@@ -502,8 +646,10 @@ def test_checkpoint_cannot_enable_pickle(tmp_path, capsys):
     source = {"path": "x", "format": "reference", "container": "deepspeed", "hf_prefix": ""}
     with open(os.path.join(src, "conversion.json"), "w") as f:
         json.dump({"trust_pickle": True, "sources": [source]}, f)
-    torch.save({"step": 1, "payload": _RunsCodeWhenUnpickled(marker)},
-               os.path.join(src, "deepspeed_meta.pt"))
+    torch.save(
+        {"step": 1, "payload": _RunsCodeWhenUnpickled(marker)},
+        os.path.join(src, "deepspeed_meta.pt"),
+    )
     assert cli(["--to", "reference", src, str(tmp_path / "out")]) == 1
     err = capsys.readouterr().err
     assert "deepspeed_meta.pt" in err and "--trust-pickle" in err
@@ -519,13 +665,14 @@ def test_truncated_files_are_named(dirs, converted, tmp_path, capsys):
     """A truncated .safetensors (source or the aside file) and a truncated JSON: the error names the
     file."""
     import shutil
+
     src = str(tmp_path / "cut")
     shutil.copytree(dirs["lerobot"], src)
     st = os.path.join(src, "model.safetensors")
     with open(st, "rb") as f:
         data = f.read()
     with open(st, "wb") as f:
-        f.write(data[:len(data) - 1000])
+        f.write(data[: len(data) - 1000])
     assert cli([src, str(tmp_path / "out")]) == 1
     err = capsys.readouterr().err
     assert st in err and "SafetensorError" in err, err
@@ -548,8 +695,11 @@ def _lerobot_with(dirs, tmp_path, change):
     """The lerobot fixture rewritten after `change(tensors)`, and an evojax base config for it."""
     tensors, _ = _st_tensors(os.path.join(dirs["lerobot"], "model.safetensors"))
     change(tensors)
-    src = cf.write_safetensors(str(tmp_path / "src"), {k: T(v) for k, v in tensors.items()},
-                               cf.lerobot_config(cf.tiny_cfg(use_depth=False)))
+    src = cf.write_safetensors(
+        str(tmp_path / "src"),
+        {k: T(v) for k, v in tensors.items()},
+        cf.lerobot_config(cf.tiny_cfg(use_depth=False)),
+    )
     base = str(tmp_path / "base.json")
     C.save_config(base, cf.tiny_cfg(use_depth=False))
     return src, base
@@ -568,12 +718,14 @@ def test_non_finite_tensor_fails_and_dtype_outlier_warns(dirs, tmp_path, capsys)
     # the exporter refuses evojax weights holding NaN too
     with pytest.raises(F.ConversionError, match="non-finite  params/action_head/"):
         C.export(str(tmp_path / "nan"), str(tmp_path / "back"), naming="lerobot")
-    assert C.export(str(tmp_path / "nan"), str(tmp_path / "back"), naming="lerobot",
-                    allow_non_finite=True)
+    assert C.export(
+        str(tmp_path / "nan"), str(tmp_path / "back"), naming="lerobot", allow_non_finite=True
+    )
 
     half = "model.action_head.transformer_blocks.1.ff.0.weight"
-    src, base = _lerobot_with(dirs, tmp_path / "f16",
-                              lambda t: t.__setitem__(half, t[half].astype(np.float16)))
+    src, base = _lerobot_with(
+        dirs, tmp_path / "f16", lambda t: t.__setitem__(half, t[half].astype(np.float16))
+    )
     assert cli([src, str(tmp_path / "f16out"), "--config", base]) == 0
     err = capsys.readouterr().err
     assert "warning:" in err and f"{half} (float16)" in err and "not float32" in err, err

@@ -8,7 +8,13 @@ import pyarrow.parquet as pq
 import pytest
 
 from evojax.data.lerobot import DataError, FrameDecoder, LeRobotDataset
-from evojax.data.write_lerobot import color_frames, encode_video, frame_value, write_lerobot_v21, write_lerobot_v30
+from evojax.data.write_lerobot import (
+    color_frames,
+    encode_video,
+    frame_value,
+    write_lerobot_v21,
+    write_lerobot_v30,
+)
 
 FRONT, WRIST = "observation.images.front", "observation.images.wrist"
 
@@ -19,10 +25,17 @@ def _episodes():
     eps = []
     for e, (n, task) in enumerate([(4, "pick"), (3, "place"), (5, "pick")]):
         t = np.arange(n)
-        eps.append({"task": task,
-                    "observation.state": np.stack([10 * e + t, -t, np.full(n, 0.5)], 1).astype(np.float32),
-                    "action": np.stack([t, np.full(n, e)], 1).astype(np.float32),
-                    FRONT: color_frames(20 * e + t, (32, 48)), WRIST: color_frames(60 + 20 * e + t, (24, 24))})
+        eps.append(
+            {
+                "task": task,
+                "observation.state": np.stack([10 * e + t, -t, np.full(n, 0.5)], 1).astype(
+                    np.float32
+                ),
+                "action": np.stack([t, np.full(n, e)], 1).astype(np.float32),
+                FRONT: color_frames(20 * e + t, (32, 48)),
+                WRIST: color_frames(60 + 20 * e + t, (24, 24)),
+            }
+        )
     return eps
 
 
@@ -38,19 +51,34 @@ def roots(tmp_path_factory):
 def test_v30_layout_matches_lerobot(roots):
     root = roots["v3.0"]
     info = json.loads((root / "meta/info.json").read_text())
-    assert info["codebase_version"] == "v3.0" and info["total_episodes"] == 3 and info["total_frames"] == 12
+    assert (
+        info["codebase_version"] == "v3.0"
+        and info["total_episodes"] == 3
+        and info["total_frames"] == 12
+    )
     assert info["data_path"] == "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
-    assert info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
-    assert info["features"][FRONT]["dtype"] == "video" and info["features"][WRIST]["dtype"] == "image"
+    assert (
+        info["video_path"] == "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    )
+    assert (
+        info["features"][FRONT]["dtype"] == "video" and info["features"][WRIST]["dtype"] == "image"
+    )
     assert sorted(p.relative_to(root).as_posix() for p in root.rglob("*.parquet")) == [
-        "data/chunk-000/file-000.parquet", "data/chunk-000/file-001.parquet",
-        "meta/episodes/chunk-000/file-000.parquet", "meta/tasks.parquet"]
+        "data/chunk-000/file-000.parquet",
+        "data/chunk-000/file-001.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "meta/tasks.parquet",
+    ]
     assert (root / f"videos/{FRONT}/chunk-000/file-000.mp4").exists()
     tasks = pq.read_table(root / "meta/tasks.parquet")
-    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]  # pandas restores the index
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == [
+        "task"
+    ]  # pandas restores the index
     assert tasks.to_pydict() == {"task_index": [0, 1], "task": ["pick", "place"]}
     ep = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
-    assert [r["dataset_from_index"] for r in ep] == [0, 4, 7] and [r["dataset_to_index"] for r in ep] == [4, 7, 12]
+    assert [r["dataset_from_index"] for r in ep] == [0, 4, 7] and [
+        r["dataset_to_index"] for r in ep
+    ] == [4, 7, 12]
     assert [r[f"videos/{FRONT}/from_timestamp"] for r in ep] == [0.0, 0.4, 0.0]
     assert [r["data/file_index"] for r in ep] == [0, 0, 1]
     data = pq.read_table(root / "data/chunk-000/file-000.parquet")
@@ -69,18 +97,30 @@ def test_read_columns_and_frames(roots, version):
         assert [e.videos[FRONT][1] for e in ds.episodes] == [0.0, 0.4, 0.0]
     dec = FrameDecoder()
     for e, ep in enumerate(ds.episodes):
-        cols = ds.read_episode_columns(ep, ["observation.state", "action", "timestamp", "task_index"])
-        np.testing.assert_array_equal(cols["observation.state"], roots["eps"][e]["observation.state"])
+        cols = ds.read_episode_columns(
+            ep, ["observation.state", "action", "timestamp", "task_index"]
+        )
+        np.testing.assert_array_equal(
+            cols["observation.state"], roots["eps"][e]["observation.state"]
+        )
         np.testing.assert_array_equal(cols["action"], roots["eps"][e]["action"])
         np.testing.assert_allclose(cols["timestamp"], np.arange(ep.length) / 10, atol=1e-6)
         assert list(cols["task_index"]) == [[0, 1, 0][e]] * ep.length
         for r in range(ep.length):
             front = ds.frame(ep, FRONT, r, cols["timestamp"][r], dec)
             wrist = ds.frame(ep, WRIST, r, cols["timestamp"][r], dec)
-            assert front.shape == (32, 48, 3) and wrist.shape == (24, 24, 3) and front.dtype == np.uint8
+            assert (
+                front.shape == (32, 48, 3)
+                and wrist.shape == (24, 24, 3)
+                and front.dtype == np.uint8
+            )
             assert abs(frame_value(front) - (20 * e + r)) < 1.5
-            assert abs(frame_value(wrist) - (60 + 20 * e + r)) < (1.5 if version == "v2.1" else 1e-9)
-            assert front[..., 0].mean() > front[..., 1].mean() or 20 * e + r == 0  # RGB order kept (R = 2G)
+            assert abs(frame_value(wrist) - (60 + 20 * e + r)) < (
+                1.5 if version == "v2.1" else 1e-9
+            )
+            assert (
+                front[..., 0].mean() > front[..., 1].mean() or 20 * e + r == 0
+            )  # RGB order kept (R = 2G)
 
 
 def test_seek_decodes_from_nearest_keyframe(tmp_path):
@@ -91,11 +131,16 @@ def test_seek_decodes_from_nearest_keyframe(tmp_path):
         before = dec.frames_decoded
         frame = dec.decode(path, k / 30)
         assert abs(frame_value(frame) - k) < 1.5
-        assert dec.frames_decoded - before <= 10  # from the keyframe at or before k, not from frame 0
+        assert (
+            dec.frames_decoded - before <= 10
+        )  # from the keyframe at or before k, not from frame 0
     with pytest.raises(DataError, match="no frame within"):
         dec.decode(path, 130 / 30)
     # B-frames (decode order != display order) and AV1 (LeRobot's default codec) decode the right frames too
-    for name, kw in (("b.mp4", {"gop": 12, "bframes": 3}), ("av1.mp4", {"gop": 8, "codec": "libsvtav1"})):
+    for name, kw in (
+        ("b.mp4", {"gop": 12, "bframes": 3}),
+        ("av1.mp4", {"gop": 8, "codec": "libsvtav1"}),
+    ):
         encode_video(tmp_path / name, color_frames(np.arange(40), (64, 64)), fps=10, **kw)
         for k in (37, 5, 0, 22, 39, 11):
             assert abs(frame_value(dec.decode(tmp_path / name, k / 10)) - k) < 1.5, (name, k)
@@ -109,23 +154,31 @@ def test_corrupt_and_truncated_files_and_missing_columns(roots, tmp_path):
     ep0, ep1, ep2 = ds.episodes
     # corrupt parquet
     ep0.data_file.write_bytes(b"not a parquet file at all")
-    with pytest.raises(DataError, match=r"episode_000000\.parquet: episode 0: field '\*': corrupt or truncated"):
+    with pytest.raises(
+        DataError, match=r"episode_000000\.parquet: episode 0: field '\*': corrupt or truncated"
+    ):
         ds.read_episode_columns(ep0, ["action"])
     # truncated parquet
     raw = ep1.data_file.read_bytes()
     ep1.data_file.write_bytes(raw[: len(raw) // 2])
-    with pytest.raises(DataError, match=r"episode_000001\.parquet: episode 1: .*corrupt or truncated"):
+    with pytest.raises(
+        DataError, match=r"episode_000001\.parquet: episode 1: .*corrupt or truncated"
+    ):
         ds.read_episode_columns(ep1, ["action"])
     # missing column
     t = pq.read_table(ep2.data_file).drop_columns(["action"])
     pq.write_table(t, ep2.data_file)
-    with pytest.raises(DataError, match=r"episode_000002\.parquet: episode 2: field 'action': missing column"):
+    with pytest.raises(
+        DataError, match=r"episode_000002\.parquet: episode 2: field 'action': missing column"
+    ):
         ds.read_episode_columns(ep2, ["observation.state", "action"])
     # corrupt and truncated mp4
     dec = FrameDecoder()
     vid = ep0.videos[FRONT][0]
     vid.write_bytes(b"\x00" * 1000)
-    with pytest.raises(DataError, match=rf"{FRONT}/episode_000000\.mp4: episode 0: field '{FRONT}': corrupt"):
+    with pytest.raises(
+        DataError, match=rf"{FRONT}/episode_000000\.mp4: episode 0: field '{FRONT}': corrupt"
+    ):
         ds.frame(ep0, FRONT, 0, 0.0, dec)
     vid1 = ep1.videos[WRIST][0]
     vid1.write_bytes(vid1.read_bytes()[:300])
@@ -144,7 +197,10 @@ def test_v30_episode_shorter_than_metadata(roots, tmp_path):
     path = root / "data/chunk-000/file-001.parquet"
     t = pq.read_table(path)
     pq.write_table(t.slice(0, 3), path)  # episode 2 keeps 3 of its 5 rows
-    with pytest.raises(DataError, match=r"file-001\.parquet: episode 2: field 'length': 3 rows, meta/episodes says 5"):
+    with pytest.raises(
+        DataError,
+        match=r"file-001\.parquet: episode 2: field 'length': 3 rows, meta/episodes says 5",
+    ):
         LeRobotDataset(root)
 
 

@@ -18,14 +18,30 @@ CAM = "observation.images.front"
 @pytest.fixture(scope="module")
 def source(tmp_path_factory):
     base = tmp_path_factory.mktemp("loader")
-    eps = lambda lengths, off: [{"task": f"task {off + e}", "observation.state": np.full((n, 2), off + e, np.float32),
-                                 "action": np.tile(np.arange(n, dtype=np.float32)[:, None], (1, 3)),
-                                 CAM: color_frames(np.arange(n) + 10 * e, (16, 16))} for e, n in enumerate(lengths)]
+    eps = lambda lengths, off: [
+        {
+            "task": f"task {off + e}",
+            "observation.state": np.full((n, 2), off + e, np.float32),
+            "action": np.tile(np.arange(n, dtype=np.float32)[:, None], (1, 3)),
+            CAM: color_frames(np.arange(n) + 10 * e, (16, 16)),
+        }
+        for e, n in enumerate(lengths)
+    ]
     write_lerobot_v30(base / "a", eps([6, 4, 5], 0), episodes_per_file=2)
     write_lerobot_v21(base / "b", eps([3, 7], 10))
-    cfg = parse_config({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "data_groups": {
-        "arm_x": {"a": {"path": str(base / "a"), "view_map": {"image_1": CAM}}},
-        "arm_y": {"b": {"path": str(base / "b"), "view_map": {"image_1": CAM, "image_2": CAM}}}}})
+    cfg = parse_config(
+        {
+            "max_action_dim": 24,
+            "max_state_dim": 24,
+            "max_views": 3,
+            "data_groups": {
+                "arm_x": {"a": {"path": str(base / "a"), "view_map": {"image_1": CAM}}},
+                "arm_y": {
+                    "b": {"path": str(base / "b"), "view_map": {"image_1": CAM, "image_2": CAM}}
+                },
+            },
+        }
+    )
     return SampleSource(cfg, compute_norm_stats(cfg, progress=False), horizon=4, image_size=16)
 
 
@@ -37,9 +53,15 @@ def test_batch_format(source):
     assert len(source) == 7 + 5 + 6 + 4 + 8
     b = next(iter(Loader(source, 4, seed=0)))
     shapes = {k: (v.shape, v.dtype.name) for k, v in b.items()}
-    assert shapes["images"] == ((4, 3, 16, 16, 3), "uint8") and shapes["image_mask"] == ((4, 3), "bool")
+    assert shapes["images"] == ((4, 3, 16, 16, 3), "uint8") and shapes["image_mask"] == (
+        (4, 3),
+        "bool",
+    )
     assert shapes["state"] == ((4, 24), "float32") and shapes["state_mask"] == ((4, 24), "bool")
-    assert shapes["actions"] == ((4, 4, 24), "float32") and shapes["action_mask"] == ((4, 4, 24), "bool")
+    assert shapes["actions"] == ((4, 4, 24), "float32") and shapes["action_mask"] == (
+        (4, 4, 24),
+        "bool",
+    )
     assert shapes["embodiment_id"] == ((4,), "int32") and shapes["index"] == ((4,), "int32")
     assert b["prompt"].shape == (4,)
     for k in range(4):
@@ -52,7 +74,11 @@ def test_batch_format(source):
 def test_shuffle_is_seeded_and_epochs_reshuffle(source):
     n = len(source)
     idx = lambda loader, k: np.concatenate([b["index"] for b in _take(iter(loader), k)])
-    a, a2, c = idx(Loader(source, 5, seed=3), 6), idx(Loader(source, 5, seed=3), 6), idx(Loader(source, 5, seed=4), 6)
+    a, a2, c = (
+        idx(Loader(source, 5, seed=3), 6),
+        idx(Loader(source, 5, seed=3), 6),
+        idx(Loader(source, 5, seed=4), 6),
+    )
     np.testing.assert_array_equal(a, a2)
     assert not np.array_equal(a, c)
     assert sorted(a.tolist()) == list(range(n))  # first epoch: a permutation (30 = 6 batches of 5)
@@ -78,14 +104,28 @@ def test_state_round_trip_gives_same_next_batches(source):
 def test_two_hosts_disjoint_and_cover_the_epoch(source):
     n = len(source)
     per = n // 2
-    shards = [np.concatenate([b["index"] for b in _take(iter(Loader(source, 3, seed=1, shard_index=h, shard_count=2)),
-                                                       per // 3)]) for h in (0, 1)]
+    shards = [
+        np.concatenate(
+            [
+                b["index"]
+                for b in _take(
+                    iter(Loader(source, 3, seed=1, shard_index=h, shard_count=2)), per // 3
+                )
+            ]
+        )
+        for h in (0, 1)
+    ]
     assert len(shards[0]) == len(shards[1]) == per
     assert not set(shards[0]) & set(shards[1])
     assert sorted(set(shards[0]) | set(shards[1])) == list(range(n))
     # uneven split: 3 hosts over 10 samples take 3 each, disjoint, from one permutation
-    idx = [[EpochShardIndices(10, seed=5, shard_index=h, shard_count=3, num_epochs=1)[j] for j in range(3)]
-           for h in range(3)]
+    idx = [
+        [
+            EpochShardIndices(10, seed=5, shard_index=h, shard_count=3, num_epochs=1)[j]
+            for j in range(3)
+        ]
+        for h in range(3)
+    ]
     flat = sum(idx, [])
     assert len(set(flat)) == 9 and set(flat) <= set(range(10))
     with pytest.raises(ValueError, match="shard_index"):
@@ -109,7 +149,9 @@ def test_workers_match_resume_and_tokenize(source):
         np.testing.assert_array_equal(w["index"], g["index"])
         np.testing.assert_array_equal(w["images"], g["images"])
     b = first[0]
-    assert "prompt" not in b and b["input_ids"].shape == (4, 48) and b["input_ids"].dtype == np.int32
+    assert (
+        "prompt" not in b and b["input_ids"].shape == (4, 48) and b["input_ids"].dtype == np.int32
+    )
     prompts = [source[int(i)]["prompt"] for i in b["index"]]
     enc = builder.encode(prompts, b["image_mask"])
     np.testing.assert_array_equal(b["input_ids"], enc["input_ids"])
@@ -122,7 +164,10 @@ def test_workers_match_resume_and_tokenize(source):
     assert sorted(set(ref["image_mask"].sum(1).tolist())) == [1, 2]
     for k in range(8):
         views = int(ref["image_mask"][k].sum())
-        assert ref["attention_mask"][k][ctx[:views]].all() and not ref["attention_mask"][k][ctx[views:]].any()
+        assert (
+            ref["attention_mask"][k][ctx[:views]].all()
+            and not ref["attention_mask"][k][ctx[views:]].any()
+        )
 
 
 def test_training_loader_feeds_jax_arrays(source, tmp_path):
@@ -135,13 +180,34 @@ def test_training_loader_feeds_jax_arrays(source, tmp_path):
 
     from evojax.data.loader import make_training_loader
 
-    groups = {s.embodiment: {s.name: {"path": str(s.path), "view_map": {f"image_{k + 1}": v for k, v in enumerate(s.views)}}}
-              for s in source.cfg.datasets}
-    (tmp_path / "data.yaml").write_text(yaml.safe_dump({"max_action_dim": 24, "max_state_dim": 24, "max_views": 3,
-                                                        "data_groups": groups}))
-    c = ml_collections.ConfigDict({"batch_size": 8, "seed": 0, "workdir": str(tmp_path / "run"), "data": {
-        "source": "lerobot", "config_path": str(tmp_path / "data.yaml"), "num_views": 3, "seq_len": 48,
-        "num_workers": 0}})
+    groups = {
+        s.embodiment: {
+            s.name: {
+                "path": str(s.path),
+                "view_map": {f"image_{k + 1}": v for k, v in enumerate(s.views)},
+            }
+        }
+        for s in source.cfg.datasets
+    }
+    (tmp_path / "data.yaml").write_text(
+        yaml.safe_dump(
+            {"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "data_groups": groups}
+        )
+    )
+    c = ml_collections.ConfigDict(
+        {
+            "batch_size": 8,
+            "seed": 0,
+            "workdir": str(tmp_path / "run"),
+            "data": {
+                "source": "lerobot",
+                "config_path": str(tmp_path / "data.yaml"),
+                "num_views": 3,
+                "seq_len": 48,
+                "num_workers": 0,
+            },
+        }
+    )
     ns = types.SimpleNamespace
     model_cfg = ns(backbone=ns(vision=ns(image_size=16, tokens_per_image=4)), expert=ns(horizon=4))
     tl = make_training_loader(c, model_cfg)
@@ -149,11 +215,23 @@ def test_training_loader_feeds_jax_arrays(source, tmp_path):
     first = next(tl)
     state = tl.get_state()
     b = next(tl)
-    assert set(b) == {"images", "image_mask", "input_ids", "attention_mask", "state", "state_mask", "actions",
-                      "action_mask", "embodiment_id", "index"}
+    assert set(b) == {
+        "images",
+        "image_mask",
+        "input_ids",
+        "attention_mask",
+        "state",
+        "state_mask",
+        "actions",
+        "action_mask",
+        "embodiment_id",
+        "index",
+    }
     mesh = Mesh(np.asarray(jax.devices()[:8]).reshape(8), ("data",))
-    arrays = {k: jax.make_array_from_process_local_data(NamedSharding(mesh, PartitionSpec("data")), v)
-              for k, v in b.items()}
+    arrays = {
+        k: jax.make_array_from_process_local_data(NamedSharding(mesh, PartitionSpec("data")), v)
+        for k, v in b.items()
+    }
     assert arrays["images"].shape == (8, 3, 16, 16, 3) and arrays["actions"].shape == (8, 4, 24)
     np.testing.assert_array_equal(np.asarray(arrays["state"]), b["state"])
     tl.set_state(state)
@@ -204,11 +282,17 @@ def test_data_error_pickles_and_reaches_the_user_from_a_loader_worker(tmp_path):
     assert str(err) == "/d/x.parquet: episode 3: field 'action': non-finite values"
     script = tmp_path / "bad_video.py"
     script.write_text(_BAD_VIDEO_WITH_WORKERS)
-    r = subprocess.run([sys.executable, str(script), str(tmp_path / "ds")], capture_output=True,
-                       text=True, timeout=300)
+    r = subprocess.run(
+        [sys.executable, str(script), str(tmp_path / "ds")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode != 0
     last = r.stderr.strip().splitlines()
     (line,) = [ln for ln in last if ln.startswith("evojax.data.video.DataError: ")]
-    assert ("episode_000000.mp4: episode 0: field 'observation.images.front': "
-            "corrupt or truncated video") in line
+    assert (
+        "episode_000000.mp4: episode 0: field 'observation.images.front': "
+        "corrupt or truncated video"
+    ) in line
     assert "TypeError" not in r.stderr and "leaked" not in r.stderr

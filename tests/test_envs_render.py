@@ -4,14 +4,14 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
 
-from evojax import envs  # noqa: E402
-from evojax.envs.render import Renderer  # noqa: E402
+from evojax import envs
+from evojax.envs.render import Renderer
 
 H = 48
 PRIMS = """<mujoco><visual><headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3"/></visual><worldbody>
@@ -50,7 +50,8 @@ def test_primitives_match_mj_ray_per_pixel():
     mujoco.mj_forward(m, d)
     r = Renderer(m, 40, 60, shadows=True)
     img, seg = jax.jit(lambda gp, gm, cp, cm: r.render(gp, gm, cp, cm, [0], segmentation=True))(
-        d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3), d.cam_xpos, d.cam_xmat.reshape(-1, 3, 3))
+        d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3), d.cam_xpos, d.cam_xmat.reshape(-1, 3, 3)
+    )
     ref = _mj_ray_seg(m, d, "cam", 40, 60)
     seg = np.asarray(seg[0])
     assert (seg == ref).mean() > 0.995
@@ -65,7 +66,9 @@ def test_primitives_match_mj_ray_per_pixel():
 @pytest.fixture(scope="module")
 def gl_renderer_ok():
     try:
-        m = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='.1'/></worldbody></mujoco>")
+        m = mujoco.MjModel.from_xml_string(
+            "<mujoco><worldbody><geom size='.1'/></worldbody></mujoco>"
+        )
         r = mujoco.Renderer(m, 8, 8)
         r.close()
         return True
@@ -76,10 +79,13 @@ def gl_renderer_ok():
 @pytest.mark.parametrize("name", list(envs.TASKS))
 def test_segmentation_agrees_with_mujoco(name, gl_renderer_ok):
     env = envs.make(name, image_size=H)
-    d = env.reset_mj(jax.random.PRNGKey(7))  # the layout env.reset makes, posed by C MuJoCo (no MJX compile)
+    d = env.reset_mj(
+        jax.random.PRNGKey(7)
+    )  # the layout env.reset makes, posed by C MuJoCo (no MJX compile)
     m = env.mj_model
     _, seg = jax.jit(lambda *a: env.renderer.render(*a, env.cam_ids, segmentation=True))(
-        d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3), d.cam_xpos, d.cam_xmat.reshape(-1, 3, 3))
+        d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3), d.cam_xpos, d.cam_xmat.reshape(-1, 3, 3)
+    )
     if gl_renderer_ok is not True:  # no offscreen GL: per-pixel mj_ray instead
         for v, cam in enumerate(env.cameras):
             assert (np.asarray(seg[v]) == _mj_ray_seg(m, d, cam, H, H)).mean() >= 0.98
@@ -98,9 +104,21 @@ def test_segmentation_agrees_with_mujoco(name, gl_renderer_ok):
 def test_batched_render_equals_single():
     env = envs.make("stack_cups", image_size=24)
     ds = [env.reset_mj(k) for k in jax.random.split(jax.random.PRNGKey(0), 3)]
-    arrs = [np.stack(x) for x in zip(*[(d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3), d.cam_xpos,
-                                          d.cam_xmat.reshape(-1, 3, 3)) for d in ds])]
-    fn = lambda *a: env.renderer.render(*a, env.cam_ids)  # noqa: E731
+    arrs = [
+        np.stack(x)
+        for x in zip(
+            *[
+                (
+                    d.geom_xpos,
+                    d.geom_xmat.reshape(-1, 3, 3),
+                    d.cam_xpos,
+                    d.cam_xmat.reshape(-1, 3, 3),
+                )
+                for d in ds
+            ]
+        )
+    ]
+    fn = lambda *a: env.renderer.render(*a, env.cam_ids)
     batched = jax.jit(jax.vmap(fn))(*arrs)
     assert batched.shape == (3, 2, 24, 24, 3) and batched.dtype == jnp.uint8
     one = jax.jit(fn)(*[a[1] for a in arrs])
@@ -119,7 +137,9 @@ def _checker_class_from_mj_ray(m, d, cam, h, w, square):
     gid = np.zeros(1, np.int32)
     for i in range(h):
         for j in range(w):
-            v = mat @ np.array([((j + 0.5) / w * 2 - 1) * th * w / h, (1 - (i + 0.5) / h * 2) * th, -1.0])
+            v = mat @ np.array(
+                [((j + 0.5) / w * 2 - 1) * th * w / h, (1 - (i + 0.5) / h * 2) * th, -1.0]
+            )
             v /= np.linalg.norm(v)
             dist = mujoco.mj_ray(m, d, pos, v, np.array([1, 1, 1, 0, 0, 0], np.uint8), 1, -1, gid)
             x, y = (pos + dist * v - centre)[:2]
@@ -134,13 +154,16 @@ def test_textured_table_matches_mujoco(gl_renderer_ok):
     m = env.mj_model
     assert m.geom_matid[m.geom("table").id] >= 0 and len(env.renderer.textures) == 1
     img, seg = jax.jit(lambda *a: env.renderer.render(*a, env.cam_ids, segmentation=True))(
-        d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3), d.cam_xpos, d.cam_xmat.reshape(-1, 3, 3))
-    warm = lambda im: im[..., 0].astype(int) > im[..., 2]  # noqa: E731  rgb1 warm, rgb2 cool: light-invariant
+        d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3), d.cam_xpos, d.cam_xmat.reshape(-1, 3, 3)
+    )
+    warm = lambda im: im[..., 0].astype(int) > im[..., 2]
     r = mujoco.Renderer(m, H, H) if gl_renderer_ok is True else None
     for v, cam in enumerate(env.cameras):
         table = np.asarray(seg[v]) == m.geom("table").id
         ours = warm(np.asarray(img[v]))
-        assert table.mean() > 0.3 and 0.25 < ours[table].mean() < 0.75  # both colours cover the table
+        assert (
+            table.mean() > 0.3 and 0.25 < ours[table].mean() < 0.75
+        )  # both colours cover the table
         if r is not None:
             r.update_scene(d, camera=cam)
             ref = warm(r.render())
@@ -152,9 +175,12 @@ def test_textured_table_matches_mujoco(gl_renderer_ok):
         r.close()
     with pytest.raises(ValueError, match="2-D uniform textures only"):
         from evojax.envs.render import Renderer
-        xml = ('<mujoco><asset><texture name="t" type="2d" builtin="checker" width="8" height="8"/>'
-               '<material name="m" texture="t"/></asset><worldbody><geom type="box" size="1 1 1" material="m"/>'
-               '<camera name="c" pos="0 0 5"/></worldbody></mujoco>')
+
+        xml = (
+            '<mujoco><asset><texture name="t" type="2d" builtin="checker" width="8" height="8"/>'
+            '<material name="m" texture="t"/></asset><worldbody><geom type="box" size="1 1 1" material="m"/>'
+            '<camera name="c" pos="0 0 5"/></worldbody></mujoco>'
+        )
         Renderer(mujoco.MjModel.from_xml_string(xml))
 
 
@@ -166,6 +192,8 @@ def test_compiled_render_embeds_no_per_pixel_constants():
     env = envs.make("place_orange_in_box", image_size=32)
     s = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 4))
     txt = jax.jit(jax.vmap(lambda st: env.observe(st)["images"])).lower(s).compile().as_text()
-    sizes = [int(np.prod([int(x) for x in dims.split(",")]))
-             for dims in re.findall(r"f32\[([\d,]+)\]\{[^}]*\} constant\(", txt)]
+    sizes = [
+        int(np.prod([int(x) for x in dims.split(",")]))
+        for dims in re.findall(r"f32\[([\d,]+)\]\{[^}]*\} constant\(", txt)
+    ]
     assert max(sizes, default=0) < 32 * 32, sorted(sizes)[-3:]

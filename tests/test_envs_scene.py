@@ -30,16 +30,29 @@ def test_scene_put_model_and_c_steps(name):
     # collision classes: the gripper never meets static geometry; no cylinder collides
     pairs = [(m.geom(a).name, m.geom(b).name) for a, b, _ in collision_driver.geom_pairs(m)]
     grip = {"palm", "finger_l", "finger_r"}
-    static = {m.geom(i).name for i in range(m.ngeom) if m.geom_bodyid[i] == 0 or m.body_mocapid[m.geom_bodyid[i]] >= 0}
-    assert not [p for p in pairs if (p[0] in grip and p[1] in static) or (p[1] in grip and p[0] in static)]
+    static = {
+        m.geom(i).name
+        for i in range(m.ngeom)
+        if m.geom_bodyid[i] == 0 or m.body_mocapid[m.geom_bodyid[i]] >= 0
+    }
+    assert not [
+        p for p in pairs if (p[0] in grip and p[1] in static) or (p[1] in grip and p[0] in static)
+    ]
     cyl = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
-    assert all(m.geom_contype[i] == 0 and m.geom_conaffinity[i] == 0 for i in range(m.ngeom) if m.geom_type[i] == cyl)
+    assert all(
+        m.geom_contype[i] == 0 and m.geom_conaffinity[i] == 0
+        for i in range(m.ngeom)
+        if m.geom_type[i] == cyl
+    )
     # C MuJoCo: random gripper commands for 200 steps stay finite
     d = mujoco.MjData(m)
     rng = np.random.default_rng(0)
     for _ in range(200):
-        d.mocap_pos[0] = np.clip(d.mocap_pos[0] + rng.uniform(-1, 1, 3) * envs.ACTION_SCALE,
-                                 scene.WORKSPACE_LO, scene.WORKSPACE_HI)
+        d.mocap_pos[0] = np.clip(
+            d.mocap_pos[0] + rng.uniform(-1, 1, 3) * envs.ACTION_SCALE,
+            scene.WORKSPACE_LO,
+            scene.WORKSPACE_HI,
+        )
         d.ctrl[:] = scene.FINGER_MAX * (1 - rng.uniform(-1, 1)) / 2
         mujoco.mj_step(m, d, nstep=4)
     assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()

@@ -22,7 +22,9 @@ if os.environ.get("EVOJAX_ALL_EXPERTS"):
 def rollout(request):
     env = envs.make(request.param, image_size=8)
     mask = jnp.arange(N_EXPERT + N_RANDOM) >= N_EXPERT
-    s, ok, first, _ = envs.rollout_expert(env, jax.random.PRNGKey(2026), N_EXPERT + N_RANDOM, random_mask=mask)
+    s, ok, first, _ = envs.rollout_expert(
+        env, jax.random.PRNGKey(2026), N_EXPERT + N_RANDOM, random_mask=mask
+    )
     return env, s, np.asarray(ok), np.asarray(first)
 
 
@@ -42,8 +44,13 @@ def test_random_actions_fail(rollout):
 def test_layouts_are_randomised(rollout):
     env, s, ok, first = rollout
     d = s.data
-    poses = np.concatenate([np.asarray(d.mocap_pos[:, 1:]).reshape(len(ok), -1),
-                            np.asarray(d.qpos[:, 7:]).reshape(len(ok), -1)], 1)
+    poses = np.concatenate(
+        [
+            np.asarray(d.mocap_pos[:, 1:]).reshape(len(ok), -1),
+            np.asarray(d.qpos[:, 7:]).reshape(len(ok), -1),
+        ],
+        1,
+    )
     assert np.unique(np.round(poses, 4), axis=0).shape[0] == len(ok)
     instr = np.asarray(s.params["instruction"])
     assert len(np.unique(instr)) >= 2 and instr.max() < len(env.instructions)
@@ -60,9 +67,15 @@ def test_success_predicate_is_state_based():
     assert not bool(succ(data))
     b = env.fix_pos(data, "box")
     a = env.obj_qadr["orange"]
-    assert bool(succ(data.replace(qpos=data.qpos.at[a:a + 3].set(b + jnp.array([0.0, 0.0, 0.036])))))
-    assert not bool(succ(data.replace(qpos=data.qpos.at[a:a + 3].set(b + jnp.array([0.0, 0.0, 0.15])))))  # above
-    closed = data.qpos.at[a:a + 3].set(b + jnp.array([0.0, 0.0, 0.036])).at[env.finger_qadr].set(0.0)
+    assert bool(
+        succ(data.replace(qpos=data.qpos.at[a : a + 3].set(b + jnp.array([0.0, 0.0, 0.036]))))
+    )
+    assert not bool(
+        succ(data.replace(qpos=data.qpos.at[a : a + 3].set(b + jnp.array([0.0, 0.0, 0.15]))))
+    )  # above
+    closed = (
+        data.qpos.at[a : a + 3].set(b + jnp.array([0.0, 0.0, 0.036])).at[env.finger_qadr].set(0.0)
+    )
     assert not bool(succ(data.replace(qpos=closed)))  # still held: not placed
 
 
@@ -98,8 +111,12 @@ def test_vmapped_step_lapack_calls_stay_single_threaded():
         elif e.primitive.name == "triangular_solve":
             shape, rhs = e.invars[0].aval.shape, e.invars[1].aval.shape
             costs.append((shape, int(np.prod(shape[:-2])) * rhs[-2] * rhs[-1] * shape[-1]))
-    assert len(costs) >= 4  # mass matrix, Newton solver, implicitfast: the calls are still there ...
-    assert all(c < core.LAPACK_MIN_PARALLEL_WORK for _, c in costs), costs  # ... each below jaxlib's split
+    assert (
+        len(costs) >= 4
+    )  # mass matrix, Newton solver, implicitfast: the calls are still there ...
+    assert all(c < core.LAPACK_MIN_PARALLEL_WORK for _, c in costs), (
+        costs
+    )  # ... each below jaxlib's split
 
 
 _HANG_SCRIPT = """
@@ -128,8 +145,15 @@ def test_batched_step_does_not_deadlock():
     import sys
 
     try:
-        r = subprocess.run([sys.executable, "-c", _HANG_SCRIPT], capture_output=True, text=True, timeout=400,
-                           env=dict(os.environ))
+        r = subprocess.run(
+            [sys.executable, "-c", _HANG_SCRIPT],
+            capture_output=True,
+            text=True,
+            timeout=400,
+            env=dict(os.environ),
+        )
     except subprocess.TimeoutExpired:
-        pytest.fail("vmap(env.step) over 21 envs of block_on_plate/distractors hung (CPU LAPACK deadlock)")
+        pytest.fail(
+            "vmap(env.step) over 21 envs of block_on_plate/distractors hung (CPU LAPACK deadlock)"
+        )
     assert r.returncode == 0 and r.stdout.strip().endswith("ok"), r.stderr[-3000:]

@@ -29,7 +29,9 @@ def test_warp_segmentation_agrees_with_the_ray_caster(task):
         agree = (seg[:, v] == ref[:, v]).mean()
         assert agree >= 0.98, (task, env.cameras[v], agree)
     sky = seg == -1
-    assert sky.any() and np.abs(img[sky].astype(int) - np.round(SKY * 255)).max() <= 1  # background colour
+    assert (
+        sky.any() and np.abs(img[sky].astype(int) - np.round(SKY * 255)).max() <= 1
+    )  # background colour
     assert (img[~sky].std(0) > 5).all()  # lit geometry, not a flat fill
     assert not np.array_equal(img[:, 0], img[:, 1])  # external and wrist views differ
 
@@ -46,8 +48,12 @@ def test_warp_cameras_follow_env_camera_order():
 def test_rollout_with_the_warp_renderer():
     env = envs.make("press_button", image_size=24)
     policy, init = expert_policy(env)
-    runs = {r: make_rollout(env, policy, init, num_envs=2, execute_steps=1, max_steps=40, video_envs=1,
-                            renderer=r)(jax.random.key(5)) for r in ("jax", "warp")}
+    runs = {
+        r: make_rollout(
+            env, policy, init, num_envs=2, execute_steps=1, max_steps=40, video_envs=1, renderer=r
+        )(jax.random.key(5))
+        for r in ("jax", "warp")
+    }
     (ok_j, len_j, fr_j), (ok_w, len_w, fr_w) = runs["jax"], runs["warp"]
     np.testing.assert_array_equal(ok_j, ok_w)
     np.testing.assert_array_equal(len_j, len_w)

@@ -56,7 +56,9 @@ def test_yaw_rotates_the_hand_about_z_and_xyz_still_works(yenv):
     want = 10 * YAW_SCALE
     assert abs(float(env.mocap_yaw(s.data)) - want) < 1e-5
     m = _hand_mat(env, s)
-    assert abs(np.arctan2(m[1, 0], m[0, 0]) - want) < 0.01  # hand x axis turned by the yaw in the xy plane
+    assert (
+        abs(np.arctan2(m[1, 0], m[0, 0]) - want) < 0.01
+    )  # hand x axis turned by the yaw in the xy plane
     assert m[2, 2] > 0.999  # about world z: the hand stays level
     v = np.asarray(sv(s.data))
     assert abs(v[3] - want) < 0.01 and abs(v[3] - float(env.hand_yaw(s.data))) < 1e-6
@@ -67,11 +69,15 @@ def test_yaw_rotates_the_hand_about_z_and_xyz_still_works(yenv):
     # xyz control with a turned hand moves it in the world frame, exactly ACTION_SCALE per step
     m0 = np.asarray(s.data.mocap_pos[0])
     s3 = _run(step, s, [1, 0, -0.5, 0, -1], 5)
-    np.testing.assert_allclose(np.asarray(s3.data.mocap_pos[0]) - m0, [5 * ACTION_SCALE, 0, -2.5 * ACTION_SCALE],
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(s3.data.mocap_pos[0]) - m0, [5 * ACTION_SCALE, 0, -2.5 * ACTION_SCALE], atol=1e-6
+    )
     s3 = _run(step, s3, [0, 0, 0, 0, -1], 5)
-    np.testing.assert_allclose(np.asarray(env.hand_pos(s3.data)) - np.asarray(env.hand_pos(s.data)),
-                               [5 * ACTION_SCALE, 0, -2.5 * ACTION_SCALE], atol=0.003)
+    np.testing.assert_allclose(
+        np.asarray(env.hand_pos(s3.data)) - np.asarray(env.hand_pos(s.data)),
+        [5 * ACTION_SCALE, 0, -2.5 * ACTION_SCALE],
+        atol=0.003,
+    )
     assert abs(float(env.hand_yaw(s3.data)) - want) < 0.01  # translation keeps the yaw
 
 
@@ -87,7 +93,9 @@ def test_dyaw_zero_is_the_default_env_bit_for_bit(yenv):
         s = step(s, jnp.asarray(np.insert(a, 3, 0.0)))
         sd = dstep(sd, jnp.asarray(a))
     for k in ("qpos", "qvel", "mocap_pos", "mocap_quat", "xpos"):
-        np.testing.assert_array_equal(np.asarray(getattr(s.data, k)), np.asarray(getattr(sd.data, k)), err_msg=k)
+        np.testing.assert_array_equal(
+            np.asarray(getattr(s.data, k)), np.asarray(getattr(sd.data, k)), err_msg=k
+        )
     v, vd = np.asarray(sv(s.data)), np.asarray(dsv(sd.data))
     np.testing.assert_array_equal(v[[0, 1, 2, 4]], vd)
 
@@ -105,14 +113,20 @@ def test_fingers_close_and_open_with_a_turned_hand(yenv):
     yaw = float(env.hand_yaw(s.data))
     assert abs(yaw + 16 * YAW_SCALE) < 0.01
     # fingers open along the turned hand's y axis
-    np.testing.assert_allclose(sep[:2] / np.linalg.norm(sep[:2]), [-np.sin(yaw), np.cos(yaw)], atol=0.01)
+    np.testing.assert_allclose(
+        sep[:2] / np.linalg.norm(sep[:2]), [-np.sin(yaw), np.cos(yaw)], atol=0.01
+    )
 
 
 def test_yaw_is_clipped_to_the_limit(yenv):
     env, reset, step, _ = yenv
     s = reset(jax.random.PRNGKey(4))
     for sign in (1.0, -1.0):
-        near = s.replace(data=s.data.replace(mocap_quat=s.data.mocap_quat.at[0].set(yaw_quat(sign * (YAW_LIMIT - 0.01)))))
+        near = s.replace(
+            data=s.data.replace(
+                mocap_quat=s.data.mocap_quat.at[0].set(yaw_quat(sign * (YAW_LIMIT - 0.01)))
+            )
+        )
         t = _run(step, near, [0, 0, 0, sign * 5.0, -1], 3)  # |dyaw| > 1 is clipped to 1 too
         assert abs(float(env.mocap_yaw(t.data)) - sign * YAW_LIMIT) < 1e-5
     # from yaw 0, 40 steps at full rate would be 2 rad: stops at the limit, and the hand follows
@@ -131,7 +145,9 @@ def test_expert_with_yaw_succeeds_and_holds_yaw_zero(yenv):
     assert np.all(act[..., 3] == 0) and np.abs(st[..., 3]).max() < 0.02
     # started turned, the expert steers the commanded yaw back to 0
     s = reset(jax.random.PRNGKey(6))
-    s = s.replace(data=s.data.replace(mocap_quat=s.data.mocap_quat.at[0].set(yaw_quat(jnp.float32(0.3)))))
+    s = s.replace(
+        data=s.data.replace(mocap_quat=s.data.mocap_quat.at[0].set(yaw_quat(jnp.float32(0.3))))
+    )
     a, _ = jax.jit(env.expert)(s, env.expert_init())
     assert a.shape == (5,) and float(a[3]) == -1.0
 
@@ -141,7 +157,9 @@ def test_execute_chunk_takes_the_first_action_dim_dims(yenv):
 
     env, reset, _, _ = yenv
     s = jax.vmap(reset)(jax.random.split(jax.random.PRNGKey(7), 1))
-    a = jnp.zeros((1, 3, 24)).at[:, :, 3].set(1.0).at[:, :, 4].set(-1.0).at[:, :, 5:].set(0.7)  # padded model dims
+    a = (
+        jnp.zeros((1, 3, 24)).at[:, :, 3].set(1.0).at[:, :, 4].set(-1.0).at[:, :, 5:].set(0.7)
+    )  # padded model dims
     z = jnp.zeros((1,), bool)
     s, _, _, _ = jax.jit(execute_chunk(env, env.max_steps))(s, z, z, jnp.zeros((1,), jnp.int32), a)
     assert abs(float(env.mocap_yaw(jax.tree.map(lambda x: x[0], s.data))) - 3 * YAW_SCALE) < 1e-5
@@ -154,12 +172,33 @@ def test_generate_with_yaw_writes_5_dim_features(tmp_path):
     from evojax.data.lerobot import LeRobotDataset
     from evojax.envs import generate
 
-    generate.main(["--tasks", TASK, "--episodes", "1", "--batch", "2", "--image-size", "16", "--seed", "3",
-                   "--image-storage", "parquet", "--yaw", "--out", str(tmp_path)])
+    generate.main(
+        [
+            "--tasks",
+            TASK,
+            "--episodes",
+            "1",
+            "--batch",
+            "2",
+            "--image-size",
+            "16",
+            "--seed",
+            "3",
+            "--image-storage",
+            "parquet",
+            "--yaw",
+            "--out",
+            str(tmp_path),
+        ]
+    )
     info = json.loads((tmp_path / TASK / "meta" / "info.json").read_text())
-    assert info["features"]["action"]["shape"] == [5] and info["features"]["observation.state"]["shape"] == [5]
+    assert info["features"]["action"]["shape"] == [5] and info["features"]["observation.state"][
+        "shape"
+    ] == [5]
     ds = LeRobotDataset(tmp_path / TASK)
     cols = ds.read_episode_columns(ds.episodes[0], ["observation.state", "action"])
     n = len(cols["action"])
     assert cols["action"].shape == (n, 5) and cols["observation.state"].shape == (n, 5)
-    assert np.all(cols["action"][:, 3] == 0) and np.abs(cols["observation.state"][:, 3]).max() < 0.02
+    assert (
+        np.all(cols["action"][:, 3] == 0) and np.abs(cols["observation.state"][:, 3]).max() < 0.02
+    )

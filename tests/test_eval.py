@@ -7,8 +7,13 @@ import numpy as np
 import pytest
 
 from evojax import envs
-from evojax.evaluation.mjx_rollout import (evojax_policy, expert_policy, make_rollout, random_policy,
-                                           wilson_interval)
+from evojax.evaluation.mjx_rollout import (
+    evojax_policy,
+    expert_policy,
+    make_rollout,
+    random_policy,
+    wilson_interval,
+)
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +29,9 @@ def test_chunked_execution_and_masking_match_a_python_loop(env):
         steps = jnp.arange(k, dtype=jnp.float32)[None, :, None] * 0.1
         return jnp.clip(base[:, None, :] * 0.5 + steps, -1, 1), carry + 1
 
-    fn = make_rollout(env, policy, lambda n: jnp.zeros(()), num_envs=b, execute_steps=k, max_steps=max_steps)
+    fn = make_rollout(
+        env, policy, lambda n: jnp.zeros(()), num_envs=b, execute_steps=k, max_steps=max_steps
+    )
     ok, length, _ = fn(jax.random.key(3))
 
     # reference: the same resets, one env at a time, a plain Python loop
@@ -49,7 +56,9 @@ def test_chunked_execution_and_masking_match_a_python_loop(env):
 
 def test_expert_through_the_evaluator_succeeds_and_random_fails(env):
     pol, init = expert_policy(env)
-    ok, length, frames = make_rollout(env, pol, init, num_envs=4, execute_steps=1, video_envs=1)(jax.random.key(0))
+    ok, length, frames = make_rollout(env, pol, init, num_envs=4, execute_steps=1, video_envs=1)(
+        jax.random.key(0)
+    )
     assert bool(np.all(ok)) and np.all(np.asarray(length) < env.max_steps)
     assert frames.shape[1:] == (1, 2, 16, 16, 3) and frames.dtype == np.uint8
     pol, init = random_policy(8)
@@ -68,12 +77,20 @@ def _tiny_policy(env, **kw):
     from evojax.models import evo_depth as ed
 
     cfg = ed.EvoDepthConfig.tiny()
-    cfg = dataclasses.replace(cfg, expert=dataclasses.replace(cfg.expert, per_action_dim=4, state_dim=6))
+    cfg = dataclasses.replace(
+        cfg, expert=dataclasses.replace(cfg.expert, per_action_dim=4, state_dim=6)
+    )
     variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 1, 3))
-    builder = PromptBuilder(load_tokenizer(), num_views=3, tokens_per_image=cfg.backbone.vision.tokens_per_image,
-                            max_length=64)
+    builder = PromptBuilder(
+        load_tokenizer(),
+        num_views=3,
+        tokens_per_image=cfg.backbone.vision.tokens_per_image,
+        max_length=64,
+    )
     kw.setdefault("norm_stats", None)
-    pol, init = evojax_policy(ed.EvoDepth(cfg), env, prompt_builder=builder, num_views=3, num_steps=2, **kw)
+    pol, init = evojax_policy(
+        ed.EvoDepth(cfg), env, prompt_builder=builder, num_views=3, num_steps=2, **kw
+    )
     return pol, init, variables
 
 
@@ -81,8 +98,13 @@ def test_tiny_evojax_policy_in_the_loop(env):
     from evojax.models import evo_depth as ed
 
     with pytest.raises(ValueError, match="per_action_dim >= 4"):
-        evojax_policy(ed.EvoDepth(ed.EvoDepthConfig.tiny()), env, prompt_builder=None, norm_stats=None,
-                      num_views=3)
+        evojax_policy(
+            ed.EvoDepth(ed.EvoDepthConfig.tiny()),
+            env,
+            prompt_builder=None,
+            norm_stats=None,
+            num_views=3,
+        )
     pol, init, variables = _tiny_policy(env)
     run = make_rollout(env, pol, init, num_envs=2, execute_steps=5, max_steps=10)
     ok, length, _ = run(jax.random.key(2), variables)
@@ -116,7 +138,9 @@ def test_rollout_sharded_over_local_devices_equals_one_device(env):
     one = make_rollout(env, pol, init, **kw)(jax.random.key(4), variables)
     split = make_rollout(env, pol, init, shard=True, **kw)(jax.random.key(4), variables)
     for a, b in zip(one, split):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2)  # frames: uint8, ±1 from fusion
+        np.testing.assert_allclose(
+            np.asarray(a), np.asarray(b), atol=2
+        )  # frames: uint8, ±1 from fusion
     np.testing.assert_array_equal(np.asarray(one[1]), np.asarray(split[1]))
     assert len(split[0].sharding.device_set) == n
     with pytest.raises(ValueError, match="multiple of the device count"):
@@ -133,9 +157,12 @@ def test_wilson_interval():
 
 def test_evojax_policy_uses_the_named_embodiments_stats(env):
     """With several embodiments in norm_stats the policy needs one named; its bounds normalize the state."""
+
     def arm(scale):
-        return {"observation.state": {"min": [-scale] * 4, "max": [scale] * 4},
-                "action": {"min": [-scale] * 4, "max": [scale] * 4}}
+        return {
+            "observation.state": {"min": [-scale] * 4, "max": [scale] * 4},
+            "action": {"min": [-scale] * 4, "max": [scale] * 4},
+        }
 
     stats = {"big": arm(4.0), "unit": arm(1.0)}
     with pytest.raises(ValueError, match=r"2 embodiments \['big', 'unit'\]; pick one"):
@@ -146,7 +173,15 @@ def test_evojax_policy_uses_the_named_embodiments_stats(env):
     obs = jax.vmap(env.observe)(states)
     big, _, _ = _tiny_policy(env, norm_stats=stats, embodiment="big")
     unit, _, _ = _tiny_policy(env, norm_stats=stats, embodiment="unit")
-    np.testing.assert_allclose(np.asarray(big.model_inputs(obs)["state"])[:, :4],
-                               np.asarray(obs["state"]) / 4.0, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(np.asarray(unit.model_inputs(obs)["state"])[:, :4], np.asarray(obs["state"]),
-                               rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(big.model_inputs(obs)["state"])[:, :4],
+        np.asarray(obs["state"]) / 4.0,
+        rtol=1e-5,
+        atol=1e-6,
+    )
+    np.testing.assert_allclose(
+        np.asarray(unit.model_inputs(obs)["state"])[:, :4],
+        np.asarray(obs["state"]),
+        rtol=1e-5,
+        atol=1e-6,
+    )

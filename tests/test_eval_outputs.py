@@ -18,8 +18,12 @@ def test_episode_gif_marks_the_outcome_after_the_episode_ends(tmp_path):
     import eval as eval_cli
 
     frames, cams = _frames(), ("external_cam", "wrist_cam")
-    ok = eval_cli._episode_gif(frames, cams, "press the button", 4, True, 17, str(tmp_path / "s.gif"))
-    bad = eval_cli._episode_gif(frames, cams, "press the button", 4, False, 17, str(tmp_path / "f.gif"))
+    ok = eval_cli._episode_gif(
+        frames, cams, "press the button", 4, True, 17, str(tmp_path / "s.gif")
+    )
+    bad = eval_cli._episode_gif(
+        frames, cams, "press the button", 4, False, 17, str(tmp_path / "f.gif")
+    )
     s, f = _gif(ok), _gif(bad)
     assert len(s) == len(f) == 7  # 10 recorded; ends at step 17 (chunk 5 of K=4), then 2 more
     assert s[0].size == (2 * 192, 192 + 30)  # two views side by side under a text strip
@@ -29,15 +33,17 @@ def test_episode_gif_marks_the_outcome_after_the_episode_ends(tmp_path):
     green = pix(s[-1])[..., 1].astype(int) - pix(s[-1])[..., 0]
     red = pix(f[-1])[..., 0].astype(int) - pix(f[-1])[..., 1]
     assert green.max() > 100 and red.max() > 100
-    label = np.asarray(s[0])[30:43, 192:192 + 60]  # the second view's camera label
+    label = np.asarray(s[0])[30:43, 192 : 192 + 60]  # the second view's camera label
     assert (label > 200).all(axis=-1).any()
 
 
 def test_success_plot_draws_points_on_a_full_axis(tmp_path):
     import eval as eval_cli
 
-    rows = [dict(name="a/default", successes=0, episodes=4, success_rate=0.0, ci95=(0.0, 0.49)),
-            dict(name="b/default", successes=9, episodes=10, success_rate=0.9, ci95=(0.6, 0.98))]
+    rows = [
+        dict(name="a/default", successes=0, episodes=4, success_rate=0.0, ci95=(0.0, 0.49)),
+        dict(name="b/default", successes=9, episodes=10, success_rate=0.9, ci95=(0.6, 0.98)),
+    ]
     path = str(tmp_path / "success.png")
     eval_cli._plot(rows, path)
     im = np.asarray(Image.open(path).convert("RGB")).astype(int)

@@ -27,11 +27,21 @@ def test_full_preset_param_count_and_output_shapes():
     assert count(shapes["buffers"]) == 1000 * 896 + 50 * 896
     model = ed.EvoDepth(cfg)
     args = ed.example_inputs(cfg, 2, 3, seq_len=1024)
-    ctx, mask = jax.eval_shape(lambda v: model.apply(v, *args[:4], method=ed.EvoDepth.prefix), shapes)
+    ctx, mask = jax.eval_shape(
+        lambda v: model.apply(v, *args[:4], method=ed.EvoDepth.prefix), shapes
+    )
     assert ctx.shape == (2, 1024, 896) and mask.shape == (2, 1024)
-    obs = dict(images=args[0], image_mask=args[1], input_ids=args[2], attention_mask=args[3], state=args[4],
-               action_mask=jnp.ones((2, 24), bool))
-    chunk = jax.eval_shape(lambda v: ed.sample_chunk(model, v, obs, jax.random.key(0)), meta.unbox(shapes))
+    obs = dict(
+        images=args[0],
+        image_mask=args[1],
+        input_ids=args[2],
+        attention_mask=args[3],
+        state=args[4],
+        action_mask=jnp.ones((2, 24), bool),
+    )
+    chunk = jax.eval_shape(
+        lambda v: ed.sample_chunk(model, v, obs, jax.random.key(0)), meta.unbox(shapes)
+    )
     assert chunk.shape == (2, 50, 24) and chunk.dtype == jnp.float32
 
 
@@ -52,11 +62,15 @@ def _tiny_batch(cfg, b=2, seed=0):
     e = cfg.expert
     action_mask = np.ones(actions.shape, bool)
     action_mask[1, :, -1] = False
-    return dict(images=jnp.asarray(images), image_mask=jnp.asarray(image_mask), input_ids=ids,
-                attention_mask=jnp.asarray(attn),
-                state=jnp.asarray(rng.uniform(-1, 1, (b, e.state_dim)), jnp.float32),
-                actions=jnp.asarray(rng.uniform(-1, 1, actions.shape) * action_mask, jnp.float32),
-                action_mask=jnp.asarray(action_mask))
+    return dict(
+        images=jnp.asarray(images),
+        image_mask=jnp.asarray(image_mask),
+        input_ids=ids,
+        attention_mask=jnp.asarray(attn),
+        state=jnp.asarray(rng.uniform(-1, 1, (b, e.state_dim)), jnp.float32),
+        actions=jnp.asarray(rng.uniform(-1, 1, actions.shape) * action_mask, jnp.float32),
+        action_mask=jnp.asarray(action_mask),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -78,9 +92,15 @@ def test_loss_is_finite_differentiable_and_depends_on_depth(tiny):
         assert max(float(jnp.abs(x).max()) for x in jax.tree_util.tree_leaves(g[name])) > 0, name
     # deterministic loss with fixed t and noise is reproducible and rng-independent
     t = jnp.array([0.3, 0.7])
-    noise = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, batch["actions"].shape), jnp.float32)
-    l1, _ = ed.policy_loss(model, variables, batch, jax.random.key(2), deterministic=True, t=t, noise=noise)
-    l2, _ = ed.policy_loss(model, variables, batch, jax.random.key(3), deterministic=True, t=t, noise=noise)
+    noise = jnp.asarray(
+        np.random.default_rng(1).uniform(-1, 1, batch["actions"].shape), jnp.float32
+    )
+    l1, _ = ed.policy_loss(
+        model, variables, batch, jax.random.key(2), deterministic=True, t=t, noise=noise
+    )
+    l2, _ = ed.policy_loss(
+        model, variables, batch, jax.random.key(3), deterministic=True, t=t, noise=noise
+    )
     assert float(l1) == float(l2)
 
 
@@ -89,19 +109,38 @@ def test_sampler_matches_prefix_plus_expert(tiny):
     batch = _tiny_batch(cfg)
     obs = {k: batch[k] for k in ("images", "image_mask", "input_ids", "attention_mask", "state")}
     obs["action_mask"] = batch["action_mask"][:, 0]
-    x0 = jnp.asarray(np.random.default_rng(2).uniform(-1, 1, (2, cfg.expert.action_dim)), jnp.float32)
+    x0 = jnp.asarray(
+        np.random.default_rng(2).uniform(-1, 1, (2, cfg.expert.action_dim)), jnp.float32
+    )
     chunk = ed.sample_chunk(model, variables, obs, x0=x0, num_steps=4)
     assert chunk.shape == (2, cfg.expert.horizon, cfg.expert.per_action_dim)
     # manual Euler loop over the uncached full forward
-    ctx, _ = model.apply(variables, obs["images"], obs["image_mask"], obs["input_ids"], obs["attention_mask"],
-                         method=ed.EvoDepth.prefix)
-    m = jnp.broadcast_to(obs["action_mask"][:, None, :], (2, cfg.expert.horizon, cfg.expert.per_action_dim))
+    ctx, _ = model.apply(
+        variables,
+        obs["images"],
+        obs["image_mask"],
+        obs["input_ids"],
+        obs["attention_mask"],
+        method=ed.EvoDepth.prefix,
+    )
+    m = jnp.broadcast_to(
+        obs["action_mask"][:, None, :], (2, cfg.expert.horizon, cfg.expert.per_action_dim)
+    )
     x = x0
     for k in range(4):
-        v = model.apply(variables, ctx, obs["state"], x.reshape(m.shape) * m, None, method=ed.EvoDepth.head,
-                        time_index=jnp.full((2,), int(1000 * k / 4)))
+        v = model.apply(
+            variables,
+            ctx,
+            obs["state"],
+            x.reshape(m.shape) * m,
+            None,
+            method=ed.EvoDepth.head,
+            time_index=jnp.full((2,), int(1000 * k / 4)),
+        )
         x = x + v / 4
-    np.testing.assert_allclose(np.asarray(chunk).reshape(2, -1), np.asarray(x), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(chunk).reshape(2, -1), np.asarray(x), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_film_modulates_and_evo1_skips_it(tiny):
@@ -110,12 +149,16 @@ def test_film_modulates_and_evo1_skips_it(tiny):
     args = (batch["images"], batch["image_mask"], batch["input_ids"], batch["attention_mask"])
     ctx, _ = model.apply(variables, *args, method=ed.EvoDepth.prefix)
     evo1 = ed.EvoDepth(dataclasses.replace(cfg, use_depth=False))
-    v1 = {"params": {k: variables["params"][k] for k in ("vlm", "action_head")}, "buffers": variables["buffers"]}
+    v1 = {
+        "params": {k: variables["params"][k] for k in ("vlm", "action_head")},
+        "buffers": variables["buffers"],
+    }
     ctx1, _ = evo1.apply(v1, *args, method=ed.EvoDepth.prefix)
     assert ctx.shape == ctx1.shape and not np.allclose(ctx, ctx1)
 
     def parts(m, images, image_mask, ids, attn):
         from evojax.models.preprocess import preprocess_da3
+
         h = m.vlm(ed.vit_pixels(images, 56, jnp.float32), ids, attn, image_mask)
         return h, m.sem(m.idem(preprocess_da3(images, process_res=56)), image_mask)
 
@@ -134,8 +177,14 @@ def _vit_inputs(cfg, variables, batch):
         return next_fun(*args, **kwargs)
 
     with nn.intercept_methods(record):
-        ed.EvoDepth(cfg).apply(variables, batch["images"], batch["image_mask"], batch["input_ids"],
-                               batch["attention_mask"], method=ed.EvoDepth.prefix)
+        ed.EvoDepth(cfg).apply(
+            variables,
+            batch["images"],
+            batch["image_mask"],
+            batch["input_ids"],
+            batch["attention_mask"],
+            method=ed.EvoDepth.prefix,
+        )
     (pixels,) = seen
     return pixels
 
@@ -157,6 +206,7 @@ def test_vit_pixels_are_bf16_rounded_as_the_reference_unless_switched_off(tiny):
     switched_off = _vit_inputs(dataclasses.replace(cfg, vit_pixels_bf16=False), variables, batch)
     np.testing.assert_array_equal(switched_off.reshape(exact.shape), exact)
     from evojax.training.model_config import build_model_config, model_section
+
     section = model_section("tiny")
     assert build_model_config(section).vit_pixels_bf16
     section.vit_pixels_bf16 = False

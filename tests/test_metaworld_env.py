@@ -6,8 +6,8 @@ import pytest
 
 pytest.importorskip("metaworld")
 
-from evojax.evaluation import metaworld_client as mw  # noqa: E402
-from evojax.evaluation import metaworld_compat as compat  # noqa: E402
+from evojax.evaluation import metaworld_client as mw
+from evojax.evaluation import metaworld_compat as compat
 
 WELD_XML = """<mujoco><worldbody><body name="m" mocap="true"/>
 <body name="b"><freejoint/><geom size=".1"/></body></worldbody>

@@ -13,9 +13,9 @@ import time
 
 import numpy as np
 import pytest
+from multiprocess import ROOT, free_port, launch, log_tail, process_env, tiny_mp_config, wait_all
 
 from evojax import distributed
-from multiprocess import ROOT, free_port, launch, log_tail, process_env, tiny_mp_config, wait_all
 
 RUN_TIMEOUT_S = 900  # a guard against a hung group only; runs take well under it
 # A killed peer is detected by the heartbeat (10 s in tiny_mp_config) or sooner by a failed collective;
@@ -24,6 +24,7 @@ LOST_PROCESS_BOUND_S = 60
 
 
 # ---------------------------------------------------------------- unit tests (no process group)
+
 
 def test_should_initialize_follows_mode_and_launcher_variables():
     assert not distributed.should_initialize("auto", {})
@@ -37,13 +38,31 @@ def test_should_initialize_follows_mode_and_launcher_variables():
         distributed.should_initialize("yes", {})
 
 
-@pytest.mark.parametrize("env, message", [
-    ({"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1", "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "2"},
-     r"JAX_PROCESS_ID=2 is not in \[0, JAX_NUM_PROCESSES=2\)"),
-    ({"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1", "JAX_NUM_PROCESSES": "2"}, "JAX_PROCESS_ID is not"),
-    ({"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1", "JAX_NUM_PROCESSES": "two", "JAX_PROCESS_ID": "0"},
-     "JAX_NUM_PROCESSES='two': expected an integer"),
-])
+@pytest.mark.parametrize(
+    "env, message",
+    [
+        (
+            {
+                "JAX_COORDINATOR_ADDRESS": "127.0.0.1:1",
+                "JAX_NUM_PROCESSES": "2",
+                "JAX_PROCESS_ID": "2",
+            },
+            r"JAX_PROCESS_ID=2 is not in \[0, JAX_NUM_PROCESSES=2\)",
+        ),
+        (
+            {"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1", "JAX_NUM_PROCESSES": "2"},
+            "JAX_PROCESS_ID is not",
+        ),
+        (
+            {
+                "JAX_COORDINATOR_ADDRESS": "127.0.0.1:1",
+                "JAX_NUM_PROCESSES": "two",
+                "JAX_PROCESS_ID": "0",
+            },
+            "JAX_NUM_PROCESSES='two': expected an integer",
+        ),
+    ],
+)
 def test_inconsistent_launcher_variables_fail_before_connecting(env, message):
     with pytest.raises(distributed.DistributedInitError, match=message):
         distributed.initialize("auto", env=env)
@@ -59,17 +78,22 @@ def test_data_positions_map_across_process_counts_or_fail_clearly():
     assert state(sharded, 1, 2, global_position=False) == {"pos": 9}
     # equal per-shard positions still mean other samples under another shard count
     for meta in (sharded, same):
-        with pytest.raises(ValueError, match="per process for 2 processes; this run has 1.*cannot be mapped"):
+        with pytest.raises(
+            ValueError, match="per process for 2 processes; this run has 1.*cannot be mapped"
+        ):
             state(meta, 0, 1, global_position=False)
 
 
 # ---------------------------------------------------------------- multi-process runs
 
+
 def _flat(params):
     import jax
 
-    return {"/".join(str(getattr(k, "key", k)) for k in path): np.asarray(x)
-            for path, x in jax.tree_util.tree_flatten_with_path(params)[0]}
+    return {
+        "/".join(str(getattr(k, "key", k)) for k in path): np.asarray(x)
+        for path, x in jax.tree_util.tree_flatten_with_path(params)[0]
+    }
 
 
 def _load(out_json, workdir):
@@ -134,8 +158,12 @@ def init_dir(tmp_path_factory):
 
     tmp = tmp_path_factory.mktemp("mp_init")
     trainer = Trainer(tiny_mp_config(tmp / "unused"))
-    return save_checkpoint(str(tmp / "init"), trainer.model_cfg, jax.device_get(trainer.state.variables()),
-                           prompt_length=64)
+    return save_checkpoint(
+        str(tmp / "init"),
+        trainer.model_cfg,
+        jax.device_get(trainer.state.variables()),
+        prompt_length=64,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -146,7 +174,12 @@ def one_process(init_dir, tmp_path_factory):
     wd = tmp_path_factory.mktemp("mp_ref")
     trainer = Trainer(tiny_mp_config(wd, init_from=init_dir))
     summary = trainer.run()
-    return {"workdir": wd, "losses": summary["losses"], "params": _flat_params(trainer), "init": init_dir}
+    return {
+        "workdir": wd,
+        "losses": summary["losses"],
+        "params": _flat_params(trainer),
+        "init": init_dir,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -162,12 +195,19 @@ def test_two_processes_train_as_one(one_process, two_process):
     print(f"2-process run: {two_process['wall_s']:.1f} s")
 
 
-@pytest.mark.skip(reason="written, not yet run to completion on the 2-core box (each 2-process launch took ~10 min under load)")
+@pytest.mark.skip(
+    reason="written, not yet run to completion on the 2-core box (each 2-process launch took ~10 min under load)"
+)
 def test_killed_process_stops_the_other_and_resume_reproduces_the_run(one_process, tmp_path):
     wd = tmp_path / "wd"
     out = str(tmp_path / "killed.json")
-    argv = ["tests/multiprocess.py", out, f"workdir={str(wd)!r}", "hold_after_save=2",
-            f"init_from={one_process['init']!r}"]
+    argv = [
+        "tests/multiprocess.py",
+        out,
+        f"workdir={str(wd)!r}",
+        "hold_after_save=2",
+        f"init_from={one_process['init']!r}",
+    ]
     procs = launch(argv, 2, 4, str(tmp_path / "killed"))
     held = out + ".held2"
     deadline = time.monotonic() + RUN_TIMEOUT_S
@@ -187,7 +227,9 @@ def test_killed_process_stops_the_other_and_resume_reproduces_the_run(one_proces
     print(f"process 0 exited {code0} {lost_s:.1f} s after process 1 was killed")
     shutil.copytree(wd, tmp_path / "wd_copy")  # the step-2 checkpoint, for the 2 -> 1 restore below
 
-    resumed = _run_group(tmp_path, "resumed", workdir=str(wd), resume=True, init_from=one_process["init"])
+    resumed = _run_group(
+        tmp_path, "resumed", workdir=str(wd), resume=True, init_from=one_process["init"]
+    )
     assert resumed["start_step"] == 2
     _assert_losses_close(resumed["losses"], one_process["losses"][2:])
     _assert_params_equal(resumed["params"], one_process["params"])
@@ -195,20 +237,26 @@ def test_killed_process_stops_the_other_and_resume_reproduces_the_run(one_proces
     # 2 -> 1: the 2-process step-2 checkpoint resumed by one process with 8 devices
     from evojax.training.trainer import Trainer
 
-    single = Trainer(tiny_mp_config(tmp_path / "wd_copy", resume=True, init_from=one_process["init"]))
+    single = Trainer(
+        tiny_mp_config(tmp_path / "wd_copy", resume=True, init_from=one_process["init"])
+    )
     assert single.start_step == 2
     summary = single.run()
     _assert_losses_close(summary["losses"], one_process["losses"][2:])
     _assert_params_equal(_flat_params(single), one_process["params"])
 
 
-@pytest.mark.skip(reason="written, not yet run to completion on the 2-core box (each 2-process launch took ~10 min under load)")
+@pytest.mark.skip(
+    reason="written, not yet run to completion on the 2-core box (each 2-process launch took ~10 min under load)"
+)
 def test_one_process_checkpoint_resumes_in_two(one_process, tmp_path):
     wd = tmp_path / "wd"
     shutil.copytree(one_process["workdir"], wd)
     shutil.rmtree(wd / "checkpoints" / "4")  # keep the step-2 checkpoint only
     shutil.rmtree(wd / "final")
-    resumed = _run_group(tmp_path, "resumed", workdir=str(wd), resume=True, init_from=one_process["init"])
+    resumed = _run_group(
+        tmp_path, "resumed", workdir=str(wd), resume=True, init_from=one_process["init"]
+    )
     assert resumed["start_step"] == 2
     _assert_losses_close(resumed["losses"], one_process["losses"][2:])
     _assert_params_equal(resumed["params"], one_process["params"])
@@ -217,12 +265,22 @@ def test_one_process_checkpoint_resumes_in_two(one_process, tmp_path):
 def test_unreachable_coordinator_fails_at_start_with_a_clear_error(tmp_path):
     env = process_env(2, 1, 4, free_port())  # process 1 of 2; nobody runs process 0
     t0 = time.monotonic()
-    r = subprocess.run([sys.executable, "train.py", "--config=stage1", "--config.distributed_init_timeout_s=3",
-                        f"--config.workdir={tmp_path}"], cwd=ROOT, env=env, capture_output=True, text=True,
-                       timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "train.py",
+            "--config=stage1",
+            "--config.distributed_init_timeout_s=3",
+            f"--config.workdir={tmp_path}",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     elapsed = time.monotonic() - t0
     assert r.returncode != 0
     assert "distributed: the coordinator cannot be reached" in r.stderr, r.stderr[-2000:]
     assert "process 1 of 2" in r.stderr and "within 3 s" in r.stderr
     assert elapsed < 60, elapsed
-

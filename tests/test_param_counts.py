@@ -18,8 +18,12 @@ def test_full_backbone_param_counts():
     cfg = BackboneConfig.full()
     b, v, length = 1, 3, 1024
     s = cfg.vision.image_size
-    args = (jnp.zeros((b, v, s, s, 3)), jnp.zeros((b, length), jnp.int32), jnp.ones((b, length), bool),
-            jnp.ones((b, v), bool))
+    args = (
+        jnp.zeros((b, v, s, s, 3)),
+        jnp.zeros((b, length), jnp.int32),
+        jnp.ones((b, length), bool),
+        jnp.ones((b, v), bool),
+    )
     shapes = jax.eval_shape(lambda: VLBackbone(cfg).init(jax.random.key(0), *args))["params"]
     assert count(shapes["vision"]["vision_model"]) == 304_012_288
     assert count(shapes["vision"]["mlp1"]) == 4_482_816
@@ -35,6 +39,11 @@ def test_params_carry_logical_axes_and_scan_stacks_them():
     leaves = jax.tree_util.tree_leaves(boxed, is_leaf=lambda l: isinstance(l, meta.Partitioned))
     assert leaves and all(isinstance(l, meta.Partitioned) for l in leaves)
     qk = boxed["layers"]["attn"]["q"]["kernel"]
-    assert qk.names == ("layers", "embed", "heads", "head_dim") and qk.value.shape == (4, 1024, 16, 64)
+    assert qk.names == ("layers", "embed", "heads", "head_dim") and qk.value.shape == (
+        4,
+        1024,
+        16,
+        64,
+    )
     proj = jax.eval_shape(lambda: Projector(cfg).init(jax.random.key(0), jnp.zeros((1, 256, 4096))))
     assert count(proj) == 4_482_816

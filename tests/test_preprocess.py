@@ -22,10 +22,12 @@ def natural_image(h, w, seed=0):
     """Smooth gradients, a sinusoid, checker edges, a saturated block and noise, as uint8 (h, w, 3)."""
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    img = np.stack([255 * xx / w, 255 * yy / h, 127 + 100 * np.sin(xx / 7.0) * np.cos(yy / 11.0)], -1)
+    img = np.stack(
+        [255 * xx / w, 255 * yy / h, 127 + 100 * np.sin(xx / 7.0) * np.cos(yy / 11.0)], -1
+    )
     img[(xx // 32 + yy // 32) % 2 == 0] *= 0.6
-    img[h // 3:h // 2, w // 4:w // 2] = [250, 10, 30]
-    img[h // 2:h // 2 + 3, :] = 255
+    img[h // 3 : h // 2, w // 4 : w // 2] = [250, 10, 30]
+    img[h // 2 : h // 2 + 3, :] = 255
     img += rng.normal(0, 12, img.shape)
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
 
@@ -52,17 +54,30 @@ def diff_stats(a, b):
 def test_identity_at_same_size(method):
     img = natural_image(37, 53)
     np.testing.assert_array_equal(ours(img, (37, 53), method), img)
-    np.testing.assert_array_equal(np.asarray(P.resize_images(img, (37, 53), method, quantize=False)), img)
+    np.testing.assert_array_equal(
+        np.asarray(P.resize_images(img, (37, 53), method, quantize=False)), img
+    )
     for n in (5, 37, 53):
         np.testing.assert_allclose(P.resize_matrix(n, n, method), np.eye(n), atol=0)
 
 
-@pytest.mark.parametrize("src,dst", [((480, 640), (448, 448)), ((256, 256), (448, 448)), ((256, 256), (504, 504)),
-                                     ((448, 448), (224, 224)), ((600, 448), (448, 448)), ((448, 600), (448, 448))])
+@pytest.mark.parametrize(
+    "src,dst",
+    [
+        ((480, 640), (448, 448)),
+        ((256, 256), (448, 448)),
+        ((256, 256), (504, 504)),
+        ((448, 448), (224, 224)),
+        ((600, 448), (448, 448)),
+        ((448, 600), (448, 448)),
+    ],
+)
 def test_pil_bicubic_is_bit_exact_to_pillow(src, dst):
     img = natural_image(*src, seed=src[0])
     got = ours(img, dst, "pil_bicubic")
-    np.testing.assert_array_equal(got, np.asarray(Image.fromarray(img).resize(dst[::-1], Image.BICUBIC)))
+    np.testing.assert_array_equal(
+        got, np.asarray(Image.fromarray(img).resize(dst[::-1], Image.BICUBIC))
+    )
     np.testing.assert_array_equal(got, pillow_two_pass(img, dst))
 
 
@@ -70,25 +85,43 @@ def test_pil_bicubic_keeps_pillow12_pass_order():
     # Height shrinks, width grows: Pillow 13 runs its vertical pass first (python-pillow/Pillow#9549);
     # the reference's Pillow (<= 12) and evojax run horizontal first.
     img = natural_image(448, 448, seed=3)
-    np.testing.assert_array_equal(ours(img, (378, 504), "pil_bicubic"), pillow_two_pass(img, (378, 504)))
+    np.testing.assert_array_equal(
+        ours(img, (378, 504), "pil_bicubic"), pillow_two_pass(img, (378, 504))
+    )
 
 
 def test_pil_bicubic_matrix_is_antialiased_and_normalized():
-    shrink, grow = P.resize_matrix(640, 448, "pil_bicubic"), P.resize_matrix(256, 448, "pil_bicubic")
-    taps = lambda m: (m != 0).sum(axis=1).max()  # noqa: E731
+    shrink, grow = (
+        P.resize_matrix(640, 448, "pil_bicubic"),
+        P.resize_matrix(256, 448, "pil_bicubic"),
+    )
+    taps = lambda m: (m != 0).sum(axis=1).max()
     assert taps(shrink) > taps(grow) == 4  # support widens by 640/448 when shrinking
     np.testing.assert_allclose(shrink.sum(axis=1), 1.0, atol=1e-5)
     assert shrink.dtype == np.float32 and not shrink.flags.writeable
 
 
 @needs_cv2
-@pytest.mark.parametrize("src,dst", [((448, 448), (504, 504)), ((256, 256), (504, 504)), ((480, 640), (378, 504)),
-                                     ((300, 200), (504, 336)), ((448, 448), (448, 504))])
+@pytest.mark.parametrize(
+    "src,dst",
+    [
+        ((448, 448), (504, 504)),
+        ((256, 256), (504, 504)),
+        ((480, 640), (378, 504)),
+        ((300, 200), (504, 336)),
+        ((448, 448), (448, 504)),
+    ],
+)
 def test_cv2_cubic_matches_opencv(src, dst):
     if not cv2.ipp.useIPP():
-        pytest.skip("cv2_cubic follows OpenCV's IPP path (x86 opencv-python default); IPP is off here")
+        pytest.skip(
+            "cv2_cubic follows OpenCV's IPP path (x86 opencv-python default); IPP is off here"
+        )
     img = natural_image(*src, seed=1)
-    got, want = ours(img, dst, "cv2_cubic"), cv2.resize(img, dst[::-1], interpolation=cv2.INTER_CUBIC)
+    got, want = (
+        ours(img, dst, "cv2_cubic"),
+        cv2.resize(img, dst[::-1], interpolation=cv2.INTER_CUBIC),
+    )
     worst, frac = diff_stats(got, want)
     assert worst <= 1 and frac <= 1e-3, (worst, frac)
     # Every pixel that differs sits on a rounding tie (x.5 before quantizing): IPP breaks ties by which
@@ -100,11 +133,22 @@ def test_cv2_cubic_matches_opencv(src, dst):
 
 
 @needs_cv2
-@pytest.mark.parametrize("src,dst", [((480, 640), (378, 504)), ((1000, 1200), (420, 504)), ((1008, 1008), (504, 504)),
-                                     ((1008, 504), (504, 252)), ((720, 1280), (284, 504)), ((504, 1000), (504, 500))])
+@pytest.mark.parametrize(
+    "src,dst",
+    [
+        ((480, 640), (378, 504)),
+        ((1000, 1200), (420, 504)),
+        ((1008, 1008), (504, 504)),
+        ((1008, 504), (504, 252)),
+        ((720, 1280), (284, 504)),
+        ((504, 1000), (504, 500)),
+    ],
+)
 def test_cv2_area_matches_opencv(src, dst):
     img = natural_image(*src, seed=2)
-    worst, frac = diff_stats(ours(img, dst, "cv2_area"), cv2.resize(img, dst[::-1], interpolation=cv2.INTER_AREA))
+    worst, frac = diff_stats(
+        ours(img, dst, "cv2_area"), cv2.resize(img, dst[::-1], interpolation=cv2.INTER_AREA)
+    )
     assert worst <= 1 and frac <= 1e-3, (worst, frac)
 
 
@@ -128,14 +172,18 @@ def _torch_normalize(uint8_hwc):
 
 
 def test_preprocess_internvl_matches_reference_math():
-    views = np.stack([natural_image(448, 448, seed=s) for s in range(3)])  # the reference's 448 views
+    views = np.stack(
+        [natural_image(448, 448, seed=s) for s in range(3)]
+    )  # the reference's 448 views
     got = np.asarray(P.preprocess_internvl(views[None]))
     assert got.shape == (1, 3, 448, 448, 3) and got.dtype == np.float32
     ref = np.stack([_torch_normalize(v) for v in views])
     np.testing.assert_allclose(got[0], ref, rtol=0, atol=1e-6)
     other = natural_image(480, 640, seed=7)
     resized = np.asarray(Image.fromarray(other).resize((448, 448), Image.BICUBIC))
-    np.testing.assert_allclose(np.asarray(P.preprocess_internvl(other)), _torch_normalize(resized), atol=1e-6)
+    np.testing.assert_allclose(
+        np.asarray(P.preprocess_internvl(other)), _torch_normalize(resized), atol=1e-6
+    )
     assert np.asarray(P.preprocess_internvl(other, dtype=jnp.bfloat16)).dtype == jnp.bfloat16
 
 
@@ -165,7 +213,9 @@ def _da3_reference(img):
 
     nh, nw = near(h), near(w)
     if (nh, nw) != (h, w):
-        img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_CUBIC if nh > h or nw > w else cv2.INTER_AREA)
+        img = cv2.resize(
+            img, (nw, nh), interpolation=cv2.INTER_CUBIC if nh > h or nw > w else cv2.INTER_AREA
+        )
     return _torch_normalize(img)
 
 
@@ -191,13 +241,19 @@ def test_jit_and_batches():
         np.testing.assert_array_equal(eager[1, 0], ours(imgs[1, 0], (48, 60), method))
     # XLA may fuse the normalization differently under jit (x/255 becomes x * (1/255)): 1 ulp.
     for f in (P.preprocess_internvl, P.preprocess_da3):
-        np.testing.assert_allclose(np.asarray(jax.jit(f)(imgs)), np.asarray(f(imgs)), rtol=0, atol=1e-6)
+        np.testing.assert_allclose(
+            np.asarray(jax.jit(f)(imgs)), np.asarray(f(imgs)), rtol=0, atol=1e-6
+        )
 
 
 def test_unquantized_resize_skips_rounding_and_clipping():
     img = natural_image(100, 120, seed=4)
     # one Pillow pass (width only), so the only difference is the final round + clip
-    for method, size in (("pil_bicubic", (100, 150)), ("cv2_cubic", (130, 150)), ("cv2_area", (70, 90))):
+    for method, size in (
+        ("pil_bicubic", (100, 150)),
+        ("cv2_cubic", (130, 150)),
+        ("cv2_area", (70, 90)),
+    ):
         raw = np.asarray(P.resize_images(img, size, method, quantize=False))
         assert not np.all(raw == np.round(raw))
         assert np.abs(np.clip(raw, 0, 255) - ours(img, size, method)).max() <= 0.5 + 1e-3
@@ -209,15 +265,21 @@ def test_unit_float_to_uint8_is_exact_for_k_over_255():
     k = np.arange(256, dtype=np.uint8)
     x = torch.from_numpy(k).float().div(255).numpy()  # the dataset's [0, 1] floats
     np.testing.assert_array_equal(np.asarray(P.unit_float_to_uint8(x)), k)
-    np.testing.assert_array_equal(np.asarray(P.unit_float_to_uint8(np.array([-0.2, 1.7], np.float32))), [0, 255])
+    np.testing.assert_array_equal(
+        np.asarray(P.unit_float_to_uint8(np.array([-0.2, 1.7], np.float32))), [0, 255]
+    )
     with pytest.raises(ValueError, match="floating"):
         P.unit_float_to_uint8(k)
 
 
 def test_bad_inputs_raise():
     img = natural_image(8, 8)
-    for bad, match in ((img[..., 0], r"\(\.\.\., H, W, 3\)"), (img[..., :2], r"\(\.\.\., H, W, 3\)"),
-                       (img.astype(np.float32), "uint8"), (img[None, :, :0], "non-empty")):
+    for bad, match in (
+        (img[..., 0], r"\(\.\.\., H, W, 3\)"),
+        (img[..., :2], r"\(\.\.\., H, W, 3\)"),
+        (img.astype(np.float32), "uint8"),
+        (img[None, :, :0], "non-empty"),
+    ):
         with pytest.raises(ValueError, match=match):
             P.resize_images(bad, 4, "pil_bicubic")
     with pytest.raises(ValueError, match="method"):

@@ -34,10 +34,12 @@ def builder(tok):
 
 def _joint(tok, instruction, num_views=3, tokens_per_image=256, max_length=1024):
     """The reference: the whole string tokenized at once, right-truncated and right-padded."""
-    ids = tok.encode(prompt_text(instruction, num_views, tokens_per_image), add_special_tokens=False).ids
+    ids = tok.encode(
+        prompt_text(instruction, num_views, tokens_per_image), add_special_tokens=False
+    ).ids
     ids = ids[:max_length]
     out = np.full(max_length, PAD_ID, np.int32)
-    out[:len(ids)] = ids
+    out[: len(ids)] = ids
     return out, len(ids)
 
 
@@ -54,7 +56,7 @@ def test_layout_for_three_views(tok, builder):
     assert text(0, 5) == ["Image", "-", "1", ":", "Ġ"]
     for start, k in ((5, 1), (269, 2), (533, 3)):
         assert row[start] == IMG_START_ID
-        assert np.all(row[start + 1:start + 257] == IMG_CONTEXT_ID)
+        assert np.all(row[start + 1 : start + 257] == IMG_CONTEXT_ID)
         assert row[start + 257] == IMG_END_ID
         if k > 1:
             assert text(start - 6, start) == ["Ċ", "Image", "-", str(k), ":", "Ġ"]
@@ -63,11 +65,15 @@ def test_layout_for_three_views(tok, builder):
     assert tok.decode(row[792:n].tolist()) == "pick up the cup"
     assert np.all(row[n:] == PAD_ID)
     assert mask[:n].all() and not mask[n:].any()
-    np.testing.assert_array_equal(builder.image_context_positions,
-                                  np.stack([np.arange(6, 262), np.arange(270, 526), np.arange(534, 790)]))
+    np.testing.assert_array_equal(
+        builder.image_context_positions,
+        np.stack([np.arange(6, 262), np.arange(270, 526), np.arange(534, 790)]),
+    )
 
 
-@pytest.mark.parametrize("num_views,tokens_per_image,max_length", [(3, 256, 1024), (2, 4, 64), (1, 1, 40)])
+@pytest.mark.parametrize(
+    "num_views,tokens_per_image,max_length", [(3, 256, 1024), (2, 4, 64), (1, 1, 40)]
+)
 def test_split_tokenization_equals_joint(tok, num_views, tokens_per_image, max_length):
     builder = PromptBuilder(tok, num_views, tokens_per_image, max_length)
     instructions = INSTRUCTIONS if max_length == 1024 else [s for s in INSTRUCTIONS if len(s) < 30]
@@ -76,7 +82,9 @@ def test_split_tokenization_equals_joint(tok, num_views, tokens_per_image, max_l
         ref, n = _joint(tok, s, num_views, tokens_per_image, max_length)
         np.testing.assert_array_equal(out["input_ids"][b], ref, err_msg=repr(s))
         assert out["attention_mask"][b].sum() == n
-    expected_prefix = tok.encode(prompt_text("x", num_views, tokens_per_image)[:-2], add_special_tokens=False).ids
+    expected_prefix = tok.encode(
+        prompt_text("x", num_views, tokens_per_image)[:-2], add_special_tokens=False
+    ).ids
     np.testing.assert_array_equal(builder.prefix_ids, expected_prefix)
     assert not builder.prefix_ids.flags.writeable
 
@@ -94,7 +102,9 @@ def test_long_instruction_is_truncated_with_warning(tok, builder):
 
 def test_image_masks_hide_only_context_tokens(builder):
     plain = builder.encode(["a", "b"])
-    masked = builder.encode(["a", "b"], image_masks=np.array([[True, False, True], [False, False, True]]))
+    masked = builder.encode(
+        ["a", "b"], image_masks=np.array([[True, False, True], [False, False, True]])
+    )
     np.testing.assert_array_equal(plain["input_ids"], masked["input_ids"])
     diff = plain["attention_mask"] & ~masked["attention_mask"]
     assert np.flatnonzero(diff[0]).tolist() == list(range(270, 526))
@@ -112,17 +122,22 @@ def test_empty_instruction_is_the_reference_prompt(tok, builder):
         np.testing.assert_array_equal(enc["input_ids"][b], _joint(tok, "")[0])
         assert enc["attention_mask"][b].sum() == builder.prefix_length + 1
     strict = PromptBuilder(tok, strict=True)
-    for bad, match in (([""], r"instructions\[0\]: empty"),
-                       (["ok", " \n\t "], r"instructions\[1\]: empty")):
+    for bad, match in (
+        ([""], r"instructions\[0\]: empty"),
+        (["ok", " \n\t "], r"instructions\[1\]: empty"),
+    ):
         with pytest.raises(ValueError, match=match):
             strict.encode(bad)
 
 
 def test_bad_instructions_raise(builder):
-    for bad, match in (("a string", "sequence of str"), ([], "non-empty"),
-                       ([3], r"instructions\[0\]: expected str"),
-                       (["look at <img> here"], "reserved image token"),
-                       (["x<IMG_CONTEXT>"], "reserved image token")):
+    for bad, match in (
+        ("a string", "sequence of str"),
+        ([], "non-empty"),
+        ([3], r"instructions\[0\]: expected str"),
+        (["look at <img> here"], "reserved image token"),
+        (["x<IMG_CONTEXT>"], "reserved image token"),
+    ):
         with pytest.raises(ValueError, match=match):
             builder.encode(bad)
 
@@ -133,8 +148,11 @@ def test_bad_construction_raises(tok):
     with pytest.raises(ValueError, match="max_length"):
         PromptBuilder(tok, num_views=3, max_length=791)
     PromptBuilder(tok, num_views=3, max_length=792)  # room for the "\n" only
-    for kwargs, name in (({"num_views": 0}, "num_views"), ({"tokens_per_image": -1}, "tokens_per_image"),
-                         ({"max_length": 1.5}, "max_length")):
+    for kwargs, name in (
+        ({"num_views": 0}, "num_views"),
+        ({"tokens_per_image": -1}, "tokens_per_image"),
+        ({"max_length": 1.5}, "max_length"),
+    ):
         with pytest.raises(ValueError, match=name):
             PromptBuilder(tok, **kwargs)
     with pytest.raises(ValueError, match="tokenizer"):
@@ -147,4 +165,7 @@ def test_bad_construction_raises(tok):
 
 def test_image_block():
     assert image_block(2) == "<img><IMG_CONTEXT><IMG_CONTEXT></img>"
-    assert prompt_text("  go  ", 2, 1) == "Image-1: <img><IMG_CONTEXT></img>\nImage-2: <img><IMG_CONTEXT></img>\ngo"
+    assert (
+        prompt_text("  go  ", 2, 1)
+        == "Image-1: <img><IMG_CONTEXT></img>\nImage-2: <img><IMG_CONTEXT></img>\ngo"
+    )

@@ -30,13 +30,19 @@ SEQ = 64
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory):
-    return write_random_checkpoint(str(tmp_path_factory.mktemp("serving") / "ckpt"), seed=0,
-                                   norm_stats=example_norm_stats(8, 4, seed=1), prompt_length=SEQ)
+    return write_random_checkpoint(
+        str(tmp_path_factory.mktemp("serving") / "ckpt"),
+        seed=0,
+        norm_stats=example_norm_stats(8, 4, seed=1),
+        prompt_length=SEQ,
+    )
 
 
 @pytest.fixture(scope="module")
 def policy(ckpt):
-    p = Policy.from_checkpoint(ckpt, ServingOptions(batch_sizes=(1, 2), seed=7))  # seq_len: the checkpoint's
+    p = Policy.from_checkpoint(
+        ckpt, ServingOptions(batch_sizes=(1, 2), seed=7)
+    )  # seq_len: the checkpoint's
     assert p.options.seq_len == SEQ and p.prompts.max_length == SEQ
     return p
 
@@ -51,7 +57,9 @@ def ref_server(policy):
 @pytest.fixture(scope="module")
 def mp_server(ckpt, policy):
     # same compiled program, RGB images (no swap) for the msgpack protocol
-    s = PolicyServer(policy.with_options(swap_rb=False), "msgpack", "127.0.0.1", 0, batch_wait_ms=20.0).start()
+    s = PolicyServer(
+        policy.with_options(swap_rb=False), "msgpack", "127.0.0.1", 0, batch_wait_ms=20.0
+    ).start()
     yield s
     s.stop()
 
@@ -67,9 +75,13 @@ def _mw_request(seed=0, size=480, as_lists=True):
 def _small_request(seed=0, size=16):
     """A reference-format request with small images (the server resizes any size to 448)."""
     rng = np.random.default_rng(seed)
-    return {"image": [rng.integers(0, 256, (size, size, 3)).tolist() for _ in range(3)],
-            "state": rng.uniform(-1, 1, 8).tolist(), "prompt": "reach the goal", "image_mask": [1, 0, 0],
-            "action_mask": [1] * 4 + [0] * 20}
+    return {
+        "image": [rng.integers(0, 256, (size, size, 3)).tolist() for _ in range(3)],
+        "state": rng.uniform(-1, 1, 8).tolist(),
+        "prompt": "reach the goal",
+        "image_mask": [1, 0, 0],
+        "action_mask": [1] * 4 + [0] * 20,
+    }
 
 
 def _in_process(policy, request, seed, pad_quirk=True):
@@ -78,19 +90,33 @@ def _in_process(policy, request, seed, pad_quirk=True):
     import jax
 
     from evojax.models import evo_depth as ed
-    imgs = np.stack([cv2.cvtColor(cv2.resize(np.array(i, np.uint8), (448, 448)), cv2.COLOR_BGR2RGB)
-                     for i in request["image"]])
+
+    imgs = np.stack(
+        [
+            cv2.cvtColor(cv2.resize(np.array(i, np.uint8), (448, 448)), cv2.COLOR_BGR2RGB)
+            for i in request["image"]
+        ]
+    )
     st = policy.norm_stats["metaworld"]
-    lo, hi = (np.pad(np.asarray(st["observation.state"][k], np.float32), (0, 16)) for k in ("min", "max"))
+    lo, hi = (
+        np.pad(np.asarray(st["observation.state"][k], np.float32), (0, 16)) for k in ("min", "max")
+    )
     state = np.pad(np.asarray(request["state"], np.float32), (0, 16))
-    state = np.clip(2 * (state - lo) / (hi - lo + 1e-8) - 1, -1, 1)  # padded, then normalized (quirk)
+    state = np.clip(
+        2 * (state - lo) / (hi - lo + 1e-8) - 1, -1, 1
+    )  # padded, then normalized (quirk)
     if not pad_quirk:
         state[8:] = 0.0
     mask = np.asarray(request["image_mask"], bool)
     enc = policy.prompts.encode([request["prompt"]], mask[None])
-    obs = dict(images=imgs[None], image_mask=mask[None], input_ids=enc["input_ids"],
-               attention_mask=enc["attention_mask"], state=state[None],
-               action_mask=np.asarray(request["action_mask"], bool)[None])
+    obs = dict(
+        images=imgs[None],
+        image_mask=mask[None],
+        input_ids=enc["input_ids"],
+        attention_mask=enc["attention_mask"],
+        state=state[None],
+        action_mask=np.asarray(request["action_mask"], bool)[None],
+    )
     model = ed.EvoDepth(policy.cfg)
     sample = jax.jit(lambda v, o, k: ed.sample_chunk(model, v, o, k))
     raw = np.asarray(sample(policy.variables, obs, jax.random.key(seed)))[0]
@@ -119,9 +145,12 @@ def test_quirk_switches(policy):
     np.testing.assert_allclose(a[:8], b[:8], atol=1e-6)
     assert b[8:].tolist() == [0.0] * 16 and a[8:].tolist() == [-1.0] * 16
     x = np.full((1, 50, 24), 0.25, np.float32)
-    assert np.array_equal(p.denormalize_actions(x), x) and not np.allclose(policy.denormalize_actions(x), x)
+    assert np.array_equal(p.denormalize_actions(x), x) and not np.allclose(
+        policy.denormalize_actions(x), x
+    )
     req, _, _ = _mw_request(1, as_lists=False)
     from evojax.serving import protocols as P
+
     p = policy.with_options(swap_rb=False)
     a1 = P.reference_observation(req, policy).images
     a2 = P.reference_observation(req, p).images
@@ -133,6 +162,7 @@ def test_quirk_switches(policy):
 def test_seeded_request_batched_equals_single(policy):
     """A seed gives the same chunk alone or inside a batch (noise drawn per observation)."""
     from evojax.serving import protocols as P
+
     reqs = [dict(_mw_request(i, as_lists=False)[0], seed=100 + i) for i in range(2)]
     obs = [P.reference_observation(r, policy) for r in reqs]
     both, timing = policy.infer(obs)
@@ -145,8 +175,13 @@ def test_seeded_request_batched_equals_single(policy):
 def test_msgpack_round_trip(policy, mp_server):
     rng = np.random.default_rng(3)
     imgs = rng.integers(0, 256, (2, 96, 128, 3), dtype=np.uint8)  # 2 views of another size
-    obs = {"images": imgs, "prompt": "push the block", "state": rng.normal(size=8).astype(np.float32),
-           "action_mask": np.array([1] * 4 + [0] * 20, bool), "seed": 5}
+    obs = {
+        "images": imgs,
+        "prompt": "push the block",
+        "state": rng.normal(size=8).astype(np.float32),
+        "action_mask": np.array([1] * 4 + [0] * 20, bool),
+        "seed": 5,
+    }
     noise = rng.uniform(-1, 1, 50 * 24).astype(np.float32)
     with PolicyClient(mp_server.url) as c:
         meta = c.metadata
@@ -161,6 +196,7 @@ def test_msgpack_round_trip(policy, mp_server):
     np.testing.assert_allclose(batch[0], one, rtol=1e-5, atol=1e-5)
     # the same observation in-process (host resize, no swap, mask [1, 1, 0])
     from evojax.serving import protocols as P
+
     o = P.msgpack_observation(obs, mp_server.policy)
     assert o.image_mask.tolist() == [True, True, False]
     np.testing.assert_allclose(mp_server.policy.infer([o])[0][0], one, rtol=1e-5, atol=1e-5)
@@ -171,8 +207,13 @@ def test_msgpack_round_trip(policy, mp_server):
 def test_codec_rejects_unsafe_payloads():
     a = {"x": np.arange(6, dtype=np.int16).reshape(2, 3), "y": [np.float32(1.5), "s"]}
     b = codec.unpackb(codec.packb(a))
-    assert b["x"].dtype == np.int16 and b["x"].tolist() == [[0, 1, 2], [3, 4, 5]] and b["y"] == [1.5, "s"]
+    assert (
+        b["x"].dtype == np.int16
+        and b["x"].tolist() == [[0, 1, 2], [3, 4, 5]]
+        and b["y"] == [1.5, "s"]
+    )
     import msgpack
+
     with pytest.raises(codec.CodecError, match="not allowed"):
         codec.unpackb(msgpack.packb(msgpack.ExtType(42, msgpack.packb(["object", [1], b"x" * 8]))))
     with pytest.raises(codec.CodecError, match="bytes"):
@@ -194,9 +235,17 @@ def test_malformed_requests_get_errors_and_connection_survives(ref_server, mp_se
         "mask length": json.dumps(dict(good, action_mask=[1] * 7)),
         "list": "[1, 2]",
     }
-    want = {"not json": "JSON", "missing field": "state", "2 images": "exactly 3", "bad shape": "image[0]",
-            "out of range": "image[0]", "nan state": "non-finite", "long state": "state", "mask length": "action_mask",
-            "list": "object"}
+    want = {
+        "not json": "JSON",
+        "missing field": "state",
+        "2 images": "exactly 3",
+        "bad shape": "image[0]",
+        "out of range": "image[0]",
+        "nan state": "non-finite",
+        "long state": "state",
+        "mask length": "action_mask",
+        "list": "object",
+    }
     with ReferenceClient(ref_server.url) as c:
         for name, text in bad.items():
             reply = json.loads(c.send_raw(text))
@@ -207,17 +256,38 @@ def test_malformed_requests_get_errors_and_connection_survives(ref_server, mp_se
         assert "msgpack" in codec.unpackb(c.ws.recv(30))["error"]
         c.ws.send("text frame")
         assert "binary" in codec.unpackb(c.ws.recv(30))["error"]
-        cases = [({"images": np.zeros((4, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0]}, "views"),
-                 ({"images": np.zeros((1, 8, 8, 3), np.float32), "prompt": "x", "state": [0.0]}, "uint8"),
-                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": 3, "state": [0.0]}, "prompt"),
-                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [np.inf]}, "non-finite"),
-                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x"}, "state"),
-                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0], "colour": 1}, "unknown"),
-                 ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "a <img> b", "state": [0.0]}, "reserved")]
+        cases = [
+            ({"images": np.zeros((4, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0]}, "views"),
+            (
+                {"images": np.zeros((1, 8, 8, 3), np.float32), "prompt": "x", "state": [0.0]},
+                "uint8",
+            ),
+            ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": 3, "state": [0.0]}, "prompt"),
+            (
+                {"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [np.inf]},
+                "non-finite",
+            ),
+            ({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x"}, "state"),
+            (
+                {
+                    "images": np.zeros((1, 8, 8, 3), np.uint8),
+                    "prompt": "x",
+                    "state": [0.0],
+                    "colour": 1,
+                },
+                "unknown",
+            ),
+            (
+                {"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "a <img> b", "state": [0.0]},
+                "reserved",
+            ),
+        ]
         for obs, msg in cases:
             with pytest.raises(ServerError, match=msg):
                 c.infer(obs)
-        assert c.infer({"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0]}).shape == (50, 24)
+        assert c.infer(
+            {"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0]}
+        ).shape == (50, 24)
 
 
 def test_concurrent_clients_batched_and_isolated(ref_server, mp_server):
@@ -226,8 +296,16 @@ def test_concurrent_clients_batched_and_isolated(ref_server, mp_server):
     stall = socket.create_connection(("127.0.0.1", mp_server.port))
     stall.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n")
     dying = PolicyClient(mp_server.url)
-    dying.ws.send(codec.packb({"id": 1, "observations": [{"images": np.zeros((1, 8, 8, 3), np.uint8),
-                                                          "prompt": "go", "state": [0.0]}]}))
+    dying.ws.send(
+        codec.packb(
+            {
+                "id": 1,
+                "observations": [
+                    {"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "go", "state": [0.0]}
+                ],
+            }
+        )
+    )
     dying.ws.socket.close()
     results, sizes, errors = {}, [], []
     barrier = threading.Barrier(4)
@@ -235,14 +313,18 @@ def test_concurrent_clients_batched_and_isolated(ref_server, mp_server):
     def work(i):
         try:
             with PolicyClient(mp_server.url) as c:
-                obs = {"images": np.full((1, 16, 16, 3), 10 * i, np.uint8), "prompt": f"task {i}",
-                       "state": [0.1 * i], "seed": i}
+                obs = {
+                    "images": np.full((1, 16, 16, 3), 10 * i, np.uint8),
+                    "prompt": f"task {i}",
+                    "state": [0.1 * i],
+                    "seed": i,
+                }
                 barrier.wait(30)
                 results[i] = []
                 for _ in range(2):
                     results[i].append(c.infer(obs))
                     sizes.append(c.last_timing["batch_size"])
-        except Exception as e:  # noqa: BLE001
+        except Exception as e:
             errors.append(repr(e))
 
     threads = [threading.Thread(target=work, args=(i,)) for i in range(4)]
@@ -257,7 +339,9 @@ def test_concurrent_clients_batched_and_isolated(ref_server, mp_server):
         np.testing.assert_allclose(results[i][0], results[i][1], rtol=1e-5, atol=1e-5)  # same seed
     assert not np.allclose(results[0][0], results[1][0])
     assert max(sizes) == 2 and len(sizes) == 8  # requests that arrived together ran as one batch
-    health = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{mp_server.port}/healthz", timeout=30).read())
+    health = json.loads(
+        urllib.request.urlopen(f"http://127.0.0.1:{mp_server.port}/healthz", timeout=30).read()
+    )
     assert health["status"] == "ok" and health["protocol"] == "msgpack" and health["requests"] >= 8
     stall.close()
 
@@ -292,7 +376,11 @@ def test_metaworld_request_layout():
     img = FakeMetaWorldEnv().render()
     req = metaworld_client.build_request(img, np.arange(39.0), "reach")
     sent = np.array(req["image"][0], np.uint8)
-    assert sent.shape == (448, 448, 3) and req["image_mask"] == [1, 0, 0] and req["state"] == list(range(8))
+    assert (
+        sent.shape == (448, 448, 3)
+        and req["image_mask"] == [1, 0, 0]
+        and req["state"] == list(range(8))
+    )
     assert req["action_mask"] == [1] * 4 + [0] * 20 and not np.any(np.array(req["image"][1]))
     # rotated 180°: red moves to the bottom; sent BGR: red in channel 2; 2/3 crop: 1/4 of 448 border gone
     assert sent[-1, 0].tolist() == [0, 0, 255] and sent[0, 0].tolist() == [0, 0, 0]
@@ -301,15 +389,25 @@ def test_metaworld_request_layout():
 def test_metaworld_episode_end_to_end(policy, ref_server):
     """A full 400-step episode (fake env, in-process policy), then episodes through the reference server."""
     env = FakeMetaWorldEnv()
-    r = metaworld_client.run_episode(env, InProcessReference(policy), "reach", max_steps=400, as_lists=False)
+    r = metaworld_client.run_episode(
+        env, InProcessReference(policy), "reach", max_steps=400, as_lists=False
+    )
     assert (r["steps"], r["requests"], r["success"]) == (400, 24, False)  # ceil(400 / 17) chunks
     assert all(np.all(np.abs(a) <= 1) for a in env.actions) and len(env.actions) == 400  # clipped
-    res = metaworld_client.evaluate(InProcessReference(policy), ["reach", "push"], 1,
-                                    lambda t, e: FakeMetaWorldEnv(succeed_at=20), show_progress=False,
-                                    as_lists=False, log=lambda *_: None)
+    res = metaworld_client.evaluate(
+        InProcessReference(policy),
+        ["reach", "push"],
+        1,
+        lambda t, e: FakeMetaWorldEnv(succeed_at=20),
+        show_progress=False,
+        as_lists=False,
+        log=lambda *_: None,
+    )
     assert res["per_task"] == {"reach": 1.0, "push": 1.0} and res["records"][0]["steps"] == 20
     assert res["records"][0]["requests"] == 2
-    with ReferenceClient(ref_server.url) as client:  # through the server: JSON lists as the reference sends
+    with ReferenceClient(
+        ref_server.url
+    ) as client:  # through the server: JSON lists as the reference sends
         r = metaworld_client.run_episode(FakeMetaWorldEnv(succeed_at=5), client, "reach")
     assert (r["steps"], r["requests"], r["success"]) == (5, 1, True)
     assert res["per_difficulty"] == {"easy": 1.0, "hard": 1.0} and res["overall"] == 1.0
@@ -344,15 +442,26 @@ json.dump({"episode": r, "layout": layout}, open(out, "w"))
 """
 
 
-@pytest.mark.skipif(importlib.util.find_spec("metaworld") is None, reason="needs requirements/metaworld.txt")
+@pytest.mark.skipif(
+    importlib.util.find_spec("metaworld") is None, reason="needs requirements/metaworld.txt"
+)
 def test_real_metaworld_episode(ref_server, tmp_path):
     """The real Meta-World `reach` env (MuJoCo, EGL; a subprocess so MuJoCo picks EGL at import) for two
     chunks through the server; the first request has the reference Meta-World client's layout."""
-    env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl",
-               PYTHONPATH=os.getcwd() + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    env = dict(
+        os.environ,
+        MUJOCO_GL="egl",
+        PYOPENGL_PLATFORM="egl",
+        PYTHONPATH=os.getcwd() + os.pathsep + os.environ.get("PYTHONPATH", ""),
+    )
     out = tmp_path / "mw.json"
-    p = subprocess.run([sys.executable, "-c", _REAL_MW_CLIENT, ref_server.url, str(out)], env=env,
-                       capture_output=True, text=True, timeout=180)
+    p = subprocess.run(
+        [sys.executable, "-c", _REAL_MW_CLIENT, ref_server.url, str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads(out.read_text())
     ep, lay = res["episode"], res["layout"]
@@ -365,22 +474,43 @@ def test_real_metaworld_episode(ref_server, tmp_path):
     assert lay["action_mask"] == [1, 1, 1, 1] + [0] * 20
 
 
-@pytest.mark.skipif(importlib.util.find_spec("metaworld") is None, reason="needs requirements/metaworld.txt")
+@pytest.mark.skipif(
+    importlib.util.find_spec("metaworld") is None, reason="needs requirements/metaworld.txt"
+)
 def test_metaworld_parallel_eval(ref_server, tmp_path):
     """Two worker processes (real env, 64² renders) against the batching server: one chunk per episode,
     records in (task, episode) order, the first episode's video, the table with Wilson intervals."""
     from evojax.evaluation import metaworld_eval
 
-    assert len(metaworld_eval.parse_tasks("mt10")) == 10 and len(metaworld_eval.parse_tasks(["mt50"])) == 50
+    assert (
+        len(metaworld_eval.parse_tasks("mt10")) == 10
+        and len(metaworld_eval.parse_tasks(["mt50"])) == 50
+    )
     assert metaworld_eval.parse_tasks(["reach", "push-v3"]) == ["reach", "push"]
-    res = metaworld_eval.evaluate_parallel(ref_server.url, ["reach", "handle-press"], 2, workers=2,
-                                           render_size=64, max_steps=17, video_dir=str(tmp_path),
-                                           show_progress=False)
+    res = metaworld_eval.evaluate_parallel(
+        ref_server.url,
+        ["reach", "handle-press"],
+        2,
+        workers=2,
+        render_size=64,
+        max_steps=17,
+        video_dir=str(tmp_path),
+        show_progress=False,
+    )
     assert [(r["task"], r["episode"], r["requests"], r["steps"]) for r in res["records"]] == [
-        ("reach", 0, 1, 17), ("reach", 1, 1, 17), ("handle-press", 0, 1, 17), ("handle-press", 1, 1, 17)]
+        ("reach", 0, 1, 17),
+        ("reach", 1, 1, 17),
+        ("handle-press", 0, 1, 17),
+        ("handle-press", 1, 1, 17),
+    ]
     assert sorted(os.listdir(tmp_path)) == ["handle-press_ep0.mp4", "reach_ep0.mp4"]
     row = res["rows"][0]
-    assert (row["task"], row["episodes"], row["successes"], row["difficulty"]) == ("reach", 2, 0, "easy")
+    assert (row["task"], row["episodes"], row["successes"], row["difficulty"]) == (
+        "reach",
+        2,
+        0,
+        "easy",
+    )
     assert row["ci95"][0] == 0.0 and 0.5 < row["ci95"][1] < 0.9
     table = metaworld_eval.format_table(res)
     assert "reach" in table and "episodes/min with 2 workers" in table
@@ -414,8 +544,13 @@ class FakeLibero:
         def _obs(self):
             img = np.zeros((448, 448, 3), np.uint8)
             img[0, 0] = (1, 2, 3)
-            return {"agentview_image": img, "robot0_eye_in_hand_image": img, "robot0_eef_pos": np.ones(3),
-                    "robot0_eef_quat": np.array([0.0, 0.0, 0.0, 1.0]), "robot0_gripper_qpos": np.array([0.02, -0.02])}
+            return {
+                "agentview_image": img,
+                "robot0_eye_in_hand_image": img,
+                "robot0_eef_pos": np.ones(3),
+                "robot0_eef_quat": np.array([0.0, 0.0, 0.0, 1.0]),
+                "robot0_gripper_qpos": np.array([0.02, -0.02]),
+            }
 
         def set_init_state(self, s):
             return self._obs()
@@ -433,42 +568,86 @@ class FakeLibero:
         def make(task, res, seed):
             self.envs.append(FakeLibero.Env(self.done_at))
             return self.envs[-1]
+
         return {"libero_spatial": FakeLibero.Suite, "libero_10": FakeLibero.Suite}, make
 
 
 def test_libero_client_with_fake_env(ref_server):
     req = libero_client.build_request(FakeLibero.Env(None)._obs(), "x")
     assert req["image_mask"] == [1, 1, 0] and req["action_mask"] == [1] * 7 + [0] * 17
-    assert np.array(req["image"][0], np.uint8)[-1, -1].tolist() == [1, 2, 3]  # rotated 180°, RGB kept
+    assert np.array(req["image"][0], np.uint8)[-1, -1].tolist() == [
+        1,
+        2,
+        3,
+    ]  # rotated 180°, RGB kept
     assert req["state"] == [1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.02, -0.02]
     assert libero_client.suite_settings("libero_10") == (20, 520, 26)
     assert libero_client.suite_settings("libero_goal", plus=True) == (15, 900, 60)
     assert libero_client.gripper_remap([0] * 6 + [0.7]) == [0.0] * 6 + [-1.0]
     fake = FakeLibero()
-    res = libero_client.evaluate(InProcessReference(ref_server.policy), ["libero_spatial"], episodes=1,
-                                 task_indices=[0], api=fake.api(), show_progress=False, as_lists=False,
-                                 log=lambda *_: None)
+    res = libero_client.evaluate(
+        InProcessReference(ref_server.policy),
+        ["libero_spatial"],
+        episodes=1,
+        task_indices=[0],
+        api=fake.api(),
+        show_progress=False,
+        as_lists=False,
+        log=lambda *_: None,
+    )
     r = res["libero_spatial"]
-    assert r["episodes"] == 1 and r["records"][0]["requests"] == 27 and r["records"][0]["steps"] == 216
+    assert (
+        r["episodes"] == 1 and r["records"][0]["requests"] == 27 and r["records"][0]["steps"] == 216
+    )
     acts = fake.envs[0].actions
-    assert len(acts) == 10 + 216 and acts[:10] == [[0.0] * 7] * 10 and {a[6] for a in acts[10:]} <= {-1.0, 1.0}
+    assert (
+        len(acts) == 10 + 216
+        and acts[:10] == [[0.0] * 7] * 10
+        and {a[6] for a in acts[10:]} <= {-1.0, 1.0}
+    )
     fake2 = FakeLibero(done_at=13)
     with ReferenceClient(ref_server.url) as client:
-        res2 = libero_client.evaluate(client, ["libero_10"], episodes=1, task_indices=[1], api=fake2.api(),
-                                      show_progress=False, log=lambda *_: None)
-    assert res2["libero_10"]["success_rate"] == 1.0 and res2["libero_10"]["records"][0]["requests"] == 1
+        res2 = libero_client.evaluate(
+            client,
+            ["libero_10"],
+            episodes=1,
+            task_indices=[1],
+            api=fake2.api(),
+            show_progress=False,
+            log=lambda *_: None,
+        )
+    assert (
+        res2["libero_10"]["success_rate"] == 1.0
+        and res2["libero_10"]["records"][0]["requests"] == 1
+    )
     assert len(fake2.envs[0].actions) == 13
-
-
 
 
 def test_cli_parses_and_sets_quirks():
     from evojax.serving.__main__ import build_parser, options_from_args
-    o = options_from_args(build_parser().parse_args(["ck", "--protocol", "msgpack", "--batch-sizes", "1,4"]))
-    assert (o.swap_rb, o.pad_state_before_norm, o.denormalize, o.batch_sizes) == (False, True, True, (1, 4))
-    o = options_from_args(build_parser().parse_args(["ck", "--no-pad-state-before-norm", "--return-normalized"]))
-    assert (o.swap_rb, o.pad_state_before_norm, o.denormalize, o.attention) == (True, False, False, "auto")
-    assert options_from_args(build_parser().parse_args(["ck", "--attention", "xla"])).attention == "xla"
+
+    o = options_from_args(
+        build_parser().parse_args(["ck", "--protocol", "msgpack", "--batch-sizes", "1,4"])
+    )
+    assert (o.swap_rb, o.pad_state_before_norm, o.denormalize, o.batch_sizes) == (
+        False,
+        True,
+        True,
+        (1, 4),
+    )
+    o = options_from_args(
+        build_parser().parse_args(["ck", "--no-pad-state-before-norm", "--return-normalized"])
+    )
+    assert (o.swap_rb, o.pad_state_before_norm, o.denormalize, o.attention) == (
+        True,
+        False,
+        False,
+        "auto",
+    )
+    assert (
+        options_from_args(build_parser().parse_args(["ck", "--attention", "xla"])).attention
+        == "xla"
+    )
 
 
 def test_attention_choice_reaches_the_model(policy):
@@ -478,8 +657,13 @@ def test_attention_choice_reaches_the_model(policy):
     assert policy.metadata()["attention"] == "xla"
     assert policy.cfg.idem.attention_impl is None
     with pytest.raises(ValueError, match="needs a GPU"):
-        Policy(policy.cfg, policy.variables, policy.norm_stats, tokenizer=policy.prompts.tokenizer,
-               options=ServingOptions(attention="cudnn", warmup=False))
+        Policy(
+            policy.cfg,
+            policy.variables,
+            policy.norm_stats,
+            tokenizer=policy.prompts.tokenizer,
+            options=ServingOptions(attention="cudnn", warmup=False),
+        )
 
 
 def test_random_variables_on_device_match_the_model_shapes():
@@ -495,12 +679,18 @@ def test_random_variables_on_device_match_the_model_shapes():
     dev = random_variables(cfg, seed=3, std=0.05, on_device=True)
     host = random_variables(cfg, seed=3, std=0.05)
     ref = jax.eval_shape(lambda k: meta.unbox(ed.init_variables(cfg, k, 1, 1)), jax.random.key(0))
-    assert jax.tree_util.tree_structure(dev) == jax.tree_util.tree_structure(ref) == jax.tree_util.tree_structure(host)
+    assert (
+        jax.tree_util.tree_structure(dev)
+        == jax.tree_util.tree_structure(ref)
+        == jax.tree_util.tree_structure(host)
+    )
     flat = jax.tree_util.tree_leaves_with_path(dev)
     for (path, x), r in zip(flat, jax.tree_util.tree_leaves(ref)):
         assert x.shape == r.shape and x.dtype == r.dtype, path
     big = [np.asarray(x, np.float32) for p, x in flat if x.size >= 1000]
-    scales = [np.asarray(x, np.float32) for p, x in flat if str(getattr(p[-1], "key", p[-1])) == "scale"]
+    scales = [
+        np.asarray(x, np.float32) for p, x in flat if str(getattr(p[-1], "key", p[-1])) == "scale"
+    ]
     np.testing.assert_allclose(np.mean([b.std() for b in big]), 0.05, rtol=0.05)
     assert scales and abs(np.mean([s.mean() for s in scales]) - 1.0) < 0.01
     same_shape = {}
@@ -509,7 +699,10 @@ def test_random_variables_on_device_match_the_model_shapes():
     pairs = [v for v in same_shape.values() if len(v) > 1 and v[0].size >= 1000]
     assert pairs and not any(np.array_equal(v[0], v[1]) for v in pairs)
     again = random_variables(cfg, seed=3, std=0.05, on_device=True)
-    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(dev), jax.tree_util.tree_leaves(again)))
+    assert all(
+        np.array_equal(a, b)
+        for a, b in zip(jax.tree_util.tree_leaves(dev), jax.tree_util.tree_leaves(again))
+    )
 
 
 def test_serving_helpers_import_without_websockets():
@@ -517,12 +710,15 @@ def test_serving_helpers_import_without_websockets():
     import subprocess
     import sys
 
-    code = ("import sys; import evojax.serving.testing, evojax.serving.policy; "
-            "assert 'websockets' not in sys.modules, sorted(m for m in sys.modules if 'websockets' in m)")
+    code = (
+        "import sys; import evojax.serving.testing, evojax.serving.policy; "
+        "assert 'websockets' not in sys.modules, sorted(m for m in sys.modules if 'websockets' in m)"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
 # ---------------------------------------------------------------------------------------- hardening
+
 
 def _aux_server(policy, protocol="reference", **kw):
     """A further server on a free port, decoding in threads (no decoder processes to start)."""
@@ -538,26 +734,36 @@ def test_defaults_bind_loopback_and_exposure_is_logged(policy, caplog, monkeypat
     import logging
 
     from evojax.serving.__main__ import build_parser, server_kwargs
+
     args = build_parser().parse_args(["ck"])
     assert args.host == "127.0.0.1" and args.token is None
     kw = server_kwargs(args)
     assert kw["ping_interval"] == 20 and kw["ping_timeout"] == 60 and kw["max_message"] is None
     assert kw["max_observations"] == 32
+
     def kwargs(*flags):
         return server_kwargs(build_parser().parse_args(["ck", *flags]))
+
     assert kwargs("--max-message-mb", "100")["max_message"] == 100_000_000  # the reference's limit
     assert kwargs("--ping-interval", "0")["ping_interval"] is None
     monkeypatch.setenv("EVOJAX_SERVER_TOKEN", "from-env")
     assert build_parser().parse_args(["ck"]).token == "from-env"
     s = PolicyServer(policy, "reference", decode_workers=0)
     assert s.host == "127.0.0.1" and s.max_message == 32_000_000 and s.ping_interval == 20
-    assert s.compression is None and server_kwargs(build_parser().parse_args(
-        ["ck", "--compression", "deflate"]))["compression"] == "deflate"
+    assert (
+        s.compression is None
+        and server_kwargs(build_parser().parse_args(["ck", "--compression", "deflate"]))[
+            "compression"
+        ]
+        == "deflate"
+    )
     with caplog.at_level(logging.WARNING, logger="evojax.serving"):
         exposed = _aux_server(policy, host="0.0.0.0")
         exposed.stop()
-    assert any("reachable from other machines" in r.getMessage() and "no token" in r.getMessage()
-               for r in caplog.records)
+    assert any(
+        "reachable from other machines" in r.getMessage() and "no token" in r.getMessage()
+        for r in caplog.records
+    )
 
 
 def test_token_checked_at_handshake(policy, monkeypatch):
@@ -595,9 +801,13 @@ def test_keepalive_ping_drops_a_dead_peer(policy):
     try:
         dead = socket.create_connection(("127.0.0.1", s.port))
         key = base64.b64encode(os.urandom(16)).decode()
-        dead.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
-                      f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
-                      "Sec-WebSocket-Version: 13\r\n\r\n").encode())
+        dead.sendall(
+            (
+                f"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n"
+                f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n"
+                "Sec-WebSocket-Version: 13\r\n\r\n"
+            ).encode()
+        )
         got = dead.recv(4096)
         assert b"101" in got.split(b"\r\n")[0]
         dead.settimeout(10)
@@ -657,17 +867,23 @@ def test_health_answers_while_a_large_request_decodes(ref_server):
 def test_float_images_rejected_integral_floats_accepted(policy, ref_server):
     """Reference images are integers 0..255: [0, 1] floats are an error (not silently black)."""
     from evojax.serving import protocols as P
+
     req = _small_request(7)
     as_float = dict(req, image=[(np.asarray(im) / 255.0).tolist() for im in req["image"]])
     with pytest.raises(ServerError, match=r"integers 0\.\.255.*\[0, 1\]"):
         with ReferenceClient(ref_server.url) as c:
             c(as_float)
     integral = dict(req, image=[np.asarray(im, np.float64).tolist() for im in req["image"]])
-    np.testing.assert_array_equal(P.reference_observation(integral, policy).images,
-                                  P.reference_observation(req, policy).images)
-    for bad, msg in ((np.full((4, 4, 3), np.nan).tolist(), "integers"),
-                     ([[[True, False, True]]], "bool"), ([[["a", "b", "c"]]], "integers"),
-                     ([[[-1, 0, 0]]], "0..255")):
+    np.testing.assert_array_equal(
+        P.reference_observation(integral, policy).images,
+        P.reference_observation(req, policy).images,
+    )
+    for bad, msg in (
+        (np.full((4, 4, 3), np.nan).tolist(), "integers"),
+        ([[[True, False, True]]], "bool"),
+        ([[["a", "b", "c"]]], "integers"),
+        ([[[-1, 0, 0]]], "0..255"),
+    ):
         with pytest.raises(ValueError, match=msg):
             P.reference_observation(dict(req, image=[bad] * 3), policy)
 
@@ -676,13 +892,19 @@ def test_msgpack_errors_echo_the_id_and_say_what_is_wrong(mp_server):
     obs = {"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0]}
     noise = np.zeros(50 * 24, np.float32)
     noise[7] = np.nan
-    cases = [({"id": 123, "observations": [{"images": obs["images"], "prompt": "x"}]},
-              "missing field 'state'"),
-             ({"id": "abc", "observations": [dict(obs, prompt="a <img> b")]}, "reserved"),
-             ({"id": 5, "observations": [dict(obs, noise=noise)]},
-              "1 non-finite value(s) (NaN or inf), first at index 7"),
-             ({"id": 6, "observations": [dict(obs, noise=noise[:10])]}, "expected 1200 numbers"),
-             ({"id": 9, "observations": [obs] * 33}, "at most 32")]
+    cases = [
+        (
+            {"id": 123, "observations": [{"images": obs["images"], "prompt": "x"}]},
+            "missing field 'state'",
+        ),
+        ({"id": "abc", "observations": [dict(obs, prompt="a <img> b")]}, "reserved"),
+        (
+            {"id": 5, "observations": [dict(obs, noise=noise)]},
+            "1 non-finite value(s) (NaN or inf), first at index 7",
+        ),
+        ({"id": 6, "observations": [dict(obs, noise=noise[:10])]}, "expected 1200 numbers"),
+        ({"id": 9, "observations": [obs] * 33}, "at most 32"),
+    ]
     with PolicyClient(mp_server.url) as c:
         for msg, want in cases:
             c.ws.send(codec.packb(msg))
@@ -694,6 +916,7 @@ def test_msgpack_errors_echo_the_id_and_say_what_is_wrong(mp_server):
 
 def test_empty_prompt_served_counted_and_strict_mode_rejects(policy, ref_server, caplog):
     import logging
+
     req = dict(_small_request(8), prompt="")
     before = _healthz(ref_server.port)["empty_prompts"]
     with caplog.at_level(logging.WARNING, logger="evojax.serving"):

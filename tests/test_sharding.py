@@ -25,8 +25,10 @@ def test_mesh_shapes():
 
 
 def test_sharded_backbone_matches_single_device():
-    cfg = BackboneConfig(vision=VisionConfig.tiny(width=64, num_heads=4, mlp_dim=128, out_dim=64, scan_layers=True),
-                         lm=LMConfig.tiny(hidden=64, num_heads=4, num_kv_heads=2, mlp_dim=128, scan_layers=True))
+    cfg = BackboneConfig(
+        vision=VisionConfig.tiny(width=64, num_heads=4, mlp_dim=128, out_dim=64, scan_layers=True),
+        lm=LMConfig.tiny(hidden=64, num_heads=4, num_kv_heads=2, mlp_dim=128, scan_layers=True),
+    )
     model = VLBackbone(cfg)
     b, v, length = 4, 2, 24
     rng = np.random.default_rng(0)
@@ -48,7 +50,9 @@ def test_sharded_backbone_matches_single_device():
     sharded = jax.device_put(params, shardings)
     data_sh = NamedSharding(mesh, PartitionSpec(("data", "fsdp")))
     sharded_args = jax.device_put(args, data_sh)
-    out = jax.jit(lambda p, *a: model.apply({"params": p}, *a), out_shardings=data_sh)(sharded, *sharded_args)
+    out = jax.jit(lambda p, *a: model.apply({"params": p}, *a), out_shardings=data_sh)(
+        sharded, *sharded_args
+    )
     assert len(out.sharding.device_set) == 8
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=2e-5, atol=2e-5)
 
@@ -58,7 +62,9 @@ def test_every_logical_axis_of_the_policy_has_a_rule():
     from evojax.models.sharding import LOGICAL_AXIS_RULES
 
     cfg = ed.EvoDepthConfig.full()
-    boxed = jax.eval_shape(lambda: ed.init_variables(cfg, jax.random.key(0), 1, 3, seq_len=1024))["params"]
+    boxed = jax.eval_shape(lambda: ed.init_variables(cfg, jax.random.key(0), 1, 3, seq_len=1024))[
+        "params"
+    ]
     leaves = jax.tree_util.tree_leaves(boxed, is_leaf=lambda l: isinstance(l, meta.Partitioned))
     assert all(isinstance(l, meta.Partitioned) for l in leaves)
     names = {n for l in leaves for n in l.names if n is not None}

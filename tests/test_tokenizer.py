@@ -32,28 +32,69 @@ def test_public_qwen2_ids(tok):
 
 def _strings():
     fixed = [
-        "", " ", "  ", "\n", "\n\n", " \n ", "\t\t", "a\r\nb", "   leading", "trailing   ",
-        "a  b   c    d", "x\n\n\n  y", "1234567890", "3.14159 and 2,718", "v1.2.3-beta+42", "$1,000,000.00",
-        "10%", "I'm can't won't they'll we've she'd it's", "I'M CAN'T THEY'LL WE'VE", "don't'll 's",
-        "Pick up the red block and place it in the top drawer.", "pick_up(obj='cube', z=0.05)",
-        "def f(x):\n    return x ** 2\n", "<html><body>hi</body></html>", "a<im>b</imgs>", "<|not_special|>",
-        "naïve café résumé", "Ünïcödé ßtraße", "中文字符测试", "日本語のテキスト", "한국어 문장",
-        "Здравствуйте, мир!", "مرحبا بالعالم", "שלום עולם", "😀🤖👍🏽 emoji", "🇺🇸🇩🇪",
-        "\u00a0nbsp\u2003em\u3000ideo", "e\u0301 decomposed", "a" * 200, "ab" * 100, "!!!???...", "—–-_~`^",
-        "C:\\path\\to\\file.txt", "https://example.com/a?b=c&d=e",
+        "",
+        " ",
+        "  ",
+        "\n",
+        "\n\n",
+        " \n ",
+        "\t\t",
+        "a\r\nb",
+        "   leading",
+        "trailing   ",
+        "a  b   c    d",
+        "x\n\n\n  y",
+        "1234567890",
+        "3.14159 and 2,718",
+        "v1.2.3-beta+42",
+        "$1,000,000.00",
+        "10%",
+        "I'm can't won't they'll we've she'd it's",
+        "I'M CAN'T THEY'LL WE'VE",
+        "don't'll 's",
+        "Pick up the red block and place it in the top drawer.",
+        "pick_up(obj='cube', z=0.05)",
+        "def f(x):\n    return x ** 2\n",
+        "<html><body>hi</body></html>",
+        "a<im>b</imgs>",
+        "<|not_special|>",
+        "naïve café résumé",
+        "Ünïcödé ßtraße",
+        "中文字符测试",
+        "日本語のテキスト",
+        "한국어 문장",
+        "Здравствуйте, мир!",
+        "مرحبا بالعالم",
+        "שלום עולם",
+        "😀🤖👍🏽 emoji",
+        "🇺🇸🇩🇪",
+        "\u00a0nbsp\u2003em\u3000ideo",
+        "e\u0301 decomposed",
+        "a" * 200,
+        "ab" * 100,
+        "!!!???...",
+        "—–-_~`^",
+        "C:\\path\\to\\file.txt",
+        "https://example.com/a?b=c&d=e",
     ]
     rng = random.Random(1234)
-    alphabet = (list("abcXYZ019 \t\n\r.,;:'\"!?-_()[]{}<>/\\|@#$%^&*+=~`") +
-                list("éüñßøÅ中文字日本語한국어Здравствуйтеمرحباשלום😀🤖👍🏽\u00a0\u2003\u3000") +
-                ["'s", "'S", "'ll", "'VE", " the", " The", "  ", "\n\n", "   \n", "123", " 4567"])
+    alphabet = (
+        list("abcXYZ019 \t\n\r.,;:'\"!?-_()[]{}<>/\\|@#$%^&*+=~`")
+        + list("éüñßøÅ中文字日本語한국어Здравствуйтеمرحباשלום😀🤖👍🏽\u00a0\u2003\u3000")
+        + ["'s", "'S", "'ll", "'VE", " the", " The", "  ", "\n\n", "   \n", "123", " 4567"]
+    )
     randoms = ["".join(rng.choice(alphabet) for _ in range(rng.randint(1, 30))) for _ in range(160)]
     return fixed + randoms
 
 
 def test_matches_tiktoken_on_varied_strings(tok):
     # Independent reference: tiktoken's rank-based BPE over the same ranks with Qwen's own pattern.
-    enc = tiktoken.Encoding(name="qwen_offline", pat_str=QWEN_PAT_STR,
-                            mergeable_ranks=T.read_bpe_ranks(), special_tokens={})
+    enc = tiktoken.Encoding(
+        name="qwen_offline",
+        pat_str=QWEN_PAT_STR,
+        mergeable_ranks=T.read_bpe_ranks(),
+        special_tokens={},
+    )
     strings = _strings()
     assert len(strings) >= 200
     mismatches = []
@@ -74,7 +115,12 @@ def test_pipeline_matches_qwen2_definition(tok):
     assert spec["normalizer"]["type"] == "NFC"
     split, byte_level = spec["pre_tokenizer"]["pretokenizers"]
     assert split["type"] == "Split" and split["behavior"] == "Isolated" and not split["invert"]
-    assert byte_level == {"type": "ByteLevel", "add_prefix_space": False, "trim_offsets": False, "use_regex": False}
+    assert byte_level == {
+        "type": "ByteLevel",
+        "add_prefix_space": False,
+        "trim_offsets": False,
+        "use_regex": False,
+    }
     assert spec["decoder"]["type"] == "ByteLevel"
     assert ids(tok, "e\u0301") == ids(tok, "\u00e9")  # NFC
 
@@ -105,8 +151,24 @@ def test_merges_reproduce_public_merges_txt():
     text = "#version: 0.2\n" + "\n".join(lines) + "\n"
     # Public facts about Qwen2's merges.txt: size and first lines.
     assert len(text.encode("utf-8")) == 1_671_853
-    assert lines[:16] == ["Ġ Ġ", "ĠĠ ĠĠ", "i n", "Ġ t", "ĠĠĠĠ ĠĠĠĠ", "e r", "ĠĠ Ġ", "o n", "Ġ a", "r e",
-                          "a t", "s t", "e n", "o r", "Ġt h", "Ċ Ċ"]
+    assert lines[:16] == [
+        "Ġ Ġ",
+        "ĠĠ ĠĠ",
+        "i n",
+        "Ġ t",
+        "ĠĠĠĠ ĠĠĠĠ",
+        "e r",
+        "ĠĠ Ġ",
+        "o n",
+        "Ġ a",
+        "r e",
+        "a t",
+        "s t",
+        "e n",
+        "o r",
+        "Ġt h",
+        "Ċ Ċ",
+    ]
     for (a, b), (token, rank) in zip(merges, sorted(ranks.items(), key=lambda kv: kv[1])[256:]):
         assert a + b == token and ranks[a] < rank and ranks[b] < rank
 
@@ -139,10 +201,22 @@ def _write_slow_checkout(path, tok, added):
     ranks = T.read_bpe_ranks()
     vocab = {"".join(b2u[x] for x in t): r for t, r in ranks.items()}
     (path / "vocab.json").write_text(json.dumps(vocab, ensure_ascii=False))
-    merges = ["".join(b2u[x] for x in a) + " " + "".join(b2u[x] for x in b) for a, b in T.derive_merges(ranks)]
+    merges = [
+        "".join(b2u[x] for x in a) + " " + "".join(b2u[x] for x in b)
+        for a, b in T.derive_merges(ranks)
+    ]
     (path / "merges.txt").write_text("#version: 0.2\n" + "\n".join(merges) + "\n")
-    decoder = {str(i): {"content": c, "lstrip": False, "normalized": False, "rstrip": False,
-                        "single_word": False, "special": s} for i, c, s in added}
+    decoder = {
+        str(i): {
+            "content": c,
+            "lstrip": False,
+            "normalized": False,
+            "rstrip": False,
+            "single_word": False,
+            "special": s,
+        }
+        for i, c, s in added
+    }
     (path / "tokenizer_config.json").write_text(json.dumps({"added_tokens_decoder": decoder}))
 
 

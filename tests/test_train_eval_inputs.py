@@ -10,13 +10,17 @@ import jax
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SEED, BATCH, SIZE, SEQ = 3, 2, 56, 64  # SIZE = the tiny preset's input size: no resize on either side
+SEED, BATCH, SIZE, SEQ = (
+    3,
+    2,
+    56,
+    64,
+)  # SIZE = the tiny preset's input size: no resize on either side
 
 
 def _training_batch(data_yaml, workdir):
     sys.path.insert(0, ROOT)
     from configs.common import base_config
-
     from evojax.data.loader import make_training_loader
     from evojax.training.model_config import build_model_config
 
@@ -27,7 +31,9 @@ def _training_batch(data_yaml, workdir):
     c.batch_size, c.workdir = 4, str(workdir)
     model_cfg = build_model_config(c.model)
     loader = make_training_loader(c, model_cfg)
-    stats = json.loads(json.dumps(loader.norm_stats, default=np.ndarray.tolist))  # as a checkpoint stores them
+    stats = json.loads(
+        json.dumps(loader.norm_stats, default=np.ndarray.tolist)
+    )  # as a checkpoint stores them
     return model_cfg, stats, loader.batch(0)  # episode 0, rows 0..3
 
 
@@ -40,11 +46,20 @@ def test_eval_inputs_equal_the_training_batch(tmp_path):
     from evojax.evaluation.mjx_rollout import batched_observe
     from evojax.serving.testing import random_variables
 
-    generate.generate(["press_button"], 1, tmp_path / "data", seed=SEED, batch=BATCH, image_size=SIZE,
-                      image_storage="parquet", progress=False)
+    generate.generate(
+        ["press_button"],
+        1,
+        tmp_path / "data",
+        seed=SEED,
+        batch=BATCH,
+        image_size=SIZE,
+        image_storage="parquet",
+        progress=False,
+    )
     cfg, stats, train = _training_batch(tmp_path / "data" / "dataset.yaml", tmp_path / "wd")
-    ckpt = save_checkpoint(str(tmp_path / "ckpt"), cfg, random_variables(cfg), norm_stats=stats,
-                           prompt_length=SEQ)  # as train.py's final checkpoint
+    ckpt = save_checkpoint(
+        str(tmp_path / "ckpt"), cfg, random_variables(cfg), norm_stats=stats, prompt_length=SEQ
+    )  # as train.py's final checkpoint
 
     env = envs.make("press_button", image_size=SIZE)
     args = eval_cli.parse(["--checkpoint", ckpt, "--image-size", str(SIZE)])
@@ -55,8 +70,12 @@ def test_eval_inputs_equal_the_training_batch(tmp_path):
     _, ok, _, traj = rollout_expert(env, rng, BATCH, record=True)
     b = int(np.flatnonzero(np.asarray(ok))[0])  # the env the dataset's episode 0 came from
     states = jax.vmap(env.reset)(jax.random.split(jax.random.split(rng)[0], BATCH))
-    np.testing.assert_allclose(np.asarray(jax.vmap(env.state_vector)(states.data))[b], traj["state"][0, b],
-                               atol=1e-6, err_msg="the replay does not start where the generator did")
+    np.testing.assert_allclose(
+        np.asarray(jax.vmap(env.state_vector)(states.data))[b],
+        traj["state"][0, b],
+        atol=1e-6,
+        err_msg="the replay does not start where the generator did",
+    )
     observe = batched_observe(env, BATCH)
     arm = stats["evojax_sim_gripper"]["action"]
     a_lo, a_hi = np.asarray(arm["min"])[:4], np.asarray(arm["max"])[:4]
@@ -70,6 +89,8 @@ def test_eval_inputs_equal_the_training_batch(tmp_path):
         np.testing.assert_array_equal(got["attention_mask"], train["attention_mask"][t])
         np.testing.assert_allclose(got["state"], train["state"][t], atol=1e-5)
         np.testing.assert_array_equal(got["action_mask"], train["action_mask"][t, 0])
-        first = (train["actions"][t, 0, :4] + 1) / 2 * (a_hi - a_lo + 1e-8) + a_lo  # un-normalized as eval does
+        first = (train["actions"][t, 0, :4] + 1) / 2 * (
+            a_hi - a_lo + 1e-8
+        ) + a_lo  # un-normalized as eval does
         np.testing.assert_allclose(first, traj["action"][t, b], atol=1e-5)
         states = jax.vmap(env.step)(states, traj["action"][t])

@@ -22,6 +22,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def tiny_config(workdir, stage="stage1", **kw):
     sys.path.insert(0, ROOT)
     from configs.common import base_config
+
     c = base_config(stage, num_steps=4)
     c.model.preset = "tiny"
     c.model.dtype = "float32"
@@ -84,8 +85,15 @@ def stage3(tmp_path_factory):
     def get(remat: str = "none", scan_layers: bool = False) -> Stage3:
         if (remat, scan_layers) not in made:
             wd = root / f"{remat.replace('=', '_').replace('+', '_')}_{int(scan_layers)}"
-            made[remat, scan_layers] = Stage3(Trainer(tiny_config(
-                wd, stage="stage3", **{"model.remat": remat, "model.scan_layers": scan_layers})))
+            made[remat, scan_layers] = Stage3(
+                Trainer(
+                    tiny_config(
+                        wd,
+                        stage="stage3",
+                        **{"model.remat": remat, "model.scan_layers": scan_layers},
+                    )
+                )
+            )
         return made[remat, scan_layers]
 
     return get
@@ -98,7 +106,10 @@ def test_stage1_trains_only_sem_and_head_and_frozen_is_bitwise_constant(stage1_r
     for a, b in zip(leaves(stage1_run["frozen0"]), leaves(tr.state.frozen)):
         assert a.dtype == np.dtype(jnp.bfloat16)
         np.testing.assert_array_equal(a, b)
-    changed = [not np.array_equal(a, b) for a, b in zip(leaves(stage1_run["trainable0"]), leaves(tr.state.trainable))]
+    changed = [
+        not np.array_equal(a, b)
+        for a, b in zip(leaves(stage1_run["trainable0"]), leaves(tr.state.trainable))
+    ]
     assert np.mean(changed) > 0.9
     # the optimizer holds moments for trainable leaves only
     n_train = sum(x.size for x in leaves(tr.state.trainable))
@@ -115,15 +126,24 @@ def test_sharded_step_equals_single_device(stage1_run, tmp_path):
     np.testing.assert_allclose(s8["losses"], stage1_run["summary"]["losses"], rtol=1e-6)
     a = np.concatenate([x.ravel() for x in leaves(tr8.state.trainable)])
     b = np.concatenate([x.ravel() for x in leaves(stage1_run["trainer"].state.trainable)])
-    assert np.linalg.norm(a - b) / np.linalg.norm(b) < 1e-6  # relative error over all updated params
+    assert (
+        np.linalg.norm(a - b) / np.linalg.norm(b) < 1e-6
+    )  # relative error over all updated params
 
 
 def test_host_init_equals_the_sharded_device_init(tmp_path):
     """host_init (default): the random init drawn on the host and placed into the shardings holds the values
     the jitted, sharded init draws on the devices, with the same shardings."""
     host = Trainer(tiny_config(tmp_path / "h", stage="stage3", mesh_shape=(2, 2, 2)))
-    dev = Trainer(tiny_config(tmp_path / "d", stage="stage3", mesh_shape=(2, 2, 2), host_init=False))
-    pairs = list(zip(jax.tree_util.tree_leaves(host.state.trainable), jax.tree_util.tree_leaves(dev.state.trainable)))
+    dev = Trainer(
+        tiny_config(tmp_path / "d", stage="stage3", mesh_shape=(2, 2, 2), host_init=False)
+    )
+    pairs = list(
+        zip(
+            jax.tree_util.tree_leaves(host.state.trainable),
+            jax.tree_util.tree_leaves(dev.state.trainable),
+        )
+    )
     assert len(pairs) > 50 and any(len(a.sharding.device_set) == 8 for a, _ in pairs)
     for a, b in pairs:
         assert a.sharding.is_equivalent_to(b.sharding, a.ndim), (a.sharding, b.sharding)
@@ -149,13 +169,20 @@ def test_stage2_hand_off_loads_weights_only(stage1_run, tmp_path):
     assert int(tr2.state.step) == 0
     assert set(tr2.state.trainable) == {"sem", "action_head", "idem"}
     s1 = stage1_run["trainer"].state
-    for a, b in zip(leaves(s1.trainable["action_head"]), leaves(tr2.state.trainable["action_head"])):
+    for a, b in zip(
+        leaves(s1.trainable["action_head"]), leaves(tr2.state.trainable["action_head"])
+    ):
         np.testing.assert_array_equal(a, b)
     from evojax.convert.checkpoint import load_checkpoint, prompt_length
+
     cfg1, v1, _ = load_checkpoint(os.path.join(stage1_run["workdir"], "final"))
     assert cfg1 == stage1_run["trainer"].model_cfg
-    assert prompt_length(os.path.join(stage1_run["workdir"], "final")) == 64  # data.seq_len, for eval/serving
-    np.testing.assert_array_equal(v1["params"]["sem"]["proj"]["kernel"], s1.trainable["sem"]["proj"]["kernel"])
+    assert (
+        prompt_length(os.path.join(stage1_run["workdir"], "final")) == 64
+    )  # data.seq_len, for eval/serving
+    np.testing.assert_array_equal(
+        v1["params"]["sem"]["proj"]["kernel"], s1.trainable["sem"]["proj"]["kernel"]
+    )
     mu = [x for x in leaves(tr2.state.opt_state) if x.ndim > 0]
     assert all(not x.any() for x in mu)  # fresh optimizer
     with pytest.raises(FileNotFoundError, match="final/params"):
@@ -190,26 +217,47 @@ def test_per_tower_remat(stage3):
     c = model_section("tiny")
     c.remat = "vision=full+idem=dots"
     m = build_model_config(c)
-    assert (m.backbone.vision.remat, m.idem.remat, m.backbone.lm.remat, m.expert.remat) == ("full", "dots", "none", "none")
+    assert (m.backbone.vision.remat, m.idem.remat, m.backbone.lm.remat, m.expert.remat) == (
+        "full",
+        "dots",
+        "none",
+        "none",
+    )
     for bad in ("vision=all", "eyes=full", "vision"):
         with pytest.raises(ValueError, match="tower=policy"):
             remat_policies(bad)
-    flops = {r: stage3(remat=r).flops(compiled=False) for r in ("none", "vision=full+idem=full", "full")}
+    flops = {
+        r: stage3(remat=r).flops(compiled=False) for r in ("none", "vision=full+idem=full", "full")
+    }
     assert flops["none"] < flops["vision=full+idem=full"] < flops["full"], flops
 
 
 def test_optimizer_recipe():
     lr = lr_schedule(1e-5, 1000, 5000)
-    assert float(lr(0)) == 0.0 and abs(float(lr(500)) - 5e-6) < 1e-12 and abs(float(lr(1000)) - 1e-5) < 1e-12
+    assert (
+        float(lr(0)) == 0.0
+        and abs(float(lr(500)) - 5e-6) < 1e-12
+        and abs(float(lr(1000)) - 1e-5) < 1e-12
+    )
     assert abs(float(lr(3000)) - 0.5e-5) < 1e-11 and float(lr(5000)) == 0.0
-    p = {"a": {"kernel": jnp.zeros((3, 4)), "bias": jnp.zeros(4)}, "input_layernorm": {"scale": jnp.zeros((4, 4))},
-         "ls1": jnp.zeros(4), "layers": {"ls1": jnp.zeros((2, 4)), "fc": {"kernel": jnp.zeros((2, 3, 4))}},
-         "pos_embed": jnp.zeros((1, 5, 4))}
+    p = {
+        "a": {"kernel": jnp.zeros((3, 4)), "bias": jnp.zeros(4)},
+        "input_layernorm": {"scale": jnp.zeros((4, 4))},
+        "ls1": jnp.zeros(4),
+        "layers": {"ls1": jnp.zeros((2, 4)), "fc": {"kernel": jnp.zeros((2, 3, 4))}},
+        "pos_embed": jnp.zeros((1, 5, 4)),
+    }
     d = jax.tree_util.tree_map_with_path(decays, p)
-    assert d == {"a": {"kernel": True, "bias": False}, "input_layernorm": {"scale": False}, "ls1": False,
-                 "layers": {"ls1": False, "fc": {"kernel": True}}, "pos_embed": True}
-    labels = freeze.label_params({"vlm": {"x": 0}, "sem": {"y": 0}, "idem": {"z": 0}},
-                                 freeze.STAGE_TABLES["stage2"])
+    assert d == {
+        "a": {"kernel": True, "bias": False},
+        "input_layernorm": {"scale": False},
+        "ls1": False,
+        "layers": {"ls1": False, "fc": {"kernel": True}},
+        "pos_embed": True,
+    }
+    labels = freeze.label_params(
+        {"vlm": {"x": 0}, "sem": {"y": 0}, "idem": {"z": 0}}, freeze.STAGE_TABLES["stage2"]
+    )
     assert labels == {"vlm": {"x": "frozen"}, "sem": {"y": "trainable"}, "idem": {"z": "trainable"}}
 
 
@@ -217,15 +265,20 @@ def test_scratch_table_freezes_only_the_token_embedding():
     from flax.core import meta
 
     cfg = ed.EvoDepthConfig.small()
-    shapes = jax.eval_shape(lambda k: meta.unbox(ed.init_variables(cfg, k, 1, 3, seq_len=96)), jax.random.key(0))
+    shapes = jax.eval_shape(
+        lambda k: meta.unbox(ed.init_variables(cfg, k, 1, 3, seq_len=96)), jax.random.key(0)
+    )
     labels = freeze.label_params(shapes["params"], freeze.STAGE_TABLES["scratch"])
     flat = {freeze.path_str(p): lab for p, lab in jax.tree_util.tree_flatten_with_path(labels)[0]}
     assert [p for p, lab in flat.items() if lab == "frozen"] == ["vlm/embed_tokens/embedding"]
-    assert len(flat) > 100 and all(lab == "trainable" for p, lab in flat.items() if not p.startswith("vlm/embed"))
+    assert len(flat) > 100 and all(
+        lab == "trainable" for p, lab in flat.items() if not p.startswith("vlm/embed")
+    )
 
 
 def test_non_finite_updates_are_skipped_and_counted():
     import optax
+
     from evojax.training.train_step import init_train_state, make_train_step
 
     params = {"w": jnp.array([1.0, -2.0]), "frozen_part": {"b": jnp.array([3.0])}}
@@ -270,14 +323,25 @@ def test_run_stops_after_k_non_finite_steps_and_keeps_the_last_checkpoint(tmp_pa
             return dict(b, state=np.full_like(b["state"], np.nan)) if len(calls) > 2 else b
 
     tr.source = PoisonAfter2()
-    with pytest.raises(NonFiniteError, match="2 non-finite steps in a row at step 4; last good checkpoint: 2"):
+    with pytest.raises(
+        NonFiniteError, match="2 non-finite steps in a row at step 4; last good checkpoint: 2"
+    ):
         tr.run()
     assert tr.ckpts.latest_step() == 2
 
 
 def test_eval_every_runs_mjx_rollouts_during_training(tmp_path):
-    tr = Trainer(tiny_config(tmp_path, num_steps=2, eval_every=2, eval_episodes=2, eval_max_steps=6,
-                             eval_execute_steps=3, eval_image_size=16))
+    tr = Trainer(
+        tiny_config(
+            tmp_path,
+            num_steps=2,
+            eval_every=2,
+            eval_episodes=2,
+            eval_max_steps=6,
+            eval_execute_steps=3,
+            eval_image_size=16,
+        )
+    )
     tr.run()
     assert [s for s, _ in tr.eval_history] == [2]
     (rates,) = [r for _, r in tr.eval_history]
@@ -285,28 +349,59 @@ def test_eval_every_runs_mjx_rollouts_during_training(tmp_path):
 
 
 def test_cli_stage1_then_stage2(tmp_path):
-    common = ["--config.model.preset=tiny", "--config.model.dtype=float32", "--config.batch_size=2",
-              "--config.num_steps=2", "--config.data.seq_len=64", "--config.progress=False",
-              "--config.log_every=1", "--config.mesh_shape=(1,1,1)", "--config.mfu_estimate=False"]
+    common = [
+        "--config.model.preset=tiny",
+        "--config.model.dtype=float32",
+        "--config.batch_size=2",
+        "--config.num_steps=2",
+        "--config.data.seq_len=64",
+        "--config.progress=False",
+        "--config.log_every=1",
+        "--config.mesh_shape=(1,1,1)",
+        "--config.mfu_estimate=False",
+    ]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    r1 = subprocess.run([sys.executable, "train.py", "--config=stage1", f"--config.workdir={tmp_path}/s1", *common],
-                        cwd=ROOT, capture_output=True, text=True, env=env)
+    r1 = subprocess.run(
+        [sys.executable, "train.py", "--config=stage1", f"--config.workdir={tmp_path}/s1", *common],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert r1.returncode == 0, r1.stderr[-3000:]
     assert "done: 2 steps" in r1.stdout and "action_head" in r1.stdout
-    assert "step 1/2: loss" in r1.stdout and "step 2/2: loss" in r1.stdout  # progress off: one line per log step
+    assert (
+        "step 1/2: loss" in r1.stdout and "step 2/2: loss" in r1.stdout
+    )  # progress off: one line per log step
     out = r1.stdout
     assert "stage1: mesh" in out and "stage stage1" not in out  # the stage named once
     assert out.index("compiling the train step") < out.index("step 1/2")
     assert "MFU" not in out  # no peak FLOP/s is known for a CPU
     loss = re.search(r"step 2/2: loss ([-+.e\d]+),", out).group(1)
     assert loss == f"{float(loss):.4g}"  # 4 significant digits
-    r2 = subprocess.run([sys.executable, "train.py", "--config=stage2", f"--config.workdir={tmp_path}/s2",
-                         f"--config.init_from={tmp_path}/s1", *common], cwd=ROOT, capture_output=True, text=True,
-                        env=env)
+    r2 = subprocess.run(
+        [
+            sys.executable,
+            "train.py",
+            "--config=stage2",
+            f"--config.workdir={tmp_path}/s2",
+            f"--config.init_from={tmp_path}/s1",
+            *common,
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert r2.returncode == 0, r2.stderr[-3000:]
     assert os.path.isdir(f"{tmp_path}/s2/final/params") and os.path.isdir(f"{tmp_path}/s2/tb")
-    bad = subprocess.run([sys.executable, "train.py", "--config=stage1", "--config.no_such_key=1"], cwd=ROOT,
-                         capture_output=True, text=True, env=env)
+    bad = subprocess.run(
+        [sys.executable, "train.py", "--config=stage1", "--config.no_such_key=1"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert bad.returncode != 0 and "no_such_key" in bad.stderr
 
 
@@ -328,7 +423,11 @@ def test_model_image_size_override():
     c = model_section("small")
     c.image_size = 56
     m = build_model_config(c)
-    assert (m.backbone.vision.image_size, m.idem.image_size, m.backbone.vision.tokens_per_image) == (56, 56, 4)
+    assert (
+        m.backbone.vision.image_size,
+        m.idem.image_size,
+        m.backbone.vision.tokens_per_image,
+    ) == (56, 56, 4)
     assert build_model_config(model_section("small")).backbone.vision.image_size == 112
     c.image_size = 50
     with pytest.raises(ValueError, match="multiple of 28"):
@@ -343,7 +442,9 @@ def test_attention_auto_is_the_default_and_resolves_per_backend():
 
     c = stage3.get_config().model
     assert c.attention_impl == "auto" and c.dtype == "bfloat16"
-    towers = lambda m: [t.attention_impl for t in (m.backbone.vision, m.backbone.lm, m.idem, m.expert)]
+    towers = lambda m: [
+        t.attention_impl for t in (m.backbone.vision, m.backbone.lm, m.idem, m.expert)
+    ]
     assert towers(build_model_config(c, backend="gpu")) == ["cudnn", "cudnn", "cudnn", None]
     assert towers(build_model_config(c, backend="cpu")) == [None] * 4
     assert towers(build_model_config(c)) == [None] * 4  # this machine's backend
@@ -354,7 +455,9 @@ def test_attention_auto_is_the_default_and_resolves_per_backend():
     c.attention_impl = "flash"
     with pytest.raises(ValueError, match="model.attention_impl must be one of"):
         build_model_config(c)
-    assert sim_scratch.get_config().model.attention_impl == "xla"  # the learning proof's measured path
+    assert (
+        sim_scratch.get_config().model.attention_impl == "xla"
+    )  # the learning proof's measured path
 
 
 def test_from_scratch_depth_model_starts_as_evo1():
@@ -379,7 +482,10 @@ def test_from_scratch_depth_model_starts_as_evo1():
     variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 2, 3))
     ctx, _ = model.apply(variables, *args, method=ed.EvoDepth.prefix)
     evo1 = ed.EvoDepth(dataclasses.replace(cfg, use_depth=False))
-    v1 = {"params": {k: variables["params"][k] for k in ("vlm", "action_head")}, "buffers": variables["buffers"]}
+    v1 = {
+        "params": {k: variables["params"][k] for k in ("vlm", "action_head")},
+        "buffers": variables["buffers"],
+    }
     ctx1, _ = evo1.apply(v1, *args, method=ed.EvoDepth.prefix)
     np.testing.assert_allclose(np.asarray(ctx), np.asarray(ctx1), rtol=1e-6, atol=1e-6)
 
@@ -404,8 +510,10 @@ def test_resume_at_num_steps_rewrites_a_half_written_final(stage1_run, tmp_path,
     assert resumed.run()["steps"] == 4
     cfg, variables, _ = load_checkpoint(str(final))
     assert cfg == resumed.model_cfg
-    np.testing.assert_array_equal(variables["params"]["sem"]["proj"]["kernel"],
-                                  stage1_run["trainer"].state.trainable["sem"]["proj"]["kernel"])
+    np.testing.assert_array_equal(
+        variables["params"]["sem"]["proj"]["kernel"],
+        stage1_run["trainer"].state.trainable["sem"]["proj"]["kernel"],
+    )
 
 
 def test_export_final_replaces_final_atomically(tmp_path):
@@ -419,6 +527,7 @@ def test_export_final_replaces_final_atomically(tmp_path):
                 f.write(marker)
             if die:
                 raise _Killed
+
         return fn
 
     export_final(str(tmp_path), write("one"), {"step": 1})
@@ -439,8 +548,11 @@ def test_fresh_run_refuses_a_used_workdir_unless_overwrite(stage1_run, tmp_path)
     from evojax.training.checkpoints import WorkdirInUse, checkpoint_steps, claim_workdir
 
     used = stage1_run["workdir"]
-    with pytest.raises(WorkdirInUse, match=r"checkpoints at steps \[2, 4\] and final/.*resume=True"
-                                           r".*another --config.workdir.*overwrite=True"):
+    with pytest.raises(
+        WorkdirInUse,
+        match=r"checkpoints at steps \[2, 4\] and final/.*resume=True"
+        r".*another --config.workdir.*overwrite=True",
+    ):
         Trainer(tiny_config(used))
     assert checkpoint_steps(used) == [2, 4]  # untouched
     claim_workdir(str(used), resume=True, overwrite=False)  # resuming is what a used workdir is for

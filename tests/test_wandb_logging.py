@@ -8,10 +8,10 @@ import sys
 import types
 
 import pytest
+from test_training import tiny_config
 
 from evojax.training import metrics_log
 from evojax.training.trainer import Trainer
-from test_training import tiny_config
 
 TASK = "place_orange_in_box"
 
@@ -20,8 +20,8 @@ class FakeRun:
     def __init__(self, kwargs, n):
         self.kwargs = kwargs
         self.id = kwargs.get("id") or f"fake{n}"
-        self.logged = []      # (data, step)
-        self.finished = []    # exit codes
+        self.logged = []  # (data, step)
+        self.finished = []  # exit codes
 
     def log(self, data, step=None):
         self.logged.append((dict(data), step))
@@ -46,27 +46,46 @@ def fake_wandb(monkeypatch):
 
 
 def wb_config(workdir, **kw):
-    kw = {"wandb_project": "evo-test", "wandb_entity": "lab", "wandb_run_name": "tiny", "wandb_mode": "offline",
-          "eval_every": 2, "mfu_estimate": True, **kw}
+    kw = {
+        "wandb_project": "evo-test",
+        "wandb_entity": "lab",
+        "wandb_run_name": "tiny",
+        "wandb_mode": "offline",
+        "eval_every": 2,
+        "mfu_estimate": True,
+        **kw,
+    }
     return tiny_config(workdir, **kw)
 
 
 def test_wandb_logs_metrics_finishes_and_resumes_the_same_run(fake_wandb, tmp_path):
     tr = Trainer(wb_config(tmp_path))
-    tr.evaluate = lambda: {TASK: 0.25}  # the MJX rollouts have their own test; only the logging is checked here
+    tr.evaluate = lambda: {
+        TASK: 0.25
+    }  # the MJX rollouts have their own test; only the logging is checked here
     first = tr.run(until=2)
     (run,) = fake_wandb.runs
     kw = run.kwargs
-    assert (kw["project"], kw["entity"], kw["name"], kw["mode"]) == ("evo-test", "lab", "tiny", "offline")
+    assert (kw["project"], kw["entity"], kw["name"], kw["mode"]) == (
+        "evo-test",
+        "lab",
+        "tiny",
+        "offline",
+    )
     assert kw["dir"] == str(tmp_path) and "id" not in kw
     cfg = kw["config"]
-    assert cfg["wandb_project"] == "evo-test" and cfg["model"]["preset"] == "tiny" and cfg["batch_size"] == 8
+    assert (
+        cfg["wandb_project"] == "evo-test"
+        and cfg["model"]["preset"] == "tiny"
+        and cfg["batch_size"] == 8
+    )
     json.dumps(cfg)  # plain Python values
     train = [(d, s) for d, s in run.logged if "train/loss" in d]
     assert [s for _, s in train] == [1, 2]
     assert [d["train/loss"] for d, _ in train] == first["losses"]
     assert {"train/grad_norm", "train/lr", "train/samples_per_s", "train/skipped"} <= set(
-        train[0][0])
+        train[0][0]
+    )
     assert "train/mfu" not in train[0][0]  # no peak FLOP/s is known for a CPU
     assert ({f"eval/{TASK}/success": 0.25}, 2) in run.logged
     assert run.finished == [0]
@@ -95,9 +114,13 @@ def test_wandb_logs_metrics_finishes_and_resumes_the_same_run(fake_wandb, tmp_pa
 def test_open_writer_fresh_run_and_other_processes(fake_wandb, tmp_path, monkeypatch):
     c = wb_config(tmp_path, wandb_entity="", wandb_run_name="", wandb_mode="")
     (tmp_path / metrics_log.RUN_ID_FILE).write_text("stale")
-    w = metrics_log.open_writer(c, {"a": 1})  # not a resume: a new W&B run, whose id replaces the stored one
+    w = metrics_log.open_writer(
+        c, {"a": 1}
+    )  # not a resume: a new W&B run, whose id replaces the stored one
     (run,) = fake_wandb.runs
-    assert run.kwargs["entity"] is None and run.kwargs["name"] is None and run.kwargs["mode"] is None
+    assert (
+        run.kwargs["entity"] is None and run.kwargs["name"] is None and run.kwargs["mode"] is None
+    )
     assert "id" not in run.kwargs and run.kwargs["config"] == {"a": 1}
     assert (tmp_path / metrics_log.RUN_ID_FILE).read_text() == run.id
     w.scalars("train", {"loss": 1.5}, 7)

@@ -22,7 +22,8 @@ import json
 import os
 import shutil
 import typing
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -32,8 +33,10 @@ CONFIG_VERSION = 1
 
 # ------------------------------------------------------------------------------------ config JSON
 
+
 def _dtype_name(x) -> str:
     import jax.numpy as jnp
+
     return jnp.dtype(x).name
 
 
@@ -56,6 +59,7 @@ def config_from_dict(d: Mapping[str, Any], cls=None, where: str = "model_config.
     import jax.numpy as jnp
 
     from evojax.models.evo_depth import EvoDepthConfig
+
     cls = cls or EvoDepthConfig
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -81,31 +85,42 @@ def config_from_dict(d: Mapping[str, Any], cls=None, where: str = "model_config.
 
 def save_config(path: str, cfg) -> None:
     with open(path, "w") as f:
-        json.dump({"format": CONFIG_FORMAT, "version": CONFIG_VERSION, "config": config_to_dict(cfg)}, f, indent=1)
+        json.dump(
+            {"format": CONFIG_FORMAT, "version": CONFIG_VERSION, "config": config_to_dict(cfg)},
+            f,
+            indent=1,
+        )
 
 
 def _read_json(path: str):
     from evojax.convert.formats import reading
-    with reading(path):
-        with open(path) as f:
-            return json.load(f)
+
+    with reading(path), open(path) as f:
+        return json.load(f)
 
 
 def load_config(path: str):
     d = _read_json(path)
     if not isinstance(d, dict) or d.get("format") != CONFIG_FORMAT or "config" not in d:
-        raise ValueError(f"{path}: not an evojax model config (expected key 'format' = {CONFIG_FORMAT!r} and 'config')")
+        raise ValueError(
+            f"{path}: not an evojax model config (expected key 'format' = {CONFIG_FORMAT!r} and 'config')"
+        )
     if d.get("version") != CONFIG_VERSION:
-        raise ValueError(f"{path}: config version {d.get('version')} unsupported (this evojax reads {CONFIG_VERSION})")
+        raise ValueError(
+            f"{path}: config version {d.get('version')} unsupported (this evojax reads {CONFIG_VERSION})"
+        )
     return config_from_dict(d["config"], where=path)
 
 
 # ------------------------------------------------------------------------------------ norm stats
 
+
 def validate_norm_stats(stats, where: str = "norm_stats.json") -> dict:
     """{arm: {"observation.state": {"min": [...], "max": [...]}, "action": {...}}}, min/max equal lengths."""
     if not isinstance(stats, Mapping) or not stats:
-        raise ValueError(f"{where}: expected a non-empty object {{arm: {{...}}}}, got {type(stats).__name__}")
+        raise ValueError(
+            f"{where}: expected a non-empty object {{arm: {{...}}}}, got {type(stats).__name__}"
+        )
     for arm, entry in stats.items():
         for key in ("observation.state", "action"):
             e = entry.get(key) if isinstance(entry, Mapping) else None
@@ -113,8 +128,10 @@ def validate_norm_stats(stats, where: str = "norm_stats.json") -> dict:
                 raise ValueError(f"{where}: {arm!r} lacks {key!r} with 'min' and 'max'")
             lo, hi = np.asarray(e["min"], np.float64), np.asarray(e["max"], np.float64)
             if lo.ndim != 1 or lo.shape != hi.shape:
-                raise ValueError(f"{where}: {arm!r}.{key}: min shape {lo.shape} vs max shape {hi.shape}; "
-                                 "expected equal 1-D lists")
+                raise ValueError(
+                    f"{where}: {arm!r}.{key}: min shape {lo.shape} vs max shape {hi.shape}; "
+                    "expected equal 1-D lists"
+                )
     return dict(stats)
 
 
@@ -124,6 +141,7 @@ def validate_norm_stats(stats, where: str = "norm_stats.json") -> dict:
 @dataclasses.dataclass
 class Extras:
     """What a converted checkpoint keeps for an exact export back to PyTorch."""
+
     aside: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
     conversion: dict = dataclasses.field(default_factory=dict)
     source_configs: dict[str, bytes] = dataclasses.field(default_factory=dict)
@@ -131,8 +149,17 @@ class Extras:
     tokenizer: str | None = None
 
 
-def save_checkpoint(path: str, cfg, variables, *, norm_stats: Mapping | None = None, tokenizer: str | None = None,
-                    extras: Extras | None = None, overwrite: bool = False, prompt_length: int | None = None) -> str:
+def save_checkpoint(
+    path: str,
+    cfg,
+    variables,
+    *,
+    norm_stats: Mapping | None = None,
+    tokenizer: str | None = None,
+    extras: Extras | None = None,
+    overwrite: bool = False,
+    prompt_length: int | None = None,
+) -> str:
     """Writes DIR (see module doc). `variables` = {'params', 'buffers'} (boxed or not; numpy or jax);
     `prompt_length`: the prompt length (tokens) of training, which evaluation and serving must reuse (the
     action expert attends to every context token, padding included)."""
@@ -147,16 +174,22 @@ def save_checkpoint(path: str, cfg, variables, *, norm_stats: Mapping | None = N
     os.makedirs(path)
     tree = meta.unbox(variables)
     if not isinstance(tree, Mapping) or set(tree) - {"params", "buffers"} or "params" not in tree:
-        raise ValueError(f"variables: expected collections {{'params', 'buffers'}}, got "
-                         f"{sorted(tree) if isinstance(tree, Mapping) else type(tree).__name__}")
+        raise ValueError(
+            f"variables: expected collections {{'params', 'buffers'}}, got "
+            f"{sorted(tree) if isinstance(tree, Mapping) else type(tree).__name__}"
+        )
     import jax
+
     # orbax saves jax arrays with less host copying; with several JAX processes it accepts only global
     # jax arrays, and host (numpy) arrays are written as they are
     if jax.process_count() == 1:
         tree = jax.tree_util.tree_map(jax.device_put, tree)
     # the caller's host arrays, written by this process alone (of several JAX processes, process 0)
-    ck = ocp.StandardCheckpointer(multiprocessing_options=ocp.options.MultiprocessingOptions(
-        primary_host=jax.process_index(), active_processes={jax.process_index()}))
+    ck = ocp.StandardCheckpointer(
+        multiprocessing_options=ocp.options.MultiprocessingOptions(
+            primary_host=jax.process_index(), active_processes={jax.process_index()}
+        )
+    )
     ck.save(os.path.join(path, "params"), tree)
     ck.wait_until_finished()
     save_config(os.path.join(path, "model_config.json"), cfg)
@@ -176,13 +209,17 @@ def save_checkpoint(path: str, cfg, variables, *, norm_stats: Mapping | None = N
             json.dump(extras.conversion, f, indent=1)
     if extras.aside:
         from safetensors.numpy import save_file
-        save_file({k: np.ascontiguousarray(v) for k, v in extras.aside.items()},
-                  os.path.join(path, "torch_aside.safetensors"))
+
+        save_file(
+            {k: np.ascontiguousarray(v) for k, v in extras.aside.items()},
+            os.path.join(path, "torch_aside.safetensors"),
+        )
     for naming, raw in extras.source_configs.items():
         with open(os.path.join(path, f"source_config.{naming}.json"), "wb") as f:
             f.write(raw)
     if extras.deepspeed_meta is not None:
         from evojax.convert.formats import _torch
+
         _torch().save(extras.deepspeed_meta, os.path.join(path, "deepspeed_meta.pt"))
     return path
 
@@ -226,6 +263,7 @@ def load_checkpoint(path: str, *, abstract: Any | None = None):
     import orbax.checkpoint as ocp
 
     from evojax.convert import formats
+
     path = os.path.abspath(path)
     for req in ("model_config.json", "params"):
         if not os.path.exists(os.path.join(path, req)):
@@ -240,10 +278,15 @@ def load_checkpoint(path: str, *, abstract: Any | None = None):
     got = {k: v.shape for k, v in formats.flatten(variables, cfg).items()}
     problems = [f"missing {k} {want[k][0]}" for k in want if k not in got]
     problems += [f"unexpected {k} {got[k]}" for k in got if k not in want]
-    problems += [f"shape {k}: checkpoint {got[k]} vs config {want[k][0]}" for k in want
-                 if k in got and tuple(got[k]) != tuple(want[k][0])]
+    problems += [
+        f"shape {k}: checkpoint {got[k]} vs config {want[k][0]}"
+        for k in want
+        if k in got and tuple(got[k]) != tuple(want[k][0])
+    ]
     if problems:
-        raise ValueError(f"{path}: params do not match model_config.json:\n  " + "\n  ".join(problems))
+        raise ValueError(
+            f"{path}: params do not match model_config.json:\n  " + "\n  ".join(problems)
+        )
     return cfg, variables, _load_stats(path)
 
 
@@ -267,22 +310,26 @@ def load_extras(path: str, trust_pickle: bool = False) -> Extras:
         from safetensors.numpy import load_file
 
         from evojax.convert.formats import reading
+
         with reading(p("torch_aside.safetensors")):
             ex.aside = load_file(p("torch_aside.safetensors"))
     for fn in sorted(os.listdir(path)):
         if fn.startswith("source_config.") and fn.endswith(".json"):
             with open(p(fn), "rb") as f:
-                ex.source_configs[fn[len("source_config."):-len(".json")]] = f.read()
+                ex.source_configs[fn[len("source_config.") : -len(".json")]] = f.read()
     if os.path.exists(p("deepspeed_meta.pt")):
         from evojax.convert.formats import _torch
+
         torch = _torch()
         try:
             ex.deepspeed_meta = torch.load(p("deepspeed_meta.pt"), weights_only=not trust_pickle)
         except Exception as e:
-            raise ValueError(f"{p('deepspeed_meta.pt')}: torch.load(weights_only={not trust_pickle}) "
-                             f"failed ({type(e).__name__}: {str(e)[:300]}); it holds objects other than "
-                             "tensors and plain containers: if you trust this checkpoint, pass "
-                             "--trust-pickle") from e
+            raise ValueError(
+                f"{p('deepspeed_meta.pt')}: torch.load(weights_only={not trust_pickle}) "
+                f"failed ({type(e).__name__}: {str(e)[:300]}); it holds objects other than "
+                "tensors and plain containers: if you trust this checkpoint, pass "
+                "--trust-pickle"
+            ) from e
     if os.path.exists(p("tokenizer.json")):
         ex.tokenizer = _read_json(p("tokenizer.json")).get("tokenizer")
     return ex
@@ -293,9 +340,21 @@ def load_extras(path: str, trust_pickle: bool = False) -> Extras:
 _TOKENIZER_FILES = ("tokenizer_config.json", "tokenizer.json", "vocab.json")
 
 
-def convert(sources, dst: str, *, formats=None, base_cfg=None, allow_missing=(), dtype=None,
-            keep_unused: bool = True, trust_pickle: bool = False, tokenizer: str | None = None,
-            overwrite: bool = False, seed: int = 0, allow_non_finite: bool = False) -> dict:
+def convert(
+    sources,
+    dst: str,
+    *,
+    formats=None,
+    base_cfg=None,
+    allow_missing=(),
+    dtype=None,
+    keep_unused: bool = True,
+    trust_pickle: bool = False,
+    tokenizer: str | None = None,
+    overwrite: bool = False,
+    seed: int = 0,
+    allow_non_finite: bool = False,
+) -> dict:
     """PyTorch checkpoint(s) -> evojax checkpoint DIR `dst`; returns the conversion report.
 
     sources: paths (dirs or weight files); formats: one naming (or None: detect) per source.
@@ -327,15 +386,21 @@ def convert(sources, dst: str, *, formats=None, base_cfg=None, allow_missing=(),
                 source_configs[det.naming] = f.read()
         if det.naming in ("reference", "lerobot") and det.naming in source_configs:
             ref = json.loads(source_configs[det.naming])
-            cfg = (RC.from_reference if det.naming == "reference" else RC.from_lerobot)(ref, base, conf)
+            cfg = (RC.from_reference if det.naming == "reference" else RC.from_lerobot)(
+                ref, base, conf
+            )
             if det.naming == "reference" and tok is None and ref.get("vlm_name"):
                 tok = ref["vlm_name"]
         ns = os.path.join(det.directory, "norm_stats.json")
         if os.path.isdir(path) and os.path.exists(ns):
             with open(ns) as f:
                 norm_stats = validate_norm_stats(json.load(f), ns)
-        if det.naming.startswith("internvl") and tok is None and os.path.isdir(path) and any(
-                os.path.exists(os.path.join(path, n)) for n in _TOKENIZER_FILES):
+        if (
+            det.naming.startswith("internvl")
+            and tok is None
+            and os.path.isdir(path)
+            and any(os.path.exists(os.path.join(path, n)) for n in _TOKENIZER_FILES)
+        ):
             tok = os.path.abspath(path)
         if isinstance(src, F.DeepSpeedSource) and src.top is not None:
             ds_meta = src.top
@@ -344,10 +409,18 @@ def convert(sources, dst: str, *, formats=None, base_cfg=None, allow_missing=(),
     for det, src in opened:
         hf_prefix = "model." if any(k.startswith("model.vision_tower.") for k in src.keys()) else ""
         maps.append((F.name_map(det.naming, cfg, hf_prefix=hf_prefix), src, hf_prefix))
-    res = F.from_torch([(nm, s) for nm, s, _ in maps], cfg, allow_missing=allow_missing, dtype=dtype,
-                       keep_unused=keep_unused, seed=seed, allow_non_finite=allow_non_finite)
+    res = F.from_torch(
+        [(nm, s) for nm, s, _ in maps],
+        cfg,
+        allow_missing=allow_missing,
+        dtype=dtype,
+        keep_unused=keep_unused,
+        seed=seed,
+        allow_non_finite=allow_non_finite,
+    )
     if dtype is not None:
         import jax.numpy as jnp
+
         cfg = _with_param_dtype(cfg, jnp.dtype(dtype).type)
     aside_naming = {}
     for (det, src), (nm, _, _) in zip(opened, maps):
@@ -355,21 +428,45 @@ def convert(sources, dst: str, *, formats=None, base_cfg=None, allow_missing=(),
             if k in res.aside:
                 aside_naming[k] = det.naming
     conversion = {
-        "sources": [{"path": os.path.abspath(d.weights), "format": d.naming, "container": d.container,
-                     "hf_prefix": hp} for (d, _), (_, _, hp) in zip(opened, maps)],
-        "torch_dtypes": res.torch_dtypes, "key_order": res.key_order, "aside_naming": aside_naming,
-        "trust_pickle": bool(trust_pickle), "dtype": None if dtype is None else str(dtype),
+        "sources": [
+            {
+                "path": os.path.abspath(d.weights),
+                "format": d.naming,
+                "container": d.container,
+                "hf_prefix": hp,
+            }
+            for (d, _), (_, _, hp) in zip(opened, maps)
+        ],
+        "torch_dtypes": res.torch_dtypes,
+        "key_order": res.key_order,
+        "aside_naming": aside_naming,
+        "trust_pickle": bool(trust_pickle),
+        "dtype": None if dtype is None else str(dtype),
         "report": res.report,
     }
     del opened, maps, src  # drop the sources (and their memory maps) before writing
-    extras = Extras(aside=res.aside, conversion=conversion, source_configs=source_configs, deepspeed_meta=ds_meta,
-                    tokenizer=tok)
-    save_checkpoint(dst, cfg, res.variables, norm_stats=norm_stats, tokenizer=tok, extras=extras, overwrite=overwrite)
+    extras = Extras(
+        aside=res.aside,
+        conversion=conversion,
+        source_configs=source_configs,
+        deepspeed_meta=ds_meta,
+        tokenizer=tok,
+    )
+    save_checkpoint(
+        dst,
+        cfg,
+        res.variables,
+        norm_stats=norm_stats,
+        tokenizer=tok,
+        extras=extras,
+        overwrite=overwrite,
+    )
     return res.report
 
 
 def _with_param_dtype(cfg, dt):
     """Sets every sub-config's `param_dtype` to `dt`."""
+
     def rep(c):
         kw = {}
         for f in dataclasses.fields(c):
@@ -379,19 +476,43 @@ def _with_param_dtype(cfg, dt):
             elif f.name == "param_dtype":
                 kw[f.name] = dt
         return dataclasses.replace(c, **kw)
+
     return rep(cfg)
 
 
 # ------------------------------------------------------------------------------------ evojax -> PyTorch
 
-_DS_CLIENT_DEFAULTS = dict(optimizer=None, frozen_param_shapes=None, shared_params={}, frozen_param_fragments=None,
-                           lr_scheduler=None, data_sampler=None, random_ltd=None, skipped_steps=0, global_steps=0,
-                           global_samples=0, dp_world_size=1, mp_world_size=1, ds_config={}, ds_version="0.0.0")
+_DS_CLIENT_DEFAULTS = dict(
+    optimizer=None,
+    frozen_param_shapes=None,
+    shared_params={},
+    frozen_param_fragments=None,
+    lr_scheduler=None,
+    data_sampler=None,
+    random_ltd=None,
+    skipped_steps=0,
+    global_steps=0,
+    global_samples=0,
+    dp_world_size=1,
+    mp_world_size=1,
+    ds_config={},
+    ds_version="0.0.0",
+)
 
 
-def export(src: str, dst: str, *, naming: str = "reference", container: str | None = None, dtype=None,
-           hf_prefix: str | None = None, overwrite: bool = False, step: int | None = None,
-           trust_pickle: bool = False, allow_non_finite: bool = False) -> dict:
+def export(
+    src: str,
+    dst: str,
+    *,
+    naming: str = "reference",
+    container: str | None = None,
+    dtype=None,
+    hf_prefix: str | None = None,
+    overwrite: bool = False,
+    step: int | None = None,
+    trust_pickle: bool = False,
+    allow_non_finite: bool = False,
+) -> dict:
     """evojax checkpoint DIR `src` -> PyTorch directory `dst` in `naming`'s layout.
 
     reference: container 'pt' (default) writes mp_rank_00_model_states.pt (DeepSpeed layout: 'module' plus
@@ -410,26 +531,44 @@ def export(src: str, dst: str, *, naming: str = "reference", container: str | No
     if container not in ("pt", "safetensors"):
         raise ValueError(f"container must be 'pt' or 'safetensors', got {container!r}")
     if container == "pt" and naming != "reference":
-        raise ValueError(f"the .pt (DeepSpeed) container holds the reference layout only, not {naming!r}")
+        raise ValueError(
+            f"the .pt (DeepSpeed) container holds the reference layout only, not {naming!r}"
+        )
     cfg, variables, norm_stats = load_checkpoint(src)
     ex = load_extras(src, trust_pickle=trust_pickle)
     conv = ex.conversion
     src_fmts = [s["format"] for s in conv.get("sources", [])]
     if hf_prefix is None:
-        hf_prefix = next((s["hf_prefix"] for s in conv.get("sources", []) if s["format"] == naming), "model.")
-    tensors, warnings = F.to_torch(variables, cfg, naming, aside=ex.aside, aside_naming=conv.get("aside_naming"),
-                                   torch_dtypes=None if dtype else conv.get("torch_dtypes"),
-                                   key_order=conv.get("key_order", {}).get(naming), dtype=dtype,
-                                   hf_prefix=hf_prefix, allow_non_finite=allow_non_finite)
+        hf_prefix = next(
+            (s["hf_prefix"] for s in conv.get("sources", []) if s["format"] == naming), "model."
+        )
+    tensors, warnings = F.to_torch(
+        variables,
+        cfg,
+        naming,
+        aside=ex.aside,
+        aside_naming=conv.get("aside_naming"),
+        torch_dtypes=None if dtype else conv.get("torch_dtypes"),
+        key_order=conv.get("key_order", {}).get(naming),
+        dtype=dtype,
+        hf_prefix=hf_prefix,
+        allow_non_finite=allow_non_finite,
+    )
     if os.path.exists(dst) and os.listdir(dst):
         if not overwrite:
-            raise FileExistsError(f"{dst} exists and is not empty (pass overwrite=True / --overwrite)")
+            raise FileExistsError(
+                f"{dst} exists and is not empty (pass overwrite=True / --overwrite)"
+            )
         shutil.rmtree(dst)
     os.makedirs(dst, exist_ok=True)
     files = []
     config_bytes = None
     if naming in ("reference", "lerobot"):
-        to, frm = (RC.to_reference, RC.from_reference) if naming == "reference" else (RC.to_lerobot, RC.from_lerobot)
+        to, frm = (
+            (RC.to_reference, RC.from_reference)
+            if naming == "reference"
+            else (RC.to_lerobot, RC.from_lerobot)
+        )
         raw = ex.source_configs.get(naming)
         stored = json.loads(raw) if raw else None
         if stored is not None and frm(stored, cfg) == cfg:
@@ -448,6 +587,7 @@ def export(src: str, dst: str, *, naming: str = "reference", container: str | No
         files.append("norm_stats.json")
     if container == "safetensors":
         from safetensors.numpy import save_file
+
         save_file(tensors, os.path.join(dst, "model.safetensors"), metadata={"format": "pt"})
         files.append("model.safetensors")
     else:
@@ -457,14 +597,25 @@ def export(src: str, dst: str, *, naming: str = "reference", container: str | No
             top = {"module": module, **ex.deepspeed_meta}
         else:
             from collections import OrderedDict
+
             buffers = [k for k in module if k.endswith(".pe")]
-            top = {"module": module, "buffer_names": buffers,
-                   "param_shapes": [OrderedDict((k, v.shape) for k, v in module.items() if k not in buffers)],
-                   **_DS_CLIENT_DEFAULTS, "sparse_tensor_module_names": set(),
-                   "step": step or 0, "best_loss": None, "config": json.loads(config_bytes)}
+            top = {
+                "module": module,
+                "buffer_names": buffers,
+                "param_shapes": [
+                    OrderedDict((k, v.shape) for k, v in module.items() if k not in buffers)
+                ],
+                **_DS_CLIENT_DEFAULTS,
+                "sparse_tensor_module_names": set(),
+                "step": step or 0,
+                "best_loss": None,
+                "config": json.loads(config_bytes),
+            }
             top["global_steps"] = step or 0
         torch.save(top, os.path.join(dst, "mp_rank_00_model_states.pt"))
         with open(os.path.join(dst, "checkpoint.json"), "w") as f:
-            json.dump({"type": "ds_model", "version": 0.0, "checkpoints": "mp_rank_00_model_states.pt"}, f)
+            json.dump(
+                {"type": "ds_model", "version": 0.0, "checkpoints": "mp_rank_00_model_states.pt"}, f
+            )
         files += ["mp_rank_00_model_states.pt", "checkpoint.json"]
     return {"files": files, "tensors": len(tensors), "warnings": warnings}

@@ -25,7 +25,7 @@ import json
 import os
 import re
 import warnings
-from typing import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 
 import jax
 import ml_dtypes
@@ -46,6 +46,7 @@ NAMINGS = ("internvl", "internvl_hf", "da3", "reference", "lerobot")
 @dataclasses.dataclass(frozen=True)
 class Transform:
     """fwd: list of torch arrays -> list of evojax arrays; inv: the inverse (views where possible)."""
+
     name: str
     fwd: Callable[[list], list]
     inv: Callable[[list], list]
@@ -59,23 +60,33 @@ def _c(x):
 IDENT = Transform("ident", lambda a: [a[0]], lambda a: [a[0]])
 LINEAR = Transform("linear", lambda a: [_c(a[0].T)], lambda a: [a[0].T])
 SQUEEZE0 = Transform("squeeze0", lambda a: [a[0][0]], lambda a: [a[0][None]])
-CONV = Transform("conv", lambda a: [_c(a[0].transpose(2, 3, 1, 0))], lambda a: [a[0].transpose(3, 2, 0, 1)])
+CONV = Transform(
+    "conv", lambda a: [_c(a[0].transpose(2, 3, 1, 0))], lambda a: [a[0].transpose(3, 2, 0, 1)]
+)
 
 
 def heads_in(h: int) -> Transform:
     """(h·hd, in) <-> (in, h, hd)."""
-    return Transform(f"heads_in{h}", lambda a: [_c(a[0].T.reshape(a[0].shape[1], h, -1))],
-                     lambda a: [a[0].reshape(a[0].shape[0], -1).T])
+    return Transform(
+        f"heads_in{h}",
+        lambda a: [_c(a[0].T.reshape(a[0].shape[1], h, -1))],
+        lambda a: [a[0].reshape(a[0].shape[0], -1).T],
+    )
 
 
 def heads_bias(h: int) -> Transform:
-    return Transform(f"heads_bias{h}", lambda a: [a[0].reshape(h, -1)], lambda a: [a[0].reshape(-1)])
+    return Transform(
+        f"heads_bias{h}", lambda a: [a[0].reshape(h, -1)], lambda a: [a[0].reshape(-1)]
+    )
 
 
 def heads_out(h: int) -> Transform:
     """(out, h·hd) <-> (h, hd, out)."""
-    return Transform(f"heads_out{h}", lambda a: [_c(a[0].T.reshape(h, -1, a[0].shape[0]))],
-                     lambda a: [a[0].reshape(-1, a[0].shape[-1]).T])
+    return Transform(
+        f"heads_out{h}",
+        lambda a: [_c(a[0].T.reshape(h, -1, a[0].shape[0]))],
+        lambda a: [a[0].reshape(-1, a[0].shape[-1]).T],
+    )
 
 
 def _split3(x):
@@ -87,13 +98,19 @@ def _split3(x):
 def fused_qkv(h: int) -> Transform:
     """[Wq; Wk; Wv] (3·h·hd, in) <-> three (in, h, hd)."""
     t = heads_in(h)
-    return Transform(f"fused_qkv{h}", lambda a: [t.fwd([w])[0] for w in _split3(a[0])],
-                     lambda a: [np.concatenate([t.inv([k])[0] for k in a], axis=0)])
+    return Transform(
+        f"fused_qkv{h}",
+        lambda a: [t.fwd([w])[0] for w in _split3(a[0])],
+        lambda a: [np.concatenate([t.inv([k])[0] for k in a], axis=0)],
+    )
 
 
 def fused_qkv_bias(h: int) -> Transform:
-    return Transform(f"fused_qkv_bias{h}", lambda a: [b.reshape(h, -1) for b in _split3(a[0])],
-                     lambda a: [np.concatenate([b.reshape(-1) for b in a])])
+    return Transform(
+        f"fused_qkv_bias{h}",
+        lambda a: [b.reshape(h, -1) for b in _split3(a[0])],
+        lambda a: [np.concatenate([b.reshape(-1) for b in a])],
+    )
 
 
 class PosEmbed:
@@ -102,7 +119,9 @@ class PosEmbed:
     def __init__(self, grid: int):
         self.grid = grid
 
-    def transform(self, original: np.ndarray | None = None, src_grid: int | None = None) -> Transform:
+    def transform(
+        self, original: np.ndarray | None = None, src_grid: int | None = None
+    ) -> Transform:
         g = self.grid
 
         def fwd(a):  # fp32 whatever the source dtype: a derived table (the server runs DA3 in fp32)
@@ -119,7 +138,9 @@ class PosEmbed:
             if m == g:
                 return [cur]
             approx = interpolate_pos_embed(base, g).astype(cur.dtype)
-            if original is not None and np.array_equal(approx.view(np.uint8), np.asarray(cur).view(np.uint8)):
+            if original is not None and np.array_equal(
+                approx.view(np.uint8), np.asarray(cur).view(np.uint8)
+            ):
                 return [original]
             # minimum-norm correction: W (g, m) has full row rank, so W·W⁺ = I and the result
             # interpolates to `cur` (up to rounding).
@@ -127,7 +148,9 @@ class PosEmbed:
             wp = np.linalg.pinv(w)
             delta = np.asarray(cur, np.float64)[0, 1:] - np.asarray(approx, np.float64)[0, 1:]
             delta = delta.reshape(g, g, -1)
-            corr = np.einsum("xj,yjd->yxd", wp, np.einsum("yi,ijd->yjd", wp, delta)).reshape(m * m, -1)
+            corr = np.einsum("xj,yjd->yxd", wp, np.einsum("yi,ijd->yjd", wp, delta)).reshape(
+                m * m, -1
+            )
             out = np.asarray(base, np.float64).copy()
             out[0, 1:] += corr
             out[0, 0] = np.asarray(cur, np.float64)[0, 0]
@@ -144,6 +167,7 @@ class Rule:
 
 
 # ------------------------------------------------------------------------------------ per-module tables
+
 
 def _ln(tp: str, jp: str, scale_only: bool = False) -> list[Rule]:
     out = [Rule((f"{tp}.weight",), (f"{jp}/scale",), IDENT)]
@@ -164,37 +188,67 @@ def vlm_rules(cfg, naming: str, tprefix: str, jprefix: str = "params/vlm") -> li
     vc, lc = cfg.vision, cfg.lm
     t, j = tprefix, jprefix
     if naming == "original":
-        ve, vl, lm = t + "vision_model.embeddings.", t + "vision_model.encoder.layers.", t + "language_model.model."
+        ve, vl, lm = (
+            t + "vision_model.embeddings.",
+            t + "vision_model.encoder.layers.",
+            t + "language_model.model.",
+        )
         cls, patch, pos = ve + "class_embedding", ve + "patch_embedding", ve + "position_embedding"
         p_ln, p_fc1, p_fc2 = t + "mlp1.0", t + "mlp1.1", t + "mlp1.3"
     elif naming == "hf":
-        ve, vl, lm = t + "vision_tower.embeddings.", t + "vision_tower.encoder.layer.", t + "language_model."
-        cls, patch, pos = ve + "cls_token", ve + "patch_embeddings.projection", ve + "position_embeddings"
-        p_ln, p_fc1, p_fc2 = (t + "multi_modal_projector." + n for n in ("layer_norm", "linear_1", "linear_2"))
+        ve, vl, lm = (
+            t + "vision_tower.embeddings.",
+            t + "vision_tower.encoder.layer.",
+            t + "language_model.",
+        )
+        cls, patch, pos = (
+            ve + "cls_token",
+            ve + "patch_embeddings.projection",
+            ve + "position_embeddings",
+        )
+        p_ln, p_fc1, p_fc2 = (
+            t + "multi_modal_projector." + n for n in ("layer_norm", "linear_1", "linear_2")
+        )
     else:
         raise ValueError(f"naming must be 'original' or 'hf', got {naming!r}")
     jv = f"{j}/vision/vision_model"
-    rules = [Rule((cls,), (f"{jv}/class_embedding",), IDENT), Rule((pos,), (f"{jv}/position_embedding",), IDENT),
-             Rule((patch + ".weight",), (f"{jv}/patch_embedding/kernel",), CONV),
-             Rule((patch + ".bias",), (f"{jv}/patch_embedding/bias",), IDENT)]
+    rules = [
+        Rule((cls,), (f"{jv}/class_embedding",), IDENT),
+        Rule((pos,), (f"{jv}/position_embedding",), IDENT),
+        Rule((patch + ".weight",), (f"{jv}/patch_embedding/kernel",), CONV),
+        Rule((patch + ".bias",), (f"{jv}/patch_embedding/bias",), IDENT),
+    ]
     h = vc.num_heads
     for i in range(vc.depth):
         p, q = f"{vl}{i}.", f"{jv}/layers_{i}"
         qkv = tuple(f"{q}/attn/{n}/kernel" for n in "qkv")
         qkv_b = tuple(f"{q}/attn/{n}/bias" for n in "qkv")
         if naming == "original":
-            rules += [Rule((p + "attn.qkv.weight",), qkv, fused_qkv(h)),
-                      Rule((p + "attn.qkv.bias",), qkv_b, fused_qkv_bias(h))]
+            rules += [
+                Rule((p + "attn.qkv.weight",), qkv, fused_qkv(h)),
+                Rule((p + "attn.qkv.bias",), qkv_b, fused_qkv_bias(h)),
+            ]
             proj, n1, n2, ls1, ls2 = p + "attn.proj", p + "norm1", p + "norm2", p + "ls1", p + "ls2"
         else:
             for n in "qkv":
-                rules += [Rule((f"{p}attention.{n}_proj.weight",), (f"{q}/attn/{n}/kernel",), heads_in(h)),
-                          Rule((f"{p}attention.{n}_proj.bias",), (f"{q}/attn/{n}/bias",), heads_bias(h))]
-            proj, n1, n2 = p + "attention.projection_layer", p + "layernorm_before", p + "layernorm_after"
+                rules += [
+                    Rule(
+                        (f"{p}attention.{n}_proj.weight",), (f"{q}/attn/{n}/kernel",), heads_in(h)
+                    ),
+                    Rule((f"{p}attention.{n}_proj.bias",), (f"{q}/attn/{n}/bias",), heads_bias(h)),
+                ]
+            proj, n1, n2 = (
+                p + "attention.projection_layer",
+                p + "layernorm_before",
+                p + "layernorm_after",
+            )
             ls1, ls2 = p + "lambda_1", p + "lambda_2"
-        rules += [Rule((proj + ".weight",), (f"{q}/attn/proj/kernel",), heads_out(h)),
-                  Rule((proj + ".bias",), (f"{q}/attn/proj/bias",), IDENT),
-                  Rule((ls1,), (f"{q}/ls1",), IDENT), Rule((ls2,), (f"{q}/ls2",), IDENT)]
+        rules += [
+            Rule((proj + ".weight",), (f"{q}/attn/proj/kernel",), heads_out(h)),
+            Rule((proj + ".bias",), (f"{q}/attn/proj/bias",), IDENT),
+            Rule((ls1,), (f"{q}/ls1",), IDENT),
+            Rule((ls2,), (f"{q}/ls2",), IDENT),
+        ]
         rules += _ln(n1, f"{q}/norm1") + _ln(n2, f"{q}/norm2")
         rules += _dense(p + "mlp.fc1", f"{q}/mlp/fc1") + _dense(p + "mlp.fc2", f"{q}/mlp/fc2")
     jm = f"{j}/vision/mlp1"
@@ -203,36 +257,73 @@ def vlm_rules(cfg, naming: str, tprefix: str, jprefix: str = "params/vlm") -> li
     for i in range(lc.num_layers):
         p, q = f"{lm}layers.{i}.", f"{j}/language_model/layers_{i}"
         for n, nh in (("q", lc.num_heads), ("k", lc.num_kv_heads), ("v", lc.num_kv_heads)):
-            rules += [Rule((f"{p}self_attn.{n}_proj.weight",), (f"{q}/self_attn/{n}_proj/kernel",), heads_in(nh)),
-                      Rule((f"{p}self_attn.{n}_proj.bias",), (f"{q}/self_attn/{n}_proj/bias",), heads_bias(nh))]
-        rules.append(Rule((f"{p}self_attn.o_proj.weight",), (f"{q}/self_attn/o_proj/kernel",), heads_out(lc.num_heads)))
+            rules += [
+                Rule(
+                    (f"{p}self_attn.{n}_proj.weight",),
+                    (f"{q}/self_attn/{n}_proj/kernel",),
+                    heads_in(nh),
+                ),
+                Rule(
+                    (f"{p}self_attn.{n}_proj.bias",),
+                    (f"{q}/self_attn/{n}_proj/bias",),
+                    heads_bias(nh),
+                ),
+            ]
+        rules.append(
+            Rule(
+                (f"{p}self_attn.o_proj.weight",),
+                (f"{q}/self_attn/o_proj/kernel",),
+                heads_out(lc.num_heads),
+            )
+        )
         for n in ("gate_proj", "up_proj", "down_proj"):
             rules += _dense(f"{p}mlp.{n}", f"{q}/mlp/{n}", bias=False)
         rules += _ln(p + "input_layernorm", f"{q}/input_layernorm", scale_only=True)
-        rules += _ln(p + "post_attention_layernorm", f"{q}/post_attention_layernorm", scale_only=True)
+        rules += _ln(
+            p + "post_attention_layernorm", f"{q}/post_attention_layernorm", scale_only=True
+        )
     rules += _ln(lm + "norm", f"{j}/language_model/norm", scale_only=True)
     return rules
 
 
-def idem_rules(cfg, tprefix: str, jprefix: str = "params/idem", pos_transform: Transform | None = None) -> list[Rule]:
+def idem_rules(
+    cfg, tprefix: str, jprefix: str = "params/idem", pos_transform: Transform | None = None
+) -> list[Rule]:
     """DA3 DinoV2 backbone under e.g. 'model.backbone.pretrained.'."""
     t, j, h = tprefix, jprefix, cfg.num_heads
-    rules = [Rule((t + "patch_embed.proj.weight",), (f"{j}/patch_embed/kernel",), CONV),
-             Rule((t + "patch_embed.proj.bias",), (f"{j}/patch_embed/bias",), IDENT),
-             Rule((t + "cls_token",), (f"{j}/cls_token",), IDENT),
-             Rule((t + "pos_embed",), (f"{j}/pos_embed",), pos_transform or PosEmbed(cfg.grid).transform(src_grid=cfg.pos_grid))]
+    rules = [
+        Rule((t + "patch_embed.proj.weight",), (f"{j}/patch_embed/kernel",), CONV),
+        Rule((t + "patch_embed.proj.bias",), (f"{j}/patch_embed/bias",), IDENT),
+        Rule((t + "cls_token",), (f"{j}/cls_token",), IDENT),
+        Rule(
+            (t + "pos_embed",),
+            (f"{j}/pos_embed",),
+            pos_transform or PosEmbed(cfg.grid).transform(src_grid=cfg.pos_grid),
+        ),
+    ]
     rules += _ln(t + "norm", f"{j}/norm")
     if cfg.alt_start != -1:
         rules.append(Rule((t + "camera_token",), (f"{j}/camera_token",), IDENT))
     for i in range(cfg.depth):
         p, q = f"{t}blocks.{i}.", f"{j}/blocks_{i}"
-        rules += [Rule((p + "attn.qkv.weight",), tuple(f"{q}/attn/{n}/kernel" for n in "qkv"), fused_qkv(h)),
-                  Rule((p + "attn.qkv.bias",), tuple(f"{q}/attn/{n}/bias" for n in "qkv"), fused_qkv_bias(h)),
-                  Rule((p + "attn.proj.weight",), (f"{q}/attn/proj/kernel",), heads_out(h)),
-                  Rule((p + "attn.proj.bias",), (f"{q}/attn/proj/bias",), IDENT),
-                  Rule((p + "ls1.gamma",), (f"{q}/ls1",), IDENT), Rule((p + "ls2.gamma",), (f"{q}/ls2",), IDENT)]
+        rules += [
+            Rule(
+                (p + "attn.qkv.weight",), tuple(f"{q}/attn/{n}/kernel" for n in "qkv"), fused_qkv(h)
+            ),
+            Rule(
+                (p + "attn.qkv.bias",),
+                tuple(f"{q}/attn/{n}/bias" for n in "qkv"),
+                fused_qkv_bias(h),
+            ),
+            Rule((p + "attn.proj.weight",), (f"{q}/attn/proj/kernel",), heads_out(h)),
+            Rule((p + "attn.proj.bias",), (f"{q}/attn/proj/bias",), IDENT),
+            Rule((p + "ls1.gamma",), (f"{q}/ls1",), IDENT),
+            Rule((p + "ls2.gamma",), (f"{q}/ls2",), IDENT),
+        ]
         if cfg.has_qk_norm(i):
-            rules += _ln(p + "attn.q_norm", f"{q}/attn/q_norm") + _ln(p + "attn.k_norm", f"{q}/attn/k_norm")
+            rules += _ln(p + "attn.q_norm", f"{q}/attn/q_norm") + _ln(
+                p + "attn.k_norm", f"{q}/attn/k_norm"
+            )
         rules += _ln(p + "norm1", f"{q}/norm1") + _ln(p + "norm2", f"{q}/norm2")
         rules += _dense(p + "mlp.fc1", f"{q}/mlp/fc1") + _dense(p + "mlp.fc2", f"{q}/mlp/fc2")
     return rules
@@ -240,7 +331,11 @@ def idem_rules(cfg, tprefix: str, jprefix: str = "params/idem", pos_transform: T
 
 def sem_rules(tprefix: str, jprefix: str = "params/sem") -> list[Rule]:
     t, j = tprefix, jprefix
-    return _dense(t + "proj", f"{j}/proj") + _ln(t + "norm", f"{j}/norm") + _dense(t + "proj_c.0", f"{j}/proj_c")
+    return (
+        _dense(t + "proj", f"{j}/proj")
+        + _ln(t + "norm", f"{j}/norm")
+        + _dense(t + "proj_c.0", f"{j}/proj_c")
+    )
 
 
 def head_rules(cfg, tprefix: str, jprefix: str = "action_head") -> list[Rule]:
@@ -250,19 +345,42 @@ def head_rules(cfg, tprefix: str, jprefix: str = "action_head") -> list[Rule]:
     def cat(tp, jp):
         if cfg.num_categories == 1:
             return _dense(tp + ".linear", jp + "/linear")
-        return [Rule((tp + ".weight",), (jp + "/weight",), IDENT), Rule((tp + ".bias",), (jp + "/bias",), IDENT)]
+        return [
+            Rule((tp + ".weight",), (jp + "/weight",), IDENT),
+            Rule((tp + ".bias",), (jp + "/bias",), IDENT),
+        ]
 
-    rules = [Rule((t + "time_pos_enc.pe",), (f"{bj}/time_pos_enc/pe",), SQUEEZE0),
-             Rule((t + "action_encoder.pos_encoding.pe",), (f"{bj}/action_encoder/pos_encoding/pe",), SQUEEZE0)]
+    rules = [
+        Rule((t + "time_pos_enc.pe",), (f"{bj}/time_pos_enc/pe",), SQUEEZE0),
+        Rule(
+            (t + "action_encoder.pos_encoding.pe",),
+            (f"{bj}/action_encoder/pos_encoding/pe",),
+            SQUEEZE0,
+        ),
+    ]
     for i in range(cfg.num_layers):
         p, q = f"{t}transformer_blocks.{i}.", f"{pj}/transformer_blocks_{i}"
-        rules += [Rule((p + "attn.in_proj_weight",), tuple(f"{q}/{n}/kernel" for n in "qkv"), fused_qkv(cfg.num_heads)),
-                  Rule((p + "attn.in_proj_bias",), tuple(f"{q}/{n}/bias" for n in "qkv"), fused_qkv_bias(cfg.num_heads)),
-                  Rule((p + "attn.out_proj.weight",), (f"{q}/out_proj/kernel",), heads_out(cfg.num_heads)),
-                  Rule((p + "attn.out_proj.bias",), (f"{q}/out_proj/bias",), IDENT)]
+        rules += [
+            Rule(
+                (p + "attn.in_proj_weight",),
+                tuple(f"{q}/{n}/kernel" for n in "qkv"),
+                fused_qkv(cfg.num_heads),
+            ),
+            Rule(
+                (p + "attn.in_proj_bias",),
+                tuple(f"{q}/{n}/bias" for n in "qkv"),
+                fused_qkv_bias(cfg.num_heads),
+            ),
+            Rule(
+                (p + "attn.out_proj.weight",), (f"{q}/out_proj/kernel",), heads_out(cfg.num_heads)
+            ),
+            Rule((p + "attn.out_proj.bias",), (f"{q}/out_proj/bias",), IDENT),
+        ]
         rules += _ln(p + "norm1", f"{q}/norm1") + _ln(p + "norm2", f"{q}/norm2")
         rules += _dense(p + "ff.0", f"{q}/ff_0") + _dense(p + "ff.2", f"{q}/ff_2")
-    rules += _ln(t + "norm_out", f"{pj}/norm_out") + _dense(t + "seq_pool_proj", f"{pj}/seq_pool_proj")
+    rules += _ln(t + "norm_out", f"{pj}/norm_out") + _dense(
+        t + "seq_pool_proj", f"{pj}/seq_pool_proj"
+    )
     for m in ("mlp_head", "state_encoder"):
         for fc in ("fc1", "fc2"):
             rules += cat(f"{t}{m}.{fc}", f"{pj}/{m}/{fc}")
@@ -280,6 +398,7 @@ REF_DA3_BACKBONE = REF_DA3 + "backbone.pretrained."
 @dataclasses.dataclass(frozen=True)
 class NameMap:
     """A naming's rules plus the source keys it deliberately does not use (`ignored` fnmatch patterns)."""
+
     naming: str
     rules: tuple[Rule, ...]
     ignored: tuple[str, ...]
@@ -290,7 +409,9 @@ def _lm_extra_layers(prefix: str, num_layers: int) -> str:
     return f"re:^{re.escape(prefix)}layers\\.(\\d+)\\.>={num_layers}"
 
 
-def name_map(naming: str, cfg, *, hf_prefix: str = "model.", pos_transform: Transform | None = None) -> NameMap:
+def name_map(
+    naming: str, cfg, *, hf_prefix: str = "model.", pos_transform: Transform | None = None
+) -> NameMap:
     """The rule table of `naming` for an `EvoDepthConfig` (only the modules that naming holds)."""
     b, n = cfg.backbone, cfg.backbone.lm.num_layers
     if naming == "internvl":
@@ -303,7 +424,9 @@ def name_map(naming: str, cfg, *, hf_prefix: str = "model.", pos_transform: Tran
         return NameMap(naming, tuple(rules), ign, ("vlm",))
     if naming == "da3":
         rules = idem_rules(cfg.idem, "model.backbone.pretrained.", pos_transform=pos_transform)
-        return NameMap(naming, tuple(rules), ("model.head.*", "model.cam_enc.*", "model.cam_dec.*"), ("idem",))
+        return NameMap(
+            naming, tuple(rules), ("model.head.*", "model.cam_enc.*", "model.cam_dec.*"), ("idem",)
+        )
     if naming == "reference":
         rules = vlm_rules(b, "original", "embedder.model.")
         mods = ["vlm"]
@@ -317,10 +440,18 @@ def name_map(naming: str, cfg, *, hf_prefix: str = "model.", pos_transform: Tran
         return NameMap(naming, tuple(rules), ign, tuple(mods) + ("action_head",))
     if naming == "lerobot":
         if cfg.use_depth:
-            raise ValueError("lerobot's Evo-1 layout has no depth modules: use a config with use_depth=False")
-        rules = vlm_rules(b, "hf", "model.embedder.model.") + head_rules(cfg.expert, "model.action_head.")
-        return NameMap(naming, tuple(rules), (_lm_extra_layers("model.embedder.model.language_model.", n),),
-                       ("vlm", "action_head"))
+            raise ValueError(
+                "lerobot's Evo-1 layout has no depth modules: use a config with use_depth=False"
+            )
+        rules = vlm_rules(b, "hf", "model.embedder.model.") + head_rules(
+            cfg.expert, "model.action_head."
+        )
+        return NameMap(
+            naming,
+            tuple(rules),
+            (_lm_extra_layers("model.embedder.model.language_model.", n),),
+            ("vlm", "action_head"),
+        )
     raise ValueError(f"unknown naming {naming!r}; expected one of {NAMINGS}")
 
 
@@ -349,8 +480,9 @@ def reading(path: str):
     except Exception as e:
         if isinstance(e, ValueError) and str(path) in str(e):
             raise
-        raise ValueError(f"{path}: cannot read it ({type(e).__name__}: {str(e)[:300]}); "
-                         "truncated or corrupt?") from e
+        raise ValueError(
+            f"{path}: cannot read it ({type(e).__name__}: {str(e)[:300]}); truncated or corrupt?"
+        ) from e
 
 
 def is_floating(dtype) -> bool:
@@ -399,9 +531,8 @@ class SafetensorsSource(TensorSource):
         super().__init__(path)
         self._file: dict[str, str] = {}  # key -> its file (errors name it)
         if path.endswith(".index.json"):
-            with reading(path):
-                with open(path) as f:
-                    wmap = json.load(f)["weight_map"]
+            with reading(path), open(path) as f:
+                wmap = json.load(f)["weight_map"]
             base = os.path.dirname(path)
             files = sorted(set(wmap.values()))
             self._handles = {}
@@ -435,7 +566,9 @@ def _torch():
     try:
         import torch
     except ImportError as e:  # pragma: no cover - torch is installed in the dev venv
-        raise ImportError("reading or writing .pt checkpoints needs PyTorch: pip install torch (CPU is enough)") from e
+        raise ImportError(
+            "reading or writing .pt checkpoints needs PyTorch: pip install torch (CPU is enough)"
+        ) from e
     return torch
 
 
@@ -472,15 +605,19 @@ class DeepSpeedSource(TensorSource):
         try:
             top = torch.load(path, map_location="cpu", mmap=True, weights_only=not trust_pickle)
         except Exception as e:
-            raise ValueError(f"{path}: torch.load failed ({type(e).__name__}: {str(e)[:300]}); if the file is "
-                             "trusted, retry with --trust-pickle") from e
+            raise ValueError(
+                f"{path}: torch.load failed ({type(e).__name__}: {str(e)[:300]}); if the file is "
+                "trusted, retry with --trust-pickle"
+            ) from e
         if isinstance(top, dict) and "module" in top:
             self.module, self.top = top["module"], {k: v for k, v in top.items() if k != "module"}
         elif isinstance(top, dict) and all(hasattr(v, "shape") for v in top.values()):
             self.module, self.top = top, None
         else:
-            raise ValueError(f"{path}: expected a DeepSpeed checkpoint dict with key 'module' or a flat state "
-                             f"dict, got {type(top).__name__} with keys {list(top)[:10] if isinstance(top, dict) else ''}")
+            raise ValueError(
+                f"{path}: expected a DeepSpeed checkpoint dict with key 'module' or a flat state "
+                f"dict, got {type(top).__name__} with keys {list(top)[:10] if isinstance(top, dict) else ''}"
+            )
 
     def keys(self):
         return list(self.module)
@@ -499,9 +636,9 @@ class DeepSpeedSource(TensorSource):
 @dataclasses.dataclass
 class Detected:
     naming: str
-    weights: str           # file holding the tensors
-    directory: str         # directory with config.json / norm_stats.json / tokenizer files
-    container: str         # 'safetensors' | 'deepspeed'
+    weights: str  # file holding the tensors
+    directory: str  # directory with config.json / norm_stats.json / tokenizer files
+    container: str  # 'safetensors' | 'deepspeed'
 
 
 def _weights_file(path: str) -> tuple[str, str]:
@@ -509,16 +646,25 @@ def _weights_file(path: str) -> tuple[str, str]:
         return path, ("deepspeed" if path.endswith((".pt", ".bin", ".pth")) else "safetensors")
     if not os.path.isdir(path):
         raise FileNotFoundError(f"{path}: no such file or directory")
-    for name, kind in (("mp_rank_00_model_states.pt", "deepspeed"), ("model.safetensors", "safetensors"),
-                       ("model.safetensors.index.json", "safetensors")):
+    for name, kind in (
+        ("mp_rank_00_model_states.pt", "deepspeed"),
+        ("model.safetensors", "safetensors"),
+        ("model.safetensors.index.json", "safetensors"),
+    ):
         if os.path.exists(os.path.join(path, name)):
             return os.path.join(path, name), kind
-    raise FileNotFoundError(f"{path}: no mp_rank_00_model_states.pt, model.safetensors or "
-                            f"model.safetensors.index.json (found: {sorted(os.listdir(path))[:20]})")
+    raise FileNotFoundError(
+        f"{path}: no mp_rank_00_model_states.pt, model.safetensors or "
+        f"model.safetensors.index.json (found: {sorted(os.listdir(path))[:20]})"
+    )
 
 
 def open_source(weights: str, container: str, trust_pickle: bool = False) -> TensorSource:
-    return DeepSpeedSource(weights, trust_pickle) if container == "deepspeed" else SafetensorsSource(weights)
+    return (
+        DeepSpeedSource(weights, trust_pickle)
+        if container == "deepspeed"
+        else SafetensorsSource(weights)
+    )
 
 
 def detect_naming(keys: Sequence[str], where: str = "source") -> tuple[str, str]:
@@ -537,8 +683,10 @@ def detect_naming(keys: Sequence[str], where: str = "source") -> tuple[str, str]
         return "internvl_hf", "model."
     if has("vision_tower."):
         return "internvl_hf", ""
-    raise ValueError(f"{where}: cannot tell the checkpoint format from its keys (first keys: {sorted(ks)[:6]}); "
-                     f"pass --format one of {NAMINGS}")
+    raise ValueError(
+        f"{where}: cannot tell the checkpoint format from its keys (first keys: {sorted(ks)[:6]}); "
+        f"pass --format one of {NAMINGS}"
+    )
 
 
 def detect(path: str, naming: str | None = None) -> Detected:
@@ -555,6 +703,7 @@ def detect(path: str, naming: str | None = None) -> Detected:
 
 
 # ------------------------------------------------------------------------------------ the table driver
+
 
 def _placeholder(shape, dtype=np.uint8):
     return np.broadcast_to(np.zeros((), dtype), tuple(shape))
@@ -581,8 +730,14 @@ def _evojax_shapes(cfg) -> tuple:
 def unrolled(cfg):
     """`cfg` with unrolled (per-layer) param layout everywhere."""
     b = cfg.backbone
-    return dataclasses.replace(cfg, backbone=dataclasses.replace(
-        b, vision=dataclasses.replace(b.vision, scan_layers=False), lm=dataclasses.replace(b.lm, scan_layers=False)))
+    return dataclasses.replace(
+        cfg,
+        backbone=dataclasses.replace(
+            b,
+            vision=dataclasses.replace(b.vision, scan_layers=False),
+            lm=dataclasses.replace(b.lm, scan_layers=False),
+        ),
+    )
 
 
 _STACKED = (("params/vlm/vision/vision_model", "vision"), ("params/vlm/language_model", "lm"))
@@ -631,10 +786,10 @@ class ConversionError(ValueError):
 
 @dataclasses.dataclass
 class ImportResult:
-    variables: dict                     # {'params', 'buffers'} in cfg's layout, (CPU) jax arrays
-    aside: dict[str, np.ndarray]        # source tensors kept for export (unused modules, lossy originals)
-    torch_dtypes: dict[str, str]        # torch key -> dtype name as read
-    key_order: dict[str, list[str]]     # naming -> source key order
+    variables: dict  # {'params', 'buffers'} in cfg's layout, (CPU) jax arrays
+    aside: dict[str, np.ndarray]  # source tensors kept for export (unused modules, lossy originals)
+    torch_dtypes: dict[str, str]  # torch key -> dtype name as read
+    key_order: dict[str, list[str]]  # naming -> source key order
     report: dict
 
 
@@ -649,9 +804,16 @@ def _allowed(patterns: Sequence[str], *names: str) -> bool:
     return any(fnmatch.fnmatchcase(c, p) for p in patterns for c in cands)
 
 
-def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_missing: Sequence[str] = (),
-               dtype=None, keep_unused: bool = True, seed: int = 0,
-               allow_non_finite: bool = False) -> ImportResult:
+def from_torch(
+    sources: Sequence[tuple[NameMap, TensorSource]],
+    cfg,
+    *,
+    allow_missing: Sequence[str] = (),
+    dtype=None,
+    keep_unused: bool = True,
+    seed: int = 0,
+    allow_non_finite: bool = False,
+) -> ImportResult:
     """Reads every source through its name map into evojax variables (strict; one error lists all problems).
 
     Leaves that no source provides and that match an `allow_missing` pattern (fnmatch on the evojax path
@@ -682,23 +844,31 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
         for rule in nm.rules:
             missing_jax = [p for p in rule.jax if p not in shapes]
             if missing_jax:
-                raise ConversionError(f"internal: name map {nm.naming} names evojax leaves {missing_jax} that "
-                                      f"the config does not have")
+                raise ConversionError(
+                    f"internal: name map {nm.naming} names evojax leaves {missing_jax} that "
+                    f"the config does not have"
+                )
             exp = expected_torch_shapes(rule, jshapes)
             absent = [k for k in rule.torch if k not in src]
             if absent:
-                if all(_allowed(allow_missing, p) for p in rule.jax) or all(_allowed(allow_missing, k) for k in absent):
+                if all(_allowed(allow_missing, p) for p in rule.jax) or all(
+                    _allowed(allow_missing, k) for k in absent
+                ):
                     continue  # filled by a fresh init below
                 for k, s in zip(rule.torch, exp):
                     if k in absent:
-                        problems.append(f"missing     {k}: expected {_fmt_shape(s)}  (-> {', '.join(rule.jax)})")
+                        problems.append(
+                            f"missing     {k}: expected {_fmt_shape(s)}  (-> {', '.join(rule.jax)})"
+                        )
                 reported.update(rule.jax)
                 continue
             bad = False
             for k, s in zip(rule.torch, exp):
                 got = src.shape(k)
                 if tuple(got) != tuple(s):
-                    problems.append(f"shape       {k}: checkpoint {_fmt_shape(got)} vs expected {_fmt_shape(s)}")
+                    problems.append(
+                        f"shape       {k}: checkpoint {_fmt_shape(got)} vs expected {_fmt_shape(s)}"
+                    )
                     bad = True
                 used.add(k)
             if bad:
@@ -707,11 +877,16 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
             arrs = [src.get(k) for k in rule.torch]
             for k, a in zip(rule.torch, arrs):
                 torch_dtypes[k] = a.dtype.name
-            bad_values = [] if allow_non_finite else [
-                (k, d) for k, a in zip(rule.torch, arrs) if (d := non_finite(a))]
+            bad_values = (
+                []
+                if allow_non_finite
+                else [(k, d) for k, a in zip(rule.torch, arrs) if (d := non_finite(a))]
+            )
             if bad_values:
-                problems += [f"non-finite  {k}: {d} (--allow-non-finite to convert anyway)"
-                             for k, d in bad_values]
+                problems += [
+                    f"non-finite  {k}: {d} (--allow-non-finite to convert anyway)"
+                    for k, d in bad_values
+                ]
                 reported.update(rule.jax)
                 continue
             if rule.t.lossy and keep_unused:
@@ -724,7 +899,10 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
                 o = np.ascontiguousarray(o if want is None else o.astype(want))
                 # a jax array owning its memory (not a view into an mmap'd source, which can then be
                 # closed before saving; orbax also copies less from jax arrays than from numpy)
-                flat[p], provided_by[p] = jax.device_put(o.copy() if o.base is not None else o), where
+                flat[p], provided_by[p] = (
+                    jax.device_put(o.copy() if o.base is not None else o),
+                    where,
+                )
             del arrs, outs
         rest = [k for k in keys if k not in used]
         ign = [k for k in rest if matches(k, nm.ignored)]
@@ -734,10 +912,14 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
                     aside[k] = np.array(src.get(k))
                     torch_dtypes[k] = aside[k].dtype.name
                     if not allow_non_finite and (d := non_finite(aside[k])):
-                        problems.append(f"non-finite  {k}: {d} (--allow-non-finite to convert anyway)")
+                        problems.append(
+                            f"non-finite  {k}: {d} (--allow-non-finite to convert anyway)"
+                        )
             else:
-                problems.append(f"unexpected  {k}: checkpoint {_fmt_shape(src.shape(k))} (not used by the "
-                                f"{nm.naming} name map)")
+                problems.append(
+                    f"unexpected  {k}: checkpoint {_fmt_shape(src.shape(k))} (not used by the "
+                    f"{nm.naming} name map)"
+                )
         if ign:
             ignored_report[where] = ign
         warnings += _dtype_outliers(where, {k: torch_dtypes[k] for k in keys if k in torch_dtypes})
@@ -751,20 +933,32 @@ def from_torch(sources: Sequence[tuple[NameMap, TensorSource]], cfg, *, allow_mi
             absent.setdefault("/".join(p.split("/")[:2]), []).append(p)
     for mod, paths in absent.items():
         if len(paths) == sum(1 for q in shapes if q.startswith(mod + "/")) and len(paths) > 1:
-            problems.append(f"missing     {mod}/* ({len(paths)} tensors; no source provides this module; "
-                            f"--allow-missing '{mod.split('/')[1]}/*' to initialise it fresh)")
+            problems.append(
+                f"missing     {mod}/* ({len(paths)} tensors; no source provides this module; "
+                f"--allow-missing '{mod.split('/')[1]}/*' to initialise it fresh)"
+            )
         else:
-            problems += [f"missing     {p}: expected {_fmt_shape(shapes[p][0])} (no source provides it; "
-                         "--allow-missing PATTERN to initialise it fresh)" for p in paths]
+            problems += [
+                f"missing     {p}: expected {_fmt_shape(shapes[p][0])} (no source provides it; "
+                "--allow-missing PATTERN to initialise it fresh)"
+                for p in paths
+            ]
     if problems:
         srcs = ", ".join(f"{s.path} [{nm.naming}]" for nm, s in sources)
-        raise ConversionError(f"{len(problems)} problem(s) converting {srcs}:\n  " + "\n  ".join(problems))
+        raise ConversionError(
+            f"{len(problems)} problem(s) converting {srcs}:\n  " + "\n  ".join(problems)
+        )
     if fresh:
         flat.update(_fresh_init(cfg, fresh, seed, want))
     variables = nest(flat, cfg)
-    report = {"sources": [{"path": s.path, "format": nm.naming} for nm, s in sources],
-              "tensors_read": len(torch_dtypes), "fresh": fresh, "ignored": ignored_report,
-              "kept_aside": sorted(aside), "warnings": warnings}
+    report = {
+        "sources": [{"path": s.path, "format": nm.naming} for nm, s in sources],
+        "tensors_read": len(torch_dtypes),
+        "fresh": fresh,
+        "ignored": ignored_report,
+        "kept_aside": sorted(aside),
+        "warnings": warnings,
+    }
     return ImportResult(variables, aside, torch_dtypes, key_order, report)
 
 
@@ -779,12 +973,15 @@ def _dtype_outliers(where: str, dtypes: Mapping[str, str]) -> list[str]:
     if not odd:
         return []
     shown = ", ".join(odd[:8]) + (f", ... {len(odd) - 8} more" if len(odd) > 8 else "")
-    return [f"{where}: {len(odd)} floating tensor(s) are not {usual} like the other "
-            f"{len(floats) - len(odd)}: {shown}; kept as read (--dtype casts every tensor)"]
+    return [
+        f"{where}: {len(odd)} floating tensor(s) are not {usual} like the other "
+        f"{len(floats) - len(odd)}: {shown}; kept as read (--dtype casts every tensor)"
+    ]
 
 
 def _np_dtype(name: str) -> np.dtype:
-    import ml_dtypes  # noqa: F401  (registers bfloat16 / float8 names)
+    import ml_dtypes
+
     return np.dtype(getattr(ml_dtypes, name)) if hasattr(ml_dtypes, name) else np.dtype(name)
 
 
@@ -794,7 +991,12 @@ def _fresh_init(cfg, paths: Sequence[str], seed: int, dtype) -> dict[str, np.nda
     for mod in sorted({p.split("/")[1] for p in paths}):
         want = tuple(p for p in paths if p.split("/")[1] == mod)
         ucfg = unrolled(cfg)
-        sub = {"vlm": ucfg.backbone, "idem": ucfg.idem, "sem": ucfg.sem, "action_head": ucfg.expert}.get(mod)
+        sub = {
+            "vlm": ucfg.backbone,
+            "idem": ucfg.idem,
+            "sem": ucfg.sem,
+            "action_head": ucfg.expert,
+        }.get(mod)
         fn, args = _module_init(ucfg if sub is None else _Key(ucfg, sub), mod, want)
         res = fn(jax.random.key(seed), *args)
         out.update({p: np.asarray(v if dtype is None else v.astype(dtype)) for p, v in res.items()})
@@ -822,16 +1024,34 @@ def _module_init(key, mod: str, want: tuple[str, ...]):
     b, e, ic = ucfg.backbone, ucfg.expert, ucfg.idem
     s, tpi = b.vision.image_size, b.vision.tokens_per_image
     ids = np.zeros((1, tpi + 4), np.int32)
-    ids[0, 1:1 + tpi] = b.img_context_id
+    ids[0, 1 : 1 + tpi] = b.img_context_id
     calls = {
-        "vlm": (lambda m, *a: m.vlm(*a), (np.zeros((1, 1, s, s, 3), np.float32), ids, np.ones(ids.shape, bool),
-                                         np.ones((1, 1), bool))),
-        "idem": (lambda m, x: m.idem(x), (np.zeros((1, 1, ic.image_size, ic.image_size, 3), np.float32),)),
-        "sem": (lambda m, z, mask: m.sem(z, mask), (np.zeros((1, 1, 4, ucfg.sem.in_dim), np.float32),
-                                                   np.ones((1, 1), bool))),
-        "action_head": (lambda m, *a: m.action_head(*a),
-                        (np.zeros((1, 2, e.embed_dim), np.float32), np.zeros((1, e.state_dim), np.float32),
-                         np.zeros((1, e.horizon, e.per_action_dim), np.float32), np.full((1,), 0.5, np.float32))),
+        "vlm": (
+            lambda m, *a: m.vlm(*a),
+            (
+                np.zeros((1, 1, s, s, 3), np.float32),
+                ids,
+                np.ones(ids.shape, bool),
+                np.ones((1, 1), bool),
+            ),
+        ),
+        "idem": (
+            lambda m, x: m.idem(x),
+            (np.zeros((1, 1, ic.image_size, ic.image_size, 3), np.float32),),
+        ),
+        "sem": (
+            lambda m, z, mask: m.sem(z, mask),
+            (np.zeros((1, 1, 4, ucfg.sem.in_dim), np.float32), np.ones((1, 1), bool)),
+        ),
+        "action_head": (
+            lambda m, *a: m.action_head(*a),
+            (
+                np.zeros((1, 2, e.embed_dim), np.float32),
+                np.zeros((1, e.state_dim), np.float32),
+                np.zeros((1, e.horizon, e.per_action_dim), np.float32),
+                np.full((1,), 0.5, np.float32),
+            ),
+        ),
     }
     if mod not in calls:
         raise ValueError(f"cannot initialise {mod!r}: expected one of {sorted(calls)}")
@@ -846,13 +1066,25 @@ def _module_init(key, mod: str, want: tuple[str, ...]):
 
 
 # aside keys of one naming as seen by another (the DA3 hub tensors inside the reference module dict)
-_ASIDE_PREFIXES = {("da3", "reference"): ("model.", REF_DA3), ("reference", "da3"): (REF_DA3, "model.")}
+_ASIDE_PREFIXES = {
+    ("da3", "reference"): ("model.", REF_DA3),
+    ("reference", "da3"): (REF_DA3, "model."),
+}
 
 
-def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | None = None,
-             aside_naming: Mapping[str, str] | None = None, torch_dtypes: Mapping[str, str] | None = None,
-             key_order: Sequence[str] | None = None, dtype=None, hf_prefix: str = "model.",
-             allow_non_finite: bool = False) -> tuple[dict, list[str]]:
+def to_torch(
+    variables,
+    cfg,
+    naming: str,
+    *,
+    aside: Mapping[str, np.ndarray] | None = None,
+    aside_naming: Mapping[str, str] | None = None,
+    torch_dtypes: Mapping[str, str] | None = None,
+    key_order: Sequence[str] | None = None,
+    dtype=None,
+    hf_prefix: str = "model.",
+    allow_non_finite: bool = False,
+) -> tuple[dict, list[str]]:
     """evojax variables -> ({torch key: numpy array}, warnings) in `naming`'s layout.
 
     Leaves with NaN or inf values raise ConversionError (naming each) unless `allow_non_finite`.
@@ -871,7 +1103,7 @@ def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | N
         if own != naming and (own, naming) in _ASIDE_PREFIXES:
             a, b = _ASIDE_PREFIXES[(own, naming)]
             if k.startswith(a):
-                nk = b + k[len(a):]
+                nk = b + k[len(a) :]
                 translated[nk] = v
                 if k in torch_dtypes:
                     torch_dtypes.setdefault(nk, torch_dtypes[k])
@@ -882,21 +1114,29 @@ def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | N
 
     idem_pos = None
     if cfg.use_depth and naming in ("reference", "da3"):
-        pk = (REF_DA3_BACKBONE if naming == "reference" else "model.backbone.pretrained.") + "pos_embed"
-        idem_pos = PosEmbed(cfg.idem.grid).transform(original=aside.get(pk), src_grid=cfg.idem.pos_grid)
+        pk = (
+            REF_DA3_BACKBONE if naming == "reference" else "model.backbone.pretrained."
+        ) + "pos_embed"
+        idem_pos = PosEmbed(cfg.idem.grid).transform(
+            original=aside.get(pk), src_grid=cfg.idem.pos_grid
+        )
     nm = name_map(naming, cfg, hf_prefix=hf_prefix, pos_transform=idem_pos)
     flat = flatten(variables, cfg)
     if not allow_non_finite:
         bad = [f"non-finite  {p}: {d}" for p, v in flat.items() if (d := non_finite(v))]
         if bad:
-            raise ConversionError(f"{len(bad)} evojax tensor(s) hold NaN or inf (--allow-non-finite to "
-                                  "export anyway):\n  " + "\n  ".join(bad))
+            raise ConversionError(
+                f"{len(bad)} evojax tensor(s) hold NaN or inf (--allow-non-finite to "
+                "export anyway):\n  " + "\n  ".join(bad)
+            )
     out: dict[str, np.ndarray] = {}
     warnings: list[str] = []
     missing = sorted({p for r in nm.rules for p in r.jax if p not in flat})
     if missing:
-        raise ConversionError(f"variables lack {len(missing)} leaves needed for the {naming} layout: {missing[:12]}"
-                              + (" ..." if len(missing) > 12 else ""))
+        raise ConversionError(
+            f"variables lack {len(missing)} leaves needed for the {naming} layout: {missing[:12]}"
+            + (" ..." if len(missing) > 12 else "")
+        )
     for rule in nm.rules:
         outs = rule.t.inv([flat[p] for p in rule.jax])
         for k, o in zip(rule.torch, outs):
@@ -905,8 +1145,10 @@ def to_torch(variables, cfg, naming: str, *, aside: Mapping[str, np.ndarray] | N
         if k not in out and matches(k, nm.ignored):
             out[k] = _cast(v, dtype or torch_dtypes.get(k))
     if naming == "reference" and cfg.use_depth and not any(matches(k, nm.ignored) for k in out):
-        warnings.append("DA3 head / cam_enc / cam_dec tensors are not available (convert from a source that has "
-                        "them, keeping unused tensors); the reference's strict load_state_dict needs them")
+        warnings.append(
+            "DA3 head / cam_enc / cam_dec tensors are not available (convert from a source that has "
+            "them, keeping unused tensors); the reference's strict load_state_dict needs them"
+        )
     if key_order:
         pos = {k: i for i, k in enumerate(key_order)}
         out = dict(sorted(out.items(), key=lambda kv: pos.get(kv[0], len(pos))))

@@ -72,8 +72,12 @@ def interpolate_pos_embed(pos_embed: np.ndarray, grid_out: int, offset: float = 
         return pe.copy()
     scale = float(grid_out + offset) / m if offset else None
     if scale is not None and math.floor(m * scale) != grid_out:
-        raise ValueError(f"grid_out: scale factor {scale} maps {m} to {math.floor(m * scale)}, not {grid_out}")
+        raise ValueError(
+            f"grid_out: scale factor {scale} maps {m} to {math.floor(m * scale)}, not {grid_out}"
+        )
     w = bicubic_matrix(m, grid_out, scale)
     patch = pe[0, 1:].astype(np.float64).reshape(m, m, -1)
-    out = np.einsum("xj,yjd->yxd", w, np.einsum("yi,ijd->yjd", w, patch)).reshape(grid_out * grid_out, -1)
+    out = np.einsum("xj,yjd->yxd", w, np.einsum("yi,ijd->yjd", w, patch)).reshape(
+        grid_out * grid_out, -1
+    )
     return np.concatenate([pe[0, :1], out.astype(np.float32)], axis=0)[None]

@@ -48,6 +48,7 @@ class AugmentConfig:
 
 # ---- random parameters (torchvision's laws)
 
+
 def crop_params(key, h: int, w: int, scale, ratio, attempts: int = 10):
     """RandomResizedCrop.get_params -> (top, left, height, width) int32 scalars (traced)."""
     ka, kr, ki, kj = jax.random.split(key, 4)
@@ -77,12 +78,13 @@ def crop_params(key, h: int, w: int, scale, ratio, attempts: int = 10):
 
 # ---- crop + Pillow bicubic resize
 
+
 def _pil_taps(in_size: int, out_size: int) -> tuple[np.ndarray, np.ndarray]:
     """Pillow's resize taps (`evojax.models.preprocess.pil_taps`) packed: first tap (out,), int weights (out, K)."""
     taps = pil_taps(in_size, out_size)
     weights = np.zeros((out_size, max(len(w) for _, w in taps)), np.float64)
     for o, (_, w) in enumerate(taps):
-        weights[o, :len(w)] = w
+        weights[o, : len(w)] = w
     return np.asarray([lo for lo, _ in taps], np.int32), weights
 
 
@@ -92,7 +94,9 @@ def pil_tap_table(lmin: int, lmax: int, out_size: int) -> tuple[np.ndarray, np.n
     per = [_pil_taps(n, out_size) for n in range(lmin, lmax + 1)]
     k = max(w.shape[1] for _, w in per)
     first = np.stack([f for f, _ in per])
-    weights = np.stack([np.pad(w, ((0, 0), (0, k - w.shape[1]))) for _, w in per]).astype(np.float32)
+    weights = np.stack([np.pad(w, ((0, 0), (0, k - w.shape[1]))) for _, w in per]).astype(
+        np.float32
+    )
     return first, weights
 
 
@@ -119,7 +123,9 @@ def crop_resize_matrix(start, length, in_size: int, out_size: int, lmin: int = 1
     wk = jnp.asarray(weights)[li]  # (out, K)
     pos = f[:, None] + jnp.arange(wk.shape[1], dtype=jnp.int32)[None, :]  # (out, K)
     onehot = pos[:, :, None] == jnp.arange(in_size, dtype=jnp.int32)[None, None, :]
-    return jnp.einsum("ok,oki->oi", wk, onehot.astype(jnp.float32), precision=jax.lax.Precision.HIGHEST)
+    return jnp.einsum(
+        "ok,oki->oi", wk, onehot.astype(jnp.float32), precision=jax.lax.Precision.HIGHEST
+    )
 
 
 def _pil_pass(x, k, spec: str):
@@ -146,6 +152,7 @@ def crop_resize(img, top, left, ch, cw, size: int, min_side: tuple[int, int] = (
 
 
 # ---- rotation (Pillow affine bicubic)
+
 
 def _cubic_m1(v1, v2, v3, v4, d):
     p2 = -v1 + v3
@@ -176,7 +183,10 @@ def rotate(img, angle_deg):
     rows = []
     for i in range(4):
         yy = jnp.clip(y0 + i, 0, h - 1)
-        taps = [flat[(yy * w + jnp.clip(x0 + j, 0, w - 1)).reshape(-1)].reshape(h, w, 3) for j in range(4)]
+        taps = [
+            flat[(yy * w + jnp.clip(x0 + j, 0, w - 1)).reshape(-1)].reshape(h, w, 3)
+            for j in range(4)
+        ]
         rows.append(_cubic_m1(*taps, dx[..., None]))
     v = _cubic_m1(*rows, dy[..., None])
     v = jnp.floor(jnp.clip(v, 0.0, 255.0))
@@ -184,6 +194,7 @@ def rotate(img, angle_deg):
 
 
 # ---- colour jitter (Pillow ImageEnhance / HSV)
+
 
 def _blend(deg, img, factor):
     return jnp.floor(jnp.clip(deg + factor * (img - deg), 0.0, 255.0))
@@ -257,8 +268,12 @@ def color_jitter(img, key, cfg: AugmentConfig):
     fc = jax.random.uniform(kc, (), minval=1 - cfg.contrast, maxval=1 + cfg.contrast)
     fs = jax.random.uniform(ks, (), minval=1 - cfg.saturation, maxval=1 + cfg.saturation)
     fh = jax.random.uniform(kh, (), minval=-cfg.hue, maxval=cfg.hue)
-    ops = (lambda x: adjust_brightness(x, fb), lambda x: adjust_contrast(x, fc),
-           lambda x: adjust_saturation(x, fs), lambda x: adjust_hue(x, fh))
+    ops = (
+        lambda x: adjust_brightness(x, fb),
+        lambda x: adjust_contrast(x, fc),
+        lambda x: adjust_saturation(x, fs),
+        lambda x: adjust_hue(x, fh),
+    )
     return jax.lax.fori_loop(0, 4, lambda stage, x: jax.lax.switch(order[stage], ops, x), img)
 
 
@@ -267,24 +282,40 @@ def augment_view(img, key, cfg: AugmentConfig):
     kc, kr, kj = jax.random.split(key, 3)
     h, w = img.shape[:2]
     top, left, ch, cw = crop_params(kc, h, w, cfg.scale, cfg.ratio)
-    x = crop_resize(img.astype(jnp.float32), top, left, ch, cw, cfg.size, _min_crop_side(h, w, cfg.scale, cfg.ratio))
+    x = crop_resize(
+        img.astype(jnp.float32),
+        top,
+        left,
+        ch,
+        cw,
+        cfg.size,
+        _min_crop_side(h, w, cfg.scale, cfg.ratio),
+    )
     angle = jax.random.uniform(kr, (), minval=-cfg.degrees, maxval=cfg.degrees)
     x = rotate(x, angle)
     x = color_jitter(x, kj, cfg)
     return x.astype(jnp.uint8)
 
 
-def augment_images(images: jax.Array, rng: jax.Array, cfg: AugmentConfig = AugmentConfig()) -> jax.Array:
+def augment_images(
+    images: jax.Array, rng: jax.Array, cfg: AugmentConfig = AugmentConfig()
+) -> jax.Array:
     """uint8 (B, V, H, W, 3) -> uint8 (B, V, S, S, 3): each view augmented with probability cfg.p.
 
     cfg.enabled False -> plain Pillow-bicubic resize to S (identity at S x S). Jit-able; deterministic in rng.
     """
     images = jnp.asarray(images)
     if images.ndim != 5 or images.shape[-1] != 3 or images.dtype != jnp.uint8:
-        raise ValueError(f"images: expected uint8 (B, V, H, W, 3), got {images.dtype} {images.shape}")
+        raise ValueError(
+            f"images: expected uint8 (B, V, H, W, 3), got {images.dtype} {images.shape}"
+        )
     b, v, h, w, _ = images.shape
     s = cfg.size
-    plain = images if (h, w) == (s, s) else resize_images(images, (s, s), "pil_bicubic").astype(jnp.uint8)
+    plain = (
+        images
+        if (h, w) == (s, s)
+        else resize_images(images, (s, s), "pil_bicubic").astype(jnp.uint8)
+    )
     if not cfg.enabled or cfg.p <= 0.0:
         return plain
     kp, ka = jax.random.split(rng)

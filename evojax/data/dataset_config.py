@@ -77,13 +77,19 @@ def parse_config(raw: dict[str, Any], base_dir: str | Path | None = None) -> Dat
     """A parsed YAML dict -> DataConfig. Relative dataset paths resolve against `base_dir`."""
     if not isinstance(raw, dict):
         raise ConfigError(f"config: expected a mapping, got {type(raw).__name__}")
-    max_a, max_s, max_v = (_pos_int(raw, k, "") for k in ("max_action_dim", "max_state_dim", "max_views"))
+    max_a, max_s, max_v = (
+        _pos_int(raw, k, "") for k in ("max_action_dim", "max_state_dim", "max_views")
+    )
     norm = raw.get("normalization_type", "bounds")
     if norm not in NORMALIZATION_TYPES:
-        raise ConfigError(f"normalization_type: expected one of {NORMALIZATION_TYPES}, got {norm!r}")
+        raise ConfigError(
+            f"normalization_type: expected one of {NORMALIZATION_TYPES}, got {norm!r}"
+        )
     groups = raw.get("data_groups")
     if not isinstance(groups, dict) or not groups:
-        raise ConfigError("data_groups: expected a non-empty mapping embodiment -> {dataset: {path, view_map}}")
+        raise ConfigError(
+            "data_groups: expected a non-empty mapping embodiment -> {dataset: {path, view_map}}"
+        )
     specs = []
     for emb, dsets in groups.items():
         if not isinstance(dsets, dict) or not dsets:
@@ -96,18 +102,32 @@ def parse_config(raw: dict[str, Any], base_dir: str | Path | None = None) -> Dat
                 raise ConfigError(f"{where}use_delta_action: true is not implemented")
             default_views = not d.get("view_map")
             view_map = DEFAULT_VIEW_MAP if default_views else d["view_map"]
-            if not isinstance(view_map, dict) or not all(isinstance(v, str) for v in view_map.values()):
-                raise ConfigError(f"{where}view_map: expected a mapping image_k -> camera feature key")
+            if not isinstance(view_map, dict) or not all(
+                isinstance(v, str) for v in view_map.values()
+            ):
+                raise ConfigError(
+                    f"{where}view_map: expected a mapping image_k -> camera feature key"
+                )
             if len(view_map) > max_v:
                 raise ConfigError(f"{where}view_map: {len(view_map)} views > max_views {max_v}")
             suite = d.get("suite_config") or {}
             path = Path(str(d["path"])).expanduser()
             if not path.is_absolute() and base_dir is not None:
                 path = Path(base_dir) / path
-            specs.append(DatasetSpec(str(emb), str(name), path, tuple(view_map.values()),
-                                     str(suite.get("state_key", "observation.state")),
-                                     str(suite.get("action_key", "action")), default_views))
-    return DataConfig(max_a, max_s, max_v, norm, tuple(specs), tuple(sorted(str(g) for g in groups)), raw)
+            specs.append(
+                DatasetSpec(
+                    str(emb),
+                    str(name),
+                    path,
+                    tuple(view_map.values()),
+                    str(suite.get("state_key", "observation.state")),
+                    str(suite.get("action_key", "action")),
+                    default_views,
+                )
+            )
+    return DataConfig(
+        max_a, max_s, max_v, norm, tuple(specs), tuple(sorted(str(g) for g in groups)), raw
+    )
 
 
 def check_cameras(spec: DatasetSpec, cameras: list[str], allow_missing: bool = False) -> None:
@@ -117,20 +137,30 @@ def check_cameras(spec: DatasetSpec, cameras: list[str], allow_missing: bool = F
     if allow_missing:
         missing = [k for k in spec.views if k not in cameras]
         if missing and not (spec.default_views and set(spec.views) & set(cameras)):
-            log.warning("dataset %s (%s.%s): cameras %s absent (it has %s): their views are "
-                        "skipped", spec.path, spec.embodiment, spec.name, missing, sorted(cameras))
+            log.warning(
+                "dataset %s (%s.%s): cameras %s absent (it has %s): their views are skipped",
+                spec.path,
+                spec.embodiment,
+                spec.name,
+                missing,
+                sorted(cameras),
+            )
         return
     where = f"data_groups.{spec.embodiment}.{spec.name}.view_map"
     has = f"dataset {spec.path} has cameras {sorted(cameras)}"
     if spec.default_views:
         if not set(spec.views) & set(cameras):
-            raise ConfigError(f"{where}: missing, and none of the default cameras "
-                              f"{list(spec.views)} exists ({has}); name them in a view_map")
+            raise ConfigError(
+                f"{where}: missing, and none of the default cameras "
+                f"{list(spec.views)} exists ({has}); name them in a view_map"
+            )
         return
     missing = [k for k in spec.views if k not in cameras]
     if missing:
-        raise ConfigError(f"{where}: {'camera' if len(missing) == 1 else 'cameras'} "
-                          f"{', '.join(map(repr, missing))} not in the dataset ({has})")
+        raise ConfigError(
+            f"{where}: {'camera' if len(missing) == 1 else 'cameras'} "
+            f"{', '.join(map(repr, missing))} not in the dataset ({has})"
+        )
 
 
 def load_config(path: str | Path) -> DataConfig:

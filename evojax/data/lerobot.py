@@ -23,9 +23,9 @@ import io
 import json
 import threading
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -46,7 +46,9 @@ class Episode:
     tasks: list[str]
     data_file: Path
     row_start: int = 0
-    videos: dict[str, tuple[Path, float]] = field(default_factory=dict)  # key -> (mp4, time offset s)
+    videos: dict[str, tuple[Path, float]] = field(
+        default_factory=dict
+    )  # key -> (mp4, time offset s)
 
 
 def _read_json(path: Path, what: str):
@@ -92,7 +94,9 @@ def read_parquet(path: Path, columns: Sequence[str] | None, episode="-") -> pa.T
         raise DataError(path, episode, "*", f"corrupt or truncated parquet ({err})") from None
 
 
-def column_to_numpy(col: pa.ChunkedArray | pa.Array, dim: int | None, path, episode, name) -> np.ndarray:
+def column_to_numpy(
+    col: pa.ChunkedArray | pa.Array, dim: int | None, path, episode, name
+) -> np.ndarray:
     """A scalar or (fixed-size) list column -> float/int numpy (N,) or (N, dim); nulls/bad lengths -> DataError."""
     arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
     if arr.null_count:
@@ -107,13 +111,20 @@ def column_to_numpy(col: pa.ChunkedArray | pa.Array, dim: int | None, path, epis
             lengths = np.diff(offsets)
             if len(lengths) and not np.all(lengths == lengths[0]):
                 bad = int(np.flatnonzero(lengths != lengths[0])[0])
-                raise DataError(path, episode, name, f"row {bad} has {lengths[bad]} values, row 0 has {lengths[0]}")
+                raise DataError(
+                    path,
+                    episode,
+                    name,
+                    f"row {bad} has {lengths[bad]} values, row 0 has {lengths[0]}",
+                )
             width = int(lengths[0]) if len(lengths) else (dim or 0)
             values = arr.flatten()
         if values.null_count:
             raise DataError(path, episode, name, f"{values.null_count} null values inside lists")
         if dim is not None and width != dim:
-            raise DataError(path, episode, name, f"has {width} values per row, info.json says {dim}")
+            raise DataError(
+                path, episode, name, f"has {width} values per row, info.json says {dim}"
+            )
         out = values.to_numpy(zero_copy_only=False).reshape(len(arr), width)
         return out
     if not (pa.types.is_floating(t) or pa.types.is_integer(t) or pa.types.is_boolean(t)):
@@ -171,7 +182,9 @@ class LeRobotDataset:
         elif self.version.startswith("v3."):
             self.tasks, self.episodes = self._load_v3()
         else:
-            raise DataError(info_path, "-", "codebase_version", f"unsupported version {self.version!r}")
+            raise DataError(
+                info_path, "-", "codebase_version", f"unsupported version {self.version!r}"
+            )
         self._tables: OrderedDict[tuple, pa.Table] = OrderedDict()
         self._lock = threading.Lock()
 
@@ -190,7 +203,12 @@ class LeRobotDataset:
         """Values per row of a feature (product of its info.json shape)."""
         f = self.features.get(key)
         if f is None:
-            raise DataError(self.root / "meta" / "info.json", "-", key, f"no such feature (has {list(self.features)})")
+            raise DataError(
+                self.root / "meta" / "info.json",
+                "-",
+                key,
+                f"no such feature (has {list(self.features)})",
+            )
         return int(np.prod(f.get("shape", [1])))
 
     def _load_v2(self):
@@ -198,8 +216,10 @@ class LeRobotDataset:
         if self._episode_bounds_file.exists():
             for rec in _read_jsonl(self._episode_bounds_file, "episodes_stats.jsonl"):
                 self._episode_bounds[int(rec.get("episode_index", -1))] = {
-                    k: (v["min"], v["max"]) for k, v in (rec.get("stats") or {}).items()
-                    if isinstance(v, dict) and "min" in v and "max" in v}
+                    k: (v["min"], v["max"])
+                    for k, v in (rec.get("stats") or {}).items()
+                    if isinstance(v, dict) and "min" in v and "max" in v
+                }
         tasks = {}
         for rec in _read_jsonl(meta / "tasks.jsonl", "tasks.jsonl"):
             if "task_index" not in rec or "task" not in rec:
@@ -210,60 +230,105 @@ class LeRobotDataset:
         for rec in _read_jsonl(meta / "episodes.jsonl", "episodes.jsonl"):
             for k in ("episode_index", "length"):
                 if k not in rec:
-                    raise DataError(meta / "episodes.jsonl", rec.get("episode_index", "?"), k, "missing key")
+                    raise DataError(
+                        meta / "episodes.jsonl", rec.get("episode_index", "?"), k, "missing key"
+                    )
             e = int(rec["episode_index"])
             loc = {"episode_chunk": e // chunks, "episode_index": e}
             videos = {}
             if self.video_keys:
                 vp = self.info.get("video_path")
                 if not vp:
-                    raise DataError(meta / "info.json", "-", "video_path", "missing with video features present")
+                    raise DataError(
+                        meta / "info.json", "-", "video_path", "missing with video features present"
+                    )
                 for k in self.video_keys:
                     videos[k] = (self.root / vp.format(video_key=k, **loc), 0.0)
-            episodes.append(Episode(e, int(rec["length"]), list(rec.get("tasks", [])),
-                                    self.root / self.info["data_path"].format(**loc), 0, videos))
+            episodes.append(
+                Episode(
+                    e,
+                    int(rec["length"]),
+                    list(rec.get("tasks", [])),
+                    self.root / self.info["data_path"].format(**loc),
+                    0,
+                    videos,
+                )
+            )
         return tasks, episodes
 
     def _load_v3(self):
         meta = self.root / "meta"
         tt = read_parquet(meta / "tasks.parquet", None)
         names = tt.column_names
-        task_col = "task" if "task" in names else ("__index_level_0__" if "__index_level_0__" in names else None)
+        task_col = (
+            "task"
+            if "task" in names
+            else ("__index_level_0__" if "__index_level_0__" in names else None)
+        )
         if task_col is None or "task_index" not in names:
-            raise DataError(meta / "tasks.parquet", "-", "task/task_index", f"missing column (has {names})")
-        tasks = {int(i): str(t) for i, t in zip(tt.column("task_index").to_pylist(), tt.column(task_col).to_pylist())}
+            raise DataError(
+                meta / "tasks.parquet", "-", "task/task_index", f"missing column (has {names})"
+            )
+        tasks = {
+            int(i): str(t)
+            for i, t in zip(tt.column("task_index").to_pylist(), tt.column(task_col).to_pylist())
+        }
         ep_files = sorted((meta / "episodes").glob("chunk-*/file-*.parquet"))
         if not ep_files:
             raise DataError(meta / "episodes", "-", "*", "no episodes parquet files")
         need = ["episode_index", "length", "data/chunk_index", "data/file_index"]
         for k in self.video_keys:
-            need += [f"videos/{k}/chunk_index", f"videos/{k}/file_index", f"videos/{k}/from_timestamp"]
+            need += [
+                f"videos/{k}/chunk_index",
+                f"videos/{k}/file_index",
+                f"videos/{k}/from_timestamp",
+            ]
         rows = []
         for f in ep_files:
             t = read_parquet(f, None)
             for c in need:
                 if c not in t.column_names:
                     raise DataError(f, "-", c, "missing column in meta/episodes")
-            bounds = [c for c in t.column_names
-                      if c.startswith("stats/") and c.endswith(("/min", "/max"))]
+            bounds = [
+                c for c in t.column_names if c.startswith("stats/") and c.endswith(("/min", "/max"))
+            ]
             keep = [c for c in need + ["tasks"] + bounds if c in t.column_names]
             rows += t.select(keep).to_pylist()
             self._episode_bounds_file = meta / "episodes"
         episodes = []
         for r in sorted(rows, key=lambda r: r["episode_index"]):
             e = int(r["episode_index"])
-            keys = {c[len("stats/"):-len("/min")] for c in r
-                    if c.startswith("stats/") and c.endswith("/min")}
+            keys = {
+                c[len("stats/") : -len("/min")]
+                for c in r
+                if c.startswith("stats/") and c.endswith("/min")
+            }
             lo_hi = {k: (r.get(f"stats/{k}/min"), r.get(f"stats/{k}/max")) for k in keys}
             self._episode_bounds[e] = {k: b for k, b in lo_hi.items() if None not in b}
-            loc = {"chunk_index": int(r["data/chunk_index"]), "file_index": int(r["data/file_index"])}
+            loc = {
+                "chunk_index": int(r["data/chunk_index"]),
+                "file_index": int(r["data/file_index"]),
+            }
             videos = {}
             for k in self.video_keys:
-                vloc = {"chunk_index": int(r[f"videos/{k}/chunk_index"]), "file_index": int(r[f"videos/{k}/file_index"])}
-                videos[k] = (self.root / self.info["video_path"].format(video_key=k, **vloc),
-                             float(r[f"videos/{k}/from_timestamp"]))
-            episodes.append(Episode(e, int(r["length"]), list(r.get("tasks") or []),
-                                    self.root / self.info["data_path"].format(**loc), -1, videos))
+                vloc = {
+                    "chunk_index": int(r[f"videos/{k}/chunk_index"]),
+                    "file_index": int(r[f"videos/{k}/file_index"]),
+                }
+                videos[k] = (
+                    self.root / self.info["video_path"].format(video_key=k, **vloc),
+                    float(r[f"videos/{k}/from_timestamp"]),
+                )
+            episodes.append(
+                Episode(
+                    e,
+                    int(r["length"]),
+                    list(r.get("tasks") or []),
+                    self.root / self.info["data_path"].format(**loc),
+                    -1,
+                    videos,
+                )
+            )
         self._locate_rows(episodes)
         return tasks, episodes
 
@@ -273,16 +338,30 @@ class LeRobotDataset:
         for ep in episodes:
             by_file.setdefault(ep.data_file, []).append(ep)
         for path, eps in by_file.items():
-            idx = column_to_numpy(read_parquet(path, ["episode_index"], eps[0].index).column("episode_index"),
-                                  None, path, eps[0].index, "episode_index")
+            idx = column_to_numpy(
+                read_parquet(path, ["episode_index"], eps[0].index).column("episode_index"),
+                None,
+                path,
+                eps[0].index,
+                "episode_index",
+            )
             for ep in eps:
                 rows = np.flatnonzero(idx == ep.index)
                 if rows.size == 0:
-                    raise DataError(path, ep.index, "episode_index", "episode has no rows in its data file")
+                    raise DataError(
+                        path, ep.index, "episode_index", "episode has no rows in its data file"
+                    )
                 if rows[-1] - rows[0] + 1 != rows.size:
-                    raise DataError(path, ep.index, "episode_index", "episode rows are not contiguous")
+                    raise DataError(
+                        path, ep.index, "episode_index", "episode rows are not contiguous"
+                    )
                 if rows.size != ep.length:
-                    raise DataError(path, ep.index, "length", f"{rows.size} rows, meta/episodes says {ep.length}")
+                    raise DataError(
+                        path,
+                        ep.index,
+                        "length",
+                        f"{rows.size} rows, meta/episodes says {ep.length}",
+                    )
                 ep.row_start = int(rows[0])
 
     # ---- data
@@ -304,10 +383,17 @@ class LeRobotDataset:
         """Low-dim columns of one episode -> {key: (N,) or (N, D) numpy}; checks rows and dims."""
         t = self._table(ep.data_file, tuple(keys), ep.index)
         if ep.row_start + ep.length > t.num_rows:
-            raise DataError(ep.data_file, ep.index, "*", f"{t.num_rows} rows, episode needs rows "
-                            f"[{ep.row_start}, {ep.row_start + ep.length}) (shorter than expected)")
+            raise DataError(
+                ep.data_file,
+                ep.index,
+                "*",
+                f"{t.num_rows} rows, episode needs rows "
+                f"[{ep.row_start}, {ep.row_start + ep.length}) (shorter than expected)",
+            )
         if self.version.startswith("v2.") and t.num_rows != ep.length:
-            raise DataError(ep.data_file, ep.index, "*", f"{t.num_rows} rows, episodes.jsonl says {ep.length}")
+            raise DataError(
+                ep.data_file, ep.index, "*", f"{t.num_rows} rows, episodes.jsonl says {ep.length}"
+            )
         out = {}
         for k in keys:
             dim = self.feature_dim(k) if k in self.features else None
@@ -325,16 +411,20 @@ class LeRobotDataset:
             if not hasattr(self, "_dataset_bounds"):
                 path = self.root / "meta" / "stats.json"
                 stats = _read_json(path, "stats.json") if path.exists() else {}
-                self._dataset_bounds = {k: (v["min"], v["max"]) for k, v in stats.items()
-                                        if isinstance(v, dict) and "min" in v and "max" in v}
+                self._dataset_bounds = {
+                    k: (v["min"], v["max"])
+                    for k, v in stats.items()
+                    if isinstance(v, dict) and "min" in v and "max" in v
+                }
             rec, where = self._dataset_bounds.get(key), self.root / "meta" / "stats.json"
         if rec is None:
             return None
         try:
             lo, hi = (np.asarray(b, np.float64).reshape(-1) for b in rec)
         except (TypeError, ValueError):
-            raise DataError(where, ep.index, key,
-                            f"recorded min/max are not numbers: {rec!r}") from None
+            raise DataError(
+                where, ep.index, key, f"recorded min/max are not numbers: {rec!r}"
+            ) from None
         return lo, hi, where
 
     def check_recorded_bounds(self, ep: Episode, key: str, x: np.ndarray) -> None:
@@ -346,37 +436,51 @@ class LeRobotDataset:
         lo, hi, where = bounds
         x = np.asarray(x, np.float64).reshape(len(x), -1)
         if lo.shape != (x.shape[1],) or hi.shape != (x.shape[1],):
-            raise DataError(where, ep.index, key, f"recorded min/max have {lo.size}/{hi.size} "
-                            f"values, the data {x.shape[1]} per row")
+            raise DataError(
+                where,
+                ep.index,
+                key,
+                f"recorded min/max have {lo.size}/{hi.size} values, the data {x.shape[1]} per row",
+            )
         tol = BOUNDS_TOLERANCE * np.maximum(1.0, np.maximum(np.abs(lo), np.abs(hi)))
         bad = (x < lo - tol) | (x > hi + tol)
         if bad.any():
             rows, dims = np.nonzero(bad)
             r, d = int(rows[0]), int(dims[0])
-            raise DataError(ep.data_file, ep.index, key,
-                            f"{len(set(rows.tolist()))} of {len(x)} rows outside the bounds "
-                            f"recorded in {where} (row {r} dim {d}: {x[r, d]:.6g} not in "
-                            f"[{lo[d]:.6g}, {hi[d]:.6g}]): the file changed after its stats were "
-                            "written (corrupt?)")
+            raise DataError(
+                ep.data_file,
+                ep.index,
+                key,
+                f"{len(set(rows.tolist()))} of {len(x)} rows outside the bounds "
+                f"recorded in {where} (row {r} dim {d}: {x[r, d]:.6g} not in "
+                f"[{lo[d]:.6g}, {hi[d]:.6g}]): the file changed after its stats were "
+                "written (corrupt?)",
+            )
 
     def image(self, ep: Episode, key: str, row: int) -> np.ndarray:
         """uint8 (H, W, 3) parquet image of feature `key` at episode row `row`."""
         t = self._table(ep.data_file, (key,), ep.index)
         if ep.row_start + row >= t.num_rows:
-            raise DataError(ep.data_file, ep.index, key, f"row {row} beyond the file's {t.num_rows} rows")
+            raise DataError(
+                ep.data_file, ep.index, key, f"row {row} beyond the file's {t.num_rows} rows"
+            )
         cell = t.column(key)[ep.row_start + row].as_py()
         if cell is None:
             raise DataError(ep.data_file, ep.index, key, f"null image at row {row}")
         return decode_image_cell(cell, ep.data_file, ep.index, key, self.root)
 
-    def frame(self, ep: Episode, key: str, row: int, timestamp: float, decoder: FrameDecoder) -> np.ndarray:
+    def frame(
+        self, ep: Episode, key: str, row: int, timestamp: float, decoder: FrameDecoder
+    ) -> np.ndarray:
         """uint8 (H, W, 3) frame of camera `key` for episode row `row` (timestamp in episode seconds)."""
         if key in ep.videos:
             path, offset = ep.videos[key]
             return decoder.decode(path, offset + float(timestamp), ep.index, key)
         if key in self.image_keys:
             return self.image(ep, key, row)
-        raise DataError(self.root / "meta" / "info.json", ep.index, key, "not a video or image feature")
+        raise DataError(
+            self.root / "meta" / "info.json", ep.index, key, "not a video or image feature"
+        )
 
     def camera_available(self, key: str) -> bool:
         return key in self.video_keys or key in self.image_keys

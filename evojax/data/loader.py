@@ -20,7 +20,8 @@ import functools
 import logging
 import os
 import sys
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 import grain
 import jax
@@ -39,15 +40,27 @@ log = logging.getLogger(__name__)
 class EpochShardIndices(grain.MapDataset):
     """Sample indices for host `shard_index` of `shard_count`, epoch after epoch (len: all epochs)."""
 
-    def __init__(self, num_samples: int, *, seed: int = 0, shuffle: bool = True, shard_index: int = 0,
-                 shard_count: int = 1, num_epochs: int | None = None):
+    def __init__(
+        self,
+        num_samples: int,
+        *,
+        seed: int = 0,
+        shuffle: bool = True,
+        shard_index: int = 0,
+        shard_count: int = 1,
+        num_epochs: int | None = None,
+    ):
         super().__init__()
         if not 0 <= shard_index < shard_count:
             raise ValueError(f"shard_index {shard_index} not in [0, shard_count={shard_count})")
         if num_samples < shard_count:
             raise ValueError(f"{num_samples} samples cannot fill {shard_count} shards")
         self.num_samples, self.seed, self.shuffle = int(num_samples), int(seed), bool(shuffle)
-        self.shard_index, self.shard_count, self.num_epochs = int(shard_index), int(shard_count), num_epochs
+        self.shard_index, self.shard_count, self.num_epochs = (
+            int(shard_index),
+            int(shard_count),
+            num_epochs,
+        )
         self.per_epoch = self.num_samples // self.shard_count
 
     def __len__(self) -> int:
@@ -57,7 +70,9 @@ class EpochShardIndices(grain.MapDataset):
     def permutation(self, epoch: int) -> np.ndarray:
         if not self.shuffle:
             return np.arange(self.num_samples)
-        return np.random.Generator(np.random.PCG64([self.seed, epoch])).permutation(self.num_samples)
+        return np.random.Generator(np.random.PCG64([self.seed, epoch])).permutation(
+            self.num_samples
+        )
 
     def __getitem__(self, index):
         if isinstance(index, slice):
@@ -66,7 +81,9 @@ class EpochShardIndices(grain.MapDataset):
         return int(self.permutation(epoch)[self.shard_index + j * self.shard_count])
 
     def __str__(self) -> str:
-        return f"EpochShardIndices(n={self.num_samples}, shard={self.shard_index}/{self.shard_count})"
+        return (
+            f"EpochShardIndices(n={self.num_samples}, shard={self.shard_index}/{self.shard_count})"
+        )
 
 
 def collate(samples: Sequence[dict]) -> dict[str, np.ndarray]:
@@ -127,27 +144,51 @@ class LoaderIterator:
 class Loader:
     """Batches of `source` for one host. `iter(loader)` -> LoaderIterator (fresh, from the start)."""
 
-    def __init__(self, source: SampleSource, batch_size: int, *, seed: int = 0, shuffle: bool = True,
-                 num_epochs: int | None = None, shard_index: int = 0, shard_count: int = 1, num_workers: int = 0,
-                 num_threads: int = 1, prefetch: int = 4, prompt_builder=None,
-                 batch_transform: Callable[[dict], dict] | None = None):
+    def __init__(
+        self,
+        source: SampleSource,
+        batch_size: int,
+        *,
+        seed: int = 0,
+        shuffle: bool = True,
+        num_epochs: int | None = None,
+        shard_index: int = 0,
+        shard_count: int = 1,
+        num_workers: int = 0,
+        num_threads: int = 1,
+        prefetch: int = 4,
+        prompt_builder=None,
+        batch_transform: Callable[[dict], dict] | None = None,
+    ):
         if batch_size <= 0:
             raise ValueError(f"batch_size: expected a positive int, got {batch_size}")
         self.source, self.batch_size = source, int(batch_size)
-        self.indices = EpochShardIndices(len(source), seed=seed, shuffle=shuffle, shard_index=shard_index,
-                                         shard_count=shard_count, num_epochs=num_epochs)
+        self.indices = EpochShardIndices(
+            len(source),
+            seed=seed,
+            shuffle=shuffle,
+            shard_index=shard_index,
+            shard_count=shard_count,
+            num_epochs=num_epochs,
+        )
         ds = self.indices.map(_Sample(source))
         # `prefetch` counts batches: the read buffer holds that many batches of samples (at least one per
         # thread), so all `num_threads` threads keep reading.
         read_buffer = max(int(num_threads), max(1, prefetch) * self.batch_size)
-        ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=max(1, num_threads), prefetch_buffer_size=read_buffer))
+        ds = ds.to_iter_dataset(
+            grain.ReadOptions(num_threads=max(1, num_threads), prefetch_buffer_size=read_buffer)
+        )
         ds = ds.batch(self.batch_size, drop_remainder=True, batch_fn=collate)
         if prompt_builder is not None:
             ds = ds.map(functools.partial(tokenize_batch, prompt_builder=prompt_builder))
         if batch_transform is not None:
             ds = ds.map(batch_transform)
         if num_workers > 0:
-            ds = ds.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers, per_worker_buffer_size=max(1, prefetch)))
+            ds = ds.mp_prefetch(
+                grain.MultiprocessingOptions(
+                    num_workers=num_workers, per_worker_buffer_size=max(1, prefetch)
+                )
+            )
         self.dataset = ds
 
     @property
@@ -229,33 +270,58 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
     get = lambda k, default: d.get(k, default) if hasattr(d, "get") else getattr(d, k, default)
     cfg = load_config(d.config_path)
     if cfg.max_views != d.num_views:
-        raise ValueError(f"data.num_views {d.num_views} != the dataset config's max_views {cfg.max_views}")
+        raise ValueError(
+            f"data.num_views {d.num_views} != the dataset config's max_views {cfg.max_views}"
+        )
     allow_missing = bool(get("allow_missing_cameras", False))
     stats_path = get("norm_stats_path", "")
     if stats_path:
         stats = load_norm_stats(stats_path)
     else:
-        stats = compute_norm_stats(cfg, progress=jax.process_index() == 0,
-                                   allow_missing_cameras=allow_missing)
+        stats = compute_norm_stats(
+            cfg, progress=jax.process_index() == 0, allow_missing_cameras=allow_missing
+        )
         workdir = getattr(config, "workdir", "") or ""
         if workdir and jax.process_index() == 0:
             save_norm_stats(os.path.join(workdir, "norm_stats.json"), stats)
     vis = model_cfg.backbone.vision
-    source = SampleSource(cfg, stats, horizon=model_cfg.expert.horizon, image_size=get("image_size", vis.image_size),
-                          skip_bad_episodes=bool(get("skip_bad_episodes", False)),
-                          cache_frames=bool(get("cache_frames", False)),
-                          allow_missing_cameras=allow_missing)
+    source = SampleSource(
+        cfg,
+        stats,
+        horizon=model_cfg.expert.horizon,
+        image_size=get("image_size", vis.image_size),
+        skip_bad_episodes=bool(get("skip_bad_episodes", False)),
+        cache_frames=bool(get("cache_frames", False)),
+        allow_missing_cameras=allow_missing,
+    )
     if source.bad_episodes:
-        log.warning("skip_bad_episodes: left out %d bad episodes: %s", len(source.bad_episodes),
-                    "; ".join(err for _, _, err in source.bad_episodes[:5]))
+        log.warning(
+            "skip_bad_episodes: left out %d bad episodes: %s",
+            len(source.bad_episodes),
+            "; ".join(err for _, _, err in source.bad_episodes[:5]),
+        )
     log.info("lerobot data: %d samples from %d episodes", len(source), len(source.episodes))
     shard_index, shard_count = host_shard()
     if config.batch_size % shard_count:
-        raise ValueError(f"batch_size {config.batch_size} is not divisible by {shard_count} processes")
-    builder = PromptBuilder(load_tokenizer(), num_views=cfg.max_views, tokens_per_image=vis.tokens_per_image,
-                            max_length=d.seq_len)
-    loader = Loader(source, config.batch_size // shard_count, seed=config.seed, shuffle=bool(get("shuffle", True)),
-                    shard_index=shard_index, shard_count=shard_count, num_workers=int(get("num_workers", 0)),
-                    num_threads=int(get("num_threads", 1)), prefetch=int(get("prefetch", 4)),
-                    prompt_builder=builder)
+        raise ValueError(
+            f"batch_size {config.batch_size} is not divisible by {shard_count} processes"
+        )
+    builder = PromptBuilder(
+        load_tokenizer(),
+        num_views=cfg.max_views,
+        tokens_per_image=vis.tokens_per_image,
+        max_length=d.seq_len,
+    )
+    loader = Loader(
+        source,
+        config.batch_size // shard_count,
+        seed=config.seed,
+        shuffle=bool(get("shuffle", True)),
+        shard_index=shard_index,
+        shard_count=shard_count,
+        num_workers=int(get("num_workers", 0)),
+        num_threads=int(get("num_threads", 1)),
+        prefetch=int(get("prefetch", 4)),
+        prompt_builder=builder,
+    )
     return TrainingLoader(loader, stats, builder)

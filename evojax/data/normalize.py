@@ -12,8 +12,8 @@ norm_stats.json, the reference's layout: {embodiment: {"observation.state": {"mi
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 
@@ -41,7 +41,10 @@ def normalize(x, stats: Mapping, kind: str = "bounds", what: str = "x", xp=np):
         y = np.float32(2.0) * (x - lo) / (hi - lo + np.float32(EPS)) - np.float32(1.0)
         return xp.clip(y, -1.0, 1.0).astype(xp.float32)
     if kind == "normal":
-        mean, std = xp.asarray(_stat(stats, "mean", d, what)), xp.asarray(_stat(stats, "std", d, what))
+        mean, std = (
+            xp.asarray(_stat(stats, "mean", d, what)),
+            xp.asarray(_stat(stats, "std", d, what)),
+        )
         return ((x - mean) / (std + np.float32(EPS))).astype(xp.float32)
     raise ValueError(f"kind: expected bounds, bounds_q99 or normal, got {kind!r}")
 
@@ -54,7 +57,10 @@ def unnormalize(y, stats: Mapping, kind: str = "bounds", what: str = "x", xp=np)
         lo, hi = (xp.asarray(_stat(stats, n, d, what)) for n in _BOUNDS[kind])
         return (y + 1.0) / 2.0 * (hi - lo + EPS) + lo
     if kind == "normal":
-        mean, std = xp.asarray(_stat(stats, "mean", d, what)), xp.asarray(_stat(stats, "std", d, what))
+        mean, std = (
+            xp.asarray(_stat(stats, "mean", d, what)),
+            xp.asarray(_stat(stats, "std", d, what)),
+        )
         return y * (std + EPS) + mean
     raise ValueError(f"kind: expected bounds, bounds_q99 or normal, got {kind!r}")
 
@@ -63,7 +69,9 @@ def select_embodiment(stats: Mapping, key: str | None = None) -> tuple[str, Mapp
     """norm_stats {embodiment: {...}} -> (key, its stats): `key`, or the only embodiment when None."""
     if key is None:
         if len(stats) != 1:
-            raise ValueError(f"norm_stats has {len(stats)} embodiments {sorted(stats)}; pick one (--embodiment)")
+            raise ValueError(
+                f"norm_stats has {len(stats)} embodiments {sorted(stats)}; pick one (--embodiment)"
+            )
         key = next(iter(stats))
     if key not in stats:
         raise ValueError(f"embodiment {key!r} not in norm_stats ({sorted(stats)})")
@@ -85,8 +93,10 @@ def pad_last(x: np.ndarray, dim: int, what: str = "x") -> tuple[np.ndarray, np.n
 
 def save_norm_stats(path: str | Path, stats: Mapping) -> None:
     """Write {embodiment: {feature: {stat: array}}} as norm_stats.json (lists, native length)."""
-    out = {emb: {feat: {k: np.asarray(v).tolist() for k, v in s.items()} for feat, s in feats.items()}
-           for emb, feats in stats.items()}
+    out = {
+        emb: {feat: {k: np.asarray(v).tolist() for k, v in s.items()} for feat, s in feats.items()}
+        for emb, feats in stats.items()
+    }
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(out, indent=2))
 
@@ -105,5 +115,7 @@ def load_norm_stats(path: str | Path) -> dict[str, dict[str, dict[str, np.ndarra
                 raise ValueError(f"{path}: {emb}.{feat}: expected a mapping with min and max")
             if len(s["min"]) != len(s["max"]):
                 raise ValueError(f"{path}: {emb}.{feat}: min and max lengths differ")
-        out[emb] = {f: {k: np.asarray(v, np.float32) for k, v in s.items()} for f, s in feats.items()}
+        out[emb] = {
+            f: {k: np.asarray(v, np.float32) for k, v in s.items()} for f, s in feats.items()
+        }
     return out

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 from PIL import Image
@@ -61,10 +61,21 @@ class SampleSource:
     (dropped by the loader) and is counted in `runtime_skipped` (per process).
     """
 
-    def __init__(self, cfg: DataConfig, norm_stats: Mapping, horizon: int = 50, *, image_size: int | None = 448,
-                 skip_bad_episodes: bool = False, decoder_cache: int = 16, tolerance_s: float = 1e-4,
-                 probe_videos: bool = True, cache_frames: bool = False, strict_prompts: bool = False,
-                 allow_missing_cameras: bool = False):
+    def __init__(
+        self,
+        cfg: DataConfig,
+        norm_stats: Mapping,
+        horizon: int = 50,
+        *,
+        image_size: int | None = 448,
+        skip_bad_episodes: bool = False,
+        decoder_cache: int = 16,
+        tolerance_s: float = 1e-4,
+        probe_videos: bool = True,
+        cache_frames: bool = False,
+        strict_prompts: bool = False,
+        allow_missing_cameras: bool = False,
+    ):
         if horizon <= 0:
             raise ValueError(f"horizon: expected a positive int, got {horizon}")
         self.cfg, self.horizon, self.image_size = cfg, int(horizon), image_size
@@ -81,15 +92,25 @@ class SampleSource:
         self.episodes: list[_Ep] = []
         for spec in cfg.datasets:
             if spec.embodiment not in norm_stats:
-                raise KeyError(f"norm stats have no embodiment {spec.embodiment!r} (have {sorted(norm_stats)})")
+                raise KeyError(
+                    f"norm stats have no embodiment {spec.embodiment!r} (have {sorted(norm_stats)})"
+                )
             ds = LeRobotDataset(spec.path)
             check_cameras(spec, ds.video_keys + ds.image_keys, allow_missing_cameras)
             self.datasets.append((spec, ds))
             durations: dict[str, float] = {}
             for ep in ds.episodes:
                 try:
-                    self.episodes.append(self._index_episode(len(self.datasets) - 1, spec, ds, ep, norm_stats,
-                                                             durations if probe_videos else None))
+                    self.episodes.append(
+                        self._index_episode(
+                            len(self.datasets) - 1,
+                            spec,
+                            ds,
+                            ep,
+                            norm_stats,
+                            durations if probe_videos else None,
+                        )
+                    )
                     empty = sum(1 for p in self.episodes[-1].prompts if not p)
                     if empty:
                         key = str(spec.path)
@@ -100,9 +121,12 @@ class SampleSource:
                     log.warning("skipping bad episode: %s", err)
                     self.bad_episodes.append((str(spec.path), ep.index, str(err)))
             if self.empty_prompts.get(str(spec.path)):
-                log.warning("%s: %d row(s) have a task_index without a task; they get the empty "
-                            "prompt, as in the reference (strict_prompts=True rejects them)", spec.path,
-                            self.empty_prompts[str(spec.path)])
+                log.warning(
+                    "%s: %d row(s) have a task_index without a task; they get the empty "
+                    "prompt, as in the reference (strict_prompts=True rejects them)",
+                    spec.path,
+                    self.empty_prompts[str(spec.path)],
+                )
         if not self.episodes:
             raise ValueError("no usable episodes in the config's datasets")
         counts = np.asarray([len(e.timestamp) + 1 for e in self.episodes], np.int64)
@@ -126,15 +150,19 @@ class SampleSource:
             dec = self._local.decoder = FrameDecoder(*self._decoder_args)
         return dec
 
-    def _index_episode(self, di, spec, ds: LeRobotDataset, ep: Episode, norm_stats, durations) -> _Ep:
+    def _index_episode(
+        self, di, spec, ds: LeRobotDataset, ep: Episode, norm_stats, durations
+    ) -> _Ep:
         keys = [spec.state_key, spec.action_key, "timestamp", "task_index"]
         cols = ds.read_episode_columns(ep, keys)
         n = ep.length
         if n < 1:
             raise DataError(ep.data_file, ep.index, "length", "empty episode")
         arrays = {}
-        for feat, key, limit in ((STATE, spec.state_key, self.cfg.max_state_dim),
-                                 (ACTION, spec.action_key, self.cfg.max_action_dim)):
+        for feat, key, limit in (
+            (STATE, spec.state_key, self.cfg.max_state_dim),
+            (ACTION, spec.action_key, self.cfg.max_action_dim),
+        ):
             x = cols[key].astype(np.float32).reshape(n, -1)
             if x.shape[1] > limit:
                 raise DataError(ep.data_file, ep.index, key, f"{x.shape[1]} dims > maximum {limit}")
@@ -143,8 +171,12 @@ class SampleSource:
             ds.check_recorded_bounds(ep, key, x)
             st = norm_stats[spec.embodiment][feat]
             if len(st["min"]) < x.shape[1]:
-                raise DataError(ep.data_file, ep.index, key, f"{x.shape[1]} dims, norm stats of "
-                                f"{spec.embodiment} have {len(st['min'])}")
+                raise DataError(
+                    ep.data_file,
+                    ep.index,
+                    key,
+                    f"{x.shape[1]} dims, norm stats of {spec.embodiment} have {len(st['min'])}",
+                )
             x = normalize(x, st, self.cfg.normalization_type, f"{spec.embodiment}.{feat}")
             arrays[feat] = pad_last(x, limit, key)
         ts = cols["timestamp"].astype(np.float64).reshape(n)
@@ -155,8 +187,12 @@ class SampleSource:
             task = ds.tasks.get(int(ti))
             if task is None or not task.strip():
                 if self.strict_prompts:
-                    raise DataError(ep.data_file, ep.index, "task_index",
-                                    f"row {r}: task_index {int(ti)} has no task (strict_prompts)")
+                    raise DataError(
+                        ep.data_file,
+                        ep.index,
+                        "task_index",
+                        f"row {r}: task_index {int(ti)} has no task (strict_prompts)",
+                    )
                 task = ""
             prompts.append(task)
         for key in spec.views:
@@ -167,8 +203,13 @@ class SampleSource:
                         durations[str(path)] = probe_video(path, ep.index, key)
                     end = offset + ts[-1]
                     if durations[str(path)] + 1e-3 < end:
-                        raise DataError(path, ep.index, key, f"video lasts {durations[str(path)]:.3f}s, "
-                                        f"episode needs a frame at {end:.3f}s (truncated?)")
+                        raise DataError(
+                            path,
+                            ep.index,
+                            key,
+                            f"video lasts {durations[str(path)]:.3f}s, "
+                            f"episode needs a frame at {end:.3f}s (truncated?)",
+                        )
                 elif not path.exists():
                     raise DataError(path, ep.index, key, "video file not found")
         (s, sm), (a, am) = arrays[STATE], arrays[ACTION]
@@ -191,10 +232,19 @@ class SampleSource:
         n = len(e.timestamp)
         row = min(i, n - 1)
         rows = np.minimum(np.arange(i, i + self.horizon), n - 1)
-        return {"state": e.state[row], "state_mask": e.state_mask.copy(), "actions": e.action[rows],
-                "action_mask": np.broadcast_to(e.action_mask, (self.horizon, e.action_mask.shape[0])).copy(),
-                "prompt": e.prompts[row], "embodiment_id": np.int32(e.embodiment_id), "index": np.int32(k),
-                "_row": row, "_ep": j}
+        return {
+            "state": e.state[row],
+            "state_mask": e.state_mask.copy(),
+            "actions": e.action[rows],
+            "action_mask": np.broadcast_to(
+                e.action_mask, (self.horizon, e.action_mask.shape[0])
+            ).copy(),
+            "prompt": e.prompts[row],
+            "embodiment_id": np.int32(e.embodiment_id),
+            "index": np.int32(k),
+            "_row": row,
+            "_ep": j,
+        }
 
     def _resize(self, img: np.ndarray) -> np.ndarray:
         s = self.image_size
@@ -209,8 +259,12 @@ class SampleSource:
             return self._resize(ds.frame(e.ep, key, row, e.timestamp[row], self.decoder))
         cached = self._frames.get((j, key))
         if cached is None:  # decode the whole episode once (a race only decodes it twice)
-            cached = np.stack([self._resize(ds.frame(e.ep, key, r, e.timestamp[r], self.decoder))
-                               for r in range(len(e.timestamp))])
+            cached = np.stack(
+                [
+                    self._resize(ds.frame(e.ep, key, r, e.timestamp[r], self.decoder))
+                    for r in range(len(e.timestamp))
+                ]
+            )
             self._frames[(j, key)] = cached
         return cached[row]
 
@@ -227,8 +281,12 @@ class SampleSource:
             shape = frames[0].shape
             for f, key in zip(frames, [k for k in spec.views if ds.camera_available(k)]):
                 if f.shape != shape:
-                    raise DataError(ds.root, e.ep.index, key, f"frame shape {f.shape} differs from {shape} "
-                                    "(set image_size to resize)")
+                    raise DataError(
+                        ds.root,
+                        e.ep.index,
+                        key,
+                        f"frame shape {f.shape} differs from {shape} (set image_size to resize)",
+                    )
         else:
             s = self.image_size or 448
             shape = (s, s, 3)
@@ -236,7 +294,7 @@ class SampleSource:
         for q, f in enumerate(frames):
             out[q] = f
         mask = np.zeros(v, bool)
-        mask[:len(frames)] = True
+        mask[: len(frames)] = True
         return out, mask
 
     def __getitem__(self, k: int) -> dict | None:

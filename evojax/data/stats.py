@@ -25,13 +25,20 @@ from evojax.data.normalize import ACTION, STATE, save_norm_stats
 def summarize(x: np.ndarray) -> dict[str, np.ndarray]:
     """(N, D) -> {min, max, mean, std, q01, q99: (D,) float64, count: (1,)}."""
     x = np.asarray(x, np.float64)
-    return {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0),
-            "q01": np.quantile(x, 0.01, axis=0), "q99": np.quantile(x, 0.99, axis=0),
-            "count": np.asarray([x.shape[0]])}
+    return {
+        "min": x.min(0),
+        "max": x.max(0),
+        "mean": x.mean(0),
+        "std": x.std(0),
+        "q01": np.quantile(x, 0.01, axis=0),
+        "q99": np.quantile(x, 0.99, axis=0),
+        "count": np.asarray([x.shape[0]]),
+    }
 
 
-def compute_norm_stats(cfg: DataConfig, progress: bool = True,
-                       allow_missing_cameras: bool = False) -> dict:
+def compute_norm_stats(
+    cfg: DataConfig, progress: bool = True, allow_missing_cameras: bool = False
+) -> dict:
     """{embodiment: {"observation.state": stats, "action": stats}} from the config's datasets (their
     view_maps are checked first: `check_cameras`)."""
     opened = [(spec, LeRobotDataset(spec.path)) for spec in cfg.datasets]
@@ -44,18 +51,27 @@ def compute_norm_stats(cfg: DataConfig, progress: bool = True,
         for spec, ds in opened:
             for ep in ds.episodes:
                 cols = ds.read_episode_columns(ep, [spec.state_key, spec.action_key])
-                for feat, key, limit in ((STATE, spec.state_key, cfg.max_state_dim),
-                                         (ACTION, spec.action_key, cfg.max_action_dim)):
+                for feat, key, limit in (
+                    (STATE, spec.state_key, cfg.max_state_dim),
+                    (ACTION, spec.action_key, cfg.max_action_dim),
+                ):
                     x = cols[key].reshape(ep.length, -1)
                     if x.shape[1] > limit:
-                        raise DataError(ep.data_file, ep.index, key, f"{x.shape[1]} dims > maximum {limit}")
+                        raise DataError(
+                            ep.data_file, ep.index, key, f"{x.shape[1]} dims > maximum {limit}"
+                        )
                     if not np.all(np.isfinite(x)):
                         raise DataError(ep.data_file, ep.index, key, "non-finite values")
                     ds.check_recorded_bounds(ep, key, x)
                     d0 = dims.setdefault((spec.embodiment, feat), (x.shape[1], spec.name))
                     if d0[0] != x.shape[1]:
-                        raise DataError(ep.data_file, ep.index, key, f"{x.shape[1]} dims, but dataset {d0[1]} "
-                                        f"of embodiment {spec.embodiment} has {d0[0]}")
+                        raise DataError(
+                            ep.data_file,
+                            ep.index,
+                            key,
+                            f"{x.shape[1]} dims, but dataset {d0[1]} "
+                            f"of embodiment {spec.embodiment} has {d0[0]}",
+                        )
                     pooled[spec.embodiment][feat].append(x)
                 bar.update(1)
     out = {}
@@ -67,11 +83,18 @@ def compute_norm_stats(cfg: DataConfig, progress: bool = True,
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m evojax.data.stats", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="python -m evojax.data.stats", description=__doc__.splitlines()[0]
+    )
     p.add_argument("config", help="the reference dataset YAML")
-    p.add_argument("--out", default=None, help="output path (default: norm_stats.json beside the config)")
-    p.add_argument("--allow-missing-cameras", action="store_true",
-                   help="skip view_map cameras a dataset lacks (with a warning) instead of failing")
+    p.add_argument(
+        "--out", default=None, help="output path (default: norm_stats.json beside the config)"
+    )
+    p.add_argument(
+        "--allow-missing-cameras",
+        action="store_true",
+        help="skip view_map cameras a dataset lacks (with a warning) instead of failing",
+    )
     args = p.parse_args(argv)
     cfg = load_config(args.config)
     stats = compute_norm_stats(cfg, allow_missing_cameras=args.allow_missing_cameras)

@@ -21,7 +21,15 @@ import warnings
 from importlib import resources
 from pathlib import Path
 
-from tokenizers import AddedToken, Regex, Tokenizer, decoders, normalizers, pre_tokenizers, processors
+from tokenizers import (
+    AddedToken,
+    Regex,
+    Tokenizer,
+    decoders,
+    normalizers,
+    pre_tokenizers,
+    processors,
+)
 from tokenizers.models import BPE
 
 # Qwen2's pre-tokenizer split (transformers' Qwen2Tokenizer PRETOKENIZE_REGEX; Qwen2 tokenizer.json).
@@ -113,7 +121,11 @@ def read_bpe_ranks(path: str | os.PathLike | None = None) -> dict[bytes, int]:
 
 def bytes_to_unicode() -> dict[int, str]:
     """GPT-2's byte -> printable character map used by byte-level BPE vocabularies."""
-    printable = [*range(ord("!"), ord("~") + 1), *range(ord("¡"), ord("¬") + 1), *range(ord("®"), ord("ÿ") + 1)]
+    printable = [
+        *range(ord("!"), ord("~") + 1),
+        *range(ord("¡"), ord("¬") + 1),
+        *range(ord("®"), ord("ÿ") + 1),
+    ]
     table = {b: chr(b) for b in printable}
     extra = 0
     for b in range(256):
@@ -125,7 +137,7 @@ def bytes_to_unicode() -> dict[int, str]:
 
 def _last_merge(token: bytes, rank: int, ranks: dict[bytes, int]) -> tuple[bytes, bytes] | None:
     """Run rank-ordered BPE on `token`'s bytes with lower-ranked tokens only; the two pieces left."""
-    parts = [token[i:i + 1] for i in range(len(token))]
+    parts = [token[i : i + 1] for i in range(len(token))]
     while len(parts) > 2:
         best_rank, best_i = rank, -1
         for i in range(len(parts) - 1):
@@ -134,7 +146,7 @@ def _last_merge(token: bytes, rank: int, ranks: dict[bytes, int]) -> tuple[bytes
                 best_rank, best_i = r, i
         if best_i < 0:
             return None
-        parts[best_i:best_i + 2] = [parts[best_i] + parts[best_i + 1]]
+        parts[best_i : best_i + 2] = [parts[best_i] + parts[best_i + 1]]
     return parts[0], parts[1]
 
 
@@ -149,10 +161,15 @@ def derive_merges(ranks: dict[bytes, int]) -> list[tuple[bytes, bytes]]:
     for token, rank in sorted(ranks.items(), key=lambda kv: kv[1]):
         if len(token) == 1:
             continue
-        splits = [(token[:i], token[i:]) for i in range(1, len(token))
-                  if ranks.get(token[:i], rank) < rank and ranks.get(token[i:], rank) < rank]
+        splits = [
+            (token[:i], token[i:])
+            for i in range(1, len(token))
+            if ranks.get(token[:i], rank) < rank and ranks.get(token[i:], rank) < rank
+        ]
         if not splits:
-            raise ValueError(f"token {token!r} (rank {rank}) has no split into two lower-ranked tokens")
+            raise ValueError(
+                f"token {token!r} (rank {rank}) has no split into two lower-ranked tokens"
+            )
         pair = splits[0] if len(splits) == 1 else _last_merge(token, rank, ranks)
         if pair is None:  # unreachable from its bytes: take the split of lowest-ranked parts
             pair = min(splits, key=lambda ab: (ranks[ab[0]], ranks[ab[1]]))
@@ -161,29 +178,42 @@ def derive_merges(ranks: dict[bytes, int]) -> list[tuple[bytes, bytes]]:
 
 
 def _added_token(content: str, special: bool) -> AddedToken:
-    return AddedToken(content, single_word=False, lstrip=False, rstrip=False, normalized=False, special=special)
+    return AddedToken(
+        content, single_word=False, lstrip=False, rstrip=False, normalized=False, special=special
+    )
 
 
 def _qwen2_pipeline(model: BPE) -> Tokenizer:
     tok = Tokenizer(model)
     tok.normalizer = normalizers.NFC()
-    tok.pre_tokenizer = pre_tokenizers.Sequence([
-        pre_tokenizers.Split(Regex(PRETOKENIZE_REGEX), behavior="isolated", invert=False),
-        pre_tokenizers.ByteLevel(add_prefix_space=False, trim_offsets=False, use_regex=False),
-    ])
-    tok.post_processor = processors.ByteLevel(add_prefix_space=False, trim_offsets=False, use_regex=False)
+    tok.pre_tokenizer = pre_tokenizers.Sequence(
+        [
+            pre_tokenizers.Split(Regex(PRETOKENIZE_REGEX), behavior="isolated", invert=False),
+            pre_tokenizers.ByteLevel(add_prefix_space=False, trim_offsets=False, use_regex=False),
+        ]
+    )
+    tok.post_processor = processors.ByteLevel(
+        add_prefix_space=False, trim_offsets=False, use_regex=False
+    )
     tok.decoder = decoders.ByteLevel(add_prefix_space=False, trim_offsets=False, use_regex=False)
     return tok
 
 
-def _add_tokens_in_id_order(tok: Tokenizer, entries: list[tuple[int, str, bool]], source: str) -> None:
+def _add_tokens_in_id_order(
+    tok: Tokenizer, entries: list[tuple[int, str, bool]], source: str
+) -> None:
     """Append added tokens so each lands on its id (the tokenizers library assigns the next free id)."""
     for tid, content, special in sorted(entries):
         if tid != tok.get_vocab_size(with_added_tokens=True):
-            raise ValueError(f"{source}: added token {content!r} has id {tid}, expected "
-                             f"{tok.get_vocab_size(with_added_tokens=True)} (ids must be contiguous)")
-        added = tok.add_special_tokens([_added_token(content, True)]) if special else \
-            tok.add_tokens([_added_token(content, False)])
+            raise ValueError(
+                f"{source}: added token {content!r} has id {tid}, expected "
+                f"{tok.get_vocab_size(with_added_tokens=True)} (ids must be contiguous)"
+            )
+        added = (
+            tok.add_special_tokens([_added_token(content, True)])
+            if special
+            else tok.add_tokens([_added_token(content, False)])
+        )
         if added != 1 or tok.token_to_id(content) != tid:
             raise ValueError(f"{source}: added token {content!r} did not land on id {tid}")
 
@@ -200,8 +230,16 @@ def build_tokenizer(ranks: dict[bytes, int] | None = None) -> Tokenizer:
 
     vocab = {enc(t): r for t, r in ranks.items()}
     merges = [(enc(a), enc(b)) for a, b in derive_merges(ranks)]
-    model = BPE(vocab=vocab, merges=merges, dropout=None, unk_token=None, continuing_subword_prefix="",
-                end_of_word_suffix="", fuse_unk=False, byte_fallback=False)
+    model = BPE(
+        vocab=vocab,
+        merges=merges,
+        dropout=None,
+        unk_token=None,
+        continuing_subword_prefix="",
+        end_of_word_suffix="",
+        fuse_unk=False,
+        byte_fallback=False,
+    )
     tok = _qwen2_pipeline(model)
     _add_tokens_in_id_order(tok, list(ADDED_TOKENS), "build_tokenizer")
     check_tokenizer(tok, "build_tokenizer")
@@ -215,7 +253,9 @@ def check_tokenizer(tok: Tokenizer, source: str = "tokenizer") -> None:
         raise ValueError(f"{source}: vocab size {size}, expected {VOCAB_SIZE} (InternVL3-1B)")
     for tid, content, _ in ADDED_TOKENS:
         if tok.token_to_id(content) != tid:
-            raise ValueError(f"{source}: {content!r} has id {tok.token_to_id(content)}, expected {tid}")
+            raise ValueError(
+                f"{source}: {content!r} has id {tok.token_to_id(content)}, expected {tid}"
+            )
 
 
 def cache_dir() -> Path:
@@ -256,17 +296,31 @@ def _load_checkout(path: Path) -> Tokenizer:
     vocab, merges = path / "vocab.json", path / "merges.txt"
     if not (vocab.is_file() and merges.is_file()):
         raise ValueError(f"path: {path} has neither tokenizer.json nor vocab.json + merges.txt")
-    tok = _qwen2_pipeline(BPE.from_file(str(vocab), str(merges), unk_token=None, fuse_unk=False,
-                                        continuing_subword_prefix="", end_of_word_suffix=""))
+    tok = _qwen2_pipeline(
+        BPE.from_file(
+            str(vocab),
+            str(merges),
+            unk_token=None,
+            fuse_unk=False,
+            continuing_subword_prefix="",
+            end_of_word_suffix="",
+        )
+    )
     flags = {content: special for _, content, special in ADDED_TOKENS}
     config, added_json = path / "tokenizer_config.json", path / "added_tokens.json"
-    decoder = json.loads(config.read_text()).get("added_tokens_decoder") if config.is_file() else None
+    decoder = (
+        json.loads(config.read_text()).get("added_tokens_decoder") if config.is_file() else None
+    )
     if decoder:
         entries = [(int(i), d["content"], bool(d.get("special", True))) for i, d in decoder.items()]
     elif added_json.is_file():
-        entries = [(int(i), c, flags.get(c, True)) for c, i in json.loads(added_json.read_text()).items()]
+        entries = [
+            (int(i), c, flags.get(c, True)) for c, i in json.loads(added_json.read_text()).items()
+        ]
     else:
-        raise ValueError(f"path: {path} has no tokenizer_config.json added_tokens_decoder or added_tokens.json")
+        raise ValueError(
+            f"path: {path} has no tokenizer_config.json added_tokens_decoder or added_tokens.json"
+        )
     _add_tokens_in_id_order(tok, entries, str(path))
     return tok
 

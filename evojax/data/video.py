@@ -93,12 +93,21 @@ class FrameDecoder:
         cc = stream.codec_context
         try:
             for _ in range(4):
-                c.seek(max(int(math.floor(seek_s / tb)), 0), stream=stream, backward=True, any_frame=False)
+                c.seek(
+                    max(int(math.floor(seek_s / tb)), 0),
+                    stream=stream,
+                    backward=True,
+                    any_frame=False,
+                )
                 first, got, drained = None, None, False
                 for packet in c.demux(stream):
                     last = packet.pts is not None and abs(packet.pts * tb - t) <= tol
-                    frames = list(cc.decode(packet)) if packet.size or packet.pts is not None else []
-                    if last or packet.size == 0:  # the target's packet (or EOF): drain the decoder's delay
+                    frames = (
+                        list(cc.decode(packet)) if packet.size or packet.pts is not None else []
+                    )
+                    if (
+                        last or packet.size == 0
+                    ):  # the target's packet (or EOF): drain the decoder's delay
                         frames += list(cc.decode(None))
                         drained = True
                     for frame in frames:
@@ -114,14 +123,20 @@ class FrameDecoder:
                     if gt <= t + tol:
                         return got.to_ndarray(format="rgb24")
                     if first is not None and first > t - tol and seek_s > 0:
-                        seek_s = max(seek_s - 1.0, 0.0) if seek_s > 1.0 else 0.0  # landed past t: seek earlier
+                        seek_s = (
+                            max(seek_s - 1.0, 0.0) if seek_s > 1.0 else 0.0
+                        )  # landed past t: seek earlier
                         continue
                 break
         except (av.error.FFmpegError, OSError) as err:
             self._open.pop(path, None)
             c.close()
-            raise DataError(path, episode, name, f"decoding failed near t={t:.4f}s ({err})") from None
-        raise DataError(path, episode, name, f"no frame within {tol}s of t={t:.4f}s (truncated video?)")
+            raise DataError(
+                path, episode, name, f"decoding failed near t={t:.4f}s ({err})"
+            ) from None
+        raise DataError(
+            path, episode, name, f"no frame within {tol}s of t={t:.4f}s (truncated video?)"
+        )
 
 
 def probe_video(path: Path, episode, name) -> float:
@@ -141,8 +156,16 @@ def probe_video(path: Path, episode, name) -> float:
         raise DataError(path, episode, name, f"corrupt or truncated video ({err})") from None
 
 
-def encode_video(path: Path, frames: np.ndarray, fps: int, *, codec: str = "libx264", gop: int = 2,
-                 crf: int = 18, bframes: int = 0) -> None:
+def encode_video(
+    path: Path,
+    frames: np.ndarray,
+    fps: int,
+    *,
+    codec: str = "libx264",
+    gop: int = 2,
+    crf: int = 18,
+    bframes: int = 0,
+) -> None:
     """Encode uint8 frames (T, H, W, 3) RGB to an mp4 at `fps`; frame k gets pts k (time k/fps).
 
     gop = keyframe interval (LeRobot encodes with g=2); bframes applies to libx264.

@@ -20,16 +20,16 @@ from __future__ import annotations
 import io
 import json
 import os
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
-from evojax.data.video import encode_video  # noqa: F401 (re-exported)
+from evojax.data.video import encode_video
 
 STATE_KEY, ACTION_KEY = "observation.state", "action"
 V30_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -54,12 +54,16 @@ def _check_episodes(episodes: Sequence[dict]) -> tuple[list[str], dict[str, tupl
         if not isinstance(ep.get("task"), str) or not ep["task"].strip():
             raise ValueError(f"episode {e}: 'task' must be a non-empty str")
         if _camera_keys(ep) != cams:
-            raise ValueError(f"episode {e}: camera keys {_camera_keys(ep)} differ from episode 0's {cams}")
+            raise ValueError(
+                f"episode {e}: camera keys {_camera_keys(ep)} differ from episode 0's {cams}"
+            )
         n = None
         for k in (STATE_KEY, ACTION_KEY, *cams):
             a = np.asarray(ep[k])
             want_ndim = 2 if k in (STATE_KEY, ACTION_KEY) else 4
-            if a.ndim != want_ndim or (want_ndim == 4 and (a.shape[-1] != 3 or a.dtype != np.uint8)):
+            if a.ndim != want_ndim or (
+                want_ndim == 4 and (a.shape[-1] != 3 or a.dtype != np.uint8)
+            ):
                 raise ValueError(f"episode {e}: {k} has shape {a.shape} dtype {a.dtype}")
             n = a.shape[0] if n is None else n
             if a.shape[0] != n or n == 0:
@@ -74,20 +78,38 @@ def _features(shapes: dict, video_keys: Sequence[str], fps: int, codec: str) -> 
     feats = {}
     for k in (STATE_KEY, ACTION_KEY):
         d = int(shapes[k][0])
-        feats[k] = {"dtype": "float32", "shape": [d], "names": [f"{k.split('.')[-1]}_{i}" for i in range(d)]}
+        feats[k] = {
+            "dtype": "float32",
+            "shape": [d],
+            "names": [f"{k.split('.')[-1]}_{i}" for i in range(d)],
+        }
     for k, shp in shapes.items():
         if k in (STATE_KEY, ACTION_KEY):
             continue
         h, w, c = (int(s) for s in shp)
-        f = {"dtype": "video" if k in video_keys else "image", "shape": [h, w, c],
-             "names": ["height", "width", "channels"]}
+        f = {
+            "dtype": "video" if k in video_keys else "image",
+            "shape": [h, w, c],
+            "names": ["height", "width", "channels"],
+        }
         if k in video_keys:
-            f["info"] = {"video.height": h, "video.width": w, "video.codec": _CODEC_NAMES.get(codec, codec),
-                         "video.pix_fmt": "yuv420p", "video.is_depth_map": False, "video.fps": fps,
-                         "video.channels": c, "has_audio": False}
+            f["info"] = {
+                "video.height": h,
+                "video.width": w,
+                "video.codec": _CODEC_NAMES.get(codec, codec),
+                "video.pix_fmt": "yuv420p",
+                "video.is_depth_map": False,
+                "video.fps": fps,
+                "video.channels": c,
+                "has_audio": False,
+            }
         feats[k] = f
     for k in INDEX_FEATURES:
-        feats[k] = {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+        feats[k] = {
+            "dtype": "float32" if k == "timestamp" else "int64",
+            "shape": [1],
+            "names": None,
+        }
     return feats
 
 
@@ -109,8 +131,14 @@ def _pngs(images: Sequence[np.ndarray]) -> list[dict]:
 _IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
 
 
-def _data_table(episodes: Sequence[tuple[int, dict]], task_index: dict[str, int], first_index: int,
-                fps: int, image_keys: Sequence[str], shapes: dict) -> pa.Table:
+def _data_table(
+    episodes: Sequence[tuple[int, dict]],
+    task_index: dict[str, int],
+    first_index: int,
+    fps: int,
+    image_keys: Sequence[str],
+    shapes: dict,
+) -> pa.Table:
     cols: dict[str, pa.Array] = {}
     for k in (STATE_KEY, ACTION_KEY):
         d = int(shapes[k][0])
@@ -119,19 +147,31 @@ def _data_table(episodes: Sequence[tuple[int, dict]], task_index: dict[str, int]
     for k in image_keys:
         cols[k] = pa.array(_pngs([img for _, ep in episodes for img in ep[k]]), _IMAGE_TYPE)
     n = [len(ep[STATE_KEY]) for _, ep in episodes]
-    cols["timestamp"] = pa.array(np.concatenate([np.arange(m, dtype=np.float32) / np.float32(fps) for m in n]))
+    cols["timestamp"] = pa.array(
+        np.concatenate([np.arange(m, dtype=np.float32) / np.float32(fps) for m in n])
+    )
     cols["frame_index"] = pa.array(np.concatenate([np.arange(m, dtype=np.int64) for m in n]))
-    cols["episode_index"] = pa.array(np.concatenate([np.full(m, e, np.int64) for (e, _), m in zip(episodes, n)]))
+    cols["episode_index"] = pa.array(
+        np.concatenate([np.full(m, e, np.int64) for (e, _), m in zip(episodes, n)])
+    )
     cols["index"] = pa.array(np.arange(first_index, first_index + sum(n), dtype=np.int64))
-    cols["task_index"] = pa.array(np.concatenate(
-        [np.full(m, task_index[ep["task"]], np.int64) for (_, ep), m in zip(episodes, n)]))
+    cols["task_index"] = pa.array(
+        np.concatenate(
+            [np.full(m, task_index[ep["task"]], np.int64) for (_, ep), m in zip(episodes, n)]
+        )
+    )
     return pa.table(cols)
 
 
 def _stats(x: np.ndarray) -> dict:
     x = np.asarray(x, np.float64).reshape(len(x), -1)
-    return {"min": x.min(0).tolist(), "max": x.max(0).tolist(), "mean": x.mean(0).tolist(),
-            "std": x.std(0).tolist(), "count": [int(len(x))]}
+    return {
+        "min": x.min(0).tolist(),
+        "max": x.max(0).tolist(),
+        "mean": x.mean(0).tolist(),
+        "std": x.std(0).tolist(),
+        "count": [int(len(x))],
+    }
 
 
 def _tasks(episodes: Sequence[dict]) -> dict[str, int]:
@@ -148,22 +188,57 @@ def _write_json(path: Path, obj) -> None:
 
 def _tasks_table(tasks: dict[str, int]) -> pa.Table:
     """meta/tasks.parquet as pandas writes DataFrame({"task_index"}, index=Index(tasks, name="task"))."""
-    table = pa.table({"task_index": pa.array(list(tasks.values()), pa.int64()),
-                      "task": pa.array(list(tasks.keys()), pa.string())})
+    table = pa.table(
+        {
+            "task_index": pa.array(list(tasks.values()), pa.int64()),
+            "task": pa.array(list(tasks.keys()), pa.string()),
+        }
+    )
     pandas_meta = {
-        "index_columns": ["task"], "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode",
-                                                       "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
-        "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
-                     "numpy_type": "int64", "metadata": None},
-                    {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
-                     "metadata": None}],
-        "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.3"}
+        "index_columns": ["task"],
+        "column_indexes": [
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            }
+        ],
+        "columns": [
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {
+                "name": "task",
+                "field_name": "task",
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            },
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
     return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
 
 
-def write_lerobot_v30(root: str | Path, episodes: Sequence[dict], *, fps: int = 10,
-                      video_keys: Sequence[str] | None = None, episodes_per_file: int = 2,
-                      robot_type: str | None = None, codec: str = "libx264", gop: int = 2, crf: int = 18) -> Path:
+def write_lerobot_v30(
+    root: str | Path,
+    episodes: Sequence[dict],
+    *,
+    fps: int = 10,
+    video_keys: Sequence[str] | None = None,
+    episodes_per_file: int = 2,
+    robot_type: str | None = None,
+    codec: str = "libx264",
+    gop: int = 2,
+    crf: int = 18,
+) -> Path:
     """Write a LeRobot v3.0 dataset; `episodes_per_file` episodes share each data parquet and mp4.
 
     `video_keys` (default: every camera key) are mp4 videos; other camera keys are parquet images.
@@ -174,29 +249,51 @@ def write_lerobot_v30(root: str | Path, episodes: Sequence[dict], *, fps: int = 
     video_keys = list(cams if video_keys is None else video_keys)
     image_keys = [k for k in cams if k not in video_keys]
     tasks = _tasks(episodes)
-    groups = [list(range(s, min(s + episodes_per_file, len(episodes))))
-              for s in range(0, len(episodes), max(1, episodes_per_file))]
+    groups = [
+        list(range(s, min(s + episodes_per_file, len(episodes))))
+        for s in range(0, len(episodes), max(1, episodes_per_file))
+    ]
     ep_rows: list[dict] = []
     frame = 0
     for file_index, group in enumerate(groups):
         loc = {"chunk_index": 0, "file_index": file_index}
-        table = _data_table([(e, episodes[e]) for e in group], tasks, frame, fps, image_keys, shapes)
+        table = _data_table(
+            [(e, episodes[e]) for e in group], tasks, frame, fps, image_keys, shapes
+        )
         path = root / V30_DATA_PATH.format(**loc)
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(table, path)
         for k in video_keys:
-            encode_video(root / V30_VIDEO_PATH.format(video_key=k, **loc),
-                         np.concatenate([episodes[e][k] for e in group]), fps, codec=codec, gop=gop, crf=crf)
+            encode_video(
+                root / V30_VIDEO_PATH.format(video_key=k, **loc),
+                np.concatenate([episodes[e][k] for e in group]),
+                fps,
+                codec=codec,
+                gop=gop,
+                crf=crf,
+            )
         start = 0
         for e in group:
             ep = episodes[e]
             n = len(ep[STATE_KEY])
-            row = {"episode_index": e, "tasks": [ep["task"]], "length": n,
-                   "data/chunk_index": 0, "data/file_index": file_index,
-                   "dataset_from_index": frame, "dataset_to_index": frame + n}
+            row = {
+                "episode_index": e,
+                "tasks": [ep["task"]],
+                "length": n,
+                "data/chunk_index": 0,
+                "data/file_index": file_index,
+                "dataset_from_index": frame,
+                "dataset_to_index": frame + n,
+            }
             for k in video_keys:
-                row.update({f"videos/{k}/chunk_index": 0, f"videos/{k}/file_index": file_index,
-                            f"videos/{k}/from_timestamp": start / fps, f"videos/{k}/to_timestamp": (start + n) / fps})
+                row.update(
+                    {
+                        f"videos/{k}/chunk_index": 0,
+                        f"videos/{k}/file_index": file_index,
+                        f"videos/{k}/from_timestamp": start / fps,
+                        f"videos/{k}/to_timestamp": (start + n) / fps,
+                    }
+                )
             row.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0})
             for k in (STATE_KEY, ACTION_KEY):
                 for s, v in _stats(ep[k]).items():
@@ -209,20 +306,42 @@ def write_lerobot_v30(root: str | Path, episodes: Sequence[dict], *, fps: int = 
     path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(ep_table, path)
     pq.write_table(_tasks_table(tasks), root / "meta/tasks.parquet")
-    _write_json(root / "meta/stats.json", {k: _stats(np.concatenate([ep[k] for ep in episodes]))
-                                           for k in (STATE_KEY, ACTION_KEY)})
-    _write_json(root / "meta/info.json", {
-        "codebase_version": "v3.0", "robot_type": robot_type, "total_episodes": len(episodes),
-        "total_frames": frame, "total_tasks": len(tasks), "chunks_size": 1000, "data_files_size_in_mb": 100,
-        "video_files_size_in_mb": 500, "fps": fps, "splits": {"train": f"0:{len(episodes)}"},
-        "data_path": V30_DATA_PATH, "video_path": V30_VIDEO_PATH if video_keys else None,
-        "features": _features(shapes, video_keys, fps, codec)})
+    _write_json(
+        root / "meta/stats.json",
+        {k: _stats(np.concatenate([ep[k] for ep in episodes])) for k in (STATE_KEY, ACTION_KEY)},
+    )
+    _write_json(
+        root / "meta/info.json",
+        {
+            "codebase_version": "v3.0",
+            "robot_type": robot_type,
+            "total_episodes": len(episodes),
+            "total_frames": frame,
+            "total_tasks": len(tasks),
+            "chunks_size": 1000,
+            "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 500,
+            "fps": fps,
+            "splits": {"train": f"0:{len(episodes)}"},
+            "data_path": V30_DATA_PATH,
+            "video_path": V30_VIDEO_PATH if video_keys else None,
+            "features": _features(shapes, video_keys, fps, codec),
+        },
+    )
     return root
 
 
-def write_lerobot_v21(root: str | Path, episodes: Sequence[dict], *, fps: int = 10,
-                      video_keys: Sequence[str] | None = None, robot_type: str | None = None,
-                      codec: str = "libx264", gop: int = 2, crf: int = 18) -> Path:
+def write_lerobot_v21(
+    root: str | Path,
+    episodes: Sequence[dict],
+    *,
+    fps: int = 10,
+    video_keys: Sequence[str] | None = None,
+    robot_type: str | None = None,
+    codec: str = "libx264",
+    gop: int = 2,
+    crf: int = 18,
+) -> Path:
     """Write a LeRobot v2.1 dataset (one parquet and one mp4 per camera per episode). Returns the root."""
     root = Path(root)
     cams, shapes = _check_episodes(episodes)
@@ -238,22 +357,45 @@ def write_lerobot_v21(root: str | Path, episodes: Sequence[dict], *, fps: int = 
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(table, path)
         for k in video_keys:
-            encode_video(root / V21_VIDEO_PATH.format(video_key=k, **loc), ep[k], fps, codec=codec, gop=gop, crf=crf)
+            encode_video(
+                root / V21_VIDEO_PATH.format(video_key=k, **loc),
+                ep[k],
+                fps,
+                codec=codec,
+                gop=gop,
+                crf=crf,
+            )
         n = len(ep[STATE_KEY])
         ep_lines.append({"episode_index": e, "tasks": [ep["task"]], "length": n})
-        stat_lines.append({"episode_index": e, "stats": {k: _stats(ep[k]) for k in (STATE_KEY, ACTION_KEY)}})
+        stat_lines.append(
+            {"episode_index": e, "stats": {k: _stats(ep[k]) for k in (STATE_KEY, ACTION_KEY)}}
+        )
         frame += n
     meta = root / "meta"
     meta.mkdir(parents=True, exist_ok=True)
-    (meta / "tasks.jsonl").write_text("".join(json.dumps({"task_index": i, "task": t}) + "\n" for t, i in tasks.items()))
+    (meta / "tasks.jsonl").write_text(
+        "".join(json.dumps({"task_index": i, "task": t}) + "\n" for t, i in tasks.items())
+    )
     (meta / "episodes.jsonl").write_text("".join(json.dumps(x) + "\n" for x in ep_lines))
     (meta / "episodes_stats.jsonl").write_text("".join(json.dumps(x) + "\n" for x in stat_lines))
-    _write_json(meta / "info.json", {
-        "codebase_version": "v2.1", "robot_type": robot_type, "total_episodes": len(episodes),
-        "total_frames": frame, "total_tasks": len(tasks), "total_videos": len(episodes) * len(video_keys),
-        "total_chunks": 1, "chunks_size": 1000, "fps": fps, "splits": {"train": f"0:{len(episodes)}"},
-        "data_path": V21_DATA_PATH, "video_path": V21_VIDEO_PATH if video_keys else None,
-        "features": _features(shapes, video_keys, fps, codec)})
+    _write_json(
+        meta / "info.json",
+        {
+            "codebase_version": "v2.1",
+            "robot_type": robot_type,
+            "total_episodes": len(episodes),
+            "total_frames": frame,
+            "total_tasks": len(tasks),
+            "total_videos": len(episodes) * len(video_keys),
+            "total_chunks": 1,
+            "chunks_size": 1000,
+            "fps": fps,
+            "splits": {"train": f"0:{len(episodes)}"},
+            "data_path": V21_DATA_PATH,
+            "video_path": V21_VIDEO_PATH if video_keys else None,
+            "features": _features(shapes, video_keys, fps, codec),
+        },
+    )
     return root
 
 

@@ -1,8 +1,8 @@
 """MJX tabletop task suite: scenes, pure-functional envs, tasks/experts, a pure-JAX ray-casting renderer.
 
-    env = make("place_orange_in_box", variant="default", image_size=64)
-    s = env.reset(key); s = env.step(s, action); obs = env.observe(s)   # one env, jit/vmap as you like
-    benv = BatchEnv(env); bs = benv.reset(key, 8); bs = benv.step(bs, actions)  # auto-reset + stats
+env = make("place_orange_in_box", variant="default", image_size=64)
+s = env.reset(key); s = env.step(s, action); obs = env.observe(s)   # one env, jit/vmap as you like
+benv = BatchEnv(env); bs = benv.reset(key, 8); bs = benv.step(bs, actions)  # auto-reset + stats
 """
 
 from evojax.xla_flags import use_cpu_mjx_flags
@@ -35,5 +35,15 @@ def make(name: str, variant: str | None = None, **kw) -> TabletopEnv:
     return TabletopEnv(TASKS[name](), variant or "default", **kw)
 
 
-__all__ = ["ACTION_SCALE", "BatchEnv", "BatchState", "State", "TabletopEnv", "TASKS", "VARIANTS", "make",
-           "registry", "rollout_expert"]
+__all__ = [
+    "ACTION_SCALE",
+    "BatchEnv",
+    "BatchState",
+    "State",
+    "TabletopEnv",
+    "TASKS",
+    "VARIANTS",
+    "make",
+    "registry",
+    "rollout_expert",
+]

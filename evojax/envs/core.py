@@ -12,7 +12,8 @@ give 4 or 5.
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -39,7 +40,7 @@ def lapack_safe_chunk(nv: int) -> int:
 
     The largest per-env LAPACK calls of mjx.step are the (nv, nv) Cholesky factorisations (n^3 / 3 FLOP in
     jaxlib's estimate) and the (nv, 1) triangular solves (n^2)."""
-    cost = max(nv ** 3 // 3, nv ** 2, 1)
+    cost = max(nv**3 // 3, nv**2, 1)
     return max(1, (LAPACK_MIN_PARALLEL_WORK - 1) // cost)
 
 
@@ -52,7 +53,11 @@ def _chunked_vmap(fn: Callable, chunk: int) -> Callable:
 
     @f.def_vmap
     def rule(axis_size, in_batched, x):
-        x = jax.tree.map(lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)), x, in_batched[0])
+        x = jax.tree.map(
+            lambda a, b: a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a)),
+            x,
+            in_batched[0],
+        )
         n = -(-axis_size // chunk)
         if n <= 1 or jax.default_backend() != "cpu":
             out = jax.vmap(fn)(x)
@@ -102,8 +107,15 @@ class TabletopEnv:
     yaw: False (default) -> action (4,) = [dx, dy, dz, grip], state (4,) = [hand xyz, opening]; True ->
     action (5,) = [dx, dy, dz, dyaw, grip], state (5,) = [hand xyz, hand yaw, opening] (see the module doc)."""
 
-    def __init__(self, task, variant: str = "default", image_size: int = 64, cameras=("external_cam", "wrist_cam"),
-                 shadows: bool = True, yaw: bool = False):
+    def __init__(
+        self,
+        task,
+        variant: str = "default",
+        image_size: int = 64,
+        cameras=("external_cam", "wrist_cam"),
+        shadows: bool = True,
+        yaw: bool = False,
+    ):
         self.task = task
         self.variant = variant
         self.yaw = bool(yaw)
@@ -111,31 +123,50 @@ class TabletopEnv:
         self.state_dim = 5 if self.yaw else 4
         spec = task.scene(variant)
         self.objects, self.fixtures = spec["objects"], spec["fixtures"]
-        self.xml = sc.build_xml(self.objects, self.fixtures, table_rgba=spec.get("table_rgba", (0.55, 0.42, 0.30, 1)),
-                                table_checker=spec.get("table_checker"))
+        self.xml = sc.build_xml(
+            self.objects,
+            self.fixtures,
+            table_rgba=spec.get("table_rgba", (0.55, 0.42, 0.30, 1)),
+            table_checker=spec.get("table_checker"),
+        )
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
-        self.model = mjx.put_model(self.mj_model, impl="jax")  # explicit: MJX_GPU_DEFAULT_WARP could switch it
+        self.model = mjx.put_model(
+            self.mj_model, impl="jax"
+        )  # explicit: MJX_GPU_DEFAULT_WARP could switch it
         m = self.mj_model
         self.max_steps = task.max_steps
         self.instructions = list(task.instructions)
         self.hand_body = m.body("hand").id
         self.hand_qadr = m.joint("hand_jnt").qposadr[0]
-        self.finger_qadr = np.array([m.joint("finger_l_jnt").qposadr[0], m.joint("finger_r_jnt").qposadr[0]])
+        self.finger_qadr = np.array(
+            [m.joint("finger_l_jnt").qposadr[0], m.joint("finger_r_jnt").qposadr[0]]
+        )
         self.obj_qadr = {o.name: int(m.joint(o.name + "_jnt").qposadr[0]) for o in self.objects}
         self.obj_vadr = {o.name: int(m.joint(o.name + "_jnt").dofadr[0]) for o in self.objects}
         self.obj = {o.name: o for o in self.objects}
         self.fix = {f.name: f for f in self.fixtures}
-        self.fix_mocap = {f.name: int(m.body_mocapid[m.body(f.name + "_mocap").id]) for f in self.fixtures}
-        self.button_qadr = {f.name: int(m.joint(f.name + "_jnt").qposadr[0]) for f in self.fixtures if f.kind == "button"}
-        self.button_xy_qadr = {f.name: np.array([m.joint(f.name + "_x").qposadr[0], m.joint(f.name + "_y").qposadr[0]])
-                               for f in self.fixtures if f.kind == "button"}
+        self.fix_mocap = {
+            f.name: int(m.body_mocapid[m.body(f.name + "_mocap").id]) for f in self.fixtures
+        }
+        self.button_qadr = {
+            f.name: int(m.joint(f.name + "_jnt").qposadr[0])
+            for f in self.fixtures
+            if f.kind == "button"
+        }
+        self.button_xy_qadr = {
+            f.name: np.array([m.joint(f.name + "_x").qposadr[0], m.joint(f.name + "_y").qposadr[0]])
+            for f in self.fixtures
+            if f.kind == "button"
+        }
         assert m.body_mocapid[m.body("hand_mocap").id] == 0
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
         self._data0 = mjx.put_data(m, d)
         self.physics_chunk = lapack_safe_chunk(m.nv)
         self._physics = _chunked_vmap(
-            lambda x: jax.lax.fori_loop(0, N_SUBSTEPS, lambda _, y: mjx.step(self.model, y), x), self.physics_chunk)
+            lambda x: jax.lax.fori_loop(0, N_SUBSTEPS, lambda _, y: mjx.step(self.model, y), x),
+            self.physics_chunk,
+        )
         self.cameras = tuple(cameras)
         self.cam_ids = np.array([m.camera(c).id for c in self.cameras])
         self.image_size = image_size
@@ -145,11 +176,11 @@ class TabletopEnv:
     def obj_pos(self, data, name) -> jax.Array:
         """(3,) object centre."""
         a = self.obj_qadr[name]
-        return data.qpos[a:a + 3]
+        return data.qpos[a : a + 3]
 
     def obj_quat(self, data, name) -> jax.Array:
         a = self.obj_qadr[name]
-        return data.qpos[a + 3:a + 7]
+        return data.qpos[a + 3 : a + 7]
 
     def obj_upright(self, data, name) -> jax.Array:
         """() cosine between the object's z axis and world z."""
@@ -172,7 +203,9 @@ class TabletopEnv:
 
     def gripper_opening(self, data) -> jax.Array:
         """() in [0, 1]; 1 fully open."""
-        return (data.qpos[self.finger_qadr[0]] + data.qpos[self.finger_qadr[1]]) / (2 * sc.FINGER_MAX)
+        return (data.qpos[self.finger_qadr[0]] + data.qpos[self.finger_qadr[1]]) / (
+            2 * sc.FINGER_MAX
+        )
 
     # ----------------------------------------------------------------- API
     def initial_pose(self, rng: jax.Array):
@@ -184,11 +217,13 @@ class TabletopEnv:
         d = self._data0
         qpos = d.qpos
         hand = lay["hand"]
-        qpos = qpos.at[self.hand_qadr:self.hand_qadr + 7].set(jnp.concatenate([hand, jnp.array([1.0, 0, 0, 0])]))
+        qpos = qpos.at[self.hand_qadr : self.hand_qadr + 7].set(
+            jnp.concatenate([hand, jnp.array([1.0, 0, 0, 0])])
+        )
         qpos = qpos.at[self.finger_qadr].set(sc.FINGER_MAX)
         for name, p in lay["obj_pos"].items():
             a = self.obj_qadr[name]
-            qpos = qpos.at[a:a + 7].set(jnp.concatenate([p, jnp.array([1.0, 0, 0, 0])]))
+            qpos = qpos.at[a : a + 7].set(jnp.concatenate([p, jnp.array([1.0, 0, 0, 0])]))
         mocap = d.mocap_pos.at[0].set(hand)
         for name, p in lay["fix_pos"].items():
             mocap = mocap.at[self.fix_mocap[name]].set(p)
@@ -210,17 +245,29 @@ class TabletopEnv:
         rng, k = jax.random.split(rng)
         qpos, mocap, lay = self.initial_pose(k)
         d = self._data0
-        d = d.replace(qpos=qpos, qvel=jnp.zeros_like(d.qvel), mocap_pos=mocap,
-                      mocap_quat=d.mocap_quat.at[0].set(jnp.array([1.0, 0, 0, 0])),  # hand yaw 0 (= _data0's)
-                      ctrl=jnp.full_like(d.ctrl, sc.FINGER_MAX), act=jnp.zeros_like(d.act))
+        d = d.replace(
+            qpos=qpos,
+            qvel=jnp.zeros_like(d.qvel),
+            mocap_pos=mocap,
+            mocap_quat=d.mocap_quat.at[0].set(jnp.array([1.0, 0, 0, 0])),  # hand yaw 0 (= _data0's)
+            ctrl=jnp.full_like(d.ctrl, sc.FINGER_MAX),
+            act=jnp.zeros_like(d.act),
+        )
         # positions only (geoms, cameras) for observe/success; mjx.step recomputes the rest. Much cheaper to
         # compile than mjx.forward, which matters because BatchEnv.step contains a reset.
         d = mjx.camlight(self.model, mjx.com_pos(self.model, mjx.kinematics(self.model, d)))
         params = dict(lay.get("params", {}))
         params["instruction"] = jnp.asarray(lay["instruction"], jnp.int32)
         succ, latch = self.task.success(self, d, params, jnp.zeros((N_LATCH,), bool))
-        return State(data=d, params=params, t=jnp.zeros((), jnp.int32), rng=rng, reward=succ.astype(jnp.float32),
-                     done=jnp.zeros((), bool), info={"success": succ, "latch": latch})
+        return State(
+            data=d,
+            params=params,
+            t=jnp.zeros((), jnp.int32),
+            rng=rng,
+            reward=succ.astype(jnp.float32),
+            done=jnp.zeros((), bool),
+            info={"success": succ, "latch": latch},
+        )
 
     def step(self, state: State, action: jax.Array) -> State:
         """One env, action (env.action_dim,): [dx, dy, dz, grip], or [dx, dy, dz, dyaw, grip] if yaw."""
@@ -232,16 +279,25 @@ class TabletopEnv:
             yaw = jnp.clip(self.mocap_yaw(d) + a[3] * YAW_SCALE, -YAW_LIMIT, YAW_LIMIT)
             d = d.replace(mocap_quat=d.mocap_quat.at[0].set(yaw_quat(yaw)))
         d = d.replace(mocap_pos=d.mocap_pos.at[0].set(target), ctrl=jnp.full_like(d.ctrl, grip))
-        d = self._physics(d)  # N_SUBSTEPS mjx.step; vmapped in LAPACK-safe chunks on CPU (lapack_safe_chunk)
+        d = self._physics(
+            d
+        )  # N_SUBSTEPS mjx.step; vmapped in LAPACK-safe chunks on CPU (lapack_safe_chunk)
         succ, latch = self.task.success(self, d, state.params, state.info["latch"])
         t = state.t + 1
-        return state.replace(data=d, t=t, reward=succ.astype(jnp.float32), done=succ | (t >= self.max_steps),
-                             info={"success": succ, "latch": latch})
+        return state.replace(
+            data=d,
+            t=t,
+            reward=succ.astype(jnp.float32),
+            done=succ | (t >= self.max_steps),
+            info={"success": succ, "latch": latch},
+        )
 
     def state_vector(self, data) -> jax.Array:
         """(env.state_dim,): hand xyz + gripper opening, or hand xyz + hand yaw + gripper opening if yaw."""
         if self.yaw:
-            return jnp.concatenate([self.hand_pos(data), self.hand_yaw(data)[None], self.gripper_opening(data)[None]])
+            return jnp.concatenate(
+                [self.hand_pos(data), self.hand_yaw(data)[None], self.gripper_opening(data)[None]]
+            )
         return jnp.concatenate([self.hand_pos(data), self.gripper_opening(data)[None]])
 
     def render(self, data, segmentation: bool = False):
@@ -250,8 +306,11 @@ class TabletopEnv:
 
     def observe(self, state: State) -> dict:
         """{'images': (V, H, W, 3) uint8, 'state': (state_dim,), 'instruction': () int32 index into self.instructions}."""
-        return {"images": self.render(state.data), "state": self.state_vector(state.data),
-                "instruction": state.params["instruction"]}
+        return {
+            "images": self.render(state.data),
+            "state": self.state_vector(state.data),
+            "instruction": state.params["instruction"],
+        }
 
     def instruction_text(self, idx) -> str:
         return self.instructions[int(idx)]
@@ -297,8 +356,15 @@ class BatchEnv:
         s = jax.vmap(self.env.reset)(jax.random.split(rng, batch_size))
         z = jnp.zeros((batch_size,))
         zi = jnp.zeros((batch_size,), jnp.int32)
-        return BatchState(env=s, ep_return=z, ep_length=zi, last_success=jnp.zeros((batch_size,), bool),
-                          last_return=z, last_length=zi, episodes=zi)
+        return BatchState(
+            env=s,
+            ep_return=z,
+            ep_length=zi,
+            last_success=jnp.zeros((batch_size,), bool),
+            last_return=z,
+            last_length=zi,
+            episodes=zi,
+        )
 
     def _step(self, bs: BatchState, action: jax.Array) -> BatchState:
         """action (B, env.action_dim). Envs that finish are reset (new layout from their own rng) in the same call."""
@@ -314,16 +380,27 @@ class BatchEnv:
 
         new = jax.tree.map(sel, fresh, s)
         new = new.replace(done=done, info={**new.info, "success": s.info["success"]})
-        return BatchState(env=new, ep_return=jnp.where(done, 0.0, ret), ep_length=jnp.where(done, 0, length),
-                          last_success=jnp.where(done, s.info["success"], bs.last_success),
-                          last_return=jnp.where(done, ret, bs.last_return),
-                          last_length=jnp.where(done, length, bs.last_length),
-                          episodes=bs.episodes + done.astype(jnp.int32))
+        return BatchState(
+            env=new,
+            ep_return=jnp.where(done, 0.0, ret),
+            ep_length=jnp.where(done, 0, length),
+            last_success=jnp.where(done, s.info["success"], bs.last_success),
+            last_return=jnp.where(done, ret, bs.last_return),
+            last_length=jnp.where(done, length, bs.last_length),
+            episodes=bs.episodes + done.astype(jnp.int32),
+        )
 
 
-def rollout_expert(env: TabletopEnv, rng: jax.Array, batch_size: int, steps: int | None = None,
-                   policy: Callable | None = None, record: bool = False, random_mask=None,
-                   action_noise: float = 0.0):
+def rollout_expert(
+    env: TabletopEnv,
+    rng: jax.Array,
+    batch_size: int,
+    steps: int | None = None,
+    policy: Callable | None = None,
+    record: bool = False,
+    random_mask=None,
+    action_noise: float = 0.0,
+):
     """Run B episodes (no auto-reset) of the expert (or `policy(state, carry, key) -> (a, carry)`).
 
     random_mask (B,) bool: those envs take uniform random actions in [-1, 1]^action_dim instead (same compiled fn).
@@ -356,14 +433,24 @@ def _rollout_fn(env, batch_size, steps, policy, record):
             s, c, ok, first = carry
             ka, kr, kn = jax.random.split(k, 3)
             a, c = jax.vmap(pol)(s, c, jax.random.split(ka, batch_size))
-            a = jnp.where(random_mask[:, None], jax.random.uniform(kr, a.shape, minval=-1.0, maxval=1.0), a)
+            a = jnp.where(
+                random_mask[:, None], jax.random.uniform(kr, a.shape, minval=-1.0, maxval=1.0), a
+            )
             motion = jnp.arange(a.shape[-1]) < a.shape[-1] - 1
-            executed = a + jnp.where(motion & ~random_mask[:, None], noise_std, 0.0) * jax.random.normal(kn, a.shape)
+            executed = a + jnp.where(
+                motion & ~random_mask[:, None], noise_std, 0.0
+            ) * jax.random.normal(kn, a.shape)
             out = None
             if record:
-                out = {"state": jax.vmap(env.state_vector)(s.data), "action": a,
-                       "geom_xpos": s.data.geom_xpos, "geom_xmat": s.data.geom_xmat,
-                       "cam_xpos": s.data.cam_xpos, "cam_xmat": s.data.cam_xmat, "success": s.info["success"]}
+                out = {
+                    "state": jax.vmap(env.state_vector)(s.data),
+                    "action": a,
+                    "geom_xpos": s.data.geom_xpos,
+                    "geom_xmat": s.data.geom_xmat,
+                    "cam_xpos": s.data.cam_xpos,
+                    "cam_xmat": s.data.cam_xmat,
+                    "success": s.info["success"],
+                }
             s = jax.vmap(env.step)(s, executed)
             newly = s.info["success"] & ~ok
             first = jnp.where(newly, s.t, first)

@@ -52,7 +52,9 @@ def _frame_renderer(env):
     return render
 
 
-def render_frames(env, traj: dict, t: np.ndarray, b: np.ndarray, render_batch: int = 64) -> np.ndarray:
+def render_frames(
+    env, traj: dict, t: np.ndarray, b: np.ndarray, render_batch: int = 64
+) -> np.ndarray:
     """Frames of a recorded trajectory at (time t[i], env b[i]), t/b (N,) -> (N, V, H, W, 3) uint8.
 
     Rendered in chunks of exactly `render_batch` (the last padded by repeating its final index), so the
@@ -65,15 +67,22 @@ def render_frames(env, traj: dict, t: np.ndarray, b: np.ndarray, render_batch: i
     arrs = [traj[k] for k in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat")]
     out, pending = [], []
     for s in range(0, n + pad, render_batch):
-        pending.append(render(*arrs, t[s:s + render_batch], b[s:s + render_batch]))
+        pending.append(render(*arrs, t[s : s + render_batch], b[s : s + render_batch]))
         if len(pending) > 1:  # one chunk in flight while the previous one is copied to the host
             out.append(np.asarray(pending.pop(0)))
     out += [np.asarray(x) for x in pending]
     return np.concatenate(out)[:n]
 
 
-def collect(env, n_episodes: int, seed: int = 0, batch: int = 32, render_batch: int = 64, progress: bool = True,
-            action_noise: float = 0.0):
+def collect(
+    env,
+    n_episodes: int,
+    seed: int = 0,
+    batch: int = 32,
+    render_batch: int = 64,
+    progress: bool = True,
+    action_noise: float = 0.0,
+):
     """n_episodes successful expert episodes as numpy dicts for `write_lerobot_v30`, and (successes, attempts)
     over all simulated episodes (whole batches). action_noise: see `rollout_expert` (recorded actions stay
     the expert's)."""
@@ -81,28 +90,37 @@ def collect(env, n_episodes: int, seed: int = 0, batch: int = 32, render_batch: 
     key = jax.random.PRNGKey(seed)
     bar = _progress(range(n_episodes), n_episodes, env.task.name) if progress else None
     while len(episodes) < n_episodes:
-        final, ok, first, traj = rollout_expert(env, jax.random.fold_in(key, rnd), batch, record=True,
-                                                   action_noise=action_noise)
+        final, ok, first, traj = rollout_expert(
+            env, jax.random.fold_in(key, rnd), batch, record=True, action_noise=action_noise
+        )
         rnd += 1
         attempts += batch
         ok, first = np.asarray(ok), np.asarray(first)
         successes += int(ok.sum())
-        keep = np.nonzero(ok)[0][:n_episodes - len(episodes)]
+        keep = np.nonzero(ok)[0][: n_episodes - len(episodes)]
         if len(keep) == 0:
             continue
         instr_ids = np.asarray(final.params["instruction"])
         traj_np = {k: np.asarray(v) for k, v in traj.items() if k in ("state", "action")}
         # frames 0..n-1 of each kept env: the observation before each action; success after action n-1
         lengths = first[keep].astype(np.int64)
-        frames = render_frames(env, traj, np.concatenate([np.arange(n) for n in lengths]),
-                               np.repeat(keep, lengths), render_batch)  # (sum(lengths), V, H, W, 3)
+        frames = render_frames(
+            env,
+            traj,
+            np.concatenate([np.arange(n) for n in lengths]),
+            np.repeat(keep, lengths),
+            render_batch,
+        )  # (sum(lengths), V, H, W, 3)
         starts = np.cumsum(lengths) - lengths
         for b, n, s in zip(keep.tolist(), lengths.tolist(), starts.tolist()):
             instr = env.instructions[int(instr_ids[b])]
-            ep = {"task": instr, "observation.state": traj_np["state"][:n, b].astype(np.float32),
-                  "action": traj_np["action"][:n, b].astype(np.float32)}
+            ep = {
+                "task": instr,
+                "observation.state": traj_np["state"][:n, b].astype(np.float32),
+                "action": traj_np["action"][:n, b].astype(np.float32),
+            }
             for v, cam in enumerate(env.cameras):
-                ep[VIEW_KEYS[cam]] = frames[s:s + n, v]
+                ep[VIEW_KEYS[cam]] = frames[s : s + n, v]
             episodes.append(ep)
         if bar is not None:
             bar.update(len(keep))
@@ -113,14 +131,33 @@ def collect(env, n_episodes: int, seed: int = 0, batch: int = 32, render_batch: 
 
 def dataset_yaml(out: Path, task_dirs: dict[str, Path]) -> dict:
     views = {f"image_{i + 1}": k for i, k in enumerate(VIEW_KEYS.values())}
-    return {"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "normalization_type": "bounds",
-            "data_groups": {EMBODIMENT: {name: {"path": str(p.resolve()), "view_map": dict(views)}
-                                         for name, p in task_dirs.items()}}}
+    return {
+        "max_action_dim": 24,
+        "max_state_dim": 24,
+        "max_views": 3,
+        "normalization_type": "bounds",
+        "data_groups": {
+            EMBODIMENT: {
+                name: {"path": str(p.resolve()), "view_map": dict(views)}
+                for name, p in task_dirs.items()
+            }
+        },
+    }
 
 
-def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_size: int = 224,
-             variant: str = "default", progress: bool = True, image_storage: str = "video", yaw: bool = False,
-             action_noise: float = 0.0) -> dict:
+def generate(
+    tasks,
+    episodes: int,
+    out,
+    seed: int = 0,
+    batch: int = 32,
+    image_size: int = 224,
+    variant: str = "default",
+    progress: bool = True,
+    image_storage: str = "video",
+    yaw: bool = False,
+    action_noise: float = 0.0,
+) -> dict:
     """Writes the datasets and the YAML; returns {task: (episodes kept, expert successes, attempts)}.
 
     image_storage 'video' (mp4 per camera, as LeRobot records) or 'parquet' (PNG cells in the data
@@ -133,11 +170,23 @@ def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_si
     stats, dirs = {}, {}
     for i, name in enumerate(tasks):
         env = envs.make(name, variant=variant, image_size=image_size, yaw=yaw)
-        eps, (succ, attempts) = collect(env, episodes, seed=seed + 1000 * i, batch=batch, progress=progress,
-                                     action_noise=action_noise)
+        eps, (succ, attempts) = collect(
+            env,
+            episodes,
+            seed=seed + 1000 * i,
+            batch=batch,
+            progress=progress,
+            action_noise=action_noise,
+        )
         d = out / name.replace("/", "__")
-        write_lerobot_v30(d, eps, fps=CONTROL_HZ, episodes_per_file=max(1, min(len(eps), 50)),
-                          robot_type=EMBODIMENT, video_keys=None if image_storage == "video" else [])
+        write_lerobot_v30(
+            d,
+            eps,
+            fps=CONTROL_HZ,
+            episodes_per_file=max(1, min(len(eps), 50)),
+            robot_type=EMBODIMENT,
+            video_keys=None if image_storage == "video" else [],
+        )
         dirs[name] = d
         stats[name] = (len(eps), succ, attempts)
     with open(out / "dataset.yaml", "w") as f:
@@ -147,23 +196,47 @@ def generate(tasks, episodes: int, out, seed: int = 0, batch: int = 32, image_si
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="+", default=list(envs.TASKS),
-                   help=f"space- or comma-separated names from {envs.registry()}")
+    p.add_argument(
+        "--tasks",
+        nargs="+",
+        default=list(envs.TASKS),
+        help=f"space- or comma-separated names from {envs.registry()}",
+    )
     p.add_argument("--episodes", type=int, default=10, help="successful episodes per task")
     p.add_argument("--out", required=True)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=int, default=32, help="envs simulated together")
     p.add_argument("--image-size", type=int, default=224)
-    p.add_argument("--image-storage", choices=["video", "parquet"], default="video",
-                   help="mp4 per camera, or PNG images in the data parquet (no PyAV needed)")
-    p.add_argument("--yaw", action="store_true",
-                   help="yaw action: action (5,) [dx, dy, dz, dyaw, grip], state (5,) [hand xyz, yaw, opening]")
-    p.add_argument("--action-noise", type=float, default=0.0,
-                   help="std of Gaussian noise on the executed motion actions; the dataset keeps the expert's "
-                        "clean actions, so it shows recoveries (DART noise injection)")
+    p.add_argument(
+        "--image-storage",
+        choices=["video", "parquet"],
+        default="video",
+        help="mp4 per camera, or PNG images in the data parquet (no PyAV needed)",
+    )
+    p.add_argument(
+        "--yaw",
+        action="store_true",
+        help="yaw action: action (5,) [dx, dy, dz, dyaw, grip], state (5,) [hand xyz, yaw, opening]",
+    )
+    p.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="std of Gaussian noise on the executed motion actions; the dataset keeps the expert's "
+        "clean actions, so it shows recoveries (DART noise injection)",
+    )
     a = p.parse_args(argv)
-    stats = generate(name_list(a.tasks), a.episodes, a.out, seed=a.seed, batch=a.batch, image_size=a.image_size,
-                     image_storage=a.image_storage, yaw=a.yaw, action_noise=a.action_noise)
+    stats = generate(
+        name_list(a.tasks),
+        a.episodes,
+        a.out,
+        seed=a.seed,
+        batch=a.batch,
+        image_size=a.image_size,
+        image_storage=a.image_storage,
+        yaw=a.yaw,
+        action_noise=a.action_noise,
+    )
     for k, (n, succ, att) in stats.items():
         print(f"{k}: kept {n} episodes; expert succeeded in {succ} of {att} simulated")
     print(f"wrote {a.out}/dataset.yaml")

@@ -35,7 +35,7 @@ def _sphere(o, d, r, center_z=0.0):
     """o, d (P, G, 3) local; r (G,). Returns t (P, G), local normal (P, G, 3)."""
     oz = o[..., 2] - center_z
     b = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1] + oz * d[..., 2]
-    c = o[..., 0] ** 2 + o[..., 1] ** 2 + oz ** 2 - r ** 2
+    c = o[..., 0] ** 2 + o[..., 1] ** 2 + oz**2 - r**2
     disc = b * b - c
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
     t = jnp.where(disc >= 0, _first_positive(-b - sq, -b + sq), _INF)
@@ -61,7 +61,7 @@ def _side(o, d, r, h):
     """Infinite-cylinder side clipped to |z| <= h: t (P, G), normal."""
     a = d[..., 0] ** 2 + d[..., 1] ** 2
     b = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1]
-    c = o[..., 0] ** 2 + o[..., 1] ** 2 - r ** 2
+    c = o[..., 0] ** 2 + o[..., 1] ** 2 - r**2
     disc = b * b - a * c
     sq = jnp.sqrt(jnp.maximum(disc, 0.0))
     a_safe = jnp.where(a > 1e-12, a, 1.0)
@@ -142,8 +142,14 @@ class Renderer:
     m: mujoco.MjModel (sizes, types, colours, lights, camera fovy are taken from it once).
     """
 
-    def __init__(self, m: mujoco.MjModel, height: int = 64, width: int = 64, shadows: bool = True,
-                 geom_rgba: np.ndarray | None = None):
+    def __init__(
+        self,
+        m: mujoco.MjModel,
+        height: int = 64,
+        width: int = 64,
+        shadows: bool = True,
+        geom_rgba: np.ndarray | None = None,
+    ):
         self.h, self.w, self.shadows = height, width, shadows
         vis = [i for i in range(m.ngeom) if m.geom_group[i] < 3 and m.geom_rgba[i, 3] > 0]
         unsupported = {int(m.geom_type[i]) for i in vis} - set(_FUNCS)
@@ -162,10 +168,14 @@ class Renderer:
         mujoco.mj_forward(m, d)
         on = m.light_active.astype(bool) if hasattr(m, "light_active") else np.ones(m.nlight, bool)
         # MuJoCo lights all live in the worldbody here: their world directions are static.
-        self.light_dir = jnp.asarray(d.light_xdir[on], jnp.float32)  # (L, 3) direction the light travels
+        self.light_dir = jnp.asarray(
+            d.light_xdir[on], jnp.float32
+        )  # (L, 3) direction the light travels
         self.light_diffuse = jnp.asarray(m.light_diffuse[on], jnp.float32)
         self.light_shadow = np.asarray(m.light_castshadow[on], bool)
-        self.ambient = jnp.asarray(m.vis.headlight.ambient + m.light_ambient[on].sum(0), jnp.float32)
+        self.ambient = jnp.asarray(
+            m.vis.headlight.ambient + m.light_ambient[on].sum(0), jnp.float32
+        )
         self.head_diffuse = jnp.asarray(m.vis.headlight.diffuse, jnp.float32)
 
     @staticmethod
@@ -177,17 +187,33 @@ class Renderer:
             mat = int(m.geom_matid[g])
             if mat < 0:
                 continue
-            tid = int(np.asarray(m.mat_texid[mat]).reshape(-1)[int(mujoco.mjtTextureRole.mjTEXROLE_RGB)])
+            tid = int(
+                np.asarray(m.mat_texid[mat]).reshape(-1)[int(mujoco.mjtTextureRole.mjTEXROLE_RGB)]
+            )
             if tid < 0:
                 continue
             name = m.geom(g).name
-            if (int(m.tex_type[tid]) != int(mujoco.mjtTexture.mjTEXTURE_2D) or not bool(m.mat_texuniform[mat])
-                    or int(m.geom_type[g]) != int(mujoco.mjtGeom.mjGEOM_BOX)):
-                raise ValueError(f"geom {name!r}: the ray-caster textures boxes with 2-D uniform textures only")
+            if (
+                int(m.tex_type[tid]) != int(mujoco.mjtTexture.mjTEXTURE_2D)
+                or not bool(m.mat_texuniform[mat])
+                or int(m.geom_type[g]) != int(mujoco.mjtGeom.mjGEOM_BOX)
+            ):
+                raise ValueError(
+                    f"geom {name!r}: the ray-caster textures boxes with 2-D uniform textures only"
+                )
             h, w, c = int(m.tex_height[tid]), int(m.tex_width[tid]), int(m.tex_nchannel[tid])
             adr = int(m.tex_adr[tid])
-            img = np.asarray(m.tex_data[adr:adr + h * w * c], np.float32).reshape(h, w, c)[..., :3] / 255.0
-            out.append((g, jnp.asarray(img * m.mat_rgba[mat, :3]), np.asarray(m.mat_texrepeat[mat], np.float32)))
+            img = (
+                np.asarray(m.tex_data[adr : adr + h * w * c], np.float32).reshape(h, w, c)[..., :3]
+                / 255.0
+            )
+            out.append(
+                (
+                    g,
+                    jnp.asarray(img * m.mat_rgba[mat, :3]),
+                    np.asarray(m.mat_texrepeat[mat], np.float32),
+                )
+            )
         return out
 
     def _texture_colour(self, base, gid, p, gpos, gmat):
@@ -199,7 +225,9 @@ class Renderer:
             local = (p - gpos[g]) @ gmat[g]
             u = jnp.mod(local[:, 0] * rep[0] / 2, 1.0)
             v = jnp.mod(local[:, 1] * rep[1] / 2, 1.0)
-            row = jnp.clip(((1.0 - v) * h).astype(jnp.int32), 0, h - 1)  # texture rows run against +v
+            row = jnp.clip(
+                ((1.0 - v) * h).astype(jnp.int32), 0, h - 1
+            )  # texture rows run against +v
             col = img[row, jnp.clip((u * w).astype(jnp.int32), 0, w - 1)]
             base = jnp.where((gid == g)[:, None], col, base)
         return base
@@ -217,7 +245,9 @@ class Renderer:
             ol = jnp.einsum("pgi,gij->pgj", rel, mat)  # R^T (o - p)
             dl = jnp.einsum("pi,gij->pgj", d, mat)
             t, nl = _FUNCS[typ](ol, dl, size)
-            if len(ids) == 1:  # no argmin/gather: with constant indices XLA folds a (P, 3) table into the program
+            if (
+                len(ids) == 1
+            ):  # no argmin/gather: with constant indices XLA folds a (P, 3) table into the program
                 tk, gk = t[:, 0], jnp.full((P,), int(ids[0]), jnp.int32)
                 nw = nl[:, 0] @ mat[0].T if normals else None
             else:
@@ -254,13 +284,18 @@ class Renderer:
         n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-9)
         p = o + jnp.where(hit, t, 0.0)[:, None] * d
         base = self._texture_colour(self.rgb[jnp.maximum(gid, 0)], gid, p, gpos, gmat)
-        light = jnp.broadcast_to(self.ambient, base.shape) + self.head_diffuse * jnp.abs(_dot(n, d))[:, None]
+        light = (
+            jnp.broadcast_to(self.ambient, base.shape)
+            + self.head_diffuse * jnp.abs(_dot(n, d))[:, None]
+        )
         for li in range(self.light_dir.shape[0]):
             ldir = self.light_dir[li]
             lam = jnp.maximum(-_dot(n, ldir[None]), 0.0)
             if self.shadows and self.light_shadow[li]:
                 so = p + 1e-3 * n
-                st, _, _ = self._cast(so, jnp.broadcast_to(-ldir, so.shape), gpos, gmat, normals=False)
+                st, _, _ = self._cast(
+                    so, jnp.broadcast_to(-ldir, so.shape), gpos, gmat, normals=False
+                )
                 lam = lam * (st == _INF)
             light = light + lam[:, None] * self.light_diffuse[li]
         col = jnp.where(hit[:, None], jnp.clip(base * light, 0, 1), SKY)
@@ -271,12 +306,23 @@ class Renderer:
 
     def render(self, geom_xpos, geom_xmat, cam_xpos, cam_xmat, cam_ids, segmentation=False):
         """All `cam_ids` (static ints) of one env: (V, H, W, 3) uint8 [, (V, H, W) int32]."""
-        outs = [self.render_one(geom_xpos, geom_xmat, cam_xpos[c], cam_xmat[c], float(self.cam_fovy[c]), segmentation)
-                for c in np.asarray(cam_ids).tolist()]
+        outs = [
+            self.render_one(
+                geom_xpos,
+                geom_xmat,
+                cam_xpos[c],
+                cam_xmat[c],
+                float(self.cam_fovy[c]),
+                segmentation,
+            )
+            for c in np.asarray(cam_ids).tolist()
+        ]
         if segmentation:
             return jnp.stack([a for a, _ in outs]), jnp.stack([b for _, b in outs])
         return jnp.stack(outs)
 
     def render_cameras(self, data, cam_ids, segmentation=False):
         """From an mjx.Data (one env)."""
-        return self.render(data.geom_xpos, data.geom_xmat, data.cam_xpos, data.cam_xmat, cam_ids, segmentation)
+        return self.render(
+            data.geom_xpos, data.geom_xmat, data.cam_xpos, data.cam_xmat, cam_ids, segmentation
+        )

@@ -88,8 +88,13 @@ class Fixture:
     @property
     def top(self) -> float:
         """Height of the fixture's top above its base (m)."""
-        return {"open_box": self.size[2], "bucket": self.size[1], "zone": 0.001,
-                "platform": self.size[2], "button": 0.03}[self.kind]
+        return {
+            "open_box": self.size[2],
+            "bucket": self.size[1],
+            "zone": 0.001,
+            "platform": self.size[2],
+            "button": 0.03,
+        }[self.kind]
 
     def xml(self) -> str:
         n, s, c = self.name, self.size, _rgba(self.rgba)
@@ -97,37 +102,61 @@ class Fixture:
         if self.kind == "open_box":
             hx, hy, h = s
             t = 0.006
-            g.append(f'<geom name="{n}_floor" type="box" size="{_f((hx, hy, t / 2))}" pos="0 0 {t / 2}" rgba="{c}" {S_CLS}/>')
-            for i, (px, py, sx, sy) in enumerate([(hx - t / 2, 0, t / 2, hy), (-hx + t / 2, 0, t / 2, hy),
-                                                  (0, hy - t / 2, hx - t, t / 2), (0, -hy + t / 2, hx - t, t / 2)]):
-                g.append(f'<geom name="{n}_wall{i}" type="box" size="{_f((sx, sy, h / 2))}" pos="{_f((px, py, h / 2))}" rgba="{c}" {S_CLS}/>')
+            g.append(
+                f'<geom name="{n}_floor" type="box" size="{_f((hx, hy, t / 2))}" pos="0 0 {t / 2}" rgba="{c}" {S_CLS}/>'
+            )
+            for i, (px, py, sx, sy) in enumerate(
+                [
+                    (hx - t / 2, 0, t / 2, hy),
+                    (-hx + t / 2, 0, t / 2, hy),
+                    (0, hy - t / 2, hx - t, t / 2),
+                    (0, -hy + t / 2, hx - t, t / 2),
+                ]
+            ):
+                g.append(
+                    f'<geom name="{n}_wall{i}" type="box" size="{_f((sx, sy, h / 2))}" pos="{_f((px, py, h / 2))}" rgba="{c}" {S_CLS}/>'
+                )
         elif self.kind == "bucket":
             r, h = s
             t, k = 0.006, 10
-            g.append(f'<geom name="{n}_floor" type="cylinder" size="{_f((r, t / 2))}" pos="0 0 {t / 2}" rgba="{c}" {NO_CLS}/>')
-            g.append(f'<geom name="{n}_floor_col" type="box" size="{_f((r * 0.9, r * 0.9, t / 2))}" pos="0 0 {t / 2}" group="3" rgba="1 1 1 0" {S_CLS}/>')
+            g.append(
+                f'<geom name="{n}_floor" type="cylinder" size="{_f((r, t / 2))}" pos="0 0 {t / 2}" rgba="{c}" {NO_CLS}/>'
+            )
+            g.append(
+                f'<geom name="{n}_floor_col" type="box" size="{_f((r * 0.9, r * 0.9, t / 2))}" pos="0 0 {t / 2}" group="3" rgba="1 1 1 0" {S_CLS}/>'
+            )
             half_w = r * math.tan(math.pi / k) + 0.001
             for i in range(k):
                 a = 2 * math.pi * i / k
                 px, py = (r - t / 2) * math.cos(a), (r - t / 2) * math.sin(a)
-                g.append(f'<geom name="{n}_stave{i}" type="box" size="{_f((t / 2, half_w, h / 2))}" pos="{_f((px, py, h / 2))}" '
-                         f'euler="0 0 {a:.5g}" rgba="{c}" {S_CLS}/>')
+                g.append(
+                    f'<geom name="{n}_stave{i}" type="box" size="{_f((t / 2, half_w, h / 2))}" pos="{_f((px, py, h / 2))}" '
+                    f'euler="0 0 {a:.5g}" rgba="{c}" {S_CLS}/>'
+                )
         elif self.kind == "zone":
-            g.append(f'<geom name="{n}" type="box" size="{_f((s[0], s[1], 0.0005))}" pos="0 0 0.0005" rgba="{c}" {NO_CLS}/>')
+            g.append(
+                f'<geom name="{n}" type="box" size="{_f((s[0], s[1], 0.0005))}" pos="0 0 0.0005" rgba="{c}" {NO_CLS}/>'
+            )
         elif self.kind == "platform":
             hx, hy, h = s
-            g.append(f'<geom name="{n}" type="box" size="{_f((hx, hy, h / 2))}" pos="0 0 {h / 2}" rgba="{c}" {S_CLS}/>')
+            g.append(
+                f'<geom name="{n}" type="box" size="{_f((hx, hy, h / 2))}" pos="0 0 {h / 2}" rgba="{c}" {S_CLS}/>'
+            )
         elif self.kind == "button":
             # MJX poses mocap bodies after the kinematic tree pass, so a mocap body's children would not follow
             # it: the cap is a world child on x/y slides (heavy, damped, set at reset) and a sprung z slide.
             r, travel = s
-            g.append(f'<geom name="{n}_base" type="box" size="{_f((0.05, 0.05, 0.01))}" pos="0 0 0.01" rgba="0.3 0.3 0.32 1" {S_CLS}/>')
-            cap = (f'<body name="{n}_cap" pos="0 0 0.02">'
-                   f'<joint name="{n}_x" type="slide" axis="1 0 0" armature="50" damping="500"/>'
-                   f'<joint name="{n}_y" type="slide" axis="0 1 0" armature="50" damping="500"/>'
-                   f'<joint name="{n}_jnt" type="slide" axis="0 0 1" range="{-travel} 0" '
-                   f'stiffness="40" springref="0" damping="2" limited="true"/>'
-                   f'<geom name="{n}" type="box" size="{_f((r, r, 0.01))}" pos="0 0 0.01" rgba="{c}" {O_CLS} mass="0.02"/></body>')
+            g.append(
+                f'<geom name="{n}_base" type="box" size="{_f((0.05, 0.05, 0.01))}" pos="0 0 0.01" rgba="0.3 0.3 0.32 1" {S_CLS}/>'
+            )
+            cap = (
+                f'<body name="{n}_cap" pos="0 0 0.02">'
+                f'<joint name="{n}_x" type="slide" axis="1 0 0" armature="50" damping="500"/>'
+                f'<joint name="{n}_y" type="slide" axis="0 1 0" armature="50" damping="500"/>'
+                f'<joint name="{n}_jnt" type="slide" axis="0 0 1" range="{-travel} 0" '
+                f'stiffness="40" springref="0" damping="2" limited="true"/>'
+                f'<geom name="{n}" type="box" size="{_f((r, r, 0.01))}" pos="0 0 0.01" rgba="{c}" {O_CLS} mass="0.02"/></body>'
+            )
             return f'<body name="{n}_mocap" mocap="true" pos="0 0 0">{"".join(g)}</body>{cap}'
         else:
             raise ValueError(self.kind)
@@ -147,8 +176,13 @@ def _xyaxes(pos, target, up=(0.0, 0.0, 1.0)) -> str:
 EXTERNAL_CAM = dict(pos=(0.5, 0.0, 0.42), target=(-0.06, 0.0, 0.0), fovy=55)
 
 
-def build_xml(objects: list[Obj], fixtures: list[Fixture], table_rgba=(0.55, 0.42, 0.30, 1.0),
-              timestep: float = 0.005, table_checker=None) -> str:
+def build_xml(
+    objects: list[Obj],
+    fixtures: list[Fixture],
+    table_rgba=(0.55, 0.42, 0.30, 1.0),
+    timestep: float = 0.005,
+    table_checker=None,
+) -> str:
     """MJCF text of a tabletop scene: hand mocap first, then fixture mocaps in the given order.
 
     table_checker: None, or (rgb1, rgb2, square metres): the table gets a checker texture (a 2-D
@@ -157,9 +191,11 @@ def build_xml(objects: list[Obj], fixtures: list[Fixture], table_rgba=(0.55, 0.4
     asset, table_mat = "", ""
     if table_checker is not None:
         rgb1, rgb2, square = table_checker
-        asset = (f'<asset><texture name="table_tex" type="2d" builtin="checker" rgb1="{_f(rgb1)}" '
-                 f'rgb2="{_f(rgb2)}" width="64" height="64"/><material name="table_mat" texture="table_tex" '
-                 f'texrepeat="{_f((1 / square,) * 2)}" texuniform="true"/></asset>')
+        asset = (
+            f'<asset><texture name="table_tex" type="2d" builtin="checker" rgb1="{_f(rgb1)}" '
+            f'rgb2="{_f(rgb2)}" width="64" height="64"/><material name="table_mat" texture="table_tex" '
+            f'texrepeat="{_f((1 / square,) * 2)}" texuniform="true"/></asset>'
+        )
         table_mat = 'material="table_mat"'
 
     gripper = f"""
@@ -193,12 +229,12 @@ def build_xml(objects: list[Obj], fixtures: list[Fixture], table_rgba=(0.55, 0.4
     <light name="sun" directional="true" pos="0.3 -0.3 2" dir="-0.25 0.35 -1" diffuse="0.55 0.55 0.55" specular="0 0 0" castshadow="true"/>
     <geom name="floor" type="plane" size="2 2 0.1" pos="0 0 -0.75" rgba="0.42 0.44 0.48 1" {NO_CLS}/>
     <geom name="table" type="box" size="0.45 0.55 0.375" pos="0 0 -0.375" {table_mat or f'rgba="{_rgba(table_rgba)}"'} {S_CLS}/>
-    <camera name="external_cam" pos="{_f(cam['pos'])}" xyaxes="{_xyaxes(cam['pos'], cam['target'])}" fovy="{cam['fovy']}"/>
+    <camera name="external_cam" pos="{_f(cam["pos"])}" xyaxes="{_xyaxes(cam["pos"], cam["target"])}" fovy="{cam["fovy"]}"/>
     {gripper}
-    {''.join(fx.xml() for fx in fixtures)}
-    {''.join(o.xml() for o in objects)}
+    {"".join(fx.xml() for fx in fixtures)}
+    {"".join(o.xml() for o in objects)}
   </worldbody>
-  <contact>{''.join(f'<exclude body1="{f.name}_mocap" body2="{f.name}_cap"/>' for f in fixtures if f.kind == "button")}</contact>
+  <contact>{"".join(f'<exclude body1="{f.name}_mocap" body2="{f.name}_cap"/>' for f in fixtures if f.kind == "button")}</contact>
   <equality><weld name="hand_weld" body1="hand_mocap" body2="hand" solref="0.01 1"/></equality>
   <actuator>
     <position name="finger_l_act" joint="finger_l_jnt" kp="300" ctrlrange="0 {FINGER_MAX}"/>

@@ -14,7 +14,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from evojax.envs.control import ACTION_SCALE, N_LATCH
+from evojax.envs.control import ACTION_SCALE
 from evojax.envs.scene import HAND_GRASP_DZ, WORKSPACE_HI, WORKSPACE_LO, Fixture, Obj
 
 VARIANTS = ("default", "table_color", "table_texture", "distractors", "shift", "height")
@@ -30,8 +30,10 @@ TENNIS = (0.8, 0.95, 0.2, 1)
 
 
 def _distractors():
-    return [Obj("distractor_a", "box", (0.02, 0.03, 0.02), (0.55, 0.2, 0.7, 1)),
-            Obj("distractor_b", "sphere", (0.022,), (0.2, 0.8, 0.8, 1))]
+    return [
+        Obj("distractor_a", "box", (0.02, 0.03, 0.02), (0.55, 0.2, 0.7, 1)),
+        Obj("distractor_b", "sphere", (0.022,), (0.2, 0.8, 0.8, 1)),
+    ]
 
 
 DISTRACTOR_X = 0.21  # beyond the task sites (x <= 0.12), one on each side, random y
@@ -45,7 +47,9 @@ def sites(rng, n: int, min_dist: float = 0.13):
     """n table positions (n, 2) in x in [-0.16, 0.12], y in [-0.2, 0.2], pairwise >= min_dist (rejection)."""
 
     def draw(k):
-        return jax.random.uniform(k, (n, 2), minval=jnp.array([-0.16, -0.2]), maxval=jnp.array([0.12, 0.2]))
+        return jax.random.uniform(
+            k, (n, 2), minval=jnp.array([-0.16, -0.2]), maxval=jnp.array([0.12, 0.2])
+        )
 
     def ok(p):
         dd = jnp.linalg.norm(p[:, None] - p[None], axis=-1) + jnp.eye(n) * 10
@@ -91,7 +95,9 @@ class Task:
         if variant == "distractors":
             spec["objects"] += _distractors()
         if variant == "height":
-            spec["fixtures"].append(Fixture("platform", "platform", (0.045, 0.045, PLATFORM_H), (0.45, 0.45, 0.45, 1)))
+            spec["fixtures"].append(
+                Fixture("platform", "platform", (0.045, 0.045, PLATFORM_H), (0.45, 0.45, 0.45, 1))
+            )
         return spec
 
     def layout(self, env, rng) -> dict:
@@ -153,13 +159,26 @@ def pick_place(env, data, carry, obj_p, goal_xy, place_obj_z, lift_z, phase0: in
     exy, ez = jnp.linalg.norm(err[:2]), jnp.abs(err[2])
     adv = jnp.select(
         [ph == 0, ph == 1, ph == 2, ph == 3, ph == 4, ph == 5, ph == 6],
-        [(exy < 0.008) & (ez < 0.02), (exy < 0.006) & (ez < 0.006), cnt >= 10, hand[2] > lift_z - 0.015,
-         exy < 0.008, ez < 0.006, cnt >= 8], False)
+        [
+            (exy < 0.008) & (ez < 0.02),
+            (exy < 0.006) & (ez < 0.006),
+            cnt >= 10,
+            hand[2] > lift_z - 0.015,
+            exy < 0.008,
+            ez < 0.006,
+            cnt >= 8,
+        ],
+        False,
+    )
     held = jnp.linalg.norm(obj_p - (hand - jnp.array([0.0, 0.0, HAND_GRASP_DZ]))) < 0.03
     dropped = (ph >= 3) & (ph <= 5) & ~held
     new_ph = jnp.where(dropped, 0, jnp.where(adv, jnp.minimum(ph + 1, 7), ph))
     new_cnt = jnp.where(new_ph != ph, 0, cnt + 1)
-    return _move(env, data, tgt), grips[jnp.clip(ph, 0, 7)], {"phase": new_ph + phase0, "count": new_cnt}
+    return (
+        _move(env, data, tgt),
+        grips[jnp.clip(ph, 0, 7)],
+        {"phase": new_ph + phase0, "count": new_cnt},
+    )
 
 
 def press(env, data, carry, top_p, depth, phase0: int = 0, pressed=None):
@@ -194,26 +213,41 @@ class _DropIntoFixture(Task):
 
     def layout(self, env, rng):
         p = sites(rng, 2, 0.17)
-        return {"obj_pos": {self.manip: _xyz(p[0], self.R)}, "fix_pos": {self.fixture: _xyz(p[1], 0.0)}}
+        return {
+            "obj_pos": {self.manip: _xyz(p[0], self.R)},
+            "fix_pos": {self.fixture: _xyz(p[1], 0.0)},
+        }
 
     def expert(self, env, state, carry):
         d = state.data
         b = env.fix_pos(d, self.fixture)
-        xyz, g, carry = pick_place(env, d, carry, env.obj_pos(d, self.manip), b[:2], b[2] + self.RIM + self.R + 0.01,
-                                   b[2] + self.RIM + 0.13)
+        xyz, g, carry = pick_place(
+            env,
+            d,
+            carry,
+            env.obj_pos(d, self.manip),
+            b[:2],
+            b[2] + self.RIM + self.R + 0.01,
+            b[2] + self.RIM + 0.13,
+        )
         return jnp.concatenate([xyz, g[None]]), carry
 
 
 class PlaceOrangeInBox(_DropIntoFixture):
     name = "place_orange_in_box"
-    instructions = ("place the orange in the white box", "put the orange into the white box",
-                    "pick up the orange and drop it in the white box")
+    instructions = (
+        "place the orange in the white box",
+        "put the orange into the white box",
+        "pick up the orange and drop it in the white box",
+    )
     manip, fixture = "orange", "box"
     R, HX, H = 0.03, 0.07, 0.05
     RIM = H
 
     def base_scene(self):
-        return [Obj("orange", "sphere", (self.R,), ORANGE, 0.05)], [Fixture("box", "open_box", (self.HX, self.HX, self.H), WHITE)]
+        return [Obj("orange", "sphere", (self.R,), ORANGE, 0.05)], [
+            Fixture("box", "open_box", (self.HX, self.HX, self.H), WHITE)
+        ]
 
     def success(self, env, data, params, latch):
         o, b = env.obj_pos(data, "orange"), env.fix_pos(data, "box")
@@ -223,16 +257,21 @@ class PlaceOrangeInBox(_DropIntoFixture):
 
 class TennisBallInBucket(_DropIntoFixture):
     name = "ball_in_bucket"
-    instructions = ("put the tennis ball in the orange bucket", "drop the tennis ball into the orange bucket",
-                    "place the yellow ball inside the orange bucket")
+    instructions = (
+        "put the tennis ball in the orange bucket",
+        "drop the tennis ball into the orange bucket",
+        "place the yellow ball inside the orange bucket",
+    )
     manip, fixture = "ball", "bucket"
     R, BR, BH = 0.032, 0.07, 0.08
     RIM = BH
 
     def base_scene(self):
         # low rolling friction: the ball rolls when pushed
-        return ([Obj("ball", "sphere", (self.R,), TENNIS, 0.057)],
-                [Fixture("bucket", "bucket", (self.BR, self.BH), ORANGE)])
+        return (
+            [Obj("ball", "sphere", (self.R,), TENNIS, 0.057)],
+            [Fixture("bucket", "bucket", (self.BR, self.BH), ORANGE)],
+        )
 
     def success(self, env, data, params, latch):
         o, b = env.obj_pos(data, "ball"), env.fix_pos(data, "bucket")
@@ -242,30 +281,49 @@ class TennisBallInBucket(_DropIntoFixture):
 
 class StackCups(Task):
     name = "stack_cups"
-    instructions = ("stack the white cup on the blue cup", "put the white cup on top of the blue cup",
-                    "place the white cup onto the blue one")
+    instructions = (
+        "stack the white cup on the blue cup",
+        "put the white cup on top of the blue cup",
+        "place the white cup onto the blue one",
+    )
     manip = "white_cup"
     WR, WH, BR, BH = 0.027, 0.03, 0.03, 0.035  # radius, half height
 
     def base_scene(self):
-        return [Obj("white_cup", "cup", (self.WR, self.WH), WHITE, 0.04),
-                Obj("blue_cup", "cup", (self.BR, self.BH), BLUE, 0.08)], []
+        return [
+            Obj("white_cup", "cup", (self.WR, self.WH), WHITE, 0.04),
+            Obj("blue_cup", "cup", (self.BR, self.BH), BLUE, 0.08),
+        ], []
 
     def layout(self, env, rng):
         p = sites(rng, 2, 0.15)
-        return {"obj_pos": {"white_cup": _xyz(p[0], self.WH), "blue_cup": _xyz(p[1], self.BH)}, "fix_pos": {}}
+        return {
+            "obj_pos": {"white_cup": _xyz(p[0], self.WH), "blue_cup": _xyz(p[1], self.BH)},
+            "fix_pos": {},
+        }
 
     def success(self, env, data, params, latch):
         w, b = env.obj_pos(data, "white_cup"), env.obj_pos(data, "blue_cup")
-        ok = ((jnp.linalg.norm(w[:2] - b[:2]) < 0.015) & (jnp.abs((w[2] - self.WH) - (b[2] + self.BH)) < 0.008)
-              & (env.obj_upright(data, "white_cup") > 0.98) & (env.obj_upright(data, "blue_cup") > 0.98))
+        ok = (
+            (jnp.linalg.norm(w[:2] - b[:2]) < 0.015)
+            & (jnp.abs((w[2] - self.WH) - (b[2] + self.BH)) < 0.008)
+            & (env.obj_upright(data, "white_cup") > 0.98)
+            & (env.obj_upright(data, "blue_cup") > 0.98)
+        )
         return ok & _released(env, data), latch
 
     def expert(self, env, state, carry):
         d = state.data
         b = env.obj_pos(d, "blue_cup")
-        xyz, g, carry = pick_place(env, d, carry, env.obj_pos(d, "white_cup"), b[:2], b[2] + self.BH + self.WH + 0.004,
-                                   b[2] + self.BH + 0.14)
+        xyz, g, carry = pick_place(
+            env,
+            d,
+            carry,
+            env.obj_pos(d, "white_cup"),
+            b[:2],
+            b[2] + self.BH + self.WH + 0.004,
+            b[2] + self.BH + 0.14,
+        )
         return jnp.concatenate([xyz, g[None]]), carry
 
 
@@ -301,8 +359,11 @@ class PressButton(Task):
         return jnp.concatenate([xyz, g[None]]), carry
 
 
-_PLATE_TEMPLATES = ("put the {} block on the green plate", "place the {} cube onto the green plate",
-                    "move the {} block to the green plate")
+_PLATE_TEMPLATES = (
+    "put the {} block on the green plate",
+    "place the {} cube onto the green plate",
+    "move the {} block to the green plate",
+)
 
 
 class PickColorBlockOnPlate(Task):
@@ -316,31 +377,50 @@ class PickColorBlockOnPlate(Task):
     S, PH, PX = 0.022, 0.012, 0.06
 
     def base_scene(self):
-        return ([Obj("red_block", "box", (self.S,) * 3, RED, 0.05), Obj("blue_block", "box", (self.S,) * 3, BLUE, 0.05)],
-                [Fixture("plate", "platform", (self.PX, self.PX, self.PH), GREEN)])
+        return (
+            [
+                Obj("red_block", "box", (self.S,) * 3, RED, 0.05),
+                Obj("blue_block", "box", (self.S,) * 3, BLUE, 0.05),
+            ],
+            [Fixture("plate", "platform", (self.PX, self.PX, self.PH), GREEN)],
+        )
 
     def layout(self, env, rng):
         k1, k2, k3 = jax.random.split(rng, 3)
         p = sites(k1, 3, 0.14)
         target = jax.random.randint(k2, (), 0, 2)
         para = jax.random.randint(k3, (), 0, len(self.templates))
-        return {"obj_pos": {"red_block": _xyz(p[0], self.S), "blue_block": _xyz(p[1], self.S)},
-                "fix_pos": {"plate": _xyz(p[2], 0.0)}, "params": {"target": target},
-                "instruction": target * len(self.templates) + para}
+        return {
+            "obj_pos": {"red_block": _xyz(p[0], self.S), "blue_block": _xyz(p[1], self.S)},
+            "fix_pos": {"plate": _xyz(p[2], 0.0)},
+            "params": {"target": target},
+            "instruction": target * len(self.templates) + para,
+        }
 
     def _target_pos(self, env, data, params):
-        return jnp.where(params["target"] == 0, env.obj_pos(data, "red_block"), env.obj_pos(data, "blue_block"))
+        return jnp.where(
+            params["target"] == 0, env.obj_pos(data, "red_block"), env.obj_pos(data, "blue_block")
+        )
 
     def success(self, env, data, params, latch):
         o, p = self._target_pos(env, data, params), env.fix_pos(data, "plate")
-        on = jnp.all(jnp.abs(o[:2] - p[:2]) < self.PX) & (jnp.abs(o[2] - (p[2] + self.PH + self.S)) < 0.01)
+        on = jnp.all(jnp.abs(o[:2] - p[:2]) < self.PX) & (
+            jnp.abs(o[2] - (p[2] + self.PH + self.S)) < 0.01
+        )
         return on & _released(env, data), latch
 
     def expert(self, env, state, carry):
         d = state.data
         p = env.fix_pos(d, "plate")
-        xyz, g, carry = pick_place(env, d, carry, self._target_pos(env, d, state.params), p[:2],
-                                   p[2] + self.PH + self.S + 0.006, p[2] + self.PH + 0.12)
+        xyz, g, carry = pick_place(
+            env,
+            d,
+            carry,
+            self._target_pos(env, d, state.params),
+            p[:2],
+            p[2] + self.PH + self.S + 0.006,
+            p[2] + self.PH + 0.12,
+        )
         return jnp.concatenate([xyz, g[None]]), carry
 
 
@@ -348,9 +428,11 @@ class OrangeInBoxThenButton(Task):
     """Two-step task: the button press only counts once the orange lies in the box."""
 
     name = "orange_box_then_button"
-    instructions = ("put the orange in the white box, then press the red button",
-                    "first place the orange in the white box and then push the button",
-                    "drop the orange into the white box and press the red button afterwards")
+    instructions = (
+        "put the orange in the white box, then press the red button",
+        "first place the orange in the white box and then push the button",
+        "drop the orange into the white box and press the red button afterwards",
+    )
     manip = "orange"
     max_steps = 300
 
@@ -360,12 +442,16 @@ class OrangeInBoxThenButton(Task):
 
     def layout(self, env, rng):
         p = sites(rng, 3, 0.17)
-        return {"obj_pos": {"orange": _xyz(p[0], PlaceOrangeInBox.R)},
-                "fix_pos": {"box": _xyz(p[1], 0.0), "button": _xyz(p[2], 0.0)}}
+        return {
+            "obj_pos": {"orange": _xyz(p[0], PlaceOrangeInBox.R)},
+            "fix_pos": {"box": _xyz(p[1], 0.0), "button": _xyz(p[2], 0.0)},
+        }
 
     def success(self, env, data, params, latch):
         o, b = env.obj_pos(data, "orange"), env.fix_pos(data, "box")
-        in_box = jnp.all(jnp.abs(o[:2] - b[:2]) < PlaceOrangeInBox.HX - 0.006) & (o[2] < b[2] + PlaceOrangeInBox.R + 0.02)
+        in_box = jnp.all(jnp.abs(o[:2] - b[:2]) < PlaceOrangeInBox.HX - 0.006) & (
+            o[2] < b[2] + PlaceOrangeInBox.R + 0.02
+        )
         pressed = data.qpos[env.button_qadr["button"]] < -0.008
         latch = latch.at[0].set(latch[0] | (in_box & pressed))
         return latch[0] & in_box, latch
@@ -374,9 +460,14 @@ class OrangeInBoxThenButton(Task):
         d = state.data
         b = env.fix_pos(d, "box")
         R, H = PlaceOrangeInBox.R, PlaceOrangeInBox.H
-        xyz1, g1, c1 = pick_place(env, d, carry, env.obj_pos(d, "orange"), b[:2], b[2] + H + R + 0.01, b[2] + H + 0.13)
+        xyz1, g1, c1 = pick_place(
+            env, d, carry, env.obj_pos(d, "orange"), b[:2], b[2] + H + R + 0.01, b[2] + H + 0.13
+        )
         # after the retreat phase (7) the press machine runs from phase 8
-        c1 = {"phase": jnp.where((carry["phase"] == 7) & (carry["count"] >= 3), 8, c1["phase"]), "count": c1["count"]}
+        c1 = {
+            "phase": jnp.where((carry["phase"] == 7) & (carry["count"] >= 3), 8, c1["phase"]),
+            "count": c1["count"],
+        }
         top = env.fix_pos(d, "button") + jnp.array([0.0, 0.0, 0.04])
         pressed = d.qpos[env.button_qadr["button"]] < -0.008
         xyz2, g2, c2 = press(env, d, carry, top, 0.013, phase0=8, pressed=pressed)
@@ -391,31 +482,47 @@ class RedLeftOfBlue(Task):
     """LIBERO-like spatial relation, "left" as seen from the external camera (world -y)."""
 
     name = "red_left_of_blue"
-    instructions = ("put the red block to the left of the blue block", "place the red cube left of the blue cube",
-                    "move the red block so it is on the left of the blue one")
+    instructions = (
+        "put the red block to the left of the blue block",
+        "place the red cube left of the blue cube",
+        "move the red block so it is on the left of the blue one",
+    )
     manip = "red_block"
     S, GAP = 0.022, 0.08
 
     def base_scene(self):
-        return [Obj("red_block", "box", (self.S,) * 3, RED, 0.05), Obj("blue_block", "box", (self.S,) * 3, BLUE, 0.05)], []
+        return [
+            Obj("red_block", "box", (self.S,) * 3, RED, 0.05),
+            Obj("blue_block", "box", (self.S,) * 3, BLUE, 0.05),
+        ], []
 
     def layout(self, env, rng):
         p = sites(rng, 2, 0.14)
         p = jnp.where(p[0, 1] > p[1, 1], p, p[::-1])  # red starts on the right (larger y) of blue
         p = p.at[:, 1].add(0.04)  # keep the goal (blue y - 8 cm) on the table
-        return {"obj_pos": {"red_block": _xyz(p[0], self.S), "blue_block": _xyz(p[1], self.S)}, "fix_pos": {}}
+        return {
+            "obj_pos": {"red_block": _xyz(p[0], self.S), "blue_block": _xyz(p[1], self.S)},
+            "fix_pos": {},
+        }
 
     def success(self, env, data, params, latch):
         r, b = env.obj_pos(data, "red_block"), env.obj_pos(data, "blue_block")
-        ok = ((b[1] - r[1] > 0.05) & (b[1] - r[1] < 0.12) & (jnp.abs(r[0] - b[0]) < 0.04)
-              & (jnp.abs(r[2] - b[2]) < 0.01) & (env.obj_upright(data, "red_block") > 0.95))
+        ok = (
+            (b[1] - r[1] > 0.05)
+            & (b[1] - r[1] < 0.12)
+            & (jnp.abs(r[0] - b[0]) < 0.04)
+            & (jnp.abs(r[2] - b[2]) < 0.01)
+            & (env.obj_upright(data, "red_block") > 0.95)
+        )
         return ok & _released(env, data), latch
 
     def expert(self, env, state, carry):
         d = state.data
         b = env.obj_pos(d, "blue_block")
         goal = b[:2] - jnp.array([0.0, self.GAP])
-        xyz, g, carry = pick_place(env, d, carry, env.obj_pos(d, "red_block"), goal, b[2] + 0.004, b[2] + 0.12)
+        xyz, g, carry = pick_place(
+            env, d, carry, env.obj_pos(d, "red_block"), goal, b[2] + 0.004, b[2] + 0.12
+        )
         return jnp.concatenate([xyz, g[None]]), carry
 
 
@@ -423,14 +530,19 @@ class PushBlockToZone(Task):
     """Push (not lift) the block onto a flat target zone with the closed fingers."""
 
     name = "push_block_to_zone"
-    instructions = ("push the red block onto the green square", "slide the red block to the green area",
-                    "push the red cube into the green zone")
+    instructions = (
+        "push the red block onto the green square",
+        "slide the red block to the green area",
+        "push the red cube into the green zone",
+    )
     manip = None
     max_steps = 250
     S, Z = 0.022, 0.04
 
     def base_scene(self):
-        return [Obj("red_block", "box", (self.S,) * 3, RED, 0.1)], [Fixture("zone", "zone", (self.Z, self.Z), GREEN)]
+        return [Obj("red_block", "box", (self.S,) * 3, RED, 0.1)], [
+            Fixture("zone", "zone", (self.Z, self.Z), GREEN)
+        ]
 
     def scene(self, variant):
         if variant == "height":
@@ -456,18 +568,37 @@ class PushBlockToZone(Task):
         low, high = 0.082, 0.15  # hand heights: fingertips 1 cm over the table / clear of the block
         rel = hand[:2] - o
         lateral = jnp.linalg.norm(rel - u * jnp.dot(rel, u))
-        targets = jnp.stack([_xyz(back, high), _xyz(back, low), _xyz(o + u * 0.01, low), _xyz(hand[:2], high)])
+        targets = jnp.stack(
+            [_xyz(back, high), _xyz(back, low), _xyz(o + u * 0.01, low), _xyz(hand[:2], high)]
+        )
         tgt = targets[jnp.clip(ph, 0, 3)]
         err = hand - tgt
         exy, ez = jnp.linalg.norm(err[:2]), jnp.abs(err[2])
-        nxt = jnp.select([ph == 0, ph == 1, ph == 2, ph == 3],
-                         [jnp.where((exy < 0.006) & (ez < 0.02), 1, 0), jnp.where(ez < 0.006, 2, 1),
-                          jnp.where(jnp.linalg.norm(v) < 0.008, 3, jnp.where(lateral > 0.02, 3, 2)),
-                          jnp.where((ez < 0.01) & (jnp.linalg.norm(v) >= 0.008), 0, 3)], ph)
+        nxt = jnp.select(
+            [ph == 0, ph == 1, ph == 2, ph == 3],
+            [
+                jnp.where((exy < 0.006) & (ez < 0.02), 1, 0),
+                jnp.where(ez < 0.006, 2, 1),
+                jnp.where(jnp.linalg.norm(v) < 0.008, 3, jnp.where(lateral > 0.02, 3, 2)),
+                jnp.where((ez < 0.01) & (jnp.linalg.norm(v) >= 0.008), 0, 3),
+            ],
+            ph,
+        )
         xyz = _move(env, d, tgt) * jnp.where(ph == 2, 0.5, 1.0)
         new = {"phase": nxt, "count": jnp.where(nxt != ph, 0, cnt + 1)}
         return jnp.concatenate([xyz, jnp.array([1.0])]), new
 
 
-TASKS = {t.name: t for t in (PlaceOrangeInBox, TennisBallInBucket, StackCups, PressButton, PickColorBlockOnPlate,
-                             RedLeftOfBlue, PushBlockToZone, OrangeInBoxThenButton)}
+TASKS = {
+    t.name: t
+    for t in (
+        PlaceOrangeInBox,
+        TennisBallInBucket,
+        StackCups,
+        PressButton,
+        PickColorBlockOnPlate,
+        RedLeftOfBlue,
+        PushBlockToZone,
+        OrangeInBoxThenButton,
+    )
+}

@@ -21,7 +21,7 @@ from mujoco import mjx
 from evojax.envs.render import SKY
 
 
-def warp_renderer(env, num_envs: int) -> "WarpRenderer":
+def warp_renderer(env, num_envs: int) -> WarpRenderer:
     """The env's WarpRenderer for batches of `num_envs`, made once and kept on the env: Warp frees a render
     context with its Python object, and a compiled rollout can still be running after the function that
     built it is gone."""
@@ -44,8 +44,10 @@ class WarpRenderer:
 
     def __init__(self, env, num_envs: int, shadows: bool | None = None, background=None):
         if not warp_available():
-            raise ImportError("the Warp renderer needs NVIDIA Warp: pip install warp-lang "
-                              "(MJX's Warp backend; runs on CUDA GPUs and on CPU)")
+            raise ImportError(
+                "the Warp renderer needs NVIDIA Warp: pip install warp-lang "
+                "(MJX's Warp backend; runs on CUDA GPUs and on CPU)"
+            )
         m = env.mj_model
         self.env, self.num_envs = env, int(num_envs)
         self.h, self.w = env.renderer.h, env.renderer.w
@@ -55,9 +57,16 @@ class WarpRenderer:
         shadows = env.renderer.shadows if shadows is None else shadows
         background = SKY if background is None else background  # the ray caster's sky
         self.ctx = mjx.create_render_context(
-            m, nworld=self.num_envs, cam_res=(self.w, self.h), render_rgb=True, render_depth=False,
-            render_seg=True, cam_active=[i in self.cam_ids for i in range(m.ncam)], use_shadows=bool(shadows),
-            background_color=tuple(float(x) for x in background) + (1.0,))
+            m,
+            nworld=self.num_envs,
+            cam_res=(self.w, self.h),
+            render_rgb=True,
+            render_depth=False,
+            render_seg=True,
+            cam_active=[i in self.cam_ids for i in range(m.ncam)],
+            use_shadows=bool(shadows),
+            background_color=tuple(float(x) for x in background) + (1.0,),
+        )
         self._pytree = self.ctx.pytree()
         # packed buffers hold the active cameras in model order; env.cameras may list them differently
         active = sorted(self.cam_ids)
@@ -69,7 +78,8 @@ class WarpRenderer:
 
         t = self._template
         dw = jax.vmap(lambda q, mp, mq: t.replace(qpos=q, mocap_pos=mp, mocap_quat=mq))(
-            data.qpos, data.mocap_pos, data.mocap_quat)
+            data.qpos, data.mocap_pos, data.mocap_quat
+        )
         dw = jax.vmap(lambda d: mjx.forward(self.model, d))(dw)
         return bvh.refit_bvh(self.model, dw, self._pytree)
 
@@ -97,5 +107,8 @@ class WarpRenderer:
 
     def observe(self, states) -> dict:
         """env.observe for a batch of B states with Warp-rendered images."""
-        return {"images": self.render(states.data), "state": jax.vmap(self.env.state_vector)(states.data),
-                "instruction": states.params["instruction"]}
+        return {
+            "images": self.render(states.data),
+            "state": jax.vmap(self.env.state_vector)(states.data),
+            "instruction": states.params["instruction"],
+        }

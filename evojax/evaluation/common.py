@@ -4,23 +4,29 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
 RequestPolicy = Callable[[dict], np.ndarray]  # reference request dict -> (H, D) actions
 
 
-def connect_policy(server: str | None = None, checkpoint: str | None = None, **options) -> RequestPolicy:
+def connect_policy(
+    server: str | None = None, checkpoint: str | None = None, **options
+) -> RequestPolicy:
     """A reference-protocol policy: websocket client of `server`, or `checkpoint` served in-process."""
     if (server is None) == (checkpoint is None):
         raise ValueError("give exactly one of server (ws://...) or checkpoint (in-process)")
     if server is not None:
         from evojax.serving.client import ReferenceClient
+
         return ReferenceClient(server)
     from evojax.serving.client import InProcessReference
     from evojax.serving.policy import Policy, ServingOptions
-    return InProcessReference(Policy.from_checkpoint(checkpoint, ServingOptions.from_env(**options)))
+
+    return InProcessReference(
+        Policy.from_checkpoint(checkpoint, ServingOptions.from_env(**options))
+    )
 
 
 def client_parser(doc: str | None):
@@ -28,7 +34,9 @@ def client_parser(doc: str | None):
     required), --video-dir, --out (results JSON), --no-progress; clients add their own."""
     import argparse
 
-    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=doc, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--server", help="ws://host:port of a reference-protocol server")
     g.add_argument("--checkpoint", help="evojax checkpoint served in-process")
@@ -53,6 +61,7 @@ def save_video(frames, path: str, fps: int = 30) -> str | None:
     if not frames:
         return None
     import cv2
+
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     h, w = frames[0].shape[:2]
     vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))

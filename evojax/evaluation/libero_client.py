@@ -43,18 +43,28 @@ def quat2axisangle(quat) -> np.ndarray:
     return q[:3] * 2.0 * math.acos(q[3]) / den
 
 
-def build_request(obs: dict, prompt: str, size: int = RESOLUTION, send_bgr: bool = False,
-                  as_lists: bool = True) -> dict:
+def build_request(
+    obs: dict, prompt: str, size: int = RESOLUTION, send_bgr: bool = False, as_lists: bool = True
+) -> dict:
     """The reference LIBERO request for one observation."""
-    views = [np.ascontiguousarray(obs["agentview_image"][::-1, ::-1]),
-             np.ascontiguousarray(obs["robot0_eye_in_hand_image"][::-1, ::-1])]
+    views = [
+        np.ascontiguousarray(obs["agentview_image"][::-1, ::-1]),
+        np.ascontiguousarray(obs["robot0_eye_in_hand_image"][::-1, ::-1]),
+    ]
     if send_bgr:
         views = [np.ascontiguousarray(v[..., ::-1]) for v in views]
     views.append(np.zeros((size, size, 3), np.uint8))
     views = [v.astype(np.uint8) for v in views]
-    state = np.concatenate([obs["robot0_eef_pos"], quat2axisangle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"]])
-    return {"image": [v.tolist() for v in views] if as_lists else views, "state": state.tolist(), "prompt": prompt,
-            "image_mask": [1, 1, 0], "action_mask": [1] * ACTION_DIMS + [0] * (ACTION_MASK_DIMS - ACTION_DIMS)}
+    state = np.concatenate(
+        [obs["robot0_eef_pos"], quat2axisangle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"]]
+    )
+    return {
+        "image": [v.tolist() for v in views] if as_lists else views,
+        "state": state.tolist(),
+        "prompt": prompt,
+        "image_mask": [1, 1, 0],
+        "action_mask": [1] * ACTION_DIMS + [0] * (ACTION_MASK_DIMS - ACTION_DIMS),
+    }
 
 
 def gripper_remap(action) -> list:
@@ -64,9 +74,11 @@ def gripper_remap(action) -> list:
     return a
 
 
-def suite_settings(suite: str, plus: bool = False, horizon: int | None = None) -> tuple[int, int, int]:
+def suite_settings(
+    suite: str, plus: bool = False, horizon: int | None = None
+) -> tuple[int, int, int]:
     """-> (horizon h, env step limit, number of requests = limit // h)."""
-    base = suite[len("libero_plus_"):] if suite.startswith("libero_plus_") else suite
+    base = suite[len("libero_plus_") :] if suite.startswith("libero_plus_") else suite
     base = base if base.startswith("libero_") else "libero_" + base
     if base not in MAX_STEPS:
         raise ValueError(f"unknown LIBERO suite {suite!r} (have {sorted(MAX_STEPS)})")
@@ -83,15 +95,27 @@ def libero_api():
 
     def make_env(task, resolution, seed):
         bddl = pathlib.Path(get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
-        env = OffScreenRenderEnv(bddl_file_name=str(bddl), camera_heights=resolution, camera_widths=resolution)
+        env = OffScreenRenderEnv(
+            bddl_file_name=str(bddl), camera_heights=resolution, camera_widths=resolution
+        )
         env.seed(seed)
         return env
 
     return benchmark.get_benchmark_dict(), make_env
 
 
-def run_episode(env, init_state, policy, prompt: str, horizon: int, max_requests: int, seed: int,
-                send_bgr: bool = False, record: bool = False, as_lists: bool = True) -> dict:
+def run_episode(
+    env,
+    init_state,
+    policy,
+    prompt: str,
+    horizon: int,
+    max_requests: int,
+    seed: int,
+    send_bgr: bool = False,
+    record: bool = False,
+    as_lists: bool = True,
+) -> dict:
     env.seed(seed)
     env.reset()
     obs = env.set_init_state(init_state)
@@ -102,13 +126,21 @@ def run_episode(env, init_state, policy, prompt: str, horizon: int, max_requests
         chunk = np.asarray(policy(build_request(obs, prompt, send_bgr=send_bgr, as_lists=as_lists)))
         requests += 1
         if chunk.ndim != 2 or chunk.shape[0] < horizon or chunk.shape[1] < ACTION_DIMS:
-            raise RuntimeError(f"policy returned shape {chunk.shape}, need >= ({horizon}, {ACTION_DIMS})")
+            raise RuntimeError(
+                f"policy returned shape {chunk.shape}, need >= ({horizon}, {ACTION_DIMS})"
+            )
         for a in chunk[:horizon]:
             obs, _, done, _ = env.step(gripper_remap(a))
             steps += 1
             if record:
-                frames.append(np.hstack([np.rot90(obs["agentview_image"], 2),
-                                         np.rot90(obs["robot0_eye_in_hand_image"], 2)]))
+                frames.append(
+                    np.hstack(
+                        [
+                            np.rot90(obs["agentview_image"], 2),
+                            np.rot90(obs["robot0_eye_in_hand_image"], 2),
+                        ]
+                    )
+                )
             if done:
                 success = True
                 break
@@ -120,9 +152,21 @@ def run_episode(env, init_state, policy, prompt: str, horizon: int, max_requests
     return out
 
 
-def evaluate(policy, suites=("libero_spatial",), episodes: int = 10, seed: int = 23, plus: bool = False,
-             horizon: int | None = None, task_indices=None, api=None, send_bgr: bool = False,
-             video_dir: str | None = None, show_progress: bool = True, as_lists: bool = True, log=print) -> dict:
+def evaluate(
+    policy,
+    suites=("libero_spatial",),
+    episodes: int = 10,
+    seed: int = 23,
+    plus: bool = False,
+    horizon: int | None = None,
+    task_indices=None,
+    api=None,
+    send_bgr: bool = False,
+    video_dir: str | None = None,
+    show_progress: bool = True,
+    as_lists: bool = True,
+    log=print,
+) -> dict:
     """-> {suite: {per_task: {name: rate}, success_rate, episodes}}; init states sampled as the reference."""
     bench, make_env = api or libero_api()
     results = {}
@@ -140,12 +184,29 @@ def evaluate(policy, suites=("libero_spatial",), episodes: int = 10, seed: int =
             wins = []
             for ep in range(n):
                 t0 = time.perf_counter()
-                r = run_episode(env, init_states[picks[ep]], policy, str(task.language), h, max_requests, seed,
-                                send_bgr, video_dir is not None, as_lists)
+                r = run_episode(
+                    env,
+                    init_states[picks[ep]],
+                    policy,
+                    str(task.language),
+                    h,
+                    max_requests,
+                    seed,
+                    send_bgr,
+                    video_dir is not None,
+                    as_lists,
+                )
                 frames = r.pop("frames", None)
                 if video_dir is not None:
-                    save_video(frames, os.path.join(video_dir, suite, f"task{tid + 1}_episode{ep + 1}.mp4"))
-                r.update(task=tid, episode=ep, init_state=int(picks[ep]), seconds=time.perf_counter() - t0)
+                    save_video(
+                        frames, os.path.join(video_dir, suite, f"task{tid + 1}_episode{ep + 1}.mp4")
+                    )
+                r.update(
+                    task=tid,
+                    episode=ep,
+                    init_state=int(picks[ep]),
+                    seconds=time.perf_counter() - t0,
+                )
                 records.append(r)
                 wins.append(r["success"])
             if hasattr(env, "close"):
@@ -153,20 +214,32 @@ def evaluate(policy, suites=("libero_spatial",), episodes: int = 10, seed: int =
             per_task[str(task.language)] = float(np.mean(wins)) if wins else float("nan")
             log(f"[{suite}] task {tid + 1}: {sum(wins)}/{n} success")
         total = [r["success"] for r in records]
-        results[suite] = {"per_task": per_task, "success_rate": float(np.mean(total)) if total else float("nan"),
-                          "episodes": len(total), "horizon": h, "step_limit": limit, "records": records}
+        results[suite] = {
+            "per_task": per_task,
+            "success_rate": float(np.mean(total)) if total else float("nan"),
+            "episodes": len(total),
+            "horizon": h,
+            "step_limit": limit,
+            "records": records,
+        }
     return results
 
 
 def main(argv=None):
     p = client_parser(__doc__)
-    p.add_argument("--suites", nargs="+", default=["libero_spatial"], help="space- or comma-separated")
+    p.add_argument(
+        "--suites", nargs="+", default=["libero_spatial"], help="space- or comma-separated"
+    )
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=23)
-    p.add_argument("--horizon", type=int, default=None, help="override the per-suite execution horizon")
+    p.add_argument(
+        "--horizon", type=int, default=None, help="override the per-suite execution horizon"
+    )
     p.add_argument("--plus", action="store_true", help="LIBERO-Plus step limits (x3)")
     p.add_argument("--task-indices", default=None, help="1-based ids/ranges, e.g. 1,3,5-7")
-    p.add_argument("--send-bgr", action="store_true", help="send BGR (undoes the server's swap quirk)")
+    p.add_argument(
+        "--send-bgr", action="store_true", help="send BGR (undoes the server's swap quirk)"
+    )
     a = p.parse_args(argv)
     ids = None
     if a.task_indices:
@@ -175,8 +248,19 @@ def main(argv=None):
             lo, _, hi = part.partition("-")
             ids += list(range(int(lo) - 1, int(hi or lo)))
     policy = connect_policy(a.server, a.checkpoint)
-    res = evaluate(policy, name_list(a.suites), a.episodes, a.seed, a.plus, a.horizon, ids, send_bgr=a.send_bgr,
-                   video_dir=a.video_dir, show_progress=not a.no_progress, as_lists=a.server is not None)
+    res = evaluate(
+        policy,
+        name_list(a.suites),
+        a.episodes,
+        a.seed,
+        a.plus,
+        a.horizon,
+        ids,
+        send_bgr=a.send_bgr,
+        video_dir=a.video_dir,
+        show_progress=not a.no_progress,
+        as_lists=a.server is not None,
+    )
     for s, r in res.items():
         print(f"{s}: success {r['success_rate']:.3f} over {r['episodes']} episodes")
     write_json(a.out, res)

@@ -35,13 +35,49 @@ NUM_VIEWS, ACTION_MASK_DIMS = 3, 24
 VARIATIONS_PER_SEED = 50  # goal variations metaworld.MT1 draws per seed (its train_tasks)
 
 DIFFICULTY = {
-    "easy": ["button-press", "button-press-topdown", "button-press-topdown-wall", "button-press-wall",
-             "coffee-button", "dial-turn", "door-close", "door-lock", "door-open", "door-unlock", "drawer-close",
-             "drawer-open", "faucet-close", "faucet-open", "handle-press", "handle-press-side", "handle-pull",
-             "handle-pull-side", "lever-pull", "plate-slide", "plate-slide-back", "plate-slide-back-side",
-             "plate-slide-side", "reach", "reach-wall", "window-close", "window-open", "peg-unplug-side"],
-    "medium": ["basketball", "bin-picking", "box-close", "coffee-pull", "coffee-push", "hammer", "peg-insert-side",
-               "push-wall", "soccer", "sweep", "sweep-into"],
+    "easy": [
+        "button-press",
+        "button-press-topdown",
+        "button-press-topdown-wall",
+        "button-press-wall",
+        "coffee-button",
+        "dial-turn",
+        "door-close",
+        "door-lock",
+        "door-open",
+        "door-unlock",
+        "drawer-close",
+        "drawer-open",
+        "faucet-close",
+        "faucet-open",
+        "handle-press",
+        "handle-press-side",
+        "handle-pull",
+        "handle-pull-side",
+        "lever-pull",
+        "plate-slide",
+        "plate-slide-back",
+        "plate-slide-back-side",
+        "plate-slide-side",
+        "reach",
+        "reach-wall",
+        "window-close",
+        "window-open",
+        "peg-unplug-side",
+    ],
+    "medium": [
+        "basketball",
+        "bin-picking",
+        "box-close",
+        "coffee-pull",
+        "coffee-push",
+        "hammer",
+        "peg-insert-side",
+        "push-wall",
+        "soccer",
+        "sweep",
+        "sweep-into",
+    ],
     "hard": ["assembly", "hand-insert", "pick-out-of-hole", "pick-place", "push", "push-back"],
     "very_hard": ["shelf-place", "disassemble", "stick-pull", "stick-push", "pick-place-wall"],
 }
@@ -53,7 +89,7 @@ def base_name(task: str) -> str:
     """'push-v3' -> 'push'."""
     for suf in ("-v3", "-v2"):
         if task.endswith(suf):
-            return task[:-len(suf)]
+            return task[: -len(suf)]
     return task
 
 
@@ -62,35 +98,45 @@ def task_prompt(task: str) -> str:
     return base_name(task).replace("-", " ")
 
 
-def reference_view(rgb: np.ndarray, size: int = IMAGE_SIZE,
-                   crop: float = CROP_FRACTION) -> np.ndarray:
+def reference_view(
+    rgb: np.ndarray, size: int = IMAGE_SIZE, crop: float = CROP_FRACTION
+) -> np.ndarray:
     """Rendered RGB (H, W, 3) -> RGB (size, size, 3): rotate 180°, center-crop `crop`, cv2
     INTER_LINEAR resize (the picture the reference client sends, before its BGR conversion)."""
     img = np.ascontiguousarray(rgb[::-1, ::-1])
     h, w = img.shape[:2]
     ch, cw = int(round(h * crop)), int(round(w * crop))
     y0, x0 = (h - ch) // 2, (w - cw) // 2
-    img = np.ascontiguousarray(img[y0:y0 + ch, x0:x0 + cw])
+    img = np.ascontiguousarray(img[y0 : y0 + ch, x0 : x0 + cw])
     return cv2.resize(img, (size, size), interpolation=cv2.INTER_LINEAR)
 
 
-def preprocess_frame(rgb: np.ndarray, size: int = IMAGE_SIZE, crop: float = CROP_FRACTION) -> np.ndarray:
+def preprocess_frame(
+    rgb: np.ndarray, size: int = IMAGE_SIZE, crop: float = CROP_FRACTION
+) -> np.ndarray:
     """Rendered RGB (H, W, 3) -> BGR (size, size, 3): `reference_view`, then RGB -> BGR."""
     return cv2.cvtColor(reference_view(rgb, size, crop), cv2.COLOR_RGB2BGR)
 
 
-def build_request(frame_rgb: np.ndarray, obs: np.ndarray, prompt: str, as_lists: bool = True) -> dict:
+def build_request(
+    frame_rgb: np.ndarray, obs: np.ndarray, prompt: str, as_lists: bool = True
+) -> dict:
     """The reference request for one Meta-World step (nested lists, as its client sends them)."""
     img = preprocess_frame(frame_rgb)
     black = np.zeros((IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
     images = [img, black, black]
     state = np.asarray(obs, np.float64)[:STATE_DIMS]
-    return {"image": [i.tolist() for i in images] if as_lists else images,
-            "state": state.tolist(), "prompt": prompt, "image_mask": [1, 0, 0],
-            "action_mask": [1] * ACTION_DIMS + [0] * (ACTION_MASK_DIMS - ACTION_DIMS)}
+    return {
+        "image": [i.tolist() for i in images] if as_lists else images,
+        "state": state.tolist(),
+        "prompt": prompt,
+        "image_mask": [1, 0, 0],
+        "action_mask": [1] * ACTION_DIMS + [0] * (ACTION_MASK_DIMS - ACTION_DIMS),
+    }
 
 
 # ------------------------------------------------------------------------------------------ env API
+
 
 def _reset(env):
     out = env.reset()
@@ -109,18 +155,23 @@ def _step(env, action):
 def _render(env):
     img = env.render()
     if img is None:
-        raise RuntimeError("env.render() returned None (create the env with render_mode='rgb_array')")
+        raise RuntimeError(
+            "env.render() returned None (create the env with render_mode='rgb_array')"
+        )
     return np.asarray(img)
 
 
 def full_task_name(task: str) -> str:
     """'push' -> the installed metaworld's name ('push-v3' on 3.x, 'push-v2' on 2.x)."""
     import metaworld  # noqa: F401
+
     try:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS as envs
+
         suffix = "-v3"
     except ImportError:
         from metaworld.envs.mujoco.env_dict import ALL_V2_ENVIRONMENTS as envs
+
         suffix = "-v2"
     name = base_name(task) + suffix
     if name not in envs:
@@ -136,8 +187,9 @@ class MetaWorldTaskEnvs:
     (demonstrations are recorded at another seed than evaluation uses). The MuJoCo compatibility fix
     (`metaworld_compat.fix_mocap_weld_reset`) is applied before the first env is built."""
 
-    def __init__(self, seed: int = 0, size: int = IMAGE_SIZE, camera: str = CAMERA,
-                 render: bool = True):
+    def __init__(
+        self, seed: int = 0, size: int = IMAGE_SIZE, camera: str = CAMERA, render: bool = True
+    ):
         os.environ.setdefault("MUJOCO_GL", "egl")
         self.seed, self.size, self.camera, self.render = seed, size, camera, render
         self._envs: dict = {}
@@ -146,6 +198,7 @@ class MetaWorldTaskEnvs:
     def _benchmark(self, name: str, episode: int):
         """The cached `metaworld.MT1(name, seed)` that holds episode `episode`'s variation."""
         import metaworld
+
         key = (name, self.seed + episode // VARIATIONS_PER_SEED)
         if key not in self._variations:
             self._variations[key] = metaworld.MT1(name, seed=key[1])
@@ -153,6 +206,7 @@ class MetaWorldTaskEnvs:
 
     def __call__(self, task: str, episode: int):
         from evojax.evaluation.metaworld_compat import fix_mocap_weld_reset
+
         fix_mocap_weld_reset()
         name = full_task_name(task)
         bench = self._benchmark(name, episode)
@@ -160,8 +214,9 @@ class MetaWorldTaskEnvs:
         variation = tasks[episode % VARIATIONS_PER_SEED % len(tasks)]
         if name not in self._envs:
             cls = bench.train_classes[name]
-            kw = dict(render_mode="rgb_array", camera_name=self.camera, width=self.size,
-                      height=self.size)
+            kw = dict(
+                render_mode="rgb_array", camera_name=self.camera, width=self.size, height=self.size
+            )
             try:
                 env = cls(**kw) if self.render else cls()
             except TypeError:  # metaworld 2.x
@@ -178,8 +233,15 @@ class MetaWorldTaskEnvs:
         self._envs.clear()
 
 
-def run_episode(env, policy, prompt: str, max_steps: int = MAX_STEPS, actions_per_chunk: int = ACTIONS_PER_CHUNK,
-                record: bool = False, as_lists: bool = True) -> dict:
+def run_episode(
+    env,
+    policy,
+    prompt: str,
+    max_steps: int = MAX_STEPS,
+    actions_per_chunk: int = ACTIONS_PER_CHUNK,
+    record: bool = False,
+    as_lists: bool = True,
+) -> dict:
     """One episode -> {success, steps, requests, frames?}."""
     obs = _reset(env)
     low, high = env.action_space.low, env.action_space.high
@@ -191,7 +253,9 @@ def run_episode(env, policy, prompt: str, max_steps: int = MAX_STEPS, actions_pe
         chunk = np.asarray(policy(build_request(frame, obs, prompt, as_lists)))
         requests += 1
         if chunk.ndim != 2 or chunk.shape[0] < actions_per_chunk or chunk.shape[1] < ACTION_DIMS:
-            raise RuntimeError(f"policy returned shape {chunk.shape}, need >= ({actions_per_chunk}, {ACTION_DIMS})")
+            raise RuntimeError(
+                f"policy returned shape {chunk.shape}, need >= ({actions_per_chunk}, {ACTION_DIMS})"
+            )
         for a in chunk[:actions_per_chunk]:
             action = np.clip(a[:ACTION_DIMS], low, high).astype(np.float32)
             obs, _, done, info = _step(env, action)
@@ -214,13 +278,26 @@ def summarize(per_task: dict) -> dict:
         if vals:
             splits[d] = float(np.mean(vals))
     overall = float(np.mean(list(tasks.values()))) if tasks else float("nan")
-    return {"per_task": tasks, "per_difficulty": splits, "overall": overall,
-            "episodes": int(sum(len(v) for v in per_task.values()))}
+    return {
+        "per_task": tasks,
+        "per_difficulty": splits,
+        "overall": overall,
+        "episodes": int(sum(len(v) for v in per_task.values())),
+    }
 
 
-def evaluate(policy, tasks=MT50, episodes: int = 10, env_factory=None, max_steps: int = MAX_STEPS,
-             actions_per_chunk: int = ACTIONS_PER_CHUNK, video_dir: str | None = None, show_progress: bool = True,
-             as_lists: bool = True, log=print) -> dict:
+def evaluate(
+    policy,
+    tasks=MT50,
+    episodes: int = 10,
+    env_factory=None,
+    max_steps: int = MAX_STEPS,
+    actions_per_chunk: int = ACTIONS_PER_CHUNK,
+    video_dir: str | None = None,
+    show_progress: bool = True,
+    as_lists: bool = True,
+    log=print,
+) -> dict:
     """Runs `episodes` per task -> `summarize` plus per-episode records."""
     env_factory = env_factory or MetaWorldTaskEnvs()
     per_task, records = {}, []
@@ -229,8 +306,15 @@ def evaluate(policy, tasks=MT50, episodes: int = 10, env_factory=None, max_steps
         for ep in range(episodes):
             env = env_factory(task, ep)
             t0 = time.perf_counter()
-            r = run_episode(env, policy, task_prompt(task), max_steps, actions_per_chunk, record=video_dir is not None,
-                            as_lists=as_lists)
+            r = run_episode(
+                env,
+                policy,
+                task_prompt(task),
+                max_steps,
+                actions_per_chunk,
+                record=video_dir is not None,
+                as_lists=as_lists,
+            )
             frames = r.pop("frames", None)
             if video_dir is not None:
                 save_video(frames, os.path.join(video_dir, f"{base_name(task)}_ep{ep}.mp4"))
@@ -247,8 +331,12 @@ def evaluate(policy, tasks=MT50, episodes: int = 10, env_factory=None, max_steps
 
 def main(argv=None):
     p = client_parser(__doc__)
-    p.add_argument("--tasks", nargs="+", default=["all"],
-                   help="names (base or -v3), space- or comma-separated; 'all' = MT50, or a split")
+    p.add_argument(
+        "--tasks",
+        nargs="+",
+        default=["all"],
+        help="names (base or -v3), space- or comma-separated; 'all' = MT50, or a split",
+    )
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=MAX_STEPS)
@@ -262,9 +350,20 @@ def main(argv=None):
     else:
         tasks = names
     policy = connect_policy(a.server, a.checkpoint)
-    res = evaluate(policy, tasks, a.episodes, MetaWorldTaskEnvs(a.seed), a.max_steps, a.actions_per_chunk,
-                   a.video_dir, not a.no_progress, as_lists=a.server is not None)
-    print(f"overall success {res['overall']:.3f} over {res['episodes']} episodes; per split {res['per_difficulty']}")
+    res = evaluate(
+        policy,
+        tasks,
+        a.episodes,
+        MetaWorldTaskEnvs(a.seed),
+        a.max_steps,
+        a.actions_per_chunk,
+        a.video_dir,
+        not a.no_progress,
+        as_lists=a.server is not None,
+    )
+    print(
+        f"overall success {res['overall']:.3f} over {res['episodes']} episodes; per split {res['per_difficulty']}"
+    )
     write_json(a.out, res)
     return res
 

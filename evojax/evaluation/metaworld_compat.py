@@ -49,6 +49,7 @@ def fix_mocap_weld_reset(width: int | None = None) -> bool:
     if width == len(WELD_RESET):
         return False
     if not getattr(SawyerMocapBase.reset_mocap_welds, _MARK, False):
+
         def patched(self) -> None:
             reset_mocap_welds(self.model)
 

@@ -13,7 +13,8 @@ argument of the compiled rollout (not a constant in it), so new weights reuse th
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +35,9 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def batched_observe(env, num_envs: int, render_chunk: int = 64, renderer: str = "jax") -> Callable[[Any], dict]:
+def batched_observe(
+    env, num_envs: int, render_chunk: int = 64, renderer: str = "jax"
+) -> Callable[[Any], dict]:
     """-> fn(states (B,)) -> obs of B envs, rendered `render_chunk` envs at a time (bounds ray-cast memory).
 
     renderer 'jax' (the pure-JAX ray caster) or 'warp' (MJX's Warp renderer, all B envs at once; needs
@@ -60,10 +63,13 @@ def execute_chunk(env, max_steps: int) -> Callable:
 
     def one(c, a):
         states, done, ok, length = c
-        new = jax.vmap(env.step)(states, a[:, :env.action_dim])
+        new = jax.vmap(env.step)(states, a[:, : env.action_dim])
         live = ~done
-        states = jax.tree.map(lambda n, o: jnp.where(live.reshape(live.shape + (1,) * (n.ndim - 1)), n, o),
-                              new, states)
+        states = jax.tree.map(
+            lambda n, o: jnp.where(live.reshape(live.shape + (1,) * (n.ndim - 1)), n, o),
+            new,
+            states,
+        )
         ok = ok | (live & new.info["success"])
         fin = live & (new.done | (new.t >= max_steps))
         length = jnp.where(fin, new.t, length)
@@ -81,8 +87,10 @@ def env_mesh(num_envs: int) -> Mesh | None:
     if len(devices) == 1:
         return None
     if num_envs % len(devices):
-        raise ValueError(f"sharding {num_envs} envs over {len(devices)} local devices: the number of envs "
-                         f"must be a multiple of the device count")
+        raise ValueError(
+            f"sharding {num_envs} envs over {len(devices)} local devices: the number of envs "
+            f"must be a multiple of the device count"
+        )
     return Mesh(np.array(devices), ("envs",))
 
 
@@ -91,20 +99,36 @@ def _split_envs(mesh, b: int, tree):
     if mesh is None:
         return tree
     split, repl = NamedSharding(mesh, PartitionSpec("envs")), NamedSharding(mesh, PartitionSpec())
-    return jax.tree.map(lambda x: jax.lax.with_sharding_constraint(
-        x, split if (x.ndim and x.shape[0] == b) else repl), tree)
+    return jax.tree.map(
+        lambda x: jax.lax.with_sharding_constraint(
+            x, split if (x.ndim and x.shape[0] == b) else repl
+        ),
+        tree,
+    )
 
 
-def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_envs: int, execute_steps: int,
-                 max_steps: int | None = None, video_envs: int = 0, render_chunk: int = 64,
-                 renderer: str = "jax", shard: bool = False):
+def make_rollout(
+    env,
+    policy: Policy,
+    init_carry: Callable[[int], Any],
+    *,
+    num_envs: int,
+    execute_steps: int,
+    max_steps: int | None = None,
+    video_envs: int = 0,
+    render_chunk: int = 64,
+    renderer: str = "jax",
+    shard: bool = False,
+):
     """-> jitted fn(rng, params=None) -> (success (B,), length (B,), frames or None). One episode per env.
     renderer: 'jax' or 'warp' (see `batched_observe`). shard: split the B envs (and so the policy's batch)
     over all local devices (B must divide evenly; `env_mesh`); the weights are replicated."""
     max_steps = max_steps or env.max_steps
     mesh = env_mesh(num_envs) if shard else None
     if mesh is not None and renderer == "warp":
-        raise ValueError("shard=True needs renderer='jax' (Warp renders all envs in one call on one device)")
+        raise ValueError(
+            "shard=True needs renderer='jax' (Warp renders all envs in one call on one device)"
+        )
     k_exec = int(execute_steps)
     if k_exec < 1:
         raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
@@ -126,16 +150,23 @@ def make_rollout(env, policy: Policy, init_carry: Callable[[int], Any], *, num_e
             states, carry, done, ok, length = _split_envs(mesh, b, c)
             obs = observe(states)
             actions, carry = policy(params, obs, states, carry, key)
-            if (actions.ndim != 3 or actions.shape[0] != b or actions.shape[1] < k_exec
-                    or actions.shape[2] < env.action_dim):
-                raise ValueError(f"policy returned actions {actions.shape}; need (B={b}, >= {k_exec}, "
-                                 f">= {env.action_dim})")
+            if (
+                actions.ndim != 3
+                or actions.shape[0] != b
+                or actions.shape[1] < k_exec
+                or actions.shape[2] < env.action_dim
+            ):
+                raise ValueError(
+                    f"policy returned actions {actions.shape}; need (B={b}, >= {k_exec}, "
+                    f">= {env.action_dim})"
+                )
             states, done, ok, length = execute(states, done, ok, length, actions[:, :k_exec])
             frames = obs["images"][:video_envs] if video_envs else None
             return (states, carry, done, ok, length), frames
 
-        (_, _, _, ok, length), frames = jax.lax.scan(chunk, (states, carry, done, ok, length),
-                                                     jax.random.split(k_loop, n_chunks))
+        (_, _, _, ok, length), frames = jax.lax.scan(
+            chunk, (states, carry, done, ok, length), jax.random.split(k_loop, n_chunks)
+        )
         return ok, length, frames
 
     return run
@@ -161,9 +192,17 @@ def random_policy(horizon: int = 1, action_dim: int = 4) -> tuple[Policy, Callab
     return policy, lambda b: ()
 
 
-def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_views: int,
-                  num_steps: int | None = None, binary_gripper: bool = True,
-                  embodiment: str | None = None) -> tuple[Policy, Callable[[int], Any]]:
+def evojax_policy(
+    model,
+    env,
+    *,
+    prompt_builder,
+    norm_stats: dict | None,
+    num_views: int,
+    num_steps: int | None = None,
+    binary_gripper: bool = True,
+    embodiment: str | None = None,
+) -> tuple[Policy, Callable[[int], Any]]:
     """The Evo-Depth policy (its variables come as the rollout's `params`) on env observations:
     views padded to `num_views` (black, masked), the
     instruction's prompt (tokenized once per paraphrase), state/action (un)normalized with the
@@ -181,23 +220,33 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
     e = cfg.expert
     ds, da = env.state_dim, env.action_dim
     if e.state_dim < ds or e.per_action_dim < da:
-        raise ValueError(f"the MJX suite needs state_dim >= {ds} and per_action_dim >= {da}; the model has "
-                         f"{e.state_dim} and {e.per_action_dim}")
+        raise ValueError(
+            f"the MJX suite needs state_dim >= {ds} and per_action_dim >= {da}; the model has "
+            f"{e.state_dim} and {e.per_action_dim}"
+        )
     n_cams = len(env.cameras)
     if n_cams > num_views:
         raise ValueError(f"env renders {n_cams} views, the model takes {num_views}")
-    view_mask = np.arange(num_views) < n_cams  # padded views: black, masked, their image tokens hidden
-    enc = prompt_builder.encode(list(env.instructions), np.tile(view_mask, (len(env.instructions), 1)))
+    view_mask = (
+        np.arange(num_views) < n_cams
+    )  # padded views: black, masked, their image tokens hidden
+    enc = prompt_builder.encode(
+        list(env.instructions), np.tile(view_mask, (len(env.instructions), 1))
+    )
     ids_table, attn_table = jnp.asarray(enc["input_ids"]), jnp.asarray(enc["attention_mask"])
     if norm_stats:  # min/max, as the reference server uses them
         _, arm = select_embodiment(norm_stats, embodiment)
         s_stats, a_stats = arm[STATE], arm[ACTION]
         ns, na = (np.size(st["min"]) for st in (s_stats, a_stats))
         if ns < ds or na < da:
-            raise ValueError(f"the checkpoint's norm stats cover state {ns} / action {na} "
-                             f"dims; this env needs {ds} / {da} (a yaw env needs a yaw-trained checkpoint)")
+            raise ValueError(
+                f"the checkpoint's norm stats cover state {ns} / action {na} "
+                f"dims; this env needs {ds} / {da} (a yaw env needs a yaw-trained checkpoint)"
+            )
     else:  # identity bounds
-        s_stats, a_stats = ({"min": -np.ones(n, np.float32), "max": np.ones(n, np.float32)} for n in (ds, da))
+        s_stats, a_stats = (
+            {"min": -np.ones(n, np.float32), "max": np.ones(n, np.float32)} for n in (ds, da)
+        )
 
     def model_inputs(obs):
         """Env observations (B envs) -> the model's observation dict, as the training loader builds it."""
@@ -210,12 +259,19 @@ def evojax_policy(model, env, *, prompt_builder, norm_stats: dict | None, num_vi
         st = normalize(obs["state"], s_stats, "bounds", "state", xp=jnp)
         state = jnp.zeros((b, e.state_dim)).at[:, :ds].set(st)
         action_mask = jnp.zeros((b, e.per_action_dim), bool).at[:, :da].set(True)
-        return dict(images=jnp.concatenate([imgs, pad], 1), image_mask=image_mask,
-                    input_ids=ids_table[obs["instruction"]], attention_mask=attn_table[obs["instruction"]],
-                    state=state, action_mask=action_mask)
+        return dict(
+            images=jnp.concatenate([imgs, pad], 1),
+            image_mask=image_mask,
+            input_ids=ids_table[obs["instruction"]],
+            attention_mask=attn_table[obs["instruction"]],
+            state=state,
+            action_mask=action_mask,
+        )
 
     def policy(variables, obs, states, carry, rng):
-        chunk = ed.sample_chunk(model, variables, model_inputs(obs), rng, num_steps=num_steps)  # (B, H, D)
+        chunk = ed.sample_chunk(
+            model, variables, model_inputs(obs), rng, num_steps=num_steps
+        )  # (B, H, D)
         a = jnp.clip(unnormalize(chunk[..., :da], a_stats, "bounds", "action", xp=jnp), -1.0, 1.0)
         if binary_gripper:
             a = a.at[..., da - 1].set(jnp.where(a[..., da - 1] >= 0, 1.0, -1.0))

@@ -44,7 +44,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.layers import Dense, LayerNorm, attention, gelu_exact, pad_axis, pad_length, pad_multiple
+from evojax.models.layers import (
+    Dense,
+    LayerNorm,
+    attention,
+    gelu_exact,
+    pad_axis,
+    pad_length,
+    pad_multiple,
+)
 from evojax.models.stack import RematPolicy
 
 CategoryInit = Literal["xavier", "randn"]
@@ -56,17 +64,19 @@ class ActionExpertConfig:
     num_heads: int = 8
     ff_dim: int = 3584
     num_layers: int = 8
-    hidden_dim: int = 1024          # mlp_head hidden
-    state_hidden_dim: int = 1024    # state_encoder hidden
+    hidden_dim: int = 1024  # mlp_head hidden
+    state_hidden_dim: int = 1024  # state_encoder hidden
     horizon: int = 50
     per_action_dim: int = 24
     state_dim: int = 24
     num_categories: int = 1
-    dropout: float = 0.2            # on attention probabilities, training only
+    dropout: float = 0.2  # on attention probabilities, training only
     use_context_mask: bool = False  # key-padding mask over the context (the reference has none)
     num_time_positions: int = 1000
     norm_eps: float = 1e-5
-    category_init: CategoryInit = "xavier"  # C > 1 only; 'randn' = the reference's N(0,1) weight and bias
+    category_init: CategoryInit = (
+        "xavier"  # C > 1 only; 'randn' = the reference's N(0,1) weight and bias
+    )
     remat: RematPolicy = "none"
     attention_impl: str | None = None
     context_pad_to: int | None = None  # K/V cache length multiple; None = what attention_impl needs
@@ -80,37 +90,60 @@ class ActionExpertConfig:
     @property
     def kv_pad_to(self) -> int:
         """Length multiple of the cached context K/V and of the action tokens in the blocks; 0 = none."""
-        return pad_multiple(self.attention_impl) if self.context_pad_to is None else self.context_pad_to
+        return (
+            pad_multiple(self.attention_impl)
+            if self.context_pad_to is None
+            else self.context_pad_to
+        )
 
     @property
     def action_dim(self) -> int:
         return self.horizon * self.per_action_dim
 
-    def build(self) -> "ActionExpert":
+    def build(self) -> ActionExpert:
         """The head's module (the `evojax.models.action_head` interface)."""
         return ActionExpert(self)
 
     @classmethod
-    def full(cls, **kw) -> "ActionExpertConfig":
+    def full(cls, **kw) -> ActionExpertConfig:
         return cls(**kw)
 
     @classmethod
-    def tiny(cls, **kw) -> "ActionExpertConfig":
-        base = dict(embed_dim=32, num_heads=4, ff_dim=128, num_layers=2, hidden_dim=40, state_hidden_dim=24,
-                    horizon=5, per_action_dim=3, state_dim=6)
+    def tiny(cls, **kw) -> ActionExpertConfig:
+        base = dict(
+            embed_dim=32,
+            num_heads=4,
+            ff_dim=128,
+            num_layers=2,
+            hidden_dim=40,
+            state_hidden_dim=24,
+            horizon=5,
+            per_action_dim=3,
+            state_dim=6,
+        )
         return cls(**{**base, **kw})
 
     def validate(self) -> None:
         if self.embed_dim % self.num_heads:
-            raise ValueError(f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
+            raise ValueError(
+                f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}"
+            )
         if self.embed_dim % 2:
-            raise ValueError(f"embed_dim must be even for the sinusoid tables, got {self.embed_dim}")
+            raise ValueError(
+                f"embed_dim must be even for the sinusoid tables, got {self.embed_dim}"
+            )
         if self.num_categories < 1:
             raise ValueError(f"num_categories must be >= 1, got {self.num_categories}")
         if self.category_init not in ("xavier", "randn"):
-            raise ValueError(f"category_init must be 'xavier' or 'randn', got {self.category_init!r}")
-        if self.context_pad_to is not None and (not isinstance(self.context_pad_to, int) or self.context_pad_to < 0):
-            raise ValueError(f"context_pad_to must be None or an int >= 0, got {self.context_pad_to!r}")
+            raise ValueError(
+                f"category_init must be 'xavier' or 'randn', got {self.category_init!r}"
+            )
+        if self.context_pad_to is not None and (
+            not isinstance(self.context_pad_to, int) or self.context_pad_to < 0
+        ):
+            raise ValueError(
+                f"context_pad_to must be None or an int >= 0, got {self.context_pad_to!r}"
+            )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 
@@ -137,8 +170,14 @@ def sinusoid_table(length: int, dim: int) -> np.ndarray:
 
 def sinusoid_buffers(config: ActionExpertConfig) -> dict:
     """The 'buffers' collection of `ActionExpert(config)` computed from the formula."""
-    return {"time_pos_enc": {"pe": jnp.asarray(sinusoid_table(config.num_time_positions, config.embed_dim))},
-            "action_encoder": {"pos_encoding": {"pe": jnp.asarray(sinusoid_table(config.horizon, config.embed_dim))}}}
+    return {
+        "time_pos_enc": {
+            "pe": jnp.asarray(sinusoid_table(config.num_time_positions, config.embed_dim))
+        },
+        "action_encoder": {
+            "pos_encoding": {"pe": jnp.asarray(sinusoid_table(config.horizon, config.embed_dim))}
+        },
+    }
 
 
 def time_to_index(t: jax.Array, num_positions: int = 1000) -> jax.Array:
@@ -154,12 +193,16 @@ class SinusoidTable(nn.Module):
     dim: int
 
     def setup(self):
-        self.pe = self.variable("buffers", "pe", lambda: jnp.asarray(sinusoid_table(self.length, self.dim)))
+        self.pe = self.variable(
+            "buffers", "pe", lambda: jnp.asarray(sinusoid_table(self.length, self.dim))
+        )
 
     def __call__(self) -> jax.Array:
         pe = self.pe.value
         if pe.shape != (self.length, self.dim):
-            raise ValueError(f"buffer {self.name}/pe: expected shape {(self.length, self.dim)}, got {pe.shape}")
+            raise ValueError(
+                f"buffer {self.name}/pe: expected shape {(self.length, self.dim)}, got {pe.shape}"
+            )
         return pe
 
 
@@ -176,19 +219,34 @@ class CategoryLinear(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, category_id: jax.Array) -> jax.Array:
         if self.num_categories == 1:
-            return Dense(self.features, self.axes, init="torch", dtype=self.dtype, param_dtype=self.param_dtype,
-                         name="linear")(x)
+            return Dense(
+                self.features,
+                self.axes,
+                init="torch",
+                dtype=self.dtype,
+                param_dtype=self.param_dtype,
+                name="linear",
+            )(x)
         c, din = self.num_categories, x.shape[-1]
         if self.category_init == "randn":
             w_init, b_init = nn.initializers.normal(1.0), nn.initializers.normal(1.0)
         else:  # xavier-uniform per category (fan_in = in, fan_out = out), zero bias: Evo-1's fix
-            w_init = nn.initializers.variance_scaling(1.0, "fan_avg", "uniform", in_axis=-2, out_axis=-1,
-                                                      batch_axis=(0,))
+            w_init = nn.initializers.variance_scaling(
+                1.0, "fan_avg", "uniform", in_axis=-2, out_axis=-1, batch_axis=(0,)
+            )
             b_init = nn.initializers.zeros_init()
-        w = self.param("weight", nn.with_logical_partitioning(w_init, ("category",) + tuple(self.axes)),
-                       (c, din, self.features), self.param_dtype)
-        b = self.param("bias", nn.with_logical_partitioning(b_init, ("category", self.axes[1])),
-                       (c, self.features), self.param_dtype)
+        w = self.param(
+            "weight",
+            nn.with_logical_partitioning(w_init, ("category",) + tuple(self.axes)),
+            (c, din, self.features),
+            self.param_dtype,
+        )
+        b = self.param(
+            "bias",
+            nn.with_logical_partitioning(b_init, ("category", self.axes[1])),
+            (c, self.features),
+            self.param_dtype,
+        )
         w_sel = jnp.take(jnp.asarray(w, self.dtype), category_id, axis=0)  # (B, in, out)
         b_sel = jnp.take(jnp.asarray(b, self.dtype), category_id, axis=0)  # (B, out)
         b_sel = b_sel.reshape(b_sel.shape[:1] + (1,) * (x.ndim - 2) + b_sel.shape[1:])
@@ -210,11 +268,20 @@ class CategoryMLP(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, category_id: jax.Array) -> jax.Array:
-        kw = dict(num_categories=self.num_categories, category_init=self.category_init, dtype=self.dtype,
-                  param_dtype=self.param_dtype)
-        x = jax.nn.relu(CategoryLinear(self.hidden, axes=(self.axes_in, self.axes_hidden), name="fc1", **kw)(
-            x, category_id))
-        return CategoryLinear(self.features, axes=(self.axes_hidden, self.axes_out), name="fc2", **kw)(x, category_id)
+        kw = dict(
+            num_categories=self.num_categories,
+            category_init=self.category_init,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+        )
+        x = jax.nn.relu(
+            CategoryLinear(self.hidden, axes=(self.axes_in, self.axes_hidden), name="fc1", **kw)(
+                x, category_id
+            )
+        )
+        return CategoryLinear(
+            self.features, axes=(self.axes_hidden, self.axes_out), name="fc2", **kw
+        )(x, category_id)
 
 
 class ActionEncoder(nn.Module):
@@ -225,13 +292,21 @@ class ActionEncoder(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, category_id: jax.Array) -> jax.Array:
         cfg = self.config
-        kw = dict(num_categories=cfg.num_categories, category_init=cfg.category_init, dtype=cfg.dtype,
-                  param_dtype=cfg.param_dtype)
+        kw = dict(
+            num_categories=cfg.num_categories,
+            category_init=cfg.category_init,
+            dtype=cfg.dtype,
+            param_dtype=cfg.param_dtype,
+        )
         e = cfg.embed_dim
         pe = SinusoidTable(cfg.horizon, e, name="pos_encoding")()
-        h = jax.nn.relu(CategoryLinear(e, axes=("action", "embed"), name="W1", **kw)(x, category_id))
+        h = jax.nn.relu(
+            CategoryLinear(e, axes=("action", "embed"), name="W1", **kw)(x, category_id)
+        )
         h = h + pe[None].astype(h.dtype)
-        h = jax.nn.relu(CategoryLinear(e, axes=("embed", "embed_out"), name="W2", **kw)(h, category_id))
+        h = jax.nn.relu(
+            CategoryLinear(e, axes=("embed", "embed_out"), name="W2", **kw)(h, category_id)
+        )
         return CategoryLinear(e, axes=("embed", "embed_out"), name="W3", **kw)(h, category_id)
 
 
@@ -248,7 +323,9 @@ class CrossAttentionBlock(nn.Module):
         self.k = Dense(hd, ("embed", "heads", "head_dim"), **kw)
         self.v = Dense(hd, ("embed", "heads", "head_dim"), **kw)
         self.out_proj = Dense(cfg.embed_dim, ("heads", "head_dim", "embed"), in_dims=2, **kw)
-        ln = dict(epsilon=cfg.norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype)  # fp32 out, as autocast
+        ln = dict(
+            epsilon=cfg.norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype
+        )  # fp32 out, as autocast
         self.norm1, self.norm2 = LayerNorm(**ln), LayerNorm(**ln)
         self.ff_0 = Dense(cfg.ff_dim, ("embed", "mlp"), **kw)
         self.ff_2 = Dense(cfg.embed_dim, ("mlp", "embed"), **kw)
@@ -258,15 +335,31 @@ class CrossAttentionBlock(nn.Module):
         """context (B, S, E) -> k, v (B, S, heads, head_dim)."""
         return self.k(context), self.v(context)
 
-    def __call__(self, a: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None,
-                 lengths: jax.Array | None, time_emb: jax.Array, deterministic: bool) -> jax.Array:
+    def __call__(
+        self,
+        a: jax.Array,
+        k: jax.Array,
+        v: jax.Array,
+        mask: jax.Array | None,
+        lengths: jax.Array | None,
+        time_emb: jax.Array,
+        deterministic: bool,
+    ) -> jax.Array:
         cfg = self.config
         q = self.q(self.norm1(a))
-        scale = cfg.head_dim ** -0.5
+        scale = cfg.head_dim**-0.5
         key_mask = None if mask is None else mask[:, None, None, :]  # (B, 1, 1, S)
         if deterministic or cfg.dropout == 0.0:
-            y = attention(q, k, v, scale=scale, mask=key_mask, implementation=cfg.attention_impl,
-                          pad_to=cfg.kv_pad_to, key_lengths=lengths)
+            y = attention(
+                q,
+                k,
+                v,
+                scale=scale,
+                mask=key_mask,
+                implementation=cfg.attention_impl,
+                pad_to=cfg.kv_pad_to,
+                key_lengths=lengths,
+            )
         else:
             if lengths is not None:
                 key_mask = (jnp.arange(k.shape[1]) < lengths[:, None])[:, None, None, :]
@@ -299,24 +392,49 @@ class ActionExpert(nn.Module):
     def setup(self):
         cfg = self.config
         cfg.validate()
-        kw = dict(num_categories=cfg.num_categories, category_init=cfg.category_init, dtype=cfg.dtype,
-                  param_dtype=cfg.param_dtype)
+        kw = dict(
+            num_categories=cfg.num_categories,
+            category_init=cfg.category_init,
+            dtype=cfg.dtype,
+            param_dtype=cfg.param_dtype,
+        )
         self.time_pos_enc = SinusoidTable(cfg.num_time_positions, cfg.embed_dim)
-        self.state_encoder = CategoryMLP(cfg.state_hidden_dim, cfg.embed_dim, axes_in="state",
-                                         axes_hidden="hidden", axes_out="embed", **kw)
+        self.state_encoder = CategoryMLP(
+            cfg.state_hidden_dim,
+            cfg.embed_dim,
+            axes_in="state",
+            axes_hidden="hidden",
+            axes_out="embed",
+            **kw,
+        )
         self.action_encoder = ActionEncoder(cfg)
         block = CrossAttentionBlock
         if cfg.remat != "none":
-            policy = {"full": jax.checkpoint_policies.nothing_saveable,
-                      "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable}[cfg.remat]
+            policy = {
+                "full": jax.checkpoint_policies.nothing_saveable,
+                "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,
+            }[cfg.remat]
             block = nn.remat(CrossAttentionBlock, policy=policy, static_argnums=(7,))
         self.transformer_blocks = [block(cfg) for _ in range(cfg.num_layers)]
-        ln = dict(epsilon=cfg.norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype)  # fp32 out, as autocast
+        ln = dict(
+            epsilon=cfg.norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype
+        )  # fp32 out, as autocast
         self.norm_out = LayerNorm(**ln)
-        self.seq_pool_proj = Dense(cfg.embed_dim, ("action_seq", "embed"), init="torch", dtype=cfg.dtype,
-                                   param_dtype=cfg.param_dtype)
-        self.mlp_head = CategoryMLP(cfg.hidden_dim, cfg.action_dim, axes_in="embed", axes_hidden="hidden",
-                                    axes_out="action_out", **kw)
+        self.seq_pool_proj = Dense(
+            cfg.embed_dim,
+            ("action_seq", "embed"),
+            init="torch",
+            dtype=cfg.dtype,
+            param_dtype=cfg.param_dtype,
+        )
+        self.mlp_head = CategoryMLP(
+            cfg.hidden_dim,
+            cfg.action_dim,
+            axes_in="embed",
+            axes_hidden="hidden",
+            axes_out="action_out",
+            **kw,
+        )
 
     # ---- input handling -------------------------------------------------------------------------
     def _category(self, category_id: jax.Array | int | None, b: int) -> jax.Array:
@@ -324,7 +442,9 @@ class ActionExpert(nn.Module):
             return jnp.zeros((b,), jnp.int32)
         cid = jnp.asarray(category_id)
         if not jnp.issubdtype(cid.dtype, jnp.integer):
-            raise ValueError(f"category_id: expected integer ids of shape () or ({b},), got dtype {cid.dtype}")
+            raise ValueError(
+                f"category_id: expected integer ids of shape () or ({b},), got dtype {cid.dtype}"
+            )
         if cid.ndim == 0:
             return jnp.broadcast_to(cid.astype(jnp.int32), (b,))
         _check("category_id", cid, (b,))
@@ -344,7 +464,9 @@ class ActionExpert(nn.Module):
         else:
             idx = jnp.asarray(time_index)
             if not jnp.issubdtype(idx.dtype, jnp.integer):
-                raise ValueError(f"time_index: expected integers of shape () or ({b},), got dtype {idx.dtype}")
+                raise ValueError(
+                    f"time_index: expected integers of shape () or ({b},), got dtype {idx.dtype}"
+                )
             if idx.ndim != 0:
                 _check("time_index", idx, (b,))
             idx = jnp.clip(idx, 0, cfg.num_time_positions - 1)
@@ -352,13 +474,20 @@ class ActionExpert(nn.Module):
         return jnp.take(self.time_pos_enc(), idx, axis=0)  # (B, E) fp32
 
     # ---- public methods -------------------------------------------------------------------------
-    def encode_context(self, context: jax.Array, state: jax.Array, category_id=None,
-                       context_mask: jax.Array | None = None) -> ContextKV:
+    def encode_context(
+        self,
+        context: jax.Array,
+        state: jax.Array,
+        category_id=None,
+        context_mask: jax.Array | None = None,
+    ) -> ContextKV:
         """context (B, S, E), state (B, state_dim), context_mask (B, S) bool (used iff config.use_context_mask)
         -> ContextKV over the S+1 tokens [context; state token]."""
         cfg = self.config
         if context.ndim != 3 or context.shape[-1] != cfg.embed_dim:
-            raise ValueError(f"context: expected shape (B, S, {cfg.embed_dim}), got {context.shape}")
+            raise ValueError(
+                f"context: expected shape (B, S, {cfg.embed_dim}), got {context.shape}"
+            )
         b, s, _ = context.shape
         _check("state", state, (b, cfg.state_dim))
         cid = self._category(category_id, b)
@@ -382,30 +511,57 @@ class ActionExpert(nn.Module):
         keys, values = zip(*(blk.kv(ctx) for blk in self.transformer_blocks))
         return ContextKV(tuple(keys), tuple(values), mask, lengths)
 
-    def velocity(self, kv: ContextKV, noisy_actions: jax.Array, t: jax.Array | None = None, *,
-                 time_index: jax.Array | None = None, category_id=None, deterministic: bool = True) -> jax.Array:
+    def velocity(
+        self,
+        kv: ContextKV,
+        noisy_actions: jax.Array,
+        t: jax.Array | None = None,
+        *,
+        time_index: jax.Array | None = None,
+        category_id=None,
+        deterministic: bool = True,
+    ) -> jax.Array:
         """kv from `encode_context`, noisy_actions (B, H, D), t (B,) -> velocity (B, H·D) in config.dtype."""
         cfg = self.config
         if len(kv.keys) != cfg.num_layers or len(kv.values) != cfg.num_layers:
-            raise ValueError(f"kv: expected {cfg.num_layers} blocks of keys/values, got {len(kv.keys)}")
+            raise ValueError(
+                f"kv: expected {cfg.num_layers} blocks of keys/values, got {len(kv.keys)}"
+            )
         b = kv.keys[0].shape[0]
         _check("noisy_actions", noisy_actions, (b, cfg.horizon, cfg.per_action_dim))
         cid = self._category(category_id, b)
         time_emb = self._time_emb(t, time_index, b)
         a = self.action_encoder(noisy_actions, cid)
-        pad = cfg.kv_pad_to if deterministic or cfg.dropout == 0.0 else 0  # the dropout path pads nothing
+        pad = (
+            cfg.kv_pad_to if deterministic or cfg.dropout == 0.0 else 0
+        )  # the dropout path pads nothing
         # action tokens attend only to the context: padded rows never reach the real ones
         a = pad_axis(a, 1, pad_length(cfg.horizon, pad))
         for blk, k, v in zip(self.transformer_blocks, kv.keys, kv.values):
             a = blk(a, k, v, kv.mask, kv.lengths, time_emb, deterministic)
-        a = self.norm_out(a[:, :cfg.horizon])
+        a = self.norm_out(a[:, : cfg.horizon])
         pooled = self.seq_pool_proj(a.reshape(b, cfg.horizon * cfg.embed_dim))
         return self.mlp_head(pooled, cid)
 
-    def __call__(self, context: jax.Array, state: jax.Array, noisy_actions: jax.Array, t: jax.Array | None = None,
-                 *, time_index: jax.Array | None = None, category_id=None, context_mask: jax.Array | None = None,
-                 deterministic: bool = True) -> jax.Array:
+    def __call__(
+        self,
+        context: jax.Array,
+        state: jax.Array,
+        noisy_actions: jax.Array,
+        t: jax.Array | None = None,
+        *,
+        time_index: jax.Array | None = None,
+        category_id=None,
+        context_mask: jax.Array | None = None,
+        deterministic: bool = True,
+    ) -> jax.Array:
         """context (B, S, E), state (B, state_dim), noisy_actions (B, H, D), t (B,) -> velocity (B, H·D)."""
         kv = self.encode_context(context, state, category_id, context_mask)
-        return self.velocity(kv, noisy_actions, t, time_index=time_index, category_id=category_id,
-                             deterministic=deterministic)
+        return self.velocity(
+            kv,
+            noisy_actions,
+            t,
+            time_index=time_index,
+            category_id=category_id,
+            deterministic=deterministic,
+        )

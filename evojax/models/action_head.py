@@ -24,15 +24,15 @@ import jax
 
 
 class ActionHeadConfig(Protocol):
-    embed_dim: int           # E: width of the context tokens the head reads
-    horizon: int             # H: actions per chunk
-    per_action_dim: int      # D: padded action width
+    embed_dim: int  # E: width of the context tokens the head reads
+    horizon: int  # H: actions per chunk
+    per_action_dim: int  # D: padded action width
     state_dim: int
     num_time_positions: int  # the sampler's time indices run over [0, num_time_positions)
-    use_context_mask: bool   # whether the head takes the context's key-padding mask
+    use_context_mask: bool  # whether the head takes the context's key-padding mask
     dtype: Any
 
-    def build(self) -> "ActionHead":
+    def build(self) -> ActionHead:
         """The head's flax Module for this config."""
 
 
@@ -42,11 +42,23 @@ class ActionHead(Protocol):
     def apply(self, variables, *args, method=None, **kwargs) -> Any:
         """flax's `Module.apply`."""
 
-    def encode_context(self, context: jax.Array, state: jax.Array, category_id=None,
-                       context_mask: jax.Array | None = None) -> Any:
+    def encode_context(
+        self,
+        context: jax.Array,
+        state: jax.Array,
+        category_id=None,
+        context_mask: jax.Array | None = None,
+    ) -> Any:
         """-> the head's per-chunk cache (see the module docstring)."""
 
-    def velocity(self, cache: Any, noisy_actions: jax.Array, t: jax.Array | None = None, *,
-                 time_index: jax.Array | None = None, category_id=None,
-                 deterministic: bool = True) -> jax.Array:
+    def velocity(
+        self,
+        cache: Any,
+        noisy_actions: jax.Array,
+        t: jax.Array | None = None,
+        *,
+        time_index: jax.Array | None = None,
+        category_id=None,
+        deterministic: bool = True,
+    ) -> jax.Array:
         """-> velocity (B, H·D)."""

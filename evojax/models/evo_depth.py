@@ -52,47 +52,78 @@ class EvoDepthConfig:
         if self.expert.embed_dim != e:
             raise ValueError(f"expert.embed_dim {self.expert.embed_dim} != backbone hidden {e}")
         if self.use_depth and (self.sem.embed_dim != e or self.sem.in_dim != 2 * self.idem.dim):
-            raise ValueError(f"SEM dims ({self.sem.in_dim}->{self.sem.embed_dim}) must be "
-                             f"({2 * self.idem.dim}->{e}) for IDEM dim {self.idem.dim} and hidden {e}")
+            raise ValueError(
+                f"SEM dims ({self.sem.in_dim}->{self.sem.embed_dim}) must be "
+                f"({2 * self.idem.dim}->{e}) for IDEM dim {self.idem.dim} and hidden {e}"
+            )
 
-    def with_attention(self, impl: str | None, expert_impl: str | None = "same") -> "EvoDepthConfig":
+    def with_attention(self, impl: str | None, expert_impl: str | None = "same") -> EvoDepthConfig:
         """Every tower's attention `implementation` set to impl (None = XLA's); the action expert's to
         expert_impl where given."""
         bb = self.backbone
         expert_impl = impl if expert_impl == "same" else expert_impl
         return dataclasses.replace(
-            self, backbone=dataclasses.replace(bb, vision=dataclasses.replace(bb.vision, attention_impl=impl),
-                                               lm=dataclasses.replace(bb.lm, attention_impl=impl)),
+            self,
+            backbone=dataclasses.replace(
+                bb,
+                vision=dataclasses.replace(bb.vision, attention_impl=impl),
+                lm=dataclasses.replace(bb.lm, attention_impl=impl),
+            ),
             idem=dataclasses.replace(self.idem, attention_impl=impl),
-            expert=dataclasses.replace(self.expert, attention_impl=expert_impl))
+            expert=dataclasses.replace(self.expert, attention_impl=expert_impl),
+        )
 
     @classmethod
-    def full(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> "EvoDepthConfig":
+    def full(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> EvoDepthConfig:
         """The paper's model; `dtype`/`param_dtype` apply to every tower."""
         d = dict(dtype=dtype, param_dtype=param_dtype)
-        return cls(backbone=BackboneConfig(vision=VisionConfig.full(**d), lm=LMConfig.full(**d)),
-                   idem=IDEMConfig.full(**d), sem=SEMConfig.full(**d), expert=ActionExpertConfig.full(**d), **kw)
+        return cls(
+            backbone=BackboneConfig(vision=VisionConfig.full(**d), lm=LMConfig.full(**d)),
+            idem=IDEMConfig.full(**d),
+            sem=SEMConfig.full(**d),
+            expert=ActionExpertConfig.full(**d),
+            **kw,
+        )
 
     @classmethod
-    def small(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> "EvoDepthConfig":
+    def small(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> EvoDepthConfig:
         """A ~50M-parameter model at 112 px (16 LLM tokens per view) for from-scratch runs on the
         MJX suite; most of its parameters are the 151k-row token embedding."""
         d = dict(dtype=dtype, param_dtype=param_dtype)
-        idem = IDEMConfig.tiny(dim=128, depth=6, num_heads=4, mlp_dim=512, image_size=112, pos_grid=8, **d)
-        vision = VisionConfig.tiny(image_size=112, width=192, depth=4, num_heads=3, mlp_dim=768, out_dim=256, **d)
+        idem = IDEMConfig.tiny(
+            dim=128, depth=6, num_heads=4, mlp_dim=512, image_size=112, pos_grid=8, **d
+        )
+        vision = VisionConfig.tiny(
+            image_size=112, width=192, depth=4, num_heads=3, mlp_dim=768, out_dim=256, **d
+        )
         lm = LMConfig.tiny(hidden=256, num_layers=4, num_heads=4, num_kv_heads=2, mlp_dim=768, **d)
-        return cls(backbone=BackboneConfig(vision=vision, lm=lm), idem=idem,
-                   sem=SEMConfig.tiny(in_dim=2 * idem.dim, embed_dim=256, **d),
-                   expert=ActionExpertConfig.tiny(embed_dim=256, num_heads=4, ff_dim=1024, num_layers=4,
-                                                  hidden_dim=512, state_hidden_dim=256, **d), **kw)
+        return cls(
+            backbone=BackboneConfig(vision=vision, lm=lm),
+            idem=idem,
+            sem=SEMConfig.tiny(in_dim=2 * idem.dim, embed_dim=256, **d),
+            expert=ActionExpertConfig.tiny(
+                embed_dim=256,
+                num_heads=4,
+                ff_dim=1024,
+                num_layers=4,
+                hidden_dim=512,
+                state_hidden_dim=256,
+                **d,
+            ),
+            **kw,
+        )
 
     @classmethod
-    def tiny(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> "EvoDepthConfig":
+    def tiny(cls, dtype=jnp.float32, param_dtype=jnp.float32, **kw) -> EvoDepthConfig:
         d = dict(dtype=dtype, param_dtype=param_dtype)
         idem = IDEMConfig.tiny(**d)
-        return cls(backbone=BackboneConfig(vision=VisionConfig.tiny(**d), lm=LMConfig.tiny(**d)), idem=idem,
-                   sem=SEMConfig.tiny(in_dim=2 * idem.dim, embed_dim=32, **d),
-                   expert=ActionExpertConfig.tiny(embed_dim=32, **d), **kw)
+        return cls(
+            backbone=BackboneConfig(vision=VisionConfig.tiny(**d), lm=LMConfig.tiny(**d)),
+            idem=idem,
+            sem=SEMConfig.tiny(in_dim=2 * idem.dim, embed_dim=32, **d),
+            expert=ActionExpertConfig.tiny(embed_dim=32, **d),
+            **kw,
+        )
 
 
 def _check_images(images, image_mask, max_views):
@@ -136,14 +167,19 @@ class EvoDepth(nn.Module):
         pixels = vit_pixels(images, vis.image_size, vis.dtype, cfg.vit_pixels_bf16)
         h = self.vlm(pixels, input_ids, attention_mask, image_mask, deterministic)
         if cfg.use_depth:
-            depth_px = preprocess_da3(images, process_res=cfg.idem.image_size, patch_size=cfg.idem.patch_size,
-                                      dtype=cfg.idem.dtype)
+            depth_px = preprocess_da3(
+                images,
+                process_res=cfg.idem.image_size,
+                patch_size=cfg.idem.patch_size,
+                dtype=cfg.idem.dtype,
+            )
             z = self.idem(depth_px)
             gamma, beta = self.sem(z, image_mask)
             h = self.sem.film(h, gamma, beta)
         h = h.astype(cfg.expert.dtype)
-        mask = view_attention_mask(attention_mask, input_ids, image_mask, cfg.backbone.img_context_id,
-                                   vis.tokens_per_image)
+        mask = view_attention_mask(
+            attention_mask, input_ids, image_mask, cfg.backbone.img_context_id, vis.tokens_per_image
+        )
         return h, mask
 
     def head(self, context, state, noisy_actions, t=None, **kw):
@@ -164,25 +200,46 @@ class EvoDepth(nn.Module):
         return self.head(ctx, state, noisy_actions, t, context_mask=mask)
 
 
-def init_variables(cfg: EvoDepthConfig, rng: jax.Array, batch: int = 1, num_views: int | None = None,
-                   image_size: int | None = None, seq_len: int | None = None) -> Variables:
+def init_variables(
+    cfg: EvoDepthConfig,
+    rng: jax.Array,
+    batch: int = 1,
+    num_views: int | None = None,
+    image_size: int | None = None,
+    seq_len: int | None = None,
+) -> Variables:
     """Random-initialized {'params', 'buffers'} (boxed with logical axis names)."""
     args = example_inputs(cfg, batch, num_views, image_size, seq_len)
     return EvoDepth(cfg).init(rng, *args)
 
 
-def example_inputs(cfg: EvoDepthConfig, batch: int = 1, num_views: int | None = None,
-                   image_size: int | None = None, seq_len: int | None = None):
+def example_inputs(
+    cfg: EvoDepthConfig,
+    batch: int = 1,
+    num_views: int | None = None,
+    image_size: int | None = None,
+    seq_len: int | None = None,
+):
     """Zero inputs of the right shapes for init / eval_shape."""
     v = num_views or cfg.backbone.max_views
     s = image_size or cfg.backbone.vision.image_size
     tpi = cfg.backbone.vision.tokens_per_image
     length = seq_len or max(v * (tpi + 8) + 8, 16)
     e = cfg.expert
-    ids = jnp.zeros((batch, length), jnp.int32).at[:, 1:1 + v * tpi].set(cfg.backbone.img_context_id)
-    return (jnp.zeros((batch, v, s, s, 3), jnp.uint8), jnp.ones((batch, v), bool), ids,
-            jnp.ones((batch, length), bool), jnp.zeros((batch, e.state_dim)),
-            jnp.zeros((batch, e.horizon, e.per_action_dim)), jnp.full((batch,), 0.5))
+    ids = (
+        jnp.zeros((batch, length), jnp.int32)
+        .at[:, 1 : 1 + v * tpi]
+        .set(cfg.backbone.img_context_id)
+    )
+    return (
+        jnp.zeros((batch, v, s, s, 3), jnp.uint8),
+        jnp.ones((batch, v), bool),
+        ids,
+        jnp.ones((batch, length), bool),
+        jnp.zeros((batch, e.state_dim)),
+        jnp.zeros((batch, e.horizon, e.per_action_dim)),
+        jnp.full((batch,), 0.5),
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -197,8 +254,11 @@ class PolicyHead:
         return self.model.cfg.expert
 
     def apply(self, variables: Variables, *args, method: str | None = None, **kwargs):
-        fn = {None: EvoDepth.head, "encode_context": EvoDepth.head_encode_context,
-              "velocity": EvoDepth.head_velocity}[method]
+        fn = {
+            None: EvoDepth.head,
+            "encode_context": EvoDepth.head_encode_context,
+            "velocity": EvoDepth.head_velocity,
+        }[method]
         return self.model.apply(variables, *args, method=fn, **kwargs)
 
 
@@ -206,8 +266,16 @@ def _context_mask(cfg, mask):
     return mask if cfg.expert.use_context_mask else None
 
 
-def policy_loss(model: EvoDepth, variables: Variables, batch: dict, rng: jax.Array, *,
-                deterministic: bool = False, t=None, noise=None) -> tuple[jax.Array, dict]:
+def policy_loss(
+    model: EvoDepth,
+    variables: Variables,
+    batch: dict,
+    rng: jax.Array,
+    *,
+    deterministic: bool = False,
+    t=None,
+    noise=None,
+) -> tuple[jax.Array, dict]:
     """Flow-matching training loss of a batch -> (scalar fp32, aux).
 
     batch: images uint8 (B,V,H,W,3), image_mask (B,V), input_ids (B,L), attention_mask (B,L),
@@ -216,13 +284,32 @@ def policy_loss(model: EvoDepth, variables: Variables, batch: dict, rng: jax.Arr
     cfg = model.cfg
     k_prefix, k_loss = jax.random.split(rng)
     rngs = None if deterministic else {"dropout": k_prefix}
-    ctx, mask = model.apply(variables, batch["images"], batch["image_mask"], batch["input_ids"],
-                            batch["attention_mask"], deterministic, method=EvoDepth.prefix, rngs=rngs)
+    ctx, mask = model.apply(
+        variables,
+        batch["images"],
+        batch["image_mask"],
+        batch["input_ids"],
+        batch["attention_mask"],
+        deterministic,
+        method=EvoDepth.prefix,
+        rngs=rngs,
+    )
 
     return flow_matching.flow_matching_loss(
-        PolicyHead(model), variables, ctx, batch["state"], batch["actions"], batch["action_mask"], k_loss,
-        t=t, noise=noise, category_id=batch.get("embodiment_id"), context_mask=_context_mask(cfg, mask),
-        deterministic=deterministic, t_dtype=cfg.t_dtype)
+        PolicyHead(model),
+        variables,
+        ctx,
+        batch["state"],
+        batch["actions"],
+        batch["action_mask"],
+        k_loss,
+        t=t,
+        noise=noise,
+        category_id=batch.get("embodiment_id"),
+        context_mask=_context_mask(cfg, mask),
+        deterministic=deterministic,
+        t_dtype=cfg.t_dtype,
+    )
 
 
 def expert_variables(variables: Variables) -> Variables:
@@ -230,15 +317,39 @@ def expert_variables(variables: Variables) -> Variables:
     return {k: v["action_head"] for k, v in variables.items() if "action_head" in v}
 
 
-def sample_chunk(model: EvoDepth, variables: Variables, obs: dict, rng: jax.Array | None = None, *,
-                 x0: jax.Array | None = None, num_steps: int | None = None, mask_output: bool = False) -> jax.Array:
+def sample_chunk(
+    model: EvoDepth,
+    variables: Variables,
+    obs: dict,
+    rng: jax.Array | None = None,
+    *,
+    x0: jax.Array | None = None,
+    num_steps: int | None = None,
+    mask_output: bool = False,
+) -> jax.Array:
     """An action chunk (B, H, D) for observations (images, image_mask, input_ids, attention_mask, state,
     action_mask (B, D) or (B, H, D)): the prefix runs once, the expert's context K/V once, then Euler steps."""
     cfg = model.cfg
-    ctx, mask = model.apply(variables, obs["images"], obs["image_mask"], obs["input_ids"], obs["attention_mask"],
-                            method=EvoDepth.prefix)
+    ctx, mask = model.apply(
+        variables,
+        obs["images"],
+        obs["image_mask"],
+        obs["input_ids"],
+        obs["attention_mask"],
+        method=EvoDepth.prefix,
+    )
     x = flow_matching.sample_actions(
-        PolicyHead(model), variables, ctx, obs["state"], obs["action_mask"], rng, x0=x0,
-        num_steps=num_steps or cfg.num_inference_steps, category_id=obs.get("embodiment_id"),
-        context_mask=_context_mask(cfg, mask), mask_output=mask_output, unroll=cfg.sampler_unroll)
+        PolicyHead(model),
+        variables,
+        ctx,
+        obs["state"],
+        obs["action_mask"],
+        rng,
+        x0=x0,
+        num_steps=num_steps or cfg.num_inference_steps,
+        category_id=obs.get("embodiment_id"),
+        context_mask=_context_mask(cfg, mask),
+        mask_output=mask_output,
+        unroll=cfg.sampler_unroll,
+    )
     return x.reshape(x.shape[0], cfg.expert.horizon, cfg.expert.per_action_dim)

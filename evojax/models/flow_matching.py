@@ -18,7 +18,8 @@ are unless `mask_output`). The context K/V are computed once and reused by all N
 from __future__ import annotations
 
 import functools
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -33,8 +34,15 @@ def _shape_error(name: str, expected, got) -> ValueError:
     return ValueError(f"{name}: expected shape {tuple(expected)}, got {tuple(got)}")
 
 
-def sample_time(rng: jax.Array, batch: int, *, t_min: float = 0.02, t_max: float = 0.98,
-                alpha: float = 2.0, beta: float = 2.0) -> jax.Array:
+def sample_time(
+    rng: jax.Array,
+    batch: int,
+    *,
+    t_min: float = 0.02,
+    t_max: float = 0.98,
+    alpha: float = 2.0,
+    beta: float = 2.0,
+) -> jax.Array:
     """t (B,) fp32 ~ Beta(alpha, beta) clipped to [t_min, t_max]."""
     return jnp.clip(jax.random.beta(rng, alpha, beta, (batch,), jnp.float32), t_min, t_max)
 
@@ -128,11 +136,19 @@ def _full_mask(action_mask: jax.Array, b: int, h: int, d: int) -> jax.Array:
         return jnp.broadcast_to(action_mask.astype(jnp.float32)[:, None, :], (b, h, d))
     if action_mask.shape == (b, h, d):
         return action_mask.astype(jnp.float32)
-    raise ValueError(f"action_mask: expected shape {(b, d)} or {(b, h, d)}, got {action_mask.shape}")
+    raise ValueError(
+        f"action_mask: expected shape {(b, d)} or {(b, h, d)}, got {action_mask.shape}"
+    )
 
 
-def euler_integrate(velocity_fn: Callable[[jax.Array, jax.Array], jax.Array], x0: jax.Array, mask: jax.Array,
-                    num_steps: int, num_positions: int = 1000, unroll: int | bool = 1) -> jax.Array:
+def euler_integrate(
+    velocity_fn: Callable[[jax.Array, jax.Array], jax.Array],
+    x0: jax.Array,
+    mask: jax.Array,
+    num_steps: int,
+    num_positions: int = 1000,
+    unroll: int | bool = 1,
+) -> jax.Array:
     """x0 (B, H·D) fp32, mask (B, H, D); velocity_fn(x ⊙ mask (B,H,D), time_index (B,) int32) -> (B, H·D).
 
     N Euler steps x ← x + (1/N)·v at time indices `reference_time_indices(N)`, in a `lax.fori_loop`
@@ -147,7 +163,9 @@ def euler_integrate(velocity_fn: Callable[[jax.Array, jax.Array], jax.Array], x0
     def body(k, x):
         idx = jnp.broadcast_to(table[k], (b,))
         v = velocity_fn(x.reshape(b, h, d) * mask, idx)
-        return x + dt * v  # dt·v in v's dtype (as the reference under autocast), accumulated in fp32
+        return (
+            x + dt * v
+        )  # dt·v in v's dtype (as the reference under autocast), accumulated in fp32
 
     return jax.lax.fori_loop(0, num_steps, body, x0.astype(jnp.float32), unroll=unroll)
 
@@ -186,10 +204,14 @@ def sample_actions(
         x0 = sample_noise(rng, (b, h * d))
     elif x0.shape != (b, h * d):
         raise _shape_error("x0", (b, h * d), x0.shape)
-    cache = head.apply(variables, context, state, category_id, context_mask, method="encode_context")
+    cache = head.apply(
+        variables, context, state, category_id, context_mask, method="encode_context"
+    )
 
     def velocity_fn(x, idx):
-        return head.apply(variables, cache, x, time_index=idx, category_id=category_id, method="velocity")
+        return head.apply(
+            variables, cache, x, time_index=idx, category_id=category_id, method="velocity"
+        )
 
     x = euler_integrate(velocity_fn, x0, mask, num_steps, cfg.num_time_positions, unroll=unroll)
     return x * mask.reshape(b, h * d) if mask_output else x

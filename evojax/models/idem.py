@@ -25,7 +25,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.layers import Dense, LayerNorm, attention, gelu_exact, pad_axis, pad_length, pad_multiple
+from evojax.models.layers import (
+    Dense,
+    LayerNorm,
+    attention,
+    gelu_exact,
+    pad_axis,
+    pad_length,
+    pad_multiple,
+)
 from evojax.models.stack import RematPolicy
 
 RefViewStrategy = Literal["saddle_balanced", "first"]
@@ -51,7 +59,9 @@ class IDEMConfig:
     rope_start: int = 4
     rope_base: float = 100.0
     image_size: int = 504
-    pos_grid: int = 37  # grid of the checkpoint's pos_embed (518 px pretraining); stored interpolated
+    pos_grid: int = (
+        37  # grid of the checkpoint's pos_embed (518 px pretraining); stored interpolated
+    )
     ln_eps: float = 1e-6
     final_norm_eps: float = 1e-5
     qk_norm_eps: float = 1e-5
@@ -60,20 +70,26 @@ class IDEMConfig:
     param_dtype: Any = jnp.float32
     remat: RematPolicy = "none"
     attention_impl: str | None = None
-    seq_pad_to: int | None = None  # per-view token multiple in the local blocks; None = what attention_impl needs
+    seq_pad_to: int | None = (
+        None  # per-view token multiple in the local blocks; None = what attention_impl needs
+    )
 
     def __post_init__(self):
         if self.dim % self.num_heads:
             raise ValueError(f"dim {self.dim} is not divisible by num_heads {self.num_heads}")
         if self.image_size % self.patch_size:
-            raise ValueError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+            raise ValueError(
+                f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}"
+            )
         if self.rope_start != -1 and self.head_dim % 4:
             raise ValueError(f"2D RoPE needs head_dim % 4 == 0, got head_dim {self.head_dim}")
         for name in ("alt_start", "qknorm_start", "rope_start"):
             if getattr(self, name) < -1:
                 raise ValueError(f"{name} must be -1 (off) or >= 0, got {getattr(self, name)}")
         if self.ref_view_strategy not in ("saddle_balanced", "first"):
-            raise ValueError(f"ref_view_strategy must be 'saddle_balanced' or 'first', got {self.ref_view_strategy!r}")
+            raise ValueError(
+                f"ref_view_strategy must be 'saddle_balanced' or 'first', got {self.ref_view_strategy!r}"
+            )
         if self.remat not in ("none", "full", "dots"):
             raise ValueError(f"remat must be 'none', 'full' or 'dots', got {self.remat!r}")
 
@@ -88,7 +104,7 @@ class IDEMConfig:
     @property
     def num_tokens(self) -> int:
         """Tokens per view: token 0 + grid² patches."""
-        return 1 + self.grid ** 2
+        return 1 + self.grid**2
 
     @property
     def pad_to(self) -> int:
@@ -105,14 +121,23 @@ class IDEMConfig:
         return self.rope_start != -1 and self.rope_base > 0 and i >= self.rope_start
 
     @classmethod
-    def full(cls, **kw) -> "IDEMConfig":
+    def full(cls, **kw) -> IDEMConfig:
         """DA3-BASE at 504 px."""
         return cls(**kw)
 
     @classmethod
-    def tiny(cls, **kw) -> "IDEMConfig":
-        base = dict(dim=64, depth=6, num_heads=4, mlp_dim=256, alt_start=2, qknorm_start=2, rope_start=2,
-                    image_size=56, pos_grid=5)
+    def tiny(cls, **kw) -> IDEMConfig:
+        base = dict(
+            dim=64,
+            depth=6,
+            num_heads=4,
+            mlp_dim=256,
+            alt_start=2,
+            qknorm_start=2,
+            rope_start=2,
+            image_size=56,
+            pos_grid=5,
+        )
         return cls(**{**base, **kw})
 
 
@@ -129,7 +154,9 @@ def rope_positions(grid: int, kind: Literal["local", "global"]) -> np.ndarray:
     return np.concatenate([np.zeros((1, 2), np.int64), patches], axis=0)
 
 
-def rope_2d_tables(positions: np.ndarray, head_dim: int, base: float) -> tuple[np.ndarray, np.ndarray]:
+def rope_2d_tables(
+    positions: np.ndarray, head_dim: int, base: float
+) -> tuple[np.ndarray, np.ndarray]:
     """cos, sin (T, head_dim) fp32 for `positions` (T, 2) (y, x).
 
     Dims [0, hd/2) rotate by y, [hd/2, hd) by x; inside each half, inv_freq_j = base^(-2j/(hd/2))
@@ -198,21 +225,32 @@ class IDEMAttention(nn.Module):
     num_valid: int | None = None
 
     @nn.compact
-    def __call__(self, x: jax.Array, cos: jax.Array | None = None, sin: jax.Array | None = None) -> jax.Array:
+    def __call__(
+        self, x: jax.Array, cos: jax.Array | None = None, sin: jax.Array | None = None
+    ) -> jax.Array:
         cfg = self.cfg
         hd = cfg.head_dim
         kw = dict(dtype=cfg.dtype, param_dtype=cfg.param_dtype)
-        q, k, v = (Dense((cfg.num_heads, hd), ("embed", "heads", "head_dim"), name=n, **kw)(x) for n in "qkv")
+        q, k, v = (
+            Dense((cfg.num_heads, hd), ("embed", "heads", "head_dim"), name=n, **kw)(x)
+            for n in "qkv"
+        )
         if self.qk_norm:  # autocast runs layer_norm (and hence RoPE) in fp32
-            q = LayerNorm(cfg.qk_norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype, name="q_norm")(q)
-            k = LayerNorm(cfg.qk_norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype, name="k_norm")(k)
+            q = LayerNorm(
+                cfg.qk_norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype, name="q_norm"
+            )(q)
+            k = LayerNorm(
+                cfg.qk_norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype, name="k_norm"
+            )(k)
         if self.rope:
             if cos is None or sin is None:
                 raise ValueError("cos/sin: RoPE tables (T, head_dim) are required for a RoPE block")
             q = apply_rope_2d(q.astype(jnp.float32), cos, sin)
             k = apply_rope_2d(k.astype(jnp.float32), cos, sin)
         q, k, v = (a.astype(cfg.dtype) for a in (q, k, v))
-        y = attention(q, k, v, scale=hd ** -0.5, implementation=cfg.attention_impl, key_lengths=self.num_valid)
+        y = attention(
+            q, k, v, scale=hd**-0.5, implementation=cfg.attention_impl, key_lengths=self.num_valid
+        )
         return Dense(cfg.dim, ("heads", "head_dim", "embed"), in_dims=2, name="proj", **kw)(y)
 
 
@@ -235,13 +273,25 @@ class IDEMBlock(nn.Module):
     num_valid: int | None = None  # tokens beyond are padding: never attended
 
     @nn.compact
-    def __call__(self, x: jax.Array, cos: jax.Array | None = None, sin: jax.Array | None = None) -> jax.Array:
+    def __call__(
+        self, x: jax.Array, cos: jax.Array | None = None, sin: jax.Array | None = None
+    ) -> jax.Array:
         cfg = self.cfg
-        norm = lambda name: LayerNorm(cfg.ln_eps, dtype=cfg.dtype, param_dtype=cfg.param_dtype, name=name)
-        scale = lambda name: jnp.asarray(self.param(
-            name, nn.with_logical_partitioning(nn.initializers.ones_init(), ("norm",)), (cfg.dim,),
-            cfg.param_dtype), jnp.float32)
-        y = IDEMAttention(cfg, self.qk_norm, self.rope, self.num_valid, name="attn")(norm("norm1")(x), cos, sin)
+        norm = lambda name: LayerNorm(
+            cfg.ln_eps, dtype=cfg.dtype, param_dtype=cfg.param_dtype, name=name
+        )
+        scale = lambda name: jnp.asarray(
+            self.param(
+                name,
+                nn.with_logical_partitioning(nn.initializers.ones_init(), ("norm",)),
+                (cfg.dim,),
+                cfg.param_dtype,
+            ),
+            jnp.float32,
+        )
+        y = IDEMAttention(cfg, self.qk_norm, self.rope, self.num_valid, name="attn")(
+            norm("norm1")(x), cos, sin
+        )
         x = x + y.astype(jnp.float32) * scale("ls1")
         y = IDEMMlp(cfg, name="mlp")(norm("norm2")(x))
         return x + y.astype(jnp.float32) * scale("ls2")
@@ -253,8 +303,10 @@ class IDEM(nn.Module):
     cfg: IDEMConfig
 
     def _param(self, name, init, shape, axes):
-        return jnp.asarray(self.param(name, nn.with_logical_partitioning(init, axes), shape,
-                                      self.cfg.param_dtype), jnp.float32)
+        return jnp.asarray(
+            self.param(name, nn.with_logical_partitioning(init, axes), shape, self.cfg.param_dtype),
+            jnp.float32,
+        )
 
     @nn.compact
     def __call__(self, images: jax.Array) -> jax.Array:
@@ -265,11 +317,25 @@ class IDEM(nn.Module):
         b, v = images.shape[:2]
         t = cfg.num_tokens
 
-        patches = images.reshape(b * v, g, p, g, p, 3).transpose(0, 1, 3, 2, 4, 5).reshape(b * v, g * g, p, p, 3)
-        x = Dense(d, ("patch", "patch", "channels", "embed"), in_dims=3, name="patch_embed",
-                  dtype=cfg.dtype, param_dtype=cfg.param_dtype)(patches).astype(jnp.float32)
-        cls = self._param("cls_token", nn.initializers.normal(1e-6), (1, 1, d), (None, None, "embed"))
-        pos = self._param("pos_embed", nn.initializers.normal(0.02), (1, t, d), (None, "tokens", "embed"))
+        patches = (
+            images.reshape(b * v, g, p, g, p, 3)
+            .transpose(0, 1, 3, 2, 4, 5)
+            .reshape(b * v, g * g, p, p, 3)
+        )
+        x = Dense(
+            d,
+            ("patch", "patch", "channels", "embed"),
+            in_dims=3,
+            name="patch_embed",
+            dtype=cfg.dtype,
+            param_dtype=cfg.param_dtype,
+        )(patches).astype(jnp.float32)
+        cls = self._param(
+            "cls_token", nn.initializers.normal(1e-6), (1, 1, d), (None, None, "embed")
+        )
+        pos = self._param(
+            "pos_embed", nn.initializers.normal(0.02), (1, t, d), (None, "tokens", "embed")
+        )
         x = jnp.concatenate([jnp.broadcast_to(cls, (b * v, 1, d)), x], axis=1) + pos
         x = x.reshape(b, v, t, d)
         # Each view's tokens are padded once (cuDNN's multiple), not in every local block's attention; the
@@ -279,7 +345,9 @@ class IDEM(nn.Module):
         tp = t + extra
         cam = None
         if cfg.alt_start != -1:
-            cam = self._param("camera_token", nn.initializers.normal(1.0), (1, 2, d), (None, None, "embed"))
+            cam = self._param(
+                "camera_token", nn.initializers.normal(1.0), (1, 2, d), (None, None, "embed")
+            )
 
         tables = {}
         if cfg.rope_start != -1:
@@ -288,7 +356,10 @@ class IDEM(nn.Module):
                 if kind == "global":
                     c, sn = np.tile(c, (v, 1)), np.tile(sn, (v, 1))
                 else:  # padded tokens rotate by nothing
-                    c, sn = np.pad(c, ((0, extra), (0, 0)), constant_values=1.0), np.pad(sn, ((0, extra), (0, 0)))
+                    c, sn = (
+                        np.pad(c, ((0, extra), (0, 0)), constant_values=1.0),
+                        np.pad(sn, ((0, extra), (0, 0))),
+                    )
                 tables[kind] = (jnp.asarray(c), jnp.asarray(sn))
 
         block_cls = IDEMBlock
@@ -297,27 +368,39 @@ class IDEM(nn.Module):
 
         local_x, restore = x, None
         for i in range(cfg.depth):
-            if (cfg.alt_start != -1 and i == cfg.alt_start - 1 and v >= REF_SELECTION_MIN_VIEWS
-                    and cfg.ref_view_strategy == "saddle_balanced"):  # 'first' is the identity order
+            if (
+                cfg.alt_start != -1
+                and i == cfg.alt_start - 1
+                and v >= REF_SELECTION_MIN_VIEWS
+                and cfg.ref_view_strategy == "saddle_balanced"
+            ):  # 'first' is the identity order
                 ref = jnp.argmin(saddle_balanced_scores(x[:, :, 0]), axis=1)
                 perm = reference_permutation(ref, v)
                 x, local_x = _gather_views(x, perm), _gather_views(local_x, perm)
                 restore = jnp.argsort(perm, axis=1)
             if cfg.alt_start != -1 and i == cfg.alt_start:
-                tok0 = jnp.concatenate([cam[:, :1], jnp.broadcast_to(cam[:, 1:2], (1, v - 1, d))], axis=1)
+                tok0 = jnp.concatenate(
+                    [cam[:, :1], jnp.broadcast_to(cam[:, 1:2], (1, v - 1, d))], axis=1
+                )
                 x = x.at[:, :, 0].set(jnp.broadcast_to(tok0, (b, v, d)))
                 local_x = x  # DA3 overwrites in place; local_x aliases x here
             glob = cfg.is_global(i)
             rope = cfg.has_rope(i)
             cos, sin = tables["global" if glob else "local"] if rope else (None, None)
-            blk = block_cls(cfg, cfg.has_qk_norm(i), rope, None if glob or not extra else t, name=f"blocks_{i}")
+            blk = block_cls(
+                cfg, cfg.has_qk_norm(i), rope, None if glob or not extra else t, name=f"blocks_{i}"
+            )
             if glob:
-                x = pad_axis(blk(x[:, :, :t].reshape(b, v * t, d), cos, sin).reshape(b, v, t, d), 2, extra)
+                x = pad_axis(
+                    blk(x[:, :, :t].reshape(b, v * t, d), cos, sin).reshape(b, v, t, d), 2, extra
+                )
             else:
                 x = blk(x.reshape(b * v, tp, d), cos, sin).reshape(b, v, tp, d)
                 local_x = x
 
-        y = LayerNorm(cfg.final_norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype, name="norm")(x)
+        y = LayerNorm(
+            cfg.final_norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype, name="norm"
+        )(x)
         out = jnp.concatenate([local_x, y], axis=-1)[:, :, 1:t]
         if restore is not None:
             out = _gather_views(out, restore)

@@ -14,7 +14,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.layers import Dense, LayerNorm, attention, drop_path, gelu_exact, pad_axis, pad_length, pad_multiple
+from evojax.models.layers import (
+    Dense,
+    LayerNorm,
+    attention,
+    drop_path,
+    gelu_exact,
+    pad_axis,
+    pad_length,
+    pad_multiple,
+)
 from evojax.models.stack import RematPolicy, run_layers
 
 
@@ -36,7 +45,9 @@ class VisionConfig:
     scan_layers: bool = False
     remat: RematPolicy = "none"
     attention_impl: str | None = None
-    seq_pad_to: int | None = None  # token-count multiple inside the layers; None = what attention_impl needs
+    seq_pad_to: int | None = (
+        None  # token-count multiple inside the layers; None = what attention_impl needs
+    )
 
     @property
     def grid(self) -> int:
@@ -52,11 +63,11 @@ class VisionConfig:
         return pad_multiple(self.attention_impl) if self.seq_pad_to is None else self.seq_pad_to
 
     @classmethod
-    def full(cls, **kw) -> "VisionConfig":
+    def full(cls, **kw) -> VisionConfig:
         return cls(**kw)
 
     @classmethod
-    def tiny(cls, **kw) -> "VisionConfig":
+    def tiny(cls, **kw) -> VisionConfig:
         base = dict(image_size=56, width=32, depth=2, num_heads=4, mlp_dim=64, out_dim=32)
         return cls(**{**base, **kw})
 
@@ -88,8 +99,13 @@ class VisionAttention(nn.Module):
         cfg = self.cfg
         hd = cfg.width // cfg.num_heads
         kw = dict(dtype=cfg.dtype, param_dtype=cfg.param_dtype)
-        qkv = [Dense((cfg.num_heads, hd), ("embed", "heads", "head_dim"), name=n, **kw)(x) for n in "qkv"]
-        y = attention(*qkv, scale=hd ** -0.5, implementation=cfg.attention_impl, key_lengths=self.num_valid)
+        qkv = [
+            Dense((cfg.num_heads, hd), ("embed", "heads", "head_dim"), name=n, **kw)(x)
+            for n in "qkv"
+        ]
+        y = attention(
+            *qkv, scale=hd**-0.5, implementation=cfg.attention_impl, key_lengths=self.num_valid
+        )
         return Dense(cfg.width, ("heads", "head_dim", "embed"), in_dims=2, name="proj", **kw)(y)
 
 
@@ -113,12 +129,20 @@ class VisionLayer(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, drop_rate: jax.Array):
         cfg = self.cfg
-        norm = lambda name: LayerNorm(cfg.ln_eps, dtype=cfg.dtype, param_dtype=cfg.param_dtype, name=name)
-        scale = lambda name: self.param(name, nn.with_logical_partitioning(nn.initializers.ones_init(), ("norm",)),
-                                        (cfg.width,), cfg.param_dtype)
+        norm = lambda name: LayerNorm(
+            cfg.ln_eps, dtype=cfg.dtype, param_dtype=cfg.param_dtype, name=name
+        )
+        scale = lambda name: self.param(
+            name,
+            nn.with_logical_partitioning(nn.initializers.ones_init(), ("norm",)),
+            (cfg.width,),
+            cfg.param_dtype,
+        )
         rng = None if self.deterministic else self.make_rng("dropout")
         rngs = (None, None) if rng is None else tuple(jax.random.split(rng))
-        y = VisionAttention(cfg, self.num_valid, name="attn")(norm("norm1")(x)) * jnp.asarray(scale("ls1"), cfg.dtype)
+        y = VisionAttention(cfg, self.num_valid, name="attn")(norm("norm1")(x)) * jnp.asarray(
+            scale("ls1"), cfg.dtype
+        )
         x = x + drop_path(y, drop_rate, rngs[0], self.deterministic)
         y = VisionMLP(cfg, name="mlp")(norm("norm2")(x)) * jnp.asarray(scale("ls2"), cfg.dtype)
         x = x + drop_path(y, drop_rate, rngs[1], self.deterministic)
@@ -135,23 +159,52 @@ class InternViT(nn.Module):
         cfg = self.cfg
         n, h, w, c = images.shape
         if (h, w, c) != (cfg.image_size, cfg.image_size, 3):
-            raise ValueError(f"images: expected (N, {cfg.image_size}, {cfg.image_size}, 3), got {images.shape}")
+            raise ValueError(
+                f"images: expected (N, {cfg.image_size}, {cfg.image_size}, 3), got {images.shape}"
+            )
         p, g = cfg.patch_size, cfg.grid
         patches = images.reshape(n, g, p, g, p, 3).transpose(0, 1, 3, 2, 4, 5)
-        x = Dense(cfg.width, ("patch", "patch", "channels", "embed"), in_dims=3, name="patch_embedding",
-                  dtype=cfg.dtype, param_dtype=cfg.param_dtype)(patches).reshape(n, g * g, cfg.width)
-        cls = self.param("class_embedding", nn.with_logical_partitioning(nn.initializers.normal(0.02),
-                         (None, None, "embed")), (1, 1, cfg.width), cfg.param_dtype)
-        pos = self.param("position_embedding", nn.with_logical_partitioning(nn.initializers.normal(0.02),
-                         (None, "tokens", "embed")), (1, g * g + 1, cfg.width), cfg.param_dtype)
-        x = jnp.concatenate([jnp.broadcast_to(jnp.asarray(cls, cfg.dtype), (n, 1, cfg.width)), x], axis=1)
+        x = Dense(
+            cfg.width,
+            ("patch", "patch", "channels", "embed"),
+            in_dims=3,
+            name="patch_embedding",
+            dtype=cfg.dtype,
+            param_dtype=cfg.param_dtype,
+        )(patches).reshape(n, g * g, cfg.width)
+        cls = self.param(
+            "class_embedding",
+            nn.with_logical_partitioning(nn.initializers.normal(0.02), (None, None, "embed")),
+            (1, 1, cfg.width),
+            cfg.param_dtype,
+        )
+        pos = self.param(
+            "position_embedding",
+            nn.with_logical_partitioning(nn.initializers.normal(0.02), (None, "tokens", "embed")),
+            (1, g * g + 1, cfg.width),
+            cfg.param_dtype,
+        )
+        x = jnp.concatenate(
+            [jnp.broadcast_to(jnp.asarray(cls, cfg.dtype), (n, 1, cfg.width)), x], axis=1
+        )
         x = x + jnp.asarray(pos, cfg.dtype)
         t = x.shape[1]
         extra = pad_length(t, cfg.pad_to)
-        x = pad_axis(x, 1, extra)  # once here, not in every layer's attention; the padded tokens are never attended
+        x = pad_axis(
+            x, 1, extra
+        )  # once here, not in every layer's attention; the padded tokens are never attended
         rates = jnp.asarray(np.linspace(0.0, cfg.drop_path_rate, cfg.depth), jnp.float32)
-        x = run_layers(VisionLayer, x, rates, num_layers=cfg.depth, scan=cfg.scan_layers, remat=cfg.remat,
-                       cfg=cfg, deterministic=deterministic, num_valid=t if extra else None)
+        x = run_layers(
+            VisionLayer,
+            x,
+            rates,
+            num_layers=cfg.depth,
+            scan=cfg.scan_layers,
+            remat=cfg.remat,
+            cfg=cfg,
+            deterministic=deterministic,
+            num_valid=t if extra else None,
+        )
         return x[:, :t]
 
 
@@ -178,6 +231,6 @@ class VisionTower(nn.Module):
     def __call__(self, images: jax.Array, deterministic: bool = True) -> jax.Array:
         x = InternViT(self.cfg, name="vision_model")(images, deterministic)[:, 1:]
         n, t, c = x.shape
-        g = int(round(t ** 0.5))
+        g = int(round(t**0.5))
         x = pixel_shuffle(x.reshape(n, g, g, c), self.cfg.downsample_ratio)
         return Projector(self.cfg, name="mlp1")(x)

@@ -7,7 +7,8 @@ devices. Dense kernels are stored `(in..., out...)`, PyTorch Linear `(out, in)` 
 from __future__ import annotations
 
 import math
-from typing import Any, Literal, Sequence
+from collections.abc import Sequence
+from typing import Any, Literal
 
 import flax.linen as nn
 import jax
@@ -61,7 +62,7 @@ class Dense(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         features = (self.features,) if isinstance(self.features, int) else tuple(self.features)
-        in_shape = tuple(x.shape[-self.in_dims:])
+        in_shape = tuple(x.shape[-self.in_dims :])
         shape = in_shape + features
         if len(self.kernel_axes) != len(shape):
             raise ValueError(
@@ -74,8 +75,10 @@ class Dense(nn.Module):
             return flat_init(key, (fan_in, fan_out), dtype).reshape(shape_)
 
         kernel = self.param(
-            "kernel", nn.with_logical_partitioning(kernel_init, tuple(self.kernel_axes)),
-            shape, self.param_dtype,
+            "kernel",
+            nn.with_logical_partitioning(kernel_init, tuple(self.kernel_axes)),
+            shape,
+            self.param_dtype,
         )
         x, kernel = x.astype(self.dtype), jnp.asarray(kernel, self.dtype)
         in_idx = "abcdefgh"[: self.in_dims]
@@ -84,9 +87,11 @@ class Dense(nn.Module):
         if self.use_bias:
             bias = self.param(
                 "bias",
-                nn.with_logical_partitioning(_bias_init(self.init, fan_in),
-                                             tuple(self.kernel_axes[self.in_dims:])),
-                features, self.param_dtype,
+                nn.with_logical_partitioning(
+                    _bias_init(self.init, fan_in), tuple(self.kernel_axes[self.in_dims :])
+                ),
+                features,
+                self.param_dtype,
             )
             y = y + jnp.asarray(bias, self.dtype)
         return y
@@ -104,16 +109,24 @@ class LayerNorm(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         d = x.shape[-1]
-        scale = self.param("scale", nn.with_logical_partitioning(nn.initializers.ones_init(), (self.axis_name,)),
-                           (d,), self.param_dtype)
+        scale = self.param(
+            "scale",
+            nn.with_logical_partitioning(nn.initializers.ones_init(), (self.axis_name,)),
+            (d,),
+            self.param_dtype,
+        )
         xf = x.astype(jnp.float32)
         mean = jnp.mean(xf, axis=-1, keepdims=True)
         var = jnp.mean(jnp.square(xf - mean), axis=-1, keepdims=True)
         y = (xf - mean) * jax.lax.rsqrt(var + self.epsilon)
         y = y * jnp.asarray(scale, jnp.float32)
         if self.use_bias:
-            bias = self.param("bias", nn.with_logical_partitioning(nn.initializers.zeros_init(), (self.axis_name,)),
-                              (d,), self.param_dtype)
+            bias = self.param(
+                "bias",
+                nn.with_logical_partitioning(nn.initializers.zeros_init(), (self.axis_name,)),
+                (d,),
+                self.param_dtype,
+            )
             y = y + jnp.asarray(bias, jnp.float32)
         return y.astype(self.dtype)
 
@@ -129,8 +142,12 @@ class RMSNorm(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         d = x.shape[-1]
-        scale = self.param("scale", nn.with_logical_partitioning(nn.initializers.ones_init(), (self.axis_name,)),
-                           (d,), self.param_dtype)
+        scale = self.param(
+            "scale",
+            nn.with_logical_partitioning(nn.initializers.ones_init(), (self.axis_name,)),
+            (d,),
+            self.param_dtype,
+        )
         xf = x.astype(jnp.float32)
         y = xf * jax.lax.rsqrt(jnp.mean(jnp.square(xf), axis=-1, keepdims=True) + self.epsilon)
         return jnp.asarray(scale, self.dtype) * y.astype(self.dtype)
@@ -157,13 +174,17 @@ def resolve_attention(choice: str, dtype, backend: str | None = None) -> str | N
         if backend != "gpu":
             raise ValueError(f"attention 'cudnn' needs a GPU; the JAX backend is {backend!r}")
         if not half:
-            raise ValueError(f"attention 'cudnn' needs bfloat16/float16 compute; the model computes in "
-                             f"{jnp.dtype(dtype).name}")
+            raise ValueError(
+                f"attention 'cudnn' needs bfloat16/float16 compute; the model computes in "
+                f"{jnp.dtype(dtype).name}"
+            )
         return "cudnn"
     return "cudnn" if choice == "auto" and backend == "gpu" and half else None
 
 
-def resolve_attention_pair(choice: str, dtype, backend: str | None = None) -> tuple[str | None, str | None]:
+def resolve_attention_pair(
+    choice: str, dtype, backend: str | None = None
+) -> tuple[str | None, str | None]:
     """(towers' implementation, action expert's) for a user's choice. 'auto' keeps the expert on XLA's
     attention: its 50 queries fill one cuDNN flash tile per head, and on the H100 at batch 1 XLA's
     attention made the 50-step sampler 11% faster (benchmarks/RESULTS.md, inference case 1x3e); its
@@ -220,25 +241,38 @@ def attention(
     tp, sp = pad_length(t, pad_to), pad_length(s, pad_to)
     lengths = None
     if key_lengths is not None:
-        lengths = (jnp.full((b,), t, jnp.int32), jnp.broadcast_to(jnp.asarray(key_lengths, jnp.int32), (b,)))
+        lengths = (
+            jnp.full((b,), t, jnp.int32),
+            jnp.broadcast_to(jnp.asarray(key_lengths, jnp.int32), (b,)),
+        )
     if mask is not None and (tp or sp or implementation == "cudnn"):
         # cuDNN takes a mask only as a bias with full query and key lengths; padding needs them too.
         mask = jnp.broadcast_to(mask, (b, mask.shape[1], t, s))
     if tp or sp:
         q, k, v = pad_axis(q, 1, tp), pad_axis(k, 1, sp), pad_axis(v, 1, sp)
-        if mask is not None:  # padded keys never attended; padded queries repeat the last row (dropped below)
+        if (
+            mask is not None
+        ):  # padded keys never attended; padded queries repeat the last row (dropped below)
             mask = pad_axis(pad_axis(mask, 2, tp, mode="edge"), 3, sp)
         elif lengths is None:
             lengths = (jnp.full((b,), t, jnp.int32), jnp.full((b,), s, jnp.int32))
     out = jax.nn.dot_product_attention(
-        q, k, v, scale=scale, mask=mask, is_causal=is_causal, implementation=implementation,
+        q,
+        k,
+        v,
+        scale=scale,
+        mask=mask,
+        is_causal=is_causal,
+        implementation=implementation,
         query_seq_lengths=None if lengths is None else lengths[0],
         key_value_seq_lengths=None if lengths is None else lengths[1],
     )
     return out[:, :t] if tp else out
 
 
-def drop_path(x: jax.Array, rate: jax.Array | float, rng: jax.Array | None, deterministic: bool) -> jax.Array:
+def drop_path(
+    x: jax.Array, rate: jax.Array | float, rng: jax.Array | None, deterministic: bool
+) -> jax.Array:
     """Stochastic depth: zero whole samples (axis 0) with probability `rate`, rescale the rest."""
     if deterministic or rng is None:
         return x

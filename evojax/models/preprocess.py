@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Literal, Sequence
+from collections.abc import Sequence
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -70,7 +71,7 @@ def _pil_int_weights(in_size: int, out_size: int) -> np.ndarray:
     """Pillow's integer resize weights as a dense (out, in) matrix in units of 2^-22."""
     m = np.zeros((out_size, in_size), np.float64)
     for o, (lo, w) in enumerate(pil_taps(in_size, out_size)):
-        m[o, lo:lo + len(w)] = w
+        m[o, lo : lo + len(w)] = w
     return m
 
 
@@ -113,7 +114,9 @@ def _cv2_area_matrix(in_size: int, out_size: int) -> np.ndarray:
 @functools.lru_cache(maxsize=128)
 def resize_matrix(in_size: int, out_size: int, method: ResizeMethod) -> np.ndarray:
     """Read-only float32 (out_size, in_size) matrix R with resized = R @ x along one axis."""
-    if not (isinstance(in_size, int) and isinstance(out_size, int) and in_size > 0 and out_size > 0):
+    if not (
+        isinstance(in_size, int) and isinstance(out_size, int) and in_size > 0 and out_size > 0
+    ):
         raise ValueError(f"in_size/out_size: expected positive ints, got {in_size!r}, {out_size!r}")
     if method == "pil_bicubic":
         m = _pil_int_weights(in_size, out_size) / float(1 << _PIL_PRECISION_BITS)  # exact in fp32
@@ -148,14 +151,18 @@ def _pil_limbs(in_size: int, out_size: int) -> tuple[tuple[np.ndarray, ...], int
             for d in out:
                 d.setflags(write=False)
             return out, bits
-    raise ValueError(f"pil_bicubic: cannot resize {in_size} -> {out_size} exactly (factor too large)")
+    raise ValueError(
+        f"pil_bicubic: cannot resize {in_size} -> {out_size} exactly (factor too large)"
+    )
 
 
 def _pil_pass(x: jax.Array, in_size: int, out_size: int, spec: str) -> jax.Array:
     """One exact Pillow 8-bit pass along the axis named in `spec`: round half up, clip to [0, 255]."""
     digits, bits = _pil_limbs(in_size, out_size)
-    parts = [jnp.einsum(spec, x, jnp.asarray(d), precision=jax.lax.Precision.HIGHEST).astype(jnp.int32)
-             for d in digits]
+    parts = [
+        jnp.einsum(spec, x, jnp.asarray(d), precision=jax.lax.Precision.HIGHEST).astype(jnp.int32)
+        for d in digits
+    ]
     total = parts[-1]
     for part in reversed(parts[:-1]):
         total = (total << bits) + part
@@ -189,8 +196,13 @@ def _resize_float(x: jax.Array, size: tuple[int, int], method: str, quantize: bo
         # much more than the width (python-pillow/Pillow#9549); the reference predates it.
         for n_in, n_out, spec in ((w, ow, "...hwc,vw->...hvc"), (h, oh, "...hwc,uh->...uwc")):
             if n_in != n_out:
-                x = (_pil_pass(x, n_in, n_out, spec) if quantize else
-                     jnp.einsum(spec, x, jnp.asarray(resize_matrix(n_in, n_out, method)), precision=hi))
+                x = (
+                    _pil_pass(x, n_in, n_out, spec)
+                    if quantize
+                    else jnp.einsum(
+                        spec, x, jnp.asarray(resize_matrix(n_in, n_out, method)), precision=hi
+                    )
+                )
         return x
     if method not in ("cv2_cubic", "cv2_area"):
         raise ValueError(f"method: expected one of {METHODS}, got {method!r}")
@@ -202,9 +214,13 @@ def _resize_float(x: jax.Array, size: tuple[int, int], method: str, quantize: bo
     # (cvRound / SIMD), except INTER_AREA's exact 2x2 fast path, which rounds (sum + 2) >> 2.
     # An axis of unchanged size has an identity matrix and is skipped.
     if ow != w:
-        x = jnp.einsum("...hwc,vw->...hvc", x, jnp.asarray(resize_matrix(w, ow, method)), precision=hi)
+        x = jnp.einsum(
+            "...hwc,vw->...hvc", x, jnp.asarray(resize_matrix(w, ow, method)), precision=hi
+        )
     if oh != h:
-        x = jnp.einsum("...hwc,uh->...uwc", x, jnp.asarray(resize_matrix(h, oh, method)), precision=hi)
+        x = jnp.einsum(
+            "...hwc,uh->...uwc", x, jnp.asarray(resize_matrix(h, oh, method)), precision=hi
+        )
     if not quantize:
         return x
     area_2x2 = method == "cv2_area" and (h, w) == (2 * oh, 2 * ow)
@@ -243,7 +259,9 @@ def preprocess_internvl(
     images: jax.Array, *, size: int = INTERNVL_SIZE, quantize: bool = True, dtype=jnp.float32
 ) -> jax.Array:
     """uint8 (..., H, W, 3) -> normalized (..., 448, 448, 3): InternVL's one-tile PIL bicubic resize."""
-    return normalize_images(resize_images(images, (size, size), "pil_bicubic", quantize=quantize), dtype)
+    return normalize_images(
+        resize_images(images, (size, size), "pil_bicubic", quantize=quantize), dtype
+    )
 
 
 def _nearest_multiple(x: int, p: int) -> int:
@@ -261,7 +279,12 @@ def da3_resize_plan(
     Python-rounded), then each side to its nearest multiple of `patch_size` (ties up), by cubic if
     any side grows, else area. Square 448 -> [((504, 504), 'cv2_cubic')].
     """
-    for name, v in (("height", height), ("width", width), ("process_res", process_res), ("patch_size", patch_size)):
+    for name, v in (
+        ("height", height),
+        ("width", width),
+        ("process_res", process_res),
+        ("patch_size", patch_size),
+    ):
         if not (isinstance(v, (int, np.integer)) and v > 0):
             raise ValueError(f"{name}: expected a positive int, got {v!r}")
     steps: list[tuple[tuple[int, int], str]] = []
@@ -290,6 +313,8 @@ def preprocess_da3(
     images = jnp.asarray(images)
     _check_images(images)
     x = images.astype(jnp.float32)
-    for size, method in da3_resize_plan(images.shape[-3], images.shape[-2], process_res, patch_size):
+    for size, method in da3_resize_plan(
+        images.shape[-3], images.shape[-2], process_res, patch_size
+    ):
         x = _resize_float(x, size, method, quantize)
     return normalize_images(x, dtype)

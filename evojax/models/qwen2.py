@@ -47,12 +47,14 @@ class LMConfig:
         return self.hidden // self.num_heads
 
     @classmethod
-    def full(cls, **kw) -> "LMConfig":
+    def full(cls, **kw) -> LMConfig:
         return cls(**kw)
 
     @classmethod
-    def tiny(cls, **kw) -> "LMConfig":
-        base = dict(vocab_size=151674, hidden=32, num_layers=2, num_heads=4, num_kv_heads=2, mlp_dim=48)
+    def tiny(cls, **kw) -> LMConfig:
+        base = dict(
+            vocab_size=151674, hidden=32, num_layers=2, num_heads=4, num_kv_heads=2, mlp_dim=48
+        )
         return cls(**{**base, **kw})
 
 
@@ -76,7 +78,9 @@ class Qwen2Attention(nn.Module):
     cfg: LMConfig
 
     @nn.compact
-    def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array], mask: jax.Array) -> jax.Array:
+    def __call__(
+        self, x: jax.Array, rope: tuple[jax.Array, jax.Array], mask: jax.Array
+    ) -> jax.Array:
         cfg = self.cfg
         kw = dict(dtype=cfg.dtype, param_dtype=cfg.param_dtype)
         hd = cfg.head_dim
@@ -85,11 +89,25 @@ class Qwen2Attention(nn.Module):
         v = Dense((cfg.num_kv_heads, hd), ("embed", "kv_heads", "head_dim"), name="v_proj", **kw)(x)
         q, k = apply_rope(q, *rope), apply_rope(k, *rope)
         key_mask = mask[:, None, None, :]  # (B, 1, 1, L)
-        y = attention(q, k, v, scale=hd ** -0.5, mask=key_mask, is_causal=True,
-                      implementation=cfg.attention_impl)
+        y = attention(
+            q,
+            k,
+            v,
+            scale=hd**-0.5,
+            mask=key_mask,
+            is_causal=True,
+            implementation=cfg.attention_impl,
+        )
         if cfg.mask_mode == "flash":
             y = jnp.where(mask[:, :, None, None], y, jnp.zeros_like(y))
-        return Dense(cfg.hidden, ("heads", "head_dim", "embed"), in_dims=2, use_bias=False, name="o_proj", **kw)(y)
+        return Dense(
+            cfg.hidden,
+            ("heads", "head_dim", "embed"),
+            in_dims=2,
+            use_bias=False,
+            name="o_proj",
+            **kw,
+        )(y)
 
 
 class Qwen2MLP(nn.Module):
@@ -108,9 +126,13 @@ class Qwen2Layer(nn.Module):
     cfg: LMConfig
 
     @nn.compact
-    def __call__(self, x: jax.Array, _unused: Any, rope: tuple[jax.Array, jax.Array], mask: jax.Array):
+    def __call__(
+        self, x: jax.Array, _unused: Any, rope: tuple[jax.Array, jax.Array], mask: jax.Array
+    ):
         cfg = self.cfg
-        norm = lambda name: RMSNorm(cfg.rms_eps, dtype=cfg.dtype, param_dtype=cfg.param_dtype, name=name)
+        norm = lambda name: RMSNorm(
+            cfg.rms_eps, dtype=cfg.dtype, param_dtype=cfg.param_dtype, name=name
+        )
         x = x + Qwen2Attention(cfg, name="self_attn")(norm("input_layernorm")(x), rope, mask)
         x = x + Qwen2MLP(cfg, name="mlp")(norm("post_attention_layernorm")(x))
         return x, None
@@ -123,9 +145,15 @@ class Qwen2Embed(nn.Module):
 
     @nn.compact
     def __call__(self, ids: jax.Array) -> jax.Array:
-        table = self.param("embedding", nn.with_logical_partitioning(nn.initializers.normal(0.02), ("vocab", "embed")),
-                           (self.cfg.vocab_size, self.cfg.hidden), self.cfg.param_dtype)
-        return embedding_lookup(jnp.asarray(table), ids, self.cfg.dtype)  # sorted-sum gradient (embedding.py)
+        table = self.param(
+            "embedding",
+            nn.with_logical_partitioning(nn.initializers.normal(0.02), ("vocab", "embed")),
+            (self.cfg.vocab_size, self.cfg.hidden),
+            self.cfg.param_dtype,
+        )
+        return embedding_lookup(
+            jnp.asarray(table), ids, self.cfg.dtype
+        )  # sorted-sum gradient (embedding.py)
 
 
 class Qwen2Decoder(nn.Module):
@@ -143,6 +171,15 @@ class Qwen2Decoder(nn.Module):
             raise ValueError(f"attention mask: expected shape {(b, length)}, got {mask.shape}")
         rope = rope_tables(length, cfg.head_dim, cfg.rope_theta)
         x = inputs_embeds.astype(cfg.dtype)
-        x = run_layers(Qwen2Layer, x, jnp.zeros((cfg.num_layers,)), rope, mask.astype(bool),
-                       num_layers=cfg.num_layers, scan=cfg.scan_layers, remat=cfg.remat, cfg=cfg)
+        x = run_layers(
+            Qwen2Layer,
+            x,
+            jnp.zeros((cfg.num_layers,)),
+            rope,
+            mask.astype(bool),
+            num_layers=cfg.num_layers,
+            scan=cfg.scan_layers,
+            remat=cfg.remat,
+            cfg=cfg,
+        )
         return RMSNorm(cfg.rms_eps, dtype=cfg.dtype, param_dtype=cfg.param_dtype, name="norm")(x)

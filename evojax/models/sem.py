@@ -38,15 +38,17 @@ class SEMConfig:
     param_dtype: Any = jnp.float32
 
     @classmethod
-    def full(cls, **kw) -> "SEMConfig":
+    def full(cls, **kw) -> SEMConfig:
         return cls(**kw)
 
     @classmethod
-    def tiny(cls, **kw) -> "SEMConfig":
+    def tiny(cls, **kw) -> SEMConfig:
         return cls(**{**dict(in_dim=24, embed_dim=16), **kw})
 
 
-def apply_film(h: jax.Array, gamma: jax.Array, beta: jax.Array, mode: FilmMode = "reference") -> jax.Array:
+def apply_film(
+    h: jax.Array, gamma: jax.Array, beta: jax.Array, mode: FilmMode = "reference"
+) -> jax.Array:
     """h (B, L, E) with gamma, beta (B, E) -> (B, L, E) in h's dtype (promoted with gamma's)."""
     if mode not in FILM_MODES:
         raise ValueError(f"mode must be 'reference' or 'one_plus', got {mode!r}")
@@ -78,13 +80,14 @@ class SEM(nn.Module):
         kw = dict(dtype=cfg.dtype, param_dtype=cfg.param_dtype)
         y = Dense(cfg.embed_dim, ("da3_embed", "embed"), init="torch", name="proj", **kw)(z)
         y = LayerNorm(cfg.norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype, name="norm")(
-            jax.nn.relu(y))
+            jax.nn.relu(y)
+        )
         valid = view_mask.astype(bool)
         valid = jnp.where(jnp.any(valid, axis=1, keepdims=True), valid, True).astype(jnp.float32)
         pooled = jnp.einsum("bvte,bv->be", y, valid) / (t * jnp.sum(valid, axis=1, keepdims=True))
         init = "zeros" if cfg.film_mode == "one_plus" else "torch"
         c = Dense(2 * cfg.embed_dim, ("embed", "film"), init=init, name="proj_c", **kw)(pooled)
-        return c[:, : cfg.embed_dim], c[:, cfg.embed_dim:]
+        return c[:, : cfg.embed_dim], c[:, cfg.embed_dim :]
 
     def film(self, h: jax.Array, gamma: jax.Array, beta: jax.Array) -> jax.Array:
         """`apply_film` with this config's mode."""

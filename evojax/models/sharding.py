@@ -8,7 +8,7 @@ mesh axis stays replicated for that leaf.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 import numpy as np
@@ -49,7 +49,9 @@ def make_mesh(shape: Sequence[int] = (-1, 1, 1), devices=None) -> Mesh:
     devices = list(jax.devices() if devices is None else devices)
     shape = list(shape)
     if len(shape) != len(MESH_AXES):
-        raise ValueError(f"mesh shape {shape} must have {len(MESH_AXES)} entries for axes {MESH_AXES}")
+        raise ValueError(
+            f"mesh shape {shape} must have {len(MESH_AXES)} entries for axes {MESH_AXES}"
+        )
     if shape.count(-1) > 1:
         raise ValueError(f"mesh shape {shape}: at most one -1")
     known = int(np.prod([s for s in shape if s != -1]))
@@ -58,13 +60,19 @@ def make_mesh(shape: Sequence[int] = (-1, 1, 1), devices=None) -> Mesh:
             raise ValueError(f"mesh shape {shape} does not divide {len(devices)} devices")
         shape[shape.index(-1)] = len(devices) // known
     if -1 not in shape and int(np.prod(shape)) < len(devices):
-        devices = devices[: int(np.prod(shape))]  # a fully specified smaller mesh uses the first devices
+        devices = devices[
+            : int(np.prod(shape))
+        ]  # a fully specified smaller mesh uses the first devices
     if int(np.prod(shape)) != len(devices):
-        raise ValueError(f"mesh shape {shape} needs {int(np.prod(shape))} devices, have {len(devices)}")
+        raise ValueError(
+            f"mesh shape {shape} needs {int(np.prod(shape))} devices, have {len(devices)}"
+        )
     return Mesh(np.asarray(devices).reshape(shape), MESH_AXES)
 
 
-def _spec_for(names: Sequence[str | None], shape: Sequence[int], mesh: Mesh, rules) -> PartitionSpec:
+def _spec_for(
+    names: Sequence[str | None], shape: Sequence[int], mesh: Mesh, rules
+) -> PartitionSpec:
     table = dict(rules)
     used: set[str] = set()
     out = []
@@ -89,4 +97,6 @@ def param_shardings(boxed_params, mesh: Mesh, rules=LOGICAL_AXIS_RULES):
             return NamedSharding(mesh, _spec_for(leaf.names, leaf.value.shape, mesh, rules))
         return NamedSharding(mesh, PartitionSpec())
 
-    return jax.tree_util.tree_map(one, boxed_params, is_leaf=lambda l: isinstance(l, meta.Partitioned))
+    return jax.tree_util.tree_map(
+        one, boxed_params, is_leaf=lambda l: isinstance(l, meta.Partitioned)
+    )

@@ -5,9 +5,15 @@ Names resolve on first use, so `evojax.serving.testing` / `.policy` import witho
 import importlib
 
 _EXPORTS = {
-    "InProcessReference": "client", "PolicyClient": "client", "ReferenceClient": "client",
-    "ServerError": "client", "Observation": "policy", "Policy": "policy", "RequestError": "policy",
-    "ServingOptions": "policy", "PolicyServer": "server",
+    "InProcessReference": "client",
+    "PolicyClient": "client",
+    "ReferenceClient": "client",
+    "ServerError": "client",
+    "Observation": "policy",
+    "Policy": "policy",
+    "RequestError": "policy",
+    "ServingOptions": "policy",
+    "PolicyServer": "server",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -94,11 +94,18 @@ P_MAX = 100_000_000
 class ReferenceClient(_Connection):
     """Reference JSON protocol: `client(request_dict)` -> (H, D) float array."""
 
-    def __init__(self, url: str, timeout: float | None = 300.0, compression: str | None = None,
-                 token: str | None = None):
+    def __init__(
+        self,
+        url: str,
+        timeout: float | None = 300.0,
+        compression: str | None = None,
+        token: str | None = None,
+    ):
         # compression="deflate" is what the reference's clients negotiate (websockets' default); off by
         # default here since deflating ~9 MB of JSON per request costs about a second of CPU
-        self.ws = connect(url, token, max_size=2 * P_MAX, open_timeout=timeout, compression=compression)
+        self.ws = connect(
+            url, token, max_size=2 * P_MAX, open_timeout=timeout, compression=compression
+        )
         self.timeout = timeout
 
     def send_raw(self, text: str) -> str:

@@ -11,8 +11,23 @@ import msgpack
 import numpy as np
 
 EXT_NDARRAY = 42
-ALLOWED_DTYPES = frozenset(["bool", "uint8", "int8", "uint16", "int16", "uint32", "int32", "uint64", "int64",
-                            "float16", "float32", "float64", "bfloat16"])
+ALLOWED_DTYPES = frozenset(
+    [
+        "bool",
+        "uint8",
+        "int8",
+        "uint16",
+        "int16",
+        "uint32",
+        "int32",
+        "uint64",
+        "int64",
+        "float16",
+        "float32",
+        "float64",
+        "bfloat16",
+    ]
+)
 
 
 class CodecError(ValueError):
@@ -24,6 +39,7 @@ def _dtype_of(name: str) -> np.dtype:
         raise CodecError(f"array dtype {name!r} not allowed (allowed: {sorted(ALLOWED_DTYPES)})")
     if name == "bfloat16":
         import ml_dtypes
+
         return np.dtype(ml_dtypes.bfloat16)
     return np.dtype(name)
 
@@ -52,7 +68,9 @@ def _ext_hook(code: int, data: bytes):
         raise CodecError(f"malformed array payload: {e}") from e
     n = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
     if any(s < 0 for s in shape) or len(buf) != n:
-        raise CodecError(f"array payload has {len(buf)} bytes, dtype {name} shape {shape} needs {n}")
+        raise CodecError(
+            f"array payload has {len(buf)} bytes, dtype {name} shape {shape} needs {n}"
+        )
     return np.frombuffer(buf, dt).reshape(shape)
 
 

@@ -17,7 +17,7 @@ import json
 import os
 import threading
 import time
-from typing import Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -31,21 +31,24 @@ RETURN_NORMALIZED_ENV = "EVO_DEPTH_RETURN_NORMALIZED_ACTIONS"
 class ServingOptions:
     """Serving knobs; the defaults reproduce the reference server and its quirks
     (docs/serving.md)."""
-    image_size: int = 448               # host resize target (cv2 INTER_LINEAR), as the reference
-    seq_len: int | None = None          # prompt length; None: the checkpoint's training length, else 1024
-    pad_state_before_norm: bool = True  # reference quirk: zero-pad to state_dim, then normalize (pads -> -1)
-    swap_rb: bool = True                # reference quirk: reference protocol treats images as BGR and swaps
-    denormalize: bool = True            # reply in robot units (off: EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1)
+
+    image_size: int = 448  # host resize target (cv2 INTER_LINEAR), as the reference
+    seq_len: int | None = None  # prompt length; None: the checkpoint's training length, else 1024
+    pad_state_before_norm: bool = (
+        True  # reference quirk: zero-pad to state_dim, then normalize (pads -> -1)
+    )
+    swap_rb: bool = True  # reference quirk: reference protocol treats images as BGR and swaps
+    denormalize: bool = True  # reply in robot units (off: EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1)
     batch_sizes: tuple[int, ...] = (1,)  # compiled batch buckets; larger batches are split
-    seed: int = 0                       # first server-drawn seed (request k gets seed + k)
-    fixed_seed: bool = False            # every seedless request uses `seed` (deterministic serving)
-    embodiment: str | None = None       # norm_stats key; None: the only one
-    attention: str = "auto"             # 'auto' (cuDNN on GPUs for bf16/fp16 models) | 'xla' | 'cudnn'
-    strict_prompts: bool = False        # reject empty instructions (the reference serves them as "")
+    seed: int = 0  # first server-drawn seed (request k gets seed + k)
+    fixed_seed: bool = False  # every seedless request uses `seed` (deterministic serving)
+    embodiment: str | None = None  # norm_stats key; None: the only one
+    attention: str = "auto"  # 'auto' (cuDNN on GPUs for bf16/fp16 models) | 'xla' | 'cudnn'
+    strict_prompts: bool = False  # reject empty instructions (the reference serves them as "")
     warmup: bool = True
 
     @staticmethod
-    def from_env(**kw) -> "ServingOptions":
+    def from_env(**kw) -> ServingOptions:
         """Options with `denormalize` off when EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1 (as the reference)."""
         if os.environ.get(RETURN_NORMALIZED_ENV, "0") == "1":
             kw.setdefault("denormalize", False)
@@ -75,11 +78,11 @@ def is_empty_prompt(prompt: str) -> bool:
 
 @dataclasses.dataclass
 class Observation:
-    images: np.ndarray          # uint8 (V, S, S, 3) RGB at options.image_size
-    image_mask: np.ndarray      # bool (V,)
+    images: np.ndarray  # uint8 (V, S, S, 3) RGB at options.image_size
+    image_mask: np.ndarray  # bool (V,)
     prompt: str
-    state: np.ndarray           # float32 (d,) raw (unnormalized), d <= state_dim
-    action_mask: np.ndarray     # bool (D,)
+    state: np.ndarray  # float32 (d,) raw (unnormalized), d <= state_dim
+    action_mask: np.ndarray  # bool (D,)
     seed: int | None = None
     noise: np.ndarray | None = None  # float32 (H*D,) start of the Euler integration
 
@@ -106,13 +109,14 @@ def stats_id(stats: Mapping | None) -> str | None:
 def _pad(v, n: int) -> np.ndarray:
     v = np.asarray(v, np.float32).reshape(-1)
     out = np.zeros(max(n, v.shape[0]), np.float32)
-    out[:v.shape[0]] = v
+    out[: v.shape[0]] = v
     return out[:n] if v.shape[0] <= n else v
 
 
 def load_serving_checkpoint(path: str):
     """-> (cfg, variables, norm_stats, tokenizer reference) via evojax.convert.checkpoint."""
     from evojax.convert.checkpoint import load_checkpoint
+
     cfg, variables, stats = load_checkpoint(path)
     tok = None
     tp = os.path.join(path, "tokenizer.json")
@@ -124,6 +128,7 @@ def load_serving_checkpoint(path: str):
 
 def _load_tokenizer(ref: str | None):
     from evojax.data.tokenizer import load_tokenizer
+
     if ref and os.path.exists(os.path.expanduser(ref)):
         return load_tokenizer(ref)
     return load_tokenizer()  # hub names: the offline-built InternVL3-1B tokenizer
@@ -132,8 +137,14 @@ def _load_tokenizer(ref: str | None):
 class Policy:
     """A checkpoint compiled for serving. Thread-safe `infer` (one device call at a time)."""
 
-    def __init__(self, cfg, variables, norm_stats: Mapping | None, tokenizer=None,
-                 options: ServingOptions | None = None):
+    def __init__(
+        self,
+        cfg,
+        variables,
+        norm_stats: Mapping | None,
+        tokenizer=None,
+        options: ServingOptions | None = None,
+    ):
         import jax
         import jax.numpy as jnp
         from flax.core import meta
@@ -144,18 +155,25 @@ class Policy:
         from evojax.models.layers import resolve_attention_pair
 
         options = options or ServingOptions()
-        self.cfg = cfg = cfg.with_attention(*resolve_attention_pair(options.attention, cfg.backbone.vision.dtype))
+        self.cfg = cfg = cfg.with_attention(
+            *resolve_attention_pair(options.attention, cfg.backbone.vision.dtype)
+        )
         self.options = options
         if self.options.seq_len is None:
             from evojax.convert.checkpoint import REFERENCE_PROMPT_LENGTH
+
             self.options = dataclasses.replace(self.options, seq_len=REFERENCE_PROMPT_LENGTH)
         e = cfg.expert
         self.horizon, self.action_dim, self.state_dim = e.horizon, e.per_action_dim, e.state_dim
         self.num_views = cfg.backbone.max_views
         self.norm_stats = norm_stats
         self.embodiment, self._state_stats, self._action_stats = self._pick_stats(norm_stats)
-        self.prompts = PromptBuilder(tokenizer if tokenizer is not None else _load_tokenizer(None), self.num_views,
-                                     cfg.backbone.vision.tokens_per_image, self.options.seq_len)
+        self.prompts = PromptBuilder(
+            tokenizer if tokenizer is not None else _load_tokenizer(None),
+            self.num_views,
+            cfg.backbone.vision.tokens_per_image,
+            self.options.seq_len,
+        )
         self._prompt_cache: dict = {}
         self.batch_sizes = tuple(sorted(set(int(b) for b in self.options.batch_sizes)))
         if not self.batch_sizes or self.batch_sizes[0] < 1:
@@ -164,11 +182,30 @@ class Policy:
         model = ed.EvoDepth(cfg)
         n = self.horizon * self.action_dim
 
-        def run(variables, images, image_mask, input_ids, attention_mask, state, action_mask, seeds, noise, use_noise):
-            drawn = jax.vmap(lambda s: flow_matching.sample_noise(jax.random.key(s), (1, n))[0])(seeds)
+        def run(
+            variables,
+            images,
+            image_mask,
+            input_ids,
+            attention_mask,
+            state,
+            action_mask,
+            seeds,
+            noise,
+            use_noise,
+        ):
+            drawn = jax.vmap(lambda s: flow_matching.sample_noise(jax.random.key(s), (1, n))[0])(
+                seeds
+            )
             x0 = jnp.where(use_noise[:, None], noise, drawn)
-            obs = dict(images=images, image_mask=image_mask, input_ids=input_ids, attention_mask=attention_mask,
-                       state=state, action_mask=action_mask)
+            obs = dict(
+                images=images,
+                image_mask=image_mask,
+                input_ids=input_ids,
+                attention_mask=attention_mask,
+                state=state,
+                action_mask=action_mask,
+            )
             return ed.sample_chunk(model, variables, obs, x0=x0, num_steps=cfg.num_inference_steps)
 
         self._run = jax.jit(run)
@@ -179,23 +216,39 @@ class Policy:
             self.warmup()
 
     @classmethod
-    def from_checkpoint(cls, path: str, options: ServingOptions | None = None, tokenizer=None) -> "Policy":
+    def from_checkpoint(
+        cls, path: str, options: ServingOptions | None = None, tokenizer=None
+    ) -> Policy:
         from evojax.convert.checkpoint import prompt_length
 
         cfg, variables, stats, tok_ref = load_serving_checkpoint(path)
         options = options or ServingOptions()
         if options.seq_len is None:  # the length the weights were trained with
             options = dataclasses.replace(options, seq_len=prompt_length(path))
-        return cls(cfg, variables, stats, tokenizer if tokenizer is not None else _load_tokenizer(tok_ref), options)
+        return cls(
+            cfg,
+            variables,
+            stats,
+            tokenizer if tokenizer is not None else _load_tokenizer(tok_ref),
+            options,
+        )
 
-    _HOST_OPTIONS = ("pad_state_before_norm", "swap_rb", "denormalize", "seed", "fixed_seed",
-                     "strict_prompts")
+    _HOST_OPTIONS = (
+        "pad_state_before_norm",
+        "swap_rb",
+        "denormalize",
+        "seed",
+        "fixed_seed",
+        "strict_prompts",
+    )
 
-    def with_options(self, **changes) -> "Policy":
+    def with_options(self, **changes) -> Policy:
         """A view sharing this policy's compiled program and weights with other host-side options."""
         bad = sorted(set(changes) - set(self._HOST_OPTIONS))
         if bad:
-            raise ValueError(f"with_options: {bad} need a new Policy (only {self._HOST_OPTIONS} are host-side)")
+            raise ValueError(
+                f"with_options: {bad} need a new Policy (only {self._HOST_OPTIONS} are host-side)"
+            )
         p = object.__new__(Policy)
         p.__dict__.update(self.__dict__)
         p.options = dataclasses.replace(self.options, **changes)
@@ -219,7 +272,9 @@ class Policy:
             padded = nz.pad_last(state, self.state_dim, "state")[0]
             st = {k: _pad(self._state_stats[k], self.state_dim) for k in ("min", "max")}
             return nz.normalize(padded, st, "bounds", "state")
-        return nz.pad_last(nz.normalize(state, self._state_stats, "bounds", "state"), self.state_dim, "state")[0]
+        return nz.pad_last(
+            nz.normalize(state, self._state_stats, "bounds", "state"), self.state_dim, "state"
+        )[0]
 
     def denormalize_actions(self, actions: np.ndarray) -> np.ndarray:
         """(..., D) normalized -> robot units on all D dims (stats zero-padded, as the reference)."""
@@ -235,17 +290,25 @@ class Policy:
         v, s = self.num_views, self.options.image_size
         check_prompt(obs.prompt, self.options.strict_prompts, f"{what}.prompt")
         if obs.images.shape != (v, s, s, 3) or obs.images.dtype != np.uint8:
-            raise RequestError(f"{what}.images: expected uint8 {(v, s, s, 3)}, "
-                               f"got {obs.images.dtype} {obs.images.shape}")
+            raise RequestError(
+                f"{what}.images: expected uint8 {(v, s, s, 3)}, "
+                f"got {obs.images.dtype} {obs.images.shape}"
+            )
         if obs.image_mask.shape != (v,):
-            raise RequestError(f"{what}.image_mask: expected {v} entries, got shape {obs.image_mask.shape}")
+            raise RequestError(
+                f"{what}.image_mask: expected {v} entries, got shape {obs.image_mask.shape}"
+            )
         if obs.state.ndim != 1 or obs.state.shape[0] > self.state_dim:
-            raise RequestError(f"{what}.state: expected at most {self.state_dim} values, got shape {obs.state.shape}")
+            raise RequestError(
+                f"{what}.state: expected at most {self.state_dim} values, got shape {obs.state.shape}"
+            )
         if not np.all(np.isfinite(obs.state)):
             raise RequestError(f"{what}.state: contains non-finite values (NaN or inf)")
         if obs.action_mask.shape != (self.action_dim,):
-            raise RequestError(f"{what}.action_mask: expected {self.action_dim} entries, "
-                               f"got shape {obs.action_mask.shape}")
+            raise RequestError(
+                f"{what}.action_mask: expected {self.action_dim} entries, "
+                f"got shape {obs.action_mask.shape}"
+            )
         if obs.noise is not None:
             check_noise(obs.noise, self.horizon * self.action_dim, f"{what}.noise")
 
@@ -289,7 +352,7 @@ class Policy:
             out, timing = [], {"prepare_ms": 0.0, "device_ms": 0.0, "post_ms": 0.0, "buckets": []}
             big = self.batch_sizes[-1]
             for start in range(0, len(observations), big):
-                a, t = self._infer_bucket(observations[start:start + big])
+                a, t = self._infer_bucket(observations[start : start + big])
                 out.append(a)
                 for k in ("prepare_ms", "device_ms", "post_ms"):
                     timing[k] += t[k]
@@ -309,10 +372,20 @@ class Policy:
             if o.noise is not None:
                 noise[i], use[i] = o.noise, True
             else:
-                seeds[i] = np.uint32((o.seed if o.seed is not None else self._next_seed()) % (1 << 32))
-        arrays = [np.stack([o.images for o in obs]), np.stack([o.image_mask for o in obs]).astype(bool), ids, attn,
-                  np.stack([self.normalize_state(o.state) for o in obs]),
-                  np.stack([o.action_mask for o in obs]).astype(bool), seeds, noise, use]
+                seeds[i] = np.uint32(
+                    (o.seed if o.seed is not None else self._next_seed()) % (1 << 32)
+                )
+        arrays = [
+            np.stack([o.images for o in obs]),
+            np.stack([o.image_mask for o in obs]).astype(bool),
+            ids,
+            attn,
+            np.stack([self.normalize_state(o.state) for o in obs]),
+            np.stack([o.action_mask for o in obs]).astype(bool),
+            seeds,
+            noise,
+            use,
+        ]
         if bucket > b:  # pad by repeating the last row
             arrays = [np.concatenate([x, np.repeat(x[-1:], bucket - b, 0)]) for x in arrays]
         t1 = time.perf_counter()
@@ -320,13 +393,23 @@ class Policy:
         t2 = time.perf_counter()
         actions = self.denormalize_actions(actions.astype(np.float32))
         t3 = time.perf_counter()
-        return actions, {"prepare_ms": 1e3 * (t1 - t0), "device_ms": 1e3 * (t2 - t1), "post_ms": 1e3 * (t3 - t2),
-                         "bucket": bucket}
+        return actions, {
+            "prepare_ms": 1e3 * (t1 - t0),
+            "device_ms": 1e3 * (t2 - t1),
+            "post_ms": 1e3 * (t3 - t2),
+            "bucket": bucket,
+        }
 
     def dummy_observation(self) -> Observation:
         s, v = self.options.image_size, self.num_views
-        return Observation(np.zeros((v, s, s, 3), np.uint8), np.array([True] + [False] * (v - 1)), "warm up",
-                           np.zeros((min(8, self.state_dim),), np.float32), np.ones((self.action_dim,), bool), seed=0)
+        return Observation(
+            np.zeros((v, s, s, 3), np.uint8),
+            np.array([True] + [False] * (v - 1)),
+            "warm up",
+            np.zeros((min(8, self.state_dim),), np.float32),
+            np.ones((self.action_dim,), bool),
+            seed=0,
+        )
 
     def warmup(self) -> float:
         """Compiles every bucket on a dummy request; -> seconds spent."""
@@ -342,15 +425,28 @@ class Policy:
     def metadata(self) -> dict:
         """What the msgpack protocol sends on connect."""
         from evojax.convert.checkpoint import config_to_dict
+
         o = self.options
-        return {"horizon": self.horizon, "action_dim": self.action_dim, "state_dim": self.state_dim,
-                "num_views": self.num_views, "image_size": o.image_size, "seq_len": o.seq_len,
-                "attention": self.cfg.backbone.vision.attention_impl or "xla",
-                "num_inference_steps": self.cfg.num_inference_steps, "batch_sizes": list(self.batch_sizes),
-                "embodiment": self.embodiment, "norm_stats_id": stats_id(self.norm_stats),
-                "quirks": {"pad_state_before_norm": o.pad_state_before_norm, "swap_rb": o.swap_rb,
-                           "denormalize": o.denormalize and self._action_stats is not None},
-                "model_config": config_to_dict(self.cfg), "compile_s": self.compile_s}
+        return {
+            "horizon": self.horizon,
+            "action_dim": self.action_dim,
+            "state_dim": self.state_dim,
+            "num_views": self.num_views,
+            "image_size": o.image_size,
+            "seq_len": o.seq_len,
+            "attention": self.cfg.backbone.vision.attention_impl or "xla",
+            "num_inference_steps": self.cfg.num_inference_steps,
+            "batch_sizes": list(self.batch_sizes),
+            "embodiment": self.embodiment,
+            "norm_stats_id": stats_id(self.norm_stats),
+            "quirks": {
+                "pad_state_before_norm": o.pad_state_before_norm,
+                "swap_rb": o.swap_rb,
+                "denormalize": o.denormalize and self._action_stats is not None,
+            },
+            "model_config": config_to_dict(self.cfg),
+            "compile_s": self.compile_s,
+        }
 
 
 def as_bool_mask(x, n: int, what: str) -> np.ndarray:
@@ -391,12 +487,15 @@ def make_noise(x, n: int, what: str = "noise") -> np.ndarray | None:
 def check_noise(a: np.ndarray, n: int, what: str = "noise") -> np.ndarray:
     """RequestError unless `a` is n finite numbers (H*D flattened), naming what is wrong."""
     if a.shape != (n,):
-        raise RequestError(f"{what}: expected {n} numbers (horizon x action_dim), got shape {a.shape}")
+        raise RequestError(
+            f"{what}: expected {n} numbers (horizon x action_dim), got shape {a.shape}"
+        )
     finite = np.isfinite(a)
     if not finite.all():
         bad = np.flatnonzero(~finite)
-        raise RequestError(f"{what}: {bad.size} non-finite value(s) (NaN or inf), "
-                           f"first at index {int(bad[0])}")
+        raise RequestError(
+            f"{what}: {bad.size} non-finite value(s) (NaN or inf), first at index {int(bad[0])}"
+        )
     return a
 
 
@@ -406,4 +505,3 @@ def parse_seed(x, what: str = "seed") -> int | None:
     if isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 0:
         raise RequestError(f"{what}: expected a non-negative int, got {x!r}")
     return int(x)
-

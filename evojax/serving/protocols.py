@@ -55,6 +55,7 @@ TOKEN_ENV = "EVOJAX_SERVER_TOKEN"  # the shared token of server and clients (--t
 @dataclasses.dataclass(frozen=True)
 class RequestSpec:
     """What decoding a request needs to know of the served policy (picklable)."""
+
     num_views: int
     image_size: int
     swap_rb: bool
@@ -64,10 +65,17 @@ class RequestSpec:
     max_observations: int = MAX_OBSERVATIONS
 
     @staticmethod
-    def of(policy: Policy, **kw) -> "RequestSpec":
+    def of(policy: Policy, **kw) -> RequestSpec:
         o = policy.options
-        return RequestSpec(policy.num_views, o.image_size, o.swap_rb, policy.action_dim, policy.horizon,
-                           o.strict_prompts, **kw)
+        return RequestSpec(
+            policy.num_views,
+            o.image_size,
+            o.swap_rb,
+            policy.action_dim,
+            policy.horizon,
+            o.strict_prompts,
+            **kw,
+        )
 
 
 def _spec(x) -> RequestSpec:
@@ -80,6 +88,7 @@ def _swap(img: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------- reference
 
+
 def decode_reference(message: str | bytes) -> dict:
     """JSON text -> dict (RequestError on bad JSON or a non-object)."""
     try:
@@ -87,7 +96,9 @@ def decode_reference(message: str | bytes) -> dict:
     except (ValueError, UnicodeDecodeError) as e:
         raise RequestError(f"bad JSON: {e}") from e
     if not isinstance(data, dict):
-        raise RequestError(f"expected a JSON object with fields {list(REFERENCE_FIELDS)}, got {type(data).__name__}")
+        raise RequestError(
+            f"expected a JSON object with fields {list(REFERENCE_FIELDS)}, got {type(data).__name__}"
+        )
     return data
 
 
@@ -109,12 +120,16 @@ def reference_image(im, what: str = "image") -> np.ndarray:
         if frac.any():
             bad = a.reshape(-1)[int(np.argmax(frac.reshape(-1)))]
             fin = a[np.isfinite(a)]
-            hint = " (an image scaled to [0, 1]? send round(255 * x))" if (
-                fin.size and fin.min() >= 0 and fin.max() <= 1) else ""
+            hint = (
+                " (an image scaled to [0, 1]? send round(255 * x))"
+                if (fin.size and fin.min() >= 0 and fin.max() <= 1)
+                else ""
+            )
             raise RequestError(f"{what}: pixel values must be integers 0..255, got {bad!r}{hint}")
     if a.size and (a.min() < 0 or a.max() > 255):
-        raise RequestError(f"{what}: pixel values must be in 0..255, "
-                           f"got min {a.min()!r}, max {a.max()!r}")
+        raise RequestError(
+            f"{what}: pixel values must be in 0..255, got min {a.min()!r}, max {a.max()!r}"
+        )
     return a.astype(np.uint8)
 
 
@@ -127,17 +142,23 @@ def reference_observation(data: dict, spec: RequestSpec | Policy) -> Observation
     v = spec.num_views
     imgs = data["image"]
     if not isinstance(imgs, list) or len(imgs) != v:
-        raise RequestError(f"image: expected a list of exactly {v} images, got "
-                           f"{len(imgs) if isinstance(imgs, list) else type(imgs).__name__}")
+        raise RequestError(
+            f"image: expected a list of exactly {v} images, got "
+            f"{len(imgs) if isinstance(imgs, list) else type(imgs).__name__}"
+        )
     views = []
     for i, im in enumerate(imgs):
         a = resize_view(reference_image(im, f"image[{i}]"), spec.image_size, f"image[{i}]")
         views.append(_swap(a) if spec.swap_rb else a)
     prompt = check_prompt(data["prompt"], spec.strict_prompts, "prompt")
-    return Observation(np.stack(views), as_bool_mask(data["image_mask"], v, "image_mask"), prompt,
-                       as_state(data["state"]),
-                       as_bool_mask(data["action_mask"], spec.action_dim, "action_mask"),
-                       seed=parse_seed(data.get("seed"), "seed"))
+    return Observation(
+        np.stack(views),
+        as_bool_mask(data["image_mask"], v, "image_mask"),
+        prompt,
+        as_state(data["state"]),
+        as_bool_mask(data["action_mask"], spec.action_dim, "action_mask"),
+        seed=parse_seed(data.get("seed"), "seed"),
+    )
 
 
 def encode_reference_reply(actions: np.ndarray) -> str:
@@ -151,9 +172,16 @@ def reference_error(msg: str) -> str:
 
 # ---------------------------------------------------------------------------------------- msgpack
 
+
 def metadata_message(policy: Policy) -> bytes:
-    return codec.packb({"type": "metadata", "protocol": MSGPACK_PROTOCOL, "version": MSGPACK_VERSION,
-                        **policy.metadata()})
+    return codec.packb(
+        {
+            "type": "metadata",
+            "protocol": MSGPACK_PROTOCOL,
+            "version": MSGPACK_VERSION,
+            **policy.metadata(),
+        }
+    )
 
 
 def decode_msgpack(message: bytes | str) -> dict:
@@ -170,14 +198,19 @@ def decode_msgpack(message: bytes | str) -> dict:
 
 def _views(x, spec: RequestSpec, what: str) -> tuple[np.ndarray, int]:
     s, v = spec.image_size, spec.num_views
-    if isinstance(x, np.ndarray) and x.ndim == 4:
-        items = list(x)
-    elif isinstance(x, (list, tuple)) and all(isinstance(i, np.ndarray) for i in x):
+    if (
+        isinstance(x, np.ndarray)
+        and x.ndim == 4
+        or isinstance(x, (list, tuple))
+        and all(isinstance(i, np.ndarray) for i in x)
+    ):
         items = list(x)
     elif isinstance(x, np.ndarray) and x.ndim == 3:
         items = [x]
     else:
-        raise RequestError(f"{what}: expected a uint8 array (V, H, W, 3) or a list of (H, W, 3) arrays")
+        raise RequestError(
+            f"{what}: expected a uint8 array (V, H, W, 3) or a list of (H, W, 3) arrays"
+        )
     if not 1 <= len(items) <= v:
         raise RequestError(f"{what}: {len(items)} views, expected 1..{v}")
     out = np.zeros((v, s, s, 3), np.uint8)
@@ -187,14 +220,18 @@ def _views(x, spec: RequestSpec, what: str) -> tuple[np.ndarray, int]:
     return out, len(items)
 
 
-def msgpack_observation(d: Any, spec: RequestSpec | Policy, what: str = "observation") -> Observation:
+def msgpack_observation(
+    d: Any, spec: RequestSpec | Policy, what: str = "observation"
+) -> Observation:
     spec = _spec(spec)
     if not isinstance(d, dict):
         raise RequestError(f"{what}: expected a map, got {type(d).__name__}")
     for k in ("images", "prompt", "state"):
         if k not in d:
             raise RequestError(f"{what}: missing field {k!r}")
-    unknown = sorted(set(d) - {"images", "prompt", "state", "image_mask", "action_mask", "seed", "noise"})
+    unknown = sorted(
+        set(d) - {"images", "prompt", "state", "image_mask", "action_mask", "seed", "noise"}
+    )
     if unknown:
         raise RequestError(f"{what}: unknown field(s) {unknown}")
     images, n = _views(d["images"], spec, f"{what}.images")
@@ -206,12 +243,21 @@ def msgpack_observation(d: Any, spec: RequestSpec | Policy, what: str = "observa
         mask = np.zeros((v,), bool)
         mask[:n] = m
     am = d.get("action_mask")
-    am = np.ones((spec.action_dim,), bool) if am is None else as_bool_mask(am, spec.action_dim,
-                                                                          f"{what}.action_mask")
+    am = (
+        np.ones((spec.action_dim,), bool)
+        if am is None
+        else as_bool_mask(am, spec.action_dim, f"{what}.action_mask")
+    )
     prompt = check_prompt(d["prompt"], spec.strict_prompts, f"{what}.prompt")
-    return Observation(images, mask, prompt, as_state(d["state"], f"{what}.state"), am,
-                       seed=parse_seed(d.get("seed"), f"{what}.seed"),
-                       noise=make_noise(d.get("noise"), spec.horizon * spec.action_dim, f"{what}.noise"))
+    return Observation(
+        images,
+        mask,
+        prompt,
+        as_state(d["state"], f"{what}.state"),
+        am,
+        seed=parse_seed(d.get("seed"), f"{what}.seed"),
+        noise=make_noise(d.get("noise"), spec.horizon * spec.action_dim, f"{what}.noise"),
+    )
 
 
 def msgpack_observations(data: dict, spec: RequestSpec | Policy) -> list[Observation]:
@@ -221,16 +267,19 @@ def msgpack_observations(data: dict, spec: RequestSpec | Policy) -> list[Observa
         if not isinstance(obs, (list, tuple)) or not obs:
             raise RequestError("observations: expected a non-empty list")
         if len(obs) > spec.max_observations:
-            raise RequestError(f"observations: {len(obs)} in one request, the server takes at most "
-                               f"{spec.max_observations} (--max-observations)")
+            raise RequestError(
+                f"observations: {len(obs)} in one request, the server takes at most "
+                f"{spec.max_observations} (--max-observations)"
+            )
         return [msgpack_observation(o, spec, f"observations[{i}]") for i, o in enumerate(obs)]
     if "observation" in data:
         return [msgpack_observation(data["observation"], spec)]
     raise RequestError("missing field 'observations' (or 'observation')")
 
 
-def decode_request(protocol: str, message: str | bytes,
-                   spec: RequestSpec) -> tuple[list[Observation], Any, float]:
+def decode_request(
+    protocol: str, message: str | bytes, spec: RequestSpec
+) -> tuple[list[Observation], Any, float]:
     """One websocket message -> (observations, request id or None, decode_ms).
 
     Raises RequestError naming the problem, with `request_id` set when the message carried one."""
@@ -255,8 +304,14 @@ def decode_request(protocol: str, message: str | bytes,
 
 
 def msgpack_reply(actions: np.ndarray, timing: dict, request_id=None) -> bytes:
-    return codec.packb({"type": "actions", "id": request_id, "actions": np.asarray(actions, np.float32),
-                        "timing": timing})
+    return codec.packb(
+        {
+            "type": "actions",
+            "id": request_id,
+            "actions": np.asarray(actions, np.float32),
+            "timing": timing,
+        }
+    )
 
 
 def msgpack_error(msg: str, request_id=None) -> bytes:

@@ -88,15 +88,17 @@ class Batcher:
                     break
                 try:
                     items.append(await asyncio.wait_for(self.queue.get(), left))
-                except asyncio.TimeoutError:
+                except TimeoutError:
                     break
             items = [it for it in items if not it[1].done()]  # callers that went away
             if not items:
                 continue
             t_start = time.perf_counter()
             try:
-                actions, timing = await loop.run_in_executor(self.device, self.policy.infer, [it[0] for it in items])
-            except Exception as e:  # noqa: BLE001 - forwarded to every waiting request
+                actions, timing = await loop.run_in_executor(
+                    self.device, self.policy.infer, [it[0] for it in items]
+                )
+            except Exception as e:
                 for _, f, _ in items:
                     if not f.done():
                         f.set_exception(e)
@@ -104,7 +106,12 @@ class Batcher:
             self.batches += 1
             for i, (_, f, t_q) in enumerate(items):
                 if not f.done():
-                    f.set_result((actions[i], {**timing, "queue_ms": 1e3 * (t_start - t_q), "batch_size": len(items)}))
+                    f.set_result(
+                        (
+                            actions[i],
+                            {**timing, "queue_ms": 1e3 * (t_start - t_q), "batch_size": len(items)},
+                        )
+                    )
 
 
 class PolicyServer:
@@ -116,12 +123,22 @@ class PolicyServer:
     server with decoder processes must do so under `if __name__ == "__main__":`, as multiprocessing's
     spawn re-imports it). compression: None or "deflate" (offer permessage-deflate)."""
 
-    def __init__(self, policy: Policy, protocol: str = "reference", host: str = "127.0.0.1",
-                 port: int = 9000, batch_wait_ms: float = 2.0, decode_workers: int = 2, *,
-                 token: str | None = None, max_message: int | None = None,
-                 max_observations: int = P.MAX_OBSERVATIONS,
-                 ping_interval: float | None = 20.0, ping_timeout: float | None = 60.0,
-                 compression: str | None = None):
+    def __init__(
+        self,
+        policy: Policy,
+        protocol: str = "reference",
+        host: str = "127.0.0.1",
+        port: int = 9000,
+        batch_wait_ms: float = 2.0,
+        decode_workers: int = 2,
+        *,
+        token: str | None = None,
+        max_message: int | None = None,
+        max_observations: int = P.MAX_OBSERVATIONS,
+        ping_interval: float | None = 20.0,
+        ping_timeout: float | None = 60.0,
+        compression: str | None = None,
+    ):
         if protocol not in P.PROTOCOLS:
             raise ValueError(f"protocol: expected one of {P.PROTOCOLS}, got {protocol!r}")
         if max_observations < 1:
@@ -141,8 +158,14 @@ class PolicyServer:
         self.decode_workers = int(decode_workers)
         self.decode = self._decoder_pool()
         self.check = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="evojax-check")
-        self.stats = {"requests": 0, "errors": 0, "connections": 0, "open_connections": 0,
-                      "rejected_connections": 0, "empty_prompts": 0}
+        self.stats = {
+            "requests": 0,
+            "errors": 0,
+            "connections": 0,
+            "open_connections": 0,
+            "rejected_connections": 0,
+            "empty_prompts": 0,
+        }
         self._server = None
         self._loop = None
         self._thread = None
@@ -154,8 +177,9 @@ class PolicyServer:
         if self.decode_workers <= 0:
             return concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="evojax-decode")
         # spawn: a forked child of a process running JAX's threads can deadlock
-        return concurrent.futures.ProcessPoolExecutor(self.decode_workers,
-                                                      mp_context=multiprocessing.get_context("spawn"))
+        return concurrent.futures.ProcessPoolExecutor(
+            self.decode_workers, mp_context=multiprocessing.get_context("spawn")
+        )
 
     async def _decode(self, message):
         """message -> (observations, request id, decode_ms) in the decoder pool (restarted if it
@@ -163,11 +187,15 @@ class PolicyServer:
         loop = asyncio.get_running_loop()
         pool = self.decode
         try:
-            return await loop.run_in_executor(pool, P.decode_request, self.protocol, message, self.spec)
+            return await loop.run_in_executor(
+                pool, P.decode_request, self.protocol, message, self.spec
+            )
         except concurrent.futures.process.BrokenProcessPool as e:
             if self.decode is pool:
-                log.error("a decoder process died (out of memory on a large request?); "
-                          "restarting the pool")
+                log.error(
+                    "a decoder process died (out of memory on a large request?); "
+                    "restarting the pool"
+                )
                 self.decode = self._decoder_pool()
                 pool.shutdown(wait=False, cancel_futures=True)
             raise RuntimeError("the decoder process died while decoding this request") from e
@@ -178,19 +206,29 @@ class PolicyServer:
         """Handshake hook: answers /healthz, refuses websocket handshakes without the token."""
         path, _, query = request.path.partition("?")
         if path == "/healthz":
-            body = json.dumps({"status": "ok", "protocol": self.protocol, "batches": self.batcher.batches,
-                               "compile_s": self.policy.compile_s, **self.stats})
+            body = json.dumps(
+                {
+                    "status": "ok",
+                    "protocol": self.protocol,
+                    "batches": self.batcher.batches,
+                    "compile_s": self.policy.compile_s,
+                    **self.stats,
+                }
+            )
             resp = connection.respond(HTTPStatus.OK, body + "\n")
             resp.headers["Content-Type"] = "application/json"
             return resp
         auth = request.headers.get("Authorization")
         if self.token is not None and not token_matches(self.token, auth, query):
             self.stats["rejected_connections"] += 1
-            log.warning("refused a connection from %s: missing or wrong token",
-                        connection.remote_address)
-            return connection.respond(HTTPStatus.UNAUTHORIZED,
-                                      "missing or wrong token: send the header 'Authorization: Bearer "
-                                      "<token>' or connect to ws://host:port/?token=<token>\n")
+            log.warning(
+                "refused a connection from %s: missing or wrong token", connection.remote_address
+            )
+            return connection.respond(
+                HTTPStatus.UNAUTHORIZED,
+                "missing or wrong token: send the header 'Authorization: Bearer "
+                "<token>' or connect to ws://host:port/?token=<token>\n",
+            )
         return None
 
     def _validate(self, obs):
@@ -205,28 +243,45 @@ class PolicyServer:
         try:
             obs, rid, _ = await self._decode(message)
             await loop.run_in_executor(self.check, self._validate, obs)
-            decode_ms = 1e3 * (time.perf_counter() - t0)  # with the transfers to and from the decoder
+            decode_ms = 1e3 * (
+                time.perf_counter() - t0
+            )  # with the transfers to and from the decoder
             self._count_empty_prompts(obs, conn)
             results = await self.batcher.submit(obs)
         except RequestError as e:
             self.stats["errors"] += 1
             msg = str(e)
             rid = rid if rid is not None else e.request_id
-            return P.reference_error(msg) if self.protocol == "reference" else P.msgpack_error(msg, rid)
-        except Exception as e:  # noqa: BLE001 - the connection must survive
+            return (
+                P.reference_error(msg)
+                if self.protocol == "reference"
+                else P.msgpack_error(msg, rid)
+            )
+        except Exception as e:
             self.stats["errors"] += 1
             log.exception("inference failed")
             msg = f"internal error: {type(e).__name__}: {e}"
-            return P.reference_error(msg) if self.protocol == "reference" else P.msgpack_error(msg, rid)
+            return (
+                P.reference_error(msg)
+                if self.protocol == "reference"
+                else P.msgpack_error(msg, rid)
+            )
         self.stats["requests"] += 1
         if self.protocol == "reference":
             return P.encode_reference_reply(results[0][0])
         import numpy as np
+
         actions = np.stack([r[0] for r in results])
         t = results[0][1]
-        timing = {"decode_ms": decode_ms, "queue_ms": max(r[1]["queue_ms"] for r in results),
-                  "prepare_ms": t["prepare_ms"], "device_ms": t["device_ms"], "post_ms": t["post_ms"],
-                  "batch_size": t["batch_size"], "total_ms": 1e3 * (time.perf_counter() - t0)}
+        timing = {
+            "decode_ms": decode_ms,
+            "queue_ms": max(r[1]["queue_ms"] for r in results),
+            "prepare_ms": t["prepare_ms"],
+            "device_ms": t["device_ms"],
+            "post_ms": t["post_ms"],
+            "batch_size": t["batch_size"],
+            "total_ms": 1e3 * (time.perf_counter() - t0),
+        }
         return P.msgpack_reply(actions, timing, rid)
 
     def _count_empty_prompts(self, obs, conn: dict) -> None:
@@ -235,9 +290,12 @@ class PolicyServer:
             self.stats["empty_prompts"] += n
             if not conn["warned_empty"]:
                 conn["warned_empty"] = True
-                log.warning("connection %s sent an empty instruction: served with the empty prompt, "
-                            "as the reference does (--strict-prompts rejects them; warned once per "
-                            "connection)", conn["peer"])
+                log.warning(
+                    "connection %s sent an empty instruction: served with the empty prompt, "
+                    "as the reference does (--strict-prompts rejects them; warned once per "
+                    "connection)",
+                    conn["peer"],
+                )
 
     async def _handle(self, ws):
         self.stats["connections"] += 1
@@ -262,26 +320,48 @@ class PolicyServer:
         await asyncio.sleep(0)
         # start the decoder processes now, not on the first request
         try:
-            await asyncio.gather(*[self._loop.run_in_executor(self.decode, P.decode_reference, "{}")
-                                   for _ in range(max(self.decode_workers, 1))])
+            await asyncio.gather(
+                *[
+                    self._loop.run_in_executor(self.decode, P.decode_reference, "{}")
+                    for _ in range(max(self.decode_workers, 1))
+                ]
+            )
         except concurrent.futures.process.BrokenProcessPool as e:
             worker.cancel()
-            raise RuntimeError("the decoder processes failed to start: a script that starts a "
-                               "PolicyServer must do so under `if __name__ == '__main__':` "
-                               "(multiprocessing's spawn re-imports it), or pass decode_workers=0") from e
-        async with serve(self._handle, self.host, self.port, max_size=self.max_message,
-                         ping_interval=self.ping_interval, ping_timeout=self.ping_timeout,
-                         compression=self.compression, process_request=self._process_request) as server:
+            raise RuntimeError(
+                "the decoder processes failed to start: a script that starts a "
+                "PolicyServer must do so under `if __name__ == '__main__':` "
+                "(multiprocessing's spawn re-imports it), or pass decode_workers=0"
+            ) from e
+        async with serve(
+            self._handle,
+            self.host,
+            self.port,
+            max_size=self.max_message,
+            ping_interval=self.ping_interval,
+            ping_timeout=self.ping_timeout,
+            compression=self.compression,
+            process_request=self._process_request,
+        ) as server:
             self._server = server
             self.port = server.sockets[0].getsockname()[1]
-            log.info("evojax %s server on ws://%s:%d (messages up to %.1f MB, %s)", self.protocol,
-                     self.host, self.port, self.max_message / MB,
-                     "token required" if self.token else "no token")
+            log.info(
+                "evojax %s server on ws://%s:%d (messages up to %.1f MB, %s)",
+                self.protocol,
+                self.host,
+                self.port,
+                self.max_message / MB,
+                "token required" if self.token else "no token",
+            )
             if self.host not in LOOPBACK:
-                log.warning("listening on %s: reachable from other machines%s",
-                            self.host or "all interfaces",
-                            "" if self.token else "; no token is set, so anyone who can reach port "
-                            f"{self.port} can drive this policy (--token or ${P.TOKEN_ENV})")
+                log.warning(
+                    "listening on %s: reachable from other machines%s",
+                    self.host or "all interfaces",
+                    ""
+                    if self.token
+                    else "; no token is set, so anyone who can reach port "
+                    f"{self.port} can drive this policy (--token or ${P.TOKEN_ENV})",
+                )
             self._ready.set()
             if ready is not None:
                 ready.set()
@@ -290,7 +370,7 @@ class PolicyServer:
             finally:
                 worker.cancel()
 
-    def start(self) -> "PolicyServer":
+    def start(self) -> PolicyServer:
         """Serve in a background thread (tests, benchmarks, in-process eval); returns when listening."""
         self._thread = threading.Thread(target=lambda: asyncio.run(self._main_quiet()), daemon=True)
         self._thread.start()
@@ -305,7 +385,7 @@ class PolicyServer:
             await self.serve_forever()
         except asyncio.CancelledError:
             pass
-        except Exception as e:  # noqa: BLE001 - raised by start() in the caller's thread
+        except Exception as e:
             self._error = e
             self._ready.set()
 

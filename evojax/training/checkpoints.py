@@ -17,7 +17,8 @@ import json
 import os
 import shutil
 import tempfile
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import jax
 import orbax.checkpoint as ocp
@@ -39,8 +40,9 @@ def checkpoint_steps(workdir: str) -> list[int]:
     root = os.path.join(workdir, "checkpoints")
     if not os.path.isdir(root):
         return []
-    return sorted(int(n) for n in os.listdir(root)
-                  if n.isdigit() and os.path.isdir(os.path.join(root, n)))
+    return sorted(
+        int(n) for n in os.listdir(root) if n.isdigit() and os.path.isdir(os.path.join(root, n))
+    )
 
 
 def claim_workdir(workdir: str, *, resume: bool, overwrite: bool) -> None:
@@ -56,10 +58,12 @@ def claim_workdir(workdir: str, *, resume: bool, overwrite: bool) -> None:
     if not overwrite:
         found = [f"checkpoints at steps {steps}"] if steps else []
         found += ["final/"] if has_final else []
-        raise WorkdirInUse(f"workdir {os.path.abspath(workdir)} holds an earlier run's "
-                           f"{' and '.join(found)}: pass --config.resume=True to continue "
-                           "that run, choose another --config.workdir, or pass "
-                           "--config.overwrite=True to delete them")
+        raise WorkdirInUse(
+            f"workdir {os.path.abspath(workdir)} holds an earlier run's "
+            f"{' and '.join(found)}: pass --config.resume=True to continue "
+            "that run, choose another --config.workdir, or pass "
+            "--config.overwrite=True to delete them"
+        )
     if jax.process_index() == 0:
         for name in RUN_OUTPUTS:
             path = os.path.join(workdir, name)
@@ -69,6 +73,7 @@ def claim_workdir(workdir: str, *, resume: bool, overwrite: bool) -> None:
                 os.remove(path)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
+
         multihost_utils.sync_global_devices("evojax.claim_workdir")
 
 
@@ -102,12 +107,18 @@ def export_final(workdir: str, write: Callable[[str], Any], training: dict) -> s
 
 
 class RunCheckpoints:
-    def __init__(self, workdir: str, *, keep: int = 2, save_every: int = 1000, async_save: bool = True):
+    def __init__(
+        self, workdir: str, *, keep: int = 2, save_every: int = 1000, async_save: bool = True
+    ):
         self.directory = os.path.abspath(os.path.join(workdir, "checkpoints"))
         self.manager = ocp.CheckpointManager(
             self.directory,
-            options=ocp.CheckpointManagerOptions(max_to_keep=keep, save_interval_steps=save_every,
-                                                 enable_async_checkpointing=async_save, create=True),
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=keep,
+                save_interval_steps=save_every,
+                enable_async_checkpointing=async_save,
+                create=True,
+            ),
         )
 
     def latest_step(self) -> int | None:
@@ -118,8 +129,13 @@ class RunCheckpoints:
         run resumed from its last step) is not saved again."""
         if step in self.manager.all_steps():
             return False
-        return self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                                               meta=ocp.args.JsonSave(meta)), force=force)
+        return self.manager.save(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)
+            ),
+            force=force,
+        )
 
     def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, dict, int]:
         """abstract_state: a tree of jax.ShapeDtypeStruct (with shardings) or arrays giving the layout."""
@@ -127,13 +143,19 @@ class RunCheckpoints:
         if step is None:
             raise FileNotFoundError(f"no checkpoint under {self.directory}")
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, abstract_state)
-        out = self.manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
-                                                                 meta=ocp.args.JsonRestore()))
+        out = self.manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore()
+            ),
+        )
         return out["state"], out["meta"], step
 
     def restore_meta(self, step: int | None = None) -> dict:
         step = self.latest_step() if step is None else step
-        return self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        return self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))[
+            "meta"
+        ]
 
     def wait(self):
         self.manager.wait_until_finished()

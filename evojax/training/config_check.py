@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 from evojax.distributed import DISTRIBUTED_MODES
-from evojax.training.model_config import (ATTENTION, COMPUTE_DTYPES, FILM_MODES, MASK_MODES,
-                                          PRESETS, remat_policies)
+from evojax.models.qwen2 import MASK_MODES
+from evojax.models.sem import FILM_MODES
+from evojax.training.model_config import ATTENTION, COMPUTE_DTYPES, PRESETS, remat_policies
 
 DATA_SOURCES = ("synthetic", "lerobot")
 
@@ -54,8 +56,16 @@ class _Checker:
         if not _is_int(v) or v < low:
             self.bad(path, f"expected {what or f'an int >= {low}'}, got {v!r}")
 
-    def real_in(self, path: str, low: float, high: float | None, *, low_open: bool = False,
-                high_open: bool = True, what: str) -> None:
+    def real_in(
+        self,
+        path: str,
+        low: float,
+        high: float | None,
+        *,
+        low_open: bool = False,
+        high_open: bool = True,
+        what: str,
+    ) -> None:
         v = self.get(path)
         ok = _is_real(v) and (v > low if low_open else v >= low)
         if ok and high is not None:
@@ -92,16 +102,23 @@ def config_problems(config) -> list[str]:
     ck.real_in("eps", 0.0, None, low_open=True, what="a finite value > 0")
     ck.choice("frozen_dtype", ("",) + COMPUTE_DTYPES)
     ck.choice("distributed", DISTRIBUTED_MODES)
-    for k in ("distributed_init_timeout_s", "distributed_heartbeat_timeout_s",
-              "distributed_shutdown_timeout_s"):
+    for k in (
+        "distributed_init_timeout_s",
+        "distributed_heartbeat_timeout_s",
+        "distributed_shutdown_timeout_s",
+    ):
         ck.int_at_least(k, 1, "a positive number of seconds")
     ck.real_in("peak_tflops_per_device", 0.0, None, low_open=True, what="a finite value > 0")
     mesh = ck.get("mesh_shape")
-    if (not isinstance(mesh, (tuple, list)) or len(mesh) != 3
-            or not all(_is_int(m) and (m > 0 or m == -1) for m in mesh)
-            or sum(m == -1 for m in mesh) > 1):
-        ck.bad("mesh_shape", f"expected 3 ints (data, fsdp, tensor), each > 0 or one -1, "
-                             f"got {mesh!r}")
+    if (
+        not isinstance(mesh, (tuple, list))
+        or len(mesh) != 3
+        or not all(_is_int(m) and (m > 0 or m == -1) for m in mesh)
+        or sum(m == -1 for m in mesh) > 1
+    ):
+        ck.bad(
+            "mesh_shape", f"expected 3 ints (data, fsdp, tensor), each > 0 or one -1, got {mesh!r}"
+        )
     if ck.get("resume") and ck.get("overwrite"):
         ck.bad("overwrite", "cannot be combined with resume=True (it deletes what resume reads)")
     if ck.get("eval_every"):
@@ -150,13 +167,21 @@ def _model_problems(ck: _Checker) -> None:
         ck.bad("model.remat", str(err).removeprefix("model.remat: "))
     for key in ("dropout", "drop_path_rate"):
         ck.real_in(f"model.{key}", 0.0, 1.0, what="a probability in [0, 1)")
-    for key in ("horizon", "per_action_dim", "state_dim", "num_categories", "num_inference_steps",
-                "sampler_unroll"):
+    for key in (
+        "horizon",
+        "per_action_dim",
+        "state_dim",
+        "num_categories",
+        "num_inference_steps",
+        "sampler_unroll",
+    ):
         ck.int_at_least(f"model.{key}", 1, "a positive int")
     size = ck.get("model.image_size", 0)
     if not _is_int(size) or size < 0 or size % 28:
-        ck.bad("model.image_size", f"expected 0 (the preset's) or a positive multiple of 28, "
-                                   f"got {size!r}")
+        ck.bad(
+            "model.image_size",
+            f"expected 0 (the preset's) or a positive multiple of 28, got {size!r}",
+        )
 
 
 def check_config(config) -> None:
@@ -173,14 +198,17 @@ def override_problems(config, argv: Iterable[str], flag: str = "config") -> list
     for arg in argv:
         if not arg.startswith(prefix):
             continue
-        path = arg[len(prefix):].split("=", 1)[0]
+        path = arg[len(prefix) :].split("=", 1)[0]
         node, walked = config, []
         for part in path.split("."):
             if not hasattr(node, "keys") or part not in node:
                 known = sorted(node.keys()) if hasattr(node, "keys") else []
                 where = ".".join([flag, *walked]) or flag
-                hint = (f" ({where} has: {', '.join(known)})" if known
-                        else f" ({where} is not a section)")
+                hint = (
+                    f" ({where} has: {', '.join(known)})"
+                    if known
+                    else f" ({where} is not a section)"
+                )
                 problems.append(f"{flag}.{path}: unknown key{hint}")
                 break
             node = node[part]

@@ -8,7 +8,7 @@ like `vlm/vision/vision_model/layers_3/attn/q/kernel`, `idem/blocks_0/...`, `sem
 from __future__ import annotations
 
 import re
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax
 
@@ -18,7 +18,12 @@ TRAINABLE, FROZEN = "trainable", "frozen"
 # stage 2 adds the DA3 module (IDEM), stage 3 trains everything.
 STAGE_TABLES: dict[str, tuple[tuple[str, str], ...]] = {
     "stage1": ((r"^sem/", TRAINABLE), (r"^action_head/", TRAINABLE), (r".*", FROZEN)),
-    "stage2": ((r"^sem/", TRAINABLE), (r"^action_head/", TRAINABLE), (r"^idem/", TRAINABLE), (r".*", FROZEN)),
+    "stage2": (
+        (r"^sem/", TRAINABLE),
+        (r"^action_head/", TRAINABLE),
+        (r"^idem/", TRAINABLE),
+        (r".*", FROZEN),
+    ),
     "stage3": ((r".*", TRAINABLE),),
     # From-scratch runs (configs/sim_scratch.py): everything but the token embedding, which stays at its
     # random init (distinct tokens suffice for a handful of instructions; 151k rows of Adam state saved).
@@ -56,7 +61,11 @@ def split(params, labels):
     def pick(tree, lab_tree, want):
         if isinstance(tree, dict):
             out = {k: pick(v, lab_tree[k], want) for k, v in tree.items()}
-            return {k: v for k, v in out.items() if v is not None and not (isinstance(v, dict) and not v)}
+            return {
+                k: v
+                for k, v in out.items()
+                if v is not None and not (isinstance(v, dict) and not v)
+            }
         return tree if lab_tree == want else None
 
     return pick(params, labels, TRAINABLE), pick(params, labels, FROZEN)

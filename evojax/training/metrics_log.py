@@ -8,7 +8,8 @@ W&B is imported lazily and only when asked for; its run id is kept in WORKDIR/wa
 from __future__ import annotations
 
 import os
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import jax
 
@@ -27,7 +28,8 @@ def _import_wandb(config):
         raise ImportError(
             f"config.wandb_project={config.wandb_project!r} asks for Weights & Biases logging, but the "
             "`wandb` package is not installed: `pip install wandb`, or leave config.wandb_project empty "
-            "to log to TensorBoard only") from e
+            "to log to TensorBoard only"
+        ) from e
     return wandb
 
 
@@ -84,9 +86,14 @@ def _wandb_run(config, config_dict: dict[str, Any]):
     if config.get("resume", False) and os.path.exists(id_path):
         with open(id_path) as f:
             run_id = f.read().strip() or None
-    kwargs = dict(project=config.wandb_project, entity=config.get("wandb_entity", "") or None,
-                  name=config.get("wandb_run_name", "") or None, mode=config.get("wandb_mode", "") or None,
-                  config=config_dict, dir=workdir)
+    kwargs = dict(
+        project=config.wandb_project,
+        entity=config.get("wandb_entity", "") or None,
+        name=config.get("wandb_run_name", "") or None,
+        mode=config.get("wandb_mode", "") or None,
+        config=config_dict,
+        dir=workdir,
+    )
     if run_id is not None:
         kwargs.update(id=run_id, resume="allow")
     run = wandb.init(**kwargs)

@@ -29,14 +29,31 @@ def lr_schedule(base_lr: float, warmup_steps: int, max_steps: int):
 def decays(path, leaf) -> bool:
     """Weight decay applies unless the name has 'bias' or 'norm', or the param is 1-D (per layer)."""
     s = path_str(path)
-    ndim = leaf.ndim - (1 if "/layers/" in f"/{s}/" else 0)  # scanned params carry a leading layer axis
+    ndim = leaf.ndim - (
+        1 if "/layers/" in f"/{s}/" else 0
+    )  # scanned params carry a leading layer axis
     return not ("bias" in s or "norm" in s or ndim <= 1)
 
 
-def make_optimizer(labels, *, lr: float, warmup_steps: int, max_steps: int, weight_decay: float,
-                   b1: float = 0.9, b2: float = 0.999, eps: float = 1e-8, clip_norm: float | None = 1.0):
-    adamw = optax.adamw(lr_schedule(lr, warmup_steps, max_steps), b1=b1, b2=b2, eps=eps,
-                        weight_decay=weight_decay,
-                        mask=lambda p: jax.tree_util.tree_map_with_path(decays, p))
+def make_optimizer(
+    labels,
+    *,
+    lr: float,
+    warmup_steps: int,
+    max_steps: int,
+    weight_decay: float,
+    b1: float = 0.9,
+    b2: float = 0.999,
+    eps: float = 1e-8,
+    clip_norm: float | None = 1.0,
+):
+    adamw = optax.adamw(
+        lr_schedule(lr, warmup_steps, max_steps),
+        b1=b1,
+        b2=b2,
+        eps=eps,
+        weight_decay=weight_decay,
+        mask=lambda p: jax.tree_util.tree_map_with_path(decays, p),
+    )
     chain = optax.chain(optax.clip_by_global_norm(clip_norm), adamw) if clip_norm else adamw
     return optax.multi_transform({TRAINABLE: chain, FROZEN: optax.set_to_zero()}, labels)

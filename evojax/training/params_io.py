@@ -29,7 +29,9 @@ def resolve(path: str) -> str:
         return path
     if os.path.isdir(os.path.join(path, "final", "params")):
         return os.path.join(path, "final")
-    raise FileNotFoundError(f"init_from {path!r}: neither {path}/params nor {path}/final/params exists")
+    raise FileNotFoundError(
+        f"init_from {path!r}: neither {path}/params nor {path}/final/params exists"
+    )
 
 
 def load_variables(path: str, target: Any) -> dict:
@@ -46,7 +48,9 @@ def load_variables(path: str, target: Any) -> dict:
             lines = [f"init_from {directory}: params do not match the model"]
             lines += [f"  missing: {k} {wanted[k]}" for k in missing[:20]]
             lines += [f"  unexpected: {k} {stored[k]}" for k in extra[:20]]
-            lines += [f"  shape: {k} checkpoint {stored[k]} vs model {wanted[k]}" for k in wrong[:20]]
+            lines += [
+                f"  shape: {k} checkpoint {stored[k]} vs model {wanted[k]}" for k in wrong[:20]
+            ]
             raise ValueError("\n".join(lines))
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, target)
         return ckpt.restore(os.path.join(directory, "params"), abstract)

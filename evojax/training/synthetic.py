@@ -12,17 +12,39 @@ import numpy as np
 class SyntheticSource:
     global_position = True  # get_state() is the global batch index, the same on every process
 
-    def __init__(self, *, batch_size: int, num_views: int, image_size: int, seq_len: int, tokens_per_image: int,
-                 context_id: int, horizon: int, action_dim: int, state_dim: int, action_dims: int | None = None,
-                 seed: int = 0):
+    def __init__(
+        self,
+        *,
+        batch_size: int,
+        num_views: int,
+        image_size: int,
+        seq_len: int,
+        tokens_per_image: int,
+        context_id: int,
+        horizon: int,
+        action_dim: int,
+        state_dim: int,
+        action_dims: int | None = None,
+        seed: int = 0,
+    ):
         if num_views * (tokens_per_image + 3) + 4 > seq_len:
-            raise ValueError(f"seq_len {seq_len} too short for {num_views} views of {tokens_per_image} tokens")
+            raise ValueError(
+                f"seq_len {seq_len} too short for {num_views} views of {tokens_per_image} tokens"
+            )
         self.b, self.v, self.s, self.l = batch_size, num_views, image_size, seq_len
-        self.tpi, self.ctx, self.h, self.d, self.ds = tokens_per_image, context_id, horizon, action_dim, state_dim
+        self.tpi, self.ctx, self.h, self.d, self.ds = (
+            tokens_per_image,
+            context_id,
+            horizon,
+            action_dim,
+            state_dim,
+        )
         self.native = action_dims or action_dim
         self.seed = seed
         self.index = 0
-        self._w = np.random.default_rng(seed + 7919).normal(size=(self.native, state_dim)) / np.sqrt(state_dim)
+        self._w = np.random.default_rng(seed + 7919).normal(
+            size=(self.native, state_dim)
+        ) / np.sqrt(state_dim)
 
     def get_state(self) -> dict:
         return {"index": self.index, "seed": self.seed}
@@ -42,7 +64,7 @@ class SyntheticSource:
             for _ in range(v):
                 row += [9906, 220, 151665] + [self.ctx] * self.tpi + [151666]
             row += list(rng.integers(100, 5000, 4))
-            ids[j, :len(row)], attn[j, :len(row)] = row, True
+            ids[j, : len(row)], attn[j, : len(row)] = row, True
         state = rng.uniform(-1, 1, (b, self.ds)).astype(np.float32)
         act = np.zeros((b, self.h, self.d), np.float32)
         ramp = 1.0 - np.arange(self.h, dtype=np.float32) / self.h
@@ -52,7 +74,11 @@ class SyntheticSource:
         return {
             "images": rng.integers(0, 256, (b, v, self.s, self.s, 3), dtype=np.uint8),
             "image_mask": np.ones((b, v), bool),
-            "input_ids": ids, "attention_mask": attn, "state": state, "actions": act, "action_mask": mask,
+            "input_ids": ids,
+            "attention_mask": attn,
+            "state": state,
+            "actions": act,
+            "action_mask": mask,
             "embodiment_id": np.zeros((b,), np.int32),
         }
 
@@ -68,5 +94,5 @@ class SyntheticSource:
         n, i = jax.process_count(), jax.process_index()
         if n > 1:
             rows = self.b // n
-            out = {k: v[i * rows:(i + 1) * rows] for k, v in out.items()}
+            out = {k: v[i * rows : (i + 1) * rows] for k, v in out.items()}
         return out

@@ -8,7 +8,8 @@ A non-finite loss or gradient norm skips the update (state unchanged but for the
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import flax.struct
 import jax
@@ -22,13 +23,13 @@ PyTree = Any
 
 @flax.struct.dataclass
 class TrainState:
-    step: jax.Array            # int32 scalar: updates attempted so far
-    trainable: PyTree          # fp32 master params being trained
-    frozen: PyTree             # params held fixed (may be bf16)
-    buffers: PyTree            # non-trainable buffers (sinusoid tables)
+    step: jax.Array  # int32 scalar: updates attempted so far
+    trainable: PyTree  # fp32 master params being trained
+    frozen: PyTree  # params held fixed (may be bf16)
+    buffers: PyTree  # non-trainable buffers (sinusoid tables)
     opt_state: PyTree
-    skipped: jax.Array         # int32: updates skipped for non-finite loss/grad
-    bad_streak: jax.Array      # int32: consecutive skipped updates
+    skipped: jax.Array  # int32: updates skipped for non-finite loss/grad
+    bad_streak: jax.Array  # int32: consecutive skipped updates
 
     def variables(self) -> dict:
         return {"params": freeze.merge(self.trainable, self.frozen), "buffers": self.buffers}
@@ -69,8 +70,13 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, seed_ke
             bad_streak=jnp.where(ok, 0, state.bad_streak + 1),
         )
         # counters copied out of the (donated) state, so the host can read them while the next step runs
-        metrics = {"loss": loss, "grad_norm": gnorm, "finite": ok, "skipped": new_state.skipped,
-                   "bad_streak": new_state.bad_streak}
+        metrics = {
+            "loss": loss,
+            "grad_norm": gnorm,
+            "finite": ok,
+            "skipped": new_state.skipped,
+            "bad_streak": new_state.bad_streak,
+        }
         return new_state, metrics
 
     return step
@@ -91,13 +97,21 @@ def _labels_like(full_tree, trainable):
     return jax.tree_util.tree_map_with_path(lab, full_tree)
 
 
-def init_train_state(variables: dict, labels, tx: optax.GradientTransformation,
-                     frozen_dtype: Any = None) -> TrainState:
+def init_train_state(
+    variables: dict, labels, tx: optax.GradientTransformation, frozen_dtype: Any = None
+) -> TrainState:
     """From unboxed {'params', 'buffers'}: split by labels, cast the frozen part if asked, init the optimizer."""
     trainable, frozen = freeze.split(variables["params"], labels)
     if frozen_dtype is not None:
         frozen = jax.tree_util.tree_map(lambda x: x.astype(frozen_dtype), frozen)
     full = freeze.merge(trainable, frozen)
     z = jnp.zeros((), jnp.int32)
-    return TrainState(step=z, trainable=trainable, frozen=frozen, buffers=variables.get("buffers", {}),
-                      opt_state=tx.init(full), skipped=z, bad_streak=z)
+    return TrainState(
+        step=z,
+        trainable=trainable,
+        frozen=frozen,
+        buffers=variables.get("buffers", {}),
+        opt_state=tx.init(full),
+        skipped=z,
+        bad_streak=z,
+    )

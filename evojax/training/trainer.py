@@ -16,6 +16,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from evojax import distributed
 from evojax.cli import name_list
+from evojax.convert.checkpoint import save_checkpoint
 from evojax.data.augment import AugmentConfig, augment_images
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
@@ -24,7 +25,6 @@ from evojax.training.checkpoints import RunCheckpoints, claim_workdir, export_fi
 from evojax.training.config_check import check_config
 from evojax.training.model_config import build_model_config
 from evojax.training.optimizer import lr_schedule, make_optimizer
-from evojax.convert.checkpoint import save_checkpoint
 from evojax.training.params_io import load_variables
 from evojax.training.synthetic import SyntheticSource
 from evojax.training.train_step import TrainState, init_train_state, make_train_step
@@ -41,13 +41,22 @@ def make_source(config, model_cfg):
     if d.source == "synthetic":
         vis = model_cfg.backbone.vision
         e = model_cfg.expert
-        return SyntheticSource(batch_size=config.batch_size, num_views=d.num_views, image_size=vis.image_size,
-                               seq_len=d.seq_len, tokens_per_image=vis.tokens_per_image,
-                               context_id=model_cfg.backbone.img_context_id, horizon=e.horizon,
-                               action_dim=e.per_action_dim, state_dim=e.state_dim,
-                               action_dims=min(d.action_dims, e.per_action_dim), seed=config.seed)
+        return SyntheticSource(
+            batch_size=config.batch_size,
+            num_views=d.num_views,
+            image_size=vis.image_size,
+            seq_len=d.seq_len,
+            tokens_per_image=vis.tokens_per_image,
+            context_id=model_cfg.backbone.img_context_id,
+            horizon=e.horizon,
+            action_dim=e.per_action_dim,
+            state_dim=e.state_dim,
+            action_dims=min(d.action_dims, e.per_action_dim),
+            seed=config.seed,
+        )
     if d.source == "lerobot":
         from evojax.data.loader import make_training_loader  # the data issue's loader
+
         return make_training_loader(config, model_cfg)
     raise ValueError(f"data.source must be 'synthetic' or 'lerobot', got {d.source!r}")
 
@@ -65,7 +74,9 @@ def param_table(state: TrainState) -> str:
     mods = sorted(set(state.trainable) | set(state.frozen))
     rows = [f"{'module':<14}{'trainable':>16}{'frozen':>16}"]
     for m in mods:
-        rows.append(f"{m:<14}{count(state.trainable.get(m, {})):>16,}{count(state.frozen.get(m, {})):>16,}")
+        rows.append(
+            f"{m:<14}{count(state.trainable.get(m, {})):>16,}{count(state.frozen.get(m, {})):>16,}"
+        )
     rows.append(f"{'total':<14}{count(state.trainable):>16,}{count(state.frozen):>16,}")
     return "\n".join(rows)
 
@@ -86,8 +97,15 @@ def _state_shardings(abstract_state: TrainState, param_sh: dict, labels, mesh) -
 
     opt_sh = jax.tree_util.tree_map_with_path(opt_leaf, abstract_state.opt_state)
     rep = lambda t: jax.tree_util.tree_map(lambda _: repl, t)
-    return TrainState(step=repl, trainable=t_sh, frozen=f_sh, buffers=rep(abstract_state.buffers),
-                      opt_state=opt_sh, skipped=repl, bad_streak=repl)
+    return TrainState(
+        step=repl,
+        trainable=t_sh,
+        frozen=f_sh,
+        buffers=rep(abstract_state.buffers),
+        opt_state=opt_sh,
+        skipped=repl,
+        bad_streak=repl,
+    )
 
 
 def _has_cpu_backend() -> bool:
@@ -105,7 +123,8 @@ def _host_init(init, key, shardings):
     with jax.default_device(cpu):
         host = jax.tree_util.tree_map(np.asarray, jax.jit(init)(jax.device_put(key, cpu)))
     return jax.tree_util.tree_map(
-        lambda x, sh: jax.make_array_from_callback(x.shape, sh, lambda idx: x[idx]), host, shardings)
+        lambda x, sh: jax.make_array_from_callback(x.shape, sh, lambda idx: x[idx]), host, shardings
+    )
 
 
 class Trainer:
@@ -118,11 +137,15 @@ class Trainer:
         claim_workdir(c.workdir, resume=bool(c.resume), overwrite=bool(c.get("overwrite", False)))
         if c.stage not in freeze.STAGE_TABLES:
             raise ValueError(f"stage must be one of {sorted(freeze.STAGE_TABLES)}, got {c.stage!r}")
-        metrics_log.check_config(c)  # W&B asked for but not installed: fail before building anything
+        metrics_log.check_config(
+            c
+        )  # W&B asked for but not installed: fail before building anything
         self.mesh = make_mesh(tuple(c.mesh_shape))
         batch_shards = self.mesh.shape["data"] * self.mesh.shape["fsdp"]
         if c.batch_size % batch_shards:
-            raise ValueError(f"batch_size {c.batch_size} is not divisible by data×fsdp = {batch_shards}")
+            raise ValueError(
+                f"batch_size {c.batch_size} is not divisible by data×fsdp = {batch_shards}"
+            )
         self.model_cfg = build_model_config(c.model)
         self.model = ed.EvoDepth(self.model_cfg)
         self.source = make_source(c, self.model_cfg)
@@ -133,10 +156,18 @@ class Trainer:
         boxed = jax.eval_shape(init_fn, init_key)
         repl = NamedSharding(self.mesh, PartitionSpec())
         self.param_sh = param_shardings(boxed["params"], self.mesh)
-        var_sh = {"params": self.param_sh, "buffers": jax.tree_util.tree_map(lambda _: repl, meta.unbox(boxed["buffers"]))}
-        if c.init_from:  # restored straight into the shardings: no random init to compile and discard
-            target = jax.tree_util.tree_map(lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
-                                            meta.unbox(boxed), var_sh)
+        var_sh = {
+            "params": self.param_sh,
+            "buffers": jax.tree_util.tree_map(lambda _: repl, meta.unbox(boxed["buffers"])),
+        }
+        if (
+            c.init_from
+        ):  # restored straight into the shardings: no random init to compile and discard
+            target = jax.tree_util.tree_map(
+                lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh),
+                meta.unbox(boxed),
+                var_sh,
+            )
             variables = load_variables(c.init_from, target)
             log.info("initialized weights from %s", c.init_from)
         elif c.get("host_init", True) and _has_cpu_backend():
@@ -144,7 +175,9 @@ class Trainer:
         else:
             variables = jax.jit(lambda k: meta.unbox(init_fn(k)), out_shardings=var_sh)(init_key)
         self.labels, self.tx, make_state = self._optimizer_for(variables["params"])
-        self.lr_fn = lr_schedule(c.lr, c.warmup_steps, c.num_steps)  # the lr of update k is lr_fn(k)
+        self.lr_fn = lr_schedule(
+            c.lr, c.warmup_steps, c.num_steps
+        )  # the lr of update k is lr_fn(k)
         abstract = jax.eval_shape(make_state, variables)
         self.state_sh = _state_shardings(abstract, self.param_sh, self.labels, self.mesh)
         self.state = jax.jit(make_state, out_shardings=self.state_sh)(variables)
@@ -152,16 +185,25 @@ class Trainer:
         self.batch_sh = NamedSharding(self.mesh, PartitionSpec(("data", "fsdp")))
         distributed.check_process_rows(self.batch_sh, c.batch_size)
         self.step_fn = self._jit_step(self.model)
-        self.ckpts = RunCheckpoints(c.workdir, keep=c.keep_checkpoints, save_every=c.ckpt_every,
-                                    async_save=c.async_checkpoints)
+        self.ckpts = RunCheckpoints(
+            c.workdir,
+            keep=c.keep_checkpoints,
+            save_every=c.ckpt_every,
+            async_save=c.async_checkpoints,
+        )
         self.start_step = 0
         if c.resume:
             if self.ckpts.latest_step() is None:
                 raise FileNotFoundError(f"resume: no checkpoint under {self.ckpts.directory}")
             self.state, meta_, self.start_step = self.ckpts.restore(self._abstract_state())
-            self.source.set_state(distributed.data_state_for_process(
-                meta_, jax.process_index(), jax.process_count(),
-                global_position=getattr(self.source, "global_position", False)))
+            self.source.set_state(
+                distributed.data_state_for_process(
+                    meta_,
+                    jax.process_index(),
+                    jax.process_count(),
+                    global_position=getattr(self.source, "global_position", False),
+                )
+            )
             log.info("resumed from step %d", self.start_step)
         self._evaluators = None
 
@@ -175,15 +217,26 @@ class Trainer:
         """params (or their shapes) -> (labels, optax transform, variables -> TrainState) of this stage."""
         c = self.config
         labels = freeze.label_params(params, freeze.STAGE_TABLES[c.stage])
-        tx = make_optimizer(labels, lr=c.lr, warmup_steps=c.warmup_steps, max_steps=c.num_steps,
-                            weight_decay=c.weight_decay, b1=c.b1, b2=c.b2, eps=c.eps, clip_norm=c.clip_norm or None)
+        tx = make_optimizer(
+            labels,
+            lr=c.lr,
+            warmup_steps=c.warmup_steps,
+            max_steps=c.num_steps,
+            weight_decay=c.weight_decay,
+            b1=c.b1,
+            b2=c.b2,
+            eps=c.eps,
+            clip_norm=c.clip_norm or None,
+        )
         frozen_dtype = jnp.dtype(c.frozen_dtype) if c.frozen_dtype else None
         return labels, tx, lambda vv: init_train_state(vv, labels, tx, frozen_dtype)
 
     def _step(self, model, seed_key, tx=None):
         """The train step (not jitted) of `model` (with optimizer tx, default the run's)."""
         c = self.config
-        augment = AugmentConfig(enabled=bool(c.use_augmentation), size=self.model_cfg.backbone.vision.image_size)
+        augment = AugmentConfig(
+            enabled=bool(c.use_augmentation), size=self.model_cfg.backbone.vision.image_size
+        )
 
         def loss_fn(vars_, batch, rng):
             if augment.enabled:
@@ -195,8 +248,12 @@ class Trainer:
 
     def _jit_step(self, model):
         repl = NamedSharding(self.mesh, PartitionSpec())
-        return jax.jit(self._step(model, self.seed_key), in_shardings=(self.state_sh, self.batch_sh),
-                       out_shardings=(self.state_sh, repl), donate_argnums=(0,))
+        return jax.jit(
+            self._step(model, self.seed_key),
+            in_shardings=(self.state_sh, self.batch_sh),
+            out_shardings=(self.state_sh, repl),
+            donate_argnums=(0,),
+        )
 
     def model_flops_per_step(self) -> float:
         """FLOPs of one (global) train step as the model defines them, the MFU numerator: XLA's cost
@@ -207,33 +264,51 @@ class Trainer:
         c_model = self.config.model.copy_and_resolve_references()
         c_model.remat, c_model.attention_impl, c_model.scan_layers = "none", "xla", False
         model_cfg = build_model_config(c_model)
-        plain = lambda t: jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), t)
-        batch = {k: jax.ShapeDtypeStruct((np.shape(v)[0] * jax.process_count(),) + np.shape(v)[1:],
-                                         np.asarray(v).dtype) for k, v in self._probe_batch().items()}
+        plain = lambda t: jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), t
+        )
+        batch = {
+            k: jax.ShapeDtypeStruct(
+                (np.shape(v)[0] * jax.process_count(),) + np.shape(v)[1:], np.asarray(v).dtype
+            )
+            for k, v in self._probe_batch().items()
+        }
         with jax.default_device(jax.local_devices(backend="cpu")[0]):
             state, tx = plain(self.state), self.tx
-            if self.config.model.scan_layers:  # the unrolled model's state: other param paths, same values
-                variables = jax.eval_shape(lambda k: meta.unbox(self._init_fn(model_cfg)(k)), jax.random.key(0))
+            if (
+                self.config.model.scan_layers
+            ):  # the unrolled model's state: other param paths, same values
+                variables = jax.eval_shape(
+                    lambda k: meta.unbox(self._init_fn(model_cfg)(k)), jax.random.key(0)
+                )
                 _, tx, make_state = self._optimizer_for(variables["params"])
                 state = jax.eval_shape(make_state, variables)
             step = jax.jit(self._step(ed.EvoDepth(model_cfg), jax.random.key(0), tx))
             return _flops(step.lower(state, batch).cost_analysis())
 
     def _abstract_state(self):
-        return jax.tree_util.tree_map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
-                                      self.state, self.state_sh)
+        return jax.tree_util.tree_map(
+            lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+            self.state,
+            self.state_sh,
+        )
 
     def _device_batch(self, batch: dict) -> dict:
         """Host-local rows (all rows on one host) -> global arrays sharded over (data, fsdp)."""
         n = jax.process_count()
-        return {k: jax.make_array_from_process_local_data(
-                    self.batch_sh, np.asarray(v), (np.shape(v)[0] * n,) + np.shape(v)[1:])
-                for k, v in batch.items()}
+        return {
+            k: jax.make_array_from_process_local_data(
+                self.batch_sh, np.asarray(v), (np.shape(v)[0] * n,) + np.shape(v)[1:]
+            )
+            for k, v in batch.items()
+        }
 
     def flops_per_step(self, compiled: bool = True) -> float:
         """XLA's FLOP count of one train step: of the compiled executable, or (cheaper, no compile)
         of the lowered HLO."""
-        lowered = self.step_fn.lower(self._abstract_state(), self._device_batch(self._probe_batch()))
+        lowered = self.step_fn.lower(
+            self._abstract_state(), self._device_batch(self._probe_batch())
+        )
         return _flops(lowered.compile().cost_analysis() if compiled else lowered.cost_analysis())
 
     def _probe_batch(self) -> dict:
@@ -250,27 +325,49 @@ class Trainer:
             from evojax.evaluation.mjx_rollout import evojax_policy, make_rollout
 
             vis = self.model_cfg.backbone.vision
-            builder = PromptBuilder(load_tokenizer(), num_views=c.data.num_views, tokens_per_image=vis.tokens_per_image,
-                                    max_length=c.data.seq_len)
+            builder = PromptBuilder(
+                load_tokenizer(),
+                num_views=c.data.num_views,
+                tokens_per_image=vis.tokens_per_image,
+                max_length=c.data.seq_len,
+            )
             self._evaluators = {}
             for task in name_list(c.eval_tasks):
                 env = envs.make(task, image_size=c.eval_image_size)
-                policy, init = evojax_policy(self.model, env, prompt_builder=builder,
-                                             norm_stats=_jsonable(getattr(self.source, "norm_stats", None)),
-                                             num_views=c.data.num_views)
-                self._evaluators[task] = make_rollout(env, policy, init, num_envs=c.eval_episodes,
-                                                      execute_steps=c.eval_execute_steps,
-                                                      max_steps=c.eval_max_steps or None)
+                policy, init = evojax_policy(
+                    self.model,
+                    env,
+                    prompt_builder=builder,
+                    norm_stats=_jsonable(getattr(self.source, "norm_stats", None)),
+                    num_views=c.data.num_views,
+                )
+                self._evaluators[task] = make_rollout(
+                    env,
+                    policy,
+                    init,
+                    num_envs=c.eval_episodes,
+                    execute_steps=c.eval_execute_steps,
+                    max_steps=c.eval_max_steps or None,
+                )
         variables = self.state.variables()
-        key = jax.random.fold_in(self.seed_key, 10 ** 6)
-        return {task: float(np.mean(jax.device_get(run(key, variables)[0])))
-                for task, run in self._evaluators.items()}
+        key = jax.random.fold_in(self.seed_key, 10**6)
+        return {
+            task: float(np.mean(jax.device_get(run(key, variables)[0])))
+            for task, run in self._evaluators.items()
+        }
 
     def _meta(self, step: int) -> dict:
         data = self.source.get_state()  # every process's iterator position (a collective)
-        return _jsonable({"step": step, "data": data, "data_shards": distributed.allgather_json(_jsonable(data)),
-                          "config": self.config.to_dict(),
-                          "skipped": int(self.state.skipped), "norm_stats": getattr(self.source, "norm_stats", None)})
+        return _jsonable(
+            {
+                "step": step,
+                "data": data,
+                "data_shards": distributed.allgather_json(_jsonable(data)),
+                "config": self.config.to_dict(),
+                "skipped": int(self.state.skipped),
+                "norm_stats": getattr(self.source, "norm_stats", None),
+            }
+        )
 
     def run(self, until: int | None = None) -> dict:
         """Trains to `num_steps` (or stops after step `until`, checkpointing as an interruption would)."""
@@ -278,8 +375,10 @@ class Trainer:
         stop = c.num_steps if until is None else min(until, c.num_steps)
         primary = distributed.is_primary()  # prints and run-level files come from process 0 only
         if primary:
-            print(f"{c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}, "
-                  f"{jax.process_count()} process(es)")
+            print(
+                f"{c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}, "
+                f"{jax.process_count()} process(es)"
+            )
             print(param_table(self.state))
         peak = peak_flops(c)  # 0 where no peak is known (the CPU): no MFU
         with_mfu = bool(peak) and bool(c.get("mfu_estimate", False))  # lowers a second train step
@@ -289,11 +388,15 @@ class Trainer:
                 step_flops = self.model_flops_per_step()
             except Exception as e:  # cost analysis is best-effort on some backends
                 log.warning("no FLOP estimate for MFU: %s", e)
-        writer = metrics_log.open_writer(c, _jsonable(c.to_dict()))  # TensorBoard, and W&B if asked for
+        writer = metrics_log.open_writer(
+            c, _jsonable(c.to_dict())
+        )  # TensorBoard, and W&B if asked for
         exit_code = 1  # what the W&B run is finished with unless the loop ends normally
         losses = []
         t_last, n_last = time.perf_counter(), self.start_step
-        progress = _NoProgress()  # opened once the first step has compiled, so its ETA leaves compiling out
+        progress = (
+            _NoProgress()
+        )  # opened once the first step has compiled, so its ETA leaves compiling out
         self.eval_history = []
         step = self.start_step
 
@@ -301,8 +404,10 @@ class Trainer:
             """Host side of step s (waits for it): non-finite streak, loss, logging."""
             nonlocal t_last, n_last
             if int(metrics["bad_streak"]) >= c.max_bad_steps:
-                raise NonFiniteError(f"{c.max_bad_steps} non-finite steps in a row at step {s}; "
-                                     f"last good checkpoint: {self.ckpts.latest_step()}")
+                raise NonFiniteError(
+                    f"{c.max_bad_steps} non-finite steps in a row at step {s}; "
+                    f"last good checkpoint: {self.ckpts.latest_step()}"
+                )
             loss = float(metrics["loss"])
             losses.append(loss)
             progress.update(1)
@@ -310,8 +415,13 @@ class Trainer:
                 dt = time.perf_counter() - t_last
                 sps = (s - n_last) * c.batch_size / max(dt, 1e-9)
                 lr = float(self.lr_fn(s - 1))
-                scalars = {"loss": loss, "grad_norm": float(metrics["grad_norm"]), "lr": lr,
-                           "samples_per_s": sps, "skipped": int(metrics["skipped"])}
+                scalars = {
+                    "loss": loss,
+                    "grad_norm": float(metrics["grad_norm"]),
+                    "lr": lr,
+                    "samples_per_s": sps,
+                    "skipped": int(metrics["skipped"]),
+                }
                 shown = {"loss": f"{loss:.4g}", "lr": f"{lr:.2e}"}
                 if s > n_last:  # no step timed yet at the first step's log
                     shown["samples/s"] = f"{sps:.1f}"
@@ -319,10 +429,20 @@ class Trainer:
                     scalars["mfu"] = step_flops * sps / c.batch_size / peak
                     shown["MFU"] = f"{scalars['mfu']:.1%}"
                 progress.set_postfix(**shown)
-                if not c.progress and primary:  # logs of unattended runs still show how training goes
-                    left = f", {(c.num_steps - s) * c.batch_size / sps / 60:.1f} min left" if s > n_last else ""
-                    print(f"step {s}/{c.num_steps}: " + ", ".join(f"{k} {v}" for k, v in shown.items()) + left,
-                          flush=True)
+                if (
+                    not c.progress and primary
+                ):  # logs of unattended runs still show how training goes
+                    left = (
+                        f", {(c.num_steps - s) * c.batch_size / sps / 60:.1f} min left"
+                        if s > n_last
+                        else ""
+                    )
+                    print(
+                        f"step {s}/{c.num_steps}: "
+                        + ", ".join(f"{k} {v}" for k, v in shown.items())
+                        + left,
+                        flush=True,
+                    )
                 writer.scalars("train", scalars, s)
                 t_last, n_last = time.perf_counter(), s
 
@@ -336,7 +456,9 @@ class Trainer:
                 first = step == self.start_step
                 if first:
                     if primary:
-                        print("compiling the train step (the first step waits for XLA)...", flush=True)
+                        print(
+                            "compiling the train step (the first step waits for XLA)...", flush=True
+                        )
                     t_compile = time.perf_counter()
                     if jax.process_count() > 1:
                         # compile times differ across processes; the first step's collectives must not wait
@@ -347,8 +469,10 @@ class Trainer:
                 if first:
                     jax.block_until_ready(metrics)
                     if primary:
-                        print(f"first step done in {time.perf_counter() - t_compile:.0f} s",
-                              flush=True)
+                        print(
+                            f"first step done in {time.perf_counter() - t_compile:.0f} s",
+                            flush=True,
+                        )
                     progress = _progress(self.start_step, c.num_steps, c.progress and primary)
                     t_last, n_last = time.perf_counter(), step
                 if pending is not None:
@@ -363,7 +487,10 @@ class Trainer:
                     rates = self.evaluate()
                     self.eval_history.append((step, rates))
                     if primary:
-                        print(f"step {step}: eval success " + ", ".join(f"{k} {v:.0%}" for k, v in rates.items()))
+                        print(
+                            f"step {step}: eval success "
+                            + ", ".join(f"{k} {v:.0%}" for k, v in rates.items())
+                        )
                     writer.scalars("eval", {f"{k}/success": val for k, val in rates.items()}, step)
                 if save:
                     self.ckpts.save(step, self.state, self._meta(step))
@@ -380,11 +507,19 @@ class Trainer:
         self.ckpts.save(step, self.state, self._meta(step), force=True)
         self.ckpts.close()
         if step < c.num_steps:
-            return {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
-                    "skipped": int(self.state.skipped)}
+            return {
+                "steps": step,
+                "final_loss": losses[-1] if losses else None,
+                "losses": losses,
+                "skipped": int(self.state.skipped),
+            }
         variables = distributed.fetch(self.state.variables())  # every process joins the gather
-        summary = {"steps": step, "final_loss": losses[-1] if losses else None, "losses": losses,
-                   "skipped": int(self.state.skipped)}
+        summary = {
+            "steps": step,
+            "final_loss": losses[-1] if losses else None,
+            "losses": losses,
+            "skipped": int(self.state.skipped),
+        }
         if primary:
             self._write_final(step, variables, summary)
         distributed.sync("evojax_final_written")
@@ -395,15 +530,22 @@ class Trainer:
         WORKDIR/summary.json."""
         c = self.config
         norm_stats = _jsonable(getattr(self.source, "norm_stats", None))
-        export_final(c.workdir, lambda path: save_checkpoint(
-            path, self.model_cfg, variables, norm_stats=norm_stats, overwrite=True,
-            prompt_length=int(c.data.seq_len)),
-            {"step": step, "stage": c.stage, "config": c.to_dict()})
+        export_final(
+            c.workdir,
+            lambda path: save_checkpoint(
+                path,
+                self.model_cfg,
+                variables,
+                norm_stats=norm_stats,
+                overwrite=True,
+                prompt_length=int(c.data.seq_len),
+            ),
+            {"step": step, "stage": c.stage, "config": c.to_dict()},
+        )
         path = os.path.join(c.workdir, "summary.json")
         with open(path + ".tmp", "w") as f:
             json.dump({k: v for k, v in summary.items() if k != "losses"}, f, indent=2)
         os.replace(path + ".tmp", path)
-
 
 
 def peak_flops(config) -> float:
@@ -428,13 +570,19 @@ def _jsonable(x):
 
 
 class _NoProgress:
-    def update(self, n): pass
-    def set_postfix(self, **kw): pass
-    def close(self): pass
+    def update(self, n):
+        pass
+
+    def set_postfix(self, **kw):
+        pass
+
+    def close(self):
+        pass
 
 
 def _progress(start: int, total: int, enabled: bool):
     if not enabled:
         return _NoProgress()
     from tqdm import tqdm
+
     return tqdm(total=total, initial=start, desc="train", dynamic_ncols=True)

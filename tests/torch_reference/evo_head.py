@@ -93,20 +93,39 @@ class BasicTransformerBlock(nn.Module):
 
 
 class FlowmatchingActionHead(nn.Module):
-    def __init__(self, embed_dim=896, num_heads=8, num_layers=8, hidden_dim=1024, state_hidden_dim=1024,
-                 horizon=50, per_action_dim=24, state_dim=24, num_categories=1, dropout=0.2,
-                 num_time_positions=1000):
+    def __init__(
+        self,
+        embed_dim=896,
+        num_heads=8,
+        num_layers=8,
+        hidden_dim=1024,
+        state_hidden_dim=1024,
+        horizon=50,
+        per_action_dim=24,
+        state_dim=24,
+        num_categories=1,
+        dropout=0.2,
+        num_time_positions=1000,
+    ):
         super().__init__()
         self.horizon, self.per_action_dim, self.embed_dim = horizon, per_action_dim, embed_dim
         self.num_time_positions = num_time_positions
         self.time_pos_enc = SinusoidalPositionalEncoding(embed_dim, num_time_positions)
         self.transformer_blocks = nn.ModuleList(
-            BasicTransformerBlock(embed_dim, num_heads, 4 * embed_dim, dropout) for _ in range(num_layers))
+            BasicTransformerBlock(embed_dim, num_heads, 4 * embed_dim, dropout)
+            for _ in range(num_layers)
+        )
         self.norm_out = nn.LayerNorm(embed_dim)
         self.seq_pool_proj = nn.Linear(horizon * embed_dim, embed_dim)
-        self.mlp_head = CategorySpecificMLP(embed_dim, hidden_dim, horizon * per_action_dim, num_categories)
-        self.state_encoder = CategorySpecificMLP(state_dim, state_hidden_dim, embed_dim, num_categories)
-        self.action_encoder = MultiEmbodimentActionEncoder(per_action_dim, embed_dim, horizon, num_categories)
+        self.mlp_head = CategorySpecificMLP(
+            embed_dim, hidden_dim, horizon * per_action_dim, num_categories
+        )
+        self.state_encoder = CategorySpecificMLP(
+            state_dim, state_hidden_dim, embed_dim, num_categories
+        )
+        self.action_encoder = MultiEmbodimentActionEncoder(
+            per_action_dim, embed_dim, horizon, num_categories
+        )
 
     def _context(self, fused, state, cat):
         return torch.cat([fused, self.state_encoder(state, cat).unsqueeze(1)], dim=1)
@@ -126,8 +145,17 @@ class FlowmatchingActionHead(nn.Module):
         valid = torch.cat([context_mask.bool(), torch.ones(b, 1, dtype=torch.bool)], dim=1)
         return ~valid
 
-    def forward(self, fused_tokens, state, actions_gt, action_mask, embodiment_id=None, t=None, noise=None,
-                context_mask=None):
+    def forward(
+        self,
+        fused_tokens,
+        state,
+        actions_gt,
+        action_mask,
+        embodiment_id=None,
+        t=None,
+        noise=None,
+        context_mask=None,
+    ):
         """Training pass -> (pred_velocity (B, H·D), noise (B, H, D)); t ~ Beta(2,2)∈[0.02,0.98] unless given."""
         b = fused_tokens.shape[0]
         cat = torch.zeros(b, dtype=torch.long) if embodiment_id is None else embodiment_id
@@ -146,8 +174,16 @@ class FlowmatchingActionHead(nn.Module):
         return pred, noise
 
     @torch.no_grad()
-    def get_action(self, fused_tokens, state, action_mask, embodiment_id=None, num_steps=50, x0=None,
-                   context_mask=None):
+    def get_action(
+        self,
+        fused_tokens,
+        state,
+        action_mask,
+        embodiment_id=None,
+        num_steps=50,
+        x0=None,
+        context_mask=None,
+    ):
         """Euler sampling -> (B, H·D), unmasked; action_mask (B, D) tiled over the horizon."""
         b = fused_tokens.shape[0]
         cat = torch.zeros(b, dtype=torch.long) if embodiment_id is None else embodiment_id

@@ -8,22 +8,30 @@ hand-written mapping the tests compare with `evojax.convert.formats`' rule table
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
-from torch_to_flax.layout import (StateDict, bias_heads, conv_patch, linear, linear_from_heads,
-                                  linear_heads, split_rows)
 
 from evojax.convert.pos_embed import interpolate_pos_embed
 from evojax.models.idem import IDEMConfig
+from torch_to_flax.layout import (
+    StateDict,
+    bias_heads,
+    conv_patch,
+    linear,
+    linear_from_heads,
+    linear_heads,
+    split_rows,
+)
 
 
 def _ln(sd: StateDict, name: str, dim: int) -> dict:
     return {"scale": sd(f"{name}.weight", (dim,)), "bias": sd(f"{name}.bias", (dim,))}
 
 
-def idem_params_from_torch(state_dict: Mapping[str, np.ndarray], prefix: str, cfg: IDEMConfig,
-                           dtype=np.float32) -> dict:
+def idem_params_from_torch(
+    state_dict: Mapping[str, np.ndarray], prefix: str, cfg: IDEMConfig, dtype=np.float32
+) -> dict:
     """DA3 DinoV2 state dict (numpy arrays) -> `IDEM` params (plain nested dict, arrays cast to `dtype`).
 
     `prefix` e.g. 'model.backbone.pretrained.' (a missing trailing dot is added). qkv rows split in
@@ -36,8 +44,10 @@ def idem_params_from_torch(state_dict: Mapping[str, np.ndarray], prefix: str, cf
     sd = StateDict(state_dict, prefix, source="DA3 state_dict")
     d, h, hd, p, g0 = cfg.dim, cfg.num_heads, cfg.head_dim, cfg.patch_size, cfg.pos_grid
     out: dict = {
-        "patch_embed": {"kernel": conv_patch(sd("patch_embed.proj.weight", (d, 3, p, p))),
-                        "bias": sd("patch_embed.proj.bias", (d,))},
+        "patch_embed": {
+            "kernel": conv_patch(sd("patch_embed.proj.weight", (d, 3, p, p))),
+            "bias": sd("patch_embed.proj.bias", (d,)),
+        },
         "cls_token": sd("cls_token", (1, 1, d)),
         "pos_embed": interpolate_pos_embed(sd("pos_embed", (1, 1 + g0 * g0, d)), cfg.grid),
         "norm": _ln(sd, "norm", d),
@@ -48,24 +58,40 @@ def idem_params_from_torch(state_dict: Mapping[str, np.ndarray], prefix: str, cf
         b = f"blocks.{i}."
         ws = split_rows(sd(b + "attn.qkv.weight", (3 * d, d)))
         bs = split_rows(sd(b + "attn.qkv.bias", (3 * d,)))
-        attn = {n: {"kernel": linear_heads(w, h), "bias": bias_heads(bb, h)} for n, w, bb in zip("qkv", ws, bs)}
-        attn["proj"] = {"kernel": linear_from_heads(sd(b + "attn.proj.weight", (d, d)), h),
-                        "bias": sd(b + "attn.proj.bias", (d,))}
+        attn = {
+            n: {"kernel": linear_heads(w, h), "bias": bias_heads(bb, h)}
+            for n, w, bb in zip("qkv", ws, bs)
+        }
+        attn["proj"] = {
+            "kernel": linear_from_heads(sd(b + "attn.proj.weight", (d, d)), h),
+            "bias": sd(b + "attn.proj.bias", (d,)),
+        }
         if cfg.has_qk_norm(i):
             attn["q_norm"] = _ln(sd, b + "attn.q_norm", hd)
             attn["k_norm"] = _ln(sd, b + "attn.k_norm", hd)
         out[f"blocks_{i}"] = {
-            "norm1": _ln(sd, b + "norm1", d), "norm2": _ln(sd, b + "norm2", d), "attn": attn,
-            "ls1": sd(b + "ls1.gamma", (d,)), "ls2": sd(b + "ls2.gamma", (d,)),
-            "mlp": {"fc1": {"kernel": linear(sd(b + "mlp.fc1.weight", (cfg.mlp_dim, d))),
-                            "bias": sd(b + "mlp.fc1.bias", (cfg.mlp_dim,))},
-                    "fc2": {"kernel": linear(sd(b + "mlp.fc2.weight", (d, cfg.mlp_dim))),
-                            "bias": sd(b + "mlp.fc2.bias", (d,))}},
+            "norm1": _ln(sd, b + "norm1", d),
+            "norm2": _ln(sd, b + "norm2", d),
+            "attn": attn,
+            "ls1": sd(b + "ls1.gamma", (d,)),
+            "ls2": sd(b + "ls2.gamma", (d,)),
+            "mlp": {
+                "fc1": {
+                    "kernel": linear(sd(b + "mlp.fc1.weight", (cfg.mlp_dim, d))),
+                    "bias": sd(b + "mlp.fc1.bias", (cfg.mlp_dim,)),
+                },
+                "fc2": {
+                    "kernel": linear(sd(b + "mlp.fc2.weight", (d, cfg.mlp_dim))),
+                    "bias": sd(b + "mlp.fc2.bias", (d,)),
+                },
+            },
         }
     unused = sd.unused()
     if unused:
-        raise ValueError(f"state_dict: keys under {prefix!r} not used by IDEM(depth={cfg.depth}): {unused[:8]}"
-                         + (" ..." if len(unused) > 8 else ""))
+        raise ValueError(
+            f"state_dict: keys under {prefix!r} not used by IDEM(depth={cfg.depth}): {unused[:8]}"
+            + (" ..." if len(unused) > 8 else "")
+        )
     return _cast(out, dtype)
 
 

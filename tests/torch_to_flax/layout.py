@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -10,7 +10,9 @@ import numpy as np
 class StateDict:
     """Read-once view of a flat {name: array} state dict with a prefix; reports missing/unused keys."""
 
-    def __init__(self, tensors: Mapping[str, np.ndarray], prefix: str = "", source: str = "state dict"):
+    def __init__(
+        self, tensors: Mapping[str, np.ndarray], prefix: str = "", source: str = "state dict"
+    ):
         self._t = tensors
         self._prefix = prefix
         self._source = source
@@ -22,7 +24,9 @@ class StateDict:
             raise KeyError(f"{self._source}: missing key {key!r}")
         arr = np.asarray(self._t[key])
         if shape is not None and tuple(arr.shape) != tuple(shape):
-            raise ValueError(f"{self._source}: key {key!r} has shape {tuple(arr.shape)}, expected {tuple(shape)}")
+            raise ValueError(
+                f"{self._source}: key {key!r} has shape {tuple(arr.shape)}, expected {tuple(shape)}"
+            )
         self.used.add(key)
         return arr
 
