@@ -72,4 +72,7 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.data.skip_bad_episodes = False
     c.data.cache_frames = False  # decode each episode's video once and keep the frames in memory
     c.data.allow_missing_cameras = False  # True: skip view_map cameras a dataset lacks (reference)
+    c.data.strict_prompts = (
+        False  # True: a task_index without a task fails (reference: empty prompt)
+    )
     return c

@@ -267,6 +267,57 @@ if __name__ == "__main__":
 """
 
 
+def test_training_config_passes_strict_prompts_to_the_samples(source, tmp_path, monkeypatch):
+    """data.strict_prompts (default False: the reference's empty prompt) reaches SampleSource."""
+    import types
+
+    import ml_collections
+    import yaml
+
+    from evojax.data import loader
+
+    groups = {
+        s.embodiment: {
+            s.name: {
+                "path": str(s.path),
+                "view_map": {f"image_{k + 1}": v for k, v in enumerate(s.views)},
+            }
+        }
+        for s in source.cfg.datasets
+    }
+    (tmp_path / "data.yaml").write_text(
+        yaml.safe_dump(
+            {"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "data_groups": groups}
+        )
+    )
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def recorder(*args, **kwargs):
+        seen.append(kwargs["strict_prompts"])
+        raise Stop
+
+    monkeypatch.setattr(loader, "SampleSource", recorder)
+    ns = types.SimpleNamespace
+    model_cfg = ns(backbone=ns(vision=ns(image_size=16, tokens_per_image=4)), expert=ns(horizon=4))
+    for strict in (None, True):
+        data = {
+            "source": "lerobot",
+            "config_path": str(tmp_path / "data.yaml"),
+            "num_views": 3,
+            "seq_len": 48,
+            "num_workers": 0,
+        }
+        if strict is not None:
+            data["strict_prompts"] = strict
+        c = ml_collections.ConfigDict({"batch_size": 8, "seed": 0, "workdir": "", "data": data})
+        with pytest.raises(Stop):
+            loader.make_training_loader(c, model_cfg)
+    assert seen == [False, True]
+
+
 def test_data_error_pickles_and_reaches_the_user_from_a_loader_worker(tmp_path):
     """A DataError raised in a loader worker arrives in the main process naming file, episode and
     field (it used to fail to unpickle there: TypeError, and leaked shared memory)."""

@@ -262,7 +262,7 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
 
     Reads config.data.{config_path, num_views, seq_len, num_workers} and optionally
     config.data.{norm_stats_path, num_threads, prefetch, skip_bad_episodes, image_size, shuffle,
-    cache_frames, allow_missing_cameras};
+    cache_frames, allow_missing_cameras, strict_prompts};
     config.batch_size is global (split over jax processes), config.seed seeds the shuffle. Without
     norm_stats_path the stats are computed from parquet and written to <workdir>/norm_stats.json.
     """
@@ -293,6 +293,7 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
         skip_bad_episodes=bool(get("skip_bad_episodes", False)),
         cache_frames=bool(get("cache_frames", False)),
         allow_missing_cameras=allow_missing,
+        strict_prompts=bool(get("strict_prompts", False)),
     )
     if source.bad_episodes:
         log.warning(
