@@ -195,9 +195,6 @@ def test_two_processes_train_as_one(one_process, two_process):
     print(f"2-process run: {two_process['wall_s']:.1f} s")
 
 
-@pytest.mark.skip(
-    reason="written, not yet run to completion on the 2-core box (each 2-process launch took ~10 min under load)"
-)
 def test_killed_process_stops_the_other_and_resume_reproduces_the_run(one_process, tmp_path):
     wd = tmp_path / "wd"
     out = str(tmp_path / "killed.json")
@@ -246,9 +243,6 @@ def test_killed_process_stops_the_other_and_resume_reproduces_the_run(one_proces
     _assert_params_equal(_flat_params(single), one_process["params"])
 
 
-@pytest.mark.skip(
-    reason="written, not yet run to completion on the 2-core box (each 2-process launch took ~10 min under load)"
-)
 def test_one_process_checkpoint_resumes_in_two(one_process, tmp_path):
     wd = tmp_path / "wd"
     shutil.copytree(one_process["workdir"], wd)
