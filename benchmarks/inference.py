@@ -180,7 +180,7 @@ def run_case(args) -> dict:
     )
     if (
         args.trace
-    ):  # a profiler trace of 3 chunks; benchmarks/trace_summary.py sums its device time by op
+    ):  # a profiler trace of 3 chunks; benchmarks/trace_summary.py sums its GPU kernel time by op
         with jax.profiler.trace(args.trace, create_perfetto_trace=True):
             for _ in range(3):
                 jax.block_until_ready(sample(variables, obs, key))

@@ -97,7 +97,7 @@ def run_stage(args) -> dict:
     dt = float(np.median(times))
     if (
         args.trace
-    ):  # two steps; benchmarks/trace_summary.py DIR --chunks 2 sums their device time by op
+    ):  # two steps; benchmarks/trace_summary.py DIR --chunks 2 sums their GPU kernel time by op
         trace_dir = f"{args.trace}/{args.stage}_{args.remat.replace('=', '-').replace('+', '_')}"
         with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
             for i in range(2):
