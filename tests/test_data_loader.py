@@ -170,15 +170,9 @@ def test_workers_match_resume_and_tokenize(source):
         )
 
 
-def test_training_loader_feeds_jax_arrays(source, tmp_path):
-    import types
-
-    import jax
-    import ml_collections
+def _write_dataset_yaml(source, path) -> None:
+    """The dataset YAML of `source`'s datasets (each with its view_map), written to `path`."""
     import yaml
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec
-
-    from evojax.data.loader import make_training_loader
 
     groups = {
         s.embodiment: {
@@ -189,11 +183,23 @@ def test_training_loader_feeds_jax_arrays(source, tmp_path):
         }
         for s in source.cfg.datasets
     }
-    (tmp_path / "data.yaml").write_text(
+    path.write_text(
         yaml.safe_dump(
             {"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "data_groups": groups}
         )
     )
+
+
+def test_training_loader_feeds_jax_arrays(source, tmp_path):
+    import types
+
+    import jax
+    import ml_collections
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from evojax.data.loader import make_training_loader
+
+    _write_dataset_yaml(source, tmp_path / "data.yaml")
     c = ml_collections.ConfigDict(
         {
             "batch_size": 8,
@@ -272,24 +278,10 @@ def test_training_config_passes_strict_prompts_to_the_samples(source, tmp_path, 
     import types
 
     import ml_collections
-    import yaml
 
     from evojax.data import loader
 
-    groups = {
-        s.embodiment: {
-            s.name: {
-                "path": str(s.path),
-                "view_map": {f"image_{k + 1}": v for k, v in enumerate(s.views)},
-            }
-        }
-        for s in source.cfg.datasets
-    }
-    (tmp_path / "data.yaml").write_text(
-        yaml.safe_dump(
-            {"max_action_dim": 24, "max_state_dim": 24, "max_views": 3, "data_groups": groups}
-        )
-    )
+    _write_dataset_yaml(source, tmp_path / "data.yaml")
     seen = []
 
     class Stop(Exception):
