@@ -6,6 +6,7 @@
 #   LP_DIR LP_TASKS LP_EPISODES LP_STEPS LP_BATCH LP_EVAL_EPISODES LP_DTYPE LP_GEN_BATCH LP_ABLATION
 #   LP_ACTION_NOISE (noise injection in the demos: the experts recover from perturbed motions)
 #   LP_EXECUTE_STEPS (the K values evaluated: actions executed per sampled chunk)
+#   LP_VARIANTS (unseen scene variants, evaluated after the seen tasks with the last K; "" skips them)
 #   LP_TRAIN_FLAGS (extra train.py flags, e.g. "--config.model.preset=tiny --config.lr=1e-3")
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -20,6 +21,7 @@ DTYPE=${LP_DTYPE:-bfloat16}
 ABLATION=${LP_ABLATION:-1}
 ACTION_NOISE=${LP_ACTION_NOISE:-0.5}
 EXECUTE_STEPS=${LP_EXECUTE_STEPS:-"4 8"}  # K = 4 first: its results are written first
+VARIANTS=${LP_VARIANTS-"height shift table_color distractors"}
 t0=$(date +%s)
 mkdir -p "$DIR"
 
@@ -43,6 +45,11 @@ evaluate() {  # name: one eval.py per K in LP_EXECUTE_STEPS (XLA attention, as c
       --num-envs "$EVAL_EPISODES" --execute-steps "$k" --image-size 112 --videos 1 --out "$DIR/$1.k$k.eval" \
       --attention xla > "$DIR/$1.k$k.eval.log" 2>&1
   done
+  [ -n "$VARIANTS" ] || return 0
+  $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --variants $VARIANTS \
+    --episodes-per-task "$EVAL_EPISODES" --num-envs "$EVAL_EPISODES" --execute-steps "$k" \
+    --image-size 112 --videos 1 --out "$DIR/$1.k$k.variants.eval" --attention xla \
+    > "$DIR/$1.k$k.variants.eval.log" 2>&1
 }
 
 if [ "$ABLATION" = 1 ]; then
@@ -69,5 +76,7 @@ for run in depth no_depth; do
     [ -f "$DIR/$run.k$k.eval/results.json" ] || continue
     echo "-- $run, K = $k"; tail -n 4 "$DIR/$run.k$k.eval.log"
   done
+  [ -f "$DIR/$run.k$k.variants.eval/results.json" ] || continue
+  echo "-- $run, K = $k, unseen variants"; tail -n 16 "$DIR/$run.k$k.variants.eval.log"
 done
 echo "learning proof finished in $(( $(date +%s) - t0 )) s"
