@@ -9,6 +9,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from evojax.models import evo_depth as ed
@@ -49,6 +50,11 @@ def tiny_config(workdir, stage="stage1", **kw):
 
 def leaves(t):
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(t)]
+
+
+def modules_held(t) -> set[str]:
+    """Top-level modules of a train-state half that hold params (the rest are MaskedNodes)."""
+    return {m for m, sub in t.items() if jax.tree_util.tree_leaves(sub)}
 
 
 @pytest.fixture(scope="module")
@@ -101,8 +107,8 @@ def stage3(tmp_path_factory):
 
 def test_stage1_trains_only_sem_and_head_and_frozen_is_bitwise_constant(stage1_run):
     tr = stage1_run["trainer"]
-    assert set(tr.state.trainable) == {"sem", "action_head"}
-    assert set(tr.state.frozen) == {"vlm", "idem"}
+    assert modules_held(tr.state.trainable) == {"sem", "action_head"}
+    assert modules_held(tr.state.frozen) == {"vlm", "idem"}
     for a, b in zip(leaves(stage1_run["frozen0"]), leaves(tr.state.frozen)):
         assert a.dtype == np.dtype(jnp.bfloat16)
         np.testing.assert_array_equal(a, b)
@@ -122,6 +128,18 @@ def test_stage1_trains_only_sem_and_head_and_frozen_is_bitwise_constant(stage1_r
 def test_sharded_step_equals_single_device(stage1_run, tmp_path):
     tr8 = Trainer(tiny_config(tmp_path, mesh_shape=(2, 2, 2)))
     assert len(jax.tree_util.tree_leaves(tr8.state.trainable)[0].sharding.device_set) == 8
+    # Adam's moments take the sharding of their param (optax.tree_map_params over the param shardings)
+    for key in ("mu", "nu"):
+        ((_, moments),) = optax.tree_utils.tree_get_all_with_path(tr8.state.opt_state, key)
+        pairs = list(
+            zip(jax.tree_util.tree_leaves(moments), jax.tree_util.tree_leaves(tr8.state.trainable))
+        )
+        assert len(pairs) == len(jax.tree_util.tree_leaves(tr8.state.trainable)) > 50
+        assert any(
+            len(m.sharding.device_set) == 8 and not m.sharding.is_fully_replicated for m, _ in pairs
+        )
+        for m, p in pairs:
+            assert m.shape == p.shape and m.sharding.is_equivalent_to(p.sharding, p.ndim)
     s8 = tr8.run()
     np.testing.assert_allclose(s8["losses"], stage1_run["summary"]["losses"], rtol=1e-6)
     a = np.concatenate([x.ravel() for x in leaves(tr8.state.trainable)])
@@ -167,7 +185,7 @@ def test_resume_is_bitwise_exact(stage1_run, tmp_path):
 def test_stage2_hand_off_loads_weights_only(stage1_run, tmp_path):
     tr2 = Trainer(tiny_config(tmp_path, stage="stage2", init_from=str(stage1_run["workdir"])))
     assert int(tr2.state.step) == 0
-    assert set(tr2.state.trainable) == {"sem", "action_head", "idem"}
+    assert modules_held(tr2.state.trainable) == {"sem", "action_head", "idem"}
     s1 = stage1_run["trainer"].state
     for a, b in zip(
         leaves(s1.trainable["action_head"]), leaves(tr2.state.trainable["action_head"])
@@ -193,6 +211,25 @@ def test_stage1_step_costs_less_than_stage3(stage1_run, stage3):
     f1 = stage1_run["trainer"].flops_per_step()
     f3 = stage3().flops(compiled=True)
     assert f1 < 0.8 * f3, (f1, f3)
+
+
+def test_stage1_step_takes_no_gradient_of_the_frozen_towers(stage1_run, stage3):
+    """The stage-1 step's jaxpr holds none of the frozen towers' weight-gradient matmuls: each
+    frozen matmul kernel costs the stage-3 step at least one more dot_general."""
+    from test_train_step import dot_output_shapes
+
+    def dots(tr):
+        step = tr._step(tr.model, tr.seed_key)
+        return dot_output_shapes(jax.make_jaxpr(step)(tr.state, tr._probe_batch()))
+
+    tr1 = stage1_run["trainer"]
+    n_frozen_kernels = sum(
+        1
+        for p, x in jax.tree_util.tree_flatten_with_path(tr1.state.frozen)[0]
+        if freeze.path_str(p).endswith("kernel") and x.ndim == 2
+    )
+    n1, n3 = len(dots(tr1)), len(dots(stage3().trainer))
+    assert n_frozen_kernels > 20 and n3 - n1 >= n_frozen_kernels, (n1, n3, n_frozen_kernels)
 
 
 def test_model_flops_exclude_remat_recompute(stage3):

@@ -11,6 +11,7 @@ import re
 from collections.abc import Sequence
 
 import jax
+import optax
 
 TRAINABLE, FROZEN = "trainable", "frozen"
 
@@ -56,29 +57,38 @@ def label_params(params, table: Sequence[tuple[str, str]]):
 
 
 def split(params, labels):
-    """-> (trainable, frozen): two nested dicts with disjoint leaves (absent subtrees dropped)."""
+    """-> (trainable, frozen): two trees of the structure of `params`, each holding the leaves of
+    its label and `optax.MaskedNode()` (an empty node) where the other holds one. The gradient, the
+    optimizer state and the updates have the structure of `trainable`, so `multi_transform`'s
+    masks of `labels` line up with them leaf for leaf and frozen leaves never reach it."""
 
-    def pick(tree, lab_tree, want):
-        if isinstance(tree, dict):
-            out = {k: pick(v, lab_tree[k], want) for k, v in tree.items()}
-            return {
-                k: v
-                for k, v in out.items()
-                if v is not None and not (isinstance(v, dict) and not v)
-            }
-        return tree if lab_tree == want else None
+    def pick(want):
+        return jax.tree_util.tree_map(
+            lambda lab, x: x if lab == want else optax.MaskedNode(), labels, params
+        )
 
-    return pick(params, labels, TRAINABLE), pick(params, labels, FROZEN)
+    return pick(TRAINABLE), pick(FROZEN)
 
 
-def merge(a: dict, b: dict) -> dict:
-    """Union of two nested dicts with disjoint leaves."""
-    out = dict(a)
-    for k, v in b.items():
-        if k in out:
-            if not (isinstance(out[k], dict) and isinstance(v, dict)):
-                raise ValueError(f"merge: key {k!r} present in both trees")
-            out[k] = merge(out[k], v)
-        else:
-            out[k] = v
-    return out
+def _masked(x) -> bool:
+    return isinstance(x, optax.MaskedNode)
+
+
+def merge(trainable, frozen):
+    """The full tree of two `split` halves: at each leaf, the half that holds it."""
+
+    def one(a, b):
+        if _masked(a) == _masked(b):
+            raise ValueError("merge: a leaf is held by both halves or by neither")
+        return b if _masked(a) else a
+
+    return jax.tree_util.tree_map(one, trainable, frozen, is_leaf=_masked)
+
+
+def held(tree):
+    """A `split` half as nested dicts of the leaves it holds (subtrees of MaskedNodes only
+    dropped): the layout of the halves in train-state checkpoints."""
+    if not isinstance(tree, dict):
+        return tree
+    out = {k: held(v) for k, v in tree.items()}
+    return {k: v for k, v in out.items() if not (_masked(v) or (isinstance(v, dict) and not v))}

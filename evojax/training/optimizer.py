@@ -1,5 +1,9 @@
 """The reference optimizer: AdamW on trainable params (no decay for biases, 1-D params and norms),
-global-norm clipping, linear warm-up then cosine decay; frozen params through `optax.set_to_zero()`."""
+global-norm clipping, linear warm-up then cosine decay; frozen params through `optax.set_to_zero()`.
+
+The `multi_transform` labels are the stage's freeze labels (`freeze.label_params`). It is applied
+to the train state's `trainable` tree, whose frozen leaves are `optax.MaskedNode`: the AdamW state
+holds moments for the trainable leaves only, the frozen branch's state is `EmptyState`."""
 
 from __future__ import annotations
 

@@ -1,8 +1,12 @@
 """Train state and the jitted, sharded train step.
 
-Params are partitioned by the stage's freeze labels: gradients are taken w.r.t. the trainable part
-only (the frozen part is a constant of the loss), the optimizer is an `optax.multi_transform` whose
-frozen branch is `set_to_zero()` (no state), and the frozen part is passed through bitwise.
+The stage's freeze labels split the params once, at init, into `trainable` and `frozen`: two trees
+of the full param structure, each with `optax.MaskedNode()` where the other holds the leaf
+(`freeze.split`). The step differentiates the loss w.r.t. `trainable` only (the frozen part is a
+constant of the loss: no weight gradients for it), so the gradient, the optimizer's
+`multi_transform` state (masked by the same labels) and the updates all share the structure of
+`trainable`, and the updates are applied to it directly. Frozen leaves are never seen by the
+optimizer and pass through bitwise, in their own dtype.
 A non-finite loss or gradient norm skips the update (state unchanged but for the counters).
 """
 
@@ -24,8 +28,8 @@ PyTree = Any
 @flax.struct.dataclass
 class TrainState:
     step: jax.Array  # int32 scalar: updates attempted so far
-    trainable: PyTree  # fp32 master params being trained
-    frozen: PyTree  # params held fixed (may be bf16)
+    trainable: PyTree  # fp32 master params being trained (MaskedNode at frozen leaves)
+    frozen: PyTree  # params held fixed, may be bf16 (MaskedNode at trainable leaves)
     buffers: PyTree  # non-trainable buffers (sinusoid tables)
     opt_state: PyTree
     skipped: jax.Array  # int32: updates skipped for non-finite loss/grad
@@ -34,14 +38,33 @@ class TrainState:
     def variables(self) -> dict:
         return {"params": freeze.merge(self.trainable, self.frozen), "buffers": self.buffers}
 
+    def to_checkpoint(self) -> TrainState:
+        """The tree a train-state checkpoint holds: `trainable` and `frozen` as nested dicts of
+        their own leaves (`freeze.held`), the rest as is."""
+        return self.replace(trainable=freeze.held(self.trainable), frozen=freeze.held(self.frozen))
 
-def _zeros_like_tree(t):
-    return jax.tree_util.tree_map(jnp.zeros_like, t)
+    def from_checkpoint(self, saved: TrainState) -> TrainState:
+        """`saved` (a restored `to_checkpoint()` of a state like this) in this state's layout."""
+
+        def like(mine, theirs):
+            treedef = jax.tree_util.tree_structure(mine)
+            leaves = jax.tree_util.tree_leaves(theirs)
+            if treedef.num_leaves != len(leaves):
+                raise ValueError(
+                    f"checkpoint holds {len(leaves)} params where this stage has "
+                    f"{treedef.num_leaves}"
+                )
+            return jax.tree_util.tree_unflatten(treedef, leaves)
+
+        return saved.replace(
+            trainable=like(self.trainable, saved.trainable), frozen=like(self.frozen, saved.frozen)
+        )
 
 
 def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, seed_key: jax.Array):
     """loss_fn(variables, batch, rng) -> (loss, aux). Returns step(state, batch) -> (state, metrics).
 
+    `tx` transforms trees of `state.trainable`'s structure (`make_optimizer` of the stage's labels).
     The step's RNG is fold_in(seed_key, state.step), so a resumed run draws the same randomness.
     """
 
@@ -56,11 +79,8 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, seed_ke
         loss, grads = jax.value_and_grad(objective)(state.trainable)
         gnorm = optax.tree.norm(grads)
         ok = jnp.isfinite(loss) & jnp.isfinite(gnorm)
-        full_grads = freeze.merge(grads, _zeros_like_tree(state.frozen))
-        full_params = freeze.merge(state.trainable, state.frozen)
-        updates, new_opt = tx.update(full_grads, state.opt_state, full_params)
-        upd_t, _ = freeze.split(updates, _labels_like(updates, state.trainable))
-        new_trainable = optax.apply_updates(state.trainable, upd_t)
+        updates, new_opt = tx.update(grads, state.opt_state, state.trainable)
+        new_trainable = optax.apply_updates(state.trainable, updates)
         keep = lambda new, old: jax.tree_util.tree_map(lambda n, o: jnp.where(ok, n, o), new, old)
         new_state = state.replace(
             step=state.step + 1,
@@ -82,36 +102,21 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, seed_ke
     return step
 
 
-def _labels_like(full_tree, trainable):
-    """Labels tree for `full_tree`: 'trainable' where `trainable` has a leaf, else 'frozen'."""
-
-    def lab(path, _):
-        node = trainable
-        for k in path:
-            key = getattr(k, "key", None)
-            if not isinstance(node, dict) or key not in node:
-                return freeze.FROZEN
-            node = node[key]
-        return freeze.TRAINABLE
-
-    return jax.tree_util.tree_map_with_path(lab, full_tree)
-
-
 def init_train_state(
     variables: dict, labels, tx: optax.GradientTransformation, frozen_dtype: Any = None
 ) -> TrainState:
-    """From unboxed {'params', 'buffers'}: split by labels, cast the frozen part if asked, init the optimizer."""
+    """From unboxed {'params', 'buffers'}: split by labels, cast the frozen part if asked, init the
+    optimizer on the trainable part (its state holds no arrays for frozen leaves)."""
     trainable, frozen = freeze.split(variables["params"], labels)
     if frozen_dtype is not None:
         frozen = jax.tree_util.tree_map(lambda x: x.astype(frozen_dtype), frozen)
-    full = freeze.merge(trainable, frozen)
     z = jnp.zeros((), jnp.int32)
     return TrainState(
         step=z,
         trainable=trainable,
         frozen=frozen,
         buffers=variables.get("buffers", {}),
-        opt_state=tx.init(full),
+        opt_state=tx.init(trainable),
         skipped=z,
         bad_streak=z,
     )

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
+import optax
 from flax.core import meta
 from jax.sharding import NamedSharding, PartitionSpec
 
@@ -81,21 +82,15 @@ def param_table(state: TrainState) -> str:
     return "\n".join(rows)
 
 
-def _state_shardings(abstract_state: TrainState, param_sh: dict, labels, mesh) -> TrainState:
-    """Shardings of the train state: params by the rules table; an optimizer-state leaf takes the
-    sharding of the param whose path its dict keys spell (mu/nu of Adam), else it is replicated."""
+def _state_shardings(abstract_state: TrainState, param_sh: dict, labels, tx, mesh) -> TrainState:
+    """Shardings of the train state: params by the rules table; the optimizer state's copies of the
+    trainable tree (Adam's mu/nu) take the param shardings (`optax.tree_map_params`), its other
+    leaves (counts) are replicated."""
     repl = NamedSharding(mesh, PartitionSpec())
     t_sh, f_sh = freeze.split(param_sh, labels)
-    by_path = {freeze.path_str(p): s for p, s in jax.tree_util.tree_flatten_with_path(param_sh)[0]}
-
-    def opt_leaf(path, leaf):
-        keys = "/".join(str(k.key) for k in path if isinstance(k, jax.tree_util.DictKey))
-        for cand, sh in by_path.items():
-            if keys.endswith(cand) and len(sh.spec) <= leaf.ndim:
-                return sh
-        return repl
-
-    opt_sh = jax.tree_util.tree_map_with_path(opt_leaf, abstract_state.opt_state)
+    opt_sh = optax.tree_map_params(
+        tx, lambda _, sh: sh, abstract_state.opt_state, t_sh, transform_non_params=lambda _: repl
+    )
     rep = lambda t: jax.tree_util.tree_map(lambda _: repl, t)
     return TrainState(
         step=repl,
@@ -179,7 +174,7 @@ class Trainer:
             c.lr, c.warmup_steps, c.num_steps
         )  # the lr of update k is lr_fn(k)
         abstract = jax.eval_shape(make_state, variables)
-        self.state_sh = _state_shardings(abstract, self.param_sh, self.labels, self.mesh)
+        self.state_sh = _state_shardings(abstract, self.param_sh, self.labels, self.tx, self.mesh)
         self.state = jax.jit(make_state, out_shardings=self.state_sh)(variables)
         del variables
         self.batch_sh = NamedSharding(self.mesh, PartitionSpec(("data", "fsdp")))
@@ -195,7 +190,10 @@ class Trainer:
         if c.resume:
             if self.ckpts.latest_step() is None:
                 raise FileNotFoundError(f"resume: no checkpoint under {self.ckpts.directory}")
-            self.state, meta_, self.start_step = self.ckpts.restore(self._abstract_state())
+            saved, meta_, self.start_step = self.ckpts.restore(
+                self._abstract_state().to_checkpoint()
+            )
+            self.state = self.state.from_checkpoint(saved)
             self.source.set_state(
                 distributed.data_state_for_process(
                     meta_,
@@ -493,18 +491,18 @@ class Trainer:
                         )
                     writer.scalars("eval", {f"{k}/success": val for k, val in rates.items()}, step)
                 if save:
-                    self.ckpts.save(step, self.state, self._meta(step))
+                    self.ckpts.save(step, self.state.to_checkpoint(), self._meta(step))
             exit_code = 0
         except KeyboardInterrupt:
             exit_code = 130
             print(f"\ninterrupted at step {step}: saving a checkpoint")
-            self.ckpts.save(step, self.state, self._meta(step), force=True)
+            self.ckpts.save(step, self.state.to_checkpoint(), self._meta(step), force=True)
             self.ckpts.close()
             raise SystemExit(130)
         finally:
             progress.close()
             writer.close(exit_code)
-        self.ckpts.save(step, self.state, self._meta(step), force=True)
+        self.ckpts.save(step, self.state.to_checkpoint(), self._meta(step), force=True)
         self.ckpts.close()
         if step < c.num_steps:
             return {
