@@ -24,7 +24,7 @@ from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()  # before jax is imported
 
-from evojax.models.layers import ATTENTION_CHOICES  # noqa: E402
+from evojax.policy_bundle import add_policy_args  # noqa: E402
 
 
 def parse(argv=None):
@@ -68,22 +68,7 @@ def parse(argv=None):
         "--yaw", action="store_true", help="envs with the yaw action: action (5,), state (5,)"
     )
     p.add_argument("--num-inference-steps", type=int, default=None)
-    p.add_argument(
-        "--seq-len",
-        type=int,
-        default=None,
-        help="prompt length in tokens (default: the checkpoint's training length, else 1024)",
-    )
-    p.add_argument(
-        "--attention",
-        choices=ATTENTION_CHOICES,
-        default="auto",
-        help="the model's attention: auto = cuDNN's fused kernel on GPUs for bf16/fp16 models "
-        "(XLA's materializes every score matrix) and XLA's for the action expert, else XLA's",
-    )
-    p.add_argument(
-        "--embodiment", default=None, help="the checkpoint's norm_stats key (default: the only one)"
-    )
+    add_policy_args(p)  # --seq-len, --attention, --embodiment
     p.add_argument(
         "--gripper",
         choices=["binary", "continuous"],
@@ -107,44 +92,29 @@ def parse(argv=None):
 
 @functools.lru_cache(maxsize=1)
 def _load_model(checkpoint: str, attention: str, seq_len: int | None):
-    """The checkpoint read once per run (every task/variant reuses it) -> (cfg, variables, stats, prompt
-    builder, attention implementation)."""
-    from evojax.convert.checkpoint import load_checkpoint, prompt_length
-    from evojax.data.prompt import PromptBuilder
-    from evojax.data.tokenizer import load_tokenizer
-    from evojax.models.layers import resolve_attention_pair
+    """The checkpoint read once per run (every task/variant reuses it) -> its PolicyBundle."""
+    from evojax.policy_bundle import load_policy
 
-    cfg, variables, stats = load_checkpoint(checkpoint)
-    impl, expert_impl = resolve_attention_pair(attention, cfg.backbone.vision.dtype)
-    cfg = cfg.with_attention(impl, expert_impl)
-    vis = cfg.backbone.vision
-    builder = PromptBuilder(
-        load_tokenizer(),
-        num_views=cfg.backbone.max_views,
-        tokens_per_image=vis.tokens_per_image,
-        max_length=seq_len or prompt_length(checkpoint),
-    )
-    return cfg, variables, stats, builder, impl
+    return load_policy(checkpoint, attention=attention, seq_len=seq_len)
 
 
 def _model_policy(args, env):
     from evojax.evaluation.mjx_rollout import evojax_policy
     from evojax.models.evo_depth import EvoDepth
 
-    cfg, variables, stats, builder, impl = _load_model(
-        args.checkpoint, args.attention, args.seq_len
-    )
+    bundle = _load_model(args.checkpoint, args.attention, args.seq_len)
+    cfg = bundle.config
     policy, init = evojax_policy(
         EvoDepth(cfg),
         env,
-        prompt_builder=builder,
-        norm_stats=stats,
+        prompt_builder=bundle.prompt_builder,
+        norm_stats=bundle.norm_stats,
         num_views=cfg.backbone.max_views,
         num_steps=args.num_inference_steps,
         binary_gripper=args.gripper == "binary",
         embodiment=args.embodiment,
     )
-    return policy, init, variables, impl or "xla"
+    return policy, init, bundle.variables, bundle.attention
 
 
 def _plot(rows, path):

@@ -22,7 +22,7 @@ import time
 import numpy as np
 from isolated import append_jsonl, emit_result, run_isolated
 
-from evojax.models.layers import ATTENTION_CHOICES
+from evojax.policy_bundle import add_attention_arg
 
 GRAPH_FLAGS = (
     "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
@@ -218,12 +218,7 @@ def main():
     )
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
-    p.add_argument(
-        "--attention",
-        choices=ATTENTION_CHOICES,
-        default="auto",
-        help="auto: cuDNN's fused kernel on GPUs for bf16/fp16 (the action expert: XLA's), else XLA's (as eval.py)",
-    )
+    add_attention_arg(p)  # as eval.py
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--unroll", type=int, default=1, help="Euler loop unroll factor (steps = fully)")
     p.add_argument("--iters", type=int, default=50)

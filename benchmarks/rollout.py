@@ -41,7 +41,7 @@ from isolated import append_jsonl, check_fits, emit_result, run_isolated
 from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()
-from evojax.models.layers import ATTENTION_CHOICES  # noqa: E402
+from evojax.policy_bundle import add_attention_arg  # noqa: E402
 
 TARGET_B, TARGET_RATIO = 64, 0.25
 
@@ -52,12 +52,7 @@ def parse(argv=None):
     )
     p.add_argument("--preset", choices=["full", "tiny"], default="full")
     p.add_argument("--dtype", choices=["bfloat16", "float32"], default="bfloat16")
-    p.add_argument(
-        "--attention",
-        choices=ATTENTION_CHOICES,
-        default="auto",
-        help="auto: cuDNN's fused kernel on GPUs for bf16/fp16 (the action expert: XLA's), else XLA's (as eval.py)",
-    )
+    add_attention_arg(p)  # as eval.py
     p.add_argument("--task", default="place_orange_in_box", help="'task' or 'task/variant'")
     p.add_argument("--batch-sizes", type=int, nargs="+", default=[16, 32, 64, 128, 256])
     p.add_argument(
@@ -83,17 +78,15 @@ def parse(argv=None):
 
 
 def _config(args):
-    """The preset in `--dtype` with `--attention`; the expert widened where the MJX suite needs it
-    (state/action dim >= 4, horizon >= K: only the tiny preset is affected)."""
+    """The preset in `--dtype`; the expert widened where the MJX suite needs it (state/action dim
+    >= 4, horizon >= K: only the tiny preset is affected). `--attention` is set by policy_bundle."""
     import jax.numpy as jnp
 
     from evojax.models import evo_depth as ed
-    from evojax.models.layers import resolve_attention_pair
 
     dtype = jnp.dtype(args.dtype)
     preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny
     cfg = preset(dtype=dtype, param_dtype=dtype, num_inference_steps=args.num_inference_steps)
-    cfg = cfg.with_attention(*resolve_attention_pair(args.attention, dtype))
     e = cfg.expert
     return dataclasses.replace(
         cfg,
@@ -132,8 +125,6 @@ def run_case(args) -> dict:
     import numpy as np
 
     from evojax import envs
-    from evojax.data.prompt import PromptBuilder
-    from evojax.data.tokenizer import load_tokenizer
     from evojax.evaluation.mjx_rollout import (
         batched_observe,
         evojax_policy,
@@ -141,6 +132,7 @@ def run_case(args) -> dict:
         make_rollout,
     )
     from evojax.models import evo_depth as ed
+    from evojax.policy_bundle import policy_bundle
     from evojax.serving.testing import random_variables
 
     b, k = args.batch, args.execute_steps
@@ -154,21 +146,6 @@ def run_case(args) -> dict:
     views = cfg.backbone.max_views
     seq = args.seq_len or (1024 if args.preset == "full" else 64)
     env = envs.make(args.task, image_size=args.image_size)
-    model = ed.EvoDepth(cfg)
-    builder = PromptBuilder(
-        load_tokenizer(),
-        num_views=views,
-        tokens_per_image=cfg.backbone.vision.tokens_per_image,
-        max_length=seq,
-    )
-    policy, init = evojax_policy(
-        model,
-        env,
-        prompt_builder=builder,
-        norm_stats=None,
-        num_views=views,
-        num_steps=args.num_inference_steps,
-    )
     t0 = time.perf_counter()
     variables = random_variables(
         cfg, seed=args.seed, on_device=True
@@ -177,6 +154,18 @@ def run_case(args) -> dict:
     init_s = time.perf_counter() - t0
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))
     log(f"{n_params:,} random params on {jax.devices()[0].device_kind} in {init_s:.1f}s")
+    # the policy as eval.py builds it from a checkpoint (here: random weights, no norm stats)
+    bundle = policy_bundle(cfg, variables, None, attention=args.attention, seq_len=seq)
+    cfg = bundle.config
+    model = ed.EvoDepth(cfg)
+    policy, init = evojax_policy(
+        model,
+        env,
+        prompt_builder=bundle.prompt_builder,
+        norm_stats=None,
+        num_views=views,
+        num_steps=args.num_inference_steps,
+    )
 
     # the complete rollout, exactly as eval.py builds it
     rollout = make_rollout(

@@ -23,8 +23,9 @@ from torch_to_flax.da3 import idem_params_from_torch
 from torch_to_flax.evo_head import action_expert_variables_from_torch, sem_params_from_torch
 from torch_to_flax.internvl import backbone_params_from_torch
 
-from evojax.convert import checkpoint as C
+from evojax import checkpoint as CK
 from evojax.convert import formats as F
+from evojax.convert import pytorch as C
 from evojax.convert import reference_config as RC
 from evojax.convert.__main__ import main as cli
 from evojax.models.action_expert import ActionExpert
@@ -205,7 +206,7 @@ def _check_head(cfg, variables, head, z=None):
 def test_evo_depth_deepspeed_parity(converted, models):
     """Evo-Depth DeepSpeed dir (bf16 module): config from config.json, dtypes kept, every stage matches torch."""
     _, vlm, (backbone, _), head = models
-    cfg, variables, stats = C.load_checkpoint(converted["evo_depth"][0])
+    cfg, variables, stats = CK.load_checkpoint(converted["evo_depth"][0])
     assert stats == cf.NORM_STATS
     assert cfg.use_depth and cfg.expert.dropout == 0.2 and cfg.expert.horizon == 5
     pe = variables["params"]["idem"].pop(
@@ -224,9 +225,9 @@ def test_evo_depth_deepspeed_parity(converted, models):
 def test_hub_sources_parity_and_tokenizer(converted, models):
     """InternVL3 (both namings) and DA3-BASE dirs: same params as each other, parity with torch."""
     cfg, vlm, (backbone, _), _ = models
-    c_hf, v_hf, _ = C.load_checkpoint(converted["internvl_hf"][0])
-    _, v_orig, _ = C.load_checkpoint(converted["internvl"][0])
-    _, v_ds, _ = C.load_checkpoint(converted["evo_depth"][0])  # its VLM/IDEM pass the parity test
+    c_hf, v_hf, _ = CK.load_checkpoint(converted["internvl_hf"][0])
+    _, v_orig, _ = CK.load_checkpoint(converted["internvl"][0])
+    _, v_ds, _ = CK.load_checkpoint(converted["evo_depth"][0])  # its VLM/IDEM pass the parity test
     jax.tree_util.tree_map(
         np.testing.assert_array_equal, v_hf["params"]["vlm"], v_orig["params"]["vlm"]
     )
@@ -245,7 +246,7 @@ def test_hub_sources_parity_and_tokenizer(converted, models):
         p.startswith("params/action_head") or p.startswith("buffers/action_head")
         for p in converted["internvl_hf"][1]["fresh"]
     )
-    cfg_d, v_d, _ = C.load_checkpoint(converted["da3"][0])
+    cfg_d, v_d, _ = CK.load_checkpoint(converted["da3"][0])
     jax.tree_util.tree_map(
         lambda a, b: np.testing.assert_array_equal(a, np.asarray(b, np.float32)),
         v_d["params"]["idem"],
@@ -257,8 +258,8 @@ def test_hub_sources_parity_and_tokenizer(converted, models):
 def test_evo1_and_lerobot_parity(converted, models):
     """Evo-1: the DeepSpeed dir and lerobot's model.safetensors give identical params; head and VLM match."""
     _, vlm, _, head = models
-    cfg1, v1, _ = C.load_checkpoint(converted["evo1"][0])
-    cfg2, v2, _ = C.load_checkpoint(converted["lerobot"][0])
+    cfg1, v1, _ = CK.load_checkpoint(converted["evo1"][0])
+    cfg2, v2, _ = CK.load_checkpoint(converted["lerobot"][0])
     assert not cfg1.use_depth and not cfg2.use_depth and set(v1["params"]) == {"vlm", "action_head"}
     assert cfg2.num_inference_steps == 32 and cfg1.num_inference_steps == 50
     jax.tree_util.tree_map(
@@ -271,7 +272,7 @@ def test_evo1_and_lerobot_parity(converted, models):
 def test_table_agrees_with_module_mappers(converted, models):
     """The declarative table gives the same trees as the per-module mapping functions."""
     cfg, vlm, (backbone, others), head = models
-    _, v, _ = C.load_checkpoint(converted["evo_depth"][0])
+    _, v, _ = CK.load_checkpoint(converted["evo_depth"][0])
     v = f32(v)
     hf = {k: t.numpy() for k, t in cf.sd(vlm).items()}
     p_vlm, _ = backbone_params_from_torch(hf, cfg.backbone, naming="hf", prefix="model.")
@@ -370,7 +371,7 @@ def test_trained_params_export_and_reimport(converted, tmp_path):
     a config not matching the source config.json is written explicitly."""
     import dataclasses
 
-    cfg, v, stats = C.load_checkpoint(converted["evo_depth"][0])
+    cfg, v, stats = CK.load_checkpoint(converted["evo_depth"][0])
     v = f32(v)
     rng = np.random.default_rng(0)
     pe = v["params"]["idem"]["pos_embed"]
@@ -378,7 +379,7 @@ def test_trained_params_export_and_reimport(converted, tmp_path):
     k = v["params"]["sem"]["proj"]["kernel"]
     v["params"]["sem"]["proj"]["kernel"] = k + 1.0
     cfg = dataclasses.replace(cfg, num_inference_steps=10)
-    C.save_checkpoint(str(tmp_path / "trained"), cfg, v, norm_stats=stats)
+    CK.save_checkpoint(str(tmp_path / "trained"), cfg, v, norm_stats=stats)
     C.export(str(tmp_path / "trained"), str(tmp_path / "pt"), naming="reference", container="pt")
     top = torch.load(str(tmp_path / "pt" / "mp_rank_00_model_states.pt"), weights_only=True)
     assert {
@@ -397,7 +398,7 @@ def test_trained_params_export_and_reimport(converted, tmp_path):
     C.convert(
         str(tmp_path / "pt"), str(tmp_path / "back"), base_cfg=cf.tiny_cfg(), allow_missing=[]
     )  # strict: nothing missing, nothing unexpected
-    cfg2, v2, _ = C.load_checkpoint(str(tmp_path / "back"))
+    cfg2, v2, _ = CK.load_checkpoint(str(tmp_path / "back"))
     assert cfg2 == cfg
     np.testing.assert_allclose(
         v2["params"]["idem"]["pos_embed"], v["params"]["idem"]["pos_embed"], atol=2e-6
@@ -416,7 +417,7 @@ def test_trained_params_export_and_reimport(converted, tmp_path):
 def test_stage1_init_from_hub_dirs_via_cli(dirs, tmp_path):
     """InternVL3-hf + DA3-BASE -> a stage-1 init with fresh SEM/head; exported, it loads strictly as reference."""
     base = str(tmp_path / "tiny_config.json")
-    C.save_config(base, cf.tiny_cfg())
+    CK.save_config(base, cf.tiny_cfg())
     dst = str(tmp_path / "stage1")
     assert (
         cli([dirs["internvl_hf"], dirs["da3"], dst, "--config", base]) == 1
@@ -439,7 +440,7 @@ def test_stage1_init_from_hub_dirs_via_cli(dirs, tmp_path):
         )
         == 0
     )
-    cfg, v, _ = C.load_checkpoint(dst)
+    cfg, v, _ = CK.load_checkpoint(dst)
     assert cfg.sem.param_dtype == jnp.bfloat16
     assert {x.dtype for x in jax.tree_util.tree_leaves(v)} == {np.dtype(ml_dtypes.bfloat16)}
     out = C.export(dst, str(tmp_path / "ref"), naming="reference")
@@ -512,9 +513,9 @@ def test_bad_inputs_raise(dirs, tmp_path, capsys):
     with pytest.raises(ValueError, match=r"key 'num_layers' must be an int"):
         RC.from_reference({"num_layers": "8"})
     with pytest.raises(ValueError, match=r"'libero' lacks 'action'"):
-        C.validate_norm_stats({"libero": {"observation.state": {"min": [0], "max": [1]}}})
+        CK.validate_norm_stats({"libero": {"observation.state": {"min": [0], "max": [1]}}})
     with pytest.raises(ValueError, match=r"min shape \(2,\) vs max shape \(3,\)"):
-        C.validate_norm_stats(
+        CK.validate_norm_stats(
             {
                 "a": {
                     "observation.state": {"min": [0, 1], "max": [1, 2, 3]},
@@ -523,7 +524,7 @@ def test_bad_inputs_raise(dirs, tmp_path, capsys):
             }
         )
     with pytest.raises(ValueError, match=r"unknown SEMConfig keys \['bogus'\]"):
-        C.config_from_dict({"sem": {"bogus": 1}})
+        CK.config_from_dict({"sem": {"bogus": 1}})
     assert cli([dirs["da3"], str(tmp_path / "x"), "--format", "lerobot"]) == 1
     assert "lerobot" in capsys.readouterr().err
     with pytest.raises(ValueError, match="container holds the reference layout only"):
@@ -532,8 +533,8 @@ def test_bad_inputs_raise(dirs, tmp_path, capsys):
 
 def test_config_json_and_reference_defaults(tmp_path):
     cfg = EvoDepthConfig.tiny(dtype=jnp.bfloat16, t_dtype=jnp.bfloat16)
-    C.save_config(str(tmp_path / "c.json"), cfg)
-    assert C.load_config(str(tmp_path / "c.json")) == cfg
+    CK.save_config(str(tmp_path / "c.json"), cfg)
+    assert CK.load_config(str(tmp_path / "c.json")) == cfg
     d = RC.from_reference({})  # every key absent: the reference model code's defaults
     e = d.expert
     assert (
@@ -589,12 +590,12 @@ def test_sharded_safetensors_without_torch(dirs, converted, tmp_path):
         f"assert main(['--to', 'lerobot', {str(tmp_path / 'ev')!r}, {str(tmp_path / 'back')!r}]) == 0\n"
         "assert 'torch' not in sys.modules, 'torch was imported'\n"
     )
-    C.save_config(str(tmp_path / "base.json"), cf.tiny_cfg(use_depth=False))
+    CK.save_config(str(tmp_path / "base.json"), cf.tiny_cfg(use_depth=False))
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": os.getcwd()}
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
-    _, v, _ = C.load_checkpoint(str(tmp_path / "ev"))
-    _, v_ref, _ = C.load_checkpoint(converted["lerobot"][0])
+    _, v, _ = CK.load_checkpoint(str(tmp_path / "ev"))
+    _, v_ref, _ = CK.load_checkpoint(converted["lerobot"][0])
     jax.tree_util.tree_map(np.testing.assert_array_equal, v, v_ref)
     back, _ = _st_tensors(str(tmp_path / "back" / "model.safetensors"))
     _assert_same_tensors(tensors, back, ordered=False)
@@ -608,18 +609,18 @@ def test_checkpoint_records_the_training_prompt_length(tmp_path):
 
     cfg = serving_tiny_config()
     v = random_variables(cfg)
-    a = C.save_checkpoint(str(tmp_path / "a"), cfg, v, prompt_length=96)
-    b = C.save_checkpoint(str(tmp_path / "b"), cfg, v)
-    assert C.prompt_length(a) == 96 and C.prompt_length(b) == C.REFERENCE_PROMPT_LENGTH == 1024
+    a = CK.save_checkpoint(str(tmp_path / "a"), cfg, v, prompt_length=96)
+    b = CK.save_checkpoint(str(tmp_path / "b"), cfg, v)
+    assert CK.prompt_length(a) == 96 and CK.prompt_length(b) == CK.REFERENCE_PROMPT_LENGTH == 1024
     with open(os.path.join(b, "training.json"), "w") as f:
         json.dump({"step": 1, "config": {"data": {"seq_len": 64}}}, f)
-    assert C.prompt_length(b) == 64
+    assert CK.prompt_length(b) == 64
     with open(os.path.join(a, "tokenizer.json"), "w") as f:
         json.dump({"tokenizer": "x", "prompt_length": "96"}, f)
     with pytest.raises(ValueError, match="tokenizer.json: the prompt length"):
-        C.prompt_length(a)
+        CK.prompt_length(a)
     with pytest.raises(ValueError, match="prompt_length"):
-        C.save_checkpoint(str(tmp_path / "c"), cfg, v, prompt_length=0)
+        CK.save_checkpoint(str(tmp_path / "c"), cfg, v, prompt_length=0)
 
 
 # -------------------------------------------------------------------------------- untrusted input
@@ -655,9 +656,11 @@ def test_checkpoint_cannot_enable_pickle(tmp_path, capsys):
     assert "deepspeed_meta.pt" in err and "--trust-pickle" in err
     assert not os.path.exists(marker)
     with pytest.raises(ValueError, match="deepspeed_meta.pt"):
-        C.load_extras(src)
+        CK.load_extras(src)
     assert not os.path.exists(marker)
-    C.load_extras(src, trust_pickle=True)  # the explicit switch (the command line's --trust-pickle)
+    CK.load_extras(
+        src, trust_pickle=True
+    )  # the explicit switch (the command line's --trust-pickle)
     assert os.path.exists(marker)
 
 
@@ -684,11 +687,11 @@ def test_truncated_files_are_named(dirs, converted, tmp_path, capsys):
     with open(aside, "r+b") as f:
         f.truncate(40)
     with pytest.raises(ValueError, match="torch_aside.safetensors: cannot read"):
-        C.load_extras(ck)
+        CK.load_extras(ck)
     with open(os.path.join(ck, "model_config.json"), "w") as f:
         f.write('{"format": ')
     with pytest.raises(ValueError, match="model_config.json: cannot read"):
-        C.load_checkpoint(ck)
+        CK.load_checkpoint(ck)
 
 
 def _lerobot_with(dirs, tmp_path, change):
@@ -701,7 +704,7 @@ def _lerobot_with(dirs, tmp_path, change):
         cf.lerobot_config(cf.tiny_cfg(use_depth=False)),
     )
     base = str(tmp_path / "base.json")
-    C.save_config(base, cf.tiny_cfg(use_depth=False))
+    CK.save_config(base, cf.tiny_cfg(use_depth=False))
     return src, base
 
 

@@ -98,7 +98,7 @@ def _flat(params):
 
 def _load(out_json, workdir):
     """The worker's losses and the run's exported final/ params (written by process 0)."""
-    from evojax.convert.checkpoint import load_checkpoint
+    from evojax.checkpoint import load_checkpoint
 
     with open(out_json) as f:
         res = json.load(f)
@@ -153,7 +153,7 @@ def init_dir(tmp_path_factory):
     (init_from), so no process compiles the random init (minutes on a loaded 2-core machine)."""
     import jax
 
-    from evojax.convert.checkpoint import save_checkpoint
+    from evojax.checkpoint import save_checkpoint
     from evojax.training.trainer import Trainer
 
     tmp = tmp_path_factory.mktemp("mp_init")

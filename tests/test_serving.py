@@ -650,19 +650,17 @@ def test_cli_parses_and_sets_quirks():
     )
 
 
-def test_attention_choice_reaches_the_model(policy):
+def test_attention_choice_reaches_the_model(policy, ckpt):
     """--attention auto on a CPU keeps XLA's attention; 'cudnn' there is refused, naming why."""
     from evojax.serving.policy import Policy, ServingOptions
 
     assert policy.metadata()["attention"] == "xla"
     assert policy.cfg.idem.attention_impl is None
     with pytest.raises(ValueError, match="needs a GPU"):
-        Policy(
-            policy.cfg,
-            policy.variables,
-            policy.norm_stats,
+        Policy.from_checkpoint(
+            ckpt,
+            ServingOptions(attention="cudnn", warmup=False),
             tokenizer=policy.prompts.tokenizer,
-            options=ServingOptions(attention="cudnn", warmup=False),
         )
 
 

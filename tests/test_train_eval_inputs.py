@@ -40,7 +40,7 @@ def _training_batch(data_yaml, workdir):
 def test_eval_inputs_equal_the_training_batch(tmp_path):
     import eval as eval_cli
     from evojax import envs
-    from evojax.convert.checkpoint import save_checkpoint
+    from evojax.checkpoint import save_checkpoint
     from evojax.envs import generate
     from evojax.envs.core import rollout_expert
     from evojax.evaluation.mjx_rollout import batched_observe

@@ -173,7 +173,7 @@ def test_stage2_hand_off_loads_weights_only(stage1_run, tmp_path):
         leaves(s1.trainable["action_head"]), leaves(tr2.state.trainable["action_head"])
     ):
         np.testing.assert_array_equal(a, b)
-    from evojax.convert.checkpoint import load_checkpoint, prompt_length
+    from evojax.checkpoint import load_checkpoint, prompt_length
 
     cfg1, v1, _ = load_checkpoint(os.path.join(stage1_run["workdir"], "final"))
     assert cfg1 == stage1_run["trainer"].model_cfg
@@ -490,16 +490,12 @@ def test_from_scratch_depth_model_starts_as_evo1():
     np.testing.assert_allclose(np.asarray(ctx), np.asarray(ctx1), rtol=1e-6, atol=1e-6)
 
 
-class _Killed(BaseException):
-    """Stands for the process being killed (not an Exception: nothing may catch it)."""
-
-
 def test_resume_at_num_steps_rewrites_a_half_written_final(stage1_run, tmp_path, monkeypatch):
     """The workdir of a run killed while writing final/ (checkpoints saved, final/ half-written):
     resume=True saves no checkpoint again (orbax: StepAlreadyExistsError) and writes final/ anew."""
     import shutil
 
-    from evojax.convert.checkpoint import load_checkpoint
+    from evojax.checkpoint import load_checkpoint
 
     monkeypatch.setattr(Trainer, "model_flops_per_step", lambda self: float("nan"))  # no MFU here
     shutil.copytree(stage1_run["workdir"], tmp_path, dirs_exist_ok=True)
@@ -514,32 +510,6 @@ def test_resume_at_num_steps_rewrites_a_half_written_final(stage1_run, tmp_path,
         variables["params"]["sem"]["proj"]["kernel"],
         stage1_run["trainer"].state.trainable["sem"]["proj"]["kernel"],
     )
-
-
-def test_export_final_replaces_final_atomically(tmp_path):
-    """A kill while the new export is written keeps the previous final/ whole; a completed export
-    replaces it; leftovers of a killed export are cleaned up by the next one."""
-    from evojax.training.checkpoints import export_final
-
-    def write(marker, die=False):
-        def fn(path):
-            with open(os.path.join(path, "params"), "w") as f:
-                f.write(marker)
-            if die:
-                raise _Killed
-
-        return fn
-
-    export_final(str(tmp_path), write("one"), {"step": 1})
-    with pytest.raises(_Killed):
-        export_final(str(tmp_path), write("two", die=True), {"step": 2})
-    assert (tmp_path / "final" / "params").read_text() == "one"
-    assert not list(tmp_path.glob(".final*"))
-    os.makedirs(tmp_path / ".final.tmp-left-by-a-kill")
-    export_final(str(tmp_path), write("three"), {"step": 3})
-    assert (tmp_path / "final" / "params").read_text() == "three"
-    assert '"step": 3' in (tmp_path / "final" / "training.json").read_text()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["final"]
 
 
 def test_fresh_run_refuses_a_used_workdir_unless_overwrite(stage1_run, tmp_path):

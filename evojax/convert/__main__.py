@@ -92,7 +92,8 @@ def main(argv=None) -> int:
         return 2
     *srcs, dst = args.paths
     t0 = time.time()
-    from evojax.convert import checkpoint as C
+    from evojax.checkpoint import load_config
+    from evojax.convert import pytorch as C
 
     try:
         if args.to:
@@ -110,7 +111,7 @@ def main(argv=None) -> int:
                 allow_non_finite=args.allow_non_finite,
             )
         else:
-            base = C.load_config(args.config) if args.config else None
+            base = load_config(args.config) if args.config else None
             out = C.convert(
                 srcs,
                 dst,

@@ -32,7 +32,6 @@ from evojax.data.normalize import load_norm_stats, save_norm_stats
 from evojax.data.prompt import PromptBuilder
 from evojax.data.samples import SampleSource
 from evojax.data.stats import compute_norm_stats
-from evojax.data.tokenizer import load_tokenizer
 
 log = logging.getLogger(__name__)
 
@@ -307,12 +306,7 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
         raise ValueError(
             f"batch_size {config.batch_size} is not divisible by {shard_count} processes"
         )
-    builder = PromptBuilder(
-        load_tokenizer(),
-        num_views=cfg.max_views,
-        tokens_per_image=vis.tokens_per_image,
-        max_length=d.seq_len,
-    )
+    builder = PromptBuilder.for_model(model_cfg, d.seq_len, num_views=cfg.max_views)
     loader = Loader(
         source,
         config.batch_size // shard_count,

@@ -101,21 +101,38 @@ def save_norm_stats(path: str | Path, stats: Mapping) -> None:
     Path(path).write_text(json.dumps(out, indent=2))
 
 
-def load_norm_stats(path: str | Path) -> dict[str, dict[str, dict[str, np.ndarray]]]:
-    """Read norm_stats.json; each embodiment needs observation.state and action with min/max."""
-    path = Path(path)
-    raw = json.loads(path.read_text())
-    if not isinstance(raw, dict) or not raw:
-        raise ValueError(f"{path}: expected a non-empty mapping of embodiments")
-    out = {}
-    for emb, feats in raw.items():
+def validate_norm_stats(stats, where: str = "norm_stats.json") -> dict:
+    """The one check of the norm_stats.json layout: {embodiment: {"observation.state": {"min":
+    [...], "max": [...], ...}, "action": {...}}}, min/max 1-D of equal length; -> dict(stats)."""
+    if not isinstance(stats, Mapping) or not stats:
+        raise ValueError(
+            f"{where}: expected a non-empty object {{embodiment: {{...}}}}, "
+            f"got {type(stats).__name__}"
+        )
+    for emb, feats in stats.items():
         for feat in (STATE, ACTION):
-            s = feats.get(feat) if isinstance(feats, dict) else None
-            if not isinstance(s, dict) or "min" not in s or "max" not in s:
-                raise ValueError(f"{path}: {emb}.{feat}: expected a mapping with min and max")
-            if len(s["min"]) != len(s["max"]):
-                raise ValueError(f"{path}: {emb}.{feat}: min and max lengths differ")
-        out[emb] = {
-            f: {k: np.asarray(v, np.float32) for k, v in s.items()} for f, s in feats.items()
-        }
-    return out
+            s = feats.get(feat) if isinstance(feats, Mapping) else None
+            if not isinstance(s, Mapping) or "min" not in s or "max" not in s:
+                raise ValueError(f"{where}: {emb!r} lacks {feat!r} with 'min' and 'max'")
+            lo, hi = np.asarray(s["min"], np.float64), np.asarray(s["max"], np.float64)
+            if lo.ndim != 1 or lo.shape != hi.shape:
+                raise ValueError(
+                    f"{where}: {emb!r}.{feat}: min shape {lo.shape} vs max shape {hi.shape}; "
+                    "expected equal 1-D lists"
+                )
+    return dict(stats)
+
+
+def load_norm_stats(path: str | Path) -> dict[str, dict[str, dict[str, np.ndarray]]]:
+    """Read norm_stats.json (checked by `validate_norm_stats`) as float32 arrays."""
+    path = Path(path)
+    text = path.read_text()
+    try:
+        raw = json.loads(text)
+    except ValueError as e:
+        raise ValueError(f"{path}: cannot read it (not JSON: {e})") from e
+    validate_norm_stats(raw, str(path))
+    return {
+        emb: {f: {k: np.asarray(v, np.float32) for k, v in s.items()} for f, s in feats.items()}
+        for emb, feats in raw.items()
+    }

@@ -22,6 +22,7 @@ from evojax.data.tokenizer import (
     IMG_START_ID,
     IMG_START_TOKEN,
     PAD_ID,
+    load_tokenizer,
 )
 
 _IMAGE_TOKENS = (IMG_START_TOKEN, IMG_END_TOKEN, IMG_CONTEXT_TOKEN)
@@ -104,6 +105,25 @@ class PromptBuilder:
             )
         self.image_context_positions = context.reshape(self.num_views, self.tokens_per_image)
         self.image_context_positions.setflags(write=False)
+
+    @classmethod
+    def for_model(
+        cls,
+        model_cfg,
+        max_length: int,
+        *,
+        num_views: int | None = None,
+        tokenizer: Tokenizer | None = None,
+    ) -> PromptBuilder:
+        """The prompts an `EvoDepthConfig` model reads: `num_views` image blocks (default: the
+        backbone's max_views) of its vision tower's tokens_per_image, padded to `max_length`;
+        `tokenizer` default: the offline-built InternVL3-1B tokenizer."""
+        return cls(
+            tokenizer if tokenizer is not None else load_tokenizer(),
+            num_views=model_cfg.backbone.max_views if num_views is None else num_views,
+            tokens_per_image=model_cfg.backbone.vision.tokens_per_image,
+            max_length=max_length,
+        )
 
     @property
     def prefix_length(self) -> int:

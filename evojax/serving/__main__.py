@@ -14,7 +14,7 @@ import asyncio
 import logging
 import os
 
-from evojax.models.layers import ATTENTION_CHOICES
+from evojax.policy_bundle import add_policy_args
 from evojax.serving import protocols as P
 from evojax.serving import server as S
 
@@ -25,9 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument(
-        "checkpoint", help="evojax checkpoint directory (evojax.convert.checkpoint layout)"
-    )
+    p.add_argument("checkpoint", help="evojax checkpoint directory (the evojax.checkpoint layout)")
     p.add_argument(
         "--host",
         default="127.0.0.1",
@@ -42,19 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--image-size", type=int, default=448, help="host resize target (cv2 INTER_LINEAR)"
     )
-    p.add_argument(
-        "--seq-len",
-        type=int,
-        default=None,
-        help="prompt length in tokens (default: the checkpoint's training length, else 1024)",
-    )
-    p.add_argument(
-        "--attention",
-        choices=ATTENTION_CHOICES,
-        default="auto",
-        help="auto: cuDNN's fused attention on GPUs for bf16/fp16 models (the action expert: XLA's), else XLA's",
-    )
-    p.add_argument("--embodiment", default=None, help="norm_stats.json key (default: the only one)")
+    add_policy_args(p)
     p.add_argument(
         "--seed", type=int, default=0, help="seed of the first seedless request (k-th: seed+k)"
     )
@@ -183,11 +169,12 @@ def main(argv=None):
         level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
     log = logging.getLogger("evojax.serving")
-    from evojax.serving.policy import Policy, _load_tokenizer
+    from evojax.policy_bundle import tokenizer_from_reference
+    from evojax.serving.policy import Policy
     from evojax.serving.server import PolicyServer
 
     opts = options_from_args(args)
-    tok = _load_tokenizer(args.tokenizer) if args.tokenizer else None
+    tok = tokenizer_from_reference(args.tokenizer) if args.tokenizer else None
     log.info("loading %s", args.checkpoint)
     policy = Policy.from_checkpoint(args.checkpoint, opts, tokenizer=tok)
     log.info(

@@ -17,12 +17,16 @@ import json
 import os
 import threading
 import time
+import typing
 from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
 
 from evojax.data import normalize as nz
+
+if typing.TYPE_CHECKING:
+    from evojax.policy_bundle import PolicyBundle
 
 RETURN_NORMALIZED_ENV = "EVO_DEPTH_RETURN_NORMALIZED_ACTIONS"
 
@@ -113,72 +117,32 @@ def _pad(v, n: int) -> np.ndarray:
     return out[:n] if v.shape[0] <= n else v
 
 
-def load_serving_checkpoint(path: str):
-    """-> (cfg, variables, norm_stats, tokenizer reference) via evojax.convert.checkpoint."""
-    from evojax.convert.checkpoint import load_checkpoint
-
-    cfg, variables, stats = load_checkpoint(path)
-    tok = None
-    tp = os.path.join(path, "tokenizer.json")
-    if os.path.exists(tp):
-        with open(tp) as f:
-            tok = json.load(f).get("tokenizer")
-    return cfg, variables, stats, tok
-
-
-def _load_tokenizer(ref: str | None):
-    from evojax.data.tokenizer import load_tokenizer
-
-    if ref and os.path.exists(os.path.expanduser(ref)):
-        return load_tokenizer(ref)
-    return load_tokenizer()  # hub names: the offline-built InternVL3-1B tokenizer
-
-
 class Policy:
-    """A checkpoint compiled for serving. Thread-safe `infer` (one device call at a time)."""
+    """A policy bundle (`evojax.policy_bundle`) compiled for serving. Thread-safe `infer` (one
+    device call at a time). `options.seq_len` / `options.attention` choose how `from_checkpoint`
+    loads the bundle; a bundle given directly carries its own (options.seq_len is set to it)."""
 
-    def __init__(
-        self,
-        cfg,
-        variables,
-        norm_stats: Mapping | None,
-        tokenizer=None,
-        options: ServingOptions | None = None,
-    ):
+    def __init__(self, bundle: PolicyBundle, options: ServingOptions | None = None):
         import jax
         import jax.numpy as jnp
         from flax.core import meta
 
-        from evojax.data.prompt import PromptBuilder
         from evojax.models import evo_depth as ed
         from evojax.models import flow_matching
-        from evojax.models.layers import resolve_attention_pair
 
-        options = options or ServingOptions()
-        self.cfg = cfg = cfg.with_attention(
-            *resolve_attention_pair(options.attention, cfg.backbone.vision.dtype)
-        )
-        self.options = options
-        if self.options.seq_len is None:
-            from evojax.convert.checkpoint import REFERENCE_PROMPT_LENGTH
-
-            self.options = dataclasses.replace(self.options, seq_len=REFERENCE_PROMPT_LENGTH)
+        self.cfg = cfg = bundle.config
+        self.options = dataclasses.replace(options or ServingOptions(), seq_len=bundle.seq_len)
         e = cfg.expert
         self.horizon, self.action_dim, self.state_dim = e.horizon, e.per_action_dim, e.state_dim
         self.num_views = cfg.backbone.max_views
-        self.norm_stats = norm_stats
+        self.norm_stats = norm_stats = bundle.norm_stats
         self.embodiment, self._state_stats, self._action_stats = self._pick_stats(norm_stats)
-        self.prompts = PromptBuilder(
-            tokenizer if tokenizer is not None else _load_tokenizer(None),
-            self.num_views,
-            cfg.backbone.vision.tokens_per_image,
-            self.options.seq_len,
-        )
+        self.prompts = bundle.prompt_builder
         self._prompt_cache: dict = {}
         self.batch_sizes = tuple(sorted(set(int(b) for b in self.options.batch_sizes)))
         if not self.batch_sizes or self.batch_sizes[0] < 1:
             raise ValueError(f"batch_sizes: expected positive ints, got {self.options.batch_sizes}")
-        self.variables = jax.device_put(meta.unbox(variables))
+        self.variables = jax.device_put(meta.unbox(bundle.variables))
         model = ed.EvoDepth(cfg)
         n = self.horizon * self.action_dim
 
@@ -219,19 +183,16 @@ class Policy:
     def from_checkpoint(
         cls, path: str, options: ServingOptions | None = None, tokenizer=None
     ) -> Policy:
-        from evojax.convert.checkpoint import prompt_length
+        """The checkpoint DIR `path` read by `load_policy` with `options.attention` and
+        `options.seq_len` (None: the length the weights were trained with); `tokenizer` default:
+        the one its tokenizer.json names."""
+        from evojax.policy_bundle import load_policy
 
-        cfg, variables, stats, tok_ref = load_serving_checkpoint(path)
         options = options or ServingOptions()
-        if options.seq_len is None:  # the length the weights were trained with
-            options = dataclasses.replace(options, seq_len=prompt_length(path))
-        return cls(
-            cfg,
-            variables,
-            stats,
-            tokenizer if tokenizer is not None else _load_tokenizer(tok_ref),
-            options,
+        bundle = load_policy(
+            path, attention=options.attention, seq_len=options.seq_len, tokenizer=tokenizer
         )
+        return cls(bundle, options)
 
     _HOST_OPTIONS = (
         "pad_state_before_norm",
@@ -424,7 +385,7 @@ class Policy:
 
     def metadata(self) -> dict:
         """What the msgpack protocol sends on connect."""
-        from evojax.convert.checkpoint import config_to_dict
+        from evojax.checkpoint import config_to_dict
 
         o = self.options
         return {

@@ -102,7 +102,7 @@ def write_random_checkpoint(
     prompt_length: int | None = None,
 ) -> str:
     """An evojax checkpoint dir of random weights (tokenizer: the offline-built default)."""
-    from evojax.convert.checkpoint import save_checkpoint
+    from evojax.checkpoint import save_checkpoint
 
     cfg = cfg or serving_tiny_config()
     stats = norm_stats if norm_stats is not None else example_norm_stats()

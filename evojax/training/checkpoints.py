@@ -4,20 +4,15 @@
 stats and the run's counters. Saves are asynchronous and atomic (orbax writes to a temporary
 directory and renames it when complete); keep-last-K plus the final step.
 
-`export_final` writes `WORKDIR/final/` (an evojax checkpoint directory) atomically: into a temporary
-directory beside it, then renamed into place, so a run killed while exporting keeps the previous
-complete `final/` (or none). `claim_workdir` refuses a fresh run in a workdir that holds an earlier
-run's results, unless told to delete them.
+A finished run's weights go to `WORKDIR/final/` (`FINAL`), an evojax checkpoint directory written
+atomically by `evojax.checkpoint.save_checkpoint`. `claim_workdir` refuses a fresh run in a workdir
+that holds an earlier run's results, unless told to delete them.
 """
 
 from __future__ import annotations
 
-import glob
-import json
 import os
 import shutil
-import tempfile
-from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -75,35 +70,6 @@ def claim_workdir(workdir: str, *, resume: bool, overwrite: bool) -> None:
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices("evojax.claim_workdir")
-
-
-def export_final(workdir: str, write: Callable[[str], Any], training: dict) -> str:
-    """WORKDIR/final/, replaced atomically: `write(tmp_dir)` writes the evojax checkpoint (it may
-    replace tmp_dir), `training` goes to training.json in it, then the directory is renamed into
-    place. Leftovers of an export that was killed are removed first. Returns the final path."""
-    workdir = os.path.abspath(workdir)
-    final = os.path.join(workdir, FINAL)
-    for kind in ("tmp", "old"):
-        for stale in glob.glob(os.path.join(workdir, f".{FINAL}.{kind}-*")):
-            shutil.rmtree(stale, ignore_errors=True)
-    tmp = tempfile.mkdtemp(prefix=f".{FINAL}.tmp-", dir=workdir)
-    old = None
-    try:
-        write(tmp)
-        with open(os.path.join(tmp, "training.json"), "w") as f:
-            json.dump(training, f, indent=2, default=str)
-        if os.path.exists(final):
-            old = tempfile.mkdtemp(prefix=f".{FINAL}.old-", dir=workdir)
-            os.rename(final, os.path.join(old, FINAL))
-        os.rename(tmp, final)
-    except BaseException:
-        if old is not None and not os.path.exists(final):  # put the previous export back
-            os.rename(os.path.join(old, FINAL), final)
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
-    return final
 
 
 class RunCheckpoints:

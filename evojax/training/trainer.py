@@ -14,18 +14,16 @@ import numpy as np
 from flax.core import meta
 from jax.sharding import NamedSharding, PartitionSpec
 
-from evojax import distributed
+from evojax import checkpoint, distributed
 from evojax.cli import name_list
-from evojax.convert.checkpoint import save_checkpoint
 from evojax.data.augment import AugmentConfig, augment_images
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
 from evojax.training import freeze, metrics_log
-from evojax.training.checkpoints import RunCheckpoints, claim_workdir, export_final
+from evojax.training.checkpoints import FINAL, RunCheckpoints, claim_workdir
 from evojax.training.config_check import check_config
 from evojax.training.model_config import build_model_config
 from evojax.training.optimizer import lr_schedule, make_optimizer
-from evojax.training.params_io import load_variables
 from evojax.training.synthetic import SyntheticSource
 from evojax.training.train_step import TrainState, init_train_state, make_train_step
 
@@ -168,7 +166,7 @@ class Trainer:
                 meta.unbox(boxed),
                 var_sh,
             )
-            variables = load_variables(c.init_from, target)
+            variables = checkpoint.load_variables(c.init_from, target)
             log.info("initialized weights from %s", c.init_from)
         elif c.get("host_init", True) and _has_cpu_backend():
             variables = _host_init(lambda k: meta.unbox(init_fn(k)), init_key, var_sh)
@@ -321,15 +319,10 @@ class Trainer:
         if self._evaluators is None:
             from evojax import envs
             from evojax.data.prompt import PromptBuilder
-            from evojax.data.tokenizer import load_tokenizer
             from evojax.evaluation.mjx_rollout import evojax_policy, make_rollout
 
-            vis = self.model_cfg.backbone.vision
-            builder = PromptBuilder(
-                load_tokenizer(),
-                num_views=c.data.num_views,
-                tokens_per_image=vis.tokens_per_image,
-                max_length=c.data.seq_len,
+            builder = PromptBuilder.for_model(
+                self.model_cfg, c.data.seq_len, num_views=c.data.num_views
             )
             self._evaluators = {}
             for task in name_list(c.eval_tasks):
@@ -530,17 +523,14 @@ class Trainer:
         WORKDIR/summary.json."""
         c = self.config
         norm_stats = _jsonable(getattr(self.source, "norm_stats", None))
-        export_final(
-            c.workdir,
-            lambda path: save_checkpoint(
-                path,
-                self.model_cfg,
-                variables,
-                norm_stats=norm_stats,
-                overwrite=True,
-                prompt_length=int(c.data.seq_len),
-            ),
-            {"step": step, "stage": c.stage, "config": c.to_dict()},
+        checkpoint.save_checkpoint(
+            os.path.join(c.workdir, FINAL),
+            self.model_cfg,
+            variables,
+            norm_stats=norm_stats,
+            overwrite=True,
+            prompt_length=int(c.data.seq_len),
+            training={"step": step, "stage": c.stage, "config": c.to_dict()},
         )
         path = os.path.join(c.workdir, "summary.json")
         with open(path + ".tmp", "w") as f:

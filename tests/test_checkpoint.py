@@ -1,0 +1,247 @@
+"""The evojax checkpoint directory (evojax/checkpoint.py) and the policy bundle read from it
+(evojax/policy_bundle.py): checkpoints in the layout written so far load unchanged, a bad or
+partial checkpoint fails naming the file and key, and writes replace the directory atomically."""
+
+import argparse
+import json
+import os
+import pathlib
+import re
+import shutil
+
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from evojax import checkpoint as CK
+from evojax.models.layers import ATTENTION_CHOICES
+from evojax.policy_bundle import add_policy_args, load_policy
+from evojax.serving.testing import example_norm_stats, random_variables, serving_tiny_config
+
+SEQ = 64
+
+
+class _Killed(BaseException):
+    """Stands for the process being killed (not an Exception: nothing may catch it)."""
+
+
+def _write_in_the_established_layout(path, cfg, variables, norm_stats, prompt_length=None):
+    """A checkpoint directory as evojax has written them (convert and train.py's final/): every
+    file and key spelled out here, independently of evojax.checkpoint's writer."""
+    os.makedirs(path)
+    ck = ocp.StandardCheckpointer()
+    ck.save(os.path.join(path, "params"), variables)
+    ck.wait_until_finished()
+    with open(os.path.join(path, "model_config.json"), "w") as f:
+        json.dump(
+            {"format": "evojax.EvoDepthConfig", "version": 1, "config": CK.config_to_dict(cfg)},
+            f,
+            indent=1,
+        )
+    with open(os.path.join(path, "norm_stats.json"), "w") as f:
+        json.dump(norm_stats, f, indent=1)
+    tok = {"tokenizer": "OpenGVLab/InternVL3-1B"}
+    if prompt_length is not None:
+        tok["prompt_length"] = prompt_length
+    with open(os.path.join(path, "tokenizer.json"), "w") as f:
+        json.dump(tok, f)
+    return path
+
+
+@pytest.fixture(scope="module")
+def model():
+    cfg = serving_tiny_config(horizon=8, action_dim=4, state_dim=8)
+    return cfg, random_variables(cfg, seed=1), example_norm_stats(8, 4, seed=2)
+
+
+@pytest.fixture(scope="module")
+def established(model, tmp_path_factory):
+    """A checkpoint in the established layout, with the training prompt length recorded."""
+    cfg, variables, stats = model
+    return _write_in_the_established_layout(
+        str(tmp_path_factory.mktemp("ckpt") / "ck"), cfg, variables, stats, SEQ
+    )
+
+
+def _flat(tree, prefix=""):
+    if isinstance(tree, dict):
+        return {k2: v for k, s in tree.items() for k2, v in _flat(s, f"{prefix}/{k}").items()}
+    return {prefix: np.asarray(tree)}
+
+
+def test_an_established_checkpoint_loads_as_a_policy_bundle(model, established):
+    cfg, variables, stats = model
+    bundle = load_policy(established)
+    assert bundle.config == cfg.with_attention(None, None)  # --attention auto on a CPU
+    assert bundle.attention == "xla"
+    assert bundle.norm_stats == stats
+    assert bundle.seq_len == bundle.prompt_builder.max_length == SEQ
+    assert bundle.prompt_builder.num_views == cfg.backbone.max_views
+    got, want = _flat(bundle.variables), _flat(variables)
+    assert sorted(got) == sorted(want)
+    for k in want:
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    assert load_policy(established, seq_len=96).seq_len == 96  # --seq-len overrides
+    with pytest.raises(ValueError, match="needs a GPU"):
+        load_policy(established, attention="cudnn")
+
+
+def test_the_writer_keeps_the_established_layout(model, established, tmp_path):
+    """save_checkpoint writes the same JSON files, byte for byte, and a params/ tree that reads
+    back equal; a checkpoint without a prompt length takes training.json's, else 1024."""
+    cfg, variables, stats = model
+    new = CK.save_checkpoint(
+        str(tmp_path / "new"), cfg, variables, norm_stats=stats, prompt_length=SEQ
+    )
+    assert sorted(os.listdir(new)) == sorted(os.listdir(established))
+    for name in ("model_config.json", "norm_stats.json", "tokenizer.json"):
+        written, kept = (pathlib.Path(d, name).read_bytes() for d in (new, established))
+        assert written == kept, name
+    old = _write_in_the_established_layout(str(tmp_path / "old"), cfg, variables, stats)
+    assert load_policy(old).seq_len == CK.REFERENCE_PROMPT_LENGTH
+    with open(os.path.join(old, "training.json"), "w") as f:
+        json.dump({"step": 3, "config": {"data": {"seq_len": 48}}}, f)
+    assert load_policy(old).seq_len == 48
+
+
+def _copy(src, dst):
+    shutil.copytree(src, dst)
+    return str(dst)
+
+
+def test_bad_or_partial_checkpoints_are_named(established, tmp_path):
+    with pytest.raises(FileNotFoundError, match="no such directory"):
+        load_policy(str(tmp_path / "nowhere"))
+    for missing in ("model_config.json", "params"):
+        ck = _copy(established, tmp_path / f"no_{missing}")
+        p = os.path.join(ck, missing)
+        shutil.rmtree(p) if os.path.isdir(p) else os.remove(p)
+        with pytest.raises(
+            FileNotFoundError,
+            match=re.escape(f"{ck}: not an evojax checkpoint (missing {missing})"),
+        ):
+            load_policy(ck)
+
+    def broken(name, text):
+        ck = _copy(established, tmp_path / f"bad_{len(os.listdir(tmp_path))}")
+        with open(os.path.join(ck, name), "w") as f:
+            f.write(text)
+        return ck
+
+    cases = [
+        ("norm_stats.json", '{"a": {"observation.state"', "norm_stats.json: cannot read"),
+        ("tokenizer.json", '{"tokenizer": ', "tokenizer.json: cannot read"),
+        ("model_config.json", '{"format": ', "model_config.json: cannot read"),
+        (
+            "norm_stats.json",
+            json.dumps({"a": {"observation.state": {"min": [0], "max": [1]}}}),
+            "norm_stats.json: 'a' lacks 'action'",
+        ),
+        (
+            "tokenizer.json",
+            json.dumps({"prompt_length": "64"}),
+            "tokenizer.json: the prompt length",
+        ),
+        ("tokenizer.json", json.dumps({"tokenizer": 3}), "tokenizer.json: key 'tokenizer'"),
+        ("model_config.json", json.dumps({"config": {}}), "model_config.json: not an evojax model"),
+        (
+            "model_config.json",
+            json.dumps({"format": "evojax.EvoDepthConfig", "version": 2, "config": {}}),
+            "model_config.json: key 'version' = 2 unsupported",
+        ),
+        (
+            "model_config.json",
+            json.dumps({"format": "evojax.EvoDepthConfig", "version": 1, "config": {"bogus": 1}}),
+            r"model_config.json: unknown EvoDepthConfig keys \['bogus'\]",
+        ),
+    ]
+    for name, text, match in cases:
+        with pytest.raises(ValueError, match=match):
+            load_policy(broken(name, text))
+    ck = _copy(established, tmp_path / "bad_params")
+    for root, _, files in os.walk(os.path.join(ck, "params")):
+        for fn in files:
+            if fn != "_CHECKPOINT_METADATA":
+                os.remove(os.path.join(root, fn))
+    with pytest.raises(ValueError, match=re.escape(f"{ck}/params: cannot read")):
+        load_policy(ck)
+
+
+def test_load_variables_restores_into_a_target_and_names_mismatches(model, established, tmp_path):
+    """The trainer's init_from: a checkpoint dir or a run's workdir (its final/), shapes checked."""
+    import jax
+
+    _, variables, _ = model
+    target = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), variables)
+    got = CK.load_variables(established, target)
+    np.testing.assert_array_equal(
+        _flat(got)["/params/sem/proj/kernel"], _flat(variables)["/params/sem/proj/kernel"]
+    )
+    workdir = tmp_path / "run"
+    _copy(established, workdir / "final")
+    assert sorted(_flat(CK.load_variables(str(workdir), target))) == sorted(_flat(variables))
+    wrong = jax.tree_util.tree_map(lambda x: x, target)
+    kernel = wrong["params"]["sem"]["proj"]["kernel"]
+    wrong["params"]["sem"]["proj"]["kernel"] = jax.ShapeDtypeStruct(
+        (kernel.shape[0] + 1, *kernel.shape[1:]), kernel.dtype
+    )
+    with pytest.raises(ValueError, match="shape: params/sem/proj/kernel checkpoint"):
+        CK.load_variables(established, wrong)
+    with pytest.raises(FileNotFoundError, match="final/params"):
+        CK.load_variables(str(tmp_path / "nowhere"), target)
+
+
+def test_directories_are_replaced_atomically(model, tmp_path):
+    """A kill while the new directory is written keeps the previous one whole; a completed write
+    replaces it; leftovers of a killed write are cleaned up by the next one."""
+
+    def write(marker, die=False):
+        def fn(path):
+            with open(os.path.join(path, "params"), "w") as f:
+                f.write(marker)
+            if die:
+                raise _Killed
+
+        return fn
+
+    final = str(tmp_path / "final")
+    CK.replace_directory(final, write("one"))
+    with pytest.raises(_Killed):
+        CK.replace_directory(final, write("two", die=True))
+    assert (tmp_path / "final" / "params").read_text() == "one"
+    assert not list(tmp_path.glob(".final*"))
+    os.makedirs(tmp_path / ".final.tmp-left-by-a-kill")
+    CK.replace_directory(final, write("three"))
+    assert (tmp_path / "final" / "params").read_text() == "three"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["final"]
+
+    cfg, variables, stats = model
+    ck = CK.save_checkpoint(
+        str(tmp_path / "ck"), cfg, variables, norm_stats=stats, training={"step": 3}
+    )
+    assert '"step": 3' in (tmp_path / "ck" / "training.json").read_text()
+    with pytest.raises(FileExistsError, match="overwrite"):
+        CK.save_checkpoint(ck, cfg, variables)
+    with pytest.raises(ValueError, match="lacks 'observation.state'"):  # before anything is written
+        CK.save_checkpoint(ck, cfg, variables, norm_stats={"a": {}}, overwrite=True)
+    assert (tmp_path / "ck" / "training.json").exists()
+
+
+def test_eval_and_the_server_define_the_policy_flags_once():
+    import eval as eval_cli
+    from evojax.serving.__main__ import build_parser
+
+    p = argparse.ArgumentParser()
+    add_policy_args(p)
+    shared = {a.dest: a for a in p._actions if a.dest != "help"}
+    assert set(shared) == {"seq_len", "attention", "embodiment"}
+    assert tuple(shared["attention"].choices) == ATTENTION_CHOICES
+    serving = {a.dest: a for a in build_parser()._actions}
+    for dest, a in shared.items():
+        assert (serving[dest].option_strings, serving[dest].default, serving[dest].help) == (
+            a.option_strings,
+            a.default,
+            a.help,
+        )
+    args = eval_cli.parse(["--seq-len", "48", "--attention", "xla", "--embodiment", "arm"])
+    assert (args.seq_len, args.attention, args.embodiment) == (48, "xla", "arm")
