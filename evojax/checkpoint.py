@@ -56,6 +56,7 @@ CONVERSION = "conversion.json"
 TORCH_ASIDE = "torch_aside.safetensors"
 SOURCE_CONFIG_PREFIX, SOURCE_CONFIG_SUFFIX = "source_config.", ".json"
 DEEPSPEED_META = "deepspeed_meta.pt"
+FINAL = "final"  # a training run's workdir keeps its exported checkpoint here
 
 CONFIG_FORMAT = "evojax.EvoDepthConfig"
 CONFIG_VERSION = 1
@@ -303,10 +304,10 @@ def resolve(path: str) -> str:
     path = os.path.abspath(path)
     if os.path.isdir(os.path.join(path, PARAMS)):
         return path
-    if os.path.isdir(os.path.join(path, "final", PARAMS)):
-        return os.path.join(path, "final")
+    if os.path.isdir(os.path.join(path, FINAL, PARAMS)):
+        return os.path.join(path, FINAL)
     raise FileNotFoundError(
-        f"{path}: not an evojax checkpoint: neither {path}/{PARAMS} nor {path}/final/{PARAMS} "
+        f"{path}: not an evojax checkpoint: neither {path}/{PARAMS} nor {path}/{FINAL}/{PARAMS} "
         "exists"
     )
 

@@ -18,9 +18,9 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
+from evojax.checkpoint import FINAL
 from evojax.training.metrics_log import RUN_ID_FILE
 
-FINAL = "final"
 # What a run's results are in its workdir, deleted by `overwrite` (norm_stats.json is kept: it may
 # be the input data.norm_stats_path, and a run that computes stats rewrites it).
 RUN_OUTPUTS = ("checkpoints", FINAL, "summary.json", "tb", RUN_ID_FILE)

@@ -20,7 +20,7 @@ from evojax.data.augment import AugmentConfig, augment_images
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
 from evojax.training import freeze, metrics_log
-from evojax.training.checkpoints import FINAL, RunCheckpoints, claim_workdir
+from evojax.training.checkpoints import RunCheckpoints, claim_workdir
 from evojax.training.config_check import check_config
 from evojax.training.model_config import build_model_config
 from evojax.training.optimizer import lr_schedule, make_optimizer
@@ -524,7 +524,7 @@ class Trainer:
         c = self.config
         norm_stats = _jsonable(getattr(self.source, "norm_stats", None))
         checkpoint.save_checkpoint(
-            os.path.join(c.workdir, FINAL),
+            os.path.join(c.workdir, checkpoint.FINAL),
             self.model_cfg,
             variables,
             norm_stats=norm_stats,
