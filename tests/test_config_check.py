@@ -178,3 +178,62 @@ def test_train_py_reports_an_unknown_key_without_a_traceback():
     r = _train("--config.nonexistent=1")
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
     assert "config.nonexistent: unknown key" in r.stderr and len(r.stderr.strip().splitlines()) == 2
+
+
+def test_the_model_section_keeps_its_keys_and_defaults():
+    """The `model` section is derived from the model's dataclasses: every key the configs, scripts
+    and docs set keeps its name and default."""
+    from evojax.training.model_config import model_section
+
+    assert model_section("tiny").to_dict() == dict(
+        preset="tiny",
+        dtype="bfloat16",
+        param_dtype="float32",
+        attention_impl="auto",
+        action_head="action_expert",
+        use_depth=True,
+        num_inference_steps=50,
+        sampler_unroll=1,
+        t_dtype="float32",
+        vit_pixels_bf16=True,
+        image_size=0,
+        drop_path_rate=0.1,
+        scan_layers=False,
+        remat="none",
+        mask_mode="flash",
+        film_mode="reference",
+        horizon=50,
+        per_action_dim=24,
+        state_dim=24,
+        num_categories=1,
+        dropout=0.2,
+        use_context_mask=False,
+    )
+    assert base().model.remat == "full" and base().model.preset == "full"
+
+
+def test_unknown_and_mistyped_model_keys_are_named():
+    import ml_collections
+
+    from evojax.training.model_config import build_model_config, model_section
+
+    c = base()
+    c.model.dropuot = 0.1  # a typo in a config file (the CLI's overrides are checked before)
+    # values of another type than the default's (ConfigDict's own type check stops most of them)
+    c.model = ml_collections.ConfigDict(
+        {**c.model.to_dict(), "use_depth": 1, "num_inference_steps": 2.5}
+    )
+    assert config_problems(c) == [
+        "config.model.dropuot: unknown key (config.model has: action_head, attention_impl, "
+        "drop_path_rate, dropout, dtype, film_mode, horizon, image_size, mask_mode, "
+        "num_categories, num_inference_steps, param_dtype, per_action_dim, preset, remat, "
+        "sampler_unroll, scan_layers, state_dim, t_dtype, use_context_mask, use_depth, "
+        "vit_pixels_bf16)",
+        "config.model.use_depth: expected True or False, got 1",
+        "config.model.num_inference_steps: expected a positive int, got 2.5",
+    ]
+    with pytest.raises(ValueError, match=r"config.model.dropuot: unknown key \(config.model has"):
+        build_model_config(c.model)
+    section = {**model_section("tiny").to_dict(), "use_depth": 1}
+    with pytest.raises(ValueError, match="config.model.use_depth must be True or False, got 1"):
+        build_model_config(section)

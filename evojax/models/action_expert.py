@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evojax.models.action_head import head_setting
 from evojax.models.layers import (
     Dense,
     LayerNorm,
@@ -53,7 +54,8 @@ from evojax.models.layers import (
     pad_length,
     pad_multiple,
 )
-from evojax.models.stack import RematPolicy
+from evojax.models.settings import POSITIVE_INT, PROBABILITY, setting
+from evojax.models.stack import RematPolicy, remat_setting
 
 CategoryInit = Literal["xavier", "randn"]
 
@@ -66,18 +68,23 @@ class ActionExpertConfig:
     num_layers: int = 8
     hidden_dim: int = 1024  # mlp_head hidden
     state_hidden_dim: int = 1024  # state_encoder hidden
-    horizon: int = 50
-    per_action_dim: int = 24
-    state_dim: int = 24
-    num_categories: int = 1
-    dropout: float = 0.2  # on attention probabilities, training only
-    use_context_mask: bool = False  # key-padding mask over the context (the reference has none)
+    horizon: int = head_setting("horizon", 50)
+    per_action_dim: int = head_setting("per_action_dim", 24)
+    state_dim: int = head_setting("state_dim", 24)
+    num_categories: int = setting(
+        1, "embodiments with their own encoder/head weights", expected=POSITIVE_INT
+    )
+    dropout: float = setting(
+        0.2, "on the head's attention probabilities, training only", expected=PROBABILITY
+    )
+    # key-padding mask over the context (the reference has none)
+    use_context_mask: bool = head_setting("use_context_mask", False)
     num_time_positions: int = 1000
     norm_eps: float = 1e-5
     category_init: CategoryInit = (
         "xavier"  # C > 1 only; 'randn' = the reference's N(0,1) weight and bias
     )
-    remat: RematPolicy = "none"
+    remat: RematPolicy = remat_setting("expert")
     attention_impl: str | None = None
     context_pad_to: int | None = None  # K/V cache length multiple; None = what attention_impl needs
     dtype: Any = jnp.float32

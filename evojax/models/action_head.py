@@ -11,16 +11,69 @@ E = config.embed_dim, H = config.horizon and D = config.per_action_dim:
   __call__(context, state, noisy_actions, t, *, time_index, category_id, context_mask,
            deterministic) = velocity(encode_context(...), ...) (what `init` and the training loss run).
 
-`ActionExpert` (`action_expert.py`, the Evo-1 cross-attention flow-matching head) is the one head.
-Another head is a new file with a config dataclass (the fields of `ActionHeadConfig`, plus `build()`)
-and its module, selected by setting `EvoDepthConfig.expert` to that config.
+The heads are `ACTION_HEADS` (name -> its config class), chosen by `config.model.action_head`
+(`EvoDepthConfig.action_head`); the default, 'action_expert', is `ActionExpert` (`action_expert.py`,
+the Evo-1 cross-attention flow-matching head). Another head is a new file with a config dataclass
+(the fields of `ActionHeadConfig`, with `head_setting` defaults for those the training config sets,
+plus `build()`) and its module, and one entry here. A head other than the preset's own is built as
+`Config(embed_dim=E, dtype=..., param_dtype=...)` (its other sizes are its defaults) and then takes
+the `config.model` settings its fields declare (`evojax.models.settings`).
 """
 
 from __future__ import annotations
 
+import importlib
 from typing import Any, Protocol
 
 import jax
+
+from evojax.models.settings import BOOL, POSITIVE_INT, setting
+
+# name -> the head's config class, or "module:Class" (imported when the head is used)
+ACTION_HEADS: dict[str, type | str] = {
+    "action_expert": "evojax.models.action_expert:ActionExpertConfig",
+}
+DEFAULT_ACTION_HEAD = "action_expert"
+
+
+def action_head_names() -> tuple[str, ...]:
+    return tuple(ACTION_HEADS)
+
+
+def action_head_config_class(name: str) -> type:
+    """The config class of the head registered as `name` (ValueError naming the choices)."""
+    if name not in ACTION_HEADS:
+        raise ValueError(f"action head {name!r} is not one of {action_head_names()}")
+    target = ACTION_HEADS[name]
+    if isinstance(target, str):
+        module, _, attr = target.partition(":")
+        target = getattr(importlib.import_module(module), attr)
+    return target
+
+
+def action_head_name(config: Any) -> str:
+    """The registered name of a head config's class."""
+    for name in ACTION_HEADS:
+        if type(config) is action_head_config_class(name):
+            return name
+    raise ValueError(
+        f"{type(config).__name__} is not a registered action head {action_head_names()}"
+    )
+
+
+_HEAD_SETTINGS = {
+    "horizon": ("H: actions per chunk", POSITIVE_INT),
+    "per_action_dim": ("D: padded action width", POSITIVE_INT),
+    "state_dim": ("padded proprioceptive state width", POSITIVE_INT),
+    "use_context_mask": ("key-padding mask of the context in the head's attention", BOOL),
+}
+
+
+def head_setting(name: str, default: Any) -> Any:
+    """The field `name` (one of the interface's settings: horizon, per_action_dim, state_dim,
+    use_context_mask) of a head's config, set from config.model.<name> as for every head."""
+    doc, expected = _HEAD_SETTINGS[name]
+    return setting(default, doc, expected=expected)
 
 
 class ActionHeadConfig(Protocol):

@@ -19,13 +19,18 @@ import jax.numpy as jnp
 
 from evojax.models import flow_matching
 from evojax.models.action_expert import ActionExpertConfig
-from evojax.models.action_head import ActionHeadConfig
+from evojax.models.action_head import (
+    DEFAULT_ACTION_HEAD,
+    ActionHeadConfig,
+    action_head_config_class,
+)
 from evojax.models.backbone import BackboneConfig, VLBackbone, view_attention_mask
 from evojax.models.idem import IDEM, IDEMConfig
 from evojax.models.intern_vit import VisionConfig
 from evojax.models.preprocess import preprocess_da3, preprocess_internvl
 from evojax.models.qwen2 import LMConfig
 from evojax.models.sem import SEM, SEMConfig
+from evojax.models.settings import POSITIVE_INT, one_of, setting
 
 Variables = Any
 
@@ -35,19 +40,38 @@ class EvoDepthConfig:
     backbone: BackboneConfig = BackboneConfig()
     idem: IDEMConfig = IDEMConfig()
     sem: SEMConfig = SEMConfig()
-    # the action head's config (`evojax.models.action_head`); the checkpoint's model_config.json
-    # rebuilds it from this annotation
-    expert: ActionExpertConfig = ActionExpertConfig()
-    use_depth: bool = True
-    num_inference_steps: int = 50
-    sampler_unroll: int = 1  # Euler loop unroll factor (>= num_inference_steps: fully unrolled)
-    # dtype t is rounded to before use in training (bfloat16 replicates the reference's DeepSpeed run)
-    t_dtype: Any = jnp.float32
-    # InternViT pixels rounded to bfloat16 (then cast to the vision dtype), as the reference's
-    # embedder casts them whatever the model dtype; False feeds the exact normalized pixels
-    vit_pixels_bf16: bool = True
+    # the action head's config, of the class `action_head` names (`evojax.models.action_head`)
+    expert: ActionHeadConfig = ActionExpertConfig()
+    action_head: str = DEFAULT_ACTION_HEAD
+    use_depth: bool = setting(True, "False: Evo-1 (no IDEM / SEM)")
+    num_inference_steps: int = setting(50, "Euler steps of the sampler", expected=POSITIVE_INT)
+    sampler_unroll: int = setting(
+        1,
+        "Euler loop unroll factor (>= num_inference_steps: fully unrolled, no per-step loop sync "
+        "on GPUs)",
+        expected=POSITIVE_INT,
+    )
+    t_dtype: Any = setting(
+        jnp.float32,
+        "dtype t is rounded to before use in training (bfloat16 replicates the reference's "
+        "DeepSpeed run)",
+        expected=one_of(("float32", "bfloat16")),
+        section="float32",
+        convert=jnp.dtype,
+    )
+    vit_pixels_bf16: bool = setting(
+        True,
+        "InternViT pixels rounded to bfloat16 (then cast to the vision dtype), as the reference's "
+        "embedder casts them whatever the model dtype; False feeds the exact normalized pixels",
+    )
 
     def __post_init__(self):
+        head_cls = action_head_config_class(self.action_head)
+        if not isinstance(self.expert, head_cls):
+            raise ValueError(
+                f"expert is a {type(self.expert).__name__}, but action_head {self.action_head!r} "
+                f"takes a {head_cls.__name__}"
+            )
         e = self.backbone.lm.hidden
         if self.expert.embed_dim != e:
             raise ValueError(f"expert.embed_dim {self.expert.embed_dim} != backbone hidden {e}")
@@ -57,11 +81,31 @@ class EvoDepthConfig:
                 f"({2 * self.idem.dim}->{e}) for IDEM dim {self.idem.dim} and hidden {e}"
             )
 
+    @classmethod
+    def field_classes(cls, d: dict) -> dict[str, type]:
+        """The dataclass of each field that its annotation does not name, for the fields `d` (this
+        config as a dict, `config_to_dict`) holds: `expert`'s is its head's."""
+        return {"expert": action_head_config_class(d.get("action_head", DEFAULT_ACTION_HEAD))}
+
+    def with_action_head(self, name: str) -> EvoDepthConfig:
+        """This config with the head `name`: the preset's own where it is that head, else the head's
+        defaults at this model's width and dtypes."""
+        if name == self.action_head:
+            return self
+        e = self.expert
+        head = action_head_config_class(name)(
+            embed_dim=self.backbone.lm.hidden, dtype=e.dtype, param_dtype=e.param_dtype
+        )
+        return dataclasses.replace(self, expert=head, action_head=name)
+
     def with_attention(self, impl: str | None, expert_impl: str | None = "same") -> EvoDepthConfig:
-        """Every tower's attention `implementation` set to impl (None = XLA's); the action expert's to
-        expert_impl where given."""
+        """Every tower's attention `implementation` set to impl (None = XLA's); the action head's to
+        expert_impl where given (and where its config has an `attention_impl`)."""
         bb = self.backbone
         expert_impl = impl if expert_impl == "same" else expert_impl
+        expert = self.expert
+        if "attention_impl" in {f.name for f in dataclasses.fields(expert)}:
+            expert = dataclasses.replace(expert, attention_impl=expert_impl)
         return dataclasses.replace(
             self,
             backbone=dataclasses.replace(
@@ -70,7 +114,7 @@ class EvoDepthConfig:
                 lm=dataclasses.replace(bb.lm, attention_impl=impl),
             ),
             idem=dataclasses.replace(self.idem, attention_impl=impl),
-            expert=dataclasses.replace(self.expert, attention_impl=expert_impl),
+            expert=expert,
         )
 
     @classmethod

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evojax.models.intern_vit import image_size_setting
 from evojax.models.layers import (
     Dense,
     LayerNorm,
@@ -34,7 +35,7 @@ from evojax.models.layers import (
     pad_length,
     pad_multiple,
 )
-from evojax.models.stack import RematPolicy
+from evojax.models.stack import RematPolicy, remat_setting
 
 RefViewStrategy = Literal["saddle_balanced", "first"]
 REF_SELECTION_MIN_VIEWS = 3  # DA3's THRESH_FOR_REF_SELECTION
@@ -58,7 +59,7 @@ class IDEMConfig:
     qknorm_start: int = 4
     rope_start: int = 4
     rope_base: float = 100.0
-    image_size: int = 504
+    image_size: int = image_size_setting(504)
     pos_grid: int = (
         37  # grid of the checkpoint's pos_embed (518 px pretraining); stored interpolated
     )
@@ -68,7 +69,7 @@ class IDEMConfig:
     ref_view_strategy: RefViewStrategy = "saddle_balanced"
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
-    remat: RematPolicy = "none"
+    remat: RematPolicy = remat_setting("idem")
     attention_impl: str | None = None
     seq_pad_to: int | None = (
         None  # per-view token multiple in the local blocks; None = what attention_impl needs

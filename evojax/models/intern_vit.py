@@ -24,26 +24,46 @@ from evojax.models.layers import (
     pad_length,
     pad_multiple,
 )
-from evojax.models.stack import RematPolicy, run_layers
+from evojax.models.settings import PROBABILITY, Check, is_int, setting
+from evojax.models.stack import RematPolicy, remat_setting, run_layers
+
+IMAGE_SIZE_MULTIPLE = 28  # patch 14, pixel shuffle 2
+
+
+def image_size_setting(default: int) -> Any:
+    """The `image_size` field of an image tower: config.model.image_size sets InternViT's and IDEM's
+    together; its 0 keeps the preset's."""
+    return setting(
+        default,
+        "> 0: InternViT and IDEM input size (a multiple of 28); 0 = the preset's",
+        expected=Check(
+            lambda v: is_int(v) and v >= 0 and v % IMAGE_SIZE_MULTIPLE == 0,
+            "0 (the preset's) or a positive multiple of 28",
+        ),
+        section=0,
+        keep=0,
+    )
 
 
 @dataclasses.dataclass(frozen=True)
 class VisionConfig:
-    image_size: int = 448
+    image_size: int = image_size_setting(448)
     patch_size: int = 14
     width: int = 1024
     depth: int = 24
     num_heads: int = 16
     mlp_dim: int = 4096
     ln_eps: float = 1e-6
-    drop_path_rate: float = 0.1
+    drop_path_rate: float = setting(
+        0.1, "InternViT stochastic depth (training only)", expected=PROBABILITY
+    )
     downsample_ratio: float = 0.5
     projector_ln_eps: float = 1e-5
     out_dim: int = 896
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
-    scan_layers: bool = False
-    remat: RematPolicy = "none"
+    scan_layers: bool = setting(False, "nn.scan over the InternViT and Qwen2 layers")
+    remat: RematPolicy = remat_setting("vision")
     attention_impl: str | None = None
     seq_pad_to: int | None = (
         None  # token-count multiple inside the layers; None = what attention_impl needs

@@ -19,7 +19,8 @@ import jax.numpy as jnp
 
 from evojax.models.embedding import embedding_lookup
 from evojax.models.layers import Dense, RMSNorm, attention
-from evojax.models.stack import RematPolicy, run_layers
+from evojax.models.settings import one_of, setting
+from evojax.models.stack import RematPolicy, remat_setting, run_layers
 
 MaskMode = Literal["flash", "eager"]
 MASK_MODES: tuple[str, ...] = get_args(MaskMode)
@@ -35,11 +36,15 @@ class LMConfig:
     mlp_dim: int = 4864
     rope_theta: float = 1e6
     rms_eps: float = 1e-6
-    mask_mode: MaskMode = "flash"
+    mask_mode: MaskMode = setting(
+        "flash",
+        "what masked LLM queries compute: 'flash' (0, the reference) | 'eager'",
+        expected=one_of(MASK_MODES),
+    )
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
-    scan_layers: bool = False
-    remat: RematPolicy = "none"
+    scan_layers: bool = setting(False, "nn.scan over the InternViT and Qwen2 layers")
+    remat: RematPolicy = remat_setting("lm")
     attention_impl: str | None = None
 
     @property

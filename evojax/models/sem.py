@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from evojax.models.layers import Dense, LayerNorm
+from evojax.models.settings import one_of, setting
 
 FilmMode = Literal["reference", "one_plus"]
 FILM_MODES: tuple[str, ...] = get_args(FilmMode)
@@ -33,7 +34,11 @@ class SEMConfig:
     in_dim: int = 1536
     embed_dim: int = 896
     norm_eps: float = 1e-5
-    film_mode: FilmMode = "reference"
+    film_mode: FilmMode = setting(
+        "reference",
+        "FiLM: 'reference' (h·γ+β) | 'one_plus' (h·(1+γ)+β, zero-init)",
+        expected=one_of(FILM_MODES),
+    )
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 

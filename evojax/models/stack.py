@@ -9,14 +9,54 @@ a pytree whose leaves have a leading `num_layers` axis (e.g. the drop-path rate 
 from __future__ import annotations
 
 import re
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from evojax.models.settings import Check, setting
+
 RematPolicy = Literal["none", "full", "dots"]
+REMAT_POLICIES: tuple[str, ...] = get_args(RematPolicy)
+TOWERS = ("vision", "idem", "lm", "expert")  # the towers a remat spec names
+REMAT_EXPECTED = f"one of {REMAT_POLICIES} or 'tower=policy' pairs joined by '+' (towers {TOWERS})"
+
+
+def remat_policies(spec: str) -> dict[str, str]:
+    """A remat spec -> {tower: policy}: one policy for every tower ('full'), or 'tower=policy' pairs
+    joined by '+' (e.g. 'vision=full+idem=full': recompute only the two image towers; unnamed towers
+    'none')."""
+    if spec in REMAT_POLICIES:
+        return dict.fromkeys(TOWERS, spec)
+    out = dict.fromkeys(TOWERS, "none")
+    for item in str(spec).split("+"):
+        tower, sep, policy = item.partition("=")
+        if not sep or tower not in TOWERS or policy not in REMAT_POLICIES:
+            raise ValueError(f"model.remat: expected {REMAT_EXPECTED}, got {spec!r}")
+        out[tower] = policy
+    return out
+
+
+def _is_remat_spec(spec: Any) -> bool:
+    try:
+        remat_policies(spec)
+    except ValueError:
+        return False
+    return isinstance(spec, str)
+
+
+def remat_setting(tower: str) -> Any:
+    """The `remat` field of `tower`'s config: set from config.model.remat, a spec for all towers."""
+    return setting(
+        "none",
+        "recompute each layer's forward in the backward pass: 'none' | 'full' | 'dots', or per "
+        "tower, e.g. 'vision=full+idem=full' (unnamed towers 'none')",
+        expected=Check(_is_remat_spec, REMAT_EXPECTED),
+        convert=lambda spec: remat_policies(spec)[tower],
+    )
+
 
 _POLICIES = {
     "full": jax.checkpoint_policies.nothing_saveable,
@@ -35,7 +75,7 @@ def run_layers(
     **block_kwargs: Any,
 ) -> jax.Array:
     """Applies `num_layers` blocks of `block_cls(**block_kwargs)`; call inside a compact method."""
-    if remat not in ("none", "full", "dots"):
+    if remat not in REMAT_POLICIES:
         raise ValueError(f"remat must be 'none', 'full' or 'dots', got {remat!r}")
     cls = block_cls
     if remat != "none":

@@ -13,9 +13,7 @@ from collections.abc import Iterable
 from typing import Any
 
 from evojax.distributed import DISTRIBUTED_MODES
-from evojax.models.qwen2 import MASK_MODES
-from evojax.models.sem import FILM_MODES
-from evojax.training.model_config import ATTENTION, COMPUTE_DTYPES, PRESETS, remat_policies
+from evojax.training.model_config import COMPUTE_DTYPES, model_settings
 
 DATA_SOURCES = ("synthetic", "lerobot")
 
@@ -153,35 +151,18 @@ def _data_problems(ck: _Checker) -> None:
 
 
 def _model_problems(ck: _Checker) -> None:
-    ck.choice("model.preset", PRESETS)
-    for key in ("dtype", "param_dtype"):
-        ck.choice(f"model.{key}", COMPUTE_DTYPES)
-    ck.choice("model.t_dtype", ("float32", "bfloat16"))
-    ck.choice("model.attention_impl", ATTENTION)
-    ck.choice("model.mask_mode", MASK_MODES)
-    ck.choice("model.film_mode", FILM_MODES)
-    remat = ck.get("model.remat")
-    try:
-        remat_policies(str(remat))
-    except ValueError as err:
-        ck.bad("model.remat", str(err).removeprefix("model.remat: "))
-    for key in ("dropout", "drop_path_rate"):
-        ck.real_in(f"model.{key}", 0.0, 1.0, what="a probability in [0, 1)")
-    for key in (
-        "horizon",
-        "per_action_dim",
-        "state_dim",
-        "num_categories",
-        "num_inference_steps",
-        "sampler_unroll",
-    ):
-        ck.int_at_least(f"model.{key}", 1, "a positive int")
-    size = ck.get("model.image_size", 0)
-    if not _is_int(size) or size < 0 or size % 28:
-        ck.bad(
-            "model.image_size",
-            f"expected 0 (the preset's) or a positive multiple of 28, got {size!r}",
-        )
+    """Each model setting's own check (`evojax.models.settings`); absent keys take the default."""
+    settings = model_settings()
+    section = ck.get("model")
+    if not hasattr(section, "keys"):
+        ck.bad("model", f"expected a section of model settings, got {section!r}")
+        return
+    for key in sorted(set(section.keys()) - set(settings)):
+        ck.bad(f"model.{key}", f"unknown key (config.model has: {', '.join(sorted(settings))})")
+    for key, s in settings.items():
+        v = section.get(key, s.section_default)
+        if not s.expected.ok(v):
+            ck.bad(f"model.{key}", f"expected {s.expected.phrase()}, got {v!r}")
 
 
 def check_config(config) -> None:

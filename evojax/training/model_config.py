@@ -1,126 +1,125 @@
-"""The `model` section of a training config (ml_collections) -> `EvoDepthConfig`."""
+"""The `model` section of a training config (ml_collections) -> `EvoDepthConfig`.
+
+The section's keys are the model settings (`evojax.models.settings`): the fields of `ModelRecipe`
+below, which choose how the model is built, and the fields of the model's config dataclasses marked
+with `setting(...)` (e.g. `ActionExpertConfig.horizon`, `LMConfig.mask_mode`), which are then set on
+the built config by name. A new setting is one marked field in one dataclass; `model_section`,
+`build_model_config` and the checks of `evojax.training.config_check` take it from there.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
+from typing import Any
 
 import jax.numpy as jnp
 import ml_collections
 
+from evojax.models.action_head import (
+    ACTION_HEADS,
+    DEFAULT_ACTION_HEAD,
+    action_head_config_class,
+    action_head_names,
+)
 from evojax.models.evo_depth import EvoDepthConfig
 from evojax.models.layers import ATTENTION_CHOICES, resolve_attention_pair
+from evojax.models.settings import Setting, apply_settings, declared_settings, one_of, setting
+from evojax.models.stack import REMAT_POLICIES, TOWERS, remat_policies
+
+__all__ = [
+    "ATTENTION",
+    "COMPUTE_DTYPES",
+    "PRESETS",
+    "REMAT_POLICIES",
+    "TOWERS",
+    "ModelRecipe",
+    "build_model_config",
+    "model_section",
+    "model_settings",
+    "remat_policies",
+    "section_values",
+]
 
 PRESETS = ("full", "small", "tiny")
 ATTENTION = (*ATTENTION_CHOICES, "")  # model.attention_impl: '' = 'xla'
 COMPUTE_DTYPES = ("float32", "bfloat16", "float16")  # model.dtype, param_dtype; frozen_dtype
 
 
+@dataclasses.dataclass(frozen=True)
+class ModelRecipe:
+    """The settings that choose how the model is built, before its fields' own settings apply."""
+
+    preset: str = setting(
+        "full",
+        "'full' (the paper's model), 'small' (from-scratch sim runs), 'tiny' (tests)",
+        expected=one_of(PRESETS),
+    )
+    dtype: str = setting(
+        "bfloat16", "compute dtype of every tower", expected=one_of(COMPUTE_DTYPES)
+    )
+    param_dtype: str = setting(
+        "float32", "dtype of the master params", expected=one_of(COMPUTE_DTYPES)
+    )
+    attention_impl: str = setting(
+        "auto",
+        "'auto' (cuDNN's fused kernels on GPUs for bf16/fp16, the action head on XLA's; XLA's "
+        "elsewhere) | 'cudnn' | 'xla' | '' (= 'xla')",
+        expected=one_of(ATTENTION),
+    )
+    action_head: str = setting(
+        DEFAULT_ACTION_HEAD,
+        "the action head, a name of evojax.models.action_head.ACTION_HEADS",
+        expected=one_of(action_head_names),
+    )
+
+
+def model_settings() -> dict[str, Setting]:
+    """Every key of the `model` section -> its setting: the recipe's, then those of the default
+    model's config tree and of every registered action head's config."""
+    heads = [action_head_config_class(name) for name in ACTION_HEADS]
+    return declared_settings([ModelRecipe, EvoDepthConfig, *heads])
+
+
 def model_section(preset: str = "full") -> ml_collections.ConfigDict:
-    c = ml_collections.ConfigDict()
-    c.preset = preset  # 'full' (the paper's model), 'small' (from-scratch sim runs), 'tiny' (tests)
-    c.use_depth = True  # False: Evo-1 (no IDEM / SEM)
-    c.dtype = "bfloat16"  # compute dtype
-    c.param_dtype = "float32"  # master params
-    c.scan_layers = False  # nn.scan over InternViT / Qwen2 layers
-    c.remat = (
-        "none"  # 'none' | 'full' | 'dots', or per tower: 'vision=full+idem=full' (others none)
-    )
-    c.mask_mode = "flash"  # LLM masked-query semantics: 'flash' (reference) | 'eager'
-    c.film_mode = "reference"  # 'reference' (h·γ+β) | 'one_plus' (h·(1+γ)+β, zero-init)
-    c.use_context_mask = False  # key-padding mask in the action head's cross-attention
-    c.dropout = 0.2  # attention dropout of the action head
-    c.drop_path_rate = 0.1  # InternViT stochastic depth (training only)
-    c.horizon = 50
-    c.per_action_dim = 24
-    c.state_dim = 24
-    c.num_categories = 1
-    c.num_inference_steps = 50
-    c.sampler_unroll = 1  # Euler loop unroll (50 = fully: no per-step loop sync on GPUs)
-    c.t_dtype = "float32"  # 'bfloat16' rounds t as the reference's DeepSpeed run
-    c.attention_impl = (
-        "auto"  # 'auto' (cuDNN's fused kernels on GPUs for bf16/fp16, the expert on XLA's;
-    )
-    # XLA's elsewhere) | 'cudnn' | 'xla' | '' (= 'xla')
-    c.image_size = 0  # > 0: InternViT and IDEM input size (a multiple of 28); 0 = the preset's
-    c.vit_pixels_bf16 = True  # InternViT pixels rounded to bf16 whatever the dtype (reference)
+    """The `model` section with every setting at its default, and `preset`."""
+    c = ml_collections.ConfigDict({k: s.section_default for k, s in model_settings().items()})
+    c.preset = preset
     return c
 
 
-REMAT_POLICIES = ("none", "full", "dots")
-TOWERS = ("vision", "idem", "lm", "expert")
-
-
-def remat_policies(spec: str) -> dict[str, str]:
-    """model.remat -> {tower: policy}: one policy for every tower ('full'), or 'tower=policy' pairs joined by
-    '+' (e.g. 'vision=full+idem=full': recompute only the two image towers; unnamed towers 'none')."""
-    if spec in REMAT_POLICIES:
-        return dict.fromkeys(TOWERS, spec)
-    out = dict.fromkeys(TOWERS, "none")
-    for item in spec.split("+"):
-        tower, sep, policy = item.partition("=")
-        if not sep or tower not in TOWERS or policy not in REMAT_POLICIES:
-            raise ValueError(
-                f"model.remat: expected one of {REMAT_POLICIES} or 'tower=policy' pairs joined by '+' "
-                f"(towers {TOWERS}), got {spec!r}"
-            )
-        out[tower] = policy
-    return out
-
-
-def build_model_config(c: ml_collections.ConfigDict, backend: str | None = None) -> EvoDepthConfig:
-    """`backend` (default: JAX's) decides what model.attention_impl 'auto' means."""
-    if c.preset not in PRESETS:
-        raise ValueError(f"model.preset must be one of {PRESETS}, got {c.preset!r}")
-    if c.attention_impl not in ATTENTION:
+def section_values(c: Mapping[str, Any]) -> dict[str, Any]:
+    """The `model` section's value of every setting (absent keys: the default). ValueError naming
+    each unknown key and each value its setting does not accept."""
+    settings = model_settings()
+    unknown = sorted(set(c.keys()) - set(settings))
+    if unknown:
         raise ValueError(
-            f"model.attention_impl must be one of {ATTENTION}, got {c.attention_impl!r}"
+            "; ".join(f"config.model.{k}: unknown key" for k in unknown)
+            + f" (config.model has: {', '.join(sorted(settings))})"
         )
-    dt, pdt = jnp.dtype(c.dtype), jnp.dtype(c.param_dtype)
-    base = getattr(EvoDepthConfig, c.preset)(dtype=dt, param_dtype=pdt)
-    if c.attention_impl == "auto":
+    values = {k: c.get(k, s.section_default) for k, s in settings.items()}
+    bad = [
+        f"config.model.{k} must be {s.expected.phrase()}, got {values[k]!r}"
+        for k, s in settings.items()
+        if not s.expected.ok(values[k])
+    ]
+    if bad:
+        raise ValueError("; ".join(bad))
+    return values
+
+
+def build_model_config(c: Mapping[str, Any], backend: str | None = None) -> EvoDepthConfig:
+    """The `model` section `c` -> `EvoDepthConfig`: the preset at the section's dtypes, with its
+    action head, then every marked field set from the section, then the attention implementation.
+    `backend` (default: JAX's) decides what model.attention_impl 'auto' means."""
+    values = section_values(c)
+    recipe = ModelRecipe(**{f.name: values[f.name] for f in dataclasses.fields(ModelRecipe)})
+    dt, pdt = jnp.dtype(recipe.dtype), jnp.dtype(recipe.param_dtype)
+    base = getattr(EvoDepthConfig, recipe.preset)(dtype=dt, param_dtype=pdt)
+    cfg = apply_settings(base.with_action_head(recipe.action_head), values)
+    if recipe.attention_impl == "auto":
         impl, expert_impl = resolve_attention_pair("auto", dt, backend)
-    else:  # an explicit choice is taken as given (a GPU config may be built and initialised on a host)
-        impl = expert_impl = c.attention_impl or None
-    bb = base.backbone
-    size = int(c.get("image_size", 0) or 0)
-    if size and size % 28:
-        raise ValueError(
-            f"model.image_size must be a multiple of 28 (patch 14, pixel shuffle 2), got {size}"
-        )
-    remat = remat_policies(c.remat)
-    vision = dataclasses.replace(
-        bb.vision,
-        scan_layers=c.scan_layers,
-        remat=remat["vision"],
-        drop_path_rate=c.drop_path_rate,
-        image_size=size or bb.vision.image_size,
-    )
-    idem = dataclasses.replace(
-        base.idem, remat=remat["idem"], image_size=size or base.idem.image_size
-    )
-    lm = dataclasses.replace(
-        bb.lm, scan_layers=c.scan_layers, remat=remat["lm"], mask_mode=c.mask_mode
-    )
-    expert = dataclasses.replace(
-        base.expert,
-        dropout=c.dropout,
-        horizon=c.horizon,
-        per_action_dim=c.per_action_dim,
-        state_dim=c.state_dim,
-        num_categories=c.num_categories,
-        use_context_mask=c.use_context_mask,
-        remat=remat["expert"],
-    )
-    cfg = dataclasses.replace(
-        base,
-        backbone=dataclasses.replace(bb, vision=vision, lm=lm),
-        idem=idem,
-        sem=dataclasses.replace(base.sem, film_mode=c.film_mode),
-        expert=expert,
-        use_depth=c.use_depth,
-        num_inference_steps=c.num_inference_steps,
-        sampler_unroll=int(c.get("sampler_unroll", 1)),
-        t_dtype=jnp.dtype(c.t_dtype),
-        vit_pixels_bf16=bool(c.get("vit_pixels_bf16", True)),
-    )
+    else:  # an explicit choice is taken as given (a GPU config may be built and set up on a host)
+        impl = expert_impl = recipe.attention_impl or None
     return cfg.with_attention(impl, expert_impl)
