@@ -39,7 +39,7 @@ class PooledHeadConfig:
 
 
 class PooledHead(nn.Module):
-    """cache (B, F) = W_c·mean(context) + W_s·state; velocity = W_o·gelu(cache + W_a·x + sin/cos(t))."""
+    """cache (B, F) = W_c·mean(context) + W_s·state; v = W_o·gelu(cache + W_a·x + sin/cos(t))."""
 
     config: PooledHeadConfig
 
@@ -111,6 +111,7 @@ def test_the_default_head_is_the_action_expert():
 def test_a_head_named_in_the_config_trains_a_step_and_round_trips(pooled_head, tmp_path):
     from evojax.convert.checkpoint import load_checkpoint
     from evojax.models import evo_depth as ed
+    from evojax.models import flow_matching
     from evojax.training.config_check import config_problems
     from evojax.training.trainer import Trainer
 
@@ -124,6 +125,7 @@ def test_a_head_named_in_the_config_trains_a_step_and_round_trips(pooled_head, t
     c.batch_size, c.data.seq_len, c.data.num_views = 2, 32, 1
     c.workdir, c.progress, c.async_checkpoints = str(tmp_path), False, False
     c.use_augmentation, c.mesh_shape = False, (1, 1, 1)
+    c.warmup_steps = 0  # the first update's lr is then c.lr, not 0
     assert config_problems(c) == []
     tr = Trainer(c)
     cfg = tr.model_cfg
@@ -134,22 +136,25 @@ def test_a_head_named_in_the_config_trains_a_step_and_round_trips(pooled_head, t
     assert set(tr.state.trainable) == {"action_head"}  # stage 1 without depth: the head alone
     summary = tr.run()
     assert summary["steps"] == 1 and np.isfinite(summary["final_loss"]), summary
-    head1 = jax.device_get(tr.state.trainable["action_head"])
-    moved = jax.tree_util.tree_map(lambda a, b: float(np.abs(a - b).max()), head0, head1)
-    assert all(m > 0 for m in jax.tree_util.tree_leaves(moved)), moved
-
     loaded_cfg, variables, _ = load_checkpoint(str(tmp_path / "final"))
     assert loaded_cfg == cfg
+    head1 = variables["params"]["action_head"]
+    moved = jax.tree_util.tree_map(lambda a, b: float(np.abs(a - b).max()), head0, head1)
+    assert all(m > 0 for m in jax.tree_util.tree_leaves(moved)), moved  # one update of each
     np.testing.assert_array_equal(
         variables["buffers"]["action_head"]["time_freqs"], np.arange(1.0, 9.0)
     )
-    model = ed.EvoDepth(loaded_cfg)
-    obs = dict(
-        zip(
-            ("images", "image_mask", "input_ids", "attention_mask", "state"),
-            ed.example_inputs(loaded_cfg, 2, 1),
-        )
+    # the sampler's side of the interface (encode_context once, then velocity per Euler step)
+    head_vars = ed.expert_variables(variables)
+    ctx = jax.random.normal(jax.random.key(1), (2, 5, 32))
+    state = jnp.zeros((2, loaded_cfg.expert.state_dim))
+    chunk = flow_matching.sample_actions(
+        loaded_cfg.expert.build(),
+        head_vars,
+        ctx,
+        state,
+        jnp.ones((2, 3), bool),
+        jax.random.key(0),
+        num_steps=2,
     )
-    obs["action_mask"] = jnp.ones((2, 3), bool)
-    chunk = ed.sample_chunk(model, variables, obs, jax.random.key(0), num_steps=2)
-    assert chunk.shape == (2, 4, 3) and bool(jnp.isfinite(chunk).all())
+    assert chunk.shape == (2, 4 * 3) and bool(jnp.isfinite(chunk).all())
