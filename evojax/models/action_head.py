@@ -51,16 +51,6 @@ def action_head_config_class(name: str) -> type:
     return target
 
 
-def action_head_name(config: Any) -> str:
-    """The registered name of a head config's class."""
-    for name in ACTION_HEADS:
-        if type(config) is action_head_config_class(name):
-            return name
-    raise ValueError(
-        f"{type(config).__name__} is not a registered action head {action_head_names()}"
-    )
-
-
 _HEAD_SETTINGS = {
     "horizon": ("H: actions per chunk", POSITIVE_INT),
     "per_action_dim": ("D: padded action width", POSITIVE_INT),
@@ -83,7 +73,10 @@ class ActionHeadConfig(Protocol):
     state_dim: int
     num_time_positions: int  # the sampler's time indices run over [0, num_time_positions)
     use_context_mask: bool  # whether the head takes the context's key-padding mask
-    dtype: Any
+    dtype: Any  # compute dtype; the context reaches the head in it
+    param_dtype: Any
+    # a head's config is constructible from embed_dim, dtype and param_dtype alone (the rest: its
+    # defaults), which is how a head other than the preset's own is built
 
     def build(self) -> ActionHead:
         """The head's flax Module for this config."""

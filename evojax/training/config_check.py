@@ -7,12 +7,12 @@
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Iterable
 from typing import Any
 
 from evojax.distributed import DISTRIBUTED_MODES
+from evojax.models.settings import is_int, is_real
 from evojax.training.model_config import COMPUTE_DTYPES, model_settings
 
 DATA_SOURCES = ("synthetic", "lerobot")
@@ -24,14 +24,6 @@ class ConfigProblems(ValueError):
     def __init__(self, problems: list[str]):
         self.problems = list(problems)
         super().__init__("invalid training config:\n" + "\n".join(f"  {p}" for p in self.problems))
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_real(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 class _Checker:
@@ -51,7 +43,7 @@ class _Checker:
 
     def int_at_least(self, path: str, low: int, what: str | None = None) -> None:
         v = self.get(path)
-        if not _is_int(v) or v < low:
+        if not is_int(v) or v < low:
             self.bad(path, f"expected {what or f'an int >= {low}'}, got {v!r}")
 
     def real_in(
@@ -65,7 +57,7 @@ class _Checker:
         what: str,
     ) -> None:
         v = self.get(path)
-        ok = _is_real(v) and (v > low if low_open else v >= low)
+        ok = is_real(v) and (v > low if low_open else v >= low)
         if ok and high is not None:
             ok = v < high if high_open else v <= high
         if not ok:
@@ -111,7 +103,7 @@ def config_problems(config) -> list[str]:
     if (
         not isinstance(mesh, (tuple, list))
         or len(mesh) != 3
-        or not all(_is_int(m) and (m > 0 or m == -1) for m in mesh)
+        or not all(is_int(m) and (m > 0 or m == -1) for m in mesh)
         or sum(m == -1 for m in mesh) > 1
     ):
         ck.bad(
