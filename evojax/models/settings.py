@@ -1,11 +1,11 @@
 """Model settings: the fields of the model's config dataclasses that a training config sets by name.
 
 A config dataclass marks such a field with `setting(default, doc, ...)` in place of its plain
-default. The training config's `model` section (`evojax.training.model_config`) is derived from the marked
-fields of the `EvoDepthConfig` tree, and `apply_settings` writes the section's values back into
-them, so a new setting is one marked field. `config.model.KEY` (KEY = the field's name) sets every
-marked field of that name in the tree: `scan_layers` sets both towers', `remat` the four towers'
-(each through its `convert`, which turns the per-tower spec into that tower's policy).
+default. The training config's `model` section (`evojax.training.model_config`) is derived from
+the marked fields of the `EvoDepthConfig` tree, and `apply_settings` writes the section's values
+back into them, so a new setting is one marked field. `config.model.KEY` (KEY = the field's name)
+sets every marked field of that name in the tree: `scan_layers` sets both towers', `remat` the
+four towers' (each through its `convert`, which turns the per-tower spec into that tower's policy).
 
 A setting's parts: `doc` (what it means), `expected` (a `Check`: which section values are valid),
 `section` (the section's default where it is not the field's default, e.g. a dtype's name),
