@@ -7,15 +7,13 @@
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Iterable
 from typing import Any
 
 from evojax.distributed import DISTRIBUTED_MODES
-from evojax.models.qwen2 import MASK_MODES
-from evojax.models.sem import FILM_MODES
-from evojax.training.model_config import ATTENTION, COMPUTE_DTYPES, PRESETS, remat_policies
+from evojax.models.settings import is_int, is_real
+from evojax.training.model_config import COMPUTE_DTYPES, model_settings
 
 DATA_SOURCES = ("synthetic", "lerobot")
 
@@ -26,14 +24,6 @@ class ConfigProblems(ValueError):
     def __init__(self, problems: list[str]):
         self.problems = list(problems)
         super().__init__("invalid training config:\n" + "\n".join(f"  {p}" for p in self.problems))
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_real(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 class _Checker:
@@ -53,7 +43,7 @@ class _Checker:
 
     def int_at_least(self, path: str, low: int, what: str | None = None) -> None:
         v = self.get(path)
-        if not _is_int(v) or v < low:
+        if not is_int(v) or v < low:
             self.bad(path, f"expected {what or f'an int >= {low}'}, got {v!r}")
 
     def real_in(
@@ -67,7 +57,7 @@ class _Checker:
         what: str,
     ) -> None:
         v = self.get(path)
-        ok = _is_real(v) and (v > low if low_open else v >= low)
+        ok = is_real(v) and (v > low if low_open else v >= low)
         if ok and high is not None:
             ok = v < high if high_open else v <= high
         if not ok:
@@ -113,7 +103,7 @@ def config_problems(config) -> list[str]:
     if (
         not isinstance(mesh, (tuple, list))
         or len(mesh) != 3
-        or not all(_is_int(m) and (m > 0 or m == -1) for m in mesh)
+        or not all(is_int(m) and (m > 0 or m == -1) for m in mesh)
         or sum(m == -1 for m in mesh) > 1
     ):
         ck.bad(
@@ -153,35 +143,18 @@ def _data_problems(ck: _Checker) -> None:
 
 
 def _model_problems(ck: _Checker) -> None:
-    ck.choice("model.preset", PRESETS)
-    for key in ("dtype", "param_dtype"):
-        ck.choice(f"model.{key}", COMPUTE_DTYPES)
-    ck.choice("model.t_dtype", ("float32", "bfloat16"))
-    ck.choice("model.attention_impl", ATTENTION)
-    ck.choice("model.mask_mode", MASK_MODES)
-    ck.choice("model.film_mode", FILM_MODES)
-    remat = ck.get("model.remat")
-    try:
-        remat_policies(str(remat))
-    except ValueError as err:
-        ck.bad("model.remat", str(err).removeprefix("model.remat: "))
-    for key in ("dropout", "drop_path_rate"):
-        ck.real_in(f"model.{key}", 0.0, 1.0, what="a probability in [0, 1)")
-    for key in (
-        "horizon",
-        "per_action_dim",
-        "state_dim",
-        "num_categories",
-        "num_inference_steps",
-        "sampler_unroll",
-    ):
-        ck.int_at_least(f"model.{key}", 1, "a positive int")
-    size = ck.get("model.image_size", 0)
-    if not _is_int(size) or size < 0 or size % 28:
-        ck.bad(
-            "model.image_size",
-            f"expected 0 (the preset's) or a positive multiple of 28, got {size!r}",
-        )
+    """Each model setting's own check (`evojax.models.settings`); absent keys take the default."""
+    settings = model_settings()
+    section = ck.get("model")
+    if not hasattr(section, "keys"):
+        ck.bad("model", f"expected a section of model settings, got {section!r}")
+        return
+    for key in sorted(set(section.keys()) - set(settings)):
+        ck.bad(f"model.{key}", f"unknown key (config.model has: {', '.join(sorted(settings))})")
+    for key, s in settings.items():
+        v = section.get(key, s.section_default)
+        if not s.expected.ok(v):
+            ck.bad(f"model.{key}", f"expected {s.expected.phrase()}, got {v!r}")
 
 
 def check_config(config) -> None:
