@@ -86,6 +86,8 @@ def config_from_dict(d: Mapping[str, Any], cls=None, where: str = MODEL_CONFIG):
     defaults."""
     cls = cls or EvoDepthConfig
     hints = typing.get_type_hints(cls)
+    if hasattr(cls, "field_classes"):  # fields whose class the dict decides (the action head's)
+        hints.update(cls.field_classes(d))
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(d) - set(fields))
     if unknown:

@@ -109,10 +109,11 @@ def test_the_default_head_is_the_action_expert():
 
 
 def test_a_head_named_in_the_config_trains_a_step_and_round_trips(pooled_head, tmp_path):
-    from evojax.convert.checkpoint import load_checkpoint
+    from evojax.checkpoint import load_checkpoint
     from evojax.models import evo_depth as ed
     from evojax.models import flow_matching
     from evojax.training.config_check import config_problems
+    from evojax.training import freeze
     from evojax.training.trainer import Trainer
 
     sys.path.insert(0, ROOT)
@@ -133,7 +134,7 @@ def test_a_head_named_in_the_config_trains_a_step_and_round_trips(pooled_head, t
     assert (cfg.expert.embed_dim, cfg.expert.horizon, cfg.expert.per_action_dim) == (32, 4, 3)
     head0 = jax.device_get(tr.state.trainable["action_head"])
     assert set(head0) == {"context_proj", "state_proj", "action_proj", "out"}
-    assert set(tr.state.trainable) == {"action_head"}  # stage 1 without depth: the head alone
+    assert set(freeze.held(tr.state.trainable)) == {"action_head"}  # stage 1 without depth: the head alone
     summary = tr.run()
     assert summary["steps"] == 1 and np.isfinite(summary["final_loss"]), summary
     loaded_cfg, variables, _ = load_checkpoint(str(tmp_path / "final"))
