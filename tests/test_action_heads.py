@@ -112,8 +112,8 @@ def test_a_head_named_in_the_config_trains_a_step_and_round_trips(pooled_head, t
     from evojax.checkpoint import load_checkpoint
     from evojax.models import evo_depth as ed
     from evojax.models import flow_matching
-    from evojax.training.config_check import config_problems
     from evojax.training import freeze
+    from evojax.training.config_check import config_problems
     from evojax.training.trainer import Trainer
 
     sys.path.insert(0, ROOT)
