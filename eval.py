@@ -6,6 +6,9 @@ jitted scan per (task, variant). Prints per-task/variant success with a 95% Wils
 length and episodes/s; writes results.json, a success plot and GIFs of the first success and the first
 failure per task/variant to --out.
 `--policy expert|random` evaluates the scripted experts / uniform actions through the same machinery.
+Several JAX processes (multi-host; `--distributed`, as train.py's `--config.distributed`): every
+process runs the same command, each rollout's envs are split over all processes' devices, and
+process 0 prints the table and writes results.json, the plot and the GIFs (each episode once).
 `--suite=metaworld|libero` hands the remaining flags to those clients (`--server ws://...` or
 `--checkpoint DIR`; see docs/serving.md).
 """
@@ -24,6 +27,8 @@ from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()  # before jax is imported
 
+from evojax import distributed  # noqa: E402
+from evojax.distributed import DISTRIBUTED_MODES  # noqa: E402
 from evojax.models.layers import ATTENTION_CHOICES  # noqa: E402
 
 
@@ -99,6 +104,13 @@ def parse(argv=None):
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="eval_out")
+    p.add_argument(
+        "--distributed",
+        choices=DISTRIBUTED_MODES,
+        default="auto",
+        help="auto: join a process group when the launcher's variables announce several processes "
+        "(JAX_COORDINATOR_ADDRESS/JAX_NUM_PROCESSES/JAX_PROCESS_ID, srun, a TPU slice); on; off",
+    )
     args = p.parse_args(argv)
     args.tasks = name_list(args.tasks) or None
     args.variants = name_list(args.variants) or ["default"]
@@ -212,6 +224,29 @@ def _shard(args, num_envs: int) -> bool:
     return not args.no_shard and args.renderer == "jax" and n > 1 and num_envs % n == 0
 
 
+def _process_envs(args, num_envs: int):
+    """The devices a rollout's envs are split over and their mesh when several processes evaluate
+    together (all processes' devices), else (None, None); ValueError when they cannot be split."""
+    import jax
+
+    from evojax.evaluation.mjx_rollout import env_mesh
+
+    if jax.process_count() == 1:
+        return None, None
+    n, where = jax.device_count(), f"eval.py with {jax.process_count()} processes"
+    if args.no_shard or args.renderer != "jax":
+        raise ValueError(
+            f"{where} splits the envs over all processes' devices: --no-shard and "
+            "--renderer warp (one device per rollout) are single-process settings"
+        )
+    if num_envs % n:
+        raise ValueError(
+            f"{where}: the envs of a rollout call (min(--num-envs, --episodes-per-task) = "
+            f"{num_envs}) must be a multiple of all processes' devices ({n})"
+        )
+    return jax.devices(), env_mesh(num_envs, jax.devices())
+
+
 def run_mjx(args) -> dict:
     import jax
     import numpy as np
@@ -225,10 +260,15 @@ def run_mjx(args) -> dict:
     )
 
     tasks = args.tasks or sorted(envs.TASKS)
-    os.makedirs(args.out, exist_ok=True)
     rows, t_all, attention = [], time.perf_counter(), None
     b = min(args.num_envs, args.episodes_per_task)  # envs per rollout call
-    shard = _shard(args, b)
+    # several processes: one global rollout per call, its envs split over every process's devices;
+    # its inputs replicated on that mesh, its outputs gathered on every host, files from process 0
+    devices, mesh = _process_envs(args, b)
+    shard, primary = mesh is not None or _shard(args, b), distributed.is_primary()
+    on_mesh = {}  # id(host params) -> the params replicated on `mesh`
+    if primary:
+        os.makedirs(args.out, exist_ok=True)
     for task in tasks:
         for variant in args.variants:
             env = envs.make(task, variant, image_size=args.image_size, yaw=args.yaw)
@@ -252,15 +292,30 @@ def run_mjx(args) -> dict:
                 video_envs=min(args.videos, b),
                 renderer=args.renderer,
                 shard=shard,
+                devices=devices,
             )
+            if mesh is not None and params is not None:
+                if id(params) not in on_mesh:
+                    on_mesh[id(params)] = distributed.replicate(params, mesh)
+                params = on_mesh[id(params)]
             succ, lens, n_eps, t0 = [], [], 0, time.perf_counter()
             videos, prefix = {}, os.path.join(args.out, f"{task}_{variant}")
             rng = jax.random.key(args.seed)
+            if (
+                mesh is not None
+            ):  # compiled apart: compile times differ, the collectives must not wait
+                fn = fn.lower(distributed.replicate(rng, mesh), params).compile()
+                distributed.sync("rollout_compiled")
             while n_eps < args.episodes_per_task:
                 rng, k_run = jax.random.split(rng)
-                ok, length, fr = jax.device_get(fn(k_run, params))
+                if mesh is None:
+                    ok, length, fr = jax.device_get(fn(k_run, params))
+                else:
+                    ok, length, fr = distributed.fetch(
+                        fn(distributed.replicate(k_run, mesh), params)
+                    )
                 take = min(b, args.episodes_per_task - n_eps)
-                for j in range(min(take, args.videos) if fr is not None else 0):
+                for j in range(min(take, args.videos) if fr is not None and primary else 0):
                     outcome = "success" if ok[j] else "failure"
                     if outcome not in videos:  # the first of each outcome, written once timed
                         videos[outcome] = (
@@ -293,12 +348,13 @@ def run_mjx(args) -> dict:
             if videos:
                 row["videos"] = videos
             rows.append(row)
-            print(
-                f"{row['name']:<40} {s:>4}/{n_eps:<4} {row['success_rate']:6.1%}  "
-                f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  len {row['mean_length']:.0f}  "
-                f"{row['episodes_per_s']:.2f} ep/s",
-                flush=True,
-            )
+            if primary:
+                print(
+                    f"{row['name']:<40} {s:>4}/{n_eps:<4} {row['success_rate']:6.1%}  "
+                    f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  "
+                    f"len {row['mean_length']:.0f}  {row['episodes_per_s']:.2f} ep/s",
+                    flush=True,
+                )
     total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
     result = dict(
         suite="mjx",
@@ -309,13 +365,17 @@ def run_mjx(args) -> dict:
         execute_steps=args.execute_steps,
         attention=attention,
         renderer=args.renderer,
-        env_devices=jax.local_device_count() if shard else 1,
+        env_devices=(len(devices) if devices else jax.local_device_count()) if shard else 1,
+        processes=jax.process_count(),
         rows=rows,
         mean_success=float(np.mean([r["success_rate"] for r in rows])) if rows else 0.0,
         successes=total[0],
         episodes=total[1],
         seconds=time.perf_counter() - t_all,
     )
+    if not primary:
+        distributed.sync("eval_results_written")
+        return result
     with open(os.path.join(args.out, "results.json"), "w") as f:
         json.dump(result, f, indent=2)
     if rows:
@@ -323,6 +383,7 @@ def run_mjx(args) -> dict:
     print(
         f"mean success {result['mean_success']:.1%} over {len(rows)} task/variants; results in {args.out}/"
     )
+    distributed.sync("eval_results_written")  # no process leaves (ending the group) before these
     return result
 
 
@@ -342,6 +403,14 @@ def main(argv=None):
     args = parse(argv)
     if args.policy == "model" and not args.checkpoint:
         sys.exit("--checkpoint is required with --policy model")
+    try:
+        distributed.initialize(args.distributed)  # multi-host: one process per host
+    except distributed.DistributedInitError as e:
+        sys.exit(f"distributed: {e}")
+    try:
+        _process_envs(args, min(args.num_envs, args.episodes_per_task))
+    except ValueError as e:
+        sys.exit(f"eval.py: {e}")
     return run_mjx(args)
 
 

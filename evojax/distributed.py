@@ -13,9 +13,12 @@ one mesh. The process group comes from the launcher, the way JAX reads it:
 than one process, 'on' always initializes (and fails if no process group can be found), 'off' never
 does. CPU processes exchange collectives through gloo, so the same code path runs on a CPU machine.
 
-Failure bounds: a coordinator that cannot be reached fails initialization after `init_timeout_s`; a
-process that dies is noticed by the coordination service within `heartbeat_timeout_s`, after which
-the survivors stop with an error (a collective that loses its peer fails sooner).
+Failure bounds: a coordinator that cannot be reached fails initialization after `init_timeout_s`;
+processes started with different process counts fail initialization when they compare counts (at
+once for those that joined, after `init_timeout_s` for those still waiting for a process that never
+comes); a process that dies, or is interrupted (SIGINT ends it at once, `exit_on_interrupt`), is
+noticed by the coordination service within `heartbeat_timeout_s`, after which the survivors stop
+with an error (a collective that loses its peer fails sooner).
 """
 
 from __future__ import annotations
@@ -144,6 +147,8 @@ def initialize(
             heartbeat_timeout_seconds=int(heartbeat_timeout_s),
             shutdown_timeout_seconds=int(shutdown_timeout_s),
         )
+        if num is not None:  # before the backend: a CPU client waits for JAX_NUM_PROCESSES peers
+            _check_process_counts(num, pid, init_timeout_s, where)
         count = jax.process_count()  # forms the global device list: every process must have joined
     except DistributedInitError:
         raise
@@ -165,7 +170,93 @@ def initialize(
             f"processes see different numbers of local devices {local}: one mesh "
             "needs the same count on every process"
         )
+    exit_on_interrupt()
+    sys.excepthook = _exit_on_uncaught_exception
     return True
+
+
+def _exit_on_uncaught_exception(exc_type, exc, tb) -> None:
+    """An uncaught exception in a process of a group: its traceback, then an immediate exit (status 1).
+    A normal exit would first wait in JAX's shutdown barrier for the other processes (up to
+    `shutdown_timeout_s`) while they wait for this one in their next collective; gone at once, it is
+    noticed within the heartbeat time-out."""
+    import jax
+
+    sys.__excepthook__(exc_type, exc, tb)
+    print(
+        f"evojax.distributed: process {jax.process_index()} of {jax.process_count()} failed "
+        f"({exc_type.__name__}) and exits now; the others stop once they notice it is gone",
+        file=sys.stderr,
+        flush=True,
+    )
+    sys.stdout.flush()
+    os._exit(1)
+
+
+def _check_process_counts(num: int, pid: int, timeout_s: float, where: str) -> None:
+    """Every process publishes the JAX_NUM_PROCESSES it was started with; each compares its own with
+    process 0's (the coordinator's, which the group was formed with) and process 0 with everyone's.
+    DistributedInitError naming both counts on a mismatch, or after `timeout_s` when a process of
+    process 0's count never publishes (it was started with another JAX_PROCESS_ID range or died)."""
+    client, ms = _client(), int(1000 * timeout_s)
+    key = "evojax/init/num_processes"
+    client.key_value_set(f"{key}/{pid}", str(num))
+    peers = range(num) if pid == 0 else [0]
+    for i in peers:
+        try:
+            theirs = int(client.blocking_key_value_get(f"{key}/{i}", ms))
+        except Exception as e:
+            raise DistributedInitError(
+                f"process {i} did not join within {timeout_s} s ({where}): {e}. Every process must "
+                f"be started with the same JAX_NUM_PROCESSES={num} and a distinct JAX_PROCESS_ID"
+            ) from None
+        if theirs != num:
+            raise DistributedInitError(
+                f"mismatched process counts: this process (process {pid}) was started with "
+                f"JAX_NUM_PROCESSES={num}, process {i} with JAX_NUM_PROCESSES={theirs} "
+                f"({where}): every process must be started with the same count"
+            )
+
+
+# Exit status of a process of a group stopped by SIGINT (Ctrl-C): 128 + SIGINT, as shells report it.
+INTERRUPT_EXIT_CODE = 130
+
+
+def exit_on_interrupt() -> None:
+    """SIGINT (Ctrl-C) ends this process at once with INTERRUPT_EXIT_CODE, from a watcher thread, so
+    also while the main thread waits inside a collective or a barrier. A process of a group cannot
+    save a checkpoint or leave cleanly on its own (both need every process), and waiting for that
+    would hang the group; without it, the others notice the lost process within the heartbeat
+    time-out (sooner when a collective loses its peer, at once when process 0, which runs the
+    coordination service, is the one stopped) and exit with an error. Runs resume from their last
+    periodic checkpoint."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return  # signal handlers can only be installed from the main thread
+    read_fd, write_fd = os.pipe()
+    os.set_blocking(write_fd, False)
+    signal.signal(signal.SIGINT, lambda *_: None)  # the watcher below acts; the main thread goes on
+    signal.set_wakeup_fd(write_fd)
+
+    def watch():
+        while True:
+            signum = os.read(read_fd, 1)
+            if signum and signum[0] == signal.SIGINT:
+                import jax
+
+                print(
+                    f"evojax.distributed: interrupted (SIGINT): process {jax.process_index()} of "
+                    f"{jax.process_count()} exits with status {INTERRUPT_EXIT_CODE}; the others "
+                    "stop once they notice it is gone",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                sys.stdout.flush()
+                os._exit(INTERRUPT_EXIT_CODE)
+
+    threading.Thread(target=watch, name="evojax-sigint", daemon=True).start()
 
 
 def _wait_for_coordinator(address: str, timeout_s: float, where: str) -> None:
@@ -266,7 +357,6 @@ def fetch(tree: Any) -> Any:
         return jax.device_get(tree)
     from jax.sharding import NamedSharding, PartitionSpec
 
-    sync("fetch")  # the gather below is a device collective: start it together
     meshes = {
         x.sharding.mesh
         for x in jax.tree_util.tree_leaves(tree)
@@ -276,8 +366,33 @@ def fetch(tree: Any) -> Any:
         raise ValueError(f"fetch: expected arrays on one mesh, got {len(meshes)}")
     repl = NamedSharding(meshes.pop(), PartitionSpec())
     # one program replicates every leaf (a gather per leaf would compile once per shape)
-    full = jax.jit(lambda t: t, out_shardings=jax.tree_util.tree_map(lambda _: repl, tree))(tree)
-    return jax.tree_util.tree_map(np.asarray, full)
+    out_sh = jax.tree_util.tree_map(lambda _: repl, tree)
+    gather = jax.jit(lambda t: t, out_shardings=out_sh).lower(tree).compile()
+    # the gather is a device collective: start it together, once this process's inputs are computed
+    # (processes finish the computations before it at different times, gloo waits 30 s at most)
+    jax.block_until_ready(tree)
+    sync("fetch")
+    return jax.tree_util.tree_map(np.asarray, gather(tree))
+
+
+def replicate(tree: Any, mesh) -> Any:
+    """Host values that are the same on every process (numpy arrays, local jax.Arrays, PRNG keys)
+    -> global jax.Arrays replicated on `mesh` (which may span every process's devices), each process
+    filling its own devices (`jax.make_array_from_callback`). What a jitted function over a
+    multi-process mesh takes instead of process-local arrays."""
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    repl = NamedSharding(mesh, PartitionSpec())
+
+    def one(x):
+        if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            data = one(jax.random.key_data(x))
+            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, repl, lambda index: host[index])
+
+    return jax.tree_util.tree_map(one, tree)
 
 
 def check_process_rows(sharding, global_rows: int) -> None:

@@ -3,7 +3,12 @@ a multi-host launcher would: JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_P
 
 `python tests/multiprocess.py OUT.json KEY=VALUE ...` is the worker: it forms the process group with
 evojax.distributed (as train.py does), trains the tiny preset with the overrides (values are Python
-literals); process 0 writes the losses to OUT.json, the params are the run's WORKDIR/final.
+literals); process 0 appends each logged step's loss to OUT.json.steps as it goes and writes the
+losses to OUT.json at the end, the params are the run's WORKDIR/final.
+
+`python tests/multiprocess.py --group READY INIT_TIMEOUT_S HEARTBEAT_S` only forms the group (as
+train.py and eval.py do, with those time-outs), writes READY.pI and waits for a key that no process
+sets: for the start-up and interrupt failure tests.
 """
 
 from __future__ import annotations
@@ -130,7 +135,19 @@ def _worker(out_path: str, overrides: list[str]) -> None:
     until, hold = kw.pop("until", None), kw.pop("hold_after_save", None)
     config = tiny_mp_config(**kw)
     distributed.initialize_from_config(config)
+    from evojax.training import metrics_log
     from evojax.training.trainer import Trainer
+
+    if jax.process_index() == 0:  # each logged step as it happens, also of a run that gets killed
+        scalars = metrics_log.MetricsWriter.scalars
+
+        def record(self, prefix, values, step):
+            scalars(self, prefix, values, step)
+            if prefix == "train":
+                with open(out_path + ".steps", "a") as f:
+                    f.write(json.dumps({"step": step, "loss": values["loss"]}) + "\n")
+
+        metrics_log.MetricsWriter.scalars = record
 
     trainer = Trainer(config)
     if hold is not None and jax.process_index() == 1:
@@ -161,5 +178,30 @@ def _worker(out_path: str, overrides: list[str]) -> None:
     distributed.sync("worker_results_written")
 
 
+def read_steps(out_path: str) -> dict[int, float]:
+    """The losses process 0 logged, by step (OUT.json.steps)."""
+    with open(out_path + ".steps") as f:
+        return {r["step"]: r["loss"] for r in map(json.loads, f)}
+
+
+def _group_worker(ready: str, init_timeout_s: str, heartbeat_s: str) -> None:
+    from evojax import distributed
+
+    try:
+        distributed.initialize(
+            "auto", init_timeout_s=int(init_timeout_s), heartbeat_timeout_s=int(heartbeat_s)
+        )
+    except distributed.DistributedInitError as e:
+        sys.exit(f"distributed: {e}")
+    import jax
+
+    open(f"{ready}.p{jax.process_index()}", "w").close()
+    # blocked in the coordination service's client (C++, not the interpreter) on a key nobody sets
+    distributed._client().blocking_key_value_get("tests/never_set", 600 * 1000)
+
+
 if __name__ == "__main__":
-    _worker(sys.argv[1], sys.argv[2:])
+    if sys.argv[1] == "--group":
+        _group_worker(*sys.argv[2:])
+    else:
+        _worker(sys.argv[1], sys.argv[2:])

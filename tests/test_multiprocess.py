@@ -13,7 +13,16 @@ import time
 
 import numpy as np
 import pytest
-from multiprocess import ROOT, free_port, launch, log_tail, process_env, tiny_mp_config, wait_all
+from multiprocess import (
+    ROOT,
+    free_port,
+    launch,
+    log_tail,
+    process_env,
+    read_steps,
+    tiny_mp_config,
+    wait_all,
+)
 
 from evojax import distributed
 
@@ -183,21 +192,13 @@ def one_process(init_dir, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def two_process(one_process, tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("mp_two")
-    return _run_group(tmp, "run", workdir=str(tmp / "wd"), init_from=one_process["init"])
-
-
-def test_two_processes_train_as_one(one_process, two_process):
-    assert len(two_process["losses"]) == 4
-    _assert_losses_close(two_process["losses"], one_process["losses"])
-    _assert_params_equal(two_process["params"], one_process["params"])
-    print(f"2-process run: {two_process['wall_s']:.1f} s")
-
-
-def test_killed_process_stops_the_other_and_resume_reproduces_the_run(one_process, tmp_path):
-    wd = tmp_path / "wd"
-    out = str(tmp_path / "killed.json")
+def killed_and_resumed(one_process, tmp_path_factory):
+    """One 2-process run, killed and resumed, serves the equality, kill and resume tests: it trains
+    to its step-2 checkpoint, process 1 is then killed (SIGKILL, by its PID), process 0 must exit
+    non-zero within LOST_PROCESS_BOUND_S; a new 2-process run resumes the checkpoint (steps 3-4)."""
+    tmp = tmp_path_factory.mktemp("mp_killed")
+    wd = tmp / "wd"
+    out = str(tmp / "killed.json")
     argv = [
         "tests/multiprocess.py",
         out,
@@ -205,11 +206,12 @@ def test_killed_process_stops_the_other_and_resume_reproduces_the_run(one_proces
         "hold_after_save=2",
         f"init_from={one_process['init']!r}",
     ]
-    procs = launch(argv, 2, 4, str(tmp_path / "killed"))
+    t0 = time.monotonic()
+    procs = launch(argv, 2, 4, str(tmp / "killed"))
     held = out + ".held2"
     deadline = time.monotonic() + RUN_TIMEOUT_S
     while not os.path.exists(held):
-        assert all(p.poll() is None for p in procs), log_tail(str(tmp_path / "killed"), 2)
+        assert all(p.poll() is None for p in procs), log_tail(str(tmp / "killed"), 2)
         assert time.monotonic() < deadline, "process 1 never reached its step-2 checkpoint"
         time.sleep(0.5)
     os.kill(procs[1].pid, signal.SIGKILL)
@@ -220,22 +222,43 @@ def test_killed_process_stops_the_other_and_resume_reproduces_the_run(one_proces
         procs[0].kill()
         pytest.fail(f"process 0 still running {LOST_PROCESS_BOUND_S} s after process 1 was killed")
     lost_s = time.monotonic() - t_kill
-    assert code0 != 0, log_tail(str(tmp_path / "killed"), 2)
-    print(f"process 0 exited {code0} {lost_s:.1f} s after process 1 was killed")
-    shutil.copytree(wd, tmp_path / "wd_copy")  # the step-2 checkpoint, for the 2 -> 1 restore below
-
+    killed_wall_s = time.monotonic() - t0
+    shutil.copytree(wd, tmp / "wd_copy")  # the step-2 checkpoint, for the 2 -> 1 restore
     resumed = _run_group(
-        tmp_path, "resumed", workdir=str(wd), resume=True, init_from=one_process["init"]
+        tmp, "resumed", workdir=str(wd), resume=True, init_from=one_process["init"]
     )
-    assert resumed["start_step"] == 2
-    _assert_losses_close(resumed["losses"], one_process["losses"][2:])
-    _assert_params_equal(resumed["params"], one_process["params"])
+    return {
+        "code0": code0,
+        "lost_s": lost_s,
+        "log": log_tail(str(tmp / "killed"), 2),
+        "before_kill": read_steps(out),
+        "resumed": resumed,
+        "step2_copy": tmp / "wd_copy",
+        "wall_s": killed_wall_s + resumed["wall_s"],
+    }
 
-    # 2 -> 1: the 2-process step-2 checkpoint resumed by one process with 8 devices
+
+def test_two_processes_train_as_one(one_process, killed_and_resumed):
+    """Steps 1-2 of the 2-process run (before the kill) and steps 3-4 (resumed from its step-2
+    checkpoint) against the uninterrupted 1-process run; the final params after step 4."""
+    before, resumed = killed_and_resumed["before_kill"], killed_and_resumed["resumed"]
+    assert sorted(before)[:2] == [1, 2] and resumed["start_step"] == 2
+    _assert_losses_close([before[1], before[2]] + resumed["losses"], one_process["losses"])
+    _assert_params_equal(resumed["params"], one_process["params"])
+    print(f"2-process runs (killed + resumed): {killed_and_resumed['wall_s']:.1f} s")
+
+
+def test_killed_process_stops_the_other_within_the_bound(killed_and_resumed):
+    assert killed_and_resumed["code0"] != 0, killed_and_resumed["log"]
+    print(f"process 0 exited {killed_and_resumed['lost_s']:.1f} s after process 1 was killed")
+
+
+def test_two_process_checkpoint_resumes_in_one(one_process, killed_and_resumed):
+    """2 -> 1: the 2-process step-2 checkpoint resumed by one process with 8 devices."""
     from evojax.training.trainer import Trainer
 
     single = Trainer(
-        tiny_mp_config(tmp_path / "wd_copy", resume=True, init_from=one_process["init"])
+        tiny_mp_config(killed_and_resumed["step2_copy"], resume=True, init_from=one_process["init"])
     )
     assert single.start_step == 2
     summary = single.run()
@@ -278,3 +301,123 @@ def test_unreachable_coordinator_fails_at_start_with_a_clear_error(tmp_path):
     assert "distributed: the coordinator cannot be reached" in r.stderr, r.stderr[-2000:]
     assert "process 1 of 2" in r.stderr and "within 3 s" in r.stderr
     assert elapsed < 60, elapsed
+
+
+# ---------------------------------------------------------------- start-up and interrupt failures
+# These groups form (or fail to form) a process group and do nothing else: 1 device per process.
+
+GROUP_INIT_TIMEOUT_S = 5
+GROUP_HEARTBEAT_S = 5
+# a start-up failure: the init time-out and the processes' start and teardown
+START_FAILURE_BOUND_S = 60
+
+
+def _start_group(tmp, name, envs, init_timeout_s=GROUP_INIT_TIMEOUT_S):
+    """`tests/multiprocess.py --group` as one process per environment in `envs`."""
+    argv = ["--group", str(tmp / name), str(init_timeout_s), str(GROUP_HEARTBEAT_S)]
+    procs = []
+    for i, env in enumerate(envs):
+        with open(tmp / f"{name}.p{i}.log", "w") as log:
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, "tests/multiprocess.py", *argv],
+                    cwd=ROOT,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    env=env,
+                )
+            )
+    return procs
+
+
+def test_mismatched_process_counts_fail_at_start_with_a_clear_error(tmp_path):
+    port = free_port()  # process 0 started for 2 processes, process 1 for 3
+    envs = [process_env(2, 0, 1, port), process_env(3, 1, 1, port)]
+    t0 = time.monotonic()
+    procs = _start_group(tmp_path, "mismatch", envs)
+    codes = wait_all(procs, START_FAILURE_BOUND_S)
+    elapsed = time.monotonic() - t0
+    logs = log_tail(str(tmp_path / "mismatch"), 2)
+    assert all(c != 0 for c in codes), logs
+    assert logs.count("mismatched process counts") == 2, logs
+    assert "started with JAX_NUM_PROCESSES=3, process 0 with JAX_NUM_PROCESSES=2" in logs, logs
+    assert "started with JAX_NUM_PROCESSES=2, process 1 with JAX_NUM_PROCESSES=3" in logs, logs
+    assert not any(tmp_path.glob("mismatch.p*[0-9]")), "a process formed a group"
+    print(f"mismatched counts: both processes failed within {elapsed:.1f} s")
+
+
+def test_interrupted_process_exits_and_the_other_stops_within_the_bound(tmp_path):
+    """SIGINT (Ctrl-C) of process 1 while both wait inside the coordination service's client: it
+    exits at once with status 130, and process 0 exits non-zero within LOST_PROCESS_BOUND_S."""
+    port = free_port()
+    envs = [process_env(2, i, 1, port) for i in range(2)]
+    procs = _start_group(tmp_path, "sigint", envs, init_timeout_s=120)
+    ready = [tmp_path / f"sigint.p{i}" for i in range(2)]
+    deadline = time.monotonic() + START_FAILURE_BOUND_S
+    while not all(r.exists() for r in ready):
+        assert all(p.poll() is None for p in procs), log_tail(str(tmp_path / "sigint"), 2)
+        assert time.monotonic() < deadline, "the group did not form"
+        time.sleep(0.2)
+    time.sleep(0.5)  # into the blocking wait
+    os.kill(procs[1].pid, signal.SIGINT)
+    t_int = time.monotonic()
+    try:
+        code1 = procs[1].wait(timeout=10)
+        code0 = procs[0].wait(timeout=LOST_PROCESS_BOUND_S)
+    except subprocess.TimeoutExpired:
+        for p in procs:
+            p.kill()
+        pytest.fail(
+            "a process still ran after the interrupt:\n" + log_tail(str(tmp_path / "sigint"), 2)
+        )
+    lost_s = time.monotonic() - t_int
+    logs = log_tail(str(tmp_path / "sigint"), 2)
+    assert code1 == distributed.INTERRUPT_EXIT_CODE, logs
+    assert "interrupted (SIGINT): process 1 of 2 exits with status 130" in logs, logs
+    assert code0 != 0, logs
+    print(f"process 0 exited {code0} {lost_s:.1f} s after process 1 was interrupted")
+
+
+def test_eval_every_with_several_processes_fails_at_start(tmp_path, monkeypatch):
+    import jax
+
+    from evojax.training.trainer import Trainer
+
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    with pytest.raises(ValueError, match="eval_every=2 with 2 processes.*eval.py --suite=mjx"):
+        Trainer(tiny_mp_config(tmp_path / "wd", eval_every=2))
+    assert not (tmp_path / "wd").exists()  # nothing built
+
+
+# ---------------------------------------------------------------- eval.py --suite=mjx
+
+EVAL_FLAGS = [
+    "--policy", "expert", "--tasks", "press_button", "--episodes-per-task", "8",
+    "--num-envs", "8", "--max-steps", "21", "--image-size", "16", "--videos", "8",
+]  # fmt: skip
+
+
+def test_two_process_eval_reports_the_one_process_successes(tmp_path):
+    """eval.py as 2 processes × 4 devices: one rollout over all 8 devices, the same episodes (seeds)
+    as the 1-process × 8-device run, each counted once; process 0 alone prints and writes."""
+    import eval as eval_cli
+
+    one = eval_cli.run_mjx(eval_cli.parse(EVAL_FLAGS + ["--out", str(tmp_path / "one")]))
+    t0 = time.monotonic()
+    argv = ["eval.py", *EVAL_FLAGS, "--out", str(tmp_path / "two")]
+    procs = launch(argv, 2, 4, str(tmp_path / "eval"))
+    assert wait_all(procs, RUN_TIMEOUT_S) == [0, 0], log_tail(str(tmp_path / "eval"), 2)
+    print(f"2-process eval: {time.monotonic() - t0:.1f} s")
+    with open(tmp_path / "two" / "results.json") as f:
+        two = json.load(f)
+    assert (two["processes"], two["env_devices"]) == (2, 8)
+    assert two["episodes"] == one["episodes"] == 8
+    key = lambda r: (r["name"], r["episodes"], r["successes"], r["mean_length"])
+    assert [key(r) for r in two["rows"]] == [key(r) for r in one["rows"]]
+    assert 0 < one["successes"] < one["episodes"], "the test wants both outcomes"
+    gifs = lambda d: sorted(p.name for p in (tmp_path / d).glob("*.gif"))
+    assert gifs("two") == gifs("one") and len(gifs("one")) == 2
+    with open(f"{tmp_path / 'eval'}.p0.log") as f:
+        assert "press_button/default" in f.read()  # process 0 prints the table
+    with open(f"{tmp_path / 'eval'}.p1.log") as f:
+        assert "press_button" not in f.read()  # process 1 prints nothing of it

@@ -130,9 +130,12 @@ class TabletopEnv:
             table_checker=spec.get("table_checker"),
         )
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
+        # this process's first device: MJX's default, jax.devices()[0], is process 0's in a
+        # multi-process group, where other processes cannot read it
+        device = jax.local_devices()[0]
         self.model = mjx.put_model(
-            self.mj_model, impl="jax"
-        )  # explicit: MJX_GPU_DEFAULT_WARP could switch it
+            self.mj_model, device=device, impl="jax"
+        )  # impl explicit: MJX_GPU_DEFAULT_WARP could switch it
         m = self.mj_model
         self.max_steps = task.max_steps
         self.instructions = list(task.instructions)
@@ -161,7 +164,7 @@ class TabletopEnv:
         assert m.body_mocapid[m.body("hand_mocap").id] == 0
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
-        self._data0 = mjx.put_data(m, d)
+        self._data0 = mjx.put_data(m, d, device=device, impl="jax")
         self.physics_chunk = lapack_safe_chunk(m.nv)
         self._physics = _chunked_vmap(
             lambda x: jax.lax.fori_loop(0, N_SUBSTEPS, lambda _, y: mjx.step(self.model, y), x),

@@ -81,9 +81,10 @@ def execute_chunk(env, max_steps: int) -> Callable:
     return run
 
 
-def env_mesh(num_envs: int) -> Mesh | None:
-    """A 1-D mesh ('envs',) over the local devices, or None with one device; B must divide evenly."""
-    devices = jax.local_devices()
+def env_mesh(num_envs: int, devices=None) -> Mesh | None:
+    """A 1-D mesh ('envs',) over `devices` (default: this process's local devices), or None with one
+    device; B must divide evenly."""
+    devices = list(jax.local_devices() if devices is None else devices)
     if len(devices) == 1:
         return None
     if num_envs % len(devices):
@@ -119,12 +120,17 @@ def make_rollout(
     render_chunk: int = 64,
     renderer: str = "jax",
     shard: bool = False,
+    devices=None,
 ):
     """-> jitted fn(rng, params=None) -> (success (B,), length (B,), frames or None). One episode per env.
     renderer: 'jax' or 'warp' (see `batched_observe`). shard: split the B envs (and so the policy's batch)
-    over all local devices (B must divide evenly; `env_mesh`); the weights are replicated."""
+    over `devices` (default: all local devices; B must divide evenly; `env_mesh`); the weights are
+    replicated. With the devices of several processes (`jax.devices()`) every process calls fn
+    together with the same rng and params as global arrays replicated on
+    `env_mesh(num_envs, devices)` (evojax.distributed.replicate), and the outputs are global arrays
+    (evojax.distributed.fetch)."""
     max_steps = max_steps or env.max_steps
-    mesh = env_mesh(num_envs) if shard else None
+    mesh = env_mesh(num_envs, devices) if shard else None
     if mesh is not None and renderer == "warp":
         raise ValueError(
             "shard=True needs renderer='jax' (Warp renders all envs in one call on one device)"

@@ -134,6 +134,13 @@ class Trainer:
         self.config = config
         c = config
         check_config(c)  # every bad value, one line per key, before anything is built
+        if c.eval_every and jax.process_count() > 1:
+            raise ValueError(
+                f"eval_every={c.eval_every} with {jax.process_count()} processes: the in-training "
+                "rollouts run on one process's devices and cannot take the weights of a "
+                "multi-process mesh. Set eval_every=0 and evaluate the checkpoints or final/ with "
+                "eval.py --suite=mjx, which runs across the same processes"
+            )
         claim_workdir(c.workdir, resume=bool(c.resume), overwrite=bool(c.get("overwrite", False)))
         if c.stage not in freeze.STAGE_TABLES:
             raise ValueError(f"stage must be one of {sorted(freeze.STAGE_TABLES)}, got {c.stage!r}")
