@@ -176,8 +176,8 @@ def initialize(
 
 
 def _exit_on_uncaught_exception(exc_type, exc, tb) -> None:
-    """An uncaught exception in a process of a group: its traceback, then an immediate exit (status 1).
-    A normal exit would first wait in JAX's shutdown barrier for the other processes (up to
+    """An uncaught exception in a process of a group: its traceback, then an immediate exit
+    (status 1). A normal exit would first wait in JAX's shutdown barrier for the other processes (up to
     `shutdown_timeout_s`) while they wait for this one in their next collective; gone at once, it is
     noticed within the heartbeat time-out."""
     import jax

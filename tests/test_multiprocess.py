@@ -331,19 +331,28 @@ def _start_group(tmp, name, envs, init_timeout_s=GROUP_INIT_TIMEOUT_S):
 
 
 def test_mismatched_process_counts_fail_at_start_with_a_clear_error(tmp_path):
-    port = free_port()  # process 0 started for 2 processes, process 1 for 3
-    envs = [process_env(2, 0, 1, port), process_env(3, 1, 1, port)]
+    """Two groups at once: process 0 started for 2 processes with (a) process 1 started for 3: both
+    fail naming both counts; (b) process 2 of 3: JAX's coordinator refuses it at once and process 0
+    aborts after the init time-out. Every process exits non-zero within START_FAILURE_BOUND_S."""
+    port_a, port_b = free_port(), free_port()
     t0 = time.monotonic()
-    procs = _start_group(tmp_path, "mismatch", envs)
-    codes = wait_all(procs, START_FAILURE_BOUND_S)
+    a = _start_group(
+        tmp_path, "counts", [process_env(2, 0, 1, port_a), process_env(3, 1, 1, port_a)]
+    )
+    b = _start_group(
+        tmp_path, "index", [process_env(2, 0, 1, port_b), process_env(3, 2, 1, port_b)]
+    )
+    codes = wait_all(a + b, START_FAILURE_BOUND_S)
     elapsed = time.monotonic() - t0
-    logs = log_tail(str(tmp_path / "mismatch"), 2)
+    logs = log_tail(str(tmp_path / "counts"), 2)
     assert all(c != 0 for c in codes), logs
     assert logs.count("mismatched process counts") == 2, logs
     assert "started with JAX_NUM_PROCESSES=3, process 0 with JAX_NUM_PROCESSES=2" in logs, logs
     assert "started with JAX_NUM_PROCESSES=2, process 1 with JAX_NUM_PROCESSES=3" in logs, logs
-    assert not any(tmp_path.glob("mismatch.p*[0-9]")), "a process formed a group"
-    print(f"mismatched counts: both processes failed within {elapsed:.1f} s")
+    index_logs = log_tail(str(tmp_path / "index"), 2)
+    assert "process 2 of 3" in index_logs and "Unexpected task registered" in index_logs
+    assert not any(tmp_path.glob("*.p[0-9]")), "a process formed a group"
+    print(f"mismatched counts: every process failed within {elapsed:.1f} s")
 
 
 def test_interrupted_process_exits_and_the_other_stops_within_the_bound(tmp_path):
