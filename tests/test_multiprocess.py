@@ -1,7 +1,9 @@
-"""Multi-process JAX (evojax/distributed.py). MULTI-PROCESS tests: they launch 2 JAX processes × 4 CPU
-devices on 127.0.0.1 (tests/multiprocess.py) and compare them with the 1-process × 8-device run of the
-same config in this pytest process: same (data=2, fsdp=4) mesh, global batch, seed and steps.
-The rest are unit tests of the launcher-variable handling and of the data-position mapping."""
+"""Multi-process JAX (evojax/distributed.py). MULTI-PROCESS tests: they launch 2 JAX processes × 4
+CPU devices on 127.0.0.1 (tests/multiprocess.py) and compare them with the 1-process × 8-device run
+of the same config in this pytest process: training (same (data=2, fsdp=4) mesh, global batch, seed
+and steps; killed, resumed and restored across process counts) and eval.py --suite=mjx. Start-up
+and interrupt failures use groups that only form (1 device each); the rest are unit tests of the
+launcher-variable handling and of the data-position mapping."""
 
 import json
 import os
@@ -27,8 +29,8 @@ from multiprocess import (
 from evojax import distributed
 
 RUN_TIMEOUT_S = 900  # a guard against a hung group only; runs take well under it
-# A killed peer is detected by the heartbeat (10 s in tiny_mp_config) or sooner by a failed collective;
-# the survivor's exit includes that and its own teardown.
+# A killed or interrupted peer is detected by the heartbeat (10 s in tiny_mp_config, 5 s in the
+# groups below) or sooner by a failed collective; the survivor's exit includes its own teardown.
 LOST_PROCESS_BOUND_S = 60
 
 
