@@ -57,3 +57,34 @@ def test_real_env_scripted_reach_succeeds():
     goal = [mw._reset(envs("reach", ep))[-3:] for ep in (0, 50, 0)]
     assert not np.allclose(goal[0], goal[1]) and np.allclose(goal[0], goal[2])
     envs.close()
+
+
+QUALITY_XML = """<mujoco><visual><quality shadowsize="4096" offsamples="4"/></visual>
+<worldbody><geom size=".1"/></worldbody></mujoco>"""
+
+
+def test_render_settings_default_keeps_the_scene_and_options_write_it():
+    import argparse
+
+    model = mujoco.MjModel.from_xml_string(QUALITY_XML)
+    mw.RenderSettings().apply(model)
+    assert (model.vis.quality.shadowsize, model.vis.quality.offsamples) == (4096, 4)
+    mw.RenderSettings(shadow_size=0, multisamples=1).apply(model)
+    assert (model.vis.quality.shadowsize, model.vis.quality.offsamples) == (0, 1)
+    with pytest.raises(ValueError, match="shadow_size"):
+        mw.RenderSettings(shadow_size=-1)
+    p = argparse.ArgumentParser()
+    mw.add_render_args(p)
+    assert mw.render_settings(p.parse_args([])) == mw.RenderSettings()
+    fast = mw.render_settings(p.parse_args(["--shadow-size", "512", "--multisamples", "0"]))
+    assert fast == mw.RenderSettings(512, 0) and "512" in fast.describe()
+
+
+def test_task_envs_apply_render_settings_before_rendering():
+    """The real env's scene keeps its own quality by default; settings reach its model."""
+    env = mw.MetaWorldTaskEnvs(seed=0, render=False)("button-press", 0)
+    assert (env.model.vis.quality.shadowsize, env.model.vis.quality.offsamples) == (4096, 4)
+    envs = mw.MetaWorldTaskEnvs(seed=0, render=False, settings=mw.RenderSettings(256, 0))
+    env = envs("button-press", 0)
+    assert (env.model.vis.quality.shadowsize, env.model.vis.quality.offsamples) == (256, 0)
+    envs.close()

@@ -384,6 +384,12 @@ def test_metaworld_request_layout():
     assert req["action_mask"] == [1] * 4 + [0] * 20 and not np.any(np.array(req["image"][1]))
     # rotated 180°: red moves to the bottom; sent BGR: red in channel 2; 2/3 crop: 1/4 of 448 border gone
     assert sent[-1, 0].tolist() == [0, 0, 255] and sent[0, 0].tolist() == [0, 0, 0]
+    # --image-size: the same view at 112² (what demonstrations stored at --image-size 112 hold)
+    small = metaworld_client.build_request(img, np.arange(39.0), "reach", image_size=112)
+    assert [np.array(i).shape for i in small["image"]] == [(112, 112, 3)] * 3
+    view = np.array(small["image"][0], np.uint8)
+    assert view[-1, 0].tolist() == [0, 0, 255] and view[0, 0].tolist() == [0, 0, 0]
+    assert view[..., ::-1].tolist() == metaworld_client.reference_view(img, 112).tolist()
 
 
 def test_metaworld_episode_end_to_end(policy, ref_server):

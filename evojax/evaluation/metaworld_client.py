@@ -15,6 +15,7 @@ Needs the `metaworld` package (3.x, gymnasium API; 2.x also handled) and a MuJoC
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 
@@ -119,11 +120,16 @@ def preprocess_frame(
 
 
 def build_request(
-    frame_rgb: np.ndarray, obs: np.ndarray, prompt: str, as_lists: bool = True
+    frame_rgb: np.ndarray,
+    obs: np.ndarray,
+    prompt: str,
+    as_lists: bool = True,
+    image_size: int = IMAGE_SIZE,
 ) -> dict:
-    """The reference request for one Meta-World step (nested lists, as its client sends them)."""
-    img = preprocess_frame(frame_rgb)
-    black = np.zeros((IMAGE_SIZE, IMAGE_SIZE, 3), np.uint8)
+    """The reference request for one Meta-World step (nested lists, as its client sends them); its
+    three views are image_size² (the reference: 448)."""
+    img = preprocess_frame(frame_rgb, image_size)
+    black = np.zeros((image_size, image_size, 3), np.uint8)
     images = [img, black, black]
     state = np.asarray(obs, np.float64)[:STATE_DIMS]
     return {
@@ -136,6 +142,61 @@ def build_request(
 
 
 # ------------------------------------------------------------------------------------------ env API
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderSettings:
+    """Offscreen-render quality of the Meta-World scenes; None keeps the scene's own value (its XML:
+    `<quality shadowsize="4096" offsamples="4"/>`), so the default renders as the reference does.
+
+    shadow_size: side of the shadow map that each shadow-casting light renders every frame (0: no
+    shadows); multisamples: MSAA samples of the offscreen buffer (0: none). Both change the
+    pictures, so demonstrations and evaluation must use the same settings."""
+
+    shadow_size: int | None = None
+    multisamples: int | None = None
+
+    def __post_init__(self):
+        for name in ("shadow_size", "multisamples"):
+            v = getattr(self, name)
+            if v is not None and (not isinstance(v, int) or v < 0):
+                raise ValueError(f"RenderSettings.{name} must be None or an int >= 0, got {v!r}")
+
+    def apply(self, model) -> None:
+        """Writes the settings into `model.vis.quality` (a MjModel); must run before the env's
+        first render, which builds the GL context from these values."""
+        if self.shadow_size is not None:
+            model.vis.quality.shadowsize = self.shadow_size
+        if self.multisamples is not None:
+            model.vis.quality.offsamples = self.multisamples
+
+    def describe(self) -> str:
+        """'shadow map 4096 (scene), MSAA 4 (scene)' or the values set."""
+        shadow = "4096 (scene)" if self.shadow_size is None else str(self.shadow_size)
+        msaa = "4 (scene)" if self.multisamples is None else str(self.multisamples)
+        return f"shadow map {shadow}, MSAA {msaa}"
+
+
+def add_render_args(parser) -> None:
+    """--shadow-size, --multisamples (RenderSettings): demonstrations and evaluation share them."""
+    parser.add_argument(
+        "--shadow-size",
+        type=int,
+        default=None,
+        help="shadow map side (default: the scene's 4096, as the reference; 0: no shadows). "
+        "Changes the pictures: use the same value for demonstrations and evaluation",
+    )
+    parser.add_argument(
+        "--multisamples",
+        type=int,
+        default=None,
+        help="offscreen MSAA samples (default: the scene's 4, as the reference; 0: none)",
+    )
+
+
+def render_settings(args) -> RenderSettings:
+    """RenderSettings from the parsed add_render_args flags."""
+    return RenderSettings(args.shadow_size, args.multisamples)
 
 
 def _reset(env):
@@ -185,13 +246,20 @@ class MetaWorldTaskEnvs:
     Episode `ep` gets goal variation ep % 50 of `metaworld.MT1(task, seed=seed + ep // 50)`, so
     every episode index has its own variation and different `seed`s give disjoint ones
     (demonstrations are recorded at another seed than evaluation uses). The MuJoCo compatibility fix
-    (`metaworld_compat.fix_mocap_weld_reset`) is applied before the first env is built."""
+    (`metaworld_compat.fix_mocap_weld_reset`) is applied before the first env is built; each env's
+    model gets `settings` (RenderSettings, default the scene's own) before it first renders."""
 
     def __init__(
-        self, seed: int = 0, size: int = IMAGE_SIZE, camera: str = CAMERA, render: bool = True
+        self,
+        seed: int = 0,
+        size: int = IMAGE_SIZE,
+        camera: str = CAMERA,
+        render: bool = True,
+        settings: RenderSettings | None = None,
     ):
         os.environ.setdefault("MUJOCO_GL", "egl")
         self.seed, self.size, self.camera, self.render = seed, size, camera, render
+        self.settings = settings or RenderSettings()
         self._envs: dict = {}
         self._variations: dict = {}
 
@@ -222,6 +290,7 @@ class MetaWorldTaskEnvs:
             except TypeError:  # metaworld 2.x
                 env = cls()
                 env.render_mode = "rgb_array" if self.render else None
+            self.settings.apply(env.model)
             self._envs[name] = env
         env = self._envs[name]
         env.set_task(variation)
@@ -241,8 +310,9 @@ def run_episode(
     actions_per_chunk: int = ACTIONS_PER_CHUNK,
     record: bool = False,
     as_lists: bool = True,
+    image_size: int = IMAGE_SIZE,
 ) -> dict:
-    """One episode -> {success, steps, requests, frames?}."""
+    """One episode -> {success, steps, requests, frames?}; requests carry image_size² views."""
     obs = _reset(env)
     low, high = env.action_space.low, env.action_space.high
     steps, requests, success, done, frames = 0, 0, False, False, []
@@ -250,7 +320,7 @@ def run_episode(
         frame = _render(env)
         if record:
             frames.append(np.ascontiguousarray(frame[::-1, ::-1]))
-        chunk = np.asarray(policy(build_request(frame, obs, prompt, as_lists)))
+        chunk = np.asarray(policy(build_request(frame, obs, prompt, as_lists, image_size)))
         requests += 1
         if chunk.ndim != 2 or chunk.shape[0] < actions_per_chunk or chunk.shape[1] < ACTION_DIMS:
             raise RuntimeError(

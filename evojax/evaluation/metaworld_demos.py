@@ -44,7 +44,7 @@ EMBODIMENT = "metaworld"
 IMAGE_KEY = f"observation.images.{mw.CAMERA}"
 DEFAULT_SEED = 1000
 
-_ENVS: dict = {}  # per worker process: (seed, render_size) -> MetaWorldTaskEnvs
+_ENVS: dict = {}  # per worker process: (seed, render_size, settings) -> MetaWorldTaskEnvs
 
 
 def scripted_policy(task: str):
@@ -88,17 +88,19 @@ def record_episode(
     render_size: int = mw.IMAGE_SIZE,
     image_size: int = mw.IMAGE_SIZE,
     max_steps: int = mw.MAX_STEPS,
+    settings: mw.RenderSettings | None = None,
 ) -> dict:
     """One scripted episode of `task` on variation `episode` -> {task, episode, success, steps,
     seconds, demo}; demo (None unless successful) is a `write_lerobot_v30` episode: task (the
     prompt), observation.state (n, 8), action (n, 4), IMAGE_KEY (n, image_size, image_size, 3)
-    uint8."""
+    uint8, rendered with `settings` (default the scene's own)."""
     t0 = time.perf_counter()
-    key = (seed, render_size)
+    settings = settings or mw.RenderSettings()
+    key = (seed, render_size, settings)
     if key not in _ENVS:
         if not _ENVS:
             atexit.register(_close_envs)  # renderers freed while the EGL module is still loaded
-        _ENVS[key] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size)
+        _ENVS[key] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size, settings=settings)
     env = _ENVS[key](task, episode)
     success, steps, _, _, _ = _run(env, scripted_policy(task), max_steps)
     out = {"task": task, "episode": episode, "success": success, "steps": steps, "demo": None}
@@ -171,6 +173,7 @@ def collect(
     max_attempts_factor: float = 2.0,
     progress: bool = True,
     on_task_done=None,
+    settings: mw.RenderSettings | None = None,
 ) -> dict:
     """Runs scripted episodes in `workers` processes until each task has `episodes` successes (at
     most ceil(episodes * max_attempts_factor) attempts) -> {task: {"demos": [episode dicts, by
@@ -189,7 +192,14 @@ def collect(
         def submit(task):
             s = state[task]
             fut = pool.submit(
-                record_episode, task, s["attempts"], seed, render_size, image_size, max_steps
+                record_episode,
+                task,
+                s["attempts"],
+                seed,
+                render_size,
+                image_size,
+                max_steps,
+                settings,
             )
             pending[fut] = task
             s["attempts"] += 1
@@ -242,6 +252,7 @@ def generate(
     max_attempts_factor: float = 2.0,
     image_storage: str = "video",
     progress: bool = True,
+    settings: mw.RenderSettings | None = None,
 ) -> dict:
     """Writes OUT/<task>/ (LeRobot v3.0), OUT/dataset.yaml and OUT/norm_stats.json -> collect()'s
     counts."""
@@ -285,6 +296,7 @@ def generate(
         max_attempts_factor,
         progress,
         on_task_done=write,
+        settings=settings,
     )
     missing = [t for t in tasks if t not in dirs]
     if missing:
@@ -345,6 +357,7 @@ def main(argv=None):
         help="attempt at most this many times --episodes per task",
     )
     p.add_argument("--image-storage", choices=["video", "parquet"], default="video")
+    mw.add_render_args(p)
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
@@ -360,6 +373,7 @@ def main(argv=None):
         a.max_attempts_factor,
         a.image_storage,
         not a.no_progress,
+        mw.render_settings(a),
     )
     for t, c in counts.items():
         print(
@@ -370,7 +384,8 @@ def main(argv=None):
     dt = time.perf_counter() - t0
     print(
         f"wrote {a.out}/dataset.yaml and norm_stats.json: {kept} episodes in {dt:.0f} s "
-        f"({kept / dt:.2f} episodes/s, {a.workers} workers)"
+        f"({kept / dt:.2f} episodes/s, {a.workers} workers; render: "
+        f"{mw.render_settings(a).describe()})"
     )
     return counts
 

@@ -29,10 +29,10 @@ from evojax.evaluation.common import client_parser, save_video, write_json
 _WORKER: dict = {}  # per worker process: envs, client
 
 
-def _init_worker(url: str, seed: int, render_size: int):
+def _init_worker(url: str, seed: int, render_size: int, settings: mw.RenderSettings | None = None):
     from evojax.serving.client import ReferenceClient
 
-    _WORKER["envs"] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size)
+    _WORKER["envs"] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size, settings=settings)
     _WORKER["client"] = ReferenceClient(url)
     atexit.register(_close_worker)  # renderers freed while the EGL module is still loaded
 
@@ -43,7 +43,12 @@ def _close_worker():
 
 
 def run_one(
-    task: str, episode: int, max_steps: int, actions_per_chunk: int, video_path: str | None
+    task: str,
+    episode: int,
+    max_steps: int,
+    actions_per_chunk: int,
+    video_path: str | None,
+    image_size: int = mw.IMAGE_SIZE,
 ) -> dict:
     """One episode in this worker -> run_episode's record plus task, episode, seconds, video."""
     t0 = time.perf_counter()
@@ -56,6 +61,7 @@ def run_one(
             max_steps,
             actions_per_chunk,
             record=video_path is not None,
+            image_size=image_size,
         )
     except Exception as e:
         raise RuntimeError(f"{task} episode {episode}: {type(e).__name__}: {e}") from e
@@ -80,6 +86,8 @@ def evaluate_parallel(
     actions_per_chunk: int = mw.ACTIONS_PER_CHUNK,
     video_dir: str | None = None,
     show_progress: bool = True,
+    image_size: int = mw.IMAGE_SIZE,
+    settings: mw.RenderSettings | None = None,
 ) -> dict:
     """`episodes` per task over `workers` processes against the server at `url` -> `summarize` plus
     rows (per task: successes, episodes, success_rate, ci95, mean_steps), records (by task,
@@ -96,7 +104,10 @@ def evaluate_parallel(
     records, t0 = [], time.perf_counter()
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(
-        max(1, workers), mp_context=ctx, initializer=_init_worker, initargs=(url, seed, render_size)
+        max(1, workers),
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(url, seed, render_size, settings),
     ) as pool:
         pending = set()
         for t, ep in jobs:
@@ -105,7 +116,9 @@ def evaluate_parallel(
                 if video_dir and ep == 0
                 else None
             )
-            pending.add(pool.submit(run_one, t, ep, max_steps, actions_per_chunk, video))
+            pending.add(
+                pool.submit(run_one, t, ep, max_steps, actions_per_chunk, video, image_size)
+            )
         while pending:
             done, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
@@ -122,6 +135,8 @@ def evaluate_parallel(
     out = mw.summarize(per_task)
     out["rows"] = [task_row(t, [r for r in records if r["task"] == t]) for t in tasks]
     out.update(
+        image_size=image_size,
+        render=(settings or mw.RenderSettings()).describe(),
         records=records,
         seconds=seconds,
         workers=workers,
@@ -168,12 +183,15 @@ def parse_tasks(spec) -> list[str]:
     return parse(",".join(spec) if isinstance(spec, (list, tuple)) else spec)
 
 
-def _local_server(checkpoint: str, workers: int, batch_wait_ms: float):
+def _local_server(
+    checkpoint: str, workers: int, batch_wait_ms: float, image_size: int = mw.IMAGE_SIZE
+):
     from evojax.serving.policy import Policy, ServingOptions
     from evojax.serving.server import PolicyServer
 
     sizes = tuple(sorted({1, *(2**k for k in range(1, 8) if 2**k <= workers), max(1, workers)}))
-    policy = Policy.from_checkpoint(checkpoint, ServingOptions.from_env(batch_sizes=sizes))
+    options = ServingOptions.from_env(batch_sizes=sizes, image_size=image_size)
+    policy = Policy.from_checkpoint(checkpoint, options)
     return PolicyServer(policy, "reference", "127.0.0.1", 0, batch_wait_ms=batch_wait_ms).start()
 
 
@@ -189,13 +207,21 @@ def main(argv=None):
         help="episode processes (each renders on its own)",
     )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--render-size", type=int, default=mw.IMAGE_SIZE)
+    p.add_argument("--render-size", type=int, default=mw.IMAGE_SIZE, help="rendered frame size")
+    p.add_argument(
+        "--image-size",
+        type=int,
+        default=mw.IMAGE_SIZE,
+        help="size of the views sent (after the crop; the reference: 448); the in-process server "
+        "resizes to it too. Pass the demonstrations' --image-size to serve what training read",
+    )
     p.add_argument("--max-steps", type=int, default=mw.MAX_STEPS)
     p.add_argument("--actions-per-chunk", type=int, default=mw.ACTIONS_PER_CHUNK)
     p.add_argument(
         "--batch-wait-ms", type=float, default=20.0, help="in-process server: batch gathering"
     )
     p.add_argument("--no-video", action="store_true", help="skip the first-episode videos")
+    mw.add_render_args(p)
     a = p.parse_args(argv)
     tasks = parse_tasks(a.tasks)
     video_dir = (
@@ -203,7 +229,11 @@ def main(argv=None):
         if a.no_video
         else (a.video_dir or os.path.join(os.path.dirname(a.out) or ".", "videos"))
     )
-    server = _local_server(a.checkpoint, a.workers, a.batch_wait_ms) if a.checkpoint else None
+    server = (
+        _local_server(a.checkpoint, a.workers, a.batch_wait_ms, a.image_size)
+        if a.checkpoint
+        else None
+    )
     try:
         res = evaluate_parallel(
             server.url if server else a.server,
@@ -216,6 +246,8 @@ def main(argv=None):
             a.actions_per_chunk,
             video_dir,
             not a.no_progress,
+            a.image_size,
+            mw.render_settings(a),
         )
         if server is not None:
             res["server"] = dict(server.stats, batches=server.batcher.batches)
