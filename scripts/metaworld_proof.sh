@@ -13,7 +13,7 @@ cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 OUT=${MW_OUT:-runs/mw_proof}
 TASKS=${MW_TASKS:-button-press,drawer-close,window-close}
-DEMOS=${MW_DEMOS:-40}
+DEMOS=${MW_DEMOS:-35}
 STEPS=${MW_STEPS:-3000}
 EVAL_EPISODES=${MW_EVAL_EPISODES:-50}
 WORKERS=${MW_WORKERS:-2}
@@ -33,7 +33,7 @@ else
   phase "1/3 demonstrations: $TASKS, $DEMOS successful scripted episodes per task"
   $PY -m evojax.evaluation.metaworld_demos --tasks "$TASKS" --episodes "$DEMOS" \
     --render-size "$SIZE" --image-size "$SIZE" --image-storage parquet --workers "$WORKERS" \
-    "${RENDER[@]}" --no-progress --out "$DATA"
+    "${RENDER[@]}" --out "$DATA"
 fi
 
 phase "2/3 train.py --config=metaworld_scratch, $STEPS steps"
