@@ -45,6 +45,7 @@ def test_two_scripted_demos_through_the_training_loader(tmp_path):
     ]
     p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
+    assert "EGLError" not in p.stderr  # renderers freed before MuJoCo's EGL teardown at exit
     assert (
         "handle-press: kept 2 episodes; scripted policy succeeded in 2 of 2" in p.stdout
     )  # 27, 28 steps

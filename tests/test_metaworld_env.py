@@ -88,3 +88,29 @@ def test_task_envs_apply_render_settings_before_rendering():
     env = envs("button-press", 0)
     assert (env.model.vis.quality.shadowsize, env.model.vis.quality.offsamples) == (256, 0)
     envs.close()
+
+
+def test_demos_and_eval_command_lines_pass_the_same_render_settings(monkeypatch, tmp_path):
+    from evojax.evaluation import metaworld_demos, metaworld_eval
+
+    flags = ["--shadow-size", "0", "--multisamples", "0", "--image-size", "112"]
+    seen = {}
+
+    def generate(tasks, episodes, out, *a):
+        seen["demos"] = a[-1]
+        return {}
+
+    def evaluate_parallel(url, tasks, episodes, *a):
+        seen["eval"], seen["eval_image_size"] = a[-1], a[-2]
+        return {"rows": [], "per_difficulty": {}, "overall": 0.0, "episodes": 0}
+
+    monkeypatch.setattr(metaworld_demos, "generate", generate)
+    monkeypatch.setattr(metaworld_eval, "evaluate_parallel", evaluate_parallel)
+    monkeypatch.setattr(metaworld_eval, "format_table", lambda res: "")
+    metaworld_demos.main(["--tasks", "reach", "--out", str(tmp_path), *flags])
+    out = str(tmp_path / "r.json")
+    metaworld_eval.main(["--server", "ws://x", "--tasks", "reach", "--out", out, *flags])
+    assert seen["demos"] == seen["eval"] == mw.RenderSettings(0, 0)
+    assert seen["eval_image_size"] == 112
+    metaworld_eval.main(["--server", "ws://x", "--tasks", "reach", "--out", out])
+    assert seen["eval"] == mw.RenderSettings() and seen["eval_image_size"] == mw.IMAGE_SIZE

@@ -15,6 +15,7 @@ Needs the `metaworld` package (3.x, gymnasium API; 2.x also handled) and a MuJoC
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import os
 import time
@@ -220,6 +221,19 @@ def _render(env):
             "env.render() returned None (create the env with render_mode='rgb_array')"
         )
     return np.asarray(img)
+
+
+_AT_EXIT: list = []  # close functions close_at_exit registered in this process
+
+
+def close_at_exit(close) -> None:
+    """Runs `close` (freeing this process's renderers) at interpreter exit, before MuJoCo's EGL
+    module terminates its display; registers it once. Call it after the first frame: `mujoco.egl`
+    registers its eglTerminate when it creates its first context, and atexit runs the callbacks
+    registered last first."""
+    if close not in _AT_EXIT:
+        _AT_EXIT.append(close)
+        atexit.register(close)
 
 
 def full_task_name(task: str) -> str:

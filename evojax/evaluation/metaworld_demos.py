@@ -28,7 +28,6 @@ by default).
 from __future__ import annotations
 
 import argparse
-import atexit
 import multiprocessing
 import os
 import sys
@@ -98,8 +97,6 @@ def record_episode(
     settings = settings or mw.RenderSettings()
     key = (seed, render_size, settings)
     if key not in _ENVS:
-        if not _ENVS:
-            atexit.register(_close_envs)  # renderers freed while the EGL module is still loaded
         _ENVS[key] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size, settings=settings)
     env = _ENVS[key](task, episode)
     success, steps, _, _, _ = _run(env, scripted_policy(task), max_steps)
@@ -112,6 +109,7 @@ def record_episode(
             max_steps,
             lambda e: mw.reference_view(mw._render(e), image_size),
         )
+        mw.close_at_exit(_close_envs)
         if not ok or n != steps:
             raise RuntimeError(
                 f"{task} episode {episode}: the rendered replay ended at step {n} "

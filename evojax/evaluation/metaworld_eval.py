@@ -16,7 +16,6 @@ then one row per task with the 95% Wilson interval, the per-difficulty and overa
 
 from __future__ import annotations
 
-import atexit
 import multiprocessing
 import os
 import sys
@@ -34,7 +33,6 @@ def _init_worker(url: str, seed: int, render_size: int, settings: mw.RenderSetti
 
     _WORKER["envs"] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size, settings=settings)
     _WORKER["client"] = ReferenceClient(url)
-    atexit.register(_close_worker)  # renderers freed while the EGL module is still loaded
 
 
 def _close_worker():
@@ -65,6 +63,7 @@ def run_one(
         )
     except Exception as e:
         raise RuntimeError(f"{task} episode {episode}: {type(e).__name__}: {e}") from e
+    mw.close_at_exit(_close_worker)
     frames = r.pop("frames", None)
     r.update(
         task=task,
