@@ -36,10 +36,9 @@ def test_chunked_execution_and_masking_match_a_python_loop(env):
 
     # reference: the same resets, one env at a time, a plain Python loop
     k_reset, _ = jax.random.split(jax.random.key(3))
-    step = jax.jit(env.step)
-    state_vec = jax.jit(env.state_vector)
+    reset, step, state_vec = (jax.jit(f) for f in (env.reset, env.step, env.state_vector))
     for i, key in enumerate(jax.random.split(k_reset, b)):
-        s = env.reset(key)
+        s = reset(key)
         succ_any, t = False, 0
         while t < max_steps:
             base = np.tanh(np.asarray(state_vec(s.data))[:4])
@@ -66,35 +65,59 @@ def test_expert_through_the_evaluator_succeeds_and_random_fails(env):
     assert not bool(np.any(ok))
 
 
-def _tiny_policy(env, **kw):
-    """A tiny Evo-Depth (4-dim actions, 6-dim state) as a rollout policy: (policy, init, variables)."""
+@pytest.fixture(scope="module")
+def tiny():
+    """A tiny Evo-Depth (4-dim actions, 6-dim state) with random variables and its prompt builder,
+    made once for the module: (model, variables, prompt builder)."""
     import dataclasses
-
-    from flax.core import meta
 
     from evojax.data.prompt import PromptBuilder
     from evojax.data.tokenizer import load_tokenizer
     from evojax.models import evo_depth as ed
+    from evojax.serving.testing import random_variables
 
     cfg = ed.EvoDepthConfig.tiny()
     cfg = dataclasses.replace(
         cfg, expert=dataclasses.replace(cfg.expert, per_action_dim=4, state_dim=6)
     )
-    variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 1, 3))
     builder = PromptBuilder(
         load_tokenizer(),
         num_views=3,
         tokens_per_image=cfg.backbone.vision.tokens_per_image,
         max_length=64,
     )
+    return ed.EvoDepth(cfg), random_variables(cfg, views=3), builder
+
+
+def _tiny_policy(env, tiny, **kw):
+    """The tiny Evo-Depth as a rollout policy: (policy, init, variables)."""
+    model, variables, builder = tiny
     kw.setdefault("norm_stats", None)
-    pol, init = evojax_policy(
-        ed.EvoDepth(cfg), env, prompt_builder=builder, num_views=3, num_steps=2, **kw
-    )
+    pol, init = evojax_policy(model, env, prompt_builder=builder, num_views=3, num_steps=2, **kw)
     return pol, init, variables
 
 
-def test_tiny_evojax_policy_in_the_loop(env):
+@pytest.fixture(scope="module")
+def reset_obs(env):
+    """(states, obs) of 3 freshly reset envs (one compile, shared by the policy-call tests)."""
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(4), 3))
+    return states, jax.jit(jax.vmap(env.observe))(states)
+
+
+ONE_DEVICE = dict(execute_steps=3, max_steps=6, video_envs=1)  # the model-in-the-loop rollouts
+
+
+@pytest.fixture(scope="module")
+def tiny_rollout(env, tiny):
+    """The tiny policy in the loop on one device, one env per simulated device: (policy, init,
+    variables, (success, length, frames)), compiled and run once for the module."""
+    pol, init, variables = _tiny_policy(env, tiny)
+    n = jax.local_device_count()
+    out = make_rollout(env, pol, init, num_envs=n, **ONE_DEVICE)(jax.random.key(4), variables)
+    return pol, init, variables, out
+
+
+def test_tiny_evojax_policy_in_the_loop(env, tiny_rollout):
     from evojax.models import evo_depth as ed
 
     with pytest.raises(ValueError, match="per_action_dim >= 4"):
@@ -105,38 +128,40 @@ def test_tiny_evojax_policy_in_the_loop(env):
             norm_stats=None,
             num_views=3,
         )
-    pol, init, variables = _tiny_policy(env)
-    run = make_rollout(env, pol, init, num_envs=2, execute_steps=5, max_steps=10)
-    ok, length, _ = run(jax.random.key(2), variables)
-    assert ok.shape == (2,) and np.all(np.asarray(length) == 10)
+    ok, length, _ = tiny_rollout[3]
+    assert ok.shape == (jax.local_device_count(),)
+    assert np.all(np.asarray(length) == ONE_DEVICE["max_steps"])
 
 
-def test_evojax_policy_binarizes_the_gripper_command(env):
+def test_evojax_policy_binarizes_the_gripper_command(env, tiny, reset_obs):
     """By default the gripper dim (last) leaves the policy as exactly +-1 (>= 0 closes), the other dims
     untouched; binary_gripper=False passes the sampled value through."""
-    pol_b, _, variables = _tiny_policy(env)
-    pol_c, _, _ = _tiny_policy(env, binary_gripper=False)
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(4), 3))
-    obs = jax.vmap(env.observe)(states)
-    key = jax.random.key(5)
-    a_b, a_c = (np.asarray(p(variables, obs, states, (), key)[0]) for p in (pol_b, pol_c))
+    pol_b, _, variables = _tiny_policy(env, tiny)
+    pol_c, _, _ = _tiny_policy(env, tiny, binary_gripper=False)
+    states, obs = reset_obs
+
+    @jax.jit
+    def both(variables, obs, states, key):  # one compile for the two policies
+        return tuple(p(variables, obs, states, (), key)[0] for p in (pol_b, pol_c))
+
+    a_b, a_c = (np.asarray(a) for a in both(variables, obs, states, jax.random.key(5)))
     assert a_b.shape == a_c.shape and a_b.shape[::2] == (3, 4)
     np.testing.assert_array_equal(a_b[..., :3], a_c[..., :3])
     np.testing.assert_array_equal(a_b[..., 3], np.where(a_c[..., 3] >= 0, 1.0, -1.0))
     assert not np.isin(a_c[..., 3], [-1.0, 1.0]).all()  # random weights sample a continuous command
 
 
-def test_rollout_sharded_over_local_devices_equals_one_device(env):
+def test_rollout_sharded_over_local_devices_equals_one_device(env, tiny_rollout):
     """The env batch (and the policy's batch) split over the 8 simulated CPU devices (conftest) gives
     the same episodes as the unsharded rollout; the weights stay replicated."""
     from evojax.evaluation.mjx_rollout import env_mesh
 
     n = jax.local_device_count()
     assert n == 8
-    pol, init, variables = _tiny_policy(env)
-    kw = dict(num_envs=n, execute_steps=3, max_steps=6, video_envs=1)
-    one = make_rollout(env, pol, init, **kw)(jax.random.key(4), variables)
-    split = make_rollout(env, pol, init, shard=True, **kw)(jax.random.key(4), variables)
+    pol, init, variables, one = tiny_rollout
+    split = make_rollout(env, pol, init, num_envs=n, shard=True, **ONE_DEVICE)(
+        jax.random.key(4), variables
+    )
     for a, b in zip(one, split):
         np.testing.assert_allclose(
             np.asarray(a), np.asarray(b), atol=2
@@ -155,7 +180,7 @@ def test_wilson_interval():
     assert wilson_interval(0, 0) == (0.0, 1.0)
 
 
-def test_evojax_policy_uses_the_named_embodiments_stats(env):
+def test_evojax_policy_uses_the_named_embodiments_stats(env, tiny, reset_obs):
     """With several embodiments in norm_stats the policy needs one named; its bounds normalize the state."""
 
     def arm(scale):
@@ -166,13 +191,12 @@ def test_evojax_policy_uses_the_named_embodiments_stats(env):
 
     stats = {"big": arm(4.0), "unit": arm(1.0)}
     with pytest.raises(ValueError, match=r"2 embodiments \['big', 'unit'\]; pick one"):
-        _tiny_policy(env, norm_stats=stats)
+        _tiny_policy(env, tiny, norm_stats=stats)
     with pytest.raises(ValueError, match="'nope' not in norm_stats"):
-        _tiny_policy(env, norm_stats=stats, embodiment="nope")
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.key(4), 2))
-    obs = jax.vmap(env.observe)(states)
-    big, _, _ = _tiny_policy(env, norm_stats=stats, embodiment="big")
-    unit, _, _ = _tiny_policy(env, norm_stats=stats, embodiment="unit")
+        _tiny_policy(env, tiny, norm_stats=stats, embodiment="nope")
+    obs = reset_obs[1]
+    big, _, _ = _tiny_policy(env, tiny, norm_stats=stats, embodiment="big")
+    unit, _, _ = _tiny_policy(env, tiny, norm_stats=stats, embodiment="unit")
     np.testing.assert_allclose(
         np.asarray(big.model_inputs(obs)["state"])[:, :4],
         np.asarray(obs["state"]) / 4.0,

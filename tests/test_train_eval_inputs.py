@@ -37,7 +37,7 @@ def _training_batch(data_yaml, workdir):
     return model_cfg, stats, loader.batch(0)  # episode 0, rows 0..3
 
 
-def test_eval_inputs_equal_the_training_batch(tmp_path):
+def test_eval_inputs_equal_the_training_batch(tmp_path, monkeypatch):
     import eval as eval_cli
     from evojax import envs
     from evojax.convert.checkpoint import save_checkpoint
@@ -46,6 +46,14 @@ def test_eval_inputs_equal_the_training_batch(tmp_path):
     from evojax.evaluation.mjx_rollout import batched_observe
     from evojax.serving.testing import random_variables
 
+    # the generator simulates in `env` itself: the replay below reuses its compiled expert rollout
+    env = envs.make("press_button", image_size=SIZE)
+
+    def make_the_env(name, variant=None, **kw):
+        assert (name, variant, kw) == ("press_button", "default", dict(image_size=SIZE, yaw=False))
+        return env
+
+    monkeypatch.setattr(envs, "make", make_the_env)
     generate.generate(
         ["press_button"],
         1,
@@ -61,7 +69,6 @@ def test_eval_inputs_equal_the_training_batch(tmp_path):
         str(tmp_path / "ckpt"), cfg, random_variables(cfg), norm_stats=stats, prompt_length=SEQ
     )  # as train.py's final checkpoint
 
-    env = envs.make("press_button", image_size=SIZE)
     args = eval_cli.parse(["--checkpoint", ckpt, "--image-size", str(SIZE)])
     policy, _, _, attention = eval_cli._model_policy(args, env)
     assert attention == "xla"  # --attention auto on a CPU
@@ -69,18 +76,19 @@ def test_eval_inputs_equal_the_training_batch(tmp_path):
     rng = jax.random.fold_in(jax.random.PRNGKey(SEED), 0)
     _, ok, _, traj = rollout_expert(env, rng, BATCH, record=True)
     b = int(np.flatnonzero(np.asarray(ok))[0])  # the env the dataset's episode 0 came from
-    states = jax.vmap(env.reset)(jax.random.split(jax.random.split(rng)[0], BATCH))
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.split(rng)[0], BATCH))
     np.testing.assert_allclose(
-        np.asarray(jax.vmap(env.state_vector)(states.data))[b],
+        np.asarray(jax.jit(jax.vmap(env.state_vector))(states.data))[b],
         traj["state"][0, b],
         atol=1e-6,
         err_msg="the replay does not start where the generator did",
     )
-    observe = batched_observe(env, BATCH)
+    model_inputs = jax.jit(lambda s: policy.model_inputs(batched_observe(env, BATCH)(s)))
+    step = jax.jit(jax.vmap(env.step))
     arm = stats["evojax_sim_gripper"]["action"]
     a_lo, a_hi = np.asarray(arm["min"])[:4], np.asarray(arm["max"])[:4]
     for t in range(4):
-        got = {k: np.asarray(v)[b] for k, v in policy.model_inputs(observe(states)).items()}
+        got = {k: np.asarray(v)[b] for k, v in model_inputs(states).items()}
         assert got["images"].shape == train["images"][t].shape == (3, SIZE, SIZE, 3)
         same = np.mean(got["images"] == train["images"][t])
         assert same == 1.0 if t == 0 else same > 0.999, (t, same)  # later frames: replay rounding
@@ -93,4 +101,4 @@ def test_eval_inputs_equal_the_training_batch(tmp_path):
             a_hi - a_lo + 1e-8
         ) + a_lo  # un-normalized as eval does
         np.testing.assert_allclose(first, traj["action"][t, b], atol=1e-5)
-        states = jax.vmap(env.step)(states, traj["action"][t])
+        states = step(states, traj["action"][t])
