@@ -28,7 +28,7 @@ $(STAMP): $(RUNTIME_STAMP) requirements/test.txt requirements/test-nodeps.txt re
 	touch $@
 
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --dist loadfile tests $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder tests $(PYTEST_ARGS)
 
 demo: $(RUNTIME_STAMP)
 	PY=$(PY) bash scripts/demo.sh

@@ -22,3 +22,21 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "2")
 import jax  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
+
+# The costliest files (minutes each on 2 cores), heaviest first. `make test` runs each file whole on
+# one of two workers (`--dist loadfile --no-loadscope-reorder`, files in collection order), so these
+# start first and the short files fill in around them: both workers finish at about the same time.
+HEAVY_FILES_FIRST = (
+    "test_multiprocess.py",
+    "test_training.py",
+    "test_eval.py",
+    "test_envs_warp.py",
+    "test_envs_tasks.py",
+    "test_train_eval_inputs.py",
+    "test_evo_depth.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: others keep order

@@ -190,8 +190,9 @@ def test_stage2_hand_off_loads_weights_only(stage1_run, tmp_path):
 
 
 def test_stage1_step_costs_less_than_stage3(stage1_run, stage3):
-    f1 = stage1_run["trainer"].flops_per_step()
-    f3 = stage3().flops(compiled=True)
+    """XLA's FLOP counts of the lowered steps (no compile of the stage-3 step)."""
+    f1 = stage1_run["trainer"].flops_per_step(compiled=False)
+    f3 = stage3().flops(compiled=False)
     assert f1 < 0.8 * f3, (f1, f3)
 
 
