@@ -65,8 +65,9 @@ def test_rollout_with_the_warp_renderer():
 def test_warp_renderer_errors():
     env = envs.make("press_button", image_size=16)
     r = warp_render.WarpRenderer(env, num_envs=2)
-    s = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 3))
-    with pytest.raises(ValueError, match="made for 2 envs, got a batch of 3"):
+    # a batch of 1 press_button env: the eager reset's ops are compiled by the camera-order test
+    s = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 1))
+    with pytest.raises(ValueError, match="made for 2 envs, got a batch of 1"):
         r.render(s.data)
 
 
