@@ -104,7 +104,7 @@ def reset_obs(env):
     return states, jax.jit(jax.vmap(env.observe))(states)
 
 
-ONE_DEVICE = dict(execute_steps=3, max_steps=6, video_envs=1)  # the model-in-the-loop rollouts
+TINY_LOOP = dict(execute_steps=3, max_steps=6, video_envs=1)  # the model-in-the-loop rollouts
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +113,7 @@ def tiny_rollout(env, tiny):
     variables, (success, length, frames)), compiled and run once for the module."""
     pol, init, variables = _tiny_policy(env, tiny)
     n = jax.local_device_count()
-    out = make_rollout(env, pol, init, num_envs=n, **ONE_DEVICE)(jax.random.key(4), variables)
+    out = make_rollout(env, pol, init, num_envs=n, **TINY_LOOP)(jax.random.key(4), variables)
     return pol, init, variables, out
 
 
@@ -130,7 +130,7 @@ def test_tiny_evojax_policy_in_the_loop(env, tiny_rollout):
         )
     ok, length, _ = tiny_rollout[3]
     assert ok.shape == (jax.local_device_count(),)
-    assert np.all(np.asarray(length) == ONE_DEVICE["max_steps"])
+    assert np.all(np.asarray(length) == TINY_LOOP["max_steps"])
 
 
 def test_evojax_policy_binarizes_the_gripper_command(env, tiny, reset_obs):
@@ -159,7 +159,7 @@ def test_rollout_sharded_over_local_devices_equals_one_device(env, tiny_rollout)
     n = jax.local_device_count()
     assert n == 8
     pol, init, variables, one = tiny_rollout
-    split = make_rollout(env, pol, init, num_envs=n, shard=True, **ONE_DEVICE)(
+    split = make_rollout(env, pol, init, num_envs=n, shard=True, **TINY_LOOP)(
         jax.random.key(4), variables
     )
     for a, b in zip(one, split):
