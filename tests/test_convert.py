@@ -84,8 +84,7 @@ def dirs(models, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def converted(dirs, models, tmp_path_factory):
-    cfg = models[0]
+def converted(dirs, models, tmp_path_factory):  # models: the sources in `dirs` are written by it
     root = tmp_path_factory.mktemp("evojax")
     out = {}
     for name, src in dirs.items():
