@@ -84,7 +84,7 @@ def dirs(models, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def converted(dirs, models, tmp_path_factory):  # models: the sources in `dirs` are written by it
+def converted(dirs, tmp_path_factory):
     root = tmp_path_factory.mktemp("evojax")
     out = {}
     for name, src in dirs.items():
