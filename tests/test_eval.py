@@ -72,7 +72,6 @@ def tiny():
     import dataclasses
 
     from evojax.data.prompt import PromptBuilder
-    from evojax.data.tokenizer import load_tokenizer
     from evojax.models import evo_depth as ed
     from evojax.serving.testing import random_variables
 
@@ -80,12 +79,7 @@ def tiny():
     cfg = dataclasses.replace(
         cfg, expert=dataclasses.replace(cfg.expert, per_action_dim=4, state_dim=6)
     )
-    builder = PromptBuilder(
-        load_tokenizer(),
-        num_views=3,
-        tokens_per_image=cfg.backbone.vision.tokens_per_image,
-        max_length=64,
-    )
+    builder = PromptBuilder.for_model(cfg, 64, num_views=3)
     return ed.EvoDepth(cfg), random_variables(cfg, views=3), builder
 
 
