@@ -5,16 +5,17 @@
 # 0; demonstrations use seed 1000 on). Prints the timestamp and the load average before each phase.
 #
 # Variables: MW_OUT (output root, default runs/mw_proof), MW_TASKS, MW_DEMOS (successful demos per
-# task), MW_STEPS (train steps), MW_EVAL_EPISODES (per task), MW_WORKERS, MW_SIZE (render and image
-# size), MW_RENDER (render flags shared by demonstrations and evaluation, e.g. "--shadow-size 0";
+# task), MW_NOISE (std of the noise on the demonstrations' executed motion actions), MW_STEPS (train
+# steps), MW_EVAL_EPISODES (per task), MW_WORKERS, MW_SIZE (render and image size), MW_RENDER (render flags shared by demonstrations and evaluation, e.g. "--shadow-size 0";
 # empty: the scene's own, as the reference), MW_DATA (an existing demonstrations dir: skips step 1).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 OUT=${MW_OUT:-runs/mw_proof}
 TASKS=${MW_TASKS:-button-press,drawer-close,window-close}
-DEMOS=${MW_DEMOS:-35}
-STEPS=${MW_STEPS:-3000}
+DEMOS=${MW_DEMOS:-100}
+NOISE=${MW_NOISE:-0.5}
+STEPS=${MW_STEPS:-5000}
 EVAL_EPISODES=${MW_EVAL_EPISODES:-50}
 WORKERS=${MW_WORKERS:-2}
 SIZE=${MW_SIZE:-112}
@@ -30,8 +31,10 @@ DATA=${MW_DATA:-$OUT/data}
 if [ -n "${MW_DATA:-}" ]; then
   phase "1/3 demonstrations: reusing $DATA"
 else
-  phase "1/3 demonstrations: $TASKS, $DEMOS successful scripted episodes per task"
+  phase "1/3 demonstrations: $TASKS, $DEMOS successful scripted episodes per task," \
+        "action noise $NOISE"
   $PY -m evojax.evaluation.metaworld_demos --tasks "$TASKS" --episodes "$DEMOS" \
+    --action-noise "$NOISE" \
     --render-size "$SIZE" --image-size "$SIZE" --image-storage parquet --workers "$WORKERS" \
     "${RENDER[@]}" --out "$DATA"
 fi

@@ -98,3 +98,53 @@ def test_two_scripted_demos_through_the_training_loader(tmp_path):
     )
     assert b["state_mask"][:, :8].all() and not b["state_mask"][:, 8:].any()
     assert np.all(np.abs(b["state"]) <= 1 + 1e-6)
+
+
+def test_action_noise_perturbs_the_executed_motion_and_records_the_policys_action(monkeypatch):
+    """DART-style demos: the env executes action + noise on xyz (never the gripper), the dataset
+    records the scripted policy's clean action, and one (seed, task, episode) replays exactly."""
+    from evojax.evaluation import metaworld_client as mw
+    from evojax.evaluation import metaworld_demos as demos
+
+    envs = mw.MetaWorldTaskEnvs(seed=demos.DEFAULT_SEED, render=False)
+    returned, executed = [], []
+
+    class Recording:
+        def __init__(self):
+            self.policy = demos.scripted_policy("button-press")
+
+        def get_action(self, obs):
+            returned.append(np.asarray(self.policy.get_action(obs), np.float32))
+            return returned[-1]
+
+    real_step = mw._step
+
+    def step(env, action):
+        executed.append(np.array(action))
+        return real_step(env, action)
+
+    monkeypatch.setattr(mw, "_step", step)
+
+    def run(noise, seed=demos.DEFAULT_SEED):
+        returned.clear(), executed.clear()
+        rng = demos.noise_rng(seed, "button-press", 0)
+        out = demos._run(envs("button-press", 0), Recording(), 60, action_noise=noise, rng=rng)
+        return out, np.stack(returned), np.stack(executed)
+
+    (_, n0, states0, actions0, _), _, exec0 = run(0.0)
+    (_, n, states, actions, _), ret, execd = run(0.3)
+    np.testing.assert_array_equal(actions, np.clip(ret, -1, 1))  # recorded: the policy's own
+    np.testing.assert_array_equal(exec0, actions0)  # no noise: executed == recorded
+    motion = execd[:, :3] - actions[:, :3]
+    assert np.abs(motion).max() > 0.05 and np.all(np.abs(execd) <= 1)
+    np.testing.assert_array_equal(execd[:, 3], actions[:, 3])  # the gripper dim is untouched
+    assert not np.allclose(states[1:10], states0[1:10])  # the noise moved the arm off its path
+    (_, n2, states2, actions2, _), _, _ = run(0.3)
+    assert n2 == n
+    np.testing.assert_array_equal(states2, states)
+    np.testing.assert_array_equal(actions2, actions)
+    (_, _, states3, _, _), _, _ = run(0.3, seed=demos.DEFAULT_SEED + 1)
+    assert not np.allclose(states3[1:10], states[1:10])  # the noise depends on the seed
+    envs.close()
+    with pytest.raises(ValueError, match="action_noise must be >= 0"):
+        demos.record_episode("button-press", 0, action_noise=-0.1)

@@ -16,13 +16,17 @@ is printed.
 Each recorded step is what the evaluation client sends before that step's action, so training and
 evaluation see the same inputs: the `corner2` camera rendered at --render-size², rotated 180°,
 center-cropped to 2/3 and resized to --image-size (stored RGB; the client sends the same picture as
-BGR and the server swaps it back), state = obs[:8], and the 4-dim action as executed (clipped to the
-action space). Episodes end at the first success step. fps = the env's control rate (80 Hz: frame
-skip 5 at dt 0.0025). The task string is the prompt the client sends ('button-press' -> 'button
-press'). Writes OUT/<task>/ (one dataset per task; image feature `observation.images.corner2`, mp4
-or PNG cells with --image-storage parquet), OUT/dataset.yaml (embodiment 'metaworld') and
-OUT/norm_stats.json. Episodes run in --workers processes, each with its own renderer (MUJOCO_GL=egl
-by default).
+BGR and the server swaps it back), state = obs[:8], and the scripted policy's 4-dim action clipped
+to the action space. With --action-noise S, the env executes that action plus Gaussian noise of std
+S on the three motion dims (the gripper dim untouched), clipped again, while the recorded action
+stays the policy's own: the policy is closed-loop, so the demonstrations show it recovering from
+states off its noise-free path (0, the default, records the noise-free trajectories). The noise of
+episode i of a task comes from a generator seeded by (--seed, the task name, i). Episodes end at the
+first success step. fps = the env's control rate (80 Hz: frame skip 5 at dt 0.0025). The task string
+is the prompt the client sends ('button-press' -> 'button press'). Writes OUT/<task>/ (one dataset
+per task; image feature `observation.images.corner2`, mp4 or PNG cells with --image-storage
+parquet), OUT/dataset.yaml (embodiment 'metaworld') and OUT/norm_stats.json. Episodes run in
+--workers processes, each with its own renderer (MUJOCO_GL=egl by default).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import multiprocessing
 import os
 import sys
 import time
+import zlib
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
@@ -42,6 +47,7 @@ from evojax.evaluation import metaworld_client as mw
 EMBODIMENT = "metaworld"
 IMAGE_KEY = f"observation.images.{mw.CAMERA}"
 DEFAULT_SEED = 1000
+MOTION_DIMS = 3  # the action's xyz; dim 3 is the gripper
 
 _ENVS: dict = {}  # per worker process: (seed, render_size, settings) -> MetaWorldTaskEnvs
 
@@ -56,8 +62,15 @@ def scripted_policy(task: str):
     return ENV_POLICY_MAP[name]()
 
 
-def _run(env, policy, max_steps: int, frame_fn=None):
-    """One scripted episode -> (success, steps, states (n, 8), actions (n, 4), frames or None)."""
+def noise_rng(seed: int, task: str, episode: int) -> np.random.Generator:
+    """The action-noise generator of `task`'s episode `episode`: the same in every process."""
+    return np.random.default_rng([seed, zlib.crc32(task.encode()), episode])
+
+
+def _run(env, policy, max_steps: int, frame_fn=None, action_noise: float = 0.0, rng=None):
+    """One scripted episode -> (success, steps, states (n, 8), actions (n, 4), frames or None).
+    actions are the policy's (clipped); with action_noise > 0 the env executes them plus
+    N(0, action_noise²) on the motion dims drawn from `rng`, clipped to the action space."""
     obs = mw._reset(env)
     low, high = env.action_space.low, env.action_space.high
     states, actions, frames, success = [], [], [], False
@@ -67,7 +80,12 @@ def _run(env, policy, max_steps: int, frame_fn=None):
         action = np.clip(policy.get_action(obs), low, high).astype(np.float32)
         states.append(np.asarray(obs, np.float32)[: mw.STATE_DIMS])
         actions.append(action)
-        obs, _, done, info = mw._step(env, action)
+        executed = action
+        if action_noise > 0.0:
+            executed = action.copy()
+            executed[:MOTION_DIMS] += rng.normal(0.0, action_noise, MOTION_DIMS)
+            executed = np.clip(executed, low, high).astype(np.float32)
+        obs, _, done, info = mw._step(env, executed)
         success = float(info.get("success", 0.0)) > 0.0
         if success or done:
             break
@@ -88,18 +106,25 @@ def record_episode(
     image_size: int = mw.IMAGE_SIZE,
     max_steps: int = mw.MAX_STEPS,
     settings: mw.RenderSettings | None = None,
+    action_noise: float = 0.0,
 ) -> dict:
     """One scripted episode of `task` on variation `episode` -> {task, episode, success, steps,
     seconds, demo}; demo (None unless successful) is a `write_lerobot_v30` episode: task (the
     prompt), observation.state (n, 8), action (n, 4), IMAGE_KEY (n, image_size, image_size, 3)
-    uint8, rendered with `settings` (default the scene's own)."""
+    uint8, rendered with `settings` (default the scene's own). action_noise: see `_run` (the noise
+    from `noise_rng(seed, task, episode)`, the same in the rendered replay)."""
+    if not action_noise >= 0.0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     t0 = time.perf_counter()
     settings = settings or mw.RenderSettings()
     key = (seed, render_size, settings)
     if key not in _ENVS:
         _ENVS[key] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size, settings=settings)
     env = _ENVS[key](task, episode)
-    success, steps, _, _, _ = _run(env, scripted_policy(task), max_steps)
+    noise = dict(action_noise=action_noise)
+    success, steps, _, _, _ = _run(
+        env, scripted_policy(task), max_steps, rng=noise_rng(seed, task, episode), **noise
+    )
     out = {"task": task, "episode": episode, "success": success, "steps": steps, "demo": None}
     if success:
         env = _ENVS[key](task, episode)
@@ -108,6 +133,8 @@ def record_episode(
             scripted_policy(task),
             max_steps,
             lambda e: mw.reference_view(mw._render(e), image_size),
+            rng=noise_rng(seed, task, episode),
+            **noise,
         )
         mw.close_at_exit(_close_envs)
         if not ok or n != steps:
@@ -172,6 +199,7 @@ def collect(
     progress: bool = True,
     on_task_done=None,
     settings: mw.RenderSettings | None = None,
+    action_noise: float = 0.0,
 ) -> dict:
     """Runs scripted episodes in `workers` processes until each task has `episodes` successes (at
     most ceil(episodes * max_attempts_factor) attempts) -> {task: {"demos": [episode dicts, by
@@ -198,12 +226,13 @@ def collect(
                 image_size,
                 max_steps,
                 settings,
+                action_noise,
             )
             pending[fut] = task
             s["attempts"] += 1
             s["inflight"] += 1
 
-        for ep in range(episodes):  # interleave tasks so every task makes progress
+        for _ in range(episodes):  # interleave tasks so every task makes progress
             for t in tasks:
                 submit(t)
         while pending:
@@ -251,6 +280,7 @@ def generate(
     image_storage: str = "video",
     progress: bool = True,
     settings: mw.RenderSettings | None = None,
+    action_noise: float = 0.0,
 ) -> dict:
     """Writes OUT/<task>/ (LeRobot v3.0), OUT/dataset.yaml and OUT/norm_stats.json -> collect()'s
     counts."""
@@ -295,6 +325,7 @@ def generate(
         progress,
         on_task_done=write,
         settings=settings,
+        action_noise=action_noise,
     )
     missing = [t for t in tasks if t not in dirs]
     if missing:
@@ -355,6 +386,13 @@ def main(argv=None):
         help="attempt at most this many times --episodes per task",
     )
     p.add_argument("--image-storage", choices=["video", "parquet"], default="video")
+    p.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="std of the Gaussian noise on the executed motion actions (recorded actions stay "
+        "the policy's)",
+    )
     mw.add_render_args(p)
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
@@ -372,6 +410,7 @@ def main(argv=None):
         a.image_storage,
         not a.no_progress,
         mw.render_settings(a),
+        a.action_noise,
     )
     for t, c in counts.items():
         print(
@@ -382,8 +421,8 @@ def main(argv=None):
     dt = time.perf_counter() - t0
     print(
         f"wrote {a.out}/dataset.yaml and norm_stats.json: {kept} episodes in {dt:.0f} s "
-        f"({kept / dt:.2f} episodes/s, {a.workers} workers; render: "
-        f"{mw.render_settings(a).describe()})"
+        f"({kept / dt:.2f} episodes/s, {a.workers} workers; action noise {a.action_noise}; "
+        f"render: {mw.render_settings(a).describe()})"
     )
     return counts
 
