@@ -114,3 +114,26 @@ def test_demos_and_eval_command_lines_pass_the_same_render_settings(monkeypatch,
     assert seen["eval_image_size"] == 112
     metaworld_eval.main(["--server", "ws://x", "--tasks", "reach", "--out", out])
     assert seen["eval"] == mw.RenderSettings() and seen["eval_image_size"] == mw.IMAGE_SIZE
+
+
+def test_missing_metaworld_names_the_install_command(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "metaworld", None)  # `import metaworld` raises ImportError
+    with pytest.raises(ImportError, match=r"--no-deps -r requirements/metaworld\.txt"):
+        mw.full_task_name("reach")
+
+
+def test_metaworld_extra_is_the_requirements_file_less_metaworld():
+    """`evojax[metaworld]` resolves (no metaworld and its mujoco pin); the rest equals the file."""
+    import pathlib
+    import tomllib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    extra = tomllib.loads((root / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"
+    ]["metaworld"]
+    lines = (root / "requirements/metaworld.txt").read_text().splitlines()
+    pins = [s.split("#")[0].strip() for s in lines if s.split("#")[0].strip()]
+    assert "metaworld==3.1.1" in pins and not any(p.startswith("metaworld") for p in extra)
+    assert sorted(extra) == sorted(p for p in pins if not p.startswith("metaworld"))

@@ -1,14 +1,14 @@
 """Meta-World MT50 evaluation with the reference's client settings, over the reference protocol.
 
-Per step of the policy (as the reference client): render camera `corner2` at 448², rotate 180°, center-crop to 2/3,
-resize back to 448 (cv2 INTER_LINEAR), send as BGR with image_mask [1, 0, 0] (two black 448² dummies),
-state = obs[:8], action_mask = 4 ones; execute the first 17 actions of the chunk, a[:4] clipped to the
-action space; an episode ends on success (info["success"]) or after 400 env steps.
-Results: success rate per task, per difficulty split (easy / medium / hard / very hard, the grouping of
-Seo et al. 2022 that the Evo papers report) and overall.
+Per step of the policy (as the reference client): render camera `corner2` at 448², rotate 180°,
+center-crop to 2/3, resize back to 448 (cv2 INTER_LINEAR), send as BGR with image_mask [1, 0, 0]
+(two black 448² dummies), state = obs[:8], action_mask = 4 ones; execute the first 17 actions of
+the chunk, a[:4] clipped to the action space; an episode ends on success (info["success"]) or after
+400 env steps. Results: success rate per task, per difficulty split (easy / medium / hard / very
+hard, the grouping of Seo et al. 2022 that the Evo papers report) and overall.
 
   python -m evojax.evaluation.metaworld_client --server ws://127.0.0.1:9000 --episodes 10
-  python -m evojax.evaluation.metaworld_client --checkpoint CKPT_DIR --tasks reach,push   # in-process
+  python -m evojax.evaluation.metaworld_client --checkpoint CKPT_DIR --tasks reach,push  # in-process
 Needs the `metaworld` package (3.x, gymnasium API; 2.x also handled) and a MuJoCo GL backend
 (MUJOCO_GL=egl by default).
 """
@@ -96,7 +96,8 @@ def base_name(task: str) -> str:
 
 
 def task_prompt(task: str) -> str:
-    """The instruction sent for a task: its name in words ('button-press-topdown' -> 'button press topdown')."""
+    """The instruction sent for a task: its name in words ('button-press-topdown' ->
+    'button press topdown')."""
     return base_name(task).replace("-", " ")
 
 
@@ -236,10 +237,24 @@ def close_at_exit(close) -> None:
         atexit.register(close)
 
 
+INSTALL_HINT = (
+    "pip install --no-deps -r requirements/metaworld.txt (metaworld 3.1.1 pins mujoco 3.3.0, which "
+    "would replace evojax's mujoco; `make test` installs it this way)"
+)
+
+
+def require_metaworld():
+    """The `metaworld` module, or an ImportError that says how to install it."""
+    try:
+        import metaworld
+    except ImportError as e:
+        raise ImportError(f"Meta-World is not installed: {INSTALL_HINT}") from e
+    return metaworld
+
+
 def full_task_name(task: str) -> str:
     """'push' -> the installed metaworld's name ('push-v3' on 3.x, 'push-v2' on 2.x)."""
-    import metaworld  # noqa: F401
-
+    require_metaworld()
     try:
         from metaworld.env_dict import ALL_V3_ENVIRONMENTS as envs
 
@@ -279,8 +294,7 @@ class MetaWorldTaskEnvs:
 
     def _benchmark(self, name: str, episode: int):
         """The cached `metaworld.MT1(name, seed)` that holds episode `episode`'s variation."""
-        import metaworld
-
+        metaworld = require_metaworld()
         key = (name, self.seed + episode // VARIATIONS_PER_SEED)
         if key not in self._variations:
             self._variations[key] = metaworld.MT1(name, seed=key[1])
@@ -357,7 +371,7 @@ def summarize(per_task: dict) -> dict:
     """{task: [bool, ...]} -> success rates per task, per difficulty split and overall."""
     tasks = {t: float(np.mean(v)) for t, v in per_task.items() if v}
     splits = {}
-    for d, names in DIFFICULTY.items():
+    for d in DIFFICULTY:
         vals = [tasks[t] for t in tasks if TASK_DIFFICULTY.get(base_name(t)) == d]
         if vals:
             splits[d] = float(np.mean(vals))
@@ -446,7 +460,8 @@ def main(argv=None):
         as_lists=a.server is not None,
     )
     print(
-        f"overall success {res['overall']:.3f} over {res['episodes']} episodes; per split {res['per_difficulty']}"
+        f"overall success {res['overall']:.3f} over {res['episodes']} episodes; "
+        f"per split {res['per_difficulty']}"
     )
     write_json(a.out, res)
     return res
