@@ -8,7 +8,7 @@ the chunk, a[:4] clipped to the action space; an episode ends on success (info["
 hard, the grouping of Seo et al. 2022 that the Evo papers report) and overall.
 
   python -m evojax.evaluation.metaworld_client --server ws://127.0.0.1:9000 --episodes 10
-  python -m evojax.evaluation.metaworld_client --checkpoint CKPT_DIR --tasks reach,push  # in-process
+  python -m evojax.evaluation.metaworld_client --checkpoint CKPT_DIR --tasks reach,push  # in-proc.
 Needs the `metaworld` package (3.x, gymnasium API; 2.x also handled) and a MuJoCo GL backend
 (MUJOCO_GL=egl by default).
 """
