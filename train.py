@@ -94,7 +94,7 @@ def main(_):
     if is_primary():
         loss = summary["final_loss"]
         print(
-            f"done: {summary['steps']} steps, final loss {'-' if loss is None else f'{loss:.4g}'}, "
+            f"done: {summary['steps']} steps, final loss {'-' if loss is None else f'{loss:#.4g}'}, "
             f"skipped {summary['skipped']}"
         )
 

@@ -416,7 +416,8 @@ def test_cli_stage1_then_stage2(tmp_path):
     assert out.index("compiling the train step") < out.index("step 1/2")
     assert "MFU" not in out  # no peak FLOP/s is known for a CPU
     loss = re.search(r"step 2/2: loss ([-+.e\d]+),", out).group(1)
-    assert loss == f"{float(loss):.4g}"  # 4 significant digits
+    digits = loss.lstrip("-").split("e")[0].replace(".", "").lstrip("0")
+    assert len(digits) == 4, loss  # 4 significant digits, trailing zeros kept ('0.4910')
     r2 = subprocess.run(
         [
             sys.executable,

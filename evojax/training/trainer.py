@@ -420,7 +420,7 @@ class Trainer:
                     "samples_per_s": sps,
                     "skipped": int(metrics["skipped"]),
                 }
-                shown = {"loss": f"{loss:.4g}", "lr": f"{lr:.2e}"}
+                shown = {"loss": f"{loss:#.4g}", "lr": f"{lr:.2e}"}
                 if s > n_last:  # no step timed yet at the first step's log
                     shown["samples/s"] = f"{sps:.1f}"
                 if with_mfu:
