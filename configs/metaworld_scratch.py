@@ -1,8 +1,8 @@
 """From-scratch training on Meta-World scripted demonstrations: `configs/demo.py` on the real envs.
 
     python -m evojax.evaluation.metaworld_demos --tasks button-press,drawer-close,window-close \\
-        --episodes 35 --render-size 112 --image-size 112 --shadow-size 0 --multisamples 0 \\
-        --image-storage parquet --workers 2 --out runs/mw_data
+        --episodes 100 --action-noise 0.5 --render-size 112 --image-size 112 --shadow-size 0 \\
+        --multisamples 0 --image-storage parquet --workers 2 --out runs/mw_data
     python train.py --config=metaworld_scratch
     python eval.py --suite=metaworld --checkpoint runs/mw_tiny/final \\
         --tasks button-press,drawer-close,window-close --episodes 50 --workers 2 \\
@@ -25,7 +25,7 @@ from configs.demo import get_config as demo_config
 def get_config():
     c = demo_config()
     c.workdir = "runs/mw_tiny"
-    c.num_steps = 3000
+    c.num_steps = 5000
     c.ckpt_every = 500
     c.data.config_path = "runs/mw_data/dataset.yaml"
     c.data.norm_stats_path = "runs/mw_data/norm_stats.json"
