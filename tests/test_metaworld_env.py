@@ -96,8 +96,8 @@ def test_demos_and_eval_command_lines_pass_the_same_render_settings(monkeypatch,
     flags = ["--shadow-size", "0", "--multisamples", "0", "--image-size", "112"]
     seen = {}
 
-    def generate(tasks, episodes, out, *a):
-        seen["demos"] = a[-1]
+    def generate(tasks, episodes, out, *a, settings, action_noise):
+        seen["demos"] = settings
         return {}
 
     def evaluate_parallel(url, tasks, episodes, *a):
@@ -114,6 +114,41 @@ def test_demos_and_eval_command_lines_pass_the_same_render_settings(monkeypatch,
     assert seen["eval_image_size"] == 112
     metaworld_eval.main(["--server", "ws://x", "--tasks", "reach", "--out", out])
     assert seen["eval"] == mw.RenderSettings() and seen["eval_image_size"] == mw.IMAGE_SIZE
+
+
+def test_in_process_server_takes_the_state_padding_switch(monkeypatch, tmp_path):
+    from evojax.evaluation import metaworld_eval
+
+    seen = []
+
+    class Server:
+        url, stats = "ws://local", {}
+
+        class batcher:
+            batches = 0
+
+        def stop(self):
+            pass
+
+    def local_server(checkpoint, workers, wait_ms, image_size, pad_state_before_norm):
+        seen.append(pad_state_before_norm)
+        return Server()
+
+    monkeypatch.setattr(metaworld_eval, "_local_server", local_server)
+    monkeypatch.setattr(
+        metaworld_eval,
+        "evaluate_parallel",
+        lambda *a: {"rows": [], "per_difficulty": {}, "overall": 0.0, "episodes": 0},
+    )
+    monkeypatch.setattr(metaworld_eval, "format_table", lambda res: "")
+    common = ["--checkpoint", "ck", "--tasks", "reach", "--out", str(tmp_path / "r.json")]
+    metaworld_eval.main(common)
+    metaworld_eval.main([*common, "--no-pad-state-before-norm"])
+    assert seen == [True, False]  # the reference quirk unless switched to the training convention
+    with pytest.raises(SystemExit):  # a remote server's padding is that server's own setting
+        metaworld_eval.main(
+            ["--server", "ws://x", "--tasks", "reach", "--no-pad-state-before-norm"]
+        )
 
 
 def test_missing_metaworld_names_the_install_command(monkeypatch):

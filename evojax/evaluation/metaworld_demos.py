@@ -409,8 +409,8 @@ def main(argv=None):
         a.max_attempts_factor,
         a.image_storage,
         not a.no_progress,
-        mw.render_settings(a),
-        a.action_noise,
+        settings=mw.render_settings(a),
+        action_noise=a.action_noise,
     )
     for t, c in counts.items():
         print(

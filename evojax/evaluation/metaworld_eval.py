@@ -24,6 +24,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from evojax.evaluation import metaworld_client as mw
 from evojax.evaluation.common import client_parser, save_video, write_json
+from evojax.serving.policy import add_pad_state_arg
 
 _WORKER: dict = {}  # per worker process: envs, client
 
@@ -183,13 +184,19 @@ def parse_tasks(spec) -> list[str]:
 
 
 def _local_server(
-    checkpoint: str, workers: int, batch_wait_ms: float, image_size: int = mw.IMAGE_SIZE
+    checkpoint: str,
+    workers: int,
+    batch_wait_ms: float,
+    image_size: int = mw.IMAGE_SIZE,
+    pad_state_before_norm: bool = True,
 ):
     from evojax.serving.policy import Policy, ServingOptions
     from evojax.serving.server import PolicyServer
 
     sizes = tuple(sorted({1, *(2**k for k in range(1, 8) if 2**k <= workers), max(1, workers)}))
-    options = ServingOptions.from_env(batch_sizes=sizes, image_size=image_size)
+    options = ServingOptions.from_env(
+        batch_sizes=sizes, image_size=image_size, pad_state_before_norm=pad_state_before_norm
+    )
     policy = Policy.from_checkpoint(checkpoint, options)
     return PolicyServer(policy, "reference", "127.0.0.1", 0, batch_wait_ms=batch_wait_ms).start()
 
@@ -220,8 +227,15 @@ def main(argv=None):
         "--batch-wait-ms", type=float, default=20.0, help="in-process server: batch gathering"
     )
     p.add_argument("--no-video", action="store_true", help="skip the first-episode videos")
+    add_pad_state_arg(p)  # the in-process server's; a --server decides for itself
     mw.add_render_args(p)
     a = p.parse_args(argv)
+    if a.server and not a.pad_state_before_norm:
+        p.error(
+            "--no-pad-state-before-norm applies to the in-process server (--checkpoint); the "
+            "server at --server has its own setting (python -m evojax.serving CKPT "
+            "--no-pad-state-before-norm)"
+        )
     tasks = parse_tasks(a.tasks)
     video_dir = (
         None
@@ -229,7 +243,9 @@ def main(argv=None):
         else (a.video_dir or os.path.join(os.path.dirname(a.out) or ".", "videos"))
     )
     server = (
-        _local_server(a.checkpoint, a.workers, a.batch_wait_ms, a.image_size)
+        _local_server(
+            a.checkpoint, a.workers, a.batch_wait_ms, a.image_size, a.pad_state_before_norm
+        )
         if a.checkpoint
         else None
     )

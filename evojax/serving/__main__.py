@@ -17,6 +17,7 @@ import os
 from evojax.policy_bundle import add_policy_args
 from evojax.serving import protocols as P
 from evojax.serving import server as S
+from evojax.serving.policy import add_pad_state_arg
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,13 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--seed", type=int, default=0, help="seed of the first seedless request (k-th: seed+k)"
     )
     p.add_argument("--fixed-seed", action="store_true", help="every seedless request uses --seed")
-    p.add_argument(
-        "--no-pad-state-before-norm",
-        dest="pad_state_before_norm",
-        action="store_false",
-        help="normalize native state dims, then zero-pad (training convention) instead of the "
-        "reference's pad-then-normalize (pads become -1)",
-    )
+    add_pad_state_arg(p)
     rb = p.add_mutually_exclusive_group()
     rb.add_argument(
         "--swap-rb",

@@ -59,6 +59,22 @@ class ServingOptions:
         return ServingOptions(**kw)
 
 
+def add_pad_state_arg(parser) -> None:
+    """`--no-pad-state-before-norm` (args.pad_state_before_norm, default True: the reference
+    server's quirk). The quirk zero-pads the state to state_dim before normalizing it, so padded
+    dims reach the model as -1 where training gave it 0; the state encoder's weights on those dims
+    never received a gradient (their inputs were 0), so for a checkpoint trained by evojax the quirk
+    adds a fixed random offset to the state embedding. Switch it off to serve such a checkpoint
+    as it was trained; keep it to reproduce scores of the reference's released weights."""
+    parser.add_argument(
+        "--no-pad-state-before-norm",
+        dest="pad_state_before_norm",
+        action="store_false",
+        help="normalize native state dims, then zero-pad (training convention) instead of the "
+        "reference's pad-then-normalize (pads become -1)",
+    )
+
+
 class RequestError(ValueError):
     """A request the server rejects; the message names the problem. `request_id`: the id the request
     carried (msgpack), echoed in the error reply."""
