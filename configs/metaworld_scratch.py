@@ -7,16 +7,17 @@
     python eval.py --suite=metaworld --checkpoint runs/mw_tiny/final \\
         --tasks button-press,drawer-close,window-close --episodes 50 --workers 2 \\
         --render-size 112 --image-size 112 --shadow-size 0 --multisamples 0 \\
-        --out eval_out/mw_tiny/results.json
+        --no-pad-state-before-norm --out eval_out/mw_tiny/results.json
 
 The `tiny` preset (about 5 M parameters, 56 px) in float32, batch 32, lr 1e-3 with 200 warm-up
 steps, as `configs/demo.py`; the data are those of `evojax.evaluation.metaworld_demos` (one view,
 `corner2`; state obs[:8]; 4-dim actions). Evaluation renders and sends the pictures as the
 demonstrations stored them (--render-size, --image-size and the render flags --shadow-size /
 --multisamples must match the demonstrations'); its goal variations (MT1 seed 0) are not among
-the demonstrations' (seed 1000 on). Measured on the loaded 2-core box (benchmarks/RESULTS.md,
-"Meta-World (CPU)"): stopped at step 2016 of 3000 for time, 33% mean success (drawer-close 94%,
-button-press 0%, window-close 6%): short of the 80% target; the full schedule is untested.
+the demonstrations' (seed 1000 on); --no-pad-state-before-norm serves the state as training
+normalized it. Measured on the loaded 2-core box (benchmarks/RESULTS.md, "Meta-World (CPU)"):
+74.0% mean success (drawer-close 94%, window-close 84%, button-press 44%), short of the 80%
+target.
 """
 
 from configs.demo import get_config as demo_config

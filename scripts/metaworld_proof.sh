@@ -45,8 +45,9 @@ $PY train.py --config=metaworld_scratch --config.num_steps="$STEPS" \
   --config.data.norm_stats_path="$DATA/norm_stats.json" \
   --config.workdir="$OUT/train" --config.progress=False
 
+# --no-pad-state-before-norm: the state as training normalized it (docs/serving.md, the quirks)
 phase "3/3 eval.py --suite=metaworld: $EVAL_EPISODES episodes per task, unseen goal variations"
 $PY eval.py --suite=metaworld --checkpoint "$OUT/train/final" --tasks "$TASKS" \
   --episodes "$EVAL_EPISODES" --workers "$WORKERS" --render-size "$SIZE" --image-size "$SIZE" \
-  "${RENDER[@]}" --no-progress --out "$OUT/eval/results.json"
+  "${RENDER[@]}" --no-pad-state-before-norm --no-progress --out "$OUT/eval/results.json"
 phase "done"

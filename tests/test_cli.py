@@ -24,7 +24,7 @@ def test_eval_and_metaworld_take_the_same_task_lists(monkeypatch):
     assert variants == ["default", "table_color"]
 
     seen = {}
-    monkeypatch.setattr(metaworld_client, "connect_policy", lambda server, checkpoint: None)
+    monkeypatch.setattr(metaworld_client, "client_policy", lambda args: None)
     monkeypatch.setattr(metaworld_client, "MetaWorldTaskEnvs", lambda seed: None)
 
     def evaluate(policy, tasks, *a, **k):

@@ -145,10 +145,24 @@ def test_in_process_server_takes_the_state_padding_switch(monkeypatch, tmp_path)
     metaworld_eval.main(common)
     metaworld_eval.main([*common, "--no-pad-state-before-norm"])
     assert seen == [True, False]  # the reference quirk unless switched to the training convention
-    with pytest.raises(SystemExit):  # a remote server's padding is that server's own setting
-        metaworld_eval.main(
-            ["--server", "ws://x", "--tasks", "reach", "--no-pad-state-before-norm"]
-        )
+    from evojax.evaluation import common, libero_client
+
+    for main in (metaworld_eval.main, mw.main, libero_client.main):
+        with pytest.raises(SystemExit):  # a remote server's padding is that server's own setting
+            main(["--server", "ws://x", "--no-pad-state-before-norm"])
+    made = []
+    monkeypatch.setattr(common, "connect_policy", lambda *a, **k: made.append((a, k)))
+    p = common.client_parser(None)
+    common.client_policy(common.parse_client_args(p, ["--checkpoint", "ck"]))
+    common.client_policy(
+        common.parse_client_args(p, ["--checkpoint", "ck", "--no-pad-state-before-norm"])
+    )
+    common.client_policy(common.parse_client_args(p, ["--server", "ws://x"]))
+    assert made == [
+        ((), {"checkpoint": "ck", "pad_state_before_norm": True}),
+        ((), {"checkpoint": "ck", "pad_state_before_norm": False}),
+        (("ws://x",), {}),
+    ]
 
 
 def test_missing_metaworld_names_the_install_command(monkeypatch):

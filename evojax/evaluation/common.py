@@ -8,6 +8,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from evojax.serving.policy import add_pad_state_arg
+
 RequestPolicy = Callable[[dict], np.ndarray]  # reference request dict -> (H, D) actions
 
 
@@ -31,7 +33,8 @@ def connect_policy(
 
 def client_parser(doc: str | None):
     """argparse parser with the flags every benchmark client shares: --server | --checkpoint (one
-    required), --video-dir, --out (results JSON), --no-progress; clients add their own."""
+    required), --video-dir, --out (results JSON), --no-progress, --no-pad-state-before-norm;
+    clients add their own and parse with parse_client_args."""
     import argparse
 
     p = argparse.ArgumentParser(
@@ -43,7 +46,29 @@ def client_parser(doc: str | None):
     p.add_argument("--video-dir", default=None)
     p.add_argument("--out", default=None, help="write results JSON here")
     p.add_argument("--no-progress", action="store_true")
+    add_pad_state_arg(p)  # the in-process server's (--checkpoint); a --server has its own
     return p
+
+
+def parse_client_args(p, argv=None):
+    """`p.parse_args(argv)` for a client_parser, refusing --no-pad-state-before-norm with --server
+    (the running server's setting decides there)."""
+    a = p.parse_args(argv)
+    if a.server and not a.pad_state_before_norm:
+        p.error(
+            "--no-pad-state-before-norm applies to the in-process server (--checkpoint); the "
+            "server at --server has its own setting (python -m evojax.serving CKPT "
+            "--no-pad-state-before-norm)"
+        )
+    return a
+
+
+def client_policy(a) -> RequestPolicy:
+    """connect_policy for parse_client_args's result: the --server, or the --checkpoint served in
+    this process with its --no-pad-state-before-norm."""
+    if a.server:
+        return connect_policy(a.server)
+    return connect_policy(checkpoint=a.checkpoint, pad_state_before_norm=a.pad_state_before_norm)
 
 
 def progress(iterable, desc: str, enabled: bool = True, **kw):

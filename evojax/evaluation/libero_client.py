@@ -22,7 +22,14 @@ import time
 import numpy as np
 
 from evojax.cli import name_list
-from evojax.evaluation.common import client_parser, connect_policy, progress, save_video, write_json
+from evojax.evaluation.common import (
+    client_parser,
+    client_policy,
+    parse_client_args,
+    progress,
+    save_video,
+    write_json,
+)
 
 RESOLUTION = 448
 DUMMY_STEPS = 10
@@ -240,14 +247,14 @@ def main(argv=None):
     p.add_argument(
         "--send-bgr", action="store_true", help="send BGR (undoes the server's swap quirk)"
     )
-    a = p.parse_args(argv)
+    a = parse_client_args(p, argv)
     ids = None
     if a.task_indices:
         ids = []
         for part in a.task_indices.split(","):
             lo, _, hi = part.partition("-")
             ids += list(range(int(lo) - 1, int(hi or lo)))
-    policy = connect_policy(a.server, a.checkpoint)
+    policy = client_policy(a)
     res = evaluate(
         policy,
         name_list(a.suites),

@@ -24,7 +24,14 @@ import cv2
 import numpy as np
 
 from evojax.cli import name_list
-from evojax.evaluation.common import client_parser, connect_policy, progress, save_video, write_json
+from evojax.evaluation.common import (
+    client_parser,
+    client_policy,
+    parse_client_args,
+    progress,
+    save_video,
+    write_json,
+)
 
 IMAGE_SIZE = 448
 CAMERA = "corner2"
@@ -439,7 +446,7 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=MAX_STEPS)
     p.add_argument("--actions-per-chunk", type=int, default=ACTIONS_PER_CHUNK)
-    a = p.parse_args(argv)
+    a = parse_client_args(p, argv)
     names = name_list(a.tasks)
     if names == ["all"]:
         tasks = list(MT50)
@@ -447,7 +454,7 @@ def main(argv=None):
         tasks = DIFFICULTY[names[0]]
     else:
         tasks = names
-    policy = connect_policy(a.server, a.checkpoint)
+    policy = client_policy(a)
     res = evaluate(
         policy,
         tasks,

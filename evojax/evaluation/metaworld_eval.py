@@ -23,8 +23,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from evojax.evaluation import metaworld_client as mw
-from evojax.evaluation.common import client_parser, save_video, write_json
-from evojax.serving.policy import add_pad_state_arg
+from evojax.evaluation.common import client_parser, parse_client_args, save_video, write_json
 
 _WORKER: dict = {}  # per worker process: envs, client
 
@@ -227,15 +226,8 @@ def main(argv=None):
         "--batch-wait-ms", type=float, default=20.0, help="in-process server: batch gathering"
     )
     p.add_argument("--no-video", action="store_true", help="skip the first-episode videos")
-    add_pad_state_arg(p)  # the in-process server's; a --server decides for itself
     mw.add_render_args(p)
-    a = p.parse_args(argv)
-    if a.server and not a.pad_state_before_norm:
-        p.error(
-            "--no-pad-state-before-norm applies to the in-process server (--checkpoint); the "
-            "server at --server has its own setting (python -m evojax.serving CKPT "
-            "--no-pad-state-before-norm)"
-        )
+    a = parse_client_args(p, argv)
     tasks = parse_tasks(a.tasks)
     video_dir = (
         None
