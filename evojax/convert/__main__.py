@@ -1,14 +1,15 @@
 """CLI: PyTorch checkpoints <-> evojax checkpoint directories.
 
   python -m evojax.convert SRC [SRC ...] DST [--format F ...] [--config model_config.json]
-                           [--allow-missing PATTERN ...] [--dtype bfloat16] [--drop-unused] [--trust-pickle]
+                           [--allow-missing PATTERN ...] [--dtype bfloat16] [--drop-unused]
+                           [--trust-pickle] [--allow-non-finite]
+  python -m evojax.convert --to reference|lerobot|internvl|internvl_hf|da3
+                           [--container pt|safetensors] EVOJAX_DIR DST [--dtype D] [--trust-pickle]
                            [--allow-non-finite]
-  python -m evojax.convert --to reference|lerobot|internvl|internvl_hf|da3 [--container pt|safetensors]
-                           EVOJAX_DIR DST [--dtype D] [--trust-pickle] [--allow-non-finite]
 
-Import: SRC = an InternVL3-1B dir (either naming), a DA3-BASE dir, an Evo-Depth / Evo-1 DeepSpeed step
-dir (mp_rank_00_model_states.pt + config.json + norm_stats.json), a lerobot Evo-1 dir, or a weights
-file; several SRCs are merged (e.g. stage-1 init: InternVL3-1B + DA3-BASE with
+Import: SRC = an InternVL3-1B dir (either naming), a DA3-BASE dir, an Evo-Depth / Evo-1 DeepSpeed
+step dir (mp_rank_00_model_states.pt + config.json + norm_stats.json), a lerobot Evo-1 dir, or a
+weights file; several SRCs are merged (e.g. stage-1 init: InternVL3-1B + DA3-BASE with
 `--allow-missing 'sem/*' --allow-missing 'action_head/*'`). Export (`--to`): back to PyTorch names.
 """
 

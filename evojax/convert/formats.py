@@ -1,14 +1,16 @@
 """Source formats and their declarative name maps: one rule table per format drives both directions.
 
-A `Rule` ties torch key(s) to evojax leaf path(s) ('params/vlm/...', 'buffers/action_head/...') through a
-`Transform` with `fwd` (torch arrays -> evojax arrays) and `inv` (evojax -> torch). Expected torch
-shapes are derived from the evojax shapes by running `inv` on zero-stride placeholders, so the table is
-the only place a layout is written down. Layouts:
-  Linear (out, in) <-> kernel (in, out); heads: (h·hd, in) <-> (in, h, hd), (out, h·hd) <-> (h, hd, out);
-  fused qkv / in_proj rows [q; k; v] <-> three head-major kernels; Conv (O, I, kh, kw) <-> (kh, kw, I, O);
-  buffers (1, L, E) <-> (L, E); DA3 pos_embed (1, 1 + M², D) -> interpolated (1, 1 + G², D) (lossy: the
-  source tensor is kept aside and restored on export; a changed table is exported as the original plus
-  the minimum-norm correction that reproduces it exactly under the same interpolation).
+A `Rule` ties torch key(s) to evojax leaf path(s) ('params/vlm/...', 'buffers/action_head/...')
+through a `Transform` with `fwd` (torch arrays -> evojax arrays) and `inv` (evojax -> torch).
+Expected torch shapes are derived from the evojax shapes by running `inv` on zero-stride
+placeholders, so the table is the only place a layout is written down. Layouts:
+  Linear (out, in) <-> kernel (in, out); heads: (h·hd, in) <-> (in, h, hd),
+  (out, h·hd) <-> (h, hd, out); fused qkv / in_proj rows [q; k; v] <-> three head-major kernels;
+  Conv (O, I, kh, kw) <-> (kh, kw, I, O); buffers (1, L, E) <-> (L, E); DA3 pos_embed
+  (1, 1 + M², D) -> interpolated (1, 1 + G², D)
+  (lossy: the source tensor is kept aside and restored on export; a changed table is exported as the
+  original plus the minimum-norm correction that reproduces it exactly under the same
+  interpolation).
 
 Layouts ("namings"): 'internvl' (InternVL3 remote code), 'internvl_hf' (transformers-native), 'da3'
 (DA3 hub `model.backbone.pretrained.*`), 'reference' (the Evo-Depth / Evo-1 DeepSpeed `module` dict,
@@ -45,7 +47,8 @@ NAMINGS = ("internvl", "internvl_hf", "da3", "reference", "lerobot")
 
 @dataclasses.dataclass(frozen=True)
 class Transform:
-    """fwd: list of torch arrays -> list of evojax arrays; inv: the inverse (views where possible)."""
+    """fwd: list of torch arrays -> list of evojax arrays;
+    inv: the inverse (views where possible)."""
 
     name: str
     fwd: Callable[[list], list]
@@ -166,7 +169,7 @@ class Rule:
     t: Transform
 
 
-# ------------------------------------------------------------------------------------ per-module tables
+# -------------------------------------------------------------------------------- per-module tables
 
 
 def _ln(tp: str, jp: str, scale_only: bool = False) -> list[Rule]:
@@ -184,7 +187,8 @@ def _dense(tp: str, jp: str, bias: bool = True) -> list[Rule]:
 
 
 def vlm_rules(cfg, naming: str, tprefix: str, jprefix: str = "params/vlm") -> list[Rule]:
-    """InternVL3 (ViT + mlp1 + first `cfg.lm.num_layers` Qwen2 layers); naming 'original' or 'hf'."""
+    """InternVL3 (ViT + mlp1 + first `cfg.lm.num_layers` Qwen2 layers);
+    naming 'original' or 'hf'."""
     vc, lc = cfg.vision, cfg.lm
     t, j = tprefix, jprefix
     if naming == "original":
@@ -397,7 +401,8 @@ REF_DA3_BACKBONE = REF_DA3 + "backbone.pretrained."
 
 @dataclasses.dataclass(frozen=True)
 class NameMap:
-    """A naming's rules plus the source keys it deliberately does not use (`ignored` fnmatch patterns)."""
+    """A naming's rules plus the source keys it deliberately does not use
+    (`ignored` fnmatch patterns)."""
 
     naming: str
     rules: tuple[Rule, ...]
@@ -468,7 +473,7 @@ def matches(key: str, patterns: Iterable[str]) -> bool:
     return False
 
 
-# ------------------------------------------------------------------------------------ tensor sources
+# ----------------------------------------------------------------------------------- tensor sources
 
 
 @contextlib.contextmanager
@@ -486,7 +491,8 @@ def reading(path: str):
 
 
 def is_floating(dtype) -> bool:
-    """float16/32/64 and the ml_dtypes floats (bfloat16, float8_*), which numpy files under kind 'V'."""
+    """float16/32/64 and the ml_dtypes floats (bfloat16, float8_*),
+    which numpy files under kind 'V'."""
     dt = np.dtype(dtype)
     return dt.kind == "f" or dt.name.startswith(("bfloat16", "float8"))
 
@@ -500,7 +506,8 @@ def non_finite(a: np.ndarray) -> str | None:
 
 
 class TensorSource:
-    """Lazy {name: array} reader: `keys()`, `shape(k)`, `dtype(k)` without reading, `get(k)` reads one."""
+    """Lazy {name: array} reader: `keys()`, `shape(k)`, `dtype(k)` without reading,
+    `get(k)` reads one."""
 
     def __init__(self, path: str):
         self.path = path
@@ -525,7 +532,8 @@ class TensorSource:
 
 
 class SafetensorsSource(TensorSource):
-    """One `.safetensors` file or a sharded set (`*.safetensors.index.json`), read with `safe_open`."""
+    """One `.safetensors` file or a sharded set (`*.safetensors.index.json`),
+    read with `safe_open`."""
 
     def __init__(self, path: str):
         super().__init__(path)
@@ -593,7 +601,8 @@ def numpy_to_torch(a: np.ndarray):
 
 
 class DeepSpeedSource(TensorSource):
-    """`mp_rank_00_model_states.pt` (state dict under 'module'), loaded with `torch.load(mmap=True)`.
+    """`mp_rank_00_model_states.pt` (state dict under 'module'),
+    loaded with `torch.load(mmap=True)`.
 
     `weights_only=True` by default (the DeepSpeed file's metadata are plain containers); pass
     `trust_pickle=True` for files that need arbitrary unpickling (only for files you trust).
@@ -616,7 +625,8 @@ class DeepSpeedSource(TensorSource):
         else:
             raise ValueError(
                 f"{path}: expected a DeepSpeed checkpoint dict with key 'module' or a flat state "
-                f"dict, got {type(top).__name__} with keys {list(top)[:10] if isinstance(top, dict) else ''}"
+                f"dict, got {type(top).__name__} with keys "
+                f"{list(top)[:10] if isinstance(top, dict) else ''}"
             )
 
     def keys(self):
@@ -702,7 +712,7 @@ def detect(path: str, naming: str | None = None) -> Detected:
     return Detected(naming, weights, directory, container)
 
 
-# ------------------------------------------------------------------------------------ the table driver
+# --------------------------------------------------------------------------------- the table driver
 
 
 def _placeholder(shape, dtype=np.uint8):
@@ -744,7 +754,8 @@ _STACKED = (("params/vlm/vision/vision_model", "vision"), ("params/vlm/language_
 
 
 def nest(flat: Mapping[str, np.ndarray], cfg) -> dict:
-    """Flat unrolled leaves -> nested variables in `cfg`'s layout (layers stacked where it scans)."""
+    """Flat unrolled leaves -> nested variables in `cfg`'s layout
+    (layers stacked where it scans)."""
 
     tree = traverse_util.unflatten_dict({tuple(k.split("/")): v for k, v in flat.items()})
     for path, which in _STACKED:
@@ -763,7 +774,7 @@ def flatten(variables, cfg) -> dict[str, np.ndarray]:
 
     tree = meta.unbox(variables)
     tree = jax_tree_to_dict(tree)
-    for path, which in _STACKED:
+    for path, _which in _STACKED:
         node = tree
         keys = path.split("/")
         for k in keys[:-1]:
@@ -814,13 +825,15 @@ def from_torch(
     seed: int = 0,
     allow_non_finite: bool = False,
 ) -> ImportResult:
-    """Reads every source through its name map into evojax variables (strict; one error lists all problems).
+    """Reads every source through its name map into evojax variables
+    (strict; one error lists all problems).
 
-    Leaves that no source provides and that match an `allow_missing` pattern (fnmatch on the evojax path
-    with or without 'params/', or the torch name) get a fresh init from `seed`. Tensors are read one at a
-    time; arrays keep the source dtype unless `dtype` is given. A tensor with NaN or inf values is a
-    problem unless `allow_non_finite`; floating tensors whose dtype differs from the rest of their
-    source (a float16 tensor in a float32 file) are kept as read and listed in report['warnings'].
+    Leaves that no source provides and that match an `allow_missing` pattern
+    (fnmatch on the evojax path with or without 'params/', or the torch name) get a fresh init from
+    `seed`. Tensors are read one at a time; arrays keep the source dtype unless `dtype` is given. A
+    tensor with NaN or inf values is a problem unless `allow_non_finite`; floating tensors whose
+    dtype differs from the rest of their source (a float16 tensor in a float32 file) are kept as
+    read and listed in report['warnings'].
     """
     shapes = evojax_shapes(cfg)
     jshapes = {k: v[0] for k, v in shapes.items()}
@@ -963,7 +976,8 @@ def from_torch(
 
 
 def _dtype_outliers(where: str, dtypes: Mapping[str, str]) -> list[str]:
-    """A warning naming the floating tensors of one source whose dtype is not the source's usual one."""
+    """A warning naming the floating tensors of one source whose dtype is not the source's usual
+    one."""
     floats = {k: d for k, d in dtypes.items() if is_floating(_np_dtype(d))}
     if not floats:
         return []
@@ -1146,8 +1160,9 @@ def to_torch(
             out[k] = _cast(v, dtype or torch_dtypes.get(k))
     if naming == "reference" and cfg.use_depth and not any(matches(k, nm.ignored) for k in out):
         warnings.append(
-            "DA3 head / cam_enc / cam_dec tensors are not available (convert from a source that has "
-            "them, keeping unused tensors); the reference's strict load_state_dict needs them"
+            "DA3 head / cam_enc / cam_dec tensors are not available (convert from a source "
+            "that has them, keeping unused tensors); the reference's strict load_state_dict "
+            "needs them"
         )
     if key_order:
         pos = {k: i for i, k in enumerate(key_order)}

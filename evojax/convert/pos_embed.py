@@ -1,7 +1,8 @@
 """PyTorch-exact bicubic resampling of DA3's positional-embedding table.
 
-Depth-Anything-3 resizes its (1, 1 + M², D) `pos_embed` at every forward (`interpolate_pos_encoding`);
-evojax does it once, at conversion, to the grid in use (`formats.py`'s 'da3' rules).
+Depth-Anything-3 resizes its (1, 1 + M², D) `pos_embed` at every forward
+(`interpolate_pos_encoding`); evojax does it once, at conversion, to the grid in use
+(`formats.py`'s 'da3' rules).
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ def _fma(a: np.ndarray, b, c) -> np.ndarray:
 
 
 def _cubic_weights(t: np.ndarray) -> np.ndarray:
-    """Keys cubic convolution weights (..., 4) fp32 for taps floor-1..floor+2 at offset t (fp32), A = -0.75."""
+    """Keys cubic convolution weights (..., 4) fp32 for taps floor-1..floor+2 at offset t (fp32),
+    A = -0.75."""
     f = np.float32
     a = f(_CUBIC_A)
 
@@ -34,7 +36,8 @@ def _cubic_weights(t: np.ndarray) -> np.ndarray:
 
 
 def bicubic_matrix(n_in: int, n_out: int, scale_factor: float | None) -> np.ndarray:
-    """(n_out, n_in) matrix of torch `interpolate(mode='bicubic', align_corners=False)` along one axis.
+    """(n_out, n_in) matrix of torch `interpolate(mode='bicubic', align_corners=False)` along one
+    axis.
 
     With `scale_factor`, sources are src = (dst + 0.5) / scale_factor − 0.5 (PyTorch uses the given
     factor, not n_out/n_in); with None, the size ratio n_in/n_out. Taps are clamped to the border.
@@ -53,7 +56,8 @@ def bicubic_matrix(n_in: int, n_out: int, scale_factor: float | None) -> np.ndar
 
 
 def interpolate_pos_embed(pos_embed: np.ndarray, grid_out: int, offset: float = 0.1) -> np.ndarray:
-    """DA3 `interpolate_pos_encoding` for a square grid: (1, 1 + M², D) -> (1, 1 + grid_out², D) fp32.
+    """DA3 `interpolate_pos_encoding` for a square grid:
+    (1, 1 + M², D) -> (1, 1 + grid_out², D) fp32.
 
     Token 0 is kept; the M×M patch table is resized bicubically with scale_factor
     (grid_out + offset) / M on both axes (offset 0: plain size mode). Unchanged when M == grid_out.

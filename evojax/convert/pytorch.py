@@ -39,8 +39,8 @@ def convert(
 
     sources: paths (dirs or weight files); formats: one naming (or None: detect) per source.
     The model config: from a reference / lerobot source's config.json on top of `base_cfg` (default
-    `EvoDepthConfig.full()`, which fixes the VLM/DA3 sizes), else `base_cfg` itself. Tensors with NaN
-    or inf values fail the conversion unless `allow_non_finite`; dtype outliers are listed in
+    `EvoDepthConfig.full()`, which fixes the VLM/DA3 sizes), else `base_cfg` itself. Tensors with
+    NaN or inf values fail the conversion unless `allow_non_finite`; dtype outliers are listed in
     report['warnings'].
     """
     from evojax.convert import formats as F
@@ -87,7 +87,8 @@ def convert(
         opened.append((det, src))
     maps = []
     for det, src in opened:
-        hf_prefix = "model." if any(k.startswith("model.vision_tower.") for k in src.keys()) else ""
+        vision_keys = any(k.startswith("model.vision_tower.") for k in src.keys())  # noqa: SIM118
+        hf_prefix = "model." if vision_keys else ""
         maps.append((F.name_map(det.naming, cfg, hf_prefix=hf_prefix), src, hf_prefix))
     res = F.from_torch(
         [(nm, s) for nm, s, _ in maps],
@@ -103,8 +104,8 @@ def convert(
 
         cfg = _with_param_dtype(cfg, jnp.dtype(dtype).type)
     aside_naming = {}
-    for (det, src), (nm, _, _) in zip(opened, maps):
-        for k in src.keys():
+    for (det, src), (_nm, _, _) in zip(opened, maps):
+        for k in src.keys():  # noqa: SIM118
             if k in res.aside:
                 aside_naming[k] = det.naming
     conversion = {
@@ -195,12 +196,13 @@ def export(
 ) -> dict:
     """evojax checkpoint DIR `src` -> PyTorch directory `dst` in `naming`'s layout.
 
-    reference: container 'pt' (default) writes mp_rank_00_model_states.pt (DeepSpeed layout: 'module' plus
-    the other top-level keys, reused from the source when it was a DeepSpeed file), checkpoint.json;
-    'safetensors' writes model.safetensors. Both add config.json and norm_stats.json. Other namings
-    write model.safetensors (+ config.json where one is known). Returns {'files': [...], 'warnings': [...]}.
-    `trust_pickle`: read `deepspeed_meta.pt` with full unpickling (only for checkpoints you trust).
-    Parameters with NaN or inf values raise ConversionError unless `allow_non_finite`.
+    reference: container 'pt' (default) writes mp_rank_00_model_states.pt
+    (DeepSpeed layout: 'module' plus the other top-level keys, reused from the source when it was a
+    DeepSpeed file), checkpoint.json; 'safetensors' writes model.safetensors. Both add config.json
+    and norm_stats.json. Other namings write model.safetensors (+ config.json where one is known).
+    Returns {'files': [...], 'warnings': [...]}. `trust_pickle`: read `deepspeed_meta.pt` with full
+    unpickling (only for checkpoints you trust). Parameters with NaN or inf values raise
+    ConversionError unless `allow_non_finite`.
     """
     from evojax.convert import formats as F
     from evojax.convert import reference_config as RC

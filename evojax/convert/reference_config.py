@@ -1,13 +1,14 @@
-"""evojax `EvoDepthConfig` <-> the reference `config.json` (Evo-Depth / Evo-1 training dirs, lerobot Evo-1).
+"""evojax `EvoDepthConfig` <-> the reference `config.json`
+(Evo-Depth / Evo-1 training dirs, lerobot Evo-1).
 
 Reference (`Evo_depth.__init__`): keys absent from config.json take the model-code defaults
-(`REFERENCE_DEFAULTS`): horizon = config['action_horizon'] or config['horizon'] (16), per_action_dim 7,
-state_dim 7, embed_dim 896, hidden_dim 1024, state_hidden_dim 1024, num_heads 8, num_layers 8,
-dropout 0.0, num_inference_timesteps 50, num_categories 1, use_da3 False. The FF width is 4·embed_dim.
-The VLM/DA3 sizes are fixed by the hub models (InternVL3-1B, 14 LM layers; DA3-BASE), so they come
-from `base` (default `EvoDepthConfig.full()`).
-lerobot (`Evo1Config`): chunk_size 50, max_action_dim 24, max_state_dim 24, vlm_num_layers 14, dropout 0.0,
-num_inference_timesteps 32, the rest as above; no depth modules.
+(`REFERENCE_DEFAULTS`): horizon = config['action_horizon'] or config['horizon'] (16), per_action_dim
+7, state_dim 7, embed_dim 896, hidden_dim 1024, state_hidden_dim 1024, num_heads 8, num_layers 8,
+dropout 0.0, num_inference_timesteps 50, num_categories 1, use_da3 False. The FF width is
+4·embed_dim. The VLM/DA3 sizes are fixed by the hub models (InternVL3-1B, 14 LM layers; DA3-BASE),
+so they come from `base` (default `EvoDepthConfig.full()`).
+lerobot (`Evo1Config`): chunk_size 50, max_action_dim 24, max_state_dim 24, vlm_num_layers 14,
+dropout 0.0, num_inference_timesteps 32, the rest as above; no depth modules.
 """
 
 from __future__ import annotations
@@ -77,7 +78,8 @@ def _with_expert(base, *, use_depth: bool, lm_layers: int | None, steps: int, **
 
 
 def from_reference(ref: Mapping[str, Any], base=None, where: str = "config.json"):
-    """Evo-Depth / Evo-1 `config.json` (argparse dict + horizon, per_action_dim, action_dim) -> EvoDepthConfig."""
+    """Evo-Depth / Evo-1 `config.json`
+    (argparse dict + horizon, per_action_dim, action_dim) -> EvoDepthConfig."""
     if not isinstance(ref, Mapping):
         raise ValueError(f"{where}: expected a JSON object, got {type(ref).__name__}")
     base = _base(base)
@@ -113,11 +115,13 @@ def from_reference(ref: Mapping[str, Any], base=None, where: str = "config.json"
 
 
 def to_reference(cfg, base: Mapping[str, Any] | None = None) -> dict:
-    """EvoDepthConfig -> reference config.json dict (`base`'s other keys kept); explicit for every model key."""
+    """EvoDepthConfig -> reference config.json dict (`base`'s other keys kept);
+    explicit for every model key."""
     e = cfg.expert
     if e.ff_dim != 4 * e.embed_dim:
         raise ValueError(
-            f"expert.ff_dim {e.ff_dim} != 4 x embed_dim {e.embed_dim}: not expressible in the reference"
+            f"expert.ff_dim {e.ff_dim} != 4 x embed_dim {e.embed_dim}: not expressible in the "
+            "reference"
         )
     out = dict(base or {})
     out.pop("action_horizon", None)
