@@ -1,18 +1,20 @@
 """The reference's image augmentation on device, batched, deterministic given an RNG key.
 
 Reference (per view, independently): with p = 0.5
-    RandomResizedCrop(S, scale=(0.95, 1), ratio=(3/4, 4/3), bicubic) -> RandomRotation(+-5 deg, bicubic,
-    fill 0) -> ColorJitter(brightness 0.3, contrast 0.4, saturation 0.5, hue 0.08)
+    RandomResizedCrop(S, scale=(0.95, 1), ratio=(3/4, 4/3), bicubic) -> RandomRotation(+-5 deg,
+    bicubic, fill 0) -> ColorJitter(brightness 0.3, contrast 0.4, saturation 0.5, hue 0.08)
 else Resize((S, S), bicubic). Inputs there are PIL images, so we follow Pillow's uint8 semantics:
-- crop + resize: Pillow's BICUBIC resize (a = -0.5, 22-bit fixed-point weights, horizontal then vertical
-  pass, each rounded to uint8), bit-exact (integer weights split into 8-bit digits for fp32 matmuls).
+- crop + resize: Pillow's BICUBIC resize
+  (a = -0.5, 22-bit fixed-point weights, horizontal then vertical pass, each rounded to uint8),
+  bit-exact (integer weights split into 8-bit digits for fp32 matmuls).
 - rotation: Pillow's affine BICUBIC (a = -1 cubic on a 4x4 clamped neighbourhood, pixel centres at
   +0.5, samples outside the image -> fill 0, truncation to uint8) about the centre (W/2, H/2).
 - ColorJitter: the four ops in a random order (torchvision randperm(4)), factors brightness
   U(0.7, 1.3), contrast U(0.6, 1.4), saturation U(0.5, 1.5), hue U(-0.08, 0.08); each is Pillow's
   ImageEnhance blend(degenerate, img, f) = trunc(clip(d + f (img - d))), with degenerate black
   (brightness), the rounded mean of the L image (contrast), the L image (saturation, L = (19595 R +
-  38470 G + 7471 B + 2^15) >> 16); hue goes through Pillow's HSV and adds uint8(trunc(255 h)) mod 256.
+  38470 G + 7471 B + 2^15) >> 16); hue goes through Pillow's HSV and adds uint8(trunc(255 h)) mod
+  256.
 Unaugmented views are resized to S with Pillow bicubic (a no-op when already S x S).
 Random parameters come from jax.random, so values differ from torch's RNG but follow the same laws.
 """
@@ -80,7 +82,8 @@ def crop_params(key, h: int, w: int, scale, ratio, attempts: int = 10):
 
 
 def _pil_taps(in_size: int, out_size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pillow's resize taps (`evojax.models.preprocess.pil_taps`) packed: first tap (out,), int weights (out, K)."""
+    """Pillow's resize taps (`evojax.models.preprocess.pil_taps`) packed: first tap (out,),
+    int weights (out, K)."""
     taps = pil_taps(in_size, out_size)
     weights = np.zeros((out_size, max(len(w) for _, w in taps)), np.float64)
     for o, (_, w) in enumerate(taps):
@@ -90,7 +93,8 @@ def _pil_taps(in_size: int, out_size: int) -> tuple[np.ndarray, np.ndarray]:
 
 @functools.lru_cache(maxsize=16)
 def pil_tap_table(lmin: int, lmax: int, out_size: int) -> tuple[np.ndarray, np.ndarray]:
-    """For crop lengths lmin..lmax: first taps int32 (L, out) and integer weights fp32 (L, out, K)."""
+    """For crop lengths lmin..lmax: first taps int32 (L, out) and integer weights fp32
+    (L, out, K)."""
     per = [_pil_taps(n, out_size) for n in range(lmin, lmax + 1)]
     k = max(w.shape[1] for _, w in per)
     first = np.stack([f for f, _ in per])
@@ -113,9 +117,11 @@ def _min_crop_side(h: int, w: int, scale, ratio) -> tuple[int, int]:
 
 
 def crop_resize_matrix(start, length, in_size: int, out_size: int, lmin: int = 1) -> jax.Array:
-    """(out_size, in_size) Pillow integer weights K (fp32, |K| < 2^24) resizing x[start:start+length].
+    """(out_size, in_size) Pillow integer weights K (fp32, |K| < 2^24) resizing
+    x[start:start+length].
 
-    Resized = (K @ x + 2^21) >> 22, clipped to uint8 (Pillow's 22-bit fixed point); length in [lmin, in_size].
+    Resized = (K @ x + 2^21) >> 22, clipped to uint8 (Pillow's 22-bit fixed point);
+    length in [lmin, in_size].
     """
     first, weights = pil_tap_table(int(lmin), int(in_size), int(out_size))
     li = jnp.clip(length - lmin, 0, first.shape[0] - 1)
@@ -129,7 +135,8 @@ def crop_resize_matrix(start, length, in_size: int, out_size: int, lmin: int = 1
 
 
 def _pil_pass(x, k, spec: str):
-    """One exact Pillow pass: K split into 8-bit digits so every fp32 partial sum is an exact integer."""
+    """One exact Pillow pass: K split into 8-bit digits so every fp32 partial sum is an exact
+    integer."""
     hi = jax.lax.Precision.HIGHEST
     k2 = jnp.round(k / 65536.0)
     r = k - k2 * 65536.0
@@ -142,7 +149,8 @@ def _pil_pass(x, k, spec: str):
 
 
 def crop_resize(img, top, left, ch, cw, size: int, min_side: tuple[int, int] = (1, 1)):
-    """float (H, W, 3) uint8 values -> (size, size, 3): crop [top:top+ch, left:left+cw], Pillow bicubic.
+    """float (H, W, 3) uint8 values -> (size, size, 3): crop [top:top+ch, left:left+cw],
+    Pillow bicubic.
 
     min_side = the smallest (ch, cw) that can occur (sizes the weight tables).
     """
@@ -162,7 +170,8 @@ def _cubic_m1(v1, v2, v3, v4, d):
 
 
 def rotate(img, angle_deg):
-    """float (H, W, 3) uint8 values rotated counter-clockwise by angle_deg about (W/2, H/2), fill 0."""
+    """float (H, W, 3) uint8 values rotated counter-clockwise by angle_deg about (W/2, H/2),
+    fill 0."""
     h, w = img.shape[:2]
     theta = -jnp.deg2rad(angle_deg.astype(jnp.float32))
     a, b = jnp.cos(theta), jnp.sin(theta)
@@ -302,7 +311,8 @@ def augment_images(
 ) -> jax.Array:
     """uint8 (B, V, H, W, 3) -> uint8 (B, V, S, S, 3): each view augmented with probability cfg.p.
 
-    cfg.enabled False -> plain Pillow-bicubic resize to S (identity at S x S). Jit-able; deterministic in rng.
+    cfg.enabled False -> plain Pillow-bicubic resize to S (identity at S x S).
+    Jit-able; deterministic in rng.
     """
     images = jnp.asarray(images)
     if images.ndim != 5 or images.shape[-1] != 3 or images.dtype != jnp.uint8:

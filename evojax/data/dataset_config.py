@@ -164,7 +164,8 @@ def check_cameras(spec: DatasetSpec, cameras: list[str], allow_missing: bool = F
 
 
 def load_config(path: str | Path) -> DataConfig:
-    """Read and parse the dataset YAML at `path` (relative dataset paths: relative to the YAML's folder)."""
+    """Read and parse the dataset YAML at `path`
+    (relative dataset paths: relative to the YAML's folder)."""
     path = Path(path)
     try:
         raw = yaml.safe_load(path.read_text())

@@ -1,9 +1,9 @@
 """Read LeRobot datasets, layouts v2.x (v2.0/v2.1) and v3.0, with pyarrow and PyAV.
 
 - `LeRobotDataset(root)`: metadata (info.json, tasks, episodes), per-episode low-dimensional columns
-  from parquet (`read_episode_columns`), and camera frames (`frame`): mp4 videos decoded with PyAV by
-  seeking to the keyframe at or before the timestamp (not from the start), or images stored in the
-  parquet (HF `Image` struct {bytes, path}).
+  from parquet (`read_episode_columns`), and camera frames (`frame`): mp4 videos decoded with PyAV
+  by seeking to the keyframe at or before the timestamp (not from the start), or images stored in
+  the parquet (HF `Image` struct {bytes, path}).
 - v2.x: one parquet per episode (`data_path` template with episode_chunk/episode_index), one mp4 per
   camera per episode; video time = the row's timestamp.
 - v3.0: multi-episode parquet/mp4 files; meta/episodes/*.parquet gives each episode's files and its
@@ -76,7 +76,8 @@ def _read_jsonl(path: Path, what: str) -> list[dict]:
 
 
 def read_parquet(path: Path, columns: Sequence[str] | None, episode="-") -> pa.Table:
-    """pyarrow table of `columns`; a missing, corrupt or truncated file or a missing column -> DataError."""
+    """pyarrow table of `columns`;
+    a missing, corrupt or truncated file or a missing column -> DataError."""
     try:
         pf = pq.ParquetFile(path)
     except FileNotFoundError:
@@ -97,7 +98,8 @@ def read_parquet(path: Path, columns: Sequence[str] | None, episode="-") -> pa.T
 def column_to_numpy(
     col: pa.ChunkedArray | pa.Array, dim: int | None, path, episode, name
 ) -> np.ndarray:
-    """A scalar or (fixed-size) list column -> float/int numpy (N,) or (N, dim); nulls/bad lengths -> DataError."""
+    """A scalar or (fixed-size) list column -> float/int numpy (N,) or (N, dim);
+    nulls/bad lengths -> DataError."""
     arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
     if arr.null_count:
         raise DataError(path, episode, name, f"{arr.null_count} null values")
@@ -472,7 +474,8 @@ class LeRobotDataset:
     def frame(
         self, ep: Episode, key: str, row: int, timestamp: float, decoder: FrameDecoder
     ) -> np.ndarray:
-        """uint8 (H, W, 3) frame of camera `key` for episode row `row` (timestamp in episode seconds)."""
+        """uint8 (H, W, 3) frame of camera `key` for episode row `row`
+        (timestamp in episode seconds)."""
         if key in ep.videos:
             path, offset = ep.videos[key]
             return decoder.decode(path, offset + float(timestamp), ep.index, key)

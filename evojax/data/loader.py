@@ -1,5 +1,6 @@
-"""A grain pipeline over `SampleSource`: per-epoch seeded shuffle, per-host shards, workers, prefetch,
-checkpointable iterator state, numpy batches ready for `jax.make_array_from_process_local_data`.
+"""A grain pipeline over `SampleSource`: per-epoch seeded shuffle, per-host shards, workers,
+prefetch, checkpointable iterator state, numpy batches ready for
+`jax.make_array_from_process_local_data`.
 
 Order: epoch e uses permutation P_e = PCG64([seed, e]).permutation(num_samples) (identity without
 shuffle); host h of n takes P_e[h], P_e[h + n], ... (N // n each, so hosts stay in step and their
@@ -8,10 +9,10 @@ shards are disjoint); then map(sample) -> drop None (skipped bad samples) -> bat
 
 Batch (B = per-host batch_size): images uint8 (B, V, S, S, 3), image_mask bool (B, V), state float32
 (B, 24), state_mask bool (B, 24), actions float32 (B, H, 24), action_mask bool (B, H, 24),
-embodiment_id int32 (B,), index int32 (B,) (global sample indices), and either input_ids int32 (B, L) + attention_mask bool (B, L) (with a
-`prompt_builder`, tokenized in the workers) or prompt str (B,) (tokenize later with `tokenize_batch`).
-The iterator's `get_state()` is a JSON-serializable dict; `set_state` resumes exactly (same seed,
-shards, batch size and worker count).
+embodiment_id int32 (B,), index int32 (B,) (global sample indices), and either input_ids int32
+(B, L) + attention_mask bool (B, L) (with a `prompt_builder`, tokenized in the workers) or prompt
+str (B,) (tokenize later with `tokenize_batch`). The iterator's `get_state()` is a JSON-serializable
+dict; `set_state` resumes exactly (same seed, shards, batch size and worker count).
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ log = logging.getLogger(__name__)
 
 
 class EpochShardIndices(grain.MapDataset):
-    """Sample indices for host `shard_index` of `shard_count`, epoch after epoch (len: all epochs)."""
+    """Sample indices for host `shard_index` of `shard_count`,
+    epoch after epoch (len: all epochs)."""
 
     def __init__(
         self,
@@ -65,7 +67,7 @@ class EpochShardIndices(grain.MapDataset):
     def __len__(self) -> int:
         return sys.maxsize if self.num_epochs is None else self.per_epoch * int(self.num_epochs)
 
-    @functools.lru_cache(maxsize=2)
+    @functools.lru_cache(maxsize=2)  # noqa: B019
     def permutation(self, epoch: int) -> np.ndarray:
         if not self.shuffle:
             return np.arange(self.num_samples)
@@ -95,7 +97,8 @@ def collate(samples: Sequence[dict]) -> dict[str, np.ndarray]:
 
 
 def tokenize_batch(batch: dict, prompt_builder) -> dict:
-    """Replace batch["prompt"] by input_ids (B, L) int32 and attention_mask (B, L) bool (PromptBuilder)."""
+    """Replace batch["prompt"] by input_ids (B, L) int32 and attention_mask (B, L) bool
+    (PromptBuilder)."""
     batch = dict(batch)
     prompts = [str(p) for p in batch.pop("prompt")]
     batch.update(prompt_builder.encode(prompts, batch["image_mask"]))
@@ -141,7 +144,8 @@ class LoaderIterator:
 
 
 class Loader:
-    """Batches of `source` for one host. `iter(loader)` -> LoaderIterator (fresh, from the start)."""
+    """Batches of `source` for one host.
+    `iter(loader)` -> LoaderIterator (fresh, from the start)."""
 
     def __init__(
         self,
@@ -171,8 +175,8 @@ class Loader:
             num_epochs=num_epochs,
         )
         ds = self.indices.map(_Sample(source))
-        # `prefetch` counts batches: the read buffer holds that many batches of samples (at least one per
-        # thread), so all `num_threads` threads keep reading.
+        # `prefetch` counts batches: the read buffer holds that many batches of samples
+        # (at least one per thread), so all `num_threads` threads keep reading.
         read_buffer = max(int(num_threads), max(1, prefetch) * self.batch_size)
         ds = ds.to_iter_dataset(
             grain.ReadOptions(num_threads=max(1, num_threads), prefetch_buffer_size=read_buffer)
@@ -192,7 +196,8 @@ class Loader:
 
     @property
     def bad_episodes(self) -> list[tuple[str, int, str]]:
-        """(dataset path, episode index, error) of episodes skipped at indexing (skip_bad_episodes)."""
+        """(dataset path, episode index, error) of episodes skipped at indexing
+        (skip_bad_episodes)."""
         return self.source.bad_episodes
 
     @property
@@ -209,10 +214,12 @@ def host_shard() -> tuple[int, int]:
 
 
 class TrainingLoader:
-    """The trainer's data source: an endless iterator of model-ready batches with get_state/set_state.
+    """The trainer's data source: an endless iterator of model-ready batches with
+    get_state/set_state.
 
-    `batch(i)` = the i-th batch of the single-process order (for shape/cost probing; with workers the
-    iterated order interleaves workers). `norm_stats` and `bad_episodes` are exposed for checkpoints/logs.
+    `batch(i)` = the i-th batch of the single-process order
+    (for shape/cost probing; with workers the iterated order interleaves workers). `norm_stats` and
+    `bad_episodes` are exposed for checkpoints/logs.
     """
 
     def __init__(self, loader: Loader, norm_stats: dict, prompt_builder):

@@ -1,12 +1,17 @@
-"""State/action normalization with the reference's formulas, padding with masks, norm_stats.json I/O.
+"""State/action normalization with the reference's formulas, padding with masks,
+norm_stats.json I/O.
 
-bounds:      x_hat = clip(2 (x - min) / (max - min + 1e-8) - 1, -1, 1); inverse (x_hat + 1)/2 (max - min + 1e-8) + min
+bounds:      x_hat = clip(2 (x - min) / (max - min + 1e-8) - 1, -1, 1);
+             inverse (x_hat + 1)/2 (max - min + 1e-8) + min
 bounds_q99:  the same with q01/q99
-normal:      x_hat = (x - mean) / (std + 1e-8);                          inverse x_hat (std + 1e-8) + mean
-Stats are at native (unpadded) length; padding to 24 dims happens AFTER normalization (zeros, mask False).
+normal:      x_hat = (x - mean) / (std + 1e-8);
+             inverse x_hat (std + 1e-8) + mean
+Stats are at native (unpadded) length;
+padding to 24 dims happens AFTER normalization (zeros, mask False).
 
-norm_stats.json, the reference's layout: {embodiment: {"observation.state": {"min": [...], "max": [...], ...},
-"action": {...}}}; we also store mean, std, q01, q99 and count beside min/max.
+norm_stats.json, the reference's layout:
+{embodiment: {"observation.state": {"min": [...], "max": [...], ...}, "action": {...}}}; we also
+store mean, std, q01, q99 and count beside min/max.
 """
 
 from __future__ import annotations
@@ -50,7 +55,8 @@ def normalize(x, stats: Mapping, kind: str = "bounds", what: str = "x", xp=np):
 
 
 def unnormalize(y, stats: Mapping, kind: str = "bounds", what: str = "x", xp=np):
-    """Inverse of `normalize` on (..., D) (xp = numpy or jax.numpy); padded dims must be sliced off first."""
+    """Inverse of `normalize` on (..., D) (xp = numpy or jax.numpy);
+    padded dims must be sliced off first."""
     y = xp.asarray(y, xp.float32)
     d = y.shape[-1]
     if kind in _BOUNDS:
@@ -66,7 +72,8 @@ def unnormalize(y, stats: Mapping, kind: str = "bounds", what: str = "x", xp=np)
 
 
 def select_embodiment(stats: Mapping, key: str | None = None) -> tuple[str, Mapping]:
-    """norm_stats {embodiment: {...}} -> (key, its stats): `key`, or the only embodiment when None."""
+    """norm_stats {embodiment: {...}} -> (key, its stats): `key`,
+    or the only embodiment when None."""
     if key is None:
         if len(stats) != 1:
             raise ValueError(
@@ -79,7 +86,8 @@ def select_embodiment(stats: Mapping, key: str | None = None) -> tuple[str, Mapp
 
 
 def pad_last(x: np.ndarray, dim: int, what: str = "x") -> tuple[np.ndarray, np.ndarray]:
-    """(..., d) -> zero-padded float32 (..., dim) and bool mask (..., dim) True on the d native dims."""
+    """(..., d) -> zero-padded float32 (..., dim) and bool mask (..., dim) True on the d native
+    dims."""
     x = np.asarray(x, np.float32)
     d = x.shape[-1]
     if d > dim:

@@ -1,9 +1,10 @@
 """The Evo-Depth prompt, tokenized in batches.
 
-Reference string: "Image-1: <image>\\nImage-2: <image>\\n...Image-V: <image>\\n" + instruction.strip(),
-each <image> = <img> + <IMG_CONTEXT> x tokens_per_image + </img>; no BOS, no chat template,
-right-padded with <|endoftext|> to max_length. Special tokens split the text, so the constant image
-prefix (up to the last </img>) is tokenized once and "\\n" + instruction separately.
+Reference string: "Image-1: <image>\\nImage-2: <image>\\n...Image-V: <image>\\n"
++ instruction.strip(), each <image> = <img> + <IMG_CONTEXT> x tokens_per_image + </img>; no BOS,
+no chat template, right-padded with <|endoftext|> to max_length. Special tokens split the text, so
+the constant image prefix (up to the last </img>) is tokenized once and "\\n" + instruction
+separately.
 """
 
 from __future__ import annotations
@@ -44,10 +45,11 @@ def prompt_text(instruction: str, num_views: int = 3, tokens_per_image: int = 25
 class PromptBuilder:
     """Batched prompt tokenization with a cached image prefix.
 
-    `encode(instructions)` -> {"input_ids": int32 (B, max_length), "attention_mask": bool (B, max_length)}.
-    For V=3, T=256 the prefix is 791 tokens (0..790) and "\\n" sits at 791, leaving 232
-    instruction tokens at 792..1023. An empty instruction gives the prefix and "\\n" (the reference's
-    prompt for a sample without a task); `strict=True` makes empty instructions raise instead.
+    `encode(instructions)` -> {"input_ids": int32 (B, max_length), "attention_mask": bool (B,
+    max_length)}. For V=3, T=256 the prefix is 791 tokens (0..790) and "\\n" sits at 791, leaving
+    232 instruction tokens at 792..1023. An empty instruction gives the prefix and "\\n"
+    (the reference's prompt for a sample without a task);
+    `strict=True` makes empty instructions raise instead.
     """
 
     def __init__(
@@ -144,12 +146,13 @@ class PromptBuilder:
     def encode(
         self, instructions: Sequence[str], image_masks: np.ndarray | None = None
     ) -> dict[str, np.ndarray]:
-        """Tokenize B instructions -> input_ids int32 (B, L) and attention_mask bool (B, L), L = max_length.
+        """Tokenize B instructions -> input_ids int32 (B, L) and attention_mask bool (B, L),
+        L = max_length.
 
         `image_masks` (B, V) bool, optional: views with False get attention_mask 0 over their
-        IMG_CONTEXT tokens only (their <img>, </img> and "Image-k: " stay visible), as the reference.
-        Instructions are stripped; empty ones raise only with `strict`; overlong ones are truncated
-        with a warning.
+        IMG_CONTEXT tokens only (their <img>, </img> and "Image-k: " stay visible), as the
+        reference. Instructions are stripped; empty ones raise only with `strict`; overlong ones are
+        truncated with a warning.
         """
         if (
             isinstance(instructions, str)
@@ -157,7 +160,8 @@ class PromptBuilder:
             or len(instructions) == 0
         ):
             raise ValueError(
-                f"instructions: expected a non-empty sequence of str, got {type(instructions).__name__}"
+                "instructions: expected a non-empty sequence of str, got "
+                f"{type(instructions).__name__}"
             )
         stripped = []
         for i, s in enumerate(instructions):

@@ -2,7 +2,8 @@
 
 Episode of N rows -> N + 1 windows i = 0..N (the reference appends H copies of the last row):
   state   = row min(i, N-1);  actions = rows min(i..i+H-1, N-1) (the end repeats the last action,
-  which stays unmasked);  prompt = task of row min(i, N-1)'s task_index;  frame time = its timestamp.
+  which stays unmasked);  prompt = task of row min(i, N-1)'s task_index;
+  frame time = its timestamp.
 Views: the dataset's view_map cameras in order (each must exist in the dataset unless
 allow_missing_cameras; a camera the dataset lacks is skipped and later views shift forward); real
 views first, then black views; image_mask = [True]*n_real + [False]*rest.
@@ -48,7 +49,8 @@ class _Ep:
 
 
 class SampleSource:
-    """Random-access windows over every dataset of a config (grain-compatible: __len__, __getitem__).
+    """Random-access windows over every dataset of a config
+    (grain-compatible: __len__, __getitem__).
 
     Bad episodes (unreadable or missing parquet columns or files, dims above the maximum, fewer rows
     than the metadata says, non-finite values, state/action outside the dataset's recorded stats
@@ -271,8 +273,8 @@ class SampleSource:
     def images(self, j: int, row: int) -> tuple[np.ndarray, np.ndarray]:
         """uint8 (V, S, S, 3) views and bool (V,) mask of indexed episode j at `row`.
 
-        With `cache_frames` every episode's frames are decoded once and kept in memory (small datasets:
-        N x V x S x S x 3 bytes), so later epochs do no video decoding."""
+        With `cache_frames` every episode's frames are decoded once and kept in memory
+        (small datasets: N x V x S x S x 3 bytes), so later epochs do no video decoding."""
         e = self.episodes[j]
         spec, ds = self.datasets[e.ds]
         frames = [self._frame(j, key, row) for key in spec.views if ds.camera_available(key)]

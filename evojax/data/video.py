@@ -1,9 +1,10 @@
-"""PyAV video access for LeRobot datasets (no pyarrow needed): keyframe-seeking single-frame decoding,
-probing and encoding.
+"""PyAV video access for LeRobot datasets (no pyarrow needed): keyframe-seeking single-frame
+decoding, probing and encoding.
 
-`FrameDecoder.decode(path, t)` seeks to the keyframe at or before t (not the file start), feeds packets
-to the decoder until the packet shown at t, drains the decoder's delay, and returns that frame as RGB
-uint8; works with B-frames (display order != decode order) and any codec PyAV decodes (H.264, AV1, ...).
+`FrameDecoder.decode(path, t)` seeks to the keyframe at or before t (not the file start), feeds
+packets to the decoder until the packet shown at t, drains the decoder's delay, and returns that
+frame as RGB uint8; works with B-frames (display order != decode order) and any codec PyAV decodes
+(H.264, AV1, ...).
 """
 
 from __future__ import annotations
@@ -42,9 +43,10 @@ class DataError(ValueError):
 class FrameDecoder:
     """PyAV single-frame decoding with an LRU of open containers (one per worker process).
 
-    `decode(path, t)` seeks to the keyframe at or before t, decodes forward up to the packet shown at t
-    (then drains the decoder's delay) and returns the first frame whose time is >= t - tolerance_s,
-    which must lie within tolerance_s of t. Not thread-safe: use one per thread.
+    `decode(path, t)` seeks to the keyframe at or before t, decodes forward up to the packet shown
+    at t (then drains the decoder's delay) and returns the first frame whose time
+    is >= t - tolerance_s, which must lie within tolerance_s of t.
+    Not thread-safe: use one per thread.
     """
 
     def __init__(self, max_open: int = 16, tolerance_s: float = 1e-4):

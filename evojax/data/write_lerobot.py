@@ -1,7 +1,8 @@
-"""Write LeRobot datasets (v3.0, and v2.1 for tests) from numpy episodes, with pyarrow and PyAV only.
+"""Write LeRobot datasets (v3.0, and v2.1 for tests) from numpy episodes,
+with pyarrow and PyAV only.
 
-An episode is a dict: "task" (str), "observation.state" float (N, Ds), "action" float (N, Da), and one
-uint8 (N, H, W, 3) array per camera key ("observation.images.<name>"). Camera keys listed in
+An episode is a dict: "task" (str), "observation.state" float (N, Ds), "action" float (N, Da), and
+one uint8 (N, H, W, 3) array per camera key ("observation.images.<name>"). Camera keys listed in
 `video_keys` are encoded to mp4; the others are stored in the data parquet as PNG bytes
 (the HF `Image` struct {bytes, path}), as LeRobot does for `dtype: image` features.
 
@@ -120,7 +121,8 @@ def _png(img: np.ndarray) -> dict:
 
 
 def _pngs(images: Sequence[np.ndarray]) -> list[dict]:
-    """`_png` of each (H, W, 3) image, in order; encoded in threads (PIL's zlib encoder releases the GIL)."""
+    """`_png` of each (H, W, 3) image, in order; encoded in threads
+    (PIL's zlib encoder releases the GIL)."""
     workers = min(len(images), os.cpu_count() or 1, 16)
     if workers <= 1:
         return [_png(img) for img in images]
@@ -187,7 +189,8 @@ def _write_json(path: Path, obj) -> None:
 
 
 def _tasks_table(tasks: dict[str, int]) -> pa.Table:
-    """meta/tasks.parquet as pandas writes DataFrame({"task_index"}, index=Index(tasks, name="task"))."""
+    """meta/tasks.parquet as pandas writes
+    DataFrame({"task_index"}, index=Index(tasks, name="task"))."""
     table = pa.table(
         {
             "task_index": pa.array(list(tasks.values()), pa.int64()),
@@ -342,7 +345,8 @@ def write_lerobot_v21(
     gop: int = 2,
     crf: int = 18,
 ) -> Path:
-    """Write a LeRobot v2.1 dataset (one parquet and one mp4 per camera per episode). Returns the root."""
+    """Write a LeRobot v2.1 dataset (one parquet and one mp4 per camera per episode).
+    Returns the root."""
     root = Path(root)
     cams, shapes = _check_episodes(episodes)
     video_keys = list(cams if video_keys is None else video_keys)
@@ -400,7 +404,8 @@ def write_lerobot_v21(
 
 
 def color_frames(values: np.ndarray, hw: tuple[int, int] = (32, 32)) -> np.ndarray:
-    """Uniform test frames identifying integers v (T,) in [0, 127]: RGB = (2v, v, 255 - 2v), uint8 (T, H, W, 3).
+    """Uniform test frames identifying integers v (T,) in [0, 127]: RGB = (2v, v, 255 - 2v),
+    uint8 (T, H, W, 3).
 
     Uniform colours survive yuv420p encoding to within a few levels; `frame_value` inverts it.
     """
