@@ -1,4 +1,5 @@
-"""MJX tabletop task suite: scenes, pure-functional envs, tasks/experts, a pure-JAX ray-casting renderer.
+"""MJX tabletop task suite: scenes, pure-functional envs, tasks/experts,
+a pure-JAX ray-casting renderer.
 
 env = make("place_orange_in_box", variant="default", image_size=64)
 s = env.reset(key); s = env.step(s, action); obs = env.observe(s)   # one env, jit/vmap as you like
@@ -7,10 +8,18 @@ benv = BatchEnv(env); bs = benv.reset(key, 8); bs = benv.step(bs, actions)  # au
 
 from evojax.xla_flags import use_cpu_mjx_flags
 
-use_cpu_mjx_flags()  # read when jax's CPU backend starts, i.e. still in time unless jax has already computed
+# read when jax's CPU backend starts, i.e. still in time unless jax has already computed
+use_cpu_mjx_flags()
 
-from evojax.envs.core import ACTION_SCALE, BatchEnv, BatchState, State, TabletopEnv, rollout_expert
-from evojax.envs.tasks import TASKS, VARIANTS
+from evojax.envs.core import (  # noqa: E402
+    ACTION_SCALE,
+    BatchEnv,
+    BatchState,
+    State,
+    TabletopEnv,
+    rollout_expert,
+)
+from evojax.envs.tasks import TASKS, VARIANTS  # noqa: E402
 
 
 def registry() -> list[str]:

@@ -4,7 +4,8 @@ and success predicates (`tasks`)."""
 import math
 
 ACTION_SCALE = 0.01  # m per env step at |a| = 1
-YAW_SCALE = 0.05  # rad per env step at |dyaw| = 1 (yaw=True envs): about 2.9 deg, a quarter turn in 32 steps
+# rad per env step at |dyaw| = 1 (yaw=True envs): about 2.9 deg, a quarter turn in 32 steps
+YAW_SCALE = 0.05
 YAW_LIMIT = math.pi / 2  # the commanded hand yaw stays in [-YAW_LIMIT, YAW_LIMIT] rad
 N_SUBSTEPS = 4  # physics steps per env step (dt 5 ms -> 20 ms per env step, 50 Hz control)
 CONTROL_HZ = 50

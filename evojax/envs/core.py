@@ -1,12 +1,14 @@
-"""Pure-functional tabletop env on MJX: `reset(rng) -> State`, `step(state, action) -> State`, `observe(state)`.
+"""Pure-functional tabletop env on MJX: `reset(rng) -> State`,
+`step(state, action) -> State`, `observe(state)`.
 
-Control follows Meta-World: action (4,) in [-1, 1]; `mocap_pos += a[:3] * ACTION_SCALE` (clipped to the
-workspace), the hand follows through a weld; a[3] = +1 closes, -1 opens the two position-actuated fingers.
+Control follows Meta-World: action (4,) in [-1, 1]; `mocap_pos += a[:3] * ACTION_SCALE`
+(clipped to the workspace), the hand follows through a weld; a[3] = +1 closes, -1 opens the two
+position-actuated fingers.
 
-With `yaw=True` (`envs.make(name, yaw=True)`) the action is (5,) = [dx, dy, dz, dyaw, grip]: the hand mocap's
-yaw (rotation about world z) changes by a[3] * YAW_SCALE rad per env step, clipped to [-YAW_LIMIT, YAW_LIMIT],
-and the state vector is (5,) = [hand xyz, hand yaw, gripper opening]. `env.action_dim` / `env.state_dim`
-give 4 or 5.
+With `yaw=True` (`envs.make(name, yaw=True)`) the action is (5,) = [dx, dy, dz, dyaw, grip]: the
+hand mocap's yaw (rotation about world z) changes by a[3] * YAW_SCALE rad per env step, clipped to
+[-YAW_LIMIT, YAW_LIMIT], and the state vector is (5,) = [hand xyz, hand yaw, gripper opening].
+`env.action_dim` / `env.state_dim` give 4 or 5.
 """
 
 from __future__ import annotations
@@ -27,28 +29,32 @@ from evojax.envs import scene as sc
 from evojax.envs.control import ACTION_SCALE, N_LATCH, N_SUBSTEPS, YAW_LIMIT, YAW_SCALE
 
 # jaxlib's CPU LAPACK kernels (0.10.x) split a batched call over XLA's intra-op thread pool once
-# batch * cost_per_matrix >= 2e5 FLOP (Cholesky: n^3 / 3) and then block a pool thread until the pieces
-# finish. MJX's step has several independent Choleskys (mass matrix, Newton solver, implicitfast); when
-# as many of them as the pool has threads run at once, every pool thread waits on work queued behind
-# it: a deadlock (all threads idle in futex waits). vmap(step) therefore runs the physics in chunks
-# small enough that no LAPACK call takes the parallel path (see `lapack_safe_chunk`).
+# batch * cost_per_matrix >= 2e5 FLOP (Cholesky: n^3 / 3) and then block a pool thread until the
+# pieces finish. MJX's step has several independent Choleskys
+# (mass matrix, Newton solver, implicitfast); when as many of them as the pool has threads run at
+# once, every pool thread waits on work queued behind it: a deadlock
+# (all threads idle in futex waits). vmap(step) therefore runs the physics in chunks small enough
+# that no LAPACK call takes the parallel path (see `lapack_safe_chunk`).
 LAPACK_MIN_PARALLEL_WORK = 200_000
 
 
 def lapack_safe_chunk(nv: int) -> int:
-    """Most envs one vmapped MJX call may batch on CPU without jaxlib splitting a LAPACK call over threads.
+    """Most envs one vmapped MJX call may batch on CPU without jaxlib splitting a LAPACK call over
+    threads.
 
-    The largest per-env LAPACK calls of mjx.step are the (nv, nv) Cholesky factorisations (n^3 / 3 FLOP in
-    jaxlib's estimate) and the (nv, 1) triangular solves (n^2)."""
+    The largest per-env LAPACK calls of mjx.step are the (nv, nv) Cholesky factorisations
+    (n^3 / 3 FLOP in jaxlib's estimate) and the (nv, 1) triangular solves (n^2)."""
     cost = max(nv**3 // 3, nv**2, 1)
     return max(1, (LAPACK_MIN_PARALLEL_WORK - 1) // cost)
 
 
 def _chunked_vmap(fn: Callable, chunk: int) -> Callable:
-    """fn on one env, with a vmap rule that runs at most `chunk` envs per vmapped call on the CPU backend.
+    """fn on one env, with a vmap rule that runs at most `chunk` envs per vmapped call on the CPU
+    backend.
 
-    B > chunk envs run as ceil(B / chunk) equal chunks (the last env repeated as padding) in a lax.map;
-    on other backends, or when B <= chunk, vmap(fn) is plain vmap (same program as without the wrapper)."""
+    B > chunk envs run as ceil(B / chunk) equal chunks (the last env repeated as padding) in a
+    lax.map; on other backends, or when B <= chunk, vmap(fn) is plain vmap
+    (same program as without the wrapper)."""
     f = jax.custom_batching.custom_vmap(fn)
 
     @f.def_vmap
@@ -78,7 +84,8 @@ def _chunked_vmap(fn: Callable, chunk: int) -> Callable:
 
 
 def quat_yaw(q: jax.Array) -> jax.Array:
-    """() rotation about world z (rad, in (-pi, pi]) of a unit quaternion (w, x, y, z): the heading of its x axis."""
+    """() rotation about world z (rad, in (-pi, pi]) of a unit quaternion (w, x, y, z):
+    the heading of its x axis."""
     w, x, y, z = q[0], q[1], q[2], q[3]
     return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
@@ -104,8 +111,9 @@ class State:
 class TabletopEnv:
     """A task in a scene. `task` (evojax.envs.tasks.Task) provides layout, success and expert.
 
-    yaw: False (default) -> action (4,) = [dx, dy, dz, grip], state (4,) = [hand xyz, opening]; True ->
-    action (5,) = [dx, dy, dz, dyaw, grip], state (5,) = [hand xyz, hand yaw, opening] (see the module doc)."""
+    yaw: False (default) -> action (4,) = [dx, dy, dz, grip], state (4,) = [hand xyz, opening];
+    True -> action (5,) = [dx, dy, dz, dyaw, grip],
+    state (5,) = [hand xyz, hand yaw, opening] (see the module doc)."""
 
     def __init__(
         self,
@@ -175,7 +183,7 @@ class TabletopEnv:
         self.image_size = image_size
         self.renderer = rd.Renderer(m, height=image_size, width=image_size, shadows=shadows)
 
-    # ----------------------------------------------------------------- accessors (work on one env's mjx.Data)
+    # ------------------------------------------------------- accessors (work on one env's mjx.Data)
     def obj_pos(self, data, name) -> jax.Array:
         """(3,) object centre."""
         a = self.obj_qadr[name]
@@ -212,7 +220,8 @@ class TabletopEnv:
 
     # ----------------------------------------------------------------- API
     def initial_pose(self, rng: jax.Array):
-        """Layout of a new episode: (qpos (nq,), mocap_pos (nmocap, 3), layout dict) from task.sample.
+        """Layout of a new episode: (qpos (nq,), mocap_pos (nmocap, 3), layout dict) from
+        task.sample.
 
         The hand starts level with yaw 0 (identity quaternion); `reset` also sets the hand mocap's
         quaternion to identity, so a yaw=True env starts every episode at yaw 0."""
@@ -235,7 +244,8 @@ class TabletopEnv:
         return qpos, mocap, lay
 
     def reset_mj(self, rng: jax.Array) -> mujoco.MjData:
-        """The layout `reset(rng)` makes, as C MuJoCo data after mj_forward (for reference renders, tests)."""
+        """The layout `reset(rng)` makes, as C MuJoCo data after mj_forward
+        (for reference renders, tests)."""
         qpos, mocap, _ = self.initial_pose(jax.random.split(rng)[1])
         d = mujoco.MjData(self.mj_model)
         d.qpos[:], d.mocap_pos[:] = np.asarray(qpos), np.asarray(mocap)
@@ -244,7 +254,8 @@ class TabletopEnv:
         return d
 
     def reset(self, rng: jax.Array) -> State:
-        """One env. rng: key. Layout from task.sample(env, rng) -> dict(obj_pos {name: (3,)}, fix_pos, hand, ...)."""
+        """One env. rng: key. Layout from
+        task.sample(env, rng) -> dict(obj_pos {name: (3,)}, fix_pos, hand, ...)."""
         rng, k = jax.random.split(rng)
         qpos, mocap, lay = self.initial_pose(k)
         d = self._data0
@@ -256,8 +267,8 @@ class TabletopEnv:
             ctrl=jnp.full_like(d.ctrl, sc.FINGER_MAX),
             act=jnp.zeros_like(d.act),
         )
-        # positions only (geoms, cameras) for observe/success; mjx.step recomputes the rest. Much cheaper to
-        # compile than mjx.forward, which matters because BatchEnv.step contains a reset.
+        # positions only (geoms, cameras) for observe/success; mjx.step recomputes the rest. Much
+        # cheaper to compile than mjx.forward, which matters because BatchEnv.step contains a reset.
         d = mjx.camlight(self.model, mjx.com_pos(self.model, mjx.kinematics(self.model, d)))
         params = dict(lay.get("params", {}))
         params["instruction"] = jnp.asarray(lay["instruction"], jnp.int32)
@@ -273,7 +284,8 @@ class TabletopEnv:
         )
 
     def step(self, state: State, action: jax.Array) -> State:
-        """One env, action (env.action_dim,): [dx, dy, dz, grip], or [dx, dy, dz, dyaw, grip] if yaw."""
+        """One env, action (env.action_dim,): [dx, dy, dz, grip],
+        or [dx, dy, dz, dyaw, grip] if yaw."""
         a = jnp.clip(action, -1.0, 1.0)
         d = state.data
         target = jnp.clip(d.mocap_pos[0] + a[:3] * ACTION_SCALE, sc.WORKSPACE_LO, sc.WORKSPACE_HI)
@@ -296,7 +308,8 @@ class TabletopEnv:
         )
 
     def state_vector(self, data) -> jax.Array:
-        """(env.state_dim,): hand xyz + gripper opening, or hand xyz + hand yaw + gripper opening if yaw."""
+        """(env.state_dim,): hand xyz + gripper opening,
+        or hand xyz + hand yaw + gripper opening if yaw."""
         if self.yaw:
             return jnp.concatenate(
                 [self.hand_pos(data), self.hand_yaw(data)[None], self.gripper_opening(data)[None]]
@@ -308,7 +321,8 @@ class TabletopEnv:
         return self.renderer.render_cameras(data, self.cam_ids, segmentation=segmentation)
 
     def observe(self, state: State) -> dict:
-        """{'images': (V, H, W, 3) uint8, 'state': (state_dim,), 'instruction': () int32 index into self.instructions}."""
+        """{'images': (V, H, W, 3) uint8, 'state': (state_dim,), 'instruction': () int32 index into
+        self.instructions}."""
         return {
             "images": self.render(state.data),
             "state": self.state_vector(state.data),
@@ -319,8 +333,9 @@ class TabletopEnv:
         return self.instructions[int(idx)]
 
     def expert(self, state: State, carry: dict) -> tuple[jax.Array, dict]:
-        """Scripted expert for one env: (action (action_dim,), carry). The task experts give (4,) actions;
-        with yaw the inserted dyaw steers the commanded yaw back to 0 (it stays 0 from the reset)."""
+        """Scripted expert for one env: (action (action_dim,), carry). The task experts give (4,)
+        actions; with yaw the inserted dyaw steers the commanded yaw back to 0
+        (it stays 0 from the reset)."""
         a, carry = self.task.expert(self, state, carry)
         if self.yaw:
             dyaw = jnp.clip((0.0 - self.mocap_yaw(state.data)) / YAW_SCALE, -1.0, 1.0)
@@ -348,7 +363,8 @@ class BatchEnv:
     """vmapped env with auto-reset on done and episode statistics. All methods are jitted."""
 
     def __init__(self, env: TabletopEnv, render_chunk: int = 64):
-        """render_chunk: envs rendered at once by `observe` (lax.map over chunks bounds ray-cast memory)."""
+        """render_chunk: envs rendered at once by `observe`
+        (lax.map over chunks bounds ray-cast memory)."""
         self.env = env
         self.reset = jax.jit(self._reset, static_argnums=1)
         self.step = jax.jit(self._step)
@@ -370,7 +386,8 @@ class BatchEnv:
         )
 
     def _step(self, bs: BatchState, action: jax.Array) -> BatchState:
-        """action (B, env.action_dim). Envs that finish are reset (new layout from their own rng) in the same call."""
+        """action (B, env.action_dim).
+        Envs that finish are reset (new layout from their own rng) in the same call."""
         s = jax.vmap(self.env.step)(bs.env, action)
         ret = bs.ep_return + s.reward
         length = bs.ep_length + 1
@@ -406,13 +423,15 @@ def rollout_expert(
 ):
     """Run B episodes (no auto-reset) of the expert (or `policy(state, carry, key) -> (a, carry)`).
 
-    random_mask (B,) bool: those envs take uniform random actions in [-1, 1]^action_dim instead (same compiled fn).
-    action_noise: std of Gaussian noise added to the executed motion dims (all but the gripper) while the
-    trajectory records the expert's own action -- noise injection (DART, Laskey et al. 2017): the closed-loop
-    expert corrects the perturbation, so the demonstrations show recoveries from near-miss states.
-    Returns (final State batch, success_any (B,) bool, first success step (B,), trajectory or None), where the
-    trajectory holds 'state' (T, B, env.state_dim), 'action' (T, B, env.action_dim) and 'data' leaves needed
-    for rendering.
+    random_mask (B,) bool: those envs take uniform random actions in [-1, 1]^action_dim instead
+    (same compiled fn).
+    action_noise: std of Gaussian noise added to the executed motion dims (all but the gripper)
+    while the trajectory records the expert's own action -- noise injection
+    (DART, Laskey et al. 2017): the closed-loop expert corrects the perturbation, so the
+    demonstrations show recoveries from near-miss states. Returns
+    (final State batch, success_any (B,) bool, first success step (B,), trajectory or None), where
+    the trajectory holds 'state' (T, B, env.state_dim), 'action' (T, B, env.action_dim) and 'data'
+    leaves needed for rendering.
     """
     steps = steps or env.max_steps
     if not action_noise >= 0.0:

@@ -1,4 +1,5 @@
-"""Pictures for the docs: every task (both cameras) and the evaluation variants, from the pure-JAX renderer.
+"""Pictures for the docs: every task (both cameras) and the evaluation variants,
+from the pure-JAX renderer.
 
 python -m evojax.envs.gallery docs/img --size 160
 """
@@ -16,7 +17,8 @@ from evojax import envs
 
 
 def views(env, seed: int = 0) -> np.ndarray:
-    """(H, V*W, 3) uint8: the cameras side by side for the layout `env.reset(PRNGKey(seed))` makes."""
+    """(H, V*W, 3) uint8: the cameras side by side for the layout `env.reset(PRNGKey(seed))`
+    makes."""
     d = env.reset_mj(jax.random.PRNGKey(seed))
     imgs = jax.jit(lambda *a: env.renderer.render(*a, env.cam_ids))(
         d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3), d.cam_xpos, d.cam_xmat.reshape(-1, 3, 3)

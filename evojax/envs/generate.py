@@ -1,12 +1,15 @@
 """Scripted-expert demonstrations -> LeRobot v3.0 dataset (+ the reference's dataset YAML).
 
-    python -m evojax.envs.generate --tasks place_orange_in_box stack_cups --episodes 100 --out /data/evo_sim
+    python -m evojax.envs.generate --tasks place_orange_in_box stack_cups --episodes 100 \\
+        --out /data/evo_sim
 
-Per task, experts run batched in MJX (`--batch` envs at a time, seeds derived from `--seed`), successful
-episodes are kept (truncated at the first success step), frames rendered by the pure-JAX renderer. Writes
-`OUT/<task>/` (one LeRobot v3.0 dataset per task; features observation.state (4,), action (4,) -- (5,) and
-(5,) with `--yaw`: action [dx, dy, dz, dyaw, grip], state [hand xyz, yaw, opening] --,
-observation.images.{external,wrist} mp4, or PNG cells in the parquet with `--image-storage parquet`) and `OUT/dataset.yaml`. Deterministic given the seed.
+Per task, experts run batched in MJX (`--batch` envs at a time, seeds derived from `--seed`),
+successful episodes are kept (truncated at the first success step), frames rendered by the pure-JAX
+renderer. Writes `OUT/<task>/`
+(one LeRobot v3.0 dataset per task; features observation.state (4,), action (4,) -- (5,) and (5,)
+with `--yaw`: action [dx, dy, dz, dyaw, grip], state [hand xyz, yaw, opening] --,
+observation.images.{external,wrist} mp4, or PNG cells in the parquet with `--image-storage parquet`)
+and `OUT/dataset.yaml`. Deterministic given the seed.
 """
 
 from __future__ import annotations
@@ -57,8 +60,8 @@ def render_frames(
 ) -> np.ndarray:
     """Frames of a recorded trajectory at (time t[i], env b[i]), t/b (N,) -> (N, V, H, W, 3) uint8.
 
-    Rendered in chunks of exactly `render_batch` (the last padded by repeating its final index), so the
-    renderer compiles once per trajectory shape whatever N is."""
+    Rendered in chunks of exactly `render_batch` (the last padded by repeating its final index), so
+    the renderer compiles once per trajectory shape whatever N is."""
     n = len(t)
     pad = -n % render_batch
     t = np.concatenate([t, np.full(pad, t[-1])]).astype(np.int32)
@@ -83,9 +86,9 @@ def collect(
     progress: bool = True,
     action_noise: float = 0.0,
 ):
-    """n_episodes successful expert episodes as numpy dicts for `write_lerobot_v30`, and (successes, attempts)
-    over all simulated episodes (whole batches). action_noise: see `rollout_expert` (recorded actions stay
-    the expert's)."""
+    """n_episodes successful expert episodes as numpy dicts for `write_lerobot_v30`, and
+    (successes, attempts) over all simulated episodes (whole batches). action_noise: see
+    `rollout_expert` (recorded actions stay the expert's)."""
     episodes, attempts, successes, rnd = [], 0, 0, 0
     key = jax.random.PRNGKey(seed)
     bar = _progress(range(n_episodes), n_episodes, env.task.name) if progress else None
@@ -102,7 +105,8 @@ def collect(
             continue
         instr_ids = np.asarray(final.params["instruction"])
         traj_np = {k: np.asarray(v) for k, v in traj.items() if k in ("state", "action")}
-        # frames 0..n-1 of each kept env: the observation before each action; success after action n-1
+        # frames 0..n-1 of each kept env: the observation before each action;
+        # success after action n-1
         lengths = first[keep].astype(np.int64)
         frames = render_frames(
             env,
@@ -158,10 +162,12 @@ def generate(
     yaw: bool = False,
     action_noise: float = 0.0,
 ) -> dict:
-    """Writes the datasets and the YAML; returns {task: (episodes kept, expert successes, attempts)}.
+    """Writes the datasets and the YAML; returns
+    {task: (episodes kept, expert successes, attempts)}.
 
     image_storage 'video' (mp4 per camera, as LeRobot records) or 'parquet' (PNG cells in the data
-    parquet: no PyAV needed to write or read). yaw: envs with the yaw action (5-dim action and state).
+    parquet: no PyAV needed to write or read). yaw: envs with the yaw action (5-dim action and
+    state).
     action_noise: Gaussian std on the executed motion actions (`rollout_expert`)."""
     if image_storage not in ("video", "parquet"):
         raise ValueError(f"image_storage must be 'video' or 'parquet', got {image_storage!r}")
@@ -216,7 +222,9 @@ def main(argv=None):
     p.add_argument(
         "--yaw",
         action="store_true",
-        help="yaw action: action (5,) [dx, dy, dz, dyaw, grip], state (5,) [hand xyz, yaw, opening]",
+        help=(
+            "yaw action: action (5,) [dx, dy, dz, dyaw, grip], state (5,) [hand xyz, yaw, opening]"
+        ),
     )
     p.add_argument(
         "--action-noise",

@@ -1,13 +1,14 @@
 """Batched RGB renderer in pure JAX: ray casting against a model's primitive geoms from MJX state.
 
-Draws geoms of group < 3 with alpha > 0 (MuJoCo's default visible groups), types plane (finite when its
-size is non-zero), sphere, capsule, ellipsoid, cylinder and box. Shading: geom colour × (ambient + Lambert
-from the model's lights + the headlight), optional hard shadows from directional lights. Reads only
-`geom_xpos (ngeom, 3)`, `geom_xmat (ngeom, 3, 3)`, `cam_xpos (ncam, 3)`, `cam_xmat (ncam, 3, 3)`, so it runs
-on anything JAX runs on and `vmap`s over environments; cameras are vmapped inside.
+Draws geoms of group < 3 with alpha > 0 (MuJoCo's default visible groups), types plane
+(finite when its size is non-zero), sphere, capsule, ellipsoid, cylinder and box. Shading: geom
+colour × (ambient + Lambert from the model's lights + the headlight), optional hard shadows from
+directional lights. Reads only `geom_xpos (ngeom, 3)`, `geom_xmat (ngeom, 3, 3)`,
+`cam_xpos (ncam, 3)`, `cam_xmat (ncam, 3, 3)`, so it runs on anything JAX runs on and `vmap`s over
+environments; cameras are vmapped inside.
 
-Pixel convention matches `mujoco.Renderer`: row 0 is the top of the image, the camera looks along its -z,
-+y is up, vertical field of view `cam_fovy`.
+Pixel convention matches `mujoco.Renderer`: row 0 is the top of the image, the camera looks along
+its -z, +y is up, vertical field of view `cam_fovy`.
 """
 
 from __future__ import annotations
@@ -217,9 +218,9 @@ class Renderer:
         return out
 
     def _texture_colour(self, base, gid, p, gpos, gmat):
-        """Textured boxes' colour at world points p (P, 3): MuJoCo's uniform 2-D mapping of the faces seen
-        along the box's z axis, one texture tile per 2 / texrepeat metres of box-local x, y, from the
-        box centre (checked against mujoco.Renderer: tests/test_envs_render.py)."""
+        """Textured boxes' colour at world points p (P, 3): MuJoCo's uniform 2-D mapping of the
+        faces seen along the box's z axis, one texture tile per 2 / texrepeat metres of box-local x,
+        y, from the box centre (checked against mujoco.Renderer: tests/test_envs_render.py)."""
         for g, img, rep in self.textures:
             h, w = img.shape[:2]
             local = (p - gpos[g]) @ gmat[g]

@@ -1,12 +1,15 @@
-"""Tasks: scene, randomised layout, instruction paraphrases, JAX success predicate and a scripted expert.
+"""Tasks: scene, randomised layout, instruction paraphrases,
+JAX success predicate and a scripted expert.
 
-Each task's expert is a phase machine over privileged state (object/fixture poses), pure JAX, vmappable:
-`expert(env, state, carry) -> (action (4,), carry)` with carry {'phase', 'count'} () int32. The action is
-always [dx, dy, dz, grip]; for a yaw=True env, `TabletopEnv.expert` inserts dyaw (holding the yaw at 0).
+Each task's expert is a phase machine over privileged state (object/fixture poses), pure JAX,
+vmappable: `expert(env, state, carry) -> (action (4,), carry)` with carry {'phase', 'count'} ()
+int32. The action is always [dx, dy, dz, grip]; for a yaw=True env, `TabletopEnv.expert` inserts
+dyaw (holding the yaw at 0).
 
-Variants (evaluation disturbances, the paper's generalization study): 'default', 'table_color' (unseen
-table colour), 'table_texture' (an unseen checker-textured table), 'distractors' (two unseen objects),
-'shift' (layout shifted horizontally by 8 cm), 'height' (the manipulated object raised on a 5 cm platform; for block_on_plate always the red block).
+Variants (evaluation disturbances, the paper's generalization study): 'default', 'table_color'
+(unseen table colour), 'table_texture' (an unseen checker-textured table), 'distractors'
+(two unseen objects), 'shift' (layout shifted horizontally by 8 cm), 'height'
+(the manipulated object raised on a 5 cm platform; for block_on_plate always the red block).
 """
 
 from __future__ import annotations
@@ -44,7 +47,8 @@ def _uniform(k, lo, hi):
 
 
 def sites(rng, n: int, min_dist: float = 0.13):
-    """n table positions (n, 2) in x in [-0.16, 0.12], y in [-0.2, 0.2], pairwise >= min_dist (rejection)."""
+    """n table positions (n, 2) in x in [-0.16, 0.12], y in [-0.2, 0.2],
+    pairwise >= min_dist (rejection)."""
 
     def draw(k):
         return jax.random.uniform(
@@ -101,7 +105,8 @@ class Task:
         return spec
 
     def layout(self, env, rng) -> dict:
-        """Task-specific: {'obj_pos': {name: (3,)}, 'fix_pos': {name: (3,)}, 'instruction', 'params'}."""
+        """Task-specific: {'obj_pos': {name: (3,)}, 'fix_pos': {name: (3,)}, 'instruction',
+        'params'}."""
         raise NotImplementedError
 
     def sample(self, env, rng) -> dict:
@@ -124,14 +129,15 @@ class Task:
         return lay
 
     def success(self, env, data, params, latch) -> tuple[jax.Array, jax.Array]:
-        """(success () bool, latch (N_LATCH,) bool) — latch holds events seen earlier in the episode."""
+        """(success () bool, latch (N_LATCH,) bool) — latch holds events seen earlier in the
+        episode."""
         raise NotImplementedError
 
     def expert(self, env, state, carry):
         raise NotImplementedError
 
 
-# ------------------------------------------------------------------------------------------- expert blocks
+# ------------------------------------------------------------------------------------ expert blocks
 def _move(env, data, target):
     """xyz action (3,) driving the mocap to target at <= 1 cm per step."""
     t = jnp.clip(target, jnp.asarray(WORKSPACE_LO), jnp.asarray(WORKSPACE_HI))
@@ -182,7 +188,8 @@ def pick_place(env, data, carry, obj_p, goal_xy, place_obj_z, lift_z, phase0: in
 
 
 def press(env, data, carry, top_p, depth, phase0: int = 0, pressed=None):
-    """Press down on the point top_p (3,) by `depth` with closed fingers, then retreat. Phases phase0+0..2."""
+    """Press down on the point top_p (3,) by `depth` with closed fingers, then retreat.
+    Phases phase0+0..2."""
     hand = env.hand_pos(data)
     ph = carry["phase"] - phase0
     tip = 0.072  # hand origin to fingertip
@@ -203,10 +210,11 @@ def _released(env, data):
     return env.gripper_opening(data) > 0.6
 
 
-# ------------------------------------------------------------------------------------------------- tasks
+# -------------------------------------------------------------------------------------------- tasks
 class _DropIntoFixture(Task):
-    """A ball-like object (`manip`, radius R) and an open receptacle (`fixture`, rim height RIM) on two
-    random sites; the expert lifts the object over the rim and lets go above the receptacle's centre."""
+    """A ball-like object (`manip`, radius R) and an open receptacle (`fixture`, rim height RIM) on
+    two random sites; the expert lifts the object over the rim and lets go above the receptacle's
+    centre."""
 
     fixture = ""
     R = RIM = 0.0
@@ -367,7 +375,8 @@ _PLATE_TEMPLATES = (
 
 
 class PickColorBlockOnPlate(Task):
-    """LIBERO-like goal task with two same-shape objects: which one to move is given by the instruction."""
+    """LIBERO-like goal task with two same-shape objects:
+    which one to move is given by the instruction."""
 
     name = "block_on_plate"
     colors = ("red", "blue")

@@ -1,14 +1,17 @@
 """MJX's Warp renderer (MuJoCo Warp's BVH ray tracer, `mjx.render`) as an optional batched backend.
 
-    r = WarpRenderer(env, num_envs=B)            # needs `pip install warp-lang` (CUDA GPUs, or its CPU backend)
-    images = r.render(states.data)               # (B, V, H, W, 3) uint8, env.cameras order
-    images, seg = r.render(states.data, segmentation=True)   # + (B, V, H, W) int32 geom ids, -1 background
+    # needs `pip install warp-lang` (CUDA GPUs, or its CPU backend)
+    r = WarpRenderer(env, num_envs=B)
+    images = r.render(states.data)  # (B, V, H, W, 3) uint8, env.cameras order
+    # + (B, V, H, W) int32 geom ids, -1 background:
+    images, seg = r.render(states.data, segmentation=True)
 
-The env's physics stays MJX's JAX implementation; each call rebuilds Warp-side data from the batch's qpos
-and mocap poses (`mjx.forward` with impl='warp'), refits the render context's BVH and renders every
-camera of every env at once. Warp fixes the number of worlds when the context is made, so one renderer
-serves batches of exactly `num_envs`. Shading is MuJoCo Warp's (its lights, ambient, optional shadows),
-not the pure-JAX ray caster's, so pictures differ in tone; geometry agrees (tests/test_envs_warp.py).
+The env's physics stays MJX's JAX implementation; each call rebuilds Warp-side data from the batch's
+qpos and mocap poses (`mjx.forward` with impl='warp'), refits the render context's BVH and renders
+every camera of every env at once. Warp fixes the number of worlds when the context is made, so one
+renderer serves batches of exactly `num_envs`. Shading is MuJoCo Warp's
+(its lights, ambient, optional shadows), not the pure-JAX ray caster's, so pictures differ in tone;
+geometry agrees (tests/test_envs_warp.py).
 """
 
 from __future__ import annotations
@@ -22,9 +25,9 @@ from evojax.envs.render import SKY
 
 
 def warp_renderer(env, num_envs: int) -> WarpRenderer:
-    """The env's WarpRenderer for batches of `num_envs`, made once and kept on the env: Warp frees a render
-    context with its Python object, and a compiled rollout can still be running after the function that
-    built it is gone."""
+    """The env's WarpRenderer for batches of `num_envs`, made once and kept on the env: Warp frees a
+    render context with its Python object, and a compiled rollout can still be running after the
+    function that built it is gone."""
     cache = env.__dict__.setdefault("_warp_renderers", {})
     if num_envs not in cache:
         cache[num_envs] = WarpRenderer(env, num_envs)
@@ -40,7 +43,8 @@ def warp_available() -> bool:
 
 
 class WarpRenderer:
-    """Renders B = `num_envs` envs' cameras (`env.cam_ids`) at the env's image size with MJX's Warp backend."""
+    """Renders B = `num_envs` envs' cameras (`env.cam_ids`) at the env's image size with MJX's Warp
+    backend."""
 
     def __init__(self, env, num_envs: int, shadows: bool | None = None, background=None):
         if not warp_available():
@@ -68,7 +72,8 @@ class WarpRenderer:
             background_color=tuple(float(x) for x in background) + (1.0,),
         )
         self._pytree = self.ctx.pytree()
-        # packed buffers hold the active cameras in model order; env.cameras may list them differently
+        # packed buffers hold the active cameras in model order;
+        # env.cameras may list them differently
         active = sorted(self.cam_ids)
         self._order = [active.index(c) for c in self.cam_ids]
 
@@ -89,7 +94,8 @@ class WarpRenderer:
         return x[:, jnp.asarray(self._order)]
 
     def render(self, data, segmentation: bool = False):
-        """data: JAX-impl mjx.Data batched over B = num_envs -> (B, V, H, W, 3) uint8 [, (B, V, H, W) int32]."""
+        """data: JAX-impl mjx.Data batched over B = num_envs
+        -> (B, V, H, W, 3) uint8 [, (B, V, H, W) int32]."""
         b = data.qpos.shape[0]
         if b != self.num_envs:
             raise ValueError(f"WarpRenderer was made for {self.num_envs} envs, got a batch of {b}")
