@@ -1,1 +1,2 @@
-"""Benchmark evaluation clients (Meta-World MT50, LIBERO) speaking the reference serving protocol."""
+"""Benchmark evaluation clients (Meta-World MT50, LIBERO) speaking the reference serving
+protocol."""

@@ -14,7 +14,8 @@ RequestPolicy = Callable[[dict], np.ndarray]  # reference request dict -> (H, D)
 def connect_policy(
     server: str | None = None, checkpoint: str | None = None, **options
 ) -> RequestPolicy:
-    """A reference-protocol policy: websocket client of `server`, or `checkpoint` served in-process."""
+    """A reference-protocol policy: websocket client of `server`,
+    or `checkpoint` served in-process."""
     if (server is None) == (checkpoint is None):
         raise ValueError("give exactly one of server (ws://...) or checkpoint (in-process)")
     if server is not None:

@@ -1,10 +1,12 @@
-"""LIBERO (and LIBERO-Plus) evaluation with the reference client's settings, over the reference protocol.
+"""LIBERO (and LIBERO-Plus) evaluation with the reference client's settings,
+over the reference protocol.
 
-Per request (as the reference client): agentview and wrist images rendered at 448², rotated 180°, plus a black third
-view; image_mask [1, 1, 0]; state = eef_pos (3) + axis-angle of eef_quat (3) + gripper_qpos (2);
-action_mask = 7 ones. Sent as RGB, as the reference client does (the server then swaps R/B, a
-reference quirk, docs/serving.md; `send_bgr=True` / --send-bgr fixes it on the client side). Each episode: reset, the sampled init
-state, 10 dummy steps, then up to steps[suite] // h requests, each executing the first h actions
+Per request (as the reference client): agentview and wrist images rendered at 448², rotated 180°,
+plus a black third view; image_mask [1, 1, 0]; state = eef_pos (3) + axis-angle of eef_quat
+(3) + gripper_qpos (2); action_mask = 7 ones. Sent as RGB, as the reference client does
+(the server then swaps R/B, a reference quirk, docs/serving.md; `send_bgr=True` / --send-bgr fixes
+it on the client side). Each episode: reset, the sampled init state, 10 dummy steps, then up to
+steps[suite] // h requests, each executing the first h actions
 (spatial 8, goal/object 15, libero_10 20; steps 220/300/280/520, x3 for LIBERO-Plus), gripper
 a[6] > 0.5 -> -1 else +1; success when the env reports done.
 
@@ -167,7 +169,8 @@ def evaluate(
     as_lists: bool = True,
     log=print,
 ) -> dict:
-    """-> {suite: {per_task: {name: rate}, success_rate, episodes}}; init states sampled as the reference."""
+    """-> {suite: {per_task: {name: rate}, success_rate, episodes}};
+    init states sampled as the reference."""
     bench, make_env = api or libero_api()
     results = {}
     for suite in suites:

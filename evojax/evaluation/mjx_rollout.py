@@ -1,13 +1,15 @@
 """Batched rollout evaluation on the MJX task suite, everything on device in one jitted `lax.scan`.
 
-Every `execute_steps` env steps the policy sees the rendered views and state of all B envs and returns
-an action chunk; the first K actions run through the physics. Envs whose episode has ended (success or
-time limit) are frozen by masking (not reset), so each env plays exactly one episode per call.
+Every `execute_steps` env steps the policy sees the rendered views and state of all B envs and
+returns an action chunk; the first K actions run through the physics. Envs whose episode has ended
+(success or time limit) are frozen by masking (not reset),
+so each env plays exactly one episode per call.
 
 A policy is `policy(params, obs, env_states, carry, rng) -> (actions (B, K, A), carry)` with
-obs = {'images': (B, V, H, W, 3) uint8, 'state': (B, S), 'instruction': (B,) int32}, A = env.action_dim and
-S = env.state_dim (4, or 5 for a yaw=True env; wider actions are cut to the first A); `params` is an
-argument of the compiled rollout (not a constant in it), so new weights reuse the same executable.
+obs = {'images': (B, V, H, W, 3) uint8, 'state': (B, S), 'instruction': (B,) int32},
+A = env.action_dim and S = env.state_dim
+(4, or 5 for a yaw=True env; wider actions are cut to the first A); `params` is an argument of the
+compiled rollout (not a constant in it), so new weights reuse the same executable.
 """
 
 from __future__ import annotations
@@ -38,11 +40,12 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 def batched_observe(
     env, num_envs: int, render_chunk: int = 64, renderer: str = "jax"
 ) -> Callable[[Any], dict]:
-    """-> fn(states (B,)) -> obs of B envs, rendered `render_chunk` envs at a time (bounds ray-cast memory).
+    """-> fn(states (B,)) -> obs of B envs, rendered `render_chunk` envs at a time
+    (bounds ray-cast memory).
 
-    renderer 'jax' (the pure-JAX ray caster) or 'warp' (MJX's Warp renderer, all B envs at once; needs
-    warp-lang, see evojax.envs.warp_render). What the rollout calls once per chunk; not jitted (jit it to
-    time rendering alone)."""
+    renderer 'jax' (the pure-JAX ray caster) or 'warp'
+    (MJX's Warp renderer, all B envs at once; needs warp-lang, see evojax.envs.warp_render). What
+    the rollout calls once per chunk; not jitted (jit it to time rendering alone)."""
     if renderer == "warp":
         from evojax.envs.warp_render import warp_renderer
 
@@ -54,12 +57,12 @@ def batched_observe(
 
 
 def execute_chunk(env, max_steps: int) -> Callable:
-    """-> fn(states, done, ok, length, actions (B, K, >=A)) -> (states, done, ok, length): K env steps of B envs,
-    each taking the first A = env.action_dim action dims.
+    """-> fn(states, done, ok, length, actions (B, K, >=A)) -> (states, done, ok, length): K env
+    steps of B envs, each taking the first A = env.action_dim action dims.
 
-    Envs already done are frozen (their state is kept); `ok` accumulates success, `length` records the
-    step at which an episode ends (success, `env.done` or `max_steps`). What the rollout runs after each
-    policy call; not jitted (jit it to time physics alone)."""
+    Envs already done are frozen (their state is kept); `ok` accumulates success, `length` records
+    the step at which an episode ends (success, `env.done` or `max_steps`). What the rollout runs
+    after each policy call; not jitted (jit it to time physics alone)."""
 
     def one(c, a):
         states, done, ok, length = c
@@ -122,13 +125,14 @@ def make_rollout(
     shard: bool = False,
     devices=None,
 ):
-    """-> jitted fn(rng, params=None) -> (success (B,), length (B,), frames or None). One episode per env.
-    renderer: 'jax' or 'warp' (see `batched_observe`). shard: split the B envs (and so the policy's batch)
-    over `devices` (default: all local devices; B must divide evenly; `env_mesh`); the weights are
-    replicated. With the devices of several processes (`jax.devices()`) every process calls fn
-    together with the same rng and params as global arrays replicated on
-    `env_mesh(num_envs, devices)` (evojax.distributed.replicate), and the outputs are global arrays
-    (evojax.distributed.fetch)."""
+    """-> jitted fn(rng, params=None) -> (success (B,), length (B,), frames or None). One episode
+    per env.
+    renderer: 'jax' or 'warp' (see `batched_observe`). shard: split the B envs
+    (and so the policy's batch) over `devices`
+    (default: all local devices; B must divide evenly; `env_mesh`); the weights are replicated. With
+    the devices of several processes (`jax.devices()`) every process calls fn together with the same
+    rng and params as global arrays replicated on `env_mesh(num_envs, devices)`
+    (evojax.distributed.replicate), and the outputs are global arrays (evojax.distributed.fetch)."""
     max_steps = max_steps or env.max_steps
     mesh = env_mesh(num_envs, devices) if shard else None
     if mesh is not None and renderer == "warp":
@@ -212,12 +216,13 @@ def evojax_policy(
     """The Evo-Depth policy (its variables come as the rollout's `params`) on env observations:
     views padded to `num_views` (black, masked), the
     instruction's prompt (tokenized once per paraphrase), state/action (un)normalized with the
-    checkpoint's stats (min/max of one embodiment) and zero-padded to the model's dims; the env takes the
-    first env.action_dim action dims and gives env.state_dim state dims (4, or 5 with yaw).
+    checkpoint's stats (min/max of one embodiment) and zero-padded to the model's dims; the env
+    takes the first env.action_dim action dims and gives env.state_dim state dims
+    (4, or 5 with yaw).
 
-    binary_gripper: the gripper command (the last action dim) becomes +1 (close) where it is >= 0, else
-    -1 (open), as the scripted experts command it (LIBERO's clients binarize the same way); off, the
-    sampled value goes through as is. embodiment: the norm_stats key (None: the only one).
+    binary_gripper: the gripper command (the last action dim) becomes +1 (close) where it is >= 0,
+    else -1 (open), as the scripted experts command it (LIBERO's clients binarize the same way);
+    off, the sampled value goes through as is. embodiment: the norm_stats key (None: the only one).
     `policy.model_inputs(obs)` is the model's observation dict."""
     from evojax.data.normalize import ACTION, STATE, normalize, select_embodiment, unnormalize
     from evojax.models import evo_depth as ed
@@ -255,7 +260,8 @@ def evojax_policy(
         )
 
     def model_inputs(obs):
-        """Env observations (B envs) -> the model's observation dict, as the training loader builds it."""
+        """Env observations (B envs) -> the model's observation dict,
+        as the training loader builds it."""
         imgs = obs["images"]
         b, v = imgs.shape[:2]
         if v != n_cams:

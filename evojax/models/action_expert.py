@@ -1,11 +1,14 @@
-"""Flow-matching action expert of Evo-Depth (reference `FlowmatchingActionHead`), with a context K/V cache.
+"""Flow-matching action expert of Evo-Depth (reference `FlowmatchingActionHead`),
+with a context K/V cache.
 
-Velocity v(x, t | context, state), B samples, E embed, H horizon, D per-action dim, S context tokens:
+Velocity v(x, t | context, state), B samples, E embed, H horizon, D per-action dim, S context
+tokens:
   state token   s = state_encoder(state)                            (B, 1, E)   fc1, ReLU, fc2
   context       c = [context; s]                                    (B, S+1, E) (not normed)
   time          te = pe_time[floor(1000·t)]                         (B, E)      no learned time MLP
   actions       a = W3(ReLU(W2(ReLU(W1(x)) + pe_pos)))              (B, H, E)
-  block k       a = a + MHA(q=LN1(a), k=v=c);  a = a + FF(LN2(a) + te)   FF = Linear, exact GELU, Linear
+  block k       a = a + MHA(q=LN1(a), k=v=c);  a = a + FF(LN2(a) + te)
+                FF = Linear, exact GELU, Linear
   output        v = mlp_head(seq_pool_proj(flatten(norm_out(a))))    (B, H·D)    index h·D + d
 
 Variables: 'params' (trainable) and 'buffers' (the two sinusoid tables, `time_pos_enc/pe` (1000, E)
@@ -16,21 +19,22 @@ which are loaded instead, so that the checkpoint's exact values are used. Apply 
 
 Cross-attention K/V of the context do not depend on x or t: `encode_context` computes them once
 (`ContextKV`), `velocity` consumes them, and `__call__` = velocity(encode_context(...)). Where the
-attention implementation wants padded lengths (cuDNN: multiples of 8) the cache is padded once there,
-with the padded keys excluded, instead of in every denoising step; likewise `velocity` pads the action
-tokens once before the blocks and drops the padded rows after them, not in every block.
-Attention dropout (`config.dropout`, on the probabilities as in torch.nn.MultiheadAttention) is active
-only with `deterministic=False` and needs the 'dropout' rng.
+attention implementation wants padded lengths (cuDNN: multiples of 8) the cache is padded once
+there, with the padded keys excluded, instead of in every denoising step; likewise `velocity` pads
+the action tokens once before the blocks and drops the padded rows after them, not in every block.
+Attention dropout (`config.dropout`, on the probabilities as in torch.nn.MultiheadAttention) is
+active only with `deterministic=False` and needs the 'dropout' rng.
 
-With `num_categories` C > 1 the encoders and the head use category-specific linears: weight (C, in, out)
-and bias (C, out) picked by each sample's category id (the reference `CategorySpecificLinear`, whose
-weight is *not* transposed like nn.Linear). With C = 1 they are plain Dense layers named `linear`.
+With `num_categories` C > 1 the encoders and the head use category-specific linears: weight
+(C, in, out) and bias (C, out) picked by each sample's category id
+(the reference `CategorySpecificLinear`, whose weight is *not* transposed like nn.Linear). With
+C = 1 they are plain Dense layers named `linear`.
 
-Precision: Dense layers compute in `dtype`; LayerNorms output fp32 and the time embedding is added in
-fp32 (the reference's bf16 autocast semantics); the velocity is returned in `dtype`.
+Precision: Dense layers compute in `dtype`; LayerNorms output fp32 and the time embedding is added
+in fp32 (the reference's bf16 autocast semantics); the velocity is returned in `dtype`.
 
-Logical axes: embed, embed_out, heads, head_dim, mlp (block FF), hidden (head/state MLPs), action (D),
-action_out (H·D), state, action_seq (H·E of seq_pool_proj), category.
+Logical axes: embed, embed_out, heads, head_dim, mlp (block FF), hidden (head/state MLPs), action
+(D), action_out (H·D), state, action_seq (H·E of seq_pool_proj), category.
 """
 
 from __future__ import annotations
@@ -96,7 +100,8 @@ class ActionExpertConfig:
 
     @property
     def kv_pad_to(self) -> int:
-        """Length multiple of the cached context K/V and of the action tokens in the blocks; 0 = none."""
+        """Length multiple of the cached context K/V and of the action tokens in the blocks;
+        0 = none."""
         return (
             pad_multiple(self.attention_impl)
             if self.context_pad_to is None
@@ -156,9 +161,9 @@ class ActionExpertConfig:
 
 
 class ContextKV(NamedTuple):
-    """Per-block cross-attention keys/values, each (B, L, heads, head_dim) with L = S+1 rounded up to the
-    config's pad multiple; mask (B, L) bool or None; lengths (B,) int = S+1 when padded without a mask
-    (keys from there on are padding), else None."""
+    """Per-block cross-attention keys/values, each (B, L, heads, head_dim) with L = S+1 rounded up
+    to the config's pad multiple; mask (B, L) bool or None; lengths (B,) int = S+1 when padded
+    without a mask (keys from there on are padding), else None."""
 
     keys: tuple[jax.Array, ...]
     values: tuple[jax.Array, ...]
@@ -167,7 +172,8 @@ class ContextKV(NamedTuple):
 
 
 def sinusoid_table(length: int, dim: int) -> np.ndarray:
-    """(length, dim) fp32: [p, 2i] = sin(p·10000^(-2i/dim)), [p, 2i+1] = cos(same), as the reference computes it."""
+    """(length, dim) fp32: [p, 2i] = sin(p·10000^(-2i/dim)), [p, 2i+1] = cos(same),
+    as the reference computes it."""
     div = np.exp(np.arange(0, dim, 2, dtype=np.float32) * np.float32(-(math.log(10000.0) / dim)))
     ang = np.arange(length, dtype=np.float32)[:, None] * div[None, :]
     pe = np.zeros((length, dim), np.float32)
@@ -188,7 +194,8 @@ def sinusoid_buffers(config: ActionExpertConfig) -> dict:
 
 
 def time_to_index(t: jax.Array, num_positions: int = 1000) -> jax.Array:
-    """Reference time index `(t * 1000).long()`: floor of the product in t's dtype, clipped to the table."""
+    """Reference time index `(t * 1000).long()`: floor of the product in t's dtype,
+    clipped to the table."""
     idx = jnp.floor(t * jnp.asarray(num_positions, t.dtype)).astype(jnp.int32)
     return jnp.clip(idx, 0, num_positions - 1)
 
@@ -214,7 +221,8 @@ class SinusoidTable(nn.Module):
 
 
 class CategoryLinear(nn.Module):
-    """x (B, ..., in) -> (B, ..., features). C = 1: Dense `linear`; C > 1: weight (C, in, out)[category_id]."""
+    """x (B, ..., in) -> (B, ..., features). C = 1: Dense `linear`; C > 1: weight
+    (C, in, out)[category_id]."""
 
     features: int
     num_categories: int
@@ -389,7 +397,8 @@ def _check(name: str, arr: jax.Array, shape: tuple) -> None:
 class ActionExpert(nn.Module):
     """Flow-matching velocity network; see the module docstring. Methods:
 
-    __call__(context (B,S,E), state (B,state_dim), noisy_actions (B,H,D), t (B,)) -> velocity (B, H·D)
+    __call__(context (B,S,E), state (B,state_dim), noisy_actions (B,H,D), t (B,)) -> velocity
+    (B, H·D)
     encode_context(context, state) -> ContextKV;  velocity(kv, noisy_actions, t) -> (B, H·D)
     `t` may be replaced by `time_index` (B,) int (the sampler's exact reference indices).
     """
@@ -488,7 +497,8 @@ class ActionExpert(nn.Module):
         category_id=None,
         context_mask: jax.Array | None = None,
     ) -> ContextKV:
-        """context (B, S, E), state (B, state_dim), context_mask (B, S) bool (used iff config.use_context_mask)
+        """context (B, S, E), state (B, state_dim), context_mask (B, S) bool
+        (used iff config.use_context_mask)
         -> ContextKV over the S+1 tokens [context; state token]."""
         cfg = self.config
         if context.ndim != 3 or context.shape[-1] != cfg.embed_dim:
@@ -528,7 +538,8 @@ class ActionExpert(nn.Module):
         category_id=None,
         deterministic: bool = True,
     ) -> jax.Array:
-        """kv from `encode_context`, noisy_actions (B, H, D), t (B,) -> velocity (B, H·D) in config.dtype."""
+        """kv from `encode_context`, noisy_actions (B, H, D),
+        t (B,) -> velocity (B, H·D) in config.dtype."""
         cfg = self.config
         if len(kv.keys) != cfg.num_layers or len(kv.values) != cfg.num_layers:
             raise ValueError(
@@ -562,7 +573,8 @@ class ActionExpert(nn.Module):
         context_mask: jax.Array | None = None,
         deterministic: bool = True,
     ) -> jax.Array:
-        """context (B, S, E), state (B, state_dim), noisy_actions (B, H, D), t (B,) -> velocity (B, H·D)."""
+        """context (B, S, E), state (B, state_dim), noisy_actions (B, H, D),
+        t (B,) -> velocity (B, H·D)."""
         kv = self.encode_context(context, state, category_id, context_mask)
         return self.velocity(
             kv,

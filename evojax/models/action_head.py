@@ -1,4 +1,5 @@
-"""The action-head interface: what the policy, the flow-matching loss and the sampler need of a head.
+"""The action-head interface: what the policy, the flow-matching loss and the sampler need of a
+head.
 
 A head is a flax Module built from its config (`config.build()`), with parameters under the policy's
 `action_head` and its constants in the 'buffers' collection. With B the batch, S the context length,
@@ -9,7 +10,8 @@ E = config.embed_dim, H = config.horizon and D = config.per_action_dim:
   velocity(cache, noisy_actions (B, H, D), t (B,) | None, *, time_index (B,) int | None,
            category_id, deterministic) -> velocity (B, H·D);
   __call__(context, state, noisy_actions, t, *, time_index, category_id, context_mask,
-           deterministic) = velocity(encode_context(...), ...) (what `init` and the training loss run).
+           deterministic) = velocity(encode_context(...), ...) (what `init` and the training loss
+           run).
 
 The heads are `ACTION_HEADS` (name -> its config class), chosen by `config.model.action_head`
 (`EvoDepthConfig.action_head`); the default, 'action_expert', is `ActionExpert` (`action_expert.py`,

@@ -1,4 +1,5 @@
-"""The InternVL3 vision-language backbone: InternViT + mlp1 + truncated Qwen2, batched over samples and views.
+"""The InternVL3 vision-language backbone: InternViT + mlp1 + truncated Qwen2,
+batched over samples and views.
 
 pixel_values (B, V, H, W, 3) normalized, input_ids (B, L), attention_mask (B, L), image_mask (B, V)
 -> last hidden states (B, L, hidden) in fp32. The k-th run of `tokens_per_image` IMG_CONTEXT tokens
@@ -58,7 +59,8 @@ def view_attention_mask(
     context_id: int,
     tokens_per_image: int,
 ) -> jax.Array:
-    """attention_mask (B, L) with the context tokens of masked-out views (image_mask (B, V) False) zeroed."""
+    """attention_mask (B, L) with the context tokens of masked-out views (image_mask (B, V) False)
+    zeroed."""
     is_ctx = input_ids == context_id
     view = jnp.clip(
         (jnp.cumsum(is_ctx, axis=1) - 1) // tokens_per_image, 0, image_mask.shape[1] - 1

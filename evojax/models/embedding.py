@@ -3,9 +3,9 @@
 `jnp.take(table, ids)` differentiates into a scatter-add of every looked-up row's cotangent. In a
 VLM batch one id repeats thousands of times (the IMG_CONTEXT token: 256 per view, and the padding
 token), and the GPU's atomic adds to one row serialize: on the H100 the stage-3 step spent 43 ms of
-its 754 ms in that one scatter. Here the backward pass sorts the ids, sums each run of equal ids with
-a segmented scan (in fp32), and writes every distinct row once; the same algorithm PyTorch's CUDA
-embedding backward uses. The forward pass is the plain gather.
+its 754 ms in that one scatter. Here the backward pass sorts the ids, sums each run of equal ids
+with a segmented scan (in fp32), and writes every distinct row once; the same algorithm PyTorch's
+CUDA embedding backward uses. The forward pass is the plain gather.
 """
 
 from __future__ import annotations
@@ -42,7 +42,8 @@ def _bwd(dtype, res, g):
     starts = jnp.concatenate([jnp.ones((1,), bool), new])
     ends = jnp.concatenate([new, jnp.ones((1,), bool)])
     _, sums = jax.lax.associative_scan(lambda a, b: _segment_sum(*a, *b), (starts, rows))
-    # each run's total sits on its last row; every other row goes to index `vocab`, out of bounds, dropped
+    # each run's total sits on its last row;
+    # every other row goes to index `vocab`, out of bounds, dropped
     target = jnp.where(ends, sorted_ids, vocab)
     grad = jnp.zeros((vocab, dim), jnp.float32).at[target].set(sums, mode="drop")
     return grad.astype(table.dtype), None

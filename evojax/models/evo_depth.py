@@ -203,7 +203,8 @@ class EvoDepth(nn.Module):
         self.action_head = cfg.expert.build()
 
     def prefix(self, images, image_mask, input_ids, attention_mask, deterministic: bool = True):
-        """-> (context (B, L, E) fused tokens, context_mask (B, L) bool: valid text/visible-image tokens)."""
+        """-> (context (B, L, E) fused tokens, context_mask (B, L) bool: valid text/visible-image
+        tokens)."""
         cfg = self.cfg
         _check_images(images, image_mask, cfg.backbone.max_views)
         image_mask = image_mask.astype(bool)
@@ -227,7 +228,8 @@ class EvoDepth(nn.Module):
         return h, mask
 
     def head(self, context, state, noisy_actions, t=None, **kw):
-        """The expert's velocity: context (B, S, E), state (B, Ds), noisy_actions (B, H, D), t (B,) -> (B, H·D)."""
+        """The expert's velocity: context (B, S, E), state (B, Ds), noisy_actions (B, H, D),
+        t (B,) -> (B, H·D)."""
         return self.action_head(context, state, noisy_actions, t, **kw)
 
     def head_encode_context(self, context, state, category_id=None, context_mask=None):
@@ -371,8 +373,9 @@ def sample_chunk(
     num_steps: int | None = None,
     mask_output: bool = False,
 ) -> jax.Array:
-    """An action chunk (B, H, D) for observations (images, image_mask, input_ids, attention_mask, state,
-    action_mask (B, D) or (B, H, D)): the prefix runs once, the expert's context K/V once, then Euler steps."""
+    """An action chunk (B, H, D) for observations (images, image_mask, input_ids, attention_mask,
+    state, action_mask (B, D) or (B, H, D)): the prefix runs once,
+    the expert's context K/V once, then Euler steps."""
     cfg = model.cfg
     ctx, mask = model.apply(
         variables,

@@ -1,7 +1,7 @@
 """Flow-matching loss and Euler sampler of the Evo-Depth action head (pure functions, jit-friendly).
 
-Convention (the reference's): x_t = (1 − t)·ε + t·a, so t = 0 is noise and t = 1 is data; the network
-predicts v = a − ε. Noise is uniform on [−1, 1), not Gaussian.
+Convention (the reference's): x_t = (1 − t)·ε + t·a, so t = 0 is noise and t = 1 is data; the
+network predicts v = a − ε. Noise is uniform on [−1, 1), not Gaussian.
 
 Loss (training, `flow_matching_loss`): t ~ Beta(2, 2) clipped to [0.02, 0.98]; ε ⊙ action_mask;
   loss = mean_{B·H·D}((pred ⊙ m − (a − ε))²) · numel(m) / (Σm + 1e-8)
@@ -11,8 +11,8 @@ dataset makes them). Computed in fp32.
 
 Sampling (`sample_actions`): x ~ U[−1, 1) (B, H·D) fp32; for k = 0..N−1: time index int((k/N)·1000),
 v = velocity(x ⊙ mask), x ← x + (1/N)·v. x itself is never masked (padded dims are returned as they
-are unless `mask_output`). The context K/V are computed once and reused by all N steps; the loop is a
-`lax.fori_loop` inside one jit.
+are unless `mask_output`). The context K/V are computed once and reused by all N steps; the loop is
+a `lax.fori_loop` inside one jit.
 """
 
 from __future__ import annotations
@@ -53,7 +53,8 @@ def sample_noise(rng: jax.Array, shape: tuple[int, ...]) -> jax.Array:
 
 
 def masked_velocity_mse(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
-    """pred, target, mask (B, N) -> scalar fp32: mean((pred⊙m − target)²) · numel(m) / (Σm + 1e-8)."""
+    """pred, target, mask (B, N) -> scalar fp32:
+    mean((pred⊙m − target)²) · numel(m) / (Σm + 1e-8)."""
     pred, target, m = (jnp.asarray(x, jnp.float32) for x in (pred, target, mask))
     return jnp.mean(jnp.square(pred * m - target)) * (m.size / (jnp.sum(m) + 1e-8))
 
@@ -78,13 +79,15 @@ def flow_matching_loss(
 ) -> tuple[jax.Array, dict]:
     """Flow-matching loss of one batch -> (scalar fp32 loss, aux).
 
-    head: an action head (`evojax.models.action_head`), variables its {'params', 'buffers'}; the loss
-    runs `head(context, state, noisy_actions (B,H,D), t (B,), ...)` -> velocity (B, H·D).
-    context (B,S,E), state (B,state_dim), actions (B,H,D), action_mask (B,H,D) bool. `t` (B,) and `noise` (B,H,D) may be given explicitly (parity tests);
-    `noise` is multiplied by the mask either way. `t_dtype` is the dtype t is cast to before it is used
-    (bfloat16 replicates the reference under DeepSpeed, whose t and t·1000 are bf16-rounded).
-    rng draws t, noise and attention dropout (`deterministic=False`); it may be None only when none
-    of those is needed. aux: t (B,), noise (B,H,D), pred_velocity (B,H·D) fp32, target_velocity (B,H·D).
+    head: an action head (`evojax.models.action_head`), variables its {'params', 'buffers'}; the
+    loss runs `head(context, state, noisy_actions (B,H,D), t (B,), ...)` -> velocity (B, H·D).
+    context (B,S,E), state (B,state_dim), actions (B,H,D), action_mask (B,H,D) bool. `t` (B,) and
+    `noise` (B,H,D) may be given explicitly (parity tests); `noise` is multiplied by the mask either
+    way. `t_dtype` is the dtype t is cast to before it is used
+    (bfloat16 replicates the reference under DeepSpeed, whose t and t·1000 are bf16-rounded). rng
+    draws t, noise and attention dropout (`deterministic=False`); it may be None only when none of
+    those is needed. aux: t (B,), noise (B,H,D), pred_velocity (B,H·D) fp32,
+    target_velocity (B,H·D).
     """
     if actions.ndim != 3:
         raise ValueError(f"actions: expected shape (B, H, D), got {actions.shape}")
@@ -125,7 +128,8 @@ def flow_matching_loss(
 
 
 def reference_time_indices(num_steps: int, num_positions: int = 1000) -> np.ndarray:
-    """(N,) int32: int((k / N) · num_positions) in float64, exactly the reference's Python arithmetic."""
+    """(N,) int32: int((k / N) · num_positions) in float64,
+    exactly the reference's Python arithmetic."""
     if num_steps <= 0:
         raise ValueError(f"num_steps must be positive, got {num_steps}")
     return np.array([int((k / num_steps) * num_positions) for k in range(num_steps)], np.int32)
@@ -149,10 +153,12 @@ def euler_integrate(
     num_positions: int = 1000,
     unroll: int | bool = 1,
 ) -> jax.Array:
-    """x0 (B, H·D) fp32, mask (B, H, D); velocity_fn(x ⊙ mask (B,H,D), time_index (B,) int32) -> (B, H·D).
+    """x0 (B, H·D) fp32, mask (B, H, D);
+    velocity_fn(x ⊙ mask (B,H,D), time_index (B,) int32) -> (B, H·D).
 
     N Euler steps x ← x + (1/N)·v at time indices `reference_time_indices(N)`, in a `lax.fori_loop`
-    unrolled `unroll` times (True: fully; on GPUs this removes the per-iteration loop condition sync).
+    unrolled `unroll` times (True: fully; on GPUs this removes the per-iteration loop condition
+    sync).
     """
     b, h, d = mask.shape
     if x0.shape != (b, h * d):
@@ -189,9 +195,10 @@ def sample_actions(
     """Euler sampling of an action chunk -> (B, H·D) fp32, laid out h·D + d.
 
     head: an action head (`evojax.models.action_head`), variables its {'params', 'buffers'};
-    context (B,S,E), state (B,state_dim), action_mask (B,D) (tiled over H, the reference's form) or (B,H,D); x0 (B,H·D)
-    explicit start (else drawn from rng as U[−1,1)). Context K/V are computed once for all steps.
-    `mask_output` zeroes the padded dims of the result (the reference returns them unmasked).
+    context (B,S,E), state (B,state_dim), action_mask (B,D) (tiled over H, the reference's form) or
+    (B,H,D); x0 (B,H·D) explicit start (else drawn from rng as U[−1,1)). Context K/V are computed
+    once for all steps. `mask_output` zeroes the padded dims of the result
+    (the reference returns them unmasked).
     """
     cfg = head.config
     if context.ndim != 3:

@@ -1,8 +1,9 @@
-"""IDEM: the Depth-Anything-3 (DA3-BASE) DinoV2 ViT-B/14 backbone with alternating local/global attention.
+"""IDEM: the Depth-Anything-3 (DA3-BASE) DinoV2 ViT-B/14 backbone with alternating local/global
+attention.
 
-images (B, V, H, W, 3) normalized NHWC, H = W = `image_size` -> features (B, V, g², 2·dim), g = H/14:
-per view, [output of the last *local* block ‖ final-norm(output of the last block)], token 0 dropped,
-in the original view order. Full size: (B, 3, 504, 504, 3) -> (B, 3, 1296, 1536).
+images (B, V, H, W, 3) normalized NHWC, H = W = `image_size` -> features (B, V, g², 2·dim),
+g = H/14: per view, [output of the last *local* block ‖ final-norm(output of the last block)], token
+0 dropped, in the original view order. Full size: (B, 3, 504, 504, 3) -> (B, 3, 1296, 1536).
 
 Block i (DA3 rules, with `alt_start` a):
   * local attention (inside one view) unless a != -1 and i >= a and i is odd, then global (all views
@@ -48,7 +49,8 @@ _REMAT_POLICIES = {
 
 @dataclasses.dataclass(frozen=True)
 class IDEMConfig:
-    """DA3 DinoV2 backbone hyper-parameters. `alt_start`/`qknorm_start`/`rope_start` = -1 disables."""
+    """DA3 DinoV2 backbone hyper-parameters.
+    `alt_start`/`qknorm_start`/`rope_start` = -1 disables."""
 
     patch_size: int = 14
     dim: int = 768
@@ -89,7 +91,8 @@ class IDEMConfig:
                 raise ValueError(f"{name} must be -1 (off) or >= 0, got {getattr(self, name)}")
         if self.ref_view_strategy not in ("saddle_balanced", "first"):
             raise ValueError(
-                f"ref_view_strategy must be 'saddle_balanced' or 'first', got {self.ref_view_strategy!r}"
+                "ref_view_strategy must be 'saddle_balanced' or 'first', got "
+                f"{self.ref_view_strategy!r}"
             )
         if self.remat not in ("none", "full", "dots"):
             raise ValueError(f"remat must be 'none', 'full' or 'dots', got {self.remat!r}")
@@ -109,7 +112,8 @@ class IDEMConfig:
 
     @property
     def pad_to(self) -> int:
-        """Multiple each view's tokens are padded to once, before the blocks (cuDNN: 8); 0 = none."""
+        """Multiple each view's tokens are padded to once,
+        before the blocks (cuDNN: 8); 0 = none."""
         return pad_multiple(self.attention_impl) if self.seq_pad_to is None else self.seq_pad_to
 
     def is_global(self, i: int) -> bool:
@@ -142,7 +146,7 @@ class IDEMConfig:
         return cls(**{**base, **kw})
 
 
-# ----------------------------------------------------------------------------------------------- RoPE
+# --------------------------------------------------------------------------------------------- RoPE
 def rope_positions(grid: int, kind: Literal["local", "global"]) -> np.ndarray:
     """(1 + grid², 2) int (y, x): token 0 at (0, 0); patches (y+1, x+1) row-major, or all (1, 1)."""
     if kind == "local":
@@ -217,7 +221,8 @@ def _gather_views(x: jax.Array, idx: jax.Array) -> jax.Array:
 
 # --------------------------------------------------------------------------------------- modules
 class IDEMAttention(nn.Module):
-    """q, k, v (+ per-head LayerNorm, 2D RoPE) -> SDPA (scale hd^-½) -> proj. x (N, T, D) -> (N, T, D);
+    """q, k, v (+ per-head LayerNorm, 2D RoPE) -> SDPA
+    (scale hd^-½) -> proj. x (N, T, D) -> (N, T, D);
     only the first `num_valid` tokens are attended (None: all)."""
 
     cfg: IDEMConfig
@@ -339,8 +344,9 @@ class IDEM(nn.Module):
         )
         x = jnp.concatenate([jnp.broadcast_to(cls, (b * v, 1, d)), x], axis=1) + pos
         x = x.reshape(b, v, t, d)
-        # Each view's tokens are padded once (cuDNN's multiple), not in every local block's attention; the
-        # global blocks attend over the views' real tokens only (sliced out, padded back after).
+        # Each view's tokens are padded once (cuDNN's multiple), not in every local block's
+        # attention; the global blocks attend over the views' real tokens only
+        # (sliced out, padded back after).
         extra = pad_length(t, cfg.pad_to)
         x = pad_axis(x, 2, extra)
         tp = t + extra

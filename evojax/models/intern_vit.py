@@ -1,4 +1,5 @@
-"""InternViT-300M-448px-V2.5 (the vision tower of InternVL3-1B), pixel shuffle and the `mlp1` projector.
+"""InternViT-300M-448px-V2.5 (the vision tower of InternVL3-1B),
+pixel shuffle and the `mlp1` projector.
 
 Images (N, 448, 448, 3) normalized NHWC -> last-layer tokens (N, 1025, 1024) -> CLS dropped ->
 pixel shuffle (N, 256, 4096) -> mlp1 -> (N, 256, 896).
@@ -109,7 +110,8 @@ def pixel_shuffle(x: jax.Array, ratio: float = 0.5) -> jax.Array:
 
 
 class VisionAttention(nn.Module):
-    """x (N, T, width) -> (N, T, width); only the first `num_valid` tokens are attended (None: all)."""
+    """x (N, T, width) -> (N, T, width);
+    only the first `num_valid` tokens are attended (None: all)."""
 
     cfg: VisionConfig
     num_valid: int | None = None
@@ -140,7 +142,8 @@ class VisionMLP(nn.Module):
 
 
 class VisionLayer(nn.Module):
-    """Pre-LN block with layer scale and drop path: x += dp(attn(n1 x)·ls1); x += dp(mlp(n2 x)·ls2)."""
+    """Pre-LN block with layer scale and drop path:
+    x += dp(attn(n1 x)·ls1); x += dp(mlp(n2 x)·ls2)."""
 
     cfg: VisionConfig
     deterministic: bool = True
@@ -243,7 +246,8 @@ class Projector(nn.Module):
 
 
 class VisionTower(nn.Module):
-    """InternViT + pixel shuffle + mlp1: images (N, H, W, 3) -> image tokens (N, tokens_per_image, out_dim)."""
+    """InternViT + pixel shuffle + mlp1: images (N, H, W, 3) -> image tokens
+    (N, tokens_per_image, out_dim)."""
 
     cfg: VisionConfig
 

@@ -66,7 +66,8 @@ class Dense(nn.Module):
         shape = in_shape + features
         if len(self.kernel_axes) != len(shape):
             raise ValueError(
-                f"{self.name}: kernel_axes {tuple(self.kernel_axes)} do not match kernel shape {shape}"
+                f"{self.name}: kernel_axes {tuple(self.kernel_axes)} do not match "
+                f"kernel shape {shape}"
             )
         fan_in, fan_out = math.prod(in_shape), math.prod(features)
         flat_init = _kernel_init(self.init, fan_in, self.init_std)
@@ -98,7 +99,8 @@ class Dense(nn.Module):
 
 
 class LayerNorm(nn.Module):
-    """LayerNorm over the last axis; statistics in fp32, output in `dtype`. Params `scale`, `bias`."""
+    """LayerNorm over the last axis; statistics in fp32, output in `dtype`.
+    Params `scale`, `bias`."""
 
     epsilon: float = 1e-5
     axis_name: str | None = "norm"
@@ -132,7 +134,8 @@ class LayerNorm(nn.Module):
 
 
 class RMSNorm(nn.Module):
-    """Qwen2 RMSNorm: x / sqrt(mean(x^2) + eps) in fp32, cast back to `dtype`, then times `scale`."""
+    """Qwen2 RMSNorm: x / sqrt(mean(x^2) + eps) in fp32, cast back to `dtype`,
+    then times `scale`."""
 
     epsilon: float = 1e-6
     axis_name: str | None = "norm"
@@ -164,8 +167,9 @@ ATTENTION_CHOICES = ("auto", "xla", "cudnn")
 def resolve_attention(choice: str, dtype, backend: str | None = None) -> str | None:
     """A user's attention choice -> the `implementation` the model's layers take (None = XLA's).
 
-    'auto' is cuDNN's fused kernel on GPUs for half-precision compute (XLA's attention materializes the
-    (B, heads, T, S) scores: 66 GB at 64 rollout envs of the full model), else XLA's."""
+    'auto' is cuDNN's fused kernel on GPUs for half-precision compute
+    (XLA's attention materializes the (B, heads, T, S) scores: 66 GB at 64 rollout envs of the full
+    model), else XLA's."""
     if choice not in ATTENTION_CHOICES:
         raise ValueError(f"attention must be one of {ATTENTION_CHOICES}, got {choice!r}")
     backend = backend or jax.default_backend()
@@ -185,16 +189,18 @@ def resolve_attention(choice: str, dtype, backend: str | None = None) -> str | N
 def resolve_attention_pair(
     choice: str, dtype, backend: str | None = None
 ) -> tuple[str | None, str | None]:
-    """(towers' implementation, action expert's) for a user's choice. 'auto' keeps the expert on XLA's
-    attention: its 50 queries fill one cuDNN flash tile per head, and on the H100 at batch 1 XLA's
-    attention made the 50-step sampler 11% faster (benchmarks/RESULTS.md, inference case 1x3e); its
-    score matrices are small ((B, heads, horizon, S+1))."""
+    """(towers' implementation, action expert's) for a user's choice. 'auto' keeps the expert on
+    XLA's attention: its 50 queries fill one cuDNN flash tile per head, and on the H100 at batch 1
+    XLA's attention made the 50-step sampler 11% faster
+    (benchmarks/RESULTS.md, inference case 1x3e); its score matrices are small
+    ((B, heads, horizon, S+1))."""
     impl = resolve_attention(choice, dtype, backend)
     return impl, (None if choice == "auto" else impl)
 
 
 def pad_multiple(implementation: str | None) -> int:
-    """Sequence-length multiple `attention` pads to for an implementation (cuDNN: 8; others: none)."""
+    """Sequence-length multiple `attention` pads to for an implementation
+    (cuDNN: 8; others: none)."""
     return 8 if implementation == "cudnn" else 0
 
 
@@ -228,10 +234,11 @@ def attention(
 
     `mask` is boolean, broadcastable to (B,N,T,S), True = attend. Goes through
     `jax.nn.dot_product_attention` so GPUs may take the cuDNN fused kernel (`implementation`).
-    `pad_to` (default 8 for cuDNN, whose training kernels reject odd lengths such as InternViT's 1025
-    tokens) pads T and S to a multiple with masked keys and drops the padded queries; the result is
-    unchanged. `key_lengths` (B,) or one int: only the first key_lengths[b] keys of sample b are attended
-    (k/v padded beforehand, e.g. tokens or a cache padded once for many calls); not combined with `mask`.
+    `pad_to` (default 8 for cuDNN, whose training kernels reject odd lengths such as InternViT's
+    1025 tokens) pads T and S to a multiple with masked keys and drops the padded queries; the
+    result is unchanged. `key_lengths` (B,) or one int: only the first key_lengths[b] keys of sample
+    b are attended (k/v padded beforehand, e.g. tokens or a cache padded once for many calls);
+    not combined with `mask`.
     """
     if pad_to is None:
         pad_to = pad_multiple(implementation)

@@ -136,7 +136,8 @@ def _pil_limbs(in_size: int, out_size: int) -> tuple[tuple[np.ndarray, ...], int
     """Pillow's integer weights k as balanced digits, k = sum_j d_j * base^j, and log2(base).
 
     Each digit matrix times uint8 pixels sums to integers below 2^24, so fp32 matmuls are exact
-    whatever their summation order; recombining in int32 reproduces Pillow's fixed point bit for bit.
+    whatever their summation order;
+    recombining in int32 reproduces Pillow's fixed point bit for bit.
     """
     k = _pil_int_weights(in_size, out_size).astype(np.int64)
     for n in (2, 3, 4):
@@ -157,7 +158,8 @@ def _pil_limbs(in_size: int, out_size: int) -> tuple[tuple[np.ndarray, ...], int
 
 
 def _pil_pass(x: jax.Array, in_size: int, out_size: int, spec: str) -> jax.Array:
-    """One exact Pillow 8-bit pass along the axis named in `spec`: round half up, clip to [0, 255]."""
+    """One exact Pillow 8-bit pass along the axis named in `spec`: round half up,
+    clip to [0, 255]."""
     digits, bits = _pil_limbs(in_size, out_size)
     parts = [
         jnp.einsum(spec, x, jnp.asarray(d), precision=jax.lax.Precision.HIGHEST).astype(jnp.int32)
@@ -187,13 +189,15 @@ def _as_size(size: int | Sequence[int]) -> tuple[int, int]:
 
 
 def _resize_float(x: jax.Array, size: tuple[int, int], method: str, quantize: bool) -> jax.Array:
-    """Resize float32 (..., H, W, C) holding uint8 values; the reference's rounding if `quantize`."""
+    """Resize float32 (..., H, W, C) holding uint8 values;
+    the reference's rounding if `quantize`."""
     (h, w), (oh, ow) = x.shape[-3:-1], size
     hi = jax.lax.Precision.HIGHEST
     if method == "pil_bicubic":
-        # Pillow <= 12: horizontal pass to uint8, then vertical pass to uint8 (a pass is skipped when
-        # its size is unchanged). Pillow 13 runs the vertical pass first when the height shrinks
-        # much more than the width (python-pillow/Pillow#9549); the reference predates it.
+        # Pillow <= 12: horizontal pass to uint8, then vertical pass to uint8
+        # (a pass is skipped when its size is unchanged). Pillow 13 runs the vertical pass first
+        # when the height shrinks much more than the width (python-pillow/Pillow#9549);
+        # the reference predates it.
         for n_in, n_out, spec in ((w, ow, "...hwc,vw->...hvc"), (h, oh, "...hwc,uh->...uwc")):
             if n_in != n_out:
                 x = (
@@ -241,14 +245,16 @@ def resize_images(
 
 
 def normalize_images(pixels: jax.Array, dtype=jnp.float32) -> jax.Array:
-    """float (..., 3) in uint8 units -> (x/255 - mean)/std in fp32, as ToTensor + Normalize, cast to dtype."""
+    """float (..., 3) in uint8 units -> (x/255 - mean)/std in fp32, as ToTensor + Normalize,
+    cast to dtype."""
     x = jnp.asarray(pixels, jnp.float32) / jnp.float32(255.0)
     x = (x - jnp.asarray(IMAGENET_MEAN, jnp.float32)) / jnp.asarray(IMAGENET_STD, jnp.float32)
     return x.astype(dtype)
 
 
 def unit_float_to_uint8(images: jax.Array) -> jax.Array:
-    """Float images in [0, 1] -> uint8 by x*255 truncated, as torchvision's to_pil_image (exact for k/255)."""
+    """Float images in [0, 1] -> uint8 by x*255 truncated,
+    as torchvision's to_pil_image (exact for k/255)."""
     images = jnp.asarray(images)
     if not jnp.issubdtype(images.dtype, jnp.floating):
         raise ValueError(f"images: expected a floating dtype, got {images.dtype}")
@@ -258,7 +264,8 @@ def unit_float_to_uint8(images: jax.Array) -> jax.Array:
 def preprocess_internvl(
     images: jax.Array, *, size: int = INTERNVL_SIZE, quantize: bool = True, dtype=jnp.float32
 ) -> jax.Array:
-    """uint8 (..., H, W, 3) -> normalized (..., 448, 448, 3): InternVL's one-tile PIL bicubic resize."""
+    """uint8 (..., H, W, 3) -> normalized (..., 448, 448, 3):
+    InternVL's one-tile PIL bicubic resize."""
     return normalize_images(
         resize_images(images, (size, size), "pil_bicubic", quantize=quantize), dtype
     )
@@ -309,7 +316,8 @@ def preprocess_da3(
     quantize: bool = True,
     dtype=jnp.float32,
 ) -> jax.Array:
-    """uint8 (..., H, W, 3) -> normalized (..., h, w, 3) as DA3's InputProcessor (504 for square inputs)."""
+    """uint8 (..., H, W, 3) -> normalized (..., h, w, 3) as DA3's InputProcessor
+    (504 for square inputs)."""
     images = jnp.asarray(images)
     _check_images(images)
     x = images.astype(jnp.float32)

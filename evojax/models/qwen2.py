@@ -1,4 +1,5 @@
-"""Qwen2 decoder (Qwen2.5-0.5B architecture), truncated to the first `num_layers`, final norm kept, no lm_head.
+"""Qwen2 decoder (Qwen2.5-0.5B architecture), truncated to the first `num_layers`,
+final norm kept, no lm_head.
 
 inputs_embeds (B, L, 896) + attention mask (B, L) bool -> last hidden states (B, L, 896) after the
 final RMSNorm. RoPE over positions 0..L-1 regardless of the mask (as the reference).
@@ -64,7 +65,8 @@ class LMConfig:
 
 
 def rope_tables(length: int, head_dim: int, theta: float) -> tuple[jax.Array, jax.Array]:
-    """cos, sin (L, head_dim) in fp32 for positions 0..L-1, rotate-half layout (freqs duplicated)."""
+    """cos, sin (L, head_dim) in fp32 for positions 0..L-1,
+    rotate-half layout (freqs duplicated)."""
     inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))
     ang = jnp.arange(length, dtype=jnp.float32)[:, None] * inv_freq[None, :]
     ang = jnp.concatenate([ang, ang], axis=-1)
@@ -162,7 +164,8 @@ class Qwen2Embed(nn.Module):
 
 
 class Qwen2Decoder(nn.Module):
-    """inputs_embeds (B, L, hidden), mask (B, L) bool -> final-normed hidden states (B, L, hidden)."""
+    """inputs_embeds (B, L, hidden), mask (B, L) bool
+    -> final-normed hidden states (B, L, hidden)."""
 
     cfg: LMConfig
 

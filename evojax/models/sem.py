@@ -1,4 +1,5 @@
-"""SEM: the depth-feature FiLM generator of Evo-Depth (reference `dpt_linear_film`, class DPTLinearFilM).
+"""SEM: the depth-feature FiLM generator of Evo-Depth
+(reference `dpt_linear_film`, class DPTLinearFilM).
 
 DA3 features z (B, V, T, 1536) + view mask (B, V) -> FiLM (gamma, beta), each (B, 896):
   y = LayerNorm(ReLU(proj(z)))                          (B, V, T, 896)
@@ -6,11 +7,12 @@ DA3 features z (B, V, T, 1536) + view mask (B, V) -> FiLM (gamma, beta), each (B
   gamma, beta = split(proj_c(c))                        first / second half of (B, 1792)
 `apply_film(h, gamma, beta, mode)` modulates VLM tokens h (B, L, 896):
   'reference': h·gamma + beta (the checkpoint's semantics; proj_c has PyTorch default init),
-  'one_plus' : h·(1 + gamma) + beta with zero-initialised proj_c (identity at init; for new training).
+  'one_plus' : h·(1 + gamma) + beta with zero-initialised proj_c (identity at init; for new
+               training).
 
-The reference pools with `reshape(1, -1, 896)`, i.e. it assumes batch 1; here the pooling is per sample.
-Under the reference's bf16 autocast LayerNorm and the mean run in fp32; here the pooling is fp32
-whatever `dtype` is.
+The reference pools with `reshape(1, -1, 896)`, i.e. it assumes batch 1; here the pooling is per
+sample. Under the reference's bf16 autocast LayerNorm and the mean run in fp32; here the pooling is
+fp32 whatever `dtype` is.
 """
 
 from __future__ import annotations
@@ -68,7 +70,8 @@ def apply_film(
 
 
 class SEM(nn.Module):
-    """z (B, V, T, in_dim), view_mask (B, V) bool -> (gamma, beta), each (B, embed_dim) in `dtype`."""
+    """z (B, V, T, in_dim), view_mask (B, V) bool -> (gamma, beta),
+    each (B, embed_dim) in `dtype`."""
 
     config: SEMConfig
 

@@ -44,8 +44,8 @@ LOGICAL_AXIS_RULES: tuple[tuple[str, str | None], ...] = (
 
 
 def make_mesh(shape: Sequence[int] = (-1, 1, 1), devices=None) -> Mesh:
-    """Mesh over `devices` (default: all) with axes MESH_AXES; one entry of `shape` may be -1 (the rest).
-    A shape without -1 that needs fewer devices than given takes the first ones."""
+    """Mesh over `devices` (default: all) with axes MESH_AXES; one entry of `shape` may be -1
+    (the rest). A shape without -1 that needs fewer devices than given takes the first ones."""
     devices = list(jax.devices() if devices is None else devices)
     shape = list(shape)
     if len(shape) != len(MESH_AXES):
@@ -89,8 +89,8 @@ def _spec_for(
 
 
 def param_shardings(boxed_params, mesh: Mesh, rules=LOGICAL_AXIS_RULES):
-    """NamedShardings for a tree of `nn.LogicallyPartitioned` (e.g. from `jax.eval_shape(model.init)`),
-    as a plain (unboxed) tree."""
+    """NamedShardings for a tree of `nn.LogicallyPartitioned`
+    (e.g. from `jax.eval_shape(model.init)`), as a plain (unboxed) tree."""
 
     def one(leaf):
         if isinstance(leaf, meta.Partitioned):
@@ -98,5 +98,5 @@ def param_shardings(boxed_params, mesh: Mesh, rules=LOGICAL_AXIS_RULES):
         return NamedSharding(mesh, PartitionSpec())
 
     return jax.tree_util.tree_map(
-        one, boxed_params, is_leaf=lambda l: isinstance(l, meta.Partitioned)
+        one, boxed_params, is_leaf=lambda x: isinstance(x, meta.Partitioned)
     )

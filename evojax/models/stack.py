@@ -1,9 +1,10 @@
-"""Repeated transformer blocks, either unrolled (`layers_0`, `layers_1`, ...) or one `nn.scan` (`layers`).
+"""Repeated transformer blocks, either unrolled (`layers_0`, `layers_1`, ...) or one `nn.scan`
+(`layers`).
 
-A block is a linen Module whose `__call__(x, per_layer, *shared)` returns `(x, None)`; `per_layer` is
-a pytree whose leaves have a leading `num_layers` axis (e.g. the drop-path rate of each layer),
-`shared` are broadcast to every layer. Scanned params gain a leading axis with logical name 'layers'.
-`stack_layer_params` / `unstack_layer_params` convert between the two param layouts.
+A block is a linen Module whose `__call__(x, per_layer, *shared)` returns `(x, None)`; `per_layer`
+is a pytree whose leaves have a leading `num_layers` axis (e.g. the drop-path rate of each layer),
+`shared` are broadcast to every layer. Scanned params gain a leading axis with logical name
+'layers'. `stack_layer_params` / `unstack_layer_params` convert between the two param layouts.
 """
 
 from __future__ import annotations
@@ -101,7 +102,8 @@ _LAYER_KEY = re.compile(r"^layers_(\d+)$")
 
 
 def stack_layer_params(tree: dict) -> dict:
-    """Turns every dict holding `layers_0..layers_{n-1}` into one holding `layers` (stacked on axis 0)."""
+    """Turns every dict holding `layers_0..layers_{n-1}` into one holding `layers`
+    (stacked on axis 0)."""
     if not isinstance(tree, dict):
         return tree
     out = {k: stack_layer_params(v) for k, v in tree.items() if not _LAYER_KEY.match(k)}
