@@ -10,8 +10,9 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.stage = stage  # freeze table: evojax.training.freeze.STAGE_TABLES[stage]
     # the model settings, declared on its config dataclasses (evojax/training/model_config.py)
     c.model = model_section("full")
-    # Full preset, batch 16, one 80 GB GPU: without remat the stage-3 step needs ~345 GB (measured on an
-    # H100, XLA attention), so the stages recompute each layer's forward in the backward pass.
+    # Full preset, batch 16, one 80 GB GPU: without remat the stage-3 step needs ~345 GB
+    # (measured on an H100, XLA attention), so the stages recompute each layer's forward in the
+    # backward pass.
     c.model.remat = "full"
     c.workdir = f"runs/{stage}"
     c.init_from = ""  # previous stage's workdir (weights only) or an evojax params dir

@@ -2,15 +2,17 @@
 
 Loads an evojax checkpoint, compiles the sampler for every --batch-sizes bucket (warm-up on a dummy
 request) and serves. Reference quirks are on by default (see docs/serving.md); switch them with
---no-pad-state-before-norm, --no-swap-rb, --return-normalized (or EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1).
-Listens on 127.0.0.1 unless --host says otherwise (--host 0.0.0.0: every interface); set a shared
-token (EVOJAX_SERVER_TOKEN, or --token) before exposing it.
+--no-pad-state-before-norm, --no-swap-rb, --return-normalized
+(or EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1). Listens on 127.0.0.1 unless --host says otherwise
+(--host 0.0.0.0: every interface);
+set a shared token (EVOJAX_SERVER_TOKEN, or --token) before exposing it.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import logging
 import os
 
@@ -178,8 +180,8 @@ def main(argv=None):
     log.info("loading %s", args.checkpoint)
     policy = Policy.from_checkpoint(args.checkpoint, opts, tokenizer=tok)
     log.info(
-        "compiled buckets %s in %.1f s; H=%d D=%d embodiment=%s quirks: pad_state_before_norm=%s swap_rb=%s "
-        "denormalize=%s",
+        "compiled buckets %s in %.1f s; H=%d D=%d embodiment=%s quirks: "
+        "pad_state_before_norm=%s swap_rb=%s denormalize=%s",
         policy.batch_sizes,
         policy.compile_s,
         policy.horizon,
@@ -197,10 +199,8 @@ def main(argv=None):
         batch_wait_ms=args.batch_wait_ms,
         **server_kwargs(args),
     )
-    try:
+    with contextlib.suppress(KeyboardInterrupt):
         asyncio.run(server.serve_forever())
-    except KeyboardInterrupt:
-        pass
 
 
 if __name__ == "__main__":

@@ -1,15 +1,18 @@
 """Small synchronous clients for both protocols, plus an in-process stand-in with the same call.
 
-    with PolicyClient("ws://host:9000") as c:        # msgpack protocol
+    with PolicyClient("ws://host:9000") as c:  # msgpack protocol
         c.metadata["horizon"]
-        actions = c.infer({"images": imgs, "prompt": "...", "state": s})   # (H, D); a list -> (B, H, D)
-        c.last_timing                                   # server timing of that request (ms)
+        # (H, D); a list -> (B, H, D)
+        actions = c.infer({"images": imgs, "prompt": "...", "state": s})
+        c.last_timing  # server timing of that request (ms)
 
-    ReferenceClient(url)(request_dict) -> (H, D)       # reference JSON protocol, as its clients send it
-    InProcessReference(policy)(request_dict) -> (H, D) # the same without a socket (eval without a server)
+    # reference JSON protocol, as its clients send it
+    ReferenceClient(url)(request_dict) -> (H, D)
+    # the same without a socket (eval without a server)
+    InProcessReference(policy)(request_dict) -> (H, D)
 
-Both clients send the server's shared token when given one (`token=`, default $EVOJAX_SERVER_TOKEN) as
-'Authorization: Bearer <token>'.
+Both clients send the server's shared token when given one (`token=`, default $EVOJAX_SERVER_TOKEN)
+as 'Authorization: Bearer <token>'.
 """
 
 from __future__ import annotations
@@ -26,8 +29,8 @@ from evojax.serving import protocols as P
 
 
 def connect(url: str, token: str | None = None, **kw):
-    """A sync websocket connection held open (not as a context manager); `token`: the server's shared
-    token (default $EVOJAX_SERVER_TOKEN; none sent when neither is set)."""
+    """A sync websocket connection held open (not as a context manager); `token`: the server's
+    shared token (default $EVOJAX_SERVER_TOKEN; none sent when neither is set)."""
     token = token if token is not None else os.environ.get(P.TOKEN_ENV) or None
     if token:
         headers = dict(kw.get("additional_headers") or {})
@@ -101,8 +104,8 @@ class ReferenceClient(_Connection):
         compression: str | None = None,
         token: str | None = None,
     ):
-        # compression="deflate" is what the reference's clients negotiate (websockets' default); off by
-        # default here since deflating ~9 MB of JSON per request costs about a second of CPU
+        # compression="deflate" is what the reference's clients negotiate (websockets' default); off
+        # by default here since deflating ~9 MB of JSON per request costs about a second of CPU
         self.ws = connect(
             url, token, max_size=2 * P_MAX, open_timeout=timeout, compression=compression
         )

@@ -53,7 +53,8 @@ class ServingOptions:
 
     @staticmethod
     def from_env(**kw) -> ServingOptions:
-        """Options with `denormalize` off when EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1 (as the reference)."""
+        """Options with `denormalize` off when EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1
+        (as the reference)."""
         if os.environ.get(RETURN_NORMALIZED_ENV, "0") == "1":
             kw.setdefault("denormalize", False)
         return ServingOptions(**kw)
@@ -204,7 +205,8 @@ class Policy:
     )
 
     def with_options(self, **changes) -> Policy:
-        """A view sharing this policy's compiled program and weights with other host-side options."""
+        """A view sharing this policy's compiled program and weights with other host-side
+        options."""
         bad = sorted(set(changes) - set(self._HOST_OPTIONS))
         if bad:
             raise ValueError(
@@ -225,7 +227,8 @@ class Policy:
         return key, arm[nz.STATE], arm[nz.ACTION]
 
     def normalize_state(self, state: np.ndarray) -> np.ndarray:
-        """Raw (d,) -> normalized, padded (state_dim,) float32 (the reference quirk unless switched off)."""
+        """Raw (d,) -> normalized, padded (state_dim,) float32
+        (the reference quirk unless switched off)."""
         state = np.asarray(state, np.float32).reshape(-1)
         if self._state_stats is None:
             return nz.pad_last(state, self.state_dim, "state")[0]
@@ -238,7 +241,8 @@ class Policy:
         )[0]
 
     def denormalize_actions(self, actions: np.ndarray) -> np.ndarray:
-        """(..., D) normalized -> robot units on all D dims (stats zero-padded, as the reference)."""
+        """(..., D) normalized -> robot units on all D dims
+        (stats zero-padded, as the reference)."""
         if self._action_stats is None or not self.options.denormalize:
             return actions
         st = {k: _pad(self._action_stats[k], self.action_dim) for k in ("min", "max")}
@@ -261,7 +265,8 @@ class Policy:
             )
         if obs.state.ndim != 1 or obs.state.shape[0] > self.state_dim:
             raise RequestError(
-                f"{what}.state: expected at most {self.state_dim} values, got shape {obs.state.shape}"
+                f"{what}.state: expected at most {self.state_dim} values, got shape "
+                f"{obs.state.shape}"
             )
         if not np.all(np.isfinite(obs.state)):
             raise RequestError(f"{what}.state: contains non-finite values (NaN or inf)")
@@ -288,7 +293,8 @@ class Policy:
         return hit
 
     def validate(self, obs: Observation, what: str = "observation") -> None:
-        """`check` plus prompt tokenization (cached), so a bad request fails before it joins a batch."""
+        """`check` plus prompt tokenization (cached),
+        so a bad request fails before it joins a batch."""
         self.check(obs, what)
         self._encode_prompt(obs, what)
 

@@ -11,16 +11,16 @@ reference (the reference server's): one JSON text message per request
 msgpack (evojax): binary msgpack with arrays as raw bytes (`codec`). On connect the server sends
   {"type": "metadata", "protocol": "evojax-msgpack", "version": 1, ...Policy.metadata()}.
   Request {"observations": [obs, ...]} (or {"observation": obs}), optional "id"; obs =
-  {"images": uint8 (V', H, W, 3) array or list of (H, W, 3) arrays, V' <= V, any size, RGB unless the
-  server swaps; "prompt": str; "state": float array (d,) raw; "image_mask": (V',) optional (all
+  {"images": uint8 (V', H, W, 3) array or list of (H, W, 3) arrays, V' <= V, any size, RGB unless
+  the server swaps; "prompt": str; "state": float array (d,) raw; "image_mask": (V',) optional (all
   true); "action_mask": (D,) optional (all true); "seed": int optional; "noise": (H*D,) optional}.
   At most `RequestSpec.max_observations` observations per request.
   Reply {"type": "actions", "id", "actions": float32 (B, H, D), "timing": {...ms}}; errors
   {"type": "error", "id", "error": "..."} (the request's id when it could be read).
 
 Prompts: any string; an empty one is served as the reference does (its tokenized prompt is the image
-prefix and a newline) unless `strict_prompts`. `decode_request` runs in the server's decoder processes,
-so it takes a picklable `RequestSpec` (a `Policy` is accepted too and read for one).
+prefix and a newline) unless `strict_prompts`. `decode_request` runs in the server's decoder
+processes, so it takes a picklable `RequestSpec` (a `Policy` is accepted too and read for one).
 """
 
 from __future__ import annotations
@@ -97,7 +97,8 @@ def decode_reference(message: str | bytes) -> dict:
         raise RequestError(f"bad JSON: {e}") from e
     if not isinstance(data, dict):
         raise RequestError(
-            f"expected a JSON object with fields {list(REFERENCE_FIELDS)}, got {type(data).__name__}"
+            f"expected a JSON object with fields {list(REFERENCE_FIELDS)}, got "
+            f"{type(data).__name__}"
         )
     return data
 

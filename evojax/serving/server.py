@@ -1,11 +1,12 @@
 """Asyncio websocket policy server: one protocol per server, requests batched across clients.
 
-Each connection is served by its own coroutine (request -> reply in order). Decoding (JSON / msgpack,
-host resize) runs in decoder processes (`decode_workers`; 0: threads of this process), so parsing a
-large request (seconds of CPU, much of it holding the GIL) never competes with the event loop:
-`/healthz`, pings and other clients stay responsive. Prompt checks run in a thread; inference in one
-device thread fed by a `Batcher`: observations that arrive within `batch_wait_ms` of each other (up
-to the largest compiled bucket) run as one batch. A slow or dead client only blocks its own
+Each connection is served by its own coroutine (request -> reply in order). Decoding
+(JSON / msgpack, host resize) runs in decoder processes
+(`decode_workers`; 0: threads of this process), so parsing a large request
+(seconds of CPU, much of it holding the GIL) never competes with the event loop: `/healthz`, pings
+and other clients stay responsive. Prompt checks run in a thread; inference in one device thread fed
+by a `Batcher`: observations that arrive within `batch_wait_ms` of each other
+(up to the largest compiled bucket) run as one batch. A slow or dead client only blocks its own
 coroutine; a malformed request gets an error reply and the connection stays open. `GET /healthz`
 answers JSON (status, counters).
 
@@ -44,7 +45,8 @@ LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 
 def token_matches(token: str, authorization: str | None, query: str) -> bool:
-    """Whether a handshake carries `token`: header 'Authorization: Bearer <token>' or query ?token=."""
+    """Whether a handshake carries `token`:
+    header 'Authorization: Bearer <token>' or query ?token=."""
     given = list(urllib.parse.parse_qs(query).get("token", []))
     if authorization and authorization[:7].lower() == "bearer ":
         given.append(authorization[7:].strip())
@@ -120,8 +122,9 @@ class PolicyServer:
     token: required at the handshake when set (None: none required). max_message: bytes (None: the
     protocol's `DEFAULT_MAX_MESSAGE_MB`). ping_interval / ping_timeout: seconds (None: no pings).
     decode_workers: decoder processes (0: decode in threads of this process; a script that starts a
-    server with decoder processes must do so under `if __name__ == "__main__":`, as multiprocessing's
-    spawn re-imports it). compression: None or "deflate" (offer permessage-deflate)."""
+    server with decoder processes must do so under `if __name__ == "__main__":`, as
+    multiprocessing's spawn re-imports it).
+    compression: None or "deflate" (offer permessage-deflate)."""
 
     def __init__(
         self,
@@ -232,7 +235,8 @@ class PolicyServer:
         return None
 
     def _validate(self, obs):
-        """Runs in a thread: policy checks and prompt tokenization (cached) of decoded observations."""
+        """Runs in a thread: policy checks and prompt tokenization (cached) of decoded
+        observations."""
         for i, o in enumerate(obs):
             self.policy.validate(o, f"observations[{i}]" if len(obs) > 1 else "observation")
 
@@ -371,7 +375,8 @@ class PolicyServer:
                 worker.cancel()
 
     def start(self) -> PolicyServer:
-        """Serve in a background thread (tests, benchmarks, in-process eval); returns when listening."""
+        """Serve in a background thread (tests, benchmarks, in-process eval);
+        returns when listening."""
         self._thread = threading.Thread(target=lambda: asyncio.run(self._main_quiet()), daemon=True)
         self._thread.start()
         if not self._ready.wait(60):

@@ -29,10 +29,11 @@ def random_variables(
     seq_len: int | None = None,
     on_device: bool = False,
 ) -> dict:
-    """{'params', 'buffers'} of `cfg`'s shapes, N(0, std) with norm scales 1 + N; no compile of the init.
+    """{'params', 'buffers'} of `cfg`'s shapes, N(0, std) with norm scales 1 + N;
+    no compile of the init.
 
-    Drawn by numpy (the same values on every machine: test checkpoints), or with `on_device` by small jitted
-    programs on the default device (benchmarks: the full 0.9B preset in seconds)."""
+    Drawn by numpy (the same values on every machine: test checkpoints), or with `on_device` by
+    small jitted programs on the default device (benchmarks: the full 0.9B preset in seconds)."""
     import jax
     import jax.numpy as jnp
     from flax.core import meta
@@ -58,8 +59,9 @@ def random_variables(
             ],
         )
 
-    # One small program per distinct (shape, dtype): 51 for the full preset. (One draw sliced into all
-    # ~1 000 leaves compiles in seconds on CPU but for minutes on GPU, where XLA fuses the RNG into each slice.)
+    # One small program per distinct (shape, dtype): 51 for the full preset.
+    # (One draw sliced into all ~1 000 leaves compiles in seconds on CPU but for minutes on GPU,
+    # where XLA fuses the RNG into each slice.)
     @functools.partial(jax.jit, static_argnums=(2, 3))
     def draw(key, off, shape, dtype):
         return (std * jax.random.normal(key, shape, jnp.float32) + off).astype(dtype)

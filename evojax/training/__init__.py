@@ -1,1 +1,2 @@
-"""Progressive-alignment training: freezing tables, optimizer, sharded train step, checkpoints, loop."""
+"""Progressive-alignment training: freezing tables, optimizer, sharded train step,
+checkpoints, loop."""

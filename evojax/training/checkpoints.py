@@ -104,7 +104,8 @@ class RunCheckpoints:
         )
 
     def restore(self, abstract_state: Any, step: int | None = None) -> tuple[Any, dict, int]:
-        """abstract_state: a tree of jax.ShapeDtypeStruct (with shardings) or arrays giving the layout."""
+        """abstract_state: a tree of jax.ShapeDtypeStruct (with shardings) or arrays giving the
+        layout."""
         step = self.latest_step() if step is None else step
         if step is None:
             raise FileNotFoundError(f"no checkpoint under {self.directory}")

@@ -1,7 +1,8 @@
-"""Per-stage freezing as one regex table over '/'-joined param paths -> 'trainable' | 'frozen' labels.
+"""Per-stage freezing as one regex table over '/'-joined param paths
+-> 'trainable' | 'frozen' labels.
 
-First matching pattern wins; every table ends with a catch-all so every path gets a label. Paths look
-like `vlm/vision/vision_model/layers_3/attn/q/kernel`, `idem/blocks_0/...`, `sem/proj/kernel`,
+First matching pattern wins; every table ends with a catch-all so every path gets a label. Paths
+look like `vlm/vision/vision_model/layers_3/attn/q/kernel`, `idem/blocks_0/...`, `sem/proj/kernel`,
 `action_head/transformer_blocks_0/...`.
 """
 
@@ -26,8 +27,9 @@ STAGE_TABLES: dict[str, tuple[tuple[str, str], ...]] = {
         (r".*", FROZEN),
     ),
     "stage3": ((r".*", TRAINABLE),),
-    # From-scratch runs (configs/sim_scratch.py): everything but the token embedding, which stays at its
-    # random init (distinct tokens suffice for a handful of instructions; 151k rows of Adam state saved).
+    # From-scratch runs (configs/sim_scratch.py): everything but the token embedding, which stays at
+    # its random init (distinct tokens suffice for a handful of instructions; 151k rows of Adam
+    # state saved).
     "scratch": ((r"^vlm/embed_tokens/", FROZEN), (r".*", TRAINABLE)),
 }
 

@@ -1,5 +1,6 @@
 """Scalar metrics of a training run, written by process 0 only (the values are global): TensorBoard
-events (when tensorboardX is installed) and, when `config.wandb_project` is set, a Weights & Biases run.
+events (when tensorboardX is installed) and, when `config.wandb_project` is set,
+a Weights & Biases run.
 
 W&B is imported lazily and only when asked for; its run id is kept in WORKDIR/wandb_run_id so that a
 `--config.resume=True` run continues the same W&B run.
@@ -26,9 +27,9 @@ def _import_wandb(config):
         import wandb
     except ImportError as e:
         raise ImportError(
-            f"config.wandb_project={config.wandb_project!r} asks for Weights & Biases logging, but the "
-            "`wandb` package is not installed: `pip install wandb`, or leave config.wandb_project empty "
-            "to log to TensorBoard only"
+            f"config.wandb_project={config.wandb_project!r} asks for Weights & Biases logging, "
+            "but the `wandb` package is not installed: `pip install wandb`, or leave "
+            "config.wandb_project empty to log to TensorBoard only"
         ) from e
     return wandb
 
@@ -45,7 +46,8 @@ def check_config(config) -> None:
 
 
 class MetricsWriter:
-    """Fans `scalars(...)` out to a TensorBoard writer and a W&B run, either of which may be None."""
+    """Fans `scalars(...)` out to a TensorBoard writer and a W&B run,
+    either of which may be None."""
 
     def __init__(self, tb=None, wandb_run=None):
         self.tb = tb
@@ -105,7 +107,8 @@ def _wandb_run(config, config_dict: dict[str, Any]):
 
 def open_writer(config, config_dict: dict[str, Any]) -> MetricsWriter:
     """TensorBoard under WORKDIR/tb, plus W&B on process 0 when `config.wandb_project` is set.
-    `config_dict` is the config as plain (JSON-able) Python values, recorded as the W&B run's config."""
+    `config_dict` is the config as plain (JSON-able) Python values,
+    recorded as the W&B run's config."""
     tb = _tensorboard(config.workdir) if jax.process_index() == 0 else None
     run = None
     if wandb_requested(config) and jax.process_index() == 0:

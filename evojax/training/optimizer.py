@@ -17,8 +17,8 @@ from evojax.training.freeze import FROZEN, TRAINABLE, path_str
 
 
 def lr_schedule(base_lr: float, warmup_steps: int, max_steps: int):
-    """λ(s) = s / warmup for s < warmup, else max(0, ½(1 + cos(π (s − w) / (max − w)))); lr = base · λ.
-    The first update (s = 0) has lr 0, as the reference's LambdaLR."""
+    """λ(s) = s / warmup for s < warmup, else max(0, ½(1 + cos(π (s − w) / (max − w))));
+    lr = base · λ. The first update (s = 0) has lr 0, as the reference's LambdaLR."""
 
     def fn(step):
         s = jnp.asarray(step, jnp.float32)
@@ -31,7 +31,8 @@ def lr_schedule(base_lr: float, warmup_steps: int, max_steps: int):
 
 
 def decays(path, leaf) -> bool:
-    """Weight decay applies unless the name has 'bias' or 'norm', or the param is 1-D (per layer)."""
+    """Weight decay applies unless the name has 'bias' or 'norm',
+    or the param is 1-D (per layer)."""
     s = path_str(path)
     ndim = leaf.ndim - (
         1 if "/layers/" in f"/{s}/" else 0
