@@ -1,9 +1,10 @@
 """Tiny PyTorch checkpoints with the real key names, for the conversion tests.
 
-Models come from transformers (InternVL, `-hf` naming), `depth_anything_3` (DinoV2 backbone, DualDPT head,
-camera encoder/decoder) and the reference port in `torch_reference/` (SEM + action head). Every float
-parameter is rounded to bf16 precision, so bf16 files are lossless and fp32 torch runs see the same values.
-The original (remote-code) InternVL names are produced by an independent rename of the HF names.
+Models come from transformers (InternVL, `-hf` naming), `depth_anything_3`
+(DinoV2 backbone, DualDPT head, camera encoder/decoder) and the reference port in `torch_reference/`
+(SEM + action head). Every float parameter is rounded to bf16 precision, so bf16 files are lossless
+and fp32 torch runs see the same values. The original (remote-code) InternVL names are produced by
+an independent rename of the HF names.
 """
 
 from __future__ import annotations
@@ -72,8 +73,8 @@ def _randomize(model: torch.nn.Module, seed: int) -> None:
 
 
 def hf_internvl_config(bb) -> InternVLConfig:
-    """transformers' InternVLConfig matching a (tiny) evojax `BackboneConfig`, with one LM layer more
-    than it keeps, eager attention everywhere."""
+    """transformers' InternVLConfig matching a (tiny) evojax `BackboneConfig`, with one LM layer
+    more than it keeps, eager attention everywhere."""
     vc, lc = bb.vision, bb.lm
     hf_cfg = InternVLConfig(
         vision_config=dict(
@@ -112,7 +113,8 @@ def hf_internvl_config(bb) -> InternVLConfig:
 
 
 def hf_internvl(cfg: EvoDepthConfig, seed: int = 0) -> InternVLForConditionalGeneration:
-    """Tiny InternVL3 (`-hf` naming) with one LM layer more than the config keeps, and an lm_head."""
+    """Tiny InternVL3 (`-hf` naming) with one LM layer more than the config keeps,
+    and an lm_head."""
     hf_cfg = hf_internvl_config(cfg.backbone)
     torch.manual_seed(seed)
     model = InternVLForConditionalGeneration(hf_cfg).eval()
@@ -232,7 +234,8 @@ def evo_head(cfg: EvoDepthConfig, seed: int = 2) -> EvoHead:
 
 
 def reference_config_json(cfg: EvoDepthConfig) -> dict:
-    """A config.json as the reference train.py writes it (argparse dict + horizon/per_action_dim/action_dim)."""
+    """A config.json as the reference train.py writes it
+    (argparse dict + horizon/per_action_dim/action_dim)."""
     e = cfg.expert
     return {
         "run_name": "tiny",
@@ -264,11 +267,12 @@ NORM_STATS = {
 
 
 def reference_module(cfg, vlm, da3=None, head=None) -> OrderedDict[str, torch.Tensor]:
-    """The DeepSpeed `module` dict (the reference checkpoint's names, docs/conversion.md) in bf16."""
+    """The DeepSpeed `module` dict (the reference checkpoint's names, docs/conversion.md) in
+    bf16."""
     m = OrderedDict(
         (("embedder.model." + k), v)
         for k, v in to_original_naming(sd(vlm)).items()
-        if "lm_head" not in k and ".layers.%d." % cfg.backbone.lm.num_layers not in k
+        if "lm_head" not in k and f".layers.{cfg.backbone.lm.num_layers}." not in k
     )
     if cfg.use_depth:
         m.update(da3_state_dict(*da3, prefix="embedder.dpt_embedder.model.model."))
@@ -335,12 +339,12 @@ def write_safetensors(path: str, tensors, config: dict | None = None, extra_file
 
 
 def lerobot_state_dict(cfg, vlm, head) -> OrderedDict[str, torch.Tensor]:
-    """lerobot Evo-1 `model.safetensors`: Evo1Policy.model = Evo1Model(embedder.model = HF InternVLModel)."""
+    """lerobot Evo-1 `model.safetensors`:
+    Evo1Policy.model = Evo1Model(embedder.model = HF InternVLModel)."""
     out = OrderedDict()
     for k, v in sd(vlm.model, "model.embedder.model.").items():
-        if (
-            ".layers.%d." % cfg.backbone.lm.num_layers not in k
-        ):  # lerobot truncates the LM in the module
+        # lerobot truncates the LM in the module
+        if f".layers.{cfg.backbone.lm.num_layers}." not in k:
             out[k] = v
     out.update(sd(head.action_head, "model.action_head."))
     return out

@@ -1,5 +1,5 @@
-"""Equations of a jaxpr and of every jaxpr nested in it (jit, remat, scan, custom_vjp), for tests that
-assert which primitives a traced program holds."""
+"""Equations of a jaxpr and of every jaxpr nested in it (jit, remat, scan, custom_vjp), for tests
+that assert which primitives a traced program holds."""
 
 import jax
 import jax.extend

@@ -1,5 +1,6 @@
-"""Action expert + flow matching: parity with the PyTorch port (loss with fixed t/ε, sampling with fixed x0),
-the context K/V cache, categories, dropout, context mask, buffers, conversion, param counts, bad inputs."""
+"""Action expert + flow matching: parity with the PyTorch port
+(loss with fixed t/ε, sampling with fixed x0), the context K/V cache, categories, dropout, context
+mask, buffers, conversion, param counts, bad inputs."""
 
 import dataclasses
 import functools
@@ -118,7 +119,8 @@ K = lambda seed: jax.random.key(
 
 @functools.cache
 def setup(cfg: ActionExpertConfig):
-    """(torch head, converted variables, expert, jitted apply, jitted loss) for a config, built once."""
+    """(torch head, converted variables, expert, jitted apply, jitted loss) for a config,
+    built once."""
     head = torch_head(cfg)
     expert = ActionExpert(cfg)
     run = jax.jit(expert.apply, static_argnames=("method", "deterministic"))
@@ -198,7 +200,8 @@ def test_parity_tiny():
 
 
 def test_parity_full_width():
-    # E = 896, 8 heads, FF 3584, H = 50, D = 24 and the full MLPs; one block and a short context for speed
+    # E = 896, 8 heads, FF 3584, H = 50, D = 24 and the full MLPs;
+    # one block and a short context for speed
     check_parity(ActionExpertConfig.full(num_layers=1), b=2, s=12, num_steps=4)
 
 
@@ -268,8 +271,8 @@ def test_cached_kv_equals_uncached():
 
 
 def test_context_cache_padded_once_equals_unpadded():
-    """The cuDNN layout (the K/V cache padded once to a length multiple, the padded keys never attended) on
-    XLA attention: multiple 3 pads S+1 = 8 keys to 9 and the 5 action tokens to 6."""
+    """The cuDNN layout (the K/V cache padded once to a length multiple, the padded keys never
+    attended) on XLA attention: multiple 3 pads S+1 = 8 keys to 9 and the 5 action tokens to 6."""
     _, variables, expert, run, _ = setup(TINY)
     cfg_p = dataclasses.replace(TINY, context_pad_to=3)
     expert_p, run_p = ActionExpert(cfg_p), setup(cfg_p)[3]
@@ -457,7 +460,8 @@ def test_time_indices_match_reference_arithmetic():
 def test_buffers_formula_init_and_loading():
     head, variables, expert, run, _ = setup(TINY)
     e = TINY.embed_dim
-    # torch's float32 exp is 1 ulp off numpy's for some frequencies, which grows to ~1.5e-5 at p ~ 1000
+    # torch's float32 exp is 1 ulp off numpy's for some frequencies,
+    # which grows to ~1.5e-5 at p ~ 1000
     np.testing.assert_allclose(sinusoid_table(1000, e), head.time_pos_enc.pe[0].numpy(), atol=3e-5)
     np.testing.assert_allclose(
         sinusoid_table(TINY.horizon, e), head.action_encoder.pos_encoding.pe[0].numpy(), atol=1e-6

@@ -134,7 +134,8 @@ def test_a_head_named_in_the_config_trains_a_step_and_round_trips(pooled_head, t
     assert (cfg.expert.embed_dim, cfg.expert.horizon, cfg.expert.per_action_dim) == (32, 4, 3)
     head0 = jax.device_get(tr.state.trainable["action_head"])
     assert set(head0) == {"context_proj", "state_proj", "action_proj", "out"}
-    assert set(freeze.held(tr.state.trainable)) == {"action_head"}  # stage 1 without depth: the head alone
+    # stage 1 without depth: the head alone
+    assert set(freeze.held(tr.state.trainable)) == {"action_head"}
     summary = tr.run()
     assert summary["steps"] == 1 and np.isfinite(summary["final_loss"]), summary
     loaded_cfg, variables, _ = load_checkpoint(str(tmp_path / "final"))

@@ -1,7 +1,8 @@
-"""layers.attention: the sequence padding taken for cuDNN (odd lengths) leaves values and gradients unchanged.
+"""layers.attention: the sequence padding taken for cuDNN (odd lengths) leaves values and gradients
+unchanged.
 
-cuDNN itself needs a GPU; here the same padded path runs through XLA (`pad_to`), which is what the cuDNN
-call receives apart from the kernel."""
+cuDNN itself needs a GPU; here the same padded path runs through XLA (`pad_to`), which is what the
+cuDNN call receives apart from the kernel."""
 
 import jax
 import jax.numpy as jnp
@@ -81,8 +82,8 @@ def test_key_lengths_exclude_keys_padded_beforehand():
 
 
 def test_resolve_attention():
-    """'auto' takes cuDNN's fused kernel only on GPUs for half-precision compute; an explicit 'cudnn' that
-    cannot run is an error naming why."""
+    """'auto' takes cuDNN's fused kernel only on GPUs for half-precision compute; an explicit
+    'cudnn' that cannot run is an error naming why."""
     bf16, f32 = jnp.bfloat16, jnp.float32
     assert resolve_attention("auto", bf16, "gpu") == "cudnn"
     assert resolve_attention("auto", jnp.float16, "gpu") == "cudnn"

@@ -1,7 +1,9 @@
-"""Checkpoint conversion PyTorch <-> evojax: parity of converted weights, exact round trips, strict errors.
+"""Checkpoint conversion PyTorch <-> evojax: parity of converted weights, exact round trips,
+strict errors.
 
 Synthetic checkpoints with the real key names at tiny sizes (see convert_fixtures). Parity in fp32
-(rel ≤ 1e-5): vision tokens, LM hidden states, IDEM features, SEM (γ, β) and sampled chunks with fed noise.
+(rel ≤ 1e-5): vision tokens, LM hidden states, IDEM features,
+SEM (γ, β) and sampled chunks with fed noise.
 """
 
 import functools
@@ -152,7 +154,8 @@ def _vlm_fn(backbone_cfg):
 
 
 def _check_vlm(cfg, variables, vlm_torch, seed=0):
-    """Vision tokens (after mlp1) and LM hidden states vs the HF model (LM truncated to the kept layers)."""
+    """Vision tokens (after mlp1) and LM hidden states vs the HF model
+    (LM truncated to the kept layers)."""
     pixels, ids, attn, image_mask = _vlm_inputs(cfg, seed)
     feats_ref, h_ref = _hf_vlm_forward(vlm_torch, cfg, pixels, ids)
     vis, h = _vlm_fn(cfg.backbone)(f32(variables["params"]["vlm"]), pixels, ids, attn, image_mask)
@@ -178,7 +181,8 @@ def _check_idem(cfg, variables, backbone):
 
 
 def _check_head(cfg, variables, head, z=None):
-    """SEM (γ, β) from IDEM features and a 4-step chunk from fed noise x0, against the torch port."""
+    """SEM (γ, β) from IDEM features and a 4-step chunk from fed noise x0,
+    against the torch port."""
     e = cfg.expert
     rng = np.random.default_rng(4)
     ctx = rng.normal(size=(1, 6, e.embed_dim)).astype(np.float32)
@@ -203,7 +207,8 @@ def _check_head(cfg, variables, head, z=None):
 
 
 def test_evo_depth_deepspeed_parity(converted, models):
-    """Evo-Depth DeepSpeed dir (bf16 module): config from config.json, dtypes kept, every stage matches torch."""
+    """Evo-Depth DeepSpeed dir (bf16 module): config from config.json, dtypes kept,
+    every stage matches torch."""
     _, vlm, (backbone, _), head = models
     cfg, variables, stats = CK.load_checkpoint(converted["evo_depth"][0])
     assert stats == cf.NORM_STATS
@@ -255,7 +260,8 @@ def test_hub_sources_parity_and_tokenizer(converted, models):
 
 
 def test_evo1_and_lerobot_parity(converted, models):
-    """Evo-1: the DeepSpeed dir and lerobot's model.safetensors give identical params; head and VLM match."""
+    """Evo-1: the DeepSpeed dir and lerobot's model.safetensors give identical params;
+    head and VLM match."""
     _, vlm, _, head = models
     cfg1, v1, _ = CK.load_checkpoint(converted["evo1"][0])
     cfg2, v2, _ = CK.load_checkpoint(converted["lerobot"][0])
@@ -292,12 +298,12 @@ def test_table_agrees_with_module_mappers(converted, models):
     )
 
 
-# ---------------------------------------------------------------------------------------- round trips
+# -------------------------------------------------------------------------------------- round trips
 
 
 def _st_tensors(path):
     with safe_open(path, "numpy") as f:
-        return OrderedDict((k, f.get_tensor(k)) for k in f.keys()), f.metadata()
+        return OrderedDict((k, f.get_tensor(k)) for k in f.keys()), f.metadata()  # noqa: SIM118
 
 
 def _assert_same_tensors(a: dict, b: dict, ordered=True):
@@ -339,7 +345,8 @@ def test_safetensors_round_trip_is_bit_exact(converted, dirs, name, naming, tmp_
 
 @pytest.mark.parametrize("name", ["evo_depth", "evo1"])
 def test_deepspeed_round_trip_is_bit_exact(converted, dirs, name, tmp_path):
-    """.pt -> evojax -> .pt: the module dict (names, order, bf16 bits) and every other top-level key."""
+    """.pt -> evojax -> .pt: the module dict (names, order, bf16 bits) and every other top-level
+    key."""
     dst = str(tmp_path / "pt")
     assert cli(["--to", "reference", converted[name][0], dst]) == 0
     a = torch.load(os.path.join(dirs[name], "mp_rank_00_model_states.pt"), weights_only=True)
@@ -366,7 +373,8 @@ def test_deepspeed_round_trip_is_bit_exact(converted, dirs, name, tmp_path):
 
 
 def test_trained_params_export_and_reimport(converted, tmp_path):
-    """Changed evojax params (incl. the interpolated DA3 pos_embed) survive evojax -> torch -> evojax;
+    """Changed evojax params (incl. the interpolated DA3 pos_embed) survive
+    evojax -> torch -> evojax;
     a config not matching the source config.json is written explicitly."""
     import dataclasses
 
@@ -414,7 +422,8 @@ def test_trained_params_export_and_reimport(converted, tmp_path):
 
 
 def test_stage1_init_from_hub_dirs_via_cli(dirs, tmp_path):
-    """InternVL3-hf + DA3-BASE -> a stage-1 init with fresh SEM/head; exported, it loads strictly as reference."""
+    """InternVL3-hf + DA3-BASE -> a stage-1 init with fresh SEM/head;
+    exported, it loads strictly as reference."""
     base = str(tmp_path / "tiny_config.json")
     CK.save_config(base, cf.tiny_cfg())
     dst = str(tmp_path / "stage1")
@@ -560,7 +569,8 @@ def test_config_json_and_reference_defaults(tmp_path):
 
 
 def test_sharded_safetensors_without_torch(dirs, converted, tmp_path):
-    """A sharded (index.json) lerobot dir converts and exports in a process that never imports torch."""
+    """A sharded (index.json) lerobot dir converts and exports in a process that never imports
+    torch."""
     import subprocess
     import sys
 
@@ -585,8 +595,10 @@ def test_sharded_safetensors_without_torch(dirs, converted, tmp_path):
     code = (
         "import sys\n"
         "from evojax.convert.__main__ import main\n"
-        f"assert main([{src!r}, {str(tmp_path / 'ev')!r}, '--config', {str(tmp_path / 'base.json')!r}]) == 0\n"
-        f"assert main(['--to', 'lerobot', {str(tmp_path / 'ev')!r}, {str(tmp_path / 'back')!r}]) == 0\n"
+        f"assert main([{src!r}, {str(tmp_path / 'ev')!r}, '--config', "
+        f"{str(tmp_path / 'base.json')!r}]) == 0\n"
+        f"assert main(['--to', 'lerobot', {str(tmp_path / 'ev')!r}, "
+        f"{str(tmp_path / 'back')!r}]) == 0\n"
         "assert 'torch' not in sys.modules, 'torch was imported'\n"
     )
     CK.save_config(str(tmp_path / "base.json"), cf.tiny_cfg(use_depth=False))

@@ -69,9 +69,11 @@ def test_hue_is_torchvision_pil(hue):
             Image.merge("HSV", (Image.fromarray(np_h, "L"), s, v)).convert("RGB")
         ).astype(int)
         out = np.asarray(A.adjust_hue(_f(img), jnp.float32(hue))).astype(int)
-        # Pillow's HSV is computed in float32 C code: our hue index can differ by 1 on ~0.2% of pixels
+        # Pillow's HSV is computed in float32 C code:
+        # our hue index can differ by 1 on ~0.2% of pixels
         assert (np.abs(ref - out) > 0).mean() < 5e-3
-    # pure red, hue +0.2: H = 0 + 51 -> 51 * 6 / 255 = 1.2, sector 1, f = 0.2 -> (q, v, p) = (204, 255, 0)
+    # pure red, hue +0.2: H = 0 + 51 -> 51 * 6 / 255 = 1.2, sector 1,
+    # f = 0.2 -> (q, v, p) = (204, 255, 0)
     red = jnp.full((1, 1, 3), 0.0).at[..., 0].set(255.0)
     np.testing.assert_array_equal(
         np.asarray(A.adjust_hue(red, jnp.float32(0.2))).ravel(), [204, 255, 0]

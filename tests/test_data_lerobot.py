@@ -1,4 +1,5 @@
-"""LeRobot v2.1 / v3.0 reading: layouts written here with pyarrow + PyAV, frames, seeking, named errors."""
+"""LeRobot v2.1 / v3.0 reading: layouts written here with pyarrow + PyAV, frames, seeking,
+named errors."""
 
 import json
 
@@ -136,7 +137,8 @@ def test_seek_decodes_from_nearest_keyframe(tmp_path):
         )  # from the keyframe at or before k, not from frame 0
     with pytest.raises(DataError, match="no frame within"):
         dec.decode(path, 130 / 30)
-    # B-frames (decode order != display order) and AV1 (LeRobot's default codec) decode the right frames too
+    # B-frames (decode order != display order) and AV1 (LeRobot's default codec) decode the right
+    # frames too
     for name, kw in (
         ("b.mp4", {"gop": 12, "bframes": 3}),
         ("av1.mp4", {"gop": 8, "codec": "libsvtav1"}),
@@ -205,7 +207,8 @@ def test_v30_episode_shorter_than_metadata(roots, tmp_path):
 
 
 def test_threaded_png_cells_equal_serial_encoding(monkeypatch):
-    """Parquet image cells are PNG-encoded in threads: the same bytes, in the same order, as one at a time."""
+    """Parquet image cells are PNG-encoded in threads: the same bytes, in the same order,
+    as one at a time."""
     import io
 
     from PIL import Image

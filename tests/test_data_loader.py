@@ -1,5 +1,5 @@
-"""The grain loader: seeded shuffle, exact resume from get_state, disjoint covering host shards, workers,
-batch format for the model and in-worker tokenization."""
+"""The grain loader: seeded shuffle, exact resume from get_state, disjoint covering host shards,
+workers, batch format for the model and in-worker tokenization."""
 
 import json
 

@@ -1,4 +1,5 @@
-"""Reference config, per-embodiment norm stats, normalization and sample windows against hand-computed values."""
+"""Reference config, per-embodiment norm stats,
+normalization and sample windows against hand-computed values."""
 
 import json
 import pickle
@@ -36,7 +37,8 @@ def _ep(task, state, action, **cams):
 
 def build(base):
     """arm_b (id 1): v3set (v3.0: 3 episodes, front video 32x32 + wrist parquet image 24x24) and
-    v21b (v2.1: 1 episode, front only). arm_a (id 0): v21a (v2.1, default view_map, camera image_1)."""
+    v21b (v2.1: 1 episode, front only). arm_a (id 0): v21a
+    (v2.1, default view_map, camera image_1)."""
     t4, t3, t5 = np.arange(4), np.arange(3), np.arange(5)
     v3 = [
         _ep(
@@ -218,9 +220,8 @@ def test_normalize_formulas():
         ("bounds", st),
         ("normal", {"mean": [1.0, 2.0, 3.0], "std": [4.0, 5.0, 6.0]}),
     ):
-        on_device = jax.jit(lambda v: normalize(v, stk, kind, xp=jnp))(
-            x
-        )  # the rollout's traced path
+        # the rollout's traced path
+        on_device = jax.jit(lambda v: normalize(v, stk, kind, xp=jnp))(x)  # noqa: B023
         np.testing.assert_allclose(
             np.asarray(on_device), normalize(x, stk, kind), rtol=1e-6, atol=1e-7
         )
@@ -279,7 +280,8 @@ def test_windows_padding_masks_prompts_views(setup):
         and s["embodiment_id"] == 1
         and s["index"] == start[("v3set", 0)] + 2
     )
-    # views: wrist (parquet image 24 -> 32 resized), side (absent: skipped), front (video); then black
+    # views: wrist (parquet image 24 -> 32 resized), side (absent: skipped), front (video);
+    # then black
     assert s["images"].shape == (3, 32, 32, 3) and s["images"].dtype == np.uint8
     np.testing.assert_array_equal(s["image_mask"], [True, True, False])
     assert (
@@ -363,7 +365,10 @@ def test_bad_episodes_error_or_skip(setup, tmp_path):
     )
     with pytest.raises(
         DataError,
-        match=r"episode_000000\.parquet: episode 0: field 'observation.state': 25 dims > maximum 24",
+        match=(
+            r"episode_000000\.parquet: episode 0: "
+            r"field 'observation.state': 25 dims > maximum 24"
+        ),
     ):
         compute_norm_stats(wide, progress=False)
     # an episode shorter than episodes.jsonl says (the corrupt video restored first)

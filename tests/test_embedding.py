@@ -45,8 +45,8 @@ def test_forward_is_the_gather_and_gradient_equals_scatter_add():
 
 
 def test_bf16_compute_sums_repeats_in_fp32():
-    """With bf16 activations the repeated row's total is summed in fp32 and rounded once: closer to the
-    exact sum than bf16 accumulation."""
+    """With bf16 activations the repeated row's total is summed in fp32 and rounded once: closer to
+    the exact sum than bf16 accumulation."""
     table, ids, w = batch(1)
     g = jax.grad(lambda t: jnp.sum(embedding_lookup(t, ids, jnp.bfloat16).astype(jnp.float32) * w))(
         table

@@ -1,4 +1,5 @@
-"""Env API: reset/step/observe, BatchEnv auto-reset and episode statistics, dataset generation round trip."""
+"""Env API: reset/step/observe, BatchEnv auto-reset and episode statistics,
+dataset generation round trip."""
 
 import jax
 import jax.numpy as jnp
@@ -124,7 +125,8 @@ def test_generate_parquet_images_match_the_videos(tmp_path):
 
 
 def test_parquet_image_datasets_need_no_pyav(tmp_path):
-    """With PyAV absent (as on the GPU image) the readers import; mp4 access names the missing package."""
+    """With PyAV absent (as on the GPU image) the readers import;
+    mp4 access names the missing package."""
     import subprocess
     import sys
 
@@ -133,7 +135,8 @@ def test_parquet_image_datasets_need_no_pyav(tmp_path):
         "from evojax.data import lerobot, write_lerobot\n"
         "from evojax.data.video import encode_video\n"
         "import numpy as np, pathlib\n"
-        "try:\n    encode_video(pathlib.Path(sys.argv[1]), np.zeros((2, 16, 16, 3), np.uint8), 10)\n"
+        "try:\n"
+        "    encode_video(pathlib.Path(sys.argv[1]), np.zeros((2, 16, 16, 3), np.uint8), 10)\n"
         "except ImportError as e:\n    print('ERR', e)\n"
     )
     out = subprocess.run(
@@ -217,8 +220,9 @@ def test_collect_compiles_the_renderer_once(collected):
 
 
 def test_action_noise_perturbs_the_executed_motion_and_records_the_clean_action():
-    """Noise injection: a policy that commands 'stay, gripper closed' is recorded as exactly that, but with
-    action_noise the hand wanders (the executed action was perturbed); without noise it stays put."""
+    """Noise injection: a policy that commands 'stay, gripper closed' is recorded as exactly that,
+    but with action_noise the hand wanders (the executed action was perturbed);
+    without noise it stays put."""
     from evojax.envs.core import rollout_expert
 
     env = envs.make("press_button", image_size=8)

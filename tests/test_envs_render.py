@@ -14,13 +14,17 @@ from evojax import envs
 from evojax.envs.render import Renderer
 
 H = 48
-PRIMS = """<mujoco><visual><headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3"/></visual><worldbody>
+PRIMS = """<mujoco><visual><headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3"/></visual>
+<worldbody>
   <light directional="true" dir="0 0 -1" diffuse="0.5 0.5 0.5"/>
   <geom name="sphere" type="sphere" size="0.1" pos="-0.6 0 0" rgba="1 0 0 1"/>
-  <geom name="box" type="box" size="0.1 0.05 0.08" pos="-0.3 0 0" euler="0.3 0.2 0.5" rgba="0 1 0 1"/>
+  <geom name="box" type="box" size="0.1 0.05 0.08" pos="-0.3 0 0" euler="0.3 0.2 0.5"
+      rgba="0 1 0 1"/>
   <geom name="capsule" type="capsule" size="0.05 0.1" pos="0 0 0" euler="0.5 0 0.3" rgba="0 0 1 1"/>
-  <geom name="cylinder" type="cylinder" size="0.07 0.1" pos="0.3 0 0" euler="0.7 0.1 0" rgba="1 1 0 1"/>
-  <geom name="ellipsoid" type="ellipsoid" size="0.1 0.05 0.08" pos="0.6 0 0" euler="0 0.4 0.4" rgba="0 1 1 1"/>
+  <geom name="cylinder" type="cylinder" size="0.07 0.1" pos="0.3 0 0" euler="0.7 0.1 0"
+      rgba="1 1 0 1"/>
+  <geom name="ellipsoid" type="ellipsoid" size="0.1 0.05 0.08" pos="0.6 0 0" euler="0 0.4 0.4"
+      rgba="0 1 1 1"/>
   <geom name="ground" type="plane" size="1 1 0.1" pos="0 0 -0.2" rgba="0.5 0.5 0.5 1"/>
   <camera name="cam" pos="0 -1.6 0.5" xyaxes="1 0 0 0 0.3 0.95" fovy="45"/>
 </worldbody></mujoco>"""
@@ -58,7 +62,8 @@ def test_primitives_match_mj_ray_per_pixel():
     assert set(np.unique(seg)) - {-1} == set(range(m.ngeom))  # every primitive is visible
     img = np.asarray(img[0])
     assert img.dtype == np.uint8 and img.shape == (40, 60, 3)
-    # colours: the red sphere's pixels are red-dominant, the lit top of the plane brighter than its shadowed part
+    # colours: the red sphere's pixels are red-dominant,
+    # the lit top of the plane brighter than its shadowed part
     red = img[seg == m.geom("sphere").id].astype(int)
     assert (red[:, 0] > red[:, 1] + 50).all()
 
@@ -127,8 +132,9 @@ def test_batched_render_equals_single():
 
 
 def _checker_class_from_mj_ray(m, d, cam, h, w, square):
-    """Fallback reference without GL: mj_ray hit points on the table, checker parity of the MJCF texture
-    (texuniform: squares of `square` m from the box centre; rgb1 where the parities differ)."""
+    """Fallback reference without GL: mj_ray hit points on the table, checker parity of the MJCF
+    texture (texuniform: squares of `square` m from the box centre; rgb1 where the parities
+    differ)."""
     c = m.camera(cam).id
     pos, mat = d.cam_xpos[c], d.cam_xmat[c].reshape(3, 3)
     th = np.tan(np.deg2rad(m.cam_fovy[c]) / 2)
@@ -178,15 +184,16 @@ def test_textured_table_matches_mujoco(gl_renderer_ok):
 
         xml = (
             '<mujoco><asset><texture name="t" type="2d" builtin="checker" width="8" height="8"/>'
-            '<material name="m" texture="t"/></asset><worldbody><geom type="box" size="1 1 1" material="m"/>'
+            '<material name="m" texture="t"/></asset><worldbody><geom type="box" size="1 1 1" '
+            'material="m"/>'
             '<camera name="c" pos="0 0 5"/></worldbody></mujoco>'
         )
         Renderer(mujoco.MjModel.from_xml_string(xml))
 
 
 def test_compiled_render_embeds_no_per_pixel_constants():
-    """A geom type with a single geom (the table plane) once gave XLA constant indices to gather from:
-    it folded a (B * H * W, 3) table into the program (2.4 GB at 4096 envs × 224²)."""
+    """A geom type with a single geom (the table plane) once gave XLA constant indices to gather
+    from: it folded a (B * H * W, 3) table into the program (2.4 GB at 4096 envs × 224²)."""
     import re
 
     env = envs.make("place_orange_in_box", image_size=32)

@@ -1,4 +1,5 @@
-"""Scenes: every registered task/variant compiles in MuJoCo, passes mjx.put_model and steps without NaN."""
+"""Scenes: every registered task/variant compiles in MuJoCo,
+passes mjx.put_model and steps without NaN."""
 
 import mujoco
 import numpy as np
@@ -69,7 +70,8 @@ def test_two_cameras_and_instructions():
 
 
 def test_no_geoms_on_mocap_children():
-    """MJX poses mocap bodies after the tree pass, so a mocap body's child bodies would not follow it."""
+    """MJX poses mocap bodies after the tree pass, so a mocap body's child bodies would not follow
+    it."""
     for name in envs.TASKS:
         m = envs.make(name, image_size=8).mj_model
         for b in range(m.nbody):

@@ -1,4 +1,5 @@
-"""Scripted experts solve every task on a fixed seed set; random actions do not (one compile per task)."""
+"""Scripted experts solve every task on a fixed seed set;
+random actions do not (one compile per task)."""
 
 import os
 
@@ -10,9 +11,10 @@ import pytest
 from evojax import envs
 
 N_EXPERT, N_RANDOM = 12, 4
-# Each task costs one MJX compile (10-40 s on 2 CPU cores), so by default: the tight-tolerance cup stack
-# and the two-step task (orange-in-box pick-place + button press machines). EVOJAX_ALL_EXPERTS=1 checks
-# every task; benchmarks/envs.py --sweep N sweeps all tasks and variants.
+# Each task costs one MJX compile (10-40 s on 2 CPU cores), so by default: the tight-tolerance cup
+# stack and the two-step task (orange-in-box pick-place + button press machines).
+# EVOJAX_ALL_EXPERTS=1 checks every task;
+# benchmarks/envs.py --sweep N sweeps all tasks and variants.
 TASKS = ["stack_cups", "orange_box_then_button"]
 if os.environ.get("EVOJAX_ALL_EXPERTS"):
     TASKS = list(envs.TASKS)
@@ -57,7 +59,8 @@ def test_layouts_are_randomised(rollout):
 
 
 def test_success_predicate_is_state_based():
-    """Orange in box: the predicate flips when the orange is teleported into the box with the gripper open."""
+    """Orange in box: the predicate flips when the orange is teleported into the box with the
+    gripper open."""
     from mujoco import mjx
 
     env = envs.make("place_orange_in_box", image_size=8)
@@ -79,11 +82,12 @@ def test_success_predicate_is_state_based():
     assert not bool(succ(data.replace(qpos=closed)))  # still held: not placed
 
 
-# ------------------------------------------------------------------ CPU LAPACK deadlock (regression)
-# jaxlib's CPU Cholesky / triangular solve split a batch over XLA's intra-op pool once batch * cost >=
-# 2e5 FLOP and block a pool thread until the pieces finish; MJX's step has several independent Choleskys,
-# so on a 2-core box vmap(step) over 20+ envs of an nv = 32 scene deadlocked (block_on_plate/distractors
-# at B = 32 hung with every thread idle). vmap(env.step) now runs the physics in chunks below that size.
+# ----------------------------------------------------------------- CPU LAPACK deadlock (regression)
+# jaxlib's CPU Cholesky / triangular solve split a batch over XLA's intra-op pool once
+# batch * cost >= 2e5 FLOP and block a pool thread until the pieces finish; MJX's step has several
+# independent Choleskys, so on a 2-core box vmap(step) over 20+ envs of an nv = 32 scene deadlocked
+# (block_on_plate/distractors at B = 32 hung with every thread idle). vmap(env.step) now runs the
+# physics in chunks below that size.
 def _eqns(jaxpr):
     for e in jaxpr.eqns:
         yield e
@@ -133,14 +137,16 @@ step = jax.jit(jax.vmap(env.step))
 for t in range(2):
     s = step(s, a[t])
 q = np.asarray(s.data.qpos)
-np.testing.assert_array_equal(q[src[0]], q[src[1]])  # chunking keeps each env's physics and its slot
+# chunking keeps each env's physics and its slot
+np.testing.assert_array_equal(q[src[0]], q[src[1]])
 assert np.isfinite(q).all() and np.abs(q[0] - q[2]).max() > 0
 print("ok")
 """
 
 
 def test_batched_step_does_not_deadlock():
-    """B = 21 > 18 envs of the nv = 32 scene: hung forever before the fix (B >= 20); now two chunks."""
+    """B = 21 > 18 envs of the nv = 32 scene: hung forever before the fix (B >= 20);
+    now two chunks."""
     import subprocess
     import sys
 

@@ -1,7 +1,8 @@
-"""MJX's Warp renderer as the optional batched backend (evojax.envs.warp_render), on Warp's CPU device.
+"""MJX's Warp renderer as the optional batched backend (evojax.envs.warp_render),
+on Warp's CPU device.
 
-Geometry must agree with the pure-JAX ray caster (per-pixel geom ids), cameras come in env.cameras order,
-and the rollout runs with renderer='warp' inside its jitted scan."""
+Geometry must agree with the pure-JAX ray caster (per-pixel geom ids), cameras come in env.cameras
+order, and the rollout runs with renderer='warp' inside its jitted scan."""
 
 import jax
 import numpy as np

@@ -1,6 +1,7 @@
-"""The optional yaw action (`envs.make(name, yaw=True)`): action (5,) = [dx, dy, dz, dyaw, grip], state (5,) =
-[hand xyz, hand yaw, opening]; the hand turns about world z, fingers and xyz control work as without yaw, the
-commanded yaw is clipped, experts still succeed, datasets get 5-dim features. The default stays 4-dim."""
+"""The optional yaw action (`envs.make(name, yaw=True)`): action (5,) = [dx, dy, dz, dyaw, grip],
+state (5,) = [hand xyz, hand yaw, opening]; the hand turns about world z, fingers and xyz control
+work as without yaw, the commanded yaw is clipped, experts still succeed, datasets get 5-dim
+features. The default stays 4-dim."""
 
 import json
 

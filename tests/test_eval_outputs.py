@@ -1,5 +1,6 @@
 """eval.py's outputs a person looks at: the episode GIF (camera labels, step counter, outcome
-marker, cut a few frames after the episode ends) and success.png (points with CI bars on a 0-100% axis)."""
+marker, cut a few frames after the episode ends) and success.png (points with CI bars on a 0-100%
+axis)."""
 
 import numpy as np
 from PIL import Image, ImageSequence

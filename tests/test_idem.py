@@ -1,4 +1,5 @@
-"""IDEM (DA3-BASE DinoV2 backbone) against the `depth_anything_3` package, tiny random configs, fp32."""
+"""IDEM (DA3-BASE DinoV2 backbone) against the `depth_anything_3` package,
+tiny random configs, fp32."""
 
 import warnings
 
@@ -15,11 +16,11 @@ with warnings.catch_warnings():
     from depth_anything_3.model.dinov2.dinov2 import DinoV2
     from depth_anything_3.model.dinov2.layers.rope import RotaryPositionEmbedding2D
 
-from jaxpr_walk import primitive_inputs
-from torch_to_flax.da3 import idem_params_from_torch
+from jaxpr_walk import primitive_inputs  # noqa: E402
+from torch_to_flax.da3 import idem_params_from_torch  # noqa: E402
 
-from evojax.convert.pos_embed import interpolate_pos_embed
-from evojax.models.idem import (
+from evojax.convert.pos_embed import interpolate_pos_embed  # noqa: E402
+from evojax.models.idem import (  # noqa: E402
     IDEM,
     IDEMConfig,
     apply_rope_2d,
@@ -35,8 +36,8 @@ TORCH_IMG = (
     70  # torch model built for a 5x5 pos grid; run at 56 px (4x4), so pos_embed is interpolated
 )
 IMG = 56
-# (alt_start, qknorm_start, rope_start): A mirrors DA3-BASE's "all from the same block"; B staggers them
-# and makes the first global block the alt_start block itself (odd alt_start).
+# (alt_start, qknorm_start, rope_start): A mirrors DA3-BASE's "all from the same block"; B staggers
+# them and makes the first global block the alt_start block itself (odd alt_start).
 CONFIGS = {"A": (2, 2, 2), "B": (3, 1, 2)}
 
 
@@ -130,8 +131,8 @@ def _images(seed, b, v):
 
 @pytest.fixture(scope="module")
 def three_view_images():
-    """(2, 3, 56, 56, 3) where torch's saddle_balanced picks view 2 for sample 0 and view 1 for sample 1,
-    each by a clear margin (so fp32 noise cannot flip the choice)."""
+    """(2, 3, 56, 56, 3) where torch's saddle_balanced picks view 2 for sample 0 and view 1 for
+    sample 1, each by a clear margin (so fp32 noise cannot flip the choice)."""
     model, want, found = _torch_model("A"), {2: None, 1: None}, {}
     orig = da3_vit.select_reference_view
     for seed in range(200):
@@ -279,8 +280,9 @@ def test_parity_with_da3(name, views, three_view_images, monkeypatch):
 
 @pytest.mark.parametrize("name", ["A", "B"])
 def test_tokens_padded_once_match_da3(name, three_view_images, monkeypatch):
-    """cuDNN's layout on XLA attention: each view's 17 tokens padded once to 24 (seq_pad_to=8), never attended;
-    the global blocks take the real tokens only. Same features as DA3, same gradients as unpadded."""
+    """cuDNN's layout on XLA attention: each view's 17 tokens padded once to 24 (seq_pad_to=8),
+    never attended; the global blocks take the real tokens only.
+    Same features as DA3, same gradients as unpadded."""
     model, cfg = _torch_model(name), _cfg(name, seq_pad_to=8)
     assert cfg.pad_to == 8 and _cfg(name).pad_to == 0
     ref, _ = _torch_forward(model, three_view_images, monkeypatch=monkeypatch)

@@ -36,8 +36,8 @@ def test_params_carry_logical_axes_and_scan_stacks_them():
     cfg = VisionConfig.full(scan_layers=True, depth=4)
     x = jnp.zeros((1, 448, 448, 3))
     boxed = jax.eval_shape(lambda: InternViT(cfg).init(jax.random.key(0), x))["params"]
-    leaves = jax.tree_util.tree_leaves(boxed, is_leaf=lambda l: isinstance(l, meta.Partitioned))
-    assert leaves and all(isinstance(l, meta.Partitioned) for l in leaves)
+    leaves = jax.tree_util.tree_leaves(boxed, is_leaf=lambda x: isinstance(x, meta.Partitioned))
+    assert leaves and all(isinstance(leaf, meta.Partitioned) for leaf in leaves)
     qk = boxed["layers"]["attn"]["q"]["kernel"]
     assert qk.names == ("layers", "embed", "heads", "head_dim") and qk.value.shape == (
         4,

@@ -19,7 +19,8 @@ needs_cv2 = pytest.mark.skipif(cv2 is None, reason="opencv-python-headless not i
 
 
 def natural_image(h, w, seed=0):
-    """Smooth gradients, a sinusoid, checker edges, a saturated block and noise, as uint8 (h, w, 3)."""
+    """Smooth gradients, a sinusoid, checker edges, a saturated block and noise,
+    as uint8 (h, w, 3)."""
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     img = np.stack(
@@ -39,7 +40,8 @@ def ours(img, size, method):
 
 
 def pillow_two_pass(img, size):
-    """Pillow <= 12's order with Pillow's own arithmetic: a width-only resize, then a height-only one."""
+    """Pillow <= 12's order with Pillow's own arithmetic: a width-only resize,
+    then a height-only one."""
     (oh, ow), (h, _) = size, img.shape[:2]
     im = Image.fromarray(img).resize((ow, h), Image.BICUBIC)
     return np.asarray(im.resize((ow, oh), Image.BICUBIC)).astype(np.int64)
@@ -82,8 +84,8 @@ def test_pil_bicubic_is_bit_exact_to_pillow(src, dst):
 
 
 def test_pil_bicubic_keeps_pillow12_pass_order():
-    # Height shrinks, width grows: Pillow 13 runs its vertical pass first (python-pillow/Pillow#9549);
-    # the reference's Pillow (<= 12) and evojax run horizontal first.
+    # Height shrinks, width grows: Pillow 13 runs its vertical pass first
+    # (python-pillow/Pillow#9549); the reference's Pillow (<= 12) and evojax run horizontal first.
     img = natural_image(448, 448, seed=3)
     np.testing.assert_array_equal(
         ours(img, (378, 504), "pil_bicubic"), pillow_two_pass(img, (378, 504))
@@ -124,9 +126,10 @@ def test_cv2_cubic_matches_opencv(src, dst):
     )
     worst, frac = diff_stats(got, want)
     assert worst <= 1 and frac <= 1e-3, (worst, frac)
-    # Every pixel that differs sits on a rounding tie (x.5 before quantizing): IPP breaks ties by which
-    # SIMD path the CPU dispatches (69 of 677 376 pixels of the 448 -> 448x504 case on an AMD EPYC host,
-    # under 1e-4 on earlier CI hosts); evojax rounds half to even. Off the ties the outputs are identical.
+    # Every pixel that differs sits on a rounding tie (x.5 before quantizing): IPP breaks ties by
+    # which SIMD path the CPU dispatches
+    # (69 of 677 376 pixels of the 448 -> 448x504 case on an AMD EPYC host, under 1e-4 on earlier CI
+    # hosts); evojax rounds half to even. Off the ties the outputs are identical.
     raw = np.asarray(P.resize_images(img, dst, "cv2_cubic", quantize=False))
     off_tie = np.abs(raw - np.floor(raw) - 0.5) > 1e-3
     np.testing.assert_array_equal(got[off_tie], want.astype(np.int64)[off_tie])
@@ -156,7 +159,8 @@ def test_cv2_kernels():
     up = P.resize_matrix(448, 504, "cv2_cubic")
     assert (up != 0).sum(axis=1).max() <= 4  # 4 taps, no antialias
     np.testing.assert_allclose(up.sum(axis=1), 1.0, atol=1e-6)
-    # output 0 samples x = -0.056: taps -2, -1, 0, 1, the first three folded onto pixel 0 (replicate)
+    # output 0 samples x = -0.056: taps -2, -1, 0, 1,
+    # the first three folded onto pixel 0 (replicate)
     assert np.flatnonzero(up[0]).tolist() == [0, 1] and up[0, 0] > 1.0 > 0 > up[0, 1]
     down = P.resize_matrix(9, 3, "cv2_area")
     np.testing.assert_allclose(down, np.kron(np.eye(3), np.full((1, 3), 1 / 3)), rtol=1e-6)

@@ -1,4 +1,5 @@
-"""The batched Evo-Depth prompt: verified token layout, split == joint tokenization, padding, errors."""
+"""The batched Evo-Depth prompt: verified token layout, split == joint tokenization,
+padding, errors."""
 
 import numpy as np
 import pytest

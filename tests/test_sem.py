@@ -1,4 +1,5 @@
-"""SEM (dpt_linear_film): parity with the PyTorch port, per-sample view masking, FiLM modes, conversion."""
+"""SEM (dpt_linear_film): parity with the PyTorch port, per-sample view masking,
+FiLM modes, conversion."""
 
 import math
 

@@ -1,4 +1,5 @@
-"""Serving: reference-protocol and msgpack round trips, robustness, concurrency, eval clients end to end.
+"""Serving: reference-protocol and msgpack round trips, robustness, concurrency,
+eval clients end to end.
 
 One tiny random-weight checkpoint (H=50, D=24, state 24, as served) and one compiled Policy (buckets
 1 and 2) are shared by the module; servers of both protocols run in background threads.
@@ -291,7 +292,8 @@ def test_malformed_requests_get_errors_and_connection_survives(ref_server, mp_se
 
 
 def test_concurrent_clients_batched_and_isolated(ref_server, mp_server):
-    """Simultaneous clients are served (batched), a stalled and a dying client do not block the rest."""
+    """Simultaneous clients are served (batched), a stalled and a dying client do not block the
+    rest."""
     # a client that opens TCP and never finishes the handshake, and one that sends and vanishes
     stall = socket.create_connection(("127.0.0.1", mp_server.port))
     stall.sendall(b"GET / HTTP/1.1\r\nHost: x\r\n")
@@ -382,7 +384,8 @@ def test_metaworld_request_layout():
         and req["state"] == list(range(8))
     )
     assert req["action_mask"] == [1] * 4 + [0] * 20 and not np.any(np.array(req["image"][1]))
-    # rotated 180°: red moves to the bottom; sent BGR: red in channel 2; 2/3 crop: 1/4 of 448 border gone
+    # rotated 180°: red moves to the bottom; sent BGR: red in channel 2;
+    # 2/3 crop: 1/4 of 448 border gone
     assert sent[-1, 0].tolist() == [0, 0, 255] and sent[0, 0].tolist() == [0, 0, 0]
     # --image-size: the same view at 112² (what demonstrations stored at --image-size 112 hold)
     small = metaworld_client.build_request(img, np.arange(39.0), "reach", image_size=112)
@@ -393,7 +396,8 @@ def test_metaworld_request_layout():
 
 
 def test_metaworld_episode_end_to_end(policy, ref_server):
-    """A full 400-step episode (fake env, in-process policy), then episodes through the reference server."""
+    """A full 400-step episode (fake env, in-process policy),
+    then episodes through the reference server."""
     env = FakeMetaWorldEnv()
     r = metaworld_client.run_episode(
         env, InProcessReference(policy), "reach", max_steps=400, as_lists=False
@@ -441,8 +445,10 @@ with Recording(url) as client:
 envs.close()
 layout = {"keys": sorted(req), "image": [np.asarray(i).shape for i in req["image"]],
           "image_types": sorted({type(v).__name__ for v in req["image"][0][0][0]}),
-          "dummy_max": max(int(np.max(i)) for i in req["image"][1:]), "first_max": int(np.max(req["image"][0])),
-          "state": req["state"], "obs0": obs0, "prompt": req["prompt"], "image_mask": req["image_mask"],
+          "dummy_max": max(int(np.max(i)) for i in req["image"][1:]),
+          "first_max": int(np.max(req["image"][0])),
+          "state": req["state"], "obs0": obs0, "prompt": req["prompt"],
+          "image_mask": req["image_mask"],
           "action_mask": req["action_mask"], "requests": len(client.sent)}
 json.dump({"episode": r, "layout": layout}, open(out, "w"))
 """
@@ -452,8 +458,9 @@ json.dump({"episode": r, "layout": layout}, open(out, "w"))
     importlib.util.find_spec("metaworld") is None, reason="needs requirements/metaworld.txt"
 )
 def test_real_metaworld_episode(ref_server, tmp_path):
-    """The real Meta-World `reach` env (MuJoCo, EGL; a subprocess so MuJoCo picks EGL at import) for two
-    chunks through the server; the first request has the reference Meta-World client's layout."""
+    """The real Meta-World `reach` env (MuJoCo, EGL; a subprocess so MuJoCo picks EGL at import) for
+    two chunks through the server;
+    the first request has the reference Meta-World client's layout."""
     env = dict(
         os.environ,
         MUJOCO_GL="egl",
@@ -484,8 +491,9 @@ def test_real_metaworld_episode(ref_server, tmp_path):
     importlib.util.find_spec("metaworld") is None, reason="needs requirements/metaworld.txt"
 )
 def test_metaworld_parallel_eval(ref_server, tmp_path):
-    """Two worker processes (real env, 64² renders) against the batching server: one chunk per episode,
-    records in (task, episode) order, the first episode's video, the table with Wilson intervals."""
+    """Two worker processes (real env, 64² renders) against the batching server: one chunk per
+    episode, records in (task, episode) order, the first episode's video,
+    the table with Wilson intervals."""
     from evojax.evaluation import metaworld_eval
 
     assert (
@@ -671,8 +679,9 @@ def test_attention_choice_reaches_the_model(policy, ckpt):
 
 
 def test_random_variables_on_device_match_the_model_shapes():
-    """The benchmarks' on-device fill: every leaf has the init's shape and dtype, N(0, std) weights and
-    norm scales around 1, leaves of one shape differ, and the host (numpy) fill has the same structure."""
+    """The benchmarks' on-device fill: every leaf has the init's shape and dtype, N(0, std) weights
+    and norm scales around 1, leaves of one shape differ,
+    and the host (numpy) fill has the same structure."""
     import jax
     from flax.core import meta
 
@@ -698,7 +707,7 @@ def test_random_variables_on_device_match_the_model_shapes():
     np.testing.assert_allclose(np.mean([b.std() for b in big]), 0.05, rtol=0.05)
     assert scales and abs(np.mean([s.mean() for s in scales]) - 1.0) < 0.01
     same_shape = {}
-    for p, x in flat:
+    for _p, x in flat:
         same_shape.setdefault((x.shape, str(x.dtype)), []).append(np.asarray(x, np.float32))
     pairs = [v for v in same_shape.values() if len(v) > 1 and v[0].size >= 1000]
     assert pairs and not any(np.array_equal(v[0], v[1]) for v in pairs)
@@ -716,7 +725,8 @@ def test_serving_helpers_import_without_websockets():
 
     code = (
         "import sys; import evojax.serving.testing, evojax.serving.policy; "
-        "assert 'websockets' not in sys.modules, sorted(m for m in sys.modules if 'websockets' in m)"
+        "assert 'websockets' not in sys.modules, "
+        "sorted(m for m in sys.modules if 'websockets' in m)"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
 
@@ -874,9 +884,11 @@ def test_float_images_rejected_integral_floats_accepted(policy, ref_server):
 
     req = _small_request(7)
     as_float = dict(req, image=[(np.asarray(im) / 255.0).tolist() for im in req["image"]])
-    with pytest.raises(ServerError, match=r"integers 0\.\.255.*\[0, 1\]"):
-        with ReferenceClient(ref_server.url) as c:
-            c(as_float)
+    with (
+        pytest.raises(ServerError, match=r"integers 0\.\.255.*\[0, 1\]"),
+        ReferenceClient(ref_server.url) as c,
+    ):
+        c(as_float)
     integral = dict(req, image=[np.asarray(im, np.float64).tolist() for im in req["image"]])
     np.testing.assert_array_equal(
         P.reference_observation(integral, policy).images,
@@ -923,19 +935,23 @@ def test_empty_prompt_served_counted_and_strict_mode_rejects(policy, ref_server,
 
     req = dict(_small_request(8), prompt="")
     before = _healthz(ref_server.port)["empty_prompts"]
-    with caplog.at_level(logging.WARNING, logger="evojax.serving"):
-        with ReferenceClient(ref_server.url) as c:
-            assert c(req).shape == (50, 24)
-            assert c(dict(req, prompt="  ")).shape == (50, 24)
+    with (
+        caplog.at_level(logging.WARNING, logger="evojax.serving"),
+        ReferenceClient(ref_server.url) as c,
+    ):
+        assert c(req).shape == (50, 24)
+        assert c(dict(req, prompt="  ")).shape == (50, 24)
     assert _healthz(ref_server.port)["empty_prompts"] == before + 2
     warned = sum("empty instruction" in r.getMessage() for r in caplog.records)
     assert warned == 1  # once per connection
     assert InProcessReference(policy)(req).shape == (50, 24)
     strict = _aux_server(policy.with_options(strict_prompts=True))
     try:
-        with ReferenceClient(strict.url) as c:
-            with pytest.raises(ServerError, match="empty instruction"):
-                c(req)
+        with (
+            ReferenceClient(strict.url) as c,
+            pytest.raises(ServerError, match="empty instruction"),
+        ):
+            c(req)
     finally:
         strict.stop()
 

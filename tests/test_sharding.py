@@ -1,4 +1,5 @@
-"""The logical-axis rules shard a tiny backbone over 8 simulated CPU devices without changing its output."""
+"""The logical-axis rules shard a tiny backbone over 8 simulated CPU devices without changing its
+output."""
 
 import jax
 import numpy as np
@@ -65,9 +66,9 @@ def test_every_logical_axis_of_the_policy_has_a_rule():
     boxed = jax.eval_shape(lambda: ed.init_variables(cfg, jax.random.key(0), 1, 3, seq_len=1024))[
         "params"
     ]
-    leaves = jax.tree_util.tree_leaves(boxed, is_leaf=lambda l: isinstance(l, meta.Partitioned))
-    assert all(isinstance(l, meta.Partitioned) for l in leaves)
-    names = {n for l in leaves for n in l.names if n is not None}
+    leaves = jax.tree_util.tree_leaves(boxed, is_leaf=lambda x: isinstance(x, meta.Partitioned))
+    assert all(isinstance(leaf, meta.Partitioned) for leaf in leaves)
+    names = {n for leaf in leaves for n in leaf.names if n is not None}
     assert names <= {k for k, _ in LOGICAL_AXIS_RULES}, names - {k for k, _ in LOGICAL_AXIS_RULES}
     shardings = param_shardings(boxed, make_mesh((1, 8, 1)))
     big = shardings["action_head"]["seq_pool_proj"]["kernel"]

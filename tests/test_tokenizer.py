@@ -1,4 +1,5 @@
-"""The offline InternVL3-1B tokenizer: public ids, tiktoken parity, added tokens, cache, checkouts."""
+"""The offline InternVL3-1B tokenizer: public ids, tiktoken parity, added tokens,
+cache, checkouts."""
 
 import json
 import os

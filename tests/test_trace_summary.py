@@ -1,4 +1,5 @@
-"""benchmarks/trace_summary.py on a small synthetic Perfetto trace: busy time per track, time per kernel kind."""
+"""benchmarks/trace_summary.py on a small synthetic Perfetto trace: busy time per track,
+time per kernel kind."""
 
 import gzip
 import json

@@ -1,6 +1,7 @@
 """Optional Weights & Biases logging, against a fake `wandb` module (the real one is not installed):
-init gets the project and the config, train/eval scalars are logged at their steps, the run is finished
-on every exit path, a resumed training run continues the same W&B run, and a missing wandb is a clear error."""
+init gets the project and the config, train/eval scalars are logged at their steps, the run is
+finished on every exit path, a resumed training run continues the same W&B run,
+and a missing wandb is a clear error."""
 
 import json
 import os

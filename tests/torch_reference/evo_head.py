@@ -1,9 +1,11 @@
-"""PyTorch port of the Evo-Depth SEM (`dpt_linear_film`) and flow-matching action head (`action_head`).
+"""PyTorch port of the Evo-Depth SEM (`dpt_linear_film`) and flow-matching action head
+(`action_head`).
 
-Written from the paper and reference descriptions; module and parameter names equal the reference checkpoint's
-(`EvoHead().state_dict()` keys = the checkpoint's `embedder.dpt_linear_film.*` without `embedder.`,
-and `action_head.*`). Behaviour follows the reference, including its batch-1 SEM pooling; optional
-extras for tests: explicit t / noise / x0 and a context key-padding mask. fp32, no autocast.
+Written from the paper and reference descriptions; module and parameter names equal the reference
+checkpoint's (`EvoHead().state_dict()` keys = the checkpoint's `embedder.dpt_linear_film.*` without
+`embedder.`, and `action_head.*`). Behaviour follows the reference, including its batch-1 SEM
+pooling; optional extras for tests: explicit t / noise / x0 and a context key-padding mask.
+fp32, no autocast.
 """
 
 from __future__ import annotations
@@ -31,7 +33,8 @@ class SinusoidalPositionalEncoding(nn.Module):
 
 
 class CategorySpecificLinear(nn.Module):
-    """C = 1: `linear` (nn.Linear). C > 1: weight (C, in, out), bias (C, out), rows picked by category."""
+    """C = 1: `linear` (nn.Linear).
+    C > 1: weight (C, in, out), bias (C, out), rows picked by category."""
 
     def __init__(self, d_in: int, d_out: int, num_categories: int = 1):
         super().__init__()
@@ -156,7 +159,8 @@ class FlowmatchingActionHead(nn.Module):
         noise=None,
         context_mask=None,
     ):
-        """Training pass -> (pred_velocity (B, H·D), noise (B, H, D)); t ~ Beta(2,2)∈[0.02,0.98] unless given."""
+        """Training pass -> (pred_velocity (B, H·D), noise (B, H, D));
+        t ~ Beta(2,2)∈[0.02,0.98] unless given."""
         b = fused_tokens.shape[0]
         cat = torch.zeros(b, dtype=torch.long) if embodiment_id is None else embodiment_id
         ctx = self._context(fused_tokens, state, cat)
@@ -209,7 +213,8 @@ def velocity_loss(pred, actions_gt, noise, action_mask):
 
 
 class DPTLinearFilM(nn.Module):
-    """SEM: z (1, V_real, T, d_in) -> gamma, beta (1, 1, d_out); pools all tokens (batch 1, as the reference)."""
+    """SEM: z (1, V_real, T, d_in) -> gamma, beta (1, 1, d_out); pools all tokens
+    (batch 1, as the reference)."""
 
     def __init__(self, dim_in: int = 1536, dim_out: int = 896):
         super().__init__()
@@ -224,7 +229,8 @@ class DPTLinearFilM(nn.Module):
 
 
 def sem_per_sample(film: DPTLinearFilM, z: torch.Tensor, view_mask: torch.Tensor):
-    """The reference pipeline per sample: keep valid views (all if none, as DAV3Module), run the SEM.
+    """The reference pipeline per sample: keep valid views (all if none, as DAV3Module),
+    run the SEM.
 
     z (B, V, T, d_in), view_mask (B, V) bool -> gamma, beta (B, d_out)."""
     gammas, betas = [], []

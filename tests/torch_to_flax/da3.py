@@ -32,7 +32,8 @@ def _ln(sd: StateDict, name: str, dim: int) -> dict:
 def idem_params_from_torch(
     state_dict: Mapping[str, np.ndarray], prefix: str, cfg: IDEMConfig, dtype=np.float32
 ) -> dict:
-    """DA3 DinoV2 state dict (numpy arrays) -> `IDEM` params (plain nested dict, arrays cast to `dtype`).
+    """DA3 DinoV2 state dict (numpy arrays) -> `IDEM` params
+    (plain nested dict, arrays cast to `dtype`).
 
     `prefix` e.g. 'model.backbone.pretrained.' (a missing trailing dot is added). qkv rows split in
     thirds then head-major; Linear (out, in) -> (in, out); conv (O, I, kh, kw) -> (kh, kw, I, O);

@@ -1,17 +1,21 @@
-"""Evo-Depth SEM and action head: PyTorch state dict (numpy arrays) <-> evojax `SEM` / `ActionExpert` trees.
+"""Evo-Depth SEM and action head: PyTorch state dict (numpy arrays) <-> evojax
+`SEM` / `ActionExpert` trees.
 
 Torch names (the reference checkpoint's, relative to `prefix`):
   SEM  (prefix e.g. 'embedder.dpt_linear_film.'): proj, norm, proj_c.0 .{weight, bias}
-  head (prefix e.g. 'action_head.'): time_pos_enc.pe (1, 1000, E); action_encoder.pos_encoding.pe (1, H, E);
-    transformer_blocks.N.{attn.in_proj_weight (3E, E) = [Wq; Wk; Wv], attn.in_proj_bias, attn.out_proj,
-    norm1, norm2, ff.0, ff.2}; norm_out; seq_pool_proj; {mlp_head, state_encoder}.fc{1,2};
-    action_encoder.W{1,2,3}. Category-specific linears are `<name>.linear.{weight, bias}` for C = 1 and
-    `<name>.{weight (C, in, out), bias (C, out)}` (not transposed) for C > 1.
-Layouts: Linear (out, in) -> kernel (in, out); in_proj rows split in thirds (q, k, v), each -> (E, heads,
-head_dim) head-major; out_proj -> (heads, head_dim, E); LayerNorm weight -> scale. The `pe` buffers go to
-the 'buffers' collection as (L, E) fp32 (the checkpoint's bf16-rounded values are kept exactly).
-Array dtypes are kept (cast the result as needed); the `*_from_torch` functions return (tree, unused keys
-under prefix) and raise on missing keys (KeyError) or wrong shapes (ValueError).
+  head (prefix e.g. 'action_head.'): time_pos_enc.pe (1, 1000, E); action_encoder.pos_encoding.pe
+  (1, H, E);
+    transformer_blocks.N.{attn.in_proj_weight (3E, E) = [Wq; Wk; Wv], attn.in_proj_bias,
+    attn.out_proj, norm1, norm2, ff.0, ff.2}; norm_out; seq_pool_proj; {mlp_head,
+    state_encoder}.fc{1,2}; action_encoder.W{1,2,3}. Category-specific linears are
+    `<name>.linear.{weight, bias}` for C = 1 and `<name>.{weight (C, in, out), bias (C, out)}`
+    (not transposed) for C > 1.
+Layouts: Linear (out, in) -> kernel (in, out); in_proj rows split in thirds (q, k, v),
+each -> (E, heads, head_dim) head-major; out_proj -> (heads, head_dim, E); LayerNorm
+weight -> scale. The `pe` buffers go to the 'buffers' collection as (L, E) fp32
+(the checkpoint's bf16-rounded values are kept exactly). Array dtypes are kept
+(cast the result as needed); the `*_from_torch` functions return (tree, unused keys under prefix)
+and raise on missing keys (KeyError) or wrong shapes (ValueError).
 """
 
 from __future__ import annotations
@@ -128,7 +132,7 @@ def action_expert_variables_from_torch(
     return {"params": params, "buffers": buffers}, sd.unused()
 
 
-# ---- evojax -> torch (round trips, exporting) -------------------------------------------------------
+# ---- evojax -> torch (round trips, exporting) ------------------------------------------------
 
 
 def _np(x) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""Layout transforms from PyTorch tensors (as numpy arrays) to evojax kernels, and strict key access."""
+"""Layout transforms from PyTorch tensors (as numpy arrays) to evojax kernels,
+and strict key access."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ import numpy as np
 
 
 class StateDict:
-    """Read-once view of a flat {name: array} state dict with a prefix; reports missing/unused keys."""
+    """Read-once view of a flat {name: array} state dict with a prefix;
+    reports missing/unused keys."""
 
     def __init__(
         self, tensors: Mapping[str, np.ndarray], prefix: str = "", source: str = "state dict"
