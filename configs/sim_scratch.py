@@ -6,11 +6,10 @@
     python train.py --config=sim_scratch --config.data.config_path=runs/sim_data/dataset.yaml
 
 Everything is trained except the random token embedding (freeze table 'scratch'); SEM's FiLM as
-h·(1+γ)+β with zero-initialised modulation
-(the depth model starts as Evo-1 and learns what depth adds; the reference's h·γ+β would scale every
-token by a random γ at step 0); a larger learning rate than the fine-tuning recipe, no image
-augmentation (evaluation renders the same scenes), frames decoded once and cached
-(the dataset is small). scripts/learning_proof.sh runs the whole proof.
+h·(1+γ)+β with zero-initialised modulation (the depth model starts as Evo-1 and learns what depth
+adds; the reference's h·γ+β would scale every token by a random γ at step 0); a larger learning rate
+than the fine-tuning recipe, no image augmentation (evaluation renders the same scenes), frames
+decoded once and cached (the dataset is small). scripts/learning_proof.sh runs the whole proof.
 """
 
 from configs.common import base_config

@@ -1,6 +1,6 @@
-"""Action expert + flow matching: parity with the PyTorch port
-(loss with fixed t/ε, sampling with fixed x0), the context K/V cache, categories, dropout, context
-mask, buffers, conversion, param counts, bad inputs."""
+"""Action expert + flow matching: parity with the PyTorch port (loss with fixed t/ε, sampling with
+fixed x0), the context K/V cache, categories, dropout, context mask, buffers, conversion, param
+counts, bad inputs."""
 
 import dataclasses
 import functools

@@ -127,9 +127,9 @@ def test_cv2_cubic_matches_opencv(src, dst):
     worst, frac = diff_stats(got, want)
     assert worst <= 1 and frac <= 1e-3, (worst, frac)
     # Every pixel that differs sits on a rounding tie (x.5 before quantizing): IPP breaks ties by
-    # which SIMD path the CPU dispatches
-    # (69 of 677 376 pixels of the 448 -> 448x504 case on an AMD EPYC host, under 1e-4 on earlier CI
-    # hosts); evojax rounds half to even. Off the ties the outputs are identical.
+    # which SIMD path the CPU dispatches (69 of 677 376 pixels of the 448 -> 448x504 case on an AMD
+    # EPYC host, under 1e-4 on earlier CI hosts); evojax rounds half to even. Off the ties the
+    # outputs are identical.
     raw = np.asarray(P.resize_images(img, dst, "cv2_cubic", quantize=False))
     off_tie = np.abs(raw - np.floor(raw) - 0.5) > 1e-3
     np.testing.assert_array_equal(got[off_tie], want.astype(np.int64)[off_tie])

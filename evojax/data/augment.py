@@ -4,9 +4,9 @@ Reference (per view, independently): with p = 0.5
     RandomResizedCrop(S, scale=(0.95, 1), ratio=(3/4, 4/3), bicubic) -> RandomRotation(+-5 deg,
     bicubic, fill 0) -> ColorJitter(brightness 0.3, contrast 0.4, saturation 0.5, hue 0.08)
 else Resize((S, S), bicubic). Inputs there are PIL images, so we follow Pillow's uint8 semantics:
-- crop + resize: Pillow's BICUBIC resize
-  (a = -0.5, 22-bit fixed-point weights, horizontal then vertical pass, each rounded to uint8),
-  bit-exact (integer weights split into 8-bit digits for fp32 matmuls).
+- crop + resize: Pillow's BICUBIC resize (a = -0.5, 22-bit fixed-point weights, horizontal then
+  vertical pass, each rounded to uint8), bit-exact (integer weights split into 8-bit digits for
+  fp32 matmuls).
 - rotation: Pillow's affine BICUBIC (a = -1 cubic on a 4x4 clamped neighbourhood, pixel centres at
   +0.5, samples outside the image -> fill 0, truncation to uint8) about the centre (W/2, H/2).
 - ColorJitter: the four ops in a random order (torchvision randperm(4)), factors brightness

@@ -217,9 +217,9 @@ class TrainingLoader:
     """The trainer's data source: an endless iterator of model-ready batches with
     get_state/set_state.
 
-    `batch(i)` = the i-th batch of the single-process order
-    (for shape/cost probing; with workers the iterated order interleaves workers). `norm_stats` and
-    `bad_episodes` are exposed for checkpoints/logs.
+    `batch(i)` = the i-th batch of the single-process order (for shape/cost probing; with workers
+    the iterated order interleaves workers). `norm_stats` and `bad_episodes` are exposed for
+    checkpoints/logs.
     """
 
     def __init__(self, loader: Loader, norm_stats: dict, prompt_builder):

@@ -30,11 +30,11 @@ from evojax.envs.control import ACTION_SCALE, N_LATCH, N_SUBSTEPS, YAW_LIMIT, YA
 
 # jaxlib's CPU LAPACK kernels (0.10.x) split a batched call over XLA's intra-op thread pool once
 # batch * cost_per_matrix >= 2e5 FLOP (Cholesky: n^3 / 3) and then block a pool thread until the
-# pieces finish. MJX's step has several independent Choleskys
-# (mass matrix, Newton solver, implicitfast); when as many of them as the pool has threads run at
-# once, every pool thread waits on work queued behind it: a deadlock
-# (all threads idle in futex waits). vmap(step) therefore runs the physics in chunks small enough
-# that no LAPACK call takes the parallel path (see `lapack_safe_chunk`).
+# pieces finish. MJX's step has several independent Choleskys (mass matrix, Newton solver,
+# implicitfast); when as many of them as the pool has threads run at once, every pool thread waits
+# on work queued behind it: a deadlock (all threads idle in futex waits). vmap(step) therefore runs
+# the physics in chunks small enough that no LAPACK call takes the parallel path (see
+# `lapack_safe_chunk`).
 LAPACK_MIN_PARALLEL_WORK = 200_000
 
 
@@ -426,12 +426,12 @@ def rollout_expert(
     random_mask (B,) bool: those envs take uniform random actions in [-1, 1]^action_dim instead
     (same compiled fn).
     action_noise: std of Gaussian noise added to the executed motion dims (all but the gripper)
-    while the trajectory records the expert's own action -- noise injection
-    (DART, Laskey et al. 2017): the closed-loop expert corrects the perturbation, so the
-    demonstrations show recoveries from near-miss states. Returns
-    (final State batch, success_any (B,) bool, first success step (B,), trajectory or None), where
-    the trajectory holds 'state' (T, B, env.state_dim), 'action' (T, B, env.action_dim) and 'data'
-    leaves needed for rendering.
+    while the trajectory records the expert's own action -- noise injection (DART, Laskey et al.
+    2017): the closed-loop expert corrects the perturbation, so the demonstrations show recoveries
+    from near-miss states.
+    Returns (final State batch, success_any (B,) bool, first success step (B,), trajectory or
+    None), where the trajectory holds 'state' (T, B, env.state_dim), 'action' (T, B,
+    env.action_dim) and 'data' leaves needed for rendering.
     """
     steps = steps or env.max_steps
     if not action_noise >= 0.0:

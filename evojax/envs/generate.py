@@ -5,11 +5,10 @@
 
 Per task, experts run batched in MJX (`--batch` envs at a time, seeds derived from `--seed`),
 successful episodes are kept (truncated at the first success step), frames rendered by the pure-JAX
-renderer. Writes `OUT/<task>/`
-(one LeRobot v3.0 dataset per task; features observation.state (4,), action (4,) -- (5,) and (5,)
-with `--yaw`: action [dx, dy, dz, dyaw, grip], state [hand xyz, yaw, opening] --,
-observation.images.{external,wrist} mp4, or PNG cells in the parquet with `--image-storage parquet`)
-and `OUT/dataset.yaml`. Deterministic given the seed.
+renderer. Writes `OUT/<task>/` (one LeRobot v3.0 dataset per task; features observation.state (4,),
+action (4,) -- (5,) and (5,) with `--yaw`: action [dx, dy, dz, dyaw, grip], state [hand xyz, yaw,
+opening] --, observation.images.{external,wrist} mp4, or PNG cells in the parquet with
+`--image-storage parquet`) and `OUT/dataset.yaml`. Deterministic given the seed.
 """
 
 from __future__ import annotations

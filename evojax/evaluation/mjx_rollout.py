@@ -7,9 +7,9 @@ so each env plays exactly one episode per call.
 
 A policy is `policy(params, obs, env_states, carry, rng) -> (actions (B, K, A), carry)` with
 obs = {'images': (B, V, H, W, 3) uint8, 'state': (B, S), 'instruction': (B,) int32},
-A = env.action_dim and S = env.state_dim
-(4, or 5 for a yaw=True env; wider actions are cut to the first A); `params` is an argument of the
-compiled rollout (not a constant in it), so new weights reuse the same executable.
+A = env.action_dim and S = env.state_dim (4, or 5 for a yaw=True env; wider actions are cut to the
+first A); `params` is an argument of the compiled rollout (not a constant in it), so new weights
+reuse the same executable.
 """
 
 from __future__ import annotations
@@ -43,9 +43,9 @@ def batched_observe(
     """-> fn(states (B,)) -> obs of B envs, rendered `render_chunk` envs at a time
     (bounds ray-cast memory).
 
-    renderer 'jax' (the pure-JAX ray caster) or 'warp'
-    (MJX's Warp renderer, all B envs at once; needs warp-lang, see evojax.envs.warp_render). What
-    the rollout calls once per chunk; not jitted (jit it to time rendering alone)."""
+    renderer 'jax' (the pure-JAX ray caster) or 'warp' (MJX's Warp renderer, all B envs at once;
+    needs warp-lang, see evojax.envs.warp_render). What the rollout calls once per chunk; not jitted
+    (jit it to time rendering alone)."""
     if renderer == "warp":
         from evojax.envs.warp_render import warp_renderer
 
@@ -126,13 +126,12 @@ def make_rollout(
     devices=None,
 ):
     """-> jitted fn(rng, params=None) -> (success (B,), length (B,), frames or None). One episode
-    per env.
-    renderer: 'jax' or 'warp' (see `batched_observe`). shard: split the B envs
-    (and so the policy's batch) over `devices`
-    (default: all local devices; B must divide evenly; `env_mesh`); the weights are replicated. With
-    the devices of several processes (`jax.devices()`) every process calls fn together with the same
-    rng and params as global arrays replicated on `env_mesh(num_envs, devices)`
-    (evojax.distributed.replicate), and the outputs are global arrays (evojax.distributed.fetch)."""
+    per env. renderer: 'jax' or 'warp' (see `batched_observe`). shard: split the B envs
+    (and so the policy's batch) over `devices` (default: all local devices; B must divide evenly;
+    `env_mesh`); the weights are replicated. With the devices of several processes (`jax.devices()`)
+    every process calls fn together with the same rng and params as global arrays replicated on
+    `env_mesh(num_envs, devices)` (evojax.distributed.replicate), and the outputs are global arrays
+    (evojax.distributed.fetch)."""
     max_steps = max_steps or env.max_steps
     mesh = env_mesh(num_envs, devices) if shard else None
     if mesh is not None and renderer == "warp":

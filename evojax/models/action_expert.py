@@ -26,9 +26,9 @@ Attention dropout (`config.dropout`, on the probabilities as in torch.nn.Multihe
 active only with `deterministic=False` and needs the 'dropout' rng.
 
 With `num_categories` C > 1 the encoders and the head use category-specific linears: weight
-(C, in, out) and bias (C, out) picked by each sample's category id
-(the reference `CategorySpecificLinear`, whose weight is *not* transposed like nn.Linear). With
-C = 1 they are plain Dense layers named `linear`.
+(C, in, out) and bias (C, out) picked by each sample's category id (the reference
+`CategorySpecificLinear`, whose weight is *not* transposed like nn.Linear). With C = 1 they are
+plain Dense layers named `linear`.
 
 Precision: Dense layers compute in `dtype`; LayerNorms output fp32 and the time embedding is added
 in fp32 (the reference's bf16 autocast semantics); the velocity is returned in `dtype`.

@@ -83,11 +83,10 @@ def flow_matching_loss(
     loss runs `head(context, state, noisy_actions (B,H,D), t (B,), ...)` -> velocity (B, H·D).
     context (B,S,E), state (B,state_dim), actions (B,H,D), action_mask (B,H,D) bool. `t` (B,) and
     `noise` (B,H,D) may be given explicitly (parity tests); `noise` is multiplied by the mask either
-    way. `t_dtype` is the dtype t is cast to before it is used
-    (bfloat16 replicates the reference under DeepSpeed, whose t and t·1000 are bf16-rounded). rng
-    draws t, noise and attention dropout (`deterministic=False`); it may be None only when none of
-    those is needed. aux: t (B,), noise (B,H,D), pred_velocity (B,H·D) fp32,
-    target_velocity (B,H·D).
+    way. `t_dtype` is the dtype t is cast to before it is used (bfloat16 replicates the reference
+    under DeepSpeed, whose t and t·1000 are bf16-rounded). rng draws t, noise and attention dropout
+    (`deterministic=False`); it may be None only when none of those is needed.
+    aux: t (B,), noise (B,H,D), pred_velocity (B,H·D) fp32, target_velocity (B,H·D).
     """
     if actions.ndim != 3:
         raise ValueError(f"actions: expected shape (B, H, D), got {actions.shape}")

@@ -167,9 +167,8 @@ ATTENTION_CHOICES = ("auto", "xla", "cudnn")
 def resolve_attention(choice: str, dtype, backend: str | None = None) -> str | None:
     """A user's attention choice -> the `implementation` the model's layers take (None = XLA's).
 
-    'auto' is cuDNN's fused kernel on GPUs for half-precision compute
-    (XLA's attention materializes the (B, heads, T, S) scores: 66 GB at 64 rollout envs of the full
-    model), else XLA's."""
+    'auto' is cuDNN's fused kernel on GPUs for half-precision compute (XLA's attention materializes
+    the (B, heads, T, S) scores: 66 GB at 64 rollout envs of the full model), else XLA's."""
     if choice not in ATTENTION_CHOICES:
         raise ValueError(f"attention must be one of {ATTENTION_CHOICES}, got {choice!r}")
     backend = backend or jax.default_backend()
@@ -191,9 +190,8 @@ def resolve_attention_pair(
 ) -> tuple[str | None, str | None]:
     """(towers' implementation, action expert's) for a user's choice. 'auto' keeps the expert on
     XLA's attention: its 50 queries fill one cuDNN flash tile per head, and on the H100 at batch 1
-    XLA's attention made the 50-step sampler 11% faster
-    (benchmarks/RESULTS.md, inference case 1x3e); its score matrices are small
-    ((B, heads, horizon, S+1))."""
+    XLA's attention made the 50-step sampler 11% faster (benchmarks/RESULTS.md, inference case
+    1x3e); its score matrices are small ((B, heads, horizon, S+1))."""
     impl = resolve_attention(choice, dtype, backend)
     return impl, (None if choice == "auto" else impl)
 

@@ -2,10 +2,10 @@
 
 Loads an evojax checkpoint, compiles the sampler for every --batch-sizes bucket (warm-up on a dummy
 request) and serves. Reference quirks are on by default (see docs/serving.md); switch them with
---no-pad-state-before-norm, --no-swap-rb, --return-normalized
-(or EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1). Listens on 127.0.0.1 unless --host says otherwise
-(--host 0.0.0.0: every interface);
-set a shared token (EVOJAX_SERVER_TOKEN, or --token) before exposing it.
+--no-pad-state-before-norm, --no-swap-rb, --return-normalized (or
+EVO_DEPTH_RETURN_NORMALIZED_ACTIONS=1). Listens on 127.0.0.1 unless --host says otherwise
+(--host 0.0.0.0: every interface); set a shared token (EVOJAX_SERVER_TOKEN, or --token) before
+exposing it.
 """
 
 from __future__ import annotations

@@ -1,14 +1,13 @@
 """Asyncio websocket policy server: one protocol per server, requests batched across clients.
 
 Each connection is served by its own coroutine (request -> reply in order). Decoding
-(JSON / msgpack, host resize) runs in decoder processes
-(`decode_workers`; 0: threads of this process), so parsing a large request
-(seconds of CPU, much of it holding the GIL) never competes with the event loop: `/healthz`, pings
-and other clients stay responsive. Prompt checks run in a thread; inference in one device thread fed
-by a `Batcher`: observations that arrive within `batch_wait_ms` of each other
-(up to the largest compiled bucket) run as one batch. A slow or dead client only blocks its own
-coroutine; a malformed request gets an error reply and the connection stays open. `GET /healthz`
-answers JSON (status, counters).
+(JSON / msgpack, host resize) runs in decoder processes (`decode_workers`; 0: threads of this
+process), so parsing a large request (seconds of CPU, much of it holding the GIL) never competes
+with the event loop: `/healthz`, pings and other clients stay responsive. Prompt checks run in a
+thread; inference in one device thread fed by a `Batcher`: observations that arrive within
+`batch_wait_ms` of each other (up to the largest compiled bucket) run as one batch. A slow or dead
+client only blocks its own coroutine; a malformed request gets an error reply and the connection
+stays open. `GET /healthz` answers JSON (status, counters).
 
 Exposure: binds 127.0.0.1 unless told otherwise; with a `token` every websocket handshake must carry
 it (`Authorization: Bearer <token>` or `?token=<token>`; `/healthz` stays open); keep-alive pings
