@@ -1,4 +1,5 @@
-"""Train Evo-Depth: `python train.py --config=stage3 [--config.batch_size=64 --config.workdir=DIR ...]`.
+"""Train Evo-Depth:
+`python train.py --config=stage3 [--config.batch_size=64 --config.workdir=DIR ...]`.
 
 `--config` names a file in configs/ (stage1, stage2, stage3, ...) or a path; `--config.KEY=VALUE`
 overrides any field. Unknown keys, wrong types and bad values are errors reported one line per key
@@ -12,8 +13,8 @@ from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()  # before jax is imported
 
-from absl import app, flags
-from ml_collections import config_flags
+from absl import app, flags  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -94,7 +95,8 @@ def main(_):
     if is_primary():
         loss = summary["final_loss"]
         print(
-            f"done: {summary['steps']} steps, final loss {'-' if loss is None else f'{loss:#.4g}'}, "
+            f"done: {summary['steps']} steps, "
+            f"final loss {'-' if loss is None else f'{loss:#.4g}'}, "
             f"skipped {summary['skipped']}"
         )
 

@@ -21,7 +21,8 @@ import sys
 
 
 def load_events(path: str) -> tuple[list[dict], dict[tuple[int, int], str]]:
-    """Complete ('X') events and {(pid, tid): 'process / thread'} names of one perfetto JSON trace."""
+    """Complete ('X') events and {(pid, tid): 'process / thread'} names of one
+    perfetto JSON trace."""
     opener = gzip.open if path.endswith(".gz") else open
     with opener(path, "rt") as f:
         trace = json.load(f)
@@ -36,7 +37,8 @@ def load_events(path: str) -> tuple[list[dict], dict[tuple[int, int], str]]:
     return [e for e in events if e.get("ph") == "X" and "dur" in e], names
 
 
-KINDS = (  # (kind, test on the kernel name), first match wins; the rest is "elementwise / loop fusions"
+# (kind, test on the kernel name), first match wins; the rest is "elementwise / loop fusions"
+KINDS = (
     ("GEMMs", lambda n: n.startswith("nvjet") or "gemm" in n.lower() or "cutlass" in n.lower()),
     ("attention (cuDNN)", lambda n: "sdpa" in n or "cudnn" in n),
     ("scatter", lambda n: "scatter" in n),
@@ -77,7 +79,8 @@ def summarize(path: str, top: int = 25, chunks: int = 3) -> str:
             ops[e["name"]][1] += e["dur"]
     total = sum(d for _, d in ops.values())
     lines.append(
-        f"top ops on {'device' if device else 'XLA host' if xla_host else 'the busiest'} tracks ({len(focus)}): "
+        f"top ops on {'device' if device else 'XLA host' if xla_host else 'the busiest'} tracks "
+        f"({len(focus)}): "
         f"{total / 1e3:.2f} ms in {sum(n for n, _ in ops.values())} ops, "
         f"{total / 1e3 / chunks:.2f} ms per chunk"
     )
@@ -110,7 +113,8 @@ def main(argv=None):
     paths = sorted(glob.glob(os.path.join(args.dir, "**", "*.trace.json.gz"), recursive=True))
     if not paths:
         sys.exit(
-            f"{args.dir}: no *.trace.json.gz (made by jax.profiler.trace(..., create_perfetto_trace=True))"
+            f"{args.dir}: no *.trace.json.gz "
+            "(made by jax.profiler.trace(..., create_perfetto_trace=True))"
         )
     for path in paths:
         print(summarize(path, args.top, args.chunks), end="\n\n")

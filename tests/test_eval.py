@@ -128,8 +128,8 @@ def test_tiny_evojax_policy_in_the_loop(env, tiny_rollout):
 
 
 def test_evojax_policy_binarizes_the_gripper_command(env, tiny, reset_obs):
-    """By default the gripper dim (last) leaves the policy as exactly +-1 (>= 0 closes), the other dims
-    untouched; binary_gripper=False passes the sampled value through."""
+    """By default the gripper dim (last) leaves the policy as exactly +-1 (>= 0 closes), the other
+    dims untouched; binary_gripper=False passes the sampled value through."""
     pol_b, _, variables = _tiny_policy(env, tiny)
     pol_c, _, _ = _tiny_policy(env, tiny, binary_gripper=False)
     states, obs = reset_obs
@@ -146,8 +146,8 @@ def test_evojax_policy_binarizes_the_gripper_command(env, tiny, reset_obs):
 
 
 def test_rollout_sharded_over_local_devices_equals_one_device(env, tiny_rollout):
-    """The env batch (and the policy's batch) split over the 8 simulated CPU devices (conftest) gives
-    the same episodes as the unsharded rollout; the weights stay replicated."""
+    """The env batch (and the policy's batch) split over the 8 simulated CPU devices (conftest)
+    gives the same episodes as the unsharded rollout; the weights stay replicated."""
     from evojax.evaluation.mjx_rollout import env_mesh
 
     n = jax.local_device_count()
@@ -175,7 +175,8 @@ def test_wilson_interval():
 
 
 def test_evojax_policy_uses_the_named_embodiments_stats(env, tiny, reset_obs):
-    """With several embodiments in norm_stats the policy needs one named; its bounds normalize the state."""
+    """With several embodiments in norm_stats the policy needs one named; its bounds
+    normalize the state."""
 
     def arm(scale):
         return {

@@ -62,7 +62,8 @@ class TrainState:
 
 
 def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, seed_key: jax.Array):
-    """loss_fn(variables, batch, rng) -> (loss, aux). Returns step(state, batch) -> (state, metrics).
+    """loss_fn(variables, batch, rng) -> (loss, aux).
+    Returns step(state, batch) -> (state, metrics).
 
     `tx` transforms trees of `state.trainable`'s structure (`make_optimizer` of the stage's labels).
     The step's RNG is fold_in(seed_key, state.step), so a resumed run draws the same randomness.
@@ -89,7 +90,8 @@ def make_train_step(loss_fn: Callable, tx: optax.GradientTransformation, seed_ke
             skipped=state.skipped + (~ok).astype(jnp.int32),
             bad_streak=jnp.where(ok, 0, state.bad_streak + 1),
         )
-        # counters copied out of the (donated) state, so the host can read them while the next step runs
+        # counters copied out of the (donated) state, so the host can read them while the next
+        # step runs
         metrics = {
             "loss": loss,
             "grad_norm": gnorm,

@@ -109,9 +109,9 @@ def _has_cpu_backend() -> bool:
 
 
 def _host_init(init, key, shardings):
-    """init(key) drawn by the host CPU, then placed into `shardings` (every process draws the same values
-    and keeps its shards). XLA's GPU compile of the jitted random init of the full model took 90 s on an
-    H100; the CPU draws it in about 27 s on 2 cores."""
+    """init(key) drawn by the host CPU, then placed into `shardings` (every process draws the same
+    values and keeps its shards). XLA's GPU compile of the jitted random init of the full model took
+    90 s on an H100; the CPU draws it in about 27 s on 2 cores."""
     cpu = jax.local_devices(backend="cpu")[0]
     with jax.default_device(cpu):
         host = jax.tree_util.tree_map(np.asarray, jax.jit(init)(jax.device_put(key, cpu)))
@@ -151,7 +151,8 @@ class Trainer:
         self.source = make_source(c, self.model_cfg)
         key = jax.random.key(c.seed)
         init_key, self.seed_key = jax.random.split(key)
-        # the init's values do not depend on the attention kernel; XLA's traces anywhere (no cuDNN on a CPU)
+        # the init's values do not depend on the attention kernel; XLA's traces anywhere
+        # (no cuDNN on a CPU)
         init_fn = self._init_fn(self.model_cfg.with_attention(None))
         boxed = jax.eval_shape(init_fn, init_key)
         repl = NamedSharding(self.mesh, PartitionSpec())
@@ -217,7 +218,8 @@ class Trainer:
         return lambda k: ed.init_variables(model_cfg, k, 1, v, image_size=s, seq_len=c.data.seq_len)
 
     def _optimizer_for(self, params):
-        """params (or their shapes) -> (labels, optax transform, variables -> TrainState) of this stage."""
+        """params (or their shapes) -> (labels, optax transform, variables -> TrainState) of
+        this stage."""
         c = self.config
         labels = freeze.label_params(params, freeze.STAGE_TABLES[c.stage])
         tx = make_optimizer(
@@ -260,10 +262,10 @@ class Trainer:
 
     def model_flops_per_step(self) -> float:
         """FLOPs of one (global) train step as the model defines them, the MFU numerator: XLA's cost
-        analysis of the same step lowered for the CPU, unsharded, with remat off (no recompute counted),
-        layers unrolled (a scanned layer stack is a while loop whose body XLA counts once) and XLA
-        attention (cuDNN's custom calls count no FLOPs). Lowered only, never compiled or run; the CPU
-        because GPU lowerings have no cost analysis before compiling."""
+        analysis of the same step lowered for the CPU, unsharded, with remat off (no recompute
+        counted), layers unrolled (a scanned layer stack is a while loop whose body XLA counts
+        once) and XLA attention (cuDNN's custom calls count no FLOPs). Lowered only, never compiled
+        or run; the CPU because GPU lowerings have no cost analysis before compiling."""
         c_model = self.config.model.copy_and_resolve_references()
         c_model.remat, c_model.attention_impl, c_model.scan_layers = "none", "xla", False
         model_cfg = build_model_config(c_model)
@@ -319,7 +321,8 @@ class Trainer:
         return self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source))
 
     def evaluate(self) -> dict[str, float]:
-        """Success rate per MJX task of the current weights (rollouts compiled once, weights passed in)."""
+        """Success rate per MJX task of the current weights (rollouts compiled once, weights
+        passed in)."""
         c = self.config
         if self._evaluators is None:
             from evojax import envs
@@ -368,13 +371,15 @@ class Trainer:
         )
 
     def run(self, until: int | None = None) -> dict:
-        """Trains to `num_steps` (or stops after step `until`, checkpointing as an interruption would)."""
+        """Trains to `num_steps` (or stops after step `until`, checkpointing as an
+        interruption would)."""
         c = self.config
         stop = c.num_steps if until is None else min(until, c.num_steps)
         primary = distributed.is_primary()  # prints and run-level files come from process 0 only
         if primary:
             print(
-                f"{c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, steps {c.num_steps}, "
+                f"{c.stage}: mesh {dict(self.mesh.shape)}, batch {c.batch_size}, "
+                f"steps {c.num_steps}, "
                 f"{jax.process_count()} process(es)"
             )
             print(param_table(self.state))
@@ -459,7 +464,8 @@ class Trainer:
                         )
                     t_compile = time.perf_counter()
                     if jax.process_count() > 1:
-                        # compile times differ across processes; the first step's collectives must not wait
+                        # compile times differ across processes; the first step's collectives
+                        # must not wait
                         step_fn = step_fn.lower(self.state, batch).compile()
                         distributed.sync("train_step_compiled")
                 self.state, metrics = step_fn(self.state, batch)
@@ -498,7 +504,7 @@ class Trainer:
             print(f"\ninterrupted at step {step}: saving a checkpoint")
             self.ckpts.save(step, self.state.to_checkpoint(), self._meta(step), force=True)
             self.ckpts.close()
-            raise SystemExit(130)
+            raise SystemExit(130) from None
         finally:
             progress.close()
             writer.close(exit_code)
@@ -552,7 +558,8 @@ def peak_flops(config) -> float:
 
 
 def _jsonable(x):
-    """numpy arrays/scalars and tuples inside -> lists and Python numbers (for orbax's JSON items)."""
+    """numpy arrays/scalars and tuples inside -> lists and Python numbers (for orbax's
+    JSON items)."""
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
