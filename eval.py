@@ -1,11 +1,13 @@
-"""Batched rollout evaluation: `python eval.py --checkpoint DIR --suite=mjx [--tasks ...] [--variants ...]`.
+"""Batched rollout evaluation:
+`python eval.py --checkpoint DIR --suite=mjx [--tasks ...] [--variants ...]`.
 
-Environments run batched on device; every `--execute-steps` steps the policy samples an action chunk for
-all envs at once; physics, rendering, preprocessing, policy and action post-processing run inside one
-jitted scan per (task, variant). Prints per-task/variant success with a 95% Wilson interval, mean episode
-length and episodes/s; writes results.json, a success plot and GIFs of the first success and the first
-failure per task/variant to --out.
-`--policy expert|random` evaluates the scripted experts / uniform actions through the same machinery.
+Environments run batched on device; every `--execute-steps` steps the policy samples an action
+chunk for all envs at once; physics, rendering, preprocessing, policy and action post-processing
+run inside one jitted scan per (task, variant). Prints per-task/variant success with a 95% Wilson
+interval, mean episode length and episodes/s; writes results.json, a success plot and GIFs of the
+first success and the first failure per task/variant to --out.
+`--policy expert|random` evaluates the scripted experts / uniform actions through the same
+machinery.
 Several JAX processes (multi-host; `--distributed`, as train.py's `--config.distributed`): every
 process runs the same command, each rollout's envs are split over all processes' devices, and
 process 0 prints the table and writes results.json, the plot and the GIFs (each episode once).
@@ -28,7 +30,6 @@ from evojax.xla_flags import use_cpu_mjx_flags
 use_cpu_mjx_flags()  # before jax is imported
 
 from evojax import distributed  # noqa: E402
-from evojax.distributed import DISTRIBUTED_MODES  # noqa: E402
 from evojax.policy_bundle import add_policy_args  # noqa: E402
 
 
@@ -78,7 +79,8 @@ def parse(argv=None):
         "--gripper",
         choices=["binary", "continuous"],
         default="binary",
-        help="the model's gripper command: binarized to +-1 as the scripted experts give it, or as sampled",
+        help="the model's gripper command: binarized to +-1 as the scripted experts give it, or "
+        "as sampled",
     )
     p.add_argument(
         "--videos",
@@ -89,13 +91,7 @@ def parse(argv=None):
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="eval_out")
-    p.add_argument(
-        "--distributed",
-        choices=DISTRIBUTED_MODES,
-        default="auto",
-        help="auto: join a process group when the launcher's variables announce several processes "
-        "(JAX_COORDINATOR_ADDRESS/JAX_NUM_PROCESSES/JAX_PROCESS_ID, srun, a TPU slice); on; off",
-    )
+    distributed.add_distributed_arg(p)  # as train.py's --config.distributed
     args = p.parse_args(argv)
     args.tasks = name_list(args.tasks) or None
     args.variants = name_list(args.variants) or ["default"]
@@ -160,8 +156,8 @@ def _plot(rows, path):
 
 
 def _episode_gif(frames, cameras, instruction, execute_steps, success, length, path):
-    """One episode's frames (chunks, V, H, W, 3) -> a GIF: views side by side, each labelled with its
-    camera, the env step and, once the episode has ended, SUCCESS or FAILURE."""
+    """One episode's frames (chunks, V, H, W, 3) -> a GIF: views side by side, each labelled with
+    its camera, the env step and, once the episode has ended, SUCCESS or FAILURE."""
     import numpy as np
     from PIL import Image, ImageDraw
 
@@ -351,7 +347,8 @@ def run_mjx(args) -> dict:
     if rows:
         _plot(rows, os.path.join(args.out, "success.png"))
     print(
-        f"mean success {result['mean_success']:.1%} over {len(rows)} task/variants; results in {args.out}/"
+        f"mean success {result['mean_success']:.1%} over {len(rows)} task/variants; "
+        f"results in {args.out}/"
     )
     distributed.sync("eval_results_written")  # no process leaves (ending the group) before these
     return result

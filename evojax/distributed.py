@@ -42,7 +42,8 @@ LAUNCH_VARIABLES = {
 
 
 class DistributedInitError(RuntimeError):
-    """The process group could not be formed (bad variables, unreachable coordinator, wrong counts)."""
+    """The process group could not be formed (bad variables, unreachable coordinator, wrong
+    counts)."""
 
 
 def _int_env(name: str, env) -> int | None:
@@ -60,8 +61,9 @@ def _int_env(name: str, env) -> int | None:
 def launcher_process_count(env=None) -> int | None:
     """The number of processes a launcher announces in the environment, or None when none does.
 
-    Explicit variables first (JAX_NUM_PROCESSES, or 0 for 'some' when only JAX_COORDINATOR_ADDRESS is
-    set), then SLURM's step size (set by `srun`), Open MPI's world size and a TPU slice's worker list.
+    Explicit variables first (JAX_NUM_PROCESSES, or 0 for 'some' when only JAX_COORDINATOR_ADDRESS
+    is set), then SLURM's step size (set by `srun`), Open MPI's world size and a TPU slice's worker
+    list.
     """
     env = os.environ if env is None else env
     n = _int_env("JAX_NUM_PROCESSES", env)
@@ -78,14 +80,57 @@ def launcher_process_count(env=None) -> int | None:
     return None
 
 
+def check_launch_variables(env=None) -> None:
+    """DistributedInitError naming the variables and their values when JAX_NUM_PROCESSES and
+    JAX_PROCESS_ID are not integers, come one without the other, or the index is not in
+    [0, JAX_NUM_PROCESSES): before any jax.distributed call, on every process."""
+    env = os.environ if env is None else env
+    num = _int_env("JAX_NUM_PROCESSES", env)
+    pid = _int_env("JAX_PROCESS_ID", env)
+    if (num is None) != (pid is None):
+        given, missing = (
+            ("JAX_PROCESS_ID", "JAX_NUM_PROCESSES")
+            if num is None
+            else ("JAX_NUM_PROCESSES", "JAX_PROCESS_ID")
+        )
+        raise DistributedInitError(
+            f"{given}={env[given]} is set but {missing} is not; set all three "
+            f"({', '.join(LAUNCH_VARIABLES)}) or let the launcher provide them"
+        )
+    if num is not None and num < 1:
+        raise DistributedInitError(f"JAX_NUM_PROCESSES={num}: expected at least 1")
+    if num is not None and not 0 <= pid < num:
+        raise DistributedInitError(
+            f"JAX_PROCESS_ID={pid} is not in [0, JAX_NUM_PROCESSES={num}): each of the "
+            f"{num} processes needs a distinct index 0..{num - 1}"
+        )
+
+
 def should_initialize(mode: str, env=None) -> bool:
-    """Whether `initialize(mode)` starts a process group in this environment."""
+    """Whether `initialize(mode)` starts a process group in this environment. Unless `mode` is
+    'off', inconsistent launch variables raise DistributedInitError (`check_launch_variables`)."""
     if mode not in DISTRIBUTED_MODES:
         raise ValueError(f"distributed must be one of {DISTRIBUTED_MODES}, got {mode!r}")
-    if mode != "auto":
-        return mode == "on"
+    if mode == "off":
+        return False
+    check_launch_variables(env)
+    if mode == "on":
+        return True
     n = launcher_process_count(env)
     return n is not None and n != 1
+
+
+def add_distributed_arg(parser) -> None:
+    """`--distributed {auto,on,off}` (args.distributed): the command-line form of train.py's
+    `--config.distributed`, for eval.py and the benchmarks."""
+    parser.add_argument(
+        "--distributed",
+        choices=DISTRIBUTED_MODES,
+        default="auto",
+        help="auto: join a process group when the launcher's variables announce several processes "
+        "(JAX_COORDINATOR_ADDRESS/JAX_NUM_PROCESSES/JAX_PROCESS_ID, srun, a TPU slice); on: "
+        "always join one; off: run as a single process",
+    )
 
 
 def initialize(
@@ -96,8 +141,9 @@ def initialize(
     shutdown_timeout_s: int = 300,
     env=None,
 ) -> bool:
-    """Starts JAX's multi-controller runtime if `mode` and the environment ask for it (see the module
-    docstring). Must run before anything touches a JAX backend. Returns whether it initialized.
+    """Starts JAX's multi-controller runtime if `mode` and the environment ask for it (see the
+    module docstring). Must run before anything touches a JAX backend. Returns whether it
+    initialized.
 
     Raises DistributedInitError with the addresses and counts involved when the variables are
     inconsistent, the coordinator cannot be reached within `init_timeout_s`, or the process count
@@ -112,18 +158,8 @@ def initialize(
     _sync_timeout_s = max(int(init_timeout_s), 1)
 
     address = env.get("JAX_COORDINATOR_ADDRESS") or None
-    num = _int_env("JAX_NUM_PROCESSES", env)
+    num = _int_env("JAX_NUM_PROCESSES", env)  # checked by should_initialize
     pid = _int_env("JAX_PROCESS_ID", env)
-    if address is not None and (num is None) != (pid is None):
-        missing = "JAX_PROCESS_ID" if pid is None else "JAX_NUM_PROCESSES"
-        raise DistributedInitError(
-            f"JAX_COORDINATOR_ADDRESS={address} is set but {missing} is not; set all "
-            f"three ({', '.join(LAUNCH_VARIABLES)}) or let the launcher provide them"
-        )
-    if num is not None and num < 1:
-        raise DistributedInitError(f"JAX_NUM_PROCESSES={num}: expected at least 1")
-    if num is not None and pid is not None and not 0 <= pid < num:
-        raise DistributedInitError(f"JAX_PROCESS_ID={pid} is not in [0, JAX_NUM_PROCESSES={num})")
     # CPU processes run their cross-process collectives through gloo (no effect on GPU/TPU devices)
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     where = (
@@ -154,9 +190,9 @@ def initialize(
         raise
     except Exception as e:
         raise DistributedInitError(
-            f"jax.distributed.initialize failed ({where}, timeout {init_timeout_s} s): {e}. Check that "
-            f"process 0 runs and is reachable at that address, and that every process was started with "
-            f"the same JAX_NUM_PROCESSES and a distinct JAX_PROCESS_ID"
+            f"jax.distributed.initialize failed ({where}, timeout {init_timeout_s} s): {e}. "
+            "Check that process 0 runs and is reachable at that address, and that every process "
+            "was started with the same JAX_NUM_PROCESSES and a distinct JAX_PROCESS_ID"
         ) from e
     expected = launcher_process_count(env)
     if expected and count != expected:
@@ -177,9 +213,9 @@ def initialize(
 
 def _exit_on_uncaught_exception(exc_type, exc, tb) -> None:
     """An uncaught exception in a process of a group: its traceback, then an immediate exit
-    (status 1). A normal exit would first wait in JAX's shutdown barrier for the other processes (up to
-    `shutdown_timeout_s`) while they wait for this one in their next collective; gone at once, it is
-    noticed within the heartbeat time-out."""
+    (status 1). A normal exit would first wait in JAX's shutdown barrier for the other processes
+    (up to `shutdown_timeout_s`) while they wait for this one in their next collective; gone at
+    once, it is noticed within the heartbeat time-out."""
     import jax
 
     sys.__excepthook__(exc_type, exc, tb)
@@ -272,8 +308,8 @@ def _wait_for_coordinator(address: str, timeout_s: float, where: str) -> None:
         except OSError as e:
             if time.monotonic() >= deadline:
                 raise DistributedInitError(
-                    f"the coordinator cannot be reached ({where}) within {timeout_s} s: {e}. Check that "
-                    f"process 0 runs and that this host can reach {address}"
+                    f"the coordinator cannot be reached ({where}) within {timeout_s} s: {e}. "
+                    f"Check that process 0 runs and that this host can reach {address}"
                 ) from None
             time.sleep(0.2)
 
@@ -297,9 +333,9 @@ def is_primary() -> bool:
 
 
 # Host-side exchanges (barriers, gathered JSON) go through the coordination service rather than a
-# device collective: a CPU (gloo) collective whose peer is late fails after gloo's own fixed time-out,
-# shorter than the time by which processes can drift apart (one compiles while another hits its
-# cache, one evaluates more tasks).
+# device collective: a CPU (gloo) collective whose peer is late fails after gloo's own fixed
+# time-out, shorter than the time by which processes can drift apart (one compiles while another
+# hits its cache, one evaluates more tasks).
 _sync_timeout_s = 300
 _exchange_count = 0
 
@@ -349,8 +385,8 @@ def allgather_json(obj: Any, timeout_s: float | None = None) -> list:
 
 
 def fetch(tree: Any) -> Any:
-    """Numpy copies of a tree of global jax.Arrays on every process (gathers arrays whose shards live
-    on other processes; a collective, so every process must call it)."""
+    """Numpy copies of a tree of global jax.Arrays on every process (gathers arrays whose shards
+    live on other processes; a collective, so every process must call it)."""
     import jax
 
     if jax.process_count() == 1:

@@ -1,5 +1,5 @@
-"""Launching N JAX processes on this machine (127.0.0.1, a free port), each with M CPU devices, the way
-a multi-host launcher would: JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID.
+"""Launching N JAX processes on this machine (127.0.0.1, a free port), each with M CPU devices, the
+way a multi-host launcher would: JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID.
 
 `python tests/multiprocess.py OUT.json KEY=VALUE ...` is the worker: it forms the process group with
 evojax.distributed (as train.py does), trains the tiny preset with the overrides (values are Python
@@ -55,21 +55,21 @@ def launch(
     log_prefix: str,
     port: int | None = None,
 ) -> list[subprocess.Popen]:
-    """Starts `python argv...` as process 0..N-1 of one group; stdout+stderr to LOG_PREFIX.pI.log."""
+    """Starts `python argv...` as process 0..N-1 of one group; stdout+stderr to
+    LOG_PREFIX.pI.log."""
     port = port or free_port()
     procs = []
     for i in range(num_processes):
-        log = open(f"{log_prefix}.p{i}.log", "w")
-        procs.append(
-            subprocess.Popen(
-                [sys.executable, *argv],
-                cwd=ROOT,
-                stdout=log,
-                stderr=subprocess.STDOUT,
-                env=process_env(num_processes, i, local_devices, port),
+        with open(f"{log_prefix}.p{i}.log", "w") as log:  # the child keeps its own descriptor
+            procs.append(
+                subprocess.Popen(
+                    [sys.executable, *argv],
+                    cwd=ROOT,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
+                    env=process_env(num_processes, i, local_devices, port),
+                )
             )
-        )
-        log.close()
     return procs
 
 
@@ -98,8 +98,8 @@ def log_tail(log_prefix: str, num_processes: int, chars: int = 3000) -> str:
 
 
 def tiny_mp_config(workdir: str, **kw):
-    """The tiny preset, stage 1, global batch 8 on a (data=2, fsdp=4) mesh, 4 steps, a checkpoint every
-    2 steps; short distributed time-outs so that a lost process ends the run in seconds."""
+    """The tiny preset, stage 1, global batch 8 on a (data=2, fsdp=4) mesh, 4 steps, a checkpoint
+    every 2 steps; short distributed time-outs so that a lost process ends the run in seconds."""
     sys.path.insert(0, ROOT)
     from configs.common import base_config
 

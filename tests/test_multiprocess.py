@@ -137,10 +137,11 @@ def _flat_params(trainer):
     return _flat(jax.device_get(trainer.state.variables()["params"]))
 
 
-# 2 processes vs 1 is not bitwise: gloo's cross-process all-reduce adds the two processes' partial sums
-# of the gradients (and of the loss) in another order than the in-process all-reduce of 8 devices, so
-# the fp32 loss differs by ~1e-7 relative (measured 1.2e-7) and, after 4 Adam steps at lr 1e-4, the
-# trained fp32 params by up to 9.3e-7 absolute. The frozen (bf16, never updated) params are bitwise.
+# 2 processes vs 1 is not bitwise: gloo's cross-process all-reduce adds the two processes' partial
+# sums of the gradients (and of the loss) in another order than the in-process all-reduce of 8
+# devices, so the fp32 loss differs by ~1e-7 relative (measured 1.2e-7) and, after 4 Adam steps at
+# lr 1e-4, the trained fp32 params by up to 9.3e-7 absolute. The frozen (bf16, never updated) params
+# are bitwise.
 LOSS_RTOL, PARAM_ATOL = 1e-5, 1e-5
 
 
@@ -432,3 +433,47 @@ def test_two_process_eval_reports_the_one_process_successes(tmp_path):
         assert "press_button/default" in f.read()  # process 0 prints the table
     with open(f"{tmp_path / 'eval'}.p1.log") as f:
         assert "press_button" not in f.read()  # process 1 prints nothing of it
+
+
+# ---------------------------------------------------------------- launch-variable checks
+
+
+@pytest.mark.parametrize(
+    "env, message",
+    [
+        ({"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "-1"}, r"JAX_PROCESS_ID=-1 is not in \[0, "),
+        ({"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "one"}, "JAX_PROCESS_ID='one': expected an"),
+        ({"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1.0"}, "JAX_PROCESS_ID='1.0': expected an"),
+        (
+            {"JAX_NUM_PROCESSES": "0", "JAX_PROCESS_ID": "0"},
+            "JAX_NUM_PROCESSES=0: expected at least",
+        ),
+        # one process announced: no group would form, yet index 1 of 1 is a launch mistake
+        ({"JAX_NUM_PROCESSES": "1", "JAX_PROCESS_ID": "1"}, r"JAX_PROCESS_ID=1 is not in \[0, "),
+        ({"JAX_PROCESS_ID": "0"}, "JAX_PROCESS_ID=0 is set but JAX_NUM_PROCESSES is not"),
+    ],
+)
+def test_bad_process_index_fails_before_any_jax_distributed_call(env, message, monkeypatch):
+    import jax
+
+    def unexpected(*a, **k):
+        raise AssertionError("jax.distributed.initialize was called")
+
+    monkeypatch.setattr(jax.distributed, "initialize", unexpected)
+    for mode in ("auto", "on"):
+        with pytest.raises(distributed.DistributedInitError, match=message):
+            distributed.initialize(mode, env=env)
+    assert not distributed.should_initialize("off", env)  # 'off' ignores the launcher
+
+
+def test_process_index_error_names_the_count_and_the_valid_indices():
+    env = {"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "4"}
+    with pytest.raises(distributed.DistributedInitError) as e:
+        distributed.check_launch_variables(env)
+    assert str(e.value) == (
+        "JAX_PROCESS_ID=4 is not in [0, JAX_NUM_PROCESSES=4): each of the 4 processes needs a "
+        "distinct index 0..3"
+    )
+    for pid in ("0", "3"):
+        distributed.check_launch_variables(dict(env, JAX_PROCESS_ID=pid))  # valid: no error
+    distributed.check_launch_variables({})  # no launcher variables: one process
