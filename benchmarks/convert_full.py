@@ -1,14 +1,20 @@
 """Full-size conversion benchmark: random-weight checkpoints with the real names and shapes.
 
-Names and shapes come from the real classes (InternVL built on the meta device; transformers' InternVL3-1B-hf
-config, depth_anything_3's DinoV2 ViT-B/14 + DualDPT + camera encoder/decoder, the reference port of
-the SEM and action head), not from evojax's table; the total is checked against the spec (913,551,799).
+Names and shapes come from the real classes (InternVL built on the meta device; transformers'
+InternVL3-1B-hf config, depth_anything_3's DinoV2 ViT-B/14 + DualDPT + camera encoder/decoder, the
+reference port of the SEM and action head), not from evojax's table; the total is checked against
+the spec (913,551,799).
 
 Scenarios (each step in its own process, so its wall time and peak RSS are its own):
-  evo_depth: an Evo-Depth DeepSpeed step dir (bf16 module) -> evojax dir -> .pt again (bit-exact check)
+  evo_depth: an Evo-Depth DeepSpeed step dir (bf16 module) -> evojax dir -> .pt again
+             (bit-exact check)
   stage1:    InternVL3-1B-hf + DA3-BASE safetensors (bf16) -> evojax stage-1 init (fresh SEM + head)
 
   python benchmarks/convert_full.py --work /tmp/convert_bench [--scenarios evo_depth stage1]
+
+One process: a conversion reads and writes whole checkpoints on one host (multi-host runs then
+restore the converted dir on every host), so a launch that forms a process group
+(benchmarks/process_group.py) is refused.
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ import os
 import subprocess
 import sys
 import time
+
+import process_group
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
@@ -181,15 +189,16 @@ def make_sources(work: str, scenarios) -> dict:
 
 
 def _run(cmd) -> dict:
-    """Runs `cmd` in a child; -> wall seconds and the child's peak RSS (GiB, VmHWM: its own address space,
-    not the ru_maxrss that Linux carries over from the forking parent)."""
+    """Runs `cmd` in a child; -> wall seconds and the child's peak RSS (GiB, VmHWM: its own address
+    space, not the ru_maxrss that Linux carries over from the forking parent)."""
     t0 = time.time()
     wrapped = [
         sys.executable,
         "-c",
         (
             "import runpy, sys; sys.argv = sys.argv[1:]; "
-            "code = 0\ntry:\n    runpy.run_module(sys.argv[0], run_name='__main__', alter_sys=True)\n"
+            "code = 0\ntry:\n"
+            "    runpy.run_module(sys.argv[0], run_name='__main__', alter_sys=True)\n"
             "except SystemExit as e:\n    code = e.code or 0\n"
             "hwm = [l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')][0]\n"
             "print('PEAK_RSS_KB', hwm, file=sys.stderr); sys.exit(code)"
@@ -203,7 +212,7 @@ def _run(cmd) -> dict:
         env={**os.environ, "JAX_PLATFORMS": "cpu"},
     )
     wall = time.time() - t0
-    rss = [int(l.split()[1]) for l in p.stderr.splitlines() if l.startswith("PEAK_RSS_KB")]
+    rss = [int(ln.split()[1]) for ln in p.stderr.splitlines() if ln.startswith("PEAK_RSS_KB")]
     if p.returncode:
         raise RuntimeError(f"{cmd} failed:\n{p.stdout[-2000:]}\n{p.stderr[-4000:]}")
     return {"wall_s": round(wall, 1), "peak_rss_gib": round(rss[0] / 2**20, 2) if rss else None}
@@ -231,7 +240,9 @@ def main():
         "--scenarios", nargs="+", default=["evo_depth", "stage1"], choices=["evo_depth", "stage1"]
     )
     ap.add_argument("--reuse", action="store_true", help="reuse the sources already in --work")
+    process_group.add_distributed_arg(ap)
     args = ap.parse_args()
+    process_group.refuse_group(args, "convert_full.py", "a conversion is one process on one host")
     os.makedirs(args.work, exist_ok=True)
     if args.reuse:
         res = {"sources": "reused"}

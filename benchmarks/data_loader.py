@@ -1,12 +1,21 @@
-"""Loader throughput: samples/s for 3-view 448x448 samples decoded from mp4 (LeRobot v3.0), N workers.
+"""Loader throughput: samples/s for 3-view 448x448 samples decoded from mp4 (LeRobot v3.0), N
+workers.
 
     python benchmarks/data_loader.py [--workers 0 1 2] [--threads 1] [--batches 12] [--gop 2]
     python benchmarks/data_loader.py --decode-only [--procs 1 4 8 16]   # PyAV + numpy only
 
-Writes (once, cached under --data) a v3.0 dataset of --episodes episodes x --frames frames with three
-448x448 cameras (textured moving content, libx264 yuv420p, keyframe every --gop frames; LeRobot's
-default is g=2), then times the full pipeline (parquet windows, seek + decode of 3 frames, stacking,
-batching; no tokenization) for each worker count, after one warm-up batch.
+Writes (once, cached under --data) a v3.0 dataset of --episodes episodes x --frames frames with
+three 448x448 cameras (textured moving content, libx264 yuv420p, keyframe every --gop frames;
+LeRobot's default is g=2), then times the full pipeline (parquet windows, seek + decode of 3 frames,
+stacking, batching; no tokenization) for each worker count, after one warm-up batch.
+
+As several processes (multi-host; `--distributed`, benchmarks/process_group.py): every process runs
+the same command and reads its own shard of the dataset (as train.py's loader does: shard = process
+index of the process count); process 0 builds the dataset first (a process that does not see it at
+--data afterwards, on another host without a shared file system, builds its own copy: the content is
+seeded); process 0 prints every process's samples/s and their sum and appends every process's rows
+to `--out`. JAX runs on the CPU there: the group only exchanges the results. `--decode-only` times
+one host's decoder and refuses a group.
 """
 
 from __future__ import annotations
@@ -17,14 +26,18 @@ import time
 from pathlib import Path
 
 import numpy as np
+import process_group
+from isolated import append_jsonl
 
+from evojax import distributed
 from evojax.data.video import FrameDecoder, encode_video
 
 CAMS = ("observation.images.front", "observation.images.wrist", "observation.images.side")
 
 
 def make_frames(n: int, size: int, seed: int) -> np.ndarray:
-    """Textured, moving uint8 frames (n, size, size, 3): gradients plus fixed noise, shifted each frame."""
+    """Textured, moving uint8 frames (n, size, size, 3): gradients plus fixed noise, shifted each
+    frame."""
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[:size, :size].astype(np.float32)
     noise = rng.normal(0, 12, (size, size, 3)).astype(np.float32)
@@ -119,14 +132,34 @@ def main(argv=None) -> None:
         help="PyAV + numpy only: seek/decode of 3-view samples",
     )
     p.add_argument("--procs", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--out", default=None, help="append JSON lines here (one per worker count)")
+    process_group.add_distributed_arg(p)
     args = p.parse_args(argv)
     if args.decode_only:
+        process_group.refuse_group(args, "--decode-only", "it times this host's video decoder")
         return decode_only(args)
+    grouped = process_group.forms_group(args)
+    if grouped:
+        os.environ["JAX_PLATFORMS"] = "cpu"  # no device is used: the group exchanges results only
+        process_group.join(args)
+    _time_loader(args, grouped)
+
+
+def _time_loader(args, grouped: bool) -> None:
     from evojax.data.dataset_config import parse_config
     from evojax.data.loader import Loader
     from evojax.data.samples import SampleSource
     from evojax.data.stats import compute_norm_stats
 
+    index, count = 0, 1
+    if grouped:  # process 0 writes the dataset, the others then find it or write their own
+        import jax
+
+        index, count = jax.process_index(), jax.process_count()
+        if index == 0:
+            ensure_dataset(Path(args.data), args.episodes, args.frames, args.size, args.gop)
+        distributed.sync("benchmark_dataset_written")
+    say = print if index == 0 else (lambda *_, **__: None)
     root = ensure_dataset(Path(args.data), args.episodes, args.frames, args.size, args.gop)
     cfg = parse_config(
         {
@@ -150,13 +183,22 @@ def main(argv=None) -> None:
     for k in range(0, len(src), max(1, len(src) // 20)):
         src[k]
     per = (time.perf_counter() - t) / len(range(0, len(src), max(1, len(src) // 20)))
-    print(
+    say(
         f"{len(src)} samples; one sample in the main process: {1e3 * per:.1f} ms "
         f"(3 x {args.size}^2 frames, gop {args.gop}); cpus: {os.cpu_count()}"
+        + (f"; {count} processes, one shard each" if grouped else "")
     )
-    for n in args.workers:
+
+    def run_case(n: int) -> dict:
         loader = Loader(
-            src, args.batch, seed=0, num_workers=n, num_threads=args.threads, prefetch=2
+            src,
+            args.batch,
+            seed=0,
+            num_workers=n,
+            num_threads=args.threads,
+            prefetch=2,
+            shard_index=index,
+            shard_count=count,
         )
         with iter(loader) as it:
             next(it)  # warm-up (starts workers)
@@ -164,11 +206,41 @@ def main(argv=None) -> None:
             for _ in range(args.batches):
                 b = next(it)
             dt = time.perf_counter() - t
-        mb = b["images"].nbytes / 2**20
-        print(
-            f"workers={n} threads={args.threads}: {args.batches * args.batch / dt:7.1f} samples/s "
-            f"({dt / args.batches * 1e3:.0f} ms per batch of {args.batch}, images {mb:.0f} MiB)"
+        return dict(
+            workers=n,
+            threads=args.threads,
+            batch=args.batch,
+            samples_per_s=args.batches * args.batch / dt,
+            ms_per_batch=dt / args.batches * 1e3,
+            images_mib=b["images"].nbytes / 2**20,
+            samples=len(src),
         )
+
+    if grouped:
+        process_group.run_in_group(args, args.workers, run_case, say_rows, per_process=True)
+        return
+    for n in args.workers:
+        row = run_case(n)
+        append_jsonl(args.out, row)
+        print(_line(row))
+
+
+def _line(r: dict) -> str:
+    return (
+        f"workers={r['workers']} threads={r['threads']}: {r['samples_per_s']:7.1f} samples/s "
+        f"({r['ms_per_batch']:.0f} ms per batch of {r['batch']}, images {r['images_mib']:.0f} MiB)"
+    )
+
+
+def say_rows(rows: list[dict]) -> None:
+    """Process 0's line per worker count, then every process's samples/s and their sum."""
+    count = len(process_group.by_process(rows))
+    for n in dict.fromkeys(r["workers"] for r in rows):
+        mine = [r for r in rows if r["workers"] == n]
+        print(_line(mine[0]).replace(": ", f" (process 0 of {count}): ", 1))
+        rates = [r["samples_per_s"] for r in mine]
+        each = ", ".join(f"{x:.1f}" for x in rates)
+        print(f"  every process: {each}; sum {sum(rates):.1f} samples/s")
 
 
 if __name__ == "__main__":

@@ -3,11 +3,15 @@
     XLA_FLAGS=--xla_cpu_use_fusion_emitters=false python benchmarks/envs.py --batch-sizes 1 8 64
     python benchmarks/envs.py --batch-sizes 1 64 512 4096 --image-size 224 --sweep 256   # on a GPU
 
-physics: jitted `vmap(step)` scanned over `--steps` env steps (4 MJX steps each) with random actions.
-render: jitted `lax.map(render, batch_size=--render-chunk)` of both cameras at `--image-size` (or, with
-`--renderer warp`, one MJX Warp render of all B envs); frames/s counts camera images.
+physics: jitted `vmap(step)` scanned over `--steps` env steps (4 MJX steps each) with random
+actions.
+render: jitted `lax.map(render, batch_size=--render-chunk)` of both cameras at `--image-size` (or,
+with `--renderer warp`, one MJX Warp render of all B envs); frames/s counts camera images.
 sweep: expert success over `--sweep` seeds for every task and variant in `--tasks` (0 disables).
 Prints one markdown table row per measurement and the device.
+As several processes (multi-host; `--distributed`, benchmarks/process_group.py): every process runs
+the same command and times physics and rendering on its first local device, the sweep's
+task/variants are dealt out to the processes; process 0 prints every process's rows once all are in.
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import process_group
+
 from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()
@@ -25,7 +31,7 @@ use_cpu_mjx_flags()
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from evojax import envs  # noqa: E402
+from evojax import distributed, envs  # noqa: E402
 
 
 def _time(fn, *args, reps=3):
@@ -69,7 +75,9 @@ def render(env, b, chunk, renderer="jax"):
     return b * len(env.cameras) / dt
 
 
-def sweep(names, n, seed=123):
+def sweep(names, n, seed=123, echo=True):
+    """(name, success rate, mean steps to success, seconds) per task/variant; `echo` prints each
+    row as it is measured."""
     rows = []
     for name in names:
         env = envs.make(name, image_size=8)
@@ -84,11 +92,14 @@ def sweep(names, n, seed=123):
                 time.perf_counter() - t0,
             )
         )
-        print(
-            f"| {name} | {n} | {ok.mean():.3f} | {rows[-1][2]:.0f} | {rows[-1][3]:.0f} s |",
-            flush=True,
-        )
+        if echo:
+            print(_sweep_line(rows[-1], n), flush=True)
     return rows
+
+
+def _sweep_line(row, n) -> str:
+    name, rate, steps, seconds = row
+    return f"| {name} | {n} | {rate:.3f} | {steps:.0f} | {seconds:.0f} s |"
 
 
 def main(argv=None):
@@ -113,24 +124,46 @@ def main(argv=None):
     p.add_argument(
         "--tasks", nargs="*", default=None, help="sweep names (default: every registry entry)"
     )
+    process_group.add_distributed_arg(p)
     a = p.parse_args(argv)
-    print(
-        f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), jax {jax.__version__}"
+    grouped = process_group.join(a)  # rows are printed as measured, or by process 0 once all are in
+    primary = process_group.is_primary()
+    show = print if primary else (lambda *_, **__: None)
+    show(
+        f"device: {jax.local_devices()[0].device_kind} ({jax.default_backend()}), "
+        f"jax {jax.__version__}, {jax.process_count()} process(es)"
     )
     env = envs.make(a.task, image_size=a.image_size)
-    print(
-        f"\n| scene | B | env-steps/s | compile s | frames/s ({a.image_size}², {len(env.cameras)} cams, {a.renderer}) |"
+    show(
+        f"\n{'| process ' if grouped else ''}| scene | B | env-steps/s | compile s | "
+        f"frames/s ({a.image_size}², {len(env.cameras)} cams, {a.renderer}) |"
     )
-    print("|---|---|---|---|---|")
+    show(("|---" if grouped else "") + "|---|---|---|---|---|")
+    timed = []
     for b in a.batch_sizes:
         sps, comp = physics(env, b, a.steps)
         fps = float("nan") if a.no_render else render(env, b, a.render_chunk, a.renderer)
-        print(f"| {a.task} | {b} | {sps:,.0f} | {comp:.1f} | {fps:,.1f} |", flush=True)
+        timed.append(dict(batch=b, steps_per_s=sps, compile_s=comp, frames_per_s=fps))
+        if not grouped:
+            print(f"| {a.task} | {b} | {sps:,.0f} | {comp:.1f} | {fps:,.1f} |", flush=True)
+    if grouped:
+        for r in process_group.gather_rows(timed):
+            show(
+                f"| {r['process']} | {a.task} | {r['batch']} | {r['steps_per_s']:,.0f} | "
+                f"{r['compile_s']:.1f} | {r['frames_per_s']:,.1f} |"
+            )
     if a.sweep:
-        print(
+        show(
             "\n| task/variant | seeds | expert success | mean steps | wall |\n|---|---|---|---|---|"
         )
-        sweep(a.tasks or envs.registry(), a.sweep)
+        names = list(a.tasks or envs.registry())
+        mine = names[jax.process_index() :: jax.process_count()]  # one process: all
+        rows = sweep(mine, a.sweep, echo=not grouped)
+        if grouped:
+            gathered = {r[0]: r for per in distributed.allgather_json(rows) for r in per}
+            for name in names:
+                show(_sweep_line(gathered[name], a.sweep))
+    distributed.sync("benchmark_results_written")
 
 
 if __name__ == "__main__":

@@ -1,13 +1,19 @@
-"""Inference benchmark: latency per action chunk and peak device memory of the full Evo-Depth sampler.
+"""Inference benchmark: latency per action chunk and peak device memory of the full Evo-Depth
+sampler.
 
 Random weights, random uint8 images at 448², a 1024-token prompt laid out as the reference's
 (text ids stand in for a real instruction), N Euler steps.
-Each (batch, views) case runs in its own process so its peak memory is its own. Times are medians of
-`--iters` device-synchronized calls after warm-up; a breakdown times the prefix (backbone + IDEM + SEM)
-and the sampler (context K/V + N steps) alone.
+Each (batch, views) case runs in its own process so its peak memory is its own. Times are medians
+of `--iters` device-synchronized calls after warm-up; a breakdown times the prefix (backbone + IDEM
++ SEM) and the sampler (context K/V + N steps) alone.
 
   python benchmarks/inference.py --preset full --dtype bfloat16            # on the GPU
   python benchmarks/inference.py --preset tiny --dtype float32 --iters 5   # anywhere
+
+As several processes (multi-host; `--distributed`, benchmarks/process_group.py): every process runs
+the same command and times the cases on its first local device, in its own process (no child per
+case, so no `g` cases: their XLA flags must be set before JAX starts); process 0 prints every
+process's rows (a `process` column) and writes them.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import sys
 import time
 
 import numpy as np
+import process_group
 from isolated import append_jsonl, emit_result, run_isolated
 
 from evojax.policy_bundle import add_attention_arg
@@ -96,8 +103,8 @@ def _time(fn, iters, warmup=3):
 
 
 def _prefix_parts(cfg, variables, obs, iters) -> dict:
-    """Medians (s) of the prefix's big pieces alone: the InternViT tower (preprocessing included) and IDEM
-    (preprocessing to 504 included); the language model + SEM is the prefix minus these."""
+    """Medians (s) of the prefix's big pieces alone: the InternViT tower (preprocessing included)
+    and IDEM (preprocessing to 504 included); the language model + SEM is the prefix minus these."""
     import jax
 
     from evojax.models.idem import IDEM
@@ -187,7 +194,7 @@ def run_case(args) -> dict:
         log(f"trace of 3 chunks in {args.trace}")
     parts = _prefix_parts(cfg, variables, obs, args.iters)
     log("parts " + ", ".join(f"{k} {x * 1e3:.2f} ms" for k, x in parts.items()))
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}
     return dict(
         preset=args.preset,
         dtype=args.dtype,
@@ -206,7 +213,7 @@ def run_case(args) -> dict:
         **{f"{k}_ms": x * 1e3 for k, x in parts.items()},
         compile_s=compile_s,
         peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9,
-        device=jax.devices()[0].device_kind,
+        device=jax.local_devices()[0].device_kind,
         backend=jax.default_backend(),
         jax=jax.__version__,
     )
@@ -246,16 +253,52 @@ def main():
     p.add_argument("--views", type=int, default=3)
     p.add_argument("--single", action="store_true", help="run one case in this process (internal)")
     p.add_argument("--out", default=None, help="append JSON lines here")
+    process_group.add_distributed_arg(p)
     args = p.parse_args()
     if args.single:
+        process_group.join(args)
         emit_result(lambda: run_case(args))
         return
-    rows = []
+    cases = []
     for case in args.cases.split(","):
         m = re.fullmatch(r"(\d+)x(\d+)(?:u(\d+))?(g)?(e)?(p)?", case.strip())
         if m is None:
             raise SystemExit(f"--cases: {case!r} is not BATCHxVIEWS[uUNROLL][g][e][p]")
-        b, v, unroll, graphs, expert_xla, expert_pad = m.groups()
+        cases.append((case.strip(), m.groups()))
+    if process_group.forms_group(args):
+        graphs = [c for c, groups in cases if groups[3]]
+        if graphs:
+            raise SystemExit(
+                f"--cases {','.join(graphs)}: 'g' cases set XLA flags for a child process, and a "
+                "process group runs its cases in the launched process; set XLA_FLAGS yourself"
+            )
+
+        def in_process(case):
+            import jax
+
+            name, (b, v, unroll, _, expert_xla, expert_pad) = case
+            trace = args.trace and os.path.join(args.trace, name, f"process{jax.process_index()}")
+            row = run_case(
+                argparse.Namespace(
+                    **dict(
+                        vars(args),
+                        batch=int(b),
+                        views=int(v),
+                        unroll=int(unroll or args.unroll),
+                        expert_xla=bool(expert_xla),
+                        expert_pad=8 if expert_pad else 0,
+                        trace=trace or None,
+                    )
+                )
+            )
+            return dict(row, case=name)
+
+        process_group.run_in_group(
+            args, cases, in_process, lambda rows: _print_table(args, rows), per_process=True
+        )
+        return
+    rows = []
+    for case, (b, v, unroll, graphs, expert_xla, expert_pad) in cases:
         cmd = [
             sys.executable,
             __file__,
@@ -276,6 +319,8 @@ def main():
             b,
             "--views",
             v,
+            "--distributed",
+            args.distributed,
         ]
         cmd += (["--expert-xla"] if expert_xla else []) + (
             ["--expert-pad", "8"] if expert_pad else []
@@ -296,19 +341,29 @@ def main():
         append_jsonl(args.out, row)
     if not rows:
         raise SystemExit("every case failed")
+    _print_table(args, rows)
+
+
+def _print_table(args, rows: list[dict]) -> None:
+    several = any(r.get("process", 0) for r in rows)
     print(
-        f"\n{rows[0]['device']} ({rows[0]['backend']}, jax {rows[0]['jax']}), preset {args.preset}, "
-        f"{args.dtype}, attention {rows[0]['attention']}, {args.steps} steps"
+        f"\n{rows[0]['device']} ({rows[0]['backend']}, jax {rows[0]['jax']}), "
+        f"preset {args.preset}, {args.dtype}, attention {rows[0]['attention']}, {args.steps} steps"
     )
     print(
-        "| case | batch×views | unroll | median ms | p90 ms | chunks/s | prefix ms | (vision / IDEM) | sampler ms "
-        "| peak GB | compile s |"
+        ("| process " if several else "")
+        + "| case | batch×views | unroll | median ms | p90 ms | chunks/s | prefix ms | "
+        "(vision / IDEM) | sampler ms | peak GB | compile s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print(("|---" if several else "") + "|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['case']} | {r['batch']}×{r['views']} | {r['unroll']} | {r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['chunks_per_s']:.1f} | "
-            f"{r['prefix_ms']:.2f} | {r['vision_ms']:.2f} / {r.get('idem_ms', float('nan')):.2f} | {r['sampler_ms']:.2f} | {r['peak_gb']:.2f} | {r['compile_s']:.1f} |"
+            (f"| {r['process']} " if several else "")
+            + f"| {r['case']} | {r['batch']}×{r['views']} | {r['unroll']} | "
+            f"{r['median_ms']:.2f} | {r['p90_ms']:.2f} | {r['chunks_per_s']:.1f} | "
+            f"{r['prefix_ms']:.2f} | {r['vision_ms']:.2f} / "
+            f"{r.get('idem_ms', float('nan')):.2f} | {r['sampler_ms']:.2f} | "
+            f"{r['peak_gb']:.2f} | {r['compile_s']:.1f} |"
         )
 
 

@@ -1,7 +1,9 @@
 """Benchmark cases in child processes, so each case's peak device memory and compile are its own.
 
-The child prints one `RESULT <json>` line (or `ERROR <json message>` and exits 1); the parent streams
-the child's stderr, parses stdout and appends rows to a JSON-lines file.
+The child prints one `RESULT <json>` line (or `ERROR <json message>` and exits 1); the parent
+streams the child's stderr, parses stdout and appends rows to a JSON-lines file. Launched as a
+process group, benchmarks run their cases in the launched process instead
+(benchmarks/process_group.py).
 """
 
 from __future__ import annotations
@@ -13,7 +15,8 @@ import sys
 import traceback
 from collections.abc import Callable
 
-# the repository root, so `python benchmarks/X.py` imports evojax from this checkout without an install
+# the repository root, so `python benchmarks/X.py` imports evojax from this checkout without an
+# install
 _ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if _ROOT not in sys.path:
     sys.path.insert(0, _ROOT)
@@ -28,13 +31,13 @@ def xla_temp_gb(compiled) -> float:
 
 
 def check_fits(compiled, what: str, hint: str) -> float:
-    """`xla_temp_gb(compiled)`; raises where it exceeds the device memory left beside what is allocated
-    already (the state, the batch), so a case that cannot fit fails right after compiling instead of at
-    the allocation."""
+    """`xla_temp_gb(compiled)`; raises where it exceeds the device memory left beside what is
+    allocated already (the state, the batch), so a case that cannot fit fails right after compiling
+    instead of at the allocation."""
     import jax
 
     temp = xla_temp_gb(compiled) * 1e9
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}
     limit, used = stats.get("bytes_limit"), stats.get("bytes_in_use", 0)
     if limit and temp + used > limit:
         raise RuntimeError(
@@ -58,21 +61,21 @@ def emit_result(case: Callable[[], dict]) -> None:
             ),
             flush=True,
         )
-        raise SystemExit(1)
+        raise SystemExit(1) from None
     print("RESULT " + json.dumps(row), flush=True)
 
 
 def run_isolated(cmd: list[str], env: dict | None = None) -> tuple[dict | None, int, str]:
-    """In the parent: run `cmd` (stderr streams through; `env`: the child's environment, default ours)
-    -> (row or None, exit code, error message)."""
+    """In the parent: run `cmd` (stderr streams through; `env`: the child's environment, default
+    ours) -> (row or None, exit code, error message)."""
     proc = subprocess.run(
         cmd, stdout=subprocess.PIPE, text=True, env=env if env is not None else os.environ.copy()
     )
     out = proc.stdout.splitlines()
-    rows = [json.loads(l[len("RESULT ") :]) for l in out if l.startswith("RESULT ")]
+    rows = [json.loads(ln[len("RESULT ") :]) for ln in out if ln.startswith("RESULT ")]
     if proc.returncode == 0 and rows:
         return rows[0], 0, ""
-    errs = [json.loads(l[len("ERROR ") :]) for l in out if l.startswith("ERROR ")]
+    errs = [json.loads(ln[len("ERROR ") :]) for ln in out if ln.startswith("ERROR ")]
     if not errs:
         print(proc.stdout[-3000:], file=sys.stderr)
     return (

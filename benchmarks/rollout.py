@@ -1,30 +1,35 @@
-"""Policy-in-the-loop rollout benchmark: episodes/s of eval.py's batched MJX rollout, and where its time goes.
+"""Policy-in-the-loop rollout benchmark: episodes/s of eval.py's batched MJX rollout, and where its
+time goes.
 
-    python benchmarks/rollout.py                                          # on the GPU: full bf16, B 16..256
+    python benchmarks/rollout.py                          # on the GPU: full bf16, B 16..256
     python benchmarks/rollout.py --preset tiny --image-size 56 --batch-sizes 2 4 --chunks 2 \\
-        --num-inference-steps 5                                           # anywhere, a minute or two
+        --num-inference-steps 5                           # anywhere, a minute or two
 
 Random Evo-Depth weights (`--preset`, `--dtype`, `--attention`; filled on the host by
 `evojax.serving.testing.random_variables`, no compiled init), one task (`--task`, 'task' or
-'task/variant'), both cameras rendered at `--image-size` and resized on device to the model's input inside
-the policy (as eval.py does), `--execute-steps` K actions of each chunk executed, `--num-inference-steps`
-Euler steps per chunk.
+'task/variant'), both cameras rendered at `--image-size` and resized on device to the model's input
+inside the policy (as eval.py does), `--execute-steps` K actions of each chunk executed,
+`--num-inference-steps` Euler steps per chunk.
 
-rollout: `make_rollout` with `evojax_policy` (the function eval.py runs: reset, then per chunk render +
-preprocess + sample_chunk + K masked env steps, all in one jitted scan), capped at `--chunks` chunks
-(max_steps = chunks × K; the cost does not depend on when episodes end, finished envs are masked, not
-skipped). episodes/s counts those capped episodes of chunks × K steps; "ep/s @T" extrapolates the
-per-chunk time to full episodes of the task's max_steps T.
-components, same shapes, each jitted and timed alone: policy = the rollout's policy (view padding, prompt
-lookup, state normalisation, `sample_chunk` with its on-device resize/normalise) on B rendered
-observations; render = `batched_observe` of B envs (all cameras, `--render-chunk` envs at a time);
-physics = `execute_chunk`, K masked env steps of B envs. "(phys+rend)/policy" is the
-issue's ratio (target ≤ 0.25 at B = 64 on the GPU); "other" = ms/chunk − the three (loop/fusion overhead).
-Times are medians of `--reps` device-synchronised calls after compile and one warm-up. Each batch size
-runs in its own process so its peak device memory (`memory_stats()['peak_bytes_in_use']`, GPU only) is
-its own; "temp GB" is the compiled rollout's XLA scratch (`memory_analysis()`, available on CPU too).
-A batch size that fails (e.g. out of device memory) is reported and the others still run; the exit
-status is then 1.
+rollout: `make_rollout` with `evojax_policy` (the function eval.py runs: reset, then per chunk
+render + preprocess + sample_chunk + K masked env steps, all in one jitted scan), capped at
+`--chunks` chunks (max_steps = chunks × K; the cost does not depend on when episodes end, finished
+envs are masked, not skipped). episodes/s counts those capped episodes of chunks × K steps;
+"ep/s @T" extrapolates the per-chunk time to full episodes of the task's max_steps T.
+components, same shapes, each jitted and timed alone: policy = the rollout's policy (view padding,
+prompt lookup, state normalisation, `sample_chunk` with its on-device resize/normalise) on B
+rendered observations; render = `batched_observe` of B envs (all cameras, `--render-chunk` envs at
+a time); physics = `execute_chunk`, K masked env steps of B envs. "(phys+rend)/policy" is the
+issue's ratio (target ≤ 0.25 at B = 64 on the GPU); "other" = ms/chunk − the three (loop/fusion
+overhead).
+Times are medians of `--reps` device-synchronised calls after compile and one warm-up. Each batch
+size runs in its own process so its peak device memory (`memory_stats()['peak_bytes_in_use']`, GPU
+only) is its own; "temp GB" is the compiled rollout's XLA scratch (`memory_analysis()`, available
+on CPU too). A batch size that fails (e.g. out of device memory) is reported and the others still
+run; the exit status is then 1.
+As several processes (multi-host; `--distributed`, benchmarks/process_group.py): every process
+runs the same command and times the cases on its first local device, in its own process (no child
+per batch size); process 0 prints one table per process and writes every process's rows.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import process_group
 from isolated import append_jsonl, check_fits, emit_result, run_isolated
 
 from evojax.xla_flags import use_cpu_mjx_flags
@@ -74,6 +80,7 @@ def parse(argv=None):
         "--batch", type=int, default=None, help=argparse.SUPPRESS
     )  # internal: the one case to run
     p.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
+    process_group.add_distributed_arg(p)
     return p.parse_args(argv)
 
 
@@ -153,7 +160,7 @@ def run_case(args) -> dict:
     jax.block_until_ready(variables)
     init_s = time.perf_counter() - t0
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))
-    log(f"{n_params:,} random params on {jax.devices()[0].device_kind} in {init_s:.1f}s")
+    log(f"{n_params:,} random params on {jax.local_devices()[0].device_kind} in {init_s:.1f}s")
     # the policy as eval.py builds it from a checkpoint (here: random weights, no norm stats)
     bundle = policy_bundle(cfg, variables, None, attention=args.attention, seq_len=seq)
     cfg = bundle.config
@@ -211,7 +218,7 @@ def run_case(args) -> dict:
     t_physics = _time(exec_c, states, *flags, acts, reps=args.reps)
     log(f"physics {t_physics * 1e3:.1f} ms (compiled in {physics_compile_s:.1f}s)")
 
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}
     per_chunk = t_roll / args.chunks
     full_chunks = -(-env.max_steps // k)
     return dict(
@@ -249,7 +256,7 @@ def run_case(args) -> dict:
         render_compile_s=render_compile_s,
         physics_compile_s=physics_compile_s,
         init_s=init_s,
-        device=jax.devices()[0].device_kind,
+        device=jax.local_devices()[0].device_kind,
         backend=jax.default_backend(),
         jax=jax.__version__,
     )
@@ -270,6 +277,7 @@ def _child_argv(args, b):
         "render_chunk",
         "seq_len",
         "seed",
+        "distributed",
     ):
         v = getattr(args, name)
         if v is not None:
@@ -282,15 +290,16 @@ def _table(rows) -> str:
     head = (
         f"{r0['device']} ({r0['backend']}, jax {r0['jax']}), preset {r0['preset']} {r0['dtype']} "
         f"({r0['params'] / 1e6:.1f} M params), attention {r0['attention']}, {r0['task']}, "
-        f"{r0['cameras']} cams at {r0['image_size']}² -> {r0['views']} views at {r0['model_image_size']}², "
+        f"{r0['cameras']} cams at {r0['image_size']}² -> {r0['views']} views at "
+        f"{r0['model_image_size']}², "
         f"seq {r0['seq_len']}, K = {r0['execute_steps']}, {r0['num_inference_steps']} Euler steps, "
         f"{r0['chunks']} chunks per rollout"
     )
     lines = [
         head,
         "",
-        f"| B | episodes/s | env-steps/s | ep/s @{r0['task_max_steps']} | ms/chunk | policy ms | render ms | "
-        "physics ms | other ms | (phys+rend)/policy | peak GB | temp GB | compile s |",
+        f"| B | episodes/s | env-steps/s | ep/s @{r0['task_max_steps']} | ms/chunk | policy ms | "
+        "render ms | physics ms | other ms | (phys+rend)/policy | peak GB | temp GB | compile s |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
@@ -312,10 +321,27 @@ def _table(rows) -> str:
     return "\n".join(lines)
 
 
+def _report(rows) -> None:
+    """One table per process (the rows' `process`; a single process: no heading)."""
+    groups = process_group.by_process(rows)
+    for i, rows_i in groups:
+        print((f"\nprocess {i}:" if len(groups) > 1 else "") + "\n" + _table(rows_i))
+
+
 def main(argv=None):
     args = parse(argv)
     if args.single:
+        process_group.join(args)
         emit_result(lambda: run_case(args))
+        return
+    if process_group.forms_group(args):
+        process_group.run_in_group(
+            args,
+            args.batch_sizes,
+            lambda b: run_case(argparse.Namespace(**dict(vars(args), batch=b))),
+            _report,
+            per_process=True,
+        )
         return
     rows, failed = [], []
     for b in args.batch_sizes:
@@ -331,8 +357,9 @@ def main(argv=None):
         rows.append(row)
         r = rows[-1]
         print(
-            f"B = {b}: {r['episodes_per_s']:.2f} episodes/s, {r['chunk_ms']:.1f} ms/chunk, policy "
-            f"{r['policy_ms']:.1f} / render {r['render_ms']:.1f} / physics {r['physics_ms']:.1f} ms "
+            f"B = {b}: {r['episodes_per_s']:.2f} episodes/s, {r['chunk_ms']:.1f} ms/chunk, "
+            f"policy {r['policy_ms']:.1f} / render {r['render_ms']:.1f} / "
+            f"physics {r['physics_ms']:.1f} ms "
             f"({time.perf_counter() - t0:.0f} s)",
             file=sys.stderr,
             flush=True,

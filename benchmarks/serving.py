@@ -1,16 +1,22 @@
 """Serving benchmark: request latency through the reference (JSON) and msgpack protocols.
 
-Starts both servers in-process (loopback) on one compiled Policy and measures, as medians of --iters:
+Starts both servers in-process (loopback) on one compiled Policy and measures, as medians of
+--iters:
   device      Policy.infer alone (prompt encode + normalization + jitted sampler), batch 1
-  json_encode client side of a reference request: 3 x 448² images .tolist() + json.dumps (as its clients)
-  json_decode server side: json.loads + np.array + cv2 resize/swap (the reference's preparation)
-  reference   full round trip (encode, send, decode, infer, reply), without and with permessage-deflate
-              (deflate is what the reference's clients negotiate by default)
+  json_encode client side of a reference request: 3 x 448² images .tolist() + json.dumps (as its
+              clients)
+  json_decode server side: json.loads + np.array + cv2 resize/swap (the reference's
+              preparation)
+  reference   full round trip (encode, send, decode, infer, reply), without and with
+              permessage-deflate (deflate is what the reference's clients negotiate by default)
   msgpack     full round trip with 3 uint8 views (448²), batch 1 and --batch; server timing split
 Weights are random (`--checkpoint` uses a real evojax checkpoint instead).
 
   python benchmarks/serving.py --preset tiny --iters 5               # CPU
   python benchmarks/serving.py --preset full --dtype bfloat16        # GPU
+
+One process: a policy server is one process on one host's devices (a fleet runs one per host, each
+measured alone), so a launch that forms a process group (benchmarks/process_group.py) is refused.
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+import process_group
 
 
 def _median(fn, iters, warmup=1):
@@ -75,7 +82,9 @@ def main():
     p.add_argument("--batch", type=int, default=4)
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--json", default=None, help="also write the results here")
+    process_group.add_distributed_arg(p)
     args = p.parse_args()
+    process_group.refuse_group(args, "serving.py", "a policy server is one process on one host")
     args.seq_len = args.seq_len or (1024 if args.preset == "full" or args.checkpoint else 64)
 
     import jax

@@ -6,9 +6,14 @@ FLOPs / step time / (peak TFLOP/s × devices), where FLOPs are the model's (the 
 rematerialization, so recomputed forwards do not inflate MFU; the compiled step's own count is
 reported as "HLO TFLOP").
 
-  python benchmarks/train_step.py --preset full --batch 16 --stages stage1,stage3     # on the GPU
-  python benchmarks/train_step.py --preset tiny --batch 4 --steps 3                   # anywhere
-  ... --trace DIR; python benchmarks/trace_summary.py DIR --chunks 2                    # where a step's time goes
+  python benchmarks/train_step.py --preset full --batch 16 --stages stage1,stage3   # on the GPU
+  python benchmarks/train_step.py --preset tiny --batch 4 --steps 3                 # anywhere
+  ... --trace DIR; python benchmarks/trace_summary.py DIR --chunks 2   # where a step's time goes
+
+As several processes (multi-host; `--distributed`, benchmarks/process_group.py): every process runs
+the same command, `--batch` is the global batch over every process's devices, each case is one
+global step timed on all processes in this process (no child per case), and process 0 prints and
+writes the rows.
 """
 
 from __future__ import annotations
@@ -18,7 +23,10 @@ import sys
 import tempfile
 import time
 
+import process_group
 from isolated import append_jsonl, check_fits, emit_result, run_isolated, xla_temp_gb
+
+from evojax import distributed
 
 
 def run_stage(args) -> dict:
@@ -35,6 +43,8 @@ def run_stage(args) -> dict:
     c.model.scan_layers = args.scan
     c.model.attention_impl = "" if args.attention == "xla" else args.attention
     c.batch_size = args.batch
+    c.mesh_shape = args.mesh
+    c.init_from = args.init_from or ""
     c.data.seq_len = 1024 if args.preset == "full" else 64
     c.progress = False
     c.workdir = tempfile.mkdtemp()
@@ -51,6 +61,7 @@ def run_stage(args) -> dict:
         tr.state, batches[0]
     ).compile()  # compiled once; its cost analysis gives the FLOPs
     compile_s = time.perf_counter() - t0
+    distributed.sync("benchmark_step_compiled")  # the first step's collectives must not wait
     cost = step.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float((cost or {}).get("flops", float("nan")))
@@ -72,6 +83,7 @@ def run_stage(args) -> dict:
         remat=args.remat,
         scan=args.scan,
         attention=args.attention,
+        mesh=list(tr.mesh.devices.shape),
         tflops_per_step=model_flops / 1e12,
         hlo_tflops_per_step=flops / 1e12,
         temp_gb=temp_gb,
@@ -79,6 +91,7 @@ def run_stage(args) -> dict:
         frozen=count(tr.state.frozen),
         compile_s=compile_s,
         device=jax.devices()[0].device_kind,
+        processes=jax.process_count(),
         jax=jax.__version__,
     )
     if args.compile_only:
@@ -99,13 +112,15 @@ def run_stage(args) -> dict:
         args.trace
     ):  # two steps; benchmarks/trace_summary.py DIR --chunks 2 sums their GPU kernel time by op
         trace_dir = f"{args.trace}/{args.stage}_{args.remat.replace('=', '-').replace('+', '_')}"
+        if jax.process_count() > 1:
+            trace_dir += f"/process{jax.process_index()}"
         with jax.profiler.trace(trace_dir, create_perfetto_trace=True):
             for i in range(2):
                 state, m = step(state, batches[i % 2])
             jax.block_until_ready(m)
         log(f"trace of 2 steps in {trace_dir}")
     n_dev = jax.device_count()
-    stats = jax.devices()[0].memory_stats() or {}
+    stats = jax.local_devices()[0].memory_stats() or {}
     return dict(
         common,
         devices=n_dev,
@@ -115,6 +130,16 @@ def run_stage(args) -> dict:
         loss=float(m["loss"]),
         peak_gb=stats.get("peak_bytes_in_use", float("nan")) / 1e9,
     )
+
+
+def _mesh_shape(text: str) -> tuple[int, int, int]:
+    try:
+        shape = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        shape = ()
+    if len(shape) != 3:
+        raise argparse.ArgumentTypeError(f"expected DATA,FSDP,TENSOR (3 ints), got {text!r}")
+    return shape
 
 
 def _child_argv(argv: list[str]) -> list[str]:
@@ -147,6 +172,18 @@ def main():
         "such as vision=full+idem=full (evojax.training.model_config.remat_policies)",
     )
     p.add_argument("--scan", action="store_true")
+    p.add_argument(
+        "--mesh",
+        type=_mesh_shape,
+        default=(-1, 1, 1),
+        help="DATA,FSDP,TENSOR device counts (one may be -1: the remaining devices), as "
+        "--config.mesh_shape",
+    )
+    p.add_argument(
+        "--init-from",
+        default=None,
+        help="an evojax params dir to start from (as --config.init_from) instead of a random init",
+    )
     p.add_argument("--attention", choices=["xla", "cudnn"], default="xla")
     p.add_argument(
         "--compile-only",
@@ -159,6 +196,7 @@ def main():
     )
     p.add_argument("--stage", default=None, help=argparse.SUPPRESS)
     p.add_argument("--out", default=None)
+    process_group.add_distributed_arg(p)
     args = p.parse_args()
     remats = args.remat.split(",")
     from evojax.training.model_config import remat_policies  # no device is touched by the import
@@ -169,7 +207,20 @@ def main():
         except ValueError as e:
             p.error(f"--remat: {e}")
     if args.stage:
+        process_group.join(args)
         emit_result(lambda: run_stage(args))
+        return
+    if process_group.forms_group(args):
+        cases = [(stage, remat) for stage in args.stages.split(",") for remat in remats]
+        process_group.run_in_group(
+            args,
+            cases,
+            lambda case: run_stage(
+                argparse.Namespace(**dict(vars(args), stage=case[0], remat=case[1]))
+            ),
+            lambda rows: _print_table(args, rows),
+            per_process=False,
+        )
         return
     rows, failed = [], 0
     for stage in args.stages.split(","):
@@ -184,15 +235,23 @@ def main():
                 print(f"{stage} remat {remat} failed (exit {code}): {err}", file=sys.stderr)
             rows.append(row)
             append_jsonl(args.out, row)
+    _print_table(args, rows)
+    if failed:
+        raise SystemExit(1)
+
+
+def _print_table(args, rows: list[dict]) -> None:
     ok = [r for r in rows if "error" not in r]
     if ok:
         r0 = ok[0]
         print(
-            f"\n{r0['device']} (jax {r0['jax']}), preset {args.preset}, {args.dtype}, batch {args.batch}, "
-            f"scan {args.scan}, attention {args.attention}"
+            f"\n{r0['device']} (jax {r0['jax']}), preset {args.preset}, {args.dtype}, "
+            f"batch {args.batch}, scan {args.scan}, attention {args.attention}, "
+            f"{r0.get('processes', 1)} process(es)"
         )
     print(
-        "| stage | remat | trainable | frozen | step ms | samples/s | TFLOP/step | HLO TFLOP | MFU | peak GB | XLA temp GB | compile s |"
+        "| stage | remat | trainable | frozen | step ms | samples/s | TFLOP/step | HLO TFLOP | "
+        "MFU | peak GB | XLA temp GB | compile s |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
@@ -212,8 +271,6 @@ def main():
             + (f"{100 * r['mfu']:.1f}% | {r['peak_gb']:.1f} | " if run else "– | – | ")
             + f"{r['temp_gb']:.1f} | {r['compile_s']:.0f} |"
         )
-    if failed:
-        raise SystemExit(1)
 
 
 if __name__ == "__main__":

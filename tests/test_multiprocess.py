@@ -477,3 +477,48 @@ def test_process_index_error_names_the_count_and_the_valid_indices():
     for pid in ("0", "3"):
         distributed.check_launch_variables(dict(env, JAX_PROCESS_ID=pid))  # valid: no error
     distributed.check_launch_variables({})  # no launcher variables: one process
+
+
+# ---------------------------------------------------------------- benchmarks as 2 processes
+
+
+def test_benchmark_runs_as_two_processes_and_process_0_reports_every_row(tmp_path):
+    """benchmarks/data_loader.py (no device work: its group only exchanges results) as 2 processes
+    through benchmarks/process_group.py, as the other benchmarks run in a group: process 0 writes
+    the dataset before the others look for it, each process times its loader on its own shard,
+    process 0 alone prints and appends every process's row to --out (both are given the file)."""
+    out = tmp_path / "rows.jsonl"
+    argv = [
+        "benchmarks/data_loader.py", "--data", str(tmp_path / "data"), "--episodes", "2",
+        "--frames", "8", "--size", "32", "--batch", "2", "--batches", "2", "--workers", "0",
+        "--out", str(out),
+    ]  # fmt: skip
+    t0 = time.monotonic()
+    procs = launch(argv, 2, 1, str(tmp_path / "bench"))
+    assert wait_all(procs, RUN_TIMEOUT_S) == [0, 0], log_tail(str(tmp_path / "bench"), 2)
+    print(f"2-process data_loader benchmark: {time.monotonic() - t0:.1f} s")
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [(r["process"], r["workers"]) for r in rows] == [(0, 0), (1, 0)], rows
+    assert all(r["samples_per_s"] > 0 and r["samples"] == rows[0]["samples"] for r in rows)
+    logs = [(tmp_path / f"bench.p{i}.log").read_text() for i in range(2)]
+    assert "2 processes, one shard each" in logs[0]
+    assert "workers=0 threads=1 (process 0 of 2):" in logs[0]
+    rates = ", ".join(f"{r['samples_per_s']:.1f}" for r in rows)
+    assert f"every process: {rates}; sum" in logs[0], logs[0]
+    assert logs[0].count("wrote ") == 1 and "wrote " not in logs[1]  # process 0's dataset, found
+    assert "samples/s" not in logs[1]
+
+
+def test_one_process_benchmarks_refuse_a_process_group(tmp_path):
+    env = process_env(2, 0, 1, free_port())
+    r = subprocess.run(
+        [sys.executable, "benchmarks/serving.py", "--preset", "tiny"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode != 0
+    assert "serving.py runs as one process (a policy server is one process on one host)" in r.stderr
+    assert "2 processes" in r.stderr and "--distributed off" in r.stderr
