@@ -315,8 +315,27 @@ def resolve(path: str) -> str:
 
 
 def _restore(params_dir: str, abstract=None):
-    with formats.reading(params_dir), ocp.StandardCheckpointer() as ck:
-        return ck.restore(params_dir, abstract) if abstract is not None else ck.restore(params_dir)
+    if abstract is not None or jax.process_count() == 1:
+        with formats.reading(params_dir), ocp.StandardCheckpointer() as ck:
+            return (
+                ck.restore(params_dir, abstract) if abstract is not None else ck.restore(params_dir)
+            )
+    # One of several JAX processes, no target layout (load_checkpoint: host arrays on every
+    # process): the stored shardings name the devices of the run that wrote the checkpoint, not
+    # this group's, so each process reads every array onto its own first device, by itself.
+    alone = ocp.StandardCheckpointer(
+        multiprocessing_options=ocp.options.MultiprocessingOptions(
+            primary_host=jax.process_index(), active_processes={jax.process_index()}
+        )
+    )
+    with formats.reading(params_dir), alone as ck:
+        stored = ck.metadata(params_dir)
+        one = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        target = jax.tree_util.tree_map(
+            lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=one),
+            getattr(stored, "item_metadata", stored),
+        )
+        return ck.restore(params_dir, target)
 
 
 def _to_numpy(tree):

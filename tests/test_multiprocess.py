@@ -1,9 +1,10 @@
 """Multi-process JAX (evojax/distributed.py). MULTI-PROCESS tests: they launch 2 JAX processes × 4
 CPU devices on 127.0.0.1 (tests/multiprocess.py) and compare them with the 1-process × 8-device run
 of the same config in this pytest process: training (same (data=2, fsdp=4) mesh, global batch, seed
-and steps; killed, resumed and restored across process counts) and eval.py --suite=mjx. Start-up
-and interrupt failures use groups that only form (1 device each); the rest are unit tests of the
-launcher-variable handling and of the data-position mapping."""
+and steps; killed, resumed and restored across process counts) and eval.py --suite=mjx (the scripted
+experts and a model checkpoint). Start-up and interrupt failures use groups that only form (1 device
+each), as does a benchmark run as 2 processes; the rest are unit tests of the launcher-variable
+handling and of the data-position mapping."""
 
 import json
 import os
@@ -407,32 +408,78 @@ EVAL_FLAGS = [
     "--policy", "expert", "--tasks", "press_button", "--episodes-per-task", "8",
     "--num-envs", "8", "--max-steps", "21", "--image-size", "16", "--videos", "8",
 ]  # fmt: skip
+# a model checkpoint in the loop: 2 chunks of 3 steps, 2 Euler steps per chunk
+MODEL_EVAL_FLAGS = [
+    "--tasks", "press_button", "--episodes-per-task", "8", "--num-envs", "8",
+    "--execute-steps", "3", "--max-steps", "6", "--image-size", "16",
+    "--num-inference-steps", "2", "--videos", "1",
+]  # fmt: skip
+
+
+def _tiny_checkpoint(path) -> str:
+    """A checkpoint of the tiny model with random weights, shaped for the MJX tasks (4 action and
+    6 state dims) and norm stats for them."""
+    import dataclasses
+
+    from evojax.models import evo_depth as ed
+    from evojax.serving.testing import example_norm_stats, write_random_checkpoint
+
+    cfg = ed.EvoDepthConfig.tiny()
+    cfg = dataclasses.replace(
+        cfg, expert=dataclasses.replace(cfg.expert, per_action_dim=4, state_dim=6)
+    )
+    return write_random_checkpoint(
+        str(path), cfg, norm_stats=example_norm_stats(4, 4), prompt_length=64
+    )
 
 
 def test_two_process_eval_reports_the_one_process_successes(tmp_path):
-    """eval.py as 2 processes × 4 devices: one rollout over all 8 devices, the same episodes (seeds)
-    as the 1-process × 8-device run, each counted once; process 0 alone prints and writes."""
+    """eval.py as 2 processes × 4 devices against the 1-process × 8-device run, with the scripted
+    experts (both outcomes) and with a model checkpoint (its weights replicated over both
+    processes' devices): one rollout over all 8 devices, the same episodes (seeds), each counted
+    once, the same per-task results; process 0 alone prints and writes. The two groups run at once,
+    beside the 1-process runs in this process."""
     import eval as eval_cli
 
-    one = eval_cli.run_mjx(eval_cli.parse(EVAL_FLAGS + ["--out", str(tmp_path / "one")]))
+    ckpt = _tiny_checkpoint(tmp_path / "ckpt")
+    runs = {"expert": EVAL_FLAGS, "model": MODEL_EVAL_FLAGS + ["--checkpoint", ckpt]}
     t0 = time.monotonic()
-    argv = ["eval.py", *EVAL_FLAGS, "--out", str(tmp_path / "two")]
-    procs = launch(argv, 2, 4, str(tmp_path / "eval"))
-    assert wait_all(procs, RUN_TIMEOUT_S) == [0, 0], log_tail(str(tmp_path / "eval"), 2)
-    print(f"2-process eval: {time.monotonic() - t0:.1f} s")
-    with open(tmp_path / "two" / "results.json") as f:
-        two = json.load(f)
-    assert (two["processes"], two["env_devices"]) == (2, 8)
-    assert two["episodes"] == one["episodes"] == 8
+    groups = {
+        name: launch(
+            ["eval.py", *flags, "--out", str(tmp_path / f"{name}_two")], 2, 4, str(tmp_path / name)
+        )
+        for name, flags in runs.items()
+    }
+    one = {
+        name: eval_cli.run_mjx(eval_cli.parse(flags + ["--out", str(tmp_path / f"{name}_one")]))
+        for name, flags in runs.items()
+    }
+    for name, procs in groups.items():
+        assert wait_all(procs, RUN_TIMEOUT_S) == [0, 0], log_tail(str(tmp_path / name), 2)
+    print(
+        f"2-process evals (expert, model) beside the 1-process ones: {time.monotonic() - t0:.1f} s"
+    )
     key = lambda r: (r["name"], r["episodes"], r["successes"], r["mean_length"])
-    assert [key(r) for r in two["rows"]] == [key(r) for r in one["rows"]]
-    assert 0 < one["successes"] < one["episodes"], "the test wants both outcomes"
-    gifs = lambda d: sorted(p.name for p in (tmp_path / d).glob("*.gif"))
-    assert gifs("two") == gifs("one") and len(gifs("one")) == 2
-    with open(f"{tmp_path / 'eval'}.p0.log") as f:
-        assert "press_button/default" in f.read()  # process 0 prints the table
-    with open(f"{tmp_path / 'eval'}.p1.log") as f:
-        assert "press_button" not in f.read()  # process 1 prints nothing of it
+    gifs = lambda d: {p.name: p.read_bytes() for p in (tmp_path / d).glob("*.gif")}
+    for name in runs:
+        with open(tmp_path / f"{name}_two" / "results.json") as f:
+            two = json.load(f)
+        assert (two["processes"], two["env_devices"]) == (2, 8), name
+        assert two["checkpoint"] == one[name]["checkpoint"], name
+        assert two["episodes"] == one[name]["episodes"] == 8, name
+        assert [key(r) for r in two["rows"]] == [key(r) for r in one[name]["rows"]], name
+        with open(tmp_path / f"{name}.p0.log") as f:
+            assert "press_button/default" in f.read(), name  # process 0 prints the table
+        with open(tmp_path / f"{name}.p1.log") as f:
+            assert "press_button" not in f.read(), name  # process 1 prints nothing of it
+    assert 0 < one["expert"]["successes"] < one["expert"]["episodes"], (
+        "the test wants both outcomes"
+    )
+    assert sorted(gifs("expert_two")) == sorted(gifs("expert_one"))
+    assert len(gifs("expert_one")) == 2
+    # the model-driven episode recorded (env 0, on process 0's devices): the same frames
+    assert gifs("model_two") == gifs("model_one") and len(gifs("model_one")) == 1
+    assert one["model"]["checkpoint"] == ckpt
 
 
 # ---------------------------------------------------------------- launch-variable checks
