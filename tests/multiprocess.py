@@ -55,12 +55,12 @@ def launch(
     log_prefix: str,
     port: int | None = None,
 ) -> list[subprocess.Popen]:
-    """Starts `python argv...` as process 0..N-1 of one group;
-    stdout+stderr to LOG_PREFIX.pI.log."""
+    """Starts `python argv...` as process 0..N-1 of one group; stdout+stderr to
+    LOG_PREFIX.pI.log."""
     port = port or free_port()
     procs = []
     for i in range(num_processes):
-        with open(f"{log_prefix}.p{i}.log", "w") as log:
+        with open(f"{log_prefix}.p{i}.log", "w") as log:  # the child keeps its own descriptor
             procs.append(
                 subprocess.Popen(
                     [sys.executable, *argv],

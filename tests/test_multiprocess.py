@@ -1,9 +1,10 @@
 """Multi-process JAX (evojax/distributed.py). MULTI-PROCESS tests: they launch 2 JAX processes × 4
 CPU devices on 127.0.0.1 (tests/multiprocess.py) and compare them with the 1-process × 8-device run
 of the same config in this pytest process: training (same (data=2, fsdp=4) mesh, global batch, seed
-and steps; killed, resumed and restored across process counts) and eval.py --suite=mjx. Start-up
-and interrupt failures use groups that only form (1 device each); the rest are unit tests of the
-launcher-variable handling and of the data-position mapping."""
+and steps; killed, resumed and restored across process counts) and eval.py --suite=mjx (the scripted
+experts and a model checkpoint). Start-up and interrupt failures use groups that only form (1 device
+each), as does a benchmark run as 2 processes; the rest are unit tests of the launcher-variable
+handling and of the data-position mapping."""
 
 import json
 import os
@@ -137,10 +138,11 @@ def _flat_params(trainer):
     return _flat(jax.device_get(trainer.state.variables()["params"]))
 
 
-# 2 processes vs 1 is not bitwise: gloo's cross-process all-reduce adds the two processes' partial sums
-# of the gradients (and of the loss) in another order than the in-process all-reduce of 8 devices, so
-# the fp32 loss differs by ~1e-7 relative (measured 1.2e-7) and, after 4 Adam steps at lr 1e-4, the
-# trained fp32 params by up to 9.3e-7 absolute. The frozen (bf16, never updated) params are bitwise.
+# 2 processes vs 1 is not bitwise: gloo's cross-process all-reduce adds the two processes' partial
+# sums of the gradients (and of the loss) in another order than the in-process all-reduce of 8
+# devices, so the fp32 loss differs by ~1e-7 relative (measured 1.2e-7) and, after 4 Adam steps at
+# lr 1e-4, the trained fp32 params by up to 9.3e-7 absolute. The frozen (bf16, never updated) params
+# are bitwise.
 LOSS_RTOL, PARAM_ATOL = 1e-5, 1e-5
 
 
@@ -406,29 +408,164 @@ EVAL_FLAGS = [
     "--policy", "expert", "--tasks", "press_button", "--episodes-per-task", "8",
     "--num-envs", "8", "--max-steps", "21", "--image-size", "16", "--videos", "8",
 ]  # fmt: skip
+# a model checkpoint in the loop: 2 chunks of 3 steps, 2 Euler steps per chunk
+MODEL_EVAL_FLAGS = [
+    "--tasks", "press_button", "--episodes-per-task", "8", "--num-envs", "8",
+    "--execute-steps", "3", "--max-steps", "6", "--image-size", "16",
+    "--num-inference-steps", "2", "--videos", "1",
+]  # fmt: skip
+
+
+def _tiny_checkpoint(path) -> str:
+    """A checkpoint of the tiny model with random weights, shaped for the MJX tasks (4 action and
+    6 state dims) and norm stats for them."""
+    import dataclasses
+
+    from evojax.models import evo_depth as ed
+    from evojax.serving.testing import example_norm_stats, write_random_checkpoint
+
+    cfg = ed.EvoDepthConfig.tiny()
+    cfg = dataclasses.replace(
+        cfg, expert=dataclasses.replace(cfg.expert, per_action_dim=4, state_dim=6)
+    )
+    return write_random_checkpoint(
+        str(path), cfg, norm_stats=example_norm_stats(4, 4), prompt_length=64
+    )
 
 
 def test_two_process_eval_reports_the_one_process_successes(tmp_path):
-    """eval.py as 2 processes × 4 devices: one rollout over all 8 devices, the same episodes (seeds)
-    as the 1-process × 8-device run, each counted once; process 0 alone prints and writes."""
+    """eval.py as 2 processes × 4 devices against the 1-process × 8-device run, with the scripted
+    experts (both outcomes) and with a model checkpoint (its weights replicated over both
+    processes' devices): one rollout over all 8 devices, the same episodes (seeds), each counted
+    once, the same per-task results; process 0 alone prints and writes. The two groups run at once,
+    beside the 1-process runs in this process."""
     import eval as eval_cli
 
-    one = eval_cli.run_mjx(eval_cli.parse(EVAL_FLAGS + ["--out", str(tmp_path / "one")]))
+    ckpt = _tiny_checkpoint(tmp_path / "ckpt")
+    runs = {"expert": EVAL_FLAGS, "model": MODEL_EVAL_FLAGS + ["--checkpoint", ckpt]}
     t0 = time.monotonic()
-    argv = ["eval.py", *EVAL_FLAGS, "--out", str(tmp_path / "two")]
-    procs = launch(argv, 2, 4, str(tmp_path / "eval"))
-    assert wait_all(procs, RUN_TIMEOUT_S) == [0, 0], log_tail(str(tmp_path / "eval"), 2)
-    print(f"2-process eval: {time.monotonic() - t0:.1f} s")
-    with open(tmp_path / "two" / "results.json") as f:
-        two = json.load(f)
-    assert (two["processes"], two["env_devices"]) == (2, 8)
-    assert two["episodes"] == one["episodes"] == 8
+    groups = {
+        name: launch(
+            ["eval.py", *flags, "--out", str(tmp_path / f"{name}_two")], 2, 4, str(tmp_path / name)
+        )
+        for name, flags in runs.items()
+    }
+    one = {
+        name: eval_cli.run_mjx(eval_cli.parse(flags + ["--out", str(tmp_path / f"{name}_one")]))
+        for name, flags in runs.items()
+    }
+    for name, procs in groups.items():
+        assert wait_all(procs, RUN_TIMEOUT_S) == [0, 0], log_tail(str(tmp_path / name), 2)
+    print(
+        f"2-process evals (expert, model) beside the 1-process ones: {time.monotonic() - t0:.1f} s"
+    )
     key = lambda r: (r["name"], r["episodes"], r["successes"], r["mean_length"])
-    assert [key(r) for r in two["rows"]] == [key(r) for r in one["rows"]]
-    assert 0 < one["successes"] < one["episodes"], "the test wants both outcomes"
-    gifs = lambda d: sorted(p.name for p in (tmp_path / d).glob("*.gif"))
-    assert gifs("two") == gifs("one") and len(gifs("one")) == 2
-    with open(f"{tmp_path / 'eval'}.p0.log") as f:
-        assert "press_button/default" in f.read()  # process 0 prints the table
-    with open(f"{tmp_path / 'eval'}.p1.log") as f:
-        assert "press_button" not in f.read()  # process 1 prints nothing of it
+    gifs = lambda d: {p.name: p.read_bytes() for p in (tmp_path / d).glob("*.gif")}
+    for name in runs:
+        with open(tmp_path / f"{name}_two" / "results.json") as f:
+            two = json.load(f)
+        assert (two["processes"], two["env_devices"]) == (2, 8), name
+        assert two["checkpoint"] == one[name]["checkpoint"], name
+        assert two["episodes"] == one[name]["episodes"] == 8, name
+        assert [key(r) for r in two["rows"]] == [key(r) for r in one[name]["rows"]], name
+        with open(tmp_path / f"{name}.p0.log") as f:
+            assert "press_button/default" in f.read(), name  # process 0 prints the table
+        with open(tmp_path / f"{name}.p1.log") as f:
+            assert "press_button" not in f.read(), name  # process 1 prints nothing of it
+    assert 0 < one["expert"]["successes"] < one["expert"]["episodes"], (
+        "the test wants both outcomes"
+    )
+    assert sorted(gifs("expert_two")) == sorted(gifs("expert_one"))
+    assert len(gifs("expert_one")) == 2
+    # the model-driven episode recorded (env 0, on process 0's devices): the same frames
+    assert gifs("model_two") == gifs("model_one") and len(gifs("model_one")) == 1
+    assert one["model"]["checkpoint"] == ckpt
+
+
+# ---------------------------------------------------------------- launch-variable checks
+
+
+@pytest.mark.parametrize(
+    "env, message",
+    [
+        ({"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "-1"}, r"JAX_PROCESS_ID=-1 is not in \[0, "),
+        ({"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "one"}, "JAX_PROCESS_ID='one': expected an"),
+        ({"JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1.0"}, "JAX_PROCESS_ID='1.0': expected an"),
+        (
+            {"JAX_NUM_PROCESSES": "0", "JAX_PROCESS_ID": "0"},
+            "JAX_NUM_PROCESSES=0: expected at least",
+        ),
+        # one process announced: no group would form, yet index 1 of 1 is a launch mistake
+        ({"JAX_NUM_PROCESSES": "1", "JAX_PROCESS_ID": "1"}, r"JAX_PROCESS_ID=1 is not in \[0, "),
+        ({"JAX_PROCESS_ID": "0"}, "JAX_PROCESS_ID=0 is set but JAX_NUM_PROCESSES is not"),
+    ],
+)
+def test_bad_process_index_fails_before_any_jax_distributed_call(env, message, monkeypatch):
+    import jax
+
+    def unexpected(*a, **k):
+        raise AssertionError("jax.distributed.initialize was called")
+
+    monkeypatch.setattr(jax.distributed, "initialize", unexpected)
+    for mode in ("auto", "on"):
+        with pytest.raises(distributed.DistributedInitError, match=message):
+            distributed.initialize(mode, env=env)
+    assert not distributed.should_initialize("off", env)  # 'off' ignores the launcher
+
+
+def test_process_index_error_names_the_count_and_the_valid_indices():
+    env = {"JAX_COORDINATOR_ADDRESS": "h:1", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "4"}
+    with pytest.raises(distributed.DistributedInitError) as e:
+        distributed.check_launch_variables(env)
+    assert str(e.value) == (
+        "JAX_PROCESS_ID=4 is not in [0, JAX_NUM_PROCESSES=4): each of the 4 processes needs a "
+        "distinct index 0..3"
+    )
+    for pid in ("0", "3"):
+        distributed.check_launch_variables(dict(env, JAX_PROCESS_ID=pid))  # valid: no error
+    distributed.check_launch_variables({})  # no launcher variables: one process
+
+
+# ---------------------------------------------------------------- benchmarks as 2 processes
+
+
+def test_benchmark_runs_as_two_processes_and_process_0_reports_every_row(tmp_path):
+    """benchmarks/data_loader.py (no device work: its group only exchanges results) as 2 processes
+    through benchmarks/process_group.py, as the other benchmarks run in a group: process 0 writes
+    the dataset before the others look for it, each process times its loader on its own shard,
+    process 0 alone prints and appends every process's row to --out (both are given the file)."""
+    out = tmp_path / "rows.jsonl"
+    argv = [
+        "benchmarks/data_loader.py", "--data", str(tmp_path / "data"), "--episodes", "2",
+        "--frames", "8", "--size", "32", "--batch", "2", "--batches", "2", "--workers", "0",
+        "--out", str(out),
+    ]  # fmt: skip
+    t0 = time.monotonic()
+    procs = launch(argv, 2, 1, str(tmp_path / "bench"))
+    assert wait_all(procs, RUN_TIMEOUT_S) == [0, 0], log_tail(str(tmp_path / "bench"), 2)
+    print(f"2-process data_loader benchmark: {time.monotonic() - t0:.1f} s")
+    rows = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [(r["process"], r["workers"]) for r in rows] == [(0, 0), (1, 0)], rows
+    assert all(r["samples_per_s"] > 0 and r["samples"] == rows[0]["samples"] for r in rows)
+    logs = [(tmp_path / f"bench.p{i}.log").read_text() for i in range(2)]
+    assert "2 processes, one shard each" in logs[0]
+    assert "workers=0 threads=1 (process 0 of 2):" in logs[0]
+    rates = ", ".join(f"{r['samples_per_s']:.1f}" for r in rows)
+    assert f"every process: {rates}; sum" in logs[0], logs[0]
+    assert logs[0].count("wrote ") == 1 and "wrote " not in logs[1]  # process 0's dataset, found
+    assert "samples/s" not in logs[1]
+
+
+def test_one_process_benchmarks_refuse_a_process_group(tmp_path):
+    env = process_env(2, 0, 1, free_port())
+    r = subprocess.run(
+        [sys.executable, "benchmarks/serving.py", "--preset", "tiny"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode != 0
+    assert "serving.py runs as one process (a policy server is one process on one host)" in r.stderr
+    assert "2 processes" in r.stderr and "--distributed off" in r.stderr
