@@ -1,9 +1,13 @@
-"""Test setup: CPU-only JAX with 8 simulated devices, fp32 matmuls at full precision, a compile cache."""
+"""Test setup: CPU-only JAX with 8 simulated devices, fp32 matmuls at full precision, a compile
+cache; the `slow` marks and the work units of `--dist loadfile`."""
 
+import atexit
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-# Append (never clobber) the XLA flags the suite needs: 8 simulated devices, and MJX's CPU fast path.
+# Append (never clobber) the XLA flags the suite needs: 8 simulated devices, MJX's CPU fast path.
 if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (
         os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
@@ -13,13 +17,21 @@ from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
-# Identical programs (e.g. a resumed run's train step) compile once per machine; subprocesses share it.
-os.environ.setdefault(
-    "JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "evojax-jax-tests")
-)
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "2")
+# Read by jax at import, here and in every subprocess a test starts (they inherit the environment).
+os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
+# One compilation cache for the session, shared by both xdist workers (they inherit the controller's
+# environment) and the subprocesses: a program is compiled once, whichever process or Trainer asks
+# for it again reads it. Every program is cached (no minimum compile time or size). A cache dir
+# given in the environment is used as it is and kept; the session's own is removed at exit.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache_dir = tempfile.mkdtemp(prefix="evojax-jax-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache_dir
+    atexit.register(shutil.rmtree, _cache_dir, ignore_errors=True)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
 
@@ -37,6 +49,65 @@ HEAVY_FILES_FIRST = (
 )
 
 
+# Tests that must take minutes on 2 cores (2-process groups that train or roll out, each compiling
+# its programs), marked `slow` here rather than in their file. `-m "not slow"` leaves them out; the
+# default run includes them.
+SLOW_TESTS = {
+    "test_multiprocess.py": (
+        "test_two_processes_train_as_one",
+        "test_killed_process_stops_the_other_within_the_bound",
+        "test_two_process_checkpoint_resumes_in_one",
+        "test_one_process_checkpoint_resumes_in_two",
+        "test_two_process_eval_reports_the_one_process_successes",
+    ),
+}
+
+# `--dist loadfile` gives each file to one worker whole (its module fixtures are built once). A file
+# named here is two work units, so both workers can take a share of it: the tests named (sharing no
+# module fixture with the rest of the file) form the second unit.
+SPLIT_FILES = {
+    "test_multiprocess.py": (
+        "test_should_initialize_follows_mode_and_launcher_variables",
+        "test_inconsistent_launcher_variables_fail_before_connecting",
+        "test_data_positions_map_across_process_counts_or_fail_clearly",
+        "test_unreachable_coordinator_fails_at_start_with_a_clear_error",
+        "test_mismatched_process_counts_fail_at_start_with_a_clear_error",
+        "test_interrupted_process_exits_and_the_other_stops_within_the_bound",
+        "test_eval_every_with_several_processes_fails_at_start",
+        "test_two_process_eval_reports_the_one_process_successes",
+    ),
+}
+
+
+def _test_name(nodeid: str) -> str:
+    """'tests/f.py::test_x[a-b]' -> 'test_x'."""
+    return nodeid.split("::")[-1].split("[")[0]
+
+
+def work_unit(nodeid: str) -> str:
+    """The `--dist loadfile` work unit of a test: its file, or the file's second unit."""
+    path = nodeid.split("::", 1)[0]
+    if _test_name(nodeid) in SPLIT_FILES.get(os.path.basename(path), ()):
+        return path + "::split"
+    return path
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    if config.getvalue("dist") != "loadfile":
+        return None
+    from xdist.scheduler import LoadFileScheduling
+
+    class SplitFileScheduling(LoadFileScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            return work_unit(nodeid)
+
+    return SplitFileScheduling(config, log)
+
+
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(HEAVY_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: others keep order
+    for item in items:
+        if item.originalname in SLOW_TESTS.get(item.path.name, ()):
+            item.add_marker(pytest.mark.slow)

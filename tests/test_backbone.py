@@ -1,4 +1,5 @@
-"""Parity of the InternVL3 backbone against transformers' InternVLModel (tiny random weights, fp32)."""
+"""Parity of the InternVL3 backbone against transformers' InternVLModel (tiny random weights,
+fp32)."""
 
 import dataclasses
 
@@ -51,7 +52,7 @@ def make_inputs(cfg: BackboneConfig, seed=0):
     attn = np.zeros((B, L), bool)
     for b, n_text in enumerate([5, 9]):
         row = []
-        for k in range(V):
+        for _ in range(V):
             row += list(rng.integers(100, 1000, 3)) + [IMG_START] + [IMG_CONTEXT_ID] * t + [IMG_END]
         row += list(rng.integers(100, 1000, n_text))
         ids[b, : len(row)] = row
@@ -131,7 +132,8 @@ def test_backbone_matches_transformers(hf_model, mask_mode):
 
 
 def test_original_naming_and_scan_agree(hf_model):
-    """The remote-code naming (fused qkv, mlp1.{0,1,3}) maps to the same params; scan == unrolled."""
+    """The remote-code naming (fused qkv, mlp1.{0,1,3}) maps to the same params; scan ==
+    unrolled."""
     cfg = tiny_cfg()
     hf_sd = state_dict_np(hf_model)
     orig = {}
@@ -225,8 +227,8 @@ def test_drop_path_active_only_in_training(hf_model):
 
 
 def test_tokens_padded_once_equal_unpadded(hf_model):
-    """cuDNN's layout on XLA attention: the 17 tokens padded once to 24 (seq_pad_to=8), the padded ones
-    never attended: the tower's output and gradients are unchanged, and nothing else pads."""
+    """cuDNN's layout on XLA attention: the 17 tokens padded once to 24 (seq_pad_to=8), the padded
+    ones never attended: the tower's output and gradients are unchanged, and nothing else pads."""
     cfg = tiny_cfg()
     params, _ = backbone_params_from_torch(state_dict_np(hf_model), cfg, naming="hf")
     variables = {"params": params["vision"]}
@@ -248,16 +250,18 @@ def test_tokens_padded_once_equal_unpadded(hf_model):
         rngs = {"dropout": jax.random.key(2)} if train else None
         return jnp.sum(tower.apply(v, x, not train, rngs=rngs) * w)
 
-    for train in (
-        False,
-        True,
-    ):  # drop path draws per image: the same masks with and without padding
-        ref, ref_grad = jax.value_and_grad(lambda v: loss(towers[0], v, train))(variables)
-        out, grad = jax.value_and_grad(lambda v: loss(towers[8], v, train))(variables)
+    def grad_of(pad, train):
+        return jax.jit(jax.value_and_grad(lambda v: loss(towers[pad], v, train)))
+
+    # drop path draws per image: the same masks with and without padding
+    for train in (False, True):
+        ref, ref_grad = grad_of(0, train)(variables)
+        out, grad = grad_of(8, train)(variables)
         assert rel_err(out, ref) <= 1e-6
         scale = max(float(jnp.abs(r).max()) for r in jax.tree_util.tree_leaves(ref_grad))
         for g, r in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(ref_grad)):
-            # atol: the key bias's gradient is zero up to rounding (softmax ignores a constant per query)
+            # atol: the key bias's gradient is zero up to rounding (softmax ignores a constant per
+            # query)
             np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-6 * scale)
     jaxpr = jax.make_jaxpr(lambda v: towers[8].apply(v, x))(variables).jaxpr
     assert primitive_inputs(jaxpr, "pad") == [(4, 17, cfg.vision.width)]

@@ -1,4 +1,5 @@
-"""The composed policy: full-size shapes/counts, Evo-1 variant, loss and sampler behaviour, bad input."""
+"""The composed policy: full-size shapes/counts, Evo-1 variant, loss and sampler behaviour, bad
+input."""
 
 import dataclasses
 import math
@@ -20,8 +21,9 @@ def count(tree) -> int:
 def test_full_preset_param_count_and_output_shapes():
     cfg = ed.EvoDepthConfig.full()
     shapes = jax.eval_shape(lambda: ed.init_variables(cfg, jax.random.key(0), 2, 3, seq_len=1024))
-    # the reference model has 864,768,304 parameters used in the forward pass, with DA3's pos_embed at 37² + 1 = 1370 tokens;
-    # evojax stores it interpolated to the 36² + 1 = 1297 tokens of 504 px (precomputed at conversion).
+    # the reference model has 864,768,304 parameters used in the forward pass, with DA3's pos_embed
+    # at 37² + 1 = 1370 tokens; evojax stores it interpolated to the 36² + 1 = 1297 tokens of 504 px
+    # (precomputed at conversion).
     assert count(shapes["params"]) == 864_768_304 - (1370 - 1297) * 768
     assert set(shapes["params"]) == {"vlm", "idem", "sem", "action_head"}
     assert count(shapes["buffers"]) == 1000 * 896 + 50 * 896
@@ -76,10 +78,11 @@ def _tiny_batch(cfg, b=2, seed=0):
 @pytest.fixture(scope="module")
 def tiny():
     cfg = ed.EvoDepthConfig.tiny()
-    variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 2, 3))
+    variables = jax.jit(lambda k: meta.unbox(ed.init_variables(cfg, k, 2, 3)))(jax.random.key(0))
     return cfg, ed.EvoDepth(cfg), variables
 
 
+@pytest.mark.slow  # the whole tiny model's gradient: its compile takes minutes on 2 cores
 def test_loss_is_finite_differentiable_and_depends_on_depth(tiny):
     cfg, model, variables = tiny
     batch = _tiny_batch(cfg)
@@ -95,12 +98,10 @@ def test_loss_is_finite_differentiable_and_depends_on_depth(tiny):
     noise = jnp.asarray(
         np.random.default_rng(1).uniform(-1, 1, batch["actions"].shape), jnp.float32
     )
-    l1, _ = ed.policy_loss(
-        model, variables, batch, jax.random.key(2), deterministic=True, t=t, noise=noise
+    fixed = jax.jit(
+        lambda v, k: ed.policy_loss(model, v, batch, k, deterministic=True, t=t, noise=noise)
     )
-    l2, _ = ed.policy_loss(
-        model, variables, batch, jax.random.key(3), deterministic=True, t=t, noise=noise
-    )
+    (l1, _), (l2, _) = fixed(variables, jax.random.key(2)), fixed(variables, jax.random.key(3))
     assert float(l1) == float(l2)
 
 

@@ -69,8 +69,9 @@ def stage1_run(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def stage3(tmp_path_factory):
-    """stage3(remat=..., scan_layers=...) -> a stage-3 Trainer of the tiny config (`.trainer`), each
-    built once for the module (an init each), its FLOP counts memoized (`.flops`, `.model_flops`)."""
+    """stage3(remat=..., scan_layers=...) -> a stage-3 Trainer of the tiny config (`.trainer`),
+    each built once for the module (an init each), its FLOP counts memoized (`.flops`,
+    `.model_flops`)."""
     root = tmp_path_factory.mktemp("s3")
     made = {}
 
@@ -128,7 +129,8 @@ def test_stage1_trains_only_sem_and_head_and_frozen_is_bitwise_constant(stage1_r
 def test_sharded_step_equals_single_device(stage1_run, tmp_path):
     tr8 = Trainer(tiny_config(tmp_path, mesh_shape=(2, 2, 2)))
     assert len(jax.tree_util.tree_leaves(tr8.state.trainable)[0].sharding.device_set) == 8
-    # Adam's moments take the sharding of their param (optax.tree_map_params over the param shardings)
+    # Adam's moments take the sharding of their param (optax.tree_map_params over the param
+    # shardings)
     for key in ("mu", "nu"):
         ((_, moments),) = optax.tree_utils.tree_get_all_with_path(tr8.state.opt_state, key)
         pairs = list(
@@ -150,8 +152,8 @@ def test_sharded_step_equals_single_device(stage1_run, tmp_path):
 
 
 def test_host_init_equals_the_sharded_device_init(tmp_path):
-    """host_init (default): the random init drawn on the host and placed into the shardings holds the values
-    the jitted, sharded init draws on the devices, with the same shardings."""
+    """host_init (default): the random init drawn on the host and placed into the shardings holds
+    the values the jitted, sharded init draws on the devices, with the same shardings."""
     host = Trainer(tiny_config(tmp_path / "h", stage="stage3", mesh_shape=(2, 2, 2)))
     dev = Trainer(
         tiny_config(tmp_path / "d", stage="stage3", mesh_shape=(2, 2, 2), host_init=False)
@@ -234,9 +236,9 @@ def test_stage1_step_takes_no_gradient_of_the_frozen_towers(stage1_run, stage3):
 
 
 def test_model_flops_exclude_remat_recompute(stage3):
-    """MFU's numerator: with remat the compiled step recomputes forwards (more HLO FLOPs), the model's
-    FLOPs stay those of the step without remat; with scanned layers XLA counts the loop body once (fewer
-    HLO FLOPs), the model's FLOPs stay those of the unrolled layers."""
+    """MFU's numerator: with remat the compiled step recomputes forwards (more HLO FLOPs), the
+    model's FLOPs stay those of the step without remat; with scanned layers XLA counts the loop body
+    once (fewer HLO FLOPs), the model's FLOPs stay those of the unrolled layers."""
     plain, remat, scan = stage3(), stage3(remat="full"), stage3(scan_layers=True)
     f_plain, f_model = plain.model_flops(), remat.model_flops()
     f_hlo = remat.flops(compiled=False)
@@ -247,8 +249,8 @@ def test_model_flops_exclude_remat_recompute(stage3):
 
 
 def test_per_tower_remat(stage3):
-    """model.remat 'vision=full+idem=full' recomputes only the image towers: the step's HLO FLOPs lie between
-    those of no remat and full remat; bad specs name what is accepted."""
+    """model.remat 'vision=full+idem=full' recomputes only the image towers: the step's HLO FLOPs
+    lie between those of no remat and full remat; bad specs name what is accepted."""
     from evojax.training.model_config import build_model_config, model_section, remat_policies
 
     assert remat_policies("dots") == dict(vision="dots", idem="dots", lm="dots", expert="dots")
@@ -344,8 +346,8 @@ def test_non_finite_updates_are_skipped_and_counted():
 
 
 def test_run_stops_after_k_non_finite_steps_and_keeps_the_last_checkpoint(tmp_path):
-    """Metrics are read one step late (the device runs ahead); the stop still names the K-th bad step,
-    and the checkpoint before the bad data stays the latest."""
+    """Metrics are read one step late (the device runs ahead); the stop still names the K-th bad
+    step, and the checkpoint before the bad data stays the latest."""
     from evojax.training.trainer import NonFiniteError
 
     tr = Trainer(tiny_config(tmp_path, num_steps=8, ckpt_every=2, max_bad_steps=2))
@@ -372,7 +374,6 @@ def test_eval_every_runs_mjx_rollouts_during_training(tmp_path):
     tr = Trainer(
         tiny_config(
             tmp_path,
-            num_steps=2,
             eval_every=2,
             eval_episodes=2,
             eval_max_steps=6,
@@ -380,18 +381,25 @@ def test_eval_every_runs_mjx_rollouts_during_training(tmp_path):
             eval_image_size=16,
         )
     )
-    tr.run()
+    tr.run(until=2)  # stage1_run's train step (num_steps=4 sets its schedule): compiled once
     assert [s for s, _ in tr.eval_history] == [2]
     (rates,) = [r for _, r in tr.eval_history]
     assert set(rates) == {"place_orange_in_box"} and 0.0 <= rates["place_orange_in_box"] <= 1.0
 
 
+@pytest.mark.slow  # 3 train.py processes: each imports and compiles anew
 def test_cli_stage1_then_stage2(tmp_path):
+    # tiny_config as flags: train.py compiles the programs stage1_run has compiled (the cache's)
     common = [
         "--config.model.preset=tiny",
         "--config.model.dtype=float32",
-        "--config.batch_size=2",
-        "--config.num_steps=2",
+        "--config.model.remat=none",
+        "--config.model.dropout=0.0",
+        "--config.batch_size=8",
+        "--config.num_steps=4",
+        "--config.lr=1e-4",
+        "--config.warmup_steps=1",
+        "--config.use_augmentation=False",
         "--config.data.seq_len=64",
         "--config.progress=False",
         "--config.log_every=1",
@@ -407,15 +415,14 @@ def test_cli_stage1_then_stage2(tmp_path):
         env=env,
     )
     assert r1.returncode == 0, r1.stderr[-3000:]
-    assert "done: 2 steps" in r1.stdout and "action_head" in r1.stdout
-    assert (
-        "step 1/2: loss" in r1.stdout and "step 2/2: loss" in r1.stdout
-    )  # progress off: one line per log step
+    assert "done: 4 steps" in r1.stdout and "action_head" in r1.stdout
     out = r1.stdout
+    # progress off: one line per log step
+    assert all(f"step {s}/4: loss" in out for s in range(1, 5)), out
     assert "stage1: mesh" in out and "stage stage1" not in out  # the stage named once
-    assert out.index("compiling the train step") < out.index("step 1/2")
+    assert out.index("compiling the train step") < out.index("step 1/4")
     assert "MFU" not in out  # no peak FLOP/s is known for a CPU
-    loss = re.search(r"step 2/2: loss ([-+.e\d]+),", out).group(1)
+    loss = re.search(r"step 4/4: loss ([-+.e\d]+),", out).group(1)
     digits = loss.lstrip("-").split("e")[0].replace(".", "").lstrip("0")
     assert len(digits) == 4, loss  # 4 significant digits, trailing zeros kept ('0.4910')
     r2 = subprocess.run(
@@ -474,8 +481,9 @@ def test_model_image_size_override():
 
 
 def test_attention_auto_is_the_default_and_resolves_per_backend():
-    """`python train.py --config=stage3` on a GPU takes cuDNN's fused attention without a flag (XLA's
-    materialized scores need ≈ 214 GB at batch 16 with remat); CPUs and fp32 stay on XLA's."""
+    """`python train.py --config=stage3` on a GPU takes cuDNN's fused attention without a flag
+    (XLA's materialized scores need ≈ 214 GB at batch 16 with remat); CPUs and fp32 stay on
+    XLA's."""
     from configs import sim_scratch, stage3
     from evojax.training.model_config import build_model_config
 
@@ -500,8 +508,9 @@ def test_attention_auto_is_the_default_and_resolves_per_backend():
 
 
 def test_from_scratch_depth_model_starts_as_evo1():
-    """configs/sim_scratch: with film_mode one_plus (zero-initialised modulation) the freshly initialised depth
-    model's context tokens equal those of the same weights without IDEM/SEM (use_depth=False)."""
+    """configs/sim_scratch: with film_mode one_plus (zero-initialised modulation) the freshly
+    initialised depth model's context tokens equal those of the same weights without IDEM/SEM
+    (use_depth=False)."""
     import dataclasses
 
     from configs import sim_scratch
@@ -514,18 +523,18 @@ def test_from_scratch_depth_model_starts_as_evo1():
     assert cfg.sem.film_mode == "one_plus" and cfg.use_depth
     from flax.core import meta
 
-    model = ed.EvoDepth(cfg)
     images, image_mask, ids, attn, *_ = ed.example_inputs(cfg, 2, 3)
     images = np.random.default_rng(0).integers(0, 256, images.shape, dtype=np.uint8)
     args = (jnp.asarray(images), jnp.array([[1, 1, 0], [1, 0, 0]], bool), ids, attn)
-    variables = meta.unbox(ed.init_variables(cfg, jax.random.key(0), 2, 3))
-    ctx, _ = model.apply(variables, *args, method=ed.EvoDepth.prefix)
+    variables = jax.jit(lambda k: meta.unbox(ed.init_variables(cfg, k, 2, 3)))(jax.random.key(0))
+    prefix = lambda m: jax.jit(lambda v, *a: m.apply(v, *a, method=ed.EvoDepth.prefix))
+    ctx, _ = prefix(ed.EvoDepth(cfg))(variables, *args)
     evo1 = ed.EvoDepth(dataclasses.replace(cfg, use_depth=False))
     v1 = {
         "params": {k: variables["params"][k] for k in ("vlm", "action_head")},
         "buffers": variables["buffers"],
     }
-    ctx1, _ = evo1.apply(v1, *args, method=ed.EvoDepth.prefix)
+    ctx1, _ = prefix(evo1)(v1, *args)
     np.testing.assert_allclose(np.asarray(ctx), np.asarray(ctx1), rtol=1e-6, atol=1e-6)
 
 
