@@ -1,5 +1,5 @@
-"""Parity of the InternVL3 backbone against transformers' InternVLModel
-(tiny random weights, fp32)."""
+"""Parity of the InternVL3 backbone against transformers' InternVLModel (tiny random weights,
+fp32)."""
 
 import dataclasses
 
@@ -132,8 +132,8 @@ def test_backbone_matches_transformers(hf_model, mask_mode):
 
 
 def test_original_naming_and_scan_agree(hf_model):
-    """The remote-code naming (fused qkv, mlp1.{0,1,3}) maps to the same params;
-    scan == unrolled."""
+    """The remote-code naming (fused qkv, mlp1.{0,1,3}) maps to the same params; scan ==
+    unrolled."""
     cfg = tiny_cfg()
     hf_sd = state_dict_np(hf_model)
     orig = {}
@@ -250,15 +250,18 @@ def test_tokens_padded_once_equal_unpadded(hf_model):
         rngs = {"dropout": jax.random.key(2)} if train else None
         return jnp.sum(tower.apply(v, x, not train, rngs=rngs) * w)
 
+    def grad_of(pad, train):
+        return jax.jit(jax.value_and_grad(lambda v: loss(towers[pad], v, train)))
+
     # drop path draws per image: the same masks with and without padding
     for train in (False, True):
-        ref, ref_grad = jax.value_and_grad(lambda v: loss(towers[0], v, train))(variables)  # noqa: B023
-        out, grad = jax.value_and_grad(lambda v: loss(towers[8], v, train))(variables)  # noqa: B023
+        ref, ref_grad = grad_of(0, train)(variables)
+        out, grad = grad_of(8, train)(variables)
         assert rel_err(out, ref) <= 1e-6
         scale = max(float(jnp.abs(r).max()) for r in jax.tree_util.tree_leaves(ref_grad))
         for g, r in zip(jax.tree_util.tree_leaves(grad), jax.tree_util.tree_leaves(ref_grad)):
-            # atol: the key bias's gradient is zero up to rounding
-            # (softmax ignores a constant per query)
+            # atol: the key bias's gradient is zero up to rounding (softmax ignores a constant per
+            # query)
             np.testing.assert_allclose(g, r, rtol=1e-5, atol=1e-6 * scale)
     jaxpr = jax.make_jaxpr(lambda v: towers[8].apply(v, x))(variables).jaxpr
     assert primitive_inputs(jaxpr, "pad") == [(4, 17, cfg.vision.width)]
