@@ -82,6 +82,10 @@ SPLIT_FILES = {
         "test_interrupted_process_exits_and_the_other_stops_within_the_bound",
         "test_eval_every_with_several_processes_fails_at_start",
         "test_two_process_eval_reports_the_one_process_successes",
+        "test_bad_process_index_fails_before_any_jax_distributed_call",
+        "test_process_index_error_names_the_count_and_the_valid_indices",
+        "test_benchmark_runs_as_two_processes_and_process_0_reports_every_row",
+        "test_one_process_benchmarks_refuse_a_process_group",
     ),
 }
 
