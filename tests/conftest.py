@@ -1,5 +1,5 @@
-"""Test setup: CPU-only JAX with 8 simulated devices, fast-compiling XLA flags, fp32 matmuls at full
-precision, a compile cache; the `slow` marks and the work units of `--dist loadfile`."""
+"""Test setup: CPU-only JAX with 8 simulated devices, fp32 matmuls at full precision, a compile
+cache; the `slow` marks and the work units of `--dist loadfile`."""
 
 import atexit
 import os
@@ -16,13 +16,6 @@ if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "
 from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()
-# The suite's programs are small and each runs a few times, so compiling them takes most of its CPU
-# time; LLVM's cheap pipeline compiles them faster (test_evo_depth.py: 77 s of CPU instead of 199 s,
-# test_envs_tasks.py: 115 s instead of 124 s, both passing). Set here, the flags reach the
-# subprocesses too; a flag the environment already sets is left as it is.
-for _flag in ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true"):
-    if _flag.split("=")[0] not in os.environ["XLA_FLAGS"]:
-        os.environ["XLA_FLAGS"] += " " + _flag
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 # Read by jax at import, here and in every subprocess a test starts (they inherit the environment).
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
