@@ -127,7 +127,7 @@ def main(argv=None):
     process_group.add_distributed_arg(p)
     a = p.parse_args(argv)
     grouped = process_group.join(a)  # rows are printed as measured, or by process 0 once all are in
-    primary = process_group.is_primary()
+    primary = distributed.is_primary()
     show = print if primary else (lambda *_, **__: None)
     show(
         f"device: {jax.local_devices()[0].device_kind} ({jax.default_backend()}), "

@@ -30,7 +30,6 @@ __all__ = [
     "by_process",
     "forms_group",
     "gather_rows",
-    "is_primary",
     "join",
     "refuse_group",
     "run_in_group",
@@ -75,11 +74,6 @@ def refuse_group(args, name: str, why: str) -> None:
         )
 
 
-def is_primary() -> bool:
-    """Process 0 (the only process without a group): the one that prints and writes results."""
-    return distributed.is_primary()
-
-
 def gather_rows(rows: list[dict]) -> list[dict]:
     """Every process's result rows, each with its `process` index, in process order (the same list
     on every process; one process: `rows` with process 0)."""
@@ -113,7 +107,7 @@ def run_in_group(
     rows = [run_case(c) for c in cases]
     if per_process:
         rows = gather_rows(rows)
-    if is_primary():
+    if distributed.is_primary():
         for row in rows:
             append_jsonl(getattr(args, "out", None), row)
         report(rows)

@@ -113,5 +113,5 @@ def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(HEAVY_FILES_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: others keep order
     for item in items:
-        if getattr(item, "originalname", item.name) in SLOW_TESTS.get(item.path.name, ()):
+        if _test_name(item.nodeid) in SLOW_TESTS.get(item.path.name, ()):
             item.add_marker(pytest.mark.slow)
