@@ -4,6 +4,8 @@ cache; the `slow` marks and the work units of `--dist loadfile`."""
 import atexit
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -16,6 +18,24 @@ if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "
 from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()
+
+# The suite compiles hundreds of small programs and runs each a few times, so compilation dominates
+# it: XLA's CPU backend skips its LLVM optimization passes (the suite takes a third less CPU time).
+# Results stay within every test's tolerance; bitwise comparisons of two different programs may
+# not hold without the passes, so tests marked `default_xla` run in a subprocess without these
+# flags (`pytest_pyfunc_call` below). EVOJAX_TEST_DEFAULT_XLA=1 runs the whole session without them.
+FAST_COMPILE_XLA_FLAGS = (
+    "--xla_backend_optimization_level=0",
+    "--xla_llvm_disable_expensive_passes=true",
+)
+_FAST_FLAG_NAMES = {f.split("=")[0] for f in FAST_COMPILE_XLA_FLAGS}
+DEFAULT_XLA_ENV = "EVOJAX_TEST_DEFAULT_XLA"
+FAST_COMPILE = os.environ.get(DEFAULT_XLA_ENV) != "1"
+if FAST_COMPILE:
+    os.environ["XLA_FLAGS"] = " ".join(
+        [os.environ.get("XLA_FLAGS", "")]
+        + [f for f in FAST_COMPILE_XLA_FLAGS if f.split("=")[0] not in os.environ["XLA_FLAGS"]]
+    ).strip()
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 # Read by jax at import, here and in every subprocess a test starts (they inherit the environment).
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
@@ -115,3 +135,27 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if _test_name(item.nodeid) in SLOW_TESTS.get(item.path.name, ()):
             item.add_marker(pytest.mark.slow)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pyfunc_call(pyfuncitem):
+    """A `default_xla` test, in a session with FAST_COMPILE_XLA_FLAGS, runs in a pytest subprocess
+    without them (its fixtures are built there again); its output is shown if it fails."""
+    if not FAST_COMPILE or pyfuncitem.get_closest_marker("default_xla") is None:
+        return None
+    env = dict(os.environ, **{DEFAULT_XLA_ENV: "1"})
+    env["XLA_FLAGS"] = " ".join(
+        f for f in env["XLA_FLAGS"].split() if f.split("=")[0] not in _FAST_FLAG_NAMES
+    )
+    r = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=",
+         pyfuncitem.nodeid],
+        cwd=pyfuncitem.config.rootpath, env=env, capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
+    if r.returncode != 0:
+        pytest.fail(
+            f"{pyfuncitem.nodeid} without {' '.join(FAST_COMPILE_XLA_FLAGS)} "
+            f"(exit {r.returncode}):\n{r.stdout[-6000:]}\n{r.stderr[-3000:]}",
+            pytrace=False,
+        )
+    return True

@@ -82,6 +82,7 @@ def test_yaw_rotates_the_hand_about_z_and_xyz_still_works(yenv):
     assert abs(float(env.hand_yaw(s3.data)) - want) < 0.01  # translation keeps the yaw
 
 
+@pytest.mark.default_xla
 def test_dyaw_zero_is_the_default_env_bit_for_bit(yenv):
     """Same key, same xyz/grip actions: the yaw env with dyaw = 0 follows the 4-dim env exactly."""
     env, reset, step, sv = yenv

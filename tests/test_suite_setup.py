@@ -1,10 +1,12 @@
 """The suite's own setup (tests/conftest.py): the tests its `slow` marks and `--dist loadfile` work
-units name exist, and each test's work unit."""
+units name exist, each test's work unit, and the XLA flags of the session and of `default_xla`
+tests."""
 
 import ast
 import os
 
 import conftest
+import pytest
 
 
 def _tests_in(filename: str) -> set[str]:
@@ -33,3 +35,23 @@ def test_work_units_split_only_the_named_tests():
     assert unit(f"{mp}::test_two_processes_train_as_one") == mp  # with the module's fixtures
     assert unit("tests/test_training.py::test_optimizer_recipe") == "tests/test_training.py"
     assert unit("tests/test_eval.py::test_x") == "tests/test_eval.py"
+
+
+def _fast_flags_set() -> set[str]:
+    return {f for f in conftest.FAST_COMPILE_XLA_FLAGS if f in os.environ["XLA_FLAGS"].split()}
+
+
+def test_the_session_compiles_with_the_fast_flags_unless_asked_not_to():
+    want = (
+        set()
+        if os.environ.get(conftest.DEFAULT_XLA_ENV) == "1"
+        else set(conftest.FAST_COMPILE_XLA_FLAGS)
+    )
+    assert _fast_flags_set() == want
+
+
+@pytest.mark.default_xla
+def test_a_default_xla_test_runs_without_the_fast_flags():
+    assert os.environ.get(conftest.DEFAULT_XLA_ENV) == "1"
+    assert _fast_flags_set() == set()
+    assert "--xla_force_host_platform_device_count=8" in os.environ["XLA_FLAGS"]
