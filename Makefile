@@ -33,10 +33,10 @@ test: $(STAMP)
 demo: $(RUNTIME_STAMP)
 	PY=$(PY) bash scripts/demo.sh
 
-# The longer run: two tasks, image augmentation, evaluated on an unseen table colour too.
+# The longer run: image augmentation over the whole hue circle, evaluated on unseen scenes too.
 demo-full: $(RUNTIME_STAMP)
-	PY=$(PY) DEMO_CONFIG=demo_full DEMO_TASKS="press_button place_orange_in_box" \
-	  DEMO_VARIANTS="default table_color" bash scripts/demo.sh
+	PY=$(PY) DEMO_CONFIG=demo_full DEMO_TASKS="press_button" \
+	  DEMO_VARIANTS="default table_color distractors" bash scripts/demo.sh
 
 clean-venv:
 	rm -rf $(VENV)

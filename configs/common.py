@@ -2,6 +2,7 @@
 
 import ml_collections
 
+from evojax.data.augment import augment_params
 from evojax.training.model_config import model_section
 
 
@@ -54,6 +55,9 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.wandb_run_name = ""  # '' = wandb picks one
     c.wandb_mode = ""  # '' (wandb's default / WANDB_MODE) | 'online' | 'offline' | 'disabled'
     c.use_augmentation = True  # the reference's image augmentation (p = 0.5 per view), on device
+    # its parameters (p, crop scale and ratio, rotation degrees, colour jitter), the reference's
+    # by default: evojax.data.augment.AugmentConfig
+    c.augment = ml_collections.ConfigDict(augment_params())
     c.eval_every = 0  # > 0: batched MJX rollouts every N steps, success to TensorBoard
     c.eval_tasks = "place_orange_in_box"  # MJX task names, space- or comma-separated
     c.eval_episodes = 16  # per task (one batch of envs)

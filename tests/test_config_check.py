@@ -70,6 +70,10 @@ def test_the_shipped_configs_are_valid():
             "x",
             "config.model.film_mode: expected one of ('reference', 'one_plus')",
         ),
+        ("augment.hue", 0.6, "config.augment.hue: expected a value in [0, 0.5]"),
+        ("augment.p", 1.5, "config.augment.p: expected a probability in [0, 1]"),
+        ("augment.scale", (1.0, 0.9), "config.augment.scale: expected (low, high) with 0 < low"),
+        ("augment.huee", 0.1, "config.augment.huee: unknown key (config.augment has: brightness"),
         ("data.source", "hdf5", "config.data.source: expected one of ('synthetic', 'lerobot')"),
         ("data.num_workers", -1, "config.data.num_workers: expected an int >= 0"),
         ("distributed", "yes", "config.distributed: expected one of ('auto', 'on', 'off')"),
@@ -237,3 +241,25 @@ def test_unknown_and_mistyped_model_keys_are_named():
     section = {**model_section("tiny").to_dict(), "use_depth": 1}
     with pytest.raises(ValueError, match="config.model.use_depth must be True or False, got 1"):
         build_model_config(section)
+
+
+def test_the_augment_section_reaches_the_trainers_augmentation():
+    """configs' `augment` section: the reference's parameters by default; set values (also after
+    a JSON round trip, which turns tuples into lists) become the AugmentConfig the step uses;
+    a config without the section gets the defaults."""
+    import json
+
+    import ml_collections
+
+    from evojax.data.augment import AugmentConfig
+    from evojax.training.trainer import _augment_overrides
+
+    c = base()
+    assert AugmentConfig(**_augment_overrides(c)) == AugmentConfig()
+    assert (c.augment.p, c.augment.hue, tuple(c.augment.scale)) == (0.5, 0.08, (0.95, 1.0))
+    c.augment.hue, c.augment.scale = 0.5, (0.8, 1.0)
+    c = ml_collections.ConfigDict(json.loads(c.to_json()))
+    got = AugmentConfig(**_augment_overrides(c))
+    assert (got.hue, got.scale, got.brightness) == (0.5, (0.8, 1.0), 0.3)
+    del c["augment"]
+    assert AugmentConfig(**_augment_overrides(c)) == AugmentConfig()

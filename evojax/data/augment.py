@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import jax
 import jax.numpy as jnp
@@ -34,7 +34,8 @@ from evojax.models.preprocess import pil_taps, resize_images
 
 @dataclass(frozen=True)
 class AugmentConfig:
-    """Switch and parameters (the reference's defaults); `size` is the output side S."""
+    """Switch and parameters (the reference's defaults); `size` is the output side S. The fields
+    after `size` are the training config's `augment` section (`augment_params`)."""
 
     enabled: bool = True
     p: float = 0.5
@@ -46,6 +47,18 @@ class AugmentConfig:
     contrast: float = 0.4
     saturation: float = 0.5
     hue: float = 0.08
+
+
+def augment_params() -> dict:
+    """The augmentation's tunable parameters and their defaults, the reference's: {name: value}
+    for every AugmentConfig field but the switch (`enabled`) and the output side (`size`), which
+    the trainer sets from config.use_augmentation and the model's image size."""
+    defaults = AugmentConfig()
+    return {
+        f.name: getattr(defaults, f.name)
+        for f in fields(AugmentConfig)
+        if f.name not in ("enabled", "size")
+    }
 
 
 # ---- random parameters (torchvision's laws)

@@ -11,6 +11,7 @@ import os
 from collections.abc import Iterable
 from typing import Any
 
+from evojax.data.augment import augment_params
 from evojax.distributed import DISTRIBUTED_MODES
 from evojax.models.settings import is_int, is_real
 from evojax.training.model_config import COMPUTE_DTYPES, model_settings
@@ -118,9 +119,37 @@ def config_problems(config) -> list[str]:
         ck.int_at_least("eval_image_size", 1, "a positive int")
         if not str(ck.get("eval_tasks", "")).split():
             ck.bad("eval_tasks", "no task named (space-separated MJX task names)")
+    _augment_problems(ck)
     _data_problems(ck)
     _model_problems(ck)
     return ck.problems
+
+
+def _augment_problems(ck: _Checker) -> None:
+    """config.augment: the keys of `augment_params`, each in torchvision's range."""
+    section = ck.get("augment")
+    if section is None:
+        return
+    if not hasattr(section, "keys"):
+        ck.bad("augment", f"expected a section of augmentation parameters, got {section!r}")
+        return
+    known = augment_params()
+    for key in sorted(set(section.keys()) - set(known)):
+        ck.bad(f"augment.{key}", f"unknown key (config.augment has: {', '.join(sorted(known))})")
+    ck.real_in("augment.p", 0.0, 1.0, high_open=False, what="a probability in [0, 1]")
+    ck.real_in("augment.degrees", 0.0, None, what="a finite value >= 0")
+    for k in ("brightness", "contrast", "saturation"):
+        ck.real_in(f"augment.{k}", 0.0, None, what="a finite value >= 0")
+    ck.real_in("augment.hue", 0.0, 0.5, high_open=False, what="a value in [0, 0.5]")
+    for k in ("scale", "ratio"):
+        v = ck.get(f"augment.{k}")
+        if (
+            not isinstance(v, (tuple, list))
+            or len(v) != 2
+            or not all(is_real(x) and x > 0 for x in v)
+            or v[0] > v[1]
+        ):
+            ck.bad(f"augment.{k}", f"expected (low, high) with 0 < low <= high, got {v!r}")
 
 
 def _data_problems(ck: _Checker) -> None:

@@ -101,6 +101,13 @@ def _state_shardings(abstract_state: TrainState, param_sh: dict, labels, tx, mes
     )
 
 
+def _augment_overrides(config) -> dict:
+    """config.augment (absent in configs written before it existed: the defaults) as
+    AugmentConfig keyword arguments, sequences as tuples."""
+    section = config.get("augment") or {}
+    return {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in section.items()}
+
+
 def _has_cpu_backend() -> bool:
     try:
         return bool(jax.devices("cpu"))
@@ -240,7 +247,9 @@ class Trainer:
         """The train step (not jitted) of `model` (with optimizer tx, default the run's)."""
         c = self.config
         augment = AugmentConfig(
-            enabled=bool(c.use_augmentation), size=self.model_cfg.backbone.vision.image_size
+            enabled=bool(c.use_augmentation),
+            size=self.model_cfg.backbone.vision.image_size,
+            **_augment_overrides(c),
         )
 
         def loss_fn(vars_, batch, rng):
