@@ -35,8 +35,8 @@ demo: $(RUNTIME_STAMP)
 
 # The longer run: image augmentation over the whole hue circle, evaluated on unseen scenes too.
 demo-full: $(RUNTIME_STAMP)
-	PY=$(PY) DEMO_CONFIG=demo_full DEMO_TASKS="press_button" \
-	  DEMO_VARIANTS="default table_color distractors" bash scripts/demo.sh
+	PY=$(PY) DEMO_CONFIG=demo_full DEMO_TASKS="$${DEMO_TASKS:-press_button}" \
+	  DEMO_VARIANTS="$${DEMO_VARIANTS:-default table_color distractors}" bash scripts/demo.sh
 
 clean-venv:
 	rm -rf $(VENV)
