@@ -15,9 +15,9 @@ steps, as `configs/demo.py`; the data are those of `evojax.evaluation.metaworld_
 demonstrations stored them (--render-size, --image-size and the render flags --shadow-size /
 --multisamples must match the demonstrations'); its goal variations (MT1 seed 0) are not among
 the demonstrations' (seed 1000 on); --no-pad-state-before-norm serves the state as training
-normalized it. Measured on the loaded 2-core box (benchmarks/RESULTS.md, "Meta-World (CPU)"):
-74.0% mean success (drawer-close 94%, window-close 84%, button-press 44%), short of the 80%
-target.
+normalized it. Measured on the idle 2-core box (benchmarks/RESULTS.md, "Meta-World (CPU)"):
+82.7% mean success (drawer-close 98%, window-close 90%, button-press 60%) after 10 000 steps;
+5 000 steps gave 74.0%.
 """
 
 from configs.demo import get_config as demo_config
@@ -26,7 +26,7 @@ from configs.demo import get_config as demo_config
 def get_config():
     c = demo_config()
     c.workdir = "runs/mw_tiny"
-    c.num_steps = 5000
+    c.num_steps = 10000
     c.ckpt_every = 500
     c.data.config_path = "runs/mw_data/dataset.yaml"
     c.data.norm_stats_path = "runs/mw_data/norm_stats.json"
