@@ -9,14 +9,11 @@ import sys
 import tempfile
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+from evojax.xla_flags import add_xla_flags, flag_name, use_cpu_mjx_flags, without_flags
+
 # Append (never clobber) the XLA flags the suite needs: 8 simulated devices, MJX's CPU fast path.
-if "--xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
-    ).strip()
-
-from evojax.xla_flags import use_cpu_mjx_flags
-
+add_xla_flags("--xla_force_host_platform_device_count=8")
 use_cpu_mjx_flags()
 
 # The suite compiles hundreds of small programs and runs each a few times, so compilation dominates
@@ -28,14 +25,10 @@ FAST_COMPILE_XLA_FLAGS = (
     "--xla_backend_optimization_level=0",
     "--xla_llvm_disable_expensive_passes=true",
 )
-_FAST_FLAG_NAMES = {f.split("=")[0] for f in FAST_COMPILE_XLA_FLAGS}
 DEFAULT_XLA_ENV = "EVOJAX_TEST_DEFAULT_XLA"
 FAST_COMPILE = os.environ.get(DEFAULT_XLA_ENV) != "1"
 if FAST_COMPILE:
-    os.environ["XLA_FLAGS"] = " ".join(
-        [os.environ.get("XLA_FLAGS", "")]
-        + [f for f in FAST_COMPILE_XLA_FLAGS if f.split("=")[0] not in os.environ["XLA_FLAGS"]]
-    ).strip()
+    add_xla_flags(*FAST_COMPILE_XLA_FLAGS)
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 # Read by jax at import, here and in every subprocess a test starts (they inherit the environment).
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
@@ -144,9 +137,7 @@ def pytest_pyfunc_call(pyfuncitem):
     if not FAST_COMPILE or pyfuncitem.get_closest_marker("default_xla") is None:
         return None
     env = dict(os.environ, **{DEFAULT_XLA_ENV: "1"})
-    env["XLA_FLAGS"] = " ".join(
-        f for f in env["XLA_FLAGS"].split() if f.split("=")[0] not in _FAST_FLAG_NAMES
-    )
+    env["XLA_FLAGS"] = without_flags(env["XLA_FLAGS"], map(flag_name, FAST_COMPILE_XLA_FLAGS))
     r = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-o", "addopts=",
          pyfuncitem.nodeid],

@@ -21,6 +21,8 @@ import subprocess
 import sys
 import time
 
+from evojax.xla_flags import without_flags
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -32,15 +34,11 @@ def free_port() -> int:
 
 def process_env(num_processes: int, process_id: int, local_devices: int, port: int) -> dict:
     env = dict(os.environ)
-    flags = [
-        f
-        for f in env.get("XLA_FLAGS", "").split()
-        if "xla_force_host_platform_device_count" not in f
-    ]
+    flags = without_flags(env.get("XLA_FLAGS", ""), ["--xla_force_host_platform_device_count"])
     env.update(
         JAX_PLATFORMS="cpu",
         PYTHONPATH=ROOT + os.pathsep + env.get("PYTHONPATH", ""),
-        XLA_FLAGS=" ".join(flags + [f"--xla_force_host_platform_device_count={local_devices}"]),
+        XLA_FLAGS=f"{flags} --xla_force_host_platform_device_count={local_devices}".strip(),
         JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
         JAX_NUM_PROCESSES=str(num_processes),
         JAX_PROCESS_ID=str(process_id),

@@ -55,3 +55,12 @@ def test_a_default_xla_test_runs_without_the_fast_flags():
     assert os.environ.get(conftest.DEFAULT_XLA_ENV) == "1"
     assert _fast_flags_set() == set()
     assert "--xla_force_host_platform_device_count=8" in os.environ["XLA_FLAGS"]
+
+
+def test_xla_flags_are_added_by_name_and_removed_by_name(monkeypatch):
+    from evojax.xla_flags import add_xla_flags, without_flags
+
+    monkeypatch.setenv("XLA_FLAGS", "--xla_a=1 --xla_b")
+    add_xla_flags("--xla_a=2", "--xla_c=3")  # --xla_a is set already: the environment's value wins
+    assert os.environ["XLA_FLAGS"] == "--xla_a=1 --xla_b --xla_c=3"
+    assert without_flags(os.environ["XLA_FLAGS"], ["--xla_a", "--xla_c"]) == "--xla_b"
