@@ -251,15 +251,17 @@ def test_the_augment_section_reaches_the_trainers_augmentation():
 
     import ml_collections
 
-    from evojax.data.augment import AugmentConfig
-    from evojax.training.trainer import _augment_overrides
+    from evojax.data.augment import AugmentConfig, augment_config
+
+    def trainers(c):  # as Trainer._step builds it
+        return augment_config(c.get("augment"), enabled=True, size=448)
 
     c = base()
-    assert AugmentConfig(**_augment_overrides(c)) == AugmentConfig()
+    assert trainers(c) == AugmentConfig()
     assert (c.augment.p, c.augment.hue, tuple(c.augment.scale)) == (0.5, 0.08, (0.95, 1.0))
     c.augment.hue, c.augment.scale = 0.5, (0.8, 1.0)
     c = ml_collections.ConfigDict(json.loads(c.to_json()))
-    got = AugmentConfig(**_augment_overrides(c))
+    got = trainers(c)
     assert (got.hue, got.scale, got.brightness) == (0.5, (0.8, 1.0), 0.3)
     del c["augment"]
-    assert AugmentConfig(**_augment_overrides(c)) == AugmentConfig()
+    assert trainers(c) == AugmentConfig()

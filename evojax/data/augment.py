@@ -61,6 +61,15 @@ def augment_params() -> dict:
     }
 
 
+def augment_config(section, *, enabled: bool, size: int) -> AugmentConfig:
+    """The AugmentConfig of a training config's `augment` section (None, as in configs written
+    before the section existed: the defaults); sequences (lists after JSON) become tuples."""
+    params = {
+        k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in (section or {}).items()
+    }
+    return AugmentConfig(enabled=enabled, size=size, **params)
+
+
 # ---- random parameters (torchvision's laws)
 
 

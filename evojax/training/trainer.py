@@ -17,7 +17,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from evojax import checkpoint, distributed
 from evojax.cli import name_list
-from evojax.data.augment import AugmentConfig, augment_images
+from evojax.data.augment import augment_config, augment_images
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
 from evojax.training import freeze, metrics_log
@@ -99,13 +99,6 @@ def _state_shardings(abstract_state: TrainState, param_sh: dict, labels, tx, mes
         skipped=repl,
         bad_streak=repl,
     )
-
-
-def _augment_overrides(config) -> dict:
-    """config.augment (absent in configs written before it existed: the defaults) as
-    AugmentConfig keyword arguments, sequences as tuples."""
-    section = config.get("augment") or {}
-    return {k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in section.items()}
 
 
 def _has_cpu_backend() -> bool:
@@ -246,10 +239,10 @@ class Trainer:
     def _step(self, model, seed_key, tx=None):
         """The train step (not jitted) of `model` (with optimizer tx, default the run's)."""
         c = self.config
-        augment = AugmentConfig(
+        augment = augment_config(
+            c.get("augment"),
             enabled=bool(c.use_augmentation),
             size=self.model_cfg.backbone.vision.image_size,
-            **_augment_overrides(c),
         )
 
         def loss_fn(vars_, batch, rng):
