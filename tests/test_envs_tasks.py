@@ -123,6 +123,22 @@ def test_vmapped_step_lapack_calls_stay_single_threaded():
     )  # ... each below jaxlib's split
 
 
+def test_vmapped_step_traces_the_physics_once(monkeypatch):
+    """vmap(env.step) traces mjx.step once per env, whatever the batch (plain or chunked vmap):
+    the chunked vmap's rule batches the jaxpr of that trace (MJX's Python trace is most of a
+    rollout's tracing time)."""
+    from mujoco import mjx
+
+    step, calls = mjx.step, []
+    monkeypatch.setattr(mjx, "step", lambda *a, **k: calls.append(1) or step(*a, **k))
+    env = envs.make("block_on_plate/distractors", image_size=8)
+    for b in (4, 32):  # one vmapped call; ceil(32 / physics_chunk) chunks in a lax.map
+        s = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.PRNGKey(0), b))
+        jax.make_jaxpr(jax.vmap(env.step))(s, jnp.zeros((b, 4)))
+    assert len(calls) == 1
+    assert 4 <= env.physics_chunk < 32
+
+
 _HANG_SCRIPT = """
 import jax, numpy as np
 from evojax import envs

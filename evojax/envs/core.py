@@ -55,6 +55,7 @@ def _chunked_vmap(fn: Callable, chunk: int) -> Callable:
     B > chunk envs run as ceil(B / chunk) equal chunks (the last env repeated as padding) in a
     lax.map; on other backends, or when B <= chunk, vmap(fn) is plain vmap
     (same program as without the wrapper)."""
+    fn = jax.jit(fn)  # traced once: the vmap rule batches its jaxpr instead of tracing fn again
     f = jax.custom_batching.custom_vmap(fn)
 
     @f.def_vmap
