@@ -42,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 from flax.core import meta
+from orbax.checkpoint._src.metadata import array_metadata_store
 
 from evojax.convert import formats
 from evojax.data.normalize import validate_norm_stats
@@ -57,6 +58,26 @@ TORCH_ASIDE = "torch_aside.safetensors"
 SOURCE_CONFIG_PREFIX, SOURCE_CONFIG_SUFFIX = "source_config.", ".json"
 DEEPSPEED_META = "deepspeed_meta.pt"
 FINAL = "final"  # a training run's workdir keeps its exported checkpoint here
+
+# Orbax writes a shard held by R devices (replicas) as R slices, one per replica, each cut by a
+# jitted slice compiled per shard shape and device: hundreds of compiles at a sharded train state's
+# first save (10 of the 20 s of a 4-step tiny run on 8 CPU devices) to split writes of a few MB.
+# A shard whose per-replica slice would be smaller than this is written whole by one replica.
+MIN_REPLICA_SLICE_BYTES = 16 * 2**20
+
+
+def register_array_handler(min_replica_slice_bytes: int = MIN_REPLICA_SLICE_BYTES) -> None:
+    """Makes orbax save jax.Arrays (process-wide) with orbax's default handler settings, except that
+    shards are split across replicas only into slices of at least `min_replica_slice_bytes`."""
+    ocp.type_handlers.register_type_handler(
+        jax.Array,
+        ocp.type_handlers.ArrayHandler(
+            array_metadata_store=array_metadata_store.Store(),
+            min_slice_bytes_for_replica_parallel=min_replica_slice_bytes,
+        ),
+        override=True,
+    )
+
 
 CONFIG_FORMAT = "evojax.EvoDepthConfig"
 CONFIG_VERSION = 1
@@ -260,6 +281,7 @@ def _write_params(path: str, tree) -> None:
     if jax.process_count() == 1:
         tree = jax.tree_util.tree_map(jax.device_put, tree)
     # the caller's host arrays, written by this process alone (of several JAX processes, process 0)
+    register_array_handler()
     ck = ocp.StandardCheckpointer(
         multiprocessing_options=ocp.options.MultiprocessingOptions(
             primary_host=jax.process_index(), active_processes={jax.process_index()}

@@ -245,3 +245,45 @@ def test_eval_and_the_server_define_the_policy_flags_once():
         )
     args = eval_cli.parse(["--seq-len", "48", "--attention", "xla", "--embodiment", "arm"])
     assert (args.seq_len, args.attention, args.embodiment) == (48, "xla", "arm")
+
+
+def test_small_replicated_shards_are_saved_whole(tmp_path, monkeypatch):
+    """A train-state checkpoint of arrays sharded over 4 devices and replicated over 2 is written
+    without orbax's per-replica slices (a jitted slice per shard shape and device) while a slice
+    would be under MIN_REPLICA_SLICE_BYTES, and restores exactly with its shardings; under a
+    threshold below the slice size the same save slices."""
+    import jax
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from evojax.training.checkpoints import RunCheckpoints
+
+    mesh = Mesh(np.array(jax.devices()[:8]).reshape(2, 4), ("data", "fsdp"))
+    state = {
+        "w": jax.device_put(  # 64 KiB: 16 KiB shards, two 8 KiB replica slices each
+            np.arange(64 * 256, dtype=np.float32).reshape(64, 256),
+            NamedSharding(mesh, PartitionSpec("fsdp")),
+        ),
+        "b": jax.device_put(np.ones(8, np.float32), NamedSharding(mesh, PartitionSpec())),
+    }
+    cuts = []
+    cut = jax.lax.slice_in_dim
+    monkeypatch.setattr(jax.lax, "slice_in_dim", lambda *a, **k: cuts.append(1) or cut(*a, **k))
+
+    ck = RunCheckpoints(str(tmp_path / "default"), async_save=False)
+    ck.save(1, state, {"n": 1})
+    ck.wait()
+    assert cuts == []
+    restored, meta_, step = ck.restore(state)
+    assert step == 1 and meta_ == {"n": 1}
+    for k in state:
+        np.testing.assert_array_equal(np.asarray(restored[k]), np.asarray(state[k]))
+        assert restored[k].sharding.is_equivalent_to(state[k].sharding, state[k].ndim)
+    ck.close()
+    try:
+        ck = RunCheckpoints(str(tmp_path / "sliced"), async_save=False)
+        CK.register_array_handler(1024)  # the 8 KiB slices are above it: replica-parallel
+        ck.save(1, state, {"n": 1})
+        ck.close()
+        assert len(cuts) >= 4
+    finally:
+        CK.register_array_handler()

@@ -18,7 +18,7 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
-from evojax.checkpoint import FINAL
+from evojax.checkpoint import FINAL, register_array_handler
 from evojax.training.metrics_log import RUN_ID_FILE
 
 # What a run's results are in its workdir, deleted by `overwrite` (norm_stats.json is kept: it may
@@ -77,6 +77,7 @@ class RunCheckpoints:
         self, workdir: str, *, keep: int = 2, save_every: int = 1000, async_save: bool = True
     ):
         self.directory = os.path.abspath(os.path.join(workdir, "checkpoints"))
+        register_array_handler()
         self.manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(
