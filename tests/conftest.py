@@ -17,13 +17,16 @@ add_xla_flags("--xla_force_host_platform_device_count=8")
 use_cpu_mjx_flags()
 
 # The suite compiles hundreds of small programs and runs each a few times, so compilation dominates
-# it: XLA's CPU backend skips its LLVM optimization passes (the suite takes a third less CPU time).
-# Results stay within every test's tolerance; bitwise comparisons of two different programs may
-# not hold without the passes, so tests marked `default_xla` run in a subprocess without these
-# flags (`pytest_pyfunc_call` below). EVOJAX_TEST_DEFAULT_XLA=1 runs the whole session without them.
+# it: XLA's CPU backend skips its LLVM optimization passes (the suite takes a third less CPU time)
+# and generates each program's code as one LLVM module (split in parallel parts, it costs 12% more
+# compile CPU time, on two cores that are already busy). Results stay within every test's
+# tolerance; bitwise comparisons of two different programs may not hold without the passes, so
+# tests marked `default_xla` run in a subprocess without these flags (`pytest_pyfunc_call` below).
+# EVOJAX_TEST_DEFAULT_XLA=1 runs the whole session without them.
 FAST_COMPILE_XLA_FLAGS = (
     "--xla_backend_optimization_level=0",
     "--xla_llvm_disable_expensive_passes=true",
+    "--xla_cpu_parallel_codegen_split_count=1",
 )
 DEFAULT_XLA_ENV = "EVOJAX_TEST_DEFAULT_XLA"
 FAST_COMPILE = os.environ.get(DEFAULT_XLA_ENV) != "1"
