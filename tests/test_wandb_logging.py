@@ -140,3 +140,32 @@ def test_wandb_project_without_wandb_installed_is_a_clear_error(monkeypatch, tmp
         Trainer(tiny_config(tmp_path, wandb_project="evo-test"))
     with pytest.raises(ValueError, match="wandb_mode"):
         Trainer(tiny_config(tmp_path, wandb_project="evo-test", wandb_mode="sometimes"))
+
+
+def test_tensorboard_logging_leaves_torch_unimported(tmp_path):
+    """The TensorBoard writer loads without torch (installed here: the parity tests use it) and
+    writes its events; torch imports normally afterwards."""
+    import subprocess
+
+    code = (
+        "import os, sys\n"
+        "from evojax.training import metrics_log\n"
+        "w = metrics_log._tensorboard(sys.argv[1])\n"
+        "w.add_scalar('train/loss', 0.5, 1)\n"
+        "w.close()\n"
+        "assert 'torch' not in sys.modules, 'tensorboardX imported torch'\n"
+        "assert os.listdir(os.path.join(sys.argv[1], 'tb'))\n"
+        "import torch\n"
+        "print('torch', torch.__version__)\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)],
+        capture_output=True,
+        text=True,
+        env=dict(
+            os.environ, PYTHONPATH=os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        ),
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.startswith("torch ")

@@ -9,6 +9,7 @@ W&B is imported lazily and only when asked for; its run id is kept in WORKDIR/wa
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Mapping
 from typing import Any
 
@@ -73,10 +74,27 @@ class MetricsWriter:
 
 def _tensorboard(workdir: str):
     try:
-        from tensorboardX import SummaryWriter
+        summary_writer = _summary_writer_class()
     except ImportError:
         return None
-    return SummaryWriter(os.path.join(workdir, "tb"))
+    return summary_writer(os.path.join(workdir, "tb"))
+
+
+def _summary_writer_class():
+    """tensorboardX's SummaryWriter, imported without importing torch: tensorboardX imports torch
+    where it is installed (2 s of every train.py start) only to accept torch tensors, and the
+    writer here logs Python floats. torch stays importable afterwards."""
+    if "torch" in sys.modules:
+        from tensorboardX import SummaryWriter
+
+        return SummaryWriter
+    sys.modules["torch"] = None  # `import torch` raises ImportError while tensorboardX loads
+    try:
+        from tensorboardX import SummaryWriter
+    finally:
+        if "torch" in sys.modules and sys.modules["torch"] is None:
+            del sys.modules["torch"]
+    return SummaryWriter
 
 
 def _wandb_run(config, config_dict: dict[str, Any]):
