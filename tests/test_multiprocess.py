@@ -161,37 +161,30 @@ def _assert_params_equal(a, b, atol=PARAM_ATOL):
 
 
 @pytest.fixture(scope="module")
-def init_dir(tmp_path_factory):
-    """The random init of tiny_mp_config as an evojax params dir: every run below starts from it
-    (init_from), so no process compiles the random init (minutes on a loaded 2-core machine)."""
+def one_process(tmp_path_factory):
+    """The reference: 1 process × 8 devices, same mesh and config, in this pytest process, from the
+    random init of tiny_mp_config. That init is saved first as an evojax params dir (`init`): every
+    other run starts from it (init_from), so no process compiles the random init (minutes on a
+    loaded 2-core machine)."""
     import jax
 
     from evojax.checkpoint import save_checkpoint
     from evojax.training.trainer import Trainer
 
-    tmp = tmp_path_factory.mktemp("mp_init")
-    trainer = Trainer(tiny_mp_config(tmp / "unused"))
-    return save_checkpoint(
-        str(tmp / "init"),
+    wd = tmp_path_factory.mktemp("mp_ref")
+    trainer = Trainer(tiny_mp_config(wd))
+    init = save_checkpoint(
+        str(tmp_path_factory.mktemp("mp_init") / "init"),
         trainer.model_cfg,
         jax.device_get(trainer.state.variables()),
         prompt_length=64,
     )
-
-
-@pytest.fixture(scope="module")
-def one_process(init_dir, tmp_path_factory):
-    """The reference: 1 process × 8 devices, same mesh and config, in this pytest process."""
-    from evojax.training.trainer import Trainer
-
-    wd = tmp_path_factory.mktemp("mp_ref")
-    trainer = Trainer(tiny_mp_config(wd, init_from=init_dir))
     summary = trainer.run()
     return {
         "workdir": wd,
         "losses": summary["losses"],
         "params": _flat_params(trainer),
-        "init": init_dir,
+        "init": init,
     }
 
 
