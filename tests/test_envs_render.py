@@ -197,7 +197,7 @@ def test_compiled_render_embeds_no_per_pixel_constants():
     import re
 
     env = envs.make("place_orange_in_box", image_size=32)
-    s = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 4))
+    s = jax.eval_shape(jax.vmap(env.reset), jax.random.split(jax.random.key(0), 4))
     txt = jax.jit(jax.vmap(lambda st: env.observe(st)["images"])).lower(s).compile().as_text()
     sizes = [
         int(np.prod([int(x) for x in dims.split(",")]))

@@ -19,12 +19,12 @@ pytest.importorskip("warp", reason="warp-lang is in requirements/test.txt")
 @pytest.mark.parametrize("task", ["place_orange_in_box", "stack_cups", "press_button"])
 def test_warp_segmentation_agrees_with_the_ray_caster(task):
     env = envs.make(task, image_size=40)
-    s = jax.vmap(env.reset)(jax.random.split(jax.random.key(3), 2))
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(3), 2))
     r = warp_render.WarpRenderer(env, num_envs=2)
     img, seg = jax.jit(lambda d: r.render(d, segmentation=True))(s.data)
     img, seg = np.asarray(img), np.asarray(seg)
     assert img.shape == (2, len(env.cameras), 40, 40, 3) and img.dtype == np.uint8
-    _, ref = jax.vmap(lambda d: env.render(d, segmentation=True))(s.data)
+    _, ref = jax.jit(jax.vmap(lambda d: env.render(d, segmentation=True)))(s.data)
     ref = np.asarray(ref)
     for v in range(len(env.cameras)):
         agree = (seg[:, v] == ref[:, v]).mean()
@@ -40,7 +40,7 @@ def test_warp_segmentation_agrees_with_the_ray_caster(task):
 def test_warp_cameras_follow_env_camera_order():
     env = envs.make("press_button", image_size=24)
     flipped = envs.make("press_button", image_size=24, cameras=tuple(reversed(env.cameras)))
-    s = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 1))
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), 1))
     a = np.asarray(warp_render.WarpRenderer(env, 1).render(s.data))
     b = np.asarray(warp_render.WarpRenderer(flipped, 1).render(s.data))
     np.testing.assert_array_equal(a[:, ::-1], b)
@@ -66,8 +66,7 @@ def test_rollout_with_the_warp_renderer():
 def test_warp_renderer_errors():
     env = envs.make("press_button", image_size=16)
     r = warp_render.WarpRenderer(env, num_envs=2)
-    # a batch of 1 press_button env: the eager reset's ops are compiled by the camera-order test
-    s = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 1))
+    s = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), 1))
     with pytest.raises(ValueError, match="made for 2 envs, got a batch of 1"):
         r.render(s.data)
 
