@@ -84,15 +84,13 @@ def _summary_writer_class():
     """tensorboardX's SummaryWriter, imported without importing torch: tensorboardX imports torch
     where it is installed (2 s of every train.py start) only to accept torch tensors, and the
     writer here logs Python floats. torch stays importable afterwards."""
-    if "torch" in sys.modules:
-        from tensorboardX import SummaryWriter
-
-        return SummaryWriter
-    sys.modules["torch"] = None  # `import torch` raises ImportError while tensorboardX loads
+    hide_torch = "torch" not in sys.modules
+    if hide_torch:
+        sys.modules["torch"] = None  # `import torch` raises ImportError while tensorboardX loads
     try:
         from tensorboardX import SummaryWriter
     finally:
-        if "torch" in sys.modules and sys.modules["torch"] is None:
+        if hide_torch and sys.modules.get("torch", ...) is None:
             del sys.modules["torch"]
     return SummaryWriter
 
