@@ -43,7 +43,22 @@ def parse(argv=None):
         default=None,
         help="an evojax checkpoint dir (train.py's WORKDIR/final, or converted)",
     )
-    p.add_argument("--policy", default="model", choices=["model", "expert", "random"])
+    p.add_argument(
+        "--policy",
+        default="model",
+        choices=["model", "expert", "expert_chunks", "random"],
+        help="model: the checkpoint; expert: the scripted expert, closed loop every step; "
+        "expert_chunks: the expert's own chunks run open loop, --execute-steps at a time, planned "
+        "with --action-noise on its motion (a sample of what demonstrations made with that noise "
+        "teach: the success a model that fits them perfectly would have); random: uniform actions",
+    )
+    p.add_argument(
+        "--action-noise",
+        type=float,
+        default=0.0,
+        help="--policy expert_chunks: the demonstrations' action noise (envs.generate "
+        "--action-noise) the expert's chunks are planned with",
+    )
     p.add_argument(
         "--tasks",
         nargs="*",
@@ -72,6 +87,12 @@ def parse(argv=None):
     )
     p.add_argument(
         "--yaw", action="store_true", help="envs with the yaw action: action (5,), state (5,)"
+    )
+    p.add_argument(
+        "--privileged-state",
+        action="store_true",
+        help="envs whose state carries the object's and goal's true positions (for checkpoints "
+        "trained on envs.generate --privileged-state)",
     )
     p.add_argument("--num-inference-steps", type=int, default=None)
     add_policy_args(p)  # --seq-len, --attention, --embodiment
@@ -218,7 +239,9 @@ def run_mjx(args) -> dict:
     import numpy as np
 
     from evojax import envs
+    from evojax.envs import stages
     from evojax.evaluation.mjx_rollout import (
+        expert_chunk_policy,
         expert_policy,
         make_rollout,
         random_policy,
@@ -237,11 +260,20 @@ def run_mjx(args) -> dict:
         os.makedirs(args.out, exist_ok=True)
     for task in tasks:
         for variant in args.variants:
-            env = envs.make(task, variant, image_size=args.image_size, yaw=args.yaw)
+            env = envs.make(
+                task,
+                variant,
+                image_size=args.image_size,
+                yaw=args.yaw,
+                privileged_state=args.privileged_state,
+            )
             params = None
             if args.policy == "expert":
                 policy, init = expert_policy(env)
                 k = 1
+            elif args.policy == "expert_chunks":
+                policy, init = expert_chunk_policy(env, args.execute_steps, args.action_noise)
+                k = args.execute_steps
             elif args.policy == "random":
                 policy, init = random_policy(args.execute_steps, env.action_dim)
                 k = args.execute_steps
@@ -264,7 +296,7 @@ def run_mjx(args) -> dict:
                 if id(params) not in on_mesh:
                     on_mesh[id(params)] = distributed.replicate(params, mesh)
                 params = on_mesh[id(params)]
-            succ, lens, n_eps, t0 = [], [], 0, time.perf_counter()
+            succ, lens, reached, n_eps, t0 = [], [], [], 0, time.perf_counter()
             videos, prefix = {}, os.path.join(args.out, f"{task}_{variant}")
             rng = jax.random.key(args.seed)
             if (
@@ -275,9 +307,9 @@ def run_mjx(args) -> dict:
             while n_eps < args.episodes_per_task:
                 rng, k_run = jax.random.split(rng)
                 if mesh is None:
-                    ok, length, fr = jax.device_get(fn(k_run, params))
+                    ok, length, fr, got = jax.device_get(fn(k_run, params))
                 else:
-                    ok, length, fr = distributed.fetch(
+                    ok, length, fr, got = distributed.fetch(
                         fn(distributed.replicate(k_run, mesh), params)
                     )
                 take = min(b, args.episodes_per_task - n_eps)
@@ -292,6 +324,7 @@ def run_mjx(args) -> dict:
                         )
                 succ += list(ok[:take])
                 lens += list(length[:take])
+                reached += list(got[:take])
                 n_eps += take
             dt = time.perf_counter() - t0
             videos = {
@@ -310,6 +343,7 @@ def run_mjx(args) -> dict:
                 mean_length=float(np.mean(lens)),
                 episodes_per_s=n_eps / dt,
                 seconds=dt,
+                **stages.summarize(env.task.stage_names, np.stack(reached), np.asarray(succ)),
             )
             if videos:
                 row["videos"] = videos
@@ -318,7 +352,8 @@ def run_mjx(args) -> dict:
                 print(
                     f"{row['name']:<40} {s:>4}/{n_eps:<4} {row['success_rate']:6.1%}  "
                     f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  "
-                    f"len {row['mean_length']:.0f}  {row['episodes_per_s']:.2f} ep/s",
+                    f"len {row['mean_length']:.0f}  {row['episodes_per_s']:.2f} ep/s  "
+                    f"{stages.describe(row)}",
                     flush=True,
                 )
     total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
@@ -327,8 +362,10 @@ def run_mjx(args) -> dict:
         policy=args.policy,
         checkpoint=args.checkpoint,
         yaw=args.yaw,
+        privileged_state=args.privileged_state,
         gripper=args.gripper,
         execute_steps=args.execute_steps,
+        action_noise=args.action_noise if args.policy == "expert_chunks" else None,
         attention=attention,
         renderer=args.renderer,
         env_devices=(len(devices) if devices else jax.local_device_count()) if shard else 1,

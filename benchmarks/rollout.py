@@ -128,11 +128,11 @@ def _time(fn, *args, reps=3):
 
 def run_case(args) -> dict:
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     from evojax import envs
     from evojax.evaluation.mjx_rollout import (
+        Episodes,
         batched_observe,
         evojax_policy,
         execute_chunk,
@@ -210,12 +210,12 @@ def run_case(args) -> dict:
     log(f"policy {t_policy * 1e3:.1f} ms (compiled in {pol_compile_s:.1f}s)")
 
     execute = jax.jit(execute_chunk(env, max_steps))
-    flags = (jnp.zeros((b,), bool), jnp.zeros((b,), bool), jnp.full((b,), max_steps, jnp.int32))
+    episodes = Episodes.begin(env, states, max_steps)
     acts = jax.random.uniform(
         jax.random.key(args.seed + 3), (b, k, actions.shape[-1]), minval=-1.0, maxval=1.0
     )
-    exec_c, physics_compile_s = _compile(execute, states, *flags, acts)
-    t_physics = _time(exec_c, states, *flags, acts, reps=args.reps)
+    exec_c, physics_compile_s = _compile(execute, states, episodes, acts)
+    t_physics = _time(exec_c, states, episodes, acts, reps=args.reps)
     log(f"physics {t_physics * 1e3:.1f} ms (compiled in {physics_compile_s:.1f}s)")
 
     stats = jax.local_devices()[0].memory_stats() or {}

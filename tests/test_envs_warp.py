@@ -55,7 +55,7 @@ def test_rollout_with_the_warp_renderer():
         )(jax.random.key(5))
         for r in ("jax", "warp")
     }
-    (ok_j, len_j, fr_j), (ok_w, len_w, fr_w) = runs["jax"], runs["warp"]
+    (ok_j, len_j, fr_j, _), (ok_w, len_w, fr_w, _) = runs["jax"], runs["warp"]
     np.testing.assert_array_equal(ok_j, ok_w)
     np.testing.assert_array_equal(len_j, len_w)
     assert fr_w.shape == fr_j.shape and fr_w.dtype == np.uint8

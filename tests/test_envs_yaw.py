@@ -155,15 +155,15 @@ def test_expert_with_yaw_succeeds_and_holds_yaw_zero(yenv):
 
 
 def test_execute_chunk_takes_the_first_action_dim_dims(yenv):
-    from evojax.evaluation.mjx_rollout import execute_chunk, random_policy
+    from evojax.evaluation.mjx_rollout import Episodes, execute_chunk, random_policy
 
     env, reset, _, _ = yenv
     s = jax.vmap(reset)(jax.random.split(jax.random.PRNGKey(7), 1))
     a = (
         jnp.zeros((1, 3, 24)).at[:, :, 3].set(1.0).at[:, :, 4].set(-1.0).at[:, :, 5:].set(0.7)
     )  # padded model dims
-    z = jnp.zeros((1,), bool)
-    s, _, _, _ = jax.jit(execute_chunk(env, env.max_steps))(s, z, z, jnp.zeros((1,), jnp.int32), a)
+    ep = Episodes.begin(env, s, env.max_steps)
+    s, _ = jax.jit(execute_chunk(env, env.max_steps))(s, ep, a)
     assert abs(float(env.mocap_yaw(jax.tree.map(lambda x: x[0], s.data))) - 3 * YAW_SCALE) < 1e-5
     pol, _ = random_policy(2, env.action_dim)
     acts, _ = pol(None, {"state": jnp.zeros((3, env.state_dim))}, None, (), jax.random.PRNGKey(0))

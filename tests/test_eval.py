@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 
 from evojax import envs
+from evojax.envs import stages
 from evojax.evaluation.mjx_rollout import (
     evojax_policy,
+    expert_chunk_policy,
     expert_policy,
     make_rollout,
     random_policy,
@@ -32,7 +34,7 @@ def test_chunked_execution_and_masking_match_a_python_loop(env):
     fn = make_rollout(
         env, policy, lambda n: jnp.zeros(()), num_envs=b, execute_steps=k, max_steps=max_steps
     )
-    ok, length, _ = fn(jax.random.key(3))
+    ok, length, _, _ = fn(jax.random.key(3))
 
     # reference: the same resets, one env at a time, a plain Python loop
     k_reset, _ = jax.random.split(jax.random.key(3))
@@ -55,14 +57,71 @@ def test_chunked_execution_and_masking_match_a_python_loop(env):
 
 def test_expert_through_the_evaluator_succeeds_and_random_fails(env):
     pol, init = expert_policy(env)
-    ok, length, frames = make_rollout(env, pol, init, num_envs=4, execute_steps=1, video_envs=1)(
-        jax.random.key(0)
-    )
+    ok, length, frames, reached = make_rollout(
+        env, pol, init, num_envs=4, execute_steps=1, video_envs=1
+    )(jax.random.key(0))
     assert bool(np.all(ok)) and np.all(np.asarray(length) < env.max_steps)
     assert frames.shape[1:] == (1, 2, 16, 16, 3) and frames.dtype == np.uint8
+    assert env.task.stage_names == ("reach", "grasp", "lift", "carry", "place")
+    assert reached.shape == (4, 5) and bool(np.all(reached))  # the expert goes through every stage
     pol, init = random_policy(8)
-    ok, _, _ = make_rollout(env, pol, init, num_envs=4, execute_steps=8)(jax.random.key(1))
-    assert not bool(np.any(ok))
+    ok, _, _, reached = make_rollout(env, pol, init, num_envs=4, execute_steps=8)(jax.random.key(1))
+    assert not bool(np.any(ok)) and not bool(np.any(np.asarray(reached)[:, 2:]))  # nothing lifted
+    summary = stages.summarize(env.task.stage_names, reached, ok)
+    assert sum(summary["failed_at"].values()) == 4 and "place" not in summary["failed_at"]
+
+
+def test_stage_summary_names_where_each_failure_stopped():
+    names = ("reach", "grasp", "lift", "carry", "place")
+    reached = np.array(
+        [
+            [1, 1, 1, 1, 1],  # a success
+            [1, 1, 0, 0, 0],  # grasped, never lifted
+            [0, 0, 0, 0, 0],  # never reached
+            [0, 1, 1, 0, 0],  # lifted after a grasp the reach test missed: failed at carry
+            [1, 1, 0, 0, 0],
+        ],
+        bool,
+    )
+    success = np.array([True, False, False, False, False])
+    s = stages.summarize(names, reached, success)
+    assert s["reached"] == [3, 4, 2, 1, 1]
+    assert s["failed_at"] == {"reach": 1, "lift": 2, "carry": 1}
+    assert list(s["failed_at"]) == ["reach", "lift", "carry"]  # in stage order
+    assert stages.describe(s) == "failed at: reach 1 · lift 2 · carry 1"
+    assert stages.describe(stages.summarize(names, reached[:1], success[:1])) == "no failures"
+    with pytest.raises(ValueError, match="does not match 4 episodes x 5 stages"):
+        stages.summarize(names, reached, success[:4])
+
+
+def test_expert_chunks_are_the_experts_own_plan(env, reset_obs):
+    """Noise-free, the chunk is what the closed-loop expert does over the next K steps; with the
+    demonstrations' noise its first action is still the expert's and the rest are corrections of
+    perturbations that never happen in the env."""
+    states, obs = reset_obs
+    k = 3
+    c0 = jax.vmap(lambda _: env.expert_init())(jnp.arange(3))
+
+    def closed_loop(s, c):
+        def step(x, _):
+            s, c = x
+            a, c = jax.vmap(env.expert)(s, c)
+            return (jax.vmap(env.step)(s, a), c), a
+
+        return jnp.swapaxes(jax.lax.scan(step, (s, c), None, length=k)[1], 0, 1)
+
+    def plans(s, c, rng):
+        clean = expert_chunk_policy(env, k)[0](None, obs, s, c, rng)[0]
+        noisy = expert_chunk_policy(env, k, 0.5)[0](None, obs, s, c, rng)[0]
+        return clean, noisy, closed_loop(s, c)
+
+    clean, noisy, ref = jax.jit(plans)(states, c0, jax.random.key(2))
+    assert clean.shape == noisy.shape == (3, k, 4)
+    np.testing.assert_array_equal(clean, ref)
+    np.testing.assert_array_equal(noisy[:, 0], ref[:, 0])
+    assert np.abs(noisy[:, 1:] - ref[:, 1:]).max() > 0.1
+    with pytest.raises(ValueError, match="action_noise must be >= 0"):
+        expert_chunk_policy(env, k, -1.0)
 
 
 @pytest.fixture(scope="module")
@@ -122,7 +181,7 @@ def test_tiny_evojax_policy_in_the_loop(env, tiny_rollout):
             norm_stats=None,
             num_views=3,
         )
-    ok, length, _ = tiny_rollout[3]
+    ok, length, _, _ = tiny_rollout[3]
     assert ok.shape == (jax.local_device_count(),)
     assert np.all(np.asarray(length) == TINY_LOOP["max_steps"])
 

@@ -26,7 +26,14 @@ from mujoco import mjx
 
 from evojax.envs import render as rd
 from evojax.envs import scene as sc
-from evojax.envs.control import ACTION_SCALE, N_LATCH, N_SUBSTEPS, YAW_LIMIT, YAW_SCALE
+from evojax.envs.control import (
+    ACTION_SCALE,
+    N_LATCH,
+    N_SUBSTEPS,
+    PRIVILEGED_DIMS,
+    YAW_LIMIT,
+    YAW_SCALE,
+)
 
 # jaxlib's CPU LAPACK kernels (0.10.x) split a batched call over XLA's intra-op thread pool once
 # batch * cost_per_matrix >= 2e5 FLOP (Cholesky: n^3 / 3) and then block a pool thread until the
@@ -114,7 +121,10 @@ class TabletopEnv:
 
     yaw: False (default) -> action (4,) = [dx, dy, dz, grip], state (4,) = [hand xyz, opening];
     True -> action (5,) = [dx, dy, dz, dyaw, grip],
-    state (5,) = [hand xyz, hand yaw, opening] (see the module doc)."""
+    state (5,) = [hand xyz, hand yaw, opening] (see the module doc).
+    privileged_state: the state also carries the simulator's truth, PRIVILEGED_DIMS more dims
+    (`Task.privileged`: the manipulated object's centre xyz and its goal's xy), for experiments
+    that take perception out of the policy's task."""
 
     def __init__(
         self,
@@ -124,12 +134,14 @@ class TabletopEnv:
         cameras=("external_cam", "wrist_cam"),
         shadows: bool = True,
         yaw: bool = False,
+        privileged_state: bool = False,
     ):
         self.task = task
         self.variant = variant
         self.yaw = bool(yaw)
+        self.privileged_state = bool(privileged_state)
         self.action_dim = 5 if self.yaw else 4
-        self.state_dim = 5 if self.yaw else 4
+        self.state_dim = (5 if self.yaw else 4) + (PRIVILEGED_DIMS if self.privileged_state else 0)
         spec = task.scene(variant)
         self.objects, self.fixtures = spec["objects"], spec["fixtures"]
         self.xml = sc.build_xml(
@@ -308,14 +320,19 @@ class TabletopEnv:
             info={"success": succ, "latch": latch},
         )
 
-    def state_vector(self, data) -> jax.Array:
-        """(env.state_dim,): hand xyz + gripper opening,
-        or hand xyz + hand yaw + gripper opening if yaw."""
+    def state_vector(self, data, params=None) -> jax.Array:
+        """(env.state_dim,): hand xyz + gripper opening, or hand xyz + hand yaw + gripper opening
+        if yaw; then, with privileged_state, `Task.privileged` (params: the episode's task
+        parameters, needed for it)."""
+        parts = [self.hand_pos(data)]
         if self.yaw:
-            return jnp.concatenate(
-                [self.hand_pos(data), self.hand_yaw(data)[None], self.gripper_opening(data)[None]]
-            )
-        return jnp.concatenate([self.hand_pos(data), self.gripper_opening(data)[None]])
+            parts.append(self.hand_yaw(data)[None])
+        parts.append(self.gripper_opening(data)[None])
+        if self.privileged_state:
+            if params is None:
+                raise ValueError("privileged_state: state_vector needs the episode's params")
+            parts.append(self.task.privileged(self, data, params))
+        return jnp.concatenate(parts)
 
     def render(self, data, segmentation: bool = False):
         """(V, H, W, 3) uint8 for one env (and (V, H, W) int32 geom ids if segmentation)."""
@@ -326,7 +343,7 @@ class TabletopEnv:
         self.instructions}."""
         return {
             "images": self.render(state.data),
-            "state": self.state_vector(state.data),
+            "state": self.state_vector(state.data, state.params),
             "instruction": state.params["instruction"],
         }
 
@@ -466,7 +483,7 @@ def _rollout_fn(env, batch_size, steps, policy, record):
             out = None
             if record:
                 out = {
-                    "state": jax.vmap(env.state_vector)(s.data),
+                    "state": jax.vmap(env.state_vector)(s.data, s.params),
                     "action": a,
                     "geom_xpos": s.data.geom_xpos,
                     "geom_xmat": s.data.geom_xmat,

@@ -160,6 +160,7 @@ def generate(
     image_storage: str = "video",
     yaw: bool = False,
     action_noise: float = 0.0,
+    privileged_state: bool = False,
 ) -> dict:
     """Writes the datasets and the YAML; returns
     {task: (episodes kept, expert successes, attempts)}.
@@ -167,14 +168,18 @@ def generate(
     image_storage 'video' (mp4 per camera, as LeRobot records) or 'parquet' (PNG cells in the data
     parquet: no PyAV needed to write or read). yaw: envs with the yaw action (5-dim action and
     state).
-    action_noise: Gaussian std on the executed motion actions (`rollout_expert`)."""
+    action_noise: Gaussian std on the executed motion actions (`rollout_expert`).
+    privileged_state: the state also holds the object's and goal's true positions
+    (`TabletopEnv(privileged_state=True)`)."""
     if image_storage not in ("video", "parquet"):
         raise ValueError(f"image_storage must be 'video' or 'parquet', got {image_storage!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stats, dirs = {}, {}
     for i, name in enumerate(tasks):
-        env = envs.make(name, variant=variant, image_size=image_size, yaw=yaw)
+        env = envs.make(
+            name, variant=variant, image_size=image_size, yaw=yaw, privileged_state=privileged_state
+        )
         eps, (succ, attempts) = collect(
             env,
             episodes,
@@ -232,6 +237,12 @@ def main(argv=None):
         help="std of Gaussian noise on the executed motion actions; the dataset keeps the expert's "
         "clean actions, so it shows recoveries (DART noise injection)",
     )
+    p.add_argument(
+        "--privileged-state",
+        action="store_true",
+        help="append the simulator's truth to the state: the manipulated object's xyz and its "
+        "goal's xy (evaluate with eval.py --privileged-state)",
+    )
     a = p.parse_args(argv)
     stats = generate(
         name_list(a.tasks),
@@ -243,6 +254,7 @@ def main(argv=None):
         image_storage=a.image_storage,
         yaw=a.yaw,
         action_noise=a.action_noise,
+        privileged_state=a.privileged_state,
     )
     for k, (n, succ, att) in stats.items():
         print(f"{k}: kept {n} episodes; expert succeeded in {succ} of {att} simulated")

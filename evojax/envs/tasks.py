@@ -17,6 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from evojax.envs import stages as st
 from evojax.envs.control import ACTION_SCALE
 from evojax.envs.scene import HAND_GRASP_DZ, WORKSPACE_HI, WORKSPACE_LO, Fixture, Obj
 
@@ -136,6 +137,49 @@ class Task:
     def expert(self, env, state, carry):
         raise NotImplementedError
 
+    # stages (evojax.envs.stages): names in order, the last one the success predicate
+    stage_names: tuple = ("success",)
+
+    def stage_start(self, env, data, params) -> dict:
+        """What the stage flags compare against, read at reset (e.g. the object's resting place)."""
+        return {}
+
+    def stage_flags(self, env, data, params, start) -> jax.Array:
+        """(len(stage_names) - 1,) bool: the stages before success that hold in `data`."""
+        return jnp.zeros((len(self.stage_names) - 1,), bool)
+
+    def privileged(self, env, data, params) -> jax.Array:
+        """(PRIVILEGED_DIMS,) = the manipulated object's centre xyz and its goal's xy (the
+        privileged state of `TabletopEnv(privileged_state=True)`)."""
+        raise NotImplementedError(f"{self.name} has no privileged state")
+
+
+class _PickPlace(Task):
+    """A task whose expert picks one object and places it at a goal: the stages
+    reach, grasp, lift, carry, place (evojax.envs.stages)."""
+
+    stage_names = st.PICK_PLACE
+
+    def manip_pos(self, env, data, params) -> jax.Array:
+        """(3,) the manipulated object's centre."""
+        return env.obj_pos(data, self.manip)
+
+    def goal(self, env, data, params) -> tuple[jax.Array, float]:
+        """((2,) goal xy, radius): where `carry` counts the object as over its goal."""
+        raise NotImplementedError
+
+    def stage_start(self, env, data, params):
+        return {"obj": self.manip_pos(env, data, params)}
+
+    def privileged(self, env, data, params):
+        return jnp.concatenate([self.manip_pos(env, data, params), self.goal(env, data, params)[0]])
+
+    def stage_flags(self, env, data, params, start):
+        xy, radius = self.goal(env, data, params)
+        return st.pick_place_flags(
+            env, data, self.manip_pos(env, data, params), start["obj"], xy, radius
+        )
+
 
 # ------------------------------------------------------------------------------------ expert blocks
 def _move(env, data, target):
@@ -210,8 +254,16 @@ def _released(env, data):
     return env.gripper_opening(data) > 0.6
 
 
+def _over_button(env, data, name: str = "button") -> jax.Array:
+    """() bool: the fingertips are within 2 cm (xy) of the button's axis and 4 cm above its top."""
+    b = env.fix_pos(data, name)
+    tip = env.hand_pos(data)[2] - 0.072  # the fingertip height (`press`)
+    top = b[2] + 0.04
+    return (jnp.linalg.norm(env.hand_pos(data)[:2] - b[:2]) < 0.02) & (tip < top + 0.04)
+
+
 # -------------------------------------------------------------------------------------------- tasks
-class _DropIntoFixture(Task):
+class _DropIntoFixture(_PickPlace):
     """A ball-like object (`manip`, radius R) and an open receptacle (`fixture`, rim height RIM) on
     two random sites; the expert lifts the object over the rim and lets go above the receptacle's
     centre."""
@@ -225,6 +277,11 @@ class _DropIntoFixture(Task):
             "obj_pos": {self.manip: _xyz(p[0], self.R)},
             "fix_pos": {self.fixture: _xyz(p[1], 0.0)},
         }
+
+    goal_radius = 0.0
+
+    def goal(self, env, data, params):
+        return env.fix_pos(data, self.fixture)[:2], self.goal_radius
 
     def expert(self, env, state, carry):
         d = state.data
@@ -251,6 +308,7 @@ class PlaceOrangeInBox(_DropIntoFixture):
     manip, fixture = "orange", "box"
     R, HX, H = 0.03, 0.07, 0.05
     RIM = H
+    goal_radius = HX - 0.006
 
     def base_scene(self):
         return [Obj("orange", "sphere", (self.R,), ORANGE, 0.05)], [
@@ -273,6 +331,7 @@ class TennisBallInBucket(_DropIntoFixture):
     manip, fixture = "ball", "bucket"
     R, BR, BH = 0.032, 0.07, 0.08
     RIM = BH
+    goal_radius = BR - 0.01
 
     def base_scene(self):
         # low rolling friction: the ball rolls when pushed
@@ -287,7 +346,7 @@ class TennisBallInBucket(_DropIntoFixture):
         return inside & _released(env, data), latch
 
 
-class StackCups(Task):
+class StackCups(_PickPlace):
     name = "stack_cups"
     instructions = (
         "stack the white cup on the blue cup",
@@ -309,6 +368,9 @@ class StackCups(Task):
             "obj_pos": {"white_cup": _xyz(p[0], self.WH), "blue_cup": _xyz(p[1], self.BH)},
             "fix_pos": {},
         }
+
+    def goal(self, env, data, params):
+        return env.obj_pos(data, "blue_cup")[:2], 0.015
 
     def success(self, env, data, params, latch):
         w, b = env.obj_pos(data, "white_cup"), env.obj_pos(data, "blue_cup")
@@ -340,6 +402,7 @@ class PressButton(Task):
     instructions = ("press the red button", "push the red button down", "push down on the button")
     manip = None
     max_steps = 120
+    stage_names = ("reach", "press")
 
     def base_scene(self):
         return [], [Fixture("button", "button", (0.025, 0.015), RED)]
@@ -355,6 +418,13 @@ class PressButton(Task):
 
     def pressed(self, env, data):
         return data.qpos[env.button_qadr["button"]] < -0.008
+
+    def stage_flags(self, env, data, params, start):
+        return _over_button(env, data)[None]
+
+    def privileged(self, env, data, params):
+        b = env.fix_pos(data, "button")
+        return jnp.concatenate([b, b[:2]])
 
     def success(self, env, data, params, latch):
         latch = latch.at[0].set(latch[0] | self.pressed(env, data))
@@ -374,7 +444,7 @@ _PLATE_TEMPLATES = (
 )
 
 
-class PickColorBlockOnPlate(Task):
+class PickColorBlockOnPlate(_PickPlace):
     """LIBERO-like goal task with two same-shape objects:
     which one to move is given by the instruction."""
 
@@ -411,6 +481,12 @@ class PickColorBlockOnPlate(Task):
             params["target"] == 0, env.obj_pos(data, "red_block"), env.obj_pos(data, "blue_block")
         )
 
+    def manip_pos(self, env, data, params):
+        return self._target_pos(env, data, params)
+
+    def goal(self, env, data, params):
+        return env.fix_pos(data, "plate")[:2], self.PX
+
     def success(self, env, data, params, latch):
         o, p = self._target_pos(env, data, params), env.fix_pos(data, "plate")
         on = jnp.all(jnp.abs(o[:2] - p[:2]) < self.PX) & (
@@ -444,6 +520,7 @@ class OrangeInBoxThenButton(Task):
     )
     manip = "orange"
     max_steps = 300
+    stage_names = st.PICK_PLACE + ("press",)
 
     def base_scene(self):
         o, f = PlaceOrangeInBox().base_scene()
@@ -455,6 +532,21 @@ class OrangeInBoxThenButton(Task):
             "obj_pos": {"orange": _xyz(p[0], PlaceOrangeInBox.R)},
             "fix_pos": {"box": _xyz(p[1], 0.0), "button": _xyz(p[2], 0.0)},
         }
+
+    stage_start = _PickPlace.stage_start
+    manip_pos = _PickPlace.manip_pos
+
+    def privileged(self, env, data, params):  # the orange and the box (the button: unseen)
+        o, b = env.obj_pos(data, "orange"), env.fix_pos(data, "box")
+        return jnp.concatenate([o, b[:2]])
+
+    def stage_flags(self, env, data, params, start):
+        o, b = env.obj_pos(data, "orange"), env.fix_pos(data, "box")
+        in_box = jnp.all(jnp.abs(o[:2] - b[:2]) < PlaceOrangeInBox.HX - 0.006) & (
+            o[2] < b[2] + PlaceOrangeInBox.R + 0.02
+        )
+        pick = st.pick_place_flags(env, data, o, start["obj"], b[:2], PlaceOrangeInBox.HX - 0.006)
+        return jnp.concatenate([pick, (in_box & _released(env, data))[None]])
 
     def success(self, env, data, params, latch):
         o, b = env.obj_pos(data, "orange"), env.fix_pos(data, "box")
@@ -487,7 +579,7 @@ class OrangeInBoxThenButton(Task):
         return jnp.concatenate([xyz, g[None]]), carry
 
 
-class RedLeftOfBlue(Task):
+class RedLeftOfBlue(_PickPlace):
     """LIBERO-like spatial relation, "left" as seen from the external camera (world -y)."""
 
     name = "red_left_of_blue"
@@ -513,6 +605,9 @@ class RedLeftOfBlue(Task):
             "obj_pos": {"red_block": _xyz(p[0], self.S), "blue_block": _xyz(p[1], self.S)},
             "fix_pos": {},
         }
+
+    def goal(self, env, data, params):
+        return env.obj_pos(data, "blue_block")[:2] - jnp.array([0.0, self.GAP]), 0.02
 
     def success(self, env, data, params, latch):
         r, b = env.obj_pos(data, "red_block"), env.obj_pos(data, "blue_block")
@@ -547,6 +642,7 @@ class PushBlockToZone(Task):
     manip = None
     max_steps = 250
     S, Z = 0.022, 0.04
+    stage_names = ("reach", "push", "zone")
 
     def base_scene(self):
         return [Obj("red_block", "box", (self.S,) * 3, RED, 0.1)], [
@@ -561,6 +657,19 @@ class PushBlockToZone(Task):
     def layout(self, env, rng):
         p = sites(rng, 2, 0.15)
         return {"obj_pos": {"red_block": _xyz(p[0], self.S)}, "fix_pos": {"zone": _xyz(p[1], 0.0)}}
+
+    def stage_start(self, env, data, params):
+        return {"obj": env.obj_pos(data, "red_block")}
+
+    def privileged(self, env, data, params):
+        return jnp.concatenate([env.obj_pos(data, "red_block"), env.fix_pos(data, "zone")[:2]])
+
+    def stage_flags(self, env, data, params, start):
+        o = env.obj_pos(data, "red_block")
+        tips = st.fingertips(env, data)
+        reach = (jnp.linalg.norm(tips[:2] - o[:2]) < self.S + 0.04) & (tips[2] < o[2] + self.S)
+        push = jnp.linalg.norm(o[:2] - start["obj"][:2]) > 0.01
+        return jnp.stack([reach, push])
 
     def success(self, env, data, params, latch):
         o, z = env.obj_pos(data, "red_block"), env.fix_pos(data, "zone")

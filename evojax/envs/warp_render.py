@@ -115,6 +115,6 @@ class WarpRenderer:
         """env.observe for a batch of B states with Warp-rendered images."""
         return {
             "images": self.render(states.data),
-            "state": jax.vmap(self.env.state_vector)(states.data),
+            "state": jax.vmap(self.env.state_vector)(states.data, states.params),
             "instruction": states.params["instruction"],
         }

@@ -16,14 +16,26 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 Policy = Callable[[Any, dict, Any, Any, jax.Array], tuple[jax.Array, Any]]
+
+
+class Rollout(NamedTuple):
+    """What one rollout call returns: success (B,) bool, length (B,) int32, frames (chunks,
+    video_envs, V, H, W, 3) uint8 or None, reached (B, S) bool (the task's stages,
+    `env.task.stage_names`, reached in each episode)."""
+
+    success: jax.Array
+    length: jax.Array
+    frames: jax.Array | None
+    reached: jax.Array
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -56,30 +68,69 @@ def batched_observe(
     return lambda states: jax.lax.map(env.observe, states, batch_size=bs)
 
 
-def execute_chunk(env, max_steps: int) -> Callable:
-    """-> fn(states, done, ok, length, actions (B, K, >=A)) -> (states, done, ok, length): K env
-    steps of B envs, each taking the first A = env.action_dim action dims.
+@struct.dataclass
+class Episodes:
+    """Progress of B episodes: done (B,) bool, success (B,) bool, length (B,) int32 (the step at
+    which each ended; max_steps while running), reached (B, S) bool (the task's stages reached so
+    far, `evojax.envs.stages`), start (what the stage flags compare against, read at reset)."""
 
-    Envs already done are frozen (their state is kept); `ok` accumulates success, `length` records
-    the step at which an episode ends (success, `env.done` or `max_steps`). What the rollout runs
-    after each policy call; not jitted (jit it to time physics alone)."""
+    done: jax.Array
+    success: jax.Array
+    length: jax.Array
+    reached: jax.Array
+    start: Any
+
+    @classmethod
+    def begin(cls, env, states, max_steps: int) -> Episodes:
+        """The progress of B freshly reset envs `states`."""
+        b = states.t.shape[0]
+        task = env.task
+        start = jax.vmap(lambda d, p: task.stage_start(env, d, p))(states.data, states.params)
+        return cls(
+            done=jnp.zeros((b,), bool),
+            success=jnp.zeros((b,), bool),
+            length=jnp.full((b,), max_steps, jnp.int32),
+            reached=jnp.zeros((b, len(task.stage_names)), bool),
+            start=start,
+        )
+
+
+def stage_flags(env, data, params, start, success) -> jax.Array:
+    """(S,) bool for one env: the task's stage flags with its success as the last stage."""
+    return jnp.concatenate([env.task.stage_flags(env, data, params, start), success[None]])
+
+
+def execute_chunk(env, max_steps: int) -> Callable:
+    """-> fn(states, episodes: Episodes, actions (B, K, >=A)) -> (states, episodes): K env steps of
+    B envs, each taking the first A = env.action_dim action dims.
+
+    Envs already done are frozen (their state is kept); `success` and the stages `reached`
+    accumulate, `length` records the step at which an episode ends (success, `env.done` or
+    `max_steps`). What the rollout runs after each policy call; not jitted (jit it to time physics
+    alone)."""
+    flags = jax.vmap(lambda d, p, st, ok: stage_flags(env, d, p, st, ok))
 
     def one(c, a):
-        states, done, ok, length = c
+        states, ep = c
         new = jax.vmap(env.step)(states, a[:, : env.action_dim])
-        live = ~done
+        live = ~ep.done
         states = jax.tree.map(
             lambda n, o: jnp.where(live.reshape(live.shape + (1,) * (n.ndim - 1)), n, o),
             new,
             states,
         )
-        ok = ok | (live & new.info["success"])
+        now = flags(new.data, new.params, ep.start, new.info["success"])
         fin = live & (new.done | (new.t >= max_steps))
-        length = jnp.where(fin, new.t, length)
-        return (states, done | fin, ok, length), None
+        ep = ep.replace(
+            done=ep.done | fin,
+            success=ep.success | (live & new.info["success"]),
+            length=jnp.where(fin, new.t, ep.length),
+            reached=ep.reached | (live[:, None] & now),
+        )
+        return (states, ep), None
 
-    def run(states, done, ok, length, actions):
-        return jax.lax.scan(one, (states, done, ok, length), jnp.swapaxes(actions, 0, 1))[0]
+    def run(states, episodes, actions):
+        return jax.lax.scan(one, (states, episodes), jnp.swapaxes(actions, 0, 1))[0]
 
     return run
 
@@ -125,13 +176,13 @@ def make_rollout(
     shard: bool = False,
     devices=None,
 ):
-    """-> jitted fn(rng, params=None) -> (success (B,), length (B,), frames or None). One episode
-    per env. renderer: 'jax' or 'warp' (see `batched_observe`). shard: split the B envs
-    (and so the policy's batch) over `devices` (default: all local devices; B must divide evenly;
-    `env_mesh`); the weights are replicated. With the devices of several processes (`jax.devices()`)
-    every process calls fn together with the same rng and params as global arrays replicated on
-    `env_mesh(num_envs, devices)` (evojax.distributed.replicate), and the outputs are global arrays
-    (evojax.distributed.fetch)."""
+    """-> jitted fn(rng, params=None) -> Rollout (success, length, frames or None, stages
+    reached). One episode per env. renderer: 'jax' or 'warp' (see `batched_observe`). shard: split
+    the B envs (and so the policy's batch) over `devices` (default: all local devices; B must divide
+    evenly; `env_mesh`); the weights are replicated. With the devices of several processes
+    (`jax.devices()`) every process calls fn together with the same rng and params as global arrays
+    replicated on `env_mesh(num_envs, devices)` (evojax.distributed.replicate), and the outputs are
+    global arrays (evojax.distributed.fetch)."""
     max_steps = max_steps or env.max_steps
     mesh = env_mesh(num_envs, devices) if shard else None
     if mesh is not None and renderer == "warp":
@@ -150,13 +201,11 @@ def make_rollout(
     def run(rng, params=None):
         k_reset, k_loop = jax.random.split(rng)
         states = jax.vmap(env.reset)(jax.random.split(k_reset, b))
+        episodes = Episodes.begin(env, states, max_steps)
         carry = init_carry(b)
-        done = jnp.zeros((b,), bool)
-        ok = jnp.zeros((b,), bool)
-        length = jnp.full((b,), max_steps, jnp.int32)
 
         def chunk(c, key):
-            states, carry, done, ok, length = _split_envs(mesh, b, c)
+            states, carry, episodes = _split_envs(mesh, b, c)
             obs = observe(states)
             actions, carry = policy(params, obs, states, carry, key)
             if (
@@ -169,14 +218,14 @@ def make_rollout(
                     f"policy returned actions {actions.shape}; need (B={b}, >= {k_exec}, "
                     f">= {env.action_dim})"
                 )
-            states, done, ok, length = execute(states, done, ok, length, actions[:, :k_exec])
+            states, episodes = execute(states, episodes, actions[:, :k_exec])
             frames = obs["images"][:video_envs] if video_envs else None
-            return (states, carry, done, ok, length), frames
+            return (states, carry, episodes), frames
 
-        (_, _, _, ok, length), frames = jax.lax.scan(
-            chunk, (states, carry, done, ok, length), jax.random.split(k_loop, n_chunks)
+        (_, _, ep), frames = jax.lax.scan(
+            chunk, (states, carry, episodes), jax.random.split(k_loop, n_chunks)
         )
-        return ok, length, frames
+        return Rollout(ep.success, ep.length, frames, ep.reached)
 
     return run
 
@@ -187,6 +236,42 @@ def expert_policy(env) -> tuple[Policy, Callable[[int], Any]]:
     def policy(params, obs, states, carry, rng):
         a, carry = jax.vmap(env.expert)(states, carry)
         return a[:, None, :], carry
+
+    return policy, lambda b: jax.vmap(lambda _: env.expert_init())(jnp.arange(b))
+
+
+def expert_chunk_policy(
+    env, horizon: int, action_noise: float = 0.0
+) -> tuple[Policy, Callable[[int], Any]]:
+    """The scripted expert as an open-loop chunk policy: a sample of what the demonstrations teach.
+
+    At each policy call, every env's simulation is copied and the expert runs `horizon` steps ahead
+    in the copy, its executed motion perturbed by N(0, action_noise^2) as `envs.generate
+    --action-noise` perturbs it; the chunk is the expert's own (recorded) actions. With the
+    demonstrations' noise, such a chunk is a sample of the training targets for the current
+    observation: the rollout then shows what a model that fits its data perfectly achieves when its
+    chunks run open loop (the K = execute_steps first actions). action_noise 0: the expert's
+    noise-free plan. The expert's phase carries over from the copy."""
+    horizon = int(horizon)
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    if not action_noise >= 0.0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    motion = jnp.arange(env.action_dim) < env.action_dim - 1
+
+    def plan(state, carry, key):
+        def step(c, k):
+            s, ec = c
+            a, ec = env.expert(s, ec)
+            noise = jnp.where(motion, action_noise, 0.0) * jax.random.normal(k, a.shape)
+            return (env.step(s, a + noise), ec), a
+
+        (_, carry), actions = jax.lax.scan(step, (state, carry), jax.random.split(key, horizon))
+        return actions, carry
+
+    def policy(params, obs, states, carry, rng):
+        b = states.t.shape[0]
+        return jax.vmap(plan)(states, carry, jax.random.split(rng, b))
 
     return policy, lambda b: jax.vmap(lambda _: env.expert_init())(jnp.arange(b))
 
@@ -222,7 +307,9 @@ def evojax_policy(
     binary_gripper: the gripper command (the last action dim) becomes +1 (close) where it is >= 0,
     else -1 (open), as the scripted experts command it (LIBERO's clients binarize the same way);
     off, the sampled value goes through as is. embodiment: the norm_stats key (None: the only one).
-    `policy.model_inputs(obs)` is the model's observation dict."""
+    `policy.model_inputs(obs)` is the model's observation dict, `policy.env_actions(chunk)` the
+    env actions of a normalized chunk: the two ends of the policy, shared with tests that replay
+    demonstrations through them."""
     from evojax.data.normalize import ACTION, STATE, normalize, select_embodiment, unnormalize
     from evojax.models import evo_depth as ed
 
@@ -279,14 +366,20 @@ def evojax_policy(
             action_mask=action_mask,
         )
 
+    def env_actions(chunk):
+        """The model's normalized chunk (B, H, >= A) -> env actions (B, H, A): un-normalized,
+        clipped to [-1, 1], the gripper binarized if binary_gripper."""
+        a = jnp.clip(unnormalize(chunk[..., :da], a_stats, "bounds", "action", xp=jnp), -1.0, 1.0)
+        if binary_gripper:
+            a = a.at[..., da - 1].set(jnp.where(a[..., da - 1] >= 0, 1.0, -1.0))
+        return a
+
     def policy(variables, obs, states, carry, rng):
         chunk = ed.sample_chunk(
             model, variables, model_inputs(obs), rng, num_steps=num_steps
         )  # (B, H, D)
-        a = jnp.clip(unnormalize(chunk[..., :da], a_stats, "bounds", "action", xp=jnp), -1.0, 1.0)
-        if binary_gripper:
-            a = a.at[..., da - 1].set(jnp.where(a[..., da - 1] >= 0, 1.0, -1.0))
-        return a, carry
+        return env_actions(chunk), carry
 
     policy.model_inputs = model_inputs
+    policy.env_actions = env_actions
     return policy, lambda b: ()

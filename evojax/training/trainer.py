@@ -355,7 +355,7 @@ class Trainer:
         variables = self.state.variables()
         key = jax.random.fold_in(self.seed_key, 10**6)
         return {
-            task: float(np.mean(jax.device_get(run(key, variables)[0])))
+            task: float(np.mean(jax.device_get(run(key, variables).success)))
             for task, run in self._evaluators.items()
         }
 
