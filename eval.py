@@ -94,6 +94,19 @@ def parse(argv=None):
         help="envs whose state carries the object's and goal's true positions (for checkpoints "
         "trained on envs.generate --privileged-state)",
     )
+    p.add_argument(
+        "--temporal-ensemble",
+        action="store_true",
+        help="--policy model: execute the weighted mean of every overlapping chunk sampled so far "
+        "(ACT's temporal ensembling; the model is still queried every --execute-steps steps)",
+    )
+    p.add_argument(
+        "--ensemble-decay",
+        type=float,
+        default=0.0,
+        help="--temporal-ensemble: chunk weights exp(decay * age in queries); > 0 favours older "
+        "chunks, 0 averages equally",
+    )
     p.add_argument("--num-inference-steps", type=int, default=None)
     add_policy_args(p)  # --seq-len, --attention, --embodiment
     p.add_argument(
@@ -143,7 +156,7 @@ def _model_policy(args, env):
         binary_gripper=args.gripper == "binary",
         embodiment=args.embodiment,
     )
-    return policy, init, bundle.variables, bundle.attention
+    return policy, init, bundle.variables, bundle.attention, cfg.expert.horizon
 
 
 def _plot(rows, path):
@@ -245,10 +258,14 @@ def run_mjx(args) -> dict:
         expert_policy,
         make_rollout,
         random_policy,
+        temporal_ensemble,
         wilson_interval,
     )
 
     tasks = args.tasks or sorted(envs.TASKS)
+    unknown = [v for v in args.variants if v not in envs.VARIANTS]
+    if unknown:
+        raise SystemExit(f"eval.py: unknown variant(s) {unknown}; have {list(envs.VARIANTS)}")
     rows, t_all, attention = [], time.perf_counter(), None
     b = min(args.num_envs, args.episodes_per_task)  # envs per rollout call
     # several processes: one global rollout per call, its envs split over every process's devices;
@@ -260,6 +277,10 @@ def run_mjx(args) -> dict:
         os.makedirs(args.out, exist_ok=True)
     for task in tasks:
         for variant in args.variants:
+            if variant not in envs.task_variants(task):  # e.g. press_button has no 'height'
+                if primary:
+                    print(f"{task}/{variant:<34} skipped: {task} has no {variant!r} variant")
+                continue
             env = envs.make(
                 task,
                 variant,
@@ -278,8 +299,18 @@ def run_mjx(args) -> dict:
                 policy, init = random_policy(args.execute_steps, env.action_dim)
                 k = args.execute_steps
             else:
-                policy, init, params, attention = _model_policy(args, env)
+                policy, init, params, attention, horizon = _model_policy(args, env)
                 k = args.execute_steps
+                if args.temporal_ensemble:
+                    policy, init = temporal_ensemble(
+                        policy,
+                        init,
+                        horizon=horizon,
+                        execute_steps=k,
+                        action_dim=env.action_dim,
+                        decay=args.ensemble_decay,
+                        binary_gripper=args.gripper == "binary",
+                    )
             fn = make_rollout(
                 env,
                 policy,
@@ -365,6 +396,7 @@ def run_mjx(args) -> dict:
         privileged_state=args.privileged_state,
         gripper=args.gripper,
         execute_steps=args.execute_steps,
+        temporal_ensemble=args.ensemble_decay if args.temporal_ensemble else None,
         action_noise=args.action_noise if args.policy == "expert_chunks" else None,
         attention=attention,
         renderer=args.renderer,
@@ -407,6 +439,8 @@ def main(argv=None):
     args = parse(argv)
     if args.policy == "model" and not args.checkpoint:
         sys.exit("--checkpoint is required with --policy model")
+    if args.temporal_ensemble and args.policy != "model":
+        sys.exit("--temporal-ensemble needs --policy model")
     try:
         distributed.initialize(args.distributed)  # multi-host: one process per host
     except distributed.DistributedInitError as e:

@@ -159,8 +159,14 @@ for phase in "$@"; do
         export LP_TASKS=press_button LP_EPISODES=4 LP_STEPS=4 LP_BATCH=4 LP_EVAL_EPISODES=2
         export LP_DTYPE=float32 LP_GEN_BATCH=4 LP_TRAIN_FLAGS="--config.model.preset=tiny"
       fi
-      LP_DIR=$LP_DIR PY=$PY setsid nohup bash scripts/learning_proof.sh > "$LP_DIR/run.log" 2>&1 &
-      log "learning proof started (pid $!, log $LP_DIR/run.log)"
+      # the proof runs from its own copy of the tree: the checkout it was started from may be
+      # replaced while it runs
+      rm -rf "$LP_DIR/src" && mkdir -p "$LP_DIR/src"
+      tar cf - --exclude=./.git --exclude=./.whl --exclude=./.venv --exclude=./benchmarks/out . \
+        | tar xf - -C "$LP_DIR/src"
+      (cd "$LP_DIR/src" && LP_DIR=$LP_DIR PY=$PY PYTHONPATH=$LP_DIR/src:$PYTHONPATH \
+        setsid nohup bash scripts/learning_proof.sh > "$LP_DIR/run.log" 2>&1 &)
+      log "learning proof started from $LP_DIR/src (log $LP_DIR/run.log)"
       ;;
     lp_wait)  # returns at once on a machine where no proof runs (a fresh one, or the proof died)
       if [ ! -f "$LP_DIR/run.log" ]; then
@@ -174,8 +180,7 @@ for phase in "$@"; do
       done
       log "lp_wait: $(tail -n 1 "$LP_DIR/run.log" 2>/dev/null)"
       cp "$LP_DIR/run.log" "$OUT/lp_run.log" 2>/dev/null
-      (cd "$LP_DIR" && tar czf "$OUT/lp_logs.tar.gz" \
-        *.log *.eval 2>/dev/null)
+      (cd "$LP_DIR" && tar czf "$OUT/lp_logs.tar.gz" *.log *.eval */norm_stats.json 2>/dev/null)
       cat "$OUT/lp_run.log" 2>/dev/null | tail -n 40
       ;;
     rollout)

@@ -1,13 +1,22 @@
 #!/usr/bin/env bash
-# The learning proof (issue 8): scripted-expert demos -> train.py (configs/sim_scratch.py, the `small`
-# preset from scratch) with and without IDEM -> eval.py on the seen tasks. Both trainings share one
-# accelerator (run side by side). Everything is a knob so the same script runs on a GPU or, scaled
-# down, on CPU:
-#   LP_DIR LP_TASKS LP_EPISODES LP_STEPS LP_BATCH LP_EVAL_EPISODES LP_DTYPE LP_GEN_BATCH LP_ABLATION
-#   LP_ACTION_NOISE (noise injection in the demos: the experts recover from perturbed motions)
-#   LP_EXECUTE_STEPS (the K values evaluated: actions executed per sampled chunk)
-#   LP_VARIANTS (unseen scene variants, evaluated after the seen tasks with the last K; "" skips them)
-#   LP_TRAIN_FLAGS (extra train.py flags, e.g. "--config.model.preset=tiny --config.lr=1e-3")
+# The learning proof: scripted-expert demonstrations -> train.py (configs/sim_scratch.py, the `small`
+# preset from scratch), several runs side by side on one accelerator -> eval.py on the seen tasks and
+# on unseen scene variants, with where each failed episode stopped (eval.py's stages). Everything is a
+# knob, so the same script runs on a GPU or, scaled down, on the CPU:
+#   LP_DIR LP_TASKS LP_EPISODES LP_STEPS LP_BATCH LP_EVAL_EPISODES LP_DTYPE LP_GEN_BATCH
+#   LP_ACTION_NOISE   noise injection in the demonstrations (std of N(0, s^2) on the executed motion)
+#   LP_EXECUTE_STEPS  the K values evaluated (actions executed per sampled chunk)
+#   LP_VARIANTS       unseen scene variants, evaluated with the last K ("" skips them; a task without
+#                     a variant, e.g. press_button's `height`, is skipped by eval.py)
+#   LP_TRAIN_FLAGS    train.py flags of every run
+#   LP_RUNS           the runs, by name (default "depth no_depth"); per run NAME:
+#     LP_FLAGS_NAME   its own train.py flags (default: depth -> use_depth=True, no_depth -> False)
+#     LP_DATA_NAME    its dataset, a name of LP_DATASETS (default: the first)
+#     LP_EVAL_NAME    its own eval.py flags (e.g. --privileged-state)
+#     LP_VARIANTS_NAME  its own variants, when set (set and empty: none)
+#   LP_DATASETS       the datasets, by name (default "demos"); LP_GEN_NAME: its own generate flags
+# Each dataset is generated once (kept across reruns of the same LP_DIR), every run trains and
+# evaluates side by side. The summary at the end lists each run's results.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-python}
@@ -18,65 +27,77 @@ STEPS=${LP_STEPS:-8000}
 BATCH=${LP_BATCH:-64}
 EVAL_EPISODES=${LP_EVAL_EPISODES:-100}
 DTYPE=${LP_DTYPE:-bfloat16}
-ABLATION=${LP_ABLATION:-1}
-ACTION_NOISE=${LP_ACTION_NOISE:-0.5}
-EXECUTE_STEPS=${LP_EXECUTE_STEPS:-"4 8"}  # K = 4 first: its results are written first
-VARIANTS=${LP_VARIANTS-"height shift table_color distractors"}
+ACTION_NOISE=${LP_ACTION_NOISE:-0.2}
+EXECUTE_STEPS=${LP_EXECUTE_STEPS:-"8"}
+VARIANTS=${LP_VARIANTS-"shift table_color distractors height"}
+RUNS=${LP_RUNS:-"depth no_depth"}
+DATASETS=${LP_DATASETS:-"demos"}
 t0=$(date +%s)
 mkdir -p "$DIR"
 
-if [ ! -f "$DIR/data/dataset.yaml" ]; then
-  echo "== demonstrations: $EPISODES per task ($TASKS)"
-  $PY -m evojax.envs.generate --tasks $TASKS --episodes "$EPISODES" --batch "${LP_GEN_BATCH:-64}" \
-    --image-size 112 --image-storage parquet --action-noise "$ACTION_NOISE" --out "$DIR/data"
-fi
-echo "demos done at $(( $(date +%s) - t0 )) s"
-
-train() {  # name use_depth
-  $PY train.py --config=sim_scratch --config.workdir="$DIR/$1" --config.num_steps="$STEPS" \
-    --config.batch_size="$BATCH" --config.model.dtype="$DTYPE" --config.model.use_depth="$2" \
-    --config.data.config_path="$DIR/data/dataset.yaml" --config.progress=False ${LP_TRAIN_FLAGS:-} \
-    > "$DIR/$1.train.log" 2>&1
+var() { local v="$1"; echo "${!v:-}"; }  # the value of the variable named $1, or ""
+run_flags() {
+  local f; f=$(var "LP_FLAGS_$1")
+  if [ -z "$f" ]; then
+    case $1 in depth) f="--config.model.use_depth=True" ;; no_depth) f="--config.model.use_depth=False" ;; esac
+  fi
+  echo "$f"
 }
-evaluate() {  # name: one eval.py per K in LP_EXECUTE_STEPS (XLA attention, as configs/sim_scratch.py)
+run_data() { local d; d=$(var "LP_DATA_$1"); echo "${d:-${DATASETS%% *}}"; }
+
+generate() {  # dataset name
+  [ -f "$DIR/data_$1/dataset.yaml" ] && return 0
+  echo "== demonstrations $1: $EPISODES per task ($TASKS), $(var "LP_GEN_$1")"
+  $PY -m evojax.envs.generate --tasks $TASKS --episodes "$EPISODES" --batch "${LP_GEN_BATCH:-64}" \
+    --image-size 112 --image-storage parquet --action-noise "$ACTION_NOISE" $(var "LP_GEN_$1") \
+    --out "$DIR/data_$1" > "$DIR/data_$1.log" 2>&1
+  tail -n "$(echo $TASKS | wc -w)" "$DIR/data_$1.log"
+}
+train() {  # run name
+  $PY train.py --config=sim_scratch --config.workdir="$DIR/$1" --config.num_steps="$STEPS" \
+    --config.batch_size="$BATCH" --config.model.dtype="$DTYPE" \
+    --config.data.config_path="$DIR/data_$(run_data "$1")/dataset.yaml" --config.progress=False \
+    ${LP_TRAIN_FLAGS:-} $(run_flags "$1") > "$DIR/$1.train.log" 2>&1
+}
+evaluate() {  # run name: one eval.py per K, then the variants with the last K (XLA attention)
   local k
   for k in $EXECUTE_STEPS; do
     $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --episodes-per-task "$EVAL_EPISODES" \
-      --num-envs "$EVAL_EPISODES" --execute-steps "$k" --image-size 112 --videos 1 --out "$DIR/$1.k$k.eval" \
-      --attention xla > "$DIR/$1.k$k.eval.log" 2>&1
+      --num-envs "$EVAL_EPISODES" --execute-steps "$k" --image-size 112 --videos 1 --seed 1 \
+      --out "$DIR/$1.k$k.eval" --attention xla $(var "LP_EVAL_$1") > "$DIR/$1.k$k.eval.log" 2>&1
   done
-  [ -n "$VARIANTS" ] || return 0
-  $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --variants $VARIANTS \
+  local variants=$VARIANTS v="LP_VARIANTS_$1"
+  [ -n "${!v+set}" ] && variants=${!v}
+  [ -n "$variants" ] || return 0
+  $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --variants $variants \
     --episodes-per-task "$EVAL_EPISODES" --num-envs "$EVAL_EPISODES" --execute-steps "$k" \
-    --image-size 112 --videos 1 --out "$DIR/$1.k$k.variants.eval" --attention xla \
-    > "$DIR/$1.k$k.variants.eval.log" 2>&1
+    --image-size 112 --videos 1 --seed 1 --out "$DIR/$1.k$k.variants.eval" --attention xla \
+    $(var "LP_EVAL_$1") > "$DIR/$1.k$k.variants.eval.log" 2>&1
+}
+side_by_side() {  # function: runs it for every run at once, fails if any failed
+  local pids=() r rc=0
+  for r in $RUNS; do "$1" "$r" & pids+=($!); done
+  for p in "${pids[@]}"; do wait "$p" || rc=1; done
+  return $rc
 }
 
-if [ "$ABLATION" = 1 ]; then
-  export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.45}
-  train depth True & p1=$!
-  train no_depth False & p2=$!
-  wait $p1; wait $p2
-else
-  train depth True
-fi
+for d in $DATASETS; do generate "$d" & done; wait
+echo "demos done at $(( $(date +%s) - t0 )) s"
+n_runs=$(echo $RUNS | wc -w)
+# each run's share of the accelerator's memory (JAX preallocates 75% otherwise)
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$(awk "BEGIN {print 0.9 / $n_runs}")}
+side_by_side train || echo "a training failed: see $DIR/*.train.log"
 echo "training done at $(( $(date +%s) - t0 )) s"
-if [ "$ABLATION" = 1 ]; then  # side by side too: most of an evaluation is compiling each task's rollout
-  evaluate depth & p1=$!
-  evaluate no_depth & p2=$!
-  wait $p1; wait $p2
-else
-  evaluate depth
-fi
+side_by_side evaluate || echo "an evaluation failed: see $DIR/*.eval.log"
 echo "eval done at $(( $(date +%s) - t0 )) s"
-for run in depth no_depth; do
+for run in $RUNS; do
   [ -f "$DIR/$run.train.log" ] || continue
-  echo "== $run"; grep -E "loss" "$DIR/$run.train.log" | tail -2 || true
+  echo "== $run: $(run_flags "$run") (data $(run_data "$run"))"; grep -E "loss" "$DIR/$run.train.log" | tail -1 || true
   for k in $EXECUTE_STEPS; do
     [ -f "$DIR/$run.k$k.eval/results.json" ] || continue
-    echo "-- $run, K = $k"; tail -n 4 "$DIR/$run.k$k.eval.log"
+    echo "-- $run, K = $k"; grep -E "/default|mean success" "$DIR/$run.k$k.eval.log"
   done
   [ -f "$DIR/$run.k$k.variants.eval/results.json" ] || continue
-  echo "-- $run, K = $k, unseen variants"; tail -n 16 "$DIR/$run.k$k.variants.eval.log"
+  echo "-- $run, K = $k, unseen variants"; grep -E "/|mean success" "$DIR/$run.k$k.variants.eval.log"
 done
 echo "learning proof finished in $(( $(date +%s) - t0 )) s"

@@ -398,6 +398,29 @@ def test_loss_draws_t_and_noise_and_has_gradients():
         and ts.min() >= 0.02
         and ts.max() <= 0.98
     )
+    # the time_alpha / time_beta settings: Beta(1, 1.5) has mean 0.4, drawn inside the loss too
+    ts = np.asarray(sample_time(K(0), 20000, alpha=1.0, beta=1.5))
+    assert abs(ts.mean() - 0.4) < 0.01
+    big = inputs(TINY)  # B samples: one t each; 64 draws of the loss's t
+    drawn = np.concatenate(
+        [
+            np.asarray(
+                loss_fn(
+                    variables,
+                    big["context"],
+                    big["state"],
+                    big["actions"],
+                    big["action_mask"],
+                    K(100 + i),
+                    deterministic=True,
+                    t_alpha=1.0,
+                    t_beta=4.0,
+                )[1]["t"]
+            )
+            for i in range(64 // B)
+        ]
+    )
+    assert drawn.mean() < 0.35  # Beta(1, 4): mean 0.2 (Beta(2, 2): 0.5)
 
 
 def test_bf16_compute_and_remat():

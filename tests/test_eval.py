@@ -14,6 +14,7 @@ from evojax.evaluation.mjx_rollout import (
     expert_policy,
     make_rollout,
     random_policy,
+    temporal_ensemble,
     wilson_interval,
 )
 
@@ -263,3 +264,40 @@ def test_evojax_policy_uses_the_named_embodiments_stats(env, tiny, reset_obs):
         rtol=1e-5,
         atol=1e-6,
     )
+
+
+def test_temporal_ensemble_averages_the_chunks_covering_each_step():
+    """Query q returns 100·q + index (gripper +1 on even queries, -1 on odd ones); K = 2, H = 4:
+    the second query's actions average its own first two with the first chunk's last two."""
+
+    def counting(params, obs, states, q, rng):
+        base = 100.0 * q[:, None] + jnp.arange(4.0)[None]  # (B, H)
+        grip = jnp.where(q % 2 == 0, 1.0, -1.0)[:, None] * jnp.ones((1, 4))
+        return jnp.stack([base, grip], -1), q + 1  # (B, H, 2)
+
+    def run(decay, binary=True):
+        pol, init = temporal_ensemble(
+            counting,
+            lambda b: jnp.zeros((b,), jnp.int32),
+            horizon=4,
+            execute_steps=2,
+            action_dim=2,
+            decay=decay,
+            binary_gripper=binary,
+        )
+        c, out = init(1), []
+        for _ in range(3):
+            a, c = pol(None, {}, None, c, None)
+            out.append(np.asarray(a[0]))
+        return out
+
+    first, second, third = run(0.0)
+    np.testing.assert_allclose(first, [[0, 1], [1, 1]])
+    np.testing.assert_allclose(second[:, 0], [51, 52])  # (2 + 100) / 2, (3 + 101) / 2
+    np.testing.assert_allclose(third[:, 0], [151, 152])  # chunk 0 covers no step of query 2
+    np.testing.assert_array_equal(second[:, 1], [1, 1])  # a tie (+1, -1) binarizes to +1
+    old = run(50.0)[1]
+    np.testing.assert_allclose(old[:, 0], [2, 3], atol=1e-6)  # decay > 0: the older chunk wins
+    assert run(0.0, binary=False)[1][0, 1] == 0.0
+    with pytest.raises(ValueError, match="execute_steps"):
+        temporal_ensemble(counting, None, horizon=4, execute_steps=5, action_dim=2)

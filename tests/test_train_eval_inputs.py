@@ -50,7 +50,8 @@ def test_eval_inputs_equal_the_training_batch(tmp_path, monkeypatch):
     env = envs.make("press_button", image_size=SIZE)
 
     def make_the_env(name, variant=None, **kw):
-        assert (name, variant, kw) == ("press_button", "default", dict(image_size=SIZE, yaw=False))
+        expected = dict(image_size=SIZE, yaw=False, privileged_state=False)
+        assert (name, variant, kw) == ("press_button", "default", expected)
         return env
 
     monkeypatch.setattr(envs, "make", make_the_env)
@@ -70,7 +71,7 @@ def test_eval_inputs_equal_the_training_batch(tmp_path, monkeypatch):
     )  # as train.py's final checkpoint
 
     args = eval_cli.parse(["--checkpoint", ckpt, "--image-size", str(SIZE)])
-    policy, _, _, attention = eval_cli._model_policy(args, env)
+    policy, _, _, attention, _ = eval_cli._model_policy(args, env)
     assert attention == "xla"  # --attention auto on a CPU
     # the generator's first rollout (collect: key PRNGKey(seed), round 0), replayed step by step
     rng = jax.random.fold_in(jax.random.PRNGKey(SEED), 0)

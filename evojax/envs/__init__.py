@@ -22,17 +22,23 @@ from evojax.envs.core import (  # noqa: E402
 from evojax.envs.tasks import TASKS, VARIANTS  # noqa: E402
 
 
+def task_variants(name: str) -> tuple[str, ...]:
+    """The variants (of VARIANTS, in order) that task `name` has."""
+    out = []
+    for v in VARIANTS:
+        try:
+            TASKS[name]().scene(v)
+        except KeyError:
+            continue
+        out.append(v)
+    return tuple(out)
+
+
 def registry() -> list[str]:
     """All registered 'task' and 'task/variant' names."""
-    out = []
-    for name, cls in TASKS.items():
-        for v in VARIANTS:
-            try:
-                cls().scene(v)
-            except KeyError:
-                continue
-            out.append(name if v == "default" else f"{name}/{v}")
-    return out
+    return [
+        name if v == "default" else f"{name}/{v}" for name in TASKS for v in task_variants(name)
+    ]
 
 
 def make(name: str, variant: str | None = None, **kw) -> TabletopEnv:
@@ -52,6 +58,7 @@ __all__ = [
     "TabletopEnv",
     "TASKS",
     "VARIANTS",
+    "task_variants",
     "make",
     "registry",
     "rollout_expert",

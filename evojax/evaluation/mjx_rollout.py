@@ -276,6 +276,66 @@ def expert_chunk_policy(
     return policy, lambda b: jax.vmap(lambda _: env.expert_init())(jnp.arange(b))
 
 
+def temporal_ensemble(
+    policy: Policy,
+    init_carry: Callable[[int], Any],
+    *,
+    horizon: int,
+    execute_steps: int,
+    action_dim: int,
+    decay: float = 0.0,
+    binary_gripper: bool = True,
+) -> tuple[Policy, Callable[[int], Any]]:
+    """Temporal ensembling of overlapping chunks (ACT, Zhao et al. 2023) around a chunk policy.
+
+    The policy is queried every K = execute_steps env steps for a chunk of `horizon` actions; the
+    action executed at a step is the weighted mean of every chunk so far that covers it: the chunk
+    of age e (in queries, 0 = this one) covers offset j of the next K steps at its index e·K + j
+    (< horizon), weighted exp(decay · e) (decay > 0 favours older chunks, as ACT's exp(-m·i) with
+    i = 0 the oldest; 0 averages them equally). The gripper (the last of `action_dim` dims) is
+    re-binarized to ±1 by the sign of its mean when binary_gripper (a majority vote of the chunks).
+    -> (policy returning (B, K, action_dim), init_carry)."""
+    k, h = int(execute_steps), int(horizon)
+    if not 1 <= k <= h:
+        raise ValueError(f"temporal_ensemble: need 1 <= execute_steps ({k}) <= horizon ({h})")
+    n = -(-h // k)  # chunks that can cover a step
+    age = jnp.arange(n)
+    index = age[:, None] * k + jnp.arange(k)[None, :]  # (n, K) index into each chunk
+    covers = index < h
+    weight = jnp.exp(decay * age.astype(jnp.float32))
+
+    def init(b):
+        return (
+            init_carry(b),
+            jnp.zeros((b, n, h, action_dim), jnp.float32),
+            jnp.zeros((b,), jnp.int32),
+        )
+
+    def ensembled(params, obs, states, carry, rng):
+        inner, buf, seen = carry
+        chunk, inner = policy(params, obs, states, inner, rng)
+        if chunk.shape[1] < h:
+            raise ValueError(
+                f"temporal_ensemble: the policy returned {chunk.shape[1]} < {h} actions"
+            )
+        chunk = chunk[:, :h, :action_dim].astype(jnp.float32)
+        buf = jnp.concatenate([chunk[:, None], buf[:, :-1]], axis=1)
+        seen = jnp.minimum(seen + 1, n)
+        live = covers[None] & (age[None, :, None] < seen[:, None, None])  # (B, n, K)
+        w = jnp.where(live, weight[None, :, None], 0.0)
+        picked = jnp.take_along_axis(
+            buf,
+            jnp.broadcast_to(jnp.minimum(index, h - 1)[None, :, :, None], live.shape + (1,)),
+            axis=2,
+        )  # (B, n, K, A): chunk e's action for offset j
+        a = jnp.sum(w[..., None] * picked, axis=1) / jnp.sum(w, axis=1)[..., None]
+        if binary_gripper:
+            a = a.at[..., -1].set(jnp.where(a[..., -1] >= 0, 1.0, -1.0))
+        return a, (inner, buf, seen)
+
+    return ensembled, init
+
+
 def random_policy(horizon: int = 1, action_dim: int = 4) -> tuple[Policy, Callable[[int], Any]]:
     """Uniform actions in [-1, 1]^action_dim (pass env.action_dim: 5 for a yaw=True env)."""
 

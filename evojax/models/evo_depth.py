@@ -30,7 +30,7 @@ from evojax.models.intern_vit import VisionConfig
 from evojax.models.preprocess import preprocess_da3, preprocess_internvl
 from evojax.models.qwen2 import LMConfig
 from evojax.models.sem import SEM, SEMConfig
-from evojax.models.settings import POSITIVE_INT, one_of, setting
+from evojax.models.settings import POSITIVE_INT, POSITIVE_REAL, one_of, setting
 
 Variables = Any
 
@@ -59,6 +59,14 @@ class EvoDepthConfig:
         section="float32",
         convert=jnp.dtype,
     )
+    time_alpha: float = setting(
+        2.0,
+        "training t ~ Beta(time_alpha, time_beta), t = 0 noise, 1 data (the reference: 2, 2; "
+        "alpha < beta puts more of the training on the noisy end, where the sampler's first steps "
+        "decide the chunk)",
+        expected=POSITIVE_REAL,
+    )
+    time_beta: float = setting(2.0, "see time_alpha", expected=POSITIVE_REAL)
     vit_pixels_bf16: bool = setting(
         True,
         "InternViT pixels rounded to bfloat16 (then cast to the vision dtype), as the reference's "
@@ -355,6 +363,8 @@ def policy_loss(
         context_mask=_context_mask(cfg, mask),
         deterministic=deterministic,
         t_dtype=cfg.t_dtype,
+        t_alpha=cfg.time_alpha,
+        t_beta=cfg.time_beta,
     )
 
 

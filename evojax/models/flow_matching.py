@@ -3,7 +3,8 @@
 Convention (the reference's): x_t = (1 − t)·ε + t·a, so t = 0 is noise and t = 1 is data; the
 network predicts v = a − ε. Noise is uniform on [−1, 1), not Gaussian.
 
-Loss (training, `flow_matching_loss`): t ~ Beta(2, 2) clipped to [0.02, 0.98]; ε ⊙ action_mask;
+Loss (training, `flow_matching_loss`): t ~ Beta(2, 2) (the default; `time_alpha` / `time_beta`
+settings) clipped to [0.02, 0.98]; ε ⊙ action_mask;
   loss = mean_{B·H·D}((pred ⊙ m − (a − ε))²) · numel(m) / (Σm + 1e-8)
 (the reference's MSELoss × scale factor: the squared error summed over every element divided by the
 number of valid ones; padded elements add (a − 0)², i.e. nothing when padded actions are 0 as the
@@ -76,6 +77,8 @@ def flow_matching_loss(
     t_dtype: Any = jnp.float32,
     t_min: float = 0.02,
     t_max: float = 0.98,
+    t_alpha: float = 2.0,
+    t_beta: float = 2.0,
 ) -> tuple[jax.Array, dict]:
     """Flow-matching loss of one batch -> (scalar fp32 loss, aux).
 
@@ -84,7 +87,8 @@ def flow_matching_loss(
     context (B,S,E), state (B,state_dim), actions (B,H,D), action_mask (B,H,D) bool. `t` (B,) and
     `noise` (B,H,D) may be given explicitly (parity tests); `noise` is multiplied by the mask either
     way. `t_dtype` is the dtype t is cast to before it is used (bfloat16 replicates the reference
-    under DeepSpeed, whose t and t·1000 are bf16-rounded). rng draws t, noise and attention dropout
+    under DeepSpeed, whose t and t·1000 are bf16-rounded); t ~ Beta(t_alpha, t_beta) clipped to
+    [t_min, t_max] when drawn (the reference: Beta(2, 2)). rng draws t, noise and attention dropout
     (`deterministic=False`); it may be None only when none of those is needed.
     aux: t (B,), noise (B,H,D), pred_velocity (B,H·D) fp32, target_velocity (B,H·D).
     """
@@ -108,7 +112,9 @@ def flow_matching_loss(
 
     m = action_mask.astype(jnp.float32)
     a = actions.astype(jnp.float32)
-    t = sample_time(k_t, b, t_min=t_min, t_max=t_max) if t is None else jnp.asarray(t, jnp.float32)
+    if t is None:
+        t = sample_time(k_t, b, t_min=t_min, t_max=t_max, alpha=t_alpha, beta=t_beta)
+    t = jnp.asarray(t, jnp.float32)
     t = t.astype(t_dtype)
     eps = sample_noise(k_noise, actions.shape) if noise is None else jnp.asarray(noise, jnp.float32)
     eps = eps * m

@@ -52,6 +52,7 @@ def one_of(choices: Iterable | Callable[[], Iterable]) -> Check:
 
 POSITIVE_INT = Check(lambda v: is_int(v) and v >= 1, "a positive int")
 PROBABILITY = Check(lambda v: is_real(v) and 0.0 <= v < 1.0, "a probability in [0, 1)")
+POSITIVE_REAL = Check(lambda v: is_real(v) and v > 0, "a positive number")
 BOOL = Check(lambda v: isinstance(v, bool), "True or False")
 NUMBER = Check(is_real, "a finite number")
 STRING = Check(lambda v: isinstance(v, str), "a string")
