@@ -64,6 +64,8 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.eval_execute_steps = 8
     c.eval_max_steps = 0  # 0: the task's own limit
     c.eval_image_size = 64
+    c.holdout_every = 0  # > 0: every N steps, sampled chunks' MSE on held-out demos to TensorBoard
+    c.holdout_samples = 256  # held-out windows measured (fixed, spread over the held-out episodes)
     c.data = ml_collections.ConfigDict()
     c.data.source = "synthetic"  # 'synthetic' | 'lerobot'
     c.data.config_path = ""  # the reference's dataset YAML (source 'lerobot')
@@ -81,4 +83,5 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.data.strict_prompts = (
         False  # True: a task_index without a task fails (reference: empty prompt)
     )
+    c.data.holdout_episodes = 0  # the last N episodes of each dataset: not trained on, held out
     return c

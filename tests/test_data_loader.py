@@ -245,6 +245,55 @@ def test_training_loader_feeds_jax_arrays(source, tmp_path):
     np.testing.assert_array_equal(tl.batch(0)["index"], first["index"])  # single-process order
 
 
+def test_held_out_episodes_never_reach_training_batches(source, tmp_path):
+    """holdout_episodes=1: the last episode of each dataset (a: episode 2, "task 2"; b: episode 1,
+    "task 11") forms the held-out source; no training window, batch or epoch shows it; the norm
+    stats still cover every episode."""
+    import types
+
+    import ml_collections
+
+    from evojax.data.loader import make_training_loader
+
+    stats = compute_norm_stats(source.cfg, progress=False)
+    kw = dict(horizon=4, image_size=16, holdout_episodes=1)
+    train = SampleSource(source.cfg, stats, split="train", **kw)
+    held = SampleSource(source.cfg, stats, split="holdout", **kw)
+    eps = lambda src: sorted((str(src.datasets[e.ds][0].path), e.ep.index) for e in src.episodes)
+    a, b = (str(spec.path) for spec, _ in source.datasets)
+    assert eps(held) == sorted([(a, 2), (b, 1)]) and eps(train) == sorted([(a, 0), (a, 1), (b, 0)])
+    assert len(train) + len(held) == len(source)
+    seen = {str(p) for batch in _take(iter(Loader(train, 4, seed=0)), 6) for p in batch["prompt"]}
+    assert seen == {"task 0", "task 1", "task 10"}  # 1.5 epochs of the 16 training windows
+    assert {held[k]["prompt"] for k in range(len(held))} == {"task 2", "task 11"}
+
+    _write_dataset_yaml(source, tmp_path / "data.yaml")
+    data = {"source": "lerobot", "config_path": str(tmp_path / "data.yaml"), "num_views": 3}
+    data.update(seq_len=48, num_workers=0, holdout_episodes=1)
+    c = ml_collections.ConfigDict({"batch_size": 4, "seed": 0, "workdir": "", "data": data})
+    ns = types.SimpleNamespace
+    model_cfg = ns(backbone=ns(vision=ns(image_size=16, tokens_per_image=4)), expert=ns(horizon=4))
+    tl = make_training_loader(c, model_cfg)
+    assert eps(tl.loader.source) == eps(train) and eps(tl.holdout) == eps(held)
+    assert json.dumps(tl.norm_stats, default=np.ndarray.tolist) == json.dumps(
+        stats, default=np.ndarray.tolist
+    )
+    # each episode's state is constant and its own: no training batch holds a held-out one
+    held_states = {
+        (float(w["state"][0]), int(w["embodiment_id"]))
+        for w in (tl.holdout[k] for k in range(len(tl.holdout)))
+    }
+    batches = [next(tl) for _ in range(6)]
+    trained = {
+        (float(s[0]), int(e)) for b in batches for s, e in zip(b["state"], b["embodiment_id"])
+    }
+    assert len(held_states) == 2 and len(trained) == 3 and not trained & held_states
+    batch, ok = tl.holdout_batch([0, len(tl.holdout) - 1])
+    assert ok.all() and batch["input_ids"].shape == (2, 48) and "prompt" not in batch
+    with pytest.raises(ValueError, match="holdout_episodes=2 holds out all of its 2 episodes"):
+        SampleSource(source.cfg, stats, split="train", **dict(kw, holdout_episodes=2))
+
+
 _BAD_VIDEO_WITH_WORKERS = """
 import sys
 from pathlib import Path

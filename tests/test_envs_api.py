@@ -103,6 +103,10 @@ def test_generate_roundtrip(tmp_path):
     assert np.abs(cols["action"]).max() <= 1.0
     img = ds.frame(ep, "observation.images.external", 0, 0.0, FrameDecoder())
     assert img.shape == (16, 16, 3) and img.std() > 5
+    # the per-frame stage column, its feature naming the task's stages
+    assert ds.features["stage"] == {"dtype": "int64", "shape": [1], "names": ["reach", "press"]}
+    stage = ds.read_episode_columns(ep, ["stage"])["stage"]
+    assert stage.dtype == np.int64 and stage.shape == (ep.length,) and stage[-1] == 1
 
 
 def test_generate_parquet_images_match_the_videos(tmp_path):
@@ -184,6 +188,7 @@ def test_collect_frames_match_per_episode_rendering(collected):
                     "task": env.instructions[int(final.params["instruction"][b])],
                     "observation.state": np.asarray(traj["state"][:n, b], np.float32),
                     "action": np.asarray(traj["action"][:n, b], np.float32),
+                    "stage": np.asarray(traj["stage"][:n, b], np.int64),
                     **{VIEW_KEYS[cam]: frames[:, v] for v, cam in enumerate(env.cameras)},
                 }
             )
@@ -194,6 +199,19 @@ def test_collect_frames_match_per_episode_rendering(collected):
         for k in list(ref)[1:]:
             assert got[k].dtype == ref[k].dtype and got[k].shape == ref[k].shape, k
             np.testing.assert_array_equal(got[k], ref[k], err_msg=k)
+
+
+def test_collected_stage_labels_follow_the_episode(collected):
+    """The stage column of an expert episode: the stage being worked on (the one after the last
+    reached), non-decreasing, from the first stage at the start to the last (success, pressing
+    the button) at the end."""
+    env, eps, _ = collected
+    last = len(env.task.stage_names) - 1
+    for ep in eps:
+        s = ep["stage"]
+        assert s.dtype == np.int64 and s.shape == (len(ep["action"]),)
+        assert s[0] == 0 and s[-1] == last and np.all(np.diff(s) >= 0), s.tolist()
+        assert set(s.tolist()) == set(range(last + 1))
 
 
 def test_collect_compiles_the_renderer_once(collected):

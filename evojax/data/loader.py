@@ -219,11 +219,19 @@ class TrainingLoader:
 
     `batch(i)` = the i-th batch of the single-process order (for shape/cost probing; with workers
     the iterated order interleaves workers). `norm_stats` and `bad_episodes` are exposed for
-    checkpoints/logs.
+    checkpoints/logs; `holdout` is the SampleSource of the held-out episodes (None without any) and
+    `holdout_batch(ks)` the model-ready batch of its windows ks.
     """
 
-    def __init__(self, loader: Loader, norm_stats: dict, prompt_builder):
+    def __init__(
+        self,
+        loader: Loader,
+        norm_stats: dict,
+        prompt_builder,
+        holdout: SampleSource | None = None,
+    ):
         self.loader, self.norm_stats, self.prompt_builder = loader, norm_stats, prompt_builder
+        self.holdout = holdout
         self._it: LoaderIterator | None = None
 
     @property
@@ -254,6 +262,18 @@ class TrainingLoader:
                 samples.append(s)
         return tokenize_batch(collate(samples), self.prompt_builder)
 
+    def holdout_batch(self, ks: Sequence[int]) -> tuple[dict, np.ndarray]:
+        """(batch, ok (len(ks),) bool): windows ks of the held-out source, batched and tokenized as
+        training batches are. A window whose frames fail to read (skip_bad_episodes) repeats
+        another row and has ok False."""
+        samples = [self.holdout[int(k)] for k in ks]
+        ok = np.asarray([s is not None for s in samples], bool)
+        if not ok.any():
+            raise ValueError(f"no held-out window of {list(ks)} could be read")
+        fill = samples[int(np.argmax(ok))]
+        batch = collate([s if s is not None else fill for s in samples])
+        return tokenize_batch(batch, self.prompt_builder), ok
+
     @property
     def bad_episodes(self):
         return self.loader.bad_episodes
@@ -268,9 +288,11 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
 
     Reads config.data.{config_path, num_views, seq_len, num_workers} and optionally
     config.data.{norm_stats_path, num_threads, prefetch, skip_bad_episodes, image_size, shuffle,
-    cache_frames, allow_missing_cameras, strict_prompts};
+    cache_frames, allow_missing_cameras, strict_prompts, holdout_episodes};
     config.batch_size is global (split over jax processes), config.seed seeds the shuffle. Without
-    norm_stats_path the stats are computed from parquet and written to <workdir>/norm_stats.json.
+    norm_stats_path the stats are computed from parquet and written to <workdir>/norm_stats.json
+    (over every episode, held-out ones included). With holdout_episodes = N the last N episodes of
+    each dataset are left out of the training samples and form `TrainingLoader.holdout`.
     """
     d = config.data
     get = lambda k, default: d.get(k, default) if hasattr(d, "get") else getattr(d, k, default)
@@ -291,16 +313,18 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
         if workdir and jax.process_index() == 0:
             save_norm_stats(os.path.join(workdir, "norm_stats.json"), stats)
     vis = model_cfg.backbone.vision
-    source = SampleSource(
-        cfg,
-        stats,
+    holdout_episodes = int(get("holdout_episodes", 0))
+    source_args = dict(
         horizon=model_cfg.expert.horizon,
         image_size=get("image_size", vis.image_size),
         skip_bad_episodes=bool(get("skip_bad_episodes", False)),
         cache_frames=bool(get("cache_frames", False)),
         allow_missing_cameras=allow_missing,
         strict_prompts=bool(get("strict_prompts", False)),
+        holdout_episodes=holdout_episodes,
     )
+    source = SampleSource(cfg, stats, split="train", **source_args)
+    holdout = SampleSource(cfg, stats, split="holdout", **source_args) if holdout_episodes else None
     if source.bad_episodes:
         log.warning(
             "skip_bad_episodes: left out %d bad episodes: %s",
@@ -308,6 +332,8 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
             "; ".join(err for _, _, err in source.bad_episodes[:5]),
         )
     log.info("lerobot data: %d samples from %d episodes", len(source), len(source.episodes))
+    if holdout is not None:
+        log.info("held out: %d samples from %d episodes", len(holdout), len(holdout.episodes))
     shard_index, shard_count = host_shard()
     if config.batch_size % shard_count:
         raise ValueError(
@@ -326,4 +352,4 @@ def make_training_loader(config, model_cfg) -> TrainingLoader:
         prefetch=int(get("prefetch", 4)),
         prompt_builder=builder,
     )
-    return TrainingLoader(loader, stats, builder)
+    return TrainingLoader(loader, stats, builder, holdout)

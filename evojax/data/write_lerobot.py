@@ -1,10 +1,12 @@
 """Write LeRobot datasets (v3.0, and v2.1 for tests) from numpy episodes,
 with pyarrow and PyAV only.
 
-An episode is a dict: "task" (str), "observation.state" float (N, Ds), "action" float (N, Da), and
-one uint8 (N, H, W, 3) array per camera key ("observation.images.<name>"). Camera keys listed in
-`video_keys` are encoded to mp4; the others are stored in the data parquet as PNG bytes
-(the HF `Image` struct {bytes, path}), as LeRobot does for `dtype: image` features.
+An episode is a dict: "task" (str), "observation.state" float (N, Ds), "action" float (N, Da),
+one uint8 (N, H, W, 3) array per camera key ("observation.images.<name>"), and any other per-frame
+low-dim columns as numeric (N,) or (N, D) arrays (e.g. "stage" int64 (N,): stored as int64, float32
+or bool columns, info.json names from `feature_names`). Camera keys listed in `video_keys` are
+encoded to mp4; the others are stored in the data parquet as PNG bytes (the HF `Image` struct
+{bytes, path}), as LeRobot does for `dtype: image` features.
 
 v3.0 layout (lerobot `datasets/utils.py`, `dataset_metadata.py`, `dataset_writer.py`):
   meta/info.json, meta/stats.json, meta/tasks.parquet (index "task", column task_index),
@@ -42,14 +44,32 @@ _CODEC_NAMES = {"libx264": "h264", "libsvtav1": "av1", "libaom-av1": "av1", "mpe
 INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 
+def _lowdim_keys(ep: dict) -> list[str]:
+    """Extra per-frame columns: the keys besides task/state/action holding (N,) or (N, D) arrays."""
+    return [k for k in ep if k not in ("task", STATE_KEY, ACTION_KEY) and np.ndim(ep[k]) in (1, 2)]
+
+
 def _camera_keys(ep: dict) -> list[str]:
-    return [k for k in ep if k not in ("task", STATE_KEY, ACTION_KEY)]
+    extra = set(_lowdim_keys(ep))
+    return [k for k in ep if k not in ("task", STATE_KEY, ACTION_KEY) and k not in extra]
 
 
-def _check_episodes(episodes: Sequence[dict]) -> tuple[list[str], dict[str, tuple]]:
+def _column_dtype(a: np.ndarray) -> str:
+    """The info.json dtype an extra column of `a`'s values is stored as."""
+    if a.dtype == np.bool_:
+        return "bool"
+    if np.issubdtype(a.dtype, np.integer):
+        return "int64"
+    if np.issubdtype(a.dtype, np.floating):
+        return "float32"
+    raise TypeError(a.dtype)
+
+
+def _check_episodes(episodes: Sequence[dict]) -> tuple[list[str], list[str], dict[str, tuple]]:
+    """-> (camera keys, extra low-dim keys, per-frame shape of every array key)."""
     if not episodes:
         raise ValueError("episodes: expected at least one episode")
-    cams = _camera_keys(episodes[0])
+    cams, extras = _camera_keys(episodes[0]), _lowdim_keys(episodes[0])
     shapes: dict[str, tuple] = {}
     for e, ep in enumerate(episodes):
         if not isinstance(ep.get("task"), str) or not ep["task"].strip():
@@ -58,10 +78,19 @@ def _check_episodes(episodes: Sequence[dict]) -> tuple[list[str], dict[str, tupl
             raise ValueError(
                 f"episode {e}: camera keys {_camera_keys(ep)} differ from episode 0's {cams}"
             )
+        if _lowdim_keys(ep) != extras:
+            raise ValueError(
+                f"episode {e}: low-dim keys {_lowdim_keys(ep)} differ from episode 0's {extras}"
+            )
         n = None
-        for k in (STATE_KEY, ACTION_KEY, *cams):
+        for k in (STATE_KEY, ACTION_KEY, *cams, *extras):
             a = np.asarray(ep[k])
-            want_ndim = 2 if k in (STATE_KEY, ACTION_KEY) else 4
+            if k in extras:
+                if a.dtype.kind not in "biuf":
+                    raise ValueError(f"episode {e}: {k} has dtype {a.dtype}, expected numbers")
+                want_ndim = a.ndim
+            else:
+                want_ndim = 2 if k in (STATE_KEY, ACTION_KEY) else 4
             if a.ndim != want_ndim or (
                 want_ndim == 4 and (a.shape[-1] != 3 or a.dtype != np.uint8)
             ):
@@ -72,10 +101,24 @@ def _check_episodes(episodes: Sequence[dict]) -> tuple[list[str], dict[str, tupl
             shapes.setdefault(k, a.shape[1:])
             if a.shape[1:] != shapes[k]:
                 raise ValueError(f"episode {e}: {k} shape {a.shape[1:]} differs from {shapes[k]}")
-    return cams, shapes
+    for k in extras:
+        kinds = {_column_dtype(np.asarray(ep[k])) for ep in episodes}
+        if len(kinds) > 1:
+            raise ValueError(f"{k}: episodes hold {sorted(kinds)} values, expected one kind")
+    return cams, extras, shapes
 
 
-def _features(shapes: dict, video_keys: Sequence[str], fps: int, codec: str) -> dict:
+def _features(
+    shapes: dict,
+    video_keys: Sequence[str],
+    fps: int,
+    codec: str,
+    extras: dict[str, str] | None = None,
+    feature_names: dict | None = None,
+) -> dict:
+    """info.json features; extras maps each extra low-dim key to its stored dtype, feature_names
+    gives their `names` (default: None for an (N,) column, '<key>_<i>' for an (N, D) one)."""
+    extras, feature_names = extras or {}, feature_names or {}
     feats = {}
     for k in (STATE_KEY, ACTION_KEY):
         d = int(shapes[k][0])
@@ -84,8 +127,14 @@ def _features(shapes: dict, video_keys: Sequence[str], fps: int, codec: str) -> 
             "shape": [d],
             "names": [f"{k.split('.')[-1]}_{i}" for i in range(d)],
         }
+    for k, dtype in extras.items():
+        d = int(shapes[k][0]) if shapes[k] else 1
+        names = feature_names.get(k)
+        if names is None:
+            names = [f"{k}_{i}" for i in range(d)] if shapes[k] else None
+        feats[k] = {"dtype": dtype, "shape": [d], "names": None if names is None else list(names)}
     for k, shp in shapes.items():
-        if k in (STATE_KEY, ACTION_KEY):
+        if k in (STATE_KEY, ACTION_KEY) or k in extras:
             continue
         h, w, c = (int(s) for s in shp)
         f = {
@@ -140,12 +189,16 @@ def _data_table(
     fps: int,
     image_keys: Sequence[str],
     shapes: dict,
+    extras: dict[str, str] | None = None,
 ) -> pa.Table:
     cols: dict[str, pa.Array] = {}
     for k in (STATE_KEY, ACTION_KEY):
         d = int(shapes[k][0])
         flat = np.concatenate([np.asarray(ep[k], np.float32).reshape(-1) for _, ep in episodes])
         cols[k] = pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float32()), d)
+    for k, dtype in (extras or {}).items():
+        flat = pa.array(np.concatenate([np.asarray(ep[k], dtype).ravel() for _, ep in episodes]))
+        cols[k] = pa.FixedSizeListArray.from_arrays(flat, shapes[k][0]) if shapes[k] else flat
     for k in image_keys:
         cols[k] = pa.array(_pngs([img for _, ep in episodes for img in ep[k]]), _IMAGE_TYPE)
     n = [len(ep[STATE_KEY]) for _, ep in episodes]
@@ -241,14 +294,17 @@ def write_lerobot_v30(
     codec: str = "libx264",
     gop: int = 2,
     crf: int = 18,
+    feature_names: dict | None = None,
 ) -> Path:
     """Write a LeRobot v3.0 dataset; `episodes_per_file` episodes share each data parquet and mp4.
 
     `video_keys` (default: every camera key) are mp4 videos; other camera keys are parquet images.
+    `feature_names` {key: names}: the info.json `names` of extra low-dim columns.
     Returns the dataset root.
     """
     root = Path(root)
-    cams, shapes = _check_episodes(episodes)
+    cams, extras, shapes = _check_episodes(episodes)
+    extras = {k: _column_dtype(np.asarray(episodes[0][k])) for k in extras}
     video_keys = list(cams if video_keys is None else video_keys)
     image_keys = [k for k in cams if k not in video_keys]
     tasks = _tasks(episodes)
@@ -261,7 +317,7 @@ def write_lerobot_v30(
     for file_index, group in enumerate(groups):
         loc = {"chunk_index": 0, "file_index": file_index}
         table = _data_table(
-            [(e, episodes[e]) for e in group], tasks, frame, fps, image_keys, shapes
+            [(e, episodes[e]) for e in group], tasks, frame, fps, image_keys, shapes, extras
         )
         path = root / V30_DATA_PATH.format(**loc)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -328,7 +384,7 @@ def write_lerobot_v30(
             "splits": {"train": f"0:{len(episodes)}"},
             "data_path": V30_DATA_PATH,
             "video_path": V30_VIDEO_PATH if video_keys else None,
-            "features": _features(shapes, video_keys, fps, codec),
+            "features": _features(shapes, video_keys, fps, codec, extras, feature_names),
         },
     )
     return root
@@ -344,11 +400,13 @@ def write_lerobot_v21(
     codec: str = "libx264",
     gop: int = 2,
     crf: int = 18,
+    feature_names: dict | None = None,
 ) -> Path:
-    """Write a LeRobot v2.1 dataset (one parquet and one mp4 per camera per episode).
-    Returns the root."""
+    """Write a LeRobot v2.1 dataset (one parquet and one mp4 per camera per episode);
+    `feature_names` as for `write_lerobot_v30`. Returns the root."""
     root = Path(root)
-    cams, shapes = _check_episodes(episodes)
+    cams, extras, shapes = _check_episodes(episodes)
+    extras = {k: _column_dtype(np.asarray(episodes[0][k])) for k in extras}
     video_keys = list(cams if video_keys is None else video_keys)
     image_keys = [k for k in cams if k not in video_keys]
     tasks = _tasks(episodes)
@@ -356,7 +414,7 @@ def write_lerobot_v21(
     ep_lines, stat_lines = [], []
     for e, ep in enumerate(episodes):
         loc = {"episode_chunk": 0, "episode_index": e}
-        table = _data_table([(e, ep)], tasks, frame, fps, image_keys, shapes)
+        table = _data_table([(e, ep)], tasks, frame, fps, image_keys, shapes, extras)
         path = root / V21_DATA_PATH.format(**loc)
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(table, path)
@@ -397,7 +455,7 @@ def write_lerobot_v21(
             "splits": {"train": f"0:{len(episodes)}"},
             "data_path": V21_DATA_PATH,
             "video_path": V21_VIDEO_PATH if video_keys else None,
-            "features": _features(shapes, video_keys, fps, codec),
+            "features": _features(shapes, video_keys, fps, codec, extras, feature_names),
         },
     )
     return root

@@ -26,6 +26,7 @@ from mujoco import mjx
 
 from evojax.envs import render as rd
 from evojax.envs import scene as sc
+from evojax.envs import stages
 from evojax.envs.control import (
     ACTION_SCALE,
     N_LATCH,
@@ -449,7 +450,9 @@ def rollout_expert(
     from near-miss states.
     Returns (final State batch, success_any (B,) bool, first success step (B,), trajectory or
     None), where the trajectory holds 'state' (T, B, env.state_dim), 'action' (T, B,
-    env.action_dim) and 'data' leaves needed for rendering.
+    env.action_dim), 'stage' (T, B) int32 (`stages.current_stage` of the task's stage flags, success
+    last, ORed over the episode up to and including each recorded state: an index into
+    `env.task.stage_names`), 'success' (T, B) and the 'data' leaves needed for rendering.
     """
     steps = steps or env.max_steps
     if not action_noise >= 0.0:
@@ -468,9 +471,14 @@ def _rollout_fn(env, batch_size, steps, policy, record):
         k0, k1 = jax.random.split(rng)
         s = jax.vmap(env.reset)(jax.random.split(k0, batch_size))
         c = jax.vmap(lambda _: env.expert_init())(jnp.arange(batch_size))
+        task = env.task
+        start = jax.vmap(lambda d, p: task.stage_start(env, d, p))(s.data, s.params)
+        flags = jax.vmap(
+            lambda d, p, st, ok: jnp.concatenate([task.stage_flags(env, d, p, st), ok[None]])
+        )
 
         def body(carry, k):
-            s, c, ok, first = carry
+            s, c, ok, first, reached = carry
             ka, kr, kn = jax.random.split(k, 3)
             a, c = jax.vmap(pol)(s, c, jax.random.split(ka, batch_size))
             a = jnp.where(
@@ -482,9 +490,11 @@ def _rollout_fn(env, batch_size, steps, policy, record):
             ) * jax.random.normal(kn, a.shape)
             out = None
             if record:
+                reached = reached | flags(s.data, s.params, start, s.info["success"])
                 out = {
                     "state": jax.vmap(env.state_vector)(s.data, s.params),
                     "action": a,
+                    "stage": stages.current_stage(reached),
                     "geom_xpos": s.data.geom_xpos,
                     "geom_xmat": s.data.geom_xmat,
                     "cam_xpos": s.data.cam_xpos,
@@ -494,10 +504,16 @@ def _rollout_fn(env, batch_size, steps, policy, record):
             s = jax.vmap(env.step)(s, executed)
             newly = s.info["success"] & ~ok
             first = jnp.where(newly, s.t, first)
-            return (s, c, ok | s.info["success"], first), out
+            return (s, c, ok | s.info["success"], first, reached), out
 
-        init = (s, c, jnp.zeros((batch_size,), bool), jnp.full((batch_size,), -1, jnp.int32))
-        (s, c, ok, first), traj = jax.lax.scan(body, init, jax.random.split(k1, steps))
+        init = (
+            s,
+            c,
+            jnp.zeros((batch_size,), bool),
+            jnp.full((batch_size,), -1, jnp.int32),
+            jnp.zeros((batch_size, len(task.stage_names)), bool),
+        )
+        (s, c, ok, first, _), traj = jax.lax.scan(body, init, jax.random.split(k1, steps))
         return s, ok, first, traj
 
     return run

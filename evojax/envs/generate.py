@@ -8,7 +8,9 @@ successful episodes are kept (truncated at the first success step), frames rende
 renderer. Writes `OUT/<task>/` (one LeRobot v3.0 dataset per task; features observation.state (4,),
 action (4,) -- (5,) and (5,) with `--yaw`: action [dx, dy, dz, dyaw, grip], state [hand xyz, yaw,
 opening] --, observation.images.{external,wrist} mp4, or PNG cells in the parquet with
-`--image-storage parquet`) and `OUT/dataset.yaml`. Deterministic given the seed.
+`--image-storage parquet`, and `stage` int64 per frame: the index into the task's stage names, which
+info.json's feature lists, of the stage the episode is working on, see `rollout_expert`) and
+`OUT/dataset.yaml`. Deterministic given the seed.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import yaml
 
 from evojax import envs
 from evojax.cli import name_list
+from evojax.data.lerobot import STAGE_KEY
 from evojax.data.write_lerobot import write_lerobot_v30
 from evojax.envs.control import CONTROL_HZ
 from evojax.envs.core import rollout_expert
@@ -103,7 +106,7 @@ def collect(
         if len(keep) == 0:
             continue
         instr_ids = np.asarray(final.params["instruction"])
-        traj_np = {k: np.asarray(v) for k, v in traj.items() if k in ("state", "action")}
+        traj_np = {k: np.asarray(v) for k, v in traj.items() if k in ("state", "action", "stage")}
         # frames 0..n-1 of each kept env: the observation before each action;
         # success after action n-1
         lengths = first[keep].astype(np.int64)
@@ -121,6 +124,7 @@ def collect(
                 "task": instr,
                 "observation.state": traj_np["state"][:n, b].astype(np.float32),
                 "action": traj_np["action"][:n, b].astype(np.float32),
+                STAGE_KEY: traj_np["stage"][:n, b].astype(np.int64),
             }
             for v, cam in enumerate(env.cameras):
                 ep[VIEW_KEYS[cam]] = frames[s : s + n, v]
@@ -196,6 +200,7 @@ def generate(
             episodes_per_file=max(1, min(len(eps), 50)),
             robot_type=EMBODIMENT,
             video_keys=None if image_storage == "video" else [],
+            feature_names={STAGE_KEY: list(env.task.stage_names)},
         )
         dirs[name] = d
         stats[name] = (len(eps), succ, attempts)

@@ -46,6 +46,14 @@ def pick_place_flags(env, data, obj, obj0, goal_xy, goal_radius) -> jnp.ndarray:
     return jnp.stack([reach, grasp, lift, carry])
 
 
+def current_stage(reached) -> jnp.ndarray:
+    """(...,) int32 from reached (..., S) bool, the stages reached so far: the index of the stage
+    being worked on, the one after the last stage reached (0 when none is), clipped to S - 1."""
+    n = reached.shape[-1]
+    after_last = jnp.where(reached.any(-1), n - jnp.argmax(reached[..., ::-1], axis=-1), 0)
+    return jnp.minimum(after_last, n - 1).astype(jnp.int32)
+
+
 def summarize(names, reached, success) -> dict:
     """Per-stage counts of a batch of episodes (host numpy arrays).
 
