@@ -61,14 +61,16 @@ def _default_config(argv):
 
 
 def _parse_flags(argv):
-    """absl's flag parsing; overrides of keys the config lacks exit with one line per such key."""
+    """absl's flag parsing. When it fails (a key the config lacks, a value of the wrong type), every
+    problem of the command line is listed, one line each (unknown keys, wrong types, bad values),
+    and train.py exits 2."""
     try:
         return flags.FLAGS(argv)
-    except (AttributeError, KeyError) as err:
-        from evojax.training.config_check import override_problems
+    except (flags.Error, AttributeError, KeyError, ValueError, TypeError, OSError) as err:
+        from evojax.training.config_check import command_line_problems
 
         config = _default_config(argv)
-        problems = override_problems(config, argv) if config is not None else []
+        problems = command_line_problems(config, argv) if config is not None else []
         _exit_invalid(problems or [str(err)])
 
 
@@ -91,7 +93,11 @@ def main(_):
         sys.exit(f"distributed: {e}")
     from evojax.training.trainer import Trainer
 
-    summary = Trainer(_CONFIG.value).run()
+    try:
+        trainer = Trainer(_CONFIG.value)
+    except KeyboardInterrupt:  # Ctrl-C before training started: nothing to save
+        sys.exit(130)
+    summary = trainer.run()  # SIGINT / SIGTERM: a checkpoint, then exit 130 / 143
     if is_primary():
         loss = summary["final_loss"]
         print(

@@ -31,6 +31,7 @@ import dataclasses
 import glob
 import json
 import os
+import secrets
 import shutil
 import tempfile
 import typing
@@ -183,6 +184,18 @@ def _optional_json(directory: str, name: str, kind: type = dict):
 # ------------------------------------------------------------------------------------ writing
 
 
+def _new_directory(parent: str, prefix: str) -> str:
+    """A new directory parent/prefix<random> created with mode 0777 less the umask, as any
+    directory the user makes (tempfile.mkdtemp's is 0700, which other users could not read)."""
+    while True:
+        path = os.path.join(parent, prefix + secrets.token_hex(4))
+        try:
+            os.mkdir(path)
+            return path
+        except FileExistsError:
+            continue
+
+
 def replace_directory(path: str, write: Callable[[str], Any]) -> str:
     """Directory `path` replaced atomically: `write(tmp)` fills a new directory beside it, which is
     then renamed into place, so a process killed meanwhile leaves the previous complete directory
@@ -193,7 +206,7 @@ def replace_directory(path: str, write: Callable[[str], Any]) -> str:
     for kind in ("tmp", "old"):
         for stale in glob.glob(os.path.join(parent, f".{glob.escape(name)}.{kind}-*")):
             shutil.rmtree(stale, ignore_errors=True)
-    tmp = tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=parent)
+    tmp = _new_directory(parent, f".{name}.tmp-")  # renamed to `path`: the umask's mode, not 0700
     old = None
     try:
         write(tmp)

@@ -287,3 +287,19 @@ def test_small_replicated_shards_are_saved_whole(tmp_path, monkeypatch):
         assert len(cuts) >= 4
     finally:
         CK.register_array_handler()
+
+
+def test_a_replaced_directory_gets_the_umask_mode(tmp_path):
+    """final/ (and every directory save_checkpoint writes) is readable as the umask allows, not the
+    0700 of a temporary directory."""
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        CK.replace_directory(str(tmp_path / "final"), lambda d: os.mkdir(os.path.join(d, "params")))
+        os.umask(0o027)
+        CK.replace_directory(str(tmp_path / "other"), lambda d: None)
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(os.stat(tmp_path / "final").st_mode) == 0o755
+    assert stat.S_IMODE(os.stat(tmp_path / "other").st_mode) == 0o750

@@ -76,6 +76,8 @@ def test_the_shipped_configs_are_valid():
         ("augment.huee", 0.1, "config.augment.huee: unknown key (config.augment has: brightness"),
         ("data.source", "hdf5", "config.data.source: expected one of ('synthetic', 'lerobot')"),
         ("data.num_workers", -1, "config.data.num_workers: expected an int >= 0"),
+        ("data.holdout_episodes", -1, "config.data.holdout_episodes: expected an int >= 0"),
+        ("holdout_every", -1, "config.holdout_every: expected an int >= 0 (0: no held-out"),
         ("distributed", "yes", "config.distributed: expected one of ('auto', 'on', 'off')"),
         (
             "distributed_heartbeat_timeout_s",
@@ -106,6 +108,29 @@ def test_lerobot_source_needs_an_existing_dataset_yaml(tmp_path):
     c.data.config_path, c.data.norm_stats_path = __file__, str(tmp_path / "stats.json")
     missing = str(tmp_path / "stats.json")
     assert config_problems(c) == [f"config.data.norm_stats_path: no such file {missing!r}"]
+
+
+def test_holdout_every_needs_held_out_episodes_of_lerobot_data(tmp_path):
+    c = base()
+    c.holdout_every = 10
+    assert config_problems(c) == [
+        "config.holdout_every: 10 measures held-out episodes, but config.data.holdout_episodes "
+        "is 0: set it > 0 (the last N episodes of each dataset are held out) or "
+        "config.holdout_every=0"
+    ]
+    c.data.holdout_episodes, c.holdout_samples = 2, 0
+    assert config_problems(c) == [
+        "config.holdout_samples: expected a positive int, got 0",
+        "config.data.holdout_episodes: needs data.source='lerobot' (episodes to hold out)",
+    ]
+    c.data.source, c.data.config_path, c.holdout_samples = "lerobot", __file__, 8
+    assert config_problems(c) == []
+    from evojax.training.trainer import Trainer
+
+    c.data.holdout_episodes, c.workdir = 0, str(tmp_path / "wd")
+    with pytest.raises(ConfigProblems, match="config.data.holdout_episodes is 0"):
+        Trainer(c)  # at startup, before anything is built
+    assert not (tmp_path / "wd").exists()
 
 
 def test_all_problems_are_reported_together_and_resume_excludes_overwrite():
@@ -199,6 +224,8 @@ def test_the_model_section_keeps_its_keys_and_defaults():
         num_inference_steps=50,
         sampler_unroll=1,
         t_dtype="float32",
+        time_alpha=2.0,
+        time_beta=2.0,
         vit_pixels_bf16=True,
         image_size=0,
         drop_path_rate=0.1,
@@ -231,8 +258,8 @@ def test_unknown_and_mistyped_model_keys_are_named():
         "config.model.dropuot: unknown key (config.model has: action_head, attention_impl, "
         "drop_path_rate, dropout, dtype, film_mode, horizon, image_size, mask_mode, "
         "num_categories, num_inference_steps, param_dtype, per_action_dim, preset, remat, "
-        "sampler_unroll, scan_layers, state_dim, t_dtype, use_context_mask, use_depth, "
-        "vit_pixels_bf16)",
+        "sampler_unroll, scan_layers, state_dim, t_dtype, time_alpha, time_beta, use_context_mask, "
+        "use_depth, vit_pixels_bf16)",
         "config.model.use_depth: expected True or False, got 1",
         "config.model.num_inference_steps: expected a positive int, got 2.5",
     ]
@@ -265,3 +292,44 @@ def test_the_augment_section_reaches_the_trainers_augmentation():
     assert (got.hue, got.scale, got.brightness) == (0.5, (0.8, 1.0), 0.3)
     del c["augment"]
     assert trainers(c) == AugmentConfig()
+
+
+def test_command_line_problems_lists_unknown_keys_wrong_types_and_bad_values_together():
+    from evojax.training.config_check import command_line_problems
+
+    c = base()
+    argv = [
+        "train.py",
+        "--config=x.py",
+        "--config.batch_size=abc",
+        "--config.no_such_key=1",
+        "--config.lr",
+        "-1",
+        "--config.use_augmentation=maybe",
+        "--config.mesh_shape=(1,1,1)",
+        "--config.model.dtype=float8",
+    ]
+    problems = command_line_problems(c, argv)
+    assert [p.split(":")[0] for p in problems] == [
+        "config.no_such_key",
+        "config.batch_size",
+        "config.use_augmentation",
+        "config.lr",
+        "config.model.dtype",
+    ], problems
+    assert problems[1] == "config.batch_size: expected an int, got 'abc'"
+    assert problems[2] == "config.use_augmentation: expected true or false, got 'maybe'"
+    assert c.lr == 1e-5 and c.batch_size == 16  # the caller's config is left as it was
+    assert command_line_problems(c, ["train.py", "--config.batch_size=8"]) == []
+
+
+def test_train_py_reports_a_wrong_type_with_the_other_problems_and_exits_2():
+    r = _train("--config.batch_size=abc", "--config.no_such_key=1", "--config.lr=-1")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr[-2000:]
+    lines = r.stderr.strip().splitlines()
+    assert lines[0] == "invalid training config:", r.stderr[-2000:]
+    assert [ln.split(":")[0].strip() for ln in lines[1:]] == [
+        "config.no_such_key",
+        "config.batch_size",
+        "config.lr",
+    ], r.stderr[-2000:]

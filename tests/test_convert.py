@@ -743,3 +743,23 @@ def test_non_finite_tensor_fails_and_dtype_outlier_warns(dirs, tmp_path, capsys)
     assert cli([src, str(tmp_path / "f16out"), "--config", base]) == 0
     err = capsys.readouterr().err
     assert "warning:" in err and f"{half} (float16)" in err and "not float32" in err, err
+
+
+def test_shard_index_naming_files_outside_the_checkpoint_is_refused(tmp_path):
+    """weight_map names are read relative to the index's directory: '../' or an absolute path is
+    refused before any file is opened; a shard that is a symlink (the Hugging Face cache's blobs)
+    is read."""
+    from safetensors.numpy import save_file
+
+    blobs, ck = tmp_path / "blobs", tmp_path / "snapshots" / "rev"
+    blobs.mkdir()
+    ck.mkdir(parents=True)
+    save_file({"w": np.arange(3, dtype=np.float32)}, str(blobs / "abc"))
+    os.symlink(os.path.relpath(blobs / "abc", ck), ck / "model-1.safetensors")
+    index = ck / "model.safetensors.index.json"
+    for name in ("../../blobs/abc", str(blobs / "abc")):
+        index.write_text(json.dumps({"weight_map": {"w": name}}))
+        with pytest.raises(ValueError, match=r"names the shard .* outside the checkpoint dir"):
+            F.SafetensorsSource(str(index))
+    index.write_text(json.dumps({"weight_map": {"w": "model-1.safetensors"}}))
+    assert F.SafetensorsSource(str(index)).get("w").tolist() == [0.0, 1.0, 2.0]

@@ -220,3 +220,55 @@ def test_threaded_png_cells_equal_serial_encoding(monkeypatch):
     monkeypatch.setattr(write_lerobot.os, "cpu_count", lambda: 4)
     assert write_lerobot._pngs(imgs) == serial and write_lerobot._pngs(imgs[:1]) == serial[:1]
     np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(serial[5]["bytes"]))), imgs[5])
+
+
+def _edit_info(src, dst, edit):
+    """A copy of dataset `src` at `dst` with its meta/info.json changed by edit(info)."""
+    import shutil
+
+    root = shutil.copytree(src, dst)
+    info = json.loads((root / "meta/info.json").read_text())
+    edit(info)
+    (root / "meta/info.json").write_text(json.dumps(info))
+    return root
+
+
+@pytest.mark.parametrize(
+    "key, edit, want",
+    [
+        ("fps", lambda i: i.update(fps="fast"), "frames per second, a number > 0, got 'fast'"),
+        ("fps", lambda i: i.update(fps=0), "a number > 0, got 0"),
+        (FRONT, lambda i: i["features"][FRONT].update(shape=[32, 48]), "expected [height, width"),
+        (WRIST, lambda i: i["features"][WRIST].update(shape=[24, 24, 7]), "1, 3 or 4 channels"),
+        ("data_path", lambda i: i.update(data_path="../../out/{episode_index}.parquet"), "'..'"),
+        ("video_path", lambda i: i.update(video_path="/tmp/{video_key}.mp4"), "outside the"),
+    ],
+)
+def test_bad_info_json_fails_naming_the_file_and_the_key(roots, tmp_path, key, edit, want):
+    root = _edit_info(roots["v2.1"], tmp_path / "bad", edit)
+    with pytest.raises(DataError) as err:
+        LeRobotDataset(root)
+    assert err.value.path.endswith("meta/info.json") and err.value.field == key, err.value
+    assert want in str(err.value)
+
+
+def test_a_feature_name_cannot_lead_a_video_path_outside_the_root(roots, tmp_path):
+    def rename(info):
+        info["features"]["../../../outside"] = info["features"].pop(WRIST)  # videos/chunk-000/...
+
+    root = _edit_info(roots["v2.1"], tmp_path / "bad", rename)
+    with pytest.raises(DataError, match=r"meta/info\.json: episode 0: field 'video_path'.*outside"):
+        LeRobotDataset(root)
+
+
+def test_state_and_action_must_be_features_of_info_json(roots, tmp_path):
+    def drop_state(info):
+        del info["features"]["observation.state"]
+
+    root = _edit_info(roots["v3.0"], tmp_path / "nostate", drop_state)
+    ds = LeRobotDataset(root)  # the layout alone is fine
+    ds.require_features("action")
+    with pytest.raises(DataError) as err:
+        ds.require_features("observation.state", "action")
+    assert err.value.path.endswith("meta/info.json") and err.value.field == "observation.state"
+    assert "missing from features (has [" in str(err.value)

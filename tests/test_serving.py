@@ -971,3 +971,183 @@ def test_dead_decoder_process_fails_one_request_and_restarts(policy):
         assert pid not in s.decode._processes
     finally:
         s.stop()
+
+
+# ---------------------------------------------------------------------- hardening, round 2
+
+
+def test_a_bad_state_fails_only_its_own_request_in_a_shared_batch(policy):
+    """Norm stats of 8 dims, served without the padding quirk: a client's 12-dim state is refused
+    before batching (naming the stats' width); another client's request, sent at the same moment,
+    is answered."""
+    s = _aux_server(policy.with_options(pad_state_before_norm=False), batch_wait_ms=300.0)
+    good, bad = _small_request(20), dict(_small_request(21), state=[0.1] * 12)
+    out, barrier = {}, threading.Barrier(2)
+
+    def send(name, req):
+        try:
+            with ReferenceClient(s.url) as c:
+                barrier.wait(30)
+                out[name] = c(req)
+        except Exception as e:
+            out[name] = e
+
+    try:
+        threads = [threading.Thread(target=send, args=a) for a in (("good", good), ("bad", bad))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(60)
+    finally:
+        s.stop()
+    assert isinstance(out["good"], np.ndarray) and out["good"].shape == (50, 24), out
+    assert isinstance(out["bad"], ServerError), out
+    assert "state: 12 values, but the norm stats of embodiment 'metaworld' cover 8" in str(
+        out["bad"]
+    )
+
+
+def test_a_failed_batch_is_rerun_one_observation_at_a_time():
+    """Whatever breaks a batch that the checks before batching missed fails its own request."""
+    import asyncio
+
+    from evojax.serving.server import Batcher
+
+    class Stub:
+        batch_sizes, calls = (1, 2, 4), []
+
+        def infer(self, obs):
+            self.calls.append(list(obs))
+            if "bad" in obs:
+                raise ValueError("cannot run 'bad'")
+            return np.zeros((len(obs), 1, 1), np.float32), {"prepare_ms": 0.0}
+
+    async def main():
+        b = Batcher(Stub(), batch_wait_ms=200.0)
+        worker = asyncio.create_task(b.run())
+        await asyncio.sleep(0)
+        try:
+            return await asyncio.gather(
+                b.submit(["good"]), b.submit(["bad"]), return_exceptions=True
+            )
+        finally:
+            worker.cancel()
+
+    good, bad = asyncio.run(main())
+    assert good[0][0].shape == (1, 1) and good[0][1]["batch_size"] == 1
+    assert isinstance(bad, ValueError) and "'bad'" in str(bad)
+    assert Stub.calls == [["good", "bad"], ["good"], ["bad"]]
+
+
+def test_warm_up_uses_the_checkpoints_state_width(tmp_path):
+    """A checkpoint with 4-dim state stats starts with --no-pad-state-before-norm (the warm-up
+    request has 4 state values, not 8)."""
+    ck = write_random_checkpoint(
+        str(tmp_path / "ck4"),
+        seed=0,
+        norm_stats=example_norm_stats(4, 4, seed=1),
+        prompt_length=SEQ,
+    )
+    p = Policy.from_checkpoint(ck, ServingOptions(pad_state_before_norm=False))  # warms up
+    assert p.dummy_observation().state.shape == (4,) and p.compile_s > 0
+
+
+def test_decoded_request_size_and_tiny_images_are_bounded(policy):
+    """One request cannot make the server allocate more than --max-request-mb of resized views,
+    and images below --min-image-size are refused (each is resized up to 448²)."""
+    from evojax.serving import protocols as P
+    from evojax.serving.policy import RequestError
+
+    spec = P.RequestSpec.of(policy)
+    tiny = {"images": np.zeros((1, 1, 1, 3), np.uint8), "prompt": "x", "state": [0.0]}
+    with pytest.raises(RequestError, match=r"1x1 pixels, .* at least 8x8 .*--min-image-size"):
+        P.decode_request("msgpack", codec.packb({"observations": [tiny]}), spec)
+    ok = dict(tiny, images=np.zeros((1, 8, 8, 3), np.uint8))
+    small = P.RequestSpec.of(policy, max_decoded_bytes=10_000_000)  # 5 observations of 3 x 448²
+    with pytest.raises(
+        RequestError, match=r"6 observation\(s\) decode to 10\.8 MB .* 10 MB per request"
+    ):
+        P.decode_request("msgpack", codec.packb({"observations": [ok] * 6}), small)
+    assert len(P.decode_request("msgpack", codec.packb({"observations": [ok] * 5}), small)[0]) == 5
+    with pytest.raises(RequestError, match=r"at least 8x8"):
+        P.reference_observation(_small_request(22, size=4), policy)
+    as_float = dict(ok, images=np.full((1, 8, 8, 3), 0.5, np.float32))
+    with pytest.raises(RequestError, match=r"uint8, got float32 \(an image scaled to \[0, 1\]\?"):
+        P.msgpack_observation(as_float, policy)
+    with pytest.raises(ValueError, match="max_queue 8 < max_observations 32"):
+        PolicyServer(policy, decode_workers=0, max_queue=8)
+
+
+def test_full_queue_answers_busy_and_frees_up(policy):
+    """--max-queue bounds the observations queued or running: a request beyond it gets a 'busy'
+    error reply at once, and is served once the queue has drained."""
+    s = _aux_server(policy.with_options(swap_rb=False), "msgpack", max_queue=2, max_observations=2)
+    gate = threading.Event()
+    s.batcher.device.submit(gate.wait, 60)  # the device is busy until the gate opens
+    obs = {"images": np.zeros((1, 8, 8, 3), np.uint8), "prompt": "x", "state": [0.0]}
+    first = {}
+
+    def two():
+        with PolicyClient(s.url) as c:
+            first["actions"] = c.infer([obs, obs])
+
+    t = threading.Thread(target=two)
+    try:
+        t.start()
+        deadline = time.monotonic() + 60
+        while s.batcher.pending < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        with PolicyClient(s.url) as c:
+            with pytest.raises(ServerError, match=r"busy: 2 observations queued .*--max-queue"):
+                c.infer(obs)
+            h = _healthz(s.port)
+            assert h["busy"] == 1 and h["queued_observations"] == 2
+            gate.set()
+            t.join(60)
+            assert first["actions"].shape == (2, 50, 24)
+            assert c.infer(obs).shape == (50, 24)
+    finally:
+        gate.set()
+        s.stop()
+
+
+def test_connection_cap_and_idle_timeout_keep_healthz_answering(policy):
+    """Beyond --max-connections a new connection is closed with code 1013 and a reason naming the
+    flag; /healthz answers meanwhile; idle connections are closed after --idle-timeout-s."""
+    from websockets.exceptions import ConnectionClosed
+
+    s = _aux_server(policy, max_connections=2, idle_timeout_s=3.0)
+    try:
+        a, b = ReferenceClient(s.url), ReferenceClient(s.url)
+        deadline = time.monotonic() + 30
+        while _healthz(s.port)["open_connections"] < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        c = ReferenceClient(s.url)
+        with pytest.raises(ConnectionClosed) as refused:
+            c.ws.recv(30)
+        assert refused.value.rcvd.code == 1013
+        assert "server full: 2 connections open (--max-connections 2)" in refused.value.rcvd.reason
+        h = _healthz(s.port)
+        assert h["refused_connections"] == 1 and h["open_connections"] == 2
+        for idle in (a, b):
+            with pytest.raises(ConnectionClosed) as closed:
+                idle.ws.recv(30)
+            assert closed.value.rcvd.code == 1000 and "idle for 3 s" in closed.value.rcvd.reason
+        while _healthz(s.port)["open_connections"] and time.monotonic() < deadline:
+            time.sleep(0.02)
+        with ReferenceClient(s.url) as d:  # room again
+            assert d(_small_request(23)).shape == (50, 24)
+        assert _healthz(s.port)["idle_closed"] == 2
+    finally:
+        s.stop()
+
+
+def test_stop_joins_the_decoder_processes(policy):
+    """stop() leaves no decoder process, nor the pool's manager thread, running: one still shutting
+    down at interpreter exit races it (`Exception ignored ... Bad file descriptor` after a
+    successful `eval.py --suite=metaworld --checkpoint`)."""
+    s = _aux_server(policy, decode_workers=1)
+    procs, manager = list(s.decode._processes.values()), s.decode._executor_manager_thread
+    assert procs and manager.is_alive()
+    s.stop()
+    assert not manager.is_alive() and not any(p.is_alive() for p in procs)

@@ -579,3 +579,225 @@ def test_fresh_run_refuses_a_used_workdir_unless_overwrite(stage1_run, tmp_path)
     claim_workdir(str(tmp_path), resume=False, overwrite=True)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
     claim_workdir(str(tmp_path), resume=False, overwrite=False)  # nothing left to refuse
+
+
+# --------------------------------------------------------------- SIGINT / SIGTERM of train.py
+
+# train.py with pauses, so that a signal sent when a pause's line appears lands there: "batch:N"
+# (while the N-th batch of this process is drawn), "save" (the forced checkpoint save), "final"
+# (the final/ export). A pause prints "PAUSE <where>", then sleeps 1 s and goes on.
+_PAUSING_TRAIN = r"""
+import runpy, sys, time
+from evojax import checkpoint
+from evojax.training import checkpoints, synthetic
+
+pauses, sys.argv = sys.argv[1].split(","), ["train.py", *sys.argv[2:]]
+
+def pause(where):
+    if where in pauses:
+        print("PAUSE", where, flush=True)
+        time.sleep(1.0)
+
+drawn, draw = [0], synthetic.SyntheticSource.__next__
+def next_batch(self):
+    drawn[0] += 1
+    pause(f"batch:{drawn[0]}")
+    return draw(self)
+synthetic.SyntheticSource.__next__ = next_batch
+
+save = checkpoints.RunCheckpoints.save
+def forced_save(self, *args, force=False, **kw):
+    if force:
+        pause("save")
+    return save(self, *args, force=force, **kw)
+checkpoints.RunCheckpoints.save = forced_save
+
+save_checkpoint = checkpoint.save_checkpoint
+def write_final(*args, **kw):
+    pause("final")
+    return save_checkpoint(*args, **kw)
+checkpoint.save_checkpoint = write_final
+runpy.run_path("train.py", run_name="__main__")
+"""
+# tiny_config as flags (the programs stage1_run compiled, read from the cache); no periodic saves
+_TRAIN_FLAGS = (
+    "--config=stage1",
+    "--config.model.preset=tiny",
+    "--config.model.dtype=float32",
+    "--config.model.remat=none",
+    "--config.model.dropout=0.0",
+    "--config.batch_size=8",
+    "--config.num_steps=4",
+    "--config.lr=1e-4",
+    "--config.warmup_steps=1",
+    "--config.use_augmentation=False",
+    "--config.data.seq_len=64",
+    "--config.progress=False",
+    "--config.log_every=1",
+    "--config.mesh_shape=(1,1,1)",
+    "--config.ckpt_every=1000",
+)
+
+
+class _PausingTrain:
+    """`_PAUSING_TRAIN` as a subprocess; its stdout and stderr in one stream, read by a thread."""
+
+    def __init__(self, pauses: str, *flags: str):
+        import threading
+
+        self.proc = subprocess.Popen(
+            [sys.executable, "-u", "-c", _PAUSING_TRAIN, pauses, *_TRAIN_FLAGS, *flags],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=dict(os.environ, JAX_PLATFORMS="cpu"),
+        )
+        self.lines, self.ended = [], False
+        self._cond = threading.Condition()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            with self._cond:
+                self.lines.append(line)
+                self._cond.notify_all()
+        with self._cond:
+            self.ended = True
+            self._cond.notify_all()
+
+    @property
+    def output(self) -> str:
+        with self._cond:
+            return "".join(self.lines)
+
+    def wait_for(self, text: str, timeout: float = 180.0) -> None:
+        import time
+
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not any(text in line for line in self.lines):
+                if self.ended or time.monotonic() > deadline:
+                    self.proc.kill()
+                    pytest.fail(f"train.py never printed {text!r}:\n{''.join(self.lines)[-4000:]}")
+                self._cond.wait(0.5)
+
+    def signal_and_wait(self, *steps) -> int:
+        """steps: signals to send, each after the line given before it; -> the exit status."""
+        try:
+            for text, signum in steps:
+                self.wait_for(text)
+                self.proc.send_signal(signum)
+            rc = self.proc.wait(180)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+        self._reader.join(10)
+        return rc
+
+
+def test_second_sigint_during_the_interrupt_save_keeps_the_checkpoint(stage1_run, tmp_path):
+    """Ctrl-C while batch 3 is drawn, a second one while the interrupt checkpoint is saved: the
+    loop stops after the step in progress, the second signal cannot abort the save (it says so),
+    exit status 130, and the checkpoint is complete and restorable."""
+    import signal
+
+    from evojax.training.checkpoints import RunCheckpoints, checkpoint_steps
+
+    run = _PausingTrain(
+        "batch:3,save",
+        f"--config.workdir={tmp_path}",
+        f"--config.init_from={stage1_run['workdir']}",
+    )
+    rc = run.signal_and_wait(("PAUSE batch:3", signal.SIGINT), ("PAUSE save", signal.SIGINT))
+    out = run.output
+    assert rc == 130, out[-4000:]
+    assert "SIGINT: stopping at the next step boundary" in out, out[-4000:]
+    assert "interrupted (SIGINT) at step 3: saving a checkpoint" in out, out[-4000:]
+    assert "SIGINT: finishing the checkpoint of step 3 first" in out, out[-4000:]
+    assert "Traceback" not in out, out[-4000:]
+    assert checkpoint_steps(tmp_path) == [3] and not os.path.exists(tmp_path / "final")
+    assert os.listdir(tmp_path / "checkpoints") == ["3"]  # no orbax-checkpoint-tmp left
+    assert os.listdir(tmp_path / "checkpoints" / "3" / "state")  # orbax renames it once complete
+    ckpts = RunCheckpoints(str(tmp_path))
+    assert ckpts.latest_step() == 3 and ckpts.restore_meta()["step"] == 3  # what resume=True reads
+    ckpts.close()
+
+
+def test_sigint_during_the_final_write_finishes_it_and_exits_130(stage1_run, tmp_path):
+    """Ctrl-C while final/ is written: final/ is complete and the exit status is 130, not death by
+    the signal (-2)."""
+    import json
+    import signal
+
+    from evojax.checkpoint import load_checkpoint
+
+    run = _PausingTrain(
+        "final", f"--config.workdir={tmp_path}", f"--config.init_from={stage1_run['workdir']}"
+    )
+    rc = run.signal_and_wait(("PAUSE final", signal.SIGINT))
+    out = run.output
+    assert rc == 130, out[-4000:]
+    assert "SIGINT: finishing the final/ export first, then exit status 130" in out, out[-4000:]
+    assert "Traceback" not in out and "done: 4 steps" not in out, out[-4000:]
+    cfg, _, _ = load_checkpoint(str(tmp_path / "final"))
+    assert cfg.expert.horizon > 0
+    with open(tmp_path / "final" / "training.json") as f:
+        assert json.load(f)["step"] == 4
+
+
+def test_sigterm_stops_at_a_step_boundary_saves_and_exits_143(stage1_run, tmp_path):
+    """SIGTERM (what schedulers send) takes Ctrl-C's path: the step in progress, a checkpoint,
+    exit status 143."""
+    import signal
+
+    from evojax.training.checkpoints import checkpoint_steps
+
+    run = _PausingTrain(
+        "batch:2", f"--config.workdir={tmp_path}", f"--config.init_from={stage1_run['workdir']}"
+    )
+    rc = run.signal_and_wait(("PAUSE batch:2", signal.SIGTERM))
+    out = run.output
+    assert rc == 143, out[-4000:]
+    assert "interrupted (SIGTERM) at step 2: saving a checkpoint" in out, out[-4000:]
+    assert "Traceback" not in out, out[-4000:]
+    assert checkpoint_steps(tmp_path) == [2] and not os.path.exists(tmp_path / "final")
+
+
+def test_stop_signals_record_instead_of_raising_and_restore_the_handlers():
+    import signal
+    import threading
+
+    from evojax.training import interrupts
+
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    with interrupts.StopSignals() as stop:
+        stop.check()  # nothing yet
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGINT)  # a second signal changes nothing
+        with pytest.raises(interrupts.Interrupted) as err:
+            stop.check()
+        assert stop.exit_code == 143 and interrupts.exit_status(err.value) == 143
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
+    assert interrupts.exit_status(KeyboardInterrupt()) == 130
+    seen = []  # outside the main thread nothing can be installed: nothing is
+    t = threading.Thread(target=lambda: seen.append(interrupts.StopSignals().__enter__()._old))
+    t.start()
+    t.join()
+    assert seen == [{}]
+
+
+def test_overwrite_refuses_a_symlinked_checkpoints_dir(tmp_path):
+    """overwrite=True deletes real directories only: a `checkpoints` link (to a bigger disk, say)
+    is refused with a message, and nothing is deleted."""
+    from evojax.training.checkpoints import WorkdirInUse, claim_workdir
+
+    target = tmp_path / "big_disk" / "ckpts"
+    (target / "2").mkdir(parents=True)
+    work = tmp_path / "work"
+    (work / "final").mkdir(parents=True)
+    os.symlink(target, work / "checkpoints")
+    with pytest.raises(WorkdirInUse, match=r"checkpoints/ -> .*big_disk/ckpts is a symbolic link"):
+        claim_workdir(str(work), resume=False, overwrite=True)
+    assert (target / "2").is_dir() and (work / "final").is_dir()

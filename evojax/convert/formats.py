@@ -543,6 +543,13 @@ class SafetensorsSource(TensorSource):
                 wmap = json.load(f)["weight_map"]
             base = os.path.dirname(path)
             files = sorted(set(wmap.values()))
+            for fn in files:  # names only: shards may be symlinks (the Hugging Face cache's)
+                parts = str(fn).replace("\\", "/").split("/")
+                if not isinstance(fn, str) or os.path.isabs(fn) or not parts[0] or ".." in parts:
+                    raise ValueError(
+                        f"{path}: weight_map names the shard {fn!r}, outside the checkpoint "
+                        f"directory {base}: shard files must be named relative to it, without '..'"
+                    )
             self._handles = {}
             for fn in files:
                 with reading(os.path.join(base, fn)):

@@ -21,11 +21,13 @@ from __future__ import annotations
 
 import io
 import json
+import math
+import os
 import threading
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 import pyarrow as pa
@@ -35,6 +37,9 @@ from PIL import Image
 from evojax.data.video import DataError, FrameDecoder, probe_video  # noqa: F401 (re-exported)
 
 BOUNDS_TOLERANCE = 1e-4  # relative to max(1, |min|, |max|) of each dimension
+# Optional per-frame int64 column (datasets of evojax.envs.generate): the index, into its info.json
+# feature's `names`, of the task stage the episode is working on at that frame (evojax.envs.stages).
+STAGE_KEY = "stage"
 
 
 @dataclass
@@ -157,6 +162,72 @@ def decode_image_cell(cell, path, episode, name, root: Path) -> np.ndarray:
         raise DataError(path, episode, name, f"undecodable image ({err})") from None
 
 
+def _check_fps(info_path: Path, fps) -> float:
+    """info.json `fps`: a finite number > 0 (DataError naming the file and key otherwise)."""
+    try:
+        value = float(fps) if not isinstance(fps, bool) else math.nan
+    except (TypeError, ValueError):
+        value = math.nan
+    if not math.isfinite(value) or value <= 0:
+        raise DataError(
+            info_path, "-", "fps", f"expected frames per second, a number > 0, got {fps!r}"
+        )
+    return value
+
+
+def _is_shape(shape) -> bool:
+    return (
+        isinstance(shape, list)
+        and bool(shape)
+        and all(isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in shape)
+    )
+
+
+def _check_features(info_path: Path, features) -> dict:
+    """info.json `features`: a map of feature maps; camera features (dtype video or image) have
+    shape [height, width, channels] (3 positive ints, 1, 3 or 4 channels, on the axis its `names`
+    call channels, else the last)."""
+    if not isinstance(features, dict):
+        raise DataError(
+            info_path, "-", "features", f"expected a map of features, got {type(features).__name__}"
+        )
+    for key, f in features.items():
+        if not isinstance(f, dict):
+            raise DataError(info_path, "-", key, f"feature: expected a map, got {f!r}")
+        if f.get("dtype") not in ("video", "image"):
+            continue
+        shape, names = f.get("shape"), f.get("names")
+        axis = -1
+        if isinstance(names, list) and len(names) == 3:
+            axis = next((i for i, n in enumerate(names) if str(n).startswith("channel")), -1)
+        if not (_is_shape(shape) and len(shape) == 3 and shape[axis] in (1, 3, 4)):
+            raise DataError(
+                info_path,
+                "-",
+                key,
+                f"{f.get('dtype')} feature of shape {shape!r}: expected [height, width, channels], "
+                "3 positive ints with 1, 3 or 4 channels",
+            )
+    return features
+
+
+def _check_path_template(info_path: Path, key: str, template) -> None:
+    """info.json `data_path` / `video_path`: a relative path template that stays inside the root."""
+    if template is None:
+        return
+    if not isinstance(template, str):
+        raise DataError(info_path, "-", key, f"expected a path template, got {template!r}")
+    parts = PurePosixPath(template.replace("\\", "/")).parts
+    if os.path.isabs(template) or template.startswith(("/", "\\")) or ".." in parts:
+        raise DataError(
+            info_path,
+            "-",
+            key,
+            f"{template!r} leads outside the dataset root: it must be a path inside it "
+            "(relative, without '..')",
+        )
+
+
 class LeRobotDataset:
     """A LeRobot dataset root (v2.x or v3.0): metadata, parquet columns and frames.
 
@@ -172,8 +243,10 @@ class LeRobotDataset:
             if k not in self.info:
                 raise DataError(info_path, "-", k, "missing key")
         self.version = str(self.info["codebase_version"])
-        self.fps = float(self.info["fps"])
-        self.features: dict = self.info["features"]
+        self.fps = _check_fps(info_path, self.info["fps"])
+        self.features: dict = _check_features(info_path, self.info["features"])
+        for k in ("data_path", "video_path"):
+            _check_path_template(info_path, k, self.info.get(k))
         self.video_keys = [k for k, f in self.features.items() if f.get("dtype") == "video"]
         self.image_keys = [k for k, f in self.features.items() if f.get("dtype") == "image"]
         # episode -> feature key -> (min, max) of its recorded per-episode stats
@@ -187,8 +260,41 @@ class LeRobotDataset:
             raise DataError(
                 info_path, "-", "codebase_version", f"unsupported version {self.version!r}"
             )
+        self._check_inside_root(info_path)
         self._tables: OrderedDict[tuple, pa.Table] = OrderedDict()
         self._lock = threading.Lock()
+
+    def _check_inside_root(self, info_path: Path) -> None:
+        """Every episode's data and video paths (templates filled in, feature names included) lie
+        inside the root, or DataError."""
+        root = os.path.normpath(os.path.abspath(self.root))
+        for ep in self.episodes:
+            paths = [("data_path", ep.data_file)]
+            paths += [("video_path", v[0]) for v in ep.videos.values()]
+            for key, path in paths:
+                rel = os.path.relpath(os.path.normpath(os.path.abspath(path)), root)
+                if rel == os.pardir or rel.startswith(os.pardir + os.sep):
+                    raise DataError(
+                        info_path,
+                        ep.index,
+                        key,
+                        f"{self.info.get(key)!r} leads to {path}, outside the dataset root {root}",
+                    )
+
+    def require_features(self, *keys: str) -> None:
+        """DataError naming meta/info.json and the key unless each key is a feature of info.json
+        with a shape of positive ints (the state and action columns a loader reads)."""
+        info_path = self.root / "meta" / "info.json"
+        for k in keys:
+            f = self.features.get(k)
+            if f is None:
+                raise DataError(
+                    info_path, "-", k, f"missing from features (has {sorted(self.features)})"
+                )
+            if not _is_shape(f.get("shape", [1])):
+                raise DataError(
+                    info_path, "-", k, f"shape {f.get('shape')!r}: expected a list of positive ints"
+                )
 
     def __getstate__(self):
         d = dict(self.__dict__)

@@ -14,6 +14,11 @@ State/action are normalized with the embodiment's stats, THEN zero-padded to max
   reference's Resize), image_mask bool (V,), prompt str, state float32 (Ds_max,), state_mask bool,
   actions float32 (H, Da_max), action_mask bool (H, Da_max), embodiment_id int32 (), index int32 ()
   (the global sample index, for bookkeeping).
+
+Held-out episodes: with `holdout_episodes=N` the last N episodes (by episode index) of each dataset
+are held out; `split='train'` indexes the others, `split='holdout'` only those, 'all' (default)
+every episode. `stage_name(k)` is the task stage of window k's state row, from a dataset's optional
+`stage` column (`evojax.data.lerobot.STAGE_KEY`).
 """
 
 from __future__ import annotations
@@ -27,10 +32,19 @@ import numpy as np
 from PIL import Image
 
 from evojax.data.dataset_config import DataConfig, DatasetSpec, check_cameras
-from evojax.data.lerobot import DataError, Episode, FrameDecoder, LeRobotDataset, probe_video
+from evojax.data.lerobot import (
+    STAGE_KEY,
+    DataError,
+    Episode,
+    FrameDecoder,
+    LeRobotDataset,
+    probe_video,
+)
 from evojax.data.normalize import ACTION, STATE, normalize, pad_last
 
 log = logging.getLogger(__name__)
+
+SPLITS = ("all", "train", "holdout")
 
 
 @dataclass
@@ -46,6 +60,7 @@ class _Ep:
     timestamp: np.ndarray  # (N,) float64
     prompts: list[str]  # per row
     embodiment_id: int
+    stage: np.ndarray | None = None  # (N,) int64 into the dataset's stage names (if it has them)
 
 
 class SampleSource:
@@ -77,9 +92,18 @@ class SampleSource:
         cache_frames: bool = False,
         strict_prompts: bool = False,
         allow_missing_cameras: bool = False,
+        holdout_episodes: int = 0,
+        split: str = "all",
     ):
         if horizon <= 0:
             raise ValueError(f"horizon: expected a positive int, got {horizon}")
+        if split not in SPLITS:
+            raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
+        if int(holdout_episodes) != holdout_episodes or holdout_episodes < 0:
+            raise ValueError(f"holdout_episodes: expected an int >= 0, got {holdout_episodes!r}")
+        if split == "holdout" and not holdout_episodes:
+            raise ValueError("split='holdout' needs holdout_episodes > 0")
+        self.split, self.holdout_episodes = split, int(holdout_episodes)
         self.cfg, self.horizon, self.image_size = cfg, int(horizon), image_size
         self.skip_bad_episodes = skip_bad_episodes
         self.strict_prompts = bool(strict_prompts)
@@ -98,10 +122,11 @@ class SampleSource:
                     f"norm stats have no embodiment {spec.embodiment!r} (have {sorted(norm_stats)})"
                 )
             ds = LeRobotDataset(spec.path)
+            ds.require_features(spec.state_key, spec.action_key)
             check_cameras(spec, ds.video_keys + ds.image_keys, allow_missing_cameras)
             self.datasets.append((spec, ds))
             durations: dict[str, float] = {}
-            for ep in ds.episodes:
+            for ep in self._split_episodes(spec, ds):
                 try:
                     self.episodes.append(
                         self._index_episode(
@@ -134,6 +159,19 @@ class SampleSource:
         counts = np.asarray([len(e.timestamp) + 1 for e in self.episodes], np.int64)
         self._starts = np.concatenate([[0], np.cumsum(counts)])
 
+    def _split_episodes(self, spec: DatasetSpec, ds: LeRobotDataset) -> list[Episode]:
+        """The episodes of `ds` in this source's split."""
+        n = self.holdout_episodes
+        if self.split == "all" or n == 0:
+            return list(ds.episodes)
+        if n >= len(ds.episodes) and self.split == "train":
+            raise ValueError(
+                f"{spec.path}: holdout_episodes={n} holds out all of its {len(ds.episodes)} "
+                "episodes, leaving none to train on"
+            )
+        held = set(sorted(ep.index for ep in ds.episodes)[::-1][:n])
+        return [ep for ep in ds.episodes if (ep.index in held) == (self.split == "holdout")]
+
     def __getstate__(self):
         d = dict(self.__dict__)
         d.pop("_local")
@@ -156,10 +194,22 @@ class SampleSource:
         self, di, spec, ds: LeRobotDataset, ep: Episode, norm_stats, durations
     ) -> _Ep:
         keys = [spec.state_key, spec.action_key, "timestamp", "task_index"]
-        cols = ds.read_episode_columns(ep, keys)
+        has_stage = STAGE_KEY in ds.features
+        cols = ds.read_episode_columns(ep, keys + [STAGE_KEY] * has_stage)
         n = ep.length
         if n < 1:
             raise DataError(ep.data_file, ep.index, "length", "empty episode")
+        stage = None
+        if has_stage:
+            stage = cols[STAGE_KEY].astype(np.int64).reshape(n)
+            names = ds.features[STAGE_KEY].get("names")
+            if stage.min() < 0 or (names and stage.max() >= len(names)):
+                raise DataError(
+                    ep.data_file,
+                    ep.index,
+                    STAGE_KEY,
+                    f"values in [{stage.min()}, {stage.max()}], info.json names {names}",
+                )
         arrays = {}
         for feat, key, limit in (
             (STATE, spec.state_key, self.cfg.max_state_dim),
@@ -215,7 +265,8 @@ class SampleSource:
                 elif not path.exists():
                     raise DataError(path, ep.index, key, "video file not found")
         (s, sm), (a, am) = arrays[STATE], arrays[ACTION]
-        return _Ep(di, ep, s, sm[0], a, am[0], ts, prompts, self.cfg.embodiment_id(spec.embodiment))
+        eid = self.cfg.embodiment_id(spec.embodiment)
+        return _Ep(di, ep, s, sm[0], a, am[0], ts, prompts, eid, stage)
 
     def __len__(self) -> int:
         return int(self._starts[-1])
@@ -226,6 +277,17 @@ class SampleSource:
             raise IndexError(f"sample {k} out of range [0, {len(self)})")
         j = int(np.searchsorted(self._starts, k, side="right") - 1)
         return j, int(k - self._starts[j])
+
+    def stage_name(self, k: int) -> str | None:
+        """The stage window k's state row is in: a name of its dataset's `stage` feature (the index
+        as a str where info.json gives no names); None for a dataset without the column."""
+        j, i = self.locate(k)
+        e = self.episodes[j]
+        if e.stage is None:
+            return None
+        v = int(e.stage[min(i, len(e.timestamp) - 1)])
+        names = self.datasets[e.ds][1].features[STAGE_KEY].get("names")
+        return str(names[v]) if names else str(v)
 
     def lowdim(self, k: int) -> dict:
         """The sample without images: state, masks, actions, prompt, embodiment_id, row."""

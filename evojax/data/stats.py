@@ -43,6 +43,7 @@ def compute_norm_stats(
     view_maps are checked first: `check_cameras`)."""
     opened = [(spec, LeRobotDataset(spec.path)) for spec in cfg.datasets]
     for spec, ds in opened:  # a view_map camera its dataset lacks fails before the long pass
+        ds.require_features(spec.state_key, spec.action_key)
         check_cameras(spec, ds.video_keys + ds.image_keys, allow_missing_cameras)
     total = sum(len(ds.episodes) for _, ds in opened)
     pooled: dict[str, dict[str, list]] = {e: {STATE: [], ACTION: []} for e in cfg.embodiments}

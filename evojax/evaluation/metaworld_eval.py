@@ -29,10 +29,15 @@ _WORKER: dict = {}  # per worker process: envs, client
 
 
 def _init_worker(url: str, seed: int, render_size: int, settings: mw.RenderSettings | None = None):
+    import atexit
+
     from evojax.serving.client import ReferenceClient
 
     _WORKER["envs"] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size, settings=settings)
-    _WORKER["client"] = ReferenceClient(url)
+    _WORKER["client"] = client = ReferenceClient(url)
+    # closed at exit also by a worker that never ran an episode (_close_worker, which frees the
+    # renderers too, is registered after the first frame: see close_at_exit); closing is idempotent
+    atexit.register(client.close)
 
 
 def _close_worker():
@@ -118,14 +123,18 @@ def evaluate_parallel(
             pending.add(
                 pool.submit(run_one, t, ep, max_steps, actions_per_chunk, video, image_size)
             )
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                records.append(fut.result())
-                if bar is not None:
-                    ok = sum(r["success"] for r in records)
-                    bar.set_postfix_str(f"success {ok}/{len(records)}")
-                    bar.update(1)
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    records.append(fut.result())
+                    if bar is not None:
+                        ok = sum(r["success"] for r in records)
+                        bar.set_postfix_str(f"success {ok}/{len(records)}")
+                        bar.update(1)
+        except BaseException:  # a failed episode or Ctrl-C: drop the episodes not started yet
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
     if bar is not None:
         bar.close()
     seconds = time.perf_counter() - t0

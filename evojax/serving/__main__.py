@@ -89,6 +89,39 @@ def build_parser() -> argparse.ArgumentParser:
         help="most observations in one msgpack request",
     )
     p.add_argument(
+        "--max-request-mb",
+        type=float,
+        default=P.MAX_REQUEST_MB,
+        help="most MB one request may decode to, its views resized to --image-size (default "
+        f"{P.MAX_REQUEST_MB}: 32 observations of three 448² views are 57.8 MB; 0: no bound)",
+    )
+    p.add_argument(
+        "--min-image-size",
+        type=int,
+        default=P.MIN_IMAGE_SIZE,
+        help="smallest image side accepted, in pixels (each image is resized up to --image-size)",
+    )
+    p.add_argument(
+        "--max-queue",
+        type=int,
+        default=S.DEFAULT_MAX_QUEUE,
+        help="most observations queued or running across clients; beyond it requests get a "
+        "'busy' error reply (0: no bound)",
+    )
+    p.add_argument(
+        "--max-connections",
+        type=int,
+        default=S.DEFAULT_MAX_CONNECTIONS,
+        help="most open websocket connections; beyond it a new one is closed with code 1013 "
+        "(/healthz is answered regardless; 0: no bound)",
+    )
+    p.add_argument(
+        "--idle-timeout-s",
+        type=float,
+        default=S.DEFAULT_IDLE_TIMEOUT_S,
+        help="close a connection that sends nothing for this many seconds (0: never)",
+    )
+    p.add_argument(
         "--ping-interval",
         type=float,
         default=20.0,
@@ -153,6 +186,11 @@ def server_kwargs(args) -> dict:
         token=args.token,
         max_message=None if mb is None else int(mb * S.MB),
         max_observations=args.max_observations,
+        max_request_mb=args.max_request_mb,
+        min_image_size=args.min_image_size,
+        max_queue=args.max_queue,
+        max_connections=args.max_connections,
+        idle_timeout_s=args.idle_timeout_s or None,
         decode_workers=args.decode_workers,
         ping_interval=args.ping_interval or None,
         ping_timeout=args.ping_timeout or None,

@@ -108,12 +108,26 @@ class Observation:
     noise: np.ndarray | None = None  # float32 (H*D,) start of the Euler integration
 
 
-def resize_view(img: np.ndarray, size: int, what: str = "image") -> np.ndarray:
-    """uint8 (H, W, 3) -> (size, size, 3) by cv2 INTER_LINEAR (a no-op copy at that size)."""
+def resize_view(img: np.ndarray, size: int, what: str = "image", min_size: int = 1) -> np.ndarray:
+    """uint8 (H, W, 3) -> (size, size, 3) by cv2 INTER_LINEAR (a no-op copy at that size); images
+    smaller than min_size on a side are refused (each one is resized up to size x size)."""
     if img.ndim != 3 or img.shape[-1] != 3 or img.shape[0] < 1 or img.shape[1] < 1:
         raise RequestError(f"{what}: expected shape (H, W, 3), got {tuple(img.shape)}")
     if img.dtype != np.uint8:
-        raise RequestError(f"{what}: expected dtype uint8, got {img.dtype}")
+        hint = " (convert to integers 0..255)"
+        if img.dtype.kind == "f":
+            fin = img[np.isfinite(img)]
+            if fin.size and fin.min() >= 0 and fin.max() <= 1:
+                hint = " (an image scaled to [0, 1]? send np.round(255 * x).astype(np.uint8))"
+            else:
+                hint = " (send np.clip(np.round(x), 0, 255).astype(np.uint8))"
+        raise RequestError(f"{what}: expected dtype uint8, got {img.dtype}{hint}")
+    h, w = img.shape[:2]
+    if min(h, w) < min_size:
+        raise RequestError(
+            f"{what}: {h}x{w} pixels, the server takes images of at least {min_size}x{min_size} "
+            f"(each is resized to {size}x{size}; --min-image-size)"
+        )
     if img.shape[:2] == (size, size):
         return np.ascontiguousarray(img)
     return cv2.resize(np.ascontiguousarray(img), (size, size), interpolation=cv2.INTER_LINEAR)
@@ -154,6 +168,12 @@ class Policy:
         self.num_views = cfg.backbone.max_views
         self.norm_stats = norm_stats = bundle.norm_stats
         self.embodiment, self._state_stats, self._action_stats = self._pick_stats(norm_stats)
+        # state values the norm stats normalize (None: no stats, any length up to state_dim)
+        self.state_stats_dims = (
+            None
+            if self._state_stats is None
+            else min(np.size(self._state_stats[k]) for k in ("min", "max"))
+        )
         self.prompts = bundle.prompt_builder
         self._prompt_cache: dict = {}
         self.batch_sizes = tuple(sorted(set(int(b) for b in self.options.batch_sizes)))
@@ -286,6 +306,12 @@ class Policy:
             )
         if not np.all(np.isfinite(obs.state)):
             raise RequestError(f"{what}.state: contains non-finite values (NaN or inf)")
+        k = self.state_stats_dims
+        if k is not None and not self.options.pad_state_before_norm and obs.state.shape[0] > k:
+            raise RequestError(
+                f"{what}.state: {obs.state.shape[0]} values, but the norm stats of embodiment "
+                f"{self.embodiment!r} cover {k}: send at most {k} (the robot's native state)"
+            )
         if obs.action_mask.shape != (self.action_dim,):
             raise RequestError(
                 f"{what}.action_mask: expected {self.action_dim} entries, "
@@ -384,12 +410,14 @@ class Policy:
         }
 
     def dummy_observation(self) -> Observation:
+        """A valid request: one view, and as many state values as the norm stats cover."""
         s, v = self.options.image_size, self.num_views
+        width = min(self.state_stats_dims or 8, self.state_dim)
         return Observation(
             np.zeros((v, s, s, 3), np.uint8),
             np.array([True] + [False] * (v - 1)),
             "warm up",
-            np.zeros((min(8, self.state_dim),), np.float32),
+            np.zeros((width,), np.float32),
             np.ones((self.action_dim,), bool),
             seed=0,
         )

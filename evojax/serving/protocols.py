@@ -49,6 +49,10 @@ PROTOCOLS = ("reference", "msgpack")
 REFERENCE_FIELDS = ("image", "state", "prompt", "image_mask", "action_mask")
 MSGPACK_PROTOCOL, MSGPACK_VERSION = "evojax-msgpack", 1
 MAX_OBSERVATIONS = 32  # default cap on observations per msgpack request
+# default cap on what one request decodes to (its views resized to image_size): 32 observations of
+# three 448² views are 57.8 MB
+MAX_REQUEST_MB = 64
+MIN_IMAGE_SIZE = 8  # default smallest image side accepted (pixels)
 TOKEN_ENV = "EVOJAX_SERVER_TOKEN"  # the shared token of server and clients (--token)
 
 
@@ -63,6 +67,19 @@ class RequestSpec:
     horizon: int
     strict_prompts: bool = False
     max_observations: int = MAX_OBSERVATIONS
+    max_decoded_bytes: int = MAX_REQUEST_MB * 1_000_000
+    min_image_size: int = MIN_IMAGE_SIZE
+
+    def check_decoded_size(self, n: int, what: str = "observations") -> None:
+        """RequestError when n observations decode to more than `max_decoded_bytes`; raised before
+        anything is decoded (every observation holds num_views views of image_size²x3 bytes)."""
+        per = self.num_views * self.image_size * self.image_size * 3
+        if n * per > self.max_decoded_bytes:
+            raise RequestError(
+                f"{what}: {n} observation(s) decode to {n * per / 1e6:.1f} MB ({self.num_views} "
+                f"views of {self.image_size}x{self.image_size}x3 bytes each), above the server's "
+                f"{self.max_decoded_bytes / 1e6:g} MB per request (--max-request-mb)"
+            )
 
     @staticmethod
     def of(policy: Policy, **kw) -> RequestSpec:
@@ -147,9 +164,12 @@ def reference_observation(data: dict, spec: RequestSpec | Policy) -> Observation
             f"image: expected a list of exactly {v} images, got "
             f"{len(imgs) if isinstance(imgs, list) else type(imgs).__name__}"
         )
+    spec.check_decoded_size(1, "image")
     views = []
     for i, im in enumerate(imgs):
-        a = resize_view(reference_image(im, f"image[{i}]"), spec.image_size, f"image[{i}]")
+        a = resize_view(
+            reference_image(im, f"image[{i}]"), spec.image_size, f"image[{i}]", spec.min_image_size
+        )
         views.append(_swap(a) if spec.swap_rb else a)
     prompt = check_prompt(data["prompt"], spec.strict_prompts, "prompt")
     return Observation(
@@ -216,7 +236,7 @@ def _views(x, spec: RequestSpec, what: str) -> tuple[np.ndarray, int]:
         raise RequestError(f"{what}: {len(items)} views, expected 1..{v}")
     out = np.zeros((v, s, s, 3), np.uint8)
     for i, im in enumerate(items):
-        a = resize_view(im, s, f"{what}[{i}]")
+        a = resize_view(im, s, f"{what}[{i}]", spec.min_image_size)
         out[i] = _swap(a) if spec.swap_rb else a
     return out, len(items)
 
@@ -272,8 +292,10 @@ def msgpack_observations(data: dict, spec: RequestSpec | Policy) -> list[Observa
                 f"observations: {len(obs)} in one request, the server takes at most "
                 f"{spec.max_observations} (--max-observations)"
             )
+        spec.check_decoded_size(len(obs))
         return [msgpack_observation(o, spec, f"observations[{i}]") for i, o in enumerate(obs)]
     if "observation" in data:
+        spec.check_decoded_size(1, "observation")
         return [msgpack_observation(data["observation"], spec)]
     raise RequestError("missing field 'observations' (or 'observation')")
 

@@ -40,6 +40,9 @@ MB = 1_000_000  # the reference server accepts messages up to 100 MB: --max-mess
 # a 448² three-view reference request is 9.5 MB of JSON; msgpack carries raw uint8 (RequestSpec caps
 # the observations per request)
 DEFAULT_MAX_MESSAGE_MB = {"reference": 32, "msgpack": 64}
+DEFAULT_MAX_QUEUE = 128  # observations queued or running (a 448² three-view one decodes to 1.8 MB)
+DEFAULT_MAX_CONNECTIONS = 256
+DEFAULT_IDLE_TIMEOUT_S = 600.0
 LOOPBACK = ("127.0.0.1", "localhost", "::1")
 
 
@@ -52,25 +55,45 @@ def token_matches(token: str, authorization: str | None, query: str) -> bool:
     return any(hmac.compare_digest(g.encode(), token.encode()) for g in given)
 
 
-class Batcher:
-    """Queues observations; a worker runs them through `policy.infer` in batches."""
+class ServerBusy(RequestError):
+    """The server holds as many observations as `max_queue` allows: retry later."""
 
-    def __init__(self, policy: Policy, batch_wait_ms: float = 2.0):
+
+class Batcher:
+    """Queues observations; a worker runs them through `policy.infer` in batches.
+
+    `max_queue`: most observations queued or running at once (0: no bound); a request that would
+    exceed it raises ServerBusy, so memory stays bounded whatever the clients send."""
+
+    def __init__(self, policy: Policy, batch_wait_ms: float = 2.0, max_queue: int = 0):
         self.policy, self.wait_s = policy, batch_wait_ms / 1e3
         self.max_batch = policy.batch_sizes[-1]
+        self.max_queue = int(max_queue)
+        self.pending = 0  # observations submitted and not answered yet
         self.queue: asyncio.Queue | None = None
         self.device = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="evojax-device")
         self.batches = 0
 
     async def submit(self, observations) -> list:
-        """-> [(actions (H, D), timing), ...] in order; raises what inference raised."""
+        """-> [(actions (H, D), timing), ...] in order; raises what inference raised, ServerBusy
+        when the queue is full."""
+        n = len(observations)
+        if self.max_queue and self.pending + n > self.max_queue:
+            raise ServerBusy(
+                f"busy: {self.pending} observations queued or running, this request's {n} would "
+                f"pass the server's bound of {self.max_queue} (--max-queue); retry later"
+            )
         loop = asyncio.get_running_loop()
-        futs = []
-        for o in observations:
-            f = loop.create_future()
-            await self.queue.put((o, f, time.perf_counter()))
-            futs.append(f)
-        return await asyncio.gather(*futs)
+        self.pending += n
+        try:
+            futs = []
+            for o in observations:
+                f = loop.create_future()
+                await self.queue.put((o, f, time.perf_counter()))
+                futs.append(f)
+            return await asyncio.gather(*futs)
+        finally:
+            self.pending -= n
 
     async def run(self):
         self.queue = asyncio.Queue()
@@ -92,27 +115,43 @@ class Batcher:
                 except TimeoutError:
                     break
             items = [it for it in items if not it[1].done()]  # callers that went away
-            if not items:
-                continue
-            t_start = time.perf_counter()
-            try:
-                actions, timing = await loop.run_in_executor(
-                    self.device, self.policy.infer, [it[0] for it in items]
-                )
-            except Exception as e:
-                for _, f, _ in items:
-                    if not f.done():
-                        f.set_exception(e)
-                continue
-            self.batches += 1
-            for i, (_, f, t_q) in enumerate(items):
-                if not f.done():
-                    f.set_result(
-                        (
-                            actions[i],
-                            {**timing, "queue_ms": 1e3 * (t_start - t_q), "batch_size": len(items)},
-                        )
+            if items:
+                await self._infer(items)
+
+    async def _infer(self, items) -> None:
+        """Runs `items` as one batch and resolves their futures. A batch of several that fails is
+        run again one observation at a time, so an observation that breaks it (whatever the checks
+        before batching missed) fails its own request only."""
+        loop = asyncio.get_running_loop()
+        t_start = time.perf_counter()
+        try:
+            actions, timing = await loop.run_in_executor(
+                self.device, self.policy.infer, [it[0] for it in items]
+            )
+        except Exception as e:
+            if len(items) == 1:
+                if not items[0][1].done():
+                    items[0][1].set_exception(e)
+                return
+            log.warning(
+                "a batch of %d observations failed (%s: %s); running them one at a time",
+                len(items),
+                type(e).__name__,
+                e,
+            )
+            for it in items:
+                if not it[1].done():
+                    await self._infer([it])
+            return
+        self.batches += 1
+        for i, (_, f, t_q) in enumerate(items):
+            if not f.done():
+                f.set_result(
+                    (
+                        actions[i],
+                        {**timing, "queue_ms": 1e3 * (t_start - t_q), "batch_size": len(items)},
                     )
+                )
 
 
 class PolicyServer:
@@ -123,7 +162,13 @@ class PolicyServer:
     decode_workers: decoder processes (0: decode in threads of this process; a script that starts a
     server with decoder processes must do so under `if __name__ == "__main__":`, as
     multiprocessing's spawn re-imports it).
-    compression: None or "deflate" (offer permessage-deflate)."""
+    compression: None or "deflate" (offer permessage-deflate).
+    Memory and connection bounds (0 or None: none): max_request_mb, what one request may decode to
+    (its views resized); min_image_size, the smallest image side accepted; max_queue, observations
+    queued or running across clients (beyond it a request gets a "busy" error reply);
+    max_connections, open websocket connections (beyond it a new one is closed with code 1013 and
+    a reason saying so; /healthz is answered regardless); idle_timeout_s, a connection that sends
+    nothing for that long is closed."""
 
     def __init__(
         self,
@@ -140,6 +185,11 @@ class PolicyServer:
         ping_interval: float | None = 20.0,
         ping_timeout: float | None = 60.0,
         compression: str | None = None,
+        max_request_mb: float = P.MAX_REQUEST_MB,
+        min_image_size: int = P.MIN_IMAGE_SIZE,
+        max_queue: int = DEFAULT_MAX_QUEUE,
+        max_connections: int = DEFAULT_MAX_CONNECTIONS,
+        idle_timeout_s: float | None = DEFAULT_IDLE_TIMEOUT_S,
     ):
         if protocol not in P.PROTOCOLS:
             raise ValueError(f"protocol: expected one of {P.PROTOCOLS}, got {protocol!r}")
@@ -155,8 +205,22 @@ class PolicyServer:
         if compression not in (None, "deflate"):
             raise ValueError(f"compression: expected None or 'deflate', got {compression!r}")
         self.compression = compression
-        self.spec = P.RequestSpec.of(policy, max_observations=int(max_observations))
-        self.batcher = Batcher(policy, batch_wait_ms)
+        if max_queue and max_queue < max_observations:
+            raise ValueError(
+                f"max_queue {max_queue} < max_observations {max_observations}: a full request "
+                "could never be served"
+            )
+        if max_request_mb is not None and max_request_mb <= 0:
+            raise ValueError(f"max_request_mb: expected a positive number, got {max_request_mb}")
+        self.max_connections = int(max_connections or 0)
+        self.idle_timeout_s = float(idle_timeout_s) if idle_timeout_s else None
+        self.spec = P.RequestSpec.of(
+            policy,
+            max_observations=int(max_observations),
+            max_decoded_bytes=int(max_request_mb * MB) if max_request_mb else 2**62,
+            min_image_size=max(1, int(min_image_size or 1)),
+        )
+        self.batcher = Batcher(policy, batch_wait_ms, max_queue=int(max_queue or 0))
         self.decode_workers = int(decode_workers)
         self.decode = self._decoder_pool()
         self.check = concurrent.futures.ThreadPoolExecutor(2, thread_name_prefix="evojax-check")
@@ -166,6 +230,9 @@ class PolicyServer:
             "connections": 0,
             "open_connections": 0,
             "rejected_connections": 0,
+            "refused_connections": 0,  # over max_connections
+            "idle_closed": 0,
+            "busy": 0,  # requests answered "busy" (max_queue)
             "empty_prompts": 0,
         }
         self._server = None
@@ -213,6 +280,7 @@ class PolicyServer:
                     "status": "ok",
                     "protocol": self.protocol,
                     "batches": self.batcher.batches,
+                    "queued_observations": self.batcher.pending,
                     "compile_s": self.policy.compile_s,
                     **self.stats,
                 }
@@ -253,6 +321,8 @@ class PolicyServer:
             results = await self.batcher.submit(obs)
         except RequestError as e:
             self.stats["errors"] += 1
+            if isinstance(e, ServerBusy):
+                self.stats["busy"] += 1
             msg = str(e)
             rid = rid if rid is not None else e.request_id
             return (
@@ -301,13 +371,36 @@ class PolicyServer:
                 )
 
     async def _handle(self, ws):
+        if self.max_connections and self.stats["open_connections"] >= self.max_connections:
+            self.stats["refused_connections"] += 1
+            log.warning(
+                "refused a connection from %s: %d open (--max-connections)",
+                ws.remote_address,
+                self.max_connections,
+            )
+            # 1013: try again later (the reason must fit in 123 bytes)
+            await ws.close(
+                1013,
+                f"server full: {self.max_connections} connections open "
+                f"(--max-connections {self.max_connections}); try again later",
+            )
+            return
         self.stats["connections"] += 1
         self.stats["open_connections"] += 1
         conn = {"peer": ws.remote_address, "warned_empty": False}
         try:
             if self._metadata is not None:
                 await ws.send(self._metadata)
-            async for message in ws:
+            while True:
+                try:
+                    message = await asyncio.wait_for(ws.recv(), self.idle_timeout_s)
+                except TimeoutError:
+                    self.stats["idle_closed"] += 1
+                    await ws.close(
+                        1000,
+                        f"idle for {self.idle_timeout_s:g} s: closed (--idle-timeout-s)",
+                    )
+                    break
                 reply = await self._reply(message, conn)
                 await ws.send(reply)
         except websockets.exceptions.ConnectionClosed:
@@ -356,6 +449,7 @@ class PolicyServer:
                 self.max_message / MB,
                 "token required" if self.token else "no token",
             )
+            self._warn_fd_limit()
             if self.host not in LOOPBACK:
                 log.warning(
                     "listening on %s: reachable from other machines%s",
@@ -372,6 +466,25 @@ class PolicyServer:
                 await server.serve_forever()
             finally:
                 worker.cancel()
+
+    def _warn_fd_limit(self) -> None:
+        """A warning when --max-connections leaves too few of the process's file descriptors for
+        /healthz, the decoders and new handshakes (each connection holds one)."""
+        try:
+            import resource
+
+            soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+        except (ImportError, OSError, ValueError):
+            return
+        if soft == resource.RLIM_INFINITY:
+            return
+        if not self.max_connections or self.max_connections > soft - 64:
+            log.warning(
+                "--max-connections %s with an open-file limit of %d (ulimit -n): near the limit, "
+                "/healthz and new clients time out; lower --max-connections or raise the limit",
+                self.max_connections or "unbounded",
+                soft,
+            )
 
     def start(self) -> PolicyServer:
         """Serve in a background thread (tests, benchmarks, in-process eval);
@@ -403,6 +516,8 @@ class PolicyServer:
             self._loop.call_soon_threadsafe(self._server.close)
         if self._thread is not None:
             self._thread.join(10)
-        self.decode.shutdown(wait=False, cancel_futures=True)
+        # joined: a decoder pool left shutting down races the interpreter's exit, which then
+        # prints `Exception ignored ... OSError: [Errno 9] Bad file descriptor` (CPython gh-125451)
+        self.decode.shutdown(wait=True, cancel_futures=True)
         self.check.shutdown(wait=False)
         self.batcher.device.shutdown(wait=False)

@@ -59,6 +59,18 @@ def claim_workdir(workdir: str, *, resume: bool, overwrite: bool) -> None:
             "that run, choose another --config.workdir, or pass "
             "--config.overwrite=True to delete them"
         )
+    links = [
+        n
+        for n in RUN_OUTPUTS
+        if os.path.islink(os.path.join(workdir, n)) and os.path.isdir(os.path.join(workdir, n))
+    ]
+    if links:  # shutil.rmtree refuses them; deleting what a link points to is not ours to decide
+        found = ", ".join(f"{n}/ -> {os.readlink(os.path.join(workdir, n))}" for n in links)
+        raise WorkdirInUse(
+            f"workdir {os.path.abspath(workdir)}: overwrite=True would delete the earlier run's "
+            f"results, but {found} {'is a symbolic link' if len(links) == 1 else 'are links'}: "
+            "delete what it points to yourself (or the link), or choose another --config.workdir"
+        )
     if jax.process_index() == 0:
         for name in RUN_OUTPUTS:
             path = os.path.join(workdir, name)

@@ -2,7 +2,9 @@
 
 `config_problems(config)` -> one line per problem, each naming the key's full path
 (`config.data.config_path: ...`); `check_config(config)` raises `ConfigProblems` listing them all.
-`override_problems(config, argv)` names `--config.KEY=VALUE` overrides whose key the config lacks.
+`override_problems(config, argv)` names `--config.KEY=VALUE` overrides whose key the config lacks;
+`command_line_problems(config, argv)` lists every problem of a command line at once (unknown keys,
+values of the wrong type, bad values).
 """
 
 from __future__ import annotations
@@ -119,6 +121,19 @@ def config_problems(config) -> list[str]:
         ck.int_at_least("eval_image_size", 1, "a positive int")
         if not str(ck.get("eval_tasks", "")).split():
             ck.bad("eval_tasks", "no task named (space-separated MJX task names)")
+    ck.int_at_least("holdout_every", 0, "an int >= 0 (0: no held-out metric)")
+    every = ck.get("holdout_every")
+    if is_int(every) and every > 0:
+        ck.int_at_least("holdout_samples", 1, "a positive int")
+        if not ck.get("eval_every"):
+            ck.int_at_least("eval_execute_steps", 1, "a positive int")
+        if ck.get("data.holdout_episodes") == 0:
+            ck.bad(
+                "holdout_every",
+                f"{every} measures held-out episodes, but config.data.holdout_episodes is 0: "
+                "set it > 0 (the last N episodes of each dataset are held out) or "
+                "config.holdout_every=0",
+            )
     _augment_problems(ck)
     _data_problems(ck)
     _model_problems(ck)
@@ -159,7 +174,11 @@ def _data_problems(ck: _Checker) -> None:
     ck.int_at_least("data.action_dims", 1, "a positive int")
     ck.int_at_least("data.num_workers", 0)
     ck.int_at_least("data.num_threads", 1, "a positive int")
+    ck.int_at_least("data.holdout_episodes", 0)
     if ck.get("data.source") != "lerobot":
+        held = ck.get("data.holdout_episodes")
+        if is_int(held) and held > 0:
+            ck.bad("data.holdout_episodes", "needs data.source='lerobot' (episodes to hold out)")
         return
     path = ck.get("data.config_path")
     if not path:
@@ -216,3 +235,53 @@ def override_problems(config, argv: Iterable[str], flag: str = "config") -> list
             node = node[part]
             walked.append(part)
     return problems
+
+
+def _override_args(argv: list[str], flag: str):
+    """(index, KEY path, VALUE or None) of each `--flag.KEY=VALUE` / `--flag.KEY VALUE` /
+    `--flag.KEY` argument (VALUE None: the next argument, or a bare boolean switch)."""
+    prefix = f"--{flag}."
+    for i, arg in enumerate(argv):
+        if arg.startswith(prefix):
+            path, eq, value = arg[len(prefix) :].partition("=")
+            yield i, path, value if eq else None
+
+
+def command_line_problems(config, argv: Iterable[str], flag: str = "config") -> list[str]:
+    """Every problem of a command line's `--config.KEY=VALUE` overrides of `config` (the config
+    file's, before any override), one line each, all at once: unknown keys (`override_problems`),
+    values that do not parse as their key's type (`--config.batch_size=abc`), then the
+    `config_problems` of the config with every override that parsed applied."""
+    import copy
+
+    from absl import flags as absl_flags
+    from ml_collections.config_flags import tuple_parser
+
+    argv = list(argv)
+    problems = override_problems(config, argv, flag)
+    config = copy.deepcopy(config)
+    parsers = {
+        bool: (absl_flags.BooleanParser(), "true or false"),
+        int: (absl_flags.IntegerParser(), "an int"),
+        float: (absl_flags.FloatParser(), "a number"),
+        str: (absl_flags.ArgumentParser(), "a string"),
+        tuple: (tuple_parser.TupleParser(), "a tuple such as (1,2,3)"),
+    }
+    for i, path, value in _override_args(argv, flag):
+        *parents, key = path.split(".")
+        holder = config
+        for part in parents:
+            holder = holder[part] if hasattr(holder, "keys") and part in holder else None
+        if not hasattr(holder, "get_type") or key not in holder:
+            continue  # an unknown key, reported above
+        kind = holder.get_type(key)
+        if kind not in parsers:
+            continue
+        parser, what = parsers[kind]
+        if value is None:  # `--config.KEY VALUE`, or a boolean switch `--config.KEY`
+            value = "true" if kind is bool else (argv[i + 1] if i + 1 < len(argv) else "")
+        try:
+            holder[key] = parser.parse(value)
+        except (ValueError, TypeError, absl_flags.Error):
+            problems.append(f"{flag}.{path}: expected {what}, got {value!r}")
+    return problems + config_problems(config)

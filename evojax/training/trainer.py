@@ -20,15 +20,27 @@ from evojax.cli import name_list
 from evojax.data.augment import augment_config, augment_images
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
-from evojax.training import freeze, metrics_log
+from evojax.training import freeze, holdout, metrics_log
 from evojax.training.checkpoints import RunCheckpoints, claim_workdir
 from evojax.training.config_check import check_config
+from evojax.training.interrupts import StopSignals, exit_status, signal_name
 from evojax.training.model_config import build_model_config
 from evojax.training.optimizer import lr_schedule, make_optimizer
 from evojax.training.synthetic import SyntheticSource
 from evojax.training.train_step import TrainState, init_train_state, make_train_step
 
 log = logging.getLogger("evojax.train")
+
+# the model's inputs in a training batch (what sample_chunk reads; the rest stays on the host)
+SAMPLE_KEYS = (
+    "images",
+    "image_mask",
+    "input_ids",
+    "attention_mask",
+    "state",
+    "action_mask",
+    "embodiment_id",
+)
 
 
 class NonFiniteError(RuntimeError):
@@ -210,6 +222,7 @@ class Trainer:
             )
             log.info("resumed from step %d", self.start_step)
         self._evaluators = None
+        self._holdout = None
 
     def _init_fn(self, model_cfg):
         """key -> boxed variables of `model_cfg` at the run's input shapes (batch 1)."""
@@ -359,6 +372,57 @@ class Trainer:
             for task, run in self._evaluators.items()
         }
 
+    def _holdout_setup(self):
+        """(windows (W,) padded to whole global batches, stage names (W,), valid (W,) bool, the
+        jitted fn(state, batch, i) -> (chunk, actions, action_mask, valid) of global batch i,
+        replicated)."""
+        c = self.config
+        source = getattr(self.source, "holdout", None)
+        if source is None:
+            raise ValueError("holdout_every needs held-out episodes: config.data.holdout_episodes")
+        n = min(int(c.holdout_samples), len(source))
+        ks = np.unique(np.round(np.linspace(0, len(source) - 1, n)).astype(np.int64))
+        stages = [source.stage_name(int(k)) for k in ks]
+        b = c.batch_size
+        pad = -len(ks) % b
+        valid = np.arange(len(ks) + pad) < len(ks)
+        ks = np.concatenate([ks, np.full(pad, ks[-1])])
+        key = jax.random.fold_in(self.seed_key, 2 * 10**6)
+        model, num_steps = self.model, self.model_cfg.num_inference_steps
+
+        def sample(state, batch, i):
+            obs = {k: batch[k] for k in SAMPLE_KEYS}
+            chunk = ed.sample_chunk(
+                model, state.variables(), obs, jax.random.fold_in(key, i), num_steps=num_steps
+            )
+            return chunk, batch["actions"], batch["action_mask"], batch["valid"]
+
+        repl = NamedSharding(self.mesh, PartitionSpec())
+        fn = jax.jit(sample, in_shardings=(self.state_sh, self.batch_sh, repl), out_shardings=repl)
+        return ks, stages + [None] * pad, valid, fn
+
+    def holdout_metrics(self) -> dict[str, float]:
+        """`holdout.holdout_mse` of the current weights: chunks sampled (num_inference_steps, a
+        fixed noise) for a fixed set of held-out windows, chosen once and spread over the held-out
+        episodes, in global batches of batch_size; the first eval_execute_steps actions count."""
+        c = self.config
+        if self._holdout is None:
+            self._holdout = self._holdout_setup()
+        ks, stages, valid, fn = self._holdout
+        b, n, p = c.batch_size, jax.process_count(), jax.process_index()
+        rows = b // n  # this process's rows of each global batch: [p·rows, (p+1)·rows)
+        out = []
+        for i in range(0, len(ks), b):
+            mine = slice(i + p * rows, i + (p + 1) * rows)
+            batch, ok = self.source.holdout_batch(ks[mine])
+            host = {k: batch[k] for k in (*SAMPLE_KEYS, "actions")}
+            host["valid"] = ok & valid[mine]
+            out.append(jax.device_get(fn(self.state, self._device_batch(host), np.int32(i // b))))
+        chunk, actions, mask, ok = (np.concatenate(x) for x in zip(*out))
+        return holdout.holdout_mse(
+            chunk, actions, mask, c.eval_execute_steps, stages=stages, valid=ok
+        )
+
     def _meta(self, step: int) -> dict:
         data = self.source.get_state()  # every process's iterator position (a collective)
         return _jsonable(
@@ -374,7 +438,17 @@ class Trainer:
 
     def run(self, until: int | None = None) -> dict:
         """Trains to `num_steps` (or stops after step `until`, checkpointing as an
-        interruption would)."""
+        interruption would). SIGINT / SIGTERM stop it at the next step boundary with a checkpoint
+        and SystemExit(130 / 143); a signal during the last step or the final/ export lets it
+        finish, then exits the same way (`evojax.training.interrupts`)."""
+        with StopSignals(enabled=jax.process_count() == 1) as self._signals:
+            summary = self._run(until)
+            if self._signals.signum is not None:
+                print(f"interrupted ({self._signals.name}) after the last step", flush=True)
+                raise SystemExit(self._signals.exit_code)
+        return summary
+
+    def _run(self, until: int | None) -> dict:
         c = self.config
         stop = c.num_steps if until is None else min(until, c.num_steps)
         primary = distributed.is_primary()  # prints and run-level files come from process 0 only
@@ -403,6 +477,7 @@ class Trainer:
             _NoProgress()
         )  # opened once the first step has compiled, so its ETA leaves compiling out
         self.eval_history = []
+        self.holdout_history = []
         step = self.start_step
 
         def account(s: int, metrics: dict) -> None:
@@ -457,6 +532,7 @@ class Trainer:
         step_fn = self.step_fn
         try:
             while step < stop:
+                self._signals.check()  # a signal since the last step: the interrupt path below
                 batch = self._device_batch(next(self.source))
                 first = step == self.start_step
                 if first:
@@ -485,8 +561,11 @@ class Trainer:
                     account(*pending)
                 pending = (step, metrics)
                 evaluate = bool(c.eval_every) and step % c.eval_every == 0
+                held_out = bool(c.get("holdout_every", 0)) and (
+                    step % c.holdout_every == 0 or step == c.num_steps
+                )
                 save = step % c.ckpt_every == 0 and step < stop
-                if evaluate or save or step == stop:
+                if evaluate or held_out or save or step == stop:
                     account(*pending)
                     pending = None
                 if evaluate:
@@ -498,20 +577,30 @@ class Trainer:
                             + ", ".join(f"{k} {v:.0%}" for k, v in rates.items())
                         )
                     writer.scalars("eval", {f"{k}/success": val for k, val in rates.items()}, step)
+                if held_out:
+                    mse = self.holdout_metrics()
+                    self.holdout_history.append((step, mse))
+                    if primary:
+                        print(f"step {step}: holdout {holdout.describe(mse)}", flush=True)
+                    writer.scalars("holdout", mse, step)
                 if save:
                     self.ckpts.save(step, self.state.to_checkpoint(), self._meta(step))
             exit_code = 0
-        except KeyboardInterrupt:
-            exit_code = 130
-            print(f"\ninterrupted at step {step}: saving a checkpoint")
-            self.ckpts.save(step, self.state.to_checkpoint(), self._meta(step), force=True)
-            self.ckpts.close()
-            raise SystemExit(130) from None
+        except KeyboardInterrupt as e:  # `interrupts.Interrupted`, or a KeyboardInterrupt raised
+            exit_code = exit_status(e)  # where no handler was installed
+            print(
+                f"\ninterrupted ({signal_name(e)}) at step {step}: saving a checkpoint", flush=True
+            )
+            with self._signals.finishing(f"the checkpoint of step {step}"):
+                self.ckpts.save(step, self.state.to_checkpoint(), self._meta(step), force=True)
+                self.ckpts.close()
+            raise SystemExit(exit_code) from None
         finally:
             progress.close()
             writer.close(exit_code)
-        self.ckpts.save(step, self.state.to_checkpoint(), self._meta(step), force=True)
-        self.ckpts.close()
+        with self._signals.finishing(f"the checkpoint of step {step}"):
+            self.ckpts.save(step, self.state.to_checkpoint(), self._meta(step), force=True)
+            self.ckpts.close()
         if step < c.num_steps:
             return {
                 "steps": step,
@@ -527,7 +616,8 @@ class Trainer:
             "skipped": int(self.state.skipped),
         }
         if primary:
-            self._write_final(step, variables, summary)
+            with self._signals.finishing("the final/ export"):
+                self._write_final(step, variables, summary)
         distributed.sync("evojax_final_written")
         return summary
 
