@@ -26,4 +26,5 @@ def get_config():
     c.log_every = 200
     c.ckpt_every = 1000
     c.data.seq_len = 48  # press_button's prompt is 40 tokens
+    c.model.horizon = 50  # the chunk length the demo's timings and successes were measured with
     return c

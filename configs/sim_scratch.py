@@ -10,6 +10,10 @@ h·(1+γ)+β with zero-initialised modulation (the depth model starts as Evo-1 a
 adds; the reference's h·γ+β would scale every token by a random γ at step 0); a larger learning rate
 than the fine-tuning recipe, no image augmentation (evaluation renders the same scenes), frames
 decoded once and cached (the dataset is small). scripts/learning_proof.sh runs the whole proof.
+
+Chunks of 16 actions (the reference predicts 50): eval executes 8 of them, and on the H100 run of
+2026-12-25 (benchmarks/RESULTS.md) H = 16 solved more grasps than H = 50 at the same steps
+(place_orange_in_box 21 vs 11, ball_in_bucket 18 vs 15 of 100) for less compute.
 """
 
 from configs.common import base_config
@@ -30,6 +34,7 @@ def get_config():
     c.use_augmentation = False
     c.model.drop_path_rate = 0.0
     c.model.num_inference_steps = 10
+    c.model.horizon = 16
     c.model.film_mode = "one_plus"
     c.model.attention_impl = "xla"  # the learning proof's measured path (benchmarks/RESULTS.md)
     c.data.source = "lerobot"
