@@ -64,17 +64,21 @@ def replay(tmp_path_factory):
     return env, policy, src
 
 
+def _demonstrated_envs(env, src):
+    """(episode lengths, their first sample index, the B envs reset to the demonstrations' layouts,
+    their Episodes): generate's first batch is rollout_expert(fold_in(PRNGKey(seed), 0)), which
+    resets split(k0, B) envs, as make_rollout resets from split(its rng)[0]."""
+    lengths = [len(e.timestamp) for e in src.episodes]
+    starts = np.concatenate([[0], np.cumsum(np.asarray(lengths) + 1)])
+    k_reset, _ = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(SEED), 0))
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, B))
+    return lengths, starts, states, Episodes.begin(env, states, env.max_steps)
+
+
 def test_demonstrations_replayed_through_eval_reproduce_their_success(replay):
     env, policy, src = replay
     assert env.state_dim == 4 + envs.control.PRIVILEGED_DIMS
-    lengths = [len(e.timestamp) for e in src.episodes]
-    starts = np.concatenate([[0], np.cumsum(np.asarray(lengths) + 1)])
-
-    # generate's first batch: rollout_expert(fold_in(PRNGKey(seed), 0)) resets split(k0, B) envs,
-    # as make_rollout resets from split(its rng)[0]
-    k_reset, _ = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(SEED), 0))
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, B))
-    episodes = Episodes.begin(env, states, env.max_steps)
+    lengths, starts, states, episodes = _demonstrated_envs(env, src)
     observe = jax.jit(batched_observe(env, B))
     inputs = jax.jit(policy.model_inputs)
     to_env = jax.jit(policy.env_actions)
@@ -102,11 +106,7 @@ def test_the_gripper_convention_matters(replay):
     """The same replay with the gripper command inverted fails at the grasp: the check above can
     fail."""
     env, policy, src = replay
-    lengths = [len(e.timestamp) for e in src.episodes]
-    starts = np.concatenate([[0], np.cumsum(np.asarray(lengths) + 1)])
-    k_reset, _ = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(SEED), 0))
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(k_reset, B))
-    episodes = Episodes.begin(env, states, env.max_steps)
+    lengths, starts, states, episodes = _demonstrated_envs(env, src)
     execute = jax.jit(execute_chunk(env, env.max_steps))
     to_env = jax.jit(policy.env_actions)
     for c in range(-(-env.max_steps // K)):

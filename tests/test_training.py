@@ -387,25 +387,28 @@ def test_eval_every_runs_mjx_rollouts_during_training(tmp_path):
     assert set(rates) == {"place_orange_in_box"} and 0.0 <= rates["place_orange_in_box"] <= 1.0
 
 
+# tiny_config as train.py flags
+TINY_FLAGS = (
+    "--config.model.preset=tiny",
+    "--config.model.dtype=float32",
+    "--config.model.remat=none",
+    "--config.model.dropout=0.0",
+    "--config.batch_size=8",
+    "--config.num_steps=4",
+    "--config.lr=1e-4",
+    "--config.warmup_steps=1",
+    "--config.use_augmentation=False",
+    "--config.data.seq_len=64",
+    "--config.progress=False",
+    "--config.log_every=1",
+    "--config.mesh_shape=(1,1,1)",
+)
+
+
 @pytest.mark.slow  # 3 train.py processes: each imports and compiles anew
 def test_cli_stage1_then_stage2(tmp_path):
     # tiny_config as flags: train.py compiles the programs stage1_run has compiled (the cache's)
-    common = [
-        "--config.model.preset=tiny",
-        "--config.model.dtype=float32",
-        "--config.model.remat=none",
-        "--config.model.dropout=0.0",
-        "--config.batch_size=8",
-        "--config.num_steps=4",
-        "--config.lr=1e-4",
-        "--config.warmup_steps=1",
-        "--config.use_augmentation=False",
-        "--config.data.seq_len=64",
-        "--config.progress=False",
-        "--config.log_every=1",
-        "--config.mesh_shape=(1,1,1)",
-        "--config.mfu_estimate=False",
-    ]
+    common = [*TINY_FLAGS, "--config.mfu_estimate=False"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     r1 = subprocess.run(
         [sys.executable, "train.py", "--config=stage1", f"--config.workdir={tmp_path}/s1", *common],
@@ -620,23 +623,7 @@ checkpoint.save_checkpoint = write_final
 runpy.run_path("train.py", run_name="__main__")
 """
 # tiny_config as flags (the programs stage1_run compiled, read from the cache); no periodic saves
-_TRAIN_FLAGS = (
-    "--config=stage1",
-    "--config.model.preset=tiny",
-    "--config.model.dtype=float32",
-    "--config.model.remat=none",
-    "--config.model.dropout=0.0",
-    "--config.batch_size=8",
-    "--config.num_steps=4",
-    "--config.lr=1e-4",
-    "--config.warmup_steps=1",
-    "--config.use_augmentation=False",
-    "--config.data.seq_len=64",
-    "--config.progress=False",
-    "--config.log_every=1",
-    "--config.mesh_shape=(1,1,1)",
-    "--config.ckpt_every=1000",
-)
+_TRAIN_FLAGS = ("--config=stage1", *TINY_FLAGS, "--config.ckpt_every=1000")
 
 
 class _PausingTrain:

@@ -473,9 +473,7 @@ def _rollout_fn(env, batch_size, steps, policy, record):
         c = jax.vmap(lambda _: env.expert_init())(jnp.arange(batch_size))
         task = env.task
         start = jax.vmap(lambda d, p: task.stage_start(env, d, p))(s.data, s.params)
-        flags = jax.vmap(
-            lambda d, p, st, ok: jnp.concatenate([task.stage_flags(env, d, p, st), ok[None]])
-        )
+        flags = jax.vmap(lambda d, p, st, ok: stages.episode_flags(env, d, p, st, ok))
 
         def body(carry, k):
             s, c, ok, first, reached = carry

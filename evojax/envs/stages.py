@@ -54,6 +54,11 @@ def current_stage(reached) -> jnp.ndarray:
     return jnp.minimum(after_last, n - 1).astype(jnp.int32)
 
 
+def episode_flags(env, data, params, start, success) -> jnp.ndarray:
+    """(S,) bool for one env: `env.task`'s stage flags with its success as the last stage."""
+    return jnp.concatenate([env.task.stage_flags(env, data, params, start), success[None]])
+
+
 def summarize(names, reached, success) -> dict:
     """Per-stage counts of a batch of episodes (host numpy arrays).
 

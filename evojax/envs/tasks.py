@@ -231,12 +231,16 @@ def pick_place(env, data, carry, obj_p, goal_xy, place_obj_z, lift_z, phase0: in
     )
 
 
+FINGERTIP_DZ = 0.072  # hand origin to fingertip
+BUTTON_TOP_DZ = 0.04  # a button fixture's base to its cap's top
+
+
 def press(env, data, carry, top_p, depth, phase0: int = 0, pressed=None):
     """Press down on the point top_p (3,) by `depth` with closed fingers, then retreat.
     Phases phase0+0..2."""
     hand = env.hand_pos(data)
     ph = carry["phase"] - phase0
-    tip = 0.072  # hand origin to fingertip
+    tip = FINGERTIP_DZ
     above = top_p + jnp.array([0.0, 0.0, tip + 0.06])
     down = top_p + jnp.array([0.0, 0.0, tip - depth])
     targets = jnp.stack([above, down, above])
@@ -257,8 +261,8 @@ def _released(env, data):
 def _over_button(env, data, name: str = "button") -> jax.Array:
     """() bool: the fingertips are within 2 cm (xy) of the button's axis and 4 cm above its top."""
     b = env.fix_pos(data, name)
-    tip = env.hand_pos(data)[2] - 0.072  # the fingertip height (`press`)
-    top = b[2] + 0.04
+    tip = env.hand_pos(data)[2] - FINGERTIP_DZ
+    top = b[2] + BUTTON_TOP_DZ
     return (jnp.linalg.norm(env.hand_pos(data)[:2] - b[:2]) < 0.02) & (tip < top + 0.04)
 
 
@@ -315,10 +319,14 @@ class PlaceOrangeInBox(_DropIntoFixture):
             Fixture("box", "open_box", (self.HX, self.HX, self.H), WHITE)
         ]
 
-    def success(self, env, data, params, latch):
+    @classmethod
+    def in_box(cls, env, data) -> jax.Array:
+        """() bool: the orange inside the box walls, resting on its floor."""
         o, b = env.obj_pos(data, "orange"), env.fix_pos(data, "box")
-        inside = jnp.all(jnp.abs(o[:2] - b[:2]) < self.HX - 0.006) & (o[2] < b[2] + self.R + 0.02)
-        return inside & _released(env, data), latch
+        return jnp.all(jnp.abs(o[:2] - b[:2]) < cls.goal_radius) & (o[2] < b[2] + cls.R + 0.02)
+
+    def success(self, env, data, params, latch):
+        return self.in_box(env, data) & _released(env, data), latch
 
 
 class TennisBallInBucket(_DropIntoFixture):
@@ -432,7 +440,7 @@ class PressButton(Task):
 
     def expert(self, env, state, carry):
         d = state.data
-        top = env.fix_pos(d, "button") + jnp.array([0.0, 0.0, 0.04])
+        top = env.fix_pos(d, "button") + jnp.array([0.0, 0.0, BUTTON_TOP_DZ])
         xyz, g, carry = press(env, d, carry, top, 0.013, pressed=self.pressed(env, d))
         return jnp.concatenate([xyz, g[None]]), carry
 
@@ -542,17 +550,12 @@ class OrangeInBoxThenButton(Task):
 
     def stage_flags(self, env, data, params, start):
         o, b = env.obj_pos(data, "orange"), env.fix_pos(data, "box")
-        in_box = jnp.all(jnp.abs(o[:2] - b[:2]) < PlaceOrangeInBox.HX - 0.006) & (
-            o[2] < b[2] + PlaceOrangeInBox.R + 0.02
-        )
-        pick = st.pick_place_flags(env, data, o, start["obj"], b[:2], PlaceOrangeInBox.HX - 0.006)
-        return jnp.concatenate([pick, (in_box & _released(env, data))[None]])
+        pick = st.pick_place_flags(env, data, o, start["obj"], b[:2], PlaceOrangeInBox.goal_radius)
+        placed = PlaceOrangeInBox.in_box(env, data) & _released(env, data)
+        return jnp.concatenate([pick, placed[None]])
 
     def success(self, env, data, params, latch):
-        o, b = env.obj_pos(data, "orange"), env.fix_pos(data, "box")
-        in_box = jnp.all(jnp.abs(o[:2] - b[:2]) < PlaceOrangeInBox.HX - 0.006) & (
-            o[2] < b[2] + PlaceOrangeInBox.R + 0.02
-        )
+        in_box = PlaceOrangeInBox.in_box(env, data)
         pressed = data.qpos[env.button_qadr["button"]] < -0.008
         latch = latch.at[0].set(latch[0] | (in_box & pressed))
         return latch[0] & in_box, latch
@@ -569,7 +572,7 @@ class OrangeInBoxThenButton(Task):
             "phase": jnp.where((carry["phase"] == 7) & (carry["count"] >= 3), 8, c1["phase"]),
             "count": c1["count"],
         }
-        top = env.fix_pos(d, "button") + jnp.array([0.0, 0.0, 0.04])
+        top = env.fix_pos(d, "button") + jnp.array([0.0, 0.0, BUTTON_TOP_DZ])
         pressed = d.qpos[env.button_qadr["button"]] < -0.008
         xyz2, g2, c2 = press(env, d, carry, top, 0.013, phase0=8, pressed=pressed)
         second = carry["phase"] >= 8

@@ -24,6 +24,8 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from evojax.envs import stages
+
 Policy = Callable[[Any, dict, Any, Any, jax.Array], tuple[jax.Array, Any]]
 
 
@@ -95,11 +97,6 @@ class Episodes:
         )
 
 
-def stage_flags(env, data, params, start, success) -> jax.Array:
-    """(S,) bool for one env: the task's stage flags with its success as the last stage."""
-    return jnp.concatenate([env.task.stage_flags(env, data, params, start), success[None]])
-
-
 def execute_chunk(env, max_steps: int) -> Callable:
     """-> fn(states, episodes: Episodes, actions (B, K, >=A)) -> (states, episodes): K env steps of
     B envs, each taking the first A = env.action_dim action dims.
@@ -108,7 +105,7 @@ def execute_chunk(env, max_steps: int) -> Callable:
     accumulate, `length` records the step at which an episode ends (success, `env.done` or
     `max_steps`). What the rollout runs after each policy call; not jitted (jit it to time physics
     alone)."""
-    flags = jax.vmap(lambda d, p, st, ok: stage_flags(env, d, p, st, ok))
+    flags = jax.vmap(lambda d, p, st, ok: stages.episode_flags(env, d, p, st, ok))
 
     def one(c, a):
         states, ep = c
