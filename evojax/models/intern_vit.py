@@ -25,7 +25,7 @@ from evojax.models.layers import (
     pad_length,
     pad_multiple,
 )
-from evojax.models.settings import PROBABILITY, Check, is_int, setting
+from evojax.models.settings import PROBABILITY, Check, is_int, one_of, setting
 from evojax.models.stack import RematPolicy, remat_setting, run_layers
 
 IMAGE_SIZE_MULTIPLE = 28  # patch 14, pixel shuffle 2
@@ -58,7 +58,12 @@ class VisionConfig:
     drop_path_rate: float = setting(
         0.1, "InternViT stochastic depth (training only)", expected=PROBABILITY
     )
-    downsample_ratio: float = 0.5
+    downsample_ratio: float = setting(
+        0.5,
+        "pixel shuffle ratio r: each view gives (grid·r)² LLM tokens (0.5: the reference's; 1.0: one "
+        "token per 14-px patch, 4x the tokens)",
+        expected=one_of((0.25, 0.5, 1.0)),
+    )
     projector_ln_eps: float = 1e-5
     out_dim: int = 896
     dtype: Any = jnp.float32
