@@ -229,6 +229,7 @@ def test_the_model_section_keeps_its_keys_and_defaults():
         vit_pixels_bf16=True,
         image_size=0,
         drop_path_rate=0.1,
+        downsample_ratio=0.5,
         scan_layers=False,
         remat="none",
         mask_mode="flash",
@@ -241,6 +242,26 @@ def test_the_model_section_keeps_its_keys_and_defaults():
         use_context_mask=False,
     )
     assert base().model.remat == "full" and base().model.preset == "full"
+
+
+def test_downsample_ratio_sets_the_image_tokens_per_view():
+    """config.model.downsample_ratio reaches InternViT's pixel shuffle: at 1.0 every 14-px patch
+    is one LLM token (small preset at 112 px: 64 a view, not 16), and the prompt holds them."""
+    from evojax.data.prompt import PromptBuilder
+    from evojax.training.model_config import build_model_config, model_section
+
+    section = model_section("small")
+    assert build_model_config(section).backbone.vision.tokens_per_image == 16
+    section.downsample_ratio = 1.0
+    cfg = build_model_config(section)
+    assert cfg.backbone.vision.tokens_per_image == 64
+    builder = PromptBuilder.for_model(cfg, 256)
+    assert builder.image_context_positions.shape == (3, 64)
+    c = base()
+    c.model.downsample_ratio = 0.3
+    assert config_problems(c) == [
+        "config.model.downsample_ratio: expected one of (0.25, 0.5, 1.0), got 0.3"
+    ]
 
 
 def test_unknown_and_mistyped_model_keys_are_named():
@@ -256,7 +277,7 @@ def test_unknown_and_mistyped_model_keys_are_named():
     )
     assert config_problems(c) == [
         "config.model.dropuot: unknown key (config.model has: action_head, attention_impl, "
-        "drop_path_rate, dropout, dtype, film_mode, horizon, image_size, mask_mode, "
+        "downsample_ratio, drop_path_rate, dropout, dtype, film_mode, horizon, image_size, mask_mode, "
         "num_categories, num_inference_steps, param_dtype, per_action_dim, preset, remat, "
         "sampler_unroll, scan_layers, state_dim, t_dtype, time_alpha, time_beta, use_context_mask, "
         "use_depth, vit_pixels_bf16)",
