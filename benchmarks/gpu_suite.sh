@@ -157,7 +157,7 @@ for phase in "$@"; do
       mkdir -p "$LP_DIR"
       if [ $tiny = 1 ]; then
         export LP_TASKS=press_button LP_EPISODES=4 LP_STEPS=4 LP_BATCH=4 LP_EVAL_EPISODES=2
-        export LP_DTYPE=float32 LP_GEN_BATCH=4 LP_TRAIN_FLAGS="--config.model.preset=tiny"
+        export LP_DTYPE=float32 LP_GEN_BATCH=4 LP_TRAIN_FLAGS="--config.model.preset=tiny" LP_HOLDOUT=1
       fi
       # the proof runs from its own copy of the tree: the checkout it was started from may be
       # replaced while it runs

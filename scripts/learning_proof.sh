@@ -8,6 +8,8 @@
 #   LP_EXECUTE_STEPS  the K values evaluated (actions executed per sampled chunk)
 #   LP_VARIANTS       unseen scene variants, evaluated with the last K ("" skips them; a task without
 #                     a variant, e.g. press_button's `height`, is skipped by eval.py)
+#   LP_HOLDOUT        demonstrations per task held out of training for the held-out metric, logged
+#                     every LP_HOLDOUT_EVERY steps (default 10 and STEPS/4; 0: none)
 #   LP_TRAIN_FLAGS    train.py flags of every run
 #   LP_RUNS           the runs, by name (default "depth no_depth"); per run NAME:
 #     LP_FLAGS_NAME   its own train.py flags (default: depth -> use_depth=True, no_depth -> False)
@@ -22,8 +24,8 @@ cd "$(dirname "$0")/.."
 PY=${PY:-python}
 DIR=${LP_DIR:-runs/learning_proof}
 TASKS=${LP_TASKS:-"press_button place_orange_in_box ball_in_bucket"}
-EPISODES=${LP_EPISODES:-200}
-STEPS=${LP_STEPS:-8000}
+EPISODES=${LP_EPISODES:-400}
+STEPS=${LP_STEPS:-10000}
 BATCH=${LP_BATCH:-64}
 EVAL_EPISODES=${LP_EVAL_EPISODES:-100}
 DTYPE=${LP_DTYPE:-bfloat16}
@@ -32,6 +34,10 @@ EXECUTE_STEPS=${LP_EXECUTE_STEPS:-"8"}
 VARIANTS=${LP_VARIANTS-"shift table_color distractors height"}
 RUNS=${LP_RUNS:-"depth no_depth"}
 DATASETS=${LP_DATASETS:-"demos"}
+HOLDOUT=${LP_HOLDOUT:-10}
+HOLDOUT_EVERY=${LP_HOLDOUT_EVERY:-$(( STEPS / 4 > 0 ? STEPS / 4 : 1 ))}
+HOLDOUT_FLAGS=""
+[ "$HOLDOUT" -gt 0 ] && HOLDOUT_FLAGS="--config.data.holdout_episodes=$HOLDOUT --config.holdout_every=$HOLDOUT_EVERY"
 t0=$(date +%s)
 mkdir -p "$DIR"
 
@@ -57,7 +63,7 @@ train() {  # run name
   $PY train.py --config=sim_scratch --config.workdir="$DIR/$1" --config.num_steps="$STEPS" \
     --config.batch_size="$BATCH" --config.model.dtype="$DTYPE" \
     --config.data.config_path="$DIR/data_$(run_data "$1")/dataset.yaml" --config.progress=False \
-    ${LP_TRAIN_FLAGS:-} $(run_flags "$1") > "$DIR/$1.train.log" 2>&1
+    $HOLDOUT_FLAGS ${LP_TRAIN_FLAGS:-} $(run_flags "$1") > "$DIR/$1.train.log" 2>&1
 }
 evaluate() {  # run name: one eval.py per K, then the variants with the last K (XLA attention)
   local k
@@ -93,6 +99,7 @@ echo "eval done at $(( $(date +%s) - t0 )) s"
 for run in $RUNS; do
   [ -f "$DIR/$run.train.log" ] || continue
   echo "== $run: $(run_flags "$run") (data $(run_data "$run"))"; grep -E "loss" "$DIR/$run.train.log" | tail -1 || true
+  grep -E "holdout" "$DIR/$run.train.log" | tail -1 || true
   for k in $EXECUTE_STEPS; do
     [ -f "$DIR/$run.k$k.eval/results.json" ] || continue
     echo "-- $run, K = $k"; grep -E "/default|mean success" "$DIR/$run.k$k.eval.log"
