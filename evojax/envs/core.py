@@ -35,6 +35,9 @@ from evojax.envs.control import (
     YAW_LIMIT,
     YAW_SCALE,
 )
+from evojax.envs.randomize import sample_table_rgb
+
+TABLE_KEY = 11  # fold_in of the layout key that draws the table colour (randomize_table)
 
 # jaxlib's CPU LAPACK kernels (0.10.x) split a batched call over XLA's intra-op thread pool once
 # batch * cost_per_matrix >= 2e5 FLOP (Cholesky: n^3 / 3) and then block a pool thread until the
@@ -125,7 +128,10 @@ class TabletopEnv:
     state (5,) = [hand xyz, hand yaw, opening] (see the module doc).
     privileged_state: the state also carries the simulator's truth, PRIVILEGED_DIMS more dims
     (`Task.privileged`: the manipulated object's centre xyz and its goal's xy), for experiments
-    that take perception out of the policy's task."""
+    that take perception out of the policy's task.
+    randomize_table: every episode's table gets its own colour (`randomize.sample_table_rgb`,
+    kept in params['table_rgb'] and used by `render`), for demonstrations that teach a policy to
+    ignore the table's colour; the other layout draws stay those of the same key without it."""
 
     def __init__(
         self,
@@ -136,15 +142,22 @@ class TabletopEnv:
         shadows: bool = True,
         yaw: bool = False,
         privileged_state: bool = False,
+        randomize_table: bool = False,
     ):
         self.task = task
         self.variant = variant
         self.yaw = bool(yaw)
         self.privileged_state = bool(privileged_state)
+        self.randomize_table = bool(randomize_table)
         self.action_dim = 5 if self.yaw else 4
         self.state_dim = (5 if self.yaw else 4) + (PRIVILEGED_DIMS if self.privileged_state else 0)
         spec = task.scene(variant)
         self.objects, self.fixtures = spec["objects"], spec["fixtures"]
+        if self.randomize_table and spec.get("table_checker") is not None:
+            raise ValueError(
+                f"randomize_table: variant {variant!r} has a textured table, whose colour is "
+                "its texture's; randomize a plain table"
+            )
         self.xml = sc.build_xml(
             self.objects,
             self.fixtures,
@@ -196,6 +209,7 @@ class TabletopEnv:
         self.cam_ids = np.array([m.camera(c).id for c in self.cameras])
         self.image_size = image_size
         self.renderer = rd.Renderer(m, height=image_size, width=image_size, shadows=shadows)
+        self.table_geom = m.geom("table").id
 
     # ------------------------------------------------------- accessors (work on one env's mjx.Data)
     def obj_pos(self, data, name) -> jax.Array:
@@ -286,6 +300,8 @@ class TabletopEnv:
         d = mjx.camlight(self.model, mjx.com_pos(self.model, mjx.kinematics(self.model, d)))
         params = dict(lay.get("params", {}))
         params["instruction"] = jnp.asarray(lay["instruction"], jnp.int32)
+        if self.randomize_table:
+            params["table_rgb"] = sample_table_rgb(jax.random.fold_in(k, TABLE_KEY))
         succ, latch = self.task.success(self, d, params, jnp.zeros((N_LATCH,), bool))
         return State(
             data=d,
@@ -335,15 +351,25 @@ class TabletopEnv:
             parts.append(self.task.privileged(self, data, params))
         return jnp.concatenate(parts)
 
-    def render(self, data, segmentation: bool = False):
-        """(V, H, W, 3) uint8 for one env (and (V, H, W) int32 geom ids if segmentation)."""
-        return self.renderer.render_cameras(data, self.cam_ids, segmentation=segmentation)
+    def geom_rgb(self, params: dict | None):
+        """(ngeom, 3) geom colours of an episode: the model's, with its table's colour when the
+        params hold one ('table_rgb', randomize_table); None when the model's are unchanged."""
+        if params is None or "table_rgb" not in params:
+            return None
+        return self.renderer.rgb.at[self.table_geom].set(params["table_rgb"])
+
+    def render(self, data, segmentation: bool = False, params: dict | None = None):
+        """(V, H, W, 3) uint8 for one env (and (V, H, W) int32 geom ids if segmentation); params:
+        the episode's (its table colour under randomize_table)."""
+        return self.renderer.render_cameras(
+            data, self.cam_ids, segmentation=segmentation, rgb=self.geom_rgb(params)
+        )
 
     def observe(self, state: State) -> dict:
         """{'images': (V, H, W, 3) uint8, 'state': (state_dim,), 'instruction': () int32 index into
         self.instructions}."""
         return {
-            "images": self.render(state.data),
+            "images": self.render(state.data, params=state.params),
             "state": self.state_vector(state.data, state.params),
             "instruction": state.params["instruction"],
         }

@@ -46,21 +46,27 @@ def _progress(it, total, desc):
 
 @functools.lru_cache(maxsize=8)
 def _frame_renderer(env):
-    """jit: trajectory geom_xpos, geom_xmat, cam_xpos, cam_xmat (T, B, ...), t (R,), b (R,) int32 ->
-    frames at (t[i], b[i]) as (R, V, H, W, 3) uint8."""
-    one = jax.vmap(lambda gp, gm, cp, cm: env.renderer.render(gp, gm, cp, cm, env.cam_ids))
+    """jit: trajectory geom_xpos, geom_xmat, cam_xpos, cam_xmat (T, B, ...), table colours (B, 3)
+    (randomize_table; else None), t (R,), b (R,) int32 -> frames at (t[i], b[i]) as
+    (R, V, H, W, 3) uint8."""
+
+    def one(gp, gm, cp, cm, table):
+        params = None if table is None else {"table_rgb": table}
+        return env.renderer.render(gp, gm, cp, cm, env.cam_ids, rgb=env.geom_rgb(params))
 
     @jax.jit
-    def render(gp, gm, cp, cm, t, b):
-        return one(gp[t, b], gm[t, b], cp[t, b], cm[t, b])
+    def render(gp, gm, cp, cm, table, t, b):
+        tb = None if table is None else table[b]
+        return jax.vmap(one)(gp[t, b], gm[t, b], cp[t, b], cm[t, b], tb)
 
     return render
 
 
 def render_frames(
-    env, traj: dict, t: np.ndarray, b: np.ndarray, render_batch: int = 64
+    env, traj: dict, t: np.ndarray, b: np.ndarray, render_batch: int = 64, table_rgb=None
 ) -> np.ndarray:
-    """Frames of a recorded trajectory at (time t[i], env b[i]), t/b (N,) -> (N, V, H, W, 3) uint8.
+    """Frames of a recorded trajectory at (time t[i], env b[i]), t/b (N,) -> (N, V, H, W, 3) uint8;
+    table_rgb: (B, 3) each env's table colour (randomize_table), else None.
 
     Rendered in chunks of exactly `render_batch` (the last padded by repeating its final index), so
     the renderer compiles once per trajectory shape whatever N is."""
@@ -72,7 +78,9 @@ def render_frames(
     arrs = [traj[k] for k in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat")]
     out, pending = [], []
     for s in range(0, n + pad, render_batch):
-        pending.append(render(*arrs, t[s : s + render_batch], b[s : s + render_batch]))
+        pending.append(
+            render(*arrs, table_rgb, t[s : s + render_batch], b[s : s + render_batch])
+        )
         if len(pending) > 1:  # one chunk in flight while the previous one is copied to the host
             out.append(np.asarray(pending.pop(0)))
     out += [np.asarray(x) for x in pending]
@@ -116,6 +124,7 @@ def collect(
             np.concatenate([np.arange(n) for n in lengths]),
             np.repeat(keep, lengths),
             render_batch,
+            final.params.get("table_rgb"),
         )  # (sum(lengths), V, H, W, 3)
         starts = np.cumsum(lengths) - lengths
         for b, n, s in zip(keep.tolist(), lengths.tolist(), starts.tolist()):
@@ -165,6 +174,7 @@ def generate(
     yaw: bool = False,
     action_noise: float = 0.0,
     privileged_state: bool = False,
+    randomize_table: bool = False,
 ) -> dict:
     """Writes the datasets and the YAML; returns
     {task: (episodes kept, expert successes, attempts)}.
@@ -174,7 +184,9 @@ def generate(
     state).
     action_noise: Gaussian std on the executed motion actions (`rollout_expert`).
     privileged_state: the state also holds the object's and goal's true positions
-    (`TabletopEnv(privileged_state=True)`)."""
+    (`TabletopEnv(privileged_state=True)`).
+    randomize_table: each episode's table gets its own colour, never near the 'table_color'
+    variant's (`evojax.envs.randomize`)."""
     if image_storage not in ("video", "parquet"):
         raise ValueError(f"image_storage must be 'video' or 'parquet', got {image_storage!r}")
     out = Path(out)
@@ -182,7 +194,12 @@ def generate(
     stats, dirs = {}, {}
     for i, name in enumerate(tasks):
         env = envs.make(
-            name, variant=variant, image_size=image_size, yaw=yaw, privileged_state=privileged_state
+            name,
+            variant=variant,
+            image_size=image_size,
+            yaw=yaw,
+            privileged_state=privileged_state,
+            randomize_table=randomize_table,
         )
         eps, (succ, attempts) = collect(
             env,
@@ -248,6 +265,12 @@ def main(argv=None):
         help="append the simulator's truth to the state: the manipulated object's xyz and its "
         "goal's xy (evaluate with eval.py --privileged-state)",
     )
+    p.add_argument(
+        "--randomize-table",
+        action="store_true",
+        help="a table colour per episode (hue never within ±54° of the table_color variant's), so "
+        "the policy learns to ignore it",
+    )
     a = p.parse_args(argv)
     stats = generate(
         name_list(a.tasks),
@@ -260,6 +283,7 @@ def main(argv=None):
         yaw=a.yaw,
         action_noise=a.action_noise,
         privileged_state=a.privileged_state,
+        randomize_table=a.randomize_table,
     )
     for k, (n, succ, att) in stats.items():
         print(f"{k}: kept {n} episodes; expert succeeded in {succ} of {att} simulated")

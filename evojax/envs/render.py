@@ -276,15 +276,17 @@ class Renderer:
         dw = dw / jnp.linalg.norm(dw, axis=-1, keepdims=True)
         return jnp.broadcast_to(cam_pos, dw.shape), dw
 
-    def render_one(self, gpos, gmat, cam_pos, cam_mat, fovy, segmentation=False):
-        """One camera: (H, W, 3) uint8 [, (H, W) int32 geom ids, -1 background]."""
+    def render_one(self, gpos, gmat, cam_pos, cam_mat, fovy, segmentation=False, rgb=None):
+        """One camera: (H, W, 3) uint8 [, (H, W) int32 geom ids, -1 background].
+        rgb: (ngeom, 3) geom colours in place of the model's (None: the model's)."""
         o, d = self.rays(cam_pos, cam_mat, fovy)
         t, gid, n = self._cast(o, d, gpos, gmat)
         hit = gid >= 0
         n = jnp.where((_dot(n, d) > 0)[:, None], -n, n)
         n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-9)
         p = o + jnp.where(hit, t, 0.0)[:, None] * d
-        base = self._texture_colour(self.rgb[jnp.maximum(gid, 0)], gid, p, gpos, gmat)
+        rgb = self.rgb if rgb is None else rgb
+        base = self._texture_colour(rgb[jnp.maximum(gid, 0)], gid, p, gpos, gmat)
         light = (
             jnp.broadcast_to(self.ambient, base.shape)
             + self.head_diffuse * jnp.abs(_dot(n, d))[:, None]
@@ -305,8 +307,11 @@ class Renderer:
             return img, gid.reshape(self.h, self.w)
         return img
 
-    def render(self, geom_xpos, geom_xmat, cam_xpos, cam_xmat, cam_ids, segmentation=False):
-        """All `cam_ids` (static ints) of one env: (V, H, W, 3) uint8 [, (V, H, W) int32]."""
+    def render(
+        self, geom_xpos, geom_xmat, cam_xpos, cam_xmat, cam_ids, segmentation=False, rgb=None
+    ):
+        """All `cam_ids` (static ints) of one env: (V, H, W, 3) uint8 [, (V, H, W) int32].
+        rgb: (ngeom, 3) geom colours in place of the model's (None: the model's)."""
         outs = [
             self.render_one(
                 geom_xpos,
@@ -315,6 +320,7 @@ class Renderer:
                 cam_xmat[c],
                 float(self.cam_fovy[c]),
                 segmentation,
+                rgb,
             )
             for c in np.asarray(cam_ids).tolist()
         ]
@@ -322,8 +328,8 @@ class Renderer:
             return jnp.stack([a for a, _ in outs]), jnp.stack([b for _, b in outs])
         return jnp.stack(outs)
 
-    def render_cameras(self, data, cam_ids, segmentation=False):
+    def render_cameras(self, data, cam_ids, segmentation=False, rgb=None):
         """From an mjx.Data (one env)."""
         return self.render(
-            data.geom_xpos, data.geom_xmat, data.cam_xpos, data.cam_xmat, cam_ids, segmentation
+            data.geom_xpos, data.geom_xmat, data.cam_xpos, data.cam_xmat, cam_ids, segmentation, rgb
         )

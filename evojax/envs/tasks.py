@@ -21,6 +21,7 @@ from evojax.envs import stages as st
 from evojax.envs.control import ACTION_SCALE
 from evojax.envs.scene import HAND_GRASP_DZ, WORKSPACE_HI, WORKSPACE_LO, Fixture, Obj
 
+TABLE_COLOR_VARIANT_RGBA = (0.2, 0.45, 0.55, 1)  # the 'table_color' variant's table (teal)
 VARIANTS = ("default", "table_color", "table_texture", "distractors", "shift", "height")
 SHIFT = jnp.array([-0.06, 0.08, 0.0])
 PLATFORM_H = 0.05
@@ -94,7 +95,7 @@ class Task:
         objs, fixes = self.base_scene()
         spec = {"objects": list(objs), "fixtures": list(fixes)}
         if variant == "table_color":
-            spec["table_rgba"] = (0.2, 0.45, 0.55, 1)
+            spec["table_rgba"] = TABLE_COLOR_VARIANT_RGBA
         if variant == "table_texture":  # an unseen 5 cm checker, warm and cool squares
             spec["table_checker"] = ((0.78, 0.66, 0.5), (0.42, 0.52, 0.7), 0.05)
         if variant == "distractors":
