@@ -18,6 +18,15 @@ the demonstrations' (seed 1000 on); --no-pad-state-before-norm serves the state 
 normalized it. Measured on the idle 2-core box (benchmarks/RESULTS.md, "Meta-World (CPU)"):
 82.7% mean success (drawer-close 98%, window-close 90%, button-press 60%) after 10 000 steps;
 5 000 steps gave 74.0%.
+
+State layout (`--state-layout`, metaworld_client.STATE_LAYOUTS; scripts/metaworld_proof.sh:
+MW_STATE_LAYOUT): `reference` (the default) records and serves obs[:8] (hand xyz, gripper opening,
+object xyz, the object quaternion's first entry), as the reference client; `goal` appends
+Meta-World's observed goal obs[36:39] (the env's `_target_pos`, 11 values), which pick-place and
+push need: their goal is neither in obs[:8] nor visible at 112 px. Pass the same layout to
+metaworld_demos and to eval.py --suite=metaworld; the demonstrations' info.json names the state's
+values, and eval.py refuses a --checkpoint whose norm stats cover another width than the layout's.
+Nothing in this config changes with the layout (the model's state input is 24 wide, zero-padded).
 """
 
 from configs.demo import get_config as demo_config

@@ -57,6 +57,10 @@ def test_two_scripted_demos_through_the_training_loader(tmp_path):
         "shape"
     ] == [4]
     assert info["features"][demos.IMAGE_KEY]["shape"] == [32, 32, 3]
+    names = info["features"]["observation.state"]["names"]
+    assert (
+        names == ["hand_x", "hand_y", "hand_z", "gripper_opening"] + names[4:] and len(names) == 8
+    )
     ep = ds.episodes[0]
     cols = ds.read_episode_columns(ep, ["observation.state", "action"])
     state, action = (
@@ -148,3 +152,49 @@ def test_action_noise_perturbs_the_executed_motion_and_records_the_policys_actio
     envs.close()
     with pytest.raises(ValueError, match="action_noise must be >= 0"):
         demos.record_episode("button-press", 0, action_noise=-0.1)
+
+
+def test_goal_layout_demos_record_the_goal_name_it_and_pass_the_eval_check(tmp_path):
+    """--state-layout goal: every recorded state is obs[:8] + the env's goal, info.json names the
+    11 values, norm_stats.json covers 11, and the eval check accepts only the goal layout."""
+    from evojax.evaluation import metaworld_client as mw
+    from evojax.evaluation import metaworld_demos as demos
+
+    envs = mw.MetaWorldTaskEnvs(seed=demos.DEFAULT_SEED, render=False)
+    env = envs("pick-place", 0)
+    _, n, states, _, _ = demos._run(
+        env, demos.scripted_policy("pick-place"), 30, state_layout="goal"
+    )
+    target = np.asarray(env.unwrapped._target_pos, np.float32)
+    assert states.shape == (n, 11) and states.dtype == np.float32
+    np.testing.assert_allclose(states[:, 8:], np.broadcast_to(target, (n, 3)), atol=1e-6)
+    env = envs("pick-place", 0)
+    _, _, ref, _, _ = demos._run(env, demos.scripted_policy("pick-place"), 30)
+    np.testing.assert_array_equal(ref, states[:, :8])  # the reference layout: the same obs[:8]
+    envs.close()
+
+    out = tmp_path / "mw"
+    demos.generate(
+        ["reach"],
+        1,
+        out,
+        workers=1,
+        render_size=32,
+        image_size=32,
+        image_storage="parquet",
+        progress=False,
+        state_layout="goal",
+    )
+    info = json.loads((out / "reach/meta/info.json").read_text())
+    feat = info["features"]["observation.state"]
+    assert feat["shape"] == [11] and feat["names"] == list(mw.STATE_NAMES["goal"])
+    stats = json.loads((out / "norm_stats.json").read_text())["metaworld"]["observation.state"]
+    assert len(stats["min"]) == len(stats["max"]) == 11
+    goal = mw.MetaWorldTaskEnvs(seed=demos.DEFAULT_SEED, render=False)
+    target = mw._reset(goal("reach", 0))[36:39]  # episode 0's goal, recorded as a constant
+    assert np.allclose(stats["min"][8:], target, atol=1e-5)
+    assert np.allclose(stats["max"][8:], target, atol=1e-5)
+    goal.close()
+    mw.check_state_width(str(out), "goal")  # the dir holds norm_stats.json, as a checkpoint does
+    with pytest.raises(ValueError, match="normalizes 11 state values.*pass --state-layout goal"):
+        mw.check_state_width(str(out), "reference")

@@ -90,18 +90,19 @@ def test_task_envs_apply_render_settings_before_rendering():
     envs.close()
 
 
-def test_demos_and_eval_command_lines_pass_the_same_render_settings(monkeypatch, tmp_path):
+def test_demos_and_eval_command_lines_pass_the_same_render_settings(monkeypatch, tmp_path, capsys):
     from evojax.evaluation import metaworld_demos, metaworld_eval
 
     flags = ["--shadow-size", "0", "--multisamples", "0", "--image-size", "112"]
     seen = {}
 
-    def generate(tasks, episodes, out, *a, settings, action_noise):
-        seen["demos"] = settings
+    def generate(tasks, episodes, out, *a, settings, action_noise, state_layout):
+        seen["demos"], seen["demos_layout"] = settings, state_layout
         return {}
 
-    def evaluate_parallel(url, tasks, episodes, *a):
+    def evaluate_parallel(url, tasks, episodes, *a, state_layout):
         seen["eval"], seen["eval_image_size"] = a[-1], a[-2]
+        seen["eval_layout"] = state_layout
         return {"rows": [], "per_difficulty": {}, "overall": 0.0, "episodes": 0}
 
     monkeypatch.setattr(metaworld_demos, "generate", generate)
@@ -114,6 +115,30 @@ def test_demos_and_eval_command_lines_pass_the_same_render_settings(monkeypatch,
     assert seen["eval_image_size"] == 112
     metaworld_eval.main(["--server", "ws://x", "--tasks", "reach", "--out", out])
     assert seen["eval"] == mw.RenderSettings() and seen["eval_image_size"] == mw.IMAGE_SIZE
+    assert seen["demos_layout"] == seen["eval_layout"] == "reference"  # the reference's obs[:8]
+    metaworld_demos.main(["--tasks", "reach", "--out", str(tmp_path), "--state-layout", "goal"])
+    metaworld_eval.main(
+        [
+            "--server",
+            "ws://x",
+            "--tasks",
+            "reach",
+            "--out",
+            out,
+            *flags[4:],
+            "--state-layout",
+            "goal",
+        ]
+    )
+    assert seen["demos_layout"] == seen["eval_layout"] == "goal"
+    bad = ["--tasks", "reach", "--out", out, "--state-layout", "x"]
+    for main, argv in (
+        (metaworld_demos.main, bad),
+        (metaworld_eval.main, ["--server", "ws://x", *bad]),
+    ):
+        with pytest.raises(SystemExit):
+            main(argv)
+        assert "invalid choice: 'x'" in capsys.readouterr().err
 
 
 def test_in_process_server_takes_the_state_padding_switch(monkeypatch, tmp_path):
@@ -138,7 +163,7 @@ def test_in_process_server_takes_the_state_padding_switch(monkeypatch, tmp_path)
     monkeypatch.setattr(
         metaworld_eval,
         "evaluate_parallel",
-        lambda *a: {"rows": [], "per_difficulty": {}, "overall": 0.0, "episodes": 0},
+        lambda *a, **k: {"rows": [], "per_difficulty": {}, "overall": 0.0, "episodes": 0},
     )
     monkeypatch.setattr(metaworld_eval, "format_table", lambda res: "")
     common = ["--checkpoint", "ck", "--tasks", "reach", "--out", str(tmp_path / "r.json")]
@@ -186,3 +211,112 @@ def test_metaworld_extra_is_the_requirements_file_less_metaworld():
     pins = [s.split("#")[0].strip() for s in lines if s.split("#")[0].strip()]
     assert "metaworld==3.1.1" in pins and not any(p.startswith("metaworld") for p in extra)
     assert sorted(extra) == sorted(p for p in pins if not p.startswith("metaworld"))
+
+
+def test_state_layouts_reference_is_obs8_and_goal_appends_the_target_pos():
+    """The real pick-place env: 'reference' serves obs[:8], 'goal' obs[:8] + the env's goal."""
+    envs = mw.MetaWorldTaskEnvs(seed=0, render=False)
+    goals = []
+    for ep in (0, 1):
+        env = envs("pick-place", ep)
+        obs = mw._reset(env)
+        target = np.asarray(env.unwrapped._target_pos)
+        ref, goal = mw.served_state(obs, "reference"), mw.served_state(obs, "goal")
+        np.testing.assert_array_equal(ref, np.asarray(obs, np.float64)[:8])
+        np.testing.assert_array_equal(goal[:8], ref)
+        np.testing.assert_allclose(goal[8:], target, atol=1e-6)
+        assert goal.shape == (mw.state_width("goal"),) == (11,)
+        assert mw.state_width("reference") == len(mw.STATE_NAMES["reference"]) == 8
+        assert len(mw.STATE_NAMES["goal"]) == 11
+        goals.append(goal[8:])
+        frame = np.zeros((32, 32, 3), np.uint8)
+        req = mw.build_request(frame, obs, "pick place", image_size=16, state_layout="goal")
+        assert req["state"] == goal.tolist()
+        assert mw.build_request(frame, obs, "pick place", image_size=16)["state"] == ref.tolist()
+    assert not np.allclose(goals[0], goals[1])  # the goal varies with the goal variation
+    assert mw.served_state(obs, "goal", np.float32).dtype == np.float32
+    with pytest.raises(ValueError, match="unknown state layout 'full'"):
+        mw.served_state(obs, "full")
+    with pytest.raises(ValueError, match="reads obs\\[38\\]"):
+        mw.served_state(obs[:8], "goal")
+    envs.close()
+
+
+def _norm_stats_checkpoint(path, width):
+    """A directory with only norm_stats.json, its state `width` wide (all the check reads)."""
+    import json
+
+    path.mkdir()
+    arm = {
+        "observation.state": {"min": [-1.0] * width, "max": [1.0] * width},
+        "action": {"min": [-1.0] * 4, "max": [1.0] * 4},
+    }
+    (path / "norm_stats.json").write_text(json.dumps({"metaworld": arm}))
+    return str(path)
+
+
+def test_eval_with_a_mismatching_state_layout_fails_naming_both(monkeypatch, tmp_path, capsys):
+    from evojax.evaluation import metaworld_eval
+
+    ck8 = _norm_stats_checkpoint(tmp_path / "ck8", 8)
+    ck11 = _norm_stats_checkpoint(tmp_path / "ck11", 11)
+    assert mw.checkpoint_state_width(ck8) == 8 and mw.checkpoint_state_width(ck11) == 11
+    mw.check_state_width(ck8, "reference")
+    mw.check_state_width(ck11, "goal")
+    assert mw.checkpoint_state_width(str(tmp_path)) is None  # no norm stats: nothing to check
+    mw.check_state_width(str(tmp_path), "goal")
+    with pytest.raises(ValueError) as e:
+        mw.check_state_width(ck8, "goal")
+    msg = str(e.value)
+    assert (
+        "normalizes 8 state values" in msg
+        and "--state-layout goal serves 11 (obs[:8] + obs[36:39])" in msg
+    )
+    assert "pass --state-layout reference" in msg and ck8 in msg
+
+    seen = []
+
+    class Server:
+        url, stats = "ws://local", {}
+
+        class batcher:
+            batches = 0
+
+        def stop(self):
+            pass
+
+    def local_server(checkpoint, *a):
+        seen.append(("server", checkpoint))
+        return Server()
+
+    def evaluate_parallel(url, tasks, episodes, *a, state_layout):
+        seen.append(("eval", state_layout))
+        return {"rows": [], "per_difficulty": {}, "overall": 0.0, "episodes": 0}
+
+    monkeypatch.setattr(metaworld_eval, "_local_server", local_server)
+    monkeypatch.setattr(metaworld_eval, "evaluate_parallel", evaluate_parallel)
+    monkeypatch.setattr(metaworld_eval, "format_table", lambda res: "")
+    out = ["--tasks", "pick-place", "--out", str(tmp_path / "r.json")]
+    for ck, layout in ((ck8, "goal"), (ck11, "reference")):
+        with pytest.raises(SystemExit):
+            metaworld_eval.main(["--checkpoint", ck, "--state-layout", layout, *out])
+        err = capsys.readouterr().err
+        assert "state layout mismatch" in err and f"--state-layout {layout} serves" in err
+        other = "reference" if layout == "goal" else "goal"
+        assert f"pass --state-layout {other}" in err
+    assert seen == []  # refused before the server was built
+    metaworld_eval.main(["--checkpoint", ck11, "--state-layout", "goal", *out])
+    metaworld_eval.main(["--checkpoint", ck8, *out])
+    metaworld_eval.main(["--server", "ws://x", "--state-layout", "goal", *out])
+    assert seen == [
+        ("server", ck11),
+        ("eval", "goal"),
+        ("server", ck8),
+        ("eval", "reference"),
+        ("eval", "goal"),
+    ]
+    # the single-process client checks the same before it loads the checkpoint
+    monkeypatch.setattr(mw, "client_policy", lambda a: pytest.fail("loaded the checkpoint"))
+    with pytest.raises(SystemExit):
+        mw.main(["--checkpoint", ck8, "--state-layout", "goal", "--tasks", "pick-place"])
+    assert "state layout mismatch" in capsys.readouterr().err

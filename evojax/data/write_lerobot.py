@@ -117,16 +117,18 @@ def _features(
     feature_names: dict | None = None,
 ) -> dict:
     """info.json features; extras maps each extra low-dim key to its stored dtype, feature_names
-    gives their `names` (default: None for an (N,) column, '<key>_<i>' for an (N, D) one)."""
+    gives their `names` and those of the state and action (default: None for an (N,) column,
+    '<key>_<i>' for an (N, D) one, 'state_<i>' / 'action_<i>')."""
     extras, feature_names = extras or {}, feature_names or {}
     feats = {}
     for k in (STATE_KEY, ACTION_KEY):
         d = int(shapes[k][0])
-        feats[k] = {
-            "dtype": "float32",
-            "shape": [d],
-            "names": [f"{k.split('.')[-1]}_{i}" for i in range(d)],
-        }
+        names = feature_names.get(k)
+        if names is None:
+            names = [f"{k.split('.')[-1]}_{i}" for i in range(d)]
+        elif len(names) != d:
+            raise ValueError(f"feature_names[{k!r}]: {len(names)} names for {d} values")
+        feats[k] = {"dtype": "float32", "shape": [d], "names": list(names)}
     for k, dtype in extras.items():
         d = int(shapes[k][0]) if shapes[k] else 1
         names = feature_names.get(k)
@@ -299,7 +301,8 @@ def write_lerobot_v30(
     """Write a LeRobot v3.0 dataset; `episodes_per_file` episodes share each data parquet and mp4.
 
     `video_keys` (default: every camera key) are mp4 videos; other camera keys are parquet images.
-    `feature_names` {key: names}: the info.json `names` of extra low-dim columns.
+    `feature_names` {key: names}: the info.json `names` of extra low-dim columns (and of the state
+    and action).
     Returns the dataset root.
     """
     root = Path(root)

@@ -2,10 +2,15 @@
 
 Per step of the policy (as the reference client): render camera `corner2` at 448², rotate 180°,
 center-crop to 2/3, resize back to 448 (cv2 INTER_LINEAR), send as BGR with image_mask [1, 0, 0]
-(two black 448² dummies), state = obs[:8], action_mask = 4 ones; execute the first 17 actions of
-the chunk, a[:4] clipped to the action space; an episode ends on success (info["success"]) or after
-400 env steps. Results: success rate per task, per difficulty split (easy / medium / hard / very
-hard, the grouping of Seo et al. 2022 that the Evo papers report) and overall.
+(two black 448² dummies), state = obs[:8] (`served_state`, layout 'reference'), action_mask =
+4 ones; execute the first 17 actions of the chunk, a[:4] clipped to the action space; an episode
+ends on success (info["success"]) or after 400 env steps. Results: success rate per task, per
+difficulty split (easy / medium / hard / very hard, the grouping of Seo et al. 2022 that the Evo
+papers report) and overall.
+
+--state-layout goal serves obs[:8] + obs[36:39] instead (11 values: Meta-World's observed goal,
+which pick-place and push need and which neither obs[:8] nor the picture shows); a checkpoint
+trained on demonstrations of one layout must be evaluated with the same one (`check_state_width`).
 
   python -m evojax.evaluation.metaworld_client --server ws://127.0.0.1:9000 --episodes 10
   python -m evojax.evaluation.metaworld_client --checkpoint CKPT_DIR --tasks reach,push  # in-proc.
@@ -36,12 +41,114 @@ from evojax.evaluation.common import (
 IMAGE_SIZE = 448
 CAMERA = "corner2"
 CROP_FRACTION = 2.0 / 3.0
-STATE_DIMS = 8
+STATE_DIMS = 8  # the reference's state: obs[:8]
 ACTION_DIMS = 4
 ACTIONS_PER_CHUNK = 17
 MAX_STEPS = 400
 NUM_VIEWS, ACTION_MASK_DIMS = 3, 24
 VARIATIONS_PER_SEED = 50  # goal variations metaworld.MT1 draws per seed (its train_tasks)
+
+# The state the client serves (and metaworld_demos records), by layout: indices into Meta-World's
+# (39,) observation = hand xyz, gripper opening, object 1 xyz + quaternion (w first), object 2 xyz +
+# quaternion, the same 18 values of the previous step, then the goal xyz (obs[36:39], the env's
+# `_target_pos`; MT1 envs observe it). 'reference': obs[:8], as the reference client sends;
+# 'goal': obs[:8] + the goal.
+_REFERENCE_NAMES = (
+    "hand_x",
+    "hand_y",
+    "hand_z",
+    "gripper_opening",
+    "obj_x",
+    "obj_y",
+    "obj_z",
+    "obj_quat_w",
+)
+STATE_LAYOUTS = {
+    "reference": tuple(range(STATE_DIMS)),
+    "goal": tuple(range(STATE_DIMS)) + (36, 37, 38),
+}
+STATE_NAMES = {
+    "reference": _REFERENCE_NAMES,
+    "goal": _REFERENCE_NAMES + ("goal_x", "goal_y", "goal_z"),
+}
+DEFAULT_STATE_LAYOUT = "reference"
+_LAYOUT_TEXT = {"reference": "obs[:8]", "goal": "obs[:8] + obs[36:39]"}
+
+
+def state_layout_indices(layout: str) -> tuple[int, ...]:
+    """The observation indices of `layout` (a STATE_LAYOUTS key); ValueError naming the choices."""
+    if layout not in STATE_LAYOUTS:
+        raise ValueError(f"unknown state layout {layout!r} (choose from {sorted(STATE_LAYOUTS)})")
+    return STATE_LAYOUTS[layout]
+
+
+def state_width(layout: str) -> int:
+    """How many values `layout` serves (reference 8, goal 11)."""
+    return len(state_layout_indices(layout))
+
+
+def describe_state_layout(layout: str) -> str:
+    """-> e.g. "'goal' (obs[:8] + obs[36:39], 11 values)"."""
+    width = state_width(layout)
+    return f"{layout!r} ({_LAYOUT_TEXT[layout]}, {width} values)"
+
+
+def served_state(obs, layout: str = DEFAULT_STATE_LAYOUT, dtype=np.float64) -> np.ndarray:
+    """Meta-World's (39,) observation -> the state served / recorded under `layout`."""
+    idx = state_layout_indices(layout)
+    obs = np.asarray(obs, dtype).reshape(-1)
+    if obs.shape[0] <= max(idx):
+        raise ValueError(
+            f"state layout {layout!r} reads obs[{max(idx)}], the observation has {obs.shape[0]} "
+            "values"
+        )
+    return obs[list(idx)]
+
+
+def add_state_layout_arg(parser) -> None:
+    """--state-layout (STATE_LAYOUTS): demonstrations and evaluation share it."""
+    parser.add_argument(
+        "--state-layout",
+        choices=sorted(STATE_LAYOUTS),
+        default=DEFAULT_STATE_LAYOUT,
+        help="the state served / recorded: reference = obs[:8] (as the reference client); goal = "
+        "obs[:8] + obs[36:39], Meta-World's observed goal (11 values). Use the demonstrations' "
+        "layout for evaluation (a --checkpoint's norm stats are checked against it)",
+    )
+
+
+def checkpoint_state_width(checkpoint: str, embodiment: str | None = None) -> int | None:
+    """How many state values `checkpoint`'s norm stats normalize (what its demonstrations
+    recorded), for `embodiment` (None: the only one, as the server picks); None without norm
+    stats."""
+    from evojax.checkpoint import load_norm_stats
+    from evojax.data import normalize as nz
+
+    stats = load_norm_stats(checkpoint)
+    if stats is None:
+        return None
+    _, arm = nz.select_embodiment(stats, embodiment)
+    return int(min(np.size(arm[nz.STATE][k]) for k in ("min", "max")))
+
+
+def check_state_width(checkpoint: str, layout: str, embodiment: str | None = None) -> None:
+    """ValueError when `checkpoint`'s norm stats cover another number of state values than
+    `layout` serves (demonstrations recorded with another --state-layout); no check without norm
+    stats."""
+    width, want = checkpoint_state_width(checkpoint, embodiment), state_width(layout)
+    if width is None or width == want:
+        return
+    match = [k for k in sorted(STATE_LAYOUTS) if state_width(k) == width]
+    hint = (
+        f"its demonstrations used --state-layout {match[0]}: pass --state-layout {match[0]}"
+        if match
+        else "no state layout has that width"
+    )
+    raise ValueError(
+        f"state layout mismatch: checkpoint {checkpoint} normalizes {width} state values (its "
+        f"norm stats), but --state-layout {layout} serves {want} ({_LAYOUT_TEXT[layout]}); {hint}"
+    )
+
 
 DIFFICULTY = {
     "easy": [
@@ -134,13 +241,15 @@ def build_request(
     prompt: str,
     as_lists: bool = True,
     image_size: int = IMAGE_SIZE,
+    state_layout: str = DEFAULT_STATE_LAYOUT,
 ) -> dict:
     """The reference request for one Meta-World step (nested lists, as its client sends them); its
-    three views are image_size² (the reference: 448)."""
+    three views are image_size² (the reference: 448), its state
+    `served_state(obs, state_layout)`."""
     img = preprocess_frame(frame_rgb, image_size)
     black = np.zeros((image_size, image_size, 3), np.uint8)
     images = [img, black, black]
-    state = np.asarray(obs, np.float64)[:STATE_DIMS]
+    state = served_state(obs, state_layout)
     return {
         "image": [i.tolist() for i in images] if as_lists else images,
         "state": state.tolist(),
@@ -346,8 +455,10 @@ def run_episode(
     record: bool = False,
     as_lists: bool = True,
     image_size: int = IMAGE_SIZE,
+    state_layout: str = DEFAULT_STATE_LAYOUT,
 ) -> dict:
-    """One episode -> {success, steps, requests, frames?}; requests carry image_size² views."""
+    """One episode -> {success, steps, requests, frames?}; requests carry image_size² views and the
+    `state_layout` state."""
     obs = _reset(env)
     low, high = env.action_space.low, env.action_space.high
     steps, requests, success, done, frames = 0, 0, False, False, []
@@ -355,7 +466,8 @@ def run_episode(
         frame = _render(env)
         if record:
             frames.append(np.ascontiguousarray(frame[::-1, ::-1]))
-        chunk = np.asarray(policy(build_request(frame, obs, prompt, as_lists, image_size)))
+        request = build_request(frame, obs, prompt, as_lists, image_size, state_layout)
+        chunk = np.asarray(policy(request))
         requests += 1
         if chunk.ndim != 2 or chunk.shape[0] < actions_per_chunk or chunk.shape[1] < ACTION_DIMS:
             raise RuntimeError(
@@ -402,8 +514,9 @@ def evaluate(
     show_progress: bool = True,
     as_lists: bool = True,
     log=print,
+    state_layout: str = DEFAULT_STATE_LAYOUT,
 ) -> dict:
-    """Runs `episodes` per task -> `summarize` plus per-episode records."""
+    """Runs `episodes` per task -> `summarize` plus per-episode records and the state layout."""
     env_factory = env_factory or MetaWorldTaskEnvs()
     per_task, records = {}, []
     for task in progress(list(tasks), "Meta-World tasks", show_progress):
@@ -419,6 +532,7 @@ def evaluate(
                 actions_per_chunk,
                 record=video_dir is not None,
                 as_lists=as_lists,
+                state_layout=state_layout,
             )
             frames = r.pop("frames", None)
             if video_dir is not None:
@@ -430,6 +544,7 @@ def evaluate(
     if hasattr(env_factory, "close"):
         env_factory.close()
     out = summarize(per_task)
+    out["state_layout"] = state_layout
     out["records"] = records
     return out
 
@@ -446,7 +561,13 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=MAX_STEPS)
     p.add_argument("--actions-per-chunk", type=int, default=ACTIONS_PER_CHUNK)
+    add_state_layout_arg(p)
     a = parse_client_args(p, argv)
+    if a.checkpoint:
+        try:
+            check_state_width(a.checkpoint, a.state_layout)
+        except ValueError as e:
+            p.error(str(e))
     names = name_list(a.tasks)
     if names == ["all"]:
         tasks = list(MT50)
@@ -465,6 +586,7 @@ def main(argv=None):
         a.video_dir,
         not a.no_progress,
         as_lists=a.server is not None,
+        state_layout=a.state_layout,
     )
     print(
         f"overall success {res['overall']:.3f} over {res['episodes']} episodes; "

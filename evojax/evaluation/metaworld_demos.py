@@ -16,10 +16,13 @@ is printed.
 Each recorded step is what the evaluation client sends before that step's action, so training and
 evaluation see the same inputs: the `corner2` camera rendered at --render-size², rotated 180°,
 center-cropped to 2/3 and resized to --image-size (stored RGB; the client sends the same picture as
-BGR and the server swaps it back), state = obs[:8], and the scripted policy's 4-dim action clipped
-to the action space. With --action-noise S, the env executes that action plus Gaussian noise of std
-S on the three motion dims (the gripper dim untouched), clipped again, while the recorded action
-stays the policy's own: the policy is closed-loop, so the demonstrations show it recovering from
+BGR and the server swaps it back), state = `metaworld_client.served_state(obs, --state-layout)`
+(reference: obs[:8]; goal: obs[:8] + the goal obs[36:39], 11 values; the layout's value names are
+the info.json `names` of observation.state, and its width that of norm_stats.json, which evaluation
+checks a checkpoint against), and the scripted policy's 4-dim action clipped to the action space.
+With --action-noise S, the env executes that action plus Gaussian noise of std S on the three
+motion dims (the gripper dim untouched), clipped again, while the recorded action stays the
+policy's own: the policy is closed-loop, so the demonstrations show it recovering from
 states off its noise-free path (0, the default, records the noise-free trajectories). The noise of
 episode i of a task comes from a generator seeded by (--seed, the task name, i). Episodes end at the
 first success step. fps = the env's control rate (80 Hz: frame skip 5 at dt 0.0025). The task string
@@ -67,10 +70,18 @@ def noise_rng(seed: int, task: str, episode: int) -> np.random.Generator:
     return np.random.default_rng([seed, zlib.crc32(task.encode()), episode])
 
 
-def _run(env, policy, max_steps: int, frame_fn=None, action_noise: float = 0.0, rng=None):
-    """One scripted episode -> (success, steps, states (n, 8), actions (n, 4), frames or None).
-    actions are the policy's (clipped); with action_noise > 0 the env executes them plus
-    N(0, action_noise²) on the motion dims drawn from `rng`, clipped to the action space."""
+def _run(
+    env,
+    policy,
+    max_steps: int,
+    frame_fn=None,
+    action_noise: float = 0.0,
+    rng=None,
+    state_layout: str = mw.DEFAULT_STATE_LAYOUT,
+):
+    """One scripted episode -> (success, steps, states (n, the layout's width), actions (n, 4),
+    frames or None). actions are the policy's (clipped); with action_noise > 0 the env executes them
+    plus N(0, action_noise²) on the motion dims drawn from `rng`, clipped to the action space."""
     obs = mw._reset(env)
     low, high = env.action_space.low, env.action_space.high
     states, actions, frames, success = [], [], [], False
@@ -78,7 +89,7 @@ def _run(env, policy, max_steps: int, frame_fn=None, action_noise: float = 0.0, 
         if frame_fn is not None:
             frames.append(frame_fn(env))
         action = np.clip(policy.get_action(obs), low, high).astype(np.float32)
-        states.append(np.asarray(obs, np.float32)[: mw.STATE_DIMS])
+        states.append(mw.served_state(obs, state_layout, np.float32))
         actions.append(action)
         executed = action
         if action_noise > 0.0:
@@ -107,21 +118,24 @@ def record_episode(
     max_steps: int = mw.MAX_STEPS,
     settings: mw.RenderSettings | None = None,
     action_noise: float = 0.0,
+    state_layout: str = mw.DEFAULT_STATE_LAYOUT,
 ) -> dict:
     """One scripted episode of `task` on variation `episode` -> {task, episode, success, steps,
     seconds, demo}; demo (None unless successful) is a `write_lerobot_v30` episode: task (the
-    prompt), observation.state (n, 8), action (n, 4), IMAGE_KEY (n, image_size, image_size, 3)
-    uint8, rendered with `settings` (default the scene's own). action_noise: see `_run` (the noise
-    from `noise_rng(seed, task, episode)`, the same in the rendered replay)."""
+    prompt), observation.state (n, state_width(state_layout)), action (n, 4), IMAGE_KEY (n,
+    image_size, image_size, 3) uint8, rendered with `settings` (default the scene's own).
+    action_noise: see `_run` (the noise from `noise_rng(seed, task, episode)`, the same in the
+    rendered replay)."""
     if not action_noise >= 0.0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    mw.state_layout_indices(state_layout)
     t0 = time.perf_counter()
     settings = settings or mw.RenderSettings()
     key = (seed, render_size, settings)
     if key not in _ENVS:
         _ENVS[key] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size, settings=settings)
     env = _ENVS[key](task, episode)
-    noise = dict(action_noise=action_noise)
+    noise = dict(action_noise=action_noise, state_layout=state_layout)
     success, steps, _, _, _ = _run(
         env, scripted_policy(task), max_steps, rng=noise_rng(seed, task, episode), **noise
     )
@@ -200,6 +214,7 @@ def collect(
     on_task_done=None,
     settings: mw.RenderSettings | None = None,
     action_noise: float = 0.0,
+    state_layout: str = mw.DEFAULT_STATE_LAYOUT,
 ) -> dict:
     """Runs scripted episodes in `workers` processes until each task has `episodes` successes (at
     most ceil(episodes * max_attempts_factor) attempts) -> {task: {"demos": [episode dicts, by
@@ -227,6 +242,7 @@ def collect(
                 max_steps,
                 settings,
                 action_noise,
+                state_layout,
             )
             pending[fut] = task
             s["attempts"] += 1
@@ -281,9 +297,11 @@ def generate(
     progress: bool = True,
     settings: mw.RenderSettings | None = None,
     action_noise: float = 0.0,
+    state_layout: str = mw.DEFAULT_STATE_LAYOUT,
 ) -> dict:
-    """Writes OUT/<task>/ (LeRobot v3.0), OUT/dataset.yaml and OUT/norm_stats.json -> collect()'s
-    counts."""
+    """Writes OUT/<task>/ (LeRobot v3.0; observation.state's info.json names are
+    `metaworld_client.STATE_NAMES[state_layout]`), OUT/dataset.yaml and OUT/norm_stats.json ->
+    collect()'s counts."""
     import yaml
 
     from evojax.data.dataset_config import load_config
@@ -294,6 +312,7 @@ def generate(
     if image_storage not in ("video", "parquet"):
         raise ValueError(f"image_storage must be 'video' or 'parquet', got {image_storage!r}")
     tasks = [mw.base_name(t) for t in tasks]
+    mw.state_layout_indices(state_layout)
     for t in tasks:
         mw.full_task_name(t)  # unknown names fail before any process starts
     out = Path(out)
@@ -311,6 +330,7 @@ def generate(
             episodes_per_file=max(1, min(len(demos), 50)),
             robot_type=EMBODIMENT,
             video_keys=None if image_storage == "video" else [],
+            feature_names={"observation.state": list(mw.STATE_NAMES[state_layout])},
         )
 
     counts = collect(
@@ -326,6 +346,7 @@ def generate(
         on_task_done=write,
         settings=settings,
         action_noise=action_noise,
+        state_layout=state_layout,
     )
     missing = [t for t in tasks if t not in dirs]
     if missing:
@@ -394,6 +415,7 @@ def main(argv=None):
         "the policy's)",
     )
     mw.add_render_args(p)
+    mw.add_state_layout_arg(p)
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     t0 = time.perf_counter()
@@ -411,6 +433,7 @@ def main(argv=None):
         not a.no_progress,
         settings=mw.render_settings(a),
         action_noise=a.action_noise,
+        state_layout=a.state_layout,
     )
     for t, c in counts.items():
         print(
@@ -422,7 +445,8 @@ def main(argv=None):
     print(
         f"wrote {a.out}/dataset.yaml and norm_stats.json: {kept} episodes in {dt:.0f} s "
         f"({kept / dt:.2f} episodes/s, {a.workers} workers; action noise {a.action_noise}; "
-        f"render: {mw.render_settings(a).describe()})"
+        f"render: {mw.render_settings(a).describe()}; state layout "
+        f"{mw.describe_state_layout(a.state_layout)})"
     )
     return counts
 

@@ -11,7 +11,10 @@ one batch, compiled for batch sizes up to --workers); with --server the workers 
 Episode `ep` of a task is goal variation ep of `MetaWorldTaskEnvs(seed=--seed)`, whichever worker
 runs it, so results do not depend on --workers. Prints a progress bar (episodes/s, running success),
 then one row per task with the 95% Wilson interval, the per-difficulty and overall success; writes
---out (JSON) and an mp4 of each task's first episode.
+--out (JSON) and an mp4 of each task's first episode. --state-layout
+(metaworld_client.STATE_LAYOUTS: reference = obs[:8], goal = obs[:8] + the goal obs[36:39]) must be
+the demonstrations'; with --checkpoint a mismatch with the checkpoint's norm stats fails before the
+server starts (a --server's width is that server's to check).
 """
 
 from __future__ import annotations
@@ -52,6 +55,7 @@ def run_one(
     actions_per_chunk: int,
     video_path: str | None,
     image_size: int = mw.IMAGE_SIZE,
+    state_layout: str = mw.DEFAULT_STATE_LAYOUT,
 ) -> dict:
     """One episode in this worker -> run_episode's record plus task, episode, seconds, video."""
     t0 = time.perf_counter()
@@ -65,6 +69,7 @@ def run_one(
             actions_per_chunk,
             record=video_path is not None,
             image_size=image_size,
+            state_layout=state_layout,
         )
     except Exception as e:
         raise RuntimeError(f"{task} episode {episode}: {type(e).__name__}: {e}") from e
@@ -92,10 +97,12 @@ def evaluate_parallel(
     show_progress: bool = True,
     image_size: int = mw.IMAGE_SIZE,
     settings: mw.RenderSettings | None = None,
+    state_layout: str = mw.DEFAULT_STATE_LAYOUT,
 ) -> dict:
     """`episodes` per task over `workers` processes against the server at `url` -> `summarize` plus
     rows (per task: successes, episodes, success_rate, ci95, mean_steps), records (by task,
-    episode), seconds and episodes_per_minute."""
+    episode), seconds, episodes_per_minute and the state layout served."""
+    mw.state_layout_indices(state_layout)  # an unknown layout fails before any process starts
     os.environ.setdefault("MUJOCO_GL", "egl")  # read by MuJoCo when the workers import it
     jobs = [
         (t, ep) for ep in range(episodes) for t in tasks
@@ -121,7 +128,16 @@ def evaluate_parallel(
                 else None
             )
             pending.add(
-                pool.submit(run_one, t, ep, max_steps, actions_per_chunk, video, image_size)
+                pool.submit(
+                    run_one,
+                    t,
+                    ep,
+                    max_steps,
+                    actions_per_chunk,
+                    video,
+                    image_size,
+                    state_layout,
+                )
             )
         try:
             while pending:
@@ -145,6 +161,7 @@ def evaluate_parallel(
     out.update(
         image_size=image_size,
         render=(settings or mw.RenderSettings()).describe(),
+        state_layout=state_layout,
         records=records,
         seconds=seconds,
         workers=workers,
@@ -236,8 +253,14 @@ def main(argv=None):
     )
     p.add_argument("--no-video", action="store_true", help="skip the first-episode videos")
     mw.add_render_args(p)
+    mw.add_state_layout_arg(p)
     a = parse_client_args(p, argv)
     tasks = parse_tasks(a.tasks)
+    if a.checkpoint:
+        try:  # before the server compiles: the layout's width against the checkpoint's norm stats
+            mw.check_state_width(a.checkpoint, a.state_layout)
+        except ValueError as e:
+            p.error(str(e))
     video_dir = (
         None
         if a.no_video
@@ -264,12 +287,14 @@ def main(argv=None):
             not a.no_progress,
             a.image_size,
             mw.render_settings(a),
+            state_layout=a.state_layout,
         )
         if server is not None:
             res["server"] = dict(server.stats, batches=server.batcher.batches)
     finally:
         if server is not None:
             server.stop()
+    print(f"state layout {mw.describe_state_layout(a.state_layout)}")
     print(format_table(res))
     write_json(a.out, res)
     return res
