@@ -106,6 +106,42 @@ def test_segmentation_agrees_with_mujoco(name, gl_renderer_ok):
     r.close()
 
 
+@pytest.mark.parametrize("name", ["place_orange_in_box", "stack_cups"])
+def test_depth_and_segmentation_maps_agree_with_mujoco(name, gl_renderer_ok):
+    """render_maps: the RGB is render_one's, the geom ids its segmentation, and the depth MuJoCo's
+    depth buffer (metres along the view axis) wherever both see the same geom."""
+    if gl_renderer_ok is not True:
+        pytest.skip(f"no offscreen GL for mujoco.Renderer: {gl_renderer_ok}")
+    env = envs.make(name, image_size=H)
+    d = env.reset_mj(jax.random.PRNGKey(3))
+    m = env.mj_model
+    gp, gm = d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3)
+    r = mujoco.Renderer(m, H, H)
+    for v, cam in enumerate(env.cameras):
+        c = m.camera(cam).id
+        args = (gp, gm, d.cam_xpos[c], d.cam_xmat[c].reshape(3, 3), float(m.cam_fovy[c]))
+        maps = jax.jit(env.renderer.render_maps, static_argnums=4)(*args)
+        img, seg = env.renderer.render_one(*args, segmentation=True)
+        np.testing.assert_array_equal(np.asarray(maps["rgb"]), np.asarray(img))
+        np.testing.assert_array_equal(np.asarray(maps["segmentation"]), np.asarray(seg))
+        r.enable_segmentation_rendering()
+        r.update_scene(d, camera=cam)
+        sg = r.render()
+        r.disable_segmentation_rendering()
+        ref_id = np.where(sg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), sg[..., 0], -1)
+        r.enable_depth_rendering()
+        r.update_scene(d, camera=cam)
+        ref_depth = r.render()
+        r.disable_depth_rendering()
+        depth = np.asarray(maps["depth"])
+        assert (ref_id == np.asarray(seg)).mean() >= 0.98
+        same = (ref_id == np.asarray(seg)) & (ref_id >= 0)
+        rel = np.abs(depth[same] - ref_depth[same]) / ref_depth[same]
+        assert np.median(rel) < 1e-3 and (rel < 1e-2).mean() > 0.99, (cam, np.median(rel))
+        assert np.all(depth[np.asarray(seg) < 0] == 0) and np.all(depth[np.asarray(seg) >= 0] > 0)
+    r.close()
+
+
 def test_batched_render_equals_single():
     env = envs.make("stack_cups", image_size=24)
     ds = [env.reset_mj(k) for k in jax.random.split(jax.random.PRNGKey(0), 3)]

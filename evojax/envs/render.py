@@ -1,4 +1,5 @@
-"""Batched RGB renderer in pure JAX: ray casting against a model's primitive geoms from MJX state.
+"""Batched renderer in pure JAX (RGB, and for pretraining depth and per-pixel geom ids): ray casting
+against a model's primitive geoms from MJX state.
 
 Draws geoms of group < 3 with alpha > 0 (MuJoCo's default visible groups), types plane
 (finite when its size is non-zero), sphere, capsule, ellipsoid, cylinder and box. Shading: geom
@@ -276,9 +277,9 @@ class Renderer:
         dw = dw / jnp.linalg.norm(dw, axis=-1, keepdims=True)
         return jnp.broadcast_to(cam_pos, dw.shape), dw
 
-    def render_one(self, gpos, gmat, cam_pos, cam_mat, fovy, segmentation=False, rgb=None):
-        """One camera: (H, W, 3) uint8 [, (H, W) int32 geom ids, -1 background].
-        rgb: (ngeom, 3) geom colours in place of the model's (None: the model's)."""
+    def _shade(self, gpos, gmat, cam_pos, cam_mat, fovy, rgb=None):
+        """One camera: (H·W, 3) float colours in [0, 1], (H·W,) int32 geom ids (-1: background),
+        (H·W,) float32 depth (distance along the camera's view axis, 0 on the background)."""
         o, d = self.rays(cam_pos, cam_mat, fovy)
         t, gid, n = self._cast(o, d, gpos, gmat)
         hit = gid >= 0
@@ -302,10 +303,28 @@ class Renderer:
                 lam = lam * (st == _INF)
             light = light + lam[:, None] * self.light_diffuse[li]
         col = jnp.where(hit[:, None], jnp.clip(base * light, 0, 1), SKY)
+        depth = jnp.where(hit, t * (d @ -cam_mat[:, 2]), 0.0).astype(jnp.float32)
+        return col, gid, depth
+
+    def render_one(self, gpos, gmat, cam_pos, cam_mat, fovy, segmentation=False, rgb=None):
+        """One camera: (H, W, 3) uint8 [, (H, W) int32 geom ids, -1 background].
+        rgb: (ngeom, 3) geom colours in place of the model's (None: the model's)."""
+        col, gid, _ = self._shade(gpos, gmat, cam_pos, cam_mat, fovy, rgb)
         img = (col * 255 + 0.5).astype(jnp.uint8).reshape(self.h, self.w, 3)
         if segmentation:
             return img, gid.reshape(self.h, self.w)
         return img
+
+    def render_maps(self, gpos, gmat, cam_pos, cam_mat, fovy, rgb=None) -> dict:
+        """One camera's pictures: {'rgb': (H, W, 3) uint8 (as render_one), 'depth': (H, W) float32
+        metres along the view axis (0: no geom, the sky), 'segmentation': (H, W) int32 geom ids
+        (-1: none)}; cam_pos (3,), cam_mat (3, 3) may be any pose, not only the model's cameras."""
+        col, gid, depth = self._shade(gpos, gmat, cam_pos, cam_mat, fovy, rgb)
+        return {
+            "rgb": (col * 255 + 0.5).astype(jnp.uint8).reshape(self.h, self.w, 3),
+            "depth": depth.reshape(self.h, self.w),
+            "segmentation": gid.reshape(self.h, self.w),
+        }
 
     def render(
         self, geom_xpos, geom_xmat, cam_xpos, cam_xmat, cam_ids, segmentation=False, rgb=None
