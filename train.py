@@ -78,6 +78,15 @@ def main(_):
     from absl import logging as absl_logging
 
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every file operation at INFO
+    if "pretrain" in _CONFIG.value:  # configs/pretrain_*.py: a tower on the simulator's truth
+        from evojax.training import pretrain
+
+        problems = pretrain.pretrain_problems(_CONFIG.value)
+        if problems:
+            _exit_invalid(problems)
+        summary = pretrain.run(_CONFIG.value)
+        print(f"done: {summary['steps']} steps, final loss {summary['final_loss']:#.4g}")
+        return
     from evojax.training.config_check import config_problems
 
     problems = config_problems(_CONFIG.value)
