@@ -25,7 +25,7 @@ def test_scene_classes_and_depth_follow_the_scene():
     env = envs.make("place_orange_in_box", image_size=32)
     cls = ps.geom_classes(env)
     m = env.mj_model
-    body = lambda g: m.body(int(m.geom_bodyid[g])).name  # noqa: E731
+    body = lambda g: m.body(int(m.geom_bodyid[g])).name
     for g in range(m.ngeom):
         name = m.geom(g).name
         if name in ("table", "floor"):
