@@ -18,6 +18,7 @@ process 0 prints the table and writes results.json, the plot and the GIFs (each 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import os
@@ -30,6 +31,7 @@ from evojax.xla_flags import use_cpu_mjx_flags
 use_cpu_mjx_flags()  # before jax is imported
 
 from evojax import distributed  # noqa: E402
+from evojax.models.evo_depth import DEPTH_ABLATIONS  # noqa: E402
 from evojax.policy_bundle import add_policy_args  # noqa: E402
 
 
@@ -107,6 +109,14 @@ def parse(argv=None):
         help="--temporal-ensemble: chunk weights exp(decay * age in queries); > 0 favours older "
         "chunks, 0 averages equally",
     )
+    p.add_argument(
+        "--ablate-depth",
+        choices=DEPTH_ABLATIONS,
+        default="none",
+        help="--policy model with IDEM: run it without what depth adds (skip_film: SEM's "
+        "modulation not applied; zero_features: IDEM's features zeroed before SEM), to measure "
+        "what the policy takes from depth",
+    )
     p.add_argument("--num-inference-steps", type=int, default=None)
     add_policy_args(p)  # --seq-len, --attention, --embodiment
     p.add_argument(
@@ -146,6 +156,10 @@ def _model_policy(args, env):
 
     bundle = _load_model(args.checkpoint, args.attention, args.seq_len)
     cfg = bundle.config
+    if args.ablate_depth != "none":
+        if not cfg.use_depth:
+            raise SystemExit(f"--ablate-depth {args.ablate_depth}: {args.checkpoint} has no IDEM")
+        cfg = dataclasses.replace(cfg, depth_ablation=args.ablate_depth)
     policy, init = evojax_policy(
         EvoDepth(cfg),
         env,
@@ -394,6 +408,7 @@ def run_mjx(args) -> dict:
         checkpoint=args.checkpoint,
         yaw=args.yaw,
         privileged_state=args.privileged_state,
+        depth_ablation=args.ablate_depth if args.policy == "model" else None,
         gripper=args.gripper,
         execute_steps=args.execute_steps,
         temporal_ensemble=args.ensemble_decay if args.temporal_ensemble else None,

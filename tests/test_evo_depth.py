@@ -168,6 +168,43 @@ def test_film_modulates_and_evo1_skips_it(tiny):
     np.testing.assert_allclose(ctx1, h, rtol=1e-6, atol=1e-6)
 
 
+def test_depth_ablations_remove_what_depth_adds(tiny):
+    """depth_ablation 'skip_film' gives the LLM tokens unmodulated (the same prefix as the Evo-1
+    model of the same weights); 'zero_features' modulates with SEM of zero IDEM features."""
+    cfg, model, variables = tiny
+    batch = _tiny_batch(cfg)
+    args = (batch["images"], batch["image_mask"], batch["input_ids"], batch["attention_mask"])
+    ctx, _ = model.apply(variables, *args, method=ed.EvoDepth.prefix)
+
+    def run(ablation):
+        m = ed.EvoDepth(dataclasses.replace(cfg, depth_ablation=ablation))
+        return m.apply(variables, *args, method=ed.EvoDepth.prefix)[0]
+
+    evo1 = ed.EvoDepth(dataclasses.replace(cfg, use_depth=False))
+    v1 = {
+        "params": {k: variables["params"][k] for k in ("vlm", "action_head")},
+        "buffers": variables["buffers"],
+    }
+    ctx1, _ = evo1.apply(v1, *args, method=ed.EvoDepth.prefix)
+    np.testing.assert_array_equal(run("skip_film"), ctx1)
+    np.testing.assert_array_equal(run("none"), ctx)
+
+    def zero_parts(m, images, image_mask, ids, attn):
+        from evojax.models.preprocess import preprocess_da3
+
+        h = m.vlm(ed.vit_pixels(images, 56, jnp.float32), ids, attn, image_mask)
+        z = m.idem(preprocess_da3(images, process_res=56))
+        return h, m.sem(jnp.zeros_like(z), image_mask)
+
+    h, (gamma, beta) = model.apply(variables, *args, method=zero_parts)
+    np.testing.assert_allclose(
+        run("zero_features"), h * gamma[:, None] + beta[:, None], rtol=1e-6, atol=1e-6
+    )
+    assert not np.allclose(run("zero_features"), ctx)
+    with pytest.raises(ValueError, match="depth_ablation must be one of"):
+        dataclasses.replace(cfg, depth_ablation="half")
+
+
 def _vit_inputs(cfg, variables, batch):
     """The pixels the InternViT tower receives in EvoDepth.prefix."""
     seen = []

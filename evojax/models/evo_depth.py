@@ -35,6 +35,12 @@ from evojax.models.settings import POSITIVE_INT, POSITIVE_REAL, one_of, setting
 Variables = Any
 
 
+# depth_ablation: 'none' (the model), 'skip_film' (SEM's modulation not applied: the LLM tokens
+# reach the head as without depth), 'zero_features' (IDEM's features zeroed before SEM); the last
+# two measure what a trained depth model takes from depth
+DEPTH_ABLATIONS = ("none", "skip_film", "zero_features")
+
+
 @dataclasses.dataclass(frozen=True)
 class EvoDepthConfig:
     backbone: BackboneConfig = BackboneConfig()
@@ -67,6 +73,7 @@ class EvoDepthConfig:
         expected=POSITIVE_REAL,
     )
     time_beta: float = setting(2.0, "see time_alpha", expected=POSITIVE_REAL)
+    depth_ablation: str = "none"  # DEPTH_ABLATIONS: how a trained depth model is run without depth
     vit_pixels_bf16: bool = setting(
         True,
         "InternViT pixels rounded to bfloat16 (then cast to the vision dtype), as the reference's "
@@ -74,6 +81,10 @@ class EvoDepthConfig:
     )
 
     def __post_init__(self):
+        if self.depth_ablation not in DEPTH_ABLATIONS:
+            raise ValueError(
+                f"depth_ablation must be one of {DEPTH_ABLATIONS}, got {self.depth_ablation!r}"
+            )
         head_cls = action_head_config_class(self.action_head)
         if not isinstance(self.expert, head_cls):
             raise ValueError(
@@ -227,8 +238,11 @@ class EvoDepth(nn.Module):
                 dtype=cfg.idem.dtype,
             )
             z = self.idem(depth_px)
+            if cfg.depth_ablation == "zero_features":
+                z = jnp.zeros_like(z)
             gamma, beta = self.sem(z, image_mask)
-            h = self.sem.film(h, gamma, beta)
+            if cfg.depth_ablation != "skip_film":
+                h = self.sem.film(h, gamma, beta)
         h = h.astype(cfg.expert.dtype)
         mask = view_attention_mask(
             attention_mask, input_ids, image_mask, cfg.backbone.img_context_id, vis.tokens_per_image
