@@ -200,10 +200,6 @@ class Loader:
         (skip_bad_episodes)."""
         return self.source.bad_episodes
 
-    @property
-    def batches_per_epoch(self) -> int:
-        return self.indices.per_epoch // self.batch_size
-
     def __iter__(self) -> LoaderIterator:
         return LoaderIterator(iter(self.dataset))
 

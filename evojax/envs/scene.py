@@ -50,10 +50,6 @@ class Obj:
     rgba: tuple
     mass: float = 0.05
 
-    @property
-    def half_height(self) -> float:
-        return {"sphere": self.size[0], "box": self.size[-1], "cup": self.size[-1]}[self.kind]
-
     def xml(self) -> str:
         n, s = self.name, self.size
         frc = 'friction="1.0 0.005 0.0001"'
