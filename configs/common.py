@@ -17,6 +17,10 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.model.remat = "full"
     c.workdir = f"runs/{stage}"
     c.init_from = ""  # previous stage's workdir (weights only) or an evojax params dir
+    # separately pretrained towers (evojax.training.towers.TOWERS: vision = vlm/vision/, idem =
+    # idem/): each non-empty entry, an evojax checkpoint dir or a run's workdir (its final/) holding
+    # the tower at the same param path, replaces that subtree after the init (and init_from)
+    c.init_towers = ml_collections.ConfigDict({"vision": "", "idem": ""})
     c.resume = False  # continue an interrupted run of this stage from workdir
     c.overwrite = False  # a fresh run in a workdir with checkpoints: delete them first
     c.seed = 0

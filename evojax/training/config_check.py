@@ -135,6 +135,7 @@ def config_problems(config) -> list[str]:
                 "config.holdout_every=0",
             )
     _augment_problems(ck)
+    _init_towers_problems(ck)
     _data_problems(ck)
     _model_problems(ck)
     return ck.problems
@@ -165,6 +166,32 @@ def _augment_problems(ck: _Checker) -> None:
             or v[0] > v[1]
         ):
             ck.bad(f"augment.{k}", f"expected (low, high) with 0 < low <= high, got {v!r}")
+
+
+def _init_towers_problems(ck: _Checker) -> None:
+    """config.init_towers: tower names of `evojax.training.towers.TOWERS`, each a checkpoint path
+    (a string; '' keeps the init)."""
+    from evojax.training.towers import TOWERS
+
+    section = ck.get("init_towers")
+    if section is None:
+        return
+    if not hasattr(section, "keys"):
+        ck.bad(
+            "init_towers",
+            f"expected a section of tower checkpoint paths ({', '.join(TOWERS)}), got {section!r}",
+        )
+        return
+    for key in sorted(section.keys()):
+        if key not in TOWERS:
+            ck.bad(
+                f"init_towers.{key}", f"unknown tower (config.init_towers has: {', '.join(TOWERS)})"
+            )
+        elif not isinstance(section[key], str):
+            ck.bad(
+                f"init_towers.{key}",
+                f"expected a checkpoint path (a string; '' keeps the init), got {section[key]!r}",
+            )
 
 
 def _data_problems(ck: _Checker) -> None:

@@ -20,7 +20,7 @@ from evojax.cli import name_list
 from evojax.data.augment import augment_config, augment_images
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
-from evojax.training import freeze, holdout, metrics_log
+from evojax.training import freeze, holdout, metrics_log, towers
 from evojax.training.checkpoints import RunCheckpoints, claim_workdir
 from evojax.training.config_check import check_config
 from evojax.training.interrupts import StopSignals, exit_status, signal_name
@@ -173,6 +173,10 @@ class Trainer:
             "params": self.param_sh,
             "buffers": jax.tree_util.tree_map(lambda _: repl, meta.unbox(boxed["buffers"])),
         }
+        # config.init_towers: every source checked before anything is initialized
+        tower_sources = towers.check_towers(
+            c.get("init_towers"), meta.unbox(boxed)["params"], self.model_cfg
+        )
         if (
             c.init_from
         ):  # restored straight into the shardings: no random init to compile and discard
@@ -187,6 +191,19 @@ class Trainer:
             variables = _host_init(lambda k: meta.unbox(init_fn(k)), init_key, var_sh)
         else:
             variables = jax.jit(lambda k: meta.unbox(init_fn(k)), out_shardings=var_sh)(init_key)
+        if tower_sources:  # after the init (random or init_from): each tower's subtree replaced
+            variables = dict(
+                variables, params=towers.restore_towers(tower_sources, variables["params"])
+            )
+            for name, directory in tower_sources.items():
+                line = f"init_towers: {name} ({towers.TOWERS[name].prefix}/) from {directory}"
+                log.info(line)
+                if distributed.is_primary():
+                    print(line, flush=True)
+            for warning in towers.config_warnings(tower_sources, self.model_cfg):
+                log.warning(warning)
+                if distributed.is_primary():
+                    print(f"warning: {warning}", flush=True)
         self.labels, self.tx, make_state = self._optimizer_for(variables["params"])
         self.lr_fn = lr_schedule(
             c.lr, c.warmup_steps, c.num_steps
