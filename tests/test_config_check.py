@@ -28,7 +28,8 @@ def test_the_shipped_configs_are_valid():
     sys.path.insert(0, ROOT)
     import importlib
 
-    for name in ("stage1", "stage2", "stage3", "sim_scratch", "demo", "demo_full"):
+    shipped = ("stage1", "stage2", "stage3", "sim_scratch", "demo", "demo_full")
+    for name in (*shipped, "sim_stage1", "sim_stage2", "sim_stage3"):
         c = importlib.import_module(f"configs.{name}").get_config()
         if c.data.source == "lerobot":
             c.data.config_path = __file__  # any existing file: the YAML is checked when loaded
@@ -95,6 +96,24 @@ def test_one_bad_value_is_one_line_naming_its_full_path(key, value, message):
     node[leaf] = value
     problems = config_problems(c)
     assert len(problems) == 1 and problems[0].startswith(message), problems
+
+
+def test_init_towers_names_known_towers_with_string_paths():
+    import ml_collections
+
+    c = base()
+    assert dict(c.init_towers) == {"vision": "", "idem": ""}
+    c.init_towers.vision = "runs/pretrain_vision"  # not checked here: the trainer resolves it
+    assert config_problems(c) == []
+    c.init_towers = ml_collections.ConfigDict({"vision": 3, "llm": "runs/x", "idem": ""})
+    assert config_problems(c) == [
+        "config.init_towers.llm: unknown tower (config.init_towers has: vision, idem)",
+        "config.init_towers.vision: expected a checkpoint path (a string; '' keeps the init), "
+        "got 3",
+    ]
+    assert override_problems(base(), ["--config.init_towers.depth=x"]) == [
+        "config.init_towers.depth: unknown key (config.init_towers has: idem, vision)"
+    ]
 
 
 def test_lerobot_source_needs_an_existing_dataset_yaml(tmp_path):

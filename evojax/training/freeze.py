@@ -31,7 +31,29 @@ STAGE_TABLES: dict[str, tuple[tuple[str, str], ...]] = {
     # its random init (distinct tokens suffice for a handful of instructions; 151k rows of Adam
     # state saved).
     "scratch": ((r"^vlm/embed_tokens/", FROZEN), (r".*", TRAINABLE)),
+    # The reference's three stages for a model whose towers (vlm/vision/, idem/) are pretrained but
+    # whose language model is not (configs/sim_stage1..3.py: the small preset's LLM starts at random
+    # init). The reference freezes the LLM until stage 3 because it is pretrained; a random LLM
+    # frozen for stages 1 and 2 would give SEM and the action expert random features of the vision
+    # tokens and the prompt to align to, so these tables train it from stage 1 on, with SEM and the
+    # action expert. The pretrained towers are frozen as the reference freezes them (vision until
+    # stage 3, IDEM in stage 1), and the random token embedding stays frozen throughout, as in
+    # 'scratch'.
+    "stage1_scratch_lm": (
+        (r"^sem/", TRAINABLE),
+        (r"^action_head/", TRAINABLE),
+        (r"^vlm/language_model/", TRAINABLE),
+        (r".*", FROZEN),
+    ),
+    "stage2_scratch_lm": (
+        (r"^sem/", TRAINABLE),
+        (r"^action_head/", TRAINABLE),
+        (r"^vlm/language_model/", TRAINABLE),
+        (r"^idem/", TRAINABLE),
+        (r".*", FROZEN),
+    ),
 }
+STAGE_TABLES["stage3_scratch_lm"] = STAGE_TABLES["scratch"]  # everything but the token embedding
 
 
 def path_str(path) -> str:

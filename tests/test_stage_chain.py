@@ -1,0 +1,173 @@
+"""The paper's stage chain on MJX demonstrations (configs/sim_stage1..3.py): the freeze tables of a
+random-init LLM, and stage 1 (from pretrained towers, init_towers) -> stage 2 -> stage 3 as
+train.py processes at the tiny preset, each from the previous stage's final/."""
+
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from evojax.checkpoint import load_checkpoint, save_checkpoint
+from evojax.training import freeze
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SIZE, SEQ = 56, 64  # the tiny preset's image size (no resize); press_button's prompt fits 64 tokens
+# the sim_stage configs scaled to the tiny preset, 2 steps a stage (the first update has lr 0)
+FLAGS = (
+    "--config.model.preset=tiny",
+    "--config.model.dtype=float32",
+    "--config.model.dropout=0.0",
+    "--config.batch_size=8",
+    "--config.num_steps=2",
+    "--config.warmup_steps=1",
+    f"--config.data.seq_len={SEQ}",
+    "--config.progress=False",
+    "--config.log_every=1",
+    "--config.mesh_shape=(1,1,1)",
+)
+
+
+def sim_config(stage: int):
+    sys.path.insert(0, ROOT)
+    import importlib
+
+    return importlib.import_module(f"configs.sim_stage{stage}").get_config()
+
+
+def flat(params) -> dict[str, np.ndarray]:
+    return {
+        freeze.path_str(p): np.asarray(x)
+        for p, x in jax.tree_util.tree_flatten_with_path(params)[0]
+    }
+
+
+def flat_prefix(flat_params: dict, prefix: str) -> dict[str, np.ndarray]:
+    return {k: v for k, v in flat_params.items() if k.startswith(prefix)}
+
+
+def modules(labels, want: str) -> set[str]:
+    """'vlm/vision'-style modules (two levels under vlm/, one elsewhere) labelled `want`."""
+    out = set()
+    for p, lab in jax.tree_util.tree_flatten_with_path(labels)[0]:
+        parts = freeze.path_str(p).split("/")
+        if lab == want:
+            out.add("/".join(parts[:2]) if parts[0] == "vlm" else parts[0])
+    return out
+
+
+def test_the_random_lm_stage_tables_train_the_lm_from_stage_1_and_keep_the_towers_frozen():
+    from flax.core import meta
+
+    from evojax.models import evo_depth as ed
+
+    cfg = ed.EvoDepthConfig.small()
+    params = jax.eval_shape(
+        lambda k: meta.unbox(ed.init_variables(cfg, k, 1, 3, seq_len=16)), jax.random.key(0)
+    )["params"]
+    assert [sim_config(s).stage for s in (1, 2, 3)] == [
+        "stage1_scratch_lm",
+        "stage2_scratch_lm",
+        "stage3_scratch_lm",
+    ]
+    everything = {"sem", "action_head", "idem", "vlm/vision", "vlm/language_model"}
+    trained = {
+        1: {"sem", "action_head", "vlm/language_model"},
+        2: {"sem", "action_head", "vlm/language_model", "idem"},
+        3: everything,
+    }
+    for s, want in trained.items():
+        labels = freeze.label_params(params, freeze.STAGE_TABLES[sim_config(s).stage])
+        assert modules(labels, freeze.TRAINABLE) == want, s
+        assert modules(labels, freeze.FROZEN) == (everything - want) | {"vlm/embed_tokens"}, s
+    # the reference's stage 1 leaves the LLM frozen (pretrained there): these tables differ there
+    labels = freeze.label_params(params, freeze.STAGE_TABLES["stage1"])
+    assert "vlm/language_model" in modules(labels, freeze.FROZEN)
+
+
+@pytest.fixture(scope="module")
+def mjx_data(tmp_path_factory):
+    """One scripted-expert press_button episode at the tiny preset's image size (the generator's
+    programs as tests/test_train_eval_inputs.py's: the session's compile cache may hold them)."""
+    from evojax.envs import generate
+
+    out = tmp_path_factory.mktemp("sim_data")
+    generate.generate(
+        ["press_button"],
+        1,
+        out,
+        seed=3,
+        batch=2,
+        image_size=SIZE,
+        image_storage="parquet",
+        progress=False,
+    )
+    return out / "dataset.yaml"
+
+
+def pretrained(path, seed: int) -> dict[str, np.ndarray]:
+    """A pretraining run's workdir (`path`/final): a full evojax checkpoint of the chain's tiny
+    model, random weights of `seed`; -> its params."""
+    from evojax.serving.testing import random_variables
+    from evojax.training.model_config import build_model_config
+
+    c = sim_config(1)
+    c.model.preset, c.model.dtype, c.model.dropout = "tiny", "float32", 0.0  # FLAGS' model keys
+    cfg = build_model_config(c.model)
+    assert cfg.expert.horizon == 16 and cfg.sem.film_mode == "one_plus" and cfg.use_depth
+    variables = random_variables(cfg, seed=seed, views=c.data.num_views, seq_len=SEQ)
+    save_checkpoint(os.path.join(path, "final"), cfg, variables)
+    return flat(variables["params"])
+
+
+def train(stage: int, workdir, *flags) -> str:
+    r = subprocess.run(
+        [
+            sys.executable,
+            "train.py",
+            f"--config=sim_stage{stage}",
+            *FLAGS,
+            f"--config.workdir={workdir}",
+            *flags,
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+    )
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "done: 2 steps" in r.stdout, r.stdout[-3000:]
+    return r.stdout
+
+
+def final_params(workdir) -> dict[str, np.ndarray]:
+    return flat(load_checkpoint(os.path.join(workdir, "final"))[1]["params"])
+
+
+@pytest.mark.slow  # 3 train.py processes, each importing and compiling anew (~1.5 min of CPU)
+def test_sim_stage_chain_from_pretrained_towers(mjx_data, tmp_path):
+    vision = flat_prefix(pretrained(tmp_path / "pretrain_vision", 1), "vlm/vision/")
+    idem = flat_prefix(pretrained(tmp_path / "pretrain_depth", 2), "idem/")
+    data = f"--config.data.config_path={mjx_data}"
+    out = train(
+        1,
+        tmp_path / "s1",
+        data,
+        f"--config.init_towers.vision={tmp_path / 'pretrain_vision'}",
+        f"--config.init_towers.idem={tmp_path / 'pretrain_depth'}",
+    )
+    assert f"init_towers: vision (vlm/vision/) from {tmp_path / 'pretrain_vision' / 'final'}" in out
+    assert f"init_towers: idem (idem/) from {tmp_path / 'pretrain_depth' / 'final'}" in out
+    s1 = final_params(tmp_path / "s1")
+    for k, v in {**vision, **idem}.items():  # frozen in stage 1: the pretrained towers, bit for bit
+        np.testing.assert_array_equal(s1[k], v, err_msg=k)
+    train(2, tmp_path / "s2", data, f"--config.init_from={tmp_path / 's1'}")
+    s2 = final_params(tmp_path / "s2")
+    for k in vision:  # still frozen
+        np.testing.assert_array_equal(s2[k], s1[k], err_msg=k)
+    assert any(not np.array_equal(s2[k], s1[k]) for k in idem)  # stage 2 trains IDEM
+    train(3, tmp_path / "s3", data, f"--config.init_from={tmp_path / 's2'}")
+    s3 = final_params(tmp_path / "s3")
+    assert any(not np.array_equal(s3[k], s2[k]) for k in vision)  # stage 3 trains everything
