@@ -296,10 +296,10 @@ def test_unknown_and_mistyped_model_keys_are_named():
     )
     assert config_problems(c) == [
         "config.model.dropuot: unknown key (config.model has: action_head, attention_impl, "
-        "downsample_ratio, drop_path_rate, dropout, dtype, film_mode, horizon, image_size, mask_mode, "
-        "num_categories, num_inference_steps, param_dtype, per_action_dim, preset, remat, "
-        "sampler_unroll, scan_layers, state_dim, t_dtype, time_alpha, time_beta, use_context_mask, "
-        "use_depth, vit_pixels_bf16)",
+        "downsample_ratio, drop_path_rate, dropout, dtype, film_mode, horizon, image_size, "
+        "mask_mode, num_categories, num_inference_steps, param_dtype, per_action_dim, preset, "
+        "remat, sampler_unroll, scan_layers, state_dim, t_dtype, time_alpha, time_beta, "
+        "use_context_mask, use_depth, vit_pixels_bf16)",
         "config.model.use_depth: expected True or False, got 1",
         "config.model.num_inference_steps: expected a positive int, got 2.5",
     ]

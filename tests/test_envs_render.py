@@ -117,7 +117,7 @@ def test_depth_and_segmentation_maps_agree_with_mujoco(name, gl_renderer_ok):
     m = env.mj_model
     gp, gm = d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3)
     r = mujoco.Renderer(m, H, H)
-    for v, cam in enumerate(env.cameras):
+    for cam in env.cameras:
         c = m.camera(cam).id
         args = (gp, gm, d.cam_xpos[c], d.cam_xmat[c].reshape(3, 3), float(m.cam_fovy[c]))
         maps = jax.jit(env.renderer.render_maps, static_argnums=4)(*args)

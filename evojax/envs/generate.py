@@ -78,9 +78,7 @@ def render_frames(
     arrs = [traj[k] for k in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat")]
     out, pending = [], []
     for s in range(0, n + pad, render_batch):
-        pending.append(
-            render(*arrs, table_rgb, t[s : s + render_batch], b[s : s + render_batch])
-        )
+        pending.append(render(*arrs, table_rgb, t[s : s + render_batch], b[s : s + render_batch]))
         if len(pending) > 1:  # one chunk in flight while the previous one is copied to the host
             out.append(np.asarray(pending.pop(0)))
     out += [np.asarray(x) for x in pending]

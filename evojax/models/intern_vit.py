@@ -60,8 +60,8 @@ class VisionConfig:
     )
     downsample_ratio: float = setting(
         0.5,
-        "pixel shuffle ratio r: each view gives (grid·r)² LLM tokens (0.5: the reference's; 1.0: one "
-        "token per 14-px patch, 4x the tokens)",
+        "pixel shuffle ratio r: each view gives (grid·r)² LLM tokens (0.5: the reference's; "
+        "1.0: one token per 14-px patch, 4x the tokens)",
         expected=one_of((0.25, 0.5, 1.0)),
     )
     projector_ln_eps: float = 1e-5
