@@ -16,7 +16,17 @@
 #     LP_DATA_NAME    its dataset, a name of LP_DATASETS (default: the first)
 #     LP_EVAL_NAME    its own eval.py flags (e.g. --privileged-state)
 #     LP_VARIANTS_NAME  its own variants, when set (set and empty: none)
+#     LP_CHAIN_NAME   its train.py configs in order (default: sim_scratch), e.g. "sim_stage1
+#                     sim_stage2 sim_stage3": each stage starts from the previous one's final/
+#                     (workdirs LP_DIR/NAME.CONFIG, the last one LP_DIR/NAME); LP_STEPS sets the
+#                     steps of a one-config run only, a chain keeps its configs' own unless
+#                     LP_CHAIN_STEPS lists one count per stage
+#     LP_TOWERS_NAME  the pretrained towers its first stage loads (default "vision idem"; "" none)
 #   LP_DATASETS       the datasets, by name (default "demos"); LP_GEN_NAME: its own generate flags
+#   LP_PRETRAIN       pretraining configs run side by side before the policies (e.g.
+#                     "pretrain_depth pretrain_vision"; workdirs LP_DIR/CONFIG, kept across reruns),
+#                     with LP_PRETRAIN_FLAGS; a run's first stage then loads the towers
+#                     (--config.init_towers: vision from pretrain_vision, idem from pretrain_depth)
 # Each dataset is generated once (kept across reruns of the same LP_DIR), every run trains and
 # evaluates side by side. The summary at the end lists each run's results.
 set -euo pipefail
@@ -59,11 +69,44 @@ generate() {  # dataset name
     --out "$DIR/data_$1" > "$DIR/data_$1.log" 2>&1
   tail -n "$(echo $TASKS | wc -w)" "$DIR/data_$1.log"
 }
-train() {  # run name
-  $PY train.py --config=sim_scratch --config.workdir="$DIR/$1" --config.num_steps="$STEPS" \
-    --config.batch_size="$BATCH" --config.model.dtype="$DTYPE" \
-    --config.data.config_path="$DIR/data_$(run_data "$1")/dataset.yaml" --config.progress=False \
-    $HOLDOUT_FLAGS ${LP_TRAIN_FLAGS:-} $(run_flags "$1") > "$DIR/$1.train.log" 2>&1
+PRETRAIN=${LP_PRETRAIN:-}
+declare -A TOWER_RUN=([vision]=pretrain_vision [idem]=pretrain_depth)  # tower -> its pretraining
+pretrain() {  # pretraining config name
+  [ -d "$DIR/$1/final" ] && return 0
+  $PY train.py --config="$1" --config.workdir="$DIR/$1" --config.model.dtype="$DTYPE" \
+    ${LP_PRETRAIN_FLAGS:-} > "$DIR/$1.log" 2>&1
+}
+tower_flags() {  # run name: the first stage's --config.init_towers flags
+  [ -n "$PRETRAIN" ] || return 0
+  local want v="LP_TOWERS_$1" t out=""
+  want="vision idem"; [ -n "${!v+set}" ] && want=${!v}
+  for t in vision idem; do
+    if [[ " $want " == *" $t "* ]]; then out="$out --config.init_towers.$t=$DIR/${TOWER_RUN[$t]}"
+    else out="$out --config.init_towers.$t="; fi
+  done
+  echo "$out"
+}
+train() {  # run name: its chain of configs, each stage from the previous stage's final/
+  local chain cfg wd prev="" i=0 n extra steps
+  chain=$(var "LP_CHAIN_$1"); chain=${chain:-sim_scratch}
+  n=$(echo $chain | wc -w)
+  read -r -a steps <<< "${LP_CHAIN_STEPS:-}"
+  : > "$DIR/$1.train.log"
+  for cfg in $chain; do
+    i=$((i + 1))
+    wd="$DIR/$1"; [ "$i" -lt "$n" ] && wd="$DIR/$1.$cfg"
+    extra=""
+    [ "$n" -eq 1 ] && extra="--config.num_steps=$STEPS"
+    [ "$n" -gt 1 ] && [ -n "${steps[$((i - 1))]:-}" ] && extra="--config.num_steps=${steps[$((i - 1))]}"
+    [ -n "$prev" ] && extra="$extra --config.init_from=$prev"
+    [ "$i" -eq 1 ] && extra="$extra $(tower_flags "$1")"
+    echo "== stage $i/$n: $cfg -> $wd" >> "$DIR/$1.train.log"
+    $PY train.py --config="$cfg" --config.workdir="$wd" \
+      --config.batch_size="$BATCH" --config.model.dtype="$DTYPE" \
+      --config.data.config_path="$DIR/data_$(run_data "$1")/dataset.yaml" --config.progress=False \
+      $HOLDOUT_FLAGS ${LP_TRAIN_FLAGS:-} $(run_flags "$1") $extra >> "$DIR/$1.train.log" 2>&1
+    prev=$wd
+  done
 }
 evaluate() {  # run name: one eval.py per K, then the variants with the last K (XLA attention)
   local k
@@ -87,8 +130,14 @@ side_by_side() {  # function: runs it for every run at once, fails if any failed
   return $rc
 }
 
-for d in $DATASETS; do generate "$d" & done; wait
-echo "demos done at $(( $(date +%s) - t0 )) s"
+for d in $DATASETS; do generate "$d" & done
+for p in $PRETRAIN; do pretrain "$p" & done
+wait
+echo "demos (and pretraining) done at $(( $(date +%s) - t0 )) s"
+for p in $PRETRAIN; do
+  [ -d "$DIR/$p/final" ] || { echo "pretraining $p failed: see $DIR/$p.log"; exit 1; }
+  echo "== $p: $(grep -E "held out" "$DIR/$p.log" | tail -1)"
+done
 n_runs=$(echo $RUNS | wc -w)
 # each run's share of the accelerator's memory (JAX preallocates 75% otherwise)
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$(awk "BEGIN {print 0.9 / $n_runs}")}
