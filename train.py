@@ -95,9 +95,8 @@ def main(_):
     from evojax.distributed import DistributedInitError, initialize_from_config, is_primary
 
     try:
-        initialize_from_config(
-            _CONFIG.value
-        )  # multi-host: one process per host, from the launcher's env
+        # multi-host: one process per host, from the launcher's env
+        initialize_from_config(_CONFIG.value)
     except DistributedInitError as e:
         sys.exit(f"distributed: {e}")
     from evojax.training.trainer import Trainer

@@ -58,9 +58,8 @@ def _build(args):
     model, bb = ed.EvoDepth(cfg), cfg.backbone
     b, v = args.batch, args.views
     seq = 1024 if args.preset == "full" else None
-    variables = random_variables(
-        cfg, seed=0, views=v, seq_len=seq, on_device=True
-    )  # no compile of the init's forward
+    # no compile of the init's forward
+    variables = random_variables(cfg, seed=0, views=v, seq_len=seq, on_device=True)
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))
 
     rng = np.random.default_rng(0)

@@ -76,9 +76,8 @@ def parse(argv=None):
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default=None, help="append one JSON line per batch size here")
-    p.add_argument(
-        "--batch", type=int, default=None, help=argparse.SUPPRESS
-    )  # internal: the one case to run
+    # internal: the one case to run
+    p.add_argument("--batch", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     process_group.add_distributed_arg(p)
     return p.parse_args(argv)
@@ -154,9 +153,8 @@ def run_case(args) -> dict:
     seq = args.seq_len or (1024 if args.preset == "full" else 64)
     env = envs.make(args.task, image_size=args.image_size)
     t0 = time.perf_counter()
-    variables = random_variables(
-        cfg, seed=args.seed, on_device=True
-    )  # N(0, 0.02), norm scales 1 + N
+    # N(0, 0.02), norm scales 1 + N
+    variables = random_variables(cfg, seed=args.seed, on_device=True)
     jax.block_until_ready(variables)
     init_s = time.perf_counter() - t0
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))

@@ -65,9 +65,8 @@ def run_stage(args) -> dict:
     cost = step.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     flops = float((cost or {}).get("flops", float("nan")))
-    model_flops = (
-        tr.model_flops_per_step()
-    )  # no recompute, attention counted (cuDNN calls count none in `flops`)
+    # no recompute, attention counted (cuDNN calls count none in `flops`)
+    model_flops = tr.model_flops_per_step()
     log(f"step compiled in {compile_s:.1f}s, {flops / 1e12:.2f} TFLOP")
     if args.compile_only:
         temp_gb = xla_temp_gb(step)

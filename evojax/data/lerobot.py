@@ -51,9 +51,8 @@ class Episode:
     tasks: list[str]
     data_file: Path
     row_start: int = 0
-    videos: dict[str, tuple[Path, float]] = field(
-        default_factory=dict
-    )  # key -> (mp4, time offset s)
+    # key -> (mp4, time offset s)
+    videos: dict[str, tuple[Path, float]] = field(default_factory=dict)
 
 
 def _read_json(path: Path, what: str):

@@ -125,9 +125,8 @@ class FrameDecoder:
                     if gt <= t + tol:
                         return got.to_ndarray(format="rgb24")
                     if first is not None and first > t - tol and seek_s > 0:
-                        seek_s = (
-                            max(seek_s - 1.0, 0.0) if seek_s > 1.0 else 0.0
-                        )  # landed past t: seek earlier
+                        # landed past t: seek earlier
+                        seek_s = max(seek_s - 1.0, 0.0) if seek_s > 1.0 else 0.0
                         continue
                 break
         except (av.error.FFmpegError, OSError) as err:

@@ -168,9 +168,8 @@ class TabletopEnv:
         # this process's first device: MJX's default, jax.devices()[0], is process 0's in a
         # multi-process group, where other processes cannot read it
         device = jax.local_devices()[0]
-        self.model = mjx.put_model(
-            self.mj_model, device=device, impl="jax"
-        )  # impl explicit: MJX_GPU_DEFAULT_WARP could switch it
+        # impl explicit: MJX_GPU_DEFAULT_WARP could switch it
+        self.model = mjx.put_model(self.mj_model, device=device, impl="jax")
         m = self.mj_model
         self.max_steps = task.max_steps
         self.instructions = list(task.instructions)
@@ -324,9 +323,8 @@ class TabletopEnv:
             yaw = jnp.clip(self.mocap_yaw(d) + a[3] * YAW_SCALE, -YAW_LIMIT, YAW_LIMIT)
             d = d.replace(mocap_quat=d.mocap_quat.at[0].set(yaw_quat(yaw)))
         d = d.replace(mocap_pos=d.mocap_pos.at[0].set(target), ctrl=jnp.full_like(d.ctrl, grip))
-        d = self._physics(
-            d
-        )  # N_SUBSTEPS mjx.step; vmapped in LAPACK-safe chunks on CPU (lapack_safe_chunk)
+        # N_SUBSTEPS mjx.step; vmapped in LAPACK-safe chunks on CPU (lapack_safe_chunk)
+        d = self._physics(d)
         succ, latch = self.task.success(self, d, state.params, state.info["latch"])
         t = state.t + 1
         return state.replace(

@@ -116,6 +116,7 @@ def collect(
         # frames 0..n-1 of each kept env: the observation before each action;
         # success after action n-1
         lengths = first[keep].astype(np.int64)
+        # (sum(lengths), V, H, W, 3)
         frames = render_frames(
             env,
             traj,
@@ -123,7 +124,7 @@ def collect(
             np.repeat(keep, lengths),
             render_batch,
             final.params.get("table_rgb"),
-        )  # (sum(lengths), V, H, W, 3)
+        )
         starts = np.cumsum(lengths) - lengths
         for b, n, s in zip(keep.tolist(), lengths.tolist(), starts.tolist()):
             instr = env.instructions[int(instr_ids[b])]

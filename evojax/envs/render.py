@@ -170,9 +170,8 @@ class Renderer:
         mujoco.mj_forward(m, d)
         on = m.light_active.astype(bool) if hasattr(m, "light_active") else np.ones(m.nlight, bool)
         # MuJoCo lights all live in the worldbody here: their world directions are static.
-        self.light_dir = jnp.asarray(
-            d.light_xdir[on], jnp.float32
-        )  # (L, 3) direction the light travels
+        # (L, 3) direction the light travels
+        self.light_dir = jnp.asarray(d.light_xdir[on], jnp.float32)
         self.light_diffuse = jnp.asarray(m.light_diffuse[on], jnp.float32)
         self.light_shadow = np.asarray(m.light_castshadow[on], bool)
         self.ambient = jnp.asarray(
@@ -227,9 +226,8 @@ class Renderer:
             local = (p - gpos[g]) @ gmat[g]
             u = jnp.mod(local[:, 0] * rep[0] / 2, 1.0)
             v = jnp.mod(local[:, 1] * rep[1] / 2, 1.0)
-            row = jnp.clip(
-                ((1.0 - v) * h).astype(jnp.int32), 0, h - 1
-            )  # texture rows run against +v
+            # texture rows run against +v
+            row = jnp.clip(((1.0 - v) * h).astype(jnp.int32), 0, h - 1)
             col = img[row, jnp.clip((u * w).astype(jnp.int32), 0, w - 1)]
             base = jnp.where((gid == g)[:, None], col, base)
         return base

@@ -320,11 +320,12 @@ def temporal_ensemble(
         seen = jnp.minimum(seen + 1, n)
         live = covers[None] & (age[None, :, None] < seen[:, None, None])  # (B, n, K)
         w = jnp.where(live, weight[None, :, None], 0.0)
+        # (B, n, K, A): chunk e's action for offset j
         picked = jnp.take_along_axis(
             buf,
             jnp.broadcast_to(jnp.minimum(index, h - 1)[None, :, :, None], live.shape + (1,)),
             axis=2,
-        )  # (B, n, K, A): chunk e's action for offset j
+        )
         a = jnp.sum(w[..., None] * picked, axis=1) / jnp.sum(w, axis=1)[..., None]
         if binary_gripper:
             a = a.at[..., -1].set(jnp.where(a[..., -1] >= 0, 1.0, -1.0))
@@ -381,9 +382,8 @@ def evojax_policy(
     n_cams = len(env.cameras)
     if n_cams > num_views:
         raise ValueError(f"env renders {n_cams} views, the model takes {num_views}")
-    view_mask = (
-        np.arange(num_views) < n_cams
-    )  # padded views: black, masked, their image tokens hidden
+    # padded views: black, masked, their image tokens hidden
+    view_mask = np.arange(num_views) < n_cams
     enc = prompt_builder.encode(
         list(env.instructions), np.tile(view_mask, (len(env.instructions), 1))
     )
@@ -432,9 +432,8 @@ def evojax_policy(
         return a
 
     def policy(variables, obs, states, carry, rng):
-        chunk = ed.sample_chunk(
-            model, variables, model_inputs(obs), rng, num_steps=num_steps
-        )  # (B, H, D)
+        # (B, H, D)
+        chunk = ed.sample_chunk(model, variables, model_inputs(obs), rng, num_steps=num_steps)
         return env_actions(chunk), carry
 
     policy.model_inputs = model_inputs

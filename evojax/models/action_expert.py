@@ -338,9 +338,8 @@ class CrossAttentionBlock(nn.Module):
         self.k = Dense(hd, ("embed", "heads", "head_dim"), **kw)
         self.v = Dense(hd, ("embed", "heads", "head_dim"), **kw)
         self.out_proj = Dense(cfg.embed_dim, ("heads", "head_dim", "embed"), in_dims=2, **kw)
-        ln = dict(
-            epsilon=cfg.norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype
-        )  # fp32 out, as autocast
+        # fp32 out, as autocast
+        ln = dict(epsilon=cfg.norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype)
         self.norm1, self.norm2 = LayerNorm(**ln), LayerNorm(**ln)
         self.ff_0 = Dense(cfg.ff_dim, ("embed", "mlp"), **kw)
         self.ff_2 = Dense(cfg.embed_dim, ("mlp", "embed"), **kw)
@@ -432,9 +431,8 @@ class ActionExpert(nn.Module):
             }[cfg.remat]
             block = nn.remat(CrossAttentionBlock, policy=policy, static_argnums=(7,))
         self.transformer_blocks = [block(cfg) for _ in range(cfg.num_layers)]
-        ln = dict(
-            epsilon=cfg.norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype
-        )  # fp32 out, as autocast
+        # fp32 out, as autocast
+        ln = dict(epsilon=cfg.norm_eps, dtype=jnp.float32, param_dtype=cfg.param_dtype)
         self.norm_out = LayerNorm(**ln)
         self.seq_pool_proj = Dense(
             cfg.embed_dim,
@@ -550,9 +548,8 @@ class ActionExpert(nn.Module):
         cid = self._category(category_id, b)
         time_emb = self._time_emb(t, time_index, b)
         a = self.action_encoder(noisy_actions, cid)
-        pad = (
-            cfg.kv_pad_to if deterministic or cfg.dropout == 0.0 else 0
-        )  # the dropout path pads nothing
+        # the dropout path pads nothing
+        pad = cfg.kv_pad_to if deterministic or cfg.dropout == 0.0 else 0
         # action tokens attend only to the context: padded rows never reach the real ones
         a = pad_axis(a, 1, pad_length(cfg.horizon, pad))
         for blk, k, v in zip(self.transformer_blocks, kv.keys, kv.values):

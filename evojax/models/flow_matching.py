@@ -174,9 +174,8 @@ def euler_integrate(
     def body(k, x):
         idx = jnp.broadcast_to(table[k], (b,))
         v = velocity_fn(x.reshape(b, h, d) * mask, idx)
-        return (
-            x + dt * v
-        )  # dt·v in v's dtype (as the reference under autocast), accumulated in fp32
+        # dt·v in v's dtype (as the reference under autocast), accumulated in fp32
+        return x + dt * v
 
     return jax.lax.fori_loop(0, num_steps, body, x0.astype(jnp.float32), unroll=unroll)
 

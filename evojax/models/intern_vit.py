@@ -218,9 +218,8 @@ class InternViT(nn.Module):
         x = x + jnp.asarray(pos, cfg.dtype)
         t = x.shape[1]
         extra = pad_length(t, cfg.pad_to)
-        x = pad_axis(
-            x, 1, extra
-        )  # once here, not in every layer's attention; the padded tokens are never attended
+        # once here, not in every layer's attention; the padded tokens are never attended
+        x = pad_axis(x, 1, extra)
         rates = jnp.asarray(np.linspace(0.0, cfg.drop_path_rate, cfg.depth), jnp.float32)
         x = run_layers(
             VisionLayer,

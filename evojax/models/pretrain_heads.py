@@ -81,9 +81,8 @@ class VisionPretrainModel(nn.Module):
         vis = self.cfg.backbone.vision
         b, v = images.shape[:2]
         pixels = vit_pixels(images, vis.image_size, vis.dtype, self.cfg.vit_pixels_bf16)
-        tokens = _VLM(self.cfg, name="vlm")(
-            pixels.reshape(b * v, *pixels.shape[2:]), deterministic
-        )  # (B·V, (g·r)², out_dim)
+        # (B·V, (g·r)², out_dim)
+        tokens = _VLM(self.cfg, name="vlm")(pixels.reshape(b * v, *pixels.shape[2:]), deterministic)
         side = int(round(vis.tokens_per_image**0.5))
         q = vis.image_size // side
         out = DenseHead(side, q, self.num_classes, name="head")(tokens)

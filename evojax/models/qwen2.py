@@ -158,9 +158,8 @@ class Qwen2Embed(nn.Module):
             (self.cfg.vocab_size, self.cfg.hidden),
             self.cfg.param_dtype,
         )
-        return embedding_lookup(
-            jnp.asarray(table), ids, self.cfg.dtype
-        )  # sorted-sum gradient (embedding.py)
+        # sorted-sum gradient (embedding.py)
+        return embedding_lookup(jnp.asarray(table), ids, self.cfg.dtype)
 
 
 class Qwen2Decoder(nn.Module):

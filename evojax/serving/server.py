@@ -314,9 +314,8 @@ class PolicyServer:
         try:
             obs, rid, _ = await self._decode(message)
             await loop.run_in_executor(self.check, self._validate, obs)
-            decode_ms = 1e3 * (
-                time.perf_counter() - t0
-            )  # with the transfers to and from the decoder
+            # with the transfers to and from the decoder
+            decode_ms = 1e3 * (time.perf_counter() - t0)
             self._count_empty_prompts(obs, conn)
             results = await self.batcher.submit(obs)
         except RequestError as e:

@@ -34,9 +34,8 @@ def decays(path, leaf) -> bool:
     """Weight decay applies unless the name has 'bias' or 'norm',
     or the param is 1-D (per layer)."""
     s = path_str(path)
-    ndim = leaf.ndim - (
-        1 if "/layers/" in f"/{s}/" else 0
-    )  # scanned params carry a leading layer axis
+    # scanned params carry a leading layer axis
+    ndim = leaf.ndim - (1 if "/layers/" in f"/{s}/" else 0)
     return not ("bias" in s or "norm" in s or ndim <= 1)
 
 

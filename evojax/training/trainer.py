@@ -149,9 +149,8 @@ class Trainer:
         claim_workdir(c.workdir, resume=bool(c.resume), overwrite=bool(c.get("overwrite", False)))
         if c.stage not in freeze.STAGE_TABLES:
             raise ValueError(f"stage must be one of {sorted(freeze.STAGE_TABLES)}, got {c.stage!r}")
-        metrics_log.check_config(
-            c
-        )  # W&B asked for but not installed: fail before building anything
+        # W&B asked for but not installed: fail before building anything
+        metrics_log.check_config(c)
         self.mesh = make_mesh(tuple(c.mesh_shape))
         batch_shards = self.mesh.shape["data"] * self.mesh.shape["fsdp"]
         if c.batch_size % batch_shards:
@@ -205,9 +204,8 @@ class Trainer:
                 if distributed.is_primary():
                     print(f"warning: {warning}", flush=True)
         self.labels, self.tx, make_state = self._optimizer_for(variables["params"])
-        self.lr_fn = lr_schedule(
-            c.lr, c.warmup_steps, c.num_steps
-        )  # the lr of update k is lr_fn(k)
+        # the lr of update k is lr_fn(k)
+        self.lr_fn = lr_schedule(c.lr, c.warmup_steps, c.num_steps)
         abstract = jax.eval_shape(make_state, variables)
         self.state_sh = _state_shardings(abstract, self.param_sh, self.labels, self.tx, self.mesh)
         self.state = jax.jit(make_state, out_shardings=self.state_sh)(variables)
@@ -484,15 +482,13 @@ class Trainer:
                 step_flops = self.model_flops_per_step()
             except Exception as e:  # cost analysis is best-effort on some backends
                 log.warning("no FLOP estimate for MFU: %s", e)
-        writer = metrics_log.open_writer(
-            c, _jsonable(c.to_dict())
-        )  # TensorBoard, and W&B if asked for
+        # TensorBoard, and W&B if asked for
+        writer = metrics_log.open_writer(c, _jsonable(c.to_dict()))
         exit_code = 1  # what the W&B run is finished with unless the loop ends normally
         losses = []
         t_last, n_last = time.perf_counter(), self.start_step
-        progress = (
-            _NoProgress()
-        )  # opened once the first step has compiled, so its ETA leaves compiling out
+        # opened once the first step has compiled, so its ETA leaves compiling out
+        progress = _NoProgress()
         self.eval_history = []
         self.holdout_history = []
         step = self.start_step
