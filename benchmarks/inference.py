@@ -42,7 +42,7 @@ def _build(args):
 
     from evojax.models import evo_depth as ed
     from evojax.models.layers import resolve_attention_pair
-    from evojax.serving.testing import random_variables
+    from evojax.testing.random_weights import random_variables
 
     dtype = jnp.dtype(args.dtype)
     preset = ed.EvoDepthConfig.full if args.preset == "full" else ed.EvoDepthConfig.tiny

@@ -6,7 +6,7 @@ time goes.
         --num-inference-steps 5                           # anywhere, a minute or two
 
 Random Evo-Depth weights (`--preset`, `--dtype`, `--attention`; filled on the host by
-`evojax.serving.testing.random_variables`, no compiled init), one task (`--task`, 'task' or
+`evojax.testing.random_weights.random_variables`, no compiled init), one task (`--task`, 'task' or
 'task/variant'), both cameras rendered at `--image-size` and resized on device to the model's input
 inside the policy (as eval.py does), `--execute-steps` K actions of each chunk executed,
 `--num-inference-steps` Euler steps per chunk.
@@ -139,7 +139,7 @@ def run_case(args) -> dict:
     )
     from evojax.models import evo_depth as ed
     from evojax.policy_bundle import policy_bundle
-    from evojax.serving.testing import random_variables
+    from evojax.testing.random_weights import random_variables
 
     b, k = args.batch, args.execute_steps
     max_steps = args.chunks * k

@@ -49,7 +49,7 @@ def build_policy(args):
     import jax.numpy as jnp
 
     from evojax.serving.policy import Policy, ServingOptions
-    from evojax.serving.testing import (
+    from evojax.testing.random_weights import (
         example_norm_stats,
         serving_tiny_config,
         write_random_checkpoint,

@@ -16,7 +16,7 @@ import pytest
 from evojax import checkpoint as CK
 from evojax.models.layers import ATTENTION_CHOICES
 from evojax.policy_bundle import add_policy_args, load_policy
-from evojax.serving.testing import example_norm_stats, random_variables, serving_tiny_config
+from evojax.testing.random_weights import example_norm_stats, random_variables, serving_tiny_config
 
 SEQ = 64
 

@@ -616,7 +616,7 @@ def test_checkpoint_records_the_training_prompt_length(tmp_path):
     """Evaluation and serving must pad prompts as training did (the expert attends to every context
     token): the length is stored with the weights; earlier train.py checkpoints give it through
     training.json; converted reference weights default to 1024."""
-    from evojax.serving.testing import random_variables, serving_tiny_config
+    from evojax.testing.random_weights import random_variables, serving_tiny_config
 
     cfg = serving_tiny_config()
     v = random_variables(cfg)
@@ -651,7 +651,7 @@ def test_checkpoint_cannot_enable_pickle(tmp_path, capsys):
     """A checkpoint dir whose conversion.json says trust_pickle next to a code-running
     deepspeed_meta.pt: export refuses (naming the file and --trust-pickle) and runs nothing; only
     --trust-pickle unpickles."""
-    from evojax.serving.testing import write_random_checkpoint
+    from evojax.testing.random_weights import write_random_checkpoint
 
     src = write_random_checkpoint(str(tmp_path / "ck"))
     marker = str(tmp_path / "code_ran")

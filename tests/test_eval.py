@@ -133,7 +133,7 @@ def tiny():
 
     from evojax.data.prompt import PromptBuilder
     from evojax.models import evo_depth as ed
-    from evojax.serving.testing import random_variables
+    from evojax.testing.random_weights import random_variables
 
     cfg = ed.EvoDepthConfig.tiny()
     cfg = dataclasses.replace(

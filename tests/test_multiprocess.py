@@ -415,7 +415,7 @@ def _tiny_checkpoint(path) -> str:
     import dataclasses
 
     from evojax.models import evo_depth as ed
-    from evojax.serving.testing import example_norm_stats, write_random_checkpoint
+    from evojax.testing.random_weights import example_norm_stats, write_random_checkpoint
 
     cfg = ed.EvoDepthConfig.tiny()
     cfg = dataclasses.replace(

@@ -24,7 +24,7 @@ from evojax.serving import codec
 from evojax.serving.client import InProcessReference, PolicyClient, ReferenceClient, ServerError
 from evojax.serving.policy import Policy, ServingOptions
 from evojax.serving.server import PolicyServer
-from evojax.serving.testing import example_norm_stats, write_random_checkpoint
+from evojax.testing.random_weights import example_norm_stats, write_random_checkpoint
 
 SEQ = 64
 
@@ -686,7 +686,7 @@ def test_random_variables_on_device_match_the_model_shapes():
     from flax.core import meta
 
     from evojax.models import evo_depth as ed
-    from evojax.serving.testing import random_variables
+    from evojax.testing.random_weights import random_variables
 
     cfg = ed.EvoDepthConfig.tiny()
     dev = random_variables(cfg, seed=3, std=0.05, on_device=True)
@@ -719,12 +719,13 @@ def test_random_variables_on_device_match_the_model_shapes():
 
 
 def test_serving_helpers_import_without_websockets():
-    """Benchmarks import `evojax.serving.testing` on machines without websockets (the GPU image)."""
+    """Benchmarks import `evojax.testing.random_weights` on machines without websockets (the GPU
+    image)."""
     import subprocess
     import sys
 
     code = (
-        "import sys; import evojax.serving.testing, evojax.serving.policy; "
+        "import sys; import evojax.testing.random_weights, evojax.serving.policy; "
         "assert 'websockets' not in sys.modules, "
         "sorted(m for m in sys.modules if 'websockets' in m)"
     )

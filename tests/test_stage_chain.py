@@ -110,7 +110,7 @@ def mjx_data(tmp_path_factory):
 def pretrained(path, seed: int) -> dict[str, np.ndarray]:
     """A pretraining run's workdir (`path`/final): a full evojax checkpoint of the chain's tiny
     model, random weights of `seed`; -> its params."""
-    from evojax.serving.testing import random_variables
+    from evojax.testing.random_weights import random_variables
     from evojax.training.model_config import build_model_config
 
     c = sim_config(1)

@@ -9,7 +9,7 @@ import pytest
 from test_training import tiny_config
 
 from evojax.checkpoint import save_checkpoint
-from evojax.serving.testing import random_variables
+from evojax.testing.random_weights import random_variables
 from evojax.training import towers
 from evojax.training.freeze import path_str
 from evojax.training.model_config import build_model_config

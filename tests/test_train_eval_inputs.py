@@ -44,7 +44,7 @@ def test_eval_inputs_equal_the_training_batch(tmp_path, monkeypatch):
     from evojax.envs import generate
     from evojax.envs.core import rollout_expert
     from evojax.evaluation.mjx_rollout import batched_observe
-    from evojax.serving.testing import random_variables
+    from evojax.testing.random_weights import random_variables
 
     # the generator simulates in `env` itself: the replay below reuses its compiled expert rollout
     env = envs.make("press_button", image_size=SIZE)

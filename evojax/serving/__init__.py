@@ -1,6 +1,6 @@
 """Policy serving: `python -m evojax.serving CHECKPOINT_DIR` (see docs/serving.md).
 
-Names resolve on first use, so `evojax.serving.testing` / `.policy` import without websockets."""
+Names resolve on first use, so `evojax.serving.policy` imports without websockets."""
 
 import importlib
 
