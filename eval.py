@@ -25,7 +25,7 @@ import os
 import sys
 import time
 
-from evojax.cli import name_list
+from evojax.cli import add_execute_steps_arg, name_list
 from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()  # before jax is imported
@@ -70,7 +70,7 @@ def parse(argv=None):
     p.add_argument("--variants", nargs="*", default=["default"], help="space- or comma-separated")
     p.add_argument("--episodes-per-task", type=int, default=16)
     p.add_argument("--num-envs", type=int, default=16)
-    p.add_argument("--execute-steps", type=int, default=8)
+    add_execute_steps_arg(p, 8)
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument(
         "--image-size", type=int, default=64, help="rendered size (resized to the model's input)"

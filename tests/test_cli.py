@@ -35,3 +35,39 @@ def test_eval_and_metaworld_take_the_same_task_lists(monkeypatch):
     for tasks in (["reach-v3", "push"], ["reach-v3,push"]):
         metaworld_client.main(["--server", "ws://x", "--tasks", *tasks])
         assert seen["tasks"] == ["reach-v3", "push"]
+
+
+def test_one_name_for_actions_executed_per_chunk(monkeypatch, capsys):
+    """--execute-steps on eval.py and every benchmark client; the retired names (--actions-per-chunk,
+    --horizon) are refused with a message naming it."""
+    import eval as eval_cli
+    from evojax.evaluation import libero_client, metaworld_client, metaworld_eval
+
+    assert eval_cli.parse(["--execute-steps", "4"]).execute_steps == 4
+    seen = {}
+    monkeypatch.setattr(metaworld_client, "client_policy", lambda args: None)
+    monkeypatch.setattr(metaworld_client, "MetaWorldTaskEnvs", lambda seed: None)
+
+    def evaluate(policy, tasks, episodes, envs, max_steps, execute_steps, *a, **k):
+        seen["metaworld"] = execute_steps
+        return {"overall": 0.0, "episodes": 0, "per_difficulty": {}}
+
+    monkeypatch.setattr(metaworld_client, "evaluate", evaluate)
+    metaworld_client.main(["--server", "ws://x", "--execute-steps", "5"])
+    assert seen["metaworld"] == 5
+    monkeypatch.setattr(libero_client, "client_policy", lambda args: None)
+
+    def libero_evaluate(policy, suites, episodes, seed, plus, execute_steps, *a, **k):
+        seen["libero"] = execute_steps
+        return {}
+
+    monkeypatch.setattr(libero_client, "evaluate", libero_evaluate)
+    libero_client.main(["--server", "ws://x", "--execute-steps", "6"])
+    assert seen["libero"] == 6
+    mains = (eval_cli.parse, metaworld_client.main, metaworld_eval.main, libero_client.main)
+    for main in mains:
+        for old in ("--actions-per-chunk", "--horizon"):
+            with pytest.raises(SystemExit) as e:
+                main(["--server", "ws://x", old, "8"] if main is not eval_cli.parse else [old, "8"])
+            assert e.value.code == 2
+            assert f"{old} was renamed: use --execute-steps" in capsys.readouterr().err

@@ -23,7 +23,7 @@ import time
 
 import numpy as np
 
-from evojax.cli import name_list
+from evojax.cli import add_execute_steps_arg, name_list
 from evojax.evaluation.common import (
     client_parser,
     client_policy,
@@ -38,7 +38,7 @@ DUMMY_STEPS = 10
 DUMMY_ACTION = [0.0] * 7
 ACTION_DIMS, ACTION_MASK_DIMS = 7, 24
 MAX_STEPS = {"libero_spatial": 220, "libero_goal": 300, "libero_object": 280, "libero_10": 520}
-HORIZON = {"libero_spatial": 8, "libero_goal": 15, "libero_object": 15, "libero_10": 20}
+EXECUTE_STEPS = {"libero_spatial": 8, "libero_goal": 15, "libero_object": 15, "libero_10": 20}
 PLUS_STEP_FACTOR = 3  # LIBERO-Plus: 660 / 900 / 840 / 1560
 
 
@@ -84,14 +84,14 @@ def gripper_remap(action) -> list:
 
 
 def suite_settings(
-    suite: str, plus: bool = False, horizon: int | None = None
+    suite: str, plus: bool = False, execute_steps: int | None = None
 ) -> tuple[int, int, int]:
-    """-> (horizon h, env step limit, number of requests = limit // h)."""
+    """-> (actions executed per chunk h, env step limit, number of requests = limit // h)."""
     base = suite[len("libero_plus_") :] if suite.startswith("libero_plus_") else suite
     base = base if base.startswith("libero_") else "libero_" + base
     if base not in MAX_STEPS:
         raise ValueError(f"unknown LIBERO suite {suite!r} (have {sorted(MAX_STEPS)})")
-    h = horizon or HORIZON[base]
+    h = execute_steps or EXECUTE_STEPS[base]
     limit = MAX_STEPS[base] * (PLUS_STEP_FACTOR if plus else 1)
     return h, limit, limit // h
 
@@ -118,7 +118,7 @@ def run_episode(
     init_state,
     policy,
     prompt: str,
-    horizon: int,
+    execute_steps: int,
     max_requests: int,
     seed: int,
     send_bgr: bool = False,
@@ -134,11 +134,11 @@ def run_episode(
     for _ in range(max_requests):
         chunk = np.asarray(policy(build_request(obs, prompt, send_bgr=send_bgr, as_lists=as_lists)))
         requests += 1
-        if chunk.ndim != 2 or chunk.shape[0] < horizon or chunk.shape[1] < ACTION_DIMS:
+        if chunk.ndim != 2 or chunk.shape[0] < execute_steps or chunk.shape[1] < ACTION_DIMS:
             raise RuntimeError(
-                f"policy returned shape {chunk.shape}, need >= ({horizon}, {ACTION_DIMS})"
+                f"policy returned shape {chunk.shape}, need >= ({execute_steps}, {ACTION_DIMS})"
             )
-        for a in chunk[:horizon]:
+        for a in chunk[:execute_steps]:
             obs, _, done, _ = env.step(gripper_remap(a))
             steps += 1
             if record:
@@ -167,7 +167,7 @@ def evaluate(
     episodes: int = 10,
     seed: int = 23,
     plus: bool = False,
-    horizon: int | None = None,
+    execute_steps: int | None = None,
     task_indices=None,
     api=None,
     send_bgr: bool = False,
@@ -181,7 +181,7 @@ def evaluate(
     bench, make_env = api or libero_api()
     results = {}
     for suite in suites:
-        h, limit, max_requests = suite_settings(suite, plus, horizon)
+        h, limit, max_requests = suite_settings(suite, plus, execute_steps)
         ts = bench[suite]()
         ids = list(range(ts.n_tasks)) if task_indices is None else list(task_indices)
         per_task, records = {}, []
@@ -228,7 +228,7 @@ def evaluate(
             "per_task": per_task,
             "success_rate": float(np.mean(total)) if total else float("nan"),
             "episodes": len(total),
-            "horizon": h,
+            "execute_steps": h,
             "step_limit": limit,
             "records": records,
         }
@@ -242,8 +242,8 @@ def main(argv=None):
     )
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=23)
-    p.add_argument(
-        "--horizon", type=int, default=None, help="override the per-suite execution horizon"
+    add_execute_steps_arg(
+        p, None, "actions executed per sampled chunk (default: the reference's per suite)"
     )
     p.add_argument("--plus", action="store_true", help="LIBERO-Plus step limits (x3)")
     p.add_argument("--task-indices", default=None, help="1-based ids/ranges, e.g. 1,3,5-7")
@@ -264,7 +264,7 @@ def main(argv=None):
         a.episodes,
         a.seed,
         a.plus,
-        a.horizon,
+        a.execute_steps,
         ids,
         send_bgr=a.send_bgr,
         video_dir=a.video_dir,

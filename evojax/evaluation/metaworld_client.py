@@ -28,7 +28,7 @@ import time
 import cv2
 import numpy as np
 
-from evojax.cli import name_list
+from evojax.cli import add_execute_steps_arg, name_list
 from evojax.evaluation.common import (
     client_parser,
     client_policy,
@@ -43,7 +43,7 @@ CAMERA = "corner2"
 CROP_FRACTION = 2.0 / 3.0
 STATE_DIMS = 8  # the reference's state: obs[:8]
 ACTION_DIMS = 4
-ACTIONS_PER_CHUNK = 17
+EXECUTE_STEPS = 17  # the reference client executes 17 actions of each chunk
 MAX_STEPS = 400
 NUM_VIEWS, ACTION_MASK_DIMS = 3, 24
 VARIATIONS_PER_SEED = 50  # goal variations metaworld.MT1 draws per seed (its train_tasks)
@@ -451,7 +451,7 @@ def run_episode(
     policy,
     prompt: str,
     max_steps: int = MAX_STEPS,
-    actions_per_chunk: int = ACTIONS_PER_CHUNK,
+    execute_steps: int = EXECUTE_STEPS,
     record: bool = False,
     as_lists: bool = True,
     image_size: int = IMAGE_SIZE,
@@ -469,11 +469,11 @@ def run_episode(
         request = build_request(frame, obs, prompt, as_lists, image_size, state_layout)
         chunk = np.asarray(policy(request))
         requests += 1
-        if chunk.ndim != 2 or chunk.shape[0] < actions_per_chunk or chunk.shape[1] < ACTION_DIMS:
+        if chunk.ndim != 2 or chunk.shape[0] < execute_steps or chunk.shape[1] < ACTION_DIMS:
             raise RuntimeError(
-                f"policy returned shape {chunk.shape}, need >= ({actions_per_chunk}, {ACTION_DIMS})"
+                f"policy returned shape {chunk.shape}, need >= ({execute_steps}, {ACTION_DIMS})"
             )
-        for a in chunk[:actions_per_chunk]:
+        for a in chunk[:execute_steps]:
             action = np.clip(a[:ACTION_DIMS], low, high).astype(np.float32)
             obs, _, done, info = _step(env, action)
             steps += 1
@@ -509,7 +509,7 @@ def evaluate(
     episodes: int = 10,
     env_factory=None,
     max_steps: int = MAX_STEPS,
-    actions_per_chunk: int = ACTIONS_PER_CHUNK,
+    execute_steps: int = EXECUTE_STEPS,
     video_dir: str | None = None,
     show_progress: bool = True,
     as_lists: bool = True,
@@ -529,7 +529,7 @@ def evaluate(
                 policy,
                 task_prompt(task),
                 max_steps,
-                actions_per_chunk,
+                execute_steps,
                 record=video_dir is not None,
                 as_lists=as_lists,
                 state_layout=state_layout,
@@ -560,7 +560,7 @@ def main(argv=None):
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=MAX_STEPS)
-    p.add_argument("--actions-per-chunk", type=int, default=ACTIONS_PER_CHUNK)
+    add_execute_steps_arg(p, EXECUTE_STEPS)
     add_state_layout_arg(p)
     a = parse_client_args(p, argv)
     if a.checkpoint:
@@ -582,7 +582,7 @@ def main(argv=None):
         a.episodes,
         MetaWorldTaskEnvs(a.seed),
         a.max_steps,
-        a.actions_per_chunk,
+        a.execute_steps,
         a.video_dir,
         not a.no_progress,
         as_lists=a.server is not None,

@@ -25,6 +25,7 @@ import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
+from evojax.cli import add_execute_steps_arg
 from evojax.evaluation import metaworld_client as mw
 from evojax.evaluation.common import client_parser, parse_client_args, save_video, write_json
 
@@ -52,7 +53,7 @@ def run_one(
     task: str,
     episode: int,
     max_steps: int,
-    actions_per_chunk: int,
+    execute_steps: int,
     video_path: str | None,
     image_size: int = mw.IMAGE_SIZE,
     state_layout: str = mw.DEFAULT_STATE_LAYOUT,
@@ -66,7 +67,7 @@ def run_one(
             _WORKER["client"],
             mw.task_prompt(task),
             max_steps,
-            actions_per_chunk,
+            execute_steps,
             record=video_path is not None,
             image_size=image_size,
             state_layout=state_layout,
@@ -92,7 +93,7 @@ def evaluate_parallel(
     seed: int = 0,
     render_size: int = mw.IMAGE_SIZE,
     max_steps: int = mw.MAX_STEPS,
-    actions_per_chunk: int = mw.ACTIONS_PER_CHUNK,
+    execute_steps: int = mw.EXECUTE_STEPS,
     video_dir: str | None = None,
     show_progress: bool = True,
     image_size: int = mw.IMAGE_SIZE,
@@ -133,7 +134,7 @@ def evaluate_parallel(
                     t,
                     ep,
                     max_steps,
-                    actions_per_chunk,
+                    execute_steps,
                     video,
                     image_size,
                     state_layout,
@@ -247,7 +248,7 @@ def main(argv=None):
         "resizes to it too. Pass the demonstrations' --image-size to serve what training read",
     )
     p.add_argument("--max-steps", type=int, default=mw.MAX_STEPS)
-    p.add_argument("--actions-per-chunk", type=int, default=mw.ACTIONS_PER_CHUNK)
+    add_execute_steps_arg(p, mw.EXECUTE_STEPS)
     p.add_argument(
         "--batch-wait-ms", type=float, default=20.0, help="in-process server: batch gathering"
     )
@@ -282,7 +283,7 @@ def main(argv=None):
             a.seed,
             a.render_size,
             a.max_steps,
-            a.actions_per_chunk,
+            a.execute_steps,
             video_dir,
             not a.no_progress,
             a.image_size,
