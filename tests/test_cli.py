@@ -38,8 +38,8 @@ def test_eval_and_metaworld_take_the_same_task_lists(monkeypatch):
 
 
 def test_one_name_for_actions_executed_per_chunk(monkeypatch, capsys):
-    """--execute-steps on eval.py and every benchmark client; the retired names (--actions-per-chunk,
-    --horizon) are refused with a message naming it."""
+    """--execute-steps on eval.py and every benchmark client; the retired names
+    (--actions-per-chunk, --horizon) are refused with a message naming it."""
     import eval as eval_cli
     from evojax.evaluation import libero_client, metaworld_client, metaworld_eval
 
