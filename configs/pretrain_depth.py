@@ -21,8 +21,8 @@ def get_config():
     c.pretrain = ml_collections.ConfigDict(
         dict(
             target="depth",
-            tasks="all",  # space-separated MJX task names, or 'all'
-            variants="all",  # space-separated variant names, or 'all' (each task's own)
+            tasks="all",  # MJX task names (space- or comma-separated), or 'all'
+            variants="all",  # variant names (space- or comma-separated), or 'all' (each task's own)
             scenes_per_env=48,
             heldout_per_env=8,
             extra_views=1,  # random viewpoints beside the policy's cameras

@@ -37,6 +37,7 @@ from flax.core import meta
 from flax.traverse_util import flatten_dict, unflatten_dict
 
 from evojax import checkpoint
+from evojax.cli import name_list
 from evojax.envs import pretrain_scenes as ps
 from evojax.models.evo_depth import init_variables
 from evojax.models.pretrain_heads import DepthPretrainModel, VisionPretrainModel
@@ -86,14 +87,15 @@ def scene_envs(pre, image_size: int) -> list:
     """The (task, variant) envs of the pool, rendering at image_size."""
     from evojax import envs
 
-    tasks = list(envs.TASKS) if pre.tasks == "all" else str(pre.tasks).split()
+    tasks = list(envs.TASKS) if pre.tasks == "all" else name_list(str(pre.tasks))
     unknown = [t for t in tasks if t not in envs.TASKS]
     if unknown:
         raise ValueError(f"config.pretrain.tasks: unknown {unknown}; have {sorted(envs.TASKS)}")
     out = []
     for t in tasks:
         have = envs.task_variants(t)
-        variants = have if pre.variants == "all" else [v for v in pre.variants.split() if v in have]
+        wanted = name_list(str(pre.variants))
+        variants = have if pre.variants == "all" else [v for v in wanted if v in have]
         for v in variants:
             out.append(
                 envs.make(
