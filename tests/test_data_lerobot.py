@@ -9,13 +9,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from evojax.data.lerobot import DataError, FrameDecoder, LeRobotDataset
-from evojax.data.write_lerobot import (
-    color_frames,
-    encode_video,
-    frame_value,
-    write_lerobot_v21,
-    write_lerobot_v30,
-)
+from evojax.data.write_lerobot import encode_video, write_lerobot_v21, write_lerobot_v30
+from evojax.testing.frames import color_frames, frame_value
 
 FRONT, WRIST = "observation.images.front", "observation.images.wrist"
 

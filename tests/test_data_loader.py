@@ -10,7 +10,8 @@ from evojax.data.dataset_config import parse_config
 from evojax.data.loader import EpochShardIndices, Loader, tokenize_batch
 from evojax.data.samples import SampleSource
 from evojax.data.stats import compute_norm_stats
-from evojax.data.write_lerobot import color_frames, write_lerobot_v21, write_lerobot_v30
+from evojax.data.write_lerobot import write_lerobot_v21, write_lerobot_v30
+from evojax.testing.frames import color_frames
 
 CAM = "observation.images.front"
 
@@ -304,7 +305,8 @@ from evojax.data.dataset_config import parse_config
 from evojax.data.loader import Loader
 from evojax.data.samples import SampleSource
 from evojax.data.stats import compute_norm_stats
-from evojax.data.write_lerobot import color_frames, write_lerobot_v21
+from evojax.data.write_lerobot import write_lerobot_v21
+from evojax.testing.frames import color_frames
 
 CAM = "observation.images.front"
 if __name__ == "__main__":

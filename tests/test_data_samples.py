@@ -15,12 +15,8 @@ from evojax.data.normalize import load_norm_stats, normalize, pad_last, unnormal
 from evojax.data.samples import SampleSource
 from evojax.data.stats import compute_norm_stats
 from evojax.data.stats import main as stats_main
-from evojax.data.write_lerobot import (
-    color_frames,
-    frame_value,
-    write_lerobot_v21,
-    write_lerobot_v30,
-)
+from evojax.data.write_lerobot import write_lerobot_v21, write_lerobot_v30
+from evojax.testing.frames import color_frames, frame_value
 
 FRONT, WRIST = "observation.images.front", "observation.images.wrist"
 CAM1 = "observation.images.image_1"

@@ -1,2 +1,3 @@
-"""Fixtures that tests and benchmarks share: random-weight checkpoints (`random_weights`), built
-without a compiled init. Not used by training, evaluation or serving."""
+"""Fixtures that tests and benchmarks share: random-weight checkpoints built without a compiled
+init (`random_weights`) and video frames that encode integers (`frames`). No product path imports
+this package."""
