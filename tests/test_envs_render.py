@@ -30,12 +30,13 @@ PRIMS = """<mujoco><visual><headlight ambient="0.3 0.3 0.3" diffuse="0.3 0.3 0.3
 </worldbody></mujoco>"""
 
 
-def _mj_ray_seg(m, d, cam, h, w):
-    """Reference: mujoco.mj_ray per pixel through the same pinhole model."""
+def _mj_ray_maps(m, d, cam, h, w):
+    """Reference: mujoco.mj_ray per pixel through the same pinhole model -> (geom ids (h, w), -1
+    none; depth (h, w) along the view axis, 0 none)."""
     c = m.camera(cam).id
     pos, mat = d.cam_xpos[c], d.cam_xmat[c].reshape(3, 3)
     th = np.tan(np.deg2rad(m.cam_fovy[c]) / 2)
-    out = np.full((h, w), -1)
+    out, depth = np.full((h, w), -1), np.zeros((h, w))
     gid = np.zeros(1, np.int32)
     for i in range(h):
         for j in range(w):
@@ -45,7 +46,12 @@ def _mj_ray_seg(m, d, cam, h, w):
             v /= np.linalg.norm(v)
             dist = mujoco.mj_ray(m, d, pos, v, np.array([1, 1, 1, 0, 0, 0], np.uint8), 1, -1, gid)
             out[i, j] = gid[0] if dist >= 0 else -1
-    return out
+            depth[i, j] = dist * (v @ -mat[:, 2]) if dist >= 0 else 0.0
+    return out, depth
+
+
+def _mj_ray_seg(m, d, cam, h, w):
+    return _mj_ray_maps(m, d, cam, h, w)[0]
 
 
 def test_primitives_match_mj_ray_per_pixel():
@@ -109,14 +115,13 @@ def test_segmentation_agrees_with_mujoco(name, gl_renderer_ok):
 @pytest.mark.parametrize("name", ["place_orange_in_box", "stack_cups"])
 def test_depth_and_segmentation_maps_agree_with_mujoco(name, gl_renderer_ok):
     """render_maps: the RGB is render_one's, the geom ids its segmentation, and the depth MuJoCo's
-    depth buffer (metres along the view axis) wherever both see the same geom."""
-    if gl_renderer_ok is not True:
-        pytest.skip(f"no offscreen GL for mujoco.Renderer: {gl_renderer_ok}")
+    depth buffer (metres along the view axis) wherever both see the same geom (without offscreen
+    GL: per-pixel mj_ray's ids and distances)."""
     env = envs.make(name, image_size=H)
     d = env.reset_mj(jax.random.PRNGKey(3))
     m = env.mj_model
     gp, gm = d.geom_xpos, d.geom_xmat.reshape(-1, 3, 3)
-    r = mujoco.Renderer(m, H, H)
+    r = mujoco.Renderer(m, H, H) if gl_renderer_ok is True else None
     for cam in env.cameras:
         c = m.camera(cam).id
         args = (gp, gm, d.cam_xpos[c], d.cam_xmat[c].reshape(3, 3), float(m.cam_fovy[c]))
@@ -124,22 +129,26 @@ def test_depth_and_segmentation_maps_agree_with_mujoco(name, gl_renderer_ok):
         img, seg = env.renderer.render_one(*args, segmentation=True)
         np.testing.assert_array_equal(np.asarray(maps["rgb"]), np.asarray(img))
         np.testing.assert_array_equal(np.asarray(maps["segmentation"]), np.asarray(seg))
-        r.enable_segmentation_rendering()
-        r.update_scene(d, camera=cam)
-        sg = r.render()
-        r.disable_segmentation_rendering()
-        ref_id = np.where(sg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), sg[..., 0], -1)
-        r.enable_depth_rendering()
-        r.update_scene(d, camera=cam)
-        ref_depth = r.render()
-        r.disable_depth_rendering()
+        if r is None:
+            ref_id, ref_depth = _mj_ray_maps(m, d, cam, H, H)
+        else:
+            r.enable_segmentation_rendering()
+            r.update_scene(d, camera=cam)
+            sg = r.render()
+            r.disable_segmentation_rendering()
+            ref_id = np.where(sg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), sg[..., 0], -1)
+            r.enable_depth_rendering()
+            r.update_scene(d, camera=cam)
+            ref_depth = r.render()
+            r.disable_depth_rendering()
         depth = np.asarray(maps["depth"])
         assert (ref_id == np.asarray(seg)).mean() >= 0.98
         same = (ref_id == np.asarray(seg)) & (ref_id >= 0)
         rel = np.abs(depth[same] - ref_depth[same]) / ref_depth[same]
         assert np.median(rel) < 1e-3 and (rel < 1e-2).mean() > 0.99, (cam, np.median(rel))
         assert np.all(depth[np.asarray(seg) < 0] == 0) and np.all(depth[np.asarray(seg) >= 0] > 0)
-    r.close()
+    if r is not None:
+        r.close()
 
 
 def test_batched_render_equals_single():

@@ -50,6 +50,7 @@ def test_eval_inputs_equal_the_training_batch(tmp_path, monkeypatch):
     env = envs.make("press_button", image_size=SIZE)
 
     def make_the_env(name, variant=None, **kw):
+        assert kw.pop("randomize_table", False) is False  # generate passes it, eval does not
         expected = dict(image_size=SIZE, yaw=False, privileged_state=False)
         assert (name, variant, kw) == ("press_button", "default", expected)
         return env
