@@ -141,23 +141,26 @@ def test_demos_and_eval_command_lines_pass_the_same_render_settings(monkeypatch,
         assert "invalid choice: 'x'" in capsys.readouterr().err
 
 
+class _FakeServer:
+    """Stands for metaworld_eval's in-process server."""
+
+    url, stats = "ws://local", {}
+
+    class batcher:
+        batches = 0
+
+    def stop(self):
+        pass
+
+
 def test_in_process_server_takes_the_state_padding_switch(monkeypatch, tmp_path):
     from evojax.evaluation import metaworld_eval
 
     seen = []
 
-    class Server:
-        url, stats = "ws://local", {}
-
-        class batcher:
-            batches = 0
-
-        def stop(self):
-            pass
-
     def local_server(checkpoint, workers, wait_ms, image_size, pad_state_before_norm):
         seen.append(pad_state_before_norm)
-        return Server()
+        return _FakeServer()
 
     monkeypatch.setattr(metaworld_eval, "_local_server", local_server)
     monkeypatch.setattr(
@@ -276,18 +279,9 @@ def test_eval_with_a_mismatching_state_layout_fails_naming_both(monkeypatch, tmp
 
     seen = []
 
-    class Server:
-        url, stats = "ws://local", {}
-
-        class batcher:
-            batches = 0
-
-        def stop(self):
-            pass
-
     def local_server(checkpoint, *a):
         seen.append(("server", checkpoint))
-        return Server()
+        return _FakeServer()
 
     def evaluate_parallel(url, tasks, episodes, *a, state_layout):
         seen.append(("eval", state_layout))

@@ -29,19 +29,17 @@ def unpatchify(x: jax.Array, side: int, q: int, channels: int) -> jax.Array:
 
 
 class DenseHead(nn.Module):
-    """tokens (N, side², C) -> (N, side·q, side·q, channels) in fp32; `bias`: a constant added
-    (the prediction's starting point, e.g. log 1 m)."""
+    """tokens (N, side², C) -> (N, side·q, side·q, channels) in fp32."""
 
     side: int
     q: int
     channels: int
-    bias: float = 0.0
 
     @nn.compact
     def __call__(self, tokens: jax.Array) -> jax.Array:
         x = LayerNorm(1e-6, name="norm")(tokens.astype(jnp.float32))
         x = Dense(self.q * self.q * self.channels, ("embed", "mlp"), name="proj")(x)
-        return unpatchify(x, self.side, self.q, self.channels) + self.bias
+        return unpatchify(x, self.side, self.q, self.channels)
 
 
 class _VLM(nn.Module):

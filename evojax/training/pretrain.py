@@ -45,7 +45,6 @@ from evojax.training.model_config import build_model_config
 
 TARGETS = {"depth": "idem", "segmentation": "vision"}  # pretraining target -> the tower trained
 HEAD = "head"  # the head's top-level param name (everything else is the tower)
-LOG_DEPTH_START = 0.0  # the head starts at 1 m
 DELTA1 = 1.25
 PICTURE_MIN_SIDE = 160  # pictures: small views are enlarged (pixel repeat) to at least this
 
