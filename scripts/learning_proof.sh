@@ -6,8 +6,10 @@
 #   LP_DIR LP_TASKS LP_EPISODES LP_STEPS LP_BATCH LP_EVAL_EPISODES LP_DTYPE LP_GEN_BATCH
 #   LP_ACTION_NOISE   noise injection in the demonstrations (std of N(0, s^2) on the executed motion)
 #   LP_EXECUTE_STEPS  the K values evaluated (actions executed per sampled chunk)
-#   LP_VARIANTS       unseen scene variants, evaluated with the last K ("" skips them; a task without
+#   LP_VARIANTS       unseen scene variants, each its own eval.py with the last K ("" skips them; a task without
 #                     a variant, e.g. press_button's `height`, is skipped by eval.py)
+#   LP_EVAL_MEM_FRACTION  each eval.py's share of the accelerator's memory (default: 0.9 over all
+#                     of them, which run at once)
 #   LP_HOLDOUT        demonstrations per task held out of training for the held-out metric, logged
 #                     every LP_HOLDOUT_EVERY steps (default 10 and STEPS/4; 0: none)
 #   LP_TRAIN_FLAGS    train.py flags of every run
@@ -59,6 +61,7 @@ run_flags() {
   fi
   echo "$f"
 }
+run_variants() { local v="LP_VARIANTS_$1"; [ -n "${!v+set}" ] && echo "${!v}" || echo "$VARIANTS"; }
 run_data() { local d; d=$(var "LP_DATA_$1"); echo "${d:-${DATASETS%% *}}"; }
 
 generate() {  # dataset name
@@ -108,20 +111,23 @@ train() {  # run name: its chain of configs, each stage from the previous stage'
     prev=$wd
   done
 }
-evaluate() {  # run name: one eval.py per K, then the variants with the last K (XLA attention)
-  local k
+evaluate() {  # run name: one eval.py per K and one per variant (with the last K), all at once
+  local k pids=() rc=0 v
   for k in $EXECUTE_STEPS; do
     $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --episodes-per-task "$EVAL_EPISODES" \
       --num-envs "$EVAL_EPISODES" --execute-steps "$k" --image-size 112 --videos 1 --seed 1 \
-      --out "$DIR/$1.k$k.eval" --attention xla $(var "LP_EVAL_$1") > "$DIR/$1.k$k.eval.log" 2>&1
+      --out "$DIR/$1.k$k.eval" --attention xla $(var "LP_EVAL_$1") > "$DIR/$1.k$k.eval.log" 2>&1 &
+    pids+=($!)
   done
-  local variants=$VARIANTS v="LP_VARIANTS_$1"
-  [ -n "${!v+set}" ] && variants=${!v}
-  [ -n "$variants" ] || return 0
-  $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --variants $variants \
-    --episodes-per-task "$EVAL_EPISODES" --num-envs "$EVAL_EPISODES" --execute-steps "$k" \
-    --image-size 112 --videos 1 --seed 1 --out "$DIR/$1.k$k.variants.eval" --attention xla \
-    $(var "LP_EVAL_$1") > "$DIR/$1.k$k.variants.eval.log" 2>&1
+  for v in $(run_variants "$1"); do
+    $PY eval.py --checkpoint "$DIR/$1/final" --tasks $TASKS --variants "$v" \
+      --episodes-per-task "$EVAL_EPISODES" --num-envs "$EVAL_EPISODES" --execute-steps "$k" \
+      --image-size 112 --videos 1 --seed 1 --out "$DIR/$1.k$k.$v.eval" --attention xla \
+      $(var "LP_EVAL_$1") > "$DIR/$1.k$k.$v.eval.log" 2>&1 &
+    pids+=($!)
+  done
+  for p in "${pids[@]}"; do wait "$p" || rc=1; done
+  return $rc
 }
 side_by_side() {  # function: runs it for every run at once, fails if any failed
   local pids=() r rc=0
@@ -143,6 +149,9 @@ n_runs=$(echo $RUNS | wc -w)
 export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-$(awk "BEGIN {print 0.9 / $n_runs}")}
 side_by_side train || echo "a training failed: see $DIR/*.train.log"
 echo "training done at $(( $(date +%s) - t0 )) s"
+# every eval.py of every run at once: each K and each variant is its own process
+n_evals=$(( $(echo $EXECUTE_STEPS | wc -w) + $(echo $VARIANTS | wc -w) ))
+export XLA_PYTHON_CLIENT_MEM_FRACTION=${LP_EVAL_MEM_FRACTION:-$(awk "BEGIN {print 0.9 / $n_runs / $n_evals}")}
 side_by_side evaluate || echo "an evaluation failed: see $DIR/*.eval.log"
 echo "eval done at $(( $(date +%s) - t0 )) s"
 for run in $RUNS; do
@@ -153,7 +162,9 @@ for run in $RUNS; do
     [ -f "$DIR/$run.k$k.eval/results.json" ] || continue
     echo "-- $run, K = $k"; grep -E "/default|mean success" "$DIR/$run.k$k.eval.log"
   done
-  [ -f "$DIR/$run.k$k.variants.eval/results.json" ] || continue
-  echo "-- $run, K = $k, unseen variants"; grep -E "/|mean success" "$DIR/$run.k$k.variants.eval.log"
+  for v in $(run_variants "$run"); do
+    [ -f "$DIR/$run.k$k.$v.eval/results.json" ] || continue
+    echo "-- $run, K = $k, unseen variant $v"; grep -E "/$v|mean success" "$DIR/$run.k$k.$v.eval.log"
+  done
 done
 echo "learning proof finished in $(( $(date +%s) - t0 )) s"
