@@ -266,14 +266,13 @@ def run_mjx(args) -> dict:
     import numpy as np
 
     from evojax import envs
-    from evojax.envs import stages
+    from evojax.evaluation.mjx_eval import describe_row, run_episodes, task_row
     from evojax.evaluation.mjx_rollout import (
         expert_chunk_policy,
         expert_policy,
         make_rollout,
         random_policy,
         temporal_ensemble,
-        wilson_interval,
     )
 
     tasks = args.tasks or sorted(envs.TASKS)
@@ -341,66 +340,34 @@ def run_mjx(args) -> dict:
                 if id(params) not in on_mesh:
                     on_mesh[id(params)] = distributed.replicate(params, mesh)
                 params = on_mesh[id(params)]
-            succ, lens, reached, n_eps, t0 = [], [], [], 0, time.perf_counter()
-            videos, prefix = {}, os.path.join(args.out, f"{task}_{variant}")
+            prefix, t0 = os.path.join(args.out, f"{task}_{variant}"), time.perf_counter()
             rng = jax.random.key(args.seed)
-            if (
-                mesh is not None
-            ):  # compiled apart: compile times differ, the collectives must not wait
+            if mesh is not None:
+                # compiled apart: compile times differ, the collectives must not wait
                 fn = fn.lower(distributed.replicate(rng, mesh), params).compile()
                 distributed.sync("rollout_compiled")
-            while n_eps < args.episodes_per_task:
-                rng, k_run = jax.random.split(rng)
-                if mesh is None:
-                    ok, length, fr, got = jax.device_get(fn(k_run, params))
-                else:
-                    ok, length, fr, got = distributed.fetch(
-                        fn(distributed.replicate(k_run, mesh), params)
-                    )
-                take = min(b, args.episodes_per_task - n_eps)
-                for j in range(min(take, args.videos) if fr is not None and primary else 0):
-                    outcome = "success" if ok[j] else "failure"
-                    if outcome not in videos:  # the first of each outcome, written once timed
-                        videos[outcome] = (
-                            np.asarray(fr[:, j]),
-                            bool(ok[j]),
-                            int(length[j]),
-                            f"{prefix}_{outcome}_ep{n_eps + j}.gif",
-                        )
-                succ += list(ok[:take])
-                lens += list(length[:take])
-                reached += list(got[:take])
-                n_eps += take
-            dt = time.perf_counter() - t0
-            videos = {
-                o: _episode_gif(f, env.cameras, env.instructions[0], k, ok_j, len_j, path)
-                for o, (f, ok_j, len_j, path) in sorted(videos.items(), reverse=True)
-            }
-            s = int(np.sum(succ))
-            row = dict(
-                name=f"{task}/{variant}",
-                task=task,
-                variant=variant,
-                episodes=n_eps,
-                successes=s,
-                success_rate=s / n_eps,
-                ci95=wilson_interval(s, n_eps),
-                mean_length=float(np.mean(lens)),
-                episodes_per_s=n_eps / dt,
-                seconds=dt,
-                **stages.summarize(env.task.stage_names, np.stack(reached), np.asarray(succ)),
+            eps = run_episodes(
+                fn,
+                params,
+                args.episodes_per_task,
+                b,
+                rng,
+                mesh=mesh,
+                videos=args.videos if primary else 0,
             )
+            row = task_row(task, variant, env.task.stage_names, eps, time.perf_counter() - t0)
+            videos = {
+                o: _episode_gif(
+                    f, env.cameras, env.instructions[0], k, ok_j, len_j,
+                    f"{prefix}_{o}_ep{ep}.gif",
+                )
+                for o, (f, ok_j, len_j, ep) in sorted(eps.videos.items(), reverse=True)
+            }  # fmt: skip
             if videos:
                 row["videos"] = videos
             rows.append(row)
             if primary:
-                print(
-                    f"{row['name']:<40} {s:>4}/{n_eps:<4} {row['success_rate']:6.1%}  "
-                    f"CI [{row['ci95'][0]:.2f}, {row['ci95'][1]:.2f}]  "
-                    f"len {row['mean_length']:.0f}  {row['episodes_per_s']:.2f} ep/s  "
-                    f"{stages.describe(row)}",
-                    flush=True,
-                )
+                print(describe_row(row), flush=True)
     total = sum(r["successes"] for r in rows), sum(r["episodes"] for r in rows)
     result = dict(
         suite="mjx",

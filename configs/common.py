@@ -62,12 +62,15 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     # its parameters (p, crop scale and ratio, rotation degrees, colour jitter), the reference's
     # by default: evojax.data.augment.AugmentConfig
     c.augment = ml_collections.ConfigDict(augment_params())
-    c.eval_every = 0  # > 0: batched MJX rollouts every N steps, success to TensorBoard
-    c.eval_tasks = "place_orange_in_box"  # MJX task names, space- or comma-separated
-    c.eval_episodes = 16  # per task (one batch of envs)
-    c.eval_execute_steps = 8
-    c.eval_max_steps = 0  # 0: the task's own limit
-    c.eval_image_size = 64
+    # in-training evaluation (batched MJX rollouts, evojax.evaluation.mjx_eval as eval.py's)
+    c.eval = ml_collections.ConfigDict()
+    c.eval.every = 0  # > 0: every N steps, success and stages reached to TensorBoard
+    c.eval.tasks = "place_orange_in_box"  # MJX task names, space- or comma-separated
+    c.eval.episodes = 16  # per task
+    c.eval.num_envs = 16  # envs per rollout call (episodes run in calls of this many)
+    c.eval.execute_steps = 8  # actions executed per sampled chunk (also the held-out metric's)
+    c.eval.max_steps = 0  # 0: the task's own limit
+    c.eval.image_size = 64
     c.holdout_every = 0  # > 0: every N steps, sampled chunks' MSE on held-out demos to TensorBoard
     c.holdout_samples = 256  # held-out windows measured (fixed, spread over the held-out episodes)
     c.data = ml_collections.ConfigDict()

@@ -42,5 +42,5 @@ def get_config():
     c.warmup_steps = 200
     c.weight_decay = 1e-4
     c.log_every = 100
-    c.eval_every = 1000
+    c.eval = ml_collections.ConfigDict({"every": 1000})  # held-out metrics every N steps
     return c

@@ -79,6 +79,7 @@ def test_the_shipped_configs_are_valid():
         ("data.num_workers", -1, "config.data.num_workers: expected an int >= 0"),
         ("data.holdout_episodes", -1, "config.data.holdout_episodes: expected an int >= 0"),
         ("holdout_every", -1, "config.holdout_every: expected an int >= 0 (0: no held-out"),
+        ("eval.every", -2, "config.eval.every: expected an int >= 0 (0: no evaluation)"),
         ("distributed", "yes", "config.distributed: expected one of ('auto', 'on', 'off')"),
         (
             "distributed_heartbeat_timeout_s",
@@ -361,6 +362,19 @@ def test_command_line_problems_lists_unknown_keys_wrong_types_and_bad_values_tog
     assert problems[2] == "config.use_augmentation: expected true or false, got 'maybe'"
     assert c.lr == 1e-5 and c.batch_size == 16  # the caller's config is left as it was
     assert command_line_problems(c, ["train.py", "--config.batch_size=8"]) == []
+
+
+def test_the_eval_keys_moved_to_the_eval_section_and_the_old_names_are_refused():
+    from evojax.training.config_check import RENAMED_KEYS, command_line_problems
+
+    c = base()
+    for old, new in RENAMED_KEYS.items():
+        assert old not in c and c.eval[new.split(".", 1)[1]] is not None
+    problems = command_line_problems(c, ["train.py", "--config.eval_every=5"])
+    assert problems == ["config.eval_every was renamed: use config.eval.every"]
+    c.unlock()
+    c.eval_tasks = "press_button"  # a config file of the old layout
+    assert config_problems(c) == ["config.eval_tasks was renamed: use config.eval.tasks"]
 
 
 def test_train_py_reports_a_wrong_type_with_the_other_problems_and_exits_2():

@@ -103,7 +103,7 @@ def holdout_config(workdir, data_yaml, **kw):
             "data.holdout_episodes": 2,
             "holdout_every": 3,
             "holdout_samples": 12,  # 2 batches of 8, the last padded
-            "eval_execute_steps": 3,
+            "eval.execute_steps": 3,
             "model.num_inference_steps": 2,
             "ckpt_every": 100,
             **kw,

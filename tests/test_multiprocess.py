@@ -390,8 +390,8 @@ def test_eval_every_with_several_processes_fails_at_start(tmp_path, monkeypatch)
     from evojax.training.trainer import Trainer
 
     monkeypatch.setattr(jax, "process_count", lambda: 2)
-    with pytest.raises(ValueError, match="eval_every=2 with 2 processes.*eval.py --suite=mjx"):
-        Trainer(tiny_mp_config(tmp_path / "wd", eval_every=2))
+    with pytest.raises(ValueError, match="eval.every=2 with 2 processes.*eval.py --suite=mjx"):
+        Trainer(tiny_mp_config(tmp_path / "wd", **{"eval.every": 2}))
     assert not (tmp_path / "wd").exists()  # nothing built
 
 

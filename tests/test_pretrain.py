@@ -83,7 +83,7 @@ def _tiny(config, tmp_path, name):
     c.model.preset, c.model.dtype = "tiny", "float32"
     c.pretrain.tasks, c.pretrain.variants = "place_orange_in_box", "default"
     c.pretrain.scenes_per_env, c.pretrain.heldout_per_env, c.pretrain.pictures = 8, 4, 2
-    c.num_steps, c.batch_size, c.log_every, c.eval_every = 12, 4, 4, 0
+    c.num_steps, c.batch_size, c.log_every, c.eval.every = 12, 4, 4, 0
     c.warmup_steps, c.lr = 2, 2e-3
     c.workdir = str(tmp_path / name)
     return c

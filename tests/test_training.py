@@ -12,6 +12,7 @@ import numpy as np
 import optax
 import pytest
 
+from evojax.envs import TASKS
 from evojax.models import evo_depth as ed
 from evojax.training import freeze
 from evojax.training.optimizer import decays, lr_schedule
@@ -374,17 +375,25 @@ def test_eval_every_runs_mjx_rollouts_during_training(tmp_path):
     tr = Trainer(
         tiny_config(
             tmp_path,
-            eval_every=2,
-            eval_episodes=2,
-            eval_max_steps=6,
-            eval_execute_steps=3,
-            eval_image_size=16,
+            **{
+                "eval.every": 2,
+                "eval.episodes": 3,
+                "eval.num_envs": 2,
+                "eval.max_steps": 6,
+                "eval.execute_steps": 3,
+                "eval.image_size": 16,
+            },
         )
     )
     tr.run(until=2)  # stage1_run's train step (num_steps=4 sets its schedule): compiled once
     assert [s for s, _ in tr.eval_history] == [2]
-    (rates,) = [r for _, r in tr.eval_history]
-    assert set(rates) == {"place_orange_in_box"} and 0.0 <= rates["place_orange_in_box"] <= 1.0
+    (rows,) = [r for _, r in tr.eval_history]
+    assert set(rows) == {"place_orange_in_box"}
+    row = rows["place_orange_in_box"]
+    # 3 episodes in two calls of 2 envs (the second call's extra env dropped), each counted once
+    assert row["episodes"] == 3 and 0 <= row["successes"] <= 3
+    assert row["stages"] == list(TASKS["place_orange_in_box"].stage_names)
+    assert all(0 <= k <= 3 for k in row["reached"])
 
 
 # tiny_config as train.py flags

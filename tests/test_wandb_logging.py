@@ -8,9 +8,11 @@ import os
 import sys
 import types
 
+import numpy as np
 import pytest
 from test_training import tiny_config
 
+from evojax.evaluation import mjx_eval
 from evojax.training import metrics_log
 from evojax.training.trainer import Trainer
 
@@ -52,7 +54,7 @@ def wb_config(workdir, **kw):
         "wandb_entity": "lab",
         "wandb_run_name": "tiny",
         "wandb_mode": "offline",
-        "eval_every": 2,
+        "eval.every": 2,
         "mfu_estimate": True,
         **kw,
     }
@@ -61,9 +63,14 @@ def wb_config(workdir, **kw):
 
 def test_wandb_logs_metrics_finishes_and_resumes_the_same_run(fake_wandb, tmp_path):
     tr = Trainer(wb_config(tmp_path))
-    tr.evaluate = lambda: {
-        TASK: 0.25
-    }  # the MJX rollouts have their own test; only the logging is checked here
+    # the MJX rollouts have their own test; only the logging is checked here: 1 of 4 episodes
+    eps = mjx_eval.Episodes(
+        np.array([1, 0, 0, 0], bool),
+        np.full(4, 9),
+        np.array([[1, 0], [1, 1], [0, 0], [1, 0]], bool),
+        {},
+    )
+    tr.evaluate = lambda: {TASK: mjx_eval.task_row(TASK, "default", ("reach", "grasp"), eps, 1.0)}
     first = tr.run(until=2)
     (run,) = fake_wandb.runs
     kw = run.kwargs
@@ -88,7 +95,12 @@ def test_wandb_logs_metrics_finishes_and_resumes_the_same_run(fake_wandb, tmp_pa
         train[0][0]
     )
     assert "train/mfu" not in train[0][0]  # no peak FLOP/s is known for a CPU
-    assert ({f"eval/{TASK}/success": 0.25}, 2) in run.logged
+    eval_logged = {
+        f"eval/{TASK}/success": 0.25,
+        f"eval/{TASK}/reached_reach": 0.75,
+        f"eval/{TASK}/reached_grasp": 0.25,
+    }
+    assert (eval_logged, 2) in run.logged
     assert run.finished == [0]
     with open(tmp_path / metrics_log.RUN_ID_FILE) as f:
         assert f.read() == run.id

@@ -73,11 +73,32 @@ class _Checker:
             self.bad(path, f"expected one of {choices}, got {v!r}")
 
 
+# keys that moved (old path -> new path): a config or command line that sets an old one is refused
+# with a message naming the new one
+RENAMED_KEYS = {
+    "eval_every": "eval.every",
+    "eval_tasks": "eval.tasks",
+    "eval_episodes": "eval.episodes",
+    "eval_execute_steps": "eval.execute_steps",
+    "eval_max_steps": "eval.max_steps",
+    "eval_image_size": "eval.image_size",
+}
+
+
+def renamed_key_problem(path: str, flag: str = "config") -> str | None:
+    """'config.eval_every was renamed: use config.eval.every' for a renamed key, else None."""
+    new = RENAMED_KEYS.get(path)
+    return None if new is None else f"{flag}.{path} was renamed: use {flag}.{new}"
+
+
 def config_problems(config) -> list[str]:
     """Every problem of `config` (a ConfigDict of configs/common.py), one line each."""
     from evojax.training.freeze import STAGE_TABLES
 
     ck = _Checker(config)
+    for old in RENAMED_KEYS:  # a config file written for the old layout
+        if ck.get(old) is not None:
+            ck.problems.append(renamed_key_problem(old))
     ck.choice("stage", sorted(STAGE_TABLES))
     ck.int_at_least("batch_size", 1, "a positive int")
     ck.int_at_least("num_steps", 1, "a positive int")
@@ -86,7 +107,7 @@ def config_problems(config) -> list[str]:
     ck.int_at_least("ckpt_every", 1, "a positive int")
     ck.int_at_least("keep_checkpoints", 1, "a positive int")
     ck.int_at_least("max_bad_steps", 1, "a positive int")
-    ck.int_at_least("eval_every", 0, "an int >= 0 (0: no evaluation)")
+    ck.int_at_least("eval.every", 0, "an int >= 0 (0: no evaluation)")
     ck.real_in("lr", 0.0, None, low_open=True, what="a finite learning rate > 0")
     ck.real_in("weight_decay", 0.0, None, what="a finite value >= 0")
     ck.real_in("clip_norm", 0.0, None, what="a finite value >= 0 (0: no clipping)")
@@ -114,19 +135,20 @@ def config_problems(config) -> list[str]:
         )
     if ck.get("resume") and ck.get("overwrite"):
         ck.bad("overwrite", "cannot be combined with resume=True (it deletes what resume reads)")
-    if ck.get("eval_every"):
-        ck.int_at_least("eval_episodes", 1, "a positive int")
-        ck.int_at_least("eval_execute_steps", 1, "a positive int")
-        ck.int_at_least("eval_max_steps", 0, "an int >= 0 (0: the task's own limit)")
-        ck.int_at_least("eval_image_size", 1, "a positive int")
-        if not str(ck.get("eval_tasks", "")).split():
-            ck.bad("eval_tasks", "no task named (space-separated MJX task names)")
+    if ck.get("eval.every"):
+        ck.int_at_least("eval.episodes", 1, "a positive int")
+        ck.int_at_least("eval.num_envs", 1, "a positive int")
+        ck.int_at_least("eval.execute_steps", 1, "a positive int")
+        ck.int_at_least("eval.max_steps", 0, "an int >= 0 (0: the task's own limit)")
+        ck.int_at_least("eval.image_size", 1, "a positive int")
+        if not str(ck.get("eval.tasks", "")).split():
+            ck.bad("eval.tasks", "no task named (space-separated MJX task names)")
     ck.int_at_least("holdout_every", 0, "an int >= 0 (0: no held-out metric)")
     every = ck.get("holdout_every")
     if is_int(every) and every > 0:
         ck.int_at_least("holdout_samples", 1, "a positive int")
-        if not ck.get("eval_every"):
-            ck.int_at_least("eval_execute_steps", 1, "a positive int")
+        if not ck.get("eval.every"):
+            ck.int_at_least("eval.execute_steps", 1, "a positive int")
         if ck.get("data.holdout_episodes") == 0:
             ck.bad(
                 "holdout_every",
@@ -247,6 +269,10 @@ def override_problems(config, argv: Iterable[str], flag: str = "config") -> list
         if not arg.startswith(prefix):
             continue
         path = arg[len(prefix) :].split("=", 1)[0]
+        renamed = renamed_key_problem(path, flag)
+        if renamed is not None:
+            problems.append(renamed)
+            continue
         node, walked = config, []
         for part in path.split("."):
             if not hasattr(node, "keys") or part not in node:

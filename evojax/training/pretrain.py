@@ -65,7 +65,7 @@ def pretrain_problems(config) -> list[str]:
         ("num_steps", 1),
         ("warmup_steps", 0),
         ("log_every", 1),
-        ("eval_every", 0),
+        ("eval.every", 0),
     ):
         node = config
         for part in key.split("."):
@@ -302,7 +302,7 @@ def run(config: ml_collections.ConfigDict) -> dict:
             print(
                 f"step {i}/{c.num_steps}: loss {float(loss):.4g}, {rate:.1f} scenes/s", flush=True
             )
-        if (c.eval_every and i % c.eval_every == 0) or i == c.num_steps:
+        if (c.eval.every and i % c.eval.every == 0) or i == c.num_steps:
             m = evaluate(params)
             history.append({"step": i, **m})
             print(

@@ -15,9 +15,12 @@ import optax
 from flax.core import meta
 from jax.sharding import NamedSharding, PartitionSpec
 
-from evojax import checkpoint, distributed
+from evojax import checkpoint, distributed, envs
 from evojax.cli import name_list
 from evojax.data.augment import augment_config, augment_images
+from evojax.data.prompt import PromptBuilder
+from evojax.evaluation import mjx_eval
+from evojax.evaluation.mjx_rollout import evojax_policy, make_rollout
 from evojax.models import evo_depth as ed
 from evojax.models.sharding import make_mesh, param_shardings
 from evojax.training import freeze, holdout, metrics_log, towers
@@ -139,11 +142,11 @@ class Trainer:
         self.config = config
         c = config
         check_config(c)  # every bad value, one line per key, before anything is built
-        if c.eval_every and jax.process_count() > 1:
+        if c.eval.every and jax.process_count() > 1:
             raise ValueError(
-                f"eval_every={c.eval_every} with {jax.process_count()} processes: the in-training "
+                f"eval.every={c.eval.every} with {jax.process_count()} processes: the in-training "
                 "rollouts run on one process's devices and cannot take the weights of a "
-                "multi-process mesh. Set eval_every=0 and evaluate the checkpoints or final/ with "
+                "multi-process mesh. Set eval.every=0 and evaluate the checkpoints or final/ with "
                 "eval.py --suite=mjx, which runs across the same processes"
             )
         claim_workdir(c.workdir, resume=bool(c.resume), overwrite=bool(c.get("overwrite", False)))
@@ -350,21 +353,18 @@ class Trainer:
         """One host batch, for lowering (shapes and dtypes only)."""
         return self.source.batch(0) if hasattr(self.source, "batch") else next(iter(self.source))
 
-    def evaluate(self) -> dict[str, float]:
-        """Success rate per MJX task of the current weights (rollouts compiled once, weights
-        passed in)."""
+    def evaluate(self) -> dict[str, dict]:
+        """The current weights on each `config.eval.tasks` MJX task: {task: its result row
+        (`mjx_eval.task_row`: success_rate, ci95, stages reached, ...)}. The rollouts are compiled
+        once and take the weights as an argument; every evaluation runs the same episodes."""
         c = self.config
         if self._evaluators is None:
-            from evojax import envs
-            from evojax.data.prompt import PromptBuilder
-            from evojax.evaluation.mjx_rollout import evojax_policy, make_rollout
-
             builder = PromptBuilder.for_model(
                 self.model_cfg, c.data.seq_len, num_views=c.data.num_views
             )
             self._evaluators = {}
-            for task in name_list(c.eval_tasks):
-                env = envs.make(task, image_size=c.eval_image_size)
+            for task in name_list(c.eval.tasks):
+                env = envs.make(task, image_size=c.eval.image_size)
                 policy, init = evojax_policy(
                     self.model,
                     env,
@@ -372,20 +372,26 @@ class Trainer:
                     norm_stats=_jsonable(getattr(self.source, "norm_stats", None)),
                     num_views=c.data.num_views,
                 )
-                self._evaluators[task] = make_rollout(
+                num_envs = min(c.eval.num_envs, c.eval.episodes)
+                fn = make_rollout(
                     env,
                     policy,
                     init,
-                    num_envs=c.eval_episodes,
-                    execute_steps=c.eval_execute_steps,
-                    max_steps=c.eval_max_steps or None,
+                    num_envs=num_envs,
+                    execute_steps=c.eval.execute_steps,
+                    max_steps=c.eval.max_steps or None,
                 )
+                self._evaluators[task] = (env, fn, num_envs)
         variables = self.state.variables()
         key = jax.random.fold_in(self.seed_key, 10**6)
-        return {
-            task: float(np.mean(jax.device_get(run(key, variables).success)))
-            for task, run in self._evaluators.items()
-        }
+        rows = {}
+        for task, (env, fn, num_envs) in self._evaluators.items():
+            t0 = time.perf_counter()
+            eps = mjx_eval.run_episodes(fn, variables, c.eval.episodes, num_envs, key)
+            rows[task] = mjx_eval.task_row(
+                task, "default", env.task.stage_names, eps, time.perf_counter() - t0
+            )
+        return rows
 
     def _holdout_setup(self):
         """(windows (W,) padded to whole global batches, stage names (W,), valid (W,) bool, the
@@ -419,7 +425,7 @@ class Trainer:
     def holdout_metrics(self) -> dict[str, float]:
         """`holdout.holdout_mse` of the current weights: chunks sampled (num_inference_steps, a
         fixed noise) for a fixed set of held-out windows, chosen once and spread over the held-out
-        episodes, in global batches of batch_size; the first eval_execute_steps actions count."""
+        episodes, in global batches of batch_size; the first eval.execute_steps actions count."""
         c = self.config
         if self._holdout is None:
             self._holdout = self._holdout_setup()
@@ -435,7 +441,7 @@ class Trainer:
             out.append(jax.device_get(fn(self.state, self._device_batch(host), np.int32(i // b))))
         chunk, actions, mask, ok = (np.concatenate(x) for x in zip(*out))
         return holdout.holdout_mse(
-            chunk, actions, mask, c.eval_execute_steps, stages=stages, valid=ok
+            chunk, actions, mask, c.eval.execute_steps, stages=stages, valid=ok
         )
 
     def _meta(self, step: int) -> dict:
@@ -573,7 +579,7 @@ class Trainer:
                 if pending is not None:
                     account(*pending)
                 pending = (step, metrics)
-                evaluate = bool(c.eval_every) and step % c.eval_every == 0
+                evaluate = bool(c.eval.every) and step % c.eval.every == 0
                 held_out = bool(c.get("holdout_every", 0)) and (
                     step % c.holdout_every == 0 or step == c.num_steps
                 )
@@ -582,14 +588,15 @@ class Trainer:
                     account(*pending)
                     pending = None
                 if evaluate:
-                    rates = self.evaluate()
-                    self.eval_history.append((step, rates))
+                    rows = self.evaluate()
+                    self.eval_history.append((step, rows))
                     if primary:
-                        print(
-                            f"step {step}: eval success "
-                            + ", ".join(f"{k} {v:.0%}" for k, v in rates.items())
-                        )
-                    writer.scalars("eval", {f"{k}/success": val for k, val in rates.items()}, step)
+                        for row in rows.values():
+                            print(f"step {step}: eval {mjx_eval.describe_row(row)}", flush=True)
+                    scalars = {}
+                    for row in rows.values():
+                        scalars.update(mjx_eval.stage_scalars(row))
+                    writer.scalars("eval", scalars, step)
                 if held_out:
                     mse = self.holdout_metrics()
                     self.holdout_history.append((step, mse))
