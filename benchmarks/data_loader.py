@@ -3,6 +3,8 @@ workers.
 
     python benchmarks/data_loader.py [--workers 0 1 2] [--threads 1] [--batches 12] [--gop 2]
     python benchmarks/data_loader.py --decode-only [--procs 1 4 8 16]   # PyAV + numpy only
+    python benchmarks/data_loader.py --training-config sim_scratch --dataset DIR/dataset.yaml \
+        [--warmup 40] [--batches 30]                                  # train.py's own loader
 
 Writes (once, cached under --data) a v3.0 dataset of --episodes episodes x --frames frames with
 three 448x448 cameras (textured moving content, libx264 yuv420p, keyframe every --gop frames;
@@ -16,6 +18,11 @@ index of the process count); process 0 builds the dataset first (a process that 
 seeded); process 0 prints every process's samples/s and their sum and appends every process's rows
 to `--out`. JAX runs on the CPU there: the group only exchanges the results. `--decode-only` times
 one host's decoder and refuses a group.
+
+`--training-config NAME --dataset YAML` times the loader train.py builds (`make_training_loader`:
+configs/NAME.py's data section and batch size, tokenized batches) on an existing dataset, e.g. one
+written by `python -m evojax.envs.generate`, after `--warmup` batches (which fill the frame cache of
+`data.cache_frames`): the samples/s the training loop's thread can take at most.
 """
 
 from __future__ import annotations
@@ -132,9 +139,15 @@ def main(argv=None) -> None:
         help="PyAV + numpy only: seek/decode of 3-view samples",
     )
     p.add_argument("--procs", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--training-config", default=None, help="a configs/ name: time its loader")
+    p.add_argument("--dataset", default=None, help="the dataset YAML of --training-config")
+    p.add_argument("--warmup", type=int, default=40, help="batches before timing")
     p.add_argument("--out", default=None, help="append JSON lines here (one per worker count)")
     process_group.add_distributed_arg(p)
     args = p.parse_args(argv)
+    if args.training_config:
+        process_group.refuse_group(args, "--training-config", "it times one host's loader")
+        return time_training_loader(args)
     if args.decode_only:
         process_group.refuse_group(args, "--decode-only", "it times this host's video decoder")
         return decode_only(args)
@@ -143,6 +156,45 @@ def main(argv=None) -> None:
         os.environ["JAX_PLATFORMS"] = "cpu"  # no device is used: the group exchanges results only
         process_group.join(args)
     _time_loader(args, grouped)
+
+
+def time_training_loader(args) -> None:
+    """Batches/s of train.py's loader for configs/<--training-config>.py on --dataset."""
+    import importlib
+    import sys
+
+    from evojax.data.loader import make_training_loader
+    from evojax.training.model_config import build_model_config
+
+    if not args.dataset:
+        raise SystemExit("--training-config needs --dataset (a dataset YAML)")
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    c = importlib.import_module(f"configs.{args.training_config}").get_config()
+    c.data.config_path, c.workdir = args.dataset, ""
+    loader = make_training_loader(c, build_model_config(c.model))
+    try:
+        for _ in range(args.warmup):
+            next(loader)
+        t = time.perf_counter()
+        for _ in range(args.batches):
+            next(loader)
+        dt = time.perf_counter() - t
+    finally:
+        loader.close()
+    row = dict(
+        config=args.training_config,
+        batch=c.batch_size,
+        workers=c.data.num_workers,
+        threads=c.data.num_threads,
+        samples_per_s=args.batches * c.batch_size / dt,
+        ms_per_batch=dt / args.batches * 1e3,
+    )
+    append_jsonl(args.out, row)
+    print(
+        f"{args.training_config}: {row['samples_per_s']:.0f} samples/s "
+        f"({row['ms_per_batch']:.1f} ms per batch of {c.batch_size}, "
+        f"{row['workers']} workers, {row['threads']} threads)"
+    )
 
 
 def _time_loader(args, grouped: bool) -> None:

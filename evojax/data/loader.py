@@ -37,6 +37,9 @@ from evojax.data.stats import compute_norm_stats
 log = logging.getLogger(__name__)
 
 
+READ_AHEAD_PER_THREAD = 2  # samples read ahead per reading thread
+
+
 class EpochShardIndices(grain.MapDataset):
     """Sample indices for host `shard_index` of `shard_count`,
     epoch after epoch (len: all epochs)."""
@@ -175,9 +178,10 @@ class Loader:
             num_epochs=num_epochs,
         )
         ds = self.indices.map(_Sample(source))
-        # `prefetch` counts batches: the read buffer holds that many batches of samples
-        # (at least one per thread), so all `num_threads` threads keep reading.
-        read_buffer = max(int(num_threads), max(1, prefetch) * self.batch_size)
+        # Samples are read `num_threads` at a time into a buffer of READ_AHEAD_PER_THREAD samples
+        # per thread. grain scans its whole read buffer on every sample taken, so a buffer of
+        # several batches costs more on the consuming thread than the reads themselves.
+        read_buffer = max(1, num_threads) * READ_AHEAD_PER_THREAD
         ds = ds.to_iter_dataset(
             grain.ReadOptions(num_threads=max(1, num_threads), prefetch_buffer_size=read_buffer)
         )
@@ -186,6 +190,10 @@ class Loader:
             ds = ds.map(functools.partial(tokenize_batch, prompt_builder=prompt_builder))
         if batch_transform is not None:
             ds = ds.map(batch_transform)
+        if num_workers == 0 and prefetch > 0:
+            # batches (collate, tokenize) built on a background thread, `prefetch` of them ahead,
+            # so the training loop's thread only takes them
+            ds = grain.experimental.ThreadPrefetchIterDataset(ds, prefetch_buffer_size=prefetch)
         if num_workers > 0:
             ds = ds.mp_prefetch(
                 grain.MultiprocessingOptions(
