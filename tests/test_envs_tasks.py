@@ -58,6 +58,26 @@ def test_layouts_are_randomised(rollout):
     assert len(np.unique(instr)) >= 2 and instr.max() < len(env.instructions)
 
 
+def test_each_task_module_registers_its_task_in_import_order():
+    from evojax.envs import tasks
+
+    assert list(tasks.TASKS) == [
+        "place_orange_in_box",
+        "ball_in_bucket",
+        "stack_cups",
+        "press_button",
+        "block_on_plate",
+        "red_left_of_blue",
+        "push_block_to_zone",
+        "orange_box_then_button",
+    ]
+    for name, cls in tasks.TASKS.items():
+        assert cls.__module__ == f"evojax.envs.tasks.{name}" and cls.name == name
+    with pytest.raises(ValueError, match="'press_button' is registered twice"):
+        tasks.register(type("Again", (tasks.Task,), {"name": "press_button"}))
+    assert tasks.TASKS["press_button"] is tasks.PressButton
+
+
 def test_success_predicate_is_state_based():
     """Orange in box: the predicate flips when the orange is teleported into the box with the
     gripper open."""
