@@ -16,7 +16,7 @@ def test_name_list_of_nothing():
 
 def test_eval_and_metaworld_take_the_same_task_lists(monkeypatch):
     import eval as eval_cli
-    from evojax.evaluation import metaworld_client
+    from evojax.evaluation import metaworld_client, metaworld_eval
 
     for argv in (["--tasks", "press_button", "stack_cups"], ["--tasks", "press_button,stack_cups"]):
         assert eval_cli.parse(argv).tasks == ["press_button", "stack_cups"]
@@ -24,36 +24,37 @@ def test_eval_and_metaworld_take_the_same_task_lists(monkeypatch):
     assert variants == ["default", "table_color"]
 
     seen = {}
-    monkeypatch.setattr(metaworld_client, "client_policy", lambda args: None)
-    monkeypatch.setattr(metaworld_client, "MetaWorldTaskEnvs", lambda seed: None)
 
-    def evaluate(policy, tasks, *a, **k):
+    def evaluate_parallel(url, tasks, *a, **k):
         seen["tasks"] = tasks
-        return {"overall": 0.0, "episodes": 0, "per_difficulty": {}}
+        return {"rows": [], "overall": 0.0, "episodes": 0, "per_difficulty": {}}
 
-    monkeypatch.setattr(metaworld_client, "evaluate", evaluate)
-    for tasks in (["reach-v3", "push"], ["reach-v3,push"]):
-        metaworld_client.main(["--server", "ws://x", "--tasks", *tasks])
-        assert seen["tasks"] == ["reach-v3", "push"]
+    monkeypatch.setattr(metaworld_eval, "evaluate_parallel", evaluate_parallel)
+    monkeypatch.setattr(metaworld_eval, "format_table", lambda res: "")
+    for tasks in (["reach-v3", "push"], ["reach-v3,push"], ["reach-v3, push"], ["reach-v3 push"]):
+        metaworld_eval.main(["--server", "ws://x", "--tasks", *tasks, "--out", ""])
+        assert seen["tasks"] == ["reach", "push"]
+    for argv in ([], ["--tasks", "mt50"], ["--tasks", "all"]):  # one default: MT50
+        metaworld_eval.main(["--server", "ws://x", *argv, "--out", ""])
+        assert seen["tasks"] == list(metaworld_client.MT50)
 
 
 def test_one_name_for_actions_executed_per_chunk(monkeypatch, capsys):
     """--execute-steps on eval.py and every benchmark client; the retired names
     (--actions-per-chunk, --horizon) are refused with a message naming it."""
     import eval as eval_cli
-    from evojax.evaluation import libero_client, metaworld_client, metaworld_eval
+    from evojax.evaluation import libero_client, metaworld_eval
 
     assert eval_cli.parse(["--execute-steps", "4"]).execute_steps == 4
     seen = {}
-    monkeypatch.setattr(metaworld_client, "client_policy", lambda args: None)
-    monkeypatch.setattr(metaworld_client, "MetaWorldTaskEnvs", lambda seed: None)
 
-    def evaluate(policy, tasks, episodes, envs, max_steps, execute_steps, *a, **k):
-        seen["metaworld"] = execute_steps
-        return {"overall": 0.0, "episodes": 0, "per_difficulty": {}}
+    def evaluate_parallel(url, tasks, episodes, workers, seed, size, max_steps, steps, *a, **k):
+        seen["metaworld"] = steps
+        return {"rows": [], "overall": 0.0, "episodes": 0, "per_difficulty": {}}
 
-    monkeypatch.setattr(metaworld_client, "evaluate", evaluate)
-    metaworld_client.main(["--server", "ws://x", "--execute-steps", "5"])
+    monkeypatch.setattr(metaworld_eval, "evaluate_parallel", evaluate_parallel)
+    monkeypatch.setattr(metaworld_eval, "format_table", lambda res: "")
+    metaworld_eval.main(["--server", "ws://x", "--execute-steps", "5", "--out", ""])
     assert seen["metaworld"] == 5
     monkeypatch.setattr(libero_client, "client_policy", lambda args: None)
 
@@ -64,7 +65,7 @@ def test_one_name_for_actions_executed_per_chunk(monkeypatch, capsys):
     monkeypatch.setattr(libero_client, "evaluate", libero_evaluate)
     libero_client.main(["--server", "ws://x", "--execute-steps", "6"])
     assert seen["libero"] == 6
-    mains = (eval_cli.parse, metaworld_client.main, metaworld_eval.main, libero_client.main)
+    mains = (eval_cli.parse, metaworld_eval.main, libero_client.main)
     for main in mains:
         for old in ("--actions-per-chunk", "--horizon"):
             with pytest.raises(SystemExit) as e:

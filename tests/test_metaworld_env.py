@@ -175,7 +175,7 @@ def test_in_process_server_takes_the_state_padding_switch(monkeypatch, tmp_path)
     assert seen == [True, False]  # the reference quirk unless switched to the training convention
     from evojax.evaluation import common, libero_client
 
-    for main in (metaworld_eval.main, mw.main, libero_client.main):
+    for main in (metaworld_eval.main, libero_client.main):
         with pytest.raises(SystemExit):  # a remote server's padding is that server's own setting
             main(["--server", "ws://x", "--no-pad-state-before-norm"])
     made = []
@@ -309,8 +309,3 @@ def test_eval_with_a_mismatching_state_layout_fails_naming_both(monkeypatch, tmp
         ("eval", "reference"),
         ("eval", "goal"),
     ]
-    # the single-process client checks the same before it loads the checkpoint
-    monkeypatch.setattr(mw, "client_policy", lambda a: pytest.fail("loaded the checkpoint"))
-    with pytest.raises(SystemExit):
-        mw.main(["--checkpoint", ck8, "--state-layout", "goal", "--tasks", "pick-place"])
-    assert "state layout mismatch" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""Meta-World MT50 evaluation with the reference's client settings, over the reference protocol.
+"""Meta-World MT50 episodes with the reference's client settings, over the reference protocol.
 
 Per step of the policy (as the reference client): render camera `corner2` at 448², rotate 180°,
 center-crop to 2/3, resize back to 448 (cv2 INTER_LINEAR), send as BGR with image_mask [1, 0, 0]
@@ -12,10 +12,11 @@ papers report) and overall.
 which pick-place and push need and which neither obs[:8] nor the picture shows); a checkpoint
 trained on demonstrations of one layout must be evaluated with the same one (`check_state_width`).
 
-  python -m evojax.evaluation.metaworld_client --server ws://127.0.0.1:9000 --episodes 10
-  python -m evojax.evaluation.metaworld_client --checkpoint CKPT_DIR --tasks reach,push  # in-proc.
-Needs the `metaworld` package (3.x, gymnasium API; 2.x also handled) and a MuJoCo GL backend
-(MUJOCO_GL=egl by default).
+Library code: the request layout, `MetaWorldTaskEnvs`, `run_episode` and the sequential
+`evaluate` (one process, any request policy). The command line is `metaworld_eval`
+(`python -m evojax.evaluation.metaworld_eval` or `eval.py --suite=metaworld`), which runs these
+episodes in parallel workers. Needs the `metaworld` package (3.x, gymnasium API; 2.x also
+handled) and a MuJoCo GL backend (MUJOCO_GL=egl by default).
 """
 
 from __future__ import annotations
@@ -28,15 +29,7 @@ import time
 import cv2
 import numpy as np
 
-from evojax.cli import add_execute_steps_arg, name_list
-from evojax.evaluation.common import (
-    client_parser,
-    client_policy,
-    parse_client_args,
-    progress,
-    save_video,
-    write_json,
-)
+from evojax.evaluation.common import progress, save_video
 
 IMAGE_SIZE = 448
 CAMERA = "corner2"
@@ -547,54 +540,3 @@ def evaluate(
     out["state_layout"] = state_layout
     out["records"] = records
     return out
-
-
-def main(argv=None):
-    p = client_parser(__doc__)
-    p.add_argument(
-        "--tasks",
-        nargs="+",
-        default=["all"],
-        help="names (base or -v3), space- or comma-separated; 'all' = MT50, or a split",
-    )
-    p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=MAX_STEPS)
-    add_execute_steps_arg(p, EXECUTE_STEPS)
-    add_state_layout_arg(p)
-    a = parse_client_args(p, argv)
-    if a.checkpoint:
-        try:
-            check_state_width(a.checkpoint, a.state_layout)
-        except ValueError as e:
-            p.error(str(e))
-    names = name_list(a.tasks)
-    if names == ["all"]:
-        tasks = list(MT50)
-    elif len(names) == 1 and names[0] in DIFFICULTY:
-        tasks = DIFFICULTY[names[0]]
-    else:
-        tasks = names
-    policy = client_policy(a)
-    res = evaluate(
-        policy,
-        tasks,
-        a.episodes,
-        MetaWorldTaskEnvs(a.seed),
-        a.max_steps,
-        a.execute_steps,
-        a.video_dir,
-        not a.no_progress,
-        as_lists=a.server is not None,
-        state_layout=a.state_layout,
-    )
-    print(
-        f"overall success {res['overall']:.3f} over {res['episodes']} episodes; "
-        f"per split {res['per_difficulty']}"
-    )
-    write_json(a.out, res)
-    return res
-
-
-if __name__ == "__main__":
-    main()

@@ -1,7 +1,11 @@
-"""Meta-World evaluation at scale: episodes in parallel processes against one batching server.
+"""The Meta-World command line: episodes in parallel processes against one batching server.
 
+    python -m evojax.evaluation.metaworld_eval --checkpoint CKPT --tasks mt10 --episodes 10
     python eval.py --suite=metaworld --tasks mt10 --episodes 10 --checkpoint CKPT --workers 4
     python eval.py --suite=metaworld --tasks reach,button-press --server ws://127.0.0.1:9000
+
+--tasks: mt50 (the default; 'all' is the same), mt10, a difficulty split (easy, medium, hard,
+very_hard) or task names (base or -v3), space- or comma-separated.
 
 Every worker process owns its renderer (`MetaWorldTaskEnvs`, MUJOCO_GL=egl by default) and a
 reference- protocol websocket connection; each episode runs exactly as
@@ -25,7 +29,7 @@ import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-from evojax.cli import add_execute_steps_arg
+from evojax.cli import add_execute_steps_arg, name_list
 from evojax.evaluation import metaworld_client as mw
 from evojax.evaluation.common import client_parser, parse_client_args, save_video, write_json
 
@@ -203,10 +207,14 @@ def format_table(result: dict) -> str:
 
 
 def parse_tasks(spec) -> list[str]:
-    """'mt10' | 'mt50' | a difficulty split | comma/space separated names -> base task names."""
+    """'mt10' | 'mt50' (or 'all') | a difficulty split | comma/space separated names -> base task
+    names."""
     from evojax.evaluation.metaworld_demos import parse_tasks as parse
 
-    return parse(",".join(spec) if isinstance(spec, (list, tuple)) else spec)
+    names = name_list(spec)
+    if names == ["all"]:
+        names = ["mt50"]
+    return parse(",".join(names))
 
 
 def _local_server(
@@ -230,7 +238,13 @@ def _local_server(
 def main(argv=None):
     p = client_parser(__doc__)
     p.set_defaults(out="eval_out/metaworld/results.json")
-    p.add_argument("--tasks", nargs="+", default=["mt50"], help="mt10, mt50, a split or task names")
+    p.add_argument(
+        "--tasks",
+        nargs="+",
+        default=["mt50"],
+        help="mt50 (default), mt10, a difficulty split or task names (base or -v3), space- or "
+        "comma-separated",
+    )
     p.add_argument("--episodes", type=int, default=10, help="episodes per task")
     p.add_argument(
         "--workers",
