@@ -130,6 +130,7 @@ def run_case(args) -> dict:
     import numpy as np
 
     from evojax import envs
+    from evojax.checkpoint import Checkpoint
     from evojax.evaluation.mjx_rollout import (
         Episodes,
         batched_observe,
@@ -160,7 +161,7 @@ def run_case(args) -> dict:
     n_params = sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(variables["params"]))
     log(f"{n_params:,} random params on {jax.local_devices()[0].device_kind} in {init_s:.1f}s")
     # the policy as eval.py builds it from a checkpoint (here: random weights, no norm stats)
-    bundle = policy_bundle(cfg, variables, None, attention=args.attention, seq_len=seq)
+    bundle = policy_bundle(Checkpoint(cfg, variables), attention=args.attention, seq_len=seq)
     cfg = bundle.config
     model = ed.EvoDepth(cfg)
     policy, init = evojax_policy(

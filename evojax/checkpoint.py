@@ -19,10 +19,14 @@ Layout of DIR (the names are the constants below):
   source_config.<fmt>.json optional: each source's config.json, byte for byte (<fmt> = its naming)
   deepspeed_meta.pt        optional: the DeepSpeed file's top-level entries other than 'module'
 
-Writers: `save_checkpoint` (every field, the directory replaced atomically). Readers:
-`load_checkpoint` (config, numpy variables, norm stats), `load_variables` (variables restored into a
-target layout: the trainer's `init_from`), `prompt_length`, `tokenizer_reference`, `load_extras`.
-`evojax.policy_bundle.load_policy` turns a directory into what a policy needs.
+`Checkpoint` is DIR as a record, one field per file or key: config (model_config.json), variables
+(params/), norm_stats, tokenizer and prompt_length (tokenizer.json), training, and the fields an
+exact export needs: conversion, aside (torch_aside.safetensors), source_configs, deepspeed_meta.
+`Checkpoint.save` (every field, the directory replaced atomically) and `Checkpoint.load` are the one
+home of this layout; `save_checkpoint` / `load_checkpoint` are shorthands for them. Other readers:
+`load_variables` (variables restored into a target layout: the trainer's `init_from`),
+`load_norm_stats` (norm_stats.json alone), `resolve` (a run's workdir as its final/).
+`evojax.policy_bundle` turns a record into what a policy needs.
 """
 
 from __future__ import annotations
@@ -45,7 +49,7 @@ import orbax.checkpoint as ocp
 from flax.core import meta
 from orbax.checkpoint._src.metadata import array_metadata_store
 
-from evojax.convert import formats
+from evojax import params
 from evojax.data.normalize import validate_norm_stats
 from evojax.models.evo_depth import EvoDepthConfig
 
@@ -161,7 +165,7 @@ def load_config(path: str):
 
 
 def _read_json(path: str):
-    with formats.reading(path), open(path) as f:
+    with params.reading(path), open(path) as f:
         return json.load(f)
 
 
@@ -179,6 +183,151 @@ def _optional_json(directory: str, name: str, kind: type = dict):
     if not isinstance(value, kind):
         raise ValueError(f"{path}: expected a JSON {kind.__name__}, got {type(value).__name__}")
     return value
+
+
+# ------------------------------------------------------------------------------------ the record
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Checkpoint:
+    """One checkpoint directory in memory: every field is one file or key of DIR (module doc).
+
+    `variables` {'params', 'buffers'} (boxed or not, numpy or jax; numpy when loaded);
+    `norm_stats` {embodiment: ...} or None; `tokenizer` a local directory or hub name (None: not
+    known, saved as DEFAULT_TOKENIZER); `prompt_length` the prompt length (tokens) of training,
+    which evaluation and serving must reuse (the action expert attends to every context token,
+    padding included; None: not recorded, see `seq_len`); `training` train.py's record. The rest is
+    what an exact export back to PyTorch needs, read only by `load(..., extras=True)`:
+    `conversion` (source formats, torch dtypes and key order, report), `aside` (source tensors
+    evojax does not use), `source_configs` ({naming: config.json bytes}), `deepspeed_meta`."""
+
+    config: EvoDepthConfig
+    variables: Mapping = dataclasses.field(repr=False)
+    norm_stats: Mapping | None = None
+    tokenizer: str | None = None
+    prompt_length: int | None = None
+    training: Mapping | None = None
+    conversion: Mapping = dataclasses.field(default_factory=dict)
+    aside: Mapping[str, np.ndarray] = dataclasses.field(default_factory=dict, repr=False)
+    source_configs: Mapping[str, bytes] = dataclasses.field(default_factory=dict, repr=False)
+    deepspeed_meta: Mapping | None = dataclasses.field(default=None, repr=False)
+
+    @property
+    def seq_len(self) -> int:
+        """The prompt length the weights were trained with: `prompt_length`, else the training
+        config's data.seq_len (`training`), else the reference's 1024."""
+        if self.prompt_length is not None:
+            return int(self.prompt_length)
+        n = _training_seq_len(self.training)
+        return REFERENCE_PROMPT_LENGTH if n is None else n
+
+    def save(self, path: str, *, overwrite: bool = False) -> str:
+        """Writes DIR atomically (every field checked before anything is written); returns its
+        absolute path."""
+        path = os.path.abspath(path)
+        if os.path.exists(path) and not overwrite:
+            raise FileExistsError(f"{path} exists (pass overwrite=True / --overwrite)")
+        tree = meta.unbox(self.variables)
+        if (
+            not isinstance(tree, Mapping)
+            or set(tree) - {"params", "buffers"}
+            or "params" not in tree
+        ):
+            raise ValueError(
+                f"variables: expected collections {{'params', 'buffers'}}, got "
+                f"{sorted(tree) if isinstance(tree, Mapping) else type(tree).__name__}"
+            )
+        if self.prompt_length is not None and not _positive_int(self.prompt_length):
+            raise ValueError(f"prompt_length: expected a positive int, got {self.prompt_length!r}")
+        norm_stats = self.norm_stats
+        if norm_stats is not None:
+            norm_stats = validate_norm_stats(norm_stats, NORM_STATS)
+
+        def write(directory: str) -> None:
+            at = lambda name: os.path.join(directory, name)
+            _write_params(at(PARAMS), tree)
+            save_config(at(MODEL_CONFIG), self.config)
+            if norm_stats is not None:
+                _write_json(at(NORM_STATS), norm_stats)
+            tok = {"tokenizer": self.tokenizer or DEFAULT_TOKENIZER}
+            if self.prompt_length is not None:
+                tok["prompt_length"] = int(self.prompt_length)
+            _write_json(at(TOKENIZER), tok, indent=None)
+            if self.training is not None:
+                with open(at(TRAINING), "w") as f:
+                    json.dump(self.training, f, indent=2, default=str)
+            if self.conversion:
+                _write_json(at(CONVERSION), self.conversion)
+            if self.aside:
+                from safetensors.numpy import save_file
+
+                save_file(
+                    {k: np.ascontiguousarray(v) for k, v in self.aside.items()}, at(TORCH_ASIDE)
+                )
+            for naming, raw in self.source_configs.items():
+                with open(at(f"{SOURCE_CONFIG_PREFIX}{naming}{SOURCE_CONFIG_SUFFIX}"), "wb") as f:
+                    f.write(raw)
+            if self.deepspeed_meta is not None:
+                params.import_torch().save(self.deepspeed_meta, at(DEEPSPEED_META))
+
+        return replace_directory(path, write)
+
+    @classmethod
+    def load(cls, path: str, *, extras: bool = False, trust_pickle: bool = False) -> Checkpoint:
+        """The checkpoint directory `path`; the variables are checked against the config's shapes
+        (every mismatch named). With `extras` the export fields too (absent files: empty):
+        `deepspeed_meta.pt` is read with `torch.load(weights_only=True)`; only the caller's
+        `trust_pickle` (the command line's --trust-pickle) allows full unpickling, never anything
+        in the directory."""
+        path = _require(path, MODEL_CONFIG, PARAMS)
+        at = lambda name: os.path.join(path, name)
+        config = load_config(at(MODEL_CONFIG))
+        fields: dict[str, Any] = {"norm_stats": load_norm_stats(path)}
+        tok = _optional_json(path, TOKENIZER) or {}
+        fields["tokenizer"] = tok.get("tokenizer")
+        if fields["tokenizer"] is not None and not isinstance(fields["tokenizer"], str):
+            raise ValueError(f"{at(TOKENIZER)}: key 'tokenizer' must be a string")
+        fields["training"] = _optional_json(path, TRAINING)
+        if "prompt_length" in tok:
+            fields["prompt_length"] = tok["prompt_length"]
+            _check_prompt_length(tok["prompt_length"], at(TOKENIZER), "prompt_length")
+        elif (n := _training_seq_len(fields["training"])) is not None:
+            _check_prompt_length(n, at(TRAINING), "config.data.seq_len")
+        variables = _to_numpy(_restore(at(PARAMS)))
+        _check_shapes(path, config, variables)
+        if extras:
+            fields.update(_read_extras(path, trust_pickle))
+        return cls(config, variables, **fields)
+
+
+def _positive_int(n) -> bool:
+    return isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n > 0
+
+
+def _check_prompt_length(n, path: str, key: str) -> None:
+    if not (isinstance(n, int) and _positive_int(n)):
+        raise ValueError(
+            f"{path}: the prompt length must be a positive int (key {key!r}), got {n!r}"
+        )
+
+
+def _training_seq_len(training):
+    """training.json's config.data.seq_len, None where any level is absent."""
+    config = training.get("config") if isinstance(training, Mapping) else None
+    data = config.get("data") if isinstance(config, Mapping) else None
+    return data.get("seq_len") if isinstance(data, Mapping) else None
+
+
+def save_checkpoint(path: str, cfg, variables, *, overwrite: bool = False, **fields) -> str:
+    """`Checkpoint(cfg, variables, **fields).save(path, overwrite=overwrite)`."""
+    return Checkpoint(cfg, variables, **fields).save(path, overwrite=overwrite)
+
+
+def load_checkpoint(path: str):
+    """-> (EvoDepthConfig, variables {'params', 'buffers'} as numpy arrays, norm_stats or None) of
+    `Checkpoint.load(path)`."""
+    ck = Checkpoint.load(path)
+    return ck.config, ck.variables, ck.norm_stats
 
 
 # ------------------------------------------------------------------------------------ writing
@@ -224,70 +373,6 @@ def replace_directory(path: str, write: Callable[[str], Any]) -> str:
     return path
 
 
-@dataclasses.dataclass
-class Extras:
-    """What a converted checkpoint keeps for an exact export back to PyTorch."""
-
-    aside: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
-    conversion: dict = dataclasses.field(default_factory=dict)
-    source_configs: dict[str, bytes] = dataclasses.field(default_factory=dict)
-    deepspeed_meta: dict | None = None
-    tokenizer: str | None = None
-
-
-def save_checkpoint(
-    path: str,
-    cfg,
-    variables,
-    *,
-    norm_stats: Mapping | None = None,
-    tokenizer: str | None = None,
-    extras: Extras | None = None,
-    overwrite: bool = False,
-    prompt_length: int | None = None,
-    training: Mapping | None = None,
-) -> str:
-    """Writes DIR (see the module doc) atomically; returns its absolute path.
-
-    `variables` = {'params', 'buffers'} (boxed or not; numpy or jax); `prompt_length`: the prompt
-    length (tokens) of training, which evaluation and serving must reuse (the action expert attends
-    to every context token, padding included); `training`: train.py's record (training.json)."""
-    path = os.path.abspath(path)
-    if os.path.exists(path) and not overwrite:
-        raise FileExistsError(f"{path} exists (pass overwrite=True / --overwrite)")
-    tree = meta.unbox(variables)
-    if not isinstance(tree, Mapping) or set(tree) - {"params", "buffers"} or "params" not in tree:
-        raise ValueError(
-            f"variables: expected collections {{'params', 'buffers'}}, got "
-            f"{sorted(tree) if isinstance(tree, Mapping) else type(tree).__name__}"
-        )
-    if prompt_length is not None and not (
-        isinstance(prompt_length, (int, np.integer))
-        and not isinstance(prompt_length, bool)
-        and prompt_length > 0
-    ):
-        raise ValueError(f"prompt_length: expected a positive int, got {prompt_length!r}")
-    if norm_stats is not None:
-        norm_stats = validate_norm_stats(norm_stats, NORM_STATS)
-    extras = extras or Extras()
-
-    def write(directory: str) -> None:
-        _write_params(os.path.join(directory, PARAMS), tree)
-        save_config(os.path.join(directory, MODEL_CONFIG), cfg)
-        if norm_stats is not None:
-            _write_json(os.path.join(directory, NORM_STATS), norm_stats)
-        tok = {"tokenizer": tokenizer or extras.tokenizer or DEFAULT_TOKENIZER}
-        if prompt_length is not None:
-            tok["prompt_length"] = int(prompt_length)
-        _write_json(os.path.join(directory, TOKENIZER), tok, indent=None)
-        if training is not None:
-            with open(os.path.join(directory, TRAINING), "w") as f:
-                json.dump(training, f, indent=2, default=str)
-        _write_extras(directory, extras)
-
-    return replace_directory(path, write)
-
-
 def _write_params(path: str, tree) -> None:
     # orbax saves jax arrays with less host copying; with several JAX processes it accepts only
     # global jax arrays, and host (numpy) arrays are written as they are
@@ -302,24 +387,6 @@ def _write_params(path: str, tree) -> None:
     )
     ck.save(path, tree)
     ck.wait_until_finished()
-
-
-def _write_extras(directory: str, extras: Extras) -> None:
-    if extras.conversion:
-        _write_json(os.path.join(directory, CONVERSION), extras.conversion)
-    if extras.aside:
-        from safetensors.numpy import save_file
-
-        save_file(
-            {k: np.ascontiguousarray(v) for k, v in extras.aside.items()},
-            os.path.join(directory, TORCH_ASIDE),
-        )
-    for naming, raw in extras.source_configs.items():
-        name = f"{SOURCE_CONFIG_PREFIX}{naming}{SOURCE_CONFIG_SUFFIX}"
-        with open(os.path.join(directory, name), "wb") as f:
-            f.write(raw)
-    if extras.deepspeed_meta is not None:
-        formats._torch().save(extras.deepspeed_meta, os.path.join(directory, DEEPSPEED_META))
 
 
 # ------------------------------------------------------------------------------------ reading
@@ -351,7 +418,7 @@ def resolve(path: str) -> str:
 
 def _restore(params_dir: str, abstract=None):
     if abstract is not None or jax.process_count() == 1:
-        with formats.reading(params_dir), ocp.StandardCheckpointer() as ck:
+        with params.reading(params_dir), ocp.StandardCheckpointer() as ck:
             return (
                 ck.restore(params_dir, abstract) if abstract is not None else ck.restore(params_dir)
             )
@@ -363,7 +430,7 @@ def _restore(params_dir: str, abstract=None):
             primary_host=jax.process_index(), active_processes={jax.process_index()}
         )
     )
-    with formats.reading(params_dir), alone as ck:
+    with params.reading(params_dir), alone as ck:
         stored = ck.metadata(params_dir)
         one = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         target = jax.tree_util.tree_map(
@@ -379,28 +446,6 @@ def _to_numpy(tree):
     return np.asarray(tree)
 
 
-def load_checkpoint(path: str):
-    """-> (EvoDepthConfig, variables {'params', 'buffers'} as numpy arrays, norm_stats or None).
-
-    The variables are checked against the config's shapes (every mismatch named)."""
-    path = _require(path, MODEL_CONFIG, PARAMS)
-    cfg = load_config(os.path.join(path, MODEL_CONFIG))
-    stats = load_norm_stats(path)
-    variables = _to_numpy(_restore(os.path.join(path, PARAMS)))
-    want = formats.evojax_shapes(cfg)
-    got = {k: v.shape for k, v in formats.flatten(variables, cfg).items()}
-    problems = [f"missing {k} {want[k][0]}" for k in want if k not in got]
-    problems += [f"unexpected {k} {got[k]}" for k in got if k not in want]
-    problems += [
-        f"shape {k}: checkpoint {got[k]} vs config {want[k][0]}"
-        for k in want
-        if k in got and tuple(got[k]) != tuple(want[k][0])
-    ]
-    if problems:
-        raise ValueError(f"{path}: params do not match {MODEL_CONFIG}:\n  " + "\n  ".join(problems))
-    return cfg, variables, stats
-
-
 def _shapes(tree) -> dict[str, tuple]:
     flat = jax.tree_util.tree_flatten_with_path(tree)[0]
     name = lambda k: str(getattr(k, "key", getattr(k, "name", getattr(k, "idx", k))))
@@ -413,7 +458,7 @@ def load_variables(path: str, target: Any) -> dict:
     shape checked first."""
     directory = resolve(path)
     params_dir = os.path.join(directory, PARAMS)
-    with formats.reading(params_dir), ocp.StandardCheckpointer() as ck:
+    with params.reading(params_dir), ocp.StandardCheckpointer() as ck:
         stored_meta = ck.metadata(params_dir)
     stored = _shapes(getattr(stored_meta, "item_metadata", stored_meta))
     wanted = _shapes(target)
@@ -435,67 +480,44 @@ def load_norm_stats(path: str) -> dict | None:
     return None if stats is None else validate_norm_stats(stats, os.path.join(path, NORM_STATS))
 
 
-def tokenizer_reference(path: str) -> str | None:
-    """tokenizer.json's "tokenizer" (a local directory or a hub name), None when absent."""
-    tok = _optional_json(os.path.abspath(path), TOKENIZER)
-    ref = None if tok is None else tok.get("tokenizer")
-    if ref is not None and not isinstance(ref, str):
-        raise ValueError(f"{os.path.join(path, TOKENIZER)}: key 'tokenizer' must be a string")
-    return ref
+def _check_shapes(path: str, cfg, variables) -> None:
+    want = params.evojax_shapes(cfg)
+    got = {k: v.shape for k, v in params.flatten(variables, cfg).items()}
+    problems = [f"missing {k} {want[k][0]}" for k in want if k not in got]
+    problems += [f"unexpected {k} {got[k]}" for k in got if k not in want]
+    problems += [
+        f"shape {k}: checkpoint {got[k]} vs config {want[k][0]}"
+        for k in want
+        if k in got and tuple(got[k]) != tuple(want[k][0])
+    ]
+    if problems:
+        raise ValueError(f"{path}: params do not match {MODEL_CONFIG}:\n  " + "\n  ".join(problems))
 
 
-def prompt_length(path: str) -> int:
-    """The prompt length DIR's weights were trained with: tokenizer.json's `prompt_length`, else
-    the training config train.py stored beside it (training.json, data.seq_len), else the
-    reference's 1024."""
-    path = os.path.abspath(path)
-    n, where = REFERENCE_PROMPT_LENGTH, None
-    tok = _optional_json(path, TOKENIZER)
-    if tok is not None and "prompt_length" in tok:
-        n, where = tok["prompt_length"], (os.path.join(path, TOKENIZER), "prompt_length")
-    training = _optional_json(path, TRAINING) if where is None else None
-    if training is not None:
-        data = training.get("config") if isinstance(training.get("config"), dict) else {}
-        data = data.get("data") if isinstance(data.get("data"), dict) else {}
-        if data.get("seq_len") is not None:
-            n, where = data["seq_len"], (os.path.join(path, TRAINING), "config.data.seq_len")
-    if not (isinstance(n, int) and not isinstance(n, bool) and n > 0):
-        raise ValueError(
-            f"{where[0]}: the prompt length must be a positive int (key {where[1]!r}), got {n!r}"
-        )
-    return n
-
-
-def load_extras(path: str, trust_pickle: bool = False) -> Extras:
-    """The round-trip extras of a checkpoint directory (empty where absent).
-
-    `deepspeed_meta.pt` is read with `torch.load(weights_only=True)`; only the caller's
-    `trust_pickle` (the command line's --trust-pickle) allows full unpickling, never anything in
-    the directory."""
-    ex = Extras()
-    p = lambda n: os.path.join(path, n)
-    ex.conversion = _optional_json(path, CONVERSION) or {}
-    if os.path.exists(p(TORCH_ASIDE)):
+def _read_extras(path: str, trust_pickle: bool) -> dict[str, Any]:
+    """The export fields of DIR (`Checkpoint.load(..., extras=True)`)."""
+    at = lambda name: os.path.join(path, name)
+    out: dict[str, Any] = {"conversion": _optional_json(path, CONVERSION) or {}}
+    if os.path.exists(at(TORCH_ASIDE)):
         from safetensors.numpy import load_file
 
-        with formats.reading(p(TORCH_ASIDE)):
-            ex.aside = load_file(p(TORCH_ASIDE))
+        with params.reading(at(TORCH_ASIDE)):
+            out["aside"] = load_file(at(TORCH_ASIDE))
+    out["source_configs"] = {}
     for fn in sorted(os.listdir(path)):
         if fn.startswith(SOURCE_CONFIG_PREFIX) and fn.endswith(SOURCE_CONFIG_SUFFIX):
-            with open(p(fn), "rb") as f:
-                ex.source_configs[fn[len(SOURCE_CONFIG_PREFIX) : -len(SOURCE_CONFIG_SUFFIX)]] = (
-                    f.read()
-                )
-    if os.path.exists(p(DEEPSPEED_META)):
-        torch = formats._torch()
+            with open(at(fn), "rb") as f:
+                naming = fn[len(SOURCE_CONFIG_PREFIX) : -len(SOURCE_CONFIG_SUFFIX)]
+                out["source_configs"][naming] = f.read()
+    if os.path.exists(at(DEEPSPEED_META)):
+        torch = params.import_torch()
         try:
-            ex.deepspeed_meta = torch.load(p(DEEPSPEED_META), weights_only=not trust_pickle)
+            out["deepspeed_meta"] = torch.load(at(DEEPSPEED_META), weights_only=not trust_pickle)
         except Exception as e:
             raise ValueError(
-                f"{p(DEEPSPEED_META)}: torch.load(weights_only={not trust_pickle}) "
+                f"{at(DEEPSPEED_META)}: torch.load(weights_only={not trust_pickle}) "
                 f"failed ({type(e).__name__}: {str(e)[:300]}); it holds objects other than "
                 "tensors and plain containers: if you trust this checkpoint, pass "
                 "--trust-pickle"
             ) from e
-    ex.tokenizer = tokenizer_reference(path)
-    return ex
+    return out

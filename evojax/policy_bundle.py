@@ -1,11 +1,12 @@
-"""What a policy needs from a checkpoint, loaded in one place, and the flags that choose it.
+"""What a policy needs from a checkpoint, built in one place, and the flags that choose it.
 
-`load_policy(DIR, attention=, seq_len=, tokenizer=)` -> `PolicyBundle` (model config with its
-attention set, variables, norm stats, prompt builder, attention): eval.py, the server
+`policy_bundle(Checkpoint, attention=, seq_len=, tokenizer=)` -> `PolicyBundle` (the record, its
+model config with the attention set, the prompt builder of the trained length, attention);
+`load_policy(DIR, ...)` does the same for `Checkpoint.load(DIR)`: eval.py, the server
 (`evojax.serving.Policy.from_checkpoint`, also behind the Meta-World / LIBERO clients) read
-checkpoints through it. `policy_bundle(cfg, variables, ...)` builds the same from weights in memory
-(the rollout benchmark's random weights). `add_policy_args(parser)` defines the flags of these
-choices (--seq-len, --attention, --embodiment) for eval.py and `python -m evojax.serving`.
+checkpoints through it, and the rollout benchmark bundles random weights in memory
+(`Checkpoint(cfg, variables)`). `add_policy_args(parser)` defines the flags of these choices
+(--seq-len, --attention, --embodiment) for eval.py and `python -m evojax.serving`.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import dataclasses
 import os
 from collections.abc import Mapping
 
-from evojax import checkpoint
+from evojax.checkpoint import REFERENCE_PROMPT_LENGTH, Checkpoint
 from evojax.data.prompt import PromptBuilder
 from evojax.data.tokenizer import load_tokenizer
 from evojax.models.evo_depth import EvoDepthConfig
@@ -29,16 +30,24 @@ ATTENTION_HELP = (
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class PolicyBundle:
-    """A checkpoint ready to act: `config` with the attention implementations set, `variables`
-    {'params', 'buffers'}, `norm_stats` {embodiment: ...} or None, the `prompt_builder` of the
-    length the weights were trained with, and `attention` (the towers' implementation: 'xla' or
-    'cudnn')."""
+    """A checkpoint ready to act: the `checkpoint` record, its `config` with the attention
+    implementations set, the `prompt_builder` of the length chosen (by default the one the weights
+    were trained with), and `attention` (the towers' implementation: 'xla' or 'cudnn')."""
 
+    checkpoint: Checkpoint
     config: EvoDepthConfig
-    variables: Mapping
-    norm_stats: Mapping | None
     prompt_builder: PromptBuilder
     attention: str
+
+    @property
+    def variables(self) -> Mapping:
+        """{'params', 'buffers'}."""
+        return self.checkpoint.variables
+
+    @property
+    def norm_stats(self) -> Mapping | None:
+        """{embodiment: ...} or None."""
+        return self.checkpoint.norm_stats
 
     @property
     def seq_len(self) -> int:
@@ -56,39 +65,27 @@ def tokenizer_from_reference(ref: str | None):
 
 
 def policy_bundle(
-    cfg: EvoDepthConfig,
-    variables: Mapping,
-    norm_stats: Mapping | None = None,
-    *,
-    attention: str = "auto",
-    seq_len: int = checkpoint.REFERENCE_PROMPT_LENGTH,
-    tokenizer=None,
+    ck: Checkpoint, *, attention: str = "auto", seq_len: int | None = None, tokenizer=None
 ) -> PolicyBundle:
-    """The bundle of weights in memory; `attention` one of ATTENTION_CHOICES (resolved for this
-    backend and the model's dtype: 'cudnn' without a GPU raises), `tokenizer` default: the
-    offline-built one."""
-    impl, expert_impl = resolve_attention_pair(attention, cfg.backbone.vision.dtype)
-    cfg = cfg.with_attention(impl, expert_impl)
-    builder = PromptBuilder.for_model(cfg, seq_len, tokenizer=tokenizer)
-    return PolicyBundle(cfg, variables, norm_stats, builder, impl or "xla")
+    """The bundle of the record `ck`; `attention` one of ATTENTION_CHOICES (resolved for this
+    backend and the model's dtype: 'cudnn' without a GPU raises); `seq_len` default: the length the
+    weights were trained with (`ck.seq_len`); `tokenizer` default: the one `ck.tokenizer` names
+    (`tokenizer_from_reference`)."""
+    impl, expert_impl = resolve_attention_pair(attention, ck.config.backbone.vision.dtype)
+    cfg = ck.config.with_attention(impl, expert_impl)
+    if tokenizer is None:
+        tokenizer = tokenizer_from_reference(ck.tokenizer)
+    builder = PromptBuilder.for_model(cfg, seq_len or ck.seq_len, tokenizer=tokenizer)
+    return PolicyBundle(ck, cfg, builder, impl or "xla")
 
 
 def load_policy(
     path: str, *, attention: str = "auto", seq_len: int | None = None, tokenizer=None
 ) -> PolicyBundle:
-    """The checkpoint directory `path` as a PolicyBundle (numpy variables). `seq_len` default: the
-    length the weights were trained with (`checkpoint.prompt_length`); `tokenizer` default: the one
-    its tokenizer.json names (`tokenizer_from_reference`)."""
-    cfg, variables, stats = checkpoint.load_checkpoint(path)
-    if tokenizer is None:
-        tokenizer = tokenizer_from_reference(checkpoint.tokenizer_reference(path))
+    """The checkpoint directory `path` as a PolicyBundle (numpy variables; `policy_bundle`'s
+    defaults)."""
     return policy_bundle(
-        cfg,
-        variables,
-        stats,
-        attention=attention,
-        seq_len=seq_len or checkpoint.prompt_length(path),
-        tokenizer=tokenizer,
+        Checkpoint.load(path), attention=attention, seq_len=seq_len, tokenizer=tokenizer
     )
 
 
@@ -107,7 +104,7 @@ def add_policy_args(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         help="prompt length in tokens (default: the checkpoint's training length, else "
-        f"{checkpoint.REFERENCE_PROMPT_LENGTH})",
+        f"{REFERENCE_PROMPT_LENGTH})",
     )
     add_attention_arg(parser)
     parser.add_argument(

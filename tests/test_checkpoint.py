@@ -1,6 +1,8 @@
 """The evojax checkpoint directory (evojax/checkpoint.py) and the policy bundle read from it
 (evojax/policy_bundle.py): checkpoints in the layout written so far load unchanged, a bad or
-partial checkpoint fails naming the file and key, and writes replace the directory atomically."""
+partial checkpoint fails naming the file and key, writes replace the directory atomically, every
+field of the Checkpoint record round-trips, and checkpoint.py / params.py import no higher
+package."""
 
 import argparse
 import json
@@ -303,3 +305,92 @@ def test_a_replaced_directory_gets_the_umask_mode(tmp_path):
         os.umask(old)
     assert stat.S_IMODE(os.stat(tmp_path / "final").st_mode) == 0o755
     assert stat.S_IMODE(os.stat(tmp_path / "other").st_mode) == 0o750
+
+
+def _every_field(cfg, variables, stats):
+    """A Checkpoint with every field away from its default."""
+    rng = np.random.default_rng(3)
+    return CK.Checkpoint(
+        cfg,
+        variables,
+        norm_stats=stats,
+        tokenizer="/models/InternVL3-1B",
+        prompt_length=SEQ,
+        training={"step": 3, "stage": "stage1", "config": {"data": {"seq_len": 48}}},
+        conversion={"sources": [{"path": "/x/model.safetensors", "format": "lerobot"}]},
+        aside={"model.head.w": rng.standard_normal((3, 2)).astype(np.float32)},
+        source_configs={"lerobot": b'{"type": "evo1"}\n'},
+        deepspeed_meta={"global_steps": 7, "ds_version": "0.0.0"},
+    )
+
+
+def test_a_checkpoint_round_trips_every_field(model, tmp_path):
+    """Checkpoint.save then Checkpoint.load(extras=True) gives back every field; a plain load
+    leaves the export fields at their defaults."""
+    import dataclasses
+
+    cfg, variables, stats = model
+    ck = _every_field(cfg, variables, stats)
+    for f in dataclasses.fields(CK.Checkpoint):
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        assert getattr(ck, f.name) is not default and getattr(ck, f.name) != {}, f.name
+    path = ck.save(str(tmp_path / "ck"))
+    got = CK.Checkpoint.load(path, extras=True)
+    arrays = {"variables": _flat, "aside": lambda d: {k: np.asarray(v) for k, v in d.items()}}
+    for f in dataclasses.fields(CK.Checkpoint):
+        a, b = getattr(got, f.name), getattr(ck, f.name)
+        if f.name in arrays:
+            a, b = arrays[f.name](a), arrays[f.name](b)
+            assert sorted(a) == sorted(b), f.name
+            for k in b:
+                assert a[k].dtype == b[k].dtype, (f.name, k)
+                np.testing.assert_array_equal(a[k], b[k], err_msg=f"{f.name} {k}")
+        else:
+            assert a == b, f.name
+    assert got.seq_len == SEQ
+    plain = CK.Checkpoint.load(path)
+    assert (plain.conversion, plain.aside, plain.source_configs) == ({}, {}, {})
+    assert plain.deepspeed_meta is None and plain.training == ck.training
+    assert CK.Checkpoint(cfg, variables).seq_len == CK.REFERENCE_PROMPT_LENGTH
+    assert CK.Checkpoint(cfg, variables, training=ck.training).seq_len == 48
+
+
+def _evojax_imports(path):
+    """Every evojax module `path` imports, at the top or inside a function."""
+    import ast
+
+    tree = ast.parse(pathlib.Path(path).read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module)
+            names.update(f"{node.module}.{a.name}" for a in node.names)
+    return {n for n in names if n == "evojax" or n.startswith("evojax.")}
+
+
+def test_checkpoint_and_params_import_nothing_above_them():
+    """checkpoint.py and params.py sit below convert/, training/, serving/ and evaluation/: neither
+    imports them, directly (any import statement) or through what they import."""
+    import subprocess
+    import sys
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    above = ("evojax.convert", "evojax.training", "evojax.serving", "evojax.evaluation")
+    above += ("evojax.policy_bundle",)
+    for name in ("checkpoint.py", "params.py"):
+        bad = [m for m in _evojax_imports(root / "evojax" / name) if m.startswith(above)]
+        assert not bad, (name, bad)
+    params_imports = _evojax_imports(root / "evojax" / "params.py")
+    assert all(m.startswith("evojax.models") for m in params_imports), params_imports
+    code = (
+        "import sys, evojax.checkpoint, evojax.params\n"
+        "print(' '.join(m for m in sys.modules if m.startswith('evojax')))\n"
+    )
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(root)}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    loaded = p.stdout.split()
+    assert "evojax.checkpoint" in loaded
+    assert not [m for m in loaded if m.startswith(above)], loaded

@@ -620,16 +620,21 @@ def test_checkpoint_records_the_training_prompt_length(tmp_path):
 
     cfg = serving_tiny_config()
     v = random_variables(cfg)
-    a = CK.save_checkpoint(str(tmp_path / "a"), cfg, v, prompt_length=96)
-    b = CK.save_checkpoint(str(tmp_path / "b"), cfg, v)
-    assert CK.prompt_length(a) == 96 and CK.prompt_length(b) == CK.REFERENCE_PROMPT_LENGTH == 1024
+    a = CK.Checkpoint(cfg, v, prompt_length=96).save(str(tmp_path / "a"))
+    b = CK.Checkpoint(cfg, v).save(str(tmp_path / "b"))
+    seq_len = lambda path: CK.Checkpoint.load(path).seq_len
+    assert seq_len(a) == 96 and seq_len(b) == CK.REFERENCE_PROMPT_LENGTH == 1024
     with open(os.path.join(b, "training.json"), "w") as f:
         json.dump({"step": 1, "config": {"data": {"seq_len": 64}}}, f)
-    assert CK.prompt_length(b) == 64
+    assert seq_len(b) == 64 and CK.Checkpoint.load(b).prompt_length is None
+    with open(os.path.join(b, "training.json"), "w") as f:
+        json.dump({"step": 1, "config": {"data": {"seq_len": 0}}}, f)
+    with pytest.raises(ValueError, match="training.json: the prompt length"):
+        seq_len(b)
     with open(os.path.join(a, "tokenizer.json"), "w") as f:
         json.dump({"tokenizer": "x", "prompt_length": "96"}, f)
     with pytest.raises(ValueError, match="tokenizer.json: the prompt length"):
-        CK.prompt_length(a)
+        seq_len(a)
     with pytest.raises(ValueError, match="prompt_length"):
         CK.save_checkpoint(str(tmp_path / "c"), cfg, v, prompt_length=0)
 
@@ -667,11 +672,12 @@ def test_checkpoint_cannot_enable_pickle(tmp_path, capsys):
     assert "deepspeed_meta.pt" in err and "--trust-pickle" in err
     assert not os.path.exists(marker)
     with pytest.raises(ValueError, match="deepspeed_meta.pt"):
-        CK.load_extras(src)
+        CK.Checkpoint.load(src, extras=True)
     assert not os.path.exists(marker)
-    CK.load_extras(
-        src, trust_pickle=True
-    )  # the explicit switch (the command line's --trust-pickle)
+    CK.Checkpoint.load(src)  # without the export fields, deepspeed_meta.pt is not read
+    assert not os.path.exists(marker)
+    # the explicit switch (the command line's --trust-pickle)
+    CK.Checkpoint.load(src, extras=True, trust_pickle=True)
     assert os.path.exists(marker)
 
 
@@ -698,7 +704,7 @@ def test_truncated_files_are_named(dirs, converted, tmp_path, capsys):
     with open(aside, "r+b") as f:
         f.truncate(40)
     with pytest.raises(ValueError, match="torch_aside.safetensors: cannot read"):
-        CK.load_extras(ck)
+        CK.Checkpoint.load(ck, extras=True)
     with open(os.path.join(ck, "model_config.json"), "w") as f:
         f.write('{"format": ')
     with pytest.raises(ValueError, match="model_config.json: cannot read"):

@@ -193,15 +193,14 @@ def test_stage2_hand_off_loads_weights_only(stage1_run, tmp_path):
         leaves(s1.trainable["action_head"]), leaves(tr2.state.trainable["action_head"])
     ):
         np.testing.assert_array_equal(a, b)
-    from evojax.checkpoint import load_checkpoint, prompt_length
+    from evojax.checkpoint import Checkpoint
 
-    cfg1, v1, _ = load_checkpoint(os.path.join(stage1_run["workdir"], "final"))
-    assert cfg1 == stage1_run["trainer"].model_cfg
-    assert (
-        prompt_length(os.path.join(stage1_run["workdir"], "final")) == 64
-    )  # data.seq_len, for eval/serving
+    final = Checkpoint.load(os.path.join(stage1_run["workdir"], "final"))
+    assert final.config == stage1_run["trainer"].model_cfg
+    assert final.prompt_length == final.seq_len == 64  # data.seq_len, for eval/serving
+    assert final.training["stage"] == "stage1" and final.training["config"]["data"]["seq_len"] == 64
     np.testing.assert_array_equal(
-        v1["params"]["sem"]["proj"]["kernel"], s1.trainable["sem"]["proj"]["kernel"]
+        final.variables["params"]["sem"]["proj"]["kernel"], s1.trainable["sem"]["proj"]["kernel"]
     )
     mu = [x for x in leaves(tr2.state.opt_state) if x.ndim > 0]
     assert all(not x.any() for x in mu)  # fresh optimizer
@@ -615,11 +614,11 @@ def forced_save(self, *args, force=False, **kw):
     return save(self, *args, force=force, **kw)
 checkpoints.RunCheckpoints.save = forced_save
 
-save_checkpoint = checkpoint.save_checkpoint
+save_checkpoint = checkpoint.Checkpoint.save
 def write_final(*args, **kw):
     pause("final")
     return save_checkpoint(*args, **kw)
-checkpoint.save_checkpoint = write_final
+checkpoint.Checkpoint.save = write_final
 runpy.run_path("train.py", run_name="__main__")
 """
 # tiny_config as flags (the programs stage1_run compiled, read from the cache); no periodic saves

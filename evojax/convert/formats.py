@@ -15,18 +15,19 @@ placeholders, so the table is the only place a layout is written down. Layouts:
 Layouts ("namings"): 'internvl' (InternVL3 remote code), 'internvl_hf' (transformers-native), 'da3'
 (DA3 hub `model.backbone.pretrained.*`), 'reference' (the Evo-Depth / Evo-1 DeepSpeed `module` dict,
 also as safetensors), 'lerobot' (lerobot's Evo-1 `model.safetensors`).
+
+The evojax side of every table is a flat param tree (`evojax.params`: `flatten`, `nest`,
+`evojax_shapes`); torch tensors are read through `evojax.params.torch_to_numpy`.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import fnmatch
 import functools
 import json
 import os
 import re
-import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 
 import jax
@@ -37,8 +38,16 @@ from flax.core import meta
 from safetensors import safe_open
 
 from evojax.convert.pos_embed import bicubic_matrix, interpolate_pos_embed
-from evojax.models.evo_depth import EvoDepth, init_variables
-from evojax.models.stack import stack_layer_params, unstack_layer_params
+from evojax.models.evo_depth import EvoDepth
+from evojax.params import (
+    evojax_shapes,
+    flatten,
+    import_torch,
+    nest,
+    reading,
+    torch_to_numpy,
+    unrolled,
+)
 
 NAMINGS = ("internvl", "internvl_hf", "da3", "reference", "lerobot")
 
@@ -476,20 +485,6 @@ def matches(key: str, patterns: Iterable[str]) -> bool:
 # ----------------------------------------------------------------------------------- tensor sources
 
 
-@contextlib.contextmanager
-def reading(path: str):
-    """Re-raises any error of the code inside (a truncated or corrupt file) as ValueError naming
-    `path`."""
-    try:
-        yield
-    except Exception as e:
-        if isinstance(e, ValueError) and str(path) in str(e):
-            raise
-        raise ValueError(
-            f"{path}: cannot read it ({type(e).__name__}: {str(e)[:300]}); truncated or corrupt?"
-        ) from e
-
-
 def is_floating(dtype) -> bool:
     """float16/32/64 and the ml_dtypes floats (bfloat16, float8_*),
     which numpy files under kind 'V'."""
@@ -577,36 +572,6 @@ class SafetensorsSource(TensorSource):
             return self._where[k].get_tensor(k)
 
 
-def _torch():
-    try:
-        import torch
-    except ImportError as e:  # pragma: no cover - torch is installed in the dev venv
-        raise ImportError(
-            "reading or writing .pt checkpoints needs PyTorch: pip install torch (CPU is enough)"
-        ) from e
-    return torch
-
-
-def torch_to_numpy(t) -> np.ndarray:
-    """torch tensor -> numpy without changing dtype (bf16 -> ml_dtypes.bfloat16, via a bit view)."""
-    torch = _torch()
-    t = t.detach().cpu()
-    if t.dtype == torch.bfloat16:
-        return t.contiguous().view(torch.int16).numpy().view(ml_dtypes.bfloat16)
-    return t.numpy()
-
-
-def numpy_to_torch(a: np.ndarray):
-    """numpy -> torch sharing memory (read-only arrays too: the result is only serialized)."""
-    torch = _torch()
-    a = np.ascontiguousarray(a)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
-        if a.dtype.name == "bfloat16":
-            return torch.from_numpy(a.view(np.int16)).view(torch.bfloat16)
-        return torch.from_numpy(a)
-
-
 class DeepSpeedSource(TensorSource):
     """`mp_rank_00_model_states.pt` (state dict under 'module'),
     loaded with `torch.load(mmap=True)`.
@@ -617,7 +582,7 @@ class DeepSpeedSource(TensorSource):
 
     def __init__(self, path: str, trust_pickle: bool = False):
         super().__init__(path)
-        torch = _torch()
+        torch = import_torch()
         try:
             top = torch.load(path, map_location="cpu", mmap=True, weights_only=not trust_pickle)
         except Exception as e:
@@ -729,73 +694,6 @@ def _placeholder(shape, dtype=np.uint8):
 def expected_torch_shapes(rule: Rule, jax_shapes: Mapping[str, tuple]) -> list[tuple[int, ...]]:
     outs = rule.t.inv([_placeholder(jax_shapes[p]) for p in rule.jax])
     return [tuple(o.shape) for o in outs]
-
-
-def evojax_shapes(cfg) -> dict[str, tuple[tuple[int, ...], np.dtype]]:
-    """Flat {'params/...': (shape, dtype)} of `cfg` in the unrolled layer layout (no compute)."""
-    return dict(_evojax_shapes(unrolled(cfg)))
-
-
-@functools.lru_cache(maxsize=16)
-def _evojax_shapes(cfg) -> tuple:
-
-    tree = meta.unbox(jax.eval_shape(lambda: init_variables(cfg, jax.random.key(0), 1)))
-    flat = traverse_util.flatten_dict(tree, sep="/")
-    return tuple((k, (tuple(v.shape), np.dtype(v.dtype))) for k, v in flat.items())
-
-
-def unrolled(cfg):
-    """`cfg` with unrolled (per-layer) param layout everywhere."""
-    b = cfg.backbone
-    return dataclasses.replace(
-        cfg,
-        backbone=dataclasses.replace(
-            b,
-            vision=dataclasses.replace(b.vision, scan_layers=False),
-            lm=dataclasses.replace(b.lm, scan_layers=False),
-        ),
-    )
-
-
-_STACKED = (("params/vlm/vision/vision_model", "vision"), ("params/vlm/language_model", "lm"))
-
-
-def nest(flat: Mapping[str, np.ndarray], cfg) -> dict:
-    """Flat unrolled leaves -> nested variables in `cfg`'s layout
-    (layers stacked where it scans)."""
-
-    tree = traverse_util.unflatten_dict({tuple(k.split("/")): v for k, v in flat.items()})
-    for path, which in _STACKED:
-        sub = getattr(cfg.backbone, which)
-        node = tree
-        keys = path.split("/")
-        for k in keys[:-1]:
-            node = node.get(k, {})
-        if sub.scan_layers and keys[-1] in node:
-            node[keys[-1]] = stack_layer_params(node[keys[-1]])
-    return tree
-
-
-def flatten(variables, cfg) -> dict[str, np.ndarray]:
-    """Nested variables (either layout) -> flat unrolled {'params/...': numpy array}."""
-
-    tree = meta.unbox(variables)
-    tree = jax_tree_to_dict(tree)
-    for path, _which in _STACKED:
-        node = tree
-        keys = path.split("/")
-        for k in keys[:-1]:
-            node = node.get(k, {})
-        if keys[-1] in node and "layers" in node[keys[-1]]:
-            node[keys[-1]] = unstack_layer_params(node[keys[-1]])
-    flat = traverse_util.flatten_dict(tree, sep="/")
-    return {k: np.asarray(v) for k, v in flat.items()}
-
-
-def jax_tree_to_dict(tree):
-    if isinstance(tree, Mapping):
-        return {k: jax_tree_to_dict(v) for k, v in tree.items()}
-    return tree
 
 
 class ConversionError(ValueError):

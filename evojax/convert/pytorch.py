@@ -1,4 +1,4 @@
-"""PyTorch checkpoints <-> evojax checkpoint directories (the directory: `evojax.checkpoint`).
+"""PyTorch checkpoints <-> evojax checkpoint directories (`evojax.checkpoint.Checkpoint`).
 
 `convert(SOURCES, DST)` reads reference / lerobot / InternVL / DA3 weights (`formats`: one rule
 table per layout) and writes an evojax checkpoint with the extras an exact export needs;
@@ -12,7 +12,8 @@ import json
 import os
 import shutil
 
-from evojax.checkpoint import Extras, load_checkpoint, load_extras, save_checkpoint
+from evojax import params
+from evojax.checkpoint import Checkpoint
 from evojax.data.normalize import validate_norm_stats
 
 # -------------------------------------------------------------------------------- PyTorch -> evojax
@@ -126,22 +127,16 @@ def convert(
         "report": res.report,
     }
     del opened, maps, src  # drop the sources (and their memory maps) before writing
-    extras = Extras(
-        aside=res.aside,
-        conversion=conversion,
-        source_configs=source_configs,
-        deepspeed_meta=ds_meta,
-        tokenizer=tok,
-    )
-    save_checkpoint(
-        dst,
+    Checkpoint(
         cfg,
         res.variables,
         norm_stats=norm_stats,
         tokenizer=tok,
-        extras=extras,
-        overwrite=overwrite,
-    )
+        conversion=conversion,
+        aside=res.aside,
+        source_configs=source_configs,
+        deepspeed_meta=ds_meta,
+    ).save(dst, overwrite=overwrite)
     return res.report
 
 
@@ -216,19 +211,18 @@ def export(
         raise ValueError(
             f"the .pt (DeepSpeed) container holds the reference layout only, not {naming!r}"
         )
-    cfg, variables, norm_stats = load_checkpoint(src)
-    ex = load_extras(src, trust_pickle=trust_pickle)
-    conv = ex.conversion
+    ck = Checkpoint.load(src, extras=True, trust_pickle=trust_pickle)
+    cfg, conv = ck.config, ck.conversion
     src_fmts = [s["format"] for s in conv.get("sources", [])]
     if hf_prefix is None:
         hf_prefix = next(
             (s["hf_prefix"] for s in conv.get("sources", []) if s["format"] == naming), "model."
         )
     tensors, warnings = F.to_torch(
-        variables,
+        ck.variables,
         cfg,
         naming,
-        aside=ex.aside,
+        aside=ck.aside,
         aside_naming=conv.get("aside_naming"),
         torch_dtypes=None if dtype else conv.get("torch_dtypes"),
         key_order=conv.get("key_order", {}).get(naming),
@@ -251,21 +245,21 @@ def export(
             if naming == "reference"
             else (RC.to_lerobot, RC.from_lerobot)
         )
-        raw = ex.source_configs.get(naming)
+        raw = ck.source_configs.get(naming)
         stored = json.loads(raw) if raw else None
         if stored is not None and frm(stored, cfg) == cfg:
             config_bytes = raw
         else:
             config_bytes = json.dumps(to(cfg, stored), indent=2).encode()
-    elif naming in ex.source_configs:
-        config_bytes = ex.source_configs[naming]
+    elif naming in ck.source_configs:
+        config_bytes = ck.source_configs[naming]
     if config_bytes is not None:
         with open(os.path.join(dst, "config.json"), "wb") as f:
             f.write(config_bytes)
         files.append("config.json")
-    if norm_stats is not None and naming == "reference":
+    if ck.norm_stats is not None and naming == "reference":
         with open(os.path.join(dst, "norm_stats.json"), "w") as f:
-            json.dump(norm_stats, f, indent=2)
+            json.dump(ck.norm_stats, f, indent=2)
         files.append("norm_stats.json")
     if container == "safetensors":
         from safetensors.numpy import save_file
@@ -273,10 +267,10 @@ def export(
         save_file(tensors, os.path.join(dst, "model.safetensors"), metadata={"format": "pt"})
         files.append("model.safetensors")
     else:
-        torch = F._torch()
-        module = {k: F.numpy_to_torch(v) for k, v in tensors.items()}
-        if ex.deepspeed_meta is not None and naming in src_fmts:
-            top = {"module": module, **ex.deepspeed_meta}
+        torch = params.import_torch()
+        module = {k: params.numpy_to_torch(v) for k, v in tensors.items()}
+        if ck.deepspeed_meta is not None and naming in src_fmts:
+            top = {"module": module, **ck.deepspeed_meta}
         else:
             from collections import OrderedDict
 

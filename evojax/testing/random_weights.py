@@ -96,23 +96,11 @@ def example_norm_stats(
     }
 
 
-def write_random_checkpoint(
-    path: str,
-    cfg=None,
-    seed: int = 0,
-    norm_stats: dict | None = None,
-    prompt_length: int | None = None,
-) -> str:
-    """An evojax checkpoint dir of random weights (tokenizer: the offline-built default)."""
-    from evojax.checkpoint import save_checkpoint
+def write_random_checkpoint(path: str, cfg=None, seed: int = 0, **fields) -> str:
+    """An evojax checkpoint dir of random weights: `fields` as `evojax.checkpoint.Checkpoint`'s
+    (norm_stats default: `example_norm_stats()`; tokenizer: the offline-built default)."""
+    from evojax.checkpoint import Checkpoint
 
     cfg = cfg or serving_tiny_config()
-    stats = norm_stats if norm_stats is not None else example_norm_stats()
-    return save_checkpoint(
-        path,
-        cfg,
-        random_variables(cfg, seed),
-        norm_stats=stats,
-        overwrite=True,
-        prompt_length=prompt_length,
-    )
+    fields.setdefault("norm_stats", example_norm_stats())
+    return Checkpoint(cfg, random_variables(cfg, seed), **fields).save(path, overwrite=True)

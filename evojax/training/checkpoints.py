@@ -5,7 +5,7 @@ stats and the run's counters. Saves are asynchronous and atomic (orbax writes to
 directory and renames it when complete); keep-last-K plus the final step.
 
 A finished run's weights go to `WORKDIR/final/` (`FINAL`), an evojax checkpoint directory written
-atomically by `evojax.checkpoint.save_checkpoint`. `claim_workdir` refuses a fresh run in a workdir
+atomically by `evojax.checkpoint.Checkpoint.save`. `claim_workdir` refuses a fresh run in a workdir
 that holds an earlier run's results, unless told to delete them.
 """
 

@@ -343,8 +343,8 @@ def run(config: ml_collections.ConfigDict) -> dict:
         "metrics": history[-1],
         "config": c.to_dict(),
     }
-    checkpoint.save_checkpoint(
-        final_dir, cfg, variables, training=record, overwrite=bool(c.get("overwrite", False))
+    checkpoint.Checkpoint(cfg, variables, training=record).save(
+        final_dir, overwrite=bool(c.get("overwrite", False))
     )
     print(f"pretrained {TARGETS[target]} saved to {final_dir}", flush=True)
     return {

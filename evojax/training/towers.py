@@ -3,7 +3,7 @@
 `config.init_towers.<name>` = an evojax checkpoint directory, or a run's workdir (its final/, as
 `checkpoint.resolve` reads it), whose params tree holds that tower at the same path as the policy's
 (`TOWERS`). Any evojax checkpoint of the same preset is a source: the pretraining runs save the full
-EvoDepth model with the trained tower inside (`checkpoint.save_checkpoint`). After the normal init
+EvoDepth model with the trained tower inside (`checkpoint.Checkpoint.save`). After the normal init
 (random, or `init_from`), `restore_towers` replaces each named tower's subtree of the params with
 the checkpoint's, restored alone (orbax partial restore) into the target params' shardings and
 dtypes; `check_towers` (the trainer calls it before the init) checks every source first, and
@@ -81,9 +81,9 @@ def _subtree(tree, path: tuple[str, ...]):
 def _stored_params(params_dir: str) -> Mapping:
     import orbax.checkpoint as ocp
 
-    from evojax.convert import formats
+    from evojax.params import reading
 
-    with formats.reading(params_dir), ocp.StandardCheckpointer() as ck:
+    with reading(params_dir), ocp.StandardCheckpointer() as ck:
         stored = ck.metadata(params_dir)
     stored = getattr(stored, "item_metadata", stored)
     if not isinstance(stored, Mapping) and hasattr(stored, "tree"):
@@ -207,7 +207,7 @@ def restore_towers(sources: Mapping[str, str], params) -> dict:
     import orbax.checkpoint as ocp
 
     from evojax import checkpoint
-    from evojax.convert import formats
+    from evojax.params import reading
 
     for name, directory in sources.items():
         path = TOWERS[name].path
@@ -217,7 +217,7 @@ def restore_towers(sources: Mapping[str, str], params) -> dict:
         )
         item = {"params": _nest(path, target)}
         params_dir = os.path.join(directory, checkpoint.PARAMS)
-        with formats.reading(params_dir), ocp.PyTreeCheckpointer() as ck:
+        with reading(params_dir), ocp.PyTreeCheckpointer() as ck:
             restored = ck.restore(
                 params_dir,
                 args=ocp.args.PyTreeRestore(

@@ -639,15 +639,13 @@ class Trainer:
         WORKDIR/summary.json."""
         c = self.config
         norm_stats = _jsonable(getattr(self.source, "norm_stats", None))
-        checkpoint.save_checkpoint(
-            os.path.join(c.workdir, checkpoint.FINAL),
+        checkpoint.Checkpoint(
             self.model_cfg,
             variables,
             norm_stats=norm_stats,
-            overwrite=True,
             prompt_length=int(c.data.seq_len),
             training={"step": step, "stage": c.stage, "config": c.to_dict()},
-        )
+        ).save(os.path.join(c.workdir, checkpoint.FINAL), overwrite=True)
         path = os.path.join(c.workdir, "summary.json")
         with open(path + ".tmp", "w") as f:
             json.dump({k: v for k, v in summary.items() if k != "losses"}, f, indent=2)
