@@ -4,7 +4,9 @@ way a multi-host launcher would: JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / J
 `python tests/multiprocess.py OUT.json KEY=VALUE ...` is the worker: it forms the process group with
 evojax.distributed (as train.py does), trains the tiny preset with the overrides (values are Python
 literals); process 0 appends each logged step's loss to OUT.json.steps as it goes and writes the
-losses to OUT.json at the end, the params are the run's WORKDIR/final.
+losses to OUT.json at the end, the params are the run's WORKDIR/final. `then_workdir=W then_out=O`:
+the same processes then train the same overrides in workdir W too (a second Trainer in the same
+group), its results in O.
 
 `python tests/multiprocess.py --group READY INIT_TIMEOUT_S HEARTBEAT_S` only forms the group (as
 train.py and eval.py do, with those time-outs), writes READY.pI and waits for a key that no process
@@ -120,7 +122,8 @@ def tiny_mp_config(workdir: str, **kw):
 
 def _worker(out_path: str, overrides: list[str]) -> None:
     """Trains tiny_mp_config(**overrides) (`until=K` stops after step K; `hold_after_save=K` makes
-    process 1 write OUT.json.heldK and sleep once the step-K checkpoint is saved, to be killed)."""
+    process 1 write OUT.json.heldK and sleep once the step-K checkpoint is saved, to be killed);
+    then, with `then_workdir=W then_out=O`, the same overrides in workdir W (results in O)."""
     import jax
 
     jax.config.update("jax_default_matmul_precision", "highest")  # as tests/conftest.py
@@ -131,21 +134,34 @@ def _worker(out_path: str, overrides: list[str]) -> None:
         k, v = item.split("=", 1)
         kw[k] = ast.literal_eval(v)
     until, hold = kw.pop("until", None), kw.pop("hold_after_save", None)
+    then_workdir, then_out = kw.pop("then_workdir", None), kw.pop("then_out", None)
     config = tiny_mp_config(**kw)
     distributed.initialize_from_config(config)
     from evojax.training import metrics_log
-    from evojax.training.trainer import Trainer
 
+    current = {"out": out_path}
     if jax.process_index() == 0:  # each logged step as it happens, also of a run that gets killed
         scalars = metrics_log.MetricsWriter.scalars
 
         def record(self, prefix, values, step):
             scalars(self, prefix, values, step)
             if prefix == "train":
-                with open(out_path + ".steps", "a") as f:
+                with open(current["out"] + ".steps", "a") as f:
                     f.write(json.dumps({"step": step, "loss": values["loss"]}) + "\n")
 
         metrics_log.MetricsWriter.scalars = record
+
+    _train(out_path, config, until, hold)
+    if then_workdir is not None:
+        current["out"] = then_out
+        _train(then_out, tiny_mp_config(**dict(kw, workdir=then_workdir)), until, None)
+
+
+def _train(out_path: str, config, until, hold) -> None:
+    import jax
+
+    from evojax import distributed
+    from evojax.training.trainer import Trainer
 
     trainer = Trainer(config)
     if hold is not None and jax.process_index() == 1:

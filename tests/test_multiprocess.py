@@ -118,9 +118,13 @@ def _load(out_json, workdir):
     return res
 
 
-def _run_group(tmp, name, timeout=RUN_TIMEOUT_S, **overrides):
-    """Runs the worker as 2 processes × 4 devices; returns its results (losses, params)."""
+def _run_group(tmp, name, timeout=RUN_TIMEOUT_S, then_workdir=None, **overrides):
+    """Runs the worker as 2 processes × 4 devices; returns its results (losses, params). With
+    `then_workdir`, the same group then runs the same overrides in that workdir too: its results
+    are res["then"]."""
     out = str(tmp / f"{name}.json")
+    if then_workdir is not None:
+        overrides = dict(overrides, then_workdir=str(then_workdir), then_out=out + ".then.json")
     argv = ["tests/multiprocess.py", out] + [f"{k}={v!r}" for k, v in overrides.items()]
     t0 = time.monotonic()
     procs = launch(argv, 2, 4, str(tmp / name))
@@ -128,7 +132,10 @@ def _run_group(tmp, name, timeout=RUN_TIMEOUT_S, **overrides):
     assert codes == [0, 0], log_tail(str(tmp / name), 2)
     res = _load(out, overrides["workdir"])
     res["wall_s"] = time.monotonic() - t0
-    assert (res["process_count"], res["device_count"]) == (2, 8)
+    if then_workdir is not None:
+        res["then"] = _load(overrides["then_out"], then_workdir)
+    for r in (res, res.get("then", res)):
+        assert (r["process_count"], r["device_count"]) == (2, 8)
     return res
 
 
@@ -192,8 +199,14 @@ def one_process(tmp_path_factory):
 def killed_and_resumed(one_process, tmp_path_factory):
     """One 2-process run, killed and resumed, serves the equality, kill and resume tests: it trains
     to its step-2 checkpoint, process 1 is then killed (SIGKILL, by its PID), process 0 must exit
-    non-zero within LOST_PROCESS_BOUND_S; a new 2-process run resumes the checkpoint (steps 3-4)."""
+    non-zero within LOST_PROCESS_BOUND_S; a new 2-process run resumes the checkpoint (steps 3-4).
+    The same resuming group then resumes the 1-process run's step-2 checkpoint (1 -> 2, a second
+    Trainer in those processes): `one_resumed_in_two`."""
     tmp = tmp_path_factory.mktemp("mp_killed")
+    one_wd = tmp / "one_wd"  # the 1-process run's workdir with its step-2 checkpoint only
+    shutil.copytree(one_process["workdir"], one_wd)
+    shutil.rmtree(one_wd / "checkpoints" / "4")
+    shutil.rmtree(one_wd / "final")
     wd = tmp / "wd"
     out = str(tmp / "killed.json")
     argv = [
@@ -222,7 +235,12 @@ def killed_and_resumed(one_process, tmp_path_factory):
     killed_wall_s = time.monotonic() - t0
     shutil.copytree(wd, tmp / "wd_copy")  # the step-2 checkpoint, for the 2 -> 1 restore
     resumed = _run_group(
-        tmp, "resumed", workdir=str(wd), resume=True, init_from=one_process["init"]
+        tmp,
+        "resumed",
+        then_workdir=one_wd,
+        workdir=str(wd),
+        resume=True,
+        init_from=one_process["init"],
     )
     return {
         "code0": code0,
@@ -230,6 +248,7 @@ def killed_and_resumed(one_process, tmp_path_factory):
         "log": log_tail(str(tmp / "killed"), 2),
         "before_kill": read_steps(out),
         "resumed": resumed,
+        "one_resumed_in_two": resumed.pop("then"),
         "step2_copy": tmp / "wd_copy",
         "wall_s": killed_wall_s + resumed["wall_s"],
     }
@@ -263,14 +282,10 @@ def test_two_process_checkpoint_resumes_in_one(one_process, killed_and_resumed):
     _assert_params_equal(_flat_params(single), one_process["params"])
 
 
-def test_one_process_checkpoint_resumes_in_two(one_process, tmp_path):
-    wd = tmp_path / "wd"
-    shutil.copytree(one_process["workdir"], wd)
-    shutil.rmtree(wd / "checkpoints" / "4")  # keep the step-2 checkpoint only
-    shutil.rmtree(wd / "final")
-    resumed = _run_group(
-        tmp_path, "resumed", workdir=str(wd), resume=True, init_from=one_process["init"]
-    )
+def test_one_process_checkpoint_resumes_in_two(one_process, killed_and_resumed):
+    """1 -> 2: the 1-process step-2 checkpoint (its later checkpoint and final/ removed) resumed by
+    2 processes × 4 devices (the resuming group of killed_and_resumed, its second Trainer)."""
+    resumed = killed_and_resumed["one_resumed_in_two"]
     assert resumed["start_step"] == 2
     _assert_losses_close(resumed["losses"], one_process["losses"][2:])
     _assert_params_equal(resumed["params"], one_process["params"])
