@@ -1,9 +1,10 @@
 """The paper's stage chain on MJX demonstrations (configs/sim_stage1..3.py): the freeze tables of a
-random-init LLM, and stage 1 (from pretrained towers, init_towers) -> stage 2 -> stage 3 as
-train.py processes at the tiny preset, each from the previous stage's final/."""
+random-init LLM, and stage 1 (from pretrained towers, init_towers) -> stage 2 -> stage 3 at the
+tiny preset, each a Trainer of its sim_stage config (in this process, as train.py builds it: the
+config's checks, then Trainer(config).run()) from the previous stage's final/ on disk. train.py's
+command line itself is tests/test_training.py's test_cli_stage1_then_stage2."""
 
 import os
-import subprocess
 import sys
 
 import jax
@@ -16,18 +17,18 @@ from evojax.training import freeze
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIZE, SEQ = 56, 64  # the tiny preset's image size (no resize); press_button's prompt fits 64 tokens
 # the sim_stage configs scaled to the tiny preset, 2 steps a stage (the first update has lr 0)
-FLAGS = (
-    "--config.model.preset=tiny",
-    "--config.model.dtype=float32",
-    "--config.model.dropout=0.0",
-    "--config.batch_size=8",
-    "--config.num_steps=2",
-    "--config.warmup_steps=1",
-    f"--config.data.seq_len={SEQ}",
-    "--config.progress=False",
-    "--config.log_every=1",
-    "--config.mesh_shape=(1,1,1)",
-)
+OVERRIDES = {
+    "model.preset": "tiny",
+    "model.dtype": "float32",
+    "model.dropout": 0.0,
+    "batch_size": 8,
+    "num_steps": 2,
+    "warmup_steps": 1,
+    "data.seq_len": SEQ,
+    "progress": False,
+    "log_every": 1,
+    "mesh_shape": (1, 1, 1),
+}
 
 
 def sim_config(stage: int):
@@ -114,7 +115,7 @@ def pretrained(path, seed: int) -> dict[str, np.ndarray]:
     from evojax.training.model_config import build_model_config
 
     c = sim_config(1)
-    c.model.preset, c.model.dtype, c.model.dropout = "tiny", "float32", 0.0  # FLAGS' model keys
+    c.model.preset, c.model.dtype, c.model.dropout = "tiny", "float32", 0.0  # OVERRIDES' model keys
     cfg = build_model_config(c.model)
     assert cfg.expert.horizon == 16 and cfg.sem.film_mode == "one_plus" and cfg.use_depth
     variables = random_variables(cfg, seed=seed, views=c.data.num_views, seq_len=SEQ)
@@ -122,52 +123,56 @@ def pretrained(path, seed: int) -> dict[str, np.ndarray]:
     return flat(variables["params"])
 
 
-def train(stage: int, workdir, *flags) -> str:
-    r = subprocess.run(
-        [
-            sys.executable,
-            "train.py",
-            f"--config=sim_stage{stage}",
-            *FLAGS,
-            f"--config.workdir={workdir}",
-            *flags,
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        env=dict(os.environ, JAX_PLATFORMS="cpu"),
-    )
-    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    assert "done: 2 steps" in r.stdout, r.stdout[-3000:]
-    return r.stdout
+def train(stage: int, workdir, capsys, **overrides) -> str:
+    """Stage `stage`'s config with OVERRIDES and `overrides` ('a.b' keys), checked and trained as
+    train.py does; -> what it printed."""
+    from evojax.training.config_check import config_problems
+    from evojax.training.trainer import Trainer
+
+    c = sim_config(stage)
+    for k, v in {**OVERRIDES, "workdir": str(workdir), **overrides}.items():
+        node = c
+        *parents, leaf = k.split(".")
+        for p in parents:
+            node = node[p]
+        node[leaf] = v
+    assert config_problems(c) == []
+    capsys.readouterr()
+    summary = Trainer(c).run()
+    out = capsys.readouterr().out
+    assert summary["steps"] == 2 and "step 2/2: loss" in out, out[-3000:]
+    return out
 
 
 def final_params(workdir) -> dict[str, np.ndarray]:
     return flat(load_checkpoint(os.path.join(workdir, "final"))[1]["params"])
 
 
-@pytest.mark.slow  # 3 train.py processes, each importing and compiling anew (~1.5 min of CPU)
-def test_sim_stage_chain_from_pretrained_towers(mjx_data, tmp_path):
+@pytest.mark.slow  # 3 stages, each compiling its own train step (its own freeze table)
+def test_sim_stage_chain_from_pretrained_towers(mjx_data, tmp_path, capsys):
     vision = flat_prefix(pretrained(tmp_path / "pretrain_vision", 1), "vlm/vision/")
     idem = flat_prefix(pretrained(tmp_path / "pretrain_depth", 2), "idem/")
-    data = f"--config.data.config_path={mjx_data}"
+    data = {"data.config_path": str(mjx_data)}
     out = train(
         1,
         tmp_path / "s1",
-        data,
-        f"--config.init_towers.vision={tmp_path / 'pretrain_vision'}",
-        f"--config.init_towers.idem={tmp_path / 'pretrain_depth'}",
+        capsys,
+        **data,
+        **{
+            "init_towers.vision": str(tmp_path / "pretrain_vision"),
+            "init_towers.idem": str(tmp_path / "pretrain_depth"),
+        },
     )
     assert f"init_towers: vision (vlm/vision/) from {tmp_path / 'pretrain_vision' / 'final'}" in out
     assert f"init_towers: idem (idem/) from {tmp_path / 'pretrain_depth' / 'final'}" in out
     s1 = final_params(tmp_path / "s1")
     for k, v in {**vision, **idem}.items():  # frozen in stage 1: the pretrained towers, bit for bit
         np.testing.assert_array_equal(s1[k], v, err_msg=k)
-    train(2, tmp_path / "s2", data, f"--config.init_from={tmp_path / 's1'}")
+    train(2, tmp_path / "s2", capsys, **data, init_from=str(tmp_path / "s1"))
     s2 = final_params(tmp_path / "s2")
     for k in vision:  # still frozen
         np.testing.assert_array_equal(s2[k], s1[k], err_msg=k)
     assert any(not np.array_equal(s2[k], s1[k]) for k in idem)  # stage 2 trains IDEM
-    train(3, tmp_path / "s3", data, f"--config.init_from={tmp_path / 's2'}")
+    train(3, tmp_path / "s3", capsys, **data, init_from=str(tmp_path / "s2"))
     s3 = final_params(tmp_path / "s3")
     assert any(not np.array_equal(s3[k], s2[k]) for k in vision)  # stage 3 trains everything
