@@ -5,7 +5,9 @@ prefetch, checkpointable iterator state, numpy batches ready for
 Order: epoch e uses permutation P_e = PCG64([seed, e]).permutation(num_samples) (identity without
 shuffle); host h of n takes P_e[h], P_e[h + n], ... (N // n each, so hosts stay in step and their
 shards are disjoint); then map(sample) -> drop None (skipped bad samples) -> batch -> tokenize, with
-`num_workers` processes (each takes every num_workers-th element) and `num_threads` per process.
+`num_workers` processes (each takes every num_workers-th element, `prefetch` batches ahead) and
+`num_threads` reading threads per process; without workers, batches are built `prefetch` ahead on
+one background thread, so the training loop's thread only takes them.
 
 Batch (B = per-host batch_size): images uint8 (B, V, S, S, 3), image_mask bool (B, V), state float32
 (B, 24), state_mask bool (B, 24), actions float32 (B, H, 24), action_mask bool (B, H, 24),
