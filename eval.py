@@ -30,7 +30,7 @@ from evojax.xla_flags import use_cpu_mjx_flags
 
 use_cpu_mjx_flags()  # before jax is imported
 
-from evojax import distributed  # noqa: E402
+from evojax import compile_cache, distributed  # noqa: E402
 from evojax.models.evo_depth import DEPTH_ABLATIONS  # noqa: E402
 from evojax.policy_bundle import add_policy_args  # noqa: E402
 
@@ -135,6 +135,7 @@ def parse(argv=None):
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="eval_out")
+    p.add_argument("--compilation-cache-dir", default="", help=compile_cache.HELP)
     distributed.add_distributed_arg(p)  # as train.py's --config.distributed
     args = p.parse_args(argv)
     args.tasks = name_list(args.tasks) or None
@@ -419,6 +420,7 @@ def main(argv=None):
 
         return libero_client.main(rest)
     args = parse(argv)
+    compile_cache.enable(args.compilation_cache_dir)
     if args.policy == "model" and not args.checkpoint:
         sys.exit("--checkpoint is required with --policy model")
     if args.temporal_ensemble and args.policy != "model":

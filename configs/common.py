@@ -54,6 +54,7 @@ def base_config(stage: str, num_steps: int) -> ml_collections.ConfigDict:
     c.peak_tflops_per_device = 989.0  # H100 bf16 dense, for the MFU estimate
     c.mfu_estimate = False  # True: log MFU (lowers a second train step at start to count FLOPs)
     c.progress = True
+    c.compilation_cache_dir = ""  # evojax.compile_cache: a second start loads compiled programs
     c.wandb_project = ""  # set: also log to Weights & Biases (process 0; needs `pip install wandb`)
     c.wandb_entity = ""  # '' = wandb's default entity
     c.wandb_run_name = ""  # '' = wandb picks one

@@ -15,7 +15,7 @@ import optax
 from flax.core import meta
 from jax.sharding import NamedSharding, PartitionSpec
 
-from evojax import checkpoint, distributed, envs
+from evojax import checkpoint, compile_cache, distributed, envs
 from evojax.cli import name_list
 from evojax.data.augment import augment_config, augment_images
 from evojax.data.prompt import PromptBuilder
@@ -142,6 +142,7 @@ class Trainer:
         self.config = config
         c = config
         check_config(c)  # every bad value, one line per key, before anything is built
+        compile_cache.enable(c.get("compilation_cache_dir", ""))  # before the first compile
         if c.eval.every and jax.process_count() > 1:
             raise ValueError(
                 f"eval.every={c.eval.every} with {jax.process_count()} processes: the in-training "
