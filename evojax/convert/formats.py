@@ -1,23 +1,19 @@
-"""Source formats and their declarative name maps: one rule table per format drives both directions.
+"""Source formats ("namings") and the table driver: one rule table per format drives both
+directions.
 
-A `Rule` ties torch key(s) to evojax leaf path(s) ('params/vlm/...', 'buffers/action_head/...')
-through a `Transform` with `fwd` (torch arrays -> evojax arrays) and `inv` (evojax -> torch).
-Expected torch shapes are derived from the evojax shapes by running `inv` on zero-stride
-placeholders, so the table is the only place a layout is written down. Layouts:
-  Linear (out, in) <-> kernel (in, out); heads: (h·hd, in) <-> (in, h, hd),
-  (out, h·hd) <-> (h, hd, out); fused qkv / in_proj rows [q; k; v] <-> three head-major kernels;
-  Conv (O, I, kh, kw) <-> (kh, kw, I, O); buffers (1, L, E) <-> (L, E); DA3 pos_embed
-  (1, 1 + M², D) -> interpolated (1, 1 + G², D)
-  (lossy: the source tensor is kept aside and restored on export; a changed table is exported as the
-  original plus the minimum-norm correction that reproduces it exactly under the same
-  interpolation).
+A format's table (`name_map`) is the per-module rules of `evojax.convert.rules` (one file per
+evojax module: 'vlm', 'idem', 'sem', 'action_head') under that format's torch prefixes, plus the
+source keys it deliberately does not use. Expected torch shapes are derived from the evojax shapes
+by running each rule's `inv` on zero-stride placeholders, so the rules are the only place a layout
+is written down.
 
 Layouts ("namings"): 'internvl' (InternVL3 remote code), 'internvl_hf' (transformers-native), 'da3'
 (DA3 hub `model.backbone.pretrained.*`), 'reference' (the Evo-Depth / Evo-1 DeepSpeed `module` dict,
 also as safetensors), 'lerobot' (lerobot's Evo-1 `model.safetensors`).
 
-The evojax side of every table is a flat param tree (`evojax.params`: `flatten`, `nest`,
-`evojax_shapes`); torch tensors are read through `evojax.params.torch_to_numpy`.
+Also here: tensor sources (safetensors, DeepSpeed `.pt`) and format detection; `from_torch` /
+`to_torch` run the tables. The evojax side of every table is a flat param tree (`evojax.params`:
+`flatten`, `nest`, `evojax_shapes`); torch tensors are read through `evojax.params.torch_to_numpy`.
 """
 
 from __future__ import annotations
@@ -28,7 +24,7 @@ import functools
 import json
 import os
 import re
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import jax
 import ml_dtypes
@@ -37,7 +33,8 @@ from flax import traverse_util
 from flax.core import meta
 from safetensors import safe_open
 
-from evojax.convert.pos_embed import bicubic_matrix, interpolate_pos_embed
+from evojax.convert.rules import UNITS, head_rules, idem_rules, sem_rules, vlm_rules
+from evojax.convert.rules.base import PosEmbed, Rule, Transform
 from evojax.models.evo_depth import EvoDepth
 from evojax.params import (
     evojax_shapes,
@@ -50,357 +47,6 @@ from evojax.params import (
 )
 
 NAMINGS = ("internvl", "internvl_hf", "da3", "reference", "lerobot")
-
-# ------------------------------------------------------------------------------------ transforms
-
-
-@dataclasses.dataclass(frozen=True)
-class Transform:
-    """fwd: list of torch arrays -> list of evojax arrays;
-    inv: the inverse (views where possible)."""
-
-    name: str
-    fwd: Callable[[list], list]
-    inv: Callable[[list], list]
-    lossy: bool = False  # fwd not invertible: the source tensors are kept aside for exact export
-
-
-def _c(x):
-    return np.ascontiguousarray(x)
-
-
-IDENT = Transform("ident", lambda a: [a[0]], lambda a: [a[0]])
-LINEAR = Transform("linear", lambda a: [_c(a[0].T)], lambda a: [a[0].T])
-SQUEEZE0 = Transform("squeeze0", lambda a: [a[0][0]], lambda a: [a[0][None]])
-CONV = Transform(
-    "conv", lambda a: [_c(a[0].transpose(2, 3, 1, 0))], lambda a: [a[0].transpose(3, 2, 0, 1)]
-)
-
-
-def heads_in(h: int) -> Transform:
-    """(h·hd, in) <-> (in, h, hd)."""
-    return Transform(
-        f"heads_in{h}",
-        lambda a: [_c(a[0].T.reshape(a[0].shape[1], h, -1))],
-        lambda a: [a[0].reshape(a[0].shape[0], -1).T],
-    )
-
-
-def heads_bias(h: int) -> Transform:
-    return Transform(
-        f"heads_bias{h}", lambda a: [a[0].reshape(h, -1)], lambda a: [a[0].reshape(-1)]
-    )
-
-
-def heads_out(h: int) -> Transform:
-    """(out, h·hd) <-> (h, hd, out)."""
-    return Transform(
-        f"heads_out{h}",
-        lambda a: [_c(a[0].T.reshape(h, -1, a[0].shape[0]))],
-        lambda a: [a[0].reshape(-1, a[0].shape[-1]).T],
-    )
-
-
-def _split3(x):
-    if x.shape[0] % 3:
-        raise ValueError(f"cannot split {x.shape[0]} rows into q, k, v")
-    return np.split(x, 3, axis=0)
-
-
-def fused_qkv(h: int) -> Transform:
-    """[Wq; Wk; Wv] (3·h·hd, in) <-> three (in, h, hd)."""
-    t = heads_in(h)
-    return Transform(
-        f"fused_qkv{h}",
-        lambda a: [t.fwd([w])[0] for w in _split3(a[0])],
-        lambda a: [np.concatenate([t.inv([k])[0] for k in a], axis=0)],
-    )
-
-
-def fused_qkv_bias(h: int) -> Transform:
-    return Transform(
-        f"fused_qkv_bias{h}",
-        lambda a: [b.reshape(h, -1) for b in _split3(a[0])],
-        lambda a: [np.concatenate([b.reshape(-1) for b in a])],
-    )
-
-
-class PosEmbed:
-    """DA3 pos_embed: (1, 1 + M², D) --bicubic (scale (G + 0.1) / M)--> (1, 1 + G², D) in fp32."""
-
-    def __init__(self, grid: int):
-        self.grid = grid
-
-    def transform(
-        self, original: np.ndarray | None = None, src_grid: int | None = None
-    ) -> Transform:
-        g = self.grid
-
-        def fwd(a):  # fp32 whatever the source dtype: a derived table (the server runs DA3 in fp32)
-            return [interpolate_pos_embed(a[0], g)]
-
-        def inv(a):
-            cur = a[0]
-            if original is None:
-                m = src_grid or g
-                base = np.zeros((1, 1 + m * m, cur.shape[-1]), np.float32)
-            else:
-                base = original
-            m = int(round((base.shape[1] - 1) ** 0.5))
-            if m == g:
-                return [cur]
-            approx = interpolate_pos_embed(base, g).astype(cur.dtype)
-            if original is not None and np.array_equal(
-                approx.view(np.uint8), np.asarray(cur).view(np.uint8)
-            ):
-                return [original]
-            # minimum-norm correction: W (g, m) has full row rank, so W·W⁺ = I and the result
-            # interpolates to `cur` (up to rounding).
-            w = bicubic_matrix(m, g, (g + 0.1) / m)
-            wp = np.linalg.pinv(w)
-            delta = np.asarray(cur, np.float64)[0, 1:] - np.asarray(approx, np.float64)[0, 1:]
-            delta = delta.reshape(g, g, -1)
-            corr = np.einsum("xj,yjd->yxd", wp, np.einsum("yi,ijd->yjd", wp, delta)).reshape(
-                m * m, -1
-            )
-            out = np.asarray(base, np.float64).copy()
-            out[0, 1:] += corr
-            out[0, 0] = np.asarray(cur, np.float64)[0, 0]
-            return [out.astype(cur.dtype)]
-
-        return Transform("pos_embed", fwd, inv, lossy=True)
-
-
-@dataclasses.dataclass(frozen=True)
-class Rule:
-    torch: tuple[str, ...]
-    jax: tuple[str, ...]
-    t: Transform
-
-
-# -------------------------------------------------------------------------------- per-module tables
-
-
-def _ln(tp: str, jp: str, scale_only: bool = False) -> list[Rule]:
-    out = [Rule((f"{tp}.weight",), (f"{jp}/scale",), IDENT)]
-    if not scale_only:
-        out.append(Rule((f"{tp}.bias",), (f"{jp}/bias",), IDENT))
-    return out
-
-
-def _dense(tp: str, jp: str, bias: bool = True) -> list[Rule]:
-    out = [Rule((f"{tp}.weight",), (f"{jp}/kernel",), LINEAR)]
-    if bias:
-        out.append(Rule((f"{tp}.bias",), (f"{jp}/bias",), IDENT))
-    return out
-
-
-def vlm_rules(cfg, naming: str, tprefix: str, jprefix: str = "params/vlm") -> list[Rule]:
-    """InternVL3 (ViT + mlp1 + first `cfg.lm.num_layers` Qwen2 layers);
-    naming 'original' or 'hf'."""
-    vc, lc = cfg.vision, cfg.lm
-    t, j = tprefix, jprefix
-    if naming == "original":
-        ve, vl, lm = (
-            t + "vision_model.embeddings.",
-            t + "vision_model.encoder.layers.",
-            t + "language_model.model.",
-        )
-        cls, patch, pos = ve + "class_embedding", ve + "patch_embedding", ve + "position_embedding"
-        p_ln, p_fc1, p_fc2 = t + "mlp1.0", t + "mlp1.1", t + "mlp1.3"
-    elif naming == "hf":
-        ve, vl, lm = (
-            t + "vision_tower.embeddings.",
-            t + "vision_tower.encoder.layer.",
-            t + "language_model.",
-        )
-        cls, patch, pos = (
-            ve + "cls_token",
-            ve + "patch_embeddings.projection",
-            ve + "position_embeddings",
-        )
-        p_ln, p_fc1, p_fc2 = (
-            t + "multi_modal_projector." + n for n in ("layer_norm", "linear_1", "linear_2")
-        )
-    else:
-        raise ValueError(f"naming must be 'original' or 'hf', got {naming!r}")
-    jv = f"{j}/vision/vision_model"
-    rules = [
-        Rule((cls,), (f"{jv}/class_embedding",), IDENT),
-        Rule((pos,), (f"{jv}/position_embedding",), IDENT),
-        Rule((patch + ".weight",), (f"{jv}/patch_embedding/kernel",), CONV),
-        Rule((patch + ".bias",), (f"{jv}/patch_embedding/bias",), IDENT),
-    ]
-    h = vc.num_heads
-    for i in range(vc.depth):
-        p, q = f"{vl}{i}.", f"{jv}/layers_{i}"
-        qkv = tuple(f"{q}/attn/{n}/kernel" for n in "qkv")
-        qkv_b = tuple(f"{q}/attn/{n}/bias" for n in "qkv")
-        if naming == "original":
-            rules += [
-                Rule((p + "attn.qkv.weight",), qkv, fused_qkv(h)),
-                Rule((p + "attn.qkv.bias",), qkv_b, fused_qkv_bias(h)),
-            ]
-            proj, n1, n2, ls1, ls2 = p + "attn.proj", p + "norm1", p + "norm2", p + "ls1", p + "ls2"
-        else:
-            for n in "qkv":
-                rules += [
-                    Rule(
-                        (f"{p}attention.{n}_proj.weight",), (f"{q}/attn/{n}/kernel",), heads_in(h)
-                    ),
-                    Rule((f"{p}attention.{n}_proj.bias",), (f"{q}/attn/{n}/bias",), heads_bias(h)),
-                ]
-            proj, n1, n2 = (
-                p + "attention.projection_layer",
-                p + "layernorm_before",
-                p + "layernorm_after",
-            )
-            ls1, ls2 = p + "lambda_1", p + "lambda_2"
-        rules += [
-            Rule((proj + ".weight",), (f"{q}/attn/proj/kernel",), heads_out(h)),
-            Rule((proj + ".bias",), (f"{q}/attn/proj/bias",), IDENT),
-            Rule((ls1,), (f"{q}/ls1",), IDENT),
-            Rule((ls2,), (f"{q}/ls2",), IDENT),
-        ]
-        rules += _ln(n1, f"{q}/norm1") + _ln(n2, f"{q}/norm2")
-        rules += _dense(p + "mlp.fc1", f"{q}/mlp/fc1") + _dense(p + "mlp.fc2", f"{q}/mlp/fc2")
-    jm = f"{j}/vision/mlp1"
-    rules += _ln(p_ln, f"{jm}/norm") + _dense(p_fc1, f"{jm}/fc1") + _dense(p_fc2, f"{jm}/fc2")
-    rules.append(Rule((lm + "embed_tokens.weight",), (f"{j}/embed_tokens/embedding",), IDENT))
-    for i in range(lc.num_layers):
-        p, q = f"{lm}layers.{i}.", f"{j}/language_model/layers_{i}"
-        for n, nh in (("q", lc.num_heads), ("k", lc.num_kv_heads), ("v", lc.num_kv_heads)):
-            rules += [
-                Rule(
-                    (f"{p}self_attn.{n}_proj.weight",),
-                    (f"{q}/self_attn/{n}_proj/kernel",),
-                    heads_in(nh),
-                ),
-                Rule(
-                    (f"{p}self_attn.{n}_proj.bias",),
-                    (f"{q}/self_attn/{n}_proj/bias",),
-                    heads_bias(nh),
-                ),
-            ]
-        rules.append(
-            Rule(
-                (f"{p}self_attn.o_proj.weight",),
-                (f"{q}/self_attn/o_proj/kernel",),
-                heads_out(lc.num_heads),
-            )
-        )
-        for n in ("gate_proj", "up_proj", "down_proj"):
-            rules += _dense(f"{p}mlp.{n}", f"{q}/mlp/{n}", bias=False)
-        rules += _ln(p + "input_layernorm", f"{q}/input_layernorm", scale_only=True)
-        rules += _ln(
-            p + "post_attention_layernorm", f"{q}/post_attention_layernorm", scale_only=True
-        )
-    rules += _ln(lm + "norm", f"{j}/language_model/norm", scale_only=True)
-    return rules
-
-
-def idem_rules(
-    cfg, tprefix: str, jprefix: str = "params/idem", pos_transform: Transform | None = None
-) -> list[Rule]:
-    """DA3 DinoV2 backbone under e.g. 'model.backbone.pretrained.'."""
-    t, j, h = tprefix, jprefix, cfg.num_heads
-    rules = [
-        Rule((t + "patch_embed.proj.weight",), (f"{j}/patch_embed/kernel",), CONV),
-        Rule((t + "patch_embed.proj.bias",), (f"{j}/patch_embed/bias",), IDENT),
-        Rule((t + "cls_token",), (f"{j}/cls_token",), IDENT),
-        Rule(
-            (t + "pos_embed",),
-            (f"{j}/pos_embed",),
-            pos_transform or PosEmbed(cfg.grid).transform(src_grid=cfg.pos_grid),
-        ),
-    ]
-    rules += _ln(t + "norm", f"{j}/norm")
-    if cfg.alt_start != -1:
-        rules.append(Rule((t + "camera_token",), (f"{j}/camera_token",), IDENT))
-    for i in range(cfg.depth):
-        p, q = f"{t}blocks.{i}.", f"{j}/blocks_{i}"
-        rules += [
-            Rule(
-                (p + "attn.qkv.weight",), tuple(f"{q}/attn/{n}/kernel" for n in "qkv"), fused_qkv(h)
-            ),
-            Rule(
-                (p + "attn.qkv.bias",),
-                tuple(f"{q}/attn/{n}/bias" for n in "qkv"),
-                fused_qkv_bias(h),
-            ),
-            Rule((p + "attn.proj.weight",), (f"{q}/attn/proj/kernel",), heads_out(h)),
-            Rule((p + "attn.proj.bias",), (f"{q}/attn/proj/bias",), IDENT),
-            Rule((p + "ls1.gamma",), (f"{q}/ls1",), IDENT),
-            Rule((p + "ls2.gamma",), (f"{q}/ls2",), IDENT),
-        ]
-        if cfg.has_qk_norm(i):
-            rules += _ln(p + "attn.q_norm", f"{q}/attn/q_norm") + _ln(
-                p + "attn.k_norm", f"{q}/attn/k_norm"
-            )
-        rules += _ln(p + "norm1", f"{q}/norm1") + _ln(p + "norm2", f"{q}/norm2")
-        rules += _dense(p + "mlp.fc1", f"{q}/mlp/fc1") + _dense(p + "mlp.fc2", f"{q}/mlp/fc2")
-    return rules
-
-
-def sem_rules(tprefix: str, jprefix: str = "params/sem") -> list[Rule]:
-    t, j = tprefix, jprefix
-    return (
-        _dense(t + "proj", f"{j}/proj")
-        + _ln(t + "norm", f"{j}/norm")
-        + _dense(t + "proj_c.0", f"{j}/proj_c")
-    )
-
-
-def head_rules(cfg, tprefix: str, jprefix: str = "action_head") -> list[Rule]:
-    """Flow-matching head (params and the two `pe` buffers)."""
-    t, pj, bj = tprefix, f"params/{jprefix}", f"buffers/{jprefix}"
-
-    def cat(tp, jp):
-        if cfg.num_categories == 1:
-            return _dense(tp + ".linear", jp + "/linear")
-        return [
-            Rule((tp + ".weight",), (jp + "/weight",), IDENT),
-            Rule((tp + ".bias",), (jp + "/bias",), IDENT),
-        ]
-
-    rules = [
-        Rule((t + "time_pos_enc.pe",), (f"{bj}/time_pos_enc/pe",), SQUEEZE0),
-        Rule(
-            (t + "action_encoder.pos_encoding.pe",),
-            (f"{bj}/action_encoder/pos_encoding/pe",),
-            SQUEEZE0,
-        ),
-    ]
-    for i in range(cfg.num_layers):
-        p, q = f"{t}transformer_blocks.{i}.", f"{pj}/transformer_blocks_{i}"
-        rules += [
-            Rule(
-                (p + "attn.in_proj_weight",),
-                tuple(f"{q}/{n}/kernel" for n in "qkv"),
-                fused_qkv(cfg.num_heads),
-            ),
-            Rule(
-                (p + "attn.in_proj_bias",),
-                tuple(f"{q}/{n}/bias" for n in "qkv"),
-                fused_qkv_bias(cfg.num_heads),
-            ),
-            Rule(
-                (p + "attn.out_proj.weight",), (f"{q}/out_proj/kernel",), heads_out(cfg.num_heads)
-            ),
-            Rule((p + "attn.out_proj.bias",), (f"{q}/out_proj/bias",), IDENT),
-        ]
-        rules += _ln(p + "norm1", f"{q}/norm1") + _ln(p + "norm2", f"{q}/norm2")
-        rules += _dense(p + "ff.0", f"{q}/ff_0") + _dense(p + "ff.2", f"{q}/ff_2")
-    rules += _ln(t + "norm_out", f"{pj}/norm_out") + _dense(
-        t + "seq_pool_proj", f"{pj}/seq_pool_proj"
-    )
-    for m in ("mlp_head", "state_encoder"):
-        for fc in ("fc1", "fc2"):
-            rules += cat(f"{t}{m}.{fc}", f"{pj}/{m}/{fc}")
-    for w in ("W1", "W2", "W3"):
-        rules += cat(f"{t}action_encoder.{w}", f"{pj}/action_encoder/{w}")
-    return rules
-
 
 # ------------------------------------------------------------------------------------ formats
 
@@ -910,12 +556,7 @@ def _fresh_init(cfg, paths: Sequence[str], seed: int, dtype) -> dict[str, np.nda
     for mod in sorted({p.split("/")[1] for p in paths}):
         want = tuple(p for p in paths if p.split("/")[1] == mod)
         ucfg = unrolled(cfg)
-        sub = {
-            "vlm": ucfg.backbone,
-            "idem": ucfg.idem,
-            "sem": ucfg.sem,
-            "action_head": ucfg.expert,
-        }.get(mod)
+        sub = UNITS[mod].config(ucfg) if mod in UNITS else None
         fn, args = _module_init(ucfg if sub is None else _Key(ucfg, sub), mod, want)
         res = fn(jax.random.key(seed), *args)
         out.update({p: np.asarray(v if dtype is None else v.astype(dtype)) for p, v in res.items()})
@@ -940,41 +581,9 @@ def _module_init(key, mod: str, want: tuple[str, ...]):
     """(jitted init of one EvoDepth submodule returning the `want` leaves, its dummy inputs)."""
     ucfg = key.cfg if isinstance(key, _Key) else key
 
-    b, e, ic = ucfg.backbone, ucfg.expert, ucfg.idem
-    s, tpi = b.vision.image_size, b.vision.tokens_per_image
-    ids = np.zeros((1, tpi + 4), np.int32)
-    ids[0, 1 : 1 + tpi] = b.img_context_id
-    calls = {
-        "vlm": (
-            lambda m, *a: m.vlm(*a),
-            (
-                np.zeros((1, 1, s, s, 3), np.float32),
-                ids,
-                np.ones(ids.shape, bool),
-                np.ones((1, 1), bool),
-            ),
-        ),
-        "idem": (
-            lambda m, x: m.idem(x),
-            (np.zeros((1, 1, ic.image_size, ic.image_size, 3), np.float32),),
-        ),
-        "sem": (
-            lambda m, z, mask: m.sem(z, mask),
-            (np.zeros((1, 1, 4, ucfg.sem.in_dim), np.float32), np.ones((1, 1), bool)),
-        ),
-        "action_head": (
-            lambda m, *a: m.action_head(*a),
-            (
-                np.zeros((1, 2, e.embed_dim), np.float32),
-                np.zeros((1, e.state_dim), np.float32),
-                np.zeros((1, e.horizon, e.per_action_dim), np.float32),
-                np.full((1,), 0.5, np.float32),
-            ),
-        ),
-    }
-    if mod not in calls:
-        raise ValueError(f"cannot initialise {mod!r}: expected one of {sorted(calls)}")
-    fn, args = calls[mod]
+    if mod not in UNITS:
+        raise ValueError(f"cannot initialise {mod!r}: expected one of {sorted(UNITS)}")
+    fn, args = UNITS[mod].init(ucfg)
     model = EvoDepth(ucfg)
 
     def init(key, *a):

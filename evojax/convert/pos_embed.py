@@ -2,7 +2,7 @@
 
 Depth-Anything-3 resizes its (1, 1 + M², D) `pos_embed` at every forward
 (`interpolate_pos_encoding`); evojax does it once, at conversion, to the grid in use
-(`formats.py`'s 'da3' rules).
+(the 'idem' rules, `rules/idem.py`).
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """PyTorch checkpoints <-> evojax checkpoint directories (`evojax.checkpoint.Checkpoint`).
 
 `convert(SOURCES, DST)` reads reference / lerobot / InternVL / DA3 weights (`formats`: one rule
-table per layout) and writes an evojax checkpoint with the extras an exact export needs;
-`export(SRC, DST, naming=...)` writes one back in a PyTorch layout.
+table per layout, built from the per-module `rules`) and writes an evojax checkpoint with the extras
+an exact export needs; `export(SRC, DST, naming=...)` writes one back in a PyTorch layout.
 """
 
 from __future__ import annotations

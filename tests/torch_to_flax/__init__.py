@@ -1,2 +1,2 @@
 """Hand-written PyTorch state dict -> evojax param mappings, independent of the rule tables of
-`evojax.convert.formats` (test oracles: the tests check that the two agree)."""
+`evojax.convert.rules` (test oracles: the tests check that the two agree)."""

@@ -3,7 +3,7 @@
 Keys under a prefix such as `model.backbone.pretrained.` (DA3 hub weights) or the Evo-Depth
 checkpoint's DA3 prefix. The checkpoint's `pos_embed` (1, 1 + M², D) is interpolated once, here, to
 the grid in use, exactly as DA3's `interpolate_pos_encoding` does at every forward. An independent
-hand-written mapping the tests compare with `evojax.convert.formats`' rule table.
+hand-written mapping the tests compare with `evojax.convert.rules.idem`'s rules.
 """
 
 from __future__ import annotations
