@@ -507,6 +507,23 @@ def test_strict_errors_listed_in_one_message(dirs, models, tmp_path):
         )
 
 
+def test_registered_rules_cover_every_module():
+    """`rules.UNITS` holds one rule builder per top-level module of the param tree, and each
+    naming's table fills exactly the modules it names, all registered."""
+    from evojax.convert import rules
+    from evojax.params import evojax_shapes
+
+    assert set(rules.UNITS) == {p.split("/")[1] for p in evojax_shapes(cf.tiny_cfg())}
+    for use_depth in (True, False):
+        cfg = cf.tiny_cfg(use_depth)
+        for naming in F.NAMINGS:
+            if naming == "lerobot" and use_depth:
+                continue
+            nm = F.name_map(naming, cfg)
+            assert set(nm.modules) <= set(rules.UNITS), naming
+            assert {p.split("/")[1] for r in nm.rules for p in r.jax} == set(nm.modules), naming
+
+
 def test_bad_inputs_raise(dirs, tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="no mp_rank_00_model_states.pt"):
         F.detect(str(tmp_path))
