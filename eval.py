@@ -31,8 +31,8 @@ from evojax.xla_flags import use_cpu_mjx_flags
 use_cpu_mjx_flags()  # before jax is imported
 
 from evojax import distributed  # noqa: E402
-from evojax.models.evo_depth import DEPTH_ABLATIONS  # noqa: E402
-from evojax.policy_bundle import add_policy_args  # noqa: E402
+from evojax.models.evo_depth import DEPTH_ABLATIONS, EvoDepth  # noqa: E402
+from evojax.policy_bundle import add_policy_args, load_policy  # noqa: E402
 
 
 def parse(argv=None):
@@ -145,14 +145,14 @@ def parse(argv=None):
 @functools.lru_cache(maxsize=1)
 def _load_model(checkpoint: str, attention: str, seq_len: int | None):
     """The checkpoint read once per run (every task/variant reuses it) -> its PolicyBundle."""
-    from evojax.policy_bundle import load_policy
-
     return load_policy(checkpoint, attention=attention, seq_len=seq_len)
 
 
 def _model_policy(args, env):
+    # lazy (as every mjx_rollout/envs import here): importing evojax.envs initializes the JAX
+    # backend (before distributed.initialize otherwise) and imports mujoco (which reads MUJOCO_GL
+    # at import, set by the metaworld/libero suites)
     from evojax.evaluation.mjx_rollout import evojax_policy
-    from evojax.models.evo_depth import EvoDepth
 
     bundle = _load_model(args.checkpoint, args.attention, args.seq_len)
     cfg = bundle.config
@@ -243,7 +243,7 @@ def _process_envs(args, num_envs: int):
     together (all processes' devices), else (None, None); ValueError when they cannot be split."""
     import jax
 
-    from evojax.evaluation.mjx_rollout import env_mesh
+    from evojax.evaluation.mjx_rollout import env_mesh  # lazy: backend init, see _model_policy
 
     if jax.process_count() == 1:
         return None, None
@@ -265,9 +265,9 @@ def run_mjx(args) -> dict:
     import jax
     import numpy as np
 
-    from evojax import envs
-    from evojax.evaluation.mjx_eval import describe_row, run_episodes, task_row
-    from evojax.evaluation.mjx_rollout import (
+    from evojax import envs  # lazy: backend init, see _model_policy
+    from evojax.evaluation.mjx_eval import describe_row, run_episodes, task_row  # lazy: as envs
+    from evojax.evaluation.mjx_rollout import (  # lazy: as envs
         expert_chunk_policy,
         expert_policy,
         make_rollout,
@@ -411,11 +411,11 @@ def main(argv=None):
     pre.add_argument("--suite", default="mjx", choices=["mjx", "metaworld", "libero"])
     known, rest = pre.parse_known_args(argv)
     if known.suite == "metaworld":  # parallel episodes against one batching server
-        from evojax.evaluation import metaworld_eval
+        from evojax.evaluation import metaworld_eval  # lazy: this suite's cv2 and websockets
 
         return metaworld_eval.main(rest)
     if known.suite != "mjx":  # the real benchmarks run through the serving issue's clients
-        from evojax.evaluation import libero_client
+        from evojax.evaluation import libero_client  # lazy: this suite's cv2 (optional)
 
         return libero_client.main(rest)
     args = parse(argv)

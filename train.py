@@ -16,6 +16,13 @@ use_cpu_mjx_flags()  # before jax is imported
 from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
+from evojax.distributed import (  # noqa: E402
+    DistributedInitError,
+    initialize_from_config,
+    is_primary,
+)
+from evojax.training.config_check import command_line_problems, config_problems  # noqa: E402
+
 _HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -67,8 +74,6 @@ def _parse_flags(argv):
     try:
         return flags.FLAGS(argv)
     except (flags.Error, AttributeError, KeyError, ValueError, TypeError, OSError) as err:
-        from evojax.training.config_check import command_line_problems
-
         config = _default_config(argv)
         problems = command_line_problems(config, argv) if config is not None else []
         _exit_invalid(problems or [str(err)])
@@ -79,6 +84,8 @@ def main(_):
 
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every file operation at INFO
     if "pretrain" in _CONFIG.value:  # configs/pretrain_*.py: a tower on the simulator's truth
+        # lazy: importing evojax.envs initializes the JAX backend, which a training run must not
+        # do before initialize_from_config
         from evojax.training import pretrain
 
         problems = pretrain.pretrain_problems(_CONFIG.value)
@@ -87,18 +94,15 @@ def main(_):
         summary = pretrain.run(_CONFIG.value)
         print(f"done: {summary['steps']} steps, final loss {summary['final_loss']:#.4g}")
         return
-    from evojax.training.config_check import config_problems
-
     problems = config_problems(_CONFIG.value)
     if problems:
         _exit_invalid(problems)
-    from evojax.distributed import DistributedInitError, initialize_from_config, is_primary
-
     try:
         # multi-host: one process per host, from the launcher's env
         initialize_from_config(_CONFIG.value)
     except DistributedInitError as e:
         sys.exit(f"distributed: {e}")
+    # lazy: its import initializes the JAX backend (evojax.envs), so after initialize_from_config
     from evojax.training.trainer import Trainer
 
     try:

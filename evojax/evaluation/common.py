@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from evojax.serving.policy import add_pad_state_arg
+from evojax.serving.policy import Policy, ServingOptions, add_pad_state_arg
 
 RequestPolicy = Callable[[dict], np.ndarray]  # reference request dict -> (H, D) actions
 
@@ -21,11 +21,11 @@ def connect_policy(
     if (server is None) == (checkpoint is None):
         raise ValueError("give exactly one of server (ws://...) or checkpoint (in-process)")
     if server is not None:
+        # lazy: websockets (absent on the GPU image); demo generation imports this module too
         from evojax.serving.client import ReferenceClient
 
         return ReferenceClient(server)
-    from evojax.serving.client import InProcessReference
-    from evojax.serving.policy import Policy, ServingOptions
+    from evojax.serving.client import InProcessReference  # lazy: websockets, as above
 
     return InProcessReference(
         Policy.from_checkpoint(checkpoint, ServingOptions.from_env(**options))

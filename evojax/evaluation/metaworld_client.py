@@ -29,7 +29,9 @@ import time
 import cv2
 import numpy as np
 
+from evojax.data import normalize as nz
 from evojax.evaluation.common import progress, save_video
+from evojax.evaluation.metaworld_compat import fix_mocap_weld_reset
 
 IMAGE_SIZE = 448
 CAMERA = "corner2"
@@ -114,8 +116,8 @@ def checkpoint_state_width(checkpoint: str, embodiment: str | None = None) -> in
     """How many state values `checkpoint`'s norm stats normalize (what its demonstrations
     recorded), for `embodiment` (None: the only one, as the server picks); None without norm
     stats."""
+    # lazy: evojax.checkpoint imports jax and orbax; the Meta-World worker processes stay jax-free
     from evojax.checkpoint import load_norm_stats
-    from evojax.data import normalize as nz
 
     stats = load_norm_stats(checkpoint)
     if stats is None:
@@ -410,8 +412,6 @@ class MetaWorldTaskEnvs:
         return self._variations[key]
 
     def __call__(self, task: str, episode: int):
-        from evojax.evaluation.metaworld_compat import fix_mocap_weld_reset
-
         fix_mocap_weld_reset()
         name = full_task_name(task)
         bench = self._benchmark(name, episode)

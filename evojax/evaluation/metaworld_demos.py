@@ -45,6 +45,10 @@ from pathlib import Path
 
 import numpy as np
 
+from evojax.data.dataset_config import load_config
+from evojax.data.normalize import save_norm_stats
+from evojax.data.stats import compute_norm_stats
+from evojax.data.write_lerobot import write_lerobot_v30
 from evojax.evaluation import metaworld_client as mw
 
 EMBODIMENT = "metaworld"
@@ -303,11 +307,6 @@ def generate(
     `metaworld_client.STATE_NAMES[state_layout]`), OUT/dataset.yaml and OUT/norm_stats.json ->
     collect()'s counts."""
     import yaml
-
-    from evojax.data.dataset_config import load_config
-    from evojax.data.normalize import save_norm_stats
-    from evojax.data.stats import compute_norm_stats
-    from evojax.data.write_lerobot import write_lerobot_v30
 
     if image_storage not in ("video", "parquet"):
         raise ValueError(f"image_storage must be 'video' or 'parquet', got {image_storage!r}")

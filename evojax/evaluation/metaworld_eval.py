@@ -31,15 +31,17 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
 from evojax.cli import add_execute_steps_arg, name_list
 from evojax.evaluation import metaworld_client as mw
+from evojax.evaluation import metaworld_demos
 from evojax.evaluation.common import client_parser, parse_client_args, save_video, write_json
+from evojax.serving.client import ReferenceClient
+from evojax.serving.policy import Policy, ServingOptions
+from evojax.serving.server import PolicyServer
 
 _WORKER: dict = {}  # per worker process: envs, client
 
 
 def _init_worker(url: str, seed: int, render_size: int, settings: mw.RenderSettings | None = None):
     import atexit
-
-    from evojax.serving.client import ReferenceClient
 
     _WORKER["envs"] = mw.MetaWorldTaskEnvs(seed=seed, size=render_size, settings=settings)
     _WORKER["client"] = client = ReferenceClient(url)
@@ -176,6 +178,8 @@ def evaluate_parallel(
 
 
 def task_row(task: str, records) -> dict:
+    # lazy: mjx_rollout imports jax and initializes its backend (evojax.envs); the worker processes
+    # import this module and stay jax-free
     from evojax.evaluation.mjx_rollout import wilson_interval
 
     s, n = sum(bool(r["success"]) for r in records), len(records)
@@ -209,12 +213,10 @@ def format_table(result: dict) -> str:
 def parse_tasks(spec) -> list[str]:
     """'mt10' | 'mt50' (or 'all') | a difficulty split | comma/space separated names -> base task
     names."""
-    from evojax.evaluation.metaworld_demos import parse_tasks as parse
-
     names = name_list(spec)
     if names == ["all"]:
         names = ["mt50"]
-    return parse(",".join(names))
+    return metaworld_demos.parse_tasks(",".join(names))
 
 
 def _local_server(
@@ -224,9 +226,6 @@ def _local_server(
     image_size: int = mw.IMAGE_SIZE,
     pad_state_before_norm: bool = True,
 ):
-    from evojax.serving.policy import Policy, ServingOptions
-    from evojax.serving.server import PolicyServer
-
     sizes = tuple(sorted({1, *(2**k for k in range(1, 8) if 2**k <= workers), max(1, workers)}))
     options = ServingOptions.from_env(
         batch_sizes=sizes, image_size=image_size, pad_state_before_norm=pad_state_before_norm

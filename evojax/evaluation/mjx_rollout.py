@@ -24,7 +24,10 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from evojax.data.normalize import ACTION, STATE, normalize, select_embodiment, unnormalize
 from evojax.envs import stages
+from evojax.envs.warp_render import warp_renderer
+from evojax.models import evo_depth as ed
 
 Policy = Callable[[Any, dict, Any, Any, jax.Array], tuple[jax.Array, Any]]
 
@@ -61,8 +64,6 @@ def batched_observe(
     needs warp-lang, see evojax.envs.warp_render). What the rollout calls once per chunk; not jitted
     (jit it to time rendering alone)."""
     if renderer == "warp":
-        from evojax.envs.warp_render import warp_renderer
-
         return warp_renderer(env, num_envs).observe
     if renderer != "jax":
         raise ValueError(f"renderer must be 'jax' or 'warp', got {renderer!r}")
@@ -368,9 +369,6 @@ def evojax_policy(
     `policy.model_inputs(obs)` is the model's observation dict, `policy.env_actions(chunk)` the
     env actions of a normalized chunk: the two ends of the policy, shared with tests that replay
     demonstrations through them."""
-    from evojax.data.normalize import ACTION, STATE, normalize, select_embodiment, unnormalize
-    from evojax.models import evo_depth as ed
-
     cfg = model.cfg
     e = cfg.expert
     ds, da = env.state_dim, env.action_dim

@@ -16,10 +16,11 @@ import contextlib
 import logging
 import os
 
-from evojax.policy_bundle import add_policy_args
+from evojax.policy_bundle import add_policy_args, tokenizer_from_reference
 from evojax.serving import protocols as P
 from evojax.serving import server as S
-from evojax.serving.policy import add_pad_state_arg
+from evojax.serving.policy import Policy, ServingOptions, add_pad_state_arg
+from evojax.serving.server import PolicyServer
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -159,8 +160,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def options_from_args(args):
-    from evojax.serving.policy import ServingOptions
-
     swap = args.swap_rb if args.swap_rb is not None else args.protocol == "reference"
     kw = dict(
         image_size=args.image_size,
@@ -204,10 +203,6 @@ def main(argv=None):
         level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s"
     )
     log = logging.getLogger("evojax.serving")
-    from evojax.policy_bundle import tokenizer_from_reference
-    from evojax.serving.policy import Policy
-    from evojax.serving.server import PolicyServer
-
     opts = options_from_args(args)
     tok = tokenizer_from_reference(args.tokenizer) if args.tokenizer else None
     log.info("loading %s", args.checkpoint)

@@ -158,8 +158,10 @@ class Policy:
         import jax.numpy as jnp
         from flax.core import meta
 
+        # lazy (as every model/checkpoint import of this module): jax and flax; the evaluation
+        # clients import this module (add_pad_state_arg) and stay jax-free
         from evojax.models import evo_depth as ed
-        from evojax.models import flow_matching
+        from evojax.models import flow_matching  # lazy: as evo_depth
 
         self.cfg = cfg = bundle.config
         self.options = dataclasses.replace(options or ServingOptions(), seq_len=bundle.seq_len)
@@ -223,7 +225,7 @@ class Policy:
         """The checkpoint DIR `path` read by `load_policy` with `options.attention` and
         `options.seq_len` (None: the length the weights were trained with); `tokenizer` default:
         the one its tokenizer.json names."""
-        from evojax.policy_bundle import load_policy
+        from evojax.policy_bundle import load_policy  # lazy: jax and orbax, see __init__
 
         options = options or ServingOptions()
         bundle = load_policy(
@@ -435,7 +437,7 @@ class Policy:
 
     def metadata(self) -> dict:
         """What the msgpack protocol sends on connect."""
-        from evojax.checkpoint import config_to_dict
+        from evojax.checkpoint import config_to_dict  # lazy: jax and orbax, see __init__
 
         o = self.options
         return {

@@ -7,11 +7,13 @@ import functools
 
 import numpy as np
 
+from evojax.checkpoint import Checkpoint
+from evojax.models import evo_depth as ed
+from evojax.models.evo_depth import EvoDepthConfig
+
 
 def serving_tiny_config(horizon: int = 50, action_dim: int = 24, state_dim: int = 24):
     """The tiny preset with the reference's served shapes (H=50, D=24, state 24) by default."""
-    from evojax.models.evo_depth import EvoDepthConfig
-
     cfg = EvoDepthConfig.tiny()
     return dataclasses.replace(
         cfg,
@@ -37,8 +39,6 @@ def random_variables(
     import jax
     import jax.numpy as jnp
     from flax.core import meta
-
-    from evojax.models import evo_depth as ed
 
     abstract = jax.eval_shape(
         lambda k: meta.unbox(ed.init_variables(cfg, k, 1, views, seq_len=seq_len)),
@@ -99,8 +99,6 @@ def example_norm_stats(
 def write_random_checkpoint(path: str, cfg=None, seed: int = 0, **fields) -> str:
     """An evojax checkpoint dir of random weights: `fields` as `evojax.checkpoint.Checkpoint`'s
     (norm_stats default: `example_norm_stats()`; tokenizer: the offline-built default)."""
-    from evojax.checkpoint import Checkpoint
-
     cfg = cfg or serving_tiny_config()
     fields.setdefault("norm_stats", example_norm_stats())
     return Checkpoint(cfg, random_variables(cfg, seed), **fields).save(path, overwrite=True)

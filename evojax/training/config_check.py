@@ -16,7 +16,9 @@ from typing import Any
 from evojax.data.augment import augment_params
 from evojax.distributed import DISTRIBUTED_MODES
 from evojax.models.settings import is_int, is_real
+from evojax.training.freeze import STAGE_TABLES
 from evojax.training.model_config import COMPUTE_DTYPES, model_settings
+from evojax.training.towers import TOWERS
 
 DATA_SOURCES = ("synthetic", "lerobot")
 
@@ -93,8 +95,6 @@ def renamed_key_problem(path: str, flag: str = "config") -> str | None:
 
 def config_problems(config) -> list[str]:
     """Every problem of `config` (a ConfigDict of configs/common.py), one line each."""
-    from evojax.training.freeze import STAGE_TABLES
-
     ck = _Checker(config)
     for old in RENAMED_KEYS:  # a config file written for the old layout
         if ck.get(old) is not None:
@@ -193,8 +193,6 @@ def _augment_problems(ck: _Checker) -> None:
 def _init_towers_problems(ck: _Checker) -> None:
     """config.init_towers: tower names of `evojax.training.towers.TOWERS`, each a checkpoint path
     (a string; '' keeps the init)."""
-    from evojax.training.towers import TOWERS
-
     section = ck.get("init_towers")
     if section is None:
         return

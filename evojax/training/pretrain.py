@@ -36,7 +36,7 @@ import optax
 from flax.core import meta
 from flax.traverse_util import flatten_dict, unflatten_dict
 
-from evojax import checkpoint
+from evojax import checkpoint, envs
 from evojax.cli import name_list
 from evojax.envs import pretrain_scenes as ps
 from evojax.models.evo_depth import init_variables
@@ -84,8 +84,6 @@ def pretrain_problems(config) -> list[str]:
 
 def scene_envs(pre, image_size: int) -> list:
     """The (task, variant) envs of the pool, rendering at image_size."""
-    from evojax import envs
-
     tasks = list(envs.TASKS) if pre.tasks == "all" else name_list(str(pre.tasks))
     unknown = [t for t in tasks if t not in envs.TASKS]
     if unknown:

@@ -24,6 +24,8 @@ from typing import Any
 
 import jax
 
+from evojax.params import reading
+
 
 @dataclasses.dataclass(frozen=True)
 class Tower:
@@ -81,8 +83,6 @@ def _subtree(tree, path: tuple[str, ...]):
 def _stored_params(params_dir: str) -> Mapping:
     import orbax.checkpoint as ocp
 
-    from evojax.params import reading
-
     with reading(params_dir), ocp.StandardCheckpointer() as ck:
         stored = ck.metadata(params_dir)
     stored = getattr(stored, "item_metadata", stored)
@@ -94,7 +94,7 @@ def _stored_params(params_dir: str) -> Mapping:
 def _config_hint(name: str, directory: str, model_cfg) -> list[str]:
     """Lines naming the tower-config fields where the checkpoint's model_config.json differs from
     this run's (empty when it is absent, unreadable or the same)."""
-    from evojax import checkpoint
+    from evojax import checkpoint  # lazy: orbax, kept out of the config check (module docstring)
 
     if model_cfg is None:
         return []
@@ -120,7 +120,7 @@ def tower_problems(name: str, directory: str, params, model_cfg=None, stored=Non
     paths missing, unexpected or of another shape under the tower's prefix. `params`: the run's
     params (arrays or ShapeDtypeStructs); `stored`: the checkpoint's params metadata, if read
     already."""
-    from evojax import checkpoint
+    from evojax import checkpoint  # lazy: orbax, kept out of the config check (module docstring)
 
     tower = TOWERS[name]
     params_dir = os.path.join(directory, checkpoint.PARAMS)
@@ -155,7 +155,7 @@ def tower_problems(name: str, directory: str, params, model_cfg=None, stored=Non
 def check_towers(spec, params, model_cfg=None) -> dict[str, str]:
     """{tower: checkpoint directory} of `config.init_towers`, every source checked against `params`
     (the run's params or their shapes) first; ValueError naming each tower's problems."""
-    from evojax import checkpoint
+    from evojax import checkpoint  # lazy: orbax, kept out of the config check (module docstring)
 
     sources, problems, stored = {}, [], {}
     for name, path in requested(spec).items():
@@ -206,8 +206,7 @@ def restore_towers(sources: Mapping[str, str], params) -> dict:
     of the tower's leaves in `params`."""
     import orbax.checkpoint as ocp
 
-    from evojax import checkpoint
-    from evojax.params import reading
+    from evojax import checkpoint  # lazy: orbax, kept out of the config check (module docstring)
 
     for name, directory in sources.items():
         path = TOWERS[name].path

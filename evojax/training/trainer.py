@@ -18,6 +18,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from evojax import checkpoint, distributed, envs
 from evojax.cli import name_list
 from evojax.data.augment import augment_config, augment_images
+from evojax.data.loader import make_training_loader
 from evojax.data.prompt import PromptBuilder
 from evojax.evaluation import mjx_eval
 from evojax.evaluation.mjx_rollout import evojax_policy, make_rollout
@@ -69,8 +70,6 @@ def make_source(config, model_cfg):
             seed=config.seed,
         )
     if d.source == "lerobot":
-        from evojax.data.loader import make_training_loader  # the data issue's loader
-
         return make_training_loader(config, model_cfg)
     raise ValueError(f"data.source must be 'synthetic' or 'lerobot', got {d.source!r}")
 
