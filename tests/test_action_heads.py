@@ -90,9 +90,10 @@ class PooledHead(nn.Module):
 
 
 @pytest.fixture
-def pooled_head(monkeypatch):
-    monkeypatch.setitem(heads.ACTION_HEADS, "pooled", PooledHeadConfig)
-    return "pooled"
+def pooled_head():
+    heads.register_action_head("pooled")(PooledHeadConfig)
+    yield "pooled"
+    del heads.ACTION_HEADS["pooled"]  # registered for this test only
 
 
 def test_the_default_head_is_the_action_expert():
@@ -106,6 +107,26 @@ def test_the_default_head_is_the_action_expert():
     section.action_head = "diffusion"
     with pytest.raises(ValueError, match=r"config.model.action_head must be one of \('action_"):
         build_model_config(section)
+
+
+def test_heads_register_on_import():
+    """Importing the interface alone fills the registry (evojax/models/__init__.py imports the head
+    modules); a name is registered once."""
+    import subprocess
+
+    code = (
+        "from evojax.models.action_head import ACTION_HEADS, action_head_config_class\n"
+        "print(sorted(ACTION_HEADS), action_head_config_class('action_expert').__name__)\n"
+    )
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": ROOT}
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert p.stdout.split() == ["['action_expert']", "ActionExpertConfig"]
+    with pytest.raises(ValueError, match="action head 'action_expert' is registered twice"):
+        heads.register_action_head("action_expert")(PooledHeadConfig)
+    assert heads.action_head_names() == ("action_expert",)
+    with pytest.raises(ValueError, match=r"head 'pooled' is not one of \('action_expert',\)"):
+        heads.action_head_config_class("pooled")
 
 
 def test_a_head_named_in_the_config_trains_a_step_and_round_trips(pooled_head, tmp_path):

@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evojax.models.action_head import head_setting
+from evojax.models.action_head import head_setting, register_action_head
 from evojax.models.layers import (
     Dense,
     LayerNorm,
@@ -64,6 +64,7 @@ from evojax.models.stack import RematPolicy, remat_setting
 CategoryInit = Literal["xavier", "randn"]
 
 
+@register_action_head("action_expert")
 @dataclasses.dataclass(frozen=True)
 class ActionExpertConfig:
     embed_dim: int = 896

@@ -15,27 +15,45 @@ E = config.embed_dim, H = config.horizon and D = config.per_action_dim:
 
 The heads are `ACTION_HEADS` (name -> its config class), chosen by `config.model.action_head`
 (`EvoDepthConfig.action_head`); the default, 'action_expert', is `ActionExpert` (`action_expert.py`,
-the Evo-1 cross-attention flow-matching head). Another head is a new file with a config dataclass
-(the fields of `ActionHeadConfig`, with `head_setting` defaults for those the training config sets,
-plus `build()`) and its module, and one entry here. A head other than the preset's own is built as
+the Evo-1 cross-attention flow-matching head). A head registers itself when its module is imported:
+`@register_action_head(name)` on its config class; `evojax/models/__init__.py` imports every head
+module, so importing any of `evojax.models` fills the registry. Another head is a new file with a
+config dataclass (the fields of `ActionHeadConfig`, with `head_setting` defaults for those the
+training config sets, plus `build()`) decorated so, and its module, and one import line in
+`evojax/models/__init__.py`. A head other than the preset's own is built as
 `Config(embed_dim=E, dtype=..., param_dtype=...)` (its other sizes are its defaults) and then takes
 the `config.model` settings its fields declare (`evojax.models.settings`).
 """
 
 from __future__ import annotations
 
-import importlib
+from collections.abc import Callable
 from typing import Any, Protocol
 
 import jax
 
 from evojax.models.settings import BOOL, POSITIVE_INT, setting
 
-# name -> the head's config class, or "module:Class" (imported when the head is used)
-ACTION_HEADS: dict[str, type | str] = {
-    "action_expert": "evojax.models.action_expert:ActionExpertConfig",
-}
+# name -> the head's config class, filled by `register_action_head` as the head modules are imported
+ACTION_HEADS: dict[str, type] = {}
 DEFAULT_ACTION_HEAD = "action_expert"
+
+
+def register_action_head(name: str) -> Callable[[type], type]:
+    """Class decorator: registers a head's config class as `name` (ValueError when another class
+    holds the name already); returns the class unchanged."""
+
+    def register(cls: type) -> type:
+        held = ACTION_HEADS.get(name)
+        if held is not None and held is not cls:
+            raise ValueError(
+                f"action head {name!r} is registered twice "
+                f"({held.__qualname__}, {cls.__qualname__})"
+            )
+        ACTION_HEADS[name] = cls
+        return cls
+
+    return register
 
 
 def action_head_names() -> tuple[str, ...]:
@@ -46,11 +64,7 @@ def action_head_config_class(name: str) -> type:
     """The config class of the head registered as `name` (ValueError naming the choices)."""
     if name not in ACTION_HEADS:
         raise ValueError(f"action head {name!r} is not one of {action_head_names()}")
-    target = ACTION_HEADS[name]
-    if isinstance(target, str):
-        module, _, attr = target.partition(":")
-        target = getattr(importlib.import_module(module), attr)
-    return target
+    return ACTION_HEADS[name]
 
 
 _HEAD_SETTINGS = {

@@ -17,7 +17,6 @@ import jax.numpy as jnp
 import ml_collections
 
 from evojax.models.action_head import (
-    ACTION_HEADS,
     DEFAULT_ACTION_HEAD,
     action_head_config_class,
     action_head_names,
@@ -77,7 +76,7 @@ class ModelRecipe:
 def model_settings() -> dict[str, Setting]:
     """Every key of the `model` section -> its setting: the recipe's, then those of the default
     model's config tree and of every registered action head's config."""
-    heads = [action_head_config_class(name) for name in ACTION_HEADS]
+    heads = [action_head_config_class(name) for name in action_head_names()]
     return declared_settings([ModelRecipe, EvoDepthConfig, *heads])
 
 
