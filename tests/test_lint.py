@@ -109,3 +109,23 @@ def test_the_lazy_import_check_sees_what_it_should(tmp_path):
     assert len(_unexplained_lazy_imports(f)) == 1  # nested functions too
     f.write_text("from evojax import envs\n\n\nclass A:\n    import evojax.cli\n")
     assert _unexplained_lazy_imports(f) == []  # module and class bodies are not functions
+
+
+def test_importing_the_trainer_and_the_envs_starts_no_jax_backend():
+    """jax.distributed.initialize must come before any backend starts: a process may import the
+    trainer, eval.py and the envs (whose module constants stay numpy) and then form its group."""
+    code = (
+        "import evojax.envs, evojax.training.trainer, eval\n"
+        "from jax._src import xla_bridge\n"
+        "print(sorted(xla_bridge._backends))\n"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, JAX_PLATFORMS="cpu"),
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.strip().splitlines()[-1] == "[]", r.stdout

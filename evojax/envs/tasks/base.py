@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from evojax.envs import stages as st
 from evojax.envs.control import ACTION_SCALE
@@ -24,7 +25,7 @@ from evojax.envs.scene import HAND_GRASP_DZ, WORKSPACE_HI, WORKSPACE_LO, Fixture
 
 TABLE_COLOR_VARIANT_RGBA = (0.2, 0.45, 0.55, 1)  # the 'table_color' variant's table (teal)
 VARIANTS = ("default", "table_color", "table_texture", "distractors", "shift", "height")
-SHIFT = jnp.array([-0.06, 0.08, 0.0])
+SHIFT = np.array([-0.06, 0.08, 0.0], np.float32)  # numpy: importing starts no JAX backend
 PLATFORM_H = 0.05
 
 ORANGE = (1.0, 0.5, 0.05, 1)
@@ -117,8 +118,8 @@ class Task:
         k4 = jax.random.fold_in(rng, 7)
         lay = self.layout(env, k1)
         if env.variant == "shift":
-            lay["obj_pos"] = {n: p + SHIFT for n, p in lay["obj_pos"].items()}
-            lay["fix_pos"] = {n: p + SHIFT for n, p in lay["fix_pos"].items()}
+            lay["obj_pos"] = {n: p + jnp.asarray(SHIFT) for n, p in lay["obj_pos"].items()}
+            lay["fix_pos"] = {n: p + jnp.asarray(SHIFT) for n, p in lay["fix_pos"].items()}
         if env.variant == "height":
             p = lay["obj_pos"][self.manip]
             lay["fix_pos"]["platform"] = p.at[2].set(0.0)
