@@ -29,10 +29,8 @@ def test_ruff_format_is_clean():
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
 
 
-# where an in-function import of an evojax module needs its reason beside it; evojax/convert/ is
-# left out for now (its lazy imports predate the rule)
+# where an in-function import of an evojax module needs its reason beside it
 LAZY_IMPORT_FILES = ("evojax", "eval.py", "train.py")
-LAZY_IMPORT_EXEMPT = ("evojax/convert/",)
 _DIRECTIVE = re.compile(r"#\s*(noqa\b|type:|pragma\b|fmt:)")
 
 
@@ -79,7 +77,6 @@ def test_evojax_imports_are_at_module_top_or_say_why_not():
     for name in LAZY_IMPORT_FILES:
         p = root / name
         files += sorted(p.rglob("*.py")) if p.is_dir() else [p]
-    files = [f for f in files if not f.relative_to(root).as_posix().startswith(LAZY_IMPORT_EXEMPT)]
     assert len(files) > 50, files  # the walk found the package
     found = [line for f in files for line in _unexplained_lazy_imports(f)]
     assert not found, (

@@ -20,6 +20,8 @@ import json
 import sys
 import time
 
+from evojax.checkpoint import load_config
+from evojax.convert import pytorch as C
 from evojax.convert.formats import NAMINGS
 
 
@@ -93,9 +95,6 @@ def main(argv=None) -> int:
         return 2
     *srcs, dst = args.paths
     t0 = time.time()
-    from evojax.checkpoint import load_config
-    from evojax.convert import pytorch as C
-
     try:
         if args.to:
             if len(srcs) != 1:

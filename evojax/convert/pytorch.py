@@ -14,7 +14,10 @@ import shutil
 
 from evojax import params
 from evojax.checkpoint import Checkpoint
+from evojax.convert import formats as F
+from evojax.convert import reference_config as RC
 from evojax.data.normalize import validate_norm_stats
+from evojax.models.evo_depth import EvoDepthConfig
 
 # -------------------------------------------------------------------------------- PyTorch -> evojax
 
@@ -44,9 +47,6 @@ def convert(
     NaN or inf values fail the conversion unless `allow_non_finite`; dtype outliers are listed in
     report['warnings'].
     """
-    from evojax.convert import formats as F
-    from evojax.convert import reference_config as RC
-    from evojax.models.evo_depth import EvoDepthConfig
 
     if isinstance(sources, str):
         sources = [sources]
@@ -199,9 +199,6 @@ def export(
     unpickling (only for checkpoints you trust). Parameters with NaN or inf values raise
     ConversionError unless `allow_non_finite`.
     """
-    from evojax.convert import formats as F
-    from evojax.convert import reference_config as RC
-
     if naming not in F.NAMINGS:
         raise ValueError(f"unknown target format {naming!r}; expected one of {F.NAMINGS}")
     container = container or ("pt" if naming == "reference" else "safetensors")

@@ -17,6 +17,8 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+from evojax.models.evo_depth import EvoDepthConfig
+
 REFERENCE_DEFAULTS = dict(
     horizon=16,
     per_action_dim=7,
@@ -58,8 +60,6 @@ def _int(d: Mapping, k: str, default, where: str) -> int:
 
 def _base(base):
     if base is None:
-        from evojax.models.evo_depth import EvoDepthConfig
-
         base = EvoDepthConfig.full()
     return base
 
