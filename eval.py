@@ -150,9 +150,8 @@ def _load_model(checkpoint: str, attention: str, seq_len: int | None):
 
 
 def _model_policy(args, env):
-    # lazy (as every mjx_rollout/envs import here): importing evojax.envs initializes the JAX
-    # backend (before distributed.initialize otherwise) and imports mujoco (which reads MUJOCO_GL
-    # at import, set by the metaworld/libero suites)
+    # lazy (as every mjx_rollout/envs import here): importing evojax.envs imports mujoco, which
+    # reads MUJOCO_GL at import (the metaworld/libero suites set it first)
     from evojax.evaluation.mjx_rollout import evojax_policy
 
     bundle = _load_model(args.checkpoint, args.attention, args.seq_len)
@@ -244,7 +243,7 @@ def _process_envs(args, num_envs: int):
     together (all processes' devices), else (None, None); ValueError when they cannot be split."""
     import jax
 
-    from evojax.evaluation.mjx_rollout import env_mesh  # lazy: backend init, see _model_policy
+    from evojax.evaluation.mjx_rollout import env_mesh  # lazy: mujoco, see _model_policy
 
     if jax.process_count() == 1:
         return None, None
@@ -266,7 +265,7 @@ def run_mjx(args) -> dict:
     import jax
     import numpy as np
 
-    from evojax import envs  # lazy: backend init, see _model_policy
+    from evojax import envs  # lazy: mujoco, see _model_policy
     from evojax.evaluation.mjx_eval import describe_row, run_episodes, task_row  # lazy: as envs
     from evojax.evaluation.mjx_rollout import (  # lazy: as envs
         expert_chunk_policy,

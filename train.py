@@ -84,8 +84,7 @@ def main(_):
 
     absl_logging.set_verbosity(absl_logging.WARNING)  # orbax logs every file operation at INFO
     if "pretrain" in _CONFIG.value:  # configs/pretrain_*.py: a tower on the simulator's truth
-        # lazy: importing evojax.envs initializes the JAX backend, which a training run must not
-        # do before initialize_from_config
+        # lazy: it imports mujoco and the model; a bad config is reported before that cost
         from evojax.training import pretrain
 
         problems = pretrain.pretrain_problems(_CONFIG.value)
@@ -102,7 +101,7 @@ def main(_):
         initialize_from_config(_CONFIG.value)
     except DistributedInitError as e:
         sys.exit(f"distributed: {e}")
-    # lazy: its import initializes the JAX backend (evojax.envs), so after initialize_from_config
+    # lazy: it imports mujoco and the model; a bad config is reported before that cost
     from evojax.training.trainer import Trainer
 
     try:

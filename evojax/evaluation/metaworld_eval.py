@@ -178,8 +178,8 @@ def evaluate_parallel(
 
 
 def task_row(task: str, records) -> dict:
-    # lazy: mjx_rollout imports jax and initializes its backend (evojax.envs); the worker processes
-    # import this module and stay jax-free
+    # lazy: mjx_rollout imports jax and mujoco (evojax.envs); the worker processes import this
+    # module and stay jax-free
     from evojax.evaluation.mjx_rollout import wilson_interval
 
     s, n = sum(bool(r["success"]) for r in records), len(records)
